@@ -1,0 +1,1 @@
+//! Scene, camera, image, checkpoint and depth-map file formats.

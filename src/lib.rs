@@ -1,0 +1,8 @@
+//! ddlmvs: learned multi-view stereo (PatchmatchNet / DDL-MVS) on wgpu.
+
+pub mod error;
+pub mod io;
+pub mod tensor;
+
+pub use error::{Error, Result};
+pub use tensor::HostTensor;
