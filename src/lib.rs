@@ -1,6 +1,8 @@
 //! ddlmvs: learned multi-view stereo (PatchmatchNet / DDL-MVS) on wgpu.
 
 pub mod error;
+pub mod gpu;
+pub mod nn;
 pub mod io;
 pub mod tensor;
 

@@ -1,0 +1,14 @@
+// dst = src * a + b elementwise, (a, b) from a uniform (e.g. depth normalisation).
+
+@group(0) @binding(0) var<uniform> coef: vec4<f32>;
+@group(0) @binding(1) var<storage, read> src: array<f32>;
+@group(0) @binding(2) var<storage, read_write> dst: array<f32>;
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let id = linear_id(gid, nwg);
+    if (id >= N) {
+        return;
+    }
+    dst[id] = src[id] * coef.x + coef.y;
+}

@@ -1,0 +1,97 @@
+// ---- common prelude, prepended to every kernel after its constants ----
+
+// Linear invocation index of a 1-D kernel whose workgroups may fold into y.
+fn linear_id(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return gid.x + gid.y * nwg.x * 64u;
+}
+
+fn sigmoid(x: f32) -> f32 {
+    return 1.0 / (1.0 + exp(-x));
+}
+
+// Four bilinear taps into a plane of `w` x `h` texels: flat indices y*w+x and weights.
+struct Taps {
+    idx: vec4<u32>,
+    wt: vec4<f32>,
+}
+
+// Taps outside the plane get weight 0 (zero padding; after border clamping only
+// a zero-weight tap can fall outside).
+fn bilinear_taps(u: f32, v: f32, w: u32, h: u32) -> Taps {
+    let x0 = floor(u);
+    let y0 = floor(v);
+    let fx = u - x0;
+    let fy = v - y0;
+    let ix = vec4<i32>(i32(x0), i32(x0) + 1, i32(x0), i32(x0) + 1);
+    let iy = vec4<i32>(i32(y0), i32(y0), i32(y0) + 1, i32(y0) + 1);
+    let inside = (ix >= vec4<i32>(0)) & (ix < vec4<i32>(i32(w))) & (iy >= vec4<i32>(0)) & (iy < vec4<i32>(i32(h)));
+    let wt = select(vec4<f32>(0.0), vec4<f32>((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy), inside);
+    let cx = clamp(ix, vec4<i32>(0), vec4<i32>(i32(w) - 1));
+    let cy = clamp(iy, vec4<i32>(0), vec4<i32>(i32(h) - 1));
+    return Taps(vec4<u32>(cy) * w + vec4<u32>(cx), wt);
+}
+
+// Sampling variant A (SPEC 0.1): warping, align_corners=True, zero padding.
+// Reproduces torch's normalise / un-normalise round trip in f32.
+fn taps_variant_a(px: f32, py: f32, w: u32, h: u32) -> Taps {
+    let xn = px / ((f32(w) - 1.0) / 2.0) - 1.0;
+    let yn = py / ((f32(h) - 1.0) / 2.0) - 1.0;
+    let u = (xn + 1.0) / 2.0 * (f32(w) - 1.0);
+    let v = (yn + 1.0) / 2.0 * (f32(h) - 1.0);
+    return bilinear_taps(u, v, w, h);
+}
+
+// Sampling variant B (SPEC 0.1): align_corners=False with the (W-1) normalisation,
+// border padding (coordinates clamped to the image).
+fn taps_variant_b(px: f32, py: f32, w: u32, h: u32) -> Taps {
+    let xn = px / ((f32(w) - 1.0) / 2.0) - 1.0;
+    let yn = py / ((f32(h) - 1.0) / 2.0) - 1.0;
+    let u = clamp(((xn + 1.0) * f32(w) - 1.0) / 2.0, 0.0, f32(w) - 1.0);
+    let v = clamp(((yn + 1.0) * f32(h) - 1.0) / 2.0, 0.0, f32(h) - 1.0);
+    return bilinear_taps(u, v, w, h);
+}
+
+// The 3x3 neighbourhood (row offset, column offset) in PatchmatchNet's order.
+fn grid9(k: u32) -> vec2<f32> {
+    return vec2<f32>(f32(k / 3u) - 1.0, f32(k % 3u) - 1.0);
+}
+
+// The 8 propagation neighbours (3x3 without the centre), (row, column).
+fn ring8(k: u32) -> vec2<f32> {
+    let j = select(k, k + 1u, k >= 4u);
+    return grid9(j);
+}
+// Parameters of one PatchMatch stage of one reference view.
+struct PmParams {
+    depth: vec4<f32>, // (1/dmax, 1/dmin, dmin, dmax)
+    misc: vec4<f32>,  // (perturbation step in inverse depth, fixed jitter in [0,1) or -1 for random, -, -)
+    seed: vec4<u32>,  // (random seed, -, -, -)
+}
+
+// Packed folded MLP "G -> 16 -> 8 -> 1" (1x1x1 Conv3d + BN + ReLU twice, then a
+// biased 8 -> 1 conv): [W0 16xG][b0 16][W1 8x16][b1 8][w2 8][b2].
+fn mlp_offsets(g: u32) -> vec4<u32> {
+    let b0 = 16u * g;
+    let w1 = b0 + 16u;
+    let b1 = w1 + 128u;
+    let w2 = b1 + 8u;
+    return vec4<u32>(b0, w1, b1, w2);
+}
+
+// Normalised inverse depth in [0, 1] (0 = far end).
+fn norm_inv_depth(d: f32, p: PmParams) -> f32 {
+    return (1.0 / d - p.depth.x) / (p.depth.y - p.depth.x);
+}
+
+// PCG-style integer hash for seeded, reproducible jitter.
+fn hash_u32(v: u32) -> u32 {
+    var s = v * 747796405u + 2891336453u;
+    let w = ((s >> ((s >> 28u) + 4u)) ^ s) * 277803737u;
+    return (w >> 22u) ^ w;
+}
+
+fn uniform01(seed: u32, pixel: u32, k: u32) -> f32 {
+    let h = hash_u32(hash_u32(hash_u32(seed) ^ pixel) ^ (k * 0x9e3779b9u));
+    return f32(h >> 8u) / 16777216.0;
+}
+// ---- end of prelude ----

@@ -1,0 +1,86 @@
+// PatchMatch hypothesis generation (SPEC 3.3 a, b) for an H x W stage:
+// INIT: NS stratified inverse-depth samples (k = 0 farthest), jitter fixed or seeded;
+// else: NS local perturbations around the previous depth (ascending k = descending depth).
+// With P > 0, P propagated hypotheses are sampled (variant B) from the middle
+// hypothesis at the learned propagation positions, appended, and all NH = NS + P
+// hypotheses sorted by ascending depth.
+
+@group(0) @binding(0) var<uniform> prm: PmParams;
+@group(0) @binding(1) var<storage, read> prev_depth: array<f32>;   // [H, W] (unused when INIT)
+@group(0) @binding(2) var<storage, read> prop_offsets: array<f32>; // [2P, H, W] (unused when P = 0)
+@group(0) @binding(3) var<storage, read_write> hyp_out: array<f32>; // [NH, H, W]
+
+const HW: u32 = H * W;
+
+fn jitter(pixel: u32, k: u32) -> f32 {
+    if (prm.misc.y >= 0.0) {
+        return prm.misc.y;
+    }
+    return uniform01(prm.seed.x, pixel, k);
+}
+
+fn stratum(pixel: u32, k: u32) -> f32 {
+    let inv = prm.depth.x + (f32(k) + jitter(pixel, k)) / f32(NS) * (prm.depth.y - prm.depth.x);
+    return 1.0 / inv;
+}
+
+fn perturbed(pixel: u32, i: u32) -> f32 {
+    let k = f32(i32(i) - i32(NS / 2u));
+    let inv = clamp(1.0 / prev_depth[pixel] + k * prm.misc.x, prm.depth.x, prm.depth.y);
+    return 1.0 / inv;
+}
+
+// The hypothesis with index NS/2 at a pixel, the one propagation samples.
+fn middle(pixel: u32) -> f32 {
+    if (INIT) {
+        return stratum(pixel, NS / 2u);
+    }
+    return perturbed(pixel, NS / 2u);
+}
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let p = linear_id(gid, nwg);
+    if (p >= HW) {
+        return;
+    }
+    let x = f32(p % W);
+    let y = f32(p / W);
+    var hyp: array<f32, NH>;
+    for (var i = 0u; i < NS; i++) {
+        if (INIT) {
+            hyp[i] = stratum(p, i);
+        } else {
+            hyp[i] = perturbed(p, i);
+        }
+    }
+    if (P > 0u) {
+        for (var j = 0u; j < P; j++) {
+            let scale = select(1.0, 2.0, j >= 8u) * f32(PD);
+            let base = ring8(j % 8u) * scale; // (row, column)
+            let sx = x + base.y + prop_offsets[(2u * j) * HW + p];
+            let sy = y + base.x + prop_offsets[(2u * j + 1u) * HW + p];
+            let t = taps_variant_b(sx, sy, W, H);
+            var v = 0.0;
+            for (var q = 0u; q < 4u; q++) {
+                if (t.wt[q] != 0.0) {
+                    v += t.wt[q] * middle(t.idx[q]);
+                }
+            }
+            hyp[NS + j] = v;
+        }
+        // insertion sort, ascending depth
+        for (var i = 1u; i < NH; i++) {
+            let key = hyp[i];
+            var j = i;
+            while (j > 0u && hyp[j - 1u] > key) {
+                hyp[j] = hyp[j - 1u];
+                j--;
+            }
+            hyp[j] = key;
+        }
+    }
+    for (var i = 0u; i < NH; i++) {
+        hyp_out[i * HW + p] = hyp[i];
+    }
+}

@@ -1,0 +1,28 @@
+// View aggregation (SPEC 3.3 d4) and the similarity MLP (d5): cost[d, p] =
+// MLP(agg[:, d, p] / (1e-5 + sum_v VW_v(p))).
+
+@group(0) @binding(0) var<storage, read> agg: array<f32>;           // [G, NH, H, W]
+@group(0) @binding(1) var<storage, read> view_weights: array<f32>;  // [V, H, W]
+@group(0) @binding(2) var<storage, read> mlpw: array<f32>;
+@group(0) @binding(3) var<storage, read_write> cost: array<f32>;    // [NH, H, W]
+
+const HW: u32 = H * W;
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let id = linear_id(gid, nwg);
+    if (id >= NH * HW) {
+        return;
+    }
+    let d = id / HW;
+    let p = id % HW;
+    var wsum = 1e-5;
+    for (var v = 0u; v < V; v++) {
+        wsum += view_weights[v * HW + p];
+    }
+    var x: array<f32, G>;
+    for (var g = 0u; g < G; g++) {
+        x[g] = agg[(g * NH + d) * HW + p] / wsum;
+    }
+    cost[id] = mlp_eval(x);
+}

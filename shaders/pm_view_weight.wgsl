@@ -1,0 +1,44 @@
+// Pixel-wise view weight of one source view (SPEC 3.3 d3): for every hypothesis,
+// warp the source feature (variant A), group-correlate with the reference, run
+// the pixel-wise MLP and keep the max of its sigmoid over hypotheses.
+
+@group(0) @binding(0) var<uniform> warp: array<vec4<f32>, 4>;      // rows [R | t], then (view index, first view, -, -)
+@group(0) @binding(1) var<storage, read> ref_feat: array<f32>;      // [H, W, C]
+@group(0) @binding(2) var<storage, read> src_feat: array<f32>;      // [H, W, C]
+@group(0) @binding(3) var<storage, read> hyp: array<f32>;           // [NH, H, W]
+@group(0) @binding(4) var<storage, read> mlpw: array<f32>;
+@group(0) @binding(5) var<storage, read_write> vw_out: array<f32>;  // [V, H, W]
+
+const HW: u32 = H * W;
+const CG: u32 = C / G;
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let p = linear_id(gid, nwg);
+    if (p >= HW) {
+        return;
+    }
+    let pix = vec3<f32>(f32(p % W), f32(p / W), 1.0);
+    let rx = vec3<f32>(dot(warp[0].xyz, pix), dot(warp[1].xyz, pix), dot(warp[2].xyz, pix));
+    let tr = vec3<f32>(warp[0].w, warp[1].w, warp[2].w);
+    var best = 0.0;
+    for (var d = 0u; d < NH; d++) {
+        let q = rx * hyp[d * HW + p] + tr;
+        var corr: array<f32, G>;
+        if (q.z > 1e-3) {
+            let t = taps_variant_a(q.x / q.z, q.y / q.z, W, H);
+            for (var g = 0u; g < G; g++) {
+                var acc = 0.0;
+                for (var j = 0u; j < CG; j++) {
+                    let c = g * CG + j;
+                    let s = t.wt[0] * src_feat[t.idx[0] * C + c] + t.wt[1] * src_feat[t.idx[1] * C + c]
+                          + t.wt[2] * src_feat[t.idx[2] * C + c] + t.wt[3] * src_feat[t.idx[3] * C + c];
+                    acc += s * ref_feat[p * C + c];
+                }
+                corr[g] = acc / f32(CG);
+            }
+        }
+        best = max(best, sigmoid(mlp_eval(corr)));
+    }
+    vw_out[bitcast<u32>(warp[3].x) * HW + p] = best;
+}

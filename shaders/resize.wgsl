@@ -1,0 +1,42 @@
+// Resizes C planes from IH x IW to OH x OW: bilinear with align_corners=False
+// (half-pixel centres, negative source coordinates clamped to 0), or nearest
+// (source = floor(dst * in / out)). ACCUMULATE adds into the destination instead
+// of overwriting it (the FPN's "upsample + lateral").
+
+@group(0) @binding(0) var<storage, read> src: array<f32>;
+@group(0) @binding(1) var<storage, read_write> dst: array<f32>;
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let id = linear_id(gid, nwg);
+    if (id >= C * OH * OW) {
+        return;
+    }
+    let c = id / (OH * OW);
+    let oy = (id / OW) % OH;
+    let ox = id % OW;
+    let base = c * IH * IW;
+    var val: f32;
+    if (BILINEAR) {
+        let sy = max((f32(oy) + 0.5) * (f32(IH) / f32(OH)) - 0.5, 0.0);
+        let sx = max((f32(ox) + 0.5) * (f32(IW) / f32(OW)) - 0.5, 0.0);
+        let y0 = u32(sy);
+        let x0 = u32(sx);
+        let y1 = min(y0 + 1u, IH - 1u);
+        let x1 = min(x0 + 1u, IW - 1u);
+        let ly = sy - f32(y0);
+        let lx = sx - f32(x0);
+        let top = (1.0 - lx) * src[base + y0 * IW + x0] + lx * src[base + y0 * IW + x1];
+        let bot = (1.0 - lx) * src[base + y1 * IW + x0] + lx * src[base + y1 * IW + x1];
+        val = (1.0 - ly) * top + ly * bot;
+    } else {
+        let sy = min(u32(floor(f32(oy) * (f32(IH) / f32(OH)))), IH - 1u);
+        let sx = min(u32(floor(f32(ox) * (f32(IW) / f32(OW)))), IW - 1u);
+        val = src[base + sy * IW + sx];
+    }
+    if (ACCUMULATE) {
+        dst[id] = dst[id] + val;
+    } else {
+        dst[id] = val;
+    }
+}

@@ -1,0 +1,73 @@
+//! A recorded list of kernel dispatches, kept apart from wgpu so that model
+//! code builds plain data and the context decides how to encode and submit it.
+
+use std::sync::Arc;
+
+use super::buffer::GpuBuffer;
+use super::registry::KernelSpec;
+
+/// Invocations per workgroup of every kernel (1-D).
+pub const WORKGROUP: u32 = 64;
+const MAX_GROUPS: u32 = 65535;
+
+/// One bound buffer range: `@binding(i)` gets the i-th entry.
+#[derive(Clone)]
+pub struct Binding {
+    pub buffer: Arc<GpuBuffer>,
+    pub offset: u64,
+    /// `None` binds to the end of the buffer.
+    pub size: Option<u64>,
+}
+
+impl From<&Arc<GpuBuffer>> for Binding {
+    fn from(b: &Arc<GpuBuffer>) -> Self {
+        Binding { buffer: b.clone(), offset: 0, size: None }
+    }
+}
+
+#[derive(Clone)]
+pub struct Dispatch {
+    pub kernel: KernelSpec,
+    pub bindings: Vec<Binding>,
+    pub groups: [u32; 3],
+    /// Stage name for timing and error messages.
+    pub label: &'static str,
+    /// Multiply-accumulates done, for GFLOP/s reports.
+    pub macs: u64,
+}
+
+#[derive(Default, Clone)]
+pub struct CommandList {
+    pub dispatches: Vec<Dispatch>,
+}
+
+/// Workgroup counts covering `invocations` threads of a 1-D kernel; large
+/// counts fold into y. Shaders rebuild the linear index with `linear_id`.
+pub fn groups_for(invocations: usize) -> [u32; 3] {
+    let wg = (invocations as u64).div_ceil(WORKGROUP as u64).max(1);
+    if wg <= MAX_GROUPS as u64 {
+        [wg as u32, 1, 1]
+    } else {
+        let y = wg.div_ceil(MAX_GROUPS as u64);
+        [MAX_GROUPS, y as u32, 1]
+    }
+}
+
+impl CommandList {
+    pub fn new() -> Self {
+        Self::default()
+    }
+    /// Records a kernel over `invocations` threads.
+    pub fn push(&mut self, label: &'static str, kernel: KernelSpec, bindings: Vec<Binding>, invocations: usize, macs: u64) {
+        self.dispatches.push(Dispatch { kernel, bindings, groups: groups_for(invocations), label, macs });
+    }
+    pub fn append(&mut self, other: CommandList) {
+        self.dispatches.extend(other.dispatches);
+    }
+    pub fn is_empty(&self) -> bool {
+        self.dispatches.is_empty()
+    }
+    pub fn total_macs(&self) -> u64 {
+        self.dispatches.iter().map(|d| d.macs).sum()
+    }
+}

@@ -1,0 +1,295 @@
+//! The device context: adapter selection, pipeline and bind-group caches,
+//! uploads, downloads and submission.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use super::buffer::{take_or_create, BufferKind, GpuBuffer, GpuTensor, Pool, PoolState};
+use super::command::{CommandList, Dispatch};
+use super::registry::KernelSpec;
+use crate::error::{Error, Result};
+
+type BindKey = (String, Vec<(u64, u64, u64)>);
+
+/// A compiled kernel: its pipeline and the explicit layout of group 0, built
+/// from the shader's own declarations so that every binding exists even when a
+/// kernel instance does not read it.
+pub struct Kernel {
+    pub pipeline: wgpu::ComputePipeline,
+    pub layout: wgpu::BindGroupLayout,
+    pub bindings: usize,
+}
+
+/// A wgpu device plus everything the engine caches on it. Cheap to share via `Arc`.
+pub struct Gpu {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    /// Human-readable adapter description (name, backend, driver).
+    pub adapter_name: String,
+    pipelines: Mutex<HashMap<String, Arc<Kernel>>>,
+    bind_groups: Mutex<HashMap<BindKey, wgpu::BindGroup>>,
+    pool: Pool,
+    errors: Arc<Mutex<Vec<String>>>,
+}
+
+const BIND_GROUP_CACHE_LIMIT: usize = 8192;
+
+impl Gpu {
+    /// Opens the best available adapter with WebGPU's default limits.
+    pub fn new() -> Result<Arc<Gpu>> {
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle());
+        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+            power_preference: wgpu::PowerPreference::HighPerformance,
+            force_fallback_adapter: false,
+            compatible_surface: None,
+            ..Default::default()
+        }))
+        .map_err(|e| {
+            Error::Gpu(format!(
+                "no GPU adapter found ({e}); install a Vulkan driver, e.g. `apt-get install mesa-vulkan-drivers` for the CPU driver lavapipe"
+            ))
+        })?;
+        let info = adapter.get_info();
+        let limits = wgpu::Limits::default();
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("ddlmvs"),
+            required_features: wgpu::Features::empty(),
+            required_limits: limits,
+            ..Default::default()
+        }))
+        .map_err(|e| Error::Gpu(format!("adapter {} refused a device: {e}", info.name)))?;
+        let name = format!("{} ({:?}, {} {})", info.name, info.backend, info.driver, info.driver_info);
+        Ok(Self::from_device(device, queue, name))
+    }
+
+    /// Builds the context on a device and queue the host application already owns
+    /// (e.g. a renderer). The engine needs only WebGPU's default limits.
+    pub fn from_device(device: wgpu::Device, queue: wgpu::Queue, adapter_name: String) -> Arc<Gpu> {
+        let errors: Arc<Mutex<Vec<String>>> = Arc::default();
+        let sink = errors.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            sink.lock().unwrap().push(e.to_string());
+        }));
+        Arc::new(Gpu {
+            device,
+            queue,
+            adapter_name,
+            pipelines: Mutex::default(),
+            bind_groups: Mutex::default(),
+            pool: Arc::new(Mutex::new(PoolState::default())),
+            errors,
+        })
+    }
+
+    /// Fails with the first device error recorded since the last check.
+    pub fn check_errors(&self) -> Result<()> {
+        let mut errs = self.errors.lock().unwrap();
+        if errs.is_empty() {
+            Ok(())
+        } else {
+            let msg = errs.join("; ");
+            errs.clear();
+            Err(Error::Gpu(msg))
+        }
+    }
+
+    // ---- memory ---------------------------------------------------------
+
+    pub fn buffer(&self, bytes: u64) -> Arc<GpuBuffer> {
+        Arc::new(take_or_create(&self.device, &self.pool, BufferKind::Storage, bytes))
+    }
+
+    /// A tensor with unspecified contents.
+    pub fn tensor(&self, shape: &[usize]) -> GpuTensor {
+        let n: usize = shape.iter().product();
+        GpuTensor { buffer: self.buffer(n as u64 * 4), shape: shape.to_vec() }
+    }
+
+    pub fn upload(&self, shape: &[usize], data: &[f32]) -> GpuTensor {
+        assert_eq!(shape.iter().product::<usize>(), data.len());
+        let t = self.tensor(shape);
+        self.queue.write_buffer(t.buffer.raw(), 0, bytemuck::cast_slice(data));
+        t
+    }
+
+    /// A uniform buffer holding `data` (padded to 16 bytes).
+    pub fn uniform(&self, data: &[u8]) -> Arc<GpuBuffer> {
+        let b = take_or_create(&self.device, &self.pool, BufferKind::Uniform, data.len() as u64);
+        let mut padded = data.to_vec();
+        padded.resize(data.len().div_ceil(16) * 16, 0);
+        self.queue.write_buffer(b.raw(), 0, &padded);
+        Arc::new(b)
+    }
+
+    pub fn write(&self, t: &GpuTensor, data: &[f32]) {
+        assert_eq!(t.len(), data.len());
+        self.queue.write_buffer(t.buffer.raw(), 0, bytemuck::cast_slice(data));
+    }
+
+    /// Copies a tensor back to the host (waits for all submitted work).
+    pub fn read(&self, t: &GpuTensor) -> Result<Vec<f32>> {
+        self.read_range(&t.buffer, 0, t.len())
+    }
+
+    pub fn read_range(&self, buf: &GpuBuffer, offset_elems: usize, len: usize) -> Result<Vec<f32>> {
+        let bytes = (len as u64 * 4).max(4);
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: bytes.div_ceil(4) * 4,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        enc.copy_buffer_to_buffer(buf.raw(), offset_elems as u64 * 4, &staging, 0, len as u64 * 4);
+        self.queue.submit([enc.finish()]);
+        let (tx, rx) = std::sync::mpsc::channel();
+        staging.slice(..).map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| Error::Gpu(format!("poll: {e}")))?;
+        rx.recv()
+            .map_err(|_| Error::Gpu("readback callback never ran".into()))?
+            .map_err(|e| Error::Gpu(format!("readback: {e}")))?;
+        let view = staging.slice(..).get_mapped_range().map_err(|e| Error::Gpu(format!("map: {e}")))?;
+        let out: Vec<f32> = bytemuck::cast_slice(&view[..len * 4]).to_vec();
+        drop(view);
+        staging.unmap();
+        self.check_errors()?;
+        Ok(out)
+    }
+
+    /// Bytes currently held by live engine buffers.
+    pub fn live_bytes(&self) -> u64 {
+        self.pool.lock().unwrap().live_bytes
+    }
+    /// Highest live byte count since `reset_peak`.
+    pub fn peak_bytes(&self) -> u64 {
+        self.pool.lock().unwrap().peak_bytes
+    }
+    pub fn reset_peak(&self) {
+        let mut p = self.pool.lock().unwrap();
+        p.peak_bytes = p.live_bytes;
+    }
+    /// Bytes ever allocated from the device (pooled buffers included).
+    pub fn created_bytes(&self) -> u64 {
+        self.pool.lock().unwrap().created_bytes
+    }
+
+    // ---- kernels --------------------------------------------------------
+
+    pub fn pipeline(&self, spec: &KernelSpec) -> Result<Arc<Kernel>> {
+        let key = spec.key();
+        if let Some(p) = self.pipelines.lock().unwrap().get(&key) {
+            return Ok(p.clone());
+        }
+        let source = spec.source();
+        let module = super::registry::parse_and_validate(&source).map_err(|e| Error::Gpu(format!("kernel {key}: {e}")))?;
+        let entries = super::registry::binding_layout(&module);
+        let layout = self.device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(spec.name), entries: &entries });
+        let pl = self.device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some(spec.name),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let shader = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(spec.name),
+            source: wgpu::ShaderSource::Wgsl(source.into()),
+        });
+        let pipeline = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(spec.name),
+            layout: Some(&pl),
+            module: &shader,
+            entry_point: Some("main"),
+            compilation_options: Default::default(),
+            cache: None,
+        });
+        self.check_errors().map_err(|e| Error::Gpu(format!("kernel {key}: {e}")))?;
+        let k = Arc::new(Kernel { pipeline, layout, bindings: entries.len() });
+        self.pipelines.lock().unwrap().insert(key, k.clone());
+        Ok(k)
+    }
+
+    fn bind_group(&self, d: &Dispatch, kernel: &Kernel) -> Result<wgpu::BindGroup> {
+        if d.bindings.len() != kernel.bindings {
+            return Err(Error::Gpu(format!(
+                "{}: kernel {} declares {} bindings, {} given",
+                d.label,
+                d.kernel.name,
+                kernel.bindings,
+                d.bindings.len()
+            )));
+        }
+        let key: BindKey = (
+            d.kernel.key(),
+            d.bindings.iter().map(|b| (b.buffer.id, b.offset, b.size.unwrap_or(u64::MAX))).collect(),
+        );
+        let mut cache = self.bind_groups.lock().unwrap();
+        if let Some(bg) = cache.get(&key) {
+            return Ok(bg.clone());
+        }
+        let entries: Vec<wgpu::BindGroupEntry> = d
+            .bindings
+            .iter()
+            .enumerate()
+            .map(|(i, b)| wgpu::BindGroupEntry {
+                binding: i as u32,
+                resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: b.buffer.raw(),
+                    offset: b.offset,
+                    size: b.size.and_then(wgpu::BufferSize::new),
+                }),
+            })
+            .collect();
+        let bg = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(d.label),
+            layout: &kernel.layout,
+            entries: &entries,
+        });
+        if cache.len() > BIND_GROUP_CACHE_LIMIT {
+            cache.clear();
+        }
+        cache.insert(key, bg.clone());
+        Ok(bg)
+    }
+
+    /// Compiles (once) every pipeline a list needs, so timings exclude compilation.
+    pub fn prepare(&self, list: &CommandList) -> Result<()> {
+        for d in &list.dispatches {
+            self.pipeline(&d.kernel)?;
+        }
+        Ok(())
+    }
+
+    /// Encodes and submits a command list; does not wait.
+    pub fn submit(&self, list: &CommandList) -> Result<()> {
+        let mut resolved = Vec::with_capacity(list.dispatches.len());
+        for d in &list.dispatches {
+            let k = self.pipeline(&d.kernel)?;
+            let bg = self.bind_group(d, &k)?;
+            resolved.push((k, bg, d.groups));
+        }
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: None, timestamp_writes: None });
+            for (k, bg, g) in &resolved {
+                pass.set_pipeline(&k.pipeline);
+                pass.set_bind_group(0, bg, &[]);
+                pass.dispatch_workgroups(g[0], g[1], g[2]);
+            }
+        }
+        self.queue.submit([enc.finish()]);
+        self.check_errors()
+    }
+
+    /// Blocks until all submitted work is done.
+    pub fn wait(&self) -> Result<()> {
+        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| Error::Gpu(format!("poll: {e}")))?;
+        self.check_errors()
+    }
+
+    /// Submits and waits.
+    pub fn run(&self, list: &CommandList) -> Result<()> {
+        self.submit(list)?;
+        self.wait()
+    }
+}

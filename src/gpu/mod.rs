@@ -1,0 +1,13 @@
+//! GPU runtime: device set-up, buffers, the kernel registry and the recorded
+//! command list. Nothing above this layer touches wgpu directly except to hand
+//! in a host-owned device.
+
+pub mod buffer;
+pub mod command;
+pub mod context;
+pub mod registry;
+
+pub use buffer::{GpuBuffer, GpuTensor};
+pub use command::{CommandList, Dispatch};
+pub use context::Gpu;
+pub use registry::{ConstValue, KernelSpec};

@@ -1,0 +1,275 @@
+//! 2-D convolution and transposed convolution (k3, s2, p1, op1), BatchNorm
+//! folded, optional ReLU.
+
+use std::sync::Arc;
+
+use crate::gpu::command::Binding;
+use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor, KernelSpec};
+
+/// Memory layout of a feature map: planar `[C, H, W]` or interleaved `[H, W, C]`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Layout {
+    Chw,
+    Hwc,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ConvKind {
+    /// Ordinary convolution with kernel k, stride, padding, dilation.
+    Conv { k: usize, stride: usize, pad: usize, dil: usize },
+    /// ConvTranspose2d(k=3, stride=2, padding=1, output_padding=1): output 2H x 2W.
+    Transposed,
+}
+
+/// A convolution layer with its folded parameters.
+/// `weight` is `[cout][cin][k][k]` for both kinds (transposed weights are
+/// re-ordered from PyTorch's `[in][out][k][k]` on construction).
+#[derive(Clone, Debug)]
+pub struct Conv2d {
+    pub name: String,
+    pub cin: usize,
+    pub cout: usize,
+    pub kind: ConvKind,
+    pub relu: bool,
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+}
+
+impl Conv2d {
+    pub fn ksize(&self) -> usize {
+        match self.kind {
+            ConvKind::Conv { k, .. } => k,
+            ConvKind::Transposed => 3,
+        }
+    }
+
+    pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
+        match self.kind {
+            ConvKind::Conv { k, stride, pad, dil } => {
+                let o = |n: usize| (n + 2 * pad - dil * (k - 1) - 1) / stride + 1;
+                (o(h), o(w))
+            }
+            ConvKind::Transposed => (2 * h, 2 * w),
+        }
+    }
+
+    pub fn macs(&self, h: usize, w: usize) -> u64 {
+        let k2 = (self.ksize() * self.ksize()) as u64;
+        match self.kind {
+            ConvKind::Conv { .. } => {
+                let (oh, ow) = self.out_size(h, w);
+                (oh * ow) as u64 * (self.cin * self.cout) as u64 * k2
+            }
+            ConvKind::Transposed => (h * w) as u64 * (self.cin * self.cout) as u64 * k2,
+        }
+    }
+
+    /// Folds an eval-mode BatchNorm `y = (x - mean) / sqrt(var + 1e-5) * gamma + beta`
+    /// into the weights and bias.
+    pub fn fold_batchnorm(&mut self, gamma: &[f32], beta: &[f32], mean: &[f32], var: &[f32]) {
+        let per = self.cin * self.ksize() * self.ksize();
+        for o in 0..self.cout {
+            let a = gamma[o] / (var[o] + 1e-5).sqrt();
+            for v in &mut self.weight[o * per..(o + 1) * per] {
+                *v *= a;
+            }
+            self.bias[o] = (self.bias[o] - mean[o]) * a + beta[o];
+        }
+    }
+
+    /// Reference implementation on the CPU.
+    pub fn cpu(&self, x: &[f32], h: usize, w: usize, lin: Layout, lout: Layout) -> Vec<f32> {
+        let (oh, ow) = self.out_size(h, w);
+        let ks = self.ksize();
+        let at = |c: usize, y: usize, xx: usize| match lin {
+            Layout::Chw => x[(c * h + y) * w + xx],
+            Layout::Hwc => x[(y * w + xx) * self.cin + c],
+        };
+        let mut out = vec![0f32; self.cout * oh * ow];
+        for o in 0..self.cout {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let mut acc = self.bias[o] as f64;
+                    for c in 0..self.cin {
+                        for ky in 0..ks {
+                            for kx in 0..ks {
+                                let src = match self.kind {
+                                    ConvKind::Conv { stride, pad, dil, .. } => {
+                                        let iy = (oy * stride + ky * dil) as isize - pad as isize;
+                                        let ix = (ox * stride + kx * dil) as isize - pad as isize;
+                                        (iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w)
+                                            .then(|| (iy as usize, ix as usize))
+                                    }
+                                    ConvKind::Transposed => {
+                                        let ty = oy as isize + 1 - ky as isize;
+                                        let tx = ox as isize + 1 - kx as isize;
+                                        (ty >= 0 && tx >= 0 && ty % 2 == 0 && tx % 2 == 0
+                                            && ((ty / 2) as usize) < h && ((tx / 2) as usize) < w)
+                                            .then(|| ((ty / 2) as usize, (tx / 2) as usize))
+                                    }
+                                };
+                                if let Some((iy, ix)) = src {
+                                    acc += at(c, iy, ix) as f64 * self.weight[((o * self.cin + c) * ks + ky) * ks + kx] as f64;
+                                }
+                            }
+                        }
+                    }
+                    let mut v = acc as f32;
+                    if self.relu {
+                        v = v.max(0.0);
+                    }
+                    let idx = match lout {
+                        Layout::Chw => (o * oh + oy) * ow + ox,
+                        Layout::Hwc => (oy * ow + ox) * self.cout + o,
+                    };
+                    out[idx] = v;
+                }
+            }
+        }
+        out
+    }
+
+    /// Output channels per invocation: as many as fit a 64 KiB uniform block.
+    fn block_channels(&self) -> usize {
+        let k2 = self.ksize() * self.ksize();
+        for cob in [16usize, 8, 4] {
+            if cob > 4 && self.cout <= cob / 2 {
+                continue;
+            }
+            let vec4s = self.cin * k2 * cob / 4 + cob / 4 + 1;
+            if vec4s * 16 <= 65536 {
+                return cob;
+            }
+        }
+        4
+    }
+
+    /// Uploads the weights as uniform blocks for the GPU kernel.
+    pub fn to_gpu(&self, gpu: &Gpu) -> GpuConv {
+        let cob = self.block_channels();
+        let k2 = self.ksize() * self.ksize();
+        let nblocks = self.cout.div_ceil(cob);
+        let block_floats = (self.cin * k2 * cob / 4 + cob / 4 + 1) * 4;
+        let stride_floats = (block_floats * 4).div_ceil(256) * 256 / 4;
+        let mut data = vec![0f32; stride_floats * nblocks];
+        for b in 0..nblocks {
+            let blk = &mut data[b * stride_floats..];
+            let co0 = b * cob;
+            for ci in 0..self.cin {
+                for kk in 0..k2 {
+                    for j in 0..cob {
+                        let co = co0 + j;
+                        if co < self.cout {
+                            blk[(ci * k2 + kk) * cob + j] = self.weight[(co * self.cin + ci) * k2 + kk];
+                        }
+                    }
+                }
+            }
+            let nw = self.cin * k2 * cob;
+            for j in 0..cob {
+                if co0 + j < self.cout {
+                    blk[nw + j] = self.bias[co0 + j];
+                }
+            }
+            blk[nw + cob] = f32::from_bits(co0 as u32);
+        }
+        let buffer = gpu.uniform(bytemuck::cast_slice(&data));
+        GpuConv {
+            layer: self.clone_shape(),
+            cob,
+            buffer,
+            block_bytes: block_floats as u64 * 4,
+            stride_bytes: stride_floats as u64 * 4,
+            nblocks,
+        }
+    }
+
+    fn clone_shape(&self) -> Conv2d {
+        Conv2d { weight: Vec::new(), bias: Vec::new(), name: self.name.clone(), ..*self }
+    }
+}
+
+/// A convolution ready to dispatch: its weights in uniform blocks.
+pub struct GpuConv {
+    /// Shape information (weights not kept on the host).
+    pub layer: Conv2d,
+    cob: usize,
+    buffer: Arc<GpuBuffer>,
+    block_bytes: u64,
+    stride_bytes: u64,
+    nblocks: usize,
+}
+
+/// Where a layer reads or writes: a tensor, an element offset and a layout.
+#[derive(Clone, Copy)]
+pub struct View<'a> {
+    pub tensor: &'a GpuTensor,
+    pub offset: usize,
+    pub layout: Layout,
+}
+
+impl<'a> View<'a> {
+    pub fn chw(t: &'a GpuTensor) -> Self {
+        View { tensor: t, offset: 0, layout: Layout::Chw }
+    }
+    pub fn hwc(t: &'a GpuTensor) -> Self {
+        View { tensor: t, offset: 0, layout: Layout::Hwc }
+    }
+    pub fn at(self, offset: usize) -> Self {
+        View { offset, ..self }
+    }
+}
+
+impl GpuConv {
+    /// Records the layer on an input of size h x w.
+    pub fn record(&self, list: &mut CommandList, input: View, h: usize, w: usize, output: View) {
+        let l = &self.layer;
+        let (oh, ow) = l.out_size(h, w);
+        let spec = match l.kind {
+            ConvKind::Conv { k, stride, pad, dil } => KernelSpec::new("conv2d")
+                .u("CIN", l.cin)
+                .u("COUT", l.cout)
+                .u("H", h)
+                .u("W", w)
+                .u("OH", oh)
+                .u("OW", ow)
+                .u("K", k)
+                .u("S", stride)
+                .u("P", pad)
+                .u("D", dil)
+                .u("COB", self.cob)
+                .b("RELU", l.relu)
+                .b("IN_HWC", input.layout == Layout::Hwc)
+                .b("OUT_HWC", output.layout == Layout::Hwc)
+                .u("IN_OFF", input.offset)
+                .u("OUT_OFF", output.offset),
+            ConvKind::Transposed => {
+                assert!(input.layout == Layout::Chw && output.layout == Layout::Chw, "transposed conv is planar only");
+                KernelSpec::new("deconv2d")
+                    .u("CIN", l.cin)
+                    .u("COUT", l.cout)
+                    .u("H", h)
+                    .u("W", w)
+                    .u("COB", self.cob)
+                    .b("RELU", l.relu)
+                    .u("IN_OFF", input.offset)
+                    .u("OUT_OFF", output.offset)
+            }
+        };
+        let invocations = match l.kind {
+            ConvKind::Conv { .. } => ow.div_ceil(4) * oh,
+            ConvKind::Transposed => oh * ow,
+        };
+        let macs_per_block = l.macs(h, w) / self.nblocks as u64;
+        for b in 0..self.nblocks {
+            let weights = Binding { buffer: self.buffer.clone(), offset: b as u64 * self.stride_bytes, size: Some(self.block_bytes) };
+            list.push(
+                "conv",
+                spec.clone(),
+                vec![(&input.tensor.buffer).into(), (&output.tensor.buffer).into(), weights],
+                invocations,
+                macs_per_block,
+            );
+        }
+    }
+}

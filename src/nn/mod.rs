@@ -1,0 +1,10 @@
+//! Network layers. Each layer holds its (BatchNorm-folded) parameters, a plain
+//! Rust CPU version used as the reference in tests, and a GPU version that
+//! records dispatches of a WGSL kernel into a `CommandList`.
+
+pub mod conv;
+pub mod mlp;
+pub mod resize;
+
+pub use conv::{Conv2d, ConvKind, GpuConv, Layout};
+pub use mlp::Mlp;

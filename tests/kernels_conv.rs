@@ -1,0 +1,90 @@
+//! Convolution kernels on the GPU against the CPU reference, on small random inputs.
+
+mod common;
+use common::{gpu, max_diff, Rng};
+use ddlmvs::gpu::CommandList;
+use ddlmvs::nn::conv::View;
+use ddlmvs::nn::{Conv2d, ConvKind, Layout};
+
+fn random_conv(rng: &mut Rng, cin: usize, cout: usize, kind: ConvKind, relu: bool) -> Conv2d {
+    let k = match kind {
+        ConvKind::Conv { k, .. } => k,
+        ConvKind::Transposed => 3,
+    };
+    Conv2d {
+        name: "test".into(),
+        cin,
+        cout,
+        kind,
+        relu,
+        weight: rng.vec(cout * cin * k * k, -0.5, 0.5),
+        bias: rng.vec(cout, -0.2, 0.2),
+    }
+}
+
+fn check(conv: &Conv2d, h: usize, w: usize, lin: Layout, lout: Layout, seed: u64) {
+    let g = gpu();
+    let mut rng = Rng::new(seed);
+    let x = rng.vec(conv.cin * h * w, -1.0, 1.0);
+    let want = conv.cpu(&x, h, w, lin, lout);
+    let (oh, ow) = conv.out_size(h, w);
+    let pad_in = 7; // exercise element offsets
+    let mut xin = vec![0f32; pad_in];
+    xin.extend_from_slice(&x);
+    let tin = g.upload(&[xin.len()], &xin);
+    let tout = g.tensor(&[conv.cout * oh * ow + 5]);
+    let gc = conv.to_gpu(&g);
+    let mut list = CommandList::new();
+    let vin = View { tensor: &tin, offset: pad_in, layout: lin };
+    let vout = View { tensor: &tout, offset: 5, layout: lout };
+    gc.record(&mut list, vin, h, w, vout);
+    g.run(&list).unwrap();
+    let got = g.read(&tout).unwrap()[5..].to_vec();
+    let (abs, rel) = max_diff(&got, &want);
+    println!("{:?} {}->{} {h}x{w} {lin:?}->{lout:?}: max |gpu-cpu| = {abs:.3e} (rel {rel:.3e}), tolerance 1e-4 rel", conv.kind, conv.cin, conv.cout);
+    assert!(rel < 1e-4, "conv mismatch: rel {rel}");
+}
+
+#[test]
+fn conv3x3_matches_cpu() {
+    let mut rng = Rng::new(1);
+    let c = random_conv(&mut rng, 8, 16, ConvKind::Conv { k: 3, stride: 1, pad: 1, dil: 1 }, true);
+    check(&c, 13, 17, Layout::Chw, Layout::Chw, 2);
+}
+
+#[test]
+fn conv5x5_stride2_matches_cpu() {
+    let mut rng = Rng::new(3);
+    let c = random_conv(&mut rng, 16, 32, ConvKind::Conv { k: 5, stride: 2, pad: 2, dil: 1 }, true);
+    check(&c, 15, 21, Layout::Chw, Layout::Chw, 4);
+}
+
+#[test]
+fn conv_dilated_hwc_odd_channels_matches_cpu() {
+    let mut rng = Rng::new(5);
+    let c = random_conv(&mut rng, 16, 18, ConvKind::Conv { k: 3, stride: 1, pad: 4, dil: 4 }, false);
+    check(&c, 12, 19, Layout::Hwc, Layout::Chw, 6);
+}
+
+#[test]
+fn conv1x1_to_hwc_matches_cpu() {
+    let mut rng = Rng::new(7);
+    let c = random_conv(&mut rng, 64, 32, ConvKind::Conv { k: 1, stride: 1, pad: 0, dil: 1 }, false);
+    check(&c, 9, 10, Layout::Chw, Layout::Hwc, 8);
+}
+
+#[test]
+fn conv_wide_input_uses_small_blocks() {
+    let mut rng = Rng::new(9);
+    let c = random_conv(&mut rng, 128, 20, ConvKind::Conv { k: 3, stride: 1, pad: 1, dil: 1 }, true);
+    check(&c, 6, 9, Layout::Chw, Layout::Chw, 10);
+}
+
+#[test]
+fn transposed_conv_matches_cpu() {
+    let mut rng = Rng::new(11);
+    let c = random_conv(&mut rng, 8, 8, ConvKind::Transposed, true);
+    check(&c, 7, 9, Layout::Chw, Layout::Chw, 12);
+    let c = random_conv(&mut rng, 64, 16, ConvKind::Transposed, false);
+    check(&c, 5, 6, Layout::Chw, Layout::Chw, 13);
+}
