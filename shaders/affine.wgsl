@@ -1,4 +1,4 @@
-// dst = src * a + b elementwise, (a, b) from a uniform (e.g. depth normalisation).
+// dst = (src - a) / b elementwise, (a, b) from a uniform (depth normalisation).
 
 @group(0) @binding(0) var<uniform> coef: vec4<f32>;
 @group(0) @binding(1) var<storage, read> src: array<f32>;
@@ -10,5 +10,5 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     if (id >= N) {
         return;
     }
-    dst[id] = src[id] * coef.x + coef.y;
+    dst[id] = (src[id] - coef.x) / coef.y;
 }

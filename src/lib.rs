@@ -4,6 +4,7 @@ pub mod error;
 pub mod gpu;
 pub mod nn;
 pub mod io;
+pub mod model;
 pub mod tensor;
 
 pub use error::{Error, Result};

@@ -1,1 +1,2 @@
 //! Scene, camera, image, checkpoint and depth-map file formats.
+pub mod camera;

@@ -1,0 +1,114 @@
+//! FeatureNet with its feature pyramid (SPEC 2): 1/2, 1/4 and 1/8 size
+//! features, written channel-interleaved ([H, W, C]) for the samplers.
+
+use crate::error::Result;
+use crate::gpu::{CommandList, Gpu, GpuTensor};
+use crate::nn::GpuConv;
+use crate::model::weights::Weights;
+use crate::nn::conv::View;
+use crate::nn::resize::{record_resize, Filter};
+use crate::nn::{ConvKind, Conv2d};
+
+/// The three pyramid levels of one image, resident on the device.
+pub struct FeatureMaps {
+    /// `[H/2, W/2, 16]`, `[H/4, W/4, 32]`, `[H/8, W/8, 64]`.
+    pub levels: [GpuTensor; 3],
+    /// Stage-0 (image) size the features were computed at.
+    pub height: usize,
+    pub width: usize,
+}
+
+impl FeatureMaps {
+    /// Level of PatchMatch stage `s` (1, 2 or 3).
+    pub fn stage(&self, s: usize) -> &GpuTensor {
+        &self.levels[s - 1]
+    }
+    pub fn bytes(&self) -> u64 {
+        self.levels.iter().map(|t| t.bytes()).sum()
+    }
+}
+
+pub struct FeatureNet {
+    convs: Vec<GpuConv>,
+    output1: GpuConv,
+    inner1: GpuConv,
+    output2: GpuConv,
+    inner2: GpuConv,
+    output3: GpuConv,
+}
+
+/// (in, out, kernel, stride) of conv0..conv10.
+const LAYERS: [(usize, usize, usize, usize); 11] = [
+    (3, 8, 3, 1),
+    (8, 8, 3, 1),
+    (8, 16, 5, 2),
+    (16, 16, 3, 1),
+    (16, 16, 3, 1),
+    (16, 32, 5, 2),
+    (32, 32, 3, 1),
+    (32, 32, 3, 1),
+    (32, 64, 5, 2),
+    (64, 64, 3, 1),
+    (64, 64, 3, 1),
+];
+
+const ONE: ConvKind = ConvKind::Conv { k: 1, stride: 1, pad: 0, dil: 1 };
+
+impl FeatureNet {
+    pub fn layers(w: &Weights) -> Result<Vec<Conv2d>> {
+        let mut v = Vec::new();
+        for (i, &(ci, co, k, s)) in LAYERS.iter().enumerate() {
+            v.push(w.conv_bn_relu(&format!("feature.conv{i}"), ci, co, k, s)?);
+        }
+        v.push(w.conv("feature.output1", 64, 64, ONE, false)?);
+        v.push(w.conv("feature.inner1", 32, 64, ONE, true)?);
+        v.push(w.conv("feature.output2", 64, 32, ONE, false)?);
+        v.push(w.conv("feature.inner2", 16, 64, ONE, true)?);
+        v.push(w.conv("feature.output3", 64, 16, ONE, false)?);
+        Ok(v)
+    }
+
+    pub fn load(w: &Weights, gpu: &Gpu) -> Result<Self> {
+        let mut layers: Vec<GpuConv> = Self::layers(w)?.iter().map(|c| c.to_gpu(gpu)).collect();
+        let output3 = layers.pop().unwrap();
+        let inner2 = layers.pop().unwrap();
+        let output2 = layers.pop().unwrap();
+        let inner1 = layers.pop().unwrap();
+        let output1 = layers.pop().unwrap();
+        Ok(FeatureNet { convs: layers, output1, inner1, output2, inner2, output3 })
+    }
+
+    /// Records FeatureNet on a planar `[3, H, W]` image (H, W multiples of 8).
+    pub fn record(&self, gpu: &Gpu, list: &mut CommandList, image: &GpuTensor) -> FeatureMaps {
+        let (h, w) = (image.shape[1], image.shape[2]);
+        let mut x = image.clone();
+        let (mut ch, mut cw) = (h, w);
+        let mut taps = Vec::new(); // c4, c7, c10 with sizes
+        for (i, conv) in self.convs.iter().enumerate() {
+            let (oh, ow) = conv.layer.out_size(ch, cw);
+            let y = gpu.tensor(&[conv.layer.cout, oh, ow]);
+            conv.record(list, View::chw(&x), ch, cw, View::chw(&y));
+            x = y;
+            (ch, cw) = (oh, ow);
+            if i == 4 || i == 7 || i == 10 {
+                taps.push((x.clone(), ch, cw));
+            }
+        }
+        let (c4, h2, w2) = taps[0].clone();
+        let (c7, h4, w4) = taps[1].clone();
+        let (c10, h8, w8) = taps[2].clone();
+        let f3 = gpu.tensor(&[h8, w8, 64]);
+        self.output1.record(list, View::chw(&c10), h8, w8, View::hwc(&f3));
+        let t2 = gpu.tensor(&[64, h4, w4]);
+        self.inner1.record(list, View::chw(&c7), h4, w4, View::chw(&t2));
+        record_resize(list, &c10, 64, (h8, w8), &t2, (h4, w4), Filter::Bilinear, true);
+        let f2 = gpu.tensor(&[h4, w4, 32]);
+        self.output2.record(list, View::chw(&t2), h4, w4, View::hwc(&f2));
+        let t1 = gpu.tensor(&[64, h2, w2]);
+        self.inner2.record(list, View::chw(&c4), h2, w2, View::chw(&t1));
+        record_resize(list, &t2, 64, (h4, w4), &t1, (h2, w2), Filter::Bilinear, true);
+        let f1 = gpu.tensor(&[h2, w2, 16]);
+        self.output3.record(list, View::chw(&t1), h2, w2, View::hwc(&f1));
+        FeatureMaps { levels: [f1, f2, f3], height: h, width: w }
+    }
+}

@@ -1,0 +1,12 @@
+//! Model stages: FeatureNet, learned PatchMatch, refinement heads, and the
+//! network that strings them together for one reference view.
+
+pub mod featurenet;
+pub mod geometry;
+pub mod network;
+pub mod patchmatch;
+pub mod refinement;
+pub mod weights;
+
+pub use network::{NetworkConfig, PatchmatchNet};
+pub use weights::Weights;

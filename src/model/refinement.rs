@@ -1,0 +1,89 @@
+//! PatchmatchNet's residual depth refinement (SPEC 4, 4.1) and the shared
+//! front end that DDL-MVS's head also starts with.
+
+use crate::error::Result;
+use crate::gpu::{CommandList, Gpu, GpuTensor, KernelSpec};
+use crate::model::weights::Weights;
+use crate::nn::conv::View;
+use crate::nn::{ConvKind, GpuConv};
+
+/// conv0 (image), conv1, conv2 (depth), deconv + bn (depth, up to full size).
+pub struct RefinementFront {
+    conv0: GpuConv,
+    conv1: GpuConv,
+    conv2: GpuConv,
+    deconv: GpuConv,
+}
+
+/// The front end's result: `[16, H, W]` = concat(deconv branch, image branch),
+/// and the normalised half-size depth.
+pub struct FrontOutputs {
+    pub cat: GpuTensor,
+    pub depth_norm: GpuTensor,
+}
+
+impl RefinementFront {
+    pub fn load(w: &Weights, gpu: &Gpu) -> Result<Self> {
+        Ok(RefinementFront {
+            conv0: w.conv_bn_relu("upsample_net.conv0", 3, 8, 3, 1)?.to_gpu(gpu),
+            conv1: w.conv_bn_relu("upsample_net.conv1", 1, 8, 3, 1)?.to_gpu(gpu),
+            conv2: w.conv_bn_relu("upsample_net.conv2", 8, 8, 3, 1)?.to_gpu(gpu),
+            deconv: w.deconv_bn_relu("upsample_net.deconv", "upsample_net.bn", 8, 8)?.to_gpu(gpu),
+        })
+    }
+
+    /// `image` [3, H, W], `depth` [H/2, W/2]; `range` is a uniform (dmin, dmax - dmin).
+    pub fn record(&self, gpu: &Gpu, list: &mut CommandList, image: &GpuTensor, depth: &GpuTensor, range: &std::sync::Arc<crate::gpu::GpuBuffer>) -> FrontOutputs {
+        let (h, w) = (image.shape[1], image.shape[2]);
+        let (h2, w2) = (h / 2, w / 2);
+        let depth_norm = gpu.tensor(&[h2, w2]);
+        list.push(
+            "refine",
+            KernelSpec::new("affine").u("N", h2 * w2),
+            vec![range.into(), (&depth.buffer).into(), (&depth_norm.buffer).into()],
+            h2 * w2,
+            0,
+        );
+        let cat = gpu.tensor(&[16, h, w]);
+        self.conv0.record(list, View::chw(image), h, w, View::chw(&cat).at(8 * h * w));
+        let c1 = gpu.tensor(&[8, h2, w2]);
+        self.conv1.record(list, View::chw(&depth_norm), h2, w2, View::chw(&c1));
+        let c2 = gpu.tensor(&[8, h2, w2]);
+        self.conv2.record(list, View::chw(&c1), h2, w2, View::chw(&c2));
+        self.deconv.record(list, View::chw(&c2), h2, w2, View::chw(&cat));
+        FrontOutputs { cat, depth_norm }
+    }
+}
+
+/// The residual tail: conv3 (16 -> 8) and res (8 -> 1).
+pub struct ResidualHead {
+    conv3: GpuConv,
+    res: GpuConv,
+}
+
+impl ResidualHead {
+    pub fn load(w: &Weights, gpu: &Gpu) -> Result<Self> {
+        Ok(ResidualHead {
+            conv3: w.conv_bn_relu("upsample_net.conv3", 16, 8, 3, 1)?.to_gpu(gpu),
+            res: w.conv("upsample_net.res", 8, 1, ConvKind::Conv { k: 3, stride: 1, pad: 1, dil: 1 }, false)?.to_gpu(gpu),
+        })
+    }
+
+    /// Refined full-size depth `D0 = (up2(Dn) + r) R + dmin`.
+    pub fn record(&self, gpu: &Gpu, list: &mut CommandList, front: &FrontOutputs, range: &std::sync::Arc<crate::gpu::GpuBuffer>) -> GpuTensor {
+        let (h, w) = (front.cat.shape[1], front.cat.shape[2]);
+        let c3 = gpu.tensor(&[8, h, w]);
+        self.conv3.record(list, View::chw(&front.cat), h, w, View::chw(&c3));
+        let r = gpu.tensor(&[1, h, w]);
+        self.res.record(list, View::chw(&c3), h, w, View::chw(&r));
+        let out = gpu.tensor(&[h, w]);
+        list.push(
+            "refine",
+            KernelSpec::new("refine_output").u("H", h).u("W", w),
+            vec![range.into(), (&front.depth_norm.buffer).into(), (&r.buffer).into(), (&out.buffer).into()],
+            h * w,
+            0,
+        );
+        out
+    }
+}

@@ -1,0 +1,108 @@
+//! Named weight tensors and builders that turn them into folded layers,
+//! checking every shape against what the network expects.
+
+use std::collections::BTreeMap;
+
+use crate::error::{Error, Result};
+use crate::nn::{Conv2d, ConvKind, Mlp};
+use crate::tensor::HostTensor;
+
+/// A state dict: tensor name (without `module.`) to host tensor.
+#[derive(Clone, Debug, Default)]
+pub struct Weights {
+    pub tensors: BTreeMap<String, HostTensor>,
+}
+
+impl Weights {
+    pub fn from_pairs(pairs: impl IntoIterator<Item = (String, HostTensor)>) -> Self {
+        let tensors = pairs
+            .into_iter()
+            .map(|(k, v)| (k.strip_prefix("module.").map(str::to_string).unwrap_or(k), v))
+            .filter(|(k, _)| !k.ends_with("num_batches_tracked"))
+            .collect();
+        Weights { tensors }
+    }
+
+    pub fn contains(&self, name: &str) -> bool {
+        self.tensors.contains_key(name)
+    }
+
+    /// The tensor `name`, which must have exactly `shape`.
+    pub fn get(&self, name: &str, shape: &[usize]) -> Result<&[f32]> {
+        let t = self.tensors.get(name).ok_or_else(|| Error::tensor(name, "missing from the weights file"))?;
+        if t.shape != shape {
+            return Err(Error::tensor(name, format!("has shape {:?}, expected {:?}", t.shape, shape)));
+        }
+        if let Some(i) = t.data.iter().position(|v| !v.is_finite()) {
+            return Err(Error::tensor(name, format!("element {i} is not finite ({})", t.data[i])));
+        }
+        Ok(&t.data)
+    }
+
+    fn bn(&self, prefix: &str, c: usize) -> Result<[&[f32]; 4]> {
+        Ok([
+            self.get(&format!("{prefix}.weight"), &[c])?,
+            self.get(&format!("{prefix}.bias"), &[c])?,
+            self.get(&format!("{prefix}.running_mean"), &[c])?,
+            self.get(&format!("{prefix}.running_var"), &[c])?,
+        ])
+    }
+
+    /// `Conv2d` (no bias) + BatchNorm + ReLU under `prefix.conv` / `prefix.bn`.
+    pub fn conv_bn_relu(&self, prefix: &str, cin: usize, cout: usize, k: usize, stride: usize) -> Result<Conv2d> {
+        let w = self.get(&format!("{prefix}.conv.weight"), &[cout, cin, k, k])?;
+        let mut c = Conv2d {
+            name: prefix.to_string(),
+            cin,
+            cout,
+            kind: ConvKind::Conv { k, stride, pad: k / 2, dil: 1 },
+            relu: true,
+            weight: w.to_vec(),
+            bias: vec![0.0; cout],
+        };
+        let [g, b, m, v] = self.bn(&format!("{prefix}.bn"), cout)?;
+        c.fold_batchnorm(g, b, m, v);
+        Ok(c)
+    }
+
+    /// A plain `Conv2d` under `prefix.weight` (and `prefix.bias` when `bias`).
+    pub fn conv(&self, prefix: &str, cin: usize, cout: usize, kind: ConvKind, bias: bool) -> Result<Conv2d> {
+        let k = match kind {
+            ConvKind::Conv { k, .. } => k,
+            ConvKind::Transposed => 3,
+        };
+        let w = self.get(&format!("{prefix}.weight"), &[cout, cin, k, k])?;
+        let b = if bias { self.get(&format!("{prefix}.bias"), &[cout])?.to_vec() } else { vec![0.0; cout] };
+        Ok(Conv2d { name: prefix.to_string(), cin, cout, kind, relu: false, weight: w.to_vec(), bias: b })
+    }
+
+    /// `ConvTranspose2d(k3, s2, p1, op1, no bias)` at `prefix.weight` ([in, out, 3, 3]),
+    /// followed by the BatchNorm `bn` and ReLU.
+    pub fn deconv_bn_relu(&self, prefix: &str, bn: &str, cin: usize, cout: usize) -> Result<Conv2d> {
+        let w = self.get(&format!("{prefix}.weight"), &[cin, cout, 3, 3])?;
+        let mut weight = vec![0f32; cout * cin * 9];
+        for i in 0..cin {
+            for o in 0..cout {
+                for k in 0..9 {
+                    weight[(o * cin + i) * 9 + k] = w[(i * cout + o) * 9 + k];
+                }
+            }
+        }
+        let mut c = Conv2d { name: prefix.to_string(), cin, cout, kind: ConvKind::Transposed, relu: true, weight, bias: vec![0.0; cout] };
+        let [g, b, m, v] = self.bn(bn, cout)?;
+        c.fold_batchnorm(g, b, m, v);
+        Ok(c)
+    }
+
+    /// A 1x1x1 Conv3d MLP: `conv0` (G->16) and `conv1` (16->8) with BN, and the
+    /// biased 8->1 output layer named `last`.
+    pub fn mlp(&self, prefix: &str, groups: usize, last: &str) -> Result<Mlp> {
+        let w0 = self.get(&format!("{prefix}.conv0.conv.weight"), &[16, groups, 1, 1, 1])?;
+        let bn0 = self.bn(&format!("{prefix}.conv0.bn"), 16)?;
+        let w1 = self.get(&format!("{prefix}.conv1.conv.weight"), &[8, 16, 1, 1, 1])?;
+        let bn1 = self.bn(&format!("{prefix}.conv1.bn"), 8)?;
+        let w2 = self.get(&format!("{prefix}.{last}.weight"), &[1, 8, 1, 1, 1])?;
+        let b2 = self.get(&format!("{prefix}.{last}.bias"), &[1])?;
+        Ok(Mlp::fold(groups, w0, bn0, w1, bn1, w2, b2[0]))
+    }
+}
