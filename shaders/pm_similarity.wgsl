@@ -3,7 +3,7 @@
 
 @group(0) @binding(0) var<storage, read> agg: array<f32>;           // [G, NH, H, W]
 @group(0) @binding(1) var<storage, read> view_weights: array<f32>;  // [V, H, W]
-@group(0) @binding(2) var<storage, read> mlpw: array<f32>;
+@group(0) @binding(2) var<uniform> mlpw: array<vec4<f32>, 4u * G + 45u>;
 @group(0) @binding(3) var<storage, read_write> cost: array<f32>;    // [NH, H, W]
 
 const HW: u32 = H * W;
@@ -20,9 +20,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     for (var v = 0u; v < V; v++) {
         wsum += view_weights[v * HW + p];
     }
-    var x: array<f32, G>;
+    var h = mlp_start();
     for (var g = 0u; g < G; g++) {
-        x[g] = agg[(g * NH + d) * HW + p] / wsum;
+        h = mlp_add(h, g, agg[(g * NH + d) * HW + p] / wsum);
     }
-    cost[id] = mlp_eval(x);
+    cost[id] = mlp_finish(h);
 }

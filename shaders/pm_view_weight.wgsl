@@ -3,14 +3,20 @@
 // the pixel-wise MLP and keep the max of its sigmoid over hypotheses.
 
 @group(0) @binding(0) var<uniform> warp: array<vec4<f32>, 4>;      // rows [R | t], then (view index, first view, -, -)
-@group(0) @binding(1) var<storage, read> ref_feat: array<f32>;      // [H, W, C]
-@group(0) @binding(2) var<storage, read> src_feat: array<f32>;      // [H, W, C]
+@group(0) @binding(1) var<storage, read> ref_feat: array<vec4<f32>>; // [H, W, C/4]
+@group(0) @binding(2) var<storage, read> src_feat: array<vec4<f32>>; // [H, W, C/4]
 @group(0) @binding(3) var<storage, read> hyp: array<f32>;           // [NH, H, W]
-@group(0) @binding(4) var<storage, read> mlpw: array<f32>;
+@group(0) @binding(4) var<uniform> mlpw: array<vec4<f32>, 4u * G + 45u>;
 @group(0) @binding(5) var<storage, read_write> vw_out: array<f32>;  // [V, H, W]
 
 const HW: u32 = H * W;
-const CG: u32 = C / G;
+const C4: u32 = C / 4u;
+const CG4: u32 = C4 / G;
+
+fn sample_src(t: Taps, v: u32) -> vec4<f32> {
+    return t.wt[0] * src_feat[t.idx[0] * C4 + v] + t.wt[1] * src_feat[t.idx[1] * C4 + v]
+         + t.wt[2] * src_feat[t.idx[2] * C4 + v] + t.wt[3] * src_feat[t.idx[3] * C4 + v];
+}
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -24,21 +30,20 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     var best = 0.0;
     for (var d = 0u; d < NH; d++) {
         let q = rx * hyp[d * HW + p] + tr;
-        var corr: array<f32, G>;
-        if (q.z > 1e-3) {
-            let t = taps_variant_a(q.x / q.z, q.y / q.z, W, H);
-            for (var g = 0u; g < G; g++) {
-                var acc = 0.0;
-                for (var j = 0u; j < CG; j++) {
-                    let c = g * CG + j;
-                    let s = t.wt[0] * src_feat[t.idx[0] * C + c] + t.wt[1] * src_feat[t.idx[1] * C + c]
-                          + t.wt[2] * src_feat[t.idx[2] * C + c] + t.wt[3] * src_feat[t.idx[3] * C + c];
-                    acc += s * ref_feat[p * C + c];
+        let valid = q.z > 1e-3;
+        let t = taps_variant_a(q.x / q.z, q.y / q.z, W, H);
+        var h = mlp_start();
+        for (var g = 0u; g < G; g++) {
+            var acc = 0.0;
+            if (valid) {
+                for (var j = 0u; j < CG4; j++) {
+                    let v = g * CG4 + j;
+                    acc += dot(sample_src(t, v), ref_feat[p * C4 + v]);
                 }
-                corr[g] = acc / f32(CG);
             }
+            h = mlp_add(h, g, acc / f32(4u * CG4));
         }
-        best = max(best, sigmoid(mlp_eval(corr)));
+        best = max(best, sigmoid(mlp_finish(h)));
     }
     vw_out[bitcast<u32>(warp[3].x) * HW + p] = best;
 }

@@ -43,7 +43,16 @@ fn debug_view03() {
     }
     let srcs: Vec<&PreparedView> = views[1..].iter().collect();
     let out = net.record_view(&g, &mut list, &views[0], &srcs, &NetworkConfig::default()).unwrap();
+    let t0 = std::time::Instant::now();
+    g.prepare(&list).unwrap();
+    println!("compile {:.2}s", t0.elapsed().as_secs_f64());
+    let t0 = std::time::Instant::now();
     g.run(&list).unwrap();
+    println!("first run {:.2}s", t0.elapsed().as_secs_f64());
+    let t0 = std::time::Instant::now();
+    g.run(&list).unwrap();
+    println!("second run {:.2}s", t0.elapsed().as_secs_f64());
+    for (l, t, m) in g.run_timed(&list).unwrap() { println!("  {l:16} {t:.3}s {:.2} GFLOP/s", 2.0*m as f64/t/1e9); }
     let range = r["depth_max"].data[0] - r["depth_min"].data[0];
     // features
     for s in 1..=3 {

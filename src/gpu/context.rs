@@ -191,10 +191,18 @@ impl Gpu {
             bind_group_layouts: &[Some(&layout)],
             immediate_size: 0,
         });
-        let shader = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some(spec.name),
-            source: wgpu::ShaderSource::Wgsl(source.into()),
-        });
+        // Loop bounding and integer-division guards stop drivers from unrolling
+        // and strength-reducing our fixed-trip loops; every kernel's loops have
+        // constant bounds and divide by non-zero constants, so both are off.
+        // Buffer bounds checks stay on.
+        let checks = wgpu::ShaderRuntimeChecks { force_loop_bounding: false, int_div_checks: false, ..wgpu::ShaderRuntimeChecks::checked() };
+        // SAFETY: see above; the kernels are validated by naga first.
+        let shader = unsafe {
+            self.device.create_shader_module_trusted(
+                wgpu::ShaderModuleDescriptor { label: Some(spec.name), source: wgpu::ShaderSource::Wgsl(source.into()) },
+                checks,
+            )
+        };
         let pipeline = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
             label: Some(spec.name),
             layout: Some(&pl),
@@ -285,6 +293,35 @@ impl Gpu {
     pub fn wait(&self) -> Result<()> {
         self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| Error::Gpu(format!("poll: {e}")))?;
         self.check_errors()
+    }
+
+    /// Runs a list in runs of equal labels, waiting after each, and returns
+    /// (label, seconds, multiply-accumulates) per label, summed. For benchmarks.
+    pub fn run_timed(&self, list: &CommandList) -> Result<Vec<(&'static str, f64, u64)>> {
+        self.prepare(list)?;
+        self.wait()?;
+        let mut out: Vec<(&'static str, f64, u64)> = Vec::new();
+        let mut i = 0;
+        while i < list.dispatches.len() {
+            let label = list.dispatches[i].label;
+            let mut j = i;
+            while j < list.dispatches.len() && list.dispatches[j].label == label {
+                j += 1;
+            }
+            let part = CommandList { dispatches: list.dispatches[i..j].to_vec() };
+            let t = std::time::Instant::now();
+            self.run(&part)?;
+            let dt = t.elapsed().as_secs_f64();
+            match out.iter_mut().find(|e| e.0 == label) {
+                Some(e) => {
+                    e.1 += dt;
+                    e.2 += part.total_macs();
+                }
+                None => out.push((label, dt, part.total_macs())),
+            }
+            i = j;
+        }
+        Ok(out)
     }
 
     /// Submits and waits.

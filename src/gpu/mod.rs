@@ -6,6 +6,7 @@ pub mod buffer;
 pub mod command;
 pub mod context;
 pub mod registry;
+pub mod unroll;
 
 pub use buffer::{GpuBuffer, GpuTensor};
 pub use command::{CommandList, Dispatch};

@@ -106,7 +106,10 @@ impl KernelSpec {
             let (_, text) = SNIPPETS.iter().find(|(n, _)| n == inc).expect("unknown shader snippet");
             s.push_str(text);
         }
-        s.push_str(t.source);
+        match self.name {
+            "conv2d" => s.push_str(&t.source.replace("{{BODY}}", &super::unroll::conv2d_body(&self.consts))),
+            _ => s.push_str(t.source),
+        }
         s
     }
 

@@ -60,7 +60,31 @@ impl Mlp {
         out
     }
 
+    /// The GPU layout (shaders/mlp.wgsl): W0 transposed `[G][16]`, b0,
+    /// W1 transposed `[16][8]`, b1, w2, b2 padded to a vec4.
+    pub fn gpu_layout(&self) -> Vec<f32> {
+        let g = self.groups;
+        let p = &self.packed;
+        let (b0, w1, b1, w2) = (16 * g, 16 * g + 16, 16 * g + 144, 16 * g + 152);
+        let mut v = Vec::with_capacity(16 * g + 16 + 128 + 8 + 8 + 4);
+        for j in 0..g {
+            for i in 0..16 {
+                v.push(p[i * g + j]);
+            }
+        }
+        v.extend_from_slice(&p[b0..b0 + 16]);
+        for j in 0..16 {
+            for i in 0..8 {
+                v.push(p[w1 + i * 16 + j]);
+            }
+        }
+        v.extend_from_slice(&p[b1..b1 + 8]);
+        v.extend_from_slice(&p[w2..w2 + 8]);
+        v.extend_from_slice(&[p[w2 + 8], 0.0, 0.0, 0.0]);
+        v
+    }
+
     pub fn to_gpu(&self, gpu: &Gpu) -> Arc<GpuBuffer> {
-        gpu.upload(&[self.packed.len()], &self.packed).buffer
+        gpu.uniform(bytemuck::cast_slice(&self.gpu_layout()))
     }
 }

@@ -1,0 +1,220 @@
+//! The library entry point: an `Engine` holds the device, the loaded network
+//! and its configuration, and turns images + cameras (from memory) into depth
+//! and confidence maps.
+
+use std::sync::Arc;
+
+use crate::error::{Error, Result};
+use crate::gpu::{CommandList, Gpu, GpuTensor};
+use crate::io::camera::Camera;
+use crate::model::network::{PreparedView, ViewTensors};
+use crate::model::patchmatch::Jitter;
+use crate::model::{NetworkConfig, PatchmatchNet, Weights};
+use crate::nn::resize::{record_resize, Filter};
+use crate::tensor::HostTensor;
+
+/// Engine options.
+#[derive(Clone, Copy, Debug)]
+pub struct EngineConfig {
+    pub network: NetworkConfig,
+}
+
+impl Default for EngineConfig {
+    fn default() -> Self {
+        EngineConfig { network: NetworkConfig::default() }
+    }
+}
+
+impl EngineConfig {
+    /// Seeded random jitter for the stratified initialisation (default: fixed 0.5).
+    pub fn with_seed(mut self, seed: Option<u32>) -> Self {
+        self.network.jitter = match seed {
+            Some(s) => Jitter::Seeded(s),
+            None => Jitter::Fixed(0.5),
+        };
+        self
+    }
+}
+
+/// An image in memory: `[3, H, W]` RGB in [0, 1], with its camera.
+#[derive(Clone, Debug)]
+pub struct ImageInput {
+    pub image: HostTensor,
+    pub camera: Camera,
+}
+
+/// One image uploaded, resized to a multiple of 8 and with its features
+/// computed; reuse it for every reference view that needs it.
+pub struct PreparedImage {
+    pub(crate) view: PreparedView,
+    /// Size before rounding to a multiple of 8.
+    pub original_size: (usize, usize),
+}
+
+impl PreparedImage {
+    /// Device bytes held by this image (pixels + features).
+    pub fn bytes(&self) -> u64 {
+        self.view.image.bytes() + self.view.features.bytes()
+    }
+    pub fn network_size(&self) -> (usize, usize) {
+        (self.view.image.shape[1], self.view.image.shape[2])
+    }
+}
+
+/// Results of one reference view, on the host.
+#[derive(Clone, Debug)]
+pub struct ViewResult {
+    /// Refined depth `[H, W]` at the input size.
+    pub depth: HostTensor,
+    /// Photometric confidence `[H, W]`.
+    pub confidence: HostTensor,
+    /// Every intermediate under the reference names, when requested.
+    pub tensors: Vec<(String, HostTensor)>,
+    /// Peak device bytes allocated while this view ran (cached features included).
+    pub peak_gpu_bytes: u64,
+}
+
+pub struct Engine {
+    pub gpu: Arc<Gpu>,
+    pub net: PatchmatchNet,
+    pub config: EngineConfig,
+}
+
+/// Python's round-half-to-even of `n / 8`, times 8 (PatchmatchNet's size rule).
+pub fn round_to_8(n: usize) -> usize {
+    let q = n / 8;
+    let r = n % 8;
+    let q = if r > 4 || (r == 4 && q % 2 == 1) { q + 1 } else { q };
+    (q * 8).max(8)
+}
+
+impl Engine {
+    /// Opens the default GPU adapter and loads the weights.
+    pub fn new(weights: &Weights, config: EngineConfig) -> Result<Engine> {
+        Self::with_gpu(Gpu::new()?, weights, config)
+    }
+
+    /// Uses a device the host application already owns (e.g. a renderer's).
+    pub fn with_device(device: wgpu::Device, queue: wgpu::Queue, weights: &Weights, config: EngineConfig) -> Result<Engine> {
+        Self::with_gpu(Gpu::from_device(device, queue, "host device".into()), weights, config)
+    }
+
+    pub fn with_gpu(gpu: Arc<Gpu>, weights: &Weights, config: EngineConfig) -> Result<Engine> {
+        let net = PatchmatchNet::load(weights, &gpu)?;
+        Ok(Engine { gpu, net, config })
+    }
+
+    /// Uploads an image, rounds its size to a multiple of 8 (bilinear, with
+    /// the intrinsics scaled, SPEC 1.3) and extracts its features.
+    pub fn prepare(&self, input: &ImageInput) -> Result<PreparedImage> {
+        let t = &input.image;
+        if t.shape.len() != 3 || t.shape[0] != 3 {
+            return Err(Error::Invalid(format!("image tensor must be [3, H, W], got {:?}", t.shape)));
+        }
+        let (h, w) = (t.shape[1], t.shape[2]);
+        if h < 16 || w < 16 {
+            return Err(Error::Invalid(format!("image of {w}x{h} is too small (at least 16x16)")));
+        }
+        if let Some(i) = t.data.iter().position(|v| !v.is_finite()) {
+            return Err(Error::Invalid(format!("image pixel value {i} is not finite")));
+        }
+        let (nh, nw) = (round_to_8(h), round_to_8(w));
+        let g = &self.gpu;
+        let mut list = CommandList::new();
+        let raw = g.upload(&[3, h, w], &t.data);
+        let mut camera = input.camera;
+        let image = if (nh, nw) == (h, w) {
+            raw
+        } else {
+            let out = g.tensor(&[3, nh, nw]);
+            record_resize(&mut list, &raw, 3, (h, w), &out, (nh, nw), Filter::Bilinear, false);
+            let (sx, sy) = (nw as f32 / w as f32, nh as f32 / h as f32);
+            for c in 0..3 {
+                camera.intrinsic[0][c] *= sx;
+                camera.intrinsic[1][c] *= sy;
+            }
+            out
+        };
+        let features = self.net.feature.record(g, &mut list, &image);
+        g.submit(&list)?;
+        Ok(PreparedImage { view: PreparedView { image, features, camera }, original_size: (h, w) })
+    }
+
+    /// Runs the network for one reference view. With `dump`, every
+    /// intermediate is downloaded under the reference tensor names.
+    pub fn infer_view(&self, reference: &PreparedImage, sources: &[&PreparedImage], dump: bool) -> Result<ViewResult> {
+        let size = reference.network_size();
+        for s in sources {
+            if s.network_size() != size || s.original_size != reference.original_size {
+                return Err(Error::Invalid(format!(
+                    "source image is {}x{}, the reference {}x{}: all images of a view must have one size",
+                    s.original_size.1, s.original_size.0, reference.original_size.1, reference.original_size.0
+                )));
+            }
+        }
+        let g = &self.gpu;
+        g.reset_peak();
+        let mut list = CommandList::new();
+        let srcs: Vec<&PreparedView> = sources.iter().map(|s| &s.view).collect();
+        let out = self.net.record_view(g, &mut list, &reference.view, &srcs, &self.config.network)?;
+        let (oh, ow) = reference.original_size;
+        let (depth_t, conf_t) = if (oh, ow) == size {
+            (out.depth.clone(), out.confidence.clone())
+        } else {
+            let d = g.tensor(&[oh, ow]);
+            record_resize(&mut list, &out.depth, 1, size, &d, (oh, ow), Filter::Bilinear, false);
+            let c = g.tensor(&[oh, ow]);
+            record_resize(&mut list, &out.confidence, 1, size, &c, (oh, ow), Filter::Nearest, false);
+            (d, c)
+        };
+        g.submit(&list)?;
+        let depth = HostTensor::new(vec![oh, ow], g.read(&depth_t)?);
+        let confidence = HostTensor::new(vec![oh, ow], g.read(&conf_t)?);
+        let peak = g.peak_bytes();
+        let tensors = if dump { self.download_intermediates(reference, &out)? } else { Vec::new() };
+        Ok(ViewResult { depth, confidence, tensors, peak_gpu_bytes: peak })
+    }
+
+    /// Convenience: prepares the images and runs one view.
+    pub fn infer(&self, reference: &ImageInput, sources: &[ImageInput]) -> Result<ViewResult> {
+        let r = self.prepare(reference)?;
+        let s: Vec<PreparedImage> = sources.iter().map(|x| self.prepare(x)).collect::<Result<_>>()?;
+        let refs: Vec<&PreparedImage> = s.iter().collect();
+        self.infer_view(&r, &refs, false)
+    }
+
+    fn download_intermediates(&self, reference: &PreparedImage, out: &ViewTensors) -> Result<Vec<(String, HostTensor)>> {
+        let g = &self.gpu;
+        let mut v = Vec::new();
+        for s in 1..=3 {
+            v.push((format!("feature.stage{s}"), hwc_to_chw(reference.view.features.stage(s), &g.read(reference.view.features.stage(s))?)));
+        }
+        for (i, so) in out.stages.iter().enumerate() {
+            let s = i + 1;
+            for (t, d) in so.depths.iter().enumerate() {
+                v.push((format!("patchmatch{s}.iter{t}.depth"), read(g, d)?));
+            }
+            v.push((format!("patchmatch{s}.score"), read(g, &so.prob)?));
+            v.push((format!("patchmatch{s}.view_weights"), read(g, &so.view_weights)?));
+        }
+        Ok(v)
+    }
+}
+
+fn read(g: &Gpu, t: &GpuTensor) -> Result<HostTensor> {
+    Ok(HostTensor::new(t.shape.clone(), g.read(t)?))
+}
+
+/// `[H, W, C]` device layout to the reference's `[C, H, W]`.
+fn hwc_to_chw(t: &GpuTensor, data: &[f32]) -> HostTensor {
+    let (h, w, c) = (t.shape[0], t.shape[1], t.shape[2]);
+    let mut out = vec![0f32; data.len()];
+    for y in 0..h {
+        for x in 0..w {
+            for ch in 0..c {
+                out[(ch * h + y) * w + x] = data[(y * w + x) * c + ch];
+            }
+        }
+    }
+    HostTensor::new(vec![c, h, w], out)
+}
