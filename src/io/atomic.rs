@@ -1,0 +1,55 @@
+//! Atomic file writes: write `<path>.tmp` in the same directory, flush it, then
+//! rename it over `path`, so a reader never sees a half-written file.
+
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use crate::error::{Error, Result};
+
+/// The temporary name used while writing `path`: the same name with `.tmp` appended.
+pub fn temp_path_for(path: &Path) -> PathBuf {
+    let mut name = path.as_os_str().to_os_string();
+    name.push(".tmp");
+    PathBuf::from(name)
+}
+
+/// Write `bytes` to `path` atomically (temp file in the same directory + rename).
+/// On failure the temp file is removed and the original `path` is left untouched.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = temp_path_for(path);
+    let result = (|| -> Result<()> {
+        let mut f = fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        f.write_all(bytes).map_err(|e| Error::io(&tmp, e))?;
+        f.sync_all().map_err(|e| Error::io(&tmp, e))?;
+        drop(f);
+        fs::rename(&tmp, path).map_err(|e| Error::io(path, e))?;
+        Ok(())
+    })();
+    if result.is_err() {
+        let _ = fs::remove_file(&tmp);
+    }
+    result
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn atomic_write_replaces_and_leaves_no_temp() {
+        let dir = std::env::temp_dir().join(format!("ddlmvs_atomic_{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("x.bin");
+        write_atomic(&p, b"first").unwrap();
+        write_atomic(&p, b"second").unwrap();
+        assert_eq!(fs::read(&p).unwrap(), b"second");
+        assert!(!temp_path_for(&p).exists());
+        // A directory that does not exist: error names the temp path, nothing panics.
+        let bad = dir.join("no_such_dir").join("y.bin");
+        let err = write_atomic(&bad, b"z").unwrap_err().to_string();
+        println!("error for missing dir: {err}");
+        assert!(err.contains("y.bin.tmp"), "{err}");
+        let _ = fs::remove_dir_all(&dir);
+    }
+}
