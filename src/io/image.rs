@@ -195,7 +195,7 @@ pub fn hwc_to_chw(data: &[f32], w: usize, h: usize, cn: usize) -> HostTensor {
 
 /// OpenCV `cv2.resize(..., interpolation=cv2.INTER_LINEAR)` on a float32 HWC image with `cn`
 /// channels: float weights from the same half-pixel set-up as the uint8 path, horizontal
-/// then vertical pass, and, as OpenCV does, the 2×2 box mean `(((a+b)+c)+d)·0.25` for an
+/// then vertical pass, and, as OpenCV does, the 2×2 box mean `((a+b)+(c+d))·0.25` for an
 /// exact factor-2 reduction. (PatchmatchNet resizes the image after dividing by 255, so this
 /// is the path that reproduces its network input.)
 ///
@@ -220,7 +220,7 @@ pub fn resize_linear_cv_f32(src: &[f32], w: usize, h: usize, cn: usize, new_w: u
             for x in 0..new_w {
                 for c in 0..cn {
                     let a = 2 * x * cn + c;
-                    dst[x * cn + c] = (((r0[a] + r0[a + cn]) + r1[a]) + r1[a + cn]) * 0.25;
+                    dst[x * cn + c] = ((r0[a] + r0[a + cn]) + (r1[a] + r1[a + cn])) * 0.25;
                 }
             }
         }
