@@ -4,7 +4,9 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use ddlmvs::io::checkpoint::{StateDict, load_torch_checkpoint, normalise_state_dict};
-use ddlmvs::io::safetensors_io::{WeightFormat, load_safetensors, load_weights, save_safetensors, sniff_weight_format};
+use ddlmvs::io::safetensors_io::{
+    WeightFormat, load_safetensors, load_weights, save_safetensors, sniff_weight_format,
+};
 
 fn fixture(rel: &str) -> Option<PathBuf> {
     let p = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/")).join(rel);
@@ -40,7 +42,9 @@ fn checksums(sd: &StateDict) -> (usize, f64, f64) {
 
 #[test]
 fn patchmatchnet_checkpoint_loads_with_spec_shapes() {
-    let Some(p) = fixture("weights/patchmatchnet/params_000007.ckpt") else { return };
+    let Some(p) = fixture("weights/patchmatchnet/params_000007.ckpt") else {
+        return;
+    };
     let t0 = std::time::Instant::now();
     let raw = load_torch_checkpoint(&p).unwrap();
     println!("loaded {} float tensors in {:?}", raw.len(), t0.elapsed());
@@ -54,7 +58,10 @@ fn patchmatchnet_checkpoint_loads_with_spec_shapes() {
     let sd = normalise_state_dict(raw).unwrap();
     let means = sd.names().filter(|n| n.ends_with(".running_mean")).count();
     let vars = sd.names().filter(|n| n.ends_with(".running_var")).count();
-    println!("running_mean {means}, running_var {vars}, other {}", sd.len() - means - vars);
+    println!(
+        "running_mean {means}, running_var {vars}, other {}",
+        sd.len() - means - vars
+    );
     assert_eq!((means, vars, sd.len() - means - vars), (34, 34, 140));
 
     let shapes: &[(&str, &[usize])] = &[
@@ -66,10 +73,22 @@ fn patchmatchnet_checkpoint_loads_with_spec_shapes() {
         ("feature.inner1.weight", &[64, 32, 1, 1]),
         ("feature.inner2.bias", &[64]),
         ("feature.output3.weight", &[16, 64, 1, 1]),
-        ("patchmatch_1.evaluation.pixel_wise_net.conv0.conv.weight", &[16, 4, 1, 1, 1]),
-        ("patchmatch_3.evaluation.pixel_wise_net.conv0.conv.weight", &[16, 8, 1, 1, 1]),
-        ("patchmatch_2.evaluation.similarity_net.similarity.weight", &[1, 8, 1, 1, 1]),
-        ("patchmatch_2.feature_weight_net.conv1.conv.weight", &[8, 16, 1, 1, 1]),
+        (
+            "patchmatch_1.evaluation.pixel_wise_net.conv0.conv.weight",
+            &[16, 4, 1, 1, 1],
+        ),
+        (
+            "patchmatch_3.evaluation.pixel_wise_net.conv0.conv.weight",
+            &[16, 8, 1, 1, 1],
+        ),
+        (
+            "patchmatch_2.evaluation.similarity_net.similarity.weight",
+            &[1, 8, 1, 1, 1],
+        ),
+        (
+            "patchmatch_2.feature_weight_net.conv1.conv.weight",
+            &[8, 16, 1, 1, 1],
+        ),
         ("patchmatch_1.propa_conv.weight", &[1, 16, 3, 3]),
         ("patchmatch_2.propa_conv.weight", &[16, 32, 3, 3]),
         ("patchmatch_3.propa_conv.bias", &[32]),
@@ -85,11 +104,14 @@ fn patchmatchnet_checkpoint_loads_with_spec_shapes() {
         assert_eq!(&t.shape[..], *shape, "{name}");
     }
     // Values, against torch.load of the same file.
-    assert_eq!(sd.get("feature.conv0.conv.weight").unwrap().data[0], -0.39544785f32);
+    assert_eq!(
+        sd.get("feature.conv0.conv.weight").unwrap().data[0],
+        -0.39544785f32
+    );
     assert_eq!(
         sd.get("upsample_net.bn.running_var").unwrap().data,
-        vec![
-            2.2779541015625f32,
+        [
+            2.2779541015625f64,
             0.9915781021118164,
             1.0432010889053345,
             0.5589478015899658,
@@ -98,8 +120,16 @@ fn patchmatchnet_checkpoint_loads_with_spec_shapes() {
             0.9062183499336243,
             1.1552643775939941
         ]
+        .map(|v| v as f32)
+        .to_vec()
     );
-    assert!(sd.get("patchmatch_1.propa_conv.weight").unwrap().data.iter().all(|&v| v == 0.0));
+    assert!(
+        sd.get("patchmatch_1.propa_conv.weight")
+            .unwrap()
+            .data
+            .iter()
+            .all(|&v| v == 0.0)
+    );
     let (n, abs, weighted) = checksums(&sd);
     println!("values {n}, sum|v| {abs}, weighted {weighted}");
     assert_eq!(n, 223_848);
@@ -109,12 +139,17 @@ fn patchmatchnet_checkpoint_loads_with_spec_shapes() {
 
 #[test]
 fn ddl_checkpoint_loads() {
-    let Some(p) = fixture("reference/ddl/ddlmvs_seed23.ckpt") else { return };
+    let Some(p) = fixture("reference/ddl/ddlmvs_seed23.ckpt") else {
+        return;
+    };
     let sd = normalise_state_dict(load_weights(&p).unwrap()).unwrap();
     // 274 entries - 40 `num_batches_tracked` counters.
     println!("DDL float tensors: {}", sd.len());
     assert_eq!(sd.len(), 234);
-    assert_eq!(sd.get("upsample_net.mlpconv0.conv.weight").unwrap().shape, vec![16, 16, 3, 3]);
+    assert_eq!(
+        sd.get("upsample_net.mlpconv0.conv.weight").unwrap().shape,
+        vec![16, 16, 3, 3]
+    );
     assert!(sd.contains("upsample_net.mlpconvOut.bias"));
     assert!(!sd.contains("patchmatch_1.propa_conv.weight"));
     let (n, abs, weighted) = checksums(&sd);
@@ -126,24 +161,40 @@ fn ddl_checkpoint_loads() {
 
 #[test]
 fn safetensors_round_trip_is_identical() {
-    let Some(p) = fixture("weights/patchmatchnet/params_000007.ckpt") else { return };
+    let Some(p) = fixture("weights/patchmatchnet/params_000007.ckpt") else {
+        return;
+    };
     let sd = load_weights(&p).unwrap();
     let dir = tmp_dir("rt");
     let out = dir.join("pm.safetensors");
     let mut meta = std::collections::BTreeMap::new();
     meta.insert("source".to_string(), "params_000007.ckpt".to_string());
     save_safetensors(&out, &sd, Some(&meta)).unwrap();
-    assert_eq!(sniff_weight_format(&out).unwrap(), WeightFormat::Safetensors);
+    assert_eq!(
+        sniff_weight_format(&out).unwrap(),
+        WeightFormat::Safetensors
+    );
     assert_eq!(sniff_weight_format(&p).unwrap(), WeightFormat::TorchZip);
     // Content, not extension, decides.
     let disguised = dir.join("pm.ckpt");
     std::fs::copy(&out, &disguised).unwrap();
-    for back in [load_weights(&disguised).unwrap(), load_safetensors(&out).unwrap()] {
+    for back in [
+        load_weights(&disguised).unwrap(),
+        load_safetensors(&out).unwrap(),
+    ] {
         assert_eq!(back.len(), sd.len());
         for (name, t) in sd.iter() {
-            let b = back.get(name).unwrap_or_else(|| panic!("{name} missing after round trip"));
+            let b = back
+                .get(name)
+                .unwrap_or_else(|| panic!("{name} missing after round trip"));
             assert_eq!(b.shape, t.shape, "{name}");
-            assert!(b.data.iter().zip(&t.data).all(|(x, y)| x.to_bits() == y.to_bits()), "{name}");
+            assert!(
+                b.data
+                    .iter()
+                    .zip(&t.data)
+                    .all(|(x, y)| x.to_bits() == y.to_bits()),
+                "{name}"
+            );
         }
     }
     println!("round trip of {} tensors bit-identical", sd.len());
@@ -164,38 +215,63 @@ fn int(out: &mut Vec<u8>, v: u32) {
     out.extend_from_slice(&(v as i32).to_le_bytes());
 }
 
-/// `{'model': {'w': tensor(storage '0' of `numel` floats, offset, size, stride)}}` as torch writes it.
-fn tensor_pickle(numel: u32, offset: u32, size: &[u32], stride: &[u32]) -> Vec<u8> {
+struct T<'a> {
+    name: &'a str,
+    key: &'a str,
+    numel: u32,
+    offset: u32,
+    size: &'a [u32],
+    stride: &'a [u32],
+}
+
+/// `{'epoch': 3, 'model': {name: tensor, ...}}` as torch writes it (float32 storages).
+fn state_pickle(tensors: &[T<'_>]) -> Vec<u8> {
     let mut p = vec![0x80, 2, b'}', b'('];
     unicode(&mut p, "epoch");
     int(&mut p, 3);
     unicode(&mut p, "model");
     p.extend_from_slice(b"}(");
-    unicode(&mut p, "w");
-    p.extend_from_slice(b"ctorch._utils\n_rebuild_tensor_v2\n((");
-    unicode(&mut p, "storage");
-    p.extend_from_slice(b"ctorch\nFloatStorage\n");
-    unicode(&mut p, "0");
-    unicode(&mut p, "cpu");
-    int(&mut p, numel);
-    p.extend_from_slice(b"tQ");
-    int(&mut p, offset);
-    p.push(b'(');
-    for &s in size {
-        int(&mut p, s);
+    for t in tensors {
+        unicode(&mut p, t.name);
+        p.extend_from_slice(b"ctorch._utils\n_rebuild_tensor_v2\n((");
+        unicode(&mut p, "storage");
+        p.extend_from_slice(b"ctorch\nFloatStorage\n");
+        unicode(&mut p, t.key);
+        unicode(&mut p, "cpu");
+        int(&mut p, t.numel);
+        p.extend_from_slice(b"tQ");
+        int(&mut p, t.offset);
+        p.push(b'(');
+        for &s in t.size {
+            int(&mut p, s);
+        }
+        p.extend_from_slice(b"t(");
+        for &s in t.stride {
+            int(&mut p, s);
+        }
+        p.extend_from_slice(b"t\x89ccollections\nOrderedDict\n)RtR");
     }
-    p.extend_from_slice(b"t(");
-    for &s in stride {
-        int(&mut p, s);
-    }
-    p.extend_from_slice(b"t\x89ccollections\nOrderedDict\n)RtRuu.");
+    p.extend_from_slice(b"uu.");
     p
+}
+
+/// One tensor `w` on storage `0`.
+fn tensor_pickle(numel: u32, offset: u32, size: &[u32], stride: &[u32]) -> Vec<u8> {
+    state_pickle(&[T {
+        name: "w",
+        key: "0",
+        numel,
+        offset,
+        size,
+        stride,
+    }])
 }
 
 fn write_zip(path: &Path, entries: &[(&str, &[u8])]) {
     let f = std::fs::File::create(path).unwrap();
     let mut z = zip::ZipWriter::new(f);
-    let opts = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    let opts =
+        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
     for (name, data) in entries {
         z.start_file(*name, opts).unwrap();
         z.write_all(data).unwrap();
@@ -223,31 +299,132 @@ fn handmade_checkpoints_strides_and_bounds() {
     let dir = tmp_dir("hand");
     let p = dir.join("ok.ckpt");
     // transposed view of a 2x3 storage, offset 0
-    write_zip(&p, &[("arch/data.pkl", &tensor_pickle(6, 0, &[3, 2], &[1, 3])), ("arch/data/0", &floats(6)), ("arch/version", b"3\n")]);
+    write_zip(
+        &p,
+        &[
+            ("arch/data.pkl", &tensor_pickle(6, 0, &[3, 2], &[1, 3])),
+            ("arch/data/0", &floats(6)),
+            ("arch/version", b"3\n"),
+        ],
+    );
     let sd = load_weights(&p).unwrap();
     assert_eq!(sd.get("w").unwrap().shape, vec![3, 2]);
-    assert_eq!(sd.get("w").unwrap().data, vec![0.0, 3.0, 1.0, 4.0, 2.0, 5.0]);
+    assert_eq!(
+        sd.get("w").unwrap().data,
+        vec![0.0, 3.0, 1.0, 4.0, 2.0, 5.0]
+    );
     // offset and stride
-    write_zip(&p, &[("arch/data.pkl", &tensor_pickle(6, 1, &[2], &[3])), ("arch/data/0", &floats(6))]);
-    assert_eq!(load_weights(&p).unwrap().get("w").unwrap().data, vec![1.0, 4.0]);
+    write_zip(
+        &p,
+        &[
+            ("arch/data.pkl", &tensor_pickle(6, 1, &[2], &[3])),
+            ("arch/data/0", &floats(6)),
+        ],
+    );
+    assert_eq!(
+        load_weights(&p).unwrap().get("w").unwrap().data,
+        vec![1.0, 4.0]
+    );
 
     let oob = dir.join("oob.ckpt");
-    write_zip(&oob, &[("a/data.pkl", &tensor_pickle(4, 0, &[3, 2], &[2, 1])), ("a/data/0", &floats(4))]);
+    write_zip(
+        &oob,
+        &[
+            ("a/data.pkl", &tensor_pickle(4, 0, &[3, 2], &[2, 1])),
+            ("a/data/0", &floats(4)),
+        ],
+    );
     expect_err(&oob, &["storage with 4 elements"]);
 
     let short = dir.join("short.ckpt");
-    write_zip(&short, &[("a/data.pkl", &tensor_pickle(10, 0, &[10], &[1])), ("a/data/0", &floats(8))]);
+    write_zip(
+        &short,
+        &[
+            ("a/data.pkl", &tensor_pickle(10, 0, &[10], &[1])),
+            ("a/data/0", &floats(8)),
+        ],
+    );
     expect_err(&short, &["a/data/0", "32 bytes"]);
 
     // Tensors that claim 2^31 or 2^27 elements without the bytes: refused without allocating them.
     let huge = dir.join("huge.ckpt");
-    write_zip(&huge, &[("a/data.pkl", &tensor_pickle(0x7fff_ffff, 0, &[0x7fff_ffff], &[1])), ("a/data/0", &floats(8))]);
+    write_zip(
+        &huge,
+        &[
+            (
+                "a/data.pkl",
+                &tensor_pickle(0x7fff_ffff, 0, &[0x7fff_ffff], &[1]),
+            ),
+            ("a/data/0", &floats(8)),
+        ],
+    );
     expect_err(&huge, &["too large"]);
-    write_zip(&huge, &[("a/data.pkl", &tensor_pickle(1 << 27, 0, &[1 << 27], &[1])), ("a/data/0", &floats(8))]);
+    write_zip(
+        &huge,
+        &[
+            ("a/data.pkl", &tensor_pickle(1 << 27, 0, &[1 << 27], &[1])),
+            ("a/data/0", &floats(8)),
+        ],
+    );
     expect_err(&huge, &["a/data/0", "32 bytes"]);
 
+    // Two tensors sharing a storage (as views do), then a storage re-declared larger.
+    let shared = dir.join("shared.ckpt");
+    let a = T {
+        name: "a",
+        key: "0",
+        numel: 6,
+        offset: 0,
+        size: &[3],
+        stride: &[1],
+    };
+    let b = T {
+        name: "b",
+        key: "0",
+        numel: 6,
+        offset: 3,
+        size: &[3],
+        stride: &[1],
+    };
+    write_zip(
+        &shared,
+        &[
+            ("a/data.pkl", &state_pickle(&[a, b])),
+            ("a/data/0", &floats(6)),
+        ],
+    );
+    let sd = load_weights(&shared).unwrap();
+    assert_eq!(sd.get("b").unwrap().data, vec![3.0, 4.0, 5.0]);
+    let a = T {
+        name: "a",
+        key: "0",
+        numel: 6,
+        offset: 0,
+        size: &[3],
+        stride: &[1],
+    };
+    let b = T {
+        name: "b",
+        key: "0",
+        numel: 600,
+        offset: 500,
+        size: &[3],
+        stride: &[1],
+    };
+    write_zip(
+        &shared,
+        &[
+            ("a/data.pkl", &state_pickle(&[a, b])),
+            ("a/data/0", &floats(6)),
+        ],
+    );
+    expect_err(&shared, &["storage `0`", "600"]);
+
     let missing = dir.join("missing.ckpt");
-    write_zip(&missing, &[("a/data.pkl", &tensor_pickle(6, 0, &[6], &[1]))]);
+    write_zip(
+        &missing,
+        &[("a/data.pkl", &tensor_pickle(6, 0, &[6], &[1]))],
+    );
     expect_err(&missing, &["a/data/0"]);
 
     let no_pkl = dir.join("nopkl.ckpt");
@@ -263,7 +440,10 @@ fn hostile_pickle_global_is_refused() {
     let mut pkl = b"\x80\x02cos\nsystem\n(".to_vec();
     unicode(&mut pkl, "echo pwned > /tmp/ddlmvs_pwned");
     pkl.extend_from_slice(b"tR.");
-    write_zip(&p, &[("archive/data.pkl", &pkl), ("archive/version", b"3\n")]);
+    write_zip(
+        &p,
+        &[("archive/data.pkl", &pkl), ("archive/version", b"3\n")],
+    );
     expect_err(&p, &["os.system", "refusing"]);
     assert!(!Path::new("/tmp/ddlmvs_pwned").exists());
 
@@ -307,6 +487,47 @@ fn truncated_random_and_mutated_files_never_panic() {
             std::fs::write(&cut, &all[..len]).unwrap();
             expect_err(&cut, &[]);
         }
+        // Mutations of the real pickle (memo, marks, persistent ids...), storages kept.
+        let mut z = zip::ZipArchive::new(std::fs::File::open(&real).unwrap()).unwrap();
+        let mut entries: Vec<(String, Vec<u8>)> = Vec::new();
+        for i in 0..z.len() {
+            let mut f = z.by_index(i).unwrap();
+            let mut b = Vec::new();
+            std::io::Read::read_to_end(&mut f, &mut b).unwrap();
+            entries.push((f.name().to_string(), b));
+        }
+        let pkl_idx = entries
+            .iter()
+            .position(|(n, _)| n.ends_with("data.pkl"))
+            .unwrap();
+        let original = entries[pkl_idx].1.clone();
+        let mp = dir.join("mutated_real.ckpt");
+        let (mut ok, mut bad) = (0, 0);
+        for round in 0..24 {
+            let mut m = original.clone();
+            if round % 4 == 3 {
+                m.truncate((rnd() as usize) % m.len());
+            } else {
+                for _ in 0..1 + rnd() % 4 {
+                    let i = (rnd() as usize) % m.len();
+                    m[i] = rnd() as u8;
+                }
+            }
+            entries[pkl_idx].1 = m;
+            let refs: Vec<(&str, &[u8])> = entries
+                .iter()
+                .map(|(n, b)| (n.as_str(), b.as_slice()))
+                .collect();
+            write_zip(&mp, &refs);
+            match load_weights(&mp) {
+                Ok(_) => ok += 1,
+                Err(e) => {
+                    assert!(e.to_string().contains("mutated_real.ckpt"), "{e}");
+                    bad += 1;
+                }
+            }
+        }
+        println!("mutated real pickles: {ok} loaded, {bad} refused, none panicked");
     }
 
     // Every truncation and many random mutations of a small valid checkpoint's pickle.

@@ -64,7 +64,10 @@ struct Lines<'a> {
 
 impl<'a> Lines<'a> {
     fn new(text: &'a str) -> Self {
-        Lines { inner: text.lines().enumerate(), last_line: 0 }
+        Lines {
+            inner: text.lines().enumerate(),
+            last_line: 0,
+        }
     }
     /// Next non-blank line (1-based number, trimmed text), or an error saying what was expected.
     fn next_nonblank(&mut self, path: &Path, expected: &str) -> Result<(usize, &'a str)> {
@@ -90,7 +93,11 @@ fn parse_number(path: &Path, line: usize, tok: &str, what: &str) -> Result<f32> 
         .map_err(|_| Error::format(path, Some(line), format!("{what}: `{tok}` is not a number")))?;
     let v32 = v as f32;
     if !v.is_finite() || !v32.is_finite() {
-        return Err(Error::format(path, Some(line), format!("{what}: `{tok}` is not a finite number")));
+        return Err(Error::format(
+            path,
+            Some(line),
+            format!("{what}: `{tok}` is not a finite number"),
+        ));
     }
     Ok(v32)
 }
@@ -115,7 +122,11 @@ fn expect_keyword(path: &Path, lines: &mut Lines<'_>, word: &str) -> Result<()> 
     let (ln, t) = lines.next_nonblank(path, &format!("the word `{word}`"))?;
     if !t.eq_ignore_ascii_case(word) {
         let shown: String = t.chars().take(40).collect();
-        return Err(Error::format(path, Some(ln), format!("expected the word `{word}`, found `{shown}`")));
+        return Err(Error::format(
+            path,
+            Some(ln),
+            format!("expected the word `{word}`, found `{shown}`"),
+        ));
     }
     Ok(())
 }
@@ -155,17 +166,28 @@ pub fn parse_cam_str(text: &str, path: &Path) -> Result<Camera> {
     }
     let k = intrinsic;
     if k[0][0] <= 0.0 {
-        return Err(Error::format(path, Some(k_lines[0]), format!("intrinsic fx = {} must be > 0", k[0][0])));
+        return Err(Error::format(
+            path,
+            Some(k_lines[0]),
+            format!("intrinsic fx = {} must be > 0", k[0][0]),
+        ));
     }
     if k[1][1] <= 0.0 {
-        return Err(Error::format(path, Some(k_lines[1]), format!("intrinsic fy = {} must be > 0", k[1][1])));
+        return Err(Error::format(
+            path,
+            Some(k_lines[1]),
+            format!("intrinsic fy = {} must be > 0", k[1][1]),
+        ));
     }
     let kd = |r: usize, c: usize| k[r][c] as f64;
     let det = kd(0, 0) * (kd(1, 1) * kd(2, 2) - kd(1, 2) * kd(2, 1))
         - kd(0, 1) * (kd(1, 0) * kd(2, 2) - kd(1, 2) * kd(2, 0))
         + kd(0, 2) * (kd(1, 0) * kd(2, 1) - kd(1, 1) * kd(2, 0));
-    let scale = k.iter().flatten().fold(0f64, |m, &v| m.max((v as f64).abs()));
-    if !(det.abs() > 1e-10 * scale * scale * scale) {
+    let scale = k
+        .iter()
+        .flatten()
+        .fold(0f64, |m, &v| m.max((v as f64).abs()));
+    if det.is_nan() || det.abs() <= 1e-10 * scale * scale * scale {
         return Err(Error::format(
             path,
             Some(k_lines[2]),
@@ -179,13 +201,20 @@ pub fn parse_cam_str(text: &str, path: &Path) -> Result<Camera> {
         return Err(Error::format(
             path,
             Some(ln),
-            format!("depth range: expected `DEPTH_MIN DEPTH_MAX`, found {} token(s)", toks.len()),
+            format!(
+                "depth range: expected `DEPTH_MIN DEPTH_MAX`, found {} token(s)",
+                toks.len()
+            ),
         ));
     }
     let depth_min = parse_number(path, ln, toks[0], "DEPTH_MIN")?;
     let depth_max = parse_number(path, ln, toks[1], "DEPTH_MAX")?;
     if depth_min <= 0.0 {
-        return Err(Error::format(path, Some(ln), format!("DEPTH_MIN = {depth_min} must be > 0")));
+        return Err(Error::format(
+            path,
+            Some(ln),
+            format!("DEPTH_MIN = {depth_min} must be > 0"),
+        ));
     }
     if depth_min >= depth_max {
         return Err(Error::format(
@@ -197,7 +226,12 @@ pub fn parse_cam_str(text: &str, path: &Path) -> Result<Camera> {
             ),
         ));
     }
-    Ok(Camera { extrinsic, intrinsic, depth_min, depth_max })
+    Ok(Camera {
+        extrinsic,
+        intrinsic,
+        depth_min,
+        depth_max,
+    })
 }
 
 #[cfg(test)]
@@ -235,7 +269,7 @@ intrinsic
         let c = parse_cam_str(GOOD, p()).unwrap();
         assert_eq!(c.intrinsic[0][0], 1520.4f32);
         assert_eq!(c.intrinsic[1][2], 246.87f32);
-        assert_eq!(c.extrinsic[2][3], 0.614604846f32);
+        assert_eq!(c.extrinsic[2][3], 0.614_604_85_f32);
         assert_eq!(c.depth_min, 0.49055f32);
         assert_eq!(c.depth_max, 0.655507f32);
     }
@@ -243,7 +277,11 @@ intrinsic
     #[test]
     fn tolerant_of_layout() {
         let crlf = GOOD.replace('\n', "  \r\n");
-        let extra = format!("\n\n{}", GOOD.replace("\n\n", "\n\n\n").replace("0.490550 0.655507", "0.490550 0.655507 192 3.5"));
+        let extra = format!(
+            "\n\n{}",
+            GOOD.replace("\n\n", "\n\n\n")
+                .replace("0.490550 0.655507", "0.490550 0.655507 192 3.5")
+        );
         let no_blank = GOOD.replace("\n\n", "\n");
         for t in [crlf.as_str(), extra.as_str(), no_blank.as_str()] {
             let c = parse_cam_str(t, p()).unwrap();
@@ -275,7 +313,10 @@ intrinsic
         assert!(s.contains(":12:"), "{s}");
         let s = err_of(GOOD.split("0.490550").next().unwrap());
         assert!(s.contains(":12:") && s.contains("end of file"), "{s}");
-        let s = err_of(&GOOD.replace("0.0000000000 0.0000000000 0.0000000000 1.0000000000", "0 0 0 2"));
+        let s = err_of(&GOOD.replace(
+            "0.0000000000 0.0000000000 0.0000000000 1.0000000000",
+            "0 0 0 2",
+        ));
         assert!(s.contains(":5:") && s.contains("bottom row"), "{s}");
         let s = err_of(&GOOD.replace("intrinsic", "K"));
         assert!(s.contains(":7:"), "{s}");

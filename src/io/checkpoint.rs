@@ -91,9 +91,15 @@ impl FromIterator<(String, HostTensor)> for StateDict {
 pub fn normalise_state_dict(sd: StateDict) -> Result<StateDict> {
     let mut out = StateDict::new();
     for (name, t) in sd.into_vec() {
-        let stripped = name.strip_prefix("module.").map(str::to_owned).unwrap_or(name);
+        let stripped = name
+            .strip_prefix("module.")
+            .map(str::to_owned)
+            .unwrap_or(name);
         if out.contains(&stripped) {
-            return Err(Error::tensor(stripped, "appears both with and without the `module.` prefix"));
+            return Err(Error::tensor(
+                stripped,
+                "appears both with and without the `module.` prefix",
+            ));
         }
         out.insert(stripped, t);
     }
@@ -244,13 +250,29 @@ type PResult<T> = std::result::Result<T, String>;
 
 impl<'a> Machine<'a> {
     fn new(code: &'a [u8]) -> Self {
-        Machine { code, pos: 0, op_pos: 0, stack: Vec::new(), marks: Vec::new(), memo: HashMap::new(), arena: Vec::new(), items: 0 }
+        Machine {
+            code,
+            pos: 0,
+            op_pos: 0,
+            stack: Vec::new(),
+            marks: Vec::new(),
+            memo: HashMap::new(),
+            arena: Vec::new(),
+            items: 0,
+        }
     }
 
     fn take(&mut self, n: usize) -> PResult<&'a [u8]> {
-        let end = self.pos.checked_add(n).filter(|&e| e <= self.code.len()).ok_or_else(|| {
-            format!("pickle truncated: opcode needs {n} more bytes, {} left", self.code.len() - self.pos)
-        })?;
+        let end = self
+            .pos
+            .checked_add(n)
+            .filter(|&e| e <= self.code.len())
+            .ok_or_else(|| {
+                format!(
+                    "pickle truncated: opcode needs {n} more bytes, {} left",
+                    self.code.len() - self.pos
+                )
+            })?;
         let s = &self.code[self.pos..end];
         self.pos = end;
         Ok(s)
@@ -275,7 +297,10 @@ impl<'a> Machine<'a> {
     fn line(&mut self) -> PResult<&'a str> {
         let rest = &self.code[self.pos..];
         let lim = rest.len().min(1024);
-        let n = rest[..lim].iter().position(|&b| b == b'\n').ok_or("unterminated or over-long text argument")?;
+        let n = rest[..lim]
+            .iter()
+            .position(|&b| b == b'\n')
+            .ok_or("unterminated or over-long text argument")?;
         let s = std::str::from_utf8(&rest[..n]).map_err(|_| "text argument is not UTF-8")?;
         self.pos += n + 1;
         Ok(s)
@@ -299,10 +324,15 @@ impl<'a> Machine<'a> {
         if self.stack.len() <= floor {
             return Err("pickle stack underflow".into());
         }
-        self.stack.pop().ok_or_else(|| "pickle stack underflow".into())
+        self.stack
+            .pop()
+            .ok_or_else(|| "pickle stack underflow".into())
     }
     fn pop_mark(&mut self) -> PResult<Vec<Value>> {
-        let m = self.marks.pop().ok_or("opcode needs a MARK but none is set")?;
+        let m = self
+            .marks
+            .pop()
+            .ok_or("opcode needs a MARK but none is set")?;
         if m > self.stack.len() {
             return Err("corrupt MARK".into());
         }
@@ -323,7 +353,11 @@ impl<'a> Machine<'a> {
         Ok(())
     }
     fn memo_put(&mut self, idx: u32) -> PResult<()> {
-        let v = self.stack.last().cloned().ok_or("memo store on an empty stack")?;
+        let v = self
+            .stack
+            .last()
+            .cloned()
+            .ok_or("memo store on an empty stack")?;
         if self.memo.len() >= MAX_MEMO && !self.memo.contains_key(&idx) {
             return Err("pickle memo too large".into());
         }
@@ -331,7 +365,11 @@ impl<'a> Machine<'a> {
         Ok(())
     }
     fn memo_get(&mut self, idx: u32) -> PResult<()> {
-        let v = self.memo.get(&idx).cloned().ok_or_else(|| format!("memo entry {idx} used before it was stored"))?;
+        let v = self
+            .memo
+            .get(&idx)
+            .cloned()
+            .ok_or_else(|| format!("memo entry {idx} used before it was stored"))?;
         self.push(v)
     }
     fn tuple(&mut self, items: Vec<Value>) -> PResult<Value> {
@@ -363,14 +401,20 @@ impl<'a> Machine<'a> {
         match v {
             Value::Obj(i) => match self.arena.get(*i) {
                 Some(Obj::Tuple(t)) | Some(Obj::List(t)) => Ok(t.clone()),
-                _ => Err(format!("{what}: expected a tuple, found a {}", self.kind(v))),
+                _ => Err(format!(
+                    "{what}: expected a tuple, found a {}",
+                    self.kind(v)
+                )),
             },
-            _ => Err(format!("{what}: expected a tuple, found a {}", self.kind(v))),
+            _ => Err(format!(
+                "{what}: expected a tuple, found a {}",
+                self.kind(v)
+            )),
         }
     }
 
     fn set_items(&mut self, target: &Value, kvs: Vec<Value>) -> PResult<()> {
-        if kvs.len() % 2 != 0 {
+        if !kvs.len().is_multiple_of(2) {
             return Err("SETITEMS with an odd number of values".into());
         }
         self.count_items(kvs.len() / 2)?;
@@ -418,7 +462,9 @@ impl<'a> Machine<'a> {
 
     fn as_index(&self, v: &Value, what: &str) -> PResult<usize> {
         match v {
-            Value::Int(n) if *n >= 0 => usize::try_from(*n).map_err(|_| format!("{what} {n} too large")),
+            Value::Int(n) if *n >= 0 => {
+                usize::try_from(*n).map_err(|_| format!("{what} {n} too large"))
+            }
             Value::Int(n) => Err(format!("{what} is negative ({n})")),
             _ => Err(format!("{what}: expected an int, found a {}", self.kind(v))),
         }
@@ -427,14 +473,20 @@ impl<'a> Machine<'a> {
     fn persistent_load(&mut self, pid: Value) -> PResult<Value> {
         let t = self.tuple_items(&pid, "persistent id")?;
         if t.len() != 5 {
-            return Err(format!("persistent id must be a 5-tuple ('storage', type, key, location, numel), has {} items", t.len()));
+            return Err(format!(
+                "persistent id must be a 5-tuple ('storage', type, key, location, numel), has {} items",
+                t.len()
+            ));
         }
         match &t[0] {
             Value::Str(s) if &**s == "storage" => {}
             _ => return Err("persistent id does not start with 'storage'".into()),
         }
         let Value::Global(Global::Storage(dtype)) = t[1] else {
-            return Err(format!("persistent id storage type is a {}, not a torch storage class", self.kind(&t[1])));
+            return Err(format!(
+                "persistent id storage type is a {}, not a torch storage class",
+                self.kind(&t[1])
+            ));
         };
         let Value::Str(key) = &t[2] else {
             return Err(format!("storage key is a {}, not a str", self.kind(&t[2])));
@@ -446,21 +498,31 @@ impl<'a> Machine<'a> {
         if numel.checked_mul(dtype.size()).is_none() {
             return Err(format!("storage element count {numel} too large"));
         }
-        let s = StorageRef { dtype, key: key.clone(), numel };
+        let s = StorageRef {
+            dtype,
+            key: key.clone(),
+            numel,
+        };
         self.alloc(Obj::Storage(s))
     }
 
     fn int_tuple(&self, v: &Value, what: &str) -> PResult<Vec<usize>> {
         let items = self.tuple_items(v, what)?;
         if items.len() > MAX_NDIM {
-            return Err(format!("{what} has {} dimensions (at most {MAX_NDIM} supported)", items.len()));
+            return Err(format!(
+                "{what} has {} dimensions (at most {MAX_NDIM} supported)",
+                items.len()
+            ));
         }
         items.iter().map(|x| self.as_index(x, what)).collect()
     }
 
     fn call(&mut self, f: Value, args: Value) -> PResult<Value> {
         let Value::Global(g) = f else {
-            return Err(format!("REDUCE on a {}, which is not callable", self.kind(&f)));
+            return Err(format!(
+                "REDUCE on a {}, which is not callable",
+                self.kind(&f)
+            ));
         };
         let args = self.tuple_items(&args, "call arguments")?;
         match g {
@@ -472,35 +534,64 @@ impl<'a> Machine<'a> {
             }
             Global::RebuildTensorV2 => {
                 if args.len() < 4 {
-                    return Err(format!("_rebuild_tensor_v2 needs at least 4 arguments, got {}", args.len()));
+                    return Err(format!(
+                        "_rebuild_tensor_v2 needs at least 4 arguments, got {}",
+                        args.len()
+                    ));
                 }
                 let storage = match &args[0] {
                     Value::Obj(i) => match self.arena.get(*i) {
                         Some(Obj::Storage(s)) => s.clone(),
-                        _ => return Err(format!("_rebuild_tensor_v2: first argument is a {}, not a storage", self.kind(&args[0]))),
+                        _ => {
+                            return Err(format!(
+                                "_rebuild_tensor_v2: first argument is a {}, not a storage",
+                                self.kind(&args[0])
+                            ));
+                        }
                     },
-                    other => return Err(format!("_rebuild_tensor_v2: first argument is a {}, not a storage", self.kind(other))),
+                    other => {
+                        return Err(format!(
+                            "_rebuild_tensor_v2: first argument is a {}, not a storage",
+                            self.kind(other)
+                        ));
+                    }
                 };
                 let offset = self.as_index(&args[1], "tensor storage offset")?;
                 let size = self.int_tuple(&args[2], "tensor size")?;
                 let stride = self.int_tuple(&args[3], "tensor stride")?;
                 if size.len() != stride.len() {
-                    return Err(format!("tensor size has {} dimensions but stride has {}", size.len(), stride.len()));
+                    return Err(format!(
+                        "tensor size has {} dimensions but stride has {}",
+                        size.len(),
+                        stride.len()
+                    ));
                 }
-                self.alloc(Obj::Tensor(TensorRef { storage, offset, size, stride }))
+                self.alloc(Obj::Tensor(TensorRef {
+                    storage,
+                    offset,
+                    size,
+                    stride,
+                }))
             }
             Global::RebuildParameter => match args.first() {
-                Some(v @ Value::Obj(i)) if matches!(self.arena.get(*i), Some(Obj::Tensor(_))) => Ok(v.clone()),
+                Some(v @ Value::Obj(i)) if matches!(self.arena.get(*i), Some(Obj::Tensor(_))) => {
+                    Ok(v.clone())
+                }
                 _ => Err("_rebuild_parameter: first argument is not a tensor".into()),
             },
-            Global::Storage(d) => Err(format!("calling the storage class for {} is not supported", d.name())),
+            Global::Storage(d) => Err(format!(
+                "calling the storage class for {} is not supported",
+                d.name()
+            )),
         }
     }
 
     fn run(&mut self) -> PResult<Value> {
         loop {
             self.op_pos = self.pos;
-            let op = self.u8().map_err(|_| "pickle ends without STOP".to_string())?;
+            let op = self
+                .u8()
+                .map_err(|_| "pickle ends without STOP".to_string())?;
             match op {
                 0x80 => {
                     // PROTO
@@ -571,7 +662,8 @@ impl<'a> Machine<'a> {
                 }
                 0x94 => {
                     // MEMOIZE
-                    let i = u32::try_from(self.memo.len()).map_err(|_| "memo too large".to_string())?;
+                    let i =
+                        u32::try_from(self.memo.len()).map_err(|_| "memo too large".to_string())?;
                     self.memo_put(i)?;
                 }
                 b'h' => {
@@ -616,7 +708,7 @@ impl<'a> Machine<'a> {
                     a.copy_from_slice(b);
                     self.push(Value::Float(f64::from_be_bytes(a)))?;
                 }
-                0x85 | 0x86 | 0x87 => {
+                0x85..=0x87 => {
                     let n = (op - 0x84) as usize;
                     let floor = self.marks.last().copied().unwrap_or(0);
                     if self.stack.len() < floor + n {
@@ -653,7 +745,11 @@ impl<'a> Machine<'a> {
                 }
                 b'u' => {
                     let kvs = self.pop_mark()?;
-                    let d = self.stack.last().cloned().ok_or("SETITEMS without a dict")?;
+                    let d = self
+                        .stack
+                        .last()
+                        .cloned()
+                        .ok_or("SETITEMS without a dict")?;
                     self.set_items(&d, kvs)?;
                 }
                 b'a' => {
@@ -679,7 +775,8 @@ impl<'a> Machine<'a> {
                 b'c' => {
                     let module = self.line()?;
                     let name = self.line()?;
-                    let g = resolve_global(module, name).ok_or_else(|| refused_global(module, name))?;
+                    let g =
+                        resolve_global(module, name).ok_or_else(|| refused_global(module, name))?;
                     self.push(Value::Global(g))?;
                 }
                 0x93 => {
@@ -710,7 +807,10 @@ impl<'a> Machine<'a> {
                     self.push(v)?;
                 }
                 other => {
-                    return Err(format!("unsupported pickle opcode 0x{other:02x} ({:?})", other as char));
+                    return Err(format!(
+                        "unsupported pickle opcode 0x{other:02x} ({:?})",
+                        other as char
+                    ));
                 }
             }
         }
@@ -730,21 +830,42 @@ fn refused_global(module: &str, name: &str) -> String {
 // ---------------------------------------------------------------------------------------
 // Archive access and tensor materialisation
 
-fn read_entry(archive: &mut zip::ZipArchive<File>, name: &str, limit: u64, path: &Path) -> Result<Vec<u8>> {
+fn read_entry(
+    archive: &mut zip::ZipArchive<File>,
+    name: &str,
+    limit: u64,
+    path: &Path,
+) -> Result<Vec<u8>> {
     let mut f = archive
         .by_name(name)
         .map_err(|e| Error::format(path, None, format!("checkpoint entry `{name}`: {e}")))?;
     let declared = f.size();
     if declared > limit {
-        return Err(Error::format(path, None, format!("checkpoint entry `{name}` is {declared} bytes, more than the {limit} expected")));
+        return Err(Error::format(
+            path,
+            None,
+            format!(
+                "checkpoint entry `{name}` is {declared} bytes, more than the {limit} expected"
+            ),
+        ));
     }
     let mut buf = Vec::with_capacity(declared.min(64 << 20) as usize);
     f.by_ref()
         .take(limit + 1)
         .read_to_end(&mut buf)
-        .map_err(|e| Error::format(path, None, format!("checkpoint entry `{name}` cannot be read (truncated or compressed?): {e}")))?;
+        .map_err(|e| {
+            Error::format(
+                path,
+                None,
+                format!("checkpoint entry `{name}` cannot be read (truncated or compressed?): {e}"),
+            )
+        })?;
     if buf.len() as u64 > limit {
-        return Err(Error::format(path, None, format!("checkpoint entry `{name}` is larger than the {limit} bytes expected")));
+        return Err(Error::format(
+            path,
+            None,
+            format!("checkpoint entry `{name}` is larger than the {limit} bytes expected"),
+        ));
     }
     Ok(buf)
 }
@@ -774,7 +895,12 @@ pub(crate) fn f16_to_f32(h: u16) -> f32 {
 
 fn decode_storage(bytes: &[u8], dtype: DType) -> Decoded {
     match dtype {
-        DType::F32 => Decoded::Float(bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()),
+        DType::F32 => Decoded::Float(
+            bytes
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect(),
+        ),
         DType::F64 => Decoded::Float(
             bytes
                 .chunks_exact(8)
@@ -785,9 +911,17 @@ fn decode_storage(bytes: &[u8], dtype: DType) -> Decoded {
                 })
                 .collect(),
         ),
-        DType::F16 => Decoded::Float(bytes.chunks_exact(2).map(|b| f16_to_f32(u16::from_le_bytes([b[0], b[1]]))).collect()),
+        DType::F16 => Decoded::Float(
+            bytes
+                .chunks_exact(2)
+                .map(|b| f16_to_f32(u16::from_le_bytes([b[0], b[1]])))
+                .collect(),
+        ),
         DType::BF16 => Decoded::Float(
-            bytes.chunks_exact(2).map(|b| f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16)).collect(),
+            bytes
+                .chunks_exact(2)
+                .map(|b| f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16))
+                .collect(),
         ),
         DType::I64 | DType::I32 => Decoded::Int,
     }
@@ -812,8 +946,8 @@ fn gather(data: &[f32], t: &TensorRef, numel: usize) -> Vec<f32> {
     let mut idx = vec![0usize; nd];
     for _ in 0..numel {
         let mut off = t.offset;
-        for d in 0..nd {
-            off += idx[d] * t.stride[d];
+        for (i, st) in idx.iter().zip(&t.stride) {
+            off += i * st;
         }
         out.push(data[off]);
         for d in (0..nd).rev() {
@@ -866,22 +1000,42 @@ fn check_tensor(t: &TensorRef, name: &str) -> Result<usize> {
 /// [`normalise_state_dict`] for the `module.` prefix).
 pub fn load_torch_checkpoint(path: &Path) -> Result<StateDict> {
     let file = File::open(path).map_err(|e| Error::io(path, e))?;
-    let mut archive = zip::ZipArchive::new(file)
-        .map_err(|e| Error::format(path, None, format!("not a readable zip archive (truncated or not a PyTorch ≥1.6 checkpoint?): {e}")))?;
+    let mut archive = zip::ZipArchive::new(file).map_err(|e| {
+        Error::format(
+            path,
+            None,
+            format!(
+                "not a readable zip archive (truncated or not a PyTorch ≥1.6 checkpoint?): {e}"
+            ),
+        )
+    })?;
 
     let pkl_name = archive
         .file_names()
         .filter(|n| *n == "data.pkl" || (n.ends_with("/data.pkl") && n.matches('/').count() == 1))
         .min_by_key(|n| n.len())
         .map(str::to_owned)
-        .ok_or_else(|| Error::format(path, None, "zip archive has no `<name>/data.pkl`: not a PyTorch checkpoint"))?;
+        .ok_or_else(|| {
+            Error::format(
+                path,
+                None,
+                "zip archive has no `<name>/data.pkl`: not a PyTorch checkpoint",
+            )
+        })?;
     let prefix = pkl_name.strip_suffix("data.pkl").unwrap_or("").to_owned();
 
     let bo_name = format!("{prefix}byteorder");
     if archive.index_for_name(&bo_name).is_some() {
         let bo = read_entry(&mut archive, &bo_name, 64, path)?;
         if bo.trim_ascii() != b"little" {
-            return Err(Error::format(path, None, format!("byte order `{}` is not supported (only little)", String::from_utf8_lossy(&bo))));
+            return Err(Error::format(
+                path,
+                None,
+                format!(
+                    "byte order `{}` is not supported (only little)",
+                    String::from_utf8_lossy(&bo)
+                ),
+            ));
         }
     }
 
@@ -901,19 +1055,32 @@ pub fn load_torch_checkpoint(path: &Path) -> Result<StateDict> {
             _ => None,
         }
     };
-    let is_tensor = |v: &Value| matches!(v, Value::Obj(i) if matches!(m.arena.get(*i), Some(Obj::Tensor(_))));
-    let top_dict = dict_of(&top).ok_or_else(|| fail(format!("top-level object is a {}, expected a dict", m.kind(&top))))?;
+    let is_tensor =
+        |v: &Value| matches!(v, Value::Obj(i) if matches!(m.arena.get(*i), Some(Obj::Tensor(_))));
+    let top_dict = dict_of(&top).ok_or_else(|| {
+        fail(format!(
+            "top-level object is a {}, expected a dict",
+            m.kind(&top)
+        ))
+    })?;
     let mut sd_dict = None;
     for want in ["model", "state_dict"] {
         if let Some(&i) = top_dict.index.get(&Key::Str(Rc::from(want))) {
             let v = &top_dict.items[i].1;
-            sd_dict = Some(dict_of(v).ok_or_else(|| fail(format!("top-level `{want}` entry is a {}, expected a dict", m.kind(v))))?);
+            sd_dict = Some(dict_of(v).ok_or_else(|| {
+                fail(format!(
+                    "top-level `{want}` entry is a {}, expected a dict",
+                    m.kind(v)
+                ))
+            })?);
             break;
         }
     }
     let sd_dict = match sd_dict {
         Some(d) => d,
-        None if !top_dict.items.is_empty() && top_dict.items.iter().all(|(_, v)| is_tensor(v)) => top_dict,
+        None if !top_dict.items.is_empty() && top_dict.items.iter().all(|(_, v)| is_tensor(v)) => {
+            top_dict
+        }
         None => {
             let keys: Vec<String> = top_dict
                 .items
@@ -936,22 +1103,40 @@ pub fn load_torch_checkpoint(path: &Path) -> Result<StateDict> {
     let mut total = 0usize;
     for (k, v) in &sd_dict.items {
         let Value::Str(name) = k else {
-            return Err(fail(format!("state dict key is a {}, not a str", m.kind(k))));
+            return Err(fail(format!(
+                "state dict key is a {}, not a str",
+                m.kind(k)
+            )));
         };
         let name: &str = name;
         let t = match v {
             Value::Obj(i) => match m.arena.get(*i) {
                 Some(Obj::Tensor(t)) => t,
-                _ => return Err(fail(format!("state dict entry `{name}` is a {}, not a tensor", m.kind(v)))),
+                _ => {
+                    return Err(fail(format!(
+                        "state dict entry `{name}` is a {}, not a tensor",
+                        m.kind(v)
+                    )));
+                }
             },
-            _ => return Err(fail(format!("state dict entry `{name}` is a {}, not a tensor", m.kind(v)))),
+            _ => {
+                return Err(fail(format!(
+                    "state dict entry `{name}` is a {}, not a tensor",
+                    m.kind(v)
+                )));
+            }
         };
         let numel = check_tensor(t, name).map_err(|e| fail(e.to_string()))?;
         let st = &t.storage;
         let decoded = match cache.get(&st.key) {
             Some((dt, d)) => {
                 if *dt != st.dtype {
-                    return Err(fail(format!("storage `{}` is used as both {} and {}", st.key, dt.name(), st.dtype.name())));
+                    return Err(fail(format!(
+                        "storage `{}` is used as both {} and {}",
+                        st.key,
+                        dt.name(),
+                        st.dtype.name()
+                    )));
                 }
                 d.clone()
             }
@@ -967,7 +1152,11 @@ pub fn load_torch_checkpoint(path: &Path) -> Result<StateDict> {
                         st.dtype.name()
                     )));
                 }
-                let d = Rc::new(if st.dtype.is_float() { decode_storage(&bytes, st.dtype) } else { Decoded::Int });
+                let d = Rc::new(if st.dtype.is_float() {
+                    decode_storage(&bytes, st.dtype)
+                } else {
+                    Decoded::Int
+                });
                 cache.insert(st.key.clone(), (st.dtype, d.clone()));
                 d
             }
@@ -975,15 +1164,31 @@ pub fn load_torch_checkpoint(path: &Path) -> Result<StateDict> {
         let Decoded::Float(data) = &*decoded else {
             continue; // integer tensors (num_batches_tracked) are not needed
         };
+        if data.len() != st.numel {
+            return Err(fail(format!(
+                "storage `{}` is declared with {} elements in one place and {} in another",
+                st.key,
+                data.len(),
+                st.numel
+            )));
+        }
         total = total.saturating_add(numel);
         if total > MAX_TOTAL_VALUES {
-            return Err(fail(format!("checkpoint holds more than {MAX_TOTAL_VALUES} values")));
+            return Err(fail(format!(
+                "checkpoint holds more than {MAX_TOTAL_VALUES} values"
+            )));
         }
         let values = gather(data, t, numel);
         if out.contains(name) {
             return Err(fail(format!("tensor `{name}` appears twice")));
         }
-        out.insert(name, HostTensor { shape: t.size.clone(), data: values });
+        out.insert(
+            name,
+            HostTensor {
+                shape: t.size.clone(),
+                data: values,
+            },
+        );
     }
     Ok(out)
 }
@@ -1000,16 +1205,22 @@ mod tests {
     #[test]
     fn tiny_pickles() {
         // {'a': (1, -2, 3.5)}
-        let mut p = vec![0x80, 2, b'}', b'q', 0, 0x8c, 1, b'a', b'K', 1, 0x8a, 1, 0xfe];
-        p.extend_from_slice(&[b'G']);
+        let mut p = vec![
+            0x80, 2, b'}', b'q', 0, 0x8c, 1, b'a', b'K', 1, 0x8a, 1, 0xfe,
+        ];
+        p.push(b'G');
         p.extend_from_slice(&3.5f64.to_be_bytes());
         p.extend_from_slice(&[0x87, b's', b'.']);
         let mut m = Machine::new(&p);
         let top = m.run().unwrap();
         let Value::Obj(i) = top else { panic!() };
         let Obj::Dict(d) = &m.arena[i] else { panic!() };
-        let Value::Obj(j) = &d.items[0].1 else { panic!() };
-        let Obj::Tuple(t) = &m.arena[*j] else { panic!() };
+        let Value::Obj(j) = &d.items[0].1 else {
+            panic!()
+        };
+        let Obj::Tuple(t) = &m.arena[*j] else {
+            panic!()
+        };
         assert!(matches!(t[..], [Value::Int(1), Value::Int(-2), Value::Float(f)] if f == 3.5));
     }
 
@@ -1017,7 +1228,10 @@ mod tests {
     fn hostile_pickles_are_refused() {
         let cases: Vec<(Vec<u8>, &str)> = vec![
             (b"\x80\x02cos\nsystem\n.".to_vec(), "os.system"),
-            (b"\x80\x02\x8c\x08builtins\x8c\x04eval\x93.".to_vec(), "builtins.eval"),
+            (
+                b"\x80\x02\x8c\x08builtins\x8c\x04eval\x93.".to_vec(),
+                "builtins.eval",
+            ),
             (b"\x80\x02".to_vec(), "without STOP"),
             (b"\x80\x02X\xff\xff\xff\xff".to_vec(), "truncated"),
             (b"\x80\x02h\x05.".to_vec(), "memo entry 5"),
@@ -1028,7 +1242,10 @@ mod tests {
             (b"\x80\x02\x81.".to_vec(), "opcode 0x81"),
             (b"\x80\x09.".to_vec(), "protocol"),
             (b"\x80\x02K\x01Q.".to_vec(), "persistent id"),
-            (b"\x80\x02ccollections\nOrderedDict\nK\x01\x85R.".to_vec(), "arguments"),
+            (
+                b"\x80\x02ccollections\nOrderedDict\nK\x01\x85R.".to_vec(),
+                "arguments",
+            ),
         ];
         for (code, want) in cases {
             let e = run(&code).expect_err("must be refused");
@@ -1046,19 +1263,43 @@ mod tests {
 
     #[test]
     fn strided_gather_and_bounds() {
-        let st = StorageRef { dtype: DType::F32, key: Rc::from("0"), numel: 6 };
+        let st = StorageRef {
+            dtype: DType::F32,
+            key: Rc::from("0"),
+            numel: 6,
+        };
         let data: Vec<f32> = (0..6).map(|x| x as f32).collect();
         // transpose of a 2x3 row-major matrix
-        let t = TensorRef { storage: st.clone(), offset: 0, size: vec![3, 2], stride: vec![1, 3] };
+        let t = TensorRef {
+            storage: st.clone(),
+            offset: 0,
+            size: vec![3, 2],
+            stride: vec![1, 3],
+        };
         let n = check_tensor(&t, "t").unwrap();
         assert_eq!(gather(&data, &t, n), vec![0.0, 3.0, 1.0, 4.0, 2.0, 5.0]);
-        let t = TensorRef { storage: st.clone(), offset: 2, size: vec![2], stride: vec![2] };
+        let t = TensorRef {
+            storage: st.clone(),
+            offset: 2,
+            size: vec![2],
+            stride: vec![2],
+        };
         assert_eq!(gather(&data, &t, 2), vec![2.0, 4.0]);
-        let bad = TensorRef { storage: st.clone(), offset: 3, size: vec![2, 2], stride: vec![2, 1] };
+        let bad = TensorRef {
+            storage: st.clone(),
+            offset: 3,
+            size: vec![2, 2],
+            stride: vec![2, 1],
+        };
         let e = check_tensor(&bad, "bad").unwrap_err().to_string();
         println!("{e}");
         assert!(e.contains("bad") && e.contains("storage with 6"));
-        let huge = TensorRef { storage: st, offset: 0, size: vec![usize::MAX, 2], stride: vec![0, 0] };
+        let huge = TensorRef {
+            storage: st,
+            offset: 0,
+            size: vec![usize::MAX, 2],
+            stride: vec![0, 0],
+        };
         assert!(check_tensor(&huge, "huge").is_err());
     }
 
@@ -1074,10 +1315,17 @@ mod tests {
     #[test]
     fn normalise_strips_prefix_and_detects_collisions() {
         let t = HostTensor::zeros(vec![1]);
-        let sd: StateDict = [("module.a".to_string(), t.clone()), ("b".to_string(), t.clone())].into_iter().collect();
+        let sd: StateDict = [
+            ("module.a".to_string(), t.clone()),
+            ("b".to_string(), t.clone()),
+        ]
+        .into_iter()
+        .collect();
         let n = normalise_state_dict(sd).unwrap();
         assert_eq!(n.names().collect::<Vec<_>>(), vec!["a", "b"]);
-        let sd: StateDict = [("module.a".to_string(), t.clone()), ("a".to_string(), t)].into_iter().collect();
+        let sd: StateDict = [("module.a".to_string(), t.clone()), ("a".to_string(), t)]
+            .into_iter()
+            .collect();
         assert!(normalise_state_dict(sd).is_err());
     }
 }

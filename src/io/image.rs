@@ -20,7 +20,11 @@ pub struct RgbImage {
 impl RgbImage {
     /// A black image.
     pub fn new(width: usize, height: usize) -> Self {
-        RgbImage { width, height, data: vec![0; width * height * 3] }
+        RgbImage {
+            width,
+            height,
+            data: vec![0; width * height * 3],
+        }
     }
     /// `[r, g, b]` at column `x`, row `y`, or `None` outside the image.
     pub fn pixel(&self, x: usize, y: usize) -> Option<[u8; 3]> {
@@ -41,14 +45,22 @@ pub fn load_rgb(path: &Path) -> Result<RgbImage> {
         .with_guessed_format()
         .map_err(|e| Error::io(path, e))?;
     if reader.format().is_none() {
-        return Err(Error::format(path, None, "not a recognised image format (expected PNG or JPEG)"));
+        return Err(Error::format(
+            path,
+            None,
+            "not a recognised image format (expected PNG or JPEG)",
+        ));
     }
     let img = reader
         .decode()
         .map_err(|e| Error::format(path, None, format!("cannot decode image: {e}")))?;
     let rgb = img.to_rgb8();
     let (w, h) = rgb.dimensions();
-    Ok(RgbImage { width: w as usize, height: h as usize, data: rgb.into_raw() })
+    Ok(RgbImage {
+        width: w as usize,
+        height: h as usize,
+        data: rgb.into_raw(),
+    })
 }
 
 const COEF_BITS: u32 = 11;
@@ -57,7 +69,11 @@ const COEF_SCALE: f32 = (1 << COEF_BITS) as f32;
 /// One axis of OpenCV's INTER_LINEAR set-up: source index and 11-bit fixed-point weights
 /// per destination index. `clamp_weights` mirrors the horizontal pass (weights set to
 /// (1, 0) at the borders); the vertical pass keeps the weights and clips the row indices.
-fn linear_taps(src_len: usize, dst_len: usize, clamp_weights: bool) -> Vec<(usize, usize, i32, i32)> {
+fn linear_taps(
+    src_len: usize,
+    dst_len: usize,
+    clamp_weights: bool,
+) -> Vec<(usize, usize, i32, i32)> {
     let scale = src_len as f64 / dst_len as f64;
     (0..dst_len)
         .map(|d| {
@@ -94,7 +110,11 @@ pub fn resize_linear_cv(src: &RgbImage, new_w: usize, new_h: usize) -> RgbImage 
     const CN: usize = 3;
     let (sw, sh) = (src.width, src.height);
     if new_w == 0 || new_h == 0 {
-        return RgbImage { width: new_w, height: new_h, data: Vec::new() };
+        return RgbImage {
+            width: new_w,
+            height: new_h,
+            data: Vec::new(),
+        };
     }
     if sw == 0 || sh == 0 || src.data.len() != sw * sh * CN {
         return RgbImage::new(new_w, new_h);
@@ -190,7 +210,10 @@ pub fn hwc_to_chw(data: &[f32], w: usize, h: usize, cn: usize) -> HostTensor {
             out[c * n + i] = v;
         }
     }
-    HostTensor { shape: vec![cn, h, w], data: out }
+    HostTensor {
+        shape: vec![cn, h, w],
+        data: out,
+    }
 }
 
 /// OpenCV `cv2.resize(..., interpolation=cv2.INTER_LINEAR)` on a float32 HWC image with `cn`
@@ -200,7 +223,14 @@ pub fn hwc_to_chw(data: &[f32], w: usize, h: usize, cn: usize) -> HostTensor {
 /// is the path that reproduces its network input.)
 ///
 /// A zero-sized target gives an empty vector; a source whose length is not `w·h·cn` gives zeros.
-pub fn resize_linear_cv_f32(src: &[f32], w: usize, h: usize, cn: usize, new_w: usize, new_h: usize) -> Vec<f32> {
+pub fn resize_linear_cv_f32(
+    src: &[f32],
+    w: usize,
+    h: usize,
+    cn: usize,
+    new_w: usize,
+    new_h: usize,
+) -> Vec<f32> {
     let out_len = new_w * new_h * cn;
     if out_len == 0 {
         return Vec::new();
@@ -226,28 +256,34 @@ pub fn resize_linear_cv_f32(src: &[f32], w: usize, h: usize, cn: usize, new_w: u
         }
         return out;
     }
-    let taps = |src_len: usize, dst_len: usize, clamp_weights: bool| -> Vec<(usize, usize, f32, f32)> {
-        let scale = src_len as f64 / dst_len as f64;
-        (0..dst_len)
-            .map(|d| {
-                let f = ((d as f64 + 0.5) * scale - 0.5) as f32;
-                let mut s = f.floor() as i64;
-                let mut frac = f - s as f32;
-                let last = src_len as i64 - 1;
-                if clamp_weights {
-                    if s < 0 {
-                        s = 0;
-                        frac = 0.0;
+    let taps =
+        |src_len: usize, dst_len: usize, clamp_weights: bool| -> Vec<(usize, usize, f32, f32)> {
+            let scale = src_len as f64 / dst_len as f64;
+            (0..dst_len)
+                .map(|d| {
+                    let f = ((d as f64 + 0.5) * scale - 0.5) as f32;
+                    let mut s = f.floor() as i64;
+                    let mut frac = f - s as f32;
+                    let last = src_len as i64 - 1;
+                    if clamp_weights {
+                        if s < 0 {
+                            s = 0;
+                            frac = 0.0;
+                        }
+                        if s >= last {
+                            s = last;
+                            frac = 0.0;
+                        }
                     }
-                    if s >= last {
-                        s = last;
-                        frac = 0.0;
-                    }
-                }
-                ((s.clamp(0, last)) as usize, (s + 1).clamp(0, last) as usize, 1.0 - frac, frac)
-            })
-            .collect()
-    };
+                    (
+                        (s.clamp(0, last)) as usize,
+                        (s + 1).clamp(0, last) as usize,
+                        1.0 - frac,
+                        frac,
+                    )
+                })
+                .collect()
+        };
     let xt = taps(w, new_w, true);
     let yt = taps(h, new_h, false);
     let width = new_w * cn;
@@ -282,18 +318,39 @@ pub fn to_chw_f32(img: &RgbImage) -> HostTensor {
             data[c * n + i] = px[c] as f32 / 255.0;
         }
     }
-    HostTensor { shape: vec![3, h, w], data }
+    HostTensor {
+        shape: vec![3, h, w],
+        data,
+    }
 }
 
-fn encode_png(path: &Path, width: usize, height: usize, pixels: &[u8], colour: ::image::ExtendedColorType, cn: usize) -> Result<Vec<u8>> {
+fn encode_png(
+    path: &Path,
+    width: usize,
+    height: usize,
+    pixels: &[u8],
+    colour: ::image::ExtendedColorType,
+    cn: usize,
+) -> Result<Vec<u8>> {
     let (Ok(w32), Ok(h32)) = (u32::try_from(width), u32::try_from(height)) else {
-        return Err(Error::format(path, None, format!("image size {width}x{height} too large for PNG")));
-    };
-    if width == 0 || height == 0 || width.checked_mul(height).and_then(|n| n.checked_mul(cn)) != Some(pixels.len()) {
         return Err(Error::format(
             path,
             None,
-            format!("cannot write PNG: {width}x{height}x{cn} needs {} bytes, got {}", width.saturating_mul(height).saturating_mul(cn), pixels.len()),
+            format!("image size {width}x{height} too large for PNG"),
+        ));
+    };
+    if width == 0
+        || height == 0
+        || width.checked_mul(height).and_then(|n| n.checked_mul(cn)) != Some(pixels.len())
+    {
+        return Err(Error::format(
+            path,
+            None,
+            format!(
+                "cannot write PNG: {width}x{height}x{cn} needs {} bytes, got {}",
+                width.saturating_mul(height).saturating_mul(cn),
+                pixels.len()
+            ),
         ));
     }
     let mut buf = Vec::new();
@@ -305,7 +362,14 @@ fn encode_png(path: &Path, width: usize, height: usize, pixels: &[u8], colour: :
 
 /// Write an 8-bit RGB (HWC) PNG atomically.
 pub fn write_png_atomic(path: &Path, width: usize, height: usize, rgb: &[u8]) -> Result<()> {
-    let bytes = encode_png(path, width, height, rgb, ::image::ExtendedColorType::Rgb8, 3)?;
+    let bytes = encode_png(
+        path,
+        width,
+        height,
+        rgb,
+        ::image::ExtendedColorType::Rgb8,
+        3,
+    )?;
     write_atomic(path, &bytes)
 }
 
@@ -367,12 +431,23 @@ pub fn finite_range(values: &[f32]) -> Option<(f32, f32)> {
 }
 
 /// Colourise a scalar map (see [`colourise`]) and write it as an RGB PNG atomically.
-pub fn write_preview_png(path: &Path, values: &[f32], w: usize, h: usize, lo: f32, hi: f32) -> Result<()> {
+pub fn write_preview_png(
+    path: &Path,
+    values: &[f32],
+    w: usize,
+    h: usize,
+    lo: f32,
+    hi: f32,
+) -> Result<()> {
     if w.checked_mul(h) != Some(values.len()) {
         return Err(Error::format(
             path,
             None,
-            format!("preview: {w}x{h} map needs {} values, got {}", w.saturating_mul(h), values.len()),
+            format!(
+                "preview: {w}x{h} map needs {} values, got {}",
+                w.saturating_mul(h),
+                values.len()
+            ),
         ));
     }
     write_png_atomic(path, w, h, &colourise(values, w, h, lo, hi))
@@ -404,7 +479,10 @@ mod tests {
         for (w, h) in [(3, 2), (23, 13), (7, 11)] {
             let r = resize_linear_cv(&c, w, h);
             assert_eq!(r.data.len(), w * h * 3);
-            assert!(r.data.iter().all(|&v| v == 200), "constant image must stay constant at {w}x{h}");
+            assert!(
+                r.data.iter().all(|&v| v == 200),
+                "constant image must stay constant at {w}x{h}"
+            );
         }
         // factor-2 reduction = rounded 2x2 average
         let mut s = RgbImage::new(2, 2);
@@ -428,7 +506,8 @@ mod tests {
                 let (ax, ay) = (fx - x0 as f32, fy - y0 as f32);
                 for c in 0..3 {
                     let p = |xx: usize, yy: usize| g.data[(yy * 13 + xx) * 3 + c] as f32;
-                    let v = (1.0 - ay) * ((1.0 - ax) * p(x0, y0) + ax * p(x1, y0)) + ay * ((1.0 - ax) * p(x0, y1) + ax * p(x1, y1));
+                    let v = (1.0 - ay) * ((1.0 - ax) * p(x0, y0) + ax * p(x1, y0))
+                        + ay * ((1.0 - ax) * p(x0, y1) + ax * p(x1, y1));
                     maxd = maxd.max((v - r.data[(y * nw + x) * 3 + c] as f32).abs());
                 }
             }
@@ -442,7 +521,7 @@ mod tests {
         let g = gradient(4, 3);
         let t = to_chw_f32(&g);
         assert_eq!(t.shape, vec![3, 3, 4]);
-        assert_eq!(t.data[0 * 12 + 5], g.data[5 * 3] as f32 / 255.0);
+        assert_eq!(t.data[5], g.data[5 * 3] as f32 / 255.0);
         assert_eq!(t.data[2 * 12 + 11], g.data[11 * 3 + 2] as f32 / 255.0);
     }
 

@@ -20,28 +20,43 @@ pub fn load_safetensors(path: &Path) -> Result<StateDict> {
 }
 
 /// Like [`load_safetensors`], also returning the `__metadata__` string map.
-pub fn load_safetensors_with_metadata(path: &Path) -> Result<(StateDict, BTreeMap<String, String>)> {
+pub fn load_safetensors_with_metadata(
+    path: &Path,
+) -> Result<(StateDict, BTreeMap<String, String>)> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     parse_safetensors(&bytes, path)
 }
 
 /// Parse safetensors bytes; `path` is only used in error messages.
-pub fn parse_safetensors(bytes: &[u8], path: &Path) -> Result<(StateDict, BTreeMap<String, String>)> {
+pub fn parse_safetensors(
+    bytes: &[u8],
+    path: &Path,
+) -> Result<(StateDict, BTreeMap<String, String>)> {
     let bad = |e: safetensors::SafeTensorError| {
         Error::format(path, None, format!("not a valid safetensors file: {e}"))
     };
     let (_, meta) = SafeTensors::read_metadata(bytes).map_err(bad)?;
     let st = SafeTensors::deserialize(bytes).map_err(bad)?;
-    let metadata: BTreeMap<String, String> =
-        meta.metadata().as_ref().map(|m| m.iter().map(|(k, v)| (k.clone(), v.clone())).collect()).unwrap_or_default();
+    let metadata: BTreeMap<String, String> = meta
+        .metadata()
+        .as_ref()
+        .map(|m| m.iter().map(|(k, v)| (k.clone(), v.clone())).collect())
+        .unwrap_or_default();
     let mut named: Vec<(String, TensorView<'_>)> = st.tensors();
-    named.sort_by_key(|(n, _)| meta.info(n).map(|i| i.data_offsets).unwrap_or((usize::MAX, usize::MAX)));
+    named.sort_by_key(|(n, _)| {
+        meta.info(n)
+            .map(|i| i.data_offsets)
+            .unwrap_or((usize::MAX, usize::MAX))
+    });
     let mut out = StateDict::new();
     for (name, view) in named {
         let shape = view.shape().to_vec();
         let d = view.data();
         let data: Vec<f32> = match view.dtype() {
-            Dtype::F32 => d.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
+            Dtype::F32 => d
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect(),
             Dtype::F64 => d
                 .chunks_exact(8)
                 .map(|b| {
@@ -50,17 +65,39 @@ pub fn parse_safetensors(bytes: &[u8], path: &Path) -> Result<(StateDict, BTreeM
                     f64::from_le_bytes(a) as f32
                 })
                 .collect(),
-            Dtype::F16 => d.chunks_exact(2).map(|b| f16_to_f32(u16::from_le_bytes([b[0], b[1]]))).collect(),
-            Dtype::BF16 => d.chunks_exact(2).map(|b| f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16)).collect(),
-            Dtype::BOOL | Dtype::U8 | Dtype::I8 | Dtype::I16 | Dtype::U16 | Dtype::I32 | Dtype::U32 | Dtype::I64 | Dtype::U64 => {
+            Dtype::F16 => d
+                .chunks_exact(2)
+                .map(|b| f16_to_f32(u16::from_le_bytes([b[0], b[1]])))
+                .collect(),
+            Dtype::BF16 => d
+                .chunks_exact(2)
+                .map(|b| f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16))
+                .collect(),
+            Dtype::BOOL
+            | Dtype::U8
+            | Dtype::I8
+            | Dtype::I16
+            | Dtype::U16
+            | Dtype::I32
+            | Dtype::U32
+            | Dtype::I64
+            | Dtype::U64 => {
                 continue;
             }
             other => {
-                return Err(Error::format(path, None, format!("tensor `{name}` has unsupported dtype {other:?}")));
+                return Err(Error::format(
+                    path,
+                    None,
+                    format!("tensor `{name}` has unsupported dtype {other:?}"),
+                ));
             }
         };
         if shape.iter().product::<usize>() != data.len() {
-            return Err(Error::format(path, None, format!("tensor `{name}`: shape {shape:?} does not match its data")));
+            return Err(Error::format(
+                path,
+                None,
+                format!("tensor `{name}`: shape {shape:?} does not match its data"),
+            ));
         }
         out.insert(name, HostTensor { shape, data });
     }
@@ -68,10 +105,19 @@ pub fn parse_safetensors(bytes: &[u8], path: &Path) -> Result<(StateDict, BTreeM
 }
 
 /// Serialise a state dict (float32) with optional string metadata to safetensors bytes.
-pub fn encode_safetensors(sd: &StateDict, metadata: Option<&BTreeMap<String, String>>) -> Result<Vec<u8>> {
+pub fn encode_safetensors(
+    sd: &StateDict,
+    metadata: Option<&BTreeMap<String, String>>,
+) -> Result<Vec<u8>> {
     let bufs: Vec<(String, Vec<usize>, Vec<u8>)> = sd
         .iter()
-        .map(|(n, t)| (n.to_string(), t.shape.clone(), t.data.iter().flat_map(|v| v.to_le_bytes()).collect()))
+        .map(|(n, t)| {
+            (
+                n.to_string(),
+                t.shape.clone(),
+                t.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            )
+        })
         .collect();
     let mut views = Vec::with_capacity(bufs.len());
     for (n, shape, bytes) in &bufs {
@@ -79,13 +125,20 @@ pub fn encode_safetensors(sd: &StateDict, metadata: Option<&BTreeMap<String, Str
             .map_err(|e| Error::tensor(n.clone(), format!("cannot serialise: {e}")))?;
         views.push((n.clone(), v));
     }
-    let info: Option<HashMap<String, String>> = metadata.map(|m| m.iter().map(|(k, v)| (k.clone(), v.clone())).collect());
-    safetensors::serialize(views, info).map_err(|e| Error::Invalid(format!("safetensors serialisation failed: {e}")))
+    let info: Option<HashMap<String, String>> =
+        metadata.map(|m| m.iter().map(|(k, v)| (k.clone(), v.clone())).collect());
+    safetensors::serialize(views, info)
+        .map_err(|e| Error::Invalid(format!("safetensors serialisation failed: {e}")))
 }
 
 /// Write a state dict as safetensors, atomically (`<path>.tmp` then rename).
-pub fn save_safetensors(path: &Path, sd: &StateDict, metadata: Option<&BTreeMap<String, String>>) -> Result<()> {
-    let bytes = encode_safetensors(sd, metadata).map_err(|e| Error::format(path, None, e.to_string()))?;
+pub fn save_safetensors(
+    path: &Path,
+    sd: &StateDict,
+    metadata: Option<&BTreeMap<String, String>>,
+) -> Result<()> {
+    let bytes =
+        encode_safetensors(sd, metadata).map_err(|e| Error::format(path, None, e.to_string()))?;
     write_atomic(path, &bytes)
 }
 
@@ -123,7 +176,9 @@ pub fn sniff_weight_format(path: &Path) -> Result<WeightFormat> {
             return Err(Error::format(
                 path,
                 None,
-                format!("safetensors header claims {hlen} bytes but the file has only {len}: truncated?"),
+                format!(
+                    "safetensors header claims {hlen} bytes but the file has only {len}: truncated?"
+                ),
             ));
         }
     }
@@ -140,7 +195,10 @@ pub fn sniff_weight_format(path: &Path) -> Result<WeightFormat> {
     Err(Error::format(
         path,
         None,
-        format!("neither a PyTorch zip checkpoint nor a safetensors file (starts with {:02x?})", head),
+        format!(
+            "neither a PyTorch zip checkpoint nor a safetensors file (starts with {:02x?})",
+            head
+        ),
     ))
 }
 
@@ -160,7 +218,10 @@ mod tests {
     #[test]
     fn roundtrip_in_memory_and_dtype_handling() {
         let mut sd = StateDict::new();
-        sd.insert("b", HostTensor::new(vec![2, 2], vec![1.0, -2.0, 3.5, f32::MIN_POSITIVE]));
+        sd.insert(
+            "b",
+            HostTensor::new(vec![2, 2], vec![1.0, -2.0, 3.5, f32::MIN_POSITIVE]),
+        );
         sd.insert("a", HostTensor::new(vec![], vec![7.0]));
         let mut meta = BTreeMap::new();
         meta.insert("k".to_string(), "v".to_string());
@@ -171,7 +232,10 @@ mod tests {
         assert_eq!(m.get("k").map(String::as_str), Some("v"));
 
         // f64 converted, i64 dropped
-        let f64b: Vec<u8> = [1.5f64, -0.25].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let f64b: Vec<u8> = [1.5f64, -0.25]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
         let i64b: Vec<u8> = 5i64.to_le_bytes().to_vec();
         let views = vec![
             ("d", TensorView::new(Dtype::F64, vec![2], &f64b).unwrap()),
@@ -182,7 +246,9 @@ mod tests {
         assert_eq!(back.len(), 1);
         assert_eq!(back.get("d").unwrap().data, vec![1.5, -0.25]);
 
-        let e = parse_safetensors(&bytes[..bytes.len() - 3], Path::new("z.safetensors")).unwrap_err().to_string();
+        let e = parse_safetensors(&bytes[..bytes.len() - 3], Path::new("z.safetensors"))
+            .unwrap_err()
+            .to_string();
         println!("{e}");
         assert!(e.contains("z.safetensors"));
     }
