@@ -36,8 +36,9 @@ fn bilinear_taps(u: f32, v: f32, w: u32, h: u32) -> Taps {
 fn taps_variant_a(px: f32, py: f32, w: u32, h: u32) -> Taps {
     let xn = px / ((f32(w) - 1.0) / 2.0) - 1.0;
     let yn = py / ((f32(h) - 1.0) / 2.0) - 1.0;
-    let u = (xn + 1.0) / 2.0 * (f32(w) - 1.0);
-    let v = (yn + 1.0) / 2.0 * (f32(h) - 1.0);
+    // torch's CPU grid sampler un-normalises as (c + 1) * ((size - 1) / 2)
+    let u = (xn + 1.0) * ((f32(w) - 1.0) / 2.0);
+    let v = (yn + 1.0) * ((f32(h) - 1.0) / 2.0);
     return bilinear_taps(u, v, w, h);
 }
 
@@ -46,8 +47,9 @@ fn taps_variant_a(px: f32, py: f32, w: u32, h: u32) -> Taps {
 fn taps_variant_b(px: f32, py: f32, w: u32, h: u32) -> Taps {
     let xn = px / ((f32(w) - 1.0) / 2.0) - 1.0;
     let yn = py / ((f32(h) - 1.0) / 2.0) - 1.0;
-    let u = clamp(((xn + 1.0) * f32(w) - 1.0) / 2.0, 0.0, f32(w) - 1.0);
-    let v = clamp(((yn + 1.0) * f32(h) - 1.0) / 2.0, 0.0, f32(h) - 1.0);
+    // torch's CPU grid sampler un-normalises as (c + 1) * (size / 2) - 0.5
+    let u = clamp((xn + 1.0) * (f32(w) / 2.0) - 0.5, 0.0, f32(w) - 1.0);
+    let v = clamp((yn + 1.0) * (f32(h) / 2.0) - 0.5, 0.0, f32(h) - 1.0);
     return bilinear_taps(u, v, w, h);
 }
 

@@ -58,8 +58,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         for (var j = 0u; j < P; j++) {
             let scale = select(1.0, 2.0, j >= 8u) * f32(PD);
             let base = ring8(j % 8u) * scale; // (row, column)
-            let sx = x + base.y + prop_offsets[(2u * j) * HW + p];
-            let sy = y + base.x + prop_offsets[(2u * j + 1u) * HW + p];
+            let sx = x + (base.y + prop_offsets[(2u * j) * HW + p]);
+            let sy = y + (base.x + prop_offsets[(2u * j + 1u) * HW + p]);
             let t = taps_variant_b(sx, sy, W, H);
             var v = 0.0;
             for (var q = 0u; q < 4u; q++) {

@@ -46,7 +46,7 @@ pub struct ImageInput {
 /// One image uploaded, resized to a multiple of 8 and with its features
 /// computed; reuse it for every reference view that needs it.
 pub struct PreparedImage {
-    pub(crate) view: PreparedView,
+    pub view: PreparedView,
     /// Size before rounding to a multiple of 8.
     pub original_size: (usize, usize),
 }

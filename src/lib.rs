@@ -1,5 +1,6 @@
 //! ddlmvs: learned multi-view stereo (PatchmatchNet / DDL-MVS) on wgpu.
 
+pub mod cli;
 pub mod engine;
 pub mod error;
 pub mod gpu;

@@ -30,6 +30,7 @@ pub struct Gpu {
     bind_groups: Mutex<HashMap<BindKey, wgpu::BindGroup>>,
     pool: Pool,
     errors: Arc<Mutex<Vec<String>>>,
+    dummy: Mutex<Option<Arc<GpuBuffer>>>,
 }
 
 const BIND_GROUP_CACHE_LIMIT: usize = 8192;
@@ -78,6 +79,7 @@ impl Gpu {
             bind_groups: Mutex::default(),
             pool: Arc::new(Mutex::new(PoolState::default())),
             errors,
+            dummy: Mutex::default(),
         })
     }
 
@@ -97,6 +99,11 @@ impl Gpu {
 
     pub fn buffer(&self, bytes: u64) -> Arc<GpuBuffer> {
         Arc::new(take_or_create(&self.device, &self.pool, BufferKind::Storage, bytes))
+    }
+
+    /// A small storage buffer to bind where a kernel instance reads nothing.
+    pub fn dummy_storage(&self) -> Arc<GpuBuffer> {
+        self.dummy.lock().unwrap().get_or_insert_with(|| self.buffer(16)).clone()
     }
 
     /// A tensor with unspecified contents.

@@ -66,8 +66,86 @@ pub fn invert(m: &Mat4) -> Option<Mat4> {
     Some(inv)
 }
 
-/// `[R | t]` rows of `P_src * P_ref^-1` at a stage, as f32, for the warping kernels.
+/// `[R | t]` rows of `P_src * P_ref^-1` at a stage, for the warping kernels.
+///
+/// Computed in f32 with an LU inverse, as PatchmatchNet does (torch float32):
+/// the f32 inverse of a matrix with entries ~1e3 is off by ~1e-5 px in the warp
+/// compared with exact arithmetic, and the reference tensors carry that error.
 pub fn warp_rows(reference: &Camera, source: &Camera, stage: usize) -> Option<[[f32; 4]; 3]> {
-    let m = mul(&projection(source, stage), &invert(&projection(reference, stage))?);
-    Some([0, 1, 2].map(|r| m[r].map(|v| v as f32)))
+    let m = mul_f32(&projection_f32(source, stage), &invert_f32(&projection_f32(reference, stage))?);
+    Some([m[0], m[1], m[2]])
+}
+
+pub type Mat4f = [[f32; 4]; 4];
+
+/// `P_s` in f32: K rows 0 and 1 scaled by 2^-s (exact), times E[0:3].
+pub fn projection_f32(cam: &Camera, stage: usize) -> Mat4f {
+    let s = 0.5f32.powi(stage as i32);
+    let mut k = cam.intrinsic;
+    for row in k.iter_mut().take(2) {
+        for v in row.iter_mut() {
+            *v *= s;
+        }
+    }
+    let e = cam.extrinsic;
+    let mut p = [[0f32; 4]; 4];
+    for r in 0..3 {
+        for c in 0..4 {
+            p[r][c] = k[r][0] * e[0][c] + k[r][1] * e[1][c] + k[r][2] * e[2][c];
+        }
+    }
+    p[3] = e[3];
+    p
+}
+
+pub fn mul_f32(a: &Mat4f, b: &Mat4f) -> Mat4f {
+    let mut m = [[0f32; 4]; 4];
+    for r in 0..4 {
+        for c in 0..4 {
+            m[r][c] = a[r][0] * b[0][c] + a[r][1] * b[1][c] + a[r][2] * b[2][c] + a[r][3] * b[3][c];
+        }
+    }
+    m
+}
+
+/// f32 inverse by LU with partial pivoting and two triangular solves (LAPACK's
+/// getrf + getrs order), which agrees with torch.inverse to an ulp or two.
+pub fn invert_f32(m: &Mat4f) -> Option<Mat4f> {
+    let mut a = *m;
+    let mut perm = [0usize, 1, 2, 3];
+    for j in 0..4 {
+        let p = (j..4).max_by(|&x, &y| a[x][j].abs().total_cmp(&a[y][j].abs()).then(y.cmp(&x)))?;
+        if a[p][j] == 0.0 || !a[p][j].is_finite() {
+            return None;
+        }
+        a.swap(j, p);
+        perm.swap(j, p);
+        let r = 1.0 / a[j][j];
+        for i in j + 1..4 {
+            a[i][j] *= r;
+        }
+        for i in j + 1..4 {
+            for k in j + 1..4 {
+                a[i][k] -= a[i][j] * a[j][k];
+            }
+        }
+    }
+    let mut b = [[0f32; 4]; 4];
+    for (i, &p) in perm.iter().enumerate() {
+        b[i][p] = 1.0;
+    }
+    for c in 0..4 {
+        for i in 0..4 {
+            for k in 0..i {
+                b[i][c] -= a[i][k] * b[k][c];
+            }
+        }
+        for i in (0..4).rev() {
+            for k in i + 1..4 {
+                b[i][c] -= a[i][k] * b[k][c];
+            }
+            b[i][c] /= a[i][i];
+        }
+    }
+    Some(b)
 }

@@ -4,11 +4,12 @@
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor, KernelSpec};
+use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor};
 use crate::io::camera::Camera;
 use crate::model::featurenet::{FeatureMaps, FeatureNet};
 use crate::model::geometry::warp_rows;
-use crate::model::patchmatch::{params_bytes, warp_bytes, Jitter, PatchMatchStage, StageOutputs, StageUniforms, STAGES};
+use crate::model::patchmatch::{Jitter, PatchMatchStage, StageOutputs, StageUniforms, STAGES};
+use crate::nn::patchmatch_ops::{self as ops, warp_bytes, PmParams};
 use crate::model::refinement::{ResidualHead, RefinementFront};
 use crate::model::weights::Weights;
 use crate::nn::resize::{record_resize, Filter};
@@ -75,7 +76,11 @@ impl PatchmatchNet {
         let mut outs: Vec<StageOutputs> = Vec::new();
         for s in [3usize, 2, 1] {
             let stage = &self.stages[s - 1];
-            let params = gpu.uniform(&params_bytes(cam.depth_min, cam.depth_max, stage.cfg.interval_scale, cfg.jitter));
+            let (fixed, seed) = match cfg.jitter {
+                Jitter::Fixed(u) => (Some(u), 0),
+                Jitter::Seeded(s) => (None, s),
+            };
+            let params = gpu.uniform(&PmParams::new(cam.depth_min, cam.depth_max, stage.cfg.interval_scale, fixed, seed).bytes());
             let mut warps = Vec::new();
             for (v, src) in sources.iter().enumerate() {
                 let rows = warp_rows(cam, &src.camera, s)
@@ -122,15 +127,9 @@ pub fn range_uniform(gpu: &Gpu, cam: &Camera) -> Arc<GpuBuffer> {
 
 /// Photometric confidence from the stage-1 probability volume, nearest x2 to full size.
 pub fn record_confidence(gpu: &Gpu, list: &mut CommandList, prob: &GpuTensor) -> GpuTensor {
-    let (nh, h, w) = (prob.shape[0], prob.shape[1], prob.shape[2]);
+    let (h, w) = (prob.shape[1], prob.shape[2]);
     let half = gpu.tensor(&[h, w]);
-    list.push(
-        "confidence",
-        KernelSpec::new("pm_confidence").u("H", h).u("W", w).u("NH", nh),
-        vec![(&prob.buffer).into(), (&half.buffer).into()],
-        h * w,
-        0,
-    );
+    ops::record_confidence(list, prob, &half);
     let full = gpu.tensor(&[2 * h, 2 * w]);
     record_resize(list, &half, 1, (h, w), &full, (2 * h, 2 * w), Filter::Nearest, false);
     full

@@ -4,7 +4,8 @@
 use std::sync::Arc;
 
 use crate::error::Result;
-use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor, KernelSpec};
+use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor};
+use crate::nn::patchmatch_ops::{self as ops, PmShape};
 use crate::model::weights::Weights;
 use crate::nn::conv::View;
 use crate::nn::{ConvKind, GpuConv};
@@ -55,6 +56,11 @@ pub struct PatchMatchStage {
 /// What a stage returns: the depth after every iteration, the last probability
 /// volume and the view weights it used.
 pub struct StageOutputs {
+    /// Hypotheses of every iteration (for inspection and dumps).
+    pub hypotheses: Vec<GpuTensor>,
+    /// Propagation offsets (stages 3, 2) and evaluation offsets of the stage.
+    pub prop_offsets: Option<GpuTensor>,
+    pub eval_offsets: GpuTensor,
     pub depths: Vec<GpuTensor>,
     pub prob: GpuTensor,
     pub view_weights: GpuTensor,
@@ -104,9 +110,7 @@ impl PatchMatchStage {
     ) -> StageOutputs {
         let cfg = self.cfg;
         let (h, w) = (ref_feat.shape[0], ref_feat.shape[1]);
-        let hw = h * w;
-        let nviews = src_feats.len();
-        let (c, g) = (cfg.channels, cfg.groups);
+        let shape = PmShape { h, w, c: cfg.channels, g: cfg.groups };
         let ed = cfg.range - 1;
 
         // Set-up: offsets and feature weights, shared by all iterations.
@@ -118,17 +122,12 @@ impl PatchMatchStage {
         let eval_offsets = gpu.tensor(&[18, h, w]);
         self.eval_conv.record(list, View::hwc(ref_feat), h, w, View::chw(&eval_offsets));
         let fw = gpu.tensor(&[9, h, w]);
-        list.push(
-            "feature_weights",
-            KernelSpec::new("pm_feature_weights").u("H", h).u("W", w).u("C", c).u("G", g).u("ED", ed),
-            vec![(&ref_feat.buffer).into(), (&eval_offsets.buffer).into(), (&self.feature_weight_mlp).into(), (&fw.buffer).into()],
-            hw,
-            (hw * 9 * (c + 16 * g + 128 + 8)) as u64,
-        );
+        ops::record_feature_weights(list, ref_feat, &eval_offsets, &self.feature_weight_mlp, &fw, shape, ed);
 
         let mut depth: Option<GpuTensor> = prev.map(|(d, _)| d.clone());
         let mut view_weights: Option<GpuTensor> = prev.map(|(_, v)| v.clone());
         let mut depths = Vec::new();
+        let mut hypotheses = Vec::new();
         let mut prob = None;
         for iter in 0..cfg.iterations {
             let init = depth.is_none();
@@ -139,132 +138,36 @@ impl PatchMatchStage {
 
             // (a, b) hypotheses with propagation.
             let hyp = gpu.tensor(&[nh, h, w]);
-            let dummy = &eval_offsets; // bound where a kernel instance reads nothing
-            list.push(
-                "hypotheses",
-                KernelSpec::new("pm_hypotheses").u("H", h).u("W", w).u("NS", ns).b("INIT", init).u("P", p).u("PD", cfg.range).u("NH", nh),
-                vec![
-                    (&uni.params).into(),
-                    (&depth.as_ref().unwrap_or(dummy).buffer).into(),
-                    (&prop_offsets.as_ref().filter(|_| p > 0).unwrap_or(dummy).buffer).into(),
-                    (&hyp.buffer).into(),
-                ],
-                hw,
-                0,
-            );
+            ops::record_hypotheses(gpu, list, &uni.params, depth.as_ref(), prop_offsets.as_ref(), &hyp, shape, ns, cfg.range);
 
             // (d3) pixel-wise view weights, once, at the first iteration of stage 3.
             if view_weights.is_none() {
-                let vw = gpu.tensor(&[nviews, h, w]);
+                let vw = gpu.tensor(&[src_feats.len(), h, w]);
                 let mlp = self.pixel_wise_mlp.as_ref().expect("view weights are computed at stage 3");
                 for (v, src) in src_feats.iter().enumerate() {
-                    list.push(
-                        "view_weights",
-                        KernelSpec::new("pm_view_weight").u("H", h).u("W", w).u("C", c).u("G", g).u("NH", nh),
-                        vec![
-                            (&uni.warps[v]).into(),
-                            (&ref_feat.buffer).into(),
-                            (&src.buffer).into(),
-                            (&hyp.buffer).into(),
-                            mlp.into(),
-                            (&vw.buffer).into(),
-                        ],
-                        hw,
-                        (hw * nh * (4 * c + c + 16 * g + 136)) as u64,
-                    );
+                    ops::record_view_weight(list, &uni.warps[v], ref_feat, src, &hyp, mlp, &vw, shape);
                 }
                 view_weights = Some(vw);
             }
             let vw = view_weights.as_ref().unwrap();
 
             // (d1, d2, d4) fused warping + correlation + weighted accumulation.
-            let agg = gpu.tensor(&[g, nh, h, w]);
+            let agg = gpu.tensor(&[cfg.groups, nh, h, w]);
             for (v, src) in src_feats.iter().enumerate() {
-                list.push(
-                    "warp_accumulate",
-                    KernelSpec::new("pm_warp_accumulate").u("H", h).u("W", w).u("C", c).u("G", g).u("NH", nh),
-                    vec![
-                        (&uni.warps[v]).into(),
-                        (&ref_feat.buffer).into(),
-                        (&src.buffer).into(),
-                        (&hyp.buffer).into(),
-                        (&vw.buffer).into(),
-                        (&agg.buffer).into(),
-                    ],
-                    hw * nh,
-                    (hw * nh * 5 * c) as u64,
-                );
+                ops::record_warp_accumulate(list, &uni.warps[v], ref_feat, src, &hyp, vw, &agg, shape);
             }
-            // (d5) similarity MLP.
+            // (d5) similarity MLP; (c, d6-d8) depth weights, spatial aggregation, softmax, regression.
             let cost = gpu.tensor(&[nh, h, w]);
-            list.push(
-                "similarity",
-                KernelSpec::new("pm_similarity").u("H", h).u("W", w).u("G", g).u("NH", nh).u("V", nviews),
-                vec![(&agg.buffer).into(), (&vw.buffer).into(), (&self.similarity_mlp).into(), (&cost.buffer).into()],
-                hw * nh,
-                (hw * nh * (16 * g + 136)) as u64,
-            );
-            // (c, d6-d8) depth weights, spatial aggregation, softmax, regression.
+            ops::record_similarity(list, &agg, vw, &self.similarity_mlp, &cost, shape);
             let pr = gpu.tensor(&[nh, h, w]);
             let d = gpu.tensor(&[h, w]);
-            list.push(
-                "score",
-                KernelSpec::new("pm_score")
-                    .u("H", h)
-                    .u("W", w)
-                    .u("NH", nh)
-                    .u("ED", ed)
-                    .f("SIGMA", cfg.interval_scale)
-                    .b("INVERSE", last_of_stage1),
-                vec![
-                    (&uni.params).into(),
-                    (&hyp.buffer).into(),
-                    (&cost.buffer).into(),
-                    (&fw.buffer).into(),
-                    (&eval_offsets.buffer).into(),
-                    (&pr.buffer).into(),
-                    (&d.buffer).into(),
-                ],
-                hw,
-                (hw * nh * 9 * 10) as u64,
-            );
+            ops::record_score(list, &uni.params, &hyp, &cost, &fw, &eval_offsets, &pr, &d, shape, ed, cfg.interval_scale, last_of_stage1);
             depths.push(d.clone());
+            hypotheses.push(hyp);
             depth = Some(d);
             prob = Some(pr);
         }
-        StageOutputs { depths, prob: prob.unwrap(), view_weights: view_weights.unwrap() }
+        StageOutputs { hypotheses, prop_offsets, eval_offsets, depths, prob: prob.unwrap(), view_weights: view_weights.unwrap() }
     }
 }
 
-/// Bytes of a `PmParams` uniform (SPEC 3.3): depth range, perturbation step, jitter, seed.
-pub fn params_bytes(depth_min: f32, depth_max: f32, interval_scale: f32, jitter: Jitter) -> Vec<u8> {
-    let inv_max = 1.0 / depth_max;
-    let inv_min = 1.0 / depth_min;
-    let step = (inv_min - inv_max) * interval_scale;
-    let (fixed, seed) = match jitter {
-        Jitter::Fixed(u) => (u, 0u32),
-        Jitter::Seeded(s) => (-1.0, s),
-    };
-    let mut v: Vec<u8> = Vec::with_capacity(48);
-    for f in [inv_max, inv_min, depth_min, depth_max, step, fixed, 0.0, 0.0] {
-        v.extend_from_slice(&f.to_le_bytes());
-    }
-    for u in [seed, 0, 0, 0] {
-        v.extend_from_slice(&u.to_le_bytes());
-    }
-    v
-}
-
-/// Bytes of a warp block: `[R | t]` rows, then (view index, first-view flag).
-pub fn warp_bytes(rows: &[[f32; 4]; 3], view: u32, first: bool) -> Vec<u8> {
-    let mut v: Vec<u8> = Vec::with_capacity(64);
-    for r in rows {
-        for f in r {
-            v.extend_from_slice(&f.to_le_bytes());
-        }
-    }
-    for u in [view, first as u32, 0, 0] {
-        v.extend_from_slice(&u.to_le_bytes());
-    }
-    v
-}

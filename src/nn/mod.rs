@@ -4,6 +4,7 @@
 
 pub mod conv;
 pub mod mlp;
+pub mod patchmatch_ops;
 pub mod resize;
 
 pub use conv::{Conv2d, ConvKind, GpuConv, Layout};

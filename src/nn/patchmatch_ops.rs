@@ -3,7 +3,7 @@
 
 use std::sync::Arc;
 
-use crate::gpu::{CommandList, GpuBuffer, GpuTensor, KernelSpec};
+use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor, KernelSpec};
 use crate::nn::Mlp;
 
 // ---- sampling, mirrored from shaders/common.wgsl ------------------------------
@@ -43,15 +43,15 @@ pub fn bilinear_taps(u: f32, v: f32, w: usize, h: usize) -> Taps {
 pub fn taps_variant_a(px: f32, py: f32, w: usize, h: usize) -> Taps {
     let xn = px / ((w as f32 - 1.0) / 2.0) - 1.0;
     let yn = py / ((h as f32 - 1.0) / 2.0) - 1.0;
-    bilinear_taps((xn + 1.0) / 2.0 * (w as f32 - 1.0), (yn + 1.0) / 2.0 * (h as f32 - 1.0), w, h)
+    bilinear_taps((xn + 1.0) * ((w as f32 - 1.0) / 2.0), (yn + 1.0) * ((h as f32 - 1.0) / 2.0), w, h)
 }
 
 /// Variant B (neighbour sampling): align_corners=False on a (W-1) normalisation, border clamp.
 pub fn taps_variant_b(px: f32, py: f32, w: usize, h: usize) -> Taps {
     let xn = px / ((w as f32 - 1.0) / 2.0) - 1.0;
     let yn = py / ((h as f32 - 1.0) / 2.0) - 1.0;
-    let u = (((xn + 1.0) * w as f32 - 1.0) / 2.0).clamp(0.0, w as f32 - 1.0);
-    let v = (((yn + 1.0) * h as f32 - 1.0) / 2.0).clamp(0.0, h as f32 - 1.0);
+    let u = ((xn + 1.0) * (w as f32 / 2.0) - 0.5).clamp(0.0, w as f32 - 1.0);
+    let v = ((yn + 1.0) * (h as f32 / 2.0) - 0.5).clamp(0.0, h as f32 - 1.0);
     bilinear_taps(u, v, w, h)
 }
 
@@ -143,6 +143,7 @@ impl PmShape {
 /// Hypothesis generation (shaders/pm_hypotheses.wgsl) into `out [NS + P, H, W]`.
 #[allow(clippy::too_many_arguments)]
 pub fn record_hypotheses(
+    gpu: &Gpu,
     list: &mut CommandList,
     params: &Arc<GpuBuffer>,
     prev_depth: Option<&GpuTensor>,
@@ -154,7 +155,7 @@ pub fn record_hypotheses(
 ) {
     let p = out.shape[0] - ns;
     let init = prev_depth.is_none();
-    let dummy = &out.buffer; // bound where this instance reads nothing
+    let dummy = &gpu.dummy_storage(); // bound where this instance reads nothing
     let spec = KernelSpec::new("pm_hypotheses").u("H", s.h).u("W", s.w).u("NS", ns).b("INIT", init).u("P", p).u("PD", prop_dilation).u("NH", ns + p);
     let prev = prev_depth.map(|t| &t.buffer).unwrap_or(dummy);
     let offs = prop_offsets.filter(|_| p > 0).map(|t| &t.buffer).unwrap_or(dummy);
@@ -181,8 +182,8 @@ pub fn hypotheses_cpu(prm: &PmParams, prev_depth: Option<&[f32]>, prop_offsets: 
             for j in 0..p {
                 let scale = if j >= 8 { 2.0 } else { 1.0 } * pd as f32;
                 let (dy, dx) = ring8(j % 8);
-                let sx = x + dx * scale + prop_offsets[2 * j * hw + px];
-                let sy = y + dy * scale + prop_offsets[(2 * j + 1) * hw + px];
+                let sx = x + (dx * scale + prop_offsets[2 * j * hw + px]);
+                let sy = y + (dy * scale + prop_offsets[(2 * j + 1) * hw + px]);
                 let t = taps_variant_b(sx, sy, s.w, s.h);
                 v.push((0..4).filter(|&q| t.wt[q] != 0.0).map(|q| t.wt[q] * hyp(t.idx[q], ns / 2)).sum());
             }
@@ -210,8 +211,8 @@ fn sample_hwc(feat: &[f32], c: usize, t: &Taps) -> Vec<f32> {
 fn eval_taps(offsets: &[f32], s: PmShape, ed: usize, px: usize, k: usize) -> Taps {
     let hw = s.hw();
     let (dy, dx) = grid9(k);
-    let x = (px % s.w) as f32 + dx * ed as f32 + offsets[2 * k * hw + px];
-    let y = (px / s.w) as f32 + dy * ed as f32 + offsets[(2 * k + 1) * hw + px];
+    let x = (px % s.w) as f32 + (dx * ed as f32 + offsets[2 * k * hw + px]);
+    let y = (px / s.w) as f32 + (dy * ed as f32 + offsets[(2 * k + 1) * hw + px]);
     taps_variant_b(x, y, s.w, s.h)
 }
 

@@ -1,0 +1,184 @@
+//! `ddlmvs infer`: depth, confidence and previews for the views of a scene.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::engine::{Engine, EngineConfig, ImageInput, PreparedImage};
+use crate::error::{Error, Result};
+use crate::io::checkpoint::StateDict;
+use crate::io::image::{finite_range, write_preview_png};
+use crate::io::pfm::write_pfm;
+use crate::io::safetensors_io::{load_weights, save_safetensors};
+use crate::io::scene::Scene;
+use crate::model::Weights;
+
+#[derive(clap::Args, Debug)]
+pub struct InferArgs {
+    /// Scene folder in the MVSNet layout (images/, cams/, pair.txt).
+    pub scene: PathBuf,
+    /// Weights: PatchmatchNet `.ckpt` or its safetensors conversion.
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Reference views, e.g. `0,3-5` (default: every view with sources in pair.txt).
+    #[arg(long)]
+    pub views: Option<String>,
+    /// Source views per reference view (best first from pair.txt).
+    #[arg(long, default_value_t = 4)]
+    pub src_views: usize,
+    /// Downscale images whose larger side exceeds this (OpenCV-style linear resize).
+    #[arg(long)]
+    pub max_dim: Option<u32>,
+    /// Seeded random jitter for the stratified initialisation (default: fixed 0.5, reproducible).
+    #[arg(long)]
+    pub seed: Option<u32>,
+    /// Propagation at stage 3 iteration 1 (on for PatchmatchNet's published weights).
+    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
+    pub stage3_propagation: String,
+    /// Also write every intermediate tensor to DIR/tensors/{id}.safetensors.
+    #[arg(long)]
+    pub dump: bool,
+}
+
+/// Parses `0,3-5` into [0, 3, 4, 5].
+pub fn parse_view_list(s: &str) -> Result<Vec<u32>> {
+    let mut out = Vec::new();
+    for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        let bad = || Error::Invalid(format!("--views: `{part}` is not a view id or range like 3-5"));
+        if let Some((a, b)) = part.split_once('-') {
+            let (a, b): (u32, u32) = (a.trim().parse().map_err(|_| bad())?, b.trim().parse().map_err(|_| bad())?);
+            if a > b {
+                return Err(bad());
+            }
+            out.extend(a..=b);
+        } else {
+            out.push(part.parse().map_err(|_| bad())?);
+        }
+    }
+    if out.is_empty() {
+        return Err(Error::Invalid("--views: no view given".into()));
+    }
+    Ok(out)
+}
+
+pub fn load_weights_file(path: &Path) -> Result<Weights> {
+    let sd: StateDict = load_weights(path)?;
+    Ok(Weights::from_pairs(sd.into_vec()))
+}
+
+/// The reference views to run and their sources.
+pub fn plan_views(scene: &Scene, views: Option<&str>, src_views: usize) -> Result<Vec<(u32, Vec<u32>)>> {
+    if src_views == 0 {
+        return Err(Error::Invalid("--src-views must be at least 1".into()));
+    }
+    let wanted: Option<Vec<u32>> = views.map(parse_view_list).transpose()?;
+    let mut plan = Vec::new();
+    for (r, srcs) in &scene.pairs {
+        if let Some(w) = &wanted {
+            if !w.contains(r) {
+                continue;
+            }
+        }
+        if srcs.is_empty() {
+            if wanted.is_some() {
+                return Err(Error::Invalid(format!("view {r} has no source views in pair.txt")));
+            }
+            continue;
+        }
+        plan.push((*r, srcs.iter().take(src_views).copied().collect()));
+    }
+    if let Some(w) = &wanted {
+        for id in w {
+            if !plan.iter().any(|(r, _)| r == id) {
+                return Err(Error::Invalid(format!("view {id} is not a reference view in {}", scene.root.join("pair.txt").display())));
+            }
+        }
+    }
+    if plan.is_empty() {
+        return Err(Error::Invalid("no reference view to process".into()));
+    }
+    Ok(plan)
+}
+
+pub fn run(a: &InferArgs) -> Result<()> {
+    let scene = Scene::open(&a.scene)?;
+    let plan = plan_views(&scene, a.views.as_deref(), a.src_views)?;
+    let weights = load_weights_file(&a.weights)?;
+    let mut config = EngineConfig::default().with_seed(a.seed);
+    config.network.propagate_stage3_first = a.stage3_propagation == "on";
+    let engine = Engine::new(&weights, config)?;
+    eprintln!("device: {}", engine.gpu.adapter_name);
+    let summary = run_plan(&engine, &scene, &plan, a.max_dim, &a.out, a.dump)?;
+    eprintln!("{summary}");
+    Ok(())
+}
+
+/// Runs every planned view, reusing each image's features while later views need them.
+pub fn run_plan(engine: &Engine, scene: &Scene, plan: &[(u32, Vec<u32>)], max_dim: Option<u32>, out: &Path, dump: bool) -> Result<String> {
+    for sub in ["depth_est", "confidence", "preview"] {
+        std::fs::create_dir_all(out.join(sub)).map_err(|e| Error::io(out.join(sub), e))?;
+    }
+    if dump {
+        std::fs::create_dir_all(out.join("tensors")).map_err(|e| Error::io(out.join("tensors"), e))?;
+    }
+    // Last plan index at which each image is used, to free its features after.
+    let mut last_use: HashMap<u32, usize> = HashMap::new();
+    for (i, (r, srcs)) in plan.iter().enumerate() {
+        for id in std::iter::once(r).chain(srcs) {
+            last_use.insert(*id, i);
+        }
+    }
+    let bar = ProgressBar::new(plan.len() as u64);
+    bar.set_style(ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} views  {msg}").unwrap());
+    let mut cache: HashMap<u32, PreparedImage> = HashMap::new();
+    let mut extracted = 0usize;
+    let t0 = Instant::now();
+    let mut peak = 0u64;
+    for (i, (r, srcs)) in plan.iter().enumerate() {
+        bar.set_message(format!("view {r}"));
+        for id in std::iter::once(r).chain(srcs) {
+            if !cache.contains_key(id) {
+                let (image, camera) = scene.load_network_image(*id, max_dim)?;
+                cache.insert(*id, engine.prepare(&ImageInput { image, camera })?);
+                extracted += 1;
+            }
+        }
+        let reference = &cache[r];
+        let sources: Vec<&PreparedImage> = srcs.iter().map(|s| &cache[s]).collect();
+        let res = engine.infer_view(reference, &sources, dump)?;
+        peak = peak.max(res.peak_gpu_bytes);
+        let (h, w) = (res.depth.shape[0], res.depth.shape[1]);
+        let name = format!("{r:08}");
+        write_pfm(&out.join("depth_est").join(format!("{name}.pfm")), w, h, &res.depth.data)?;
+        write_pfm(&out.join("confidence").join(format!("{name}.pfm")), w, h, &res.confidence.data)?;
+        let cam = &reference.view.camera;
+        let (lo, hi) = finite_range(&res.depth.data).unwrap_or((cam.depth_min, cam.depth_max));
+        write_preview_png(&out.join("preview").join(format!("{name}_depth.png")), &res.depth.data, w, h, lo, hi)?;
+        write_preview_png(&out.join("preview").join(format!("{name}_confidence.png")), &res.confidence.data, w, h, 0.0, 1.0)?;
+        if dump {
+            let mut sd = StateDict::new();
+            for (k, t) in res.tensors {
+                sd.insert(k, t);
+            }
+            sd.insert("depth", res.depth);
+            sd.insert("confidence", res.confidence);
+            save_safetensors(&out.join("tensors").join(format!("{name}.safetensors")), &sd, None)?;
+        }
+        cache.retain(|id, _| last_use[id] > i);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let dt = t0.elapsed().as_secs_f64();
+    Ok(format!(
+        "{} views in {dt:.1} s ({:.2} s per view), {extracted} feature extractions, peak GPU memory {:.1} MiB; outputs in {}",
+        plan.len(),
+        dt / plan.len() as f64,
+        peak as f64 / 1048576.0,
+        out.display()
+    ))
+}
