@@ -1,7 +1,8 @@
 // Direct 2-D convolution with BatchNorm folded into weights and bias, optional ReLU.
 // One invocation: PX = 4 consecutive output pixels of a row x one block of COB
 // output channels. The block's weights live in a uniform buffer laid out as
-// [CIN][K][K][COB/4] vec4, then bias [COB/4], then a vec4 whose x is the block's
+// [CIN][K][K][COB/4] vec4, then scale [COB/4] and shift [COB/4] (y = acc * scale
+// + shift, PyTorch's BatchNorm arithmetic), then a vec4 whose x is the block's
 // first output channel (bit pattern of a u32). Input and output may be planar
 // (CHW) or channel-interleaved (HWC), and may start at an element offset, so a
 // channel concatenation is just two convolutions writing into one buffer.
@@ -14,7 +15,7 @@ const NXG: u32 = (OW + PX - 1u) / PX;
 
 @group(0) @binding(0) var<storage, read> src: array<f32>;
 @group(0) @binding(1) var<storage, read_write> dst: array<f32>;
-@group(0) @binding(2) var<uniform> wts: array<vec4<f32>, NW + CB4 + 1u>;
+@group(0) @binding(2) var<uniform> wts: array<vec4<f32>, NW + 2u * CB4 + 1u>;
 
 fn in_index(c: u32, y: u32, x: u32) -> u32 {
     if (IN_HWC) {
@@ -41,8 +42,8 @@ fn store_out(ox: u32, oy: u32, c0: u32, v: vec4<f32>) {
     if (ox >= OW) {
         return;
     }
-    let base = bitcast<u32>(wts[NW + CB4].x) + c0;
-    var r = v;
+    let base = bitcast<u32>(wts[NW + 2u * CB4].x) + c0;
+    var r = fma(v, wts[NW + c0 / 4u], wts[NW + CB4 + c0 / 4u]);
     if (RELU) {
         r = max(r, vec4<f32>(0.0));
     }

@@ -18,6 +18,14 @@ fn stage_from_reference_inputs() {
     let views: Vec<_> = ids.iter().map(|&i| { let (image, camera) = scene.load_network_image(i, None).unwrap(); eng.prepare(&ImageInput { image, camera }).unwrap() }).collect();
     let r: std::collections::BTreeMap<String, HostTensor> = ddlmvs::io::safetensors_io::load_safetensors(std::path::Path::new("../shared/reference/patchmatchnet/temple_view00.safetensors")).unwrap().into_vec().into_iter().collect();
     let cam = views[0].view.camera;
+    {
+        let mut sd = ddlmvs::io::checkpoint::StateDict::new();
+        for v in 0..5 { for st in 1..=3 {
+            let f = views[v].view.features.stage(st);
+            sd.insert(format!("feat{v}.s{st}"), HostTensor::new(f.shape.clone(), g.read(f).unwrap()));
+        } }
+        ddlmvs::io::safetensors_io::save_safetensors(std::path::Path::new("/tmp/feats.safetensors"), &sd, None).unwrap();
+    }
     for (s, prev_key, out_key) in [(1usize, "patchmatch2.iter1.depth", "patchmatch1.iter0.depth"), (2, "patchmatch3.iter1.depth", "patchmatch2.iter1.depth")] {
         let stage = &eng.net.stages[s - 1];
         let prevd = &r[prev_key];
@@ -43,6 +51,12 @@ fn stage_from_reference_inputs() {
             sd.insert("prop", HostTensor::new(out.prop_offsets.as_ref().unwrap().shape.clone(), g.read(out.prop_offsets.as_ref().unwrap()).unwrap()));
             sd.insert("d0", HostTensor::new(out.depths[0].shape.clone(), g.read(&out.depths[0]).unwrap()));
             sd.insert("prev", HostTensor::new(vec![2*ph, 2*pw], up.clone()));
+            sd.insert("eval", HostTensor::new(out.eval_offsets.shape.clone(), g.read(&out.eval_offsets).unwrap()));
+            sd.insert("cost_probe", HostTensor::new(out.prob.shape.clone(), g.read(&out.prob).unwrap()));
+            for v in 0..5 {
+                let f = views[v].view.features.stage(2);
+                sd.insert(format!("feat{v}"), HostTensor::new(f.shape.clone(), g.read(f).unwrap()));
+            }
             ddlmvs::io::safetensors_io::save_safetensors(std::path::Path::new("/tmp/stage2.safetensors"), &sd, None).unwrap();
         }
         let want = &r[out_key].data;

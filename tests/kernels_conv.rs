@@ -11,15 +11,10 @@ fn random_conv(rng: &mut Rng, cin: usize, cout: usize, kind: ConvKind, relu: boo
         ConvKind::Conv { k, .. } => k,
         ConvKind::Transposed => 3,
     };
-    Conv2d {
-        name: "test".into(),
-        cin,
-        cout,
-        kind,
-        relu,
-        weight: rng.vec(cout * cin * k * k, -0.5, 0.5),
-        bias: rng.vec(cout, -0.2, 0.2),
-    }
+    let mut c = Conv2d::new("test", cin, cout, kind, relu, rng.vec(cout * cin * k * k, -0.5, 0.5), vec![0.0; cout]);
+    let (g, b, m, v) = (rng.vec(cout, 0.5, 1.5), rng.vec(cout, -0.2, 0.2), rng.vec(cout, -0.1, 0.1), rng.vec(cout, 0.5, 1.5));
+    c.fold_batchnorm(&g, &b, &m, &v);
+    c
 }
 
 fn check(conv: &Conv2d, h: usize, w: usize, lin: Layout, lout: Layout, seed: u64) {

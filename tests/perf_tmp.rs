@@ -9,7 +9,7 @@ fn conv_speed() {
     let g = gpu();
     let mut rng = Rng::new(1);
     for (cin, cout, k, s, h, w) in [(16usize, 16usize, 3usize, 1usize, 240usize, 320usize), (8, 8, 3, 1, 480, 640), (3, 8, 3, 1, 480, 640), (8, 16, 5, 2, 480, 640), (64, 64, 3, 1, 60, 80)] {
-        let conv = Conv2d { name: "t".into(), cin, cout, kind: ConvKind::Conv { k, stride: s, pad: k / 2, dil: 1 }, relu: true, weight: rng.vec(cout * cin * k * k, -0.5, 0.5), bias: rng.vec(cout, -0.1, 0.1) };
+        let conv = Conv2d::new("t", cin, cout, ConvKind::Conv { k, stride: s, pad: k / 2, dil: 1 }, true, rng.vec(cout * cin * k * k, -0.5, 0.5), rng.vec(cout, -0.1, 0.1));
         let (oh, ow) = conv.out_size(h, w);
         let x = g.upload(&[cin, h, w], &rng.vec(cin * h * w, -1.0, 1.0));
         let y = g.tensor(&[cout, oh, ow]);

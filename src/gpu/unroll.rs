@@ -25,7 +25,7 @@ pub fn conv2d_body(consts: &[(&str, ConstValue)]) -> String {
     let mut b = String::new();
     for p in 0..px {
         for g in 0..cb4 {
-            writeln!(b, "    var a{p}_{g} = wts[NW + {g}u];").unwrap();
+            writeln!(b, "    var a{p}_{g} = vec4<f32>(0.0);").unwrap();
         }
     }
     writeln!(b, "    let ix0 = i32(ox0 * S) - i32(P);").unwrap();

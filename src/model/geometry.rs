@@ -98,31 +98,41 @@ pub fn projection_f32(cam: &Camera, stage: usize) -> Mat4f {
     p
 }
 
+/// f32 4x4 product, each dot product summed as (p0 + p2) + (p1 + p3), the
+/// order of torch's CPU matmul for 4x4 float32 (bit-identical on the temple cameras).
 pub fn mul_f32(a: &Mat4f, b: &Mat4f) -> Mat4f {
     let mut m = [[0f32; 4]; 4];
     for r in 0..4 {
         for c in 0..4 {
-            m[r][c] = a[r][0] * b[0][c] + a[r][1] * b[1][c] + a[r][2] * b[2][c] + a[r][3] * b[3][c];
+            let p = [0, 1, 2, 3].map(|k| a[r][k] * b[k][c]);
+            m[r][c] = (p[0] + p[2]) + (p[1] + p[3]);
         }
     }
     m
 }
 
-/// f32 inverse by LU with partial pivoting and two triangular solves (LAPACK's
-/// getrf + getrs order), which agrees with torch.inverse to an ulp or two.
+/// f32 inverse by LU with partial pivoting (L scaled by the pivot's reciprocal)
+/// and column-oriented triangular solves against the identity (LAPACK getrf +
+/// getrs order). Agrees with torch.inverse to the bit on the temple cameras.
 pub fn invert_f32(m: &Mat4f) -> Option<Mat4f> {
     let mut a = *m;
     let mut perm = [0usize, 1, 2, 3];
     for j in 0..4 {
-        let p = (j..4).max_by(|&x, &y| a[x][j].abs().total_cmp(&a[y][j].abs()).then(y.cmp(&x)))?;
+        // first row with the largest |pivot| (LAPACK's isamax picks the first)
+        let mut p = j;
+        for i in j + 1..4 {
+            if a[i][j].abs() > a[p][j].abs() {
+                p = i;
+            }
+        }
         if a[p][j] == 0.0 || !a[p][j].is_finite() {
             return None;
         }
         a.swap(j, p);
         perm.swap(j, p);
         let r = 1.0 / a[j][j];
-        for i in j + 1..4 {
-            a[i][j] *= r;
+        for row in a.iter_mut().skip(j + 1) {
+            row[j] *= r;
         }
         for i in j + 1..4 {
             for k in j + 1..4 {
@@ -135,16 +145,16 @@ pub fn invert_f32(m: &Mat4f) -> Option<Mat4f> {
         b[i][p] = 1.0;
     }
     for c in 0..4 {
-        for i in 0..4 {
-            for k in 0..i {
+        for k in 0..4 {
+            for i in k + 1..4 {
                 b[i][c] -= a[i][k] * b[k][c];
             }
         }
-        for i in (0..4).rev() {
-            for k in i + 1..4 {
+        for k in (0..4).rev() {
+            b[k][c] *= 1.0 / a[k][k];
+            for i in 0..k {
                 b[i][c] -= a[i][k] * b[k][c];
             }
-            b[i][c] /= a[i][i];
         }
     }
     Some(b)

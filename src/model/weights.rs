@@ -51,15 +51,7 @@ impl Weights {
     /// `Conv2d` (no bias) + BatchNorm + ReLU under `prefix.conv` / `prefix.bn`.
     pub fn conv_bn_relu(&self, prefix: &str, cin: usize, cout: usize, k: usize, stride: usize) -> Result<Conv2d> {
         let w = self.get(&format!("{prefix}.conv.weight"), &[cout, cin, k, k])?;
-        let mut c = Conv2d {
-            name: prefix.to_string(),
-            cin,
-            cout,
-            kind: ConvKind::Conv { k, stride, pad: k / 2, dil: 1 },
-            relu: true,
-            weight: w.to_vec(),
-            bias: vec![0.0; cout],
-        };
+        let mut c = Conv2d::new(prefix, cin, cout, ConvKind::Conv { k, stride, pad: k / 2, dil: 1 }, true, w.to_vec(), vec![0.0; cout]);
         let [g, b, m, v] = self.bn(&format!("{prefix}.bn"), cout)?;
         c.fold_batchnorm(g, b, m, v);
         Ok(c)
@@ -73,7 +65,7 @@ impl Weights {
         };
         let w = self.get(&format!("{prefix}.weight"), &[cout, cin, k, k])?;
         let b = if bias { self.get(&format!("{prefix}.bias"), &[cout])?.to_vec() } else { vec![0.0; cout] };
-        Ok(Conv2d { name: prefix.to_string(), cin, cout, kind, relu: false, weight: w.to_vec(), bias: b })
+        Ok(Conv2d::new(prefix, cin, cout, kind, false, w.to_vec(), b))
     }
 
     /// `ConvTranspose2d(k3, s2, p1, op1, no bias)` at `prefix.weight` ([in, out, 3, 3]),
@@ -88,7 +80,7 @@ impl Weights {
                 }
             }
         }
-        let mut c = Conv2d { name: prefix.to_string(), cin, cout, kind: ConvKind::Transposed, relu: true, weight, bias: vec![0.0; cout] };
+        let mut c = Conv2d::new(prefix, cin, cout, ConvKind::Transposed, true, weight, vec![0.0; cout]);
         let [g, b, m, v] = self.bn(bn, cout)?;
         c.fold_batchnorm(g, b, m, v);
         Ok(c)

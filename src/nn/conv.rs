@@ -21,9 +21,11 @@ pub enum ConvKind {
     Transposed,
 }
 
-/// A convolution layer with its folded parameters.
+/// A convolution layer: `y = act(conv(x) * scale + shift)` per output channel.
 /// `weight` is `[cout][cin][k][k]` for both kinds (transposed weights are
-/// re-ordered from PyTorch's `[in][out][k][k]` on construction).
+/// re-ordered from PyTorch's `[in][out][k][k]` on construction). BatchNorm is
+/// kept as (scale, shift) after the accumulation, as PyTorch evaluates it,
+/// rather than multiplied into the weights: the rounding then matches.
 #[derive(Clone, Debug)]
 pub struct Conv2d {
     pub name: String,
@@ -32,10 +34,18 @@ pub struct Conv2d {
     pub kind: ConvKind,
     pub relu: bool,
     pub weight: Vec<f32>,
+    /// Per-channel multiplier after accumulation (BatchNorm; 1 otherwise).
+    pub scale: Vec<f32>,
+    /// Per-channel offset (conv bias or BatchNorm shift).
     pub bias: Vec<f32>,
 }
 
 impl Conv2d {
+    /// A layer without BatchNorm (scale 1).
+    pub fn new(name: &str, cin: usize, cout: usize, kind: ConvKind, relu: bool, weight: Vec<f32>, bias: Vec<f32>) -> Self {
+        Conv2d { name: name.to_string(), cin, cout, kind, relu, weight, scale: vec![1.0; cout], bias }
+    }
+
     pub fn ksize(&self) -> usize {
         match self.kind {
             ConvKind::Conv { k, .. } => k,
@@ -65,15 +75,13 @@ impl Conv2d {
     }
 
     /// Folds an eval-mode BatchNorm `y = (x - mean) / sqrt(var + 1e-5) * gamma + beta`
-    /// into the weights and bias.
+    /// into (scale, shift), with PyTorch's arithmetic: `a = gamma * (1 / sqrt(var + eps))`,
+    /// `b = fma(-mean, a, beta)`, `y = fma(x, a, b)`. The layer must have no bias.
     pub fn fold_batchnorm(&mut self, gamma: &[f32], beta: &[f32], mean: &[f32], var: &[f32]) {
-        let per = self.cin * self.ksize() * self.ksize();
         for o in 0..self.cout {
-            let a = gamma[o] / (var[o] + 1e-5).sqrt();
-            for v in &mut self.weight[o * per..(o + 1) * per] {
-                *v *= a;
-            }
-            self.bias[o] = (self.bias[o] - mean[o]) * a + beta[o];
+            let a = gamma[o] * (1.0 / (var[o] + 1e-5).sqrt());
+            self.scale[o] = a;
+            self.bias[o] = (-mean[o]).mul_add(a, beta[o]) + self.bias[o];
         }
     }
 
@@ -89,7 +97,7 @@ impl Conv2d {
         for o in 0..self.cout {
             for oy in 0..oh {
                 for ox in 0..ow {
-                    let mut acc = self.bias[o] as f64;
+                    let mut acc = 0f64;
                     for c in 0..self.cin {
                         for ky in 0..ks {
                             for kx in 0..ks {
@@ -114,7 +122,7 @@ impl Conv2d {
                             }
                         }
                     }
-                    let mut v = acc as f32;
+                    let mut v = (acc as f32).mul_add(self.scale[o], self.bias[o]);
                     if self.relu {
                         v = v.max(0.0);
                     }
@@ -136,7 +144,7 @@ impl Conv2d {
             if cob > 4 && self.cout <= cob / 2 {
                 continue;
             }
-            let vec4s = self.cin * k2 * cob / 4 + cob / 4 + 1;
+            let vec4s = self.cin * k2 * cob / 4 + 2 * (cob / 4) + 1;
             if vec4s * 16 <= 65536 {
                 return cob;
             }
@@ -149,7 +157,7 @@ impl Conv2d {
         let cob = self.block_channels();
         let k2 = self.ksize() * self.ksize();
         let nblocks = self.cout.div_ceil(cob);
-        let block_floats = (self.cin * k2 * cob / 4 + cob / 4 + 1) * 4;
+        let block_floats = (self.cin * k2 * cob / 4 + 2 * (cob / 4) + 1) * 4;
         let stride_floats = (block_floats * 4).div_ceil(256) * 256 / 4;
         let mut data = vec![0f32; stride_floats * nblocks];
         for b in 0..nblocks {
@@ -168,10 +176,11 @@ impl Conv2d {
             let nw = self.cin * k2 * cob;
             for j in 0..cob {
                 if co0 + j < self.cout {
-                    blk[nw + j] = self.bias[co0 + j];
+                    blk[nw + j] = self.scale[co0 + j];
+                    blk[nw + cob + j] = self.bias[co0 + j];
                 }
             }
-            blk[nw + cob] = f32::from_bits(co0 as u32);
+            blk[nw + 2 * cob] = f32::from_bits(co0 as u32);
         }
         let buffer = gpu.uniform(bytemuck::cast_slice(&data));
         GpuConv {
@@ -185,7 +194,7 @@ impl Conv2d {
     }
 
     fn clone_shape(&self) -> Conv2d {
-        Conv2d { weight: Vec::new(), bias: Vec::new(), name: self.name.clone(), ..*self }
+        Conv2d { weight: Vec::new(), scale: Vec::new(), bias: Vec::new(), name: self.name.clone(), ..*self }
     }
 }
 
