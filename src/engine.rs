@@ -183,6 +183,22 @@ impl Engine {
         self.infer_view(&r, &refs, false)
     }
 
+    /// Runs one view kernel group by kernel group, waiting after each, and
+    /// returns (label, seconds, multiply-accumulates) per label. For benchmarks.
+    pub fn profile_view(&self, reference: &PreparedImage, sources: &[&PreparedImage]) -> Result<Vec<(&'static str, f64, u64)>> {
+        let mut list = CommandList::new();
+        let srcs: Vec<&PreparedView> = sources.iter().map(|s| &s.view).collect();
+        self.net.record_view(&self.gpu, &mut list, &reference.view, &srcs, &self.config.network)?;
+        self.gpu.run_timed(&list)
+    }
+
+    /// Like `profile_view`, for FeatureNet on one image.
+    pub fn profile_features(&self, reference: &PreparedImage) -> Result<Vec<(&'static str, f64, u64)>> {
+        let mut list = CommandList::new();
+        self.net.feature.record(&self.gpu, &mut list, &reference.view.image);
+        self.gpu.run_timed(&list)
+    }
+
     fn download_intermediates(&self, reference: &PreparedImage, out: &ViewTensors) -> Result<Vec<(String, HostTensor)>> {
         let g = &self.gpu;
         let mut v = Vec::new();

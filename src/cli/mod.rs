@@ -1,6 +1,7 @@
 //! The `ddlmvs` command line: one module per subcommand.
 
 pub mod convert;
+pub mod devices;
 pub mod infer;
 
 use clap::{Parser, Subcommand};
@@ -20,11 +21,14 @@ pub enum Command {
     Infer(infer::InferArgs),
     /// Convert a PyTorch checkpoint to safetensors (BatchNorm kept unfolded, `module.` stripped).
     Convert(convert::ConvertArgs),
+    /// List the GPU adapters and the one the engine would use.
+    Devices(devices::DevicesArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Infer(a) => infer::run(&a),
         Command::Convert(a) => convert::run(&a),
+        Command::Devices(a) => devices::run(&a),
     }
 }

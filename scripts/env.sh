@@ -1,0 +1,16 @@
+# Shared set-up for scripts/demo.sh and .ci/run (source it).
+
+# Installs Mesa's Vulkan drivers (lavapipe) when no Vulkan driver is present.
+ensure_lavapipe() {
+    if ! ls /usr/share/vulkan/icd.d/*.json >/dev/null 2>&1 || ! ldconfig -p | grep -q libvulkan.so.1; then
+        echo "installing Mesa's Vulkan drivers (lavapipe)..."
+        apt-get update -qq
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mesa-vulkan-drivers libvulkan1 >/dev/null
+    fi
+}
+
+# lavapipe warns without a runtime directory.
+if [ -z "${XDG_RUNTIME_DIR:-}" ]; then
+    export XDG_RUNTIME_DIR="/tmp/xdg-runtime-$(id -u)"
+    mkdir -p "$XDG_RUNTIME_DIR" && chmod 700 "$XDG_RUNTIME_DIR"
+fi
