@@ -156,7 +156,8 @@ impl Engine {
         g.reset_peak();
         let mut list = CommandList::new();
         let srcs: Vec<&PreparedView> = sources.iter().map(|s| &s.view).collect();
-        let out = self.net.record_view(g, &mut list, &reference.view, &srcs, &self.config.network)?;
+        let submit = |l: &CommandList| g.submit(l);
+        let out = self.net.record_view(g, &mut list, &reference.view, &srcs, &self.config.network, Some(&submit))?;
         let (oh, ow) = reference.original_size;
         let (depth_t, conf_t) = if (oh, ow) == size {
             (out.depth.clone(), out.confidence.clone())
@@ -188,7 +189,7 @@ impl Engine {
     pub fn profile_view(&self, reference: &PreparedImage, sources: &[&PreparedImage]) -> Result<Vec<(&'static str, f64, u64)>> {
         let mut list = CommandList::new();
         let srcs: Vec<&PreparedView> = sources.iter().map(|s| &s.view).collect();
-        self.net.record_view(&self.gpu, &mut list, &reference.view, &srcs, &self.config.network)?;
+        self.net.record_view(&self.gpu, &mut list, &reference.view, &srcs, &self.config.network, None)?;
         self.gpu.run_timed(&list)
     }
 

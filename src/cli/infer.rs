@@ -118,8 +118,35 @@ pub fn run(a: &InferArgs) -> Result<()> {
     Ok(())
 }
 
+/// What a run did.
+#[derive(Clone, Debug)]
+pub struct RunSummary {
+    pub views: usize,
+    /// Images whose features were computed (each at most once while needed).
+    pub feature_extractions: usize,
+    pub seconds: f64,
+    /// Highest device memory held while a view ran (features cached for later views included).
+    pub peak_gpu_bytes: u64,
+    pub out: PathBuf,
+}
+
+impl std::fmt::Display for RunSummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} views in {:.1} s ({:.2} s per view), {} feature extractions, peak GPU memory {:.1} MiB; outputs in {}",
+            self.views,
+            self.seconds,
+            self.seconds / self.views.max(1) as f64,
+            self.feature_extractions,
+            self.peak_gpu_bytes as f64 / 1048576.0,
+            self.out.display()
+        )
+    }
+}
+
 /// Runs every planned view, reusing each image's features while later views need them.
-pub fn run_plan(engine: &Engine, scene: &Scene, plan: &[(u32, Vec<u32>)], max_dim: Option<u32>, out: &Path, dump: bool) -> Result<String> {
+pub fn run_plan(engine: &Engine, scene: &Scene, plan: &[(u32, Vec<u32>)], max_dim: Option<u32>, out: &Path, dump: bool) -> Result<RunSummary> {
     for sub in ["depth_est", "confidence", "preview"] {
         std::fs::create_dir_all(out.join(sub)).map_err(|e| Error::io(out.join(sub), e))?;
     }
@@ -173,12 +200,6 @@ pub fn run_plan(engine: &Engine, scene: &Scene, plan: &[(u32, Vec<u32>)], max_di
         bar.inc(1);
     }
     bar.finish_and_clear();
-    let dt = t0.elapsed().as_secs_f64();
-    Ok(format!(
-        "{} views in {dt:.1} s ({:.2} s per view), {extracted} feature extractions, peak GPU memory {:.1} MiB; outputs in {}",
-        plan.len(),
-        dt / plan.len() as f64,
-        peak as f64 / 1048576.0,
-        out.display()
-    ))
+    Ok(RunSummary { views: plan.len(), feature_extractions: extracted, seconds: t0.elapsed().as_secs_f64(), peak_gpu_bytes: peak, out: out.to_path_buf() })
 }
+

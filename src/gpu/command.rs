@@ -67,6 +67,18 @@ impl CommandList {
     pub fn is_empty(&self) -> bool {
         self.dispatches.is_empty()
     }
+    /// Largest single buffer bound by any dispatch, in bytes.
+    pub fn max_binding_bytes(&self) -> u64 {
+        self.dispatches.iter().flat_map(|d| d.bindings.iter()).map(|b| b.size.unwrap_or(b.buffer.size - b.offset)).max().unwrap_or(0)
+    }
+    /// Bytes of the distinct buffers the list touches.
+    pub fn distinct_bytes(&self) -> u64 {
+        let mut seen = std::collections::HashMap::new();
+        for b in self.dispatches.iter().flat_map(|d| d.bindings.iter()) {
+            seen.insert(b.buffer.id, b.buffer.size);
+        }
+        seen.values().sum()
+    }
     pub fn total_macs(&self) -> u64 {
         self.dispatches.iter().map(|d| d.macs).sum()
     }

@@ -56,3 +56,4 @@ pub fn conv2d_body(consts: &[(&str, ConstValue)]) -> String {
     }
     b
 }
+

@@ -60,6 +60,9 @@ impl PatchmatchNet {
     }
 
     /// Records the network for `reference` against `sources` (all of one size).
+    /// With `flush`, the list is handed over (e.g. submitted) and emptied after
+    /// every stage, so a stage's scratch buffers return to the pool before the
+    /// next stage allocates: peak memory is that of the largest stage.
     pub fn record_view(
         &self,
         gpu: &Gpu,
@@ -67,7 +70,15 @@ impl PatchmatchNet {
         reference: &PreparedView,
         sources: &[&PreparedView],
         cfg: &NetworkConfig,
+        flush: Option<&dyn Fn(&CommandList) -> Result<()>>,
     ) -> Result<ViewTensors> {
+        let flush_now = |list: &mut CommandList| -> Result<()> {
+            if let Some(f) = flush {
+                f(list)?;
+                list.dispatches.clear();
+            }
+            Ok(())
+        };
         if sources.is_empty() {
             return Err(Error::Invalid("a reference view needs at least one source view".into()));
         }
@@ -108,6 +119,7 @@ impl PatchmatchNet {
                 prev = Some((d, vw));
             }
             outs.push(out);
+            flush_now(list)?;
         }
         outs.reverse(); // index 0 = stage 1
         let depth1 = outs[0].depths.last().unwrap();
