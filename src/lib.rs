@@ -3,6 +3,7 @@
 pub mod cli;
 pub mod engine;
 pub mod error;
+pub mod fusion;
 pub mod gpu;
 pub mod nn;
 pub mod io;

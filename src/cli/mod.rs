@@ -1,7 +1,9 @@
 //! The `ddlmvs` command line: one module per subcommand.
 
 pub mod convert;
+pub mod fuse;
 pub mod infer;
+pub mod run;
 
 use clap::{Parser, Subcommand};
 
@@ -20,11 +22,17 @@ pub enum Command {
     Infer(infer::InferArgs),
     /// Convert a PyTorch checkpoint to safetensors (BatchNorm kept unfolded, `module.` stripped).
     Convert(convert::ConvertArgs),
+    /// Fuse depth maps into a coloured point cloud (PLY) and per-view masks.
+    Fuse(fuse::FuseArgs),
+    /// `infer` on every view, then `fuse` into OUT/fused.ply.
+    Run(run::RunArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Infer(a) => infer::run(&a),
         Command::Convert(a) => convert::run(&a),
+        Command::Fuse(a) => fuse::run(&a),
+        Command::Run(a) => run::run(&a),
     }
 }

@@ -55,6 +55,8 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
     template!("pm_similarity", ["H" = U(6), "W" = U(8), "G" = U(8), "NH" = U(32), "V" = U(4)], includes = &["mlp"]),
     template!("pm_score", ["H" = U(6), "W" = U(8), "NH" = U(32), "ED" = U(1), "SIGMA" = F(0.025), "INVERSE" = B(false)]),
     template!("pm_confidence", ["H" = U(6), "W" = U(8), "NH" = U(8)]),
+    template!("fuse_reproject", ["H" = U(6), "W" = U(8), "SH" = U(5), "SW" = U(7), "FIRST" = B(true)]),
+    template!("fuse_final", ["H" = U(6), "W" = U(8), "HAS_ACC" = B(true)]),
 ];
 
 #[derive(Clone, Copy, Debug, PartialEq)]

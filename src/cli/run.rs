@@ -1,0 +1,40 @@
+//! `ddlmvs run`: `infer` on every view with its defaults, then `fuse` into
+//! `OUT/fused.ply` (masks in `OUT/mask/`), PatchmatchNet's output layout.
+
+use std::path::PathBuf;
+
+use crate::engine::{Engine, EngineConfig};
+use crate::error::Result;
+use crate::fusion::FusionParams;
+use crate::io::scene::Scene;
+
+use super::fuse::{FuseThresholds, fuse_to_file};
+use super::infer::{load_weights_file, plan_views, run_plan};
+
+#[derive(clap::Args, Debug)]
+pub struct RunArgs {
+    /// Scene folder in the MVSNet layout (images/, cams/, pair.txt).
+    pub scene: PathBuf,
+    /// Weights: PatchmatchNet `.ckpt` or its safetensors conversion.
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// Output folder: depth_est/, confidence/, preview/, mask/, fused.ply.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub thresholds: FuseThresholds,
+}
+
+pub fn run(a: &RunArgs) -> Result<()> {
+    let scene = Scene::open(&a.scene)?;
+    let plan = plan_views(&scene, None, 4)?;
+    let weights = load_weights_file(&a.weights)?;
+    let engine = Engine::new(&weights, EngineConfig::default())?;
+    eprintln!("device: {}", engine.gpu.adapter_name);
+    eprintln!("{}", run_plan(&engine, &scene, &plan, None, &a.out, false)?);
+    let ply = a.out.join("fused.ply");
+    let params: FusionParams = a.thresholds.into();
+    let s = fuse_to_file(engine.gpu.clone(), &scene, &a.out, &ply, params, None, false)?;
+    eprintln!("{s}; wrote {}", ply.display());
+    Ok(())
+}

@@ -1,0 +1,161 @@
+//! Depth maps on disk in PatchmatchNet's layout, next to an MVSNet-layout scene:
+//!
+//! ```text
+//! DIR/depth_est/{id:08}.pfm    depth
+//! DIR/confidence/{id:08}.pfm   photometric confidence (reference views only)
+//! ```
+//!
+//! Each depth map must have its image's size, or the size PatchmatchNet's loader
+//! (`infer --max-dim N`, SPEC 1.3 step 1) gives that image for `N = max(width,
+//! height)` of the depth map; then K is scaled the same way and the colours come
+//! from the resized image. Anything else is refused, naming the depth file.
+//!
+//! Colours: the network input image (`float32(uint8) / 255`, resized as above)
+//! times 255, truncated to uint8 — PatchmatchNet's `eval.py`.
+//!
+//! Non-finite depth or confidence values are refused (naming the file) unless
+//! `nonfinite_as_invalid` is set; then they are invalid pixels and the count is
+//! reported by the fuser.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use super::DepthView;
+use crate::error::{Error, Result};
+use crate::io::camera::Camera;
+use crate::io::pfm::read_pfm;
+use crate::io::scene::{Scene, scale_camera};
+
+pub struct DepthDir<'a> {
+    pub scene: &'a Scene,
+    pub root: PathBuf,
+    pub nonfinite_as_invalid: bool,
+    /// Recently loaded source views (bounded, so host memory does not grow with the scene).
+    cache: VecDeque<(u32, Arc<DepthView>)>,
+    pub cache_views: usize,
+}
+
+impl<'a> DepthDir<'a> {
+    pub fn new(scene: &'a Scene, root: &Path) -> Self {
+        DepthDir { scene, root: root.to_path_buf(), nonfinite_as_invalid: false, cache: VecDeque::new(), cache_views: 12 }
+    }
+
+    pub fn depth_path(&self, id: u32) -> PathBuf {
+        self.root.join("depth_est").join(format!("{id:08}.pfm"))
+    }
+    pub fn confidence_path(&self, id: u32) -> PathBuf {
+        self.root.join("confidence").join(format!("{id:08}.pfm"))
+    }
+
+    fn read_map(&self, path: &Path, id: u32, what: &str) -> Result<(usize, usize, Vec<f32>)> {
+        if !path.is_file() {
+            return Err(Error::format(
+                path,
+                None,
+                format!(
+                    "{what} map of view {id} is missing ({} lists the view)",
+                    self.scene.root.join("pair.txt").display()
+                ),
+            ));
+        }
+        let (w, h, data) = read_pfm(path)?;
+        let bad = data.iter().filter(|v| !v.is_finite()).count();
+        if bad > 0 && !self.nonfinite_as_invalid {
+            let first = data.iter().position(|v| !v.is_finite()).unwrap();
+            return Err(Error::format(
+                path,
+                None,
+                format!(
+                    "{bad} non-finite {what} values (first at column {}, row {}); \
+                     pass --nonfinite-as-invalid to fuse them as invalid pixels",
+                    first % w,
+                    first / w
+                ),
+            ));
+        }
+        Ok((w, h, data))
+    }
+
+    /// The camera at the depth map's size, and the `max_dim` that resizes the image to it.
+    fn camera_for(&self, id: u32, depth_path: &Path, w: usize, h: usize) -> Result<(Camera, Option<u32>)> {
+        let v = self
+            .scene
+            .view(id)
+            .ok_or_else(|| Error::Invalid(format!("view {id} is not part of the scene at {}", self.scene.root.display())))?;
+        let (iw, ih) = ::image::image_dimensions(&v.image_path)
+            .map_err(|e| Error::format(&v.image_path, None, format!("cannot read the image size: {e}")))?;
+        let (iw, ih) = (iw as usize, ih as usize);
+        if (iw, ih) == (w, h) {
+            return Ok((v.camera, None));
+        }
+        let md = w.max(h);
+        let big = iw.max(ih);
+        if big > md {
+            let r = md as f64 / big as f64;
+            if ((r * iw as f64) as usize, (r * ih as f64) as usize) == (w, h) {
+                return Ok((scale_camera(&v.camera, iw, ih, w, h), Some(md as u32)));
+            }
+        }
+        Err(Error::format(
+            depth_path,
+            None,
+            format!(
+                "depth map is {w}x{h} but the image {} is {iw}x{ih}; fusion needs depth maps at the image size \
+                 or at the size `infer --max-dim` gives it",
+                v.image_path.display()
+            ),
+        ))
+    }
+
+    /// A reference view: depth, confidence, colours and the camera at the depth size.
+    pub fn reference(&mut self, id: u32) -> Result<DepthView> {
+        let dp = self.depth_path(id);
+        let (w, h, depth) = self.read_map(&dp, id, "depth")?;
+        let cp = self.confidence_path(id);
+        let (cw, ch, confidence) = self.read_map(&cp, id, "confidence")?;
+        if (cw, ch) != (w, h) {
+            return Err(Error::format(&cp, None, format!("confidence map is {cw}x{ch} but the depth map {} is {w}x{h}", dp.display())));
+        }
+        let (_, max_dim) = self.camera_for(id, &dp, w, h)?;
+        let (img, camera) = self.scene.load_network_image(id, max_dim)?;
+        if img.shape[1..] != [h, w] {
+            return Err(Error::format(&dp, None, format!("depth map is {w}x{h} but the image loads as {:?}", &img.shape[1..])));
+        }
+        let n = w * h;
+        let mut colors = vec![0u8; 3 * n];
+        for c in 0..3 {
+            for p in 0..n {
+                // `as` truncates (and saturates), like numpy's astype(uint8) on [0, 255]
+                colors[3 * p + c] = (img.data[c * n + p] * 255.0) as u8;
+            }
+        }
+        Ok(DepthView { name: dp.display().to_string(), camera, width: w, height: h, depth, confidence, colors })
+    }
+
+    /// A source view (depth and camera only), from a small cache.
+    pub fn source(&mut self, id: u32) -> Result<Arc<DepthView>> {
+        if let Some((_, v)) = self.cache.iter().find(|(i, _)| *i == id) {
+            return Ok(v.clone());
+        }
+        let dp = self.depth_path(id);
+        let (w, h, depth) = self.read_map(&dp, id, "depth")?;
+        let (camera, _) = self.camera_for(id, &dp, w, h)?;
+        let v = Arc::new(DepthView {
+            name: dp.display().to_string(),
+            camera,
+            width: w,
+            height: h,
+            depth,
+            confidence: Vec::new(),
+            colors: Vec::new(),
+        });
+        if self.cache_views > 0 {
+            if self.cache.len() >= self.cache_views {
+                self.cache.pop_front();
+            }
+            self.cache.push_back((id, v.clone()));
+        }
+        Ok(v)
+    }
+}

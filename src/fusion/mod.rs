@@ -1,0 +1,475 @@
+//! Depth fusion (SPEC 6): depth maps of many views into one coloured point cloud.
+//!
+//! For each reference view: the photometric mask (`confidence > photo`), a
+//! geometric check against every source view listed in `pair.txt` (re-project,
+//! sample the source depth bilinearly with a zero border, project back; consistent
+//! when the pixel error is `< geo_pixel` and the relative depth error `< geo_depth`),
+//! the averaged depth over the consistent views, and the back-projection of the kept
+//! pixels to world space. Both steps run as WGSL kernels (`shaders/fuse_*.wgsl`);
+//! [`Fuser::cpu`] runs the same arithmetic on the host.
+//!
+//! Memory: [`Fuser::fuse_view`] has one reference view and one source view on the
+//! device at a time (plus the per-pixel accumulators), whatever the number of views.
+//!
+//! Non-finite depths or confidences are invalid pixels: never kept, never counted as
+//! consistent, and reported in [`ViewCloud`]. (The file loader in [`load`] refuses
+//! them unless asked to accept them.) Pixels with depth 0 are never consistent.
+
+pub mod geometry;
+pub mod load;
+pub mod ply;
+
+use std::sync::Arc;
+
+use crate::error::{Error, Result};
+use crate::gpu::{CommandList, Gpu, GpuTensor, KernelSpec};
+use crate::io::camera::Camera;
+use geometry::{CameraF64, PairMatrices, final_bytes, to_world};
+
+/// Thresholds of the fusion. The defaults are PatchmatchNet's `eval.py` defaults
+/// except `geo_views` (3, the DTU setting).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FusionParams {
+    /// Photometric threshold: keep pixels with `confidence > photo`.
+    pub photo: f32,
+    /// Minimum number of geometrically consistent source views.
+    pub geo_views: u32,
+    /// Re-projection error threshold in pixels (strict).
+    pub geo_pixel: f32,
+    /// Relative depth error threshold (strict).
+    pub geo_depth: f32,
+}
+
+impl Default for FusionParams {
+    fn default() -> Self {
+        FusionParams { photo: 0.5, geo_views: 3, geo_pixel: 1.0, geo_depth: 0.01 }
+    }
+}
+
+impl FusionParams {
+    pub fn validate(&self) -> Result<()> {
+        let finite = [self.photo, self.geo_pixel, self.geo_depth].iter().all(|v| v.is_finite());
+        if !finite || self.geo_pixel <= 0.0 || self.geo_depth <= 0.0 {
+            return Err(Error::Invalid(format!(
+                "fusion thresholds must be finite with geo_pixel > 0 and geo_depth > 0, got {self:?}"
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// One view's depth map in memory, at the resolution its camera describes.
+#[derive(Clone, Debug)]
+pub struct DepthView {
+    /// Shown in error messages (e.g. the depth file's path).
+    pub name: String,
+    /// Camera with K at the depth map's resolution.
+    pub camera: Camera,
+    pub width: usize,
+    pub height: usize,
+    /// Row-major, top row first.
+    pub depth: Vec<f32>,
+    /// Photometric confidence per pixel; needed only when the view is a reference.
+    pub confidence: Vec<f32>,
+    /// RGB per pixel (`3·width·height`); needed only when the view is a reference.
+    pub colors: Vec<u8>,
+}
+
+impl DepthView {
+    fn check_depth(&self) -> Result<()> {
+        let n = self.width.checked_mul(self.height).filter(|&n| n > 0);
+        match n {
+            Some(n) if n == self.depth.len() => Ok(()),
+            _ => Err(Error::Invalid(format!(
+                "{}: depth map holds {} values, expected {}x{}",
+                self.name,
+                self.depth.len(),
+                self.width,
+                self.height
+            ))),
+        }
+    }
+    fn check_reference(&self) -> Result<()> {
+        self.check_depth()?;
+        let n = self.width * self.height;
+        if self.confidence.len() != n {
+            return Err(Error::Invalid(format!(
+                "{}: confidence map holds {} values, the depth map is {}x{}",
+                self.name,
+                self.confidence.len(),
+                self.width,
+                self.height
+            )));
+        }
+        if self.colors.len() != 3 * n {
+            return Err(Error::Invalid(format!(
+                "{}: {} colour bytes for a {}x{} depth map (need 3 per pixel)",
+                self.name,
+                self.colors.len(),
+                self.width,
+                self.height
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// The fused result of one reference view.
+#[derive(Clone, Debug, Default)]
+pub struct ViewCloud {
+    pub width: usize,
+    pub height: usize,
+    /// 255 where the pixel was kept, else 0 (row-major).
+    pub mask: Vec<u8>,
+    /// Number of consistent source views per pixel (saturating at 255).
+    pub consistent: Vec<u8>,
+    /// World points of the kept pixels, row-major order.
+    pub points: Vec<[f32; 3]>,
+    pub colors: Vec<[u8; 3]>,
+    /// Non-finite values found (treated as invalid pixels).
+    pub nonfinite_depth: usize,
+    pub nonfinite_confidence: usize,
+    pub nonfinite_source_depth: usize,
+}
+
+/// A coloured point cloud.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PointCloud {
+    pub points: Vec<[f32; 3]>,
+    pub colors: Vec<[u8; 3]>,
+}
+
+impl PointCloud {
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+    /// Moves a view's points to the end of the cloud.
+    pub fn append(&mut self, v: &mut ViewCloud) {
+        self.points.append(&mut v.points);
+        self.colors.append(&mut v.colors);
+    }
+}
+
+/// Non-finite depths become this sentinel on the way to the kernels, which treat
+/// anything below `-1e37` as invalid.
+pub const INVALID_DEPTH: f32 = -3.0e38;
+
+fn sanitize_depth(d: &[f32]) -> (Vec<f32>, usize) {
+    let mut bad = 0;
+    let v = d
+        .iter()
+        .map(|&x| {
+            if x.is_finite() && x > -1.0e37 {
+                x
+            } else {
+                bad += 1;
+                INVALID_DEPTH
+            }
+        })
+        .collect();
+    (v, bad)
+}
+
+fn sanitize_confidence(c: &[f32]) -> (Vec<f32>, usize) {
+    let mut bad = 0;
+    let v = c
+        .iter()
+        .map(|&x| {
+            if x.is_finite() {
+                x
+            } else {
+                bad += 1;
+                -f32::MAX
+            }
+        })
+        .collect();
+    (v, bad)
+}
+
+/// Largest view the kernels take: the output binding holds 16 bytes per pixel
+/// and a binding may be at most 128 MiB.
+pub const MAX_PIXELS: usize = (128 << 20) / 16;
+
+enum Backend {
+    Gpu(Arc<Gpu>),
+    Cpu,
+}
+
+/// Fuses one reference view at a time.
+pub struct Fuser {
+    backend: Backend,
+    pub params: FusionParams,
+}
+
+impl Fuser {
+    /// Fusion in WGSL on `gpu`.
+    pub fn new(gpu: Arc<Gpu>, params: FusionParams) -> Result<Fuser> {
+        params.validate()?;
+        Ok(Fuser { backend: Backend::Gpu(gpu), params })
+    }
+
+    /// The same fusion in plain Rust (the kernels' arithmetic, for tests).
+    pub fn cpu(params: FusionParams) -> Result<Fuser> {
+        params.validate()?;
+        Ok(Fuser { backend: Backend::Cpu, params })
+    }
+
+    /// Fuses `reference` against `sources` (the views `pair.txt` lists for it).
+    /// Sources need only `camera`, `width`, `height` and `depth`.
+    pub fn fuse_view(&self, reference: &DepthView, sources: &[&DepthView]) -> Result<ViewCloud> {
+        reference.check_reference()?;
+        let (w, h) = (reference.width, reference.height);
+        for v in std::iter::once(reference).chain(sources.iter().copied()) {
+            v.check_depth()?;
+            if v.width * v.height > MAX_PIXELS {
+                return Err(Error::Invalid(format!(
+                    "{}: {}x{} is larger than the {MAX_PIXELS} pixels fusion handles per view",
+                    v.name, v.width, v.height
+                )));
+            }
+        }
+        let rc = CameraF64::new(&reference.camera, &reference.name)?;
+        let (depth, nonfinite_depth) = sanitize_depth(&reference.depth);
+        let (conf, nonfinite_confidence) = sanitize_confidence(&reference.confidence);
+        let mut pairs = Vec::with_capacity(sources.len());
+        for s in sources {
+            pairs.push(PairMatrices::new(&rc, &CameraF64::new(&s.camera, &s.name)?));
+        }
+        let fin = final_bytes(&to_world(&rc), self.params.photo, self.params.geo_views);
+        let mut nonfinite_source_depth = 0;
+        let out = match &self.backend {
+            Backend::Gpu(gpu) => {
+                let dref = gpu.upload(&[h * w], &depth);
+                let cref = gpu.upload(&[h * w], &conf);
+                let acc = gpu.tensor(&[2, h, w]);
+                let mut src: Option<GpuTensor> = None;
+                let mut uniforms = Vec::with_capacity(sources.len() + 1);
+                for (i, (s, pm)) in sources.iter().zip(&pairs).enumerate() {
+                    let (sd, bad) = sanitize_depth(&s.depth);
+                    nonfinite_source_depth += bad;
+                    let t = match src.take() {
+                        Some(t) if t.shape == [s.height, s.width] => t,
+                        _ => gpu.tensor(&[s.height, s.width]),
+                    };
+                    // Queue writes land before the next submission and after the previous
+                    // one, so one source buffer serves every pair in turn.
+                    gpu.write(&t, &sd);
+                    let u = gpu.uniform(&pm.bytes(self.params.geo_pixel, self.params.geo_depth));
+                    let spec = KernelSpec::new("fuse_reproject")
+                        .u("H", h)
+                        .u("W", w)
+                        .u("SH", s.height)
+                        .u("SW", s.width)
+                        .b("FIRST", i == 0);
+                    let mut list = CommandList::new();
+                    let bindings = vec![(&u).into(), (&dref.buffer).into(), (&t.buffer).into(), (&acc.buffer).into()];
+                    list.push("fuse_reproject", spec, bindings, h * w, 0);
+                    gpu.submit(&list)?;
+                    uniforms.push(u);
+                    src = Some(t);
+                }
+                let out = gpu.tensor(&[h * w, 4]);
+                let u = gpu.uniform(&fin);
+                let spec = KernelSpec::new("fuse_final").u("H", h).u("W", w).b("HAS_ACC", !sources.is_empty());
+                let mut list = CommandList::new();
+                let bindings =
+                    vec![(&u).into(), (&dref.buffer).into(), (&cref.buffer).into(), (&acc.buffer).into(), (&out.buffer).into()];
+                list.push("fuse_final", spec, bindings, h * w, 0);
+                gpu.submit(&list)?;
+                let v = gpu.read(&out)?;
+                drop(uniforms);
+                v
+            }
+            Backend::Cpu => {
+                let mut acc = vec![0f32; 2 * h * w];
+                for (i, (s, pm)) in sources.iter().zip(&pairs).enumerate() {
+                    let (sd, bad) = sanitize_depth(&s.depth);
+                    nonfinite_source_depth += bad;
+                    cpu::reproject(
+                        pm,
+                        self.params.geo_pixel,
+                        self.params.geo_depth,
+                        &depth,
+                        w,
+                        h,
+                        &sd,
+                        s.width,
+                        s.height,
+                        i == 0,
+                        &mut acc,
+                    );
+                }
+                let to_w = to_world(&rc);
+                cpu::finalize(&to_w, self.params.photo, self.params.geo_views, &depth, &conf, w, h, (!sources.is_empty()).then_some(&acc[..]))
+            }
+        };
+        let mut vc = ViewCloud {
+            width: w,
+            height: h,
+            mask: vec![0; w * h],
+            consistent: vec![0; w * h],
+            nonfinite_depth,
+            nonfinite_confidence,
+            nonfinite_source_depth,
+            ..Default::default()
+        };
+        for p in 0..w * h {
+            let o = &out[4 * p..4 * p + 4];
+            vc.consistent[p] = (o[3].abs() - 1.0).clamp(0.0, 255.0) as u8;
+            if o[3] > 0.0 {
+                vc.mask[p] = 255;
+                vc.points.push([o[0], o[1], o[2]]);
+                let c = &reference.colors[3 * p..3 * p + 3];
+                vc.colors.push([c[0], c[1], c[2]]);
+            }
+        }
+        Ok(vc)
+    }
+
+    /// Fuses every reference view of `pairs` (in order) whose depth map `views`
+    /// yields, concatenating the points. `views(id)` is called for references and
+    /// sources alike; the caller decides what to keep in memory. References with no
+    /// sources are skipped, as PatchmatchNet does. `on_view` sees each view's result
+    /// (its points already moved into the cloud).
+    pub fn fuse_all<V, F, G>(&self, pairs: &[(u32, Vec<u32>)], mut views: F, mut on_view: G) -> Result<PointCloud>
+    where
+        V: std::ops::Deref<Target = DepthView>,
+        F: FnMut(u32) -> Result<V>,
+        G: FnMut(u32, &ViewCloud) -> Result<()>,
+    {
+        let mut cloud = PointCloud::default();
+        for (r, srcs) in pairs {
+            if srcs.is_empty() {
+                continue;
+            }
+            let reference = views(*r)?;
+            // Sources are fetched one at a time by the GPU path's design; holding them
+            // here is the caller's choice (`views` may return shared handles).
+            let mut held = Vec::with_capacity(srcs.len());
+            for s in srcs {
+                held.push(views(*s)?);
+            }
+            let refs: Vec<&DepthView> = held.iter().map(|v| &**v).collect();
+            let mut vc = self.fuse_view(&reference, &refs)?;
+            cloud.append(&mut vc);
+            on_view(*r, &vc)?;
+        }
+        Ok(cloud)
+    }
+}
+
+/// The kernels' arithmetic in plain Rust, on sanitised inputs.
+pub mod cpu {
+    use super::geometry::PairMatrices;
+
+    const INVALID_BELOW: f32 = -1.0e37;
+
+    fn dot3(r: &[f32; 4], q: [f32; 3]) -> f32 {
+        r[0] * q[0] + r[1] * q[1] + r[2] * q[2]
+    }
+
+    /// OpenCV `remap` bilinear with a constant-0 border; `None` when an inside tap is invalid.
+    pub fn sample(src: &[f32], sw: usize, sh: usize, u: f32, v: f32) -> Option<f32> {
+        if !(u > -1.0 && u < sw as f32 && v > -1.0 && v < sh as f32) {
+            return Some(0.0);
+        }
+        let (x0, y0) = (u.floor(), v.floor());
+        let (fx, fy) = (u - x0, v - y0);
+        let (ix, iy) = (x0 as i64, y0 as i64);
+        let mut s = 0f32;
+        let mut bad = false;
+        for k in 0..4 {
+            let (xi, yi) = (ix + (k & 1), iy + (k >> 1));
+            if xi >= 0 && xi < sw as i64 && yi >= 0 && yi < sh as i64 {
+                let val = src[yi as usize * sw + xi as usize];
+                bad |= val < INVALID_BELOW;
+                let wx = if k & 1 == 1 { fx } else { 1.0 - fx };
+                let wy = if k >> 1 == 1 { fy } else { 1.0 - fy };
+                s += wx * wy * val;
+            }
+        }
+        (!bad).then_some(s)
+    }
+
+    /// `fuse_reproject.wgsl`: adds one source view to the `[2, h, w]` accumulators.
+    #[allow(clippy::too_many_arguments)]
+    pub fn reproject(
+        pm: &PairMatrices,
+        geo_pixel: f32,
+        geo_depth: f32,
+        depth: &[f32],
+        w: usize,
+        h: usize,
+        src: &[f32],
+        sw: usize,
+        sh: usize,
+        first: bool,
+        acc: &mut [f32],
+    ) {
+        let hw = w * h;
+        for p in 0..hw {
+            let (mut n, mut sum) = if first { (0.0, 0.0) } else { (acc[p], acc[hw + p]) };
+            let d = depth[p];
+            if d != 0.0 && d > INVALID_BELOW {
+                let (x, y) = ((p % w) as f32, (p / w) as f32);
+                let q = [x, y, 1.0];
+                let t = &pm.to_src;
+                let pj = [0, 1, 2].map(|i| d * dot3(&t[i], q) + t[i][3]);
+                if pj[2] != 0.0 {
+                    let (u, v) = (pj[0] / pj[2], pj[1] / pj[2]);
+                    if let Some(s) = sample(src, sw, sh, u, v) {
+                        let r = [u, v, 1.0];
+                        let dre = s * dot3(&pm.back_z, r) + pm.back_z[3];
+                        let f = &pm.to_ref;
+                        let k = [0, 1, 2].map(|i| s * dot3(&f[i], r) + f[i][3]);
+                        if k[2] != 0.0 {
+                            let (dx, dy) = (k[0] / k[2] - x, k[1] / k[2] - y);
+                            let dist = (dx * dx + dy * dy).sqrt();
+                            let rel_ok = d < 0.0 || (dre - d).abs() / d.abs() < geo_depth;
+                            if dist < geo_pixel && rel_ok {
+                                n += 1.0;
+                                sum += dre;
+                            }
+                        }
+                    }
+                }
+            }
+            acc[p] = n;
+            acc[hw + p] = sum;
+        }
+    }
+
+    /// `fuse_final.wgsl`: `(x, y, z, ±(n + 1))` per pixel, positive where kept.
+    #[allow(clippy::too_many_arguments)]
+    pub fn finalize(
+        to_world: &[[f32; 4]; 3],
+        photo: f32,
+        geo_views: u32,
+        depth: &[f32],
+        conf: &[f32],
+        w: usize,
+        h: usize,
+        acc: Option<&[f32]>,
+    ) -> Vec<f32> {
+        let hw = w * h;
+        let mut out = vec![0f32; 4 * hw];
+        for p in 0..hw {
+            let d = depth[p];
+            let (n, sum) = acc.map(|a| (a[p], a[hw + p])).unwrap_or((0.0, 0.0));
+            let keep = d > INVALID_BELOW && conf[p] > photo && n >= geo_views as f32;
+            let avg = (sum + d) / (n + 1.0);
+            let q = [(p % w) as f32, (p / w) as f32, 1.0];
+            let o = &mut out[4 * p..4 * p + 4];
+            if keep {
+                for i in 0..3 {
+                    o[i] = avg * dot3(&to_world[i], q) + to_world[i][3];
+                }
+            }
+            o[3] = if keep { n + 1.0 } else { -(n + 1.0) };
+        }
+        out
+    }
+}

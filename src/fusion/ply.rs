@@ -1,0 +1,176 @@
+//! Binary little-endian PLY: one `vertex` element with `x y z` (float) and
+//! `red green blue` (uchar), the layout plyfile, Open3D and MeshLab read. The
+//! writer streams to `<path>.tmp` and renames, so readers never see half a file.
+//! The reader takes any binary little-endian or ASCII-free PLY whose vertex
+//! element has scalar properties including `x y z` (and optionally colours).
+
+use std::io::{BufWriter, Write};
+use std::path::Path;
+
+use super::PointCloud;
+use crate::error::{Error, Result};
+use crate::io::atomic::temp_path_for;
+
+/// The header the writer emits for `n` vertices.
+pub fn header(n: usize) -> String {
+    format!(
+        "ply\nformat binary_little_endian 1.0\nelement vertex {n}\n\
+         property float x\nproperty float y\nproperty float z\n\
+         property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
+}
+
+/// Writes `cloud` atomically.
+pub fn write_ply(path: &Path, cloud: &PointCloud) -> Result<()> {
+    if cloud.points.len() != cloud.colors.len() {
+        return Err(Error::Invalid(format!(
+            "{}: {} points but {} colours",
+            path.display(),
+            cloud.points.len(),
+            cloud.colors.len()
+        )));
+    }
+    let tmp = temp_path_for(path);
+    let res = (|| -> Result<()> {
+        let f = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        let mut w = BufWriter::with_capacity(1 << 20, f);
+        let io = |e| Error::io(&tmp, e);
+        w.write_all(header(cloud.len()).as_bytes()).map_err(io)?;
+        let mut rec = [0u8; 15];
+        for (p, c) in cloud.points.iter().zip(&cloud.colors) {
+            for i in 0..3 {
+                rec[4 * i..4 * i + 4].copy_from_slice(&p[i].to_le_bytes());
+            }
+            rec[12..15].copy_from_slice(c);
+            w.write_all(&rec).map_err(io)?;
+        }
+        let f = w.into_inner().map_err(|e| Error::io(&tmp, e.into_error()))?;
+        f.sync_all().map_err(io)?;
+        drop(f);
+        std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+    })();
+    if res.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    res
+}
+
+fn scalar_size(t: &str) -> Option<usize> {
+    Some(match t {
+        "char" | "uchar" | "int8" | "uint8" => 1,
+        "short" | "ushort" | "int16" | "uint16" => 2,
+        "int" | "uint" | "float" | "int32" | "uint32" | "float32" => 4,
+        "double" | "float64" => 8,
+        _ => return None,
+    })
+}
+
+fn read_scalar(t: &str, b: &[u8]) -> f64 {
+    match t {
+        "char" | "int8" => b[0] as i8 as f64,
+        "uchar" | "uint8" => b[0] as f64,
+        "short" | "int16" => i16::from_le_bytes([b[0], b[1]]) as f64,
+        "ushort" | "uint16" => u16::from_le_bytes([b[0], b[1]]) as f64,
+        "int" | "int32" => i32::from_le_bytes(b[..4].try_into().unwrap()) as f64,
+        "uint" | "uint32" => u32::from_le_bytes(b[..4].try_into().unwrap()) as f64,
+        "float" | "float32" => f32::from_le_bytes(b[..4].try_into().unwrap()) as f64,
+        _ => f64::from_le_bytes(b[..8].try_into().unwrap()),
+    }
+}
+
+/// Reads the vertex element of a binary little-endian PLY. Colours are 0 when absent.
+pub fn read_ply(path: &Path) -> Result<PointCloud> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    parse_ply(&bytes, path)
+}
+
+pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<PointCloud> {
+    let bad = |line: usize, m: String| Error::format(path, Some(line), m);
+    let end = bytes
+        .windows(11)
+        .position(|w| w == b"end_header\n")
+        .ok_or_else(|| bad(1, "no `end_header` line".into()))?;
+    let head = std::str::from_utf8(&bytes[..end]).map_err(|_| bad(1, "header is not text".into()))?;
+    let mut lines = head.lines().enumerate();
+    if lines.next().map(|(_, l)| l.trim()) != Some("ply") {
+        return Err(bad(1, "not a PLY file (first line is not `ply`)".into()));
+    }
+    // (element name, count, properties (type, name))
+    let mut elements: Vec<(String, usize, Vec<(String, String)>)> = Vec::new();
+    for (i, l) in lines {
+        let t: Vec<&str> = l.split_whitespace().collect();
+        match t.as_slice() {
+            ["format", f, _] => {
+                if *f != "binary_little_endian" {
+                    return Err(bad(i + 1, format!("format `{f}` is not supported (binary_little_endian only)")));
+                }
+            }
+            ["element", name, n] => {
+                let n = n.parse().map_err(|_| bad(i + 1, format!("bad element count `{n}`")))?;
+                elements.push((name.to_string(), n, Vec::new()));
+            }
+            ["property", "list", ..] => {
+                return Err(bad(i + 1, "list properties are not supported".into()));
+            }
+            ["property", ty, name] => {
+                if scalar_size(ty).is_none() {
+                    return Err(bad(i + 1, format!("unknown property type `{ty}`")));
+                }
+                let e = elements.last_mut().ok_or_else(|| bad(i + 1, "property before any element".into()))?;
+                e.2.push((ty.to_string(), name.to_string()));
+            }
+            ["comment", ..] | ["obj_info", ..] | [] => {}
+            _ => return Err(bad(i + 1, format!("unexpected header line `{l}`"))),
+        }
+    }
+    let mut pos = end + 11;
+    for (name, n, props) in &elements {
+        let stride: usize = props.iter().map(|(t, _)| scalar_size(t).unwrap()).sum();
+        let size = n.checked_mul(stride).filter(|s| pos + s <= bytes.len()).ok_or_else(|| {
+            Error::format(path, None, format!("element `{name}`: {n} records of {stride} bytes do not fit in the file"))
+        })?;
+        if name != "vertex" {
+            pos += size;
+            continue;
+        }
+        let mut offs = std::collections::HashMap::new();
+        let mut o = 0;
+        for (t, p) in props {
+            offs.insert(p.as_str(), (t.as_str(), o));
+            o += scalar_size(t).unwrap();
+        }
+        let get = |k: &str| offs.get(k).copied();
+        let (Some(x), Some(y), Some(z)) = (get("x"), get("y"), get("z")) else {
+            return Err(Error::format(path, None, "vertex element has no x, y, z"));
+        };
+        let cols = [get("red"), get("green"), get("blue")];
+        let mut cloud = PointCloud { points: Vec::with_capacity(*n), colors: Vec::with_capacity(*n) };
+        for r in 0..*n {
+            let rec = &bytes[pos + r * stride..pos + (r + 1) * stride];
+            let f = |(t, o): (&str, usize)| read_scalar(t, &rec[o..]);
+            cloud.points.push([f(x) as f32, f(y) as f32, f(z) as f32]);
+            cloud.colors.push(cols.map(|c| c.map(|c| f(c) as u8).unwrap_or(0)));
+        }
+        return Ok(cloud);
+    }
+    Err(Error::format(path, None, "no vertex element"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip() {
+        let dir = std::env::temp_dir().join(format!("ddlmvs_ply_{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("c.ply");
+        let cloud = PointCloud { points: vec![[1.0, -2.5, 3.25], [0.0, 1e-7, -0.0]], colors: vec![[1, 2, 3], [255, 0, 128]] };
+        write_ply(&p, &cloud).unwrap();
+        let bytes = std::fs::read(&p).unwrap();
+        assert_eq!(bytes.len(), header(2).len() + 30);
+        assert_eq!(read_ply(&p).unwrap(), cloud);
+        assert!(!temp_path_for(&p).exists());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

@@ -1,0 +1,93 @@
+//! Fusion of the 16 temple views against PatchmatchNet's own fusion
+//! (reference/fusion/temple: photo 0.5, 2 consistent views, 1 px, 1 %).
+
+mod common;
+
+use std::collections::HashMap;
+use std::time::Instant;
+
+use ddlmvs::cli::fuse::fuse_scene;
+use ddlmvs::fusion::ply::{read_ply, write_ply};
+use ddlmvs::fusion::{FusionParams, Fuser, PointCloud};
+use ddlmvs::io::scene::Scene;
+
+/// Share of `ours` within `tol` of some point of `reference`, and of those the share with equal colours.
+fn share_near(ours: &PointCloud, reference: &PointCloud, tol: f32) -> (f64, f64) {
+    let key = |p: &[f32; 3]| p.map(|v| (v / tol).floor() as i64);
+    let mut grid: HashMap<[i64; 3], Vec<u32>> = HashMap::new();
+    for (i, p) in reference.points.iter().enumerate() {
+        grid.entry(key(p)).or_default().push(i as u32);
+    }
+    let (mut near, mut same_colour) = (0usize, 0usize);
+    for (p, c) in ours.points.iter().zip(&ours.colors) {
+        let k = key(p);
+        let mut best: Option<(f32, u32)> = None;
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    if let Some(v) = grid.get(&[k[0] + dx, k[1] + dy, k[2] + dz]) {
+                        for &i in v {
+                            let q = reference.points[i as usize];
+                            let d2: f32 = (0..3).map(|a| (p[a] - q[a]).powi(2)).sum();
+                            if best.is_none_or(|b| d2 < b.0) {
+                                best = Some((d2, i));
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        if let Some((d2, i)) = best {
+            if d2.sqrt() <= tol {
+                near += 1;
+                same_colour += (reference.colors[i as usize] == *c) as usize;
+            }
+        }
+    }
+    (near as f64 / ours.len().max(1) as f64, same_colour as f64 / near.max(1) as f64)
+}
+
+#[test]
+fn temple_matches_patchmatchnet_fusion() {
+    let (Some(refdir), Some(data)) = (common::fixture("reference/fusion/temple"), common::fixture("data/temple")) else {
+        return;
+    };
+    let scene = Scene::open(&data).unwrap();
+    let params = FusionParams { photo: 0.5, geo_views: 2, geo_pixel: 1.0, geo_depth: 0.01 };
+    let fuser = Fuser::new(common::gpu(), params).unwrap();
+    let tmp = std::env::temp_dir().join(format!("ddlmvs_fusion_temple_{}", std::process::id()));
+    let masks = tmp.join("mask");
+    let t = Instant::now();
+    let (cloud, summary) = fuse_scene(&fuser, &scene, &refdir, Some(&masks), false, false).unwrap();
+    println!("fused {summary} (wall {:.2} s incl. I/O)", t.elapsed().as_secs_f64());
+
+    // PLY round trip
+    let ply = tmp.join("fused.ply");
+    write_ply(&ply, &cloud).unwrap();
+    assert_eq!(read_ply(&ply).unwrap(), cloud);
+
+    let reference = read_ply(&refdir.join("fused.ply")).unwrap();
+    let rel = (cloud.len() as f64 - reference.len() as f64).abs() / reference.len() as f64;
+    println!("points: ours {} reference {} (diff {:.4} %, tolerance 0.5 %)", cloud.len(), reference.len(), 100.0 * rel);
+    let (near, colour) = share_near(&cloud, &reference, 1e-5);
+    println!("points within 1e-5 of a reference point: {:.4} % (tolerance >= 99 %); equal colour among them {:.4} %", 100.0 * near, 100.0 * colour);
+
+    let mut worst = 1.0f64;
+    let (mut agree, mut total) = (0usize, 0usize);
+    for (id, _) in scene.pairs.iter().filter(|(_, s)| !s.is_empty()) {
+        let name = format!("{id:08}_final.png");
+        let a = image::open(masks.join(&name)).unwrap().to_luma8();
+        let b = image::open(refdir.join("mask").join(&name)).unwrap().to_luma8();
+        assert_eq!(a.dimensions(), b.dimensions());
+        let same = a.pixels().zip(b.pixels()).filter(|(x, y)| (x.0[0] > 127) == (y.0[0] > 127)).count();
+        let n = a.pixels().len();
+        worst = worst.min(same as f64 / n as f64);
+        agree += same;
+        total += n;
+    }
+    println!("mask agreement: worst view {:.4} %, all views {:.4} % (tolerance >= 99.5 % per view)", 100.0 * worst, 100.0 * agree as f64 / total as f64);
+    let _ = std::fs::remove_dir_all(&tmp);
+    assert!(rel <= 0.005);
+    assert!(near >= 0.99);
+    assert!(worst >= 0.995);
+}
