@@ -54,12 +54,18 @@ fn temple_matches_patchmatchnet_fusion() {
     };
     let scene = Scene::open(&data).unwrap();
     let params = FusionParams { photo: 0.5, geo_views: 2, geo_pixel: 1.0, geo_depth: 0.01 };
-    let fuser = Fuser::new(common::gpu(), params).unwrap();
+    let gpu = common::gpu();
+    let fuser = Fuser::new(gpu.clone(), params).unwrap();
+    gpu.reset_peak();
     let tmp = std::env::temp_dir().join(format!("ddlmvs_fusion_temple_{}", std::process::id()));
     let masks = tmp.join("mask");
     let t = Instant::now();
     let (cloud, summary) = fuse_scene(&fuser, &scene, &refdir, Some(&masks), false, false).unwrap();
     println!("fused {summary} (wall {:.2} s incl. I/O)", t.elapsed().as_secs_f64());
+    // streaming: one reference and one source view on the device, whatever the view count
+    let per_pixel = gpu.peak_bytes() as f64 / (640.0 * 480.0);
+    println!("peak GPU memory {:.1} MiB = {per_pixel:.1} bytes per pixel of one view (tolerance 48)", gpu.peak_bytes() as f64 / 1048576.0);
+    assert!(per_pixel <= 48.0);
 
     // PLY round trip
     let ply = tmp.join("fused.ply");
