@@ -8,11 +8,16 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use ddlmvs::cli::fuse::fuse_scene;
-use ddlmvs::fusion::{FusionParams, Fuser};
+use ddlmvs::fusion::{Fuser, FusionParams};
 use ddlmvs::io::pfm::{read_pfm, write_pfm};
 use ddlmvs::io::scene::Scene;
 
-const PARAMS: FusionParams = FusionParams { photo: 0.3, geo_views: 1, geo_pixel: 1.0, geo_depth: 0.01 };
+const PARAMS: FusionParams = FusionParams {
+    photo: 0.3,
+    geo_views: 1,
+    geo_pixel: 1.0,
+    geo_depth: 0.01,
+};
 
 fn scene_dir(tag: &str) -> PathBuf {
     let root = std::env::temp_dir().join(format!("ddlmvs_fusion_bad_{tag}_{}", std::process::id()));
@@ -25,7 +30,9 @@ fn scene_dir(tag: &str) -> PathBuf {
 fn fuse_err(root: &Path) -> String {
     let scene = Scene::open(root).unwrap();
     let fuser = Fuser::cpu(PARAMS).unwrap();
-    let e = fuse_scene(&fuser, &scene, &root.join("out"), None, false, false).unwrap_err().to_string();
+    let e = fuse_scene(&fuser, &scene, &root.join("out"), None, false, false)
+        .unwrap_err()
+        .to_string();
     println!("error: {e}");
     e
 }
@@ -35,7 +42,15 @@ fn good_scene_fuses() {
     let root = scene_dir("good");
     let scene = Scene::open(&root).unwrap();
     let fuser = Fuser::new(common::gpu(), PARAMS).unwrap();
-    let (cloud, s) = fuse_scene(&fuser, &scene, &root.join("out"), Some(&root.join("mask")), false, false).unwrap();
+    let (cloud, s) = fuse_scene(
+        &fuser,
+        &scene,
+        &root.join("out"),
+        Some(&root.join("mask")),
+        false,
+        false,
+    )
+    .unwrap();
     println!("{s}");
     assert!(cloud.len() > 500 && s.views == 3);
     assert!(root.join("mask/00000002_final.png").is_file());
@@ -47,7 +62,10 @@ fn missing_depth_map_names_the_file() {
     let root = scene_dir("missing");
     std::fs::remove_file(root.join("out/depth_est/00000002.pfm")).unwrap();
     let e = fuse_err(&root);
-    assert!(e.contains("depth_est/00000002.pfm") && e.contains("missing"), "{e}");
+    assert!(
+        e.contains("depth_est/00000002.pfm") && e.contains("missing"),
+        "{e}"
+    );
     std::fs::remove_file(root.join("out/confidence/00000000.pfm")).unwrap();
     let e = fuse_err(&root);
     assert!(e.contains("confidence/00000000.pfm"), "{e}");
@@ -60,12 +78,24 @@ fn wrong_size_depth_map_names_the_file() {
     let p = root.join("out/depth_est/00000001.pfm");
     write_pfm(&p, 30, 24, &vec![1.0; 30 * 24]).unwrap();
     let e = fuse_err(&root);
-    assert!(e.contains("depth_est/00000001.pfm") && e.contains("30x24") && e.contains("32x24"), "{e}");
+    assert!(
+        e.contains("depth_est/00000001.pfm") && e.contains("30x24") && e.contains("32x24"),
+        "{e}"
+    );
     // confidence of another size than its depth map
     let root2 = scene_dir("confsize");
-    write_pfm(&root2.join("out/confidence/00000000.pfm"), 16, 12, &vec![1.0; 16 * 12]).unwrap();
+    write_pfm(
+        &root2.join("out/confidence/00000000.pfm"),
+        16,
+        12,
+        &vec![1.0; 16 * 12],
+    )
+    .unwrap();
     let e = fuse_err(&root2);
-    assert!(e.contains("confidence/00000000.pfm") && e.contains("16x12"), "{e}");
+    assert!(
+        e.contains("confidence/00000000.pfm") && e.contains("16x12"),
+        "{e}"
+    );
     let _ = std::fs::remove_dir_all(&root);
     let _ = std::fs::remove_dir_all(&root2);
 }
@@ -78,7 +108,10 @@ fn depth_maps_at_max_dim_size_are_accepted() {
         for sub in ["depth_est", "confidence"] {
             let p = root.join(format!("out/{sub}/{i:08}.pfm"));
             let (w, _, d) = read_pfm(&p).unwrap();
-            let half: Vec<f32> = (0..12).flat_map(|y| (0..16).map(move |x| (y, x))).map(|(y, x)| d[2 * y * w + 2 * x]).collect();
+            let half: Vec<f32> = (0..12)
+                .flat_map(|y| (0..16).map(move |x| (y, x)))
+                .map(|(y, x)| d[2 * y * w + 2 * x])
+                .collect();
             write_pfm(&p, 16, 12, &half).unwrap();
         }
     }
@@ -99,7 +132,12 @@ fn nan_depths_are_refused_or_reported() {
     d[10] = f32::NEG_INFINITY;
     write_pfm(&p, w, h, &d).unwrap();
     let e = fuse_err(&root);
-    assert!(e.contains("depth_est/00000001.pfm") && e.contains("2 non-finite") && e.contains("column 10, row 0"), "{e}");
+    assert!(
+        e.contains("depth_est/00000001.pfm")
+            && e.contains("2 non-finite")
+            && e.contains("column 10, row 0"),
+        "{e}"
+    );
     // accepted as invalid pixels when asked, and reported
     let scene = Scene::open(&root).unwrap();
     let fuser = Fuser::new(common::gpu(), PARAMS).unwrap();
@@ -107,7 +145,9 @@ fn nan_depths_are_refused_or_reported() {
     let (_, s) = fuse_scene(&fuser, &scene, &root.join("out"), Some(&masks), true, false).unwrap();
     println!("with nonfinite_as_invalid: {s}");
     assert_eq!(s.nonfinite_values, 2);
-    let m = image::open(masks.join("00000001_final.png")).unwrap().to_luma8();
+    let m = image::open(masks.join("00000001_final.png"))
+        .unwrap()
+        .to_luma8();
     assert_eq!((m.get_pixel(4, 3).0[0], m.get_pixel(10, 0).0[0]), (0, 0));
     let _ = std::fs::remove_dir_all(&root);
 }
@@ -120,7 +160,14 @@ fn cli_fuse_writes_ply_and_masks_or_fails_cleanly() {
     std::fs::create_dir_all(root.join("res")).unwrap();
     let args = |extra: &[&str]| {
         let mut c = Command::new(exe);
-        c.arg("fuse").arg(&root).arg("--depths").arg(root.join("out")).arg("--out").arg(&ply).args(["--geo-views", "1", "--photo", "0.3"]).args(extra);
+        c.arg("fuse")
+            .arg(&root)
+            .arg("--depths")
+            .arg(root.join("out"))
+            .arg("--out")
+            .arg(&ply)
+            .args(["--geo-views", "1", "--photo", "0.3"])
+            .args(extra);
         c.output().unwrap()
     };
     let o = args(&[]);
@@ -136,6 +183,9 @@ fn cli_fuse_writes_ply_and_masks_or_fails_cleanly() {
     let err = String::from_utf8_lossy(&o.stderr);
     println!("{err}");
     assert_eq!(o.status.code(), Some(1));
-    assert!(err.contains("depth_est/00000001.pfm") && !err.contains("panicked"), "{err}");
+    assert!(
+        err.contains("depth_est/00000001.pfm") && !err.contains("panicked"),
+        "{err}"
+    );
     let _ = std::fs::remove_dir_all(&root);
 }

@@ -9,7 +9,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use crate::error::{Error, Result};
 use crate::fusion::load::DepthDir;
 use crate::fusion::ply::write_ply;
-use crate::fusion::{DepthView, FusionParams, Fuser, PointCloud};
+use crate::fusion::{DepthView, Fuser, FusionParams, PointCloud};
 use crate::gpu::Gpu;
 use crate::io::image::write_gray_png_atomic;
 use crate::io::scene::Scene;
@@ -52,7 +52,12 @@ pub struct FuseThresholds {
 
 impl From<FuseThresholds> for FusionParams {
     fn from(t: FuseThresholds) -> Self {
-        FusionParams { photo: t.photo, geo_views: t.geo_views, geo_pixel: t.geo_pixel, geo_depth: t.geo_depth }
+        FusionParams {
+            photo: t.photo,
+            geo_views: t.geo_views,
+            geo_pixel: t.geo_pixel,
+            geo_depth: t.geo_depth,
+        }
     }
 }
 
@@ -68,12 +73,24 @@ pub struct FuseSummary {
 
 impl std::fmt::Display for FuseSummary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{} points from {} views in {:.2} s", self.points, self.views, self.seconds)?;
+        write!(
+            f,
+            "{} points from {} views in {:.2} s",
+            self.points, self.views, self.seconds
+        )?;
         if self.skipped_no_sources > 0 {
-            write!(f, "; {} views without source views skipped", self.skipped_no_sources)?;
+            write!(
+                f,
+                "; {} views without source views skipped",
+                self.skipped_no_sources
+            )?;
         }
         if self.nonfinite_values > 0 {
-            write!(f, "; {} non-finite depth/confidence values treated as invalid", self.nonfinite_values)?;
+            write!(
+                f,
+                "; {} non-finite depth/confidence values treated as invalid",
+                self.nonfinite_values
+            )?;
         }
         Ok(())
     }
@@ -95,20 +112,40 @@ pub fn fuse_scene(
     let mut dir = DepthDir::new(scene, depths);
     dir.nonfinite_as_invalid = nonfinite_as_invalid;
     let todo: Vec<&(u32, Vec<u32>)> = scene.pairs.iter().filter(|(_, s)| !s.is_empty()).collect();
-    let mut summary = FuseSummary { skipped_no_sources: scene.pairs.len() - todo.len(), ..Default::default() };
-    let bar = if progress { ProgressBar::new(todo.len() as u64) } else { ProgressBar::hidden() };
-    bar.set_style(ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} views  {msg}").unwrap());
+    let mut summary = FuseSummary {
+        skipped_no_sources: scene.pairs.len() - todo.len(),
+        ..Default::default()
+    };
+    let bar = if progress {
+        ProgressBar::new(todo.len() as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} views  {msg}",
+        )
+        .unwrap(),
+    );
     let t0 = Instant::now();
     let mut cloud = PointCloud::default();
     for (r, srcs) in todo {
         bar.set_message(format!("view {r}"));
         let reference = dir.reference(*r)?;
-        let sources = srcs.iter().map(|s| dir.source(*s)).collect::<Result<Vec<_>>>()?;
+        let sources = srcs
+            .iter()
+            .map(|s| dir.source(*s))
+            .collect::<Result<Vec<_>>>()?;
         let refs: Vec<&DepthView> = sources.iter().map(|v| &**v).collect();
         let mut vc = fuser.fuse_view(&reference, &refs)?;
         summary.nonfinite_values += vc.nonfinite_depth + vc.nonfinite_confidence;
         if let Some(m) = mask_dir {
-            write_gray_png_atomic(&m.join(format!("{r:08}_final.png")), vc.width, vc.height, &vc.mask)?;
+            write_gray_png_atomic(
+                &m.join(format!("{r:08}_final.png")),
+                vc.width,
+                vc.height,
+                &vc.mask,
+            )?;
         }
         cloud.append(&mut vc);
         summary.views += 1;
@@ -122,7 +159,10 @@ pub fn fuse_scene(
 
 /// The mask folder used when none is given: `mask/` next to the PLY.
 pub fn default_mask_dir(ply: &Path) -> PathBuf {
-    ply.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new(".")).join("mask")
+    ply.parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."))
+        .join("mask")
 }
 
 /// Fuses and writes the PLY; returns the summary.
@@ -136,8 +176,17 @@ pub fn fuse_to_file(
     nonfinite_as_invalid: bool,
 ) -> Result<FuseSummary> {
     let fuser = Fuser::new(gpu, params)?;
-    let masks = mask_dir.map(Path::to_path_buf).unwrap_or_else(|| default_mask_dir(out));
-    let (cloud, mut summary) = fuse_scene(&fuser, scene, depths, Some(&masks), nonfinite_as_invalid, true)?;
+    let masks = mask_dir
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| default_mask_dir(out));
+    let (cloud, mut summary) = fuse_scene(
+        &fuser,
+        scene,
+        depths,
+        Some(&masks),
+        nonfinite_as_invalid,
+        true,
+    )?;
     let t = Instant::now();
     write_ply(out, &cloud)?;
     summary.seconds += t.elapsed().as_secs_f64();
@@ -148,7 +197,15 @@ pub fn run(a: &FuseArgs) -> Result<()> {
     let scene = Scene::open(&a.scene)?;
     let gpu = Gpu::new()?;
     eprintln!("device: {}", gpu.adapter_name);
-    let s = fuse_to_file(gpu, &scene, &a.depths, &a.out, a.thresholds.into(), a.mask_dir.as_deref(), a.nonfinite_as_invalid)?;
+    let s = fuse_to_file(
+        gpu,
+        &scene,
+        &a.depths,
+        &a.out,
+        a.thresholds.into(),
+        a.mask_dir.as_deref(),
+        a.nonfinite_as_invalid,
+    )?;
     eprintln!("{s}; wrote {}", a.out.display());
     Ok(())
 }

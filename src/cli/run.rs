@@ -34,7 +34,15 @@ pub fn run(a: &RunArgs) -> Result<()> {
     eprintln!("{}", run_plan(&engine, &scene, &plan, None, &a.out, false)?);
     let ply = a.out.join("fused.ply");
     let params: FusionParams = a.thresholds.into();
-    let s = fuse_to_file(engine.gpu.clone(), &scene, &a.out, &ply, params, None, false)?;
+    let s = fuse_to_file(
+        engine.gpu.clone(),
+        &scene,
+        &a.out,
+        &ply,
+        params,
+        None,
+        false,
+    )?;
     eprintln!("{s}; wrote {}", ply.display());
     Ok(())
 }

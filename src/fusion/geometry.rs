@@ -18,7 +18,8 @@ fn inverse<const N: usize>(m: &[[f64; N]; N]) -> Option<[[f64; N]; N]> {
     let scale = m.iter().flatten().fold(0f64, |s, v| s.max(v.abs()));
     for col in 0..N {
         let piv = (col..N).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
-        if !(a[piv][col].abs() > 1e-12 * scale) {
+        let pv = a[piv][col].abs();
+        if pv.is_nan() || pv <= 1e-12 * scale {
             return None;
         }
         a.swap(col, piv);
@@ -54,7 +55,11 @@ fn mul<const N: usize>(a: &[[f64; N]; N], b: &[[f64; N]; N]) -> [[f64; N]; N] {
 }
 
 fn rot(m: &M4) -> M3 {
-    [[m[0][0], m[0][1], m[0][2]], [m[1][0], m[1][1], m[1][2]], [m[2][0], m[2][1], m[2][2]]]
+    [
+        [m[0][0], m[0][1], m[0][2]],
+        [m[1][0], m[1][1], m[1][2]],
+        [m[2][0], m[2][1], m[2][2]],
+    ]
 }
 
 fn trans(m: &M4) -> [f64; 3] {
@@ -84,8 +89,10 @@ impl CameraF64 {
     pub fn new(cam: &Camera, name: &str) -> Result<CameraF64> {
         let k: M3 = cam.intrinsic.map(|r| r.map(f64::from));
         let e: M4 = cam.extrinsic.map(|r| r.map(f64::from));
-        let k_inv = inverse(&k).ok_or_else(|| Error::Invalid(format!("{name}: intrinsic matrix is singular")))?;
-        let e_inv = inverse(&e).ok_or_else(|| Error::Invalid(format!("{name}: extrinsic matrix is singular")))?;
+        let k_inv = inverse(&k)
+            .ok_or_else(|| Error::Invalid(format!("{name}: intrinsic matrix is singular")))?;
+        let e_inv = inverse(&e)
+            .ok_or_else(|| Error::Invalid(format!("{name}: extrinsic matrix is singular")))?;
         Ok(CameraF64 { k, k_inv, e, e_inv })
     }
 }
@@ -113,7 +120,11 @@ impl PairMatrices {
         let f = mul(&r.k, &cm);
         let g = mv(&r.k, &e);
         let back = rows(&cm, &e);
-        PairMatrices { to_src: rows(&b, &c), back_z: back[2], to_ref: rows(&f, &g) }
+        PairMatrices {
+            to_src: rows(&b, &c),
+            back_z: back[2],
+            to_ref: rows(&f, &g),
+        }
     }
 
     /// The uniform block of `fuse_reproject.wgsl` with the two thresholds.
@@ -145,7 +156,12 @@ mod tests {
 
     #[test]
     fn inverse_round_trips() {
-        let m: M4 = [[0.02, 0.98, -0.18, -0.07], [0.99, -0.01, 0.05, 0.02], [0.05, -0.18, -0.98, 0.61], [0.0, 0.0, 0.0, 1.0]];
+        let m: M4 = [
+            [0.02, 0.98, -0.18, -0.07],
+            [0.99, -0.01, 0.05, 0.02],
+            [0.05, -0.18, -0.98, 0.61],
+            [0.0, 0.0, 0.0, 1.0],
+        ];
         let i = inverse(&m).unwrap();
         let p = mul(&m, &i);
         for (r, row) in p.iter().enumerate() {

@@ -38,7 +38,13 @@ pub struct DepthDir<'a> {
 
 impl<'a> DepthDir<'a> {
     pub fn new(scene: &'a Scene, root: &Path) -> Self {
-        DepthDir { scene, root: root.to_path_buf(), nonfinite_as_invalid: false, cache: VecDeque::new(), cache_views: 12 }
+        DepthDir {
+            scene,
+            root: root.to_path_buf(),
+            nonfinite_as_invalid: false,
+            cache: VecDeque::new(),
+            cache_views: 12,
+        }
     }
 
     pub fn depth_path(&self, id: u32) -> PathBuf {
@@ -78,13 +84,26 @@ impl<'a> DepthDir<'a> {
     }
 
     /// The camera at the depth map's size, and the `max_dim` that resizes the image to it.
-    fn camera_for(&self, id: u32, depth_path: &Path, w: usize, h: usize) -> Result<(Camera, Option<u32>)> {
-        let v = self
-            .scene
-            .view(id)
-            .ok_or_else(|| Error::Invalid(format!("view {id} is not part of the scene at {}", self.scene.root.display())))?;
-        let (iw, ih) = ::image::image_dimensions(&v.image_path)
-            .map_err(|e| Error::format(&v.image_path, None, format!("cannot read the image size: {e}")))?;
+    fn camera_for(
+        &self,
+        id: u32,
+        depth_path: &Path,
+        w: usize,
+        h: usize,
+    ) -> Result<(Camera, Option<u32>)> {
+        let v = self.scene.view(id).ok_or_else(|| {
+            Error::Invalid(format!(
+                "view {id} is not part of the scene at {}",
+                self.scene.root.display()
+            ))
+        })?;
+        let (iw, ih) = ::image::image_dimensions(&v.image_path).map_err(|e| {
+            Error::format(
+                &v.image_path,
+                None,
+                format!("cannot read the image size: {e}"),
+            )
+        })?;
         let (iw, ih) = (iw as usize, ih as usize);
         if (iw, ih) == (w, h) {
             return Ok((v.camera, None));
@@ -115,12 +134,26 @@ impl<'a> DepthDir<'a> {
         let cp = self.confidence_path(id);
         let (cw, ch, confidence) = self.read_map(&cp, id, "confidence")?;
         if (cw, ch) != (w, h) {
-            return Err(Error::format(&cp, None, format!("confidence map is {cw}x{ch} but the depth map {} is {w}x{h}", dp.display())));
+            return Err(Error::format(
+                &cp,
+                None,
+                format!(
+                    "confidence map is {cw}x{ch} but the depth map {} is {w}x{h}",
+                    dp.display()
+                ),
+            ));
         }
         let (_, max_dim) = self.camera_for(id, &dp, w, h)?;
         let (img, camera) = self.scene.load_network_image(id, max_dim)?;
         if img.shape[1..] != [h, w] {
-            return Err(Error::format(&dp, None, format!("depth map is {w}x{h} but the image loads as {:?}", &img.shape[1..])));
+            return Err(Error::format(
+                &dp,
+                None,
+                format!(
+                    "depth map is {w}x{h} but the image loads as {:?}",
+                    &img.shape[1..]
+                ),
+            ));
         }
         let n = w * h;
         let mut colors = vec![0u8; 3 * n];
@@ -130,7 +163,15 @@ impl<'a> DepthDir<'a> {
                 colors[3 * p + c] = (img.data[c * n + p] * 255.0) as u8;
             }
         }
-        Ok(DepthView { name: dp.display().to_string(), camera, width: w, height: h, depth, confidence, colors })
+        Ok(DepthView {
+            name: dp.display().to_string(),
+            camera,
+            width: w,
+            height: h,
+            depth,
+            confidence,
+            colors,
+        })
     }
 
     /// A source view (depth and camera only), from a small cache.

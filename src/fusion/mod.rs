@@ -42,13 +42,20 @@ pub struct FusionParams {
 
 impl Default for FusionParams {
     fn default() -> Self {
-        FusionParams { photo: 0.5, geo_views: 3, geo_pixel: 1.0, geo_depth: 0.01 }
+        FusionParams {
+            photo: 0.5,
+            geo_views: 3,
+            geo_pixel: 1.0,
+            geo_depth: 0.01,
+        }
     }
 }
 
 impl FusionParams {
     pub fn validate(&self) -> Result<()> {
-        let finite = [self.photo, self.geo_pixel, self.geo_depth].iter().all(|v| v.is_finite());
+        let finite = [self.photo, self.geo_pixel, self.geo_depth]
+            .iter()
+            .all(|v| v.is_finite());
         if !finite || self.geo_pixel <= 0.0 || self.geo_depth <= 0.0 {
             return Err(Error::Invalid(format!(
                 "fusion thresholds must be finite with geo_pixel > 0 and geo_depth > 0, got {self:?}"
@@ -208,13 +215,19 @@ impl Fuser {
     /// Fusion in WGSL on `gpu`.
     pub fn new(gpu: Arc<Gpu>, params: FusionParams) -> Result<Fuser> {
         params.validate()?;
-        Ok(Fuser { backend: Backend::Gpu(gpu), params })
+        Ok(Fuser {
+            backend: Backend::Gpu(gpu),
+            params,
+        })
     }
 
     /// The same fusion in plain Rust (the kernels' arithmetic, for tests).
     pub fn cpu(params: FusionParams) -> Result<Fuser> {
         params.validate()?;
-        Ok(Fuser { backend: Backend::Cpu, params })
+        Ok(Fuser {
+            backend: Backend::Cpu,
+            params,
+        })
     }
 
     /// Fuses `reference` against `sources` (the views `pair.txt` lists for it).
@@ -265,7 +278,12 @@ impl Fuser {
                         .u("SW", s.width)
                         .b("FIRST", i == 0);
                     let mut list = CommandList::new();
-                    let bindings = vec![(&u).into(), (&dref.buffer).into(), (&t.buffer).into(), (&acc.buffer).into()];
+                    let bindings = vec![
+                        (&u).into(),
+                        (&dref.buffer).into(),
+                        (&t.buffer).into(),
+                        (&acc.buffer).into(),
+                    ];
                     list.push("fuse_reproject", spec, bindings, h * w, 0);
                     gpu.submit(&list)?;
                     uniforms.push(u);
@@ -273,10 +291,18 @@ impl Fuser {
                 }
                 let out = gpu.tensor(&[h * w, 4]);
                 let u = gpu.uniform(&fin);
-                let spec = KernelSpec::new("fuse_final").u("H", h).u("W", w).b("HAS_ACC", !sources.is_empty());
+                let spec = KernelSpec::new("fuse_final")
+                    .u("H", h)
+                    .u("W", w)
+                    .b("HAS_ACC", !sources.is_empty());
                 let mut list = CommandList::new();
-                let bindings =
-                    vec![(&u).into(), (&dref.buffer).into(), (&cref.buffer).into(), (&acc.buffer).into(), (&out.buffer).into()];
+                let bindings = vec![
+                    (&u).into(),
+                    (&dref.buffer).into(),
+                    (&cref.buffer).into(),
+                    (&acc.buffer).into(),
+                    (&out.buffer).into(),
+                ];
                 list.push("fuse_final", spec, bindings, h * w, 0);
                 gpu.submit(&list)?;
                 let v = gpu.read(&out)?;
@@ -303,7 +329,16 @@ impl Fuser {
                     );
                 }
                 let to_w = to_world(&rc);
-                cpu::finalize(&to_w, self.params.photo, self.params.geo_views, &depth, &conf, w, h, (!sources.is_empty()).then_some(&acc[..]))
+                cpu::finalize(
+                    &to_w,
+                    self.params.photo,
+                    self.params.geo_views,
+                    &depth,
+                    &conf,
+                    w,
+                    h,
+                    (!sources.is_empty()).then_some(&acc[..]),
+                )
             }
         };
         let mut vc = ViewCloud {
@@ -334,7 +369,12 @@ impl Fuser {
     /// sources alike; the caller decides what to keep in memory. References with no
     /// sources are skipped, as PatchmatchNet does. `on_view` sees each view's result
     /// (its points already moved into the cloud).
-    pub fn fuse_all<V, F, G>(&self, pairs: &[(u32, Vec<u32>)], mut views: F, mut on_view: G) -> Result<PointCloud>
+    pub fn fuse_all<V, F, G>(
+        &self,
+        pairs: &[(u32, Vec<u32>)],
+        mut views: F,
+        mut on_view: G,
+    ) -> Result<PointCloud>
     where
         V: std::ops::Deref<Target = DepthView>,
         F: FnMut(u32) -> Result<V>,
@@ -411,7 +451,11 @@ pub mod cpu {
     ) {
         let hw = w * h;
         for p in 0..hw {
-            let (mut n, mut sum) = if first { (0.0, 0.0) } else { (acc[p], acc[hw + p]) };
+            let (mut n, mut sum) = if first {
+                (0.0, 0.0)
+            } else {
+                (acc[p], acc[hw + p])
+            };
             let d = depth[p];
             if d != 0.0 && d > INVALID_BELOW {
                 let (x, y) = ((p % w) as f32, (p / w) as f32);

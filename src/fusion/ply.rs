@@ -44,7 +44,9 @@ pub fn write_ply(path: &Path, cloud: &PointCloud) -> Result<()> {
             rec[12..15].copy_from_slice(c);
             w.write_all(&rec).map_err(io)?;
         }
-        let f = w.into_inner().map_err(|e| Error::io(&tmp, e.into_error()))?;
+        let f = w
+            .into_inner()
+            .map_err(|e| Error::io(&tmp, e.into_error()))?;
         f.sync_all().map_err(io)?;
         drop(f);
         std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
@@ -54,6 +56,9 @@ pub fn write_ply(path: &Path, cloud: &PointCloud) -> Result<()> {
     }
     res
 }
+
+/// (name, count, scalar properties as (type, name)).
+type Element = (String, usize, Vec<(String, String)>);
 
 fn scalar_size(t: &str) -> Option<usize> {
     Some(match t {
@@ -90,23 +95,29 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<PointCloud> {
         .windows(11)
         .position(|w| w == b"end_header\n")
         .ok_or_else(|| bad(1, "no `end_header` line".into()))?;
-    let head = std::str::from_utf8(&bytes[..end]).map_err(|_| bad(1, "header is not text".into()))?;
+    let head =
+        std::str::from_utf8(&bytes[..end]).map_err(|_| bad(1, "header is not text".into()))?;
     let mut lines = head.lines().enumerate();
     if lines.next().map(|(_, l)| l.trim()) != Some("ply") {
         return Err(bad(1, "not a PLY file (first line is not `ply`)".into()));
     }
     // (element name, count, properties (type, name))
-    let mut elements: Vec<(String, usize, Vec<(String, String)>)> = Vec::new();
+    let mut elements: Vec<Element> = Vec::new();
     for (i, l) in lines {
         let t: Vec<&str> = l.split_whitespace().collect();
         match t.as_slice() {
             ["format", f, _] => {
                 if *f != "binary_little_endian" {
-                    return Err(bad(i + 1, format!("format `{f}` is not supported (binary_little_endian only)")));
+                    return Err(bad(
+                        i + 1,
+                        format!("format `{f}` is not supported (binary_little_endian only)"),
+                    ));
                 }
             }
             ["element", name, n] => {
-                let n = n.parse().map_err(|_| bad(i + 1, format!("bad element count `{n}`")))?;
+                let n = n
+                    .parse()
+                    .map_err(|_| bad(i + 1, format!("bad element count `{n}`")))?;
                 elements.push((name.to_string(), n, Vec::new()));
             }
             ["property", "list", ..] => {
@@ -116,7 +127,9 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<PointCloud> {
                 if scalar_size(ty).is_none() {
                     return Err(bad(i + 1, format!("unknown property type `{ty}`")));
                 }
-                let e = elements.last_mut().ok_or_else(|| bad(i + 1, "property before any element".into()))?;
+                let e = elements
+                    .last_mut()
+                    .ok_or_else(|| bad(i + 1, "property before any element".into()))?;
                 e.2.push((ty.to_string(), name.to_string()));
             }
             ["comment", ..] | ["obj_info", ..] | [] => {}
@@ -126,9 +139,18 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<PointCloud> {
     let mut pos = end + 11;
     for (name, n, props) in &elements {
         let stride: usize = props.iter().map(|(t, _)| scalar_size(t).unwrap()).sum();
-        let size = n.checked_mul(stride).filter(|s| pos + s <= bytes.len()).ok_or_else(|| {
-            Error::format(path, None, format!("element `{name}`: {n} records of {stride} bytes do not fit in the file"))
-        })?;
+        let size = n
+            .checked_mul(stride)
+            .filter(|s| pos + s <= bytes.len())
+            .ok_or_else(|| {
+                Error::format(
+                    path,
+                    None,
+                    format!(
+                        "element `{name}`: {n} records of {stride} bytes do not fit in the file"
+                    ),
+                )
+            })?;
         if name != "vertex" {
             pos += size;
             continue;
@@ -144,12 +166,17 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<PointCloud> {
             return Err(Error::format(path, None, "vertex element has no x, y, z"));
         };
         let cols = [get("red"), get("green"), get("blue")];
-        let mut cloud = PointCloud { points: Vec::with_capacity(*n), colors: Vec::with_capacity(*n) };
+        let mut cloud = PointCloud {
+            points: Vec::with_capacity(*n),
+            colors: Vec::with_capacity(*n),
+        };
         for r in 0..*n {
             let rec = &bytes[pos + r * stride..pos + (r + 1) * stride];
             let f = |(t, o): (&str, usize)| read_scalar(t, &rec[o..]);
             cloud.points.push([f(x) as f32, f(y) as f32, f(z) as f32]);
-            cloud.colors.push(cols.map(|c| c.map(|c| f(c) as u8).unwrap_or(0)));
+            cloud
+                .colors
+                .push(cols.map(|c| c.map(|c| f(c) as u8).unwrap_or(0)));
         }
         return Ok(cloud);
     }
@@ -165,7 +192,10 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("ddlmvs_ply_{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join("c.ply");
-        let cloud = PointCloud { points: vec![[1.0, -2.5, 3.25], [0.0, 1e-7, -0.0]], colors: vec![[1, 2, 3], [255, 0, 128]] };
+        let cloud = PointCloud {
+            points: vec![[1.0, -2.5, 3.25], [0.0, 1e-7, -0.0]],
+            colors: vec![[1, 2, 3], [255, 0, 128]],
+        };
         write_ply(&p, &cloud).unwrap();
         let bytes = std::fs::read(&p).unwrap();
         assert_eq!(bytes.len(), header(2).len() + 30);
