@@ -386,8 +386,8 @@ impl Fuser {
                 continue;
             }
             let reference = views(*r)?;
-            // Sources are fetched one at a time by the GPU path's design; holding them
-            // here is the caller's choice (`views` may return shared handles).
+            // The host holds this reference's sources (bounded by pair.txt, not by the
+            // scene); the device gets one of them at a time.
             let mut held = Vec::with_capacity(srcs.len());
             for s in srcs {
                 held.push(views(*s)?);
