@@ -2,7 +2,9 @@
 
 pub mod convert;
 pub mod devices;
+pub mod fuse;
 pub mod infer;
+pub mod run;
 
 use clap::{Parser, Subcommand};
 
@@ -23,6 +25,10 @@ pub enum Command {
     Convert(convert::ConvertArgs),
     /// List the GPU adapters and the one the engine would use.
     Devices(devices::DevicesArgs),
+    /// Fuse depth maps into a coloured point cloud (PLY) and per-view masks.
+    Fuse(fuse::FuseArgs),
+    /// `infer` on every view, then `fuse` into OUT/fused.ply.
+    Run(run::RunArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -30,5 +36,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Infer(a) => infer::run(&a),
         Command::Convert(a) => convert::run(&a),
         Command::Devices(a) => devices::run(&a),
+        Command::Fuse(a) => fuse::run(&a),
+        Command::Run(a) => run::run(&a),
     }
 }
