@@ -8,6 +8,8 @@ pub mod nn;
 pub mod io;
 pub mod model;
 pub mod tensor;
+pub mod synth;
+pub mod eval;
 
 pub use error::{Error, Result};
 pub use tensor::HostTensor;

@@ -1,7 +1,9 @@
 //! The `ddlmvs` command line: one module per subcommand.
 
 pub mod convert;
+pub mod eval;
 pub mod infer;
+pub mod synth;
 
 use clap::{Parser, Subcommand};
 
@@ -20,11 +22,17 @@ pub enum Command {
     Infer(infer::InferArgs),
     /// Convert a PyTorch checkpoint to safetensors (BatchNorm kept unfolded, `module.` stripped).
     Convert(convert::ConvertArgs),
+    /// Render a procedural multi-view scene with exact depth ground truth (MVSNet layout).
+    Synth(synth::SynthArgs),
+    /// Evaluate depth maps (depth_est/) against a scene's depth_gt/ and mask/.
+    Eval(eval::EvalArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Infer(a) => infer::run(&a),
         Command::Convert(a) => convert::run(&a),
+        Command::Synth(a) => synth::run(&a),
+        Command::Eval(a) => eval::run(&a),
     }
 }

@@ -55,6 +55,7 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
     template!("pm_similarity", ["H" = U(6), "W" = U(8), "G" = U(8), "NH" = U(32), "V" = U(4)], includes = &["mlp"]),
     template!("pm_score", ["H" = U(6), "W" = U(8), "NH" = U(32), "ED" = U(1), "SIGMA" = F(0.025), "INVERSE" = B(false)]),
     template!("pm_confidence", ["H" = U(6), "W" = U(8), "NH" = U(8)]),
+    template!("synth_render", ["W" = U(32), "H" = U(24), "NPRIM" = U(20)]),
 ];
 
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -1,0 +1,337 @@
+//! Depth-map evaluation against ground truth.
+//!
+//! Over the valid ground-truth pixels of a view (mask set, GT finite and > 0):
+//! * coverage: share of them with a prediction (finite and > 0);
+//! * over the covered ones: MAE, share with |error| > T, and MAE split into the
+//!   boundary region and the smooth rest.
+//!
+//! The boundary region is where the 4-neighbour Laplacian of the GT depth,
+//! `|d(x−1,y) + d(x+1,y) + d(x,y−1) + d(x,y+1) − 4·d(x,y)|`, exceeds E, plus
+//! every valid pixel with an invalid 4-neighbour (a discontinuity to "nothing").
+//! At the image border the missing neighbour is replaced by the pixel itself.
+//!
+//! Totals pool pixels over views (sums of errors over sums of counts), so large
+//! views weigh more than small ones.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use crate::error::{Error, Result};
+use crate::io::camera::read_cam_file;
+use crate::io::pfm::read_pfm;
+
+/// Default T as a fraction of the reference view's `depth_max − depth_min`.
+/// DTU's 8 mm over its ≈ 500–1000 mm range is ≈ 1–1.6 %; 0.5 % is stricter, a
+/// few centimetres on the synthetic scenes (range ≈ 6 m), i.e. a few tenths of a
+/// pixel of disparity at the rigs' baselines.
+pub const DEFAULT_THRESHOLD_FRACTION: f32 = 0.005;
+/// Default E as a fraction of the depth range: 1 %. Smooth surfaces of the
+/// synthetic scenes (planes, r ≥ 0.18 m spheres at 4–10 m) have second
+/// differences far below it; occlusion steps (≥ 0.1 m) far above.
+pub const DEFAULT_EDGE_FRACTION: f32 = 0.01;
+
+/// Thresholds of one evaluation, in depth units.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Thresholds {
+    /// |error| above which a pixel counts as wrong.
+    pub threshold: f32,
+    /// |Laplacian of GT| above which a pixel is in the boundary region.
+    pub edge_threshold: f32,
+}
+
+impl Thresholds {
+    /// The defaults for a depth range.
+    pub fn for_range(depth_min: f32, depth_max: f32) -> Thresholds {
+        let r = (depth_max - depth_min).abs();
+        Thresholds { threshold: DEFAULT_THRESHOLD_FRACTION * r, edge_threshold: DEFAULT_EDGE_FRACTION * r }
+    }
+}
+
+/// Accumulated counts and sums; mergeable, so totals are exact pools.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct DepthMetrics {
+    /// Valid GT pixels.
+    pub valid: u64,
+    /// Valid GT pixels with a prediction.
+    pub predicted: u64,
+    /// Of those, |error| > threshold.
+    pub above: u64,
+    pub abs_err_sum: f64,
+    /// Valid GT pixels in the boundary region, and of them predicted.
+    pub boundary_valid: u64,
+    pub boundary_predicted: u64,
+    pub boundary_above: u64,
+    pub boundary_abs_err_sum: f64,
+}
+
+fn ratio(a: f64, b: u64) -> f64 {
+    if b == 0 { f64::NAN } else { a / b as f64 }
+}
+
+impl DepthMetrics {
+    pub fn merge(&mut self, o: &DepthMetrics) {
+        self.valid += o.valid;
+        self.predicted += o.predicted;
+        self.above += o.above;
+        self.abs_err_sum += o.abs_err_sum;
+        self.boundary_valid += o.boundary_valid;
+        self.boundary_predicted += o.boundary_predicted;
+        self.boundary_above += o.boundary_above;
+        self.boundary_abs_err_sum += o.boundary_abs_err_sum;
+    }
+    /// Mean |error| over predicted valid pixels (NaN when none).
+    pub fn mae(&self) -> f64 {
+        ratio(self.abs_err_sum, self.predicted)
+    }
+    /// Share of predicted valid pixels with |error| > T.
+    pub fn ratio_above(&self) -> f64 {
+        ratio(self.above as f64, self.predicted)
+    }
+    pub fn boundary_mae(&self) -> f64 {
+        ratio(self.boundary_abs_err_sum, self.boundary_predicted)
+    }
+    pub fn smooth_mae(&self) -> f64 {
+        ratio(self.abs_err_sum - self.boundary_abs_err_sum, self.predicted - self.boundary_predicted)
+    }
+    pub fn boundary_ratio_above(&self) -> f64 {
+        ratio(self.boundary_above as f64, self.boundary_predicted)
+    }
+    pub fn smooth_ratio_above(&self) -> f64 {
+        ratio((self.above - self.boundary_above) as f64, self.predicted - self.boundary_predicted)
+    }
+    /// Share of valid pixels with a prediction.
+    pub fn coverage(&self) -> f64 {
+        ratio(self.predicted as f64, self.valid)
+    }
+    /// Share of valid pixels in the boundary region.
+    pub fn boundary_share(&self) -> f64 {
+        ratio(self.boundary_valid as f64, self.valid)
+    }
+}
+
+/// A GT pixel is valid when its mask is set (if a mask is given) and its depth is finite and > 0.
+pub fn valid_pixels(gt: &[f32], mask: Option<&[bool]>) -> Vec<bool> {
+    gt.iter().enumerate().map(|(i, &d)| d.is_finite() && d > 0.0 && mask.is_none_or(|m| m[i])).collect()
+}
+
+/// The boundary region of a `w`×`h` GT map (see the module docs).
+pub fn boundary_mask(gt: &[f32], valid: &[bool], w: usize, h: usize, edge_threshold: f32) -> Vec<bool> {
+    assert_eq!(gt.len(), w * h);
+    assert_eq!(valid.len(), w * h);
+    let mut out = vec![false; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            if !valid[i] {
+                continue;
+            }
+            let nb = [
+                if x > 0 { i - 1 } else { i },
+                if x + 1 < w { i + 1 } else { i },
+                if y > 0 { i - w } else { i },
+                if y + 1 < h { i + w } else { i },
+            ];
+            if nb.iter().any(|&j| !valid[j]) {
+                out[i] = true;
+                continue;
+            }
+            let d = gt[i] as f64;
+            let lap: f64 = nb.iter().map(|&j| gt[j] as f64).sum::<f64>() - 4.0 * d;
+            out[i] = lap.abs() > edge_threshold as f64;
+        }
+    }
+    out
+}
+
+/// Metrics of one predicted map against GT (all maps `w`×`h`, row-major).
+pub fn evaluate_depth(pred: &[f32], gt: &[f32], mask: Option<&[bool]>, w: usize, h: usize, t: &Thresholds) -> DepthMetrics {
+    assert_eq!(pred.len(), w * h, "prediction size");
+    let valid = valid_pixels(gt, mask);
+    let edge = boundary_mask(gt, &valid, w, h, t.edge_threshold);
+    let mut m = DepthMetrics::default();
+    for i in 0..w * h {
+        if !valid[i] {
+            continue;
+        }
+        m.valid += 1;
+        m.boundary_valid += edge[i] as u64;
+        let p = pred[i];
+        if !(p.is_finite() && p > 0.0) {
+            continue;
+        }
+        let e = (p as f64 - gt[i] as f64).abs();
+        let above = e > t.threshold as f64;
+        m.predicted += 1;
+        m.abs_err_sum += e;
+        m.above += above as u64;
+        if edge[i] {
+            m.boundary_predicted += 1;
+            m.boundary_abs_err_sum += e;
+            m.boundary_above += above as u64;
+        }
+    }
+    m
+}
+
+/// Options of a directory evaluation; `None` thresholds take the defaults of each view's range.
+#[derive(Clone, Debug, Default)]
+pub struct EvalOptions {
+    pub threshold: Option<f32>,
+    pub edge_threshold: Option<f32>,
+}
+
+#[derive(Clone, Debug)]
+pub struct ViewReport {
+    pub id: u32,
+    pub thresholds: Thresholds,
+    pub depth_min: f32,
+    pub depth_max: f32,
+    pub metrics: DepthMetrics,
+}
+
+#[derive(Clone, Debug)]
+pub struct EvalReport {
+    pub views: Vec<ViewReport>,
+    pub total: DepthMetrics,
+    /// GT views without a prediction file (not in the totals).
+    pub missing: Vec<u32>,
+}
+
+/// Reads a mask PNG (non-zero = valid).
+pub fn read_mask(path: &Path) -> Result<(usize, usize, Vec<bool>)> {
+    let img = ::image::open(path).map_err(|e| Error::format(path, None, format!("cannot read mask: {e}")))?.to_luma8();
+    let (w, h) = img.dimensions();
+    Ok((w as usize, h as usize, img.as_raw().iter().map(|&v| v != 0).collect()))
+}
+
+fn gt_ids(scene: &Path) -> Result<Vec<u32>> {
+    let dir = scene.join("depth_gt");
+    let rd = std::fs::read_dir(&dir).map_err(|e| Error::io(&dir, e))?;
+    let mut ids = Vec::new();
+    for e in rd {
+        let e = e.map_err(|e| Error::io(&dir, e))?;
+        let name = e.file_name().to_string_lossy().to_string();
+        if let Some(stem) = name.strip_suffix(".pfm") {
+            if let Ok(id) = stem.parse::<u32>() {
+                ids.push(id);
+            }
+        }
+    }
+    ids.sort_unstable();
+    if ids.is_empty() {
+        return Err(Error::Invalid(format!("{}: no depth_gt/{{id:08}}.pfm files", scene.display())));
+    }
+    Ok(ids)
+}
+
+/// Evaluates `PRED/depth_est/{id:08}.pfm` against `SCENE/depth_gt/{id:08}.pfm`
+/// (and `SCENE/mask/{id:08}.png` when present) for every GT view.
+pub fn evaluate_dirs(pred: &Path, scene: &Path, opts: &EvalOptions) -> Result<EvalReport> {
+    let mut report = EvalReport { views: vec![], total: DepthMetrics::default(), missing: vec![] };
+    for id in gt_ids(scene)? {
+        let stem = format!("{id:08}");
+        let pred_path = pred.join("depth_est").join(format!("{stem}.pfm"));
+        if !pred_path.is_file() {
+            report.missing.push(id);
+            continue;
+        }
+        let gt_path = scene.join("depth_gt").join(format!("{stem}.pfm"));
+        let (w, h, gt) = read_pfm(&gt_path)?;
+        let (pw, ph, pd) = read_pfm(&pred_path)?;
+        if (pw, ph) != (w, h) {
+            return Err(Error::format(&pred_path, None, format!("prediction is {pw}x{ph}, ground truth {} is {w}x{h}", gt_path.display())));
+        }
+        let mask_path: PathBuf = scene.join("mask").join(format!("{stem}.png"));
+        let mask = if mask_path.is_file() {
+            let (mw, mh, m) = read_mask(&mask_path)?;
+            if (mw, mh) != (w, h) {
+                return Err(Error::format(&mask_path, None, format!("mask is {mw}x{mh}, depth {w}x{h}")));
+            }
+            Some(m)
+        } else {
+            None
+        };
+        let cam = read_cam_file(&scene.join("cams").join(format!("{stem}_cam.txt")))?;
+        let d = Thresholds::for_range(cam.depth_min, cam.depth_max);
+        let t = Thresholds { threshold: opts.threshold.unwrap_or(d.threshold), edge_threshold: opts.edge_threshold.unwrap_or(d.edge_threshold) };
+        let metrics = evaluate_depth(&pd, &gt, mask.as_deref(), w, h, &t);
+        report.total.merge(&metrics);
+        report.views.push(ViewReport { id, thresholds: t, depth_min: cam.depth_min, depth_max: cam.depth_max, metrics });
+    }
+    if report.views.is_empty() {
+        return Err(Error::Invalid(format!("no prediction in {}/depth_est matches a ground-truth view of {}", pred.display(), scene.display())));
+    }
+    Ok(report)
+}
+
+fn pct(x: f64) -> String {
+    if x.is_nan() { "-".into() } else { format!("{:.2}", 100.0 * x) }
+}
+
+fn num(x: f64) -> String {
+    if x.is_nan() { "-".into() } else { format!("{x:.4}") }
+}
+
+impl EvalReport {
+    /// A plain-text table, thresholds stated.
+    pub fn table(&self) -> String {
+        let mut s = String::new();
+        let row = |s: &mut String, name: &str, m: &DepthMetrics, t: Option<&Thresholds>| {
+            let th = t.map(|t| format!("{:>8.4} {:>8.4}", t.threshold, t.edge_threshold)).unwrap_or_else(|| format!("{:>8} {:>8}", "", ""));
+            writeln!(
+                s,
+                "{name:>6} {th} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}",
+                num(m.mae()),
+                pct(m.ratio_above()),
+                num(m.boundary_mae()),
+                num(m.smooth_mae()),
+                pct(m.boundary_share()),
+                pct(m.coverage()),
+                m.valid
+            )
+            .unwrap();
+        };
+        writeln!(
+            s,
+            "{:>6} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}",
+            "view", "T", "E", "MAE", ">T %", "MAE_bd", "MAE_sm", "bd %", "cover %", "valid"
+        )
+        .unwrap();
+        for v in &self.views {
+            row(&mut s, &v.id.to_string(), &v.metrics, Some(&v.thresholds));
+        }
+        row(&mut s, "total", &self.total, None);
+        if !self.missing.is_empty() {
+            writeln!(s, "no prediction for views {:?} (not in the total)", self.missing).unwrap();
+        }
+        s
+    }
+
+    /// The report as JSON.
+    pub fn json(&self) -> String {
+        fn f(x: f64) -> String {
+            if x.is_finite() { format!("{x}") } else { "null".into() }
+        }
+        fn m(x: &DepthMetrics) -> String {
+            format!(
+                "{{\"mae\": {}, \"ratio_above_threshold\": {}, \"mae_boundary\": {}, \"mae_smooth\": {}, \"ratio_above_threshold_boundary\": {}, \"ratio_above_threshold_smooth\": {}, \"coverage\": {}, \"boundary_share\": {}, \"valid_pixels\": {}, \"predicted_pixels\": {}, \"boundary_pixels\": {}}}",
+                f(x.mae()), f(x.ratio_above()), f(x.boundary_mae()), f(x.smooth_mae()), f(x.boundary_ratio_above()), f(x.smooth_ratio_above()),
+                f(x.coverage()), f(x.boundary_share()), x.valid, x.predicted, x.boundary_valid
+            )
+        }
+        let views: Vec<String> = self
+            .views
+            .iter()
+            .map(|v| {
+                format!(
+                    "    {{\"id\": {}, \"threshold\": {}, \"edge_threshold\": {}, \"depth_min\": {}, \"depth_max\": {}, \"metrics\": {}}}",
+                    v.id, f(v.thresholds.threshold as f64), f(v.thresholds.edge_threshold as f64), f(v.depth_min as f64), f(v.depth_max as f64), m(&v.metrics)
+                )
+            })
+            .collect();
+        format!(
+            "{{\n  \"threshold_fraction_default\": {},\n  \"edge_threshold_fraction_default\": {},\n  \"views\": [\n{}\n  ],\n  \"total\": {},\n  \"missing\": {:?}\n}}\n",
+            DEFAULT_THRESHOLD_FRACTION, DEFAULT_EDGE_FRACTION, views.join(",\n"), m(&self.total), self.missing
+        )
+    }
+}

@@ -1,0 +1,263 @@
+//! A plain CPU ray-caster of the same scene: shaders/synth_render.wgsl written
+//! again in Rust f32, operation for operation. Used to test the GPU kernel
+//! (GPU drivers may fuse multiply-adds, so agreement is to rounding, not bits).
+
+use super::scene::{Primitive, SceneDesc, SynthCamera, BOX, CYLINDER, RECT, SPHERE};
+
+const BIG: f32 = 1e30;
+const TMIN: f32 = 1e-3;
+
+type V = [f32; 3];
+
+fn add(a: V, b: V) -> V {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
+}
+fn sub(a: V, b: V) -> V {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+fn mul(a: V, k: f32) -> V {
+    [a[0] * k, a[1] * k, a[2] * k]
+}
+fn neg(a: V) -> V {
+    [-a[0], -a[1], -a[2]]
+}
+fn dot3(a: V, b: V) -> f32 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+fn lerp1(a: f32, b: f32, t: f32) -> f32 {
+    a + (b - a) * t
+}
+fn guard(x: f32) -> f32 {
+    if x.abs() < 1e-12 {
+        if x < 0.0 { -1e-12 } else { 1e-12 }
+    } else {
+        x
+    }
+}
+
+/// `(t, normal)` of the nearest hit with `t > TMIN`; `t = 1e30` when missed.
+pub fn intersect(p: &Primitive, o: V, d: V) -> (f32, V) {
+    let c = p.centre;
+    let oc = sub(o, c);
+    let mut res = (BIG, [0.0; 3]);
+    let [a0, a1, a2] = p.axes;
+    match p.kind {
+        SPHERE => {
+            let r = p.s[0];
+            let bb = dot3(oc, d);
+            let aa = dot3(d, d);
+            let cc = dot3(oc, oc) - r * r;
+            let disc = bb * bb - aa * cc;
+            if disc >= 0.0 {
+                let s = disc.sqrt();
+                let mut t = (-bb - s) / aa;
+                if t <= TMIN {
+                    t = (-bb + s) / aa;
+                }
+                if t > TMIN {
+                    let n = add(oc, mul(d, t));
+                    res = (t, [n[0] / r, n[1] / r, n[2] / r]);
+                }
+            }
+        }
+        BOX => {
+            let ol = [dot3(oc, a0), dot3(oc, a1), dot3(oc, a2)];
+            let dl = [guard(dot3(d, a0)), guard(dot3(d, a1)), guard(dot3(d, a2))];
+            let h = p.s;
+            let mut tn = [0f32; 3];
+            let mut tf = [0f32; 3];
+            for k in 0..3 {
+                let t1 = (-h[k] - ol[k]) / dl[k];
+                let t2 = (h[k] - ol[k]) / dl[k];
+                tn[k] = t1.min(t2);
+                tf[k] = t1.max(t2);
+            }
+            let mut tnear = tn[0];
+            let mut axis = 0;
+            if tn[1] > tnear {
+                tnear = tn[1];
+                axis = 1;
+            }
+            if tn[2] > tnear {
+                tnear = tn[2];
+                axis = 2;
+            }
+            let tfar = tf[0].min(tf[1].min(tf[2]));
+            if tnear <= tfar && tnear > TMIN {
+                let n = p.axes[axis];
+                res = (tnear, if dl[axis] > 0.0 { neg(n) } else { n });
+            }
+        }
+        RECT => {
+            let n = a2;
+            let den = dot3(d, n);
+            if den.abs() > 1e-12 {
+                let t = -dot3(oc, n) / den;
+                if t > TMIN {
+                    let q = add(oc, mul(d, t));
+                    if dot3(q, a0).abs() <= p.s[0] && dot3(q, a1).abs() <= p.s[1] {
+                        res = (t, n);
+                    }
+                }
+            }
+        }
+        CYLINDER => {
+            let ax = a0;
+            let r = p.s[0];
+            let hl = p.s[1];
+            let da = dot3(d, ax);
+            let oa = dot3(oc, ax);
+            let dp = sub(d, mul(ax, da));
+            let op = sub(oc, mul(ax, oa));
+            let aa = dot3(dp, dp);
+            let bb = dot3(op, dp);
+            let cc = dot3(op, op) - r * r;
+            let disc = bb * bb - aa * cc;
+            if disc >= 0.0 && aa > 1e-12 {
+                let t = (-bb - disc.sqrt()) / aa;
+                let along = oa + da * t;
+                if t > TMIN && along.abs() <= hl {
+                    let n = add(op, mul(dp, t));
+                    res = (t, [n[0] / r, n[1] / r, n[2] / r]);
+                }
+            }
+            if da.abs() > 1e-12 {
+                for k in 0..2 {
+                    let side = if k == 1 { hl } else { -hl };
+                    let t = (side - oa) / da;
+                    let q = add(op, mul(dp, t));
+                    if t > TMIN && t < res.0 && dot3(q, q) <= r * r {
+                        res = (t, if k == 1 { ax } else { neg(ax) });
+                    }
+                }
+            }
+        }
+        _ => {}
+    }
+    res
+}
+
+fn pcg(v: u32) -> u32 {
+    let s = v.wrapping_mul(747796405).wrapping_add(2891336453);
+    let w = ((s >> ((s >> 28) + 4)) ^ s).wrapping_mul(277803737);
+    (w >> 22) ^ w
+}
+
+fn lattice(x: i32, y: i32, z: i32, salt: u32) -> f32 {
+    let h = pcg(((x as u32).wrapping_mul(73856093)) ^ ((y as u32).wrapping_mul(19349663)) ^ ((z as u32).wrapping_mul(83492791)) ^ salt);
+    (h >> 8) as f32 / 16777216.0
+}
+
+fn fade(t: f32) -> f32 {
+    t * t * (3.0 - 2.0 * t)
+}
+
+/// Trilinear value noise in [0, 1).
+pub fn noise(p: V, salt: u32) -> f32 {
+    let fl = [p[0].floor(), p[1].floor(), p[2].floor()];
+    let f = sub(p, fl);
+    let (ix, iy, iz) = (fl[0] as i32, fl[1] as i32, fl[2] as i32);
+    let (u, v, w) = (fade(f[0]), fade(f[1]), fade(f[2]));
+    let x00 = lerp1(lattice(ix, iy, iz, salt), lattice(ix + 1, iy, iz, salt), u);
+    let x10 = lerp1(lattice(ix, iy + 1, iz, salt), lattice(ix + 1, iy + 1, iz, salt), u);
+    let x01 = lerp1(lattice(ix, iy, iz + 1, salt), lattice(ix + 1, iy, iz + 1, salt), u);
+    let x11 = lerp1(lattice(ix, iy + 1, iz + 1, salt), lattice(ix + 1, iy + 1, iz + 1, salt), u);
+    lerp1(lerp1(x00, x10, v), lerp1(x01, x11, v), w)
+}
+
+fn fract1(x: f32) -> f32 {
+    x - x.floor()
+}
+
+/// Albedo of primitive `i` at world point `p`.
+pub fn albedo(i: u32, pr: &Primitive, p: V) -> V {
+    let q = sub(p, pr.centre);
+    let sc = pr.scale;
+    let salt = pcg(i + 17);
+    let n1 = noise(mul(q, sc), salt);
+    let n2 = noise(mul(q, sc * 2.7), salt ^ 0x51);
+    let n3 = noise(mul(q, sc * 7.3), salt ^ 0xa2);
+    let n4 = noise(mul(q, sc * 17.9), salt ^ 0xf3);
+    let fbm = 0.45 * n1 + 0.3 * n2 + 0.17 * n3 + 0.08 * n4;
+    let mut t = fbm;
+    let mut shade = 0.8 + 0.4 * n3;
+    match pr.pattern {
+        1 => {
+            let s = dot3(q, pr.axes[1]) * (sc * 2.0) + 0.8 * n1;
+            t = if fract1(s) < 0.5 { 0.85 } else { 0.15 };
+            shade = 0.7 + 0.6 * fbm;
+        }
+        2 => {
+            let g = mul(q, sc * 1.5);
+            let parity = ((g[0].floor() as i32).wrapping_add(g[1].floor() as i32).wrapping_add(g[2].floor() as i32)) & 1;
+            t = if parity == 1 { 0.9 } else { 0.1 };
+            shade = 0.65 + 0.7 * fbm;
+        }
+        3 => {
+            t = ((fbm - 0.42) * 6.0).clamp(0.0, 1.0);
+            shade = 0.75 + 0.5 * n4;
+        }
+        _ => {}
+    }
+    let (a, b) = (pr.colour_a, pr.colour_b);
+    [0, 1, 2].map(|k| (a[k] + (b[k] - a[k]) * t) * shade)
+}
+
+fn to_u8(x: f32) -> u8 {
+    (x.clamp(0.0, 1.0) * 255.0 + 0.5) as u8
+}
+
+/// One pixel: `(rgb, primitive id + 1 or 0, depth or 0)`.
+pub fn shade_pixel(desc: &SceneDesc, cam: &SynthCamera, x: usize, y: usize) -> ([u8; 3], u8, f32) {
+    let dx = (x as f32 - cam.cx) / cam.focal;
+    let dy = (y as f32 - cam.cy) / cam.focal;
+    let r = &cam.rot;
+    let d = [0, 1, 2].map(|k| r[0][k] * dx + r[1][k] * dy + r[2][k]);
+    let o = cam.centre;
+    let mut best = (BIG, [0f32; 3]);
+    let mut hit = 0u32;
+    for (i, p) in desc.primitives.iter().enumerate() {
+        let h = intersect(p, o, d);
+        if h.0 < best.0 {
+            best = h;
+            hit = i as u32 + 1;
+        }
+    }
+    if hit == 0 {
+        return ([0; 3], 0, 0.0);
+    }
+    let t = best.0;
+    let p = add(o, mul(d, t));
+    let mut n = best.1;
+    if dot3(n, d) > 0.0 {
+        n = neg(n);
+    }
+    let l = [cam.light[0], cam.light[1], cam.light[2]];
+    let mut lambert = dot3(n, l).max(0.0);
+    if lambert > 0.0 {
+        let so = add(p, mul(n, 2e-3));
+        if desc.primitives.iter().any(|q| intersect(q, so, l).0 < BIG) {
+            lambert = 0.0;
+        }
+    }
+    let a = albedo(hit - 1, &desc.primitives[hit as usize - 1], p);
+    let k = cam.tint[3] + cam.light[3] * lambert;
+    let c = [0, 1, 2].map(|i| to_u8(a[i] * cam.tint[i] * k));
+    (c, hit as u8, t)
+}
+
+/// A whole view on the CPU: `(rgb HWC, primitive ids, depth)`.
+pub fn render_view_cpu(desc: &SceneDesc, cam: &SynthCamera, width: usize, height: usize) -> (Vec<u8>, Vec<u8>, Vec<f32>) {
+    let n = width * height;
+    let (mut rgb, mut ids, mut depth) = (vec![0u8; n * 3], vec![0u8; n], vec![0f32; n]);
+    for y in 0..height {
+        for x in 0..width {
+            let i = y * width + x;
+            let (c, id, t) = shade_pixel(desc, cam, x, y);
+            rgb[i * 3..i * 3 + 3].copy_from_slice(&c);
+            ids[i] = id;
+            depth[i] = t;
+        }
+    }
+    (rgb, ids, depth)
+}
