@@ -56,16 +56,17 @@ fn intersect(i: u32, o: vec3<f32>, d: vec3<f32>) -> vec4<f32> {
     let oc = o - c;
     var res = vec4<f32>(BIG, 0.0, 0.0, 0.0);
     if (kind == 0u) {
+        // closest approach first, then the half chord: no cancellation between large terms
         let r = a0.w;
-        let bb = dot3(oc, d);
         let aa = dot3(d, d);
-        let cc = dot3(oc, oc) - r * r;
-        let disc = bb * bb - aa * cc;
-        if (disc >= 0.0) {
-            let s = sqrt(disc);
-            var t = (-bb - s) / aa;
+        let tc = -dot3(oc, d) / aa;
+        let pc = oc + d * tc;
+        let h2 = r * r - dot3(pc, pc);
+        if (h2 >= 0.0) {
+            let s = sqrt(h2 / aa);
+            var t = tc - s;
             if (t <= TMIN) {
-                t = (-bb + s) / aa;
+                t = tc + s;
             }
             if (t > TMIN) {
                 let n = (oc + d * t) / r;
@@ -125,14 +126,16 @@ fn intersect(i: u32, o: vec3<f32>, d: vec3<f32>) -> vec4<f32> {
         let dp = d - ax * da;
         let op = oc - ax * oa;
         let aa = dot3(dp, dp);
-        let bb = dot3(op, dp);
-        let cc = dot3(op, op) - r * r;
-        let disc = bb * bb - aa * cc;
-        if (disc >= 0.0 && aa > 1e-12) {
-            let t = (-bb - sqrt(disc)) / aa;
-            let along = oa + da * t;
-            if (t > TMIN && abs(along) <= hl) {
-                res = vec4<f32>(t, (op + dp * t) / r);
+        if (aa > 1e-12) {
+            let tc = -dot3(op, dp) / aa;
+            let pc = op + dp * tc;
+            let h2 = r * r - dot3(pc, pc);
+            if (h2 >= 0.0) {
+                let t = tc - sqrt(h2 / aa);
+                let along = oa + da * t;
+                if (t > TMIN && abs(along) <= hl) {
+                    res = vec4<f32>(t, (op + dp * t) / r);
+                }
             }
         }
         if (abs(da) > 1e-12) {

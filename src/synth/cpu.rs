@@ -44,15 +44,15 @@ pub fn intersect(p: &Primitive, o: V, d: V) -> (f32, V) {
     match p.kind {
         SPHERE => {
             let r = p.s[0];
-            let bb = dot3(oc, d);
             let aa = dot3(d, d);
-            let cc = dot3(oc, oc) - r * r;
-            let disc = bb * bb - aa * cc;
-            if disc >= 0.0 {
-                let s = disc.sqrt();
-                let mut t = (-bb - s) / aa;
+            let tc = -dot3(oc, d) / aa;
+            let pc = add(oc, mul(d, tc));
+            let h2 = r * r - dot3(pc, pc);
+            if h2 >= 0.0 {
+                let s = (h2 / aa).sqrt();
+                let mut t = tc - s;
                 if t <= TMIN {
-                    t = (-bb + s) / aa;
+                    t = tc + s;
                 }
                 if t > TMIN {
                     let n = add(oc, mul(d, t));
@@ -110,15 +110,17 @@ pub fn intersect(p: &Primitive, o: V, d: V) -> (f32, V) {
             let dp = sub(d, mul(ax, da));
             let op = sub(oc, mul(ax, oa));
             let aa = dot3(dp, dp);
-            let bb = dot3(op, dp);
-            let cc = dot3(op, op) - r * r;
-            let disc = bb * bb - aa * cc;
-            if disc >= 0.0 && aa > 1e-12 {
-                let t = (-bb - disc.sqrt()) / aa;
-                let along = oa + da * t;
-                if t > TMIN && along.abs() <= hl {
-                    let n = add(op, mul(dp, t));
-                    res = (t, [n[0] / r, n[1] / r, n[2] / r]);
+            if aa > 1e-12 {
+                let tc = -dot3(op, dp) / aa;
+                let pc = add(op, mul(dp, tc));
+                let h2 = r * r - dot3(pc, pc);
+                if h2 >= 0.0 {
+                    let t = tc - (h2 / aa).sqrt();
+                    let along = oa + da * t;
+                    if t > TMIN && along.abs() <= hl {
+                        let n = add(op, mul(dp, t));
+                        res = (t, [n[0] / r, n[1] / r, n[2] / r]);
+                    }
                 }
             }
             if da.abs() > 1e-12 {
