@@ -8,7 +8,8 @@
 //! The boundary region is where the 4-neighbour Laplacian of the GT depth,
 //! `|d(x−1,y) + d(x+1,y) + d(x,y−1) + d(x,y+1) − 4·d(x,y)|`, exceeds E, plus
 //! every valid pixel with an invalid 4-neighbour (a discontinuity to "nothing").
-//! At the image border the missing neighbour is replaced by the pixel itself.
+//! At the image border the second difference across the border is left out
+//! (so a slanted plane has a zero Laplacian everywhere).
 //!
 //! Totals pool pixels over views (sums of errors over sums of counts), so large
 //! views weigh more than small ones.
@@ -125,18 +126,21 @@ pub fn boundary_mask(gt: &[f32], valid: &[bool], w: usize, h: usize, edge_thresh
             if !valid[i] {
                 continue;
             }
-            let nb = [
-                if x > 0 { i - 1 } else { i },
-                if x + 1 < w { i + 1 } else { i },
-                if y > 0 { i - w } else { i },
-                if y + 1 < h { i + w } else { i },
-            ];
-            if nb.iter().any(|&j| !valid[j]) {
+            let left = if x > 0 { Some(i - 1) } else { None };
+            let right = if x + 1 < w { Some(i + 1) } else { None };
+            let up = if y > 0 { Some(i - w) } else { None };
+            let down = if y + 1 < h { Some(i + w) } else { None };
+            if [left, right, up, down].iter().flatten().any(|&j| !valid[j]) {
                 out[i] = true;
                 continue;
             }
             let d = gt[i] as f64;
-            let lap: f64 = nb.iter().map(|&j| gt[j] as f64).sum::<f64>() - 4.0 * d;
+            let mut lap = 0f64;
+            for (a, b) in [(left, right), (up, down)] {
+                if let (Some(a), Some(b)) = (a, b) {
+                    lap += gt[a] as f64 + gt[b] as f64 - 2.0 * d;
+                }
+            }
             out[i] = lap.abs() > edge_threshold as f64;
         }
     }
