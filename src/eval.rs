@@ -44,7 +44,10 @@ impl Thresholds {
     /// The defaults for a depth range.
     pub fn for_range(depth_min: f32, depth_max: f32) -> Thresholds {
         let r = (depth_max - depth_min).abs();
-        Thresholds { threshold: DEFAULT_THRESHOLD_FRACTION * r, edge_threshold: DEFAULT_EDGE_FRACTION * r }
+        Thresholds {
+            threshold: DEFAULT_THRESHOLD_FRACTION * r,
+            edge_threshold: DEFAULT_EDGE_FRACTION * r,
+        }
     }
 }
 
@@ -92,13 +95,19 @@ impl DepthMetrics {
         ratio(self.boundary_abs_err_sum, self.boundary_predicted)
     }
     pub fn smooth_mae(&self) -> f64 {
-        ratio(self.abs_err_sum - self.boundary_abs_err_sum, self.predicted - self.boundary_predicted)
+        ratio(
+            self.abs_err_sum - self.boundary_abs_err_sum,
+            self.predicted - self.boundary_predicted,
+        )
     }
     pub fn boundary_ratio_above(&self) -> f64 {
         ratio(self.boundary_above as f64, self.boundary_predicted)
     }
     pub fn smooth_ratio_above(&self) -> f64 {
-        ratio((self.above - self.boundary_above) as f64, self.predicted - self.boundary_predicted)
+        ratio(
+            (self.above - self.boundary_above) as f64,
+            self.predicted - self.boundary_predicted,
+        )
     }
     /// Share of valid pixels with a prediction.
     pub fn coverage(&self) -> f64 {
@@ -112,11 +121,20 @@ impl DepthMetrics {
 
 /// A GT pixel is valid when its mask is set (if a mask is given) and its depth is finite and > 0.
 pub fn valid_pixels(gt: &[f32], mask: Option<&[bool]>) -> Vec<bool> {
-    gt.iter().enumerate().map(|(i, &d)| d.is_finite() && d > 0.0 && mask.is_none_or(|m| m[i])).collect()
+    gt.iter()
+        .enumerate()
+        .map(|(i, &d)| d.is_finite() && d > 0.0 && mask.is_none_or(|m| m[i]))
+        .collect()
 }
 
 /// The boundary region of a `w`×`h` GT map (see the module docs).
-pub fn boundary_mask(gt: &[f32], valid: &[bool], w: usize, h: usize, edge_threshold: f32) -> Vec<bool> {
+pub fn boundary_mask(
+    gt: &[f32],
+    valid: &[bool],
+    w: usize,
+    h: usize,
+    edge_threshold: f32,
+) -> Vec<bool> {
     assert_eq!(gt.len(), w * h);
     assert_eq!(valid.len(), w * h);
     let mut out = vec![false; w * h];
@@ -148,7 +166,14 @@ pub fn boundary_mask(gt: &[f32], valid: &[bool], w: usize, h: usize, edge_thresh
 }
 
 /// Metrics of one predicted map against GT (all maps `w`×`h`, row-major).
-pub fn evaluate_depth(pred: &[f32], gt: &[f32], mask: Option<&[bool]>, w: usize, h: usize, t: &Thresholds) -> DepthMetrics {
+pub fn evaluate_depth(
+    pred: &[f32],
+    gt: &[f32],
+    mask: Option<&[bool]>,
+    w: usize,
+    h: usize,
+    t: &Thresholds,
+) -> DepthMetrics {
     assert_eq!(pred.len(), w * h, "prediction size");
     let valid = valid_pixels(gt, mask);
     let edge = boundary_mask(gt, &valid, w, h, t.edge_threshold);
@@ -203,9 +228,15 @@ pub struct EvalReport {
 
 /// Reads a mask PNG (non-zero = valid).
 pub fn read_mask(path: &Path) -> Result<(usize, usize, Vec<bool>)> {
-    let img = ::image::open(path).map_err(|e| Error::format(path, None, format!("cannot read mask: {e}")))?.to_luma8();
+    let img = ::image::open(path)
+        .map_err(|e| Error::format(path, None, format!("cannot read mask: {e}")))?
+        .to_luma8();
     let (w, h) = img.dimensions();
-    Ok((w as usize, h as usize, img.as_raw().iter().map(|&v| v != 0).collect()))
+    Ok((
+        w as usize,
+        h as usize,
+        img.as_raw().iter().map(|&v| v != 0).collect(),
+    ))
 }
 
 fn gt_ids(scene: &Path) -> Result<Vec<u32>> {
@@ -223,7 +254,10 @@ fn gt_ids(scene: &Path) -> Result<Vec<u32>> {
     }
     ids.sort_unstable();
     if ids.is_empty() {
-        return Err(Error::Invalid(format!("{}: no depth_gt/{{id:08}}.pfm files", scene.display())));
+        return Err(Error::Invalid(format!(
+            "{}: no depth_gt/{{id:08}}.pfm files",
+            scene.display()
+        )));
     }
     Ok(ids)
 }
@@ -231,7 +265,11 @@ fn gt_ids(scene: &Path) -> Result<Vec<u32>> {
 /// Evaluates `PRED/depth_est/{id:08}.pfm` against `SCENE/depth_gt/{id:08}.pfm`
 /// (and `SCENE/mask/{id:08}.png` when present) for every GT view.
 pub fn evaluate_dirs(pred: &Path, scene: &Path, opts: &EvalOptions) -> Result<EvalReport> {
-    let mut report = EvalReport { views: vec![], total: DepthMetrics::default(), missing: vec![] };
+    let mut report = EvalReport {
+        views: vec![],
+        total: DepthMetrics::default(),
+        missing: vec![],
+    };
     for id in gt_ids(scene)? {
         let stem = format!("{id:08}");
         let pred_path = pred.join("depth_est").join(format!("{stem}.pfm"));
@@ -243,13 +281,24 @@ pub fn evaluate_dirs(pred: &Path, scene: &Path, opts: &EvalOptions) -> Result<Ev
         let (w, h, gt) = read_pfm(&gt_path)?;
         let (pw, ph, pd) = read_pfm(&pred_path)?;
         if (pw, ph) != (w, h) {
-            return Err(Error::format(&pred_path, None, format!("prediction is {pw}x{ph}, ground truth {} is {w}x{h}", gt_path.display())));
+            return Err(Error::format(
+                &pred_path,
+                None,
+                format!(
+                    "prediction is {pw}x{ph}, ground truth {} is {w}x{h}",
+                    gt_path.display()
+                ),
+            ));
         }
         let mask_path: PathBuf = scene.join("mask").join(format!("{stem}.png"));
         let mask = if mask_path.is_file() {
             let (mw, mh, m) = read_mask(&mask_path)?;
             if (mw, mh) != (w, h) {
-                return Err(Error::format(&mask_path, None, format!("mask is {mw}x{mh}, depth {w}x{h}")));
+                return Err(Error::format(
+                    &mask_path,
+                    None,
+                    format!("mask is {mw}x{mh}, depth {w}x{h}"),
+                ));
             }
             Some(m)
         } else {
@@ -257,23 +306,44 @@ pub fn evaluate_dirs(pred: &Path, scene: &Path, opts: &EvalOptions) -> Result<Ev
         };
         let cam = read_cam_file(&scene.join("cams").join(format!("{stem}_cam.txt")))?;
         let d = Thresholds::for_range(cam.depth_min, cam.depth_max);
-        let t = Thresholds { threshold: opts.threshold.unwrap_or(d.threshold), edge_threshold: opts.edge_threshold.unwrap_or(d.edge_threshold) };
+        let t = Thresholds {
+            threshold: opts.threshold.unwrap_or(d.threshold),
+            edge_threshold: opts.edge_threshold.unwrap_or(d.edge_threshold),
+        };
         let metrics = evaluate_depth(&pd, &gt, mask.as_deref(), w, h, &t);
         report.total.merge(&metrics);
-        report.views.push(ViewReport { id, thresholds: t, depth_min: cam.depth_min, depth_max: cam.depth_max, metrics });
+        report.views.push(ViewReport {
+            id,
+            thresholds: t,
+            depth_min: cam.depth_min,
+            depth_max: cam.depth_max,
+            metrics,
+        });
     }
     if report.views.is_empty() {
-        return Err(Error::Invalid(format!("no prediction in {}/depth_est matches a ground-truth view of {}", pred.display(), scene.display())));
+        return Err(Error::Invalid(format!(
+            "no prediction in {}/depth_est matches a ground-truth view of {}",
+            pred.display(),
+            scene.display()
+        )));
     }
     Ok(report)
 }
 
 fn pct(x: f64) -> String {
-    if x.is_nan() { "-".into() } else { format!("{:.2}", 100.0 * x) }
+    if x.is_nan() {
+        "-".into()
+    } else {
+        format!("{:.2}", 100.0 * x)
+    }
 }
 
 fn num(x: f64) -> String {
-    if x.is_nan() { "-".into() } else { format!("{x:.4}") }
+    if x.is_nan() {
+        "-".into()
+    } else {
+        format!("{x:.4}")
+    }
 }
 
 impl EvalReport {
@@ -281,7 +351,9 @@ impl EvalReport {
     pub fn table(&self) -> String {
         let mut s = String::new();
         let row = |s: &mut String, name: &str, m: &DepthMetrics, t: Option<&Thresholds>| {
-            let th = t.map(|t| format!("{:>8.4} {:>8.4}", t.threshold, t.edge_threshold)).unwrap_or_else(|| format!("{:>8} {:>8}", "", ""));
+            let th = t
+                .map(|t| format!("{:>8.4} {:>8.4}", t.threshold, t.edge_threshold))
+                .unwrap_or_else(|| format!("{:>8} {:>8}", "", ""));
             writeln!(
                 s,
                 "{name:>6} {th} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}",
@@ -306,7 +378,12 @@ impl EvalReport {
         }
         row(&mut s, "total", &self.total, None);
         if !self.missing.is_empty() {
-            writeln!(s, "no prediction for views {:?} (not in the total)", self.missing).unwrap();
+            writeln!(
+                s,
+                "no prediction for views {:?} (not in the total)",
+                self.missing
+            )
+            .unwrap();
         }
         s
     }
@@ -314,13 +391,26 @@ impl EvalReport {
     /// The report as JSON.
     pub fn json(&self) -> String {
         fn f(x: f64) -> String {
-            if x.is_finite() { format!("{x}") } else { "null".into() }
+            if x.is_finite() {
+                format!("{x}")
+            } else {
+                "null".into()
+            }
         }
         fn m(x: &DepthMetrics) -> String {
             format!(
                 "{{\"mae\": {}, \"ratio_above_threshold\": {}, \"mae_boundary\": {}, \"mae_smooth\": {}, \"ratio_above_threshold_boundary\": {}, \"ratio_above_threshold_smooth\": {}, \"coverage\": {}, \"boundary_share\": {}, \"valid_pixels\": {}, \"predicted_pixels\": {}, \"boundary_pixels\": {}}}",
-                f(x.mae()), f(x.ratio_above()), f(x.boundary_mae()), f(x.smooth_mae()), f(x.boundary_ratio_above()), f(x.smooth_ratio_above()),
-                f(x.coverage()), f(x.boundary_share()), x.valid, x.predicted, x.boundary_valid
+                f(x.mae()),
+                f(x.ratio_above()),
+                f(x.boundary_mae()),
+                f(x.smooth_mae()),
+                f(x.boundary_ratio_above()),
+                f(x.smooth_ratio_above()),
+                f(x.coverage()),
+                f(x.boundary_share()),
+                x.valid,
+                x.predicted,
+                x.boundary_valid
             )
         }
         let views: Vec<String> = self
@@ -335,7 +425,11 @@ impl EvalReport {
             .collect();
         format!(
             "{{\n  \"threshold_fraction_default\": {},\n  \"edge_threshold_fraction_default\": {},\n  \"views\": [\n{}\n  ],\n  \"total\": {},\n  \"missing\": {:?}\n}}\n",
-            DEFAULT_THRESHOLD_FRACTION, DEFAULT_EDGE_FRACTION, views.join(",\n"), m(&self.total), self.missing
+            DEFAULT_THRESHOLD_FRACTION,
+            DEFAULT_EDGE_FRACTION,
+            views.join(",\n"),
+            m(&self.total),
+            self.missing
         )
     }
 }

@@ -4,14 +4,20 @@
 
 mod common;
 
-use ddlmvs::io::camera::{read_cam_file, Camera};
+use ddlmvs::io::camera::{Camera, read_cam_file};
 use ddlmvs::io::pfm::read_pfm;
 use ddlmvs::synth::cpu::render_view_cpu;
 use ddlmvs::synth::scene::{self, BOX, CYLINDER, RECT, SPHERE};
-use ddlmvs::synth::{render_scene, render_view, SynthParams, SynthScene};
+use ddlmvs::synth::{SynthParams, SynthScene, render_scene, render_view};
 
 fn params(seed: u64, views: usize, w: usize, h: usize, lighting: bool) -> SynthParams {
-    SynthParams { seed, views, width: w, height: h, lighting_changes: lighting }
+    SynthParams {
+        seed,
+        views,
+        width: w,
+        height: h,
+        lighting_changes: lighting,
+    }
 }
 
 #[test]
@@ -19,7 +25,8 @@ fn gpu_kernel_matches_cpu_twin() {
     let gpu = common::gpu();
     let (w, h) = (160, 120);
     let mut worst_depth = 0f32;
-    let (mut n, mut id_diff, mut depth_bad, mut colour_bad, mut colour_max) = (0usize, 0usize, 0usize, 0usize, 0i32);
+    let (mut n, mut id_diff, mut depth_bad, mut colour_bad, mut colour_max) =
+        (0usize, 0usize, 0usize, 0usize, 0i32);
     for (seed, lighting) in [(11u64, false), (12, true)] {
         let desc = scene::generate(seed);
         let rig = scene::cameras(&desc, 3, w, h, lighting, seed);
@@ -38,7 +45,10 @@ fn gpu_kernel_matches_cpu_twin() {
                 let rel = (depth[i] - cdepth[i]).abs() / cdepth[i];
                 worst_depth = worst_depth.max(rel);
                 depth_bad += (rel > 1e-5) as usize;
-                let dc = (0..3).map(|c| (rgb[i * 3 + c] as i32 - crgb[i * 3 + c] as i32).abs()).max().unwrap();
+                let dc = (0..3)
+                    .map(|c| (rgb[i * 3 + c] as i32 - crgb[i * 3 + c] as i32).abs())
+                    .max()
+                    .unwrap();
                 colour_max = colour_max.max(dc);
                 colour_bad += (dc > 1) as usize;
             }
@@ -65,9 +75,23 @@ fn same_seed_same_bytes_different_seed_different_scene() {
     let c = render_scene(&gpu, &params(6, 2, 96, 72, true)).unwrap();
     assert_eq!(scene::generate(5), scene::generate(5));
     assert!(a == b, "same seed, different render");
-    let differ = a.images[0].iter().zip(&c.images[0]).filter(|(x, y)| x != y).count() as f64 / a.images[0].len() as f64;
-    let depth_differ = a.depths[0].iter().zip(&c.depths[0]).filter(|(x, y)| x != y).count() as f64 / a.depths[0].len() as f64;
-    println!("same seed: identical images, depths, masks, cameras; seed 5 vs 6: {:.1} % of colour bytes and {:.1} % of depths differ (need > 50 % and > 20 %: wall and floor stay)", 100.0 * differ, 100.0 * depth_differ);
+    let differ = a.images[0]
+        .iter()
+        .zip(&c.images[0])
+        .filter(|(x, y)| x != y)
+        .count() as f64
+        / a.images[0].len() as f64;
+    let depth_differ = a.depths[0]
+        .iter()
+        .zip(&c.depths[0])
+        .filter(|(x, y)| x != y)
+        .count() as f64
+        / a.depths[0].len() as f64;
+    println!(
+        "same seed: identical images, depths, masks, cameras; seed 5 vs 6: {:.1} % of colour bytes and {:.1} % of depths differ (need > 50 % and > 20 %: wall and floor stay)",
+        100.0 * differ,
+        100.0 * depth_differ
+    );
     assert!(differ > 0.5 && depth_differ > 0.2);
     assert_ne!(scene::generate(5), scene::generate(6));
 }
@@ -75,16 +99,29 @@ fn same_seed_same_bytes_different_seed_different_scene() {
 /// Back-projects pixel (x, y) at depth z of camera `c` to world coordinates (f64).
 fn backproject(c: &Camera, x: f64, y: f64, z: f64) -> [f64; 3] {
     let k = &c.intrinsic;
-    let xc = [z * (x - k[0][2] as f64) / k[0][0] as f64, z * (y - k[1][2] as f64) / k[1][1] as f64, z];
+    let xc = [
+        z * (x - k[0][2] as f64) / k[0][0] as f64,
+        z * (y - k[1][2] as f64) / k[1][1] as f64,
+        z,
+    ];
     let e = &c.extrinsic;
-    [0, 1, 2].map(|j| (0..3).map(|r| e[r][j] as f64 * (xc[r] - e[r][3] as f64)).sum())
+    [0, 1, 2].map(|j| {
+        (0..3)
+            .map(|r| e[r][j] as f64 * (xc[r] - e[r][3] as f64))
+            .sum()
+    })
 }
 
 fn project(c: &Camera, p: [f64; 3]) -> (f64, f64, f64) {
     let e = &c.extrinsic;
-    let xc: [f64; 3] = [0, 1, 2].map(|r| (0..3).map(|j| e[r][j] as f64 * p[j]).sum::<f64>() + e[r][3] as f64);
+    let xc: [f64; 3] =
+        [0, 1, 2].map(|r| (0..3).map(|j| e[r][j] as f64 * p[j]).sum::<f64>() + e[r][3] as f64);
     let k = &c.intrinsic;
-    (k[0][0] as f64 * xc[0] / xc[2] + k[0][2] as f64, k[1][1] as f64 * xc[1] / xc[2] + k[1][2] as f64, xc[2])
+    (
+        k[0][0] as f64 * xc[0] / xc[2] + k[0][2] as f64,
+        k[1][1] as f64 * xc[1] / xc[2] + k[1][2] as f64,
+        xc[2],
+    )
 }
 
 /// Distance of world point `p` from the surface of primitive `pr`, relative to its distance to the camera.
@@ -97,12 +134,18 @@ fn surface_distance(pr: &scene::Primitive, p: [f64; 3]) -> f64 {
         RECT => d(pr.axes[2]).abs(),
         BOX => {
             // on the surface: inside all slabs, on one of them
-            let l = [d(pr.axes[0]).abs() - s[0], d(pr.axes[1]).abs() - s[1], d(pr.axes[2]).abs() - s[2]];
+            let l = [
+                d(pr.axes[0]).abs() - s[0],
+                d(pr.axes[1]).abs() - s[1],
+                d(pr.axes[2]).abs() - s[2],
+            ];
             l.iter().cloned().fold(f64::MIN, f64::max).abs()
         }
         CYLINDER => {
             let a = d(pr.axes[0]);
-            let radial = ((q[0] * q[0] + q[1] * q[1] + q[2] * q[2]) - a * a).max(0.0).sqrt();
+            let radial = ((q[0] * q[0] + q[1] * q[1] + q[2] * q[2]) - a * a)
+                .max(0.0)
+                .sqrt();
             ((radial - s[0]).abs()).min((a.abs() - s[1]).abs())
         }
         _ => f64::INFINITY,
@@ -134,7 +177,10 @@ fn depth_is_exact_backprojection_onto_the_surfaces() {
         }
     }
     let share = ok as f64 / n as f64;
-    println!("back-projected GT points on their analytic surface within 1e-5 of depth: {:.4} % of {n} (tol ≥ 99.9 %), worst {worst:.2e}", 100.0 * share);
+    println!(
+        "back-projected GT points on their analytic surface within 1e-5 of depth: {:.4} % of {n} (tol ≥ 99.9 %), worst {worst:.2e}",
+        100.0 * share
+    );
     assert!(share >= 0.999);
 }
 
@@ -167,12 +213,23 @@ fn reproject(s: &SynthScene, i: usize, j: usize, r: &mut Reproj) {
             }
             let (x0, y0) = (u.floor() as usize, v.floor() as usize);
             let (fx, fy) = (u - x0 as f64, v - y0 as f64);
-            let taps = [(x0, y0, (1.0 - fx) * (1.0 - fy)), (x0 + 1, y0, fx * (1.0 - fy)), (x0, y0 + 1, (1.0 - fx) * fy), (x0 + 1, y0 + 1, fx * fy)];
-            if taps.iter().any(|&(tx, ty, _)| s.prim_ids[j][ty * w + tx] != id) {
+            let taps = [
+                (x0, y0, (1.0 - fx) * (1.0 - fy)),
+                (x0 + 1, y0, fx * (1.0 - fy)),
+                (x0, y0 + 1, (1.0 - fx) * fy),
+                (x0 + 1, y0 + 1, fx * fy),
+            ];
+            if taps
+                .iter()
+                .any(|&(tx, ty, _)| s.prim_ids[j][ty * w + tx] != id)
+            {
                 continue;
             }
             // inverse depth is affine in pixel coordinates on a plane: bilinear interpolation is exact there
-            let inv: f64 = taps.iter().map(|&(tx, ty, wt)| wt / s.depths[j][ty * w + tx] as f64).sum();
+            let inv: f64 = taps
+                .iter()
+                .map(|&(tx, ty, wt)| wt / s.depths[j][ty * w + tx] as f64)
+                .sum();
             let dj = 1.0 / inv;
             let rel = (dj - zj).abs() / zj;
             if rel > 1e-2 {
@@ -187,7 +244,10 @@ fn reproject(s: &SynthScene, i: usize, j: usize, r: &mut Reproj) {
                 r.planar_ok += (rel < 1e-4) as usize;
             }
             for c in 0..3 {
-                let cj: f64 = taps.iter().map(|&(tx, ty, wt)| wt * s.images[j][(ty * w + tx) * 3 + c] as f64).sum();
+                let cj: f64 = taps
+                    .iter()
+                    .map(|&(tx, ty, wt)| wt * s.images[j][(ty * w + tx) * 3 + c] as f64)
+                    .sum();
                 r.colour_abs_sum += (cj - s.images[i][a * 3 + c] as f64).abs();
                 r.colour_n += 1;
             }
@@ -201,7 +261,15 @@ fn reprojection_between_views_is_exact() {
     let mut colour_means = Vec::new();
     for lighting in [false, true] {
         let s = render_scene(&gpu, &params(21, 3, 320, 240, lighting)).unwrap();
-        let mut r = Reproj { pairs: 0, depth_ok: 0, depth_ok_1e3: 0, planar: 0, planar_ok: 0, colour_abs_sum: 0.0, colour_n: 0 };
+        let mut r = Reproj {
+            pairs: 0,
+            depth_ok: 0,
+            depth_ok_1e3: 0,
+            planar: 0,
+            planar_ok: 0,
+            colour_abs_sum: 0.0,
+            colour_n: 0,
+        };
         for (i, j) in [(0, 1), (1, 0), (1, 2), (0, 2)] {
             reproject(&s, i, j, &mut r);
         }
@@ -221,7 +289,10 @@ fn reprojection_between_views_is_exact() {
         assert!(planar >= 0.99);
         assert!(loose >= 0.99);
     }
-    println!("mean |colour difference| constant lighting {:.2} (tol ≤ 6 levels), with lighting changes {:.2} (must be larger)", colour_means[0], colour_means[1]);
+    println!(
+        "mean |colour difference| constant lighting {:.2} (tol ≤ 6 levels), with lighting changes {:.2} (must be larger)",
+        colour_means[0], colour_means[1]
+    );
     assert!(colour_means[0] <= 6.0);
     assert!(colour_means[1] > colour_means[0]);
 }
@@ -239,12 +310,25 @@ fn written_scene_round_trips() {
         let (w, h, d) = read_pfm(&dir.join("depth_gt").join(format!("{v:08}.pfm"))).unwrap();
         assert_eq!((w, h), (64, 48));
         assert_eq!(d, s.depths[v]);
-        let (mw, mh, m) = ddlmvs::eval::read_mask(&dir.join("mask").join(format!("{v:08}.png"))).unwrap();
+        let (mw, mh, m) =
+            ddlmvs::eval::read_mask(&dir.join("mask").join(format!("{v:08}.png"))).unwrap();
         assert_eq!((mw, mh), (64, 48));
         assert_eq!(m, s.masks[v]);
-        let valid: Vec<f32> = d.iter().zip(&m).filter(|(_, m)| **m).map(|(d, _)| *d).collect();
-        let (lo, hi) = valid.iter().fold((f32::INFINITY, 0f32), |(l, h), &v| (l.min(v), h.max(v)));
-        assert!(cam.depth_min < lo && cam.depth_max > hi, "depth bounds {}..{} do not enclose {lo}..{hi}", cam.depth_min, cam.depth_max);
+        let valid: Vec<f32> = d
+            .iter()
+            .zip(&m)
+            .filter(|(_, m)| **m)
+            .map(|(d, _)| *d)
+            .collect();
+        let (lo, hi) = valid
+            .iter()
+            .fold((f32::INFINITY, 0f32), |(l, h), &v| (l.min(v), h.max(v)));
+        assert!(
+            cam.depth_min < lo && cam.depth_max > hi,
+            "depth bounds {}..{} do not enclose {lo}..{hi}",
+            cam.depth_min,
+            cam.depth_max
+        );
     }
     let scene = ddlmvs::io::scene::Scene::open(&dir).unwrap();
     assert_eq!(scene.views.len(), 4);
@@ -254,6 +338,8 @@ fn written_scene_round_trips() {
     }
     let (img, _) = scene.load_image(0, None).unwrap();
     assert_eq!(img.data, s.images[0]);
-    println!("cam.txt (exact f32), depth_gt PFM, mask PNG, images and pair.txt (3 sources each) round-trip; Scene::open reads the folder");
+    println!(
+        "cam.txt (exact f32), depth_gt PFM, mask PNG, images and pair.txt (3 sources each) round-trip; Scene::open reads the folder"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }

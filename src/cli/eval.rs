@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use crate::error::{Error, Result};
-use crate::eval::{evaluate_dirs, EvalOptions, DEFAULT_EDGE_FRACTION, DEFAULT_THRESHOLD_FRACTION};
+use crate::eval::{DEFAULT_EDGE_FRACTION, DEFAULT_THRESHOLD_FRACTION, EvalOptions, evaluate_dirs};
 
 #[derive(clap::Args, Debug)]
 pub struct EvalArgs {
@@ -23,17 +23,33 @@ pub struct EvalArgs {
 }
 
 pub fn run(a: &EvalArgs) -> Result<()> {
-    let opts = EvalOptions { threshold: a.threshold, edge_threshold: a.edge_threshold };
+    let opts = EvalOptions {
+        threshold: a.threshold,
+        edge_threshold: a.edge_threshold,
+    };
     let report = evaluate_dirs(&a.pred, &a.scene, &opts)?;
     println!(
         "T (error threshold): {}; E (boundary: |4-neighbour Laplacian of GT| > E, or an invalid neighbour): {}",
-        a.threshold.map(|t| format!("{t} (given)")).unwrap_or(format!("{} % of the view's depth range (default)", 100.0 * DEFAULT_THRESHOLD_FRACTION)),
-        a.edge_threshold.map(|t| format!("{t} (given)")).unwrap_or(format!("{} % of the view's depth range (default)", 100.0 * DEFAULT_EDGE_FRACTION)),
+        a.threshold
+            .map(|t| format!("{t} (given)"))
+            .unwrap_or(format!(
+                "{} % of the view's depth range (default)",
+                100.0 * DEFAULT_THRESHOLD_FRACTION
+            )),
+        a.edge_threshold
+            .map(|t| format!("{t} (given)"))
+            .unwrap_or(format!(
+                "{} % of the view's depth range (default)",
+                100.0 * DEFAULT_EDGE_FRACTION
+            )),
     );
-    println!("MAE and >T over valid GT pixels with a prediction; bd = boundary region, sm = smooth rest; total pools pixels of all views");
+    println!(
+        "MAE and >T over valid GT pixels with a prediction; bd = boundary region, sm = smooth rest; total pools pixels of all views"
+    );
     print!("{}", report.table());
     if let Some(p) = &a.json {
-        crate::io::atomic::write_atomic(p, report.json().as_bytes()).map_err(|e| Error::Invalid(format!("writing {}: {e}", p.display())))?;
+        crate::io::atomic::write_atomic(p, report.json().as_bytes())
+            .map_err(|e| Error::Invalid(format!("writing {}: {e}", p.display())))?;
         println!("JSON written to {}", p.display());
     }
     Ok(())

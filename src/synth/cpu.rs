@@ -2,7 +2,7 @@
 //! again in Rust f32, operation for operation. Used to test the GPU kernel
 //! (GPU drivers may fuse multiply-adds, so agreement is to rounding, not bits).
 
-use super::scene::{Primitive, SceneDesc, SynthCamera, BOX, CYLINDER, RECT, SPHERE};
+use super::scene::{BOX, CYLINDER, Primitive, RECT, SPHERE, SceneDesc, SynthCamera};
 
 const BIG: f32 = 1e30;
 const TMIN: f32 = 1e-3;
@@ -146,7 +146,10 @@ fn pcg(v: u32) -> u32 {
 }
 
 fn lattice(x: i32, y: i32, z: i32, salt: u32) -> f32 {
-    let h = pcg(((x as u32).wrapping_mul(73856093)) ^ ((y as u32).wrapping_mul(19349663)) ^ ((z as u32).wrapping_mul(83492791)) ^ salt);
+    let h = pcg(((x as u32).wrapping_mul(73856093))
+        ^ ((y as u32).wrapping_mul(19349663))
+        ^ ((z as u32).wrapping_mul(83492791))
+        ^ salt);
     (h >> 8) as f32 / 16777216.0
 }
 
@@ -161,9 +164,21 @@ pub fn noise(p: V, salt: u32) -> f32 {
     let (ix, iy, iz) = (fl[0] as i32, fl[1] as i32, fl[2] as i32);
     let (u, v, w) = (fade(f[0]), fade(f[1]), fade(f[2]));
     let x00 = lerp1(lattice(ix, iy, iz, salt), lattice(ix + 1, iy, iz, salt), u);
-    let x10 = lerp1(lattice(ix, iy + 1, iz, salt), lattice(ix + 1, iy + 1, iz, salt), u);
-    let x01 = lerp1(lattice(ix, iy, iz + 1, salt), lattice(ix + 1, iy, iz + 1, salt), u);
-    let x11 = lerp1(lattice(ix, iy + 1, iz + 1, salt), lattice(ix + 1, iy + 1, iz + 1, salt), u);
+    let x10 = lerp1(
+        lattice(ix, iy + 1, iz, salt),
+        lattice(ix + 1, iy + 1, iz, salt),
+        u,
+    );
+    let x01 = lerp1(
+        lattice(ix, iy, iz + 1, salt),
+        lattice(ix + 1, iy, iz + 1, salt),
+        u,
+    );
+    let x11 = lerp1(
+        lattice(ix, iy + 1, iz + 1, salt),
+        lattice(ix + 1, iy + 1, iz + 1, salt),
+        u,
+    );
     lerp1(lerp1(x00, x10, v), lerp1(x01, x11, v), w)
 }
 
@@ -191,7 +206,10 @@ pub fn albedo(i: u32, pr: &Primitive, p: V) -> V {
         }
         2 => {
             let g = mul(q, sc * 1.5);
-            let parity = ((g[0].floor() as i32).wrapping_add(g[1].floor() as i32).wrapping_add(g[2].floor() as i32)) & 1;
+            let parity = ((g[0].floor() as i32)
+                .wrapping_add(g[1].floor() as i32)
+                .wrapping_add(g[2].floor() as i32))
+                & 1;
             t = if parity == 1 { 0.9 } else { 0.1 };
             shade = 0.65 + 0.7 * fbm;
         }
@@ -249,7 +267,12 @@ pub fn shade_pixel(desc: &SceneDesc, cam: &SynthCamera, x: usize, y: usize) -> (
 }
 
 /// A whole view on the CPU: `(rgb HWC, primitive ids, depth)`.
-pub fn render_view_cpu(desc: &SceneDesc, cam: &SynthCamera, width: usize, height: usize) -> (Vec<u8>, Vec<u8>, Vec<f32>) {
+pub fn render_view_cpu(
+    desc: &SceneDesc,
+    cam: &SynthCamera,
+    width: usize,
+    height: usize,
+) -> (Vec<u8>, Vec<u8>, Vec<f32>) {
     let n = width * height;
     let (mut rgb, mut ids, mut depth) = (vec![0u8; n * 3], vec![0u8; n], vec![0f32; n]);
     for y in 0..height {
