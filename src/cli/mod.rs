@@ -2,9 +2,11 @@
 
 pub mod convert;
 pub mod devices;
+pub mod eval;
 pub mod fuse;
 pub mod infer;
 pub mod run;
+pub mod synth;
 
 use clap::{Parser, Subcommand};
 
@@ -29,6 +31,10 @@ pub enum Command {
     Fuse(fuse::FuseArgs),
     /// `infer` on every view, then `fuse` into OUT/fused.ply.
     Run(run::RunArgs),
+    /// Render a procedural multi-view scene with exact depth ground truth (MVSNet layout).
+    Synth(synth::SynthArgs),
+    /// Evaluate depth maps (depth_est/) against a scene's depth_gt/ and mask/.
+    Eval(eval::EvalArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -38,5 +44,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Devices(a) => devices::run(&a),
         Command::Fuse(a) => fuse::run(&a),
         Command::Run(a) => run::run(&a),
+        Command::Synth(a) => synth::run(&a),
+        Command::Eval(a) => eval::run(&a),
     }
 }

@@ -57,6 +57,7 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
     template!("pm_confidence", ["H" = U(6), "W" = U(8), "NH" = U(8)]),
     template!("fuse_reproject", ["H" = U(6), "W" = U(8), "SH" = U(5), "SW" = U(7), "FIRST" = B(true)]),
     template!("fuse_final", ["H" = U(6), "W" = U(8), "HAS_ACC" = B(true)]),
+    template!("synth_render", ["W" = U(32), "H" = U(24), "NPRIM" = U(20)]),
 ];
 
 #[derive(Clone, Copy, Debug, PartialEq)]

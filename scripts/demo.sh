@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# One command from a fresh clone to a fused point cloud: installs Mesa's
+# lavapipe when no Vulkan driver is present, builds, then runs `ddlmvs run`
+# (infer + fuse) on a scene (default: the bundled demo scene).
+#   bash scripts/demo.sh [SCENE] [OUT]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/env.sh
+ensure_lavapipe
+cargo build --release --locked
+SCENE="${1:-assets/demo}"
+OUT="${2:-out/$(basename "$SCENE")}"
+WEIGHTS="${WEIGHTS:-../shared/weights/patchmatchnet/params_000007.ckpt}"
+./target/release/ddlmvs run "$SCENE" --weights "$WEIGHTS" --out "$OUT"
+echo "depth maps: $OUT/depth_est, previews: $OUT/preview, point cloud: $OUT/fused.ply"
