@@ -2,6 +2,8 @@
 // (output exactly 2H x 2W), BatchNorm folded, optional ReLU. Planar CHW.
 // out[o, Y, X] = sum over taps with Y = 2*yi - 1 + ky, X = 2*xi - 1 + kx.
 // Weight block layout as in conv2d: [CIN][3][3][COB/4] vec4, bias, base channel.
+// One invocation per input pixel writes its 2x2 output quad; the body is
+// generated unrolled (src/gpu/unroll.rs, deconv2d_body).
 
 const CB4: u32 = COB / 4u;
 const NW: u32 = CIN * 9u * CB4;
@@ -12,50 +14,27 @@ const OW: u32 = 2u * W;
 @group(0) @binding(1) var<storage, read_write> dst: array<f32>;
 @group(0) @binding(2) var<uniform> wts: array<vec4<f32>, NW + CB4 + 1u>;
 
+fn store_out(oy: u32, ox: u32, c0: u32, v: vec4<f32>) {
+    let cbase = bitcast<u32>(wts[NW + CB4].x) + c0;
+    var r = v;
+    if (RELU) {
+        r = max(r, vec4<f32>(0.0));
+    }
+    for (var c = 0u; c < 4u; c++) {
+        let co = cbase + c;
+        if (co < COUT) {
+            dst[OUT_OFF + (co * OH + oy) * OW + ox] = r[c];
+        }
+    }
+}
+
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let id = linear_id(gid, nwg);
-    if (id >= OH * OW) {
+    if (id >= H * W) {
         return;
     }
-    let oy = i32(id / OW);
-    let ox = i32(id % OW);
-    var acc: array<vec4<f32>, CB4>;
-    for (var g = 0u; g < CB4; g++) {
-        acc[g] = wts[NW + g];
-    }
-    for (var ky = 0u; ky < 3u; ky++) {
-        let ty = oy + 1 - i32(ky);
-        if (ty < 0 || (ty & 1) != 0 || ty / 2 >= i32(H)) {
-            continue;
-        }
-        let yi = u32(ty / 2);
-        for (var kx = 0u; kx < 3u; kx++) {
-            let tx = ox + 1 - i32(kx);
-            if (tx < 0 || (tx & 1) != 0 || tx / 2 >= i32(W)) {
-                continue;
-            }
-            let xi = u32(tx / 2);
-            for (var ci = 0u; ci < CIN; ci++) {
-                let v = vec4<f32>(src[IN_OFF + (ci * H + yi) * W + xi]);
-                let wb = ((ci * 3u + ky) * 3u + kx) * CB4;
-                for (var g = 0u; g < CB4; g++) {
-                    acc[g] = fma(v, wts[wb + g], acc[g]);
-                }
-            }
-        }
-    }
-    let cbase = bitcast<u32>(wts[NW + CB4].x);
-    for (var g = 0u; g < CB4; g++) {
-        for (var c = 0u; c < 4u; c++) {
-            let co = cbase + g * 4u + c;
-            if (co < COUT) {
-                var val = acc[g][c];
-                if (RELU) {
-                    val = max(val, 0.0);
-                }
-                dst[OUT_OFF + (co * OH + u32(oy)) * OW + u32(ox)] = val;
-            }
-        }
-    }
+    let y = id / W;
+    let x = id % W;
+{{BODY}}
 }

@@ -88,3 +88,13 @@ fn transposed_conv_matches_cpu() {
     let c = random_conv(&mut rng, 64, 16, ConvKind::Transposed, false);
     check(&c, 5, 6, Layout::Chw, Layout::Chw, 13);
 }
+
+#[test]
+fn transposed_conv_wide_matches_cpu() {
+    // The DDL head's decoder shapes: 128 -> 64, 128 -> 32, 64 -> 16, odd sizes.
+    let mut rng = Rng::new(17);
+    for (cin, cout, h, w, seed) in [(128usize, 64usize, 3usize, 5usize, 18u64), (128, 32, 4, 3, 19), (64, 16, 6, 7, 20), (3, 5, 1, 1, 21)] {
+        let c = random_conv(&mut rng, cin, cout, ConvKind::Transposed, true);
+        check(&c, h, w, Layout::Chw, Layout::Chw, seed);
+    }
+}

@@ -55,6 +55,7 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
     template!("pm_similarity", ["H" = U(6), "W" = U(8), "G" = U(8), "NH" = U(32), "V" = U(4)], includes = &["mlp"]),
     template!("pm_score", ["H" = U(6), "W" = U(8), "NH" = U(32), "ED" = U(1), "SIGMA" = F(0.025), "INVERSE" = B(false)]),
     template!("pm_confidence", ["H" = U(6), "W" = U(8), "NH" = U(8)]),
+    template!("ddl_output", ["H" = U(8), "W" = U(8)]),
 ];
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -108,6 +109,7 @@ impl KernelSpec {
         }
         match self.name {
             "conv2d" => s.push_str(&t.source.replace("{{BODY}}", &super::unroll::conv2d_body(&self.consts))),
+            "deconv2d" => s.push_str(&t.source.replace("{{BODY}}", &super::unroll::deconv2d_body(&self.consts))),
             _ => s.push_str(t.source),
         }
         s

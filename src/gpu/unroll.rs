@@ -56,3 +56,56 @@ pub fn conv2d_body(consts: &[(&str, ConstValue)]) -> String {
     }
     b
 }
+
+/// The transposed-convolution body (k3, s2, p1, op1) in its sub-pixel form:
+/// each invocation owns input pixel (y, x) and writes the output quad
+/// (2y + a, 2x + b), a, b in {0, 1}. Row a = 0 takes tap ky = 1 from input
+/// row y; row a = 1 takes ky = 2 from row y and ky = 0 from row y + 1 (the
+/// same for columns), so every ci costs 4 loads and 9 x CB4 vec4 FMAs.
+pub fn deconv2d_body(consts: &[(&str, ConstValue)]) -> String {
+    let cb4 = get(consts, "COB") / 4;
+    // (output quad index, input neighbour (dy, dx), tap (ky, kx))
+    let mut taps: Vec<(u32, (u32, u32), (u32, u32))> = Vec::new();
+    for a in 0..2u32 {
+        for bb in 0..2u32 {
+            let rows: &[(u32, u32)] = if a == 0 { &[(0, 1)] } else { &[(0, 2), (1, 0)] };
+            let cols: &[(u32, u32)] = if bb == 0 { &[(0, 1)] } else { &[(0, 2), (1, 0)] };
+            for &(dy, ky) in rows {
+                for &(dx, kx) in cols {
+                    taps.push((a * 2 + bb, (dy, dx), (ky, kx)));
+                }
+            }
+        }
+    }
+    let mut b = String::new();
+    for q in 0..4 {
+        for g in 0..cb4 {
+            writeln!(b, "    var a{q}_{g} = wts[NW + {g}u];").unwrap();
+        }
+    }
+    writeln!(b, "    let hy = y + 1u < H;").unwrap();
+    writeln!(b, "    let hx = x + 1u < W;").unwrap();
+    writeln!(b, "    let i00 = IN_OFF + y * W + x;").unwrap();
+    writeln!(b, "    let i01 = select(i00, i00 + 1u, hx);").unwrap();
+    writeln!(b, "    let i10 = select(i00, i00 + W, hy);").unwrap();
+    writeln!(b, "    let i11 = select(i00, i00 + W + 1u, hx && hy);").unwrap();
+    writeln!(b, "    for (var ci = 0u; ci < CIN; ci++) {{").unwrap();
+    writeln!(b, "        let o = ci * H * W;").unwrap();
+    writeln!(b, "        let v00 = vec4<f32>(src[i00 + o]);").unwrap();
+    writeln!(b, "        let v01 = vec4<f32>(select(0.0, src[i01 + o], hx));").unwrap();
+    writeln!(b, "        let v10 = vec4<f32>(select(0.0, src[i10 + o], hy));").unwrap();
+    writeln!(b, "        let v11 = vec4<f32>(select(0.0, src[i11 + o], hx && hy));").unwrap();
+    writeln!(b, "        let wb = ci * 9u * CB4;").unwrap();
+    for (q, (dy, dx), (ky, kx)) in taps {
+        for g in 0..cb4 {
+            writeln!(b, "        a{q}_{g} = fma(v{dy}{dx}, wts[wb + {}u], a{q}_{g});", (ky * 3 + kx) * cb4 + g).unwrap();
+        }
+    }
+    writeln!(b, "    }}").unwrap();
+    for q in 0..4 {
+        for g in 0..cb4 {
+            writeln!(b, "    store_out(2u * y + {}u, 2u * x + {}u, {}u, a{q}_{g});", q / 2, q % 2, g * 4).unwrap();
+        }
+    }
+    b
+}

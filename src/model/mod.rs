@@ -1,6 +1,7 @@
 //! Model stages: FeatureNet, learned PatchMatch, refinement heads, and the
 //! network that strings them together for one reference view.
 
+pub mod ddl_head;
 pub mod featurenet;
 pub mod geometry;
 pub mod network;

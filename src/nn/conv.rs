@@ -223,6 +223,11 @@ impl<'a> View<'a> {
 impl GpuConv {
     /// Records the layer on an input of size h x w.
     pub fn record(&self, list: &mut CommandList, input: View, h: usize, w: usize, output: View) {
+        self.record_labeled(list, "conv", input, h, w, output)
+    }
+
+    /// As [`GpuConv::record`], with the timing label `label`.
+    pub fn record_labeled(&self, list: &mut CommandList, label: &'static str, input: View, h: usize, w: usize, output: View) {
         let l = &self.layer;
         let (oh, ow) = l.out_size(h, w);
         let spec = match l.kind {
@@ -258,13 +263,13 @@ impl GpuConv {
         };
         let invocations = match l.kind {
             ConvKind::Conv { .. } => ow.div_ceil(4) * oh,
-            ConvKind::Transposed => oh * ow,
+            ConvKind::Transposed => h * w,
         };
         let macs_per_block = l.macs(h, w) / self.nblocks as u64;
         for b in 0..self.nblocks {
             let weights = Binding { buffer: self.buffer.clone(), offset: b as u64 * self.stride_bytes, size: Some(self.block_bytes) };
             list.push(
-                "conv",
+                label,
                 spec.clone(),
                 vec![(&input.tensor.buffer).into(), (&output.tensor.buffer).into(), weights],
                 invocations,

@@ -1,0 +1,192 @@
+//! DDL-MVS head (SPEC 4.2): output kernel and U-Net against their CPU twins,
+//! error reporting for bad head tensors, and parity with the reference.
+
+mod common;
+use common::{fixture, gpu, max_diff, share_within, Rng};
+use ddlmvs::gpu::CommandList;
+use ddlmvs::io::safetensors_io::load_weights;
+use ddlmvs::model::ddl_head::{output_cpu, record_output, DdlHead, DdlLayers, MixtureTensors};
+use ddlmvs::model::refinement::RefinementFront;
+use ddlmvs::model::Weights;
+use ddlmvs::HostTensor;
+
+/// Head tensor names and shapes (PyTorch layout), BatchNorm included.
+fn head_shapes() -> Vec<(String, Vec<usize>)> {
+    let mut v = Vec::new();
+    let p = "upsample_net";
+    let bn = |v: &mut Vec<(String, Vec<usize>)>, name: String, c: usize| {
+        for s in ["weight", "bias", "running_mean", "running_var"] {
+            v.push((format!("{name}.{s}"), vec![c]));
+        }
+    };
+    for (i, (ci, co, k)) in [(16, 16, 3), (16, 32, 5), (32, 32, 3), (32, 64, 5), (64, 64, 3), (64, 128, 5), (128, 128, 3)].into_iter().enumerate() {
+        v.push((format!("{p}.mlpconv{i}.conv.weight"), vec![co, ci, k, k]));
+        bn(&mut v, format!("{p}.mlpconv{i}.bn"), co);
+    }
+    for (d, b, ci, co) in [("mlpdeconv6", "bn64", 128, 64), ("mlpdeconv4", "bn32", 128, 32), ("mlpdeconv3", "bn16", 64, 16)] {
+        v.push((format!("{p}.{d}.weight"), vec![ci, co, 3, 3]));
+        bn(&mut v, format!("{p}.{b}"), co);
+    }
+    v.push((format!("{p}.mlpconvOut.weight"), vec![6, 32, 1, 1]));
+    v.push((format!("{p}.mlpconvOut.bias"), vec![6]));
+    v
+}
+
+fn random_head_weights(seed: u64) -> Weights {
+    let mut rng = Rng::new(seed);
+    Weights::from_pairs(head_shapes().into_iter().map(|(n, s)| {
+        let len: usize = s.iter().product();
+        let data = if n.ends_with("running_var") {
+            rng.vec(len, 0.5, 1.5)
+        } else if n.ends_with("bn.weight") || n.contains(".bn") && n.ends_with(".weight") {
+            rng.vec(len, 0.8, 1.2)
+        } else {
+            let fan: usize = s[1..].iter().product::<usize>().max(1);
+            let a = (3.0 / fan as f32).sqrt();
+            rng.vec(len, -a, a)
+        };
+        (n, HostTensor::new(s, data))
+    }))
+}
+
+#[test]
+fn output_kernel_matches_cpu() {
+    let g = gpu();
+    let (h, w) = (14usize, 18usize);
+    let mut rng = Rng::new(31);
+    let mut z = rng.vec(6 * h * w, -4.0, 4.0);
+    // saturate a few logits to exercise the clamp and tanh for large |x|
+    for i in (0..z.len()).step_by(37) {
+        z[i] = if i % 2 == 0 { 60.0 } else { -60.0 };
+    }
+    let dn = rng.vec(h * w / 4, -0.2, 1.2);
+    let (dmin, r) = (450.0f32, 210.0f32);
+    let want = output_cpu(&z, &dn, h, w, dmin, r);
+    let zt = g.upload(&[6, h, w], &z);
+    let dt = g.upload(&[h / 2, w / 2], &dn);
+    let range = g.uniform(bytemuck::cast_slice(&[dmin, r, 0.0, 0.0]));
+    let out = MixtureTensors { depth: g.tensor(&[h, w]), mixture: g.tensor(&[6, h, w]), mode: g.tensor(&[h, w]) };
+    let mut list = CommandList::new();
+    record_output(&mut list, &range, &dt, &zt, &out);
+    g.run(&list).unwrap();
+    let depth = g.read(&out.depth).unwrap();
+    let mix = g.read(&out.mixture).unwrap();
+    let mode = g.read(&out.mode).unwrap();
+    let (da, dr) = max_diff(&depth, &want.depth);
+    let (ma, mr) = max_diff(&mix, &want.mixture);
+    let agree = share_within(&mode, &want.mode, 0.0);
+    println!("ddl_output {w}x{h}: max |gpu-cpu| depth {da:.3e} (rel {dr:.1e}), mixture {ma:.3e} (rel {mr:.1e}); tolerance 1e-6 relative to the largest value; mode agreement {agree:.4} (tolerance >= 0.995)");
+    assert!(dr <= 1e-6 && mr <= 1e-6);
+    assert!(mix.iter().all(|v| v.is_finite()));
+    assert!(agree >= 0.995);
+}
+
+#[test]
+fn unet_matches_cpu() {
+    let g = gpu();
+    let layers = DdlLayers::load(&random_head_weights(41)).unwrap();
+    let (h, w) = (16usize, 24usize);
+    let mut rng = Rng::new(42);
+    let cat = rng.vec(16 * h * w, 0.0, 1.0);
+    let want = layers.cpu(&cat, h, w);
+    let head = DdlHead::from_layers(&layers, &g);
+    let ct = g.upload(&[16, h, w], &cat);
+    let mut list = CommandList::new();
+    let z = head.record_unet(&g, &mut list, &ct);
+    g.run(&list).unwrap();
+    let got = g.read(&z).unwrap();
+    let (abs, rel) = max_diff(&got, &want);
+    println!("DDL U-Net {w}x{h}: max |gpu-cpu| = {abs:.3e} (rel {rel:.3e}), tolerance 1e-4 rel; {} MMAC", head.macs(h, w) as f64 / 1e6);
+    assert!(rel < 1e-4);
+}
+
+#[test]
+fn bad_head_tensors_are_named() {
+    let base = random_head_weights(5);
+    assert!(DdlLayers::load(&base).is_ok());
+    for name in ["upsample_net.mlpconv5.conv.weight", "upsample_net.bn32.running_var", "upsample_net.mlpconvOut.bias", "upsample_net.mlpdeconv4.weight"] {
+        let mut w = base.clone();
+        w.tensors.remove(name);
+        let e = DdlLayers::load(&w).unwrap_err().to_string();
+        println!("missing {name}: {e}");
+        assert!(e.contains(name) && e.contains("missing"), "{e}");
+        let mut w = base.clone();
+        let t = w.tensors.get_mut(name).unwrap();
+        t.shape.push(1);
+        let e = DdlLayers::load(&w).unwrap_err().to_string();
+        println!("mis-shaped {name}: {e}");
+        assert!(e.contains(name) && e.contains("shape"), "{e}");
+    }
+}
+
+fn tensor<'a>(sd: &'a ddlmvs::io::checkpoint::StateDict, name: &str) -> &'a HostTensor {
+    sd.get(name).unwrap_or_else(|| panic!("reference tensor {name} missing"))
+}
+
+#[test]
+fn head_matches_reference_seed23() {
+    let (Some(wp), Some(rp)) = (
+        fixture("reference/ddl/ddl_head_seed23.weights.safetensors"),
+        fixture("reference/ddl/ddl_head_seed23.temple_view00.safetensors"),
+    ) else {
+        return;
+    };
+    let g = gpu();
+    let weights = Weights::from_pairs(load_weights(&wp).unwrap().into_vec());
+    let r = load_weights(&rp).unwrap();
+    let front = RefinementFront::load(&weights, &g).unwrap();
+    let head = DdlHead::load(&weights, &g).unwrap();
+    let img = tensor(&r, "eval.input.image");
+    let d1 = tensor(&r, "eval.input.depth");
+    let (dmin, dmax) = (tensor(&r, "eval.input.depth_min").data[0], tensor(&r, "eval.input.depth_max").data[0]);
+    let range = dmax - dmin;
+    let it = g.upload(&img.shape, &img.data);
+    let dt = g.upload(&d1.shape, &d1.data);
+    let ru = g.uniform(bytemuck::cast_slice(&[dmin, range, 0.0, 0.0]));
+    let mut list = CommandList::new();
+    let fo = front.record(&g, &mut list, &it, &dt, &ru);
+    let out = head.record(&g, &mut list, &fo, &ru);
+    g.run(&list).unwrap();
+    let n = img.shape[1] * img.shape[2];
+    let depth = g.read(&out.depth).unwrap();
+    let mix = g.read(&out.mixture).unwrap();
+    let mode = g.read(&out.mode).unwrap();
+    let ch = |k: usize| &mix[k * n..(k + 1) * n];
+    check_maps("head", &depth, ch(0), ch(1), ch(2), ch(3), ch(4), ch(5), &mode, &|k| tensor(&r, &format!("eval.{k}")).data.clone(), range);
+}
+
+/// The tolerance rule of issue 3, printing every figure.
+#[allow(clippy::too_many_arguments)]
+fn check_maps(what: &str, depth: &[f32], mu0: &[f32], mu1: &[f32], s0: &[f32], s1: &[f32], pi0: &[f32], edge: &[f32], mode: &[f32], want: &dyn Fn(&str) -> Vec<f32>, range: f32) {
+    let tol = 1e-3 * range;
+    let mut fails = Vec::new();
+    for (k, got) in [("depth", depth), ("mu0", mu0), ("mu1", mu1)] {
+        let s = share_within(got, &want(k), tol);
+        let (a, _) = max_diff(got, &want(k));
+        println!("{what} {k}: {:.4} % of pixels within 0.1 % of the depth range ({tol:.4}); tolerance >= 99.5 %; max |diff| {a:.4}", 100.0 * s);
+        if s < 0.995 {
+            fails.push(k);
+        }
+    }
+    for (k, got) in [("sigma0", s0), ("sigma1", s1)] {
+        let (a, _) = max_diff(got, &want(k));
+        println!("{what} {k}: max |diff| / R = {:.3e} (metric sigma compared relative to R = {range}); tolerance 1e-3", a / range);
+        if a / range > 1e-3 {
+            fails.push(k);
+        }
+    }
+    for (k, got) in [("pi0", pi0), ("edge", edge)] {
+        let (a, _) = max_diff(got, &want(k));
+        println!("{what} {k}: max |diff| = {a:.3e}; tolerance 1e-3");
+        if a > 1e-3 {
+            fails.push(k);
+        }
+    }
+    let agree = share_within(mode, &want("mode_mask"), 0.0);
+    let m0 = mode.iter().filter(|v| **v > 0.5).count() as f64 / mode.len() as f64;
+    println!("{what} mode_mask: agreement {:.4} % (tolerance >= 99.5 %); mode 0 chosen on {:.2} % of pixels", 100.0 * agree, 100.0 * m0);
+    if agree < 0.995 {
+        fails.push("mode_mask");
+    }
+    assert!(fails.is_empty(), "{what}: out of tolerance: {fails:?}");
+}
