@@ -7,9 +7,10 @@ use std::sync::Arc;
 use crate::error::{Error, Result};
 use crate::gpu::{CommandList, Gpu, GpuTensor};
 use crate::io::camera::Camera;
+use crate::model::ddl_head::MIXTURE_CHANNELS;
 use crate::model::network::{PreparedView, ViewTensors};
 use crate::model::patchmatch::Jitter;
-use crate::model::{NetworkConfig, PatchmatchNet, Weights};
+use crate::model::{HeadKind, NetworkConfig, PatchmatchNet, Weights};
 use crate::nn::resize::{record_resize, Filter};
 use crate::tensor::HostTensor;
 
@@ -17,11 +18,18 @@ use crate::tensor::HostTensor;
 #[derive(Clone, Copy, Debug)]
 pub struct EngineConfig {
     pub network: NetworkConfig,
+    /// Refinement head; `None` picks it from the tensor names (DDL-MVS when
+    /// `upsample_net.mlpconv0.conv.weight` is present).
+    pub head: Option<HeadKind>,
+    /// Propagation at stage 3 iteration 1; `None` follows the head's model
+    /// (PatchmatchNet: on, DDL-MVS: off). Written into
+    /// `network.propagate_stage3_first` when the engine is made.
+    pub stage3_propagation: Option<bool>,
 }
 
 impl Default for EngineConfig {
     fn default() -> Self {
-        EngineConfig { network: NetworkConfig::default() }
+        EngineConfig { network: NetworkConfig::default(), head: None, stage3_propagation: None }
     }
 }
 
@@ -61,6 +69,39 @@ impl PreparedImage {
     }
 }
 
+/// The DDL-MVS head's mixture per pixel, each `[H, W]` at the input size
+/// (SPEC 4.2). Depth-like maps are metric (the cameras' units).
+#[derive(Clone, Debug)]
+pub struct MixtureMaps {
+    /// Mode centres `(up2(Dn) + mu_k) R + dmin`.
+    pub mu0: HostTensor,
+    pub mu1: HostTensor,
+    /// Laplacian scales, `clamp(sigmoid(.), 0.01, 1) R`.
+    pub sigma0: HostTensor,
+    pub sigma1: HostTensor,
+    /// Weight of mode 0 (alpha); mode 1 has `1 - pi0`.
+    pub pi0: HostTensor,
+    /// Depth-discontinuity probability.
+    pub edge: HostTensor,
+    /// 1 where mode 0 was chosen (`pi0 / sigma0 > pi1 / sigma1`), else 0.
+    pub mode_mask: HostTensor,
+}
+
+impl MixtureMaps {
+    /// The maps under the reference's names: mu0, mu1, sigma0, sigma1, pi0, edge, mode_mask.
+    pub fn named(&self) -> [(&'static str, &HostTensor); 7] {
+        [
+            ("mu0", &self.mu0),
+            ("mu1", &self.mu1),
+            ("sigma0", &self.sigma0),
+            ("sigma1", &self.sigma1),
+            ("pi0", &self.pi0),
+            ("edge", &self.edge),
+            ("mode_mask", &self.mode_mask),
+        ]
+    }
+}
+
 /// Results of one reference view, on the host.
 #[derive(Clone, Debug)]
 pub struct ViewResult {
@@ -68,6 +109,8 @@ pub struct ViewResult {
     pub depth: HostTensor,
     /// Photometric confidence `[H, W]`.
     pub confidence: HostTensor,
+    /// The DDL head's mixture and edge maps (`None` with PatchmatchNet's head).
+    pub mixture: Option<MixtureMaps>,
     /// Every intermediate under the reference names, when requested.
     pub tensors: Vec<(String, HostTensor)>,
     /// Peak device bytes allocated while this view ran (cached features included).
@@ -99,9 +142,15 @@ impl Engine {
         Self::with_gpu(Gpu::from_device(device, queue, "host device".into()), weights, config)
     }
 
-    pub fn with_gpu(gpu: Arc<Gpu>, weights: &Weights, config: EngineConfig) -> Result<Engine> {
-        let net = PatchmatchNet::load(weights, &gpu)?;
+    pub fn with_gpu(gpu: Arc<Gpu>, weights: &Weights, mut config: EngineConfig) -> Result<Engine> {
+        let net = PatchmatchNet::load_with_head(weights, &gpu, config.head)?;
+        config.network.propagate_stage3_first = config.stage3_propagation.unwrap_or(net.head_kind().propagate_stage3_first());
         Ok(Engine { gpu, net, config })
+    }
+
+    /// The refinement head in use.
+    pub fn head(&self) -> HeadKind {
+        self.net.head_kind()
     }
 
     /// Uploads an image, rounds its size to a multiple of 8 (bilinear, with
@@ -167,12 +216,44 @@ impl Engine {
             record_resize(&mut list, &out.confidence, 1, size, &c, (oh, ow), Filter::Nearest, false);
             (d, c)
         };
+        // Mixture: continuous maps bilinear, the mode mask nearest, as depth / confidence.
+        let mix_t = out.mixture.as_ref().map(|m| {
+            if (oh, ow) == size {
+                (m.mixture.clone(), m.mode.clone())
+            } else {
+                let x = g.tensor(&[6, oh, ow]);
+                record_resize(&mut list, &m.mixture, 6, size, &x, (oh, ow), Filter::Bilinear, false);
+                let md = g.tensor(&[oh, ow]);
+                record_resize(&mut list, &m.mode, 1, size, &md, (oh, ow), Filter::Nearest, false);
+                (x, md)
+            }
+        });
         g.submit(&list)?;
         let depth = HostTensor::new(vec![oh, ow], g.read(&depth_t)?);
         let confidence = HostTensor::new(vec![oh, ow], g.read(&conf_t)?);
+        let mixture = match mix_t {
+            Some((x, md)) => {
+                let all = g.read(&x)?;
+                let n = oh * ow;
+                let ch = |name: &str| {
+                    let k = MIXTURE_CHANNELS.iter().position(|c| *c == name).expect("mixture channel");
+                    HostTensor::new(vec![oh, ow], all[k * n..(k + 1) * n].to_vec())
+                };
+                Some(MixtureMaps {
+                    mu0: ch("mu0"),
+                    mu1: ch("mu1"),
+                    sigma0: ch("sigma0"),
+                    sigma1: ch("sigma1"),
+                    pi0: ch("pi0"),
+                    edge: ch("edge"),
+                    mode_mask: HostTensor::new(vec![oh, ow], g.read(&md)?),
+                })
+            }
+            None => None,
+        };
         let peak = g.peak_bytes();
         let tensors = if dump { self.download_intermediates(reference, &out)? } else { Vec::new() };
-        Ok(ViewResult { depth, confidence, tensors, peak_gpu_bytes: peak })
+        Ok(ViewResult { depth, confidence, mixture, tensors, peak_gpu_bytes: peak })
     }
 
     /// Convenience: prepares the images and runs one view.

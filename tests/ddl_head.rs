@@ -2,7 +2,7 @@
 //! error reporting for bad head tensors, and parity with the reference.
 
 mod common;
-use common::{fixture, gpu, max_diff, share_within, Rng};
+use common::{ddl_check, fixture, gpu, max_diff, share_within, Rng};
 use ddlmvs::gpu::CommandList;
 use ddlmvs::io::safetensors_io::load_weights;
 use ddlmvs::model::ddl_head::{output_cpu, record_output, DdlHead, DdlLayers, MixtureTensors};
@@ -152,41 +152,16 @@ fn head_matches_reference_seed23() {
     let mix = g.read(&out.mixture).unwrap();
     let mode = g.read(&out.mode).unwrap();
     let ch = |k: usize| &mix[k * n..(k + 1) * n];
-    check_maps("head", &depth, ch(0), ch(1), ch(2), ch(3), ch(4), ch(5), &mode, &|k| tensor(&r, &format!("eval.{k}")).data.clone(), range);
-}
-
-/// The tolerance rule of issue 3, printing every figure.
-#[allow(clippy::too_many_arguments)]
-fn check_maps(what: &str, depth: &[f32], mu0: &[f32], mu1: &[f32], s0: &[f32], s1: &[f32], pi0: &[f32], edge: &[f32], mode: &[f32], want: &dyn Fn(&str) -> Vec<f32>, range: f32) {
-    let tol = 1e-3 * range;
-    let mut fails = Vec::new();
-    for (k, got) in [("depth", depth), ("mu0", mu0), ("mu1", mu1)] {
-        let s = share_within(got, &want(k), tol);
-        let (a, _) = max_diff(got, &want(k));
-        println!("{what} {k}: {:.4} % of pixels within 0.1 % of the depth range ({tol:.4}); tolerance >= 99.5 %; max |diff| {a:.4}", 100.0 * s);
-        if s < 0.995 {
-            fails.push(k);
-        }
-    }
-    for (k, got) in [("sigma0", s0), ("sigma1", s1)] {
-        let (a, _) = max_diff(got, &want(k));
-        println!("{what} {k}: max |diff| / R = {:.3e} (metric sigma compared relative to R = {range}); tolerance 1e-3", a / range);
-        if a / range > 1e-3 {
-            fails.push(k);
-        }
-    }
-    for (k, got) in [("pi0", pi0), ("edge", edge)] {
-        let (a, _) = max_diff(got, &want(k));
-        println!("{what} {k}: max |diff| = {a:.3e}; tolerance 1e-3");
-        if a > 1e-3 {
-            fails.push(k);
-        }
-    }
-    let agree = share_within(mode, &want("mode_mask"), 0.0);
-    let m0 = mode.iter().filter(|v| **v > 0.5).count() as f64 / mode.len() as f64;
-    println!("{what} mode_mask: agreement {:.4} % (tolerance >= 99.5 %); mode 0 chosen on {:.2} % of pixels", 100.0 * agree, 100.0 * m0);
-    if agree < 0.995 {
-        fails.push("mode_mask");
-    }
-    assert!(fails.is_empty(), "{what}: out of tolerance: {fails:?}");
+    let got: Vec<(&str, &[f32])> = vec![
+        ("depth", &depth),
+        ("mu0", ch(0)),
+        ("mu1", ch(1)),
+        ("sigma0", ch(2)),
+        ("sigma1", ch(3)),
+        ("pi0", ch(4)),
+        ("edge", ch(5)),
+        ("mode_mask", &mode),
+    ];
+    let fails = ddl_check("head", &got, &|k| tensor(&r, &format!("eval.{k}")).data.clone(), range, true);
+    assert!(fails.is_empty(), "out of tolerance: {fails:?}");
 }

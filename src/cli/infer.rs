@@ -9,17 +9,18 @@ use indicatif::{ProgressBar, ProgressStyle};
 use crate::engine::{Engine, EngineConfig, ImageInput, PreparedImage};
 use crate::error::{Error, Result};
 use crate::io::checkpoint::StateDict;
+use crate::io::exr_io::write_exr_channels;
 use crate::io::image::{finite_range, write_preview_png};
 use crate::io::pfm::write_pfm;
 use crate::io::safetensors_io::{load_weights, save_safetensors};
 use crate::io::scene::Scene;
-use crate::model::Weights;
+use crate::model::{HeadKind, Weights};
 
 #[derive(clap::Args, Debug)]
 pub struct InferArgs {
     /// Scene folder in the MVSNet layout (images/, cams/, pair.txt).
     pub scene: PathBuf,
-    /// Weights: PatchmatchNet `.ckpt` or its safetensors conversion.
+    /// Weights: a PatchmatchNet or DDL-MVS `.ckpt` or its safetensors conversion.
     #[arg(long)]
     pub weights: PathBuf,
     /// Output folder.
@@ -37,8 +38,13 @@ pub struct InferArgs {
     /// Seeded random jitter for the stratified initialisation (default: fixed 0.5, reproducible).
     #[arg(long)]
     pub seed: Option<u32>,
-    /// Propagation at stage 3 iteration 1 (on for PatchmatchNet's published weights).
-    #[arg(long, default_value = "on", value_parser = ["on", "off"])]
+    /// Refinement head (default: from the tensor names; DDL-MVS checkpoints
+    /// have `upsample_net.mlpconv*`). With `ddl`, also writes edge/, mixture/
+    /// (EXR: mu0, mu1, sigma0, sigma1, pi0, edge, mode) and edge / pi0 previews.
+    #[arg(long, value_parser = ["patchmatchnet", "ddl"])]
+    pub head: Option<String>,
+    /// Propagation at stage 3 iteration 1 (auto: on for PatchmatchNet's head, off for DDL-MVS's).
+    #[arg(long, default_value = "auto", value_parser = ["auto", "on", "off"])]
     pub stage3_propagation: String,
     /// Also write every intermediate tensor to DIR/tensors/{id}.safetensors.
     #[arg(long)]
@@ -110,9 +116,19 @@ pub fn run(a: &InferArgs) -> Result<()> {
     let plan = plan_views(&scene, a.views.as_deref(), a.src_views)?;
     let weights = load_weights_file(&a.weights)?;
     let mut config = EngineConfig::default().with_seed(a.seed);
-    config.network.propagate_stage3_first = a.stage3_propagation == "on";
+    config.head = a.head.as_deref().map(str::parse).transpose()?;
+    config.stage3_propagation = match a.stage3_propagation.as_str() {
+        "on" => Some(true),
+        "off" => Some(false),
+        _ => None,
+    };
     let engine = Engine::new(&weights, config)?;
-    eprintln!("device: {}", engine.gpu.adapter_name);
+    eprintln!(
+        "device: {}; head: {}; stage-3 first-iteration propagation: {}",
+        engine.gpu.adapter_name,
+        engine.head().name(),
+        if engine.config.network.propagate_stage3_first { "on" } else { "off" }
+    );
     let summary = run_plan(&engine, &scene, &plan, a.max_dim, &a.out, a.dump)?;
     eprintln!("{summary}");
     Ok(())
@@ -120,7 +136,9 @@ pub fn run(a: &InferArgs) -> Result<()> {
 
 /// Runs every planned view, reusing each image's features while later views need them.
 pub fn run_plan(engine: &Engine, scene: &Scene, plan: &[(u32, Vec<u32>)], max_dim: Option<u32>, out: &Path, dump: bool) -> Result<String> {
-    for sub in ["depth_est", "confidence", "preview"] {
+    let ddl = engine.head() == HeadKind::Ddl;
+    let subs: &[&str] = if ddl { &["depth_est", "confidence", "preview", "edge", "mixture"] } else { &["depth_est", "confidence", "preview"] };
+    for sub in subs {
         std::fs::create_dir_all(out.join(sub)).map_err(|e| Error::io(out.join(sub), e))?;
     }
     if dump {
@@ -160,10 +178,23 @@ pub fn run_plan(engine: &Engine, scene: &Scene, plan: &[(u32, Vec<u32>)], max_di
         let (lo, hi) = finite_range(&res.depth.data).unwrap_or((cam.depth_min, cam.depth_max));
         write_preview_png(&out.join("preview").join(format!("{name}_depth.png")), &res.depth.data, w, h, lo, hi)?;
         write_preview_png(&out.join("preview").join(format!("{name}_confidence.png")), &res.confidence.data, w, h, 0.0, 1.0)?;
+        if let Some(m) = &res.mixture {
+            write_pfm(&out.join("edge").join(format!("{name}.pfm")), w, h, &m.edge.data)?;
+            let channels: Vec<(&str, &[f32])> =
+                m.named().iter().map(|(k, t)| (if *k == "mode_mask" { "mode" } else { *k }, t.data.as_slice())).collect();
+            write_exr_channels(&out.join("mixture").join(format!("{name}.exr")), w, h, &channels)?;
+            write_preview_png(&out.join("preview").join(format!("{name}_edge.png")), &m.edge.data, w, h, 0.0, 1.0)?;
+            write_preview_png(&out.join("preview").join(format!("{name}_pi0.png")), &m.pi0.data, w, h, 0.0, 1.0)?;
+        }
         if dump {
             let mut sd = StateDict::new();
             for (k, t) in res.tensors {
                 sd.insert(k, t);
+            }
+            if let Some(m) = res.mixture {
+                for (k, t) in m.named() {
+                    sd.insert(k, t.clone());
+                }
             }
             sd.insert("depth", res.depth);
             sd.insert("confidence", res.confidence);

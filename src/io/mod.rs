@@ -3,6 +3,7 @@
 pub mod atomic;
 pub mod camera;
 pub mod checkpoint;
+pub mod exr_io;
 pub mod image;
 pub mod pair;
 pub mod pfm;

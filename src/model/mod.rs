@@ -9,5 +9,5 @@ pub mod patchmatch;
 pub mod refinement;
 pub mod weights;
 
-pub use network::{NetworkConfig, PatchmatchNet};
+pub use network::{HeadKind, NetworkConfig, PatchmatchNet};
 pub use weights::Weights;

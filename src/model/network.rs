@@ -10,6 +10,7 @@ use crate::model::featurenet::{FeatureMaps, FeatureNet};
 use crate::model::geometry::warp_rows;
 use crate::model::patchmatch::{Jitter, PatchMatchStage, StageOutputs, StageUniforms, STAGES};
 use crate::nn::patchmatch_ops::{self as ops, warp_bytes, PmParams};
+use crate::model::ddl_head::{DdlHead, MixtureTensors, DDL_MARKER};
 use crate::model::refinement::{ResidualHead, RefinementFront};
 use crate::model::weights::Weights;
 use crate::nn::resize::{record_resize, Filter};
@@ -17,7 +18,8 @@ use crate::nn::resize::{record_resize, Filter};
 #[derive(Clone, Copy, Debug)]
 pub struct NetworkConfig {
     /// Propagate at stage 3 iteration 1 (PatchmatchNet's published checkpoint: on;
-    /// DDL-MVS / the paper version: off). SPEC 3.6.
+    /// DDL-MVS / the paper version: off). SPEC 3.6. `Engine` sets it from
+    /// `EngineConfig::stage3_propagation` or, when that is `None`, from the head.
     pub propagate_stage3_first: bool,
     pub jitter: Jitter,
 }
@@ -28,12 +30,67 @@ impl Default for NetworkConfig {
     }
 }
 
+/// Which refinement head runs after stage 1 (SPEC 4).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum HeadKind {
+    /// PatchmatchNet's residual refinement (SPEC 4.1).
+    PatchmatchNet,
+    /// DDL-MVS's mixture-density U-Net with edge output (SPEC 4.2).
+    Ddl,
+}
+
+impl HeadKind {
+    /// From the tensor names: DDL-MVS when its head is present.
+    pub fn detect(w: &Weights) -> HeadKind {
+        if w.contains(DDL_MARKER) { HeadKind::Ddl } else { HeadKind::PatchmatchNet }
+    }
+
+    /// The control flow the head's model was trained with (SPEC 3.6, 10.1):
+    /// PatchmatchNet propagates at stage 3 iteration 1, DDL-MVS does not.
+    pub fn propagate_stage3_first(self) -> bool {
+        self == HeadKind::PatchmatchNet
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            HeadKind::PatchmatchNet => "patchmatchnet",
+            HeadKind::Ddl => "ddl",
+        }
+    }
+}
+
+impl std::str::FromStr for HeadKind {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "patchmatchnet" | "pm" => Ok(HeadKind::PatchmatchNet),
+            "ddl" | "ddlmvs" => Ok(HeadKind::Ddl),
+            _ => Err(Error::Invalid(format!("unknown head `{s}` (patchmatchnet or ddl)"))),
+        }
+    }
+}
+
+/// The loaded refinement head.
+pub enum Head {
+    Residual(ResidualHead),
+    Ddl(DdlHead),
+}
+
+impl Head {
+    pub fn kind(&self) -> HeadKind {
+        match self {
+            Head::Residual(_) => HeadKind::PatchmatchNet,
+            Head::Ddl(_) => HeadKind::Ddl,
+        }
+    }
+}
+
 pub struct PatchmatchNet {
     pub feature: FeatureNet,
     /// Index 0 = stage 1.
     pub stages: Vec<PatchMatchStage>,
     pub front: RefinementFront,
-    pub residual: ResidualHead,
+    pub head: Head,
 }
 
 /// One image ready for the network: at a size that is a multiple of 8, with
@@ -50,13 +107,39 @@ pub struct ViewTensors {
     pub stages: Vec<StageOutputs>,
     pub depth: GpuTensor,
     pub confidence: GpuTensor,
+    /// The DDL head's mixture (its `depth` is `depth`); `None` for PatchmatchNet's head.
+    pub mixture: Option<MixtureTensors>,
 }
 
 impl PatchmatchNet {
+    /// Loads the network with the head the tensor names call for.
     pub fn load(w: &Weights, gpu: &Gpu) -> Result<Self> {
+        Self::load_with_head(w, gpu, None)
+    }
+
+    /// Loads the network with `head`, or the detected one when `None`. A forced
+    /// head whose weights are missing is an error naming the missing tensor.
+    pub fn load_with_head(w: &Weights, gpu: &Gpu, head: Option<HeadKind>) -> Result<Self> {
+        let kind = head.unwrap_or_else(|| HeadKind::detect(w));
+        let head = match kind {
+            HeadKind::PatchmatchNet => Head::Residual(ResidualHead::load(w, gpu).map_err(|e| for_head(e, kind))?),
+            HeadKind::Ddl => {
+                if !w.contains(DDL_MARKER) {
+                    return Err(Error::tensor(
+                        DDL_MARKER,
+                        "missing from the weights file: the ddl head needs a DDL-MVS checkpoint (upsample_net.mlpconv*, mlpdeconv*, mlpconvOut)",
+                    ));
+                }
+                Head::Ddl(DdlHead::load(w, gpu).map_err(|e| for_head(e, kind))?)
+            }
+        };
         let feature = FeatureNet::load(w, gpu)?;
         let stages = STAGES.iter().map(|c| PatchMatchStage::load(w, gpu, *c)).collect::<Result<Vec<_>>>()?;
-        Ok(PatchmatchNet { feature, stages, front: RefinementFront::load(w, gpu)?, residual: ResidualHead::load(w, gpu)? })
+        Ok(PatchmatchNet { feature, stages, front: RefinementFront::load(w, gpu)?, head })
+    }
+
+    pub fn head_kind(&self) -> HeadKind {
+        self.head.kind()
     }
 
     /// Records the network for `reference` against `sources` (all of one size).
@@ -113,9 +196,23 @@ impl PatchmatchNet {
         let depth1 = outs[0].depths.last().unwrap();
         let range = range_uniform(gpu, cam);
         let front = self.front.record(gpu, list, &reference.image, depth1, &range);
-        let depth = self.residual.record(gpu, list, &front, &range);
+        let (depth, mixture) = match &self.head {
+            Head::Residual(h) => (h.record(gpu, list, &front, &range), None),
+            Head::Ddl(h) => {
+                let m = h.record(gpu, list, &front, &range);
+                (m.depth.clone(), Some(m))
+            }
+        };
         let confidence = record_confidence(gpu, list, &outs[0].prob);
-        Ok(ViewTensors { stages: outs, depth, confidence })
+        Ok(ViewTensors { stages: outs, depth, confidence, mixture })
+    }
+}
+
+/// Adds which head needed a missing or mis-shaped tensor.
+fn for_head(e: Error, kind: HeadKind) -> Error {
+    match e {
+        Error::Tensor { name, message } => Error::Tensor { name, message: format!("{message} (needed by the {} head)", kind.name()) },
+        e => e,
     }
 }
 

@@ -60,3 +60,42 @@ pub fn fixture(rel: &str) -> Option<PathBuf> {
     println!("skipped: fixture {} not found", p.display());
     None
 }
+
+/// Issue 3's tolerance rule for DDL maps, printing every figure: depth-like
+/// maps (`depth`, `mu0`, `mu1`, PatchMatch depths) on >= 99.5 % of pixels within
+/// 0.1 % of the depth range `range`; `sigma*` (metric) compared as sigma / R,
+/// `pi0`, `edge`, `confidence` within 1e-3 -- on every pixel when `strict`, else
+/// on >= 99.5 % of them (whole model: a pixel whose PatchMatch depth moved moves
+/// its head outputs too); `mode_mask` agreeing on >= 99.5 %. Returns the names
+/// out of tolerance.
+pub fn ddl_check(what: &str, got: &[(&str, &[f32])], want: &dyn Fn(&str) -> Vec<f32>, range: f32, strict: bool) -> Vec<String> {
+    let mut fails = Vec::new();
+    for (k, g) in got {
+        let w = want(k);
+        let (abs, _) = max_diff(g, &w);
+        let depth_like = *k == "depth" || k.starts_with("mu") || k.ends_with(".depth");
+        let ok = if depth_like {
+            let tol = 1e-3 * range;
+            let s = share_within(g, &w, tol);
+            println!("{what} {k}: {:.3} % of pixels within 0.1 % of the depth range ({tol:.4}); tolerance >= 99.5 %; max |diff| {abs:.4}", 100.0 * s);
+            s >= 0.995
+        } else if *k == "mode_mask" {
+            let s = share_within(g, &w, 0.0);
+            let m0 = g.iter().filter(|v| **v > 0.5).count() as f64 / g.len() as f64;
+            println!("{what} {k}: agreement {:.3} % (tolerance >= 99.5 %); mode 0 chosen on {:.2} % of pixels", 100.0 * s, 100.0 * m0);
+            s >= 0.995
+        } else {
+            let scale = if k.starts_with("sigma") { range } else { 1.0 };
+            let gs: Vec<f32> = g.iter().map(|v| v / scale).collect();
+            let ws: Vec<f32> = w.iter().map(|v| v / scale).collect();
+            let s = share_within(&gs, &ws, 1e-3);
+            let unit = if scale != 1.0 { format!(" (metric sigma / R, R = {range})") } else { String::new() };
+            println!("{what} {k}{unit}: max |diff| {:.3e}, {:.3} % of pixels within 1e-3; tolerance 1e-3 {}", abs / scale, 100.0 * s, if strict { "everywhere" } else { "on >= 99.5 %" });
+            if strict { abs / scale <= 1e-3 } else { s >= 0.995 }
+        };
+        if !ok {
+            fails.push(k.to_string());
+        }
+    }
+    fails
+}
