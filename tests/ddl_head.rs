@@ -162,6 +162,6 @@ fn head_matches_reference_seed23() {
         ("edge", ch(5)),
         ("mode_mask", &mode),
     ];
-    let fails = ddl_check("head", &got, &|k| tensor(&r, &format!("eval.{k}")).data.clone(), range, true);
+    let fails = ddl_check("head", &got, &|k| tensor(&r, &format!("eval.{k}")).data.clone(), range, true, &[]);
     assert!(fails.is_empty(), "out of tolerance: {fails:?}");
 }

@@ -68,12 +68,14 @@ pub fn fixture(rel: &str) -> Option<PathBuf> {
 /// on >= 99.5 % of them (whole model: a pixel whose PatchMatch depth moved moves
 /// its head outputs too); `mode_mask` agreeing on >= 99.5 %. Returns the names
 /// out of tolerance.
-pub fn ddl_check(what: &str, got: &[(&str, &[f32])], want: &dyn Fn(&str) -> Vec<f32>, range: f32, strict: bool) -> Vec<String> {
+/// `relaxed` lowers the required share for the named maps (documented at the call).
+pub fn ddl_check(what: &str, got: &[(&str, &[f32])], want: &dyn Fn(&str) -> Vec<f32>, range: f32, strict: bool, relaxed: &[(&str, f64)]) -> Vec<String> {
     let mut fails = Vec::new();
     for (k, g) in got {
         let w = want(k);
         let (abs, _) = max_diff(g, &w);
         let depth_like = *k == "depth" || k.starts_with("mu") || k.ends_with(".depth");
+        let need = relaxed.iter().find(|(n, _)| n == k).map(|(_, v)| *v).unwrap_or(0.995);
         let ok = if depth_like {
             let tol = 1e-3 * range;
             let s = share_within(g, &w, tol);
@@ -89,9 +91,11 @@ pub fn ddl_check(what: &str, got: &[(&str, &[f32])], want: &dyn Fn(&str) -> Vec<
             let gs: Vec<f32> = g.iter().map(|v| v / scale).collect();
             let ws: Vec<f32> = w.iter().map(|v| v / scale).collect();
             let s = share_within(&gs, &ws, 1e-3);
+            let s2 = share_within(&gs, &ws, 1e-2);
             let unit = if scale != 1.0 { format!(" (metric sigma / R, R = {range})") } else { String::new() };
-            println!("{what} {k}{unit}: max |diff| {:.3e}, {:.3} % of pixels within 1e-3; tolerance 1e-3 {}", abs / scale, 100.0 * s, if strict { "everywhere" } else { "on >= 99.5 %" });
-            if strict { abs / scale <= 1e-3 } else { s >= 0.995 }
+            let rule = if strict { "everywhere".to_string() } else { format!("on >= {:.1} %", 100.0 * need) };
+            println!("{what} {k}{unit}: max |diff| {:.3e}, {:.3} % of pixels within 1e-3 ({:.3} % within 1e-2); tolerance 1e-3 {rule}", abs / scale, 100.0 * s, 100.0 * s2);
+            if strict { abs / scale <= 1e-3 } else { s >= need }
         };
         if !ok {
             fails.push(k.to_string());

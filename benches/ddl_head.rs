@@ -1,0 +1,83 @@
+//! Benchmark: the DDL-MVS refinement head (SPEC 4.2, after the shared front
+//! end) on one 640x480 view: seconds per view, GFLOP/s, and a per-layer split.
+//! Run: `cargo bench --bench ddl_head` (needs ../shared for the head weights).
+
+use std::path::Path;
+use std::time::Instant;
+
+use ddlmvs::gpu::{CommandList, Gpu};
+use ddlmvs::io::safetensors_io::load_weights;
+use ddlmvs::model::ddl_head::{DdlHead, DdlLayers};
+use ddlmvs::model::refinement::FrontOutputs;
+use ddlmvs::model::Weights;
+
+fn main() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared");
+    let wp = root.join("reference/ddl/ddl_head_seed23.weights.safetensors");
+    if !wp.exists() {
+        println!("skipped: {} is missing", wp.display());
+        return;
+    }
+    let weights = Weights::from_pairs(load_weights(&wp).unwrap().into_vec());
+    let layers = DdlLayers::load(&weights).unwrap();
+    let g = Gpu::new().unwrap();
+    println!("device: {}", g.adapter_name);
+    let (h, w) = (480usize, 640usize);
+    let mut s = 0x2545F491u32;
+    let mut rnd = |n: usize| -> Vec<f32> {
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 17;
+                s ^= s << 5;
+                (s >> 8) as f32 / 16777216.0
+            })
+            .collect()
+    };
+    let front = FrontOutputs { cat: g.upload(&[16, h, w], &rnd(16 * h * w)), depth_norm: g.upload(&[h / 2, w / 2], &rnd(h * w / 4)) };
+    let range = g.uniform(bytemuck::cast_slice(&[500.0f32, 160.0, 0.0, 0.0]));
+    let head = DdlHead::from_layers(&layers, &g);
+    let mut list = CommandList::new();
+    let _out = head.record(&g, &mut list, &front, &range);
+    let macs = list.total_macs();
+    println!("head: {:.2} GMAC = {:.2} GFLOP per {w}x{h} view, {} dispatches", macs as f64 / 1e9, 2.0 * macs as f64 / 1e9, list.dispatches.len());
+
+    let t = Instant::now();
+    g.prepare(&list).unwrap();
+    g.run(&list).unwrap();
+    println!("first run (pipeline compilation + 1 view): {:.2} s", t.elapsed().as_secs_f64());
+    let runs = 3;
+    let t = Instant::now();
+    for _ in 0..runs {
+        g.run(&list).unwrap();
+    }
+    let dt = t.elapsed().as_secs_f64() / runs as f64;
+    println!("RESULT ddl_head_seconds_per_view {dt:.3} ({w}x{h}, warm, mean of {runs} runs, one submission each)");
+    println!("RESULT ddl_head_gflops {:.1}", 2.0 * macs as f64 / dt / 1e9);
+
+    // Per layer: consecutive dispatches of one kernel instance are one layer's blocks.
+    println!("\nper layer (each timed on its own, adds sync overhead):");
+    println!("{:<44} {:>9} {:>9} {:>9}", "kernel", "GFLOP", "seconds", "GFLOP/s");
+    let d = &list.dispatches;
+    let mut i = 0;
+    let mut total = 0.0;
+    while i < d.len() {
+        let key = d[i].kernel.key();
+        let mut j = i;
+        while j < d.len() && d[j].kernel.key() == key {
+            j += 1;
+        }
+        let part = CommandList { dispatches: d[i..j].to_vec() };
+        let t = Instant::now();
+        g.run(&part).unwrap();
+        let secs = t.elapsed().as_secs_f64();
+        total += secs;
+        let gflop = 2.0 * part.total_macs() as f64 / 1e9;
+        let short: String = key.split(';').filter(|kv| ["CIN", "COUT", "H", "W", "K", "S"].iter().any(|p| kv.starts_with(&format!("{p}=")))).map(|kv| kv.replace("U32(", "").replace(')', "")).collect::<Vec<_>>().join(" ");
+        let name = format!("{} {short}", d[i].kernel.name);
+        let gfs = if gflop > 0.0 { format!("{:.1}", gflop / secs) } else { "-".into() };
+        println!("{name:<44} {gflop:>9.3} {secs:>9.4} {gfs:>9}");
+        i = j;
+    }
+    println!("sum of per-layer times: {total:.3} s");
+}
