@@ -2,13 +2,16 @@
 // (output exactly 2H x 2W), BatchNorm folded, optional ReLU. Planar CHW.
 // out[o, Y, X] = sum over taps with Y = 2*yi - 1 + ky, X = 2*xi - 1 + kx.
 // Weight block layout as in conv2d: [CIN][3][3][COB/4] vec4, scale, shift, base channel.
-// One invocation per input pixel writes its 2x2 output quad; the body is
+// One invocation per PX input pixels writes their 2x2 output quads; the body is
 // generated unrolled (src/gpu/unroll.rs, deconv2d_body).
 
 const CB4: u32 = COB / 4u;
 const NW: u32 = CIN * 9u * CB4;
 const OH: u32 = 2u * H;
 const OW: u32 = 2u * W;
+// Input pixels per invocation along x, and invocations per row.
+const PX: u32 = {{PX}}u;
+const XG: u32 = (W + PX - 1u) / PX;
 
 @group(0) @binding(0) var<storage, read> src: array<f32>;
 @group(0) @binding(1) var<storage, read_write> dst: array<f32>;
@@ -31,10 +34,10 @@ fn store_out(oy: u32, ox: u32, c0: u32, v: vec4<f32>) {
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let id = linear_id(gid, nwg);
-    if (id >= H * W) {
+    if (id >= H * XG) {
         return;
     }
-    let y = id / W;
-    let x = id % W;
+    let y = id / XG;
+    let x0 = (id % XG) * PX;
 {{BODY}}
 }

@@ -109,7 +109,11 @@ impl KernelSpec {
         }
         match self.name {
             "conv2d" => s.push_str(&t.source.replace("{{BODY}}", &super::unroll::conv2d_body(&self.consts))),
-            "deconv2d" => s.push_str(&t.source.replace("{{BODY}}", &super::unroll::deconv2d_body(&self.consts))),
+            "deconv2d" => s.push_str(
+                &t.source
+                    .replace("{{PX}}", &super::unroll::DECONV_PX.to_string())
+                    .replace("{{BODY}}", &super::unroll::deconv2d_body(&self.consts)),
+            ),
             _ => s.push_str(t.source),
         }
         s

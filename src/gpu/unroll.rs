@@ -57,13 +57,18 @@ pub fn conv2d_body(consts: &[(&str, ConstValue)]) -> String {
     b
 }
 
+/// Input pixels per invocation of the transposed convolution (along x).
+pub const DECONV_PX: u32 = 2;
+
 /// The transposed-convolution body (k3, s2, p1, op1) in its sub-pixel form:
-/// each invocation owns input pixel (y, x) and writes the output quad
-/// (2y + a, 2x + b), a, b in {0, 1}. Row a = 0 takes tap ky = 1 from input
-/// row y; row a = 1 takes ky = 2 from row y and ky = 0 from row y + 1 (the
-/// same for columns), so every ci costs 4 loads and 9 x CB4 vec4 FMAs.
+/// each invocation owns DECONV_PX input pixels (y, x0 + p) and writes their
+/// output quads (2y + a, 2(x0 + p) + b), a, b in {0, 1}. Row a = 0 takes tap
+/// ky = 1 from input row y; row a = 1 takes ky = 2 from row y and ky = 0 from
+/// row y + 1 (the same for columns). Per ci: 2 (DECONV_PX + 1) loads, and each
+/// weight vec4 loaded once serves DECONV_PX pixels.
 pub fn deconv2d_body(consts: &[(&str, ConstValue)]) -> String {
     let cb4 = get(consts, "COB") / 4;
+    let px = DECONV_PX;
     // (output quad index, input neighbour (dy, dx), tap (ky, kx))
     let mut taps: Vec<(u32, (u32, u32), (u32, u32))> = Vec::new();
     for a in 0..2u32 {
@@ -77,35 +82,50 @@ pub fn deconv2d_body(consts: &[(&str, ConstValue)]) -> String {
             }
         }
     }
+    taps.sort_by_key(|t| t.2);
     let mut b = String::new();
-    for q in 0..4 {
-        for g in 0..cb4 {
-            writeln!(b, "    var a{q}_{g} = vec4<f32>(0.0);").unwrap();
+    for p in 0..px {
+        for q in 0..4 {
+            for g in 0..cb4 {
+                writeln!(b, "    var a{p}_{q}_{g} = vec4<f32>(0.0);").unwrap();
+            }
         }
     }
     writeln!(b, "    let hy = y + 1u < H;").unwrap();
-    writeln!(b, "    let hx = x + 1u < W;").unwrap();
-    writeln!(b, "    let i00 = IN_OFF + y * W + x;").unwrap();
-    writeln!(b, "    let i01 = select(i00, i00 + 1u, hx);").unwrap();
-    writeln!(b, "    let i10 = select(i00, i00 + W, hy);").unwrap();
-    writeln!(b, "    let i11 = select(i00, i00 + W + 1u, hx && hy);").unwrap();
+    for j in 0..=px {
+        writeln!(b, "    let h{j} = x0 + {j}u < W;").unwrap();
+        writeln!(b, "    let i0_{j} = select(IN_OFF + y * W, IN_OFF + y * W + x0 + {j}u, h{j});").unwrap();
+        writeln!(b, "    let i1_{j} = select(i0_{j}, i0_{j} + W, hy);").unwrap();
+    }
     writeln!(b, "    for (var ci = 0u; ci < CIN; ci++) {{").unwrap();
     writeln!(b, "        let o = ci * H * W;").unwrap();
-    writeln!(b, "        let v00 = vec4<f32>(src[i00 + o]);").unwrap();
-    writeln!(b, "        let v01 = vec4<f32>(select(0.0, src[i01 + o], hx));").unwrap();
-    writeln!(b, "        let v10 = vec4<f32>(select(0.0, src[i10 + o], hy));").unwrap();
-    writeln!(b, "        let v11 = vec4<f32>(select(0.0, src[i11 + o], hx && hy));").unwrap();
+    for j in 0..=px {
+        writeln!(b, "        let v0_{j} = vec4<f32>(select(0.0, src[i0_{j} + o], h{j}));").unwrap();
+        writeln!(b, "        let v1_{j} = vec4<f32>(select(0.0, src[i1_{j} + o], h{j} && hy));").unwrap();
+    }
     writeln!(b, "        let wb = ci * 9u * CB4;").unwrap();
+    let mut last = None;
     for (q, (dy, dx), (ky, kx)) in taps {
         for g in 0..cb4 {
-            writeln!(b, "        a{q}_{g} = fma(v{dy}{dx}, wts[wb + {}u], a{q}_{g});", (ky * 3 + kx) * cb4 + g).unwrap();
+            let widx = (ky * 3 + kx) * cb4 + g;
+            if last != Some(widx) {
+                writeln!(b, "        let w{widx} = wts[wb + {widx}u];").unwrap();
+            }
+            for p in 0..px {
+                writeln!(b, "        a{p}_{q}_{g} = fma(v{dy}_{}, w{widx}, a{p}_{q}_{g});", p + dx).unwrap();
+            }
         }
+        last = Some((ky * 3 + kx) * cb4 + cb4 - 1);
     }
     writeln!(b, "    }}").unwrap();
-    for q in 0..4 {
-        for g in 0..cb4 {
-            writeln!(b, "    store_out(2u * y + {}u, 2u * x + {}u, {}u, a{q}_{g});", q / 2, q % 2, g * 4).unwrap();
+    for p in 0..px {
+        writeln!(b, "    if (x0 + {p}u < W) {{").unwrap();
+        for q in 0..4 {
+            for g in 0..cb4 {
+                writeln!(b, "        store_out(2u * y + {}u, 2u * (x0 + {p}u) + {}u, {}u, a{p}_{q}_{g});", q / 2, q % 2, g * 4).unwrap();
+            }
         }
+        writeln!(b, "    }}").unwrap();
     }
     b
 }

@@ -272,7 +272,7 @@ impl GpuConv {
         };
         let invocations = match l.kind {
             ConvKind::Conv { .. } => ow.div_ceil(4) * oh,
-            ConvKind::Transposed => h * w,
+            ConvKind::Transposed => h * w.div_ceil(crate::gpu::unroll::DECONV_PX as usize),
         };
         let macs_per_block = l.macs(h, w) / self.nblocks as u64;
         for b in 0..self.nblocks {
