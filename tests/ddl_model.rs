@@ -82,6 +82,14 @@ fn head_selection_and_missing_head_weights() {
     let ddl_w = load_weights_file(&ddl).unwrap();
     assert_eq!(HeadKind::detect(&pm_w), HeadKind::PatchmatchNet);
     assert_eq!(HeadKind::detect(&ddl_w), HeadKind::Ddl);
+    // The checkpoint's safetensors conversion (`ddlmvs convert`) is detected the same way.
+    let st = std::env::temp_dir().join(format!("ddlmvs_seed23_{}.safetensors", std::process::id()));
+    ddlmvs::cli::convert::run(&ddlmvs::cli::convert::ConvertArgs { input: ddl.clone(), output: st.clone() }).unwrap();
+    let conv_w = load_weights_file(&st).unwrap();
+    std::fs::remove_file(&st).unwrap();
+    assert_eq!(HeadKind::detect(&conv_w), HeadKind::Ddl);
+    assert_eq!(conv_w.tensors.len(), ddl_w.tensors.len());
+    println!("DDL-MVS checkpoint: {} tensors after stripping module. (safetensors conversion: {})", ddl_w.tensors.len(), conv_w.tensors.len());
     // --head ddl on PatchmatchNet weights: an error naming the head's tensor.
     let cfg = EngineConfig { head: Some(HeadKind::Ddl), ..EngineConfig::default() };
     let e = Engine::with_gpu(gpu(), &pm_w, cfg).err().expect("PatchmatchNet weights have no DDL head").to_string();
