@@ -58,6 +58,7 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
     template!("fuse_reproject", ["H" = U(6), "W" = U(8), "SH" = U(5), "SW" = U(7), "FIRST" = B(true)]),
     template!("fuse_final", ["H" = U(6), "W" = U(8), "HAS_ACC" = B(true)]),
     template!("synth_render", ["W" = U(32), "H" = U(24), "NPRIM" = U(20)]),
+    template!("ddl_output", ["H" = U(8), "W" = U(8)]),
 ];
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -111,6 +112,11 @@ impl KernelSpec {
         }
         match self.name {
             "conv2d" => s.push_str(&t.source.replace("{{BODY}}", &super::unroll::conv2d_body(&self.consts))),
+            "deconv2d" => s.push_str(
+                &t.source
+                    .replace("{{PX}}", &super::unroll::DECONV_PX.to_string())
+                    .replace("{{BODY}}", &super::unroll::deconv2d_body(&self.consts)),
+            ),
             _ => s.push_str(t.source),
         }
         s

@@ -1,6 +1,7 @@
 //! Model stages: FeatureNet, learned PatchMatch, refinement heads, and the
 //! network that strings them together for one reference view.
 
+pub mod ddl_head;
 pub mod featurenet;
 pub mod geometry;
 pub mod network;
@@ -8,5 +9,5 @@ pub mod patchmatch;
 pub mod refinement;
 pub mod weights;
 
-pub use network::{NetworkConfig, PatchmatchNet};
+pub use network::{HeadKind, NetworkConfig, PatchmatchNet};
 pub use weights::Weights;
