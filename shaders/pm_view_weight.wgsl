@@ -1,6 +1,8 @@
 // Pixel-wise view weight of one source view (SPEC 3.3 d3): for every hypothesis,
 // warp the source feature (variant A), group-correlate with the reference, run
-// the pixel-wise MLP and keep the max of its sigmoid over hypotheses.
+// the pixel-wise MLP and keep the max of its sigmoid over hypotheses. The
+// correlations are also stored (sim_out), so that the same iteration's view
+// aggregation needs no second warp.
 
 @group(0) @binding(0) var<uniform> warp: array<vec4<f32>, 4>;      // rows [R | t], then (view index, first view, -, -)
 @group(0) @binding(1) var<storage, read> ref_feat: array<vec4<f32>>; // [H, W, C/4]
@@ -8,6 +10,7 @@
 @group(0) @binding(3) var<storage, read> hyp: array<f32>;           // [NH, H, W]
 @group(0) @binding(4) var<uniform> mlpw: array<vec4<f32>, 4u * G + 45u>;
 @group(0) @binding(5) var<storage, read_write> vw_out: array<f32>;  // [V, H, W]
+@group(0) @binding(6) var<storage, read_write> sim_out: array<f32>; // [G, NH, H, W] of this view
 
 const HW: u32 = H * W;
 const C4: u32 = C / 4u;
@@ -41,7 +44,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
                     acc += dot(sample_src(t, v), ref_feat[p * C4 + v]);
                 }
             }
-            h = mlp_add(h, g, acc / f32(4u * CG4));
+            let corr = acc / f32(4u * CG4);
+            sim_out[(g * NH + d) * HW + p] = corr;
+            h = mlp_add(h, g, corr);
         }
         best = max(best, sigmoid(mlp_finish(h)));
     }

@@ -112,12 +112,14 @@ fn view_weight_warp_similarity_match_cpu() {
     let mlp_b = mlp.to_gpu(&g);
     // view weights of two views (index 0 and 1) into one [2, H, W] tensor
     let vw = g.tensor(&[2, S.h, S.w]);
+    let sims = [g.tensor(&[S.g, nh, S.h, S.w]), g.tensor(&[S.g, nh, S.h, S.w])];
     let mut list = CommandList::new();
     for v in 0..2u32 {
         let wb = g.uniform(&warp_bytes(&rows, v, v == 0));
-        record_view_weight(&mut list, &wb, &t_rf, if v == 0 { &t_sf } else { &t_rf }, &t_hyp, &mlp_b, &vw, S);
+        record_view_weight(&mut list, &wb, &t_rf, if v == 0 { &t_sf } else { &t_rf }, &t_hyp, &mlp_b, &vw, &sims[v as usize], S);
     }
     g.run(&list).unwrap();
+    check("stored correlations of view 0", &g.read(&sims[0]).unwrap(), &correlations_cpu(&rows, &rf, &sf, &hyp, S), 1e-5);
     let mut want = view_weight_cpu(&rows, &rf, &sf, &hyp, &mlp, S);
     want.extend(view_weight_cpu(&rows, &rf, &rf, &hyp, &mlp, S));
     let vw_host = g.read(&vw).unwrap();
@@ -137,6 +139,14 @@ fn view_weight_warp_similarity_match_cpu() {
     warp_accumulate_cpu(&rows, &rf, &sf, &hyp, &vw_host, 0, true, &mut agg_cpu, S);
     warp_accumulate_cpu(&rows, &rf, &rf, &hyp, &vw_host, 1, false, &mut agg_cpu, S);
     check("warp + group correlation + weighted accumulation", &g.read(&agg).unwrap(), &agg_cpu, 1e-5);
+    // the same sum from the stored correlations
+    let agg2 = g.tensor(&[S.g, nh, S.h, S.w]);
+    let mut list = CommandList::new();
+    for v in 0..2u32 {
+        record_accumulate(&mut list, &g.uniform(&warp_bytes(&rows, v, v == 0)), &sims[v as usize], &vw, &agg2, S);
+    }
+    g.run(&list).unwrap();
+    check("weighted sum of stored correlations", &g.read(&agg2).unwrap(), &agg_cpu, 1e-5);
     check("similarity MLP", &g.read(&cost).unwrap(), &similarity_cpu(&agg_cpu, &vw_host, &mlp, S, nh), 1e-5);
 }
 

@@ -249,13 +249,48 @@ fn warped_correlation(rows: &[[f32; 4]; 3], ref_feat: &[f32], src_feat: &[f32], 
     correlate(&sample_hwc(src_feat, s.c, &t), &ref_feat[px * s.c..(px + 1) * s.c], s.g)
 }
 
+/// View weights of one view into `out [V, H, W]` (plane from the warp block),
+/// keeping its correlations in `sim [G, NH, H, W]`.
 #[allow(clippy::too_many_arguments)]
-pub fn record_view_weight(list: &mut CommandList, warp: &Arc<GpuBuffer>, ref_feat: &GpuTensor, src_feat: &GpuTensor, hyp: &GpuTensor, mlp: &Arc<GpuBuffer>, out: &GpuTensor, s: PmShape) {
+pub fn record_view_weight(
+    list: &mut CommandList,
+    warp: &Arc<GpuBuffer>,
+    ref_feat: &GpuTensor,
+    src_feat: &GpuTensor,
+    hyp: &GpuTensor,
+    mlp: &Arc<GpuBuffer>,
+    out: &GpuTensor,
+    sim: &GpuTensor,
+    s: PmShape,
+) {
     let nh = hyp.shape[0];
     let spec = KernelSpec::new("pm_view_weight").u("H", s.h).u("W", s.w).u("C", s.c).u("G", s.g).u("NH", nh);
     let macs = (s.hw() * nh * (5 * s.c + 16 * s.g + 136)) as u64;
-    let b = vec![warp.into(), (&ref_feat.buffer).into(), (&src_feat.buffer).into(), (&hyp.buffer).into(), mlp.into(), (&out.buffer).into()];
+    let b = vec![warp.into(), (&ref_feat.buffer).into(), (&src_feat.buffer).into(), (&hyp.buffer).into(), mlp.into(), (&out.buffer).into(), (&sim.buffer).into()];
     list.push("view_weights", spec, b, s.hw(), macs);
+}
+
+/// `agg (+)= VW_v * sim_v` from correlations stored by `record_view_weight`.
+pub fn record_accumulate(list: &mut CommandList, warp: &Arc<GpuBuffer>, sim: &GpuTensor, view_weights: &GpuTensor, agg: &GpuTensor, s: PmShape) {
+    let n = sim.len();
+    let nh = sim.shape[1];
+    let spec = KernelSpec::new("pm_accumulate").u("H", s.h).u("W", s.w).u("G", s.g).u("NH", nh);
+    list.push("accumulate", spec, vec![warp.into(), (&sim.buffer).into(), (&view_weights.buffer).into(), (&agg.buffer).into()], n, n as u64);
+}
+
+/// CPU twin of `record_view_weight`'s correlation output for one view.
+pub fn correlations_cpu(rows: &[[f32; 4]; 3], ref_feat: &[f32], src_feat: &[f32], hyp: &[f32], s: PmShape) -> Vec<f32> {
+    let hw = s.hw();
+    let nh = hyp.len() / hw;
+    let mut out = vec![0f32; s.g * nh * hw];
+    for d in 0..nh {
+        for px in 0..hw {
+            for (g, c) in warped_correlation(rows, ref_feat, src_feat, s, px, hyp[d * hw + px]).into_iter().enumerate() {
+                out[(g * nh + d) * hw + px] = c;
+            }
+        }
+    }
+    out
 }
 
 /// One view's weight plane `[H, W]`.

@@ -1,0 +1,26 @@
+// View aggregation numerator from stored correlations (SPEC 3.3 d4):
+// agg[G, NH, H, W] (+)= VW_v * Sim_v for one source view, as pm_warp_accumulate
+// computes it, for the iteration whose correlations pm_view_weight kept.
+
+@group(0) @binding(0) var<uniform> warp: array<vec4<f32>, 4>;        // only row 3: (view index, first view, -, -)
+@group(0) @binding(1) var<storage, read> sim: array<f32>;             // [G, NH, H, W]
+@group(0) @binding(2) var<storage, read> view_weights: array<f32>;    // [V, H, W]
+@group(0) @binding(3) var<storage, read_write> agg: array<f32>;       // [G, NH, H, W]
+
+const HW: u32 = H * W;
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let id = linear_id(gid, nwg);
+    if (id >= G * NH * HW) {
+        return;
+    }
+    let p = id % HW;
+    let view = bitcast<u32>(warp[3].x);
+    let contrib = view_weights[view * HW + p] * sim[id];
+    if (bitcast<u32>(warp[3].y) != 0u) {
+        agg[id] = contrib;
+    } else {
+        agg[id] = agg[id] + contrib;
+    }
+}
