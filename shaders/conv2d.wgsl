@@ -1,5 +1,5 @@
 // Direct 2-D convolution with BatchNorm folded into weights and bias, optional ReLU.
-// One invocation: PX = 4 consecutive output pixels of a row x one block of COB
+// One invocation: PX consecutive output pixels of a row x one block of COB
 // output channels. The block's weights live in a uniform buffer laid out as
 // [CIN][K][K][COB/4] vec4, then scale [COB/4] and shift [COB/4] (y = acc * scale
 // + shift, PyTorch's BatchNorm arithmetic), then a vec4 whose x is the block's
@@ -8,7 +8,6 @@
 // channel concatenation is just two convolutions writing into one buffer.
 // The body of main is generated, unrolled, by src/gpu/unroll.rs.
 
-const PX: u32 = 4u;
 const CB4: u32 = COB / 4u;
 const NW: u32 = CIN * K * K * CB4;
 const NXG: u32 = (OW + PX - 1u) / PX;

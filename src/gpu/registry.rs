@@ -39,7 +39,7 @@ use ConstValue::{Bool as B, F32 as F, U32 as U};
 /// Every shader of the engine, with an example instantiation.
 pub static TEMPLATES: &[ShaderTemplate] = &[
     template!("conv2d", ["CIN" = U(16), "COUT" = U(32), "H" = U(20), "W" = U(24), "OH" = U(10), "OW" = U(12),
-        "K" = U(5), "S" = U(2), "P" = U(2), "D" = U(1), "COB" = U(16), "RELU" = B(true),
+        "K" = U(5), "S" = U(2), "P" = U(2), "D" = U(1), "COB" = U(16), "PX" = U(4), "RELU" = B(true),
         "IN_HWC" = B(false), "OUT_HWC" = B(false), "IN_OFF" = U(0), "OUT_OFF" = U(0)]),
     template!("deconv2d", ["CIN" = U(8), "COUT" = U(8), "H" = U(10), "W" = U(12), "COB" = U(8),
         "RELU" = B(true), "IN_OFF" = U(0), "OUT_OFF" = U(0)]),

@@ -19,7 +19,7 @@ fn get(consts: &[(&str, ConstValue)], k: &str) -> u32 {
 /// channel groups, the ci loop kept, ky / kx / pixel / group loops unrolled.
 pub fn conv2d_body(consts: &[(&str, ConstValue)]) -> String {
     let (k, s, d, cob) = (get(consts, "K"), get(consts, "S"), get(consts, "D"), get(consts, "COB"));
-    let px = 4u32;
+    let px = get(consts, "PX");
     let cb4 = cob / 4;
     let rl = (px - 1) * s + (k - 1) * d + 1;
     let mut b = String::new();

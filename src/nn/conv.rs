@@ -230,6 +230,14 @@ impl<'a> View<'a> {
 }
 
 impl GpuConv {
+    /// Output pixels along x per invocation: more pixels share each row load
+    /// (lavapipe pays per lane for every storage load). On lavapipe 8 px ran
+    /// 1.2-1.4x faster than 4; 12-16 px a little faster still, but their
+    /// unrolled bodies took several times longer to compile.
+    fn pixels_per_invocation(&self) -> usize {
+        std::env::var("DDLMVS_PX").ok().and_then(|v| v.parse().ok()).filter(|p| (1..=16).contains(p)).unwrap_or(8)
+    }
+
     /// Records the layer on an input of size h x w.
     pub fn record(&self, list: &mut CommandList, input: View, h: usize, w: usize, output: View) {
         self.record_labeled(list, "conv", input, h, w, output)
@@ -252,6 +260,7 @@ impl GpuConv {
                 .u("P", pad)
                 .u("D", dil)
                 .u("COB", self.cob)
+                .u("PX", self.pixels_per_invocation())
                 .b("RELU", l.relu)
                 .b("IN_HWC", input.layout == Layout::Hwc)
                 .b("OUT_HWC", output.layout == Layout::Hwc)
@@ -271,7 +280,7 @@ impl GpuConv {
             }
         };
         let invocations = match l.kind {
-            ConvKind::Conv { .. } => ow.div_ceil(4) * oh,
+            ConvKind::Conv { .. } => ow.div_ceil(self.pixels_per_invocation()) * oh,
             ConvKind::Transposed => h * w.div_ceil(crate::gpu::unroll::DECONV_PX as usize),
         };
         let macs_per_block = l.macs(h, w) / self.nblocks as u64;
