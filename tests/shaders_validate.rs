@@ -1,17 +1,52 @@
 //! Every WGSL template, instantiated with its example constants, parses and
-//! validates with naga.
+//! validates with naga, and stays within WebGPU's default of 8 storage
+//! buffers per shader stage.
 
-use ddlmvs::gpu::registry::{example_specs, parse_and_validate, TEMPLATES};
+use ddlmvs::gpu::registry::{binding_layout, example_specs, parse_and_validate, TEMPLATES};
 
 #[test]
 fn every_shader_validates_with_naga() {
     let mut failures = Vec::new();
+    let mut most = (0, "");
     for spec in example_specs() {
-        if let Err(e) = parse_and_validate(&spec.source()) {
-            failures.push(format!("{}: {e}", spec.name));
+        match parse_and_validate(&spec.source()) {
+            Err(e) => failures.push(format!("{}: {e}", spec.name)),
+            Ok(module) => {
+                let storage = binding_layout(&module)
+                    .iter()
+                    .filter(|e| matches!(e.ty, wgpu::BindingType::Buffer { ty: wgpu::BufferBindingType::Storage { .. }, .. }))
+                    .count();
+                if storage > most.0 {
+                    most = (storage, spec.name);
+                }
+                if storage > 8 {
+                    failures.push(format!("{}: {storage} storage buffers (> 8)", spec.name));
+                }
+            }
         }
     }
     let on_disk = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/shaders")).unwrap().count();
-    println!("validated {} templates ({} files in shaders/, including prelude and snippets)", TEMPLATES.len(), on_disk);
+    println!(
+        "validated {} templates ({} files in shaders/ with prelude and snippets); most storage buffers: {} ({}), limit 8",
+        TEMPLATES.len(),
+        on_disk,
+        most.0,
+        most.1
+    );
     assert!(failures.is_empty(), "{}", failures.join("\n\n"));
+}
+
+#[test]
+fn every_shader_file_is_registered() {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/shaders");
+    let mut missing = Vec::new();
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let name = entry.unwrap().file_name().to_string_lossy().trim_end_matches(".wgsl").to_string();
+        let is_snippet = name == "common" || ddlmvs::gpu::registry::SNIPPETS.iter().any(|(n, _)| *n == name);
+        if !is_snippet && !TEMPLATES.iter().any(|t| t.name == name) {
+            missing.push(name);
+        }
+    }
+    println!("unregistered shader files: {missing:?}");
+    assert!(missing.is_empty());
 }
