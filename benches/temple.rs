@@ -5,7 +5,8 @@
 use std::path::Path;
 use std::time::Instant;
 
-use ddlmvs::cli::infer::{load_weights_file, plan_views, run_plan};
+use ddlmvs::cli::infer::{plan_views, run_plan};
+use ddlmvs::model::Weights;
 use ddlmvs::engine::{Engine, EngineConfig, ImageInput};
 use ddlmvs::io::scene::Scene;
 
@@ -16,7 +17,7 @@ fn main() {
         println!("skipped: ../shared/data/temple or the PatchmatchNet checkpoint is missing");
         return;
     }
-    let engine = Engine::new(&load_weights_file(&weights).unwrap(), EngineConfig::default()).unwrap();
+    let engine = Engine::new(&Weights::load(&weights).unwrap(), EngineConfig::default()).unwrap();
     println!("device: {}", engine.gpu.adapter_name);
     let scene = Scene::open(&scene_dir).unwrap();
     let plan = plan_views(&scene, None, 4).unwrap();

@@ -25,7 +25,7 @@ fn main() -> ddlmvs::Result<()> {
     let gpu: Arc<Gpu> = Gpu::from_device(device, queue, adapter.get_info().name);
     let scene = render_scene(&gpu, &SynthParams { seed: 3, views: 3, width: 160, height: 120, lighting_changes: false })?;
 
-    let weights = ddlmvs::cli::infer::load_weights_file(std::path::Path::new(&weights_path))?;
+    let weights = ddlmvs::model::Weights::load(std::path::Path::new(&weights_path))?;
     let engine = Engine::with_gpu(gpu.clone(), &weights, EngineConfig::default())?;
 
     // Images from memory: [3, H, W] floats in [0, 1].

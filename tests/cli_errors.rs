@@ -130,7 +130,7 @@ fn outputs_written_before_a_failure_stay_whole() {
 #[test]
 fn misshaped_weight_tensor_is_named() {
     let Some(w) = weights() else { return };
-    let mut weights = ddlmvs::cli::infer::load_weights_file(&w).unwrap();
+    let mut weights = ddlmvs::model::Weights::load(&w).unwrap();
     let t = weights.tensors.get_mut("patchmatch_2.eval_conv.weight").unwrap();
     t.shape = vec![18, 16, 3, 6];
     let err = ddlmvs::model::PatchmatchNet::load(&weights, &common::gpu()).err().expect("must fail");

@@ -5,7 +5,8 @@
 
 mod common;
 use common::{ddl_check, fixture, gpu};
-use ddlmvs::cli::infer::{load_weights_file, run_plan};
+use ddlmvs::cli::infer::run_plan;
+use ddlmvs::model::Weights;
 use ddlmvs::engine::{Engine, EngineConfig, ImageInput, PreparedImage};
 use ddlmvs::io::exr_io::read_exr_channels;
 use ddlmvs::io::pfm::read_pfm;
@@ -25,7 +26,7 @@ fn whole_model_matches_reference_seed23() {
     ) else {
         return;
     };
-    let weights = load_weights_file(&ck).unwrap();
+    let weights = Weights::load(&ck).unwrap();
     let engine = Engine::with_gpu(gpu(), &weights, EngineConfig::default()).unwrap();
     assert_eq!(engine.head(), HeadKind::Ddl, "head picked from the tensor names");
     assert!(!engine.config.network.propagate_stage3_first, "DDL-MVS control flow: no propagation at stage 3 iteration 1");
@@ -78,14 +79,14 @@ fn head_selection_and_missing_head_weights() {
     let (Some(pm), Some(ddl)) = (fixture("weights/patchmatchnet/params_000007.ckpt"), fixture("reference/ddl/ddlmvs_seed23.ckpt")) else {
         return;
     };
-    let pm_w = load_weights_file(&pm).unwrap();
-    let ddl_w = load_weights_file(&ddl).unwrap();
+    let pm_w = Weights::load(&pm).unwrap();
+    let ddl_w = Weights::load(&ddl).unwrap();
     assert_eq!(HeadKind::detect(&pm_w), HeadKind::PatchmatchNet);
     assert_eq!(HeadKind::detect(&ddl_w), HeadKind::Ddl);
     // The checkpoint's safetensors conversion (`ddlmvs convert`) is detected the same way.
     let st = std::env::temp_dir().join(format!("ddlmvs_seed23_{}.safetensors", std::process::id()));
     ddlmvs::cli::convert::run(&ddlmvs::cli::convert::ConvertArgs { input: ddl.clone(), output: st.clone() }).unwrap();
-    let conv_w = load_weights_file(&st).unwrap();
+    let conv_w = Weights::load(&st).unwrap();
     std::fs::remove_file(&st).unwrap();
     assert_eq!(HeadKind::detect(&conv_w), HeadKind::Ddl);
     assert_eq!(conv_w.tensors.len(), ddl_w.tensors.len());

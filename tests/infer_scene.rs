@@ -7,7 +7,8 @@ mod common;
 use std::path::PathBuf;
 
 use common::{fixture, gpu};
-use ddlmvs::cli::infer::{load_weights_file, plan_views, run_plan};
+use ddlmvs::cli::infer::{plan_views, run_plan};
+use ddlmvs::model::Weights;
 use ddlmvs::engine::{Engine, EngineConfig, ImageInput};
 use ddlmvs::io::pfm::read_pfm;
 use ddlmvs::io::scene::Scene;
@@ -16,7 +17,7 @@ use ddlmvs::HostTensor;
 
 fn engine(seed: Option<u32>) -> Option<Engine> {
     let w = fixture("weights/patchmatchnet/params_000007.ckpt")?;
-    Some(Engine::with_gpu(gpu(), &load_weights_file(&w).unwrap(), EngineConfig::default().with_seed(seed)).unwrap())
+    Some(Engine::with_gpu(gpu(), &Weights::load(&w).unwrap(), EngineConfig::default().with_seed(seed)).unwrap())
 }
 
 fn out_dir(name: &str) -> PathBuf {

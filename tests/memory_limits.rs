@@ -16,7 +16,7 @@ use ddlmvs::model::{NetworkConfig, PatchmatchNet};
 fn dtu_sized_view_fits_default_binding_limit() {
     let (Some(w), Some(scene)) = (fixture("weights/patchmatchnet/params_000007.ckpt"), fixture("data/temple")) else { return };
     let g = gpu();
-    let net = PatchmatchNet::load(&ddlmvs::cli::infer::load_weights_file(&w).unwrap(), &g).unwrap();
+    let net = PatchmatchNet::load(&ddlmvs::model::Weights::load(&w).unwrap(), &g).unwrap();
     let scene = Scene::open(&scene).unwrap();
     let (h, wd) = (1200usize, 1600usize);
     let view = |id: u32| {

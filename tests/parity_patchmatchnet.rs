@@ -25,7 +25,7 @@ fn load(path: &std::path::Path) -> Tensors {
 
 fn engine() -> Option<Engine> {
     let w = fixture("weights/patchmatchnet/params_000007.ckpt")?;
-    let weights = ddlmvs::cli::infer::load_weights_file(&w).unwrap();
+    let weights = ddlmvs::model::Weights::load(&w).unwrap();
     Some(Engine::with_gpu(gpu(), &weights, EngineConfig::default()).unwrap())
 }
 

@@ -12,7 +12,7 @@ use crate::io::checkpoint::StateDict;
 use crate::io::exr_io::write_exr_channels;
 use crate::io::image::{finite_range, write_preview_png};
 use crate::io::pfm::write_pfm;
-use crate::io::safetensors_io::{load_weights, save_safetensors};
+use crate::io::safetensors_io::save_safetensors;
 use crate::io::scene::Scene;
 use crate::model::{HeadKind, Weights};
 
@@ -72,11 +72,6 @@ pub fn parse_view_list(s: &str) -> Result<Vec<u32>> {
     Ok(out)
 }
 
-pub fn load_weights_file(path: &Path) -> Result<Weights> {
-    let sd: StateDict = load_weights(path)?;
-    Ok(Weights::from_pairs(sd.into_vec()))
-}
-
 /// The reference views to run and their sources.
 pub fn plan_views(scene: &Scene, views: Option<&str>, src_views: usize) -> Result<Vec<(u32, Vec<u32>)>> {
     if src_views == 0 {
@@ -114,7 +109,7 @@ pub fn plan_views(scene: &Scene, views: Option<&str>, src_views: usize) -> Resul
 pub fn run(a: &InferArgs) -> Result<()> {
     let scene = Scene::open(&a.scene)?;
     let plan = plan_views(&scene, a.views.as_deref(), a.src_views)?;
-    let weights = load_weights_file(&a.weights)?;
+    let weights = Weights::load(&a.weights)?;
     let mut config = EngineConfig::default().with_seed(a.seed);
     config.head = a.head.as_deref().map(str::parse).transpose()?;
     config.stage3_propagation = match a.stage3_propagation.as_str() {

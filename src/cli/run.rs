@@ -9,7 +9,8 @@ use crate::fusion::FusionParams;
 use crate::io::scene::Scene;
 
 use super::fuse::{FuseThresholds, fuse_to_file};
-use super::infer::{load_weights_file, plan_views, run_plan};
+use super::infer::{plan_views, run_plan};
+use crate::model::Weights;
 
 #[derive(clap::Args, Debug)]
 pub struct RunArgs {
@@ -28,7 +29,7 @@ pub struct RunArgs {
 pub fn run(a: &RunArgs) -> Result<()> {
     let scene = Scene::open(&a.scene)?;
     let plan = plan_views(&scene, None, 4)?;
-    let weights = load_weights_file(&a.weights)?;
+    let weights = Weights::load(&a.weights)?;
     let engine = Engine::new(&weights, EngineConfig::default())?;
     eprintln!("device: {}", engine.gpu.adapter_name);
     eprintln!("{}", run_plan(&engine, &scene, &plan, None, &a.out, false)?);

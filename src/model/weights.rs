@@ -14,6 +14,12 @@ pub struct Weights {
 }
 
 impl Weights {
+    /// Reads a PyTorch checkpoint (`.ckpt`, zip) or safetensors file, chosen by
+    /// content, and normalises the names.
+    pub fn load(path: &std::path::Path) -> Result<Weights> {
+        Ok(Self::from_pairs(crate::io::safetensors_io::load_weights(path)?.into_vec()))
+    }
+
     pub fn from_pairs(pairs: impl IntoIterator<Item = (String, HostTensor)>) -> Self {
         let tensors = pairs
             .into_iter()
