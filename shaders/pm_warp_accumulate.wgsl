@@ -19,36 +19,54 @@ fn sample_src(t: Taps, v: u32) -> vec4<f32> {
          + t.wt[2] * src_feat[t.idx[2] * C4 + v] + t.wt[3] * src_feat[t.idx[3] * C4 + v];
 }
 
+// DPI hypotheses per invocation share one load of the reference feature.
+const NDG: u32 = (NH + DPI - 1u) / DPI;
+
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let id = linear_id(gid, nwg);
-    if (id >= NH * HW) {
+    if (id >= NDG * HW) {
         return;
     }
-    let d = id / HW;
+    let d0 = (id / HW) * DPI;
     let p = id % HW;
     let view = bitcast<u32>(warp[3].x);
     let first = bitcast<u32>(warp[3].y) != 0u;
+    var rf: array<vec4<f32>, C4>;
+    if (DPI > 1u) {
+        for (var v = 0u; v < C4; v++) {
+            rf[v] = ref_feat[p * C4 + v];
+        }
+    }
     let pix = vec3<f32>(f32(p % W), f32(p / W), 1.0);
     let rx = vec3<f32>(dot(warp[0].xyz, pix), dot(warp[1].xyz, pix), dot(warp[2].xyz, pix));
-    let q = rx * hyp[id] + vec3<f32>(warp[0].w, warp[1].w, warp[2].w);
-    let valid = q.z > 1e-3;
-    let t = taps_variant_a(q.x / q.z, q.y / q.z, W, H);
+    let tr = vec3<f32>(warp[0].w, warp[1].w, warp[2].w);
     let vw = view_weights[view * HW + p];
-    for (var g = 0u; g < G; g++) {
-        var acc = 0.0;
-        if (valid) {
-            for (var j = 0u; j < CG4; j++) {
-                let v = g * CG4 + j;
-                acc += dot(sample_src(t, v), ref_feat[p * C4 + v]);
+    for (var d = d0; d < min(d0 + DPI, NH); d++) {
+        let q = rx * hyp[d * HW + p] + tr;
+        let valid = q.z > 1e-3;
+        let t = taps_variant_a(q.x / q.z, q.y / q.z, W, H);
+        for (var g = 0u; g < G; g++) {
+            var acc = 0.0;
+            if (valid) {
+                for (var j = 0u; j < CG4; j++) {
+                    let v = g * CG4 + j;
+                    var r: vec4<f32>;
+                    if (DPI > 1u) {
+                        r = rf[v];
+                    } else {
+                        r = ref_feat[p * C4 + v];
+                    }
+                    acc += dot(sample_src(t, v), r);
+                }
             }
-        }
-        let o = (g * NH + d) * HW + p;
-        let contrib = vw * (acc / f32(4u * CG4));
-        if (first) {
-            agg[o] = contrib;
-        } else {
-            agg[o] = agg[o] + contrib;
+            let o = (g * NH + d) * HW + p;
+            let contrib = vw * (acc / f32(4u * CG4));
+            if (first) {
+                agg[o] = contrib;
+            } else {
+                agg[o] = agg[o] + contrib;
+            }
         }
     }
 }

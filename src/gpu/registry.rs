@@ -51,7 +51,7 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
         "NH" = U(32)]),
     template!("pm_feature_weights", ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "ED" = U(1)], includes = &["mlp"]),
     template!("pm_view_weight", ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "NH" = U(32)], includes = &["mlp"]),
-    template!("pm_warp_accumulate", ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "NH" = U(32)]),
+    template!("pm_warp_accumulate", ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)]),
     template!("pm_accumulate", ["H" = U(6), "W" = U(8), "G" = U(8), "NH" = U(32)]),
     template!("pm_similarity", ["H" = U(6), "W" = U(8), "G" = U(8), "NH" = U(32), "V" = U(4)], includes = &["mlp"]),
     template!("pm_score", ["H" = U(6), "W" = U(8), "NH" = U(32), "ED" = U(1), "SIGMA" = F(0.025), "INVERSE" = B(false)]),

@@ -302,12 +302,16 @@ pub fn view_weight_cpu(rows: &[[f32; 4]; 3], ref_feat: &[f32], src_feat: &[f32],
         .collect()
 }
 
+/// Hypotheses one warping invocation handles: they share one load of the
+/// reference feature. On lavapipe 8 ran 1.1x (64 channels) to 2x (32) faster than 1.
+pub const WARP_HYPOTHESES_PER_INVOCATION: usize = 8;
+
 #[allow(clippy::too_many_arguments)]
 pub fn record_warp_accumulate(list: &mut CommandList, warp: &Arc<GpuBuffer>, ref_feat: &GpuTensor, src_feat: &GpuTensor, hyp: &GpuTensor, view_weights: &GpuTensor, agg: &GpuTensor, s: PmShape) {
     let nh = hyp.shape[0];
-    let spec = KernelSpec::new("pm_warp_accumulate").u("H", s.h).u("W", s.w).u("C", s.c).u("G", s.g).u("NH", nh);
+    let spec = KernelSpec::new("pm_warp_accumulate").u("H", s.h).u("W", s.w).u("C", s.c).u("G", s.g).u("NH", nh).u("DPI", WARP_HYPOTHESES_PER_INVOCATION);
     let b = vec![warp.into(), (&ref_feat.buffer).into(), (&src_feat.buffer).into(), (&hyp.buffer).into(), (&view_weights.buffer).into(), (&agg.buffer).into()];
-    list.push("warp_accumulate", spec, b, s.hw() * nh, (s.hw() * nh * 5 * s.c) as u64);
+    list.push("warp_accumulate", spec, b, s.hw() * nh.div_ceil(WARP_HYPOTHESES_PER_INVOCATION), (s.hw() * nh * 5 * s.c) as u64);
 }
 
 /// `agg [G, NH, H, W]` (+)= VW_v * Sim_v for view `view` (overwrites when `first`).
