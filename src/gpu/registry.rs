@@ -111,16 +111,27 @@ impl KernelSpec {
             let (_, text) = SNIPPETS.iter().find(|(n, _)| n == inc).expect("unknown shader snippet");
             s.push_str(text);
         }
+        let get = |k: &str| self.get_u32(k);
         match self.name {
-            "conv2d" => s.push_str(&t.source.replace("{{BODY}}", &super::unroll::conv2d_body(&self.consts))),
+            "conv2d" => s.push_str(&t.source.replace("{{BODY}}", &super::unroll::conv2d_body(&get))),
             "deconv2d" => s.push_str(
                 &t.source
                     .replace("{{PX}}", &super::unroll::DECONV_PX.to_string())
-                    .replace("{{BODY}}", &super::unroll::deconv2d_body(&self.consts)),
+                    .replace("{{BODY}}", &super::unroll::deconv2d_body(&get)),
             ),
             _ => s.push_str(t.source),
         }
         s
+    }
+
+    /// An integer (or boolean) constant of this instance; panics when absent,
+    /// which is a programming error in the recording code.
+    pub fn get_u32(&self, k: &str) -> u32 {
+        match self.consts.iter().find(|(n, _)| *n == k).map(|(_, v)| *v) {
+            Some(ConstValue::U32(v)) => v,
+            Some(ConstValue::Bool(b)) => b as u32,
+            _ => panic!("kernel {}: integer constant {k} missing", self.name),
+        }
     }
 
     /// Cache key: the template name plus the constants, as text.

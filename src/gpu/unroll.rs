@@ -5,21 +5,12 @@
 
 use std::fmt::Write;
 
-use super::registry::ConstValue;
+/// Looks up an integer shape constant of the kernel instance being generated.
+pub type Shape<'a> = &'a dyn Fn(&str) -> u32;
 
-fn get(consts: &[(&str, ConstValue)], k: &str) -> u32 {
-    match consts.iter().find(|(n, _)| *n == k).map(|(_, v)| *v) {
-        Some(ConstValue::U32(v)) => v,
-        Some(ConstValue::Bool(b)) => b as u32,
-        _ => panic!("constant {k} missing"),
-    }
-}
-
-/// The convolution body: accumulators `a{p}_{g}` for PX pixels x CB4 vec4
-/// channel groups, the ci loop kept, ky / kx / pixel / group loops unrolled.
-pub fn conv2d_body(consts: &[(&str, ConstValue)]) -> String {
-    let (k, s, d, cob) = (get(consts, "K"), get(consts, "S"), get(consts, "D"), get(consts, "COB"));
-    let px = get(consts, "PX");
+pub fn conv2d_body(get: Shape) -> String {
+    let (k, s, d, cob) = (get("K"), get("S"), get("D"), get("COB"));
+    let px = get("PX");
     let cb4 = cob / 4;
     let rl = (px - 1) * s + (k - 1) * d + 1;
     let mut b = String::new();
@@ -66,8 +57,8 @@ pub const DECONV_PX: u32 = 2;
 /// ky = 1 from input row y; row a = 1 takes ky = 2 from row y and ky = 0 from
 /// row y + 1 (the same for columns). Per ci: 2 (DECONV_PX + 1) loads, and each
 /// weight vec4 loaded once serves DECONV_PX pixels.
-pub fn deconv2d_body(consts: &[(&str, ConstValue)]) -> String {
-    let cb4 = get(consts, "COB") / 4;
+pub fn deconv2d_body(get: Shape) -> String {
+    let cb4 = get("COB") / 4;
     let px = DECONV_PX;
     // (output quad index, input neighbour (dy, dx), tap (ky, kx))
     let mut taps: Vec<(u32, (u32, u32), (u32, u32))> = Vec::new();
