@@ -2,14 +2,16 @@
 // warp the source feature (variant A), group-correlate with the reference, run
 // the pixel-wise MLP and keep the max of its sigmoid over hypotheses. The
 // correlations are also stored (sim_out), so that the same iteration's view
-// aggregation needs no second warp.
+// aggregation needs no second warp. An invocation handles DPI hypotheses of a
+// pixel (sharing one load of the reference feature) and writes their max to
+// part_out[NDG, H, W]; pm_view_weight_max reduces the NDG partial maxima.
 
 @group(0) @binding(0) var<uniform> warp: array<vec4<f32>, 4>;      // rows [R | t], then (view index, first view, -, -)
 @group(0) @binding(1) var<storage, read> ref_feat: array<vec4<f32>>; // [H, W, C/4]
 @group(0) @binding(2) var<storage, read> src_feat: array<vec4<f32>>; // [H, W, C/4]
 @group(0) @binding(3) var<storage, read> hyp: array<f32>;           // [NH, H, W]
 @group(0) @binding(4) var<uniform> mlpw: array<vec4<f32>, 4u * G + 45u>;
-@group(0) @binding(5) var<storage, read_write> vw_out: array<f32>;  // [V, H, W]
+@group(0) @binding(5) var<storage, read_write> part_out: array<f32>; // [NDG, H, W] of this view
 @group(0) @binding(6) var<storage, read_write> sim_out: array<f32>; // [G, NH, H, W] of this view
 
 const HW: u32 = H * W;
@@ -21,17 +23,25 @@ fn sample_src(t: Taps, v: u32) -> vec4<f32> {
          + t.wt[2] * src_feat[t.idx[2] * C4 + v] + t.wt[3] * src_feat[t.idx[3] * C4 + v];
 }
 
+const NDG: u32 = (NH + DPI - 1u) / DPI;
+
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let p = linear_id(gid, nwg);
-    if (p >= HW) {
+    let id = linear_id(gid, nwg);
+    if (id >= NDG * HW) {
         return;
+    }
+    let dg = id / HW;
+    let p = id % HW;
+    var rf: array<vec4<f32>, C4>;
+    for (var v = 0u; v < C4; v++) {
+        rf[v] = ref_feat[p * C4 + v];
     }
     let pix = vec3<f32>(f32(p % W), f32(p / W), 1.0);
     let rx = vec3<f32>(dot(warp[0].xyz, pix), dot(warp[1].xyz, pix), dot(warp[2].xyz, pix));
     let tr = vec3<f32>(warp[0].w, warp[1].w, warp[2].w);
     var best = 0.0;
-    for (var d = 0u; d < NH; d++) {
+    for (var d = dg * DPI; d < min(dg * DPI + DPI, NH); d++) {
         let q = rx * hyp[d * HW + p] + tr;
         let valid = q.z > 1e-3;
         let t = taps_variant_a(q.x / q.z, q.y / q.z, W, H);
@@ -41,7 +51,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             if (valid) {
                 for (var j = 0u; j < CG4; j++) {
                     let v = g * CG4 + j;
-                    acc += dot(sample_src(t, v), ref_feat[p * C4 + v]);
+                    acc += dot(sample_src(t, v), rf[v]);
                 }
             }
             let corr = acc / f32(4u * CG4);
@@ -50,5 +60,5 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         }
         best = max(best, sigmoid(mlp_finish(h)));
     }
-    vw_out[bitcast<u32>(warp[3].x) * HW + p] = best;
+    part_out[dg * HW + p] = best;
 }

@@ -116,7 +116,7 @@ fn view_weight_warp_similarity_match_cpu() {
     let mut list = CommandList::new();
     for v in 0..2u32 {
         let wb = g.uniform(&warp_bytes(&rows, v, v == 0));
-        record_view_weight(&mut list, &wb, &t_rf, if v == 0 { &t_sf } else { &t_rf }, &t_hyp, &mlp_b, &vw, &sims[v as usize], S);
+        record_view_weight(&g, &mut list, &wb, &t_rf, if v == 0 { &t_sf } else { &t_rf }, &t_hyp, &mlp_b, &vw, &sims[v as usize], S);
     }
     g.run(&list).unwrap();
     check("stored correlations of view 0", &g.read(&sims[0]).unwrap(), &correlations_cpu(&rows, &rf, &sf, &hyp, S), 1e-5);

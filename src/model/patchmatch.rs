@@ -149,7 +149,7 @@ impl PatchMatchStage {
                 let mlp = self.pixel_wise_mlp.as_ref().expect("view weights are computed at stage 3");
                 let sims: Vec<GpuTensor> = src_feats.iter().map(|_| gpu.tensor(&[cfg.groups, nh, h, w])).collect();
                 for (v, src) in src_feats.iter().enumerate() {
-                    ops::record_view_weight(list, &uni.warps[v], ref_feat, src, &hyp, mlp, &vw, &sims[v], shape);
+                    ops::record_view_weight(gpu, list, &uni.warps[v], ref_feat, src, &hyp, mlp, &vw, &sims[v], shape);
                 }
                 for (v, sim) in sims.iter().enumerate() {
                     ops::record_accumulate(list, &uni.warps[v], sim, &vw, &agg, shape);

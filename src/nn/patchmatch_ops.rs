@@ -250,9 +250,11 @@ fn warped_correlation(rows: &[[f32; 4]; 3], ref_feat: &[f32], src_feat: &[f32], 
 }
 
 /// View weights of one view into `out [V, H, W]` (plane from the warp block),
-/// keeping its correlations in `sim [G, NH, H, W]`.
+/// keeping its correlations in `sim [G, NH, H, W]`. Two kernels: partial
+/// maxima over groups of hypotheses, then their max.
 #[allow(clippy::too_many_arguments)]
 pub fn record_view_weight(
+    gpu: &Gpu,
     list: &mut CommandList,
     warp: &Arc<GpuBuffer>,
     ref_feat: &GpuTensor,
@@ -264,10 +266,15 @@ pub fn record_view_weight(
     s: PmShape,
 ) {
     let nh = hyp.shape[0];
-    let spec = KernelSpec::new("pm_view_weight").u("H", s.h).u("W", s.w).u("C", s.c).u("G", s.g).u("NH", nh);
+    let dpi = WARP_HYPOTHESES_PER_INVOCATION;
+    let ndg = nh.div_ceil(dpi);
+    let part = gpu.tensor(&[ndg, s.h, s.w]);
+    let spec = KernelSpec::new("pm_view_weight").u("H", s.h).u("W", s.w).u("C", s.c).u("G", s.g).u("NH", nh).u("DPI", dpi);
     let macs = (s.hw() * nh * (5 * s.c + 16 * s.g + 136)) as u64;
-    let b = vec![warp.into(), (&ref_feat.buffer).into(), (&src_feat.buffer).into(), (&hyp.buffer).into(), mlp.into(), (&out.buffer).into(), (&sim.buffer).into()];
-    list.push("view_weights", spec, b, s.hw(), macs);
+    let b = vec![warp.into(), (&ref_feat.buffer).into(), (&src_feat.buffer).into(), (&hyp.buffer).into(), mlp.into(), (&part.buffer).into(), (&sim.buffer).into()];
+    list.push("view_weights", spec, b, s.hw() * ndg, macs);
+    let spec = KernelSpec::new("pm_view_weight_max").u("H", s.h).u("W", s.w).u("NDG", ndg);
+    list.push("view_weights", spec, vec![warp.into(), (&part.buffer).into(), (&out.buffer).into()], s.hw(), 0);
 }
 
 /// `agg (+)= VW_v * sim_v` from correlations stored by `record_view_weight`.
