@@ -34,7 +34,7 @@ fn main() {
             })
             .collect()
     };
-    let front = FrontOutputs { cat: g.upload(&[16, h, w], &rnd(16 * h * w)), depth_norm: g.upload(&[h / 2, w / 2], &rnd(h * w / 4)) };
+    let front = FrontOutputs { up: g.upload(&[8, h, w], &rnd(8 * h * w)), image: g.upload(&[8, h, w], &rnd(8 * h * w)), depth_norm: g.upload(&[h / 2, w / 2], &rnd(h * w / 4)) };
     let range = g.uniform(bytemuck::cast_slice(&[500.0f32, 160.0, 0.0, 0.0]));
     let head = DdlHead::from_layers(&layers, &g);
     let mut list = CommandList::new();

@@ -5,7 +5,9 @@
 // + shift, PyTorch's BatchNorm arithmetic), then a vec4 whose x is the block's
 // first output channel (bit pattern of a u32). Input and output may be planar
 // (CHW) or channel-interleaved (HWC), and may start at an element offset, so a
-// channel concatenation is just two convolutions writing into one buffer.
+// channel concatenation is just two convolutions writing into one buffer. The
+// input may also be a concatenation of two tensors: channels from CIN_A on
+// come from `src_b` (planar), so no concatenated copy has to fit one binding.
 // The body of main is generated, unrolled, by src/gpu/unroll.rs.
 
 const CB4: u32 = COB / 4u;
@@ -15,6 +17,7 @@ const NXG: u32 = (OW + PX - 1u) / PX;
 @group(0) @binding(0) var<storage, read> src: array<f32>;
 @group(0) @binding(1) var<storage, read_write> dst: array<f32>;
 @group(0) @binding(2) var<uniform> wts: array<vec4<f32>, NW + 2u * CB4 + 1u>;
+@group(0) @binding(3) var<storage, read> src_b: array<f32>;
 
 fn in_index(c: u32, y: u32, x: u32) -> u32 {
     if (IN_HWC) {
@@ -25,7 +28,13 @@ fn in_index(c: u32, y: u32, x: u32) -> u32 {
 
 // Input value at column ix (zero outside the image).
 fn load_in(c: u32, y: u32, ix: i32) -> f32 {
-    let v = src[in_index(c, y, u32(clamp(ix, 0, i32(W) - 1)))];
+    let x = u32(clamp(ix, 0, i32(W) - 1));
+    var v: f32;
+    if (CIN_A >= CIN || c < CIN_A) {
+        v = src[in_index(c, y, x)];
+    } else {
+        v = src_b[((c - CIN_A) * H + y) * W + x];
+    }
     return select(0.0, v, ix >= 0 && ix < i32(W));
 }
 

@@ -1,7 +1,8 @@
 // Resizes C planes from IH x IW to OH x OW: bilinear with align_corners=False
 // (half-pixel centres, negative source coordinates clamped to 0), or nearest
 // (source = floor(dst * in / out)). ACCUMULATE adds into the destination instead
-// of overwriting it (the FPN's "upsample + lateral").
+// of overwriting it (the FPN's "upsample + lateral"). The source planes start
+// at element IN_OFF.
 
 @group(0) @binding(0) var<storage, read> src: array<f32>;
 @group(0) @binding(1) var<storage, read_write> dst: array<f32>;
@@ -15,7 +16,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let c = id / (OH * OW);
     let oy = (id / OW) % OH;
     let ox = id % OW;
-    let base = c * IH * IW;
+    let base = IN_OFF + c * IH * IW;
     var val: f32;
     if (BILINEAR) {
         let sy = max((f32(oy) + 0.5) * (f32(IH) / f32(OH)) - 0.5, 0.0);

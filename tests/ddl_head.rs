@@ -90,9 +90,9 @@ fn unet_matches_cpu() {
     let cat = rng.vec(16 * h * w, 0.0, 1.0);
     let want = layers.cpu(&cat, h, w);
     let head = DdlHead::from_layers(&layers, &g);
-    let ct = g.upload(&[16, h, w], &cat);
+    let (ca, cb) = (g.upload(&[8, h, w], &cat[..8 * h * w]), g.upload(&[8, h, w], &cat[8 * h * w..]));
     let mut list = CommandList::new();
-    let z = head.record_unet(&g, &mut list, &ct);
+    let z = head.record_unet(&g, &mut list, &ca, &cb);
     g.run(&list).unwrap();
     let got = g.read(&z).unwrap();
     let (abs, rel) = max_diff(&got, &want);

@@ -93,3 +93,25 @@ fn transposed_conv_wide_matches_cpu() {
         check(&c, h, w, Layout::Chw, Layout::Chw, seed);
     }
 }
+
+#[test]
+fn conv_on_two_part_concatenation_matches_cpu() {
+    // input = concat(a [6, H, W], b [10, H, W]) without a concatenated copy
+    let g = gpu();
+    let mut rng = Rng::new(21);
+    let (h, w) = (11, 14);
+    for kind in [ConvKind::Conv { k: 3, stride: 1, pad: 1, dil: 1 }, ConvKind::Conv { k: 1, stride: 1, pad: 0, dil: 1 }] {
+        let conv = random_conv(&mut rng, 16, 12, kind, true);
+        let x = rng.vec(16 * h * w, -1.0, 1.0);
+        let want = conv.cpu(&x, h, w, Layout::Chw, Layout::Chw);
+        let (ta, tb) = (g.upload(&[6, h, w], &x[..6 * h * w]), g.upload(&[10, h, w], &x[6 * h * w..]));
+        let (oh, ow) = conv.out_size(h, w);
+        let out = g.tensor(&[conv.cout, oh, ow]);
+        let mut list = CommandList::new();
+        conv.to_gpu(&g).record_concat(&mut list, "conv", View::chw(&ta), Some(&tb), h, w, View::chw(&out));
+        g.run(&list).unwrap();
+        let (abs, rel) = max_diff(&g.read(&out).unwrap(), &want);
+        println!("{kind:?} on concat(6 + 10 channels): max |gpu-cpu| = {abs:.3e} (rel {rel:.3e}), tolerance 1e-4 rel");
+        assert!(rel < 1e-4);
+    }
+}

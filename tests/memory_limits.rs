@@ -1,7 +1,8 @@
-//! A 1600x1200 view with 4 source views is recorded (not run) and every
-//! buffer a kernel binds stays within WebGPU's default 128 MiB per storage
-//! binding: warping, correlation and aggregation are fused, so no warped
-//! feature volume exists.
+//! Views at DTU (1600x1200) and Tanks (2048x1536) sizes with 4 source views
+//! are recorded (not run), and every buffer a kernel binds stays within
+//! WebGPU's default 128 MiB per storage binding: warping, correlation and
+//! aggregation are fused, so no warped feature volume exists, and the large
+//! channel concatenations stay two buffers.
 
 mod common;
 
@@ -10,17 +11,19 @@ use ddlmvs::gpu::CommandList;
 use ddlmvs::io::scene::Scene;
 use ddlmvs::model::featurenet::FeatureMaps;
 use ddlmvs::model::network::PreparedView;
+use ddlmvs::model::network::HeadKind;
 use ddlmvs::model::{NetworkConfig, PatchmatchNet};
 
-#[test]
-fn dtu_sized_view_fits_default_binding_limit() {
-    let (Some(w), Some(scene)) = (fixture("weights/patchmatchnet/params_000007.ckpt"), fixture("data/temple")) else { return };
+/// Records one view at `(h, w)` with the given weights and returns the
+/// largest binding in bytes.
+fn largest_binding(weights: &str, h: usize, wd: usize, label: &str) -> Option<u64> {
+    let (Some(w), Some(scene)) = (fixture(weights), fixture("data/temple")) else { return None };
     let g = gpu();
-    let net = PatchmatchNet::load(&ddlmvs::model::Weights::load(&w).unwrap(), &g).unwrap();
+    let net = PatchmatchNet::load_with_head(&ddlmvs::model::Weights::load(&w).unwrap(), &g, None).unwrap();
     let scene = Scene::open(&scene).unwrap();
-    let (h, wd) = (1200usize, 1600usize);
+    let s = wd as f32 / 640.0;
     let view = |id: u32| {
-        let cam = scene.view(id).unwrap().camera.scaled(2.5, 2.5);
+        let cam = scene.view(id).unwrap().camera.scaled(s, h as f32 / 480.0);
         PreparedView {
             image: g.tensor(&[3, h, wd]),
             features: FeatureMaps {
@@ -35,16 +38,39 @@ fn dtu_sized_view_fits_default_binding_limit() {
     let srcs: Vec<&PreparedView> = views[1..].iter().collect();
     let mut list = CommandList::new();
     net.feature.record(&g, &mut list, &views[0].image);
-    net.record_view(&g, &mut list, &views[0], &srcs, &NetworkConfig::default(), None).unwrap();
+    let cfg = NetworkConfig { propagate_stage3_first: net.head_kind() == HeadKind::PatchmatchNet, ..NetworkConfig::default() };
+    net.record_view(&g, &mut list, &views[0], &srcs, &cfg, None).unwrap();
     let limit = wgpu::Limits::default().max_storage_buffer_binding_size as u64;
     let max = list.max_binding_bytes();
+    let worst = list.dispatches.iter().find(|d| d.bindings.iter().any(|b| b.buffer.size == max)).map(|d| d.kernel.name).unwrap_or("-");
     println!(
-        "1600x1200, 4 sources: largest binding {:.1} MiB (limit {:.0} MiB); buffers touched by one view {:.1} MiB; {} dispatches, {:.1} GMAC",
+        "{label} {wd}x{h}, 4 sources: largest binding {:.1} MiB (in {worst}; limit {:.0} MiB); buffers touched by one view {:.1} MiB; {} dispatches, {:.1} GMAC",
         max as f64 / 1048576.0,
         limit as f64 / 1048576.0,
         list.distinct_bytes() as f64 / 1048576.0,
         list.dispatches.len(),
         list.total_macs() as f64 / 1e9
     );
-    assert!(max <= limit, "a binding of {max} bytes exceeds the {limit}-byte default limit");
+    Some(max)
+}
+
+const LIMIT: u64 = 128 << 20;
+
+#[test]
+fn dtu_sized_view_fits_default_binding_limit() {
+    let Some(max) = largest_binding("weights/patchmatchnet/params_000007.ckpt", 1200, 1600, "PatchmatchNet") else { return };
+    assert!(max <= LIMIT, "a binding of {max} bytes exceeds the default limit");
+}
+
+#[test]
+fn tanks_sized_view_fits_default_binding_limit() {
+    // PatchmatchNet's Tanks and Temples setting: max_dim 2048
+    let Some(max) = largest_binding("weights/patchmatchnet/params_000007.ckpt", 1536, 2048, "PatchmatchNet") else { return };
+    assert!(max <= LIMIT, "a binding of {max} bytes exceeds the default limit");
+}
+
+#[test]
+fn ddl_head_at_dtu_size_fits_default_binding_limit() {
+    let Some(max) = largest_binding("reference/ddl/ddlmvs_seed23.ckpt", 1200, 1600, "DDL-MVS") else { return };
+    assert!(max <= LIMIT, "a binding of {max} bytes exceeds the default limit");
 }

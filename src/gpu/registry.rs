@@ -40,11 +40,11 @@ use ConstValue::{Bool as B, F32 as F, U32 as U};
 pub static TEMPLATES: &[ShaderTemplate] = &[
     template!("conv2d", ["CIN" = U(16), "COUT" = U(32), "H" = U(20), "W" = U(24), "OH" = U(10), "OW" = U(12),
         "K" = U(5), "S" = U(2), "P" = U(2), "D" = U(1), "COB" = U(16), "PX" = U(4), "RELU" = B(true),
-        "IN_HWC" = B(false), "OUT_HWC" = B(false), "IN_OFF" = U(0), "OUT_OFF" = U(0)]),
+        "IN_HWC" = B(false), "OUT_HWC" = B(false), "IN_OFF" = U(0), "OUT_OFF" = U(0), "CIN_A" = U(8)]),
     template!("deconv2d", ["CIN" = U(8), "COUT" = U(8), "H" = U(10), "W" = U(12), "COB" = U(8),
         "RELU" = B(true), "IN_OFF" = U(0), "OUT_OFF" = U(0)]),
     template!("resize", ["C" = U(3), "IH" = U(7), "IW" = U(9), "OH" = U(8), "OW" = U(16),
-        "BILINEAR" = B(true), "ACCUMULATE" = B(false)]),
+        "BILINEAR" = B(true), "ACCUMULATE" = B(false), "IN_OFF" = U(0)]),
     template!("affine", ["N" = U(100)]),
     template!("refine_output", ["H" = U(8), "W" = U(8)]),
     template!("pm_hypotheses", ["H" = U(6), "W" = U(8), "NS" = U(16), "INIT" = B(false), "P" = U(16), "PD" = U(2),

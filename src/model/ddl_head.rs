@@ -131,13 +131,17 @@ impl DdlHead {
         (self.macs_per_pixel * (h * w) as f64).round() as u64
     }
 
-    /// Records the U-Net from `cat` [16, H, W] to `Z` [6, H, W] (H, W multiples of 8).
-    pub fn record_unet(&self, gpu: &Gpu, list: &mut CommandList, cat: &GpuTensor) -> GpuTensor {
-        let (h, w) = (cat.shape[1], cat.shape[2]);
+    /// Records the U-Net from the front end's concatenation (`up` [8, H, W],
+    /// then `image` [8, H, W]) to `Z` [6, H, W] (H, W multiples of 8). The
+    /// full-size skip concatenation (f0, u3) also stays two buffers, so a
+    /// 1600x1200 view fits WebGPU's 128 MiB binding limit.
+    pub fn record_unet(&self, gpu: &Gpu, list: &mut CommandList, up: &GpuTensor, image: &GpuTensor) -> GpuTensor {
+        let (h, w) = (up.shape[1], up.shape[2]);
         let lv = [(h, w), (h / 2, w / 2), (h / 4, w / 4), (h / 8, w / 8)];
         let n = |l: usize| lv[l].0 * lv[l].1;
         // Concat buffers per level: (f_l, u_l) with f_l of 16, 32, 64 channels.
-        let cat3 = gpu.tensor(&[32, h, w]);
+        let f0 = gpu.tensor(&[16, h, w]);
+        let u3 = gpu.tensor(&[16, h, w]);
         let cat2 = gpu.tensor(&[64, lv[1].0, lv[1].1]);
         let cat1 = gpu.tensor(&[128, lv[2].0, lv[2].1]);
         let t1 = gpu.tensor(&[32, lv[1].0, lv[1].1]);
@@ -146,8 +150,8 @@ impl DdlHead {
         let f3 = gpu.tensor(&[128, lv[3].0, lv[3].1]);
         let e = &self.enc;
         let rec = |list: &mut CommandList, c: &GpuConv, i: View, l: usize, o: View| c.record_labeled(list, LABEL, i, lv[l].0, lv[l].1, o);
-        rec(list, &e[0], View::chw(cat), 0, View::chw(&cat3)); // f0
-        rec(list, &e[1], View::chw(&cat3), 0, View::chw(&t1));
+        e[0].record_concat(list, LABEL, View::chw(up), Some(image), h, w, View::chw(&f0));
+        rec(list, &e[1], View::chw(&f0), 0, View::chw(&t1));
         rec(list, &e[2], View::chw(&t1), 1, View::chw(&cat2)); // f1
         rec(list, &e[3], View::chw(&cat2), 1, View::chw(&t3));
         rec(list, &e[4], View::chw(&t3), 2, View::chw(&cat1)); // f2
@@ -156,15 +160,15 @@ impl DdlHead {
         let d = &self.dec;
         rec(list, &d[0], View::chw(&f3), 3, View::chw(&cat1).at(64 * n(2))); // u1
         rec(list, &d[1], View::chw(&cat1), 2, View::chw(&cat2).at(32 * n(1))); // u2
-        rec(list, &d[2], View::chw(&cat2), 1, View::chw(&cat3).at(16 * n(0))); // u3
+        rec(list, &d[2], View::chw(&cat2), 1, View::chw(&u3)); // u3
         let z = gpu.tensor(&[6, h, w]);
-        rec(list, &self.out, View::chw(&cat3), 0, View::chw(&z));
+        self.out.record_concat(list, LABEL, View::chw(&f0), Some(&u3), h, w, View::chw(&z));
         z
     }
 
     /// Records the whole head after the front end.
     pub fn record(&self, gpu: &Gpu, list: &mut CommandList, front: &FrontOutputs, range: &Arc<GpuBuffer>) -> MixtureTensors {
-        let z = self.record_unet(gpu, list, &front.cat);
+        let z = self.record_unet(gpu, list, &front.up, &front.image);
         let (h, w) = (z.shape[1], z.shape[2]);
         let out = MixtureTensors { depth: gpu.tensor(&[h, w]), mixture: gpu.tensor(&[6, h, w]), mode: gpu.tensor(&[h, w]) };
         record_output(list, range, &front.depth_norm, &z, &out);

@@ -6,7 +6,7 @@ use crate::gpu::{CommandList, Gpu, GpuTensor};
 use crate::nn::GpuConv;
 use crate::model::weights::Weights;
 use crate::nn::conv::View;
-use crate::nn::resize::{record_resize, Filter};
+use crate::nn::resize::{record_resize, record_resize_from, Filter};
 use crate::nn::{ConvKind, Conv2d};
 
 /// The three pyramid levels of one image, resident on the device.
@@ -33,7 +33,10 @@ pub struct FeatureNet {
     output1: GpuConv,
     inner1: GpuConv,
     output2: GpuConv,
-    inner2: GpuConv,
+    /// inner2 as two halves of 32 output channels: the 64-channel half-size
+    /// FPN map is kept as two buffers, so that it fits WebGPU's 128 MiB
+    /// binding limit up to 2048x1536 (PatchmatchNet's Tanks setting).
+    inner2: [GpuConv; 2],
     output3: GpuConv,
 }
 
@@ -69,9 +72,11 @@ impl FeatureNet {
     }
 
     pub fn load(w: &Weights, gpu: &Gpu) -> Result<Self> {
-        let mut layers: Vec<GpuConv> = Self::layers(w)?.iter().map(|c| c.to_gpu(gpu)).collect();
-        let output3 = layers.pop().unwrap();
-        let inner2 = layers.pop().unwrap();
+        let mut host = Self::layers(w)?;
+        let output3 = host.pop().unwrap().to_gpu(gpu);
+        let inner2 = host.pop().unwrap();
+        let inner2 = [inner2.output_channels(0..32).to_gpu(gpu), inner2.output_channels(32..64).to_gpu(gpu)];
+        let mut layers: Vec<GpuConv> = host.iter().map(|c| c.to_gpu(gpu)).collect();
         let output2 = layers.pop().unwrap();
         let inner1 = layers.pop().unwrap();
         let output1 = layers.pop().unwrap();
@@ -104,11 +109,13 @@ impl FeatureNet {
         record_resize(list, &c10, 64, (h8, w8), &t2, (h4, w4), Filter::Bilinear, true);
         let f2 = gpu.tensor(&[h4, w4, 32]);
         self.output2.record(list, View::chw(&t2), h4, w4, View::hwc(&f2));
-        let t1 = gpu.tensor(&[64, h2, w2]);
-        self.inner2.record(list, View::chw(&c4), h2, w2, View::chw(&t1));
-        record_resize(list, &t2, 64, (h4, w4), &t1, (h2, w2), Filter::Bilinear, true);
+        let t1 = [gpu.tensor(&[32, h2, w2]), gpu.tensor(&[32, h2, w2])];
+        for (half, t) in t1.iter().enumerate() {
+            self.inner2[half].record(list, View::chw(&c4), h2, w2, View::chw(t));
+            record_resize_from(list, &t2, 32 * half, 32, (h4, w4), t, (h2, w2), Filter::Bilinear, true);
+        }
         let f1 = gpu.tensor(&[h2, w2, 16]);
-        self.output3.record(list, View::chw(&t1), h2, w2, View::hwc(&f1));
+        self.output3.record_concat(list, "conv", View::chw(&t1[0]), Some(&t1[1]), h2, w2, View::hwc(&f1));
         FeatureMaps { levels: [f1, f2, f3], height: h, width: w }
     }
 }

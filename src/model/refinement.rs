@@ -15,10 +15,15 @@ pub struct RefinementFront {
     deconv: GpuConv,
 }
 
-/// The front end's result: `[16, H, W]` = concat(deconv branch, image branch),
-/// and the normalised half-size depth.
+/// The front end's result: the two halves of the concatenation the heads read,
+/// `concat(deconv branch, image branch)` = 16 channels at full size, kept as two
+/// buffers so that each stays within the binding limit at large sizes; and
+/// the normalised half-size depth.
 pub struct FrontOutputs {
-    pub cat: GpuTensor,
+    /// Deconvolution branch, `[8, H, W]` (channels 0..8 of the concatenation).
+    pub up: GpuTensor,
+    /// Image branch, `[8, H, W]` (channels 8..16).
+    pub image: GpuTensor,
     pub depth_norm: GpuTensor,
 }
 
@@ -44,14 +49,15 @@ impl RefinementFront {
             h2 * w2,
             0,
         );
-        let cat = gpu.tensor(&[16, h, w]);
-        self.conv0.record(list, View::chw(image), h, w, View::chw(&cat).at(8 * h * w));
+        let image_branch = gpu.tensor(&[8, h, w]);
+        self.conv0.record(list, View::chw(image), h, w, View::chw(&image_branch));
         let c1 = gpu.tensor(&[8, h2, w2]);
         self.conv1.record(list, View::chw(&depth_norm), h2, w2, View::chw(&c1));
         let c2 = gpu.tensor(&[8, h2, w2]);
         self.conv2.record(list, View::chw(&c1), h2, w2, View::chw(&c2));
-        self.deconv.record(list, View::chw(&c2), h2, w2, View::chw(&cat));
-        FrontOutputs { cat, depth_norm }
+        let up = gpu.tensor(&[8, h, w]);
+        self.deconv.record(list, View::chw(&c2), h2, w2, View::chw(&up));
+        FrontOutputs { up, image: image_branch, depth_norm }
     }
 }
 
@@ -71,9 +77,9 @@ impl ResidualHead {
 
     /// Refined full-size depth `D0 = (up2(Dn) + r) R + dmin`.
     pub fn record(&self, gpu: &Gpu, list: &mut CommandList, front: &FrontOutputs, range: &std::sync::Arc<crate::gpu::GpuBuffer>) -> GpuTensor {
-        let (h, w) = (front.cat.shape[1], front.cat.shape[2]);
+        let (h, w) = (front.up.shape[1], front.up.shape[2]);
         let c3 = gpu.tensor(&[8, h, w]);
-        self.conv3.record(list, View::chw(&front.cat), h, w, View::chw(&c3));
+        self.conv3.record_concat(list, "conv", View::chw(&front.up), Some(&front.image), h, w, View::chw(&c3));
         let r = gpu.tensor(&[1, h, w]);
         self.res.record(list, View::chw(&c3), h, w, View::chw(&r));
         let out = gpu.tensor(&[h, w]);

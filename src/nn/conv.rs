@@ -46,6 +46,19 @@ impl Conv2d {
         Conv2d { name: name.to_string(), cin, cout, kind, relu, weight, scale: vec![1.0; cout], bias }
     }
 
+    /// The layer restricted to output channels `range` (same arithmetic per channel).
+    pub fn output_channels(&self, range: std::ops::Range<usize>) -> Conv2d {
+        let per = self.cin * self.ksize() * self.ksize();
+        Conv2d {
+            name: format!("{}[{}..{}]", self.name, range.start, range.end),
+            cout: range.len(),
+            weight: self.weight[range.start * per..range.end * per].to_vec(),
+            scale: self.scale[range.clone()].to_vec(),
+            bias: self.bias[range].to_vec(),
+            ..*self
+        }
+    }
+
     pub fn ksize(&self) -> usize {
         match self.kind {
             ConvKind::Conv { k, .. } => k,
@@ -245,7 +258,23 @@ impl GpuConv {
 
     /// As [`GpuConv::record`], with the timing label `label`.
     pub fn record_labeled(&self, list: &mut CommandList, label: &'static str, input: View, h: usize, w: usize, output: View) {
+        self.record_concat(list, label, input, None, h, w, output)
+    }
+
+    /// Records the layer on the channel concatenation of `input` and, when
+    /// given, `second` (planar `[C_b, H, W]`, the channels after `input`'s).
+    /// The two parts stay separate buffers, each within the binding limit.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_concat(&self, list: &mut CommandList, label: &'static str, input: View, second: Option<&GpuTensor>, h: usize, w: usize, output: View) {
         let l = &self.layer;
+        let cin_a = match second {
+            Some(b) => {
+                assert!(matches!(l.kind, ConvKind::Conv { .. }), "a two-part input is supported by conv2d only");
+                assert_eq!(b.len(), b.shape[0] * h * w, "second input must be planar [C, H, W]");
+                l.cin - b.shape[0]
+            }
+            None => l.cin,
+        };
         let (oh, ow) = l.out_size(h, w);
         let spec = match l.kind {
             ConvKind::Conv { k, stride, pad, dil } => KernelSpec::new("conv2d")
@@ -265,7 +294,8 @@ impl GpuConv {
                 .b("IN_HWC", input.layout == Layout::Hwc)
                 .b("OUT_HWC", output.layout == Layout::Hwc)
                 .u("IN_OFF", input.offset)
-                .u("OUT_OFF", output.offset),
+                .u("OUT_OFF", output.offset)
+                .u("CIN_A", cin_a),
             ConvKind::Transposed => {
                 assert!(input.layout == Layout::Chw && output.layout == Layout::Chw, "transposed conv is planar only");
                 KernelSpec::new("deconv2d")
@@ -286,13 +316,12 @@ impl GpuConv {
         let macs_per_block = l.macs(h, w) / self.nblocks as u64;
         for b in 0..self.nblocks {
             let weights = Binding { buffer: self.buffer.clone(), offset: b as u64 * self.stride_bytes, size: Some(self.block_bytes) };
-            list.push(
-                label,
-                spec.clone(),
-                vec![(&input.tensor.buffer).into(), (&output.tensor.buffer).into(), weights],
-                invocations,
-                macs_per_block,
-            );
+            let mut bindings = vec![(&input.tensor.buffer).into(), (&output.tensor.buffer).into(), weights];
+            if let ConvKind::Conv { .. } = l.kind {
+                // without a second part, `input` is bound again and never read there
+                bindings.push((&second.unwrap_or(input.tensor).buffer).into());
+            }
+            list.push(label, spec.clone(), bindings, invocations, macs_per_block);
         }
     }
 }

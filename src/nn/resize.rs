@@ -20,7 +20,24 @@ pub fn record_resize(
     filter: Filter,
     accumulate: bool,
 ) {
+    record_resize_from(list, input, 0, c, (ih, iw), output, (oh, ow), filter, accumulate)
+}
+
+/// As [`record_resize`], reading `c` planes of `input` from plane `first_plane` on.
+#[allow(clippy::too_many_arguments)]
+pub fn record_resize_from(
+    list: &mut CommandList,
+    input: &GpuTensor,
+    first_plane: usize,
+    c: usize,
+    (ih, iw): (usize, usize),
+    output: &GpuTensor,
+    (oh, ow): (usize, usize),
+    filter: Filter,
+    accumulate: bool,
+) {
     let spec = KernelSpec::new("resize")
+        .u("IN_OFF", first_plane * ih * iw)
         .u("C", c)
         .u("IH", ih)
         .u("IW", iw)
