@@ -144,25 +144,29 @@ impl PatchMatchStage {
             // That pass keeps each view's correlations, so this iteration's
             // aggregation (d4) is a weighted sum instead of a second warp.
             let agg = gpu.tensor(&[cfg.groups, nh, h, w]);
-            if view_weights.is_none() {
-                let vw = gpu.tensor(&[src_feats.len(), h, w]);
-                let mlp = self.pixel_wise_mlp.as_ref().expect("view weights are computed at stage 3");
-                let sims: Vec<GpuTensor> = src_feats.iter().map(|_| gpu.tensor(&[cfg.groups, nh, h, w])).collect();
-                for (v, src) in src_feats.iter().enumerate() {
-                    ops::record_view_weight(gpu, list, &uni.warps[v], ref_feat, src, &hyp, mlp, &vw, &sims[v], shape);
+            let vw = match &view_weights {
+                Some(vw) => {
+                    // (d1, d2, d4) fused warping + correlation + weighted accumulation.
+                    for (v, src) in src_feats.iter().enumerate() {
+                        ops::record_warp_accumulate(list, &uni.warps[v], ref_feat, src, &hyp, vw, &agg, shape);
+                    }
+                    vw.clone()
                 }
-                for (v, sim) in sims.iter().enumerate() {
-                    ops::record_accumulate(list, &uni.warps[v], sim, &vw, &agg, shape);
+                None => {
+                    let vw = gpu.tensor(&[src_feats.len(), h, w]);
+                    let mlp = self.pixel_wise_mlp.as_ref().expect("view weights are computed at stage 3");
+                    let sims: Vec<GpuTensor> = src_feats.iter().map(|_| gpu.tensor(&[cfg.groups, nh, h, w])).collect();
+                    for (v, src) in src_feats.iter().enumerate() {
+                        ops::record_view_weight(gpu, list, &uni.warps[v], ref_feat, src, &hyp, mlp, &vw, &sims[v], shape);
+                    }
+                    for (v, sim) in sims.iter().enumerate() {
+                        ops::record_accumulate(list, &uni.warps[v], sim, &vw, &agg, shape);
+                    }
+                    view_weights = Some(vw.clone());
+                    vw
                 }
-                view_weights = Some(vw);
-            } else {
-                // (d1, d2, d4) fused warping + correlation + weighted accumulation.
-                let vw = view_weights.as_ref().unwrap();
-                for (v, src) in src_feats.iter().enumerate() {
-                    ops::record_warp_accumulate(list, &uni.warps[v], ref_feat, src, &hyp, vw, &agg, shape);
-                }
-            }
-            let vw = view_weights.as_ref().unwrap();
+            };
+            let vw = &vw;
             // (d5) similarity MLP; (c, d6-d8) depth weights, spatial aggregation, softmax, regression.
             let cost = gpu.tensor(&[nh, h, w]);
             ops::record_similarity(list, &agg, vw, &self.similarity_mlp, &cost, shape);
