@@ -3,21 +3,11 @@
 // invocation per (hypothesis, pixel); no warped feature volume is stored, only
 // the running sum agg[G, NH, H, W] += VW_v * Sim_v.
 
-@group(0) @binding(0) var<uniform> warp: array<vec4<f32>, 4>;        // rows [R | t], then (view index, first view, -, -)
-@group(0) @binding(1) var<storage, read> ref_feat: array<vec4<f32>>;  // [H, W, C/4]
-@group(0) @binding(2) var<storage, read> src_feat: array<vec4<f32>>;  // [H, W, C/4]
-@group(0) @binding(3) var<storage, read> hyp: array<f32>;             // [NH, H, W]
 @group(0) @binding(4) var<storage, read> view_weights: array<f32>;    // [V, H, W]
 @group(0) @binding(5) var<storage, read_write> agg: array<f32>;       // [G, NH, H, W]
 
-const HW: u32 = H * W;
-const C4: u32 = C / 4u;
-const CG4: u32 = C4 / G;
-
-fn sample_src(t: Taps, v: u32) -> vec4<f32> {
-    return t.wt[0] * src_feat[t.idx[0] * C4 + v] + t.wt[1] * src_feat[t.idx[1] * C4 + v]
-         + t.wt[2] * src_feat[t.idx[2] * C4 + v] + t.wt[3] * src_feat[t.idx[3] * C4 + v];
-}
+// Bindings 0-3 (warp block, reference and source features, hypotheses) and
+// sample_src come from warp_source.wgsl.
 
 // DPI hypotheses per invocation share one load of the reference feature.
 const NDG: u32 = (NH + DPI - 1u) / DPI;

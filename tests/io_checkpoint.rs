@@ -1,5 +1,8 @@
 //! Torch zip checkpoints, safetensors round trips and hostile weight files.
 
+mod common;
+use common::fixture;
+
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -7,18 +10,6 @@ use ddlmvs::io::checkpoint::{StateDict, load_torch_checkpoint, normalise_state_d
 use ddlmvs::io::safetensors_io::{
     WeightFormat, load_safetensors, load_weights, save_safetensors, sniff_weight_format,
 };
-
-fn fixture(rel: &str) -> Option<PathBuf> {
-    let p = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/")).join(rel);
-    if p.exists() {
-        return Some(p);
-    }
-    if std::env::var("CI").as_deref() == Ok("true") {
-        panic!("fixture {} is missing", p.display());
-    }
-    println!("skipped: fixture {} is missing", p.display());
-    None
-}
 
 fn tmp_dir(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("ddlmvs_io_ckpt_{tag}_{}", std::process::id()));

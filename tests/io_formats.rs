@@ -1,22 +1,12 @@
 //! cam.txt, pair.txt and PFM files from the fixtures.
 
-use std::path::PathBuf;
+mod common;
+use common::fixture;
+
 
 use ddlmvs::io::camera::read_cam_file;
 use ddlmvs::io::pair::read_pair_file;
 use ddlmvs::io::pfm::{read_pfm, write_pfm};
-
-fn fixture(rel: &str) -> Option<PathBuf> {
-    let p = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/")).join(rel);
-    if p.exists() {
-        return Some(p);
-    }
-    if std::env::var("CI").as_deref() == Ok("true") {
-        panic!("fixture {} is missing", p.display());
-    }
-    println!("skipped: fixture {} is missing", p.display());
-    None
-}
 
 #[test]
 fn temple_cams_and_pairs() {

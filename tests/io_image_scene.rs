@@ -1,22 +1,13 @@
 //! Image resizing against the PatchmatchNet loader's output, and scene loading.
 
+mod common;
+use common::fixture;
+
 use std::path::{Path, PathBuf};
 
 use ddlmvs::io::image::{RgbImage, load_rgb, resize_linear_cv, resize_linear_cv_f32, to_hwc_f32};
 use ddlmvs::io::safetensors_io::load_safetensors_with_metadata;
 use ddlmvs::io::scene::{Scene, check_same_size};
-
-fn fixture(rel: &str) -> Option<PathBuf> {
-    let p = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/")).join(rel);
-    if p.exists() {
-        return Some(p);
-    }
-    if std::env::var("CI").as_deref() == Ok("true") {
-        panic!("fixture {} is missing", p.display());
-    }
-    println!("skipped: fixture {} is missing", p.display());
-    None
-}
 
 const VIEWS: [u32; 5] = [3, 2, 4, 13, 12];
 

@@ -1,0 +1,16 @@
+// ---- shared by the warping kernels (pm_view_weight, pm_warp_accumulate) ----
+// Bindings 0-3 and bilinear sampling (variant A taps) of the source feature.
+
+@group(0) @binding(0) var<uniform> warp: array<vec4<f32>, 4>;        // rows [R | t], then (view index, first view, -, -)
+@group(0) @binding(1) var<storage, read> ref_feat: array<vec4<f32>>;  // [H, W, C/4]
+@group(0) @binding(2) var<storage, read> src_feat: array<vec4<f32>>;  // [H, W, C/4]
+@group(0) @binding(3) var<storage, read> hyp: array<f32>;             // [NH, H, W]
+
+const HW: u32 = H * W;
+const C4: u32 = C / 4u;
+const CG4: u32 = C4 / G;
+
+fn sample_src(t: Taps, v: u32) -> vec4<f32> {
+    return t.wt[0] * src_feat[t.idx[0] * C4 + v] + t.wt[1] * src_feat[t.idx[1] * C4 + v]
+         + t.wt[2] * src_feat[t.idx[2] * C4 + v] + t.wt[3] * src_feat[t.idx[3] * C4 + v];
+}
