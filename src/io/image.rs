@@ -66,21 +66,18 @@ pub fn load_rgb(path: &Path) -> Result<RgbImage> {
 const COEF_BITS: u32 = 11;
 const COEF_SCALE: f32 = (1 << COEF_BITS) as f32;
 
-/// One axis of OpenCV's INTER_LINEAR set-up: source index and 11-bit fixed-point weights
-/// per destination index. `clamp_weights` mirrors the horizontal pass (weights set to
-/// (1, 0) at the borders); the vertical pass keeps the weights and clips the row indices.
-fn linear_taps(
-    src_len: usize,
-    dst_len: usize,
-    clamp_weights: bool,
-) -> Vec<(usize, usize, i32, i32)> {
+/// One axis of OpenCV's INTER_LINEAR set-up: per destination index the two source
+/// indices and the fractional weight of the second. `clamp_weights` mirrors the
+/// horizontal pass (weights set to (1, 0) at the borders); the vertical pass keeps
+/// the weights and clips the row indices.
+fn linear_positions(src_len: usize, dst_len: usize, clamp_weights: bool) -> Vec<(usize, usize, f32)> {
     let scale = src_len as f64 / dst_len as f64;
+    let last = src_len as i64 - 1;
     (0..dst_len)
         .map(|d| {
             let f = ((d as f64 + 0.5) * scale - 0.5) as f32;
             let mut s = f.floor() as i64;
             let mut frac = f - s as f32;
-            let last = src_len as i64 - 1;
             if clamp_weights {
                 if s < 0 {
                     s = 0;
@@ -91,10 +88,18 @@ fn linear_taps(
                     frac = 0.0;
                 }
             }
+            (s.clamp(0, last) as usize, (s + 1).clamp(0, last) as usize, frac)
+        })
+        .collect()
+}
+
+/// [`linear_positions`] with OpenCV's 11-bit fixed-point weights.
+fn linear_taps(src_len: usize, dst_len: usize, clamp_weights: bool) -> Vec<(usize, usize, i32, i32)> {
+    linear_positions(src_len, dst_len, clamp_weights)
+        .into_iter()
+        .map(|(i0, i1, frac)| {
             let w0 = ((1.0 - frac) * COEF_SCALE).round_ties_even() as i32;
             let w1 = (frac * COEF_SCALE).round_ties_even() as i32;
-            let i0 = s.clamp(0, last) as usize;
-            let i1 = (s + 1).clamp(0, last) as usize;
             (i0, i1, w0, w1)
         })
         .collect()
@@ -256,34 +261,9 @@ pub fn resize_linear_cv_f32(
         }
         return out;
     }
-    let taps =
-        |src_len: usize, dst_len: usize, clamp_weights: bool| -> Vec<(usize, usize, f32, f32)> {
-            let scale = src_len as f64 / dst_len as f64;
-            (0..dst_len)
-                .map(|d| {
-                    let f = ((d as f64 + 0.5) * scale - 0.5) as f32;
-                    let mut s = f.floor() as i64;
-                    let mut frac = f - s as f32;
-                    let last = src_len as i64 - 1;
-                    if clamp_weights {
-                        if s < 0 {
-                            s = 0;
-                            frac = 0.0;
-                        }
-                        if s >= last {
-                            s = last;
-                            frac = 0.0;
-                        }
-                    }
-                    (
-                        (s.clamp(0, last)) as usize,
-                        (s + 1).clamp(0, last) as usize,
-                        1.0 - frac,
-                        frac,
-                    )
-                })
-                .collect()
-        };
+    let taps = |src_len: usize, dst_len: usize, clamp_weights: bool| -> Vec<(usize, usize, f32, f32)> {
+        linear_positions(src_len, dst_len, clamp_weights).into_iter().map(|(i0, i1, frac)| (i0, i1, 1.0 - frac, frac)).collect()
+    };
     let xt = taps(w, new_w, true);
     let yt = taps(h, new_h, false);
     let width = new_w * cn;
