@@ -22,11 +22,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     if (p >= HW) {
         return;
     }
-    let x = f32(p % W);
-    let y = f32(p / W);
     for (var k = 0u; k < 9u; k++) {
-        let base = grid9(k) * f32(ED);
-        let t = taps_variant_b(x + (base.y + eval_offsets[(2u * k) * HW + p]), y + (base.x + eval_offsets[(2u * k + 1u) * HW + p]), W, H);
+        let t = eval_taps(p, k);
         var h = mlp_start();
         for (var g = 0u; g < G; g++) {
             var acc = 0.0;

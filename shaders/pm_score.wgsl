@@ -19,13 +19,10 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     if (p >= HW) {
         return;
     }
-    let x = f32(p % W);
-    let y = f32(p / W);
     var taps: array<Taps, 9>;
     var wf: array<f32, 9>;
     for (var k = 0u; k < 9u; k++) {
-        let base = grid9(k) * f32(ED);
-        taps[k] = taps_variant_b(x + (base.y + eval_offsets[(2u * k) * HW + p]), y + (base.x + eval_offsets[(2u * k + 1u) * HW + p]), W, H);
+        taps[k] = eval_taps(p, k);
         wf[k] = fw[k * HW + p];
     }
     var score: array<f32, NH>;

@@ -35,6 +35,7 @@ pub static PRELUDE: &str = include_str!("../../shaders/common.wgsl");
 pub static SNIPPETS: &[(&str, &str)] = &[
     ("mlp", include_str!("../../shaders/mlp.wgsl")),
     ("warp_source", include_str!("../../shaders/warp_source.wgsl")),
+    ("eval_taps", include_str!("../../shaders/eval_taps.wgsl")),
 ];
 
 use ConstValue::{Bool as B, F32 as F, U32 as U};
@@ -52,13 +53,13 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
     template!("refine_output", ["H" = U(8), "W" = U(8)]),
     template!("pm_hypotheses", ["H" = U(6), "W" = U(8), "NS" = U(16), "INIT" = B(false), "P" = U(16), "PD" = U(2),
         "NH" = U(32)]),
-    template!("pm_feature_weights", ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "ED" = U(1)], includes = &["mlp"]),
+    template!("pm_feature_weights", ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "ED" = U(1)], includes = &["mlp", "eval_taps"]),
     template!("pm_view_weight", ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)], includes = &["mlp", "warp_source"]),
     template!("pm_view_weight_max", ["H" = U(6), "W" = U(8), "NDG" = U(4)]),
     template!("pm_warp_accumulate", ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)], includes = &["warp_source"]),
     template!("pm_accumulate", ["H" = U(6), "W" = U(8), "G" = U(8), "NH" = U(32)]),
     template!("pm_similarity", ["H" = U(6), "W" = U(8), "G" = U(8), "NH" = U(32), "V" = U(4)], includes = &["mlp"]),
-    template!("pm_score", ["H" = U(6), "W" = U(8), "NH" = U(32), "ED" = U(1), "SIGMA" = F(0.025), "INVERSE" = B(false)]),
+    template!("pm_score", ["H" = U(6), "W" = U(8), "NH" = U(32), "ED" = U(1), "SIGMA" = F(0.025), "INVERSE" = B(false)], includes = &["eval_taps"]),
     template!("pm_confidence", ["H" = U(6), "W" = U(8), "NH" = U(8)]),
     template!("fuse_reproject", ["H" = U(6), "W" = U(8), "SH" = U(5), "SW" = U(7), "FIRST" = B(true)]),
     template!("fuse_final", ["H" = U(6), "W" = U(8), "HAS_ACC" = B(true)]),
