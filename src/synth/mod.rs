@@ -260,26 +260,11 @@ pub fn rank_pairs(cameras: &[Camera], centre: [f32; 3]) -> Vec<Vec<(usize, f64)>
 
 /// `cam.txt` text in the PatchmatchNet layout; numbers printed so they parse back to the same f32.
 pub fn cam_text(c: &Camera) -> String {
+    let line = |row: &[f32]| row.iter().map(|v| format!("{v:?}")).collect::<Vec<_>>().join(" ") + "\n";
     let mut s = String::from("extrinsic\n");
-    for row in &c.extrinsic {
-        s.push_str(
-            &row.iter()
-                .map(|v| format!("{v:?}"))
-                .collect::<Vec<_>>()
-                .join(" "),
-        );
-        s.push('\n');
-    }
+    c.extrinsic.iter().for_each(|row| s.push_str(&line(row)));
     s.push_str("\nintrinsic\n");
-    for row in &c.intrinsic {
-        s.push_str(
-            &row.iter()
-                .map(|v| format!("{v:?}"))
-                .collect::<Vec<_>>()
-                .join(" "),
-        );
-        s.push('\n');
-    }
+    c.intrinsic.iter().for_each(|row| s.push_str(&line(row)));
     s.push_str(&format!("\n{:?} {:?}\n", c.depth_min, c.depth_max));
     s
 }
