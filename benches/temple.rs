@@ -28,11 +28,25 @@ fn main() {
     run_plan(&engine, &scene, &plan[..1], None, &out, false).unwrap();
     println!("warm-up (pipeline compilation + 1 view): {:.2} s", t.elapsed().as_secs_f64());
 
-    let t = Instant::now();
-    let summary = run_plan(&engine, &scene, &plan, None, &out, false).unwrap();
-    let dt = t.elapsed().as_secs_f64();
-    println!("whole scene: {summary}");
-    println!("RESULT seconds_per_view {:.3} ({} views, features of each image extracted once)", dt / plan.len() as f64, plan.len());
+    // Timings on a shared 2-core VM vary by +-20 % from run to run (and more
+    // between processes), so the scene is run several times: min and median.
+    let runs: usize = std::env::var("DDLMVS_BENCH_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(3).max(1);
+    let mut per_view = Vec::new();
+    for run in 0..runs {
+        let t = Instant::now();
+        let summary = run_plan(&engine, &scene, &plan, None, &out, false).unwrap();
+        per_view.push(t.elapsed().as_secs_f64() / plan.len() as f64);
+        println!("whole scene, run {}: {summary}", run + 1);
+    }
+    per_view.sort_by(f64::total_cmp);
+    println!(
+        "RESULT seconds_per_view min {:.3} median {:.3} max {:.3} ({} runs of {} views, features of each image extracted once)",
+        per_view[0],
+        per_view[per_view.len() / 2],
+        per_view[per_view.len() - 1],
+        runs,
+        plan.len()
+    );
 
     // Per stage, one view, each kernel group timed on its own (adds sync overhead).
     let load = |id: u32| {
@@ -43,9 +57,19 @@ fn main() {
     let reference = load(*r);
     let sources: Vec<_> = srcs.iter().map(|&s| load(s)).collect();
     let src_refs: Vec<_> = sources.iter().collect();
-    let feat = engine.profile_features(&reference).unwrap();
-    let view = engine.profile_view(&reference, &src_refs).unwrap();
-    println!("\nper kernel group (one view; FeatureNet for one image):");
+    // fastest of three profiles per kernel group
+    let best = |mut f: Box<dyn FnMut() -> Vec<(&'static str, f64, u64)>>| {
+        let mut b = f();
+        for _ in 0..2 {
+            for (e, n) in b.iter_mut().zip(f()) {
+                e.1 = e.1.min(n.1);
+            }
+        }
+        b
+    };
+    let feat = best(Box::new(|| engine.profile_features(&reference).unwrap()));
+    let view = best(Box::new(|| engine.profile_view(&reference, &src_refs).unwrap()));
+    println!("\nper kernel group (one view; FeatureNet for one image; fastest of 3):");
     println!("{:<22} {:>9} {:>9}", "kernel", "seconds", "GFLOP/s");
     let mut conv = (0.0, 0u64);
     for (label, secs, macs) in feat.iter().map(|(l, s, m)| (format!("featurenet.{l}"), *s, *m)).chain(view.iter().map(|(l, s, m)| (l.to_string(), *s, *m))) {

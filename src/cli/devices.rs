@@ -15,5 +15,10 @@ pub fn run(_: &DevicesArgs) -> Result<()> {
     }
     let gpu = Gpu::new()?;
     println!("engine uses: {}", gpu.adapter_name);
+    let fma = match crate::gpu::probe::fma_rounding(&gpu)? {
+        crate::gpu::probe::FmaRounding::Fused => "fused (one rounding, as PyTorch's CPU kernels)",
+        crate::gpu::probe::FmaRounding::Unfused => "not fused (multiply and add rounded apart: results cannot match PyTorch bit for bit)",
+    };
+    println!("fma: {fma}");
     Ok(())
 }

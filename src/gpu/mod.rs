@@ -5,6 +5,7 @@
 pub mod buffer;
 pub mod command;
 pub mod context;
+pub mod probe;
 pub mod registry;
 pub mod unroll;
 

@@ -51,6 +51,7 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
         "BILINEAR" = B(true), "ACCUMULATE" = B(false), "IN_OFF" = U(0)]),
     template!("affine", ["N" = U(100)]),
     template!("refine_output", ["H" = U(8), "W" = U(8)]),
+    template!("fma_probe", []),
     template!("pm_hypotheses", ["H" = U(6), "W" = U(8), "NS" = U(16), "INIT" = B(false), "P" = U(16), "PD" = U(2),
         "NH" = U(32)]),
     template!("pm_feature_weights", ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "ED" = U(1)], includes = &["mlp", "eval_taps"]),
