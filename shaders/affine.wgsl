@@ -6,9 +6,10 @@
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let id = linear_id(gid, nwg);
-    if (id >= N) {
-        return;
+    let live = linear_id(gid, nwg) < N;
+    let id = clamped_id(gid, nwg, N);
+    let v = (src[id] - coef.x) / coef.y;
+    if (live) {
+        dst[id] = v;
     }
-    dst[id] = (src[id] - coef.x) / coef.y;
 }

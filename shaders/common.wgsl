@@ -5,6 +5,17 @@ fn linear_id(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return gid.x + gid.y * nwg.x * 64u;
 }
 
+// Kernels do not `return` early for the invocations past their last item:
+// lavapipe runs everything after a divergent return (and everything inside a
+// loop) under an execution mask, and then loads even uniform-buffer values
+// lane by lane: the similarity MLP ran 3x slower so. Instead the index is
+// clamped to the last item, the work is done, and only the stores are guarded
+// by `linear_id(..) < n`. For the same reason the MLPs run outside loops
+// (mlp_eval).
+fn clamped_id(gid: vec3<u32>, nwg: vec3<u32>, n: u32) -> u32 {
+    return min(linear_id(gid, nwg), n - 1u);
+}
+
 fn sigmoid(x: f32) -> f32 {
     return 1.0 / (1.0 + exp(-x));
 }

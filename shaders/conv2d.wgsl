@@ -45,18 +45,15 @@ fn out_index(c: u32, y: u32, x: u32) -> u32 {
     return OUT_OFF + (c * OH + y) * OW + x;
 }
 
-// Stores 4 channels (block-relative c0..c0+3) of pixel (ox, oy).
-fn store_out(ox: u32, oy: u32, c0: u32, v: vec4<f32>) {
-    if (ox >= OW) {
-        return;
-    }
+// Stores 4 channels (block-relative c0..c0+3) of pixel (ox, oy), if it exists.
+fn store_out(ox: u32, oy: u32, c0: u32, v: vec4<f32>, live: bool) {
     let base = bitcast<u32>(wts[NW + 2u * CB4].x) + c0;
     var r = fma(v, wts[NW + c0 / 4u], wts[NW + CB4 + c0 / 4u]);
     if (RELU) {
         r = max(r, vec4<f32>(0.0));
     }
     for (var c = 0u; c < 4u; c++) {
-        if (base + c < COUT) {
+        if (live && ox < OW && base + c < COUT) {
             dst[out_index(base + c, oy, ox)] = r[c];
         }
     }
@@ -64,10 +61,8 @@ fn store_out(ox: u32, oy: u32, c0: u32, v: vec4<f32>) {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let id = linear_id(gid, nwg);
-    if (id >= NXG * OH) {
-        return;
-    }
+    let live = linear_id(gid, nwg) < NXG * OH;
+    let id = clamped_id(gid, nwg, NXG * OH);
     let oy = id / NXG;
     let ox0 = (id % NXG) * PX;
 {{BODY}}

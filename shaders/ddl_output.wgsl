@@ -21,10 +21,8 @@ fn tanh_stable(x: f32) -> f32 {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let id = linear_id(gid, nwg);
-    if (id >= N) {
-        return;
-    }
+    let live = linear_id(gid, nwg) < N;
+    let id = clamped_id(gid, nwg, N);
     let y = id / W;
     let x = id % W;
     let dmin = coef.x;
@@ -39,12 +37,14 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let m0 = pi0 / s0 > (1.0 - pi0) / s1;
     let c0 = (up + mu0) * r + dmin;
     let c1 = (up + mu1) * r + dmin;
-    depth[id] = select(c1, c0, m0);
-    mix[id] = c0;
-    mix[N + id] = c1;
-    mix[2u * N + id] = s0;
-    mix[3u * N + id] = s1;
-    mix[4u * N + id] = pi0;
-    mix[5u * N + id] = edge;
-    mode[id] = select(0.0, 1.0, m0);
+    if (live) {
+        depth[id] = select(c1, c0, m0);
+        mix[id] = c0;
+        mix[N + id] = c1;
+        mix[2u * N + id] = s0;
+        mix[3u * N + id] = s1;
+        mix[4u * N + id] = pi0;
+        mix[5u * N + id] = edge;
+        mode[id] = select(0.0, 1.0, m0);
+    }
 }

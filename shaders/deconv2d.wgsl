@@ -33,10 +33,8 @@ fn store_out(oy: u32, ox: u32, c0: u32, v: vec4<f32>) {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let id = linear_id(gid, nwg);
-    if (id >= H * XG) {
-        return;
-    }
+    let live = linear_id(gid, nwg) < H * XG;
+    let id = clamped_id(gid, nwg, H * XG);
     let y = id / XG;
     let x0 = (id % XG) * PX;
 {{BODY}}

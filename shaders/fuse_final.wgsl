@@ -19,10 +19,8 @@ const INVALID_BELOW: f32 = -1.0e37;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let p = linear_id(gid, nwg);
-    if (p >= HW) {
-        return;
-    }
+    let live = linear_id(gid, nwg) < HW;
+    let p = clamped_id(gid, nwg, HW);
     let d = ref_depth[p];
     var n = 0.0;
     var sum = 0.0;
@@ -36,5 +34,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let q = vec3<f32>(f32(p % W), f32(p / W), 1.0);
     let world = avg * vec3<f32>(dot(fp.to_world[0].xyz, q), dot(fp.to_world[1].xyz, q), dot(fp.to_world[2].xyz, q))
         + vec3<f32>(fp.to_world[0].w, fp.to_world[1].w, fp.to_world[2].w);
-    out[p] = vec4<f32>(select(vec3<f32>(0.0), world, keep), select(-(n + 1.0), n + 1.0, keep));
+    if (live) {
+        out[p] = vec4<f32>(select(vec3<f32>(0.0), world, keep), select(-(n + 1.0), n + 1.0, keep));
+    }
 }

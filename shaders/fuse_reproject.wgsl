@@ -51,10 +51,8 @@ fn sample_src(u: f32, v: f32) -> f32 {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let p = linear_id(gid, nwg);
-    if (p >= HW) {
-        return;
-    }
+    let live = linear_id(gid, nwg) < HW;
+    let p = clamped_id(gid, nwg, HW);
     var n = 0.0;
     var sum = 0.0;
     if (!FIRST) {
@@ -92,6 +90,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             }
         }
     }
-    acc[p] = n;
-    acc[HW + p] = sum;
+    if (live) {
+        acc[p] = n;
+        acc[HW + p] = sum;
+    }
 }

@@ -46,3 +46,21 @@ fn mlp_finish(h: Hidden16) -> f32 {
     o = mlp_col(o, 12u, d.x); o = mlp_col(o, 13u, d.y); o = mlp_col(o, 14u, d.z); o = mlp_col(o, 15u, d.w);
     return dot(mlpw[MLP_W2], max(o[0], vec4<f32>(0.0))) + dot(mlpw[MLP_W2 + 1u], max(o[1], vec4<f32>(0.0))) + mlpw[MLP_B2].x;
 }
+
+// The whole MLP on a group vector x (entries from G on are ignored) as
+// straight-line code. Called outside loops, its uniform-buffer loads stay
+// scalar on lavapipe; inside a loop they would be loaded lane by lane.
+fn mlp_eval(x: array<f32, 8>) -> f32 {
+    var h = mlp_start();
+    h = mlp_add(h, 0u, x[0]);
+    h = mlp_add(h, 1u, x[1]);
+    h = mlp_add(h, 2u, x[2]);
+    h = mlp_add(h, 3u, x[3]);
+    if (G > 4u) {
+        h = mlp_add(h, 4u, x[4]);
+        h = mlp_add(h, 5u, x[5]);
+        h = mlp_add(h, 6u, x[6]);
+        h = mlp_add(h, 7u, x[7]);
+    }
+    return mlp_finish(h);
+}

@@ -11,16 +11,14 @@ const HW: u32 = H * W;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let id = linear_id(gid, nwg);
-    if (id >= G * NH * HW) {
-        return;
-    }
+    let live = linear_id(gid, nwg) < G * NH * HW;
+    let id = clamped_id(gid, nwg, G * NH * HW);
     let p = id % HW;
     let view = bitcast<u32>(warp[3].x);
+    let first = bitcast<u32>(warp[3].y) != 0u;
     let contrib = view_weights[view * HW + p] * sim[id];
-    if (bitcast<u32>(warp[3].y) != 0u) {
-        agg[id] = contrib;
-    } else {
-        agg[id] = agg[id] + contrib;
+    let total = select(agg[id] + contrib, contrib, first);
+    if (live) {
+        agg[id] = total;
     }
 }

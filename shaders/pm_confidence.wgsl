@@ -8,10 +8,8 @@ const HW: u32 = H * W;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let p = linear_id(gid, nwg);
-    if (p >= HW) {
-        return;
-    }
+    let live = linear_id(gid, nwg) < HW;
+    let p = clamped_id(gid, nwg, HW);
     var e = 0.0;
     for (var d = 0u; d < NH; d++) {
         e += f32(d) * prob[d * HW + p];
@@ -23,5 +21,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             s += prob[u32(d) * HW + p];
         }
     }
-    conf[p] = s;
+    if (live) {
+        conf[p] = s;
+    }
 }

@@ -40,10 +40,8 @@ fn middle(pixel: u32) -> f32 {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let p = linear_id(gid, nwg);
-    if (p >= HW) {
-        return;
-    }
+    let live = linear_id(gid, nwg) < HW;
+    let p = clamped_id(gid, nwg, HW);
     let x = f32(p % W);
     let y = f32(p / W);
     var hyp: array<f32, NH>;
@@ -80,7 +78,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             hyp[j] = key;
         }
     }
-    for (var i = 0u; i < NH; i++) {
-        hyp_out[i * HW + p] = hyp[i];
+    if (live) {
+        for (var i = 0u; i < NH; i++) {
+            hyp_out[i * HW + p] = hyp[i];
+        }
     }
 }

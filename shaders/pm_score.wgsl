@@ -15,10 +15,8 @@ const HW: u32 = H * W;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let p = linear_id(gid, nwg);
-    if (p >= HW) {
-        return;
-    }
+    let live = linear_id(gid, nwg) < HW;
+    let p = clamped_id(gid, nwg, HW);
     var taps: array<Taps, 9>;
     var wf: array<f32, 9>;
     for (var k = 0u; k < 9u; k++) {
@@ -56,18 +54,22 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     var expect = 0.0;
     for (var d = 0u; d < NH; d++) {
         let pr = score[d] / esum;
-        prob[d * HW + p] = pr;
+        if (live) {
+            prob[d * HW + p] = pr;
+        }
         if (INVERSE) {
             expect += f32(d) * pr;
         } else {
             expect += pr * hyp[d * HW + p];
         }
     }
+    var result = expect;
     if (INVERSE) {
         let a = 1.0 / hyp[p];
         let b = 1.0 / hyp[(NH - 1u) * HW + p];
-        depth[p] = 1.0 / (a + expect / f32(NH - 1u) * (b - a));
-    } else {
-        depth[p] = expect;
+        result = 1.0 / (a + expect / f32(NH - 1u) * (b - a));
+    }
+    if (live) {
+        depth[p] = result;
     }
 }

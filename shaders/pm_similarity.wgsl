@@ -10,10 +10,8 @@ const HW: u32 = H * W;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let id = linear_id(gid, nwg);
-    if (id >= NH * HW) {
-        return;
-    }
+    let live = linear_id(gid, nwg) < NH * HW;
+    let id = clamped_id(gid, nwg, NH * HW);
     let d = id / HW;
     let p = id % HW;
     var wsum = 1e-5;
@@ -24,5 +22,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     for (var g = 0u; g < G; g++) {
         h = mlp_add(h, g, agg[(g * NH + d) * HW + p] / wsum);
     }
-    cost[id] = mlp_finish(h);
+    let c = mlp_finish(h);
+    if (live) {
+        cost[id] = c;
+    }
 }

@@ -15,12 +15,15 @@
 
 const NDG: u32 = (NH + DPI - 1u) / DPI;
 
+// Running maximum of the view-weight sigmoid, skipping padding hypotheses d >= NH.
+fn best_of(best: f32, c: array<f32, 8>, d: u32) -> f32 {
+    return select(best, max(best, sigmoid(mlp_eval(c))), d < NH);
+}
+
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let id = linear_id(gid, nwg);
-    if (id >= NDG * HW) {
-        return;
-    }
+    let live = linear_id(gid, nwg) < NDG * HW;
+    let id = clamped_id(gid, nwg, NDG * HW);
     let dg = id / HW;
     let p = id % HW;
     var rf: array<vec4<f32>, C4>;
@@ -30,12 +33,15 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let pix = vec3<f32>(f32(p % W), f32(p / W), 1.0);
     let rx = vec3<f32>(dot(warp[0].xyz, pix), dot(warp[1].xyz, pix), dot(warp[2].xyz, pix));
     let tr = vec3<f32>(warp[0].w, warp[1].w, warp[2].w);
-    var best = 0.0;
-    for (var d = dg * DPI; d < min(dg * DPI + DPI, NH); d++) {
+    // correlations of the DPI hypotheses first; their MLPs run after the loop,
+    // unrolled (see mlp_eval)
+    var corrs: array<array<f32, 8>, DPI>;
+    for (var i = 0u; i < DPI; i++) {
+        let d = min(dg * DPI + i, NH - 1u);
         let q = rx * hyp[d * HW + p] + tr;
         let valid = q.z > 1e-3;
         let t = taps_variant_a(q.x / q.z, q.y / q.z, W, H);
-        var h = mlp_start();
+        var c = array<f32, 8>();
         for (var g = 0u; g < G; g++) {
             var acc = 0.0;
             if (valid) {
@@ -44,11 +50,23 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
                     acc += dot(sample_src(t, v), rf[v]);
                 }
             }
-            let corr = acc / f32(4u * CG4);
-            sim_out[(g * NH + d) * HW + p] = corr;
-            h = mlp_add(h, g, corr);
+            c[g] = acc / f32(4u * CG4);
+            if (live && dg * DPI + i < NH) {
+                sim_out[(g * NH + d) * HW + p] = c[g];
+            }
         }
-        best = max(best, sigmoid(mlp_finish(h)));
+        corrs[i] = c;
     }
-    part_out[dg * HW + p] = best;
+    var best = 0.0;
+    best = best_of(best, corrs[0], dg * DPI);
+    if (DPI > 1u) { best = best_of(best, corrs[1], dg * DPI + 1u); }
+    if (DPI > 2u) { best = best_of(best, corrs[2], dg * DPI + 2u); }
+    if (DPI > 3u) { best = best_of(best, corrs[3], dg * DPI + 3u); }
+    if (DPI > 4u) { best = best_of(best, corrs[4], dg * DPI + 4u); }
+    if (DPI > 5u) { best = best_of(best, corrs[5], dg * DPI + 5u); }
+    if (DPI > 6u) { best = best_of(best, corrs[6], dg * DPI + 6u); }
+    if (DPI > 7u) { best = best_of(best, corrs[7], dg * DPI + 7u); }
+    if (live) {
+        part_out[dg * HW + p] = best;
+    }
 }

@@ -9,13 +9,14 @@ const HW: u32 = H * W;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let p = linear_id(gid, nwg);
-    if (p >= HW) {
-        return;
-    }
+    let live = linear_id(gid, nwg) < HW;
+    let p = clamped_id(gid, nwg, HW);
     var best = part[p];
     for (var k = 1u; k < NDG; k++) {
         best = max(best, part[k * HW + p]);
     }
-    vw_out[bitcast<u32>(warp[3].x) * HW + p] = best;
+    let view = bitcast<u32>(warp[3].x);
+    if (live) {
+        vw_out[view * HW + p] = best;
+    }
 }

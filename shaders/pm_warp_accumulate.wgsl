@@ -14,10 +14,8 @@ const NDG: u32 = (NH + DPI - 1u) / DPI;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let id = linear_id(gid, nwg);
-    if (id >= NDG * HW) {
-        return;
-    }
+    let live = linear_id(gid, nwg) < NDG * HW;
+    let id = clamped_id(gid, nwg, NDG * HW);
     let d0 = (id / HW) * DPI;
     let p = id % HW;
     let view = bitcast<u32>(warp[3].x);
@@ -52,10 +50,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             }
             let o = (g * NH + d) * HW + p;
             let contrib = vw * (acc / f32(4u * CG4));
-            if (first) {
-                agg[o] = contrib;
-            } else {
-                agg[o] = agg[o] + contrib;
+            let total = select(agg[o] + contrib, contrib, first);
+            if (live) {
+                agg[o] = total;
             }
         }
     }

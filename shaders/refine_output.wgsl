@@ -8,12 +8,13 @@
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let id = linear_id(gid, nwg);
-    if (id >= H * W) {
-        return;
-    }
+    let live = linear_id(gid, nwg) < H * W;
+    let id = clamped_id(gid, nwg, H * W);
     let y = id / W;
     let x = id % W;
     let up = dn[(y / 2u) * (W / 2u) + x / 2u];
-    dst[id] = (up + residual[id]) * coef.y + coef.x;
+    let v = (up + residual[id]) * coef.y + coef.x;
+    if (live) {
+        dst[id] = v;
+    }
 }

@@ -9,10 +9,8 @@
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let id = linear_id(gid, nwg);
-    if (id >= C * OH * OW) {
-        return;
-    }
+    let live = linear_id(gid, nwg) < C * OH * OW;
+    let id = clamped_id(gid, nwg, C * OH * OW);
     let c = id / (OH * OW);
     let oy = (id / OW) % OH;
     let ox = id % OW;
@@ -36,8 +34,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         val = src[base + sy * IW + sx];
     }
     if (ACCUMULATE) {
-        dst[id] = dst[id] + val;
-    } else {
+        val += dst[id];
+    }
+    if (live) {
         dst[id] = val;
     }
 }

@@ -42,7 +42,7 @@ pub fn conv2d_body(get: Shape) -> String {
     writeln!(b, "    }}").unwrap();
     for p in 0..px {
         for g in 0..cb4 {
-            writeln!(b, "    store_out(ox0 + {p}u, oy, {}u, a{p}_{g});", g * 4).unwrap();
+            writeln!(b, "    store_out(ox0 + {p}u, oy, {}u, a{p}_{g}, live);", g * 4).unwrap();
         }
     }
     b
@@ -110,7 +110,7 @@ pub fn deconv2d_body(get: Shape) -> String {
     }
     writeln!(b, "    }}").unwrap();
     for p in 0..px {
-        writeln!(b, "    if (x0 + {p}u < W) {{").unwrap();
+        writeln!(b, "    if (live && x0 + {p}u < W) {{").unwrap();
         for q in 0..4 {
             for g in 0..cb4 {
                 writeln!(b, "        store_out(2u * y + {}u, 2u * (x0 + {p}u) + {}u, {}u, a{p}_{q}_{g});", q / 2, q % 2, g * 4).unwrap();
