@@ -33,9 +33,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let pix = vec3<f32>(f32(p % W), f32(p / W), 1.0);
     let rx = vec3<f32>(dot(warp[0].xyz, pix), dot(warp[1].xyz, pix), dot(warp[2].xyz, pix));
     let tr = vec3<f32>(warp[0].w, warp[1].w, warp[2].w);
-    // correlations of the DPI hypotheses first; their MLPs run after the loop,
-    // unrolled (see mlp_eval)
-    var corrs: array<array<f32, 8>, DPI>;
+    // correlations of the DPI (at most 8) hypotheses first; their MLPs run
+    // after the loop, unrolled (see mlp_eval)
+    var corrs: array<array<f32, 8>, 8>;
     for (var i = 0u; i < DPI; i++) {
         let d = min(dg * DPI + i, NH - 1u);
         let q = rx * hyp[d * HW + p] + tr;

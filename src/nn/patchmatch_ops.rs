@@ -312,6 +312,8 @@ pub fn view_weight_cpu(rows: &[[f32; 4]; 3], ref_feat: &[f32], src_feat: &[f32],
 /// Hypotheses one warping invocation handles: they share one load of the
 /// reference feature. On lavapipe 8 ran 1.1x (64 channels) to 2x (32) faster than 1.
 pub const WARP_HYPOTHESES_PER_INVOCATION: usize = 8;
+// pm_view_weight unrolls the MLPs of at most 8 hypotheses per invocation
+const _: () = assert!(WARP_HYPOTHESES_PER_INVOCATION >= 1 && WARP_HYPOTHESES_PER_INVOCATION <= 8);
 
 #[allow(clippy::too_many_arguments)]
 pub fn record_warp_accumulate(list: &mut CommandList, warp: &Arc<GpuBuffer>, ref_feat: &GpuTensor, src_feat: &GpuTensor, hyp: &GpuTensor, view_weights: &GpuTensor, agg: &GpuTensor, s: PmShape) {
