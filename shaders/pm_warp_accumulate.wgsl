@@ -30,28 +30,30 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let rx = vec3<f32>(dot(warp[0].xyz, pix), dot(warp[1].xyz, pix), dot(warp[2].xyz, pix));
     let tr = vec3<f32>(warp[0].w, warp[1].w, warp[2].w);
     let vw = view_weights[view * HW + p];
-    for (var d = d0; d < min(d0 + DPI, NH); d++) {
+    // a constant trip count and no branch around the sampling: the loop body
+    // runs unmasked on lavapipe (taps of an invalid projection have weight 0
+    // and clamped indices; its correlation is replaced by 0)
+    for (var i = 0u; i < DPI; i++) {
+        let d = min(d0 + i, NH - 1u);
         let q = rx * hyp[d * HW + p] + tr;
         let valid = q.z > 1e-3;
         let t = taps_variant_a(q.x / q.z, q.y / q.z, W, H);
         for (var g = 0u; g < G; g++) {
             var acc = 0.0;
-            if (valid) {
-                for (var j = 0u; j < CG4; j++) {
-                    let v = g * CG4 + j;
-                    var r: vec4<f32>;
-                    if (DPI > 1u) {
-                        r = rf[v];
-                    } else {
-                        r = ref_feat[p * C4 + v];
-                    }
-                    acc += dot(sample_src(t, v), r);
+            for (var j = 0u; j < CG4; j++) {
+                let v = g * CG4 + j;
+                var r: vec4<f32>;
+                if (DPI > 1u) {
+                    r = rf[v];
+                } else {
+                    r = ref_feat[p * C4 + v];
                 }
+                acc += dot(sample_src(t, v), r);
             }
             let o = (g * NH + d) * HW + p;
-            let contrib = vw * (acc / f32(4u * CG4));
+            let contrib = vw * (select(0.0, acc, valid) / f32(4u * CG4));
             let total = select(agg[o] + contrib, contrib, first);
-            if (live) {
+            if (live && d0 + i < NH) {
                 agg[o] = total;
             }
         }
