@@ -16,6 +16,7 @@ use crate::tensor::HostTensor;
 
 /// Engine options.
 #[derive(Clone, Copy, Debug)]
+#[derive(Default)]
 pub struct EngineConfig {
     pub network: NetworkConfig,
     /// Refinement head; `None` picks it from the tensor names (DDL-MVS when
@@ -27,11 +28,6 @@ pub struct EngineConfig {
     pub stage3_propagation: Option<bool>,
 }
 
-impl Default for EngineConfig {
-    fn default() -> Self {
-        EngineConfig { network: NetworkConfig::default(), head: None, stage3_propagation: None }
-    }
-}
 
 impl EngineConfig {
     /// Seeded random jitter for the stratified initialisation (default: fixed 0.5).

@@ -40,7 +40,7 @@ fn largest_binding(weights: &str, h: usize, wd: usize, label: &str) -> Option<u6
     net.feature.record(&g, &mut list, &views[0].image);
     let cfg = NetworkConfig { propagate_stage3_first: net.head_kind() == HeadKind::PatchmatchNet, ..NetworkConfig::default() };
     net.record_view(&g, &mut list, &views[0], &srcs, &cfg, None).unwrap();
-    let limit = wgpu::Limits::default().max_storage_buffer_binding_size as u64;
+    let limit = wgpu::Limits::default().max_storage_buffer_binding_size;
     let max = list.max_binding_bytes();
     let worst = list.dispatches.iter().find(|d| d.bindings.iter().any(|b| b.buffer.size == max)).map(|d| d.kernel.name).unwrap_or("-");
     println!(

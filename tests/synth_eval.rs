@@ -46,7 +46,7 @@ fn boundary_region_of_a_step() {
     let ramp: Vec<f32> = (0..24)
         .map(|i| 1.0 + (i % 6) as f32 + 2.0 * (i / 6) as f32)
         .collect();
-    let br = boundary_mask(&ramp, &vec![true; 24], 6, 4, 0.5);
+    let br = boundary_mask(&ramp, &[true; 24], 6, 4, 0.5);
     assert!(br.iter().all(|v| !v));
     println!("boundary masks of a step, a step with a hole and a ramp: as constructed (exact)");
 }

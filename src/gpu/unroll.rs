@@ -58,10 +58,11 @@ pub const DECONV_PX: u32 = 2;
 /// row y + 1 (the same for columns). Per ci: 2 (DECONV_PX + 1) loads, and each
 /// weight vec4 loaded once serves DECONV_PX pixels.
 pub fn deconv2d_body(get: Shape) -> String {
+    /// (output quad index, input neighbour (dy, dx), tap (ky, kx))
+    type DeconvTap = (u32, (u32, u32), (u32, u32));
     let cb4 = get("COB") / 4;
     let px = DECONV_PX;
-    // (output quad index, input neighbour (dy, dx), tap (ky, kx))
-    let mut taps: Vec<(u32, (u32, u32), (u32, u32))> = Vec::new();
+    let mut taps: Vec<DeconvTap> = Vec::new();
     for a in 0..2u32 {
         for bb in 0..2u32 {
             let rows: &[(u32, u32)] = if a == 0 { &[(0, 1)] } else { &[(0, 2), (1, 0)] };

@@ -29,8 +29,11 @@ pub fn write_exr_channels(path: &Path, w: usize, h: usize, channels: &[(&str, &[
     write_atomic(path, bytes.get_ref())
 }
 
+/// `((width, height), [(channel name, planar values)])` of an EXR file.
+pub type ExrImage = ((usize, usize), Vec<(String, Vec<f32>)>);
+
 /// Reads every channel of the first layer as f32: (name, values), plus (w, h).
-pub fn read_exr_channels(path: &Path) -> Result<((usize, usize), Vec<(String, Vec<f32>)>)> {
+pub fn read_exr_channels(path: &Path) -> Result<ExrImage> {
     let image = read_first_flat_layer_from_file(path).map_err(|e| Error::format(path, None, format!("not a readable EXR file: {e}")))?;
     let layer = image.layer_data;
     let size = (layer.size.x(), layer.size.y());

@@ -80,6 +80,7 @@ pub fn invert_f32(m: &Mat4f) -> Option<Mat4f> {
     for (i, &p) in perm.iter().enumerate() {
         b[i][p] = 1.0;
     }
+    #[allow(clippy::needless_range_loop)] // torch.inverse's LU order, written as it is
     for c in 0..4 {
         for k in 0..4 {
             for i in k + 1..4 {

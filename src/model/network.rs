@@ -93,6 +93,9 @@ pub struct PatchmatchNet {
     pub head: Head,
 }
 
+/// Hands a recorded list over (e.g. submits it) between stages.
+pub type Flush<'a> = &'a dyn Fn(&CommandList) -> Result<()>;
+
 /// One image ready for the network: at a size that is a multiple of 8, with
 /// its features and its camera scaled to that size.
 pub struct PreparedView {
@@ -153,7 +156,7 @@ impl PatchmatchNet {
         reference: &PreparedView,
         sources: &[&PreparedView],
         cfg: &NetworkConfig,
-        flush: Option<&dyn Fn(&CommandList) -> Result<()>>,
+        flush: Option<Flush>,
     ) -> Result<ViewTensors> {
         let flush_now = |list: &mut CommandList| -> Result<()> {
             if let Some(f) = flush {

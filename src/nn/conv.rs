@@ -94,7 +94,7 @@ impl Conv2d {
         for o in 0..self.cout {
             let a = gamma[o] * (1.0 / (var[o] + 1e-5).sqrt());
             self.scale[o] = a;
-            self.bias[o] = (-mean[o]).mul_add(a, beta[o]) + self.bias[o];
+            self.bias[o] += (-mean[o]).mul_add(a, beta[o]);
         }
     }
 
@@ -119,14 +119,14 @@ impl Conv2d {
                                         let iy = (oy * stride + ky * dil) as isize - pad as isize;
                                         let ix = (ox * stride + kx * dil) as isize - pad as isize;
                                         (iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w)
-                                            .then(|| (iy as usize, ix as usize))
+                                            .then_some((iy as usize, ix as usize))
                                     }
                                     ConvKind::Transposed => {
                                         let ty = oy as isize + 1 - ky as isize;
                                         let tx = ox as isize + 1 - kx as isize;
                                         (ty >= 0 && tx >= 0 && ty % 2 == 0 && tx % 2 == 0
                                             && ((ty / 2) as usize) < h && ((tx / 2) as usize) < w)
-                                            .then(|| ((ty / 2) as usize, (tx / 2) as usize))
+                                            .then_some(((ty / 2) as usize, (tx / 2) as usize))
                                     }
                                 };
                                 if let Some((iy, ix)) = src {

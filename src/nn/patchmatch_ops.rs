@@ -332,9 +332,9 @@ pub fn warp_accumulate_cpu(rows: &[[f32; 4]; 3], ref_feat: &[f32], src_feat: &[f
         for px in 0..hw {
             let corr = warped_correlation(rows, ref_feat, src_feat, s, px, hyp[d * hw + px]);
             let vw = view_weights[view * hw + px];
-            for g in 0..s.g {
+            for (g, c) in corr.iter().enumerate().take(s.g) {
                 let o = (g * nh + d) * hw + px;
-                agg[o] = if first { vw * corr[g] } else { agg[o] + vw * corr[g] };
+                agg[o] = if first { vw * c } else { agg[o] + vw * c };
             }
         }
     }
