@@ -226,10 +226,10 @@ fn to_u8(x: f32) -> u32 {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let id = linear_id(gid, nwg);
-    if (id >= W * H) {
-        return;
-    }
+    // no early return past the last pixel (see clamped_id in common.wgsl);
+    // the surplus invocations redo the last pixel and store nothing
+    let live = linear_id(gid, nwg) < W * H;
+    let id = clamped_id(gid, nwg, W * H);
     let px = f32(id % W);
     let py = f32(id / W);
     let dx = (px - view.r1.w) / view.r0.w;
@@ -247,8 +247,10 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         }
     }
     if (hit == 0u) {
-        out[id] = 0u;
-        out[W * H + id] = 0u;
+        if (live) {
+            out[id] = 0u;
+            out[W * H + id] = 0u;
+        }
         return;
     }
     let t = best.x;
@@ -267,6 +269,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         }
     }
     let c = albedo(hit - 1u, p) * view.tint.xyz * (view.tint.w + view.light.w * lambert);
-    out[id] = to_u8(c.x) | (to_u8(c.y) << 8u) | (to_u8(c.z) << 16u) | (hit << 24u);
-    out[W * H + id] = bitcast<u32>(t);
+    if (live) {
+        out[id] = to_u8(c.x) | (to_u8(c.y) << 8u) | (to_u8(c.z) << 16u) | (hit << 24u);
+        out[W * H + id] = bitcast<u32>(t);
+    }
 }

@@ -1,6 +1,6 @@
 //! Every WGSL template, instantiated with its example constants, parses and
 //! validates with naga, and stays within WebGPU's default of 8 storage
-//! buffers per shader stage.
+//! buffers per shader stage; no kernel returns early past its last item.
 
 use ddlmvs::gpu::registry::{binding_layout, example_specs, parse_and_validate, TEMPLATES};
 
@@ -49,4 +49,36 @@ fn every_shader_file_is_registered() {
     }
     println!("unregistered shader files: {missing:?}");
     assert!(missing.is_empty());
+}
+
+/// Kernels must not return early for the invocations past their last item:
+/// on lavapipe all code after a divergent return runs masked and loads
+/// uniforms lane by lane (shaders/common.wgsl). Each kernel clamps its index
+/// with `clamped_id` instead, and no `if (a >= b) { return; }` is left.
+#[test]
+fn kernels_clamp_their_index_instead_of_returning_early() {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/shaders");
+    let mut offenders = Vec::new();
+    let mut kernels = 0;
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        let name = path.file_name().unwrap().to_string_lossy().to_string();
+        let text = std::fs::read_to_string(&path).unwrap();
+        if !text.contains("@compute") || name == "fma_probe.wgsl" {
+            continue; // snippets; the probe runs one invocation
+        }
+        kernels += 1;
+        if !text.contains("clamped_id(gid, nwg,") {
+            offenders.push(format!("{name}: no clamped_id"));
+        }
+        let lines: Vec<&str> = text.lines().collect();
+        for w in lines.windows(2) {
+            if w[0].trim_start().starts_with("if (") && w[0].contains(">=") && w[1].trim() == "return;" {
+                offenders.push(format!("{name}: `{}` returns", w[0].trim()));
+            }
+        }
+    }
+    println!("{kernels} kernels checked; offenders: {offenders:?}");
+    assert!(kernels > 15, "expected the engine's kernels, found {kernels}");
+    assert!(offenders.is_empty(), "{offenders:?}");
 }
