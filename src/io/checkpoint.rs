@@ -876,7 +876,7 @@ enum Decoded {
     Int,
 }
 
-pub(crate) fn f16_to_f32(h: u16) -> f32 {
+fn f16_to_f32(h: u16) -> f32 {
     let sign = if h & 0x8000 != 0 { -1.0f32 } else { 1.0 };
     let exp = ((h >> 10) & 0x1f) as i32;
     let man = (h & 0x3ff) as f32;
@@ -893,38 +893,42 @@ pub(crate) fn f16_to_f32(h: u16) -> f32 {
     }
 }
 
-fn decode_storage(bytes: &[u8], dtype: DType) -> Decoded {
-    match dtype {
-        DType::F32 => Decoded::Float(
-            bytes
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect(),
-        ),
-        DType::F64 => Decoded::Float(
-            bytes
-                .chunks_exact(8)
-                .map(|b| {
-                    let mut a = [0u8; 8];
-                    a.copy_from_slice(b);
-                    f64::from_le_bytes(a) as f32
-                })
-                .collect(),
-        ),
-        DType::F16 => Decoded::Float(
-            bytes
-                .chunks_exact(2)
-                .map(|b| f16_to_f32(u16::from_le_bytes([b[0], b[1]])))
-                .collect(),
-        ),
-        DType::BF16 => Decoded::Float(
-            bytes
-                .chunks_exact(2)
-                .map(|b| f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16))
-                .collect(),
-        ),
-        DType::I64 | DType::I32 => Decoded::Int,
+/// Little-endian floating-point element formats of tensor files.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum FloatFormat {
+    F32,
+    F64,
+    F16,
+    BF16,
+}
+
+/// Decodes little-endian elements of `format` to f32 (a trailing partial
+/// element is ignored; callers check sizes).
+pub(crate) fn decode_le_floats(bytes: &[u8], format: FloatFormat) -> Vec<f32> {
+    match format {
+        FloatFormat::F32 => bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
+        FloatFormat::F64 => bytes
+            .chunks_exact(8)
+            .map(|b| {
+                let mut a = [0u8; 8];
+                a.copy_from_slice(b);
+                f64::from_le_bytes(a) as f32
+            })
+            .collect(),
+        FloatFormat::F16 => bytes.chunks_exact(2).map(|b| f16_to_f32(u16::from_le_bytes([b[0], b[1]]))).collect(),
+        FloatFormat::BF16 => bytes.chunks_exact(2).map(|b| f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16)).collect(),
     }
+}
+
+fn decode_storage(bytes: &[u8], dtype: DType) -> Decoded {
+    let format = match dtype {
+        DType::F32 => FloatFormat::F32,
+        DType::F64 => FloatFormat::F64,
+        DType::F16 => FloatFormat::F16,
+        DType::BF16 => FloatFormat::BF16,
+        DType::I64 | DType::I32 => return Decoded::Int,
+    };
+    Decoded::Float(decode_le_floats(bytes, format))
 }
 
 /// Gather `t`'s elements from `data` honouring offset and strides (bounds already checked).

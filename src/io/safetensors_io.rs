@@ -9,7 +9,7 @@ use safetensors::{Dtype, SafeTensors};
 
 use crate::error::{Error, Result};
 use crate::io::atomic::write_atomic;
-use crate::io::checkpoint::{StateDict, f16_to_f32, load_torch_checkpoint};
+use crate::io::checkpoint::{decode_le_floats, load_torch_checkpoint, FloatFormat, StateDict};
 use crate::tensor::HostTensor;
 
 /// Load a safetensors file. Float32 tensors are kept, float64/float16/bfloat16 converted
@@ -52,27 +52,11 @@ pub fn parse_safetensors(
     for (name, view) in named {
         let shape = view.shape().to_vec();
         let d = view.data();
-        let data: Vec<f32> = match view.dtype() {
-            Dtype::F32 => d
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect(),
-            Dtype::F64 => d
-                .chunks_exact(8)
-                .map(|b| {
-                    let mut a = [0u8; 8];
-                    a.copy_from_slice(b);
-                    f64::from_le_bytes(a) as f32
-                })
-                .collect(),
-            Dtype::F16 => d
-                .chunks_exact(2)
-                .map(|b| f16_to_f32(u16::from_le_bytes([b[0], b[1]])))
-                .collect(),
-            Dtype::BF16 => d
-                .chunks_exact(2)
-                .map(|b| f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16))
-                .collect(),
+        let format = match view.dtype() {
+            Dtype::F32 => FloatFormat::F32,
+            Dtype::F64 => FloatFormat::F64,
+            Dtype::F16 => FloatFormat::F16,
+            Dtype::BF16 => FloatFormat::BF16,
             Dtype::BOOL
             | Dtype::U8
             | Dtype::I8
@@ -92,6 +76,7 @@ pub fn parse_safetensors(
                 ));
             }
         };
+        let data = decode_le_floats(d, format);
         if shape.iter().product::<usize>() != data.len() {
             return Err(Error::format(
                 path,
