@@ -57,18 +57,8 @@ fn main() {
     let reference = load(*r);
     let sources: Vec<_> = srcs.iter().map(|&s| load(s)).collect();
     let src_refs: Vec<_> = sources.iter().collect();
-    // fastest of three profiles per kernel group
-    let best = |mut f: Box<dyn FnMut() -> Vec<(&'static str, f64, u64)>>| {
-        let mut b = f();
-        for _ in 0..2 {
-            for (e, n) in b.iter_mut().zip(f()) {
-                e.1 = e.1.min(n.1);
-            }
-        }
-        b
-    };
-    let feat = best(Box::new(|| engine.profile_features(&reference).unwrap()));
-    let view = best(Box::new(|| engine.profile_view(&reference, &src_refs).unwrap()));
+    let feat = fastest_of_three(|| engine.profile_features(&reference).unwrap());
+    let view = fastest_of_three(|| engine.profile_view(&reference, &src_refs).unwrap());
     println!("\nper kernel group (one view; FeatureNet for one image; fastest of 3):");
     println!("{:<22} {:>9} {:>9}", "kernel", "seconds", "GFLOP/s");
     let mut conv = (0.0, 0u64);
@@ -81,4 +71,15 @@ fn main() {
         }
     }
     println!("RESULT conv_gflops {:.1} ({:.2} GFLOP in {:.3} s)", 2.0 * conv.1 as f64 / conv.0 / 1e9, 2.0 * conv.1 as f64 / 1e9, conv.0);
+}
+
+/// Runs a profile three times and keeps each kernel group's fastest time.
+fn fastest_of_three(mut profile: impl FnMut() -> Vec<(&'static str, f64, u64)>) -> Vec<(&'static str, f64, u64)> {
+    let mut best = profile();
+    for _ in 0..2 {
+        for (b, n) in best.iter_mut().zip(profile()) {
+            b.1 = b.1.min(n.1);
+        }
+    }
+    best
 }

@@ -246,10 +246,9 @@ fn gt_ids(scene: &Path) -> Result<Vec<u32>> {
     for e in rd {
         let e = e.map_err(|e| Error::io(&dir, e))?;
         let name = e.file_name().to_string_lossy().to_string();
-        if let Some(stem) = name.strip_suffix(".pfm")
-            && let Ok(id) = stem.parse::<u32>() {
-                ids.push(id);
-            }
+        if let Some(stem) = name.strip_suffix(".pfm") && let Ok(id) = stem.parse::<u32>() {
+            ids.push(id);
+        }
     }
     ids.sort_unstable();
     if ids.is_empty() {

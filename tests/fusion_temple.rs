@@ -37,11 +37,10 @@ fn share_near(ours: &PointCloud, reference: &PointCloud, tol: f32) -> (f64, f64)
                 }
             }
         }
-        if let Some((d2, i)) = best
-            && d2.sqrt() <= tol {
-                near += 1;
-                same_colour += (reference.colors[i as usize] == *c) as usize;
-            }
+        if let Some((d2, i)) = best && d2.sqrt() <= tol {
+            near += 1;
+            same_colour += (reference.colors[i as usize] == *c) as usize;
+        }
     }
     (
         near as f64 / ours.len().max(1) as f64,

@@ -80,10 +80,9 @@ pub fn plan_views(scene: &Scene, views: Option<&str>, src_views: usize) -> Resul
     let wanted: Option<Vec<u32>> = views.map(parse_view_list).transpose()?;
     let mut plan = Vec::new();
     for (r, srcs) in &scene.pairs {
-        if let Some(w) = &wanted
-            && !w.contains(r) {
-                continue;
-            }
+        if let Some(w) = &wanted && !w.contains(r) {
+            continue;
+        }
         if srcs.is_empty() {
             if wanted.is_some() {
                 return Err(Error::Invalid(format!("view {r} has no source views in pair.txt")));
