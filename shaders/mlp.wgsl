@@ -1,8 +1,10 @@
 // ---- folded per-pixel MLP G -> 16 -> 8 -> 1 over the binding `mlpw` ----
 // Weights as vec4 (see Mlp::packed): W0 transposed [G][16] (4 vec4 per group),
 // b0 (4), W1 transposed [16][8] (2 vec4 per input), b1 (2), w2 (2), b2 (x of 1).
-// The hidden layer is accumulated one group at a time, so callers never hold
-// the group vector in an array.
+// A kernel may accumulate the hidden layer one group at a time (mlp_start,
+// mlp_add, mlp_finish; pm_similarity, whose group loop lavapipe unrolls, ran
+// 1.25x slower through mlp_eval), or call mlp_eval on a group vector when
+// the MLP would otherwise sit inside a loop.
 
 struct Hidden16 {
     a: vec4<f32>,

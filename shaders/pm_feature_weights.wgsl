@@ -37,24 +37,20 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let live = linear_id(gid, nwg) < HW;
     let p = clamped_id(gid, nwg, HW);
     // the nine MLPs unrolled, outside any loop (see mlp_eval)
-    let w0 = sigmoid(mlp_eval(correlations(p, 0u)));
-    let w1 = sigmoid(mlp_eval(correlations(p, 1u)));
-    let w2 = sigmoid(mlp_eval(correlations(p, 2u)));
-    let w3 = sigmoid(mlp_eval(correlations(p, 3u)));
-    let w4 = sigmoid(mlp_eval(correlations(p, 4u)));
-    let w5 = sigmoid(mlp_eval(correlations(p, 5u)));
-    let w6 = sigmoid(mlp_eval(correlations(p, 6u)));
-    let w7 = sigmoid(mlp_eval(correlations(p, 7u)));
-    let w8 = sigmoid(mlp_eval(correlations(p, 8u)));
+    let w = array<f32, 9>(
+        sigmoid(mlp_eval(correlations(p, 0u))),
+        sigmoid(mlp_eval(correlations(p, 1u))),
+        sigmoid(mlp_eval(correlations(p, 2u))),
+        sigmoid(mlp_eval(correlations(p, 3u))),
+        sigmoid(mlp_eval(correlations(p, 4u))),
+        sigmoid(mlp_eval(correlations(p, 5u))),
+        sigmoid(mlp_eval(correlations(p, 6u))),
+        sigmoid(mlp_eval(correlations(p, 7u))),
+        sigmoid(mlp_eval(correlations(p, 8u))),
+    );
     if (live) {
-        fw_out[p] = w0;
-        fw_out[HW + p] = w1;
-        fw_out[2u * HW + p] = w2;
-        fw_out[3u * HW + p] = w3;
-        fw_out[4u * HW + p] = w4;
-        fw_out[5u * HW + p] = w5;
-        fw_out[6u * HW + p] = w6;
-        fw_out[7u * HW + p] = w7;
-        fw_out[8u * HW + p] = w8;
+        for (var k = 0u; k < 9u; k++) {
+            fw_out[k * HW + p] = w[k];
+        }
     }
 }
