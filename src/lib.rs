@@ -9,6 +9,7 @@ pub mod nn;
 pub mod io;
 pub mod model;
 pub mod tensor;
+pub mod train;
 pub mod synth;
 pub mod eval;
 

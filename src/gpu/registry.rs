@@ -66,6 +66,12 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
     template!("fuse_final", ["H" = U(6), "W" = U(8), "HAS_ACC" = B(true)]),
     template!("synth_render", ["W" = U(32), "H" = U(24), "NPRIM" = U(20)]),
     template!("ddl_output", ["H" = U(8), "W" = U(8)]),
+    // ---- training kernels: shapes are run-time parameters (uniform at binding 0) ----
+    template!("fill", []),
+    template!("reduce_rows", []),
+    // -- convolution training kernels (src/nn/conv_train.rs) --
+    // -- BatchNorm, activations, optimizer (src/nn/batchnorm.rs, src/train/adam.rs) --
+    // -- DDL output activations and losses (src/train/loss.rs) --
 ];
 
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -3,8 +3,10 @@
 //! records dispatches of a WGSL kernel into a `CommandList`.
 
 pub mod conv;
+pub mod fmap;
 pub mod mlp;
 pub mod patchmatch_ops;
+pub mod reduce;
 pub mod resize;
 
 pub use conv::{Conv2d, ConvKind, GpuConv, Layout};

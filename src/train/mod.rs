@@ -1,0 +1,3 @@
+//! Training of the DDL-MVS refinement head on the GPU (SPEC 7): the losses,
+//! the optimizer, the head's training graph and the training loop. The
+//! layers' backward passes live beside their forwards in `crate::nn`.
