@@ -253,6 +253,20 @@ impl Engine {
         Ok(ViewResult { depth, confidence, mixture, tensors, peak_gpu_bytes: peak })
     }
 
+    /// The backbone's stage-1 depth `[H/2, W/2]` of a view at network size
+    /// (what the refinement heads read), with the head's depth and the
+    /// confidence `[H, W]`: what a training cache keeps of a view.
+    pub fn backbone_maps(&self, reference: &PreparedImage, sources: &[&PreparedImage]) -> Result<[HostTensor; 3]> {
+        let g = &self.gpu;
+        let mut list = CommandList::new();
+        let srcs: Vec<&PreparedView> = sources.iter().map(|s| &s.view).collect();
+        let submit = |l: &CommandList| g.submit(l);
+        let out = self.net.record_view(g, &mut list, &reference.view, &srcs, &self.config.network, Some(&submit))?;
+        g.submit(&list)?;
+        let stage1 = out.stages[0].depths.last().ok_or_else(|| Error::Gpu("stage 1 produced no depth".into()))?;
+        Ok([read(g, stage1)?, read(g, &out.depth)?, read(g, &out.confidence)?])
+    }
+
     /// Convenience: prepares the images and runs one view.
     pub fn infer(&self, reference: &ImageInput, sources: &[ImageInput]) -> Result<ViewResult> {
         let r = self.prepare(reference)?;

@@ -7,6 +7,8 @@ pub mod fuse;
 pub mod infer;
 pub mod run;
 pub mod synth;
+pub mod train;
+pub mod train_step;
 
 use clap::{Parser, Subcommand};
 
@@ -35,6 +37,10 @@ pub enum Command {
     Synth(synth::SynthArgs),
     /// Evaluate depth maps (depth_est/) against a scene's depth_gt/ and mask/.
     Eval(eval::EvalArgs),
+    /// Train the DDL head on scenes with ground truth (the backbone stays frozen).
+    Train(train::TrainArgs),
+    /// One training step of the DDL head from a file (loss, outputs, every gradient; optionally one Adam step).
+    TrainStep(train_step::TrainStepArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -46,5 +52,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Run(a) => run::run(&a),
         Command::Synth(a) => synth::run(&a),
         Command::Eval(a) => eval::run(&a),
+        Command::Train(a) => train::run(&a),
+        Command::TrainStep(a) => train_step::run(&a),
     }
 }

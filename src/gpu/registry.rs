@@ -69,6 +69,7 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
     // ---- training kernels: shapes are run-time parameters (uniform at binding 0) ----
     template!("fill", []),
     template!("reduce_rows", []),
+    template!("depth_normalise", []),
     // -- convolution training kernels (src/nn/conv_train.rs) --
     // -- BatchNorm, activations, optimizer (src/nn/batchnorm.rs, src/train/adam.rs) --
     // -- DDL output activations and losses (src/train/loss.rs) --

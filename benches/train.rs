@@ -1,0 +1,127 @@
+//! Benchmark: one training step of the DDL head (issue 9) at batch 4 on
+//! 256x320 crops: steps per second, and time and GFLOP/s of the forward,
+//! loss, backward and optimizer parts, beside the inference forward of the
+//! same layers (`DdlHead` + front end, BatchNorm folded, 4 crops one by one).
+//! Run: `cargo bench --bench train` (DDLMVS_TRAIN_BENCH=BxHxW to change the shape).
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use ddlmvs::gpu::{CommandList, Gpu};
+use ddlmvs::model::ddl_head::DdlHead;
+use ddlmvs::model::refinement::RefinementFront;
+use ddlmvs::model::Weights;
+use ddlmvs::nn::fmap::ParamSlice;
+use ddlmvs::nn::reduce::record_fill;
+use ddlmvs::train::adam::{Adam, AdamConfig};
+use ddlmvs::train::head::{HeadParams, TrainGraph, BACKWARD, FORWARD, LOSS};
+use ddlmvs::train::init::init_head;
+use ddlmvs::train::loss::LossConfig;
+use ddlmvs::train::rng::Rng;
+
+fn fastest(g: &Gpu, list: &CommandList, runs: usize) -> Vec<(&'static str, f64, u64)> {
+    let mut best: Vec<(&'static str, f64, u64)> = Vec::new();
+    for _ in 0..runs {
+        for (l, s, m) in g.run_timed(list).unwrap() {
+            match best.iter_mut().find(|e| e.0 == l) {
+                Some(e) => e.1 = e.1.min(s),
+                None => best.push((l, s, m)),
+            }
+        }
+    }
+    best
+}
+
+fn main() {
+    let (b, h, w) = std::env::var("DDLMVS_TRAIN_BENCH")
+        .ok()
+        .and_then(|s| {
+            let v: Vec<usize> = s.split('x').filter_map(|x| x.parse().ok()).collect();
+            (v.len() == 3).then(|| (v[0], v[1], v[2]))
+        })
+        .unwrap_or((4, 256, 320));
+    let g = Gpu::new().unwrap();
+    println!("device: {}", g.adapter_name);
+    let mut rng = Rng::new(1);
+    let head: BTreeMap<_, _> = init_head(&mut rng).into_vec().into_iter().collect();
+    let hp = HeadParams::upload(&g, &head).unwrap();
+    let t = Instant::now();
+    let graph = TrainGraph::record(&g, &hp, b, h, w, &LossConfig::default(), true).unwrap();
+    let adam = Adam::new(&g, AdamConfig::default());
+    let mut opt = CommandList::new();
+    let zeros = |list: &mut CommandList| {
+        let buf = g.buffer(hp.n_params as u64 * 4);
+        record_fill(&g, list, "adam", &buf, 0, hp.n_params, 0.0);
+        ParamSlice { buf, offset: 0, len: hp.n_params }
+    };
+    let (m, v) = (zeros(&mut opt), zeros(&mut opt));
+    g.run(&opt).unwrap();
+    let mut opt = CommandList::new();
+    adam.record_step(&g, &mut opt, &hp.all_params(), &hp.all_grads(), &m, &v);
+    adam.set_step(&g, 1);
+    let n = b * h * w;
+    let image: Vec<f32> = (0..3 * n).map(|_| rng.uniform_f32()).collect();
+    let depth: Vec<f32> = (0..n / 4).map(|_| 400.0 + 200.0 * rng.uniform_f32()).collect();
+    let gt: Vec<f32> = (0..n).map(|_| 400.0 + 200.0 * rng.uniform_f32()).collect();
+    let mask = vec![1.0f32; n];
+    let range: Vec<f32> = (0..b).flat_map(|_| [400.0f32, 200.0]).collect();
+    graph.write_inputs(&g, &image, &depth, &gt, &mask, &range).unwrap();
+    let mut step = graph.list.clone();
+    step.append(opt.clone());
+    g.prepare(&step).unwrap();
+    println!("recording + compiling the step: {:.2} s ({} dispatches)", t.elapsed().as_secs_f64(), step.dispatches.len());
+    g.run(&step).unwrap();
+    let runs = 3;
+    let mut best = f64::INFINITY;
+    for _ in 0..runs {
+        let t = Instant::now();
+        g.run(&step).unwrap();
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    println!("RESULT train_step_seconds {best:.3} (batch {b} of {w}x{h}, fastest of {runs}, one submission)");
+    println!("RESULT train_steps_per_second {:.3}", 1.0 / best);
+    let parts = fastest(&g, &step, runs);
+    println!("\n{:<16} {:>9} {:>9} {:>9}", "part", "GFLOP", "seconds", "GFLOP/s");
+    for (label, secs, macs) in &parts {
+        let gf = 2.0 * *macs as f64 / 1e9;
+        let rate = if *macs > 0 { format!("{:.1}", gf / secs) } else { "-".into() };
+        println!("{label:<16} {gf:>9.2} {secs:>9.3} {rate:>9}");
+    }
+    let get = |l: &str| parts.iter().find(|p| p.0 == l).map(|p| (p.1, p.2)).unwrap_or((0.0, 0));
+    let (fs, fm) = get(FORWARD);
+    let (bs, bm) = get(BACKWARD);
+    let (ls, _) = get(LOSS);
+    let (os, _) = get("adam");
+    println!("RESULT train_forward_gflops {:.1}", 2.0 * fm as f64 / fs / 1e9);
+    println!("RESULT train_backward_gflops {:.1}", 2.0 * bm as f64 / bs / 1e9);
+    println!("RESULT train_loss_seconds {ls:.4}");
+    println!("RESULT train_optimizer_seconds {os:.4} ({} parameters)", hp.n_params);
+
+    // inference forward of the same layers, BatchNorm folded, one crop at a time
+    let weights = Weights::from_pairs(hp.download(&g).unwrap());
+    let front = RefinementFront::load(&weights, &g).unwrap();
+    let ddl = DdlHead::load(&weights, &g).unwrap();
+    let img = g.upload(&[3, h, w], &image[..3 * h * w]);
+    let d1 = g.upload(&[h / 2, w / 2], &depth[..h * w / 4]);
+    let r = g.uniform(bytemuck::cast_slice(&[400.0f32, 200.0, 0.0, 0.0]));
+    let mut inf = CommandList::new();
+    for _ in 0..b {
+        let f = front.record(&g, &mut inf, &img, &d1, &r);
+        let _ = ddl.record(&g, &mut inf, &f, &r);
+    }
+    g.prepare(&inf).unwrap();
+    g.run(&inf).unwrap();
+    let mut best_inf = f64::INFINITY;
+    for _ in 0..runs {
+        let t = Instant::now();
+        g.run(&inf).unwrap();
+        best_inf = best_inf.min(t.elapsed().as_secs_f64());
+    }
+    let im = inf.total_macs();
+    println!(
+        "RESULT inference_forward_gflops {:.1} (same layers, BatchNorm folded, {b} crops of {w}x{h}: {:.3} s, {:.2} GFLOP)",
+        2.0 * im as f64 / best_inf / 1e9,
+        best_inf,
+        2.0 * im as f64 / 1e9
+    );
+}

@@ -1,0 +1,117 @@
+//! `ddlmvs train`: trains the DDL head on scenes with ground truth.
+
+use std::path::PathBuf;
+
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::cli::synth::parse_size;
+use crate::error::Result;
+use crate::train::run::{train, Event, TrainOptions};
+
+#[derive(clap::Args, Debug)]
+pub struct TrainArgs {
+    /// Training scenes (MVSNet layout with depth_gt/, e.g. from `ddlmvs synth`).
+    #[arg(required = true)]
+    pub scenes: Vec<PathBuf>,
+    /// Backbone weights: PatchmatchNet's checkpoint (its refinement front end starts the head).
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// Output folder: checkpoints, cache/, loss.jsonl, loss_curve.png, metrics.jsonl, ddlmvs.safetensors.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Total number of steps (a resumed run continues up to it).
+    #[arg(long, default_value_t = 1000)]
+    pub steps: u64,
+    #[arg(long, default_value_t = 4)]
+    pub batch: usize,
+    /// Crop size HxW (multiples of 8), e.g. 128x160.
+    #[arg(long, default_value = "128x160")]
+    pub crop: String,
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f32,
+    /// Seed of the head's initialisation and of the crop sampling.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Validation scenes (with depth_gt/), evaluated every --val-every steps.
+    #[arg(long, num_args = 1..)]
+    pub val: Vec<PathBuf>,
+    #[arg(long, default_value_t = 250)]
+    pub val_every: u64,
+    #[arg(long, default_value_t = 100)]
+    pub checkpoint_every: u64,
+    /// Checkpoints kept in OUT (older ones are deleted).
+    #[arg(long, default_value_t = 3)]
+    pub keep_checkpoints: usize,
+    /// Continue from the latest checkpoint in this folder (or this checkpoint file).
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// Source views per reference view for the backbone.
+    #[arg(long, default_value_t = 4)]
+    pub src_views: usize,
+    /// No random horizontal flips.
+    #[arg(long)]
+    pub no_flip: bool,
+}
+
+pub fn run(a: &TrainArgs) -> Result<()> {
+    // `--crop HxW`: height first, as the issue writes it
+    let (h, w) = parse_size(&a.crop)?;
+    let opts = TrainOptions {
+        scenes: a.scenes.clone(),
+        val: a.val.clone(),
+        weights: a.weights.clone(),
+        out: a.out.clone(),
+        steps: a.steps,
+        batch: a.batch,
+        crop: (h, w),
+        lr: a.lr,
+        seed: a.seed,
+        resume: a.resume.clone(),
+        src_views: a.src_views,
+        val_every: a.val_every,
+        checkpoint_every: a.checkpoint_every,
+        keep_checkpoints: a.keep_checkpoints.max(1),
+        flip: !a.no_flip,
+    };
+    let bar = ProgressBar::new(0);
+    bar.set_style(ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} {msg}").unwrap());
+    let mut rate = 0.0f64;
+    let path = train(&opts, &mut |e| match e {
+        Event::Cache(scene, done, total, cached) => {
+            bar.set_length(total as u64);
+            bar.set_position(done as u64);
+            bar.set_message(format!("backbone {} ({})", scene.display(), if cached { "cached" } else { "computed" }));
+        }
+        Event::Start { from, to, views, params } => {
+            bar.println(format!("training {params} parameters on {views} views, steps {} to {to}", from + 1));
+            bar.set_style(ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} eta {eta} {msg}").unwrap());
+            bar.set_length(to);
+            bar.set_position(from);
+        }
+        Event::Step { step, terms: t, seconds } => {
+            rate = if rate == 0.0 { 1.0 / seconds } else { 0.9 * rate + 0.1 / seconds };
+            bar.set_position(step);
+            bar.set_message(format!(
+                "loss {:.4} (depth {:.4} smooth {:.4} edge {:.4} bimodal {:.4}) {rate:.2} steps/s",
+                t.total, t.depth, t.smooth, t.edge, t.bimodal
+            ));
+        }
+        Event::Validation { step, v } => bar.println(format!(
+            "step {step}: validation on {} views: DDL head MAE {:.4} (boundary {:.4}, smooth {:.4}, above T {:.2} %), PatchmatchNet MAE {:.4} (boundary {:.4}, smooth {:.4}, above T {:.2} %)",
+            v.views,
+            v.ddl.mae(),
+            v.ddl.boundary_mae(),
+            v.ddl.smooth_mae(),
+            100.0 * v.ddl.ratio_above(),
+            v.pm.mae(),
+            v.pm.boundary_mae(),
+            v.pm.smooth_mae(),
+            100.0 * v.pm.ratio_above()
+        )),
+        Event::Checkpoint(p) => bar.set_message(format!("checkpoint {}", p.display())),
+    });
+    bar.finish_and_clear();
+    let path = path?;
+    println!("wrote {} (backbone + trained DDL head; `ddlmvs infer --weights {}` uses it)", path.display(), path.display());
+    Ok(())
+}

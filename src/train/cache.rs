@@ -1,0 +1,198 @@
+//! Training views with the frozen backbone's output, computed once on the
+//! GPU and cached on disk, so a training step runs only the head.
+//!
+//! A cache file `DIR/cache/{scene}-{key}/{id:08}.safetensors` holds the
+//! stage-1 depth `[H/2, W/2]`, PatchmatchNet's refined depth and the
+//! confidence `[H, W]`. The key hashes everything the result depends on:
+//! the scene's image and camera bytes, the source views, the backbone's
+//! weights and the control flow. A file whose key differs is recomputed.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use crate::engine::{Engine, ImageInput};
+use crate::error::{Error, Result};
+use crate::eval::read_mask;
+use crate::io::checkpoint::StateDict;
+use crate::io::pfm::read_pfm;
+use crate::io::safetensors_io::{load_safetensors_with_metadata, save_safetensors};
+use crate::io::scene::Scene;
+use crate::tensor::HostTensor;
+
+/// One training (or validation) view: network input, backbone output and ground truth.
+#[derive(Clone, Debug)]
+pub struct ViewData {
+    /// Scene folder and view id, for messages.
+    pub scene: PathBuf,
+    pub id: u32,
+    /// [3, H, W] in [0, 1].
+    pub image: HostTensor,
+    /// Backbone stage-1 depth [H/2, W/2].
+    pub stage1: HostTensor,
+    /// PatchmatchNet's refined depth and its confidence, [H, W] (for comparisons).
+    pub pm_depth: HostTensor,
+    pub confidence: HostTensor,
+    /// Ground truth depth [H, W] and validity (1 / 0).
+    pub depth_gt: HostTensor,
+    pub mask: HostTensor,
+    pub depth_min: f32,
+    pub depth_max: f32,
+}
+
+/// FNV-1a, 64 bit: a stable content hash for cache keys (not cryptographic).
+pub fn fnv1a(bytes: &[u8], mut h: u64) -> u64 {
+    for b in bytes {
+        h ^= *b as u64;
+        h = h.wrapping_mul(0x100000001b3);
+    }
+    h
+}
+
+pub const FNV_OFFSET: u64 = 0xcbf29ce484222325;
+
+fn file_hash(path: &Path, h: u64) -> Result<u64> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    Ok(fnv1a(&bytes, h))
+}
+
+/// Hash of a set of weights (names, shapes and values), for cache keys.
+pub fn weights_hash(tensors: &BTreeMap<String, HostTensor>) -> u64 {
+    let mut h = FNV_OFFSET;
+    for (k, t) in tensors {
+        h = fnv1a(k.as_bytes(), h);
+        for d in &t.shape {
+            h = fnv1a(&d.to_le_bytes(), h);
+        }
+        h = fnv1a(bytemuck::cast_slice(&t.data), h);
+    }
+    h
+}
+
+/// Ground truth of view `id`: `depth_gt/{id:08}.pfm` (required) and
+/// `mask/{id:08}.png` (optional; without it, valid = finite and > 0).
+pub fn load_ground_truth(scene: &Path, id: u32, w: usize, h: usize) -> Result<(HostTensor, HostTensor)> {
+    let gt_path = scene.join("depth_gt").join(format!("{id:08}.pfm"));
+    if !gt_path.is_file() {
+        return Err(Error::Invalid(format!(
+            "{}: no ground truth for view {id} ({} is missing); training scenes need depth_gt/, as `ddlmvs synth` writes",
+            scene.display(),
+            gt_path.display()
+        )));
+    }
+    let (gw, gh, gt) = read_pfm(&gt_path)?;
+    if (gw, gh) != (w, h) {
+        return Err(Error::format(&gt_path, None, format!("ground truth is {gw}x{gh}, the image {w}x{h}")));
+    }
+    let mask_path = scene.join("mask").join(format!("{id:08}.png"));
+    let valid: Vec<f32> = if mask_path.is_file() {
+        let (mw, mh, m) = read_mask(&mask_path)?;
+        if (mw, mh) != (w, h) {
+            return Err(Error::format(&mask_path, None, format!("mask is {mw}x{mh}, the image {w}x{h}")));
+        }
+        m.iter().zip(&gt).map(|(&v, &d)| (v && d.is_finite() && d > 0.0) as u8 as f32).collect()
+    } else {
+        gt.iter().map(|&d| (d.is_finite() && d > 0.0) as u8 as f32).collect()
+    };
+    // invalid pixels get a finite GT so that no NaN reaches the loss (they are masked out)
+    let gt: Vec<f32> = gt.iter().zip(&valid).map(|(&d, &v)| if v > 0.5 { d } else { 0.0 }).collect();
+    Ok((HostTensor::new(vec![h, w], gt), HostTensor::new(vec![h, w], valid)))
+}
+
+/// Every view of `scene_dir` that has ground truth and at least one source
+/// view, with the backbone's maps from the cache under `cache_root` (computed
+/// and written when missing or stale). `progress(done, total, cached)`.
+pub fn load_scene_views(
+    engine: &Engine,
+    scene_dir: &Path,
+    cache_root: &Path,
+    src_views: usize,
+    backbone_hash: u64,
+    progress: &mut dyn FnMut(usize, usize, bool),
+) -> Result<Vec<ViewData>> {
+    let scene = Scene::open(scene_dir)?;
+    if !scene_dir.join("depth_gt").is_dir() {
+        return Err(Error::Invalid(format!(
+            "{}: no depth_gt/ folder; training and validation scenes need ground truth (e.g. from `ddlmvs synth`)",
+            scene_dir.display()
+        )));
+    }
+    let name = scene_dir
+        .canonicalize()
+        .ok()
+        .and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
+        .unwrap_or_else(|| "scene".into());
+    let refs: Vec<(u32, Vec<u32>)> =
+        scene.pairs.iter().filter(|(_, s)| !s.is_empty()).map(|(r, s)| (*r, s.iter().take(src_views).copied().collect())).collect();
+    if refs.is_empty() {
+        return Err(Error::Invalid(format!("{}: pair.txt lists no view with source views", scene_dir.display())));
+    }
+    let mut out = Vec::with_capacity(refs.len());
+    for (i, (id, srcs)) in refs.iter().enumerate() {
+        let mut key = fnv1a(&backbone_hash.to_le_bytes(), FNV_OFFSET);
+        key = fnv1a(format!("prop3={};jitter=0.5;", engine.config.network.propagate_stage3_first).as_bytes(), key);
+        for v in std::iter::once(id).chain(srcs) {
+            let e = scene.view(*v).ok_or_else(|| Error::Invalid(format!("{}: view {v} has no entry", scene_dir.display())))?;
+            key = file_hash(&e.image_path, key)?;
+            key = file_hash(&e.cam_path, key)?;
+        }
+        let key = format!("{key:016x}");
+        let dir = cache_root.join(format!("{name}-{:08x}", fnv1a(scene_dir.canonicalize().unwrap_or_default().to_string_lossy().as_bytes(), FNV_OFFSET) as u32));
+        let path = dir.join(format!("{id:08}.safetensors"));
+        let (image, cam) = scene.load_network_image(*id, None)?;
+        let (h, w) = (image.shape[1], image.shape[2]);
+        if h % 8 != 0 || w % 8 != 0 || h < 16 || w < 16 {
+            return Err(Error::Invalid(format!(
+                "{}: view {id} is {w}x{h}; training views must be multiples of 8 (at least 16x16)",
+                scene_dir.display()
+            )));
+        }
+        let cached = read_cache(&path, &key, h, w);
+        let hit = cached.is_some();
+        let [stage1, pm_depth, confidence] = match cached {
+            Some(m) => m,
+            None => {
+                let reference = engine.prepare(&ImageInput { image: image.clone(), camera: cam })?;
+                let mut prepared = Vec::new();
+                for s in srcs {
+                    let (img, c) = scene.load_network_image(*s, None)?;
+                    prepared.push(engine.prepare(&ImageInput { image: img, camera: c })?);
+                }
+                let maps = engine.backbone_maps(&reference, &prepared.iter().collect::<Vec<_>>())?;
+                std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+                let mut sd = StateDict::new();
+                for (n, t) in ["stage1", "pm_depth", "confidence"].iter().zip(&maps) {
+                    sd.insert(*n, t.clone());
+                }
+                let mut meta = BTreeMap::new();
+                meta.insert("key".to_string(), key.clone());
+                save_safetensors(&path, &sd, Some(&meta))?;
+                maps
+            }
+        };
+        let (depth_gt, mask) = load_ground_truth(scene_dir, *id, w, h)?;
+        out.push(ViewData {
+            scene: scene_dir.to_path_buf(),
+            id: *id,
+            image,
+            stage1,
+            pm_depth,
+            confidence,
+            depth_gt,
+            mask,
+            depth_min: cam.depth_min,
+            depth_max: cam.depth_max,
+        });
+        progress(i + 1, refs.len(), hit);
+    }
+    Ok(out)
+}
+
+/// The cached maps when the file exists, carries `key` and has the right shapes.
+fn read_cache(path: &Path, key: &str, h: usize, w: usize) -> Option<[HostTensor; 3]> {
+    let (sd, meta) = load_safetensors_with_metadata(path).ok()?;
+    if meta.get("key").map(String::as_str) != Some(key) {
+        return None;
+    }
+    let get = |n: &str, shape: &[usize]| sd.get(n).filter(|t| t.shape == shape && t.data.iter().all(|v| v.is_finite())).cloned();
+    Some([get("stage1", &[h / 2, w / 2])?, get("pm_depth", &[h, w])?, get("confidence", &[h, w])?])
+}

@@ -1,0 +1,359 @@
+//! The training loop of `ddlmvs train`: backbone cache, seeded crops, one
+//! recorded step (forward, loss, backward, Adam) replayed per batch,
+//! checkpoints that resume bit for bit, validation, loss curve, final weights.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use crate::engine::{Engine, EngineConfig};
+use crate::error::{Error, Result};
+use crate::gpu::{CommandList, Gpu};
+use crate::io::checkpoint::StateDict;
+use crate::io::safetensors_io::save_safetensors;
+use crate::model::{HeadKind, Weights};
+use crate::nn::fmap::ParamSlice;
+use crate::tensor::HostTensor;
+use crate::train::adam::{Adam, AdamConfig};
+use crate::train::cache::{load_scene_views, weights_hash, ViewData};
+use crate::train::checkpoint::{checkpoint_path, latest_checkpoint, load_checkpoint, prune_checkpoints, save_checkpoint, TrainState};
+use crate::train::data::{depth_scale_for, sample_crop, stack_batch, TrainView};
+use crate::train::head::{HeadParams, TrainGraph};
+use crate::train::init::init_head;
+use crate::train::loss::{read_terms, LossConfig, LossTerms};
+use crate::train::plot::{append_jsonl, write_loss_curve_png, JsonValue};
+use crate::train::rng::Rng;
+use crate::train::validate::{validate, Validation};
+
+/// Everything `ddlmvs train` is told.
+#[derive(Clone, Debug)]
+pub struct TrainOptions {
+    pub scenes: Vec<PathBuf>,
+    pub val: Vec<PathBuf>,
+    /// Backbone weights (PatchmatchNet's checkpoint, or a DDL-MVS file to continue from).
+    pub weights: PathBuf,
+    pub out: PathBuf,
+    pub steps: u64,
+    pub batch: usize,
+    /// Crop height and width (multiples of 8).
+    pub crop: (usize, usize),
+    pub lr: f32,
+    pub seed: u64,
+    /// Continue from the latest checkpoint in this folder (usually `out`).
+    pub resume: Option<PathBuf>,
+    pub src_views: usize,
+    pub val_every: u64,
+    pub checkpoint_every: u64,
+    pub keep_checkpoints: usize,
+    /// Random horizontal flips of the crops.
+    pub flip: bool,
+}
+
+/// What the loop reports as it goes.
+pub enum Event<'a> {
+    /// Backbone maps of a scene: (scene, done, total, cached).
+    Cache(&'a Path, usize, usize, bool),
+    /// The loop starts at `from` (0 unless resumed) and runs to `to`.
+    Start { from: u64, to: u64, views: usize, params: usize },
+    Step { step: u64, terms: &'a LossTerms, seconds: f64 },
+    Validation { step: u64, v: &'a Validation },
+    Checkpoint(&'a Path),
+}
+
+/// The learnable head's name prefix.
+const PREFIX: &str = "upsample_net.";
+
+/// Runs the whole training and returns the path of the final weights.
+pub fn train(opts: &TrainOptions, report: &mut dyn FnMut(Event)) -> Result<PathBuf> {
+    check_options(opts)?;
+    std::fs::create_dir_all(&opts.out).map_err(|e| Error::io(&opts.out, e))?;
+    let gpu = Gpu::new()?;
+    let backbone = Weights::load(&opts.weights)?;
+    let engine = Engine::with_gpu(
+        gpu.clone(),
+        &backbone,
+        EngineConfig { head: Some(HeadKind::PatchmatchNet), stage3_propagation: Some(false), ..Default::default() },
+    )
+    .or_else(|_| {
+        // a DDL-MVS checkpoint has no residual head: run it with its own head (the backbone is what matters)
+        Engine::with_gpu(gpu.clone(), &backbone, EngineConfig { stage3_propagation: Some(false), ..Default::default() })
+    })?;
+    let bhash = weights_hash(&backbone.tensors.iter().filter(|(k, _)| !k.starts_with(PREFIX)).map(|(k, v)| (k.clone(), v.clone())).collect());
+    let cache = opts.out.join("cache");
+    let load = |scenes: &[PathBuf], report: &mut dyn FnMut(Event)| -> Result<Vec<ViewData>> {
+        let mut all = Vec::new();
+        for s in scenes {
+            all.extend(load_scene_views(&engine, s, &cache, opts.src_views, bhash, &mut |d, n, c| report(Event::Cache(s, d, n, c)))?);
+        }
+        Ok(all)
+    };
+    let train_views = load(&opts.scenes, report)?;
+    let val_views = load(&opts.val, report)?;
+    let (ch, cw) = opts.crop;
+    for v in &train_views {
+        let (h, w) = (v.image.shape[1], v.image.shape[2]);
+        if ch > h || cw > w {
+            return Err(Error::Invalid(format!(
+                "--crop {cw}x{ch} is larger than view {} of {} ({w}x{h})",
+                v.id,
+                v.scene.display()
+            )));
+        }
+    }
+    let scaled: Vec<TrainView> = train_views.iter().map(to_train_view).collect();
+
+    // ---- state: fresh or resumed ----
+    let config = config_text(opts);
+    let mut state = match &opts.resume {
+        Some(dir) => {
+            let p = if dir.is_file() { Some(dir.clone()) } else { latest_checkpoint(dir)? };
+            let p = p.ok_or_else(|| Error::Invalid(format!("--resume {}: no checkpoint found there", dir.display())))?;
+            load_checkpoint(&p)?
+        }
+        None => fresh_state(opts, &backbone, config.clone()),
+    };
+    let head: BTreeMap<String, HostTensor> = state.params.iter().map(|(k, v)| (k.to_string(), v.clone())).collect();
+    let hp = HeadParams::upload(&gpu, &head)?;
+    let moment = |sd: &StateDict| -> Result<ParamSlice> {
+        let mut flat = vec![0f32; hp.n_params];
+        for e in hp.entries.iter().filter(|e| e.learnable()) {
+            if let Some(t) = sd.get(&e.name) {
+                if t.shape != e.shape {
+                    return Err(Error::tensor(&e.name, format!("Adam moment has shape {:?}, expected {:?}", t.shape, e.shape)));
+                }
+                flat[e.offset..e.offset + e.len()].copy_from_slice(&t.data);
+            }
+        }
+        let buf = gpu.buffer(hp.n_params as u64 * 4);
+        gpu.queue.write_buffer(buf.raw(), 0, bytemuck::cast_slice(&flat));
+        Ok(ParamSlice { buf, offset: 0, len: hp.n_params })
+    };
+    let (m, v) = (moment(&state.adam_m)?, moment(&state.adam_v)?);
+    let graph = TrainGraph::record(&gpu, &hp, opts.batch, ch, cw, &LossConfig::default(), true)?;
+    let adam = Adam::new(&gpu, AdamConfig { lr: opts.lr, ..AdamConfig::default() });
+    let mut list = graph.list.clone();
+    let mut opt_list = CommandList::new();
+    adam.record_step(&gpu, &mut opt_list, &hp.all_params(), &hp.all_grads(), &m, &v);
+    list.append(opt_list);
+
+    let mut history = read_history(&opts.out.join("loss.jsonl"), state.step)?;
+    report(Event::Start { from: state.step, to: opts.steps, views: scaled.len(), params: hp.n_params });
+    let mut rng = state.rng.clone();
+    while state.step < opts.steps {
+        let t0 = Instant::now();
+        let step = state.step + 1;
+        let mut crops = Vec::with_capacity(opts.batch);
+        for _ in 0..opts.batch {
+            let i = rng.below(scaled.len());
+            let flip = opts.flip && rng.below(2) == 1;
+            crops.push(sample_crop(&scaled[i], ch, cw, flip, &mut rng)?);
+        }
+        let b = stack_batch(&crops)?;
+        graph.write_inputs(&gpu, &b.image, &b.depth, &b.depth_gt, &b.mask, &b.range)?;
+        adam.set_step(&gpu, step);
+        gpu.run(&list)?;
+        let terms = read_terms(&gpu, &graph.terms)?;
+        if let Some(bad) = non_finite_term(&terms) {
+            return Err(Error::Invalid(format!(
+                "step {step}: the {bad} term of the loss is not finite ({terms:?}); stopped, the last good checkpoint in {} is kept",
+                opts.out.display()
+            )));
+        }
+        state.step = step;
+        history.push((step, terms));
+        append_jsonl(&opts.out.join("loss.jsonl"), &loss_fields(step, &terms))?;
+        report(Event::Step { step, terms: &terms, seconds: t0.elapsed().as_secs_f64() });
+        let last = step == opts.steps;
+        if step % opts.checkpoint_every == 0 || last {
+            state.rng = rng.clone();
+            save_state(&gpu, &hp, &m, &v, &mut state)?;
+            let p = checkpoint_path(&opts.out, step);
+            save_checkpoint(&p, &state)?;
+            prune_checkpoints(&opts.out, opts.keep_checkpoints)?;
+            write_curve(&opts.out, &history)?;
+            report(Event::Checkpoint(&p));
+        }
+        if !val_views.is_empty() && (step % opts.val_every == 0 || last) {
+            let v = validate(&gpu, &hp.download(&gpu)?, &val_views)?;
+            append_jsonl(&opts.out.join("metrics.jsonl"), &val_fields(step, &v))?;
+            report(Event::Validation { step, v: &v });
+        }
+    }
+    // ---- final weights: the backbone and the trained head ----
+    let mut sd = StateDict::new();
+    for (k, t) in &backbone.tensors {
+        if !k.starts_with(PREFIX) {
+            sd.insert(k.clone(), t.clone());
+        }
+    }
+    for (k, t) in hp.download(&gpu)? {
+        sd.insert(k, t);
+    }
+    let mut meta = BTreeMap::new();
+    meta.insert("source".to_string(), format!("ddlmvs {} train", env!("CARGO_PKG_VERSION")));
+    meta.insert("steps".to_string(), state.step.to_string());
+    meta.insert("config".to_string(), config);
+    let path = opts.out.join("ddlmvs.safetensors");
+    save_safetensors(&path, &sd, Some(&meta))?;
+    let _ = Arc::clone(&gpu);
+    Ok(path)
+}
+
+fn check_options(o: &TrainOptions) -> Result<()> {
+    if o.scenes.is_empty() {
+        return Err(Error::Invalid("no training scene given".into()));
+    }
+    if o.batch == 0 || o.steps == 0 {
+        return Err(Error::Invalid("--batch and --steps must be at least 1".into()));
+    }
+    let (h, w) = o.crop;
+    if h % 8 != 0 || w % 8 != 0 || h < 16 || w < 16 {
+        return Err(Error::Invalid(format!("--crop {w}x{h}: both sides must be multiples of 8, at least 16")));
+    }
+    if !(o.lr.is_finite() && o.lr > 0.0) {
+        return Err(Error::Invalid(format!("--lr {} must be a positive number", o.lr)));
+    }
+    if o.val_every == 0 || o.checkpoint_every == 0 {
+        return Err(Error::Invalid("--val-every and --checkpoint-every must be at least 1".into()));
+    }
+    Ok(())
+}
+
+/// A view in the loss's units: depths scaled so that the range is DTU-like (see `depth_scale_for`).
+fn to_train_view(v: &ViewData) -> TrainView {
+    let s = depth_scale_for(v.depth_min, v.depth_max);
+    let sc = |t: &HostTensor| HostTensor::new(t.shape.clone(), t.data.iter().map(|x| x * s).collect());
+    TrainView {
+        image: v.image.clone(),
+        depth_stage1: sc(&v.stage1),
+        depth_gt: sc(&v.depth_gt),
+        mask: v.mask.clone(),
+        depth_min: v.depth_min * s,
+        depth_max: v.depth_max * s,
+    }
+}
+
+/// A fresh state: the head initialised as PyTorch does (seeded); the front
+/// end (conv0..2, deconv, bn) starts from the backbone file's trained
+/// refinement front end when it has one, as PatchmatchNet's and DDL-MVS's share it.
+fn fresh_state(opts: &TrainOptions, backbone: &Weights, config: String) -> TrainState {
+    let mut state = TrainState::fresh(opts.seed, config);
+    let mut init_rng = Rng::new(opts.seed ^ 0x1417_2023);
+    let mut head = init_head(&mut init_rng);
+    let names: Vec<String> = head.names().map(str::to_string).collect();
+    for n in names {
+        if let Some(t) = backbone.tensors.get(&n) {
+            if head.get(&n).map(|h| h.shape == t.shape).unwrap_or(false) && t.data.iter().all(|v| v.is_finite()) {
+                head.insert(n, t.clone());
+            }
+        }
+    }
+    state.params = head;
+    state
+}
+
+fn save_state(gpu: &Gpu, hp: &HeadParams, m: &ParamSlice, v: &ParamSlice, state: &mut TrainState) -> Result<()> {
+    state.params = hp.download(gpu)?.into_iter().collect();
+    let mm = gpu.read_range(&m.buf, 0, hp.n_params)?;
+    let vv = gpu.read_range(&v.buf, 0, hp.n_params)?;
+    let (mut sm, mut sv) = (StateDict::new(), StateDict::new());
+    for e in hp.entries.iter().filter(|e| e.learnable()) {
+        sm.insert(e.name.clone(), HostTensor::new(e.shape.clone(), mm[e.offset..e.offset + e.len()].to_vec()));
+        sv.insert(e.name.clone(), HostTensor::new(e.shape.clone(), vv[e.offset..e.offset + e.len()].to_vec()));
+    }
+    state.adam_m = sm;
+    state.adam_v = sv;
+    Ok(())
+}
+
+fn non_finite_term(t: &LossTerms) -> Option<&'static str> {
+    [("depth", t.depth), ("smoothness", t.smooth), ("edge", t.edge), ("bimodal", t.bimodal), ("total", t.total)]
+        .into_iter()
+        .find(|(_, v)| !v.is_finite())
+        .map(|(n, _)| n)
+}
+
+fn config_text(o: &TrainOptions) -> String {
+    let list = |v: &[PathBuf]| v.iter().map(|p| format!("\"{}\"", p.display().to_string().replace('\\', "\\\\").replace('"', "\\\""))).collect::<Vec<_>>().join(",");
+    format!(
+        "{{\"scenes\":[{}],\"val\":[{}],\"weights\":\"{}\",\"steps\":{},\"batch\":{},\"crop\":[{},{}],\"lr\":{},\"seed\":{},\"src_views\":{},\"flip\":{},\"depth_units\":\"scaled to a 500-unit range\"}}",
+        list(&o.scenes),
+        list(&o.val),
+        o.weights.display().to_string().replace('"', "\\\""),
+        o.steps,
+        o.batch,
+        o.crop.0,
+        o.crop.1,
+        o.lr,
+        o.seed,
+        o.src_views,
+        o.flip
+    )
+}
+
+fn loss_fields(step: u64, t: &LossTerms) -> Vec<(&'static str, JsonValue)> {
+    vec![
+        ("step", JsonValue::Int(step as i64)),
+        ("total", JsonValue::Num(t.total as f64)),
+        ("depth", JsonValue::Num(t.depth as f64)),
+        ("smooth", JsonValue::Num(t.smooth as f64)),
+        ("edge", JsonValue::Num(t.edge as f64)),
+        ("bimodal", JsonValue::Num(t.bimodal as f64)),
+    ]
+}
+
+fn val_fields(step: u64, v: &Validation) -> Vec<(&'static str, JsonValue)> {
+    vec![
+        ("step", JsonValue::Int(step as i64)),
+        ("views", JsonValue::Int(v.views as i64)),
+        ("ddl_mae", JsonValue::Num(v.ddl.mae())),
+        ("ddl_above", JsonValue::Num(v.ddl.ratio_above())),
+        ("ddl_boundary_mae", JsonValue::Num(v.ddl.boundary_mae())),
+        ("ddl_smooth_mae", JsonValue::Num(v.ddl.smooth_mae())),
+        ("pm_mae", JsonValue::Num(v.pm.mae())),
+        ("pm_above", JsonValue::Num(v.pm.ratio_above())),
+        ("pm_boundary_mae", JsonValue::Num(v.pm.boundary_mae())),
+        ("pm_smooth_mae", JsonValue::Num(v.pm.smooth_mae())),
+    ]
+}
+
+/// The loss log up to `upto` (a resumed run drops what came after its checkpoint).
+fn read_history(path: &Path, upto: u64) -> Result<Vec<(u64, LossTerms)>> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(Vec::new()) };
+    let mut out = Vec::new();
+    let mut kept = String::new();
+    for line in text.lines() {
+        let num = |key: &str| -> Option<f64> {
+            let at = line.find(&format!("\"{key}\":"))? + key.len() + 3;
+            let rest = &line[at..];
+            let end = rest.find([',', '}']).unwrap_or(rest.len());
+            rest[..end].trim().parse().ok()
+        };
+        let Some(step) = num("step") else { continue };
+        if step as u64 > upto {
+            continue;
+        }
+        let f = |k: &str| num(k).unwrap_or(f64::NAN) as f32;
+        out.push((
+            step as u64,
+            LossTerms { total: f("total"), depth: f("depth"), smooth: f("smooth"), edge: f("edge"), bimodal: f("bimodal"), count: 0.0 },
+        ));
+        kept.push_str(line);
+        kept.push('\n');
+    }
+    crate::io::atomic::write_atomic(path, kept.as_bytes())?;
+    Ok(out)
+}
+
+fn write_curve(dir: &Path, history: &[(u64, LossTerms)]) -> Result<()> {
+    let pick = |f: fn(&LossTerms) -> f32| -> Vec<(u64, f32)> { history.iter().map(|(s, t)| (*s, f(t))).collect() };
+    let total = pick(|t| t.total);
+    let depth = pick(|t| 2.0 * t.depth);
+    let smooth = pick(|t| t.smooth);
+    let edge = pick(|t| t.edge);
+    let bimodal = pick(|t| t.bimodal);
+    let series: Vec<(&str, &[(u64, f32)])> =
+        vec![("total", &total), ("2 x depth", &depth), ("smoothness", &smooth), ("edge", &edge), ("bimodal", &bimodal)];
+    write_loss_curve_png(&dir.join("loss_curve.png"), &series, "DDL head training loss")
+}
