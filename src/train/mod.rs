@@ -2,8 +2,13 @@
 //! the optimizer, the head's training graph and the training loop. The
 //! layers' backward passes live beside their forwards in `crate::nn`.
 
-pub mod head;
-pub mod step;
 pub mod cache;
-pub mod validate;
+pub mod checkpoint;
+pub mod data;
+pub mod head;
+pub mod init;
+pub mod plot;
+pub mod rng;
 pub mod run;
+pub mod step;
+pub mod validate;
