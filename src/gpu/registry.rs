@@ -72,6 +72,11 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
     // -- convolution training kernels (src/nn/conv_train.rs) --
     // -- BatchNorm, activations, optimizer (src/nn/batchnorm.rs, src/train/adam.rs) --
     // -- DDL output activations and losses (src/train/loss.rs) --
+    template!("ddl_output_train", []),
+    template!("ddl_output_bwd", []),
+    template!("ddl_loss_partials", []),
+    template!("ddl_loss_finalize", []),
+    template!("ddl_loss_grad", []),
 ];
 
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -4,6 +4,7 @@
 
 pub mod conv;
 pub mod fmap;
+pub mod mixture;
 pub mod mlp;
 pub mod patchmatch_ops;
 pub mod reduce;

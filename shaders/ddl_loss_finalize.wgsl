@@ -1,0 +1,46 @@
+// DDL-MVS training loss (SPEC 7), stage 2 of 3: one invocation turns the five
+// sums of ddl_loss_partials (after reduce_rows) into the terms buffer
+// [total, L_d, L_s, L_e, L_b, N, 0, 0]:
+// L_d = S1 / N, L_s = w_smooth S2 / N, L_e = w_edge S3 / (B H W),
+// L_b = w_bimodal S4 / N, total = w_depth L_d + L_s + L_e + L_b.
+// The masked terms are 0 where N = 0.
+
+struct P {
+    npx: f32, // B * H * W
+    w_depth: f32,
+    w_smooth: f32,
+    w_edge: f32,
+    w_bimodal: f32,
+}
+
+@group(0) @binding(0) var<uniform> p: P;
+@group(0) @binding(1) var<storage, read> sums: array<f32>;
+@group(0) @binding(2) var<storage, read_write> terms: array<f32>;
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let npx = p.npx;
+    let w_depth = p.w_depth;
+    let w_smooth = p.w_smooth;
+    let w_edge = p.w_edge;
+    let w_bimodal = p.w_bimodal;
+    let live = linear_id(gid, nwg) < 1u;
+    let i = clamped_id(gid, nwg, 1u);
+    let count = sums[i];
+    let inv = select(0.0, 1.0 / count, count > 0.0);
+    let depth = sums[i + 1u] * inv;
+    let smoothness = w_smooth * sums[i + 2u] * inv;
+    let edge = w_edge * (sums[i + 3u] / npx);
+    let bimodal = w_bimodal * sums[i + 4u] * inv;
+    let total = w_depth * depth + smoothness + edge + bimodal;
+    if (live) {
+        terms[0] = total;
+        terms[1] = depth;
+        terms[2] = smoothness;
+        terms[3] = edge;
+        terms[4] = bimodal;
+        terms[5] = count;
+        terms[6] = 0.0;
+        terms[7] = 0.0;
+    }
+}

@@ -1,0 +1,170 @@
+// DDL-MVS training loss (SPEC 7), stage 3 of 3: dout [B, 7, H, W], the
+// gradient of the total loss with respect to out's channels
+// (D0, Mu0, Mu1, sigma0, sigma1, pi0, edge). N comes from terms[5] (written
+// by ddl_loss_finalize on the device), nothing from the host: the list may be
+// replayed every step. One invocation per pixel, gathering the smoothness
+// stencils of the five centres that touch its depth (itself, x -+ 1, y -+ 1).
+// Same per-pixel maths as ddl_loss_partials.wgsl and loss_cpu.
+
+struct P {
+    n: u32, // B * H * W
+    h: u32,
+    w: u32,
+    out_off: u32,
+    out_bs: u32,
+    gt_off: u32,
+    gt_bs: u32,
+    mask_off: u32,
+    mask_bs: u32,
+    dout_off: u32,
+    dout_bs: u32,
+    npx: f32,
+    tau: f32,
+    beta: f32,
+    smooth_beta: f32,
+    w_depth: f32,
+    w_smooth: f32,
+    w_edge: f32,
+    w_bimodal: f32,
+}
+
+@group(0) @binding(0) var<uniform> p: P;
+@group(0) @binding(1) var<storage, read> out: array<f32>;
+@group(0) @binding(2) var<storage, read> gt: array<f32>;
+@group(0) @binding(3) var<storage, read> mask: array<f32>;
+@group(0) @binding(4) var<storage, read> terms: array<f32>;
+@group(0) @binding(5) var<storage, read_write> dout: array<f32>;
+
+// d smooth-L1(e) / d e with threshold beta (PyTorch; sign(0) = 0).
+fn dsl1(e: f32, beta: f32) -> f32 {
+    return select(sign(e), e / beta, abs(e) < beta);
+}
+
+// As in ddl_loss_partials.wgsl.
+fn edge_gt(gi: u32, x: u32, y: u32, w: u32, h: u32, tau: f32) -> f32 {
+    let in_x = x >= 1u && x + 1u < w;
+    let in_y = y >= 1u && y + 1u < h;
+    let c = 2.0 * gt[gi];
+    let hx = abs(c - gt[select(gi, gi - 1u, in_x)] - gt[select(gi, gi + 1u, in_x)]) > tau;
+    let hy = abs(c - gt[select(gi, gi - w, in_y)] - gt[select(gi, gi + w, in_y)]) > tau;
+    return select(0.0, 1.0, (in_x && hx) || (in_y && hy));
+}
+
+// Flat index base + off (off may be negative).
+fn at(base: u32, off: i32) -> u32 {
+    return u32(i32(base) + off);
+}
+
+// d|2c - m - q| / dc times the edge weight, where the stencil counts (else 0).
+fn arm(c: f32, m: f32, q: f32, wgt: f32, on: bool) -> f32 {
+    return select(0.0, sign(2.0 * c - m - q) * wgt, on);
+}
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let n = p.n;
+    let h = p.h;
+    let w = p.w;
+    let out_off = p.out_off;
+    let out_bs = p.out_bs;
+    let gt_off = p.gt_off;
+    let gt_bs = p.gt_bs;
+    let mask_off = p.mask_off;
+    let mask_bs = p.mask_bs;
+    let dout_off = p.dout_off;
+    let dout_bs = p.dout_bs;
+    let npx = p.npx;
+    let tau = p.tau;
+    let beta = p.beta;
+    let sbeta = p.smooth_beta;
+    let w_depth = p.w_depth;
+    let w_smooth = p.w_smooth;
+    let w_edge = p.w_edge;
+    let w_bimodal = p.w_bimodal;
+    let live = linear_id(gid, nwg) < n;
+    let id = clamped_id(gid, nwg, n);
+    let count = terms[5];
+    let inv_n = select(0.0, 1.0 / count, count > 0.0);
+    let cs = w_smooth * inv_n;
+    let plane = h * w;
+    let b = id / plane;
+    let yx = id % plane;
+    let y = yx / w;
+    let x = yx % w;
+    let o = out_off + b * out_bs + yx;
+    let mi = mask_off + b * mask_bs + yx;
+    let gi = gt_off + b * gt_bs + yx;
+    let eo = o + 6u * plane;
+    let iw = i32(w);
+    // neighbour offsets, 0 where off the map
+    let l1 = select(0, -1, x >= 1u);
+    let l2 = select(0, -2, x >= 2u);
+    let r1 = select(0, 1, x + 1u < w);
+    let r2 = select(0, 2, x + 2u < w);
+    let u1 = select(0, -iw, y >= 1u);
+    let u2 = select(0, -2 * iw, y >= 2u);
+    let d1 = select(0, iw, y + 1u < h);
+    let d2 = select(0, 2 * iw, y + 2u < h);
+    let dc = out[o];
+    let dl1 = out[at(o, l1)];
+    let dl2 = out[at(o, l2)];
+    let dr1 = out[at(o, r1)];
+    let dr2 = out[at(o, r2)];
+    let du1 = out[at(o, u1)];
+    let du2 = out[at(o, u2)];
+    let dd1 = out[at(o, d1)];
+    let dd2 = out[at(o, d2)];
+    let ec = out[eo];
+    let wc = exp(sbeta * ec);
+    let wl = exp(sbeta * out[at(eo, l1)]);
+    let wr = exp(sbeta * out[at(eo, r1)]);
+    let wu = exp(sbeta * out[at(eo, u1)]);
+    let wd = exp(sbeta * out[at(eo, d1)]);
+    let vc = mask[mi] > 0.5;
+    let vl = mask[at(mi, l1)] > 0.5;
+    let vr = mask[at(mi, r1)] > 0.5;
+    let vu = mask[at(mi, u1)] > 0.5;
+    let vd = mask[at(mi, d1)] > 0.5;
+    // which stencils count: valid centre, centre on an interior column / row
+    let in_x = x >= 1u && x + 1u < w;
+    let in_y = y >= 1u && y + 1u < h;
+    let on_l = vl && x >= 2u;
+    let on_r = vr && x + 2u < w;
+    let on_u = vu && y >= 2u;
+    let on_d = vd && y + 2u < h;
+    let centre = arm(dc, dl1, dr1, wc, vc && in_x) + arm(dc, du1, dd1, wc, vc && in_y);
+    let around = arm(dl1, dl2, dc, wl, on_l) + arm(dr1, dc, dr2, wr, on_r) + arm(du1, du2, dc, wu, on_u) + arm(dd1, dc, dd2, wd, on_d);
+    let g_smooth = cs * (2.0 * centre - around);
+    let ax = select(0.0, abs(2.0 * dc - dl1 - dr1), in_x);
+    let ay = select(0.0, abs(2.0 * dc - du1 - dd1), in_y);
+    let g_edge_smooth = select(0.0, cs * sbeta * wc * (ay + ax), vc);
+    // depth, edge
+    let gv = gt[gi];
+    let g_depth = select(0.0, w_depth * inv_n * dsl1(dc - gv, beta), vc) + g_smooth;
+    let g_edge = w_edge * dsl1(ec - edge_gt(gi, x, y, w, h, tau), beta) / npx + g_edge_smooth;
+    // bimodal Laplacian NLL: -log(p + 1e-5), p = pi0 a0 + (1 - pi0) a1
+    let mu0 = out[o + plane];
+    let mu1 = out[o + 2u * plane];
+    let s0 = out[o + 3u * plane];
+    let s1 = out[o + 4u * plane];
+    let pi0 = out[o + 5u * plane];
+    let e0 = mu0 - gv;
+    let e1 = mu1 - gv;
+    let a0 = exp(-abs(e0) / s0) / (2.0 * s0);
+    let a1 = exp(-abs(e1) / s1) / (2.0 * s1);
+    let pr = pi0 * a0 + (1.0 - pi0) * a1;
+    let k = -w_bimodal * inv_n / (pr + 1e-5);
+    let k0 = k * pi0 * a0;
+    let k1 = k * (1.0 - pi0) * a1;
+    let q = dout_off + b * dout_bs + yx;
+    // select, not multiply: a masked-out pixel may hold any values
+    if (live) {
+        dout[q] = g_depth;
+        dout[q + plane] = select(0.0, -k0 * sign(e0) / s0, vc);
+        dout[q + 2u * plane] = select(0.0, -k1 * sign(e1) / s1, vc);
+        dout[q + 3u * plane] = select(0.0, k0 * (abs(e0) / s0 - 1.0) / s0, vc);
+        dout[q + 4u * plane] = select(0.0, k1 * (abs(e1) / s1 - 1.0) / s1, vc);
+        dout[q + 5u * plane] = select(0.0, k * (a0 - a1), vc);
+        dout[q + 6u * plane] = g_edge;
+    }
+}

@@ -1,0 +1,143 @@
+// DDL-MVS training loss (SPEC 7), stage 1 of 3: per-chunk partial sums.
+// Invocation c adds up pixels [c * chunk, (c + 1) * chunk) of the flattened
+// [B, H, W] batch, in order, and writes row k of the [5, nchunks] matrix
+// part: 0 valid-pixel count, 1 smoothness-L1(D0 - GT) over valid pixels,
+// 2 the edge-aware smoothness T over valid centres, 3 smoothness-L1(edge - E_gt)
+// over all pixels, 4 -log(p + 1e-5) of the bimodal Laplacian over valid pixels.
+// reduce_rows then sums the rows and ddl_loss_finalize weights them.
+// out [B, >= 7, H, W] = (D0, Mu0, Mu1, sigma0, sigma1, pi0, edge, ..);
+// gt, mask [B, 1, H, W]; valid where mask > 0.5. The per-pixel maths is the
+// same as in ddl_loss_grad.wgsl and loss_cpu (src/train/loss.rs).
+
+struct P {
+    n: u32, // B * H * W
+    h: u32,
+    w: u32,
+    out_off: u32,
+    out_bs: u32,
+    gt_off: u32,
+    gt_bs: u32,
+    mask_off: u32,
+    mask_bs: u32,
+    chunk: u32,
+    nchunks: u32,
+    tau: f32,
+    beta: f32,
+    smooth_beta: f32,
+}
+
+@group(0) @binding(0) var<uniform> p: P;
+@group(0) @binding(1) var<storage, read> out: array<f32>;
+@group(0) @binding(2) var<storage, read> gt: array<f32>;
+@group(0) @binding(3) var<storage, read> mask: array<f32>;
+@group(0) @binding(4) var<storage, read_write> part: array<f32>;
+
+// Run-time shape and constants, read from the uniform once.
+struct Geo {
+    h: u32,
+    w: u32,
+    out_off: u32,
+    out_bs: u32,
+    gt_off: u32,
+    gt_bs: u32,
+    mask_off: u32,
+    mask_bs: u32,
+    tau: f32,
+    beta: f32,
+    smooth_beta: f32,
+}
+
+// The five per-pixel terms (rows of part).
+struct Terms {
+    count: f32,
+    depth: f32,
+    smoothness: f32,
+    edge: f32,
+    nll: f32,
+}
+
+// PyTorch's smoothness-L1 with threshold beta.
+fn sl1(e: f32, beta: f32) -> f32 {
+    let a = abs(e);
+    return select(a - 0.5 * beta, 0.5 * a * a / beta, a < beta);
+}
+
+// Edge ground truth at flat GT index gi (column x, row y): a second
+// difference of GT above tau along x or y; first/last column (row) never.
+fn edge_gt(gi: u32, x: u32, y: u32, g: Geo) -> f32 {
+    let in_x = x >= 1u && x + 1u < g.w;
+    let in_y = y >= 1u && y + 1u < g.h;
+    let c = 2.0 * gt[gi];
+    let hx = abs(c - gt[select(gi, gi - 1u, in_x)] - gt[select(gi, gi + 1u, in_x)]) > g.tau;
+    let hy = abs(c - gt[select(gi, gi - g.w, in_y)] - gt[select(gi, gi + g.w, in_y)]) > g.tau;
+    return select(0.0, 1.0, (in_x && hx) || (in_y && hy));
+}
+
+// Laplacian density pi * exp(-|e| / s) / (2 s).
+fn laplace(pi: f32, e: f32, s: f32) -> f32 {
+    return pi * exp(-abs(e) / s) / (2.0 * s);
+}
+
+fn pixel_terms(q: u32, g: Geo) -> Terms {
+    let plane = g.h * g.w;
+    let b = q / plane;
+    let yx = q % plane;
+    let y = yx / g.w;
+    let x = yx % g.w;
+    let o = g.out_off + b * g.out_bs + yx;
+    let gi = g.gt_off + b * g.gt_bs + yx;
+    let valid = mask[g.mask_off + b * g.mask_bs + yx] > 0.5;
+    let d = out[o];
+    let mu0 = out[o + plane];
+    let mu1 = out[o + 2u * plane];
+    let s0 = out[o + 3u * plane];
+    let s1 = out[o + 4u * plane];
+    let pi0 = out[o + 5u * plane];
+    let edge = out[o + 6u * plane];
+    let gv = gt[gi];
+    // smoothness at this centre: |second difference of D0| along y and x
+    let in_x = x >= 1u && x + 1u < g.w;
+    let in_y = y >= 1u && y + 1u < g.h;
+    let sx = 2.0 * d - out[select(o, o - 1u, in_x)] - out[select(o, o + 1u, in_x)];
+    let sy = 2.0 * d - out[select(o, o - g.w, in_y)] - out[select(o, o + g.w, in_y)];
+    let ax = select(0.0, abs(sx), in_x);
+    let ay = select(0.0, abs(sy), in_y);
+    let smoothness = (ay + ax) * exp(g.smooth_beta * edge);
+    let pr = laplace(pi0, mu0 - gv, s0) + laplace(1.0 - pi0, mu1 - gv, s1);
+    let nll = -log(pr + 1e-5);
+    var t: Terms;
+    t.count = select(0.0, 1.0, valid);
+    t.depth = select(0.0, sl1(d - gv, g.beta), valid);
+    t.smoothness = select(0.0, smoothness, valid);
+    t.edge = sl1(edge - edge_gt(gi, x, y, g), g.beta);
+    t.nll = select(0.0, nll, valid);
+    return t;
+}
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let n = p.n;
+    let chunk = p.chunk;
+    let nchunks = p.nchunks;
+    let g = Geo(p.h, p.w, p.out_off, p.out_bs, p.gt_off, p.gt_bs, p.mask_off, p.mask_bs, p.tau, p.beta, p.smooth_beta);
+    let live = linear_id(gid, nwg) < nchunks;
+    let c = clamped_id(gid, nwg, nchunks);
+    var acc = Terms(0.0, 0.0, 0.0, 0.0, 0.0);
+    for (var j = 0u; j < chunk; j++) {
+        let q = c * chunk + j;
+        let t = pixel_terms(min(q, n - 1u), g);
+        let inside = q < n;
+        acc.count += select(0.0, t.count, inside);
+        acc.depth += select(0.0, t.depth, inside);
+        acc.smoothness += select(0.0, t.smoothness, inside);
+        acc.edge += select(0.0, t.edge, inside);
+        acc.nll += select(0.0, t.nll, inside);
+    }
+    if (live) {
+        part[c] = acc.count;
+        part[nchunks + c] = acc.depth;
+        part[2u * nchunks + c] = acc.smoothness;
+        part[3u * nchunks + c] = acc.edge;
+        part[4u * nchunks + c] = acc.nll;
+    }
+}
