@@ -49,7 +49,7 @@ impl ParamEntry {
         self.len() == 0
     }
     pub fn learnable(&self) -> bool {
-        !matches!(self.role, TensorRole::RunningMean | TensorRole::RunningVar)
+        self.role.is_learnable()
     }
 }
 

@@ -7,6 +7,7 @@ pub mod checkpoint;
 pub mod data;
 pub mod head;
 pub mod init;
+pub mod loss;
 pub mod plot;
 pub mod rng;
 pub mod run;

@@ -20,10 +20,8 @@ use crate::train::cache::{load_scene_views, weights_hash, ViewData};
 use crate::train::checkpoint::{checkpoint_path, latest_checkpoint, load_checkpoint, prune_checkpoints, save_checkpoint, TrainState};
 use crate::train::data::{depth_scale_for, sample_crop, stack_batch, TrainView};
 use crate::train::head::{HeadParams, TrainGraph};
-use crate::train::init::init_head;
 use crate::train::loss::{read_terms, LossConfig, LossTerms};
 use crate::train::plot::{append_jsonl, write_loss_curve_png, JsonValue};
-use crate::train::rng::Rng;
 use crate::train::validate::{validate, Validation};
 
 /// Everything `ddlmvs train` is told.
@@ -149,8 +147,8 @@ pub fn train(opts: &TrainOptions, report: &mut dyn FnMut(Event)) -> Result<PathB
             let flip = opts.flip && rng.below(2) == 1;
             crops.push(sample_crop(&scaled[i], ch, cw, flip, &mut rng)?);
         }
-        let b = stack_batch(&crops)?;
-        graph.write_inputs(&gpu, &b.image, &b.depth, &b.depth_gt, &b.mask, &b.range)?;
+        let b = stack_batch(&crops);
+        graph.write_inputs(&gpu, &b.image.data, &b.depth_stage1.data, &b.depth_gt.data, &b.mask.data, &b.range_flat())?;
         adam.set_step(&gpu, step);
         gpu.run(&list)?;
         let terms = read_terms(&gpu, &graph.terms)?;
@@ -239,8 +237,7 @@ fn to_train_view(v: &ViewData) -> TrainView {
 /// refinement front end when it has one, as PatchmatchNet's and DDL-MVS's share it.
 fn fresh_state(opts: &TrainOptions, backbone: &Weights, config: String) -> TrainState {
     let mut state = TrainState::fresh(opts.seed, config);
-    let mut init_rng = Rng::new(opts.seed ^ 0x1417_2023);
-    let mut head = init_head(&mut init_rng);
+    let mut head = std::mem::take(&mut state.params);
     let names: Vec<String> = head.names().map(str::to_string).collect();
     for n in names {
         if let Some(t) = backbone.tensors.get(&n) {
