@@ -71,6 +71,13 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
     template!("reduce_rows", []),
     // -- convolution training kernels (src/nn/conv_train.rs) --
     // -- BatchNorm, activations, optimizer (src/nn/batchnorm.rs, src/train/adam.rs) --
+    template!("batchnorm_stats", []),
+    template!("batchnorm_finalize", []),
+    template!("batchnorm_train", []),
+    template!("batchnorm_bwd_reduce", []),
+    template!("batchnorm_bwd_finalize", []),
+    template!("batchnorm_bwd", []),
+    template!("adam", []),
     // -- DDL output activations and losses (src/train/loss.rs) --
 ];
 

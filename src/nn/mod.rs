@@ -2,6 +2,7 @@
 //! Rust CPU version used as the reference in tests, and a GPU version that
 //! records dispatches of a WGSL kernel into a `CommandList`.
 
+pub mod batchnorm;
 pub mod conv;
 pub mod fmap;
 pub mod mlp;

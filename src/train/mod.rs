@@ -1,3 +1,5 @@
 //! Training of the DDL-MVS refinement head on the GPU (SPEC 7): the losses,
 //! the optimizer, the head's training graph and the training loop. The
 //! layers' backward passes live beside their forwards in `crate::nn`.
+
+pub mod adam;

@@ -1,0 +1,64 @@
+// Adam update (src/train/adam.rs), torch.optim.Adam's single-tensor path
+// without weight decay or amsgrad, one element per invocation:
+//   m = beta1 * m + (1 - beta1) * g
+//   v = beta2 * v + (1 - beta2) * g * g        (addcmul: ((1 - beta2) * g) * g)
+//   p = p - step_size * m / (sqrt(v) / bc2_sqrt + eps)   ((step_size * m) / denom)
+// The per-step scalars (step_size = lr / (1 - beta1^t), bc2_sqrt =
+// sqrt(1 - beta2^t)) are in a separate uniform that the host rewrites before
+// each replay of the recorded step.
+
+struct P {
+    n: u32,
+    p_off: u32,
+    g_off: u32,
+    m_off: u32,
+    v_off: u32,
+    beta1: f32,
+    omb1: f32,      // 1 - beta1
+    beta2: f32,
+    omb2: f32,      // 1 - beta2
+    eps: f32,
+}
+
+struct Step {
+    step_size: f32,
+    bc2_sqrt: f32,
+    unused0: f32,
+    unused1: f32,
+}
+
+@group(0) @binding(0) var<uniform> p: P;
+@group(0) @binding(1) var<uniform> s: Step;
+@group(0) @binding(2) var<storage, read_write> params: array<f32>;
+// only read; read_write so that it may share a buffer with the moments.
+@group(0) @binding(3) var<storage, read_write> grads: array<f32>;
+@group(0) @binding(4) var<storage, read_write> m: array<f32>;
+@group(0) @binding(5) var<storage, read_write> v: array<f32>;
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let n = p.n;
+    let p_off = p.p_off;
+    let g_off = p.g_off;
+    let m_off = p.m_off;
+    let v_off = p.v_off;
+    let beta1 = p.beta1;
+    let omb1 = p.omb1;
+    let beta2 = p.beta2;
+    let omb2 = p.omb2;
+    let eps = p.eps;
+    let step_size = s.step_size;
+    let bc2_sqrt = s.bc2_sqrt;
+    let live = linear_id(gid, nwg) < n;
+    let i = clamped_id(gid, nwg, n);
+    let g = grads[g_off + i];
+    let m1 = beta1 * m[m_off + i] + omb1 * g;
+    let v1 = beta2 * v[v_off + i] + omb2 * g * g;
+    let denom = sqrt(v1) / bc2_sqrt + eps;
+    let p1 = params[p_off + i] - step_size * m1 / denom;
+    if (live) {
+        m[m_off + i] = m1;
+        v[v_off + i] = v1;
+        params[p_off + i] = p1;
+    }
+}

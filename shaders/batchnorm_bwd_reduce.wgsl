@@ -1,0 +1,68 @@
+// BatchNorm backward, first stage (src/nn/batchnorm.rs): per channel and
+// fixed chunk, the partial sums of g and of (x - mean) * g, where g = dy, or
+// dy * (y > 0) after a fused ReLU (PyTorch's relu backward reads the output).
+// Chunks as in batchnorm_stats.wgsl; sums of g go to part[0 .. C * chunks],
+// sums of (x - mean) * g to part[C * chunks ..].
+
+struct P {
+    c: u32,
+    b: u32,
+    hw: u32,
+    chunk: u32,
+    cpp: u32,
+    x_off: u32,
+    x_bstride: u32,
+    y_off: u32,
+    y_bstride: u32,
+    dy_off: u32,
+    dy_bstride: u32,
+    relu: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: P;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read> y: array<f32>;
+@group(0) @binding(3) var<storage, read> dy: array<f32>;
+@group(0) @binding(4) var<storage, read> stats: array<f32>;
+@group(0) @binding(5) var<storage, read_write> part: array<f32>;
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let c = p.c;
+    let b = p.b;
+    let hw = p.hw;
+    let chunk = p.chunk;
+    let cpp = p.cpp;
+    let x_off = p.x_off;
+    let x_bstride = p.x_bstride;
+    let y_off = p.y_off;
+    let y_bstride = p.y_bstride;
+    let dy_off = p.dy_off;
+    let dy_bstride = p.dy_bstride;
+    let relu = p.relu != 0u;
+    let total = c * b * cpp;
+    let live = linear_id(gid, nwg) < total;
+    let id = clamped_id(gid, nwg, total);
+    let k = id % cpp;
+    let item = (id / cpp) % b;
+    let ch = id / (cpp * b);
+    let mean = stats[ch];
+    let xb = x_off + item * x_bstride + ch * hw;
+    let yb = y_off + item * y_bstride + ch * hw;
+    let db = dy_off + item * dy_bstride + ch * hw;
+    var acc_g = 0.0;
+    var acc_dot = 0.0;
+    for (var j = 0u; j < chunk; j++) {
+        let i = k + j * cpp;
+        let ii = min(i, hw - 1u);
+        let d = dy[db + ii];
+        let g = select(d, select(d, 0.0, y[yb + ii] <= 0.0), relu);
+        let inside = i < hw;
+        acc_g += select(0.0, g, inside);
+        acc_dot += select(0.0, (x[xb + ii] - mean) * g, inside);
+    }
+    if (live) {
+        part[id] = acc_g;
+        part[total + id] = acc_dot;
+    }
+}

@@ -1,0 +1,58 @@
+// BatchNorm training statistics, first stage (src/nn/batchnorm.rs): partial
+// sums per channel over fixed chunks, written to a [C, chunks] matrix that
+// reduce_rows adds up in chunk order.
+//   pass 0: sum of x;   pass 1: sum of (x - mean)^2, mean = stats[sum_off + c] / n.
+// Chunk k (< cpp) of a plane sums its elements k, k + cpp, k + 2 cpp, ...
+// (chunk of them, those < hw), in that order: neighbouring invocations read
+// neighbouring elements. Chunks of channel c are ordered (batch item, chunk
+// in plane), so the invocation index is also the index of its partial sum.
+
+struct P {
+    c: u32,
+    b: u32,
+    hw: u32,
+    chunk: u32,
+    cpp: u32,       // chunks per plane
+    x_off: u32,
+    x_bstride: u32,
+    pass_: u32,
+    n: u32,         // elements per channel (b * hw)
+    sum_off: u32,   // where the channel sums of pass 0 are in `stats`
+}
+
+@group(0) @binding(0) var<uniform> p: P;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read> stats: array<f32>;
+@group(0) @binding(3) var<storage, read_write> part: array<f32>;
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let c = p.c;
+    let b = p.b;
+    let hw = p.hw;
+    let chunk = p.chunk;
+    let cpp = p.cpp;
+    let x_off = p.x_off;
+    let x_bstride = p.x_bstride;
+    let squares = p.pass_ == 1u;
+    let n = p.n;
+    let sum_off = p.sum_off;
+    let total = c * b * cpp;
+    let live = linear_id(gid, nwg) < total;
+    let id = clamped_id(gid, nwg, total);
+    let k = id % cpp;
+    let item = (id / cpp) % b;
+    let ch = id / (cpp * b);
+    let base = x_off + item * x_bstride + ch * hw;
+    let mean = select(0.0, stats[sum_off + ch] / f32(n), squares);
+    var acc = 0.0;
+    for (var j = 0u; j < chunk; j++) {
+        let i = k + j * cpp;
+        let d = x[base + min(i, hw - 1u)] - mean;
+        let t = select(d, d * d, squares);
+        acc += select(0.0, t, i < hw);
+    }
+    if (live) {
+        part[id] = acc;
+    }
+}
