@@ -102,3 +102,43 @@ fn training_step_is_deterministic() {
     }
     println!("two runs: {} tensors, {compared} values, identical bits", a.tensors.len());
 }
+
+/// Over-fitting one crop: 40 Adam steps (lr 1e-3) on the reference crop
+/// with the seed-23 head must bring the loss down by at least 2x.
+#[test]
+fn overfitting_one_crop_lowers_the_loss() {
+    use ddlmvs::gpu::CommandList;
+    use ddlmvs::nn::fmap::ParamSlice;
+    use ddlmvs::nn::reduce::record_fill;
+    use ddlmvs::train::adam::{Adam, AdamConfig};
+    use ddlmvs::train::head::{HeadParams, TrainGraph};
+    use ddlmvs::train::loss::{read_terms, LossConfig};
+    let (Some(r), Some(wsd)) = (load(REF), load(WEIGHTS)) else { return };
+    let i = StepInputs::from_state_dict(&r, &fixture(REF).unwrap()).unwrap();
+    let g = gpu();
+    let hp = HeadParams::upload(&g, &head_weights(&wsd)).unwrap();
+    let graph = TrainGraph::record(&g, &hp, i.batch, i.h, i.w, &LossConfig::default(), true).unwrap();
+    graph.write_inputs(&g, &i.image, &i.depth, &i.depth_gt, &i.mask, &i.range).unwrap();
+    let adam = Adam::new(&g, AdamConfig::default());
+    let mut init = CommandList::new();
+    let mut zeros = || {
+        let buf = g.buffer(hp.n_params as u64 * 4);
+        record_fill(&g, &mut init, "adam", &buf, 0, hp.n_params, 0.0);
+        ParamSlice { buf, offset: 0, len: hp.n_params }
+    };
+    let (m, v) = (zeros(), zeros());
+    g.run(&init).unwrap();
+    let mut list = graph.list.clone();
+    adam.record_step(&g, &mut list, &hp.all_params(), &hp.all_grads(), &m, &v);
+    let mut losses = Vec::new();
+    for t in 1..=40 {
+        adam.set_step(&g, t);
+        g.run(&list).unwrap();
+        losses.push(read_terms(&g, &graph.terms).unwrap().total);
+    }
+    let (first, last) = (losses[0], *losses.last().unwrap());
+    println!("loss over 40 steps on one crop: {first:.3} -> {last:.3} (factor {:.2}; required >= 2)", first / last);
+    println!("every 5th: {:?}", losses.iter().step_by(5).map(|l| format!("{l:.2}")).collect::<Vec<_>>());
+    assert!(losses.iter().all(|l| l.is_finite()));
+    assert!(first / last >= 2.0, "the loss fell only from {first} to {last}");
+}

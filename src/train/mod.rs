@@ -2,6 +2,7 @@
 //! the optimizer, the head's training graph and the training loop. The
 //! layers' backward passes live beside their forwards in `crate::nn`.
 
+pub mod adam;
 pub mod cache;
 pub mod checkpoint;
 pub mod data;
