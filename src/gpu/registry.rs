@@ -70,6 +70,10 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
     template!("fill", []),
     template!("reduce_rows", []),
     // -- convolution training kernels (src/nn/conv_train.rs) --
+    template!("conv2d_pack", []),
+    template!("conv2d_train", ["K" = U(3), "S" = U(1), "WIN" = U(10), "TRANSPOSED" = B(false)]),
+    template!("conv2d_bwd_weight", ["K" = U(5), "S" = U(2), "WIN" = U(19), "R" = U(4)]),
+    template!("conv2d_bwd_bias", []),
     // -- BatchNorm, activations, optimizer (src/nn/batchnorm.rs, src/train/adam.rs) --
     // -- DDL output activations and losses (src/train/loss.rs) --
 ];

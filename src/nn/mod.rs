@@ -3,6 +3,7 @@
 //! records dispatches of a WGSL kernel into a `CommandList`.
 
 pub mod conv;
+pub mod conv_train;
 pub mod fmap;
 pub mod mlp;
 pub mod patchmatch_ops;

@@ -1,0 +1,472 @@
+//! Convolution kernels for training (SPEC 4, 4.2): the forward pass with the
+//! weights in a storage buffer (the optimizer writes them), the gradient with
+//! respect to the input (backward data) and with respect to the weights and
+//! bias (backward weight), for `Conv2d` and `ConvTranspose2d(k3, s2, p1, op1)`.
+//! Weights stay in PyTorch's layouts: `[cout, cin, k, k]` for a convolution,
+//! `[cin, cout, 3, 3]` for the transposed one.
+//!
+//! Four WGSL kernels do the work, every shape a run-time parameter; the kernel
+//! size and stride select one of a few compiled variants:
+//! * `conv2d_pack`: copies the weight into the layout the next kernel reads
+//!   (8 output channels side by side per tap), flipped and transposed for the
+//!   backward data of a stride-1 convolution. It is recorded before every use,
+//!   so a replayed command list follows the optimizer's updates.
+//! * `conv2d_train`: a direct or a transposed convolution of a packed weight.
+//!   The backward data of each layer is one of these: a stride-1 convolution's
+//!   is the direct form with flipped weights, a stride-2 convolution's the
+//!   transposed form, and `ConvTranspose2d`'s the direct form with stride 2.
+//! * `conv2d_bwd_weight` / `conv2d_bwd_bias`: partial sums over fixed chunks
+//!   of rows, then `reduce_rows` adds the chunks in order: deterministic.
+//!
+//! Each public recording function has a CPU twin on dense `[B, C, H, W]`
+//! slices (`*_cpu`, f32 in and out, summed in f64; `*_f64` for gradient checks).
+
+use std::sync::Arc;
+
+use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec};
+use crate::nn::conv::ConvKind;
+use crate::nn::fmap::{Fmap, ParamSlice, Params};
+use crate::nn::reduce::record_reduce_rows;
+
+/// The geometry of one convolution layer as trained: channels, kind and
+/// whether it has a bias. `ConvKind::Transposed` is PyTorch's
+/// `ConvTranspose2d(k=3, stride=2, padding=1, output_padding=1)`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvGeom {
+    pub cin: usize,
+    pub cout: usize,
+    pub kind: ConvKind,
+    pub bias: bool,
+}
+
+/// Invocations a weight-gradient pass aims for: enough workgroups for every
+/// core even for the smallest layers, few enough partial sums to add.
+const BWD_WEIGHT_INVOCATIONS: usize = 2048;
+/// The same for the bias gradient (one channel per invocation and chunk).
+const BWD_BIAS_INVOCATIONS: usize = 256;
+
+impl ConvGeom {
+    /// A `Conv2d(cin, cout, k, stride, pad)` (dilation 1).
+    pub fn conv(cin: usize, cout: usize, k: usize, stride: usize, pad: usize, bias: bool) -> Self {
+        ConvGeom { cin, cout, kind: ConvKind::Conv { k, stride, pad, dil: 1 }, bias }
+    }
+
+    /// A `ConvTranspose2d(cin, cout, 3, stride 2, padding 1, output_padding 1)` without bias.
+    pub fn transposed(cin: usize, cout: usize) -> Self {
+        ConvGeom { cin, cout, kind: ConvKind::Transposed, bias: false }
+    }
+
+    /// Kernel size (3 for the transposed convolution).
+    pub fn ksize(&self) -> usize {
+        match self.kind {
+            ConvKind::Conv { k, .. } => k,
+            ConvKind::Transposed => 3,
+        }
+    }
+
+    /// Output size for an input of `h` x `w`. Panics when the kernel does
+    /// not fit the padded input.
+    pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
+        match self.kind {
+            ConvKind::Conv { k, stride, pad, dil } => {
+                let span = dil * (k - 1) + 1;
+                assert!(stride > 0 && h + 2 * pad >= span && w + 2 * pad >= span, "convolution k{k} s{stride} p{pad} d{dil} does not fit a {h}x{w} input");
+                ((h + 2 * pad - span) / stride + 1, (w + 2 * pad - span) / stride + 1)
+            }
+            ConvKind::Transposed => (2 * h, 2 * w),
+        }
+    }
+
+    /// Elements of the weight tensor (either layout).
+    pub fn weight_len(&self) -> usize {
+        self.cin * self.cout * self.ksize() * self.ksize()
+    }
+
+    /// The weight's PyTorch shape: `[cout, cin, k, k]`, or `[cin, cout, 3, 3]` when transposed.
+    pub fn weight_shape(&self) -> [usize; 4] {
+        let k = self.ksize();
+        match self.kind {
+            ConvKind::Conv { .. } => [self.cout, self.cin, k, k],
+            ConvKind::Transposed => [self.cin, self.cout, k, k],
+        }
+    }
+
+    /// Multiply-accumulates of one pass (forward, backward data or backward
+    /// weight: they are the same) on `batch` inputs of `h` x `w`. FLOPs = 2 MACs.
+    pub fn macs(&self, batch: usize, h: usize, w: usize) -> u64 {
+        let k2 = (self.ksize() * self.ksize()) as u64;
+        let pixels = match self.kind {
+            ConvKind::Conv { .. } => {
+                let (oh, ow) = self.out_size(h, w);
+                oh * ow
+            }
+            ConvKind::Transposed => h * w,
+        };
+        (batch * pixels) as u64 * (self.cin * self.cout) as u64 * k2
+    }
+
+    /// Whether the GPU kernels handle this geometry: dilation 1 and
+    /// k1/k3/k5 at stride 1 (padding below k), or k3 p1 / k5 p2 at stride 2,
+    /// or the transposed convolution. The CPU twins take any geometry.
+    pub fn gpu_supported(&self) -> bool {
+        match self.kind {
+            ConvKind::Conv { k, stride, pad, dil } => {
+                dil == 1 && matches!(k, 1 | 3 | 5) && ((stride == 1 && pad < k) || (stride == 2 && k > 1 && pad == (k - 1) / 2))
+            }
+            ConvKind::Transposed => true,
+        }
+    }
+
+    fn assert_gpu_supported(&self) {
+        assert!(self.gpu_supported(), "convolution training kernels: unsupported geometry {:?} (need dilation 1, k1/k3/k5 at stride 1 with padding < k, or k3 p1 / k5 p2 at stride 2)", self.kind);
+        assert!(!(self.bias && self.kind == ConvKind::Transposed), "convolution training kernels: a transposed convolution has no bias here");
+    }
+}
+
+// ---- recording ---------------------------------------------------------
+
+/// Panics unless `f` is a `[b, c, h, w]` view that lies inside its buffer.
+fn check_map(what: &str, f: &Fmap, (b, c, h, w): (usize, usize, usize, usize)) {
+    assert!(
+        (f.b, f.c, f.h, f.w) == (b, c, h, w),
+        "{what}: expected a [{b}, {c}, {h}, {w}] map, got [{}, {}, {}, {}]",
+        f.b,
+        f.c,
+        f.h,
+        f.w
+    );
+    let item = c * h * w;
+    assert!(b <= 1 || f.bstride >= item, "{what}: batch stride {} is smaller than one item ({item})", f.bstride);
+    let end = f.offset + b.saturating_sub(1) * f.bstride + item;
+    assert!(end as u64 * 4 <= f.buf.size, "{what}: the view ends at element {end}, past its buffer ({} elements)", f.buf.size / 4);
+}
+
+/// Panics unless `s` holds at least `need` elements inside its buffer.
+fn check_param(what: &str, s: &ParamSlice, need: usize) {
+    assert!(s.len >= need, "{what}: parameter slice of {} elements, the layer needs {need}", s.len);
+    assert!((s.offset + need) as u64 * 4 <= s.buf.size, "{what}: parameter slice ends past its buffer");
+}
+
+fn check_distinct(what: &str, read: &Fmap, written: &Fmap) {
+    assert!(read.buf.id != written.buf.id, "{what}: input and output views share a buffer (wgpu cannot bind one buffer for reading and writing)");
+}
+
+/// The batch size shared by two maps.
+fn same_batch(what: &str, a: &Fmap, b: &Fmap) -> usize {
+    assert_eq!(a.b, b.b, "{what}: batch sizes differ ({} and {})", a.b, b.b);
+    a.b
+}
+
+/// Records the packing of weight `w` (`[first][second][kk]`) into a fresh
+/// buffer: blocks of 8 over the second index when `over_second`, else over
+/// the first; taps reversed when `flip`.
+#[allow(clippy::too_many_arguments)]
+fn record_pack(gpu: &Gpu, list: &mut CommandList, label: &'static str, w: &ParamSlice, first: usize, second: usize, kk: usize, over_second: bool, flip: bool) -> Arc<GpuBuffer> {
+    let (blocked, other) = if over_second { (second, first) } else { (first, second) };
+    let n = blocked.div_ceil(8) * 8 * other * kk;
+    let packed = gpu.buffer(n as u64 * 4);
+    let p = Params::new().u(first).u(second).u(kk).u(w.offset).u(over_second as usize | (flip as usize) << 1);
+    list.push(label, KernelSpec::new("conv2d_pack"), vec![p.upload(gpu), w.binding(), (&packed).into()], n, 0);
+    packed
+}
+
+/// One dispatch of `conv2d_train`: its form and geometry.
+#[derive(Clone, Copy)]
+struct Form {
+    transposed: bool,
+    k: usize,
+    stride: usize,
+    pad: usize,
+}
+
+impl Form {
+    fn spec(&self) -> KernelSpec {
+        let (s, win) = if self.transposed { (1, 10) } else { (self.stride, 7 * self.stride + self.k) };
+        KernelSpec::new("conv2d_train").u("K", self.k).u("S", s).u("WIN", win).b("TRANSPOSED", self.transposed)
+    }
+
+    /// Invocations covering an output of `oh` x `ow` with `cout` channels.
+    fn invocations(&self, batch: usize, cout: usize, oh: usize, ow: usize) -> usize {
+        let cols = if self.transposed { ow.div_ceil(2).div_ceil(8) } else { ow.div_ceil(8) };
+        cout.div_ceil(8) * batch * oh.div_ceil(2) * cols
+    }
+}
+
+/// Records `y (+)= form(x; packed) (+ bias)`.
+#[allow(clippy::too_many_arguments)]
+fn record_form(gpu: &Gpu, list: &mut CommandList, label: &'static str, form: Form, x: &Fmap, packed: &Arc<GpuBuffer>, bias: Option<&ParamSlice>, y: &Fmap, accumulate: bool, macs: u64) {
+    let flags = bias.is_some() as usize | (accumulate as usize) << 1;
+    let p = Params::new()
+        .u(x.b)
+        .u(x.c)
+        .u(x.h)
+        .u(x.w)
+        .u(x.offset)
+        .u(x.bstride)
+        .u(y.c)
+        .u(y.h)
+        .u(y.w)
+        .u(y.offset)
+        .u(y.bstride)
+        .u(form.pad)
+        .u(bias.map_or(0, |b| b.offset))
+        .u(flags);
+    let bias_binding = match bias {
+        Some(b) => b.binding(),
+        None => (&gpu.dummy_storage()).into(),
+    };
+    let bindings = vec![p.upload(gpu), x.binding(), packed.into(), bias_binding, y.binding()];
+    list.push(label, form.spec(), bindings, form.invocations(x.b, y.c, y.h, y.w), macs);
+}
+
+/// Records `y = conv(x) (+ bias)` for a batch of `x` (`[B, cin, H, W]`) into
+/// `y` (`[B, cout, OH, OW]`, `out_size(H, W)`). No BatchNorm, no activation
+/// (separate kernels). `w` holds the weight in PyTorch's layout
+/// ([`ConvGeom::weight_shape`]); `bias` must be given exactly when `g.bias`.
+/// Panics on mismatched shapes or a short slice (programming errors).
+#[allow(clippy::too_many_arguments)]
+pub fn record_conv_forward(gpu: &Gpu, list: &mut CommandList, label: &'static str, g: &ConvGeom, x: &Fmap, w: &ParamSlice, bias: Option<&ParamSlice>, y: &Fmap) {
+    g.assert_gpu_supported();
+    let batch = same_batch("conv forward", x, y);
+    check_map("conv forward: x", x, (batch, g.cin, x.h, x.w));
+    let (oh, ow) = g.out_size(x.h, x.w);
+    check_map("conv forward: y", y, (batch, g.cout, oh, ow));
+    check_distinct("conv forward", x, y);
+    check_param("conv forward: weight", w, g.weight_len());
+    assert_eq!(bias.is_some(), g.bias, "conv forward: a bias must be given exactly when the layer has one");
+    if let Some(b) = bias {
+        check_param("conv forward: bias", b, g.cout);
+    }
+    let k = g.ksize();
+    let macs = g.macs(batch, x.h, x.w);
+    match g.kind {
+        ConvKind::Conv { stride, pad, .. } => {
+            let packed = record_pack(gpu, list, label, w, g.cout, g.cin, k * k, false, false);
+            record_form(gpu, list, label, Form { transposed: false, k, stride, pad }, x, &packed, bias, y, false, macs);
+        }
+        ConvKind::Transposed => {
+            let packed = record_pack(gpu, list, label, w, g.cin, g.cout, 9, true, false);
+            record_form(gpu, list, label, Form { transposed: true, k: 3, stride: 2, pad: 1 }, x, &packed, None, y, false, macs);
+        }
+    }
+}
+
+/// Records `dx = dL/dx` (or `dx += dL/dx` when `accumulate`, e.g. for a
+/// tensor that feeds two layers) from `dy = dL/dy`. `dx` is `[B, cin, H, W]`
+/// (the input's size), `dy` `[B, cout, OH, OW]`.
+#[allow(clippy::too_many_arguments)]
+pub fn record_conv_backward_data(gpu: &Gpu, list: &mut CommandList, label: &'static str, g: &ConvGeom, dy: &Fmap, w: &ParamSlice, dx: &Fmap, accumulate: bool) {
+    g.assert_gpu_supported();
+    let batch = same_batch("conv backward data", dy, dx);
+    check_map("conv backward data: dx", dx, (batch, g.cin, dx.h, dx.w));
+    let (oh, ow) = g.out_size(dx.h, dx.w);
+    check_map("conv backward data: dy", dy, (batch, g.cout, oh, ow));
+    check_distinct("conv backward data", dy, dx);
+    check_param("conv backward data: weight", w, g.weight_len());
+    let k = g.ksize();
+    let macs = g.macs(batch, dx.h, dx.w);
+    let (packed, form) = match g.kind {
+        ConvKind::Conv { stride: 1, pad, .. } => {
+            (record_pack(gpu, list, label, w, g.cout, g.cin, k * k, true, true), Form { transposed: false, k, stride: 1, pad: k - 1 - pad })
+        }
+        ConvKind::Conv { pad, .. } => (record_pack(gpu, list, label, w, g.cout, g.cin, k * k, true, false), Form { transposed: true, k, stride: 2, pad }),
+        ConvKind::Transposed => (record_pack(gpu, list, label, w, g.cin, g.cout, 9, false, false), Form { transposed: false, k: 3, stride: 2, pad: 1 }),
+    };
+    record_form(gpu, list, label, form, dy, &packed, None, dx, accumulate, macs);
+}
+
+/// Rows per chunk and chunk count for `rows` rows when each chunk spreads
+/// over `per_chunk` invocations and the pass aims at `target` invocations.
+fn chunk_plan(rows: usize, per_chunk: usize, target: usize) -> (usize, usize) {
+    let want = target.div_ceil(per_chunk.max(1)).clamp(1, rows.max(1));
+    let chunk_rows = rows.max(1).div_ceil(want);
+    (chunk_rows, rows.max(1).div_ceil(chunk_rows))
+}
+
+/// Records `dw = dL/dw`, summed over the batch and all pixels (overwritten;
+/// PyTorch's layout), and `db = Σ dy` per output channel when `db` is given
+/// (the layer must have a bias then). Deterministic: fixed chunks of partial
+/// sums, added in chunk order by `reduce_rows`.
+#[allow(clippy::too_many_arguments)]
+pub fn record_conv_backward_weight(gpu: &Gpu, list: &mut CommandList, label: &'static str, g: &ConvGeom, x: &Fmap, dy: &Fmap, dw: &ParamSlice, db: Option<&ParamSlice>) {
+    g.assert_gpu_supported();
+    let batch = same_batch("conv backward weight", x, dy);
+    check_map("conv backward weight: x", x, (batch, g.cin, x.h, x.w));
+    let (oh, ow) = g.out_size(x.h, x.w);
+    check_map("conv backward weight: dy", dy, (batch, g.cout, oh, ow));
+    check_param("conv backward weight: dw", dw, g.weight_len());
+    let k = g.ksize();
+    let (grid, window, stride, pad) = match g.kind {
+        ConvKind::Conv { stride, pad, .. } => (dy, x, stride, pad),
+        ConvKind::Transposed => (x, dy, 2, 1),
+    };
+    let groups_per_invocation = match k {
+        1 => 16,
+        3 => 8,
+        _ => 4,
+    };
+    let per_chunk = grid.c.div_ceil(8) * (window.c * k).div_ceil(groups_per_invocation);
+    let (chunk_rows, nchunks) = chunk_plan(batch * grid.h, per_chunk, BWD_WEIGHT_INVOCATIONS);
+    let rows = g.weight_len();
+    let part = gpu.buffer((rows * nchunks) as u64 * 4);
+    let p = Params::new()
+        .u(batch)
+        .u(grid.c)
+        .u(grid.h)
+        .u(grid.w)
+        .u(grid.offset)
+        .u(grid.bstride)
+        .u(window.c)
+        .u(window.h)
+        .u(window.w)
+        .u(window.offset)
+        .u(window.bstride)
+        .u(pad)
+        .u(chunk_rows)
+        .u(nchunks);
+    let spec = KernelSpec::new("conv2d_bwd_weight").u("K", k).u("S", stride).u("WIN", 7 * stride + k).u("R", groups_per_invocation);
+    let bindings = vec![p.upload(gpu), grid.binding(), window.binding(), (&part).into()];
+    list.push(label, spec, bindings, nchunks * per_chunk, g.macs(batch, x.h, x.w));
+    record_reduce_rows(gpu, list, label, &part, 0, rows, nchunks, &dw.buf, dw.offset, 1.0, false);
+    if let Some(db) = db {
+        assert!(g.bias, "conv backward weight: a bias gradient asked of a layer without bias");
+        check_param("conv backward weight: db", db, g.cout);
+        record_bias_grad(gpu, list, label, dy, db);
+    }
+}
+
+/// Records `db[o] = Σ_{b, y, x} dy[b, o, y, x]` (deterministic, like the weights).
+fn record_bias_grad(gpu: &Gpu, list: &mut CommandList, label: &'static str, dy: &Fmap, db: &ParamSlice) {
+    let (chunk_rows, nchunks) = chunk_plan(dy.b * dy.h, dy.c, BWD_BIAS_INVOCATIONS);
+    let part = gpu.buffer((dy.c * nchunks) as u64 * 4);
+    let p = Params::new().u(dy.b).u(dy.c).u(dy.h).u(dy.w).u(dy.offset).u(dy.bstride).u(chunk_rows).u(nchunks);
+    list.push(label, KernelSpec::new("conv2d_bwd_bias"), vec![p.upload(gpu), dy.binding(), (&part).into()], dy.c * nchunks, 0);
+    record_reduce_rows(gpu, list, label, &part, 0, dy.c, nchunks, &db.buf, db.offset, 1.0, false);
+}
+
+// ---- CPU twins -----------------------------------------------------------
+
+/// Calls `f(x_index, y_index, w_index)` for every multiply-add of the layer
+/// on dense `[B, C, H, W]` maps (x: the input, `h` x `w`; y: the output;
+/// w: the weight in PyTorch's layout). Every twin below is built on it.
+fn for_each_mac(g: &ConvGeom, b: usize, h: usize, w: usize, mut f: impl FnMut(usize, usize, usize)) {
+    let (oh, ow) = g.out_size(h, w);
+    let k = g.ksize();
+    for bi in 0..b {
+        let xb = bi * g.cin * h * w;
+        let yb = bi * g.cout * oh * ow;
+        match g.kind {
+            ConvKind::Conv { stride, pad, dil, .. } => {
+                let src = |o: usize, t: usize, n: usize| (o * stride + t * dil).checked_sub(pad).filter(|&v| v < n);
+                for o in 0..g.cout {
+                    for oy in 0..oh {
+                        for ox in 0..ow {
+                            let yi = yb + (o * oh + oy) * ow + ox;
+                            for i in 0..g.cin {
+                                for ky in 0..k {
+                                    let Some(iy) = src(oy, ky, h) else { continue };
+                                    for kx in 0..k {
+                                        let Some(ix) = src(ox, kx, w) else { continue };
+                                        f(xb + (i * h + iy) * w + ix, yi, ((o * g.cin + i) * k + ky) * k + kx);
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            ConvKind::Transposed => {
+                // out[o, Y, X] += in[i, yi, xi] * w[i, o, ky, kx], Y = 2 yi - 1 + ky, X = 2 xi - 1 + kx
+                let dst = |i: usize, t: usize, n: usize| (2 * i + t).checked_sub(1).filter(|&v| v < n);
+                for i in 0..g.cin {
+                    for yi in 0..h {
+                        for xi in 0..w {
+                            let xidx = xb + (i * h + yi) * w + xi;
+                            for o in 0..g.cout {
+                                for ky in 0..3 {
+                                    let Some(y) = dst(yi, ky, oh) else { continue };
+                                    for kx in 0..3 {
+                                        let Some(x) = dst(xi, kx, ow) else { continue };
+                                        f(xidx, yb + (o * oh + y) * ow + x, ((i * g.cout + o) * 3 + ky) * 3 + kx);
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn assert_len(what: &str, got: usize, want: usize) {
+    assert_eq!(got, want, "{what}: {got} elements, expected {want}");
+}
+
+/// [`conv_forward_cpu`] in f64.
+pub fn conv_forward_f64(g: &ConvGeom, x: &[f64], b: usize, h: usize, w: usize, weight: &[f64], bias: Option<&[f64]>) -> Vec<f64> {
+    let (oh, ow) = g.out_size(h, w);
+    assert_len("conv_forward_cpu: x", x.len(), b * g.cin * h * w);
+    assert_len("conv_forward_cpu: weight", weight.len(), g.weight_len());
+    let mut y = vec![0f64; b * g.cout * oh * ow];
+    for_each_mac(g, b, h, w, |xi, yi, wi| y[yi] += x[xi] * weight[wi]);
+    if let Some(bias) = bias {
+        assert_len("conv_forward_cpu: bias", bias.len(), g.cout);
+        for (j, v) in y.iter_mut().enumerate() {
+            *v += bias[j / (oh * ow) % g.cout];
+        }
+    }
+    y
+}
+
+/// [`conv_backward_data_cpu`] in f64.
+pub fn conv_backward_data_f64(g: &ConvGeom, dy: &[f64], b: usize, h: usize, w: usize, weight: &[f64]) -> Vec<f64> {
+    let (oh, ow) = g.out_size(h, w);
+    assert_len("conv_backward_data_cpu: dy", dy.len(), b * g.cout * oh * ow);
+    assert_len("conv_backward_data_cpu: weight", weight.len(), g.weight_len());
+    let mut dx = vec![0f64; b * g.cin * h * w];
+    for_each_mac(g, b, h, w, |xi, yi, wi| dx[xi] += dy[yi] * weight[wi]);
+    dx
+}
+
+/// [`conv_backward_weight_cpu`] in f64.
+pub fn conv_backward_weight_f64(g: &ConvGeom, x: &[f64], dy: &[f64], b: usize, h: usize, w: usize) -> (Vec<f64>, Vec<f64>) {
+    let (oh, ow) = g.out_size(h, w);
+    assert_len("conv_backward_weight_cpu: x", x.len(), b * g.cin * h * w);
+    assert_len("conv_backward_weight_cpu: dy", dy.len(), b * g.cout * oh * ow);
+    let mut dw = vec![0f64; g.weight_len()];
+    for_each_mac(g, b, h, w, |xi, yi, wi| dw[wi] += x[xi] * dy[yi]);
+    let mut db = vec![0f64; g.cout];
+    for (j, v) in dy.iter().enumerate() {
+        db[j / (oh * ow) % g.cout] += v;
+    }
+    (dw, db)
+}
+
+fn widen(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|&x| x as f64).collect()
+}
+
+fn narrow(v: Vec<f64>) -> Vec<f32> {
+    v.into_iter().map(|x| x as f32).collect()
+}
+
+/// CPU twin of [`record_conv_forward`] on dense slices: `x` is `[b, cin, h, w]`,
+/// the result `[b, cout, OH, OW]` (summed in f64, rounded once).
+pub fn conv_forward_cpu(g: &ConvGeom, x: &[f32], b: usize, h: usize, w: usize, weight: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+    let bias = bias.map(widen);
+    narrow(conv_forward_f64(g, &widen(x), b, h, w, &widen(weight), bias.as_deref()))
+}
+
+/// CPU twin of [`record_conv_backward_data`]: `dy` is `[b, cout, OH, OW]`,
+/// `h` x `w` the input size; returns dx `[b, cin, h, w]`.
+pub fn conv_backward_data_cpu(g: &ConvGeom, dy: &[f32], b: usize, h: usize, w: usize, weight: &[f32]) -> Vec<f32> {
+    narrow(conv_backward_data_f64(g, &widen(dy), b, h, w, &widen(weight)))
+}
+
+/// CPU twin of [`record_conv_backward_weight`]: returns (dw in PyTorch's
+/// layout, db = Σ dy per output channel; the latter also for a layer without bias).
+pub fn conv_backward_weight_cpu(g: &ConvGeom, x: &[f32], dy: &[f32], b: usize, h: usize, w: usize) -> (Vec<f32>, Vec<f32>) {
+    let (dw, db) = conv_backward_weight_f64(g, &widen(x), &widen(dy), b, h, w);
+    (narrow(dw), narrow(db))
+}
