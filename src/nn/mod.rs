@@ -4,6 +4,7 @@
 
 pub mod batchnorm;
 pub mod conv;
+pub mod conv_train;
 pub mod fmap;
 pub mod mixture;
 pub mod mlp;
