@@ -213,6 +213,8 @@ pub struct TrainGraph {
     pub list: CommandList,
     /// Multiply-accumulates of the forward convolutions.
     pub forward_macs: u64,
+    /// Every layer's pre-BatchNorm output and activation, by layer name (for inspection).
+    pub activations: Vec<(String, Fmap, Fmap)>,
 }
 
 impl TrainGraph {
@@ -249,7 +251,7 @@ impl TrainGraph {
         let cat2 = f(64, h2, w2); // (f1, u2)
         let cat1 = f(128, h4, w4); // (f2, u1)
         let conv = |k: usize, s: usize| ConvKind::Conv { k, stride: s, pad: k / 2, dil: 1 };
-        let mut node = |l: &mut CommandList, name: &str, bn: &str, cin: usize, cout: usize, kind: ConvKind, x: &Fmap, y: Fmap| -> ConvBn {
+        let node = |l: &mut CommandList, name: &str, bn: &str, cin: usize, cout: usize, kind: ConvKind, x: &Fmap, y: Fmap| -> ConvBn {
             let geom = ConvGeom { cin, cout, kind, bias: false };
             let (oh, ow) = geom.out_size(x.h, x.w);
             let pre = Fmap::new(gpu, b, cout, oh, ow);
@@ -334,7 +336,11 @@ impl TrainGraph {
         back(l, &c2, &dc2, Dx::Write(&dc1));
         back(l, &c1, &dc1, Dx::None);
         back(l, &c0, &dcat0.channels(8..16), Dx::None);
-        Ok(TrainGraph { batch, h, w, image, depth, depth_gt, mask, range, out, dout, terms, list, forward_macs })
+        let activations = [&c0, &c1, &c2, &dc, &e0, &e1, &e2, &e3, &e4, &e5, &e6, &d6, &d4, &d3]
+            .iter()
+            .map(|n| (n.bn.clone(), n.pre.clone(), n.y.clone()))
+            .collect();
+        Ok(TrainGraph { batch, h, w, image, depth, depth_gt, mask, range, out, dout, terms, list, forward_macs, activations })
     }
 
     /// Writes one batch of inputs (dense [B,...] arrays, `range` = (dmin, R) per item).

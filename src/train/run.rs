@@ -292,11 +292,11 @@ fn config_text(o: &TrainOptions) -> String {
 fn loss_fields(step: u64, t: &LossTerms) -> Vec<(&'static str, JsonValue)> {
     vec![
         ("step", JsonValue::Int(step as i64)),
-        ("total", JsonValue::Num(t.total as f64)),
-        ("depth", JsonValue::Num(t.depth as f64)),
-        ("smooth", JsonValue::Num(t.smooth as f64)),
-        ("edge", JsonValue::Num(t.edge as f64)),
-        ("bimodal", JsonValue::Num(t.bimodal as f64)),
+        ("total", JsonValue::F64(t.total as f64)),
+        ("depth", JsonValue::F64(t.depth as f64)),
+        ("smooth", JsonValue::F64(t.smooth as f64)),
+        ("edge", JsonValue::F64(t.edge as f64)),
+        ("bimodal", JsonValue::F64(t.bimodal as f64)),
     ]
 }
 
@@ -304,14 +304,14 @@ fn val_fields(step: u64, v: &Validation) -> Vec<(&'static str, JsonValue)> {
     vec![
         ("step", JsonValue::Int(step as i64)),
         ("views", JsonValue::Int(v.views as i64)),
-        ("ddl_mae", JsonValue::Num(v.ddl.mae())),
-        ("ddl_above", JsonValue::Num(v.ddl.ratio_above())),
-        ("ddl_boundary_mae", JsonValue::Num(v.ddl.boundary_mae())),
-        ("ddl_smooth_mae", JsonValue::Num(v.ddl.smooth_mae())),
-        ("pm_mae", JsonValue::Num(v.pm.mae())),
-        ("pm_above", JsonValue::Num(v.pm.ratio_above())),
-        ("pm_boundary_mae", JsonValue::Num(v.pm.boundary_mae())),
-        ("pm_smooth_mae", JsonValue::Num(v.pm.smooth_mae())),
+        ("ddl_mae", JsonValue::F64(v.ddl.mae())),
+        ("ddl_above", JsonValue::F64(v.ddl.ratio_above())),
+        ("ddl_boundary_mae", JsonValue::F64(v.ddl.boundary_mae())),
+        ("ddl_smooth_mae", JsonValue::F64(v.ddl.smooth_mae())),
+        ("pm_mae", JsonValue::F64(v.pm.mae())),
+        ("pm_above", JsonValue::F64(v.pm.ratio_above())),
+        ("pm_boundary_mae", JsonValue::F64(v.pm.boundary_mae())),
+        ("pm_smooth_mae", JsonValue::F64(v.pm.smooth_mae())),
     ]
 }
 
