@@ -54,29 +54,29 @@ fn bits(path: &Path) -> Vec<(String, Vec<u32>)> {
     load_safetensors(path).unwrap().into_vec().into_iter().map(|(k, t)| (k, t.data.iter().map(|v| v.to_bits()).collect())).collect()
 }
 
-/// 20 steps, stop, resume to 40 = 40 steps in one go, bit for bit.
+/// 100 steps, stop, resume to 200 = 200 steps in one go, bit for bit.
 #[test]
 fn resume_continues_bit_for_bit() {
     let Some(w) = fixture(BACKBONE) else { return };
     let dir = scratch("resume");
     let sc = scene(&dir, 3);
     let t = std::time::Instant::now();
-    let one = train(&options(vec![sc.clone()], w.clone(), dir.join("one"), 40), &mut quiet).unwrap();
+    let one = train(&options(vec![sc.clone()], w.clone(), dir.join("one"), 200), &mut quiet).unwrap();
     let secs = t.elapsed().as_secs_f64();
     let two_dir = dir.join("two");
-    train(&options(vec![sc.clone()], w.clone(), two_dir.clone(), 20), &mut quiet).unwrap();
-    let mut o = options(vec![sc], w, two_dir.clone(), 40);
+    train(&options(vec![sc.clone()], w.clone(), two_dir.clone(), 100), &mut quiet).unwrap();
+    let mut o = options(vec![sc], w, two_dir.clone(), 200);
     o.resume = Some(two_dir.clone());
     let two = train(&o, &mut quiet).unwrap();
     let (a, b) = (bits(&one), bits(&two));
     assert_eq!(a.len(), b.len());
     let differing: Vec<&String> = a.iter().zip(&b).filter(|(x, y)| x != y).map(|(x, _)| &x.0).collect();
-    println!("40 steps in one go ({secs:.1} s incl. backbone cache) vs 20 + resumed 20: {} tensors, {} differ", a.len(), differing.len());
+    println!("200 steps in one go ({secs:.1} s incl. backbone cache) vs 100 + resumed 100: {} tensors, {} differ", a.len(), differing.len());
     assert!(differing.is_empty(), "tensors differ after resuming: {differing:?}");
     let curve = two_dir.join("loss_curve.png");
     assert!(curve.is_file(), "loss curve written");
     let log = std::fs::read_to_string(two_dir.join("loss.jsonl")).unwrap();
-    assert_eq!(log.lines().count(), 40, "one loss line per step across the resume");
+    assert_eq!(log.lines().count(), 200, "one loss line per step across the resume");
 }
 
 /// The trained file holds backbone and head, and `infer` picks the DDL head from it.
@@ -143,4 +143,31 @@ fn bad_training_input_is_refused() {
     let err = train(&o, &mut quiet).unwrap_err().to_string();
     println!("odd crop: {err}");
     assert!(err.contains("multiples of 8"), "{err}");
+}
+
+/// A non-finite loss stops the run with the step and the term named, and
+/// the last good checkpoint stays loadable.
+#[test]
+fn non_finite_loss_stops_and_keeps_the_last_checkpoint() {
+    let Some(w) = fixture(BACKBONE) else { return };
+    let dir = scratch("nan");
+    let sc = scene(&dir, 6);
+    let out = dir.join("run");
+    train(&options(vec![sc.clone()], w.clone(), out.clone(), 10), &mut quiet).unwrap();
+    // ground truth far beyond f32's range once squared: the depth term overflows
+    for e in std::fs::read_dir(sc.join("depth_gt")).unwrap() {
+        let p = e.unwrap().path();
+        let (gw, gh, d) = ddlmvs::io::pfm::read_pfm(&p).unwrap();
+        let big: Vec<f32> = d.iter().map(|v| if *v > 0.0 { 3e38 } else { *v }).collect();
+        ddlmvs::io::pfm::write_pfm(&p, gw, gh, &big).unwrap();
+    }
+    let mut o = options(vec![sc], w, out.clone(), 20);
+    o.resume = Some(out.clone());
+    let err = train(&o, &mut quiet).unwrap_err().to_string();
+    println!("{err}");
+    assert!(err.contains("step 11") && err.contains("term"), "{err}");
+    let last = ddlmvs::train::checkpoint::latest_checkpoint(&out).unwrap().expect("a checkpoint remains");
+    let state = ddlmvs::train::checkpoint::load_checkpoint(&last).unwrap();
+    println!("last good checkpoint: {} (step {})", last.display(), state.step);
+    assert_eq!(state.step, 10);
 }

@@ -232,7 +232,7 @@ fn training_step_is_deterministic() {
 }
 
 /// Over-fitting one crop: 40 Adam steps (lr 1e-3) on the reference crop
-/// with the seed-23 head must bring the loss down by at least 2x.
+/// with the seed-23 head must bring the loss down by at least 5x.
 #[test]
 fn overfitting_one_crop_lowers_the_loss() {
     use ddlmvs::gpu::CommandList;
@@ -265,8 +265,8 @@ fn overfitting_one_crop_lowers_the_loss() {
         losses.push(read_terms(&g, &graph.terms).unwrap().total);
     }
     let (first, last) = (losses[0], *losses.last().unwrap());
-    println!("loss over 40 steps on one crop: {first:.3} -> {last:.3} (factor {:.2}; required >= 2)", first / last);
+    println!("loss over 40 steps on one crop: {first:.3} -> {last:.3} (factor {:.2}; required >= 5)", first / last);
     println!("every 5th: {:?}", losses.iter().step_by(5).map(|l| format!("{l:.2}")).collect::<Vec<_>>());
     assert!(losses.iter().all(|l| l.is_finite()));
-    assert!(first / last >= 2.0, "the loss fell only from {first} to {last}");
+    assert!(first / last >= 5.0, "the loss fell only from {first} to {last}");
 }

@@ -154,7 +154,12 @@ pub fn train(opts: &TrainOptions, report: &mut dyn FnMut(Event)) -> Result<PathB
         let terms = read_terms(&gpu, &graph.terms)?;
         if let Some(bad) = non_finite_term(&terms) {
             return Err(Error::Invalid(format!(
-                "step {step}: the {bad} term of the loss is not finite ({terms:?}); stopped, the last good checkpoint in {} is kept",
+                "step {step}: the {bad} term of the loss is not finite (total {}, depth {}, smoothness {}, edge {}, bimodal {}); stopped, the last good checkpoint in {} is kept",
+                terms.total,
+                terms.depth,
+                terms.smooth,
+                terms.edge,
+                terms.bimodal,
                 opts.out.display()
             )));
         }
