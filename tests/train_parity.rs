@@ -270,3 +270,44 @@ fn overfitting_one_crop_lowers_the_loss() {
     assert!(losses.iter().all(|l| l.is_finite()));
     assert!(first / last >= 5.0, "the loss fell only from {first} to {last}");
 }
+
+/// `ddlmvs train-step --adam-step` writes the reference's names and shapes,
+/// and one Adam step moves each parameter by about lr in the gradient's direction.
+#[test]
+fn train_step_cli_writes_the_reference_names() {
+    let (Some(refp), Some(wp)) = (fixture(REF), fixture(WEIGHTS)) else { return };
+    let out = std::env::temp_dir().join(format!("ddlmvs_train_step_{}.safetensors", std::process::id()));
+    let st = std::process::Command::new(env!("CARGO_BIN_EXE_ddlmvs"))
+        .args(["train-step", "--weights", wp.to_str().unwrap(), "--inputs", refp.to_str().unwrap(), "--adam-step", "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    println!("{}", String::from_utf8_lossy(&st.stderr));
+    assert!(st.status.success());
+    let got = load_safetensors(&out).unwrap();
+    let r = load_safetensors(&refp).unwrap();
+    let w = load_safetensors(&wp).unwrap();
+    let mut checked = 0;
+    for (name, t) in r.iter().filter(|(n, _)| n.starts_with("train.") && !n.starts_with("train.input.")) {
+        let g = got.get(name).unwrap_or_else(|| panic!("train-step did not write {name}"));
+        assert_eq!(g.shape, t.shape, "{name}: shape");
+        checked += 1;
+    }
+    let (mut adam, mut worst) = (0, 0f32);
+    for e in ddlmvs::train::init::head_tensors() {
+        let after = got.get(&format!("adam1.{}", e.0)).unwrap_or_else(|| panic!("adam1.{} missing", e.0));
+        assert_eq!(after.shape, e.1);
+        adam += 1;
+        if e.2.is_learnable() {
+            let before = &w.get(&e.0).unwrap().data;
+            let grad = &got.get(&format!("train.grad.{}", e.0)).unwrap().data;
+            for ((a, b), g) in after.data.iter().zip(before).zip(grad) {
+                // first Adam step: p - lr * g / (|g| + eps) (bias corrections cancel)
+                let want = b - 1e-3 * g / (g.abs() + 1e-8);
+                worst = worst.max((a - want).abs());
+            }
+        }
+    }
+    println!("{checked} train.* tensors with the reference's shapes, {adam} adam1.* tensors; first step vs p - lr*g/(|g|+eps): max |diff| {worst:.2e} (tolerance 1e-6)");
+    assert!(worst <= 1e-6);
+    let _ = std::fs::remove_file(&out);
+}
