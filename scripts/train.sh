@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# Trains the DDL head from nothing: synthetic training and held-out
+# validation scenes, the backbone cache, training with validation, resuming
+# from the checkpoints in OUT when there are any. Runs unchanged on a machine
+# with a real GPU, only faster. Every stage is idempotent: re-running the
+# script continues where it stopped.
+#   bash scripts/train.sh            (environment variables below change the plan)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/env.sh
+ensure_lavapipe
+cargo build --release --locked
+BIN=./target/release/ddlmvs
+WEIGHTS="${WEIGHTS:-../shared/weights/patchmatchnet/params_000007.ckpt}"
+DATA="${DATA:-data}"
+OUT="${OUT:-runs/ddl}"
+TRAIN_SEEDS="${TRAIN_SEEDS:-$(seq -s ' ' 1 24)}"   # training scenes (seeds below 1000)
+VAL_SEEDS="${VAL_SEEDS:-1000 1001}"                # held out: seeds 1000 and above are never trained on
+SIZE="${SIZE:-640x480}"
+VIEWS="${VIEWS:-8}"
+STEPS="${STEPS:-20000}"
+BATCH="${BATCH:-4}"
+CROP="${CROP:-128x160}"
+SEED="${SEED:-1}"
+
+scene() { # seed folder
+    if [ ! -f "$2/pair.txt" ]; then
+        "$BIN" synth "$2" --seed "$1" --views "$VIEWS" --size "$SIZE" --lighting
+    fi
+}
+train_dirs=(); val_dirs=()
+for s in $TRAIN_SEEDS; do
+    if [ "$s" -ge 1000 ]; then echo "seed $s is in the held-out range (>= 1000)"; exit 2; fi
+    scene "$s" "$DATA/train/s$s"; train_dirs+=("$DATA/train/s$s")
+done
+for s in $VAL_SEEDS; do scene "$s" "$DATA/val/s$s"; val_dirs+=("$DATA/val/s$s"); done
+
+resume=()
+if ls "$OUT"/ckpt_*.safetensors >/dev/null 2>&1; then resume=(--resume "$OUT"); fi
+"$BIN" train "${train_dirs[@]}" --val "${val_dirs[@]}" --weights "$WEIGHTS" --out "$OUT" \
+    --steps "$STEPS" --batch "$BATCH" --crop "$CROP" --seed "$SEED" \
+    --val-every "${VAL_EVERY:-1000}" --checkpoint-every "${CKPT_EVERY:-100}" "${resume[@]}"
+echo "trained weights: $OUT/ddlmvs.safetensors; curve: $OUT/loss_curve.png; validation: $OUT/metrics.jsonl"
