@@ -7,6 +7,7 @@ pub mod cache;
 pub mod checkpoint;
 pub mod data;
 pub mod head;
+pub mod head_cpu;
 pub mod init;
 pub mod loss;
 pub mod plot;
