@@ -73,17 +73,26 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         keep_checkpoints: a.keep_checkpoints.max(1),
         flip: !a.no_flip,
     };
+    use std::io::IsTerminal;
+    // Without a terminal (a log file, a background run) the bar is hidden:
+    // plain lines then, at most one every 30 s.
+    let plain = !std::io::stderr().is_terminal();
+    let mut last_line = std::time::Instant::now() - std::time::Duration::from_secs(60);
     let bar = ProgressBar::new(0);
     bar.set_style(ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} {msg}").unwrap());
     let mut rate = 0.0f64;
+    let opts_steps = opts.steps;
     let path = train(&opts, &mut |e| match e {
         Event::Cache(scene, done, total, cached) => {
             bar.set_length(total as u64);
             bar.set_position(done as u64);
             bar.set_message(format!("backbone {} ({})", scene.display(), if cached { "cached" } else { "computed" }));
+            if plain && done == total {
+                eprintln!("backbone maps of {} ready ({total} views, {})", scene.display(), if cached { "cached" } else { "computed" });
+            }
         }
         Event::Start { from, to, views, params } => {
-            bar.println(format!("training {params} parameters on {views} views, steps {} to {to}", from + 1));
+            bar.suspend(|| eprintln!("training {params} parameters on {views} views, steps {} to {to}", from + 1));
             bar.set_style(ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} eta {eta} {msg}").unwrap());
             bar.set_length(to);
             bar.set_position(from);
@@ -91,12 +100,18 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         Event::Step { step, terms: t, seconds } => {
             rate = if rate == 0.0 { 1.0 / seconds } else { 0.9 * rate + 0.1 / seconds };
             bar.set_position(step);
-            bar.set_message(format!(
+            let msg = format!(
                 "loss {:.4} (depth {:.4} smooth {:.4} edge {:.4} bimodal {:.4}) {rate:.2} steps/s",
                 t.total, t.depth, t.smooth, t.edge, t.bimodal
-            ));
+            );
+            if plain && (last_line.elapsed().as_secs() >= 30 || step == opts_steps) {
+                let left = (opts_steps - step) as f64 / rate.max(1e-9);
+                eprintln!("step {step}/{}: {msg}, {:.0} min left", opts_steps, left / 60.0);
+                last_line = std::time::Instant::now();
+            }
+            bar.set_message(msg);
         }
-        Event::Validation { step, v } => bar.println(format!(
+        Event::Validation { step, v } => bar.suspend(|| eprintln!(
             "step {step}: validation on {} views: DDL head MAE {:.4} (boundary {:.4}, smooth {:.4}, above T {:.2} %), PatchmatchNet MAE {:.4} (boundary {:.4}, smooth {:.4}, above T {:.2} %)",
             v.views,
             v.ddl.mae(),
