@@ -166,41 +166,42 @@ fn load_grid(rb: u32, step: u32, cmax: u32, gx0: u32, gw: u32) -> Blk {
     );
 }
 
-// a/b += sum_i x[i] * g[pixel i] (channels 0-3 / 4-7), in pixel order.
-fn dot8(a: ptr<function, vec4<f32>>, b: ptr<function, vec4<f32>>, x: X8, g: Blk) {
-    *a = *a + x.lo.x * g.p0a + x.lo.y * g.p1a + x.lo.z * g.p2a + x.lo.w * g.p3a
+// s + sum_i x[i] * g[pixel i] (channels 0-3 in lo, 4-7 in hi), in pixel order.
+fn dot8(s: X8, x: X8, g: Blk) -> X8 {
+    let lo = s.lo + x.lo.x * g.p0a + x.lo.y * g.p1a + x.lo.z * g.p2a + x.lo.w * g.p3a
         + x.hi.x * g.p4a + x.hi.y * g.p5a + x.hi.z * g.p6a + x.hi.w * g.p7a;
-    *b = *b + x.lo.x * g.p0b + x.lo.y * g.p1b + x.lo.z * g.p2b + x.lo.w * g.p3b
+    let hi = s.hi + x.lo.x * g.p0b + x.lo.y * g.p1b + x.lo.z * g.p2b + x.lo.w * g.p3b
         + x.hi.x * g.p4b + x.hi.y * g.p5b + x.hi.z * g.p6b + x.hi.w * g.p7b;
+    return X8(lo, hi);
 }
 
 // Slot s (a constant at every call: the switch folds away).
 fn dot_slot(s: u32, a: ptr<function, Slots>, x: X8, g: Blk) {
     switch s {
-        case 0u: { dot8(&(*a).s0a, &(*a).s0b, x, g); }
-        case 1u: { dot8(&(*a).s1a, &(*a).s1b, x, g); }
-        case 2u: { dot8(&(*a).s2a, &(*a).s2b, x, g); }
-        case 3u: { dot8(&(*a).s3a, &(*a).s3b, x, g); }
-        case 4u: { dot8(&(*a).s4a, &(*a).s4b, x, g); }
-        case 5u: { dot8(&(*a).s5a, &(*a).s5b, x, g); }
-        case 6u: { dot8(&(*a).s6a, &(*a).s6b, x, g); }
-        case 7u: { dot8(&(*a).s7a, &(*a).s7b, x, g); }
-        case 8u: { dot8(&(*a).s8a, &(*a).s8b, x, g); }
-        case 9u: { dot8(&(*a).s9a, &(*a).s9b, x, g); }
-        case 10u: { dot8(&(*a).s10a, &(*a).s10b, x, g); }
-        case 11u: { dot8(&(*a).s11a, &(*a).s11b, x, g); }
-        case 12u: { dot8(&(*a).s12a, &(*a).s12b, x, g); }
-        case 13u: { dot8(&(*a).s13a, &(*a).s13b, x, g); }
-        case 14u: { dot8(&(*a).s14a, &(*a).s14b, x, g); }
-        case 15u: { dot8(&(*a).s15a, &(*a).s15b, x, g); }
-        case 16u: { dot8(&(*a).s16a, &(*a).s16b, x, g); }
-        case 17u: { dot8(&(*a).s17a, &(*a).s17b, x, g); }
-        case 18u: { dot8(&(*a).s18a, &(*a).s18b, x, g); }
-        case 19u: { dot8(&(*a).s19a, &(*a).s19b, x, g); }
-        case 20u: { dot8(&(*a).s20a, &(*a).s20b, x, g); }
-        case 21u: { dot8(&(*a).s21a, &(*a).s21b, x, g); }
-        case 22u: { dot8(&(*a).s22a, &(*a).s22b, x, g); }
-        case 23u: { dot8(&(*a).s23a, &(*a).s23b, x, g); }
+        case 0u: { let t = dot8(X8((*a).s0a, (*a).s0b), x, g); (*a).s0a = t.lo; (*a).s0b = t.hi; }
+        case 1u: { let t = dot8(X8((*a).s1a, (*a).s1b), x, g); (*a).s1a = t.lo; (*a).s1b = t.hi; }
+        case 2u: { let t = dot8(X8((*a).s2a, (*a).s2b), x, g); (*a).s2a = t.lo; (*a).s2b = t.hi; }
+        case 3u: { let t = dot8(X8((*a).s3a, (*a).s3b), x, g); (*a).s3a = t.lo; (*a).s3b = t.hi; }
+        case 4u: { let t = dot8(X8((*a).s4a, (*a).s4b), x, g); (*a).s4a = t.lo; (*a).s4b = t.hi; }
+        case 5u: { let t = dot8(X8((*a).s5a, (*a).s5b), x, g); (*a).s5a = t.lo; (*a).s5b = t.hi; }
+        case 6u: { let t = dot8(X8((*a).s6a, (*a).s6b), x, g); (*a).s6a = t.lo; (*a).s6b = t.hi; }
+        case 7u: { let t = dot8(X8((*a).s7a, (*a).s7b), x, g); (*a).s7a = t.lo; (*a).s7b = t.hi; }
+        case 8u: { let t = dot8(X8((*a).s8a, (*a).s8b), x, g); (*a).s8a = t.lo; (*a).s8b = t.hi; }
+        case 9u: { let t = dot8(X8((*a).s9a, (*a).s9b), x, g); (*a).s9a = t.lo; (*a).s9b = t.hi; }
+        case 10u: { let t = dot8(X8((*a).s10a, (*a).s10b), x, g); (*a).s10a = t.lo; (*a).s10b = t.hi; }
+        case 11u: { let t = dot8(X8((*a).s11a, (*a).s11b), x, g); (*a).s11a = t.lo; (*a).s11b = t.hi; }
+        case 12u: { let t = dot8(X8((*a).s12a, (*a).s12b), x, g); (*a).s12a = t.lo; (*a).s12b = t.hi; }
+        case 13u: { let t = dot8(X8((*a).s13a, (*a).s13b), x, g); (*a).s13a = t.lo; (*a).s13b = t.hi; }
+        case 14u: { let t = dot8(X8((*a).s14a, (*a).s14b), x, g); (*a).s14a = t.lo; (*a).s14b = t.hi; }
+        case 15u: { let t = dot8(X8((*a).s15a, (*a).s15b), x, g); (*a).s15a = t.lo; (*a).s15b = t.hi; }
+        case 16u: { let t = dot8(X8((*a).s16a, (*a).s16b), x, g); (*a).s16a = t.lo; (*a).s16b = t.hi; }
+        case 17u: { let t = dot8(X8((*a).s17a, (*a).s17b), x, g); (*a).s17a = t.lo; (*a).s17b = t.hi; }
+        case 18u: { let t = dot8(X8((*a).s18a, (*a).s18b), x, g); (*a).s18a = t.lo; (*a).s18b = t.hi; }
+        case 19u: { let t = dot8(X8((*a).s19a, (*a).s19b), x, g); (*a).s19a = t.lo; (*a).s19b = t.hi; }
+        case 20u: { let t = dot8(X8((*a).s20a, (*a).s20b), x, g); (*a).s20a = t.lo; (*a).s20b = t.hi; }
+        case 21u: { let t = dot8(X8((*a).s21a, (*a).s21b), x, g); (*a).s21a = t.lo; (*a).s21b = t.hi; }
+        case 22u: { let t = dot8(X8((*a).s22a, (*a).s22b), x, g); (*a).s22a = t.lo; (*a).s22b = t.hi; }
+        case 23u: { let t = dot8(X8((*a).s23a, (*a).s23b), x, g); (*a).s23a = t.lo; (*a).s23b = t.hi; }
         default: {}
     }
 }

@@ -244,13 +244,13 @@ fn ttap(kx: u32, a: u32, q: ptr<function, Quads>, r: Win, wi: u32) {
         let wa = wp[wi + 2u * kx];
         let wb = wp[wi + 2u * kx + 1u];
         if (a == 0u && c == 0u) {
-            fma8(&(*q).q00, t, wa, wb);
+            var v = (*q).q00; fma8(&v, t, wa, wb); (*q).q00 = v;
         } else if (a == 0u) {
-            fma8(&(*q).q01, t, wa, wb);
+            var v = (*q).q01; fma8(&v, t, wa, wb); (*q).q01 = v;
         } else if (c == 0u) {
-            fma8(&(*q).q10, t, wa, wb);
+            var v = (*q).q10; fma8(&v, t, wa, wb); (*q).q10 = v;
         } else {
-            fma8(&(*q).q11, t, wa, wb);
+            var v = (*q).q11; fma8(&v, t, wa, wb); (*q).q11 = v;
         }
     }
 }
