@@ -2,7 +2,7 @@
 //! renderer, say): the host renders a synthetic scene on *its* device, hands
 //! the images and cameras to the engine from memory, and gets depth maps back.
 //!
-//! cargo run --release --example embed_device -- ../shared/weights/patchmatchnet/params_000007.ckpt
+//! cargo run --release --example embed_device [-- WEIGHTS]   (default: the bundled PatchmatchNet weights)
 
 use std::sync::Arc;
 
@@ -12,7 +12,7 @@ use ddlmvs::synth::{render_scene, SynthParams};
 use ddlmvs::HostTensor;
 
 fn main() -> ddlmvs::Result<()> {
-    let weights_path = std::env::args().nth(1).unwrap_or_else(|| "../shared/weights/patchmatchnet/params_000007.ckpt".into());
+    let weights_path = std::env::args().nth(1).map(std::path::PathBuf::from);
 
     // The host's own device and queue (WebGPU default limits are enough).
     let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle());
@@ -25,7 +25,7 @@ fn main() -> ddlmvs::Result<()> {
     let gpu: Arc<Gpu> = Gpu::from_device(device, queue, adapter.get_info().name);
     let scene = render_scene(&gpu, &SynthParams { seed: 3, views: 3, width: 160, height: 120, lighting_changes: false })?;
 
-    let weights = ddlmvs::model::Weights::load(std::path::Path::new(&weights_path))?;
+    let weights = ddlmvs::model::Weights::load_or_bundled(weights_path.as_deref())?;
     let engine = Engine::with_gpu(gpu.clone(), &weights, EngineConfig::default())?;
 
     // Images from memory: [3, H, W] floats in [0, 1].

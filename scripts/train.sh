@@ -3,7 +3,8 @@
 # validation scenes, the backbone cache, training with validation, resuming
 # from the checkpoints in OUT when there are any. Runs unchanged on a machine
 # with a real GPU, only faster. Every stage is idempotent: re-running the
-# script continues where it stopped.
+# script continues where it stopped. Needs nothing outside the repository
+# (the backbone is the bundled PatchmatchNet weights).
 #   bash scripts/train.sh            (environment variables below change the plan)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -11,7 +12,8 @@ source scripts/env.sh
 ensure_lavapipe
 cargo build --release --locked
 BIN=./target/release/ddlmvs
-WEIGHTS="${WEIGHTS:-../shared/weights/patchmatchnet/params_000007.ckpt}"
+# WEIGHTS=FILE: another backbone than the bundled PatchmatchNet weights
+weights=(); if [ -n "${WEIGHTS:-}" ]; then weights=(--weights "$WEIGHTS"); fi
 DATA="${DATA:-data}"
 OUT="${OUT:-runs/ddl}"
 TRAIN_SEEDS="${TRAIN_SEEDS:-$(seq -s ' ' 1 24)}"   # training scenes (seeds below 1000)
@@ -37,7 +39,7 @@ for s in $VAL_SEEDS; do scene "$s" "$DATA/val/s$s"; val_dirs+=("$DATA/val/s$s");
 
 resume=()
 if ls "$OUT"/ckpt_*.safetensors >/dev/null 2>&1; then resume=(--resume "$OUT"); fi
-"$BIN" train "${train_dirs[@]}" --val "${val_dirs[@]}" --weights "$WEIGHTS" --out "$OUT" \
+"$BIN" train "${train_dirs[@]}" --val "${val_dirs[@]}" "${weights[@]}" --out "$OUT" \
     --steps "$STEPS" --batch "$BATCH" --crop "$CROP" --seed "$SEED" \
     --val-every "${VAL_EVERY:-1000}" --checkpoint-every "${CKPT_EVERY:-100}" "${resume[@]}"
 echo "trained weights: $OUT/ddlmvs.safetensors; curve: $OUT/loss_curve.png; validation: $OUT/metrics.jsonl"

@@ -32,7 +32,7 @@ fn options(scenes: Vec<PathBuf>, weights: PathBuf, out: PathBuf, steps: u64) -> 
     TrainOptions {
         scenes,
         val: Vec::new(),
-        weights,
+        weights: Some(weights),
         out,
         steps,
         batch: 2,

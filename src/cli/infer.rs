@@ -20,9 +20,10 @@ use crate::model::{HeadKind, Weights};
 pub struct InferArgs {
     /// Scene folder in the MVSNet layout (images/, cams/, pair.txt).
     pub scene: PathBuf,
-    /// Weights: a PatchmatchNet or DDL-MVS `.ckpt` or its safetensors conversion.
+    /// Weights: a PatchmatchNet or DDL-MVS `.ckpt` or its safetensors conversion
+    /// (default: the bundled PatchmatchNet weights, params_000007, compiled into the binary).
     #[arg(long)]
-    pub weights: PathBuf,
+    pub weights: Option<PathBuf>,
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
@@ -107,7 +108,7 @@ pub fn plan_views(scene: &Scene, views: Option<&str>, src_views: usize) -> Resul
 pub fn run(a: &InferArgs) -> Result<()> {
     let scene = Scene::open(&a.scene)?;
     let plan = plan_views(&scene, a.views.as_deref(), a.src_views)?;
-    let weights = Weights::load(&a.weights)?;
+    let weights = Weights::load_or_bundled(a.weights.as_deref())?;
     let mut config = EngineConfig::default().with_seed(a.seed);
     config.head = a.head.as_deref().map(str::parse).transpose()?;
     config.stage3_propagation = match a.stage3_propagation.as_str() {
@@ -117,8 +118,9 @@ pub fn run(a: &InferArgs) -> Result<()> {
     };
     let engine = Engine::new(&weights, config)?;
     eprintln!(
-        "device: {}; head: {}; stage-3 first-iteration propagation: {}",
+        "device: {}; weights: {}; head: {}; stage-3 first-iteration propagation: {}",
         engine.gpu.adapter_name,
+        Weights::source_name(a.weights.as_deref()),
         engine.head().name(),
         if engine.config.network.propagate_stage3_first { "on" } else { "off" }
     );

@@ -16,9 +16,10 @@ use crate::model::Weights;
 pub struct RunArgs {
     /// Scene folder in the MVSNet layout (images/, cams/, pair.txt).
     pub scene: PathBuf,
-    /// Weights: PatchmatchNet `.ckpt` or its safetensors conversion.
+    /// Weights: PatchmatchNet `.ckpt` or its safetensors conversion
+    /// (default: the bundled PatchmatchNet weights, params_000007, compiled into the binary).
     #[arg(long)]
-    pub weights: PathBuf,
+    pub weights: Option<PathBuf>,
     /// Output folder: depth_est/, confidence/, preview/, mask/, fused.ply.
     #[arg(long)]
     pub out: PathBuf,
@@ -29,9 +30,9 @@ pub struct RunArgs {
 pub fn run(a: &RunArgs) -> Result<()> {
     let scene = Scene::open(&a.scene)?;
     let plan = plan_views(&scene, None, 4)?;
-    let weights = Weights::load(&a.weights)?;
+    let weights = Weights::load_or_bundled(a.weights.as_deref())?;
     let engine = Engine::new(&weights, EngineConfig::default())?;
-    eprintln!("device: {}", engine.gpu.adapter_name);
+    eprintln!("device: {}; weights: {}", engine.gpu.adapter_name, Weights::source_name(a.weights.as_deref()));
     eprintln!("{}", run_plan(&engine, &scene, &plan, None, &a.out, false)?);
     let ply = a.out.join("fused.ply");
     let params: FusionParams = a.thresholds.into();

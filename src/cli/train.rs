@@ -13,9 +13,10 @@ pub struct TrainArgs {
     /// Training scenes (MVSNet layout with depth_gt/, e.g. from `ddlmvs synth`).
     #[arg(required = true)]
     pub scenes: Vec<PathBuf>,
-    /// Backbone weights: PatchmatchNet's checkpoint (its refinement front end starts the head).
+    /// Backbone weights: PatchmatchNet's checkpoint, whose refinement front end starts the head
+    /// (default: the bundled PatchmatchNet weights, params_000007, compiled into the binary).
     #[arg(long)]
-    pub weights: PathBuf,
+    pub weights: Option<PathBuf>,
     /// Output folder: checkpoints, cache/, loss.jsonl, loss_curve.png, metrics.jsonl, ddlmvs.safetensors.
     #[arg(long)]
     pub out: PathBuf,

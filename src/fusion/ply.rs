@@ -141,7 +141,7 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<PointCloud> {
         let stride: usize = props.iter().map(|(t, _)| scalar_size(t).unwrap()).sum();
         let size = n
             .checked_mul(stride)
-            .filter(|s| pos + s <= bytes.len())
+            .filter(|&s| s <= bytes.len() - pos)
             .ok_or_else(|| {
                 Error::format(
                     path,

@@ -397,10 +397,12 @@ impl<'a> Machine<'a> {
         }
     }
 
-    fn tuple_items(&self, v: &Value, what: &str) -> PResult<Vec<Value>> {
+    /// The items of a tuple (or list) value, borrowed: callers clone only what they keep,
+    /// so a huge tuple passed again and again costs nothing per use.
+    fn tuple_items(&self, v: &Value, what: &str) -> PResult<&[Value]> {
         match v {
             Value::Obj(i) => match self.arena.get(*i) {
-                Some(Obj::Tuple(t)) | Some(Obj::List(t)) => Ok(t.clone()),
+                Some(Obj::Tuple(t)) | Some(Obj::List(t)) => Ok(t),
                 _ => Err(format!(
                     "{what}: expected a tuple, found a {}",
                     self.kind(v)
@@ -478,6 +480,7 @@ impl<'a> Machine<'a> {
                 t.len()
             ));
         }
+        let t = t.to_vec();
         match &t[0] {
             Value::Str(s) if &**s == "storage" => {}
             _ => return Err("persistent id does not start with 'storage'".into()),
@@ -524,19 +527,21 @@ impl<'a> Machine<'a> {
                 self.kind(&f)
             ));
         };
-        let args = self.tuple_items(&args, "call arguments")?;
+        let all = self.tuple_items(&args, "call arguments")?;
+        let n_args = all.len();
+        // at most 4 arguments are looked at: clone only those
+        let args: Vec<Value> = all.iter().take(4).cloned().collect();
         match g {
             Global::OrderedDict => {
-                if !args.is_empty() {
+                if n_args != 0 {
                     return Err("collections.OrderedDict called with arguments".into());
                 }
                 self.alloc(Obj::Dict(Dict::default()))
             }
             Global::RebuildTensorV2 => {
-                if args.len() < 4 {
+                if n_args < 4 {
                     return Err(format!(
-                        "_rebuild_tensor_v2 needs at least 4 arguments, got {}",
-                        args.len()
+                        "_rebuild_tensor_v2 needs at least 4 arguments, got {n_args}"
                     ));
                 }
                 let storage = match &args[0] {
@@ -830,10 +835,14 @@ fn refused_global(module: &str, name: &str) -> String {
 // ---------------------------------------------------------------------------------------
 // Archive access and tensor materialisation
 
+/// Reads the archive entry `name`, refusing more than `limit` bytes. Entries are stored
+/// (not compressed), so none can hold more than the archive's `archive_len` bytes: the
+/// buffer reserved up front is bounded by that, whatever size the entry's header claims.
 fn read_entry(
     archive: &mut zip::ZipArchive<File>,
     name: &str,
     limit: u64,
+    archive_len: u64,
     path: &Path,
 ) -> Result<Vec<u8>> {
     let mut f = archive
@@ -849,7 +858,7 @@ fn read_entry(
             ),
         ));
     }
-    let mut buf = Vec::with_capacity(declared.min(64 << 20) as usize);
+    let mut buf = Vec::with_capacity(declared.min(archive_len).min(64 << 20) as usize);
     f.by_ref()
         .take(limit + 1)
         .read_to_end(&mut buf)
@@ -1004,6 +1013,7 @@ fn check_tensor(t: &TensorRef, name: &str) -> Result<usize> {
 /// [`normalise_state_dict`] for the `module.` prefix).
 pub fn load_torch_checkpoint(path: &Path) -> Result<StateDict> {
     let file = File::open(path).map_err(|e| Error::io(path, e))?;
+    let len = file.metadata().map_err(|e| Error::io(path, e))?.len();
     let mut archive = zip::ZipArchive::new(file).map_err(|e| {
         Error::format(
             path,
@@ -1030,7 +1040,7 @@ pub fn load_torch_checkpoint(path: &Path) -> Result<StateDict> {
 
     let bo_name = format!("{prefix}byteorder");
     if archive.index_for_name(&bo_name).is_some() {
-        let bo = read_entry(&mut archive, &bo_name, 64, path)?;
+        let bo = read_entry(&mut archive, &bo_name, 64, len, path)?;
         if bo.trim_ascii() != b"little" {
             return Err(Error::format(
                 path,
@@ -1043,7 +1053,7 @@ pub fn load_torch_checkpoint(path: &Path) -> Result<StateDict> {
         }
     }
 
-    let code = read_entry(&mut archive, &pkl_name, MAX_PICKLE_BYTES, path)?;
+    let code = read_entry(&mut archive, &pkl_name, MAX_PICKLE_BYTES, len, path)?;
     let mut m = Machine::new(&code);
     let top = m
         .run()
@@ -1147,7 +1157,7 @@ pub fn load_torch_checkpoint(path: &Path) -> Result<StateDict> {
             None => {
                 let entry = format!("{prefix}data/{}", st.key);
                 let want = (st.numel * st.dtype.size()) as u64;
-                let bytes = read_entry(&mut archive, &entry, want, path)?;
+                let bytes = read_entry(&mut archive, &entry, want, len, path)?;
                 if bytes.len() as u64 != want {
                     return Err(fail(format!(
                         "storage `{entry}` has {} bytes, but {} {} elements need {want}",
@@ -1180,6 +1190,15 @@ pub fn load_torch_checkpoint(path: &Path) -> Result<StateDict> {
         if total > MAX_TOTAL_VALUES {
             return Err(fail(format!(
                 "checkpoint holds more than {MAX_TOTAL_VALUES} values"
+            )));
+        }
+        // Each value is stored in the file (in 2 bytes at least) unless views overlap or
+        // share a storage: allow one value per byte of the file (a few views of one
+        // storage, tied weights) and no more, so a few bytes cannot make gigabytes.
+        if total as u64 > len {
+            return Err(fail(format!(
+                "tensor `{name}`: the tensors so far have {total} values, more than a {len}-byte file can hold \
+                 (views overlapping their storage?)"
             )));
         }
         let values = gather(data, t, numel);

@@ -13,13 +13,45 @@ pub struct Weights {
     pub tensors: BTreeMap<String, HostTensor>,
 }
 
+/// PatchmatchNet's published checkpoint (`params_000007.ckpt`, MIT licence) converted to
+/// safetensors by `ddlmvs convert`: `assets/weights/patchmatchnet.safetensors`, compiled into
+/// the library (see `assets/weights/README.md`).
+pub const BUNDLED_PATCHMATCHNET: &[u8] =
+    include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/assets/weights/patchmatchnet.safetensors"));
+
+/// The name the bundled weights go by in messages and run records.
+pub const BUNDLED_PATCHMATCHNET_NAME: &str = "bundled PatchmatchNet weights (params_000007)";
+
 impl Weights {
+    /// The bundled PatchmatchNet weights ([`BUNDLED_PATCHMATCHNET`]), the default of every
+    /// command that takes `--weights`.
+    pub fn bundled_patchmatchnet() -> Result<Weights> {
+        let name = std::path::Path::new("<bundled>/patchmatchnet.safetensors");
+        let (sd, _) = crate::io::safetensors_io::parse_safetensors(BUNDLED_PATCHMATCHNET, name)?;
+        Ok(Self::from_pairs(sd.into_vec()))
+    }
+
+    /// [`Weights::load`] of `path`, or the bundled PatchmatchNet weights when there is none.
+    pub fn load_or_bundled(path: Option<&std::path::Path>) -> Result<Weights> {
+        match path {
+            Some(p) => Self::load(p),
+            None => Self::bundled_patchmatchnet(),
+        }
+    }
+
+    /// How [`Weights::load_or_bundled`] names its source: the path, or the bundled weights.
+    pub fn source_name(path: Option<&std::path::Path>) -> String {
+        path.map(|p| p.display().to_string()).unwrap_or_else(|| BUNDLED_PATCHMATCHNET_NAME.to_string())
+    }
+
     /// Reads a PyTorch checkpoint (`.ckpt`, zip) or safetensors file, chosen by
     /// content, and normalises the names.
     pub fn load(path: &std::path::Path) -> Result<Weights> {
         Ok(Self::from_pairs(crate::io::safetensors_io::load_weights(path)?.into_vec()))
     }
 
+    /// Weights from (name, tensor) pairs: `module.` prefixes stripped,
+    /// `num_batches_tracked` counters dropped.
     pub fn from_pairs(pairs: impl IntoIterator<Item = (String, HostTensor)>) -> Self {
         let tensors = pairs
             .into_iter()
@@ -29,6 +61,7 @@ impl Weights {
         Weights { tensors }
     }
 
+    /// Whether a tensor `name` is present.
     pub fn contains(&self, name: &str) -> bool {
         self.tensors.contains_key(name)
     }

@@ -29,8 +29,9 @@ use crate::train::validate::{validate, Validation};
 pub struct TrainOptions {
     pub scenes: Vec<PathBuf>,
     pub val: Vec<PathBuf>,
-    /// Backbone weights (PatchmatchNet's checkpoint, or a DDL-MVS file to continue from).
-    pub weights: PathBuf,
+    /// Backbone weights (PatchmatchNet's checkpoint, or a DDL-MVS file to continue from);
+    /// `None`: the bundled PatchmatchNet weights.
+    pub weights: Option<PathBuf>,
     pub out: PathBuf,
     pub steps: u64,
     pub batch: usize,
@@ -67,7 +68,7 @@ pub fn train(opts: &TrainOptions, report: &mut dyn FnMut(Event)) -> Result<PathB
     check_options(opts)?;
     std::fs::create_dir_all(&opts.out).map_err(|e| Error::io(&opts.out, e))?;
     let gpu = Gpu::new()?;
-    let backbone = Weights::load(&opts.weights)?;
+    let backbone = Weights::load_or_bundled(opts.weights.as_deref())?;
     let engine = Engine::with_gpu(
         gpu.clone(),
         &backbone,
@@ -282,7 +283,7 @@ fn config_text(o: &TrainOptions) -> String {
         "{{\"scenes\":[{}],\"val\":[{}],\"weights\":\"{}\",\"steps\":{},\"batch\":{},\"crop\":[{},{}],\"lr\":{},\"seed\":{},\"src_views\":{},\"flip\":{},\"depth_units\":\"scaled to a 500-unit range\"}}",
         list(&o.scenes),
         list(&o.val),
-        o.weights.display().to_string().replace('"', "\\\""),
+        Weights::source_name(o.weights.as_deref()).replace('\\', "\\\\").replace('"', "\\\""),
         o.steps,
         o.batch,
         o.crop.0,
