@@ -60,6 +60,9 @@ fn bundled_weights_equal_the_checkpoint_bit_for_bit() {
     assert_eq!(Weights::source_name(None), BUNDLED_PATCHMATCHNET_NAME);
 }
 
+/// `ddlmvs convert` on the checkpoint gives the bundled file again: the same tensors in
+/// the same order, bit for bit, and the same metadata. (Not always the same bytes: the
+/// safetensors crate writes the metadata entries from a hash map, in any order.)
 #[test]
 fn converting_the_checkpoint_again_gives_the_bundled_file() {
     let Some(ck) = fixture(CKPT) else { return };
@@ -69,8 +72,17 @@ fn converting_the_checkpoint_again_gives_the_bundled_file() {
     println!("{}", text.trim());
     assert!(ok, "convert failed: {text}");
     let bytes = std::fs::read(&out).unwrap();
-    assert!(bytes == BUNDLED_PATCHMATCHNET, "re-converted file ({} bytes) differs from the bundled one ({} bytes)", bytes.len(), BUNDLED_PATCHMATCHNET.len());
-    println!("re-conversion is byte-identical ({} bytes)", bytes.len());
+    let (again, meta_again) = parse_safetensors(&bytes, &out).unwrap();
+    let (bundled, meta) = parse_safetensors(BUNDLED_PATCHMATCHNET, Path::new("bundled")).unwrap();
+    assert_eq!(bytes.len(), BUNDLED_PATCHMATCHNET.len(), "file size");
+    assert_eq!(meta_again, meta, "metadata");
+    let bits = |sd: &ddlmvs::io::checkpoint::StateDict| -> Vec<(String, Vec<usize>, Vec<u32>)> {
+        sd.iter().map(|(n, t)| (n.to_string(), t.shape.clone(), t.data.iter().map(|v| v.to_bits()).collect())).collect()
+    };
+    assert!(bits(&again) == bits(&bundled), "re-converted tensors differ from the bundled ones");
+    let data_start = |b: &[u8]| 8 + u64::from_le_bytes(b[..8].try_into().unwrap()) as usize;
+    assert!(bytes[data_start(&bytes)..] == BUNDLED_PATCHMATCHNET[data_start(BUNDLED_PATCHMATCHNET)..], "tensor data bytes differ");
+    println!("re-conversion: {} bytes, {} tensors, data bytes and metadata identical to the bundled file", bytes.len(), again.len());
     let _ = std::fs::remove_dir_all(&dir);
 }
 

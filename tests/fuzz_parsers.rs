@@ -642,15 +642,58 @@ fn train_corpus(dir: &Path) -> Vec<u8> {
     let mut v = StateDict::new();
     v.insert("conv.weight", HostTensor::new(vec![2, 1, 1, 2], vec![0.01; 4]));
     let state = TrainState { step: 42, params, adam_m: m, adam_v: v, rng: TrainRng::new(9), config: "{\"lr\":0.001}".into() };
-    let p = dir.join("seed_train.safetensors");
-    save_checkpoint(&p, &state).unwrap();
-    std::fs::read(&p).unwrap()
+    saved_canonically(dir, &state)
 }
 
 fn real_train_checkpoint(dir: &Path) -> Vec<u8> {
-    let p = dir.join("seed_fresh.safetensors");
-    save_checkpoint(&p, &TrainState::fresh(3, "{}")).unwrap();
-    std::fs::read(&p).unwrap()
+    saved_canonically(dir, &TrainState::fresh(3, "{}"))
+}
+
+/// `save_checkpoint`'s file with its metadata entries in sorted order. The safetensors
+/// crate writes metadata from a hash map, in a different order in every process; the
+/// corpus must be the same bytes in every run for a case seed to name one input.
+fn saved_canonically(dir: &Path, state: &TrainState) -> Vec<u8> {
+    let p = dir.join("seed_train.safetensors");
+    save_checkpoint(&p, state).unwrap();
+    let (sd, meta) = ddlmvs::io::safetensors_io::parse_safetensors(&std::fs::read(&p).unwrap(), &p).unwrap();
+    canonical_safetensors(&sd, &meta)
+}
+
+/// A JSON string as serde_json writes it.
+fn json_string(s: &str) -> String {
+    let mut o = String::from("\"");
+    for c in s.chars() {
+        match c {
+            '"' => o.push_str("\\\""),
+            '\\' => o.push_str("\\\\"),
+            '\n' => o.push_str("\\n"),
+            '\r' => o.push_str("\\r"),
+            '\t' => o.push_str("\\t"),
+            c if (c as u32) < 0x20 => o.push_str(&format!("\\u{:04x}", c as u32)),
+            c => o.push(c),
+        }
+    }
+    o.push('"');
+    o
+}
+
+/// float32 safetensors bytes with the metadata in sorted order and the tensors in `sd`'s.
+fn canonical_safetensors(sd: &StateDict, meta: &BTreeMap<String, String>) -> Vec<u8> {
+    let meta_json: Vec<String> = meta.iter().map(|(k, v)| format!("{}:{}", json_string(k), json_string(v))).collect();
+    let mut entries = vec![format!("\"__metadata__\":{{{}}}", meta_json.join(","))];
+    let mut data = Vec::new();
+    for (name, t) in sd.iter() {
+        let start = data.len();
+        data.extend(t.data.iter().flat_map(|v| v.to_le_bytes()));
+        let shape: Vec<String> = t.shape.iter().map(usize::to_string).collect();
+        entries.push(format!("{}:{{\"dtype\":\"F32\",\"shape\":[{}],\"data_offsets\":[{start},{}]}}", json_string(name), shape.join(","), data.len()));
+    }
+    let mut header = format!("{{{}}}", entries.join(",")).into_bytes();
+    header.resize(header.len().next_multiple_of(8), b' ');
+    let mut out = (header.len() as u64).to_le_bytes().to_vec();
+    out.extend(header);
+    out.extend(data);
+    out
 }
 
 // ---------------------------------------------------------------------------------------
