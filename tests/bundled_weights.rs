@@ -125,12 +125,8 @@ fn infer_runs_without_weights() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Ignored for now: on HEAD (9a8b1b8) every training run on lavapipe stops in naga's
-/// SPIR-V writer ("Expression [44] is not cached!") while compiling a training kernel,
-/// with or without `--weights` (`tests/train_loop.rs` fails the same way). Run it with
-/// `--ignored` once that is fixed.
+/// `train` without `--weights` trains on the bundled backbone and records it.
 #[test]
-#[ignore = "pre-existing naga SPIR-V panic in a training kernel (see the doc comment)"]
 fn train_runs_without_weights() {
     let dir = tmp_dir("train");
     let scene = synth_scene(&dir);
