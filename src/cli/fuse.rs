@@ -1,5 +1,7 @@
 //! `ddlmvs fuse`: depth maps of a scene into one coloured point cloud (SPEC 6),
-//! plus the kept-pixel mask of each view as `<mask dir>/{id:08}_final.png`.
+//! plus the kept-pixel mask of each view as `<mask dir>/{name}_final.png` (`{name}`:
+//! `{id:08}` for an MVSNet scene, the image's stem for a COLMAP workspace); with
+//! `--normals`, a unit normal per point in the PLY.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -8,17 +10,18 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::error::{Error, Result};
 use crate::fusion::load::DepthDir;
-use crate::fusion::ply::write_ply;
+use crate::fusion::ply::write_ply_normals;
 use crate::fusion::{DepthView, Fuser, FusionParams, PointCloud};
 use crate::gpu::Gpu;
+use crate::io::colmap::dense::normals_from_depth;
 use crate::io::image::write_gray_png_atomic;
 use crate::io::scene::Scene;
 
 #[derive(clap::Args, Debug)]
 pub struct FuseArgs {
-    /// Scene folder in the MVSNet layout (images/, cams/, pair.txt).
+    /// Scene folder: the MVSNet layout (images/, cams/, pair.txt) or a COLMAP workspace (images/, sparse/).
     pub scene: PathBuf,
-    /// Folder with depth_est/{id:08}.pfm and confidence/{id:08}.pfm (what `infer` writes).
+    /// Folder with depth_est/{name}.pfm and confidence/{name}.pfm (what `infer` writes).
     #[arg(long)]
     pub depths: PathBuf,
     /// Output point cloud (binary little-endian PLY).
@@ -32,6 +35,10 @@ pub struct FuseArgs {
     /// Fuse non-finite depth / confidence values as invalid pixels (reported) instead of refusing the file.
     #[arg(long)]
     pub nonfinite_as_invalid: bool,
+    /// Also write a unit normal per point (`nx ny nz`): the normal of the reference depth map
+    /// at the point's pixel, in world coordinates, facing the reference camera.
+    #[arg(long)]
+    pub normals: bool,
 }
 
 #[derive(clap::Args, Debug, Clone, Copy)]
@@ -106,6 +113,32 @@ pub fn fuse_scene(
     nonfinite_as_invalid: bool,
     progress: bool,
 ) -> Result<(PointCloud, FuseSummary)> {
+    let (cloud, _, summary) = fuse_scene_normals(fuser, scene, depths, mask_dir, nonfinite_as_invalid, progress, false)?;
+    Ok((cloud, summary))
+}
+
+/// World-space normals of the kept pixels of a view (row-major, as its points are):
+/// [`normals_from_depth`] of the reference depth map, rotated by `Rᵀ`.
+pub fn kept_normals(reference: &DepthView, mask: &[u8]) -> Vec<[f32; 3]> {
+    let n = normals_from_depth(&reference.depth, reference.width, reference.height, &reference.camera.intrinsic);
+    let e = reference.camera.extrinsic;
+    n.iter()
+        .zip(mask)
+        .filter(|(_, m)| **m != 0)
+        .map(|(c, _)| [0, 1, 2].map(|j| e[0][j] * c[0] + e[1][j] * c[1] + e[2][j] * c[2]))
+        .collect()
+}
+
+/// [`fuse_scene`], also returning one normal per point when `normals` ([`kept_normals`]).
+pub fn fuse_scene_normals(
+    fuser: &Fuser,
+    scene: &Scene,
+    depths: &Path,
+    mask_dir: Option<&Path>,
+    nonfinite_as_invalid: bool,
+    progress: bool,
+    normals: bool,
+) -> Result<(PointCloud, Option<Vec<[f32; 3]>>, FuseSummary)> {
     if let Some(m) = mask_dir {
         std::fs::create_dir_all(m).map_err(|e| Error::io(m, e))?;
     }
@@ -129,6 +162,7 @@ pub fn fuse_scene(
     );
     let t0 = Instant::now();
     let mut cloud = PointCloud::default();
+    let mut all_normals: Option<Vec<[f32; 3]>> = normals.then(Vec::new);
     for (r, srcs) in todo {
         bar.set_message(format!("view {r}"));
         let reference = dir.reference(*r)?;
@@ -139,9 +173,13 @@ pub fn fuse_scene(
         let refs: Vec<&DepthView> = sources.iter().map(|v| &**v).collect();
         let mut vc = fuser.fuse_view(&reference, &refs)?;
         summary.nonfinite_values += vc.nonfinite_depth + vc.nonfinite_confidence;
+        if let Some(all) = all_normals.as_mut() {
+            all.extend(kept_normals(&reference, &vc.mask));
+        }
         if let Some(m) = mask_dir {
+            let name = scene.view(*r).map(|v| v.name.clone()).unwrap_or_else(|| format!("{r:08}"));
             write_gray_png_atomic(
-                &m.join(format!("{r:08}_final.png")),
+                &m.join(format!("{name}_final.png")),
                 vc.width,
                 vc.height,
                 &vc.mask,
@@ -154,7 +192,12 @@ pub fn fuse_scene(
     bar.finish_and_clear();
     summary.points = cloud.len();
     summary.seconds = t0.elapsed().as_secs_f64();
-    Ok((cloud, summary))
+    if let Some(n) = &all_normals
+        && n.len() != cloud.len()
+    {
+        return Err(Error::Invalid(format!("fusion kept {} points but {} mask pixels", cloud.len(), n.len())));
+    }
+    Ok((cloud, all_normals, summary))
 }
 
 /// The mask folder used when none is given: `mask/` next to the PLY.
@@ -165,7 +208,8 @@ pub fn default_mask_dir(ply: &Path) -> PathBuf {
         .join("mask")
 }
 
-/// Fuses and writes the PLY; returns the summary.
+/// Fuses and writes the PLY (with normals when `normals`); returns the summary.
+#[allow(clippy::too_many_arguments)]
 pub fn fuse_to_file(
     gpu: std::sync::Arc<Gpu>,
     scene: &Scene,
@@ -174,27 +218,29 @@ pub fn fuse_to_file(
     params: FusionParams,
     mask_dir: Option<&Path>,
     nonfinite_as_invalid: bool,
+    normals: bool,
 ) -> Result<FuseSummary> {
     let fuser = Fuser::new(gpu, params)?;
     let masks = mask_dir
         .map(Path::to_path_buf)
         .unwrap_or_else(|| default_mask_dir(out));
-    let (cloud, mut summary) = fuse_scene(
+    let (cloud, point_normals, mut summary) = fuse_scene_normals(
         &fuser,
         scene,
         depths,
         Some(&masks),
         nonfinite_as_invalid,
         true,
+        normals,
     )?;
     let t = Instant::now();
-    write_ply(out, &cloud)?;
+    write_ply_normals(out, &cloud, point_normals.as_deref())?;
     summary.seconds += t.elapsed().as_secs_f64();
     Ok(summary)
 }
 
 pub fn run(a: &FuseArgs) -> Result<()> {
-    let scene = Scene::open(&a.scene)?;
+    let scene = super::infer::open_scene(&a.scene)?;
     let gpu = Gpu::new()?;
     eprintln!("device: {}", gpu.adapter_name);
     let s = fuse_to_file(
@@ -205,6 +251,7 @@ pub fn run(a: &FuseArgs) -> Result<()> {
         a.thresholds.into(),
         a.mask_dir.as_deref(),
         a.nonfinite_as_invalid,
+        a.normals,
     )?;
     eprintln!("{s}; wrote {}", a.out.display());
     Ok(())

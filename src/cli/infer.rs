@@ -18,7 +18,8 @@ use crate::model::{HeadKind, Weights};
 
 #[derive(clap::Args, Debug)]
 pub struct InferArgs {
-    /// Scene folder in the MVSNet layout (images/, cams/, pair.txt).
+    /// Scene folder: the MVSNet layout (images/, cams/, pair.txt) or a COLMAP workspace
+    /// (images/ and sparse/ or sparse/0/ with cameras, images, points3D as .bin or .txt).
     pub scene: PathBuf,
     /// Weights: a PatchmatchNet or DDL-MVS `.ckpt` or its safetensors conversion.
     #[arg(long)]
@@ -26,7 +27,8 @@ pub struct InferArgs {
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
-    /// Reference views, e.g. `0,3-5` (default: every view with sources in pair.txt).
+    /// Reference views, e.g. `0,3-5` (default: every view with sources in pair.txt; for a
+    /// COLMAP workspace the ids are COLMAP image ids).
     #[arg(long)]
     pub views: Option<String>,
     /// Source views per reference view (best first from pair.txt).
@@ -49,6 +51,16 @@ pub struct InferArgs {
     /// Also write every intermediate tensor to DIR/tensors/{id}.safetensors.
     #[arg(long)]
     pub dump: bool,
+    /// Output layout: `mvsnet` (depth_est/, confidence/, previews) or `colmap`: the same, and
+    /// DIR also becomes a COLMAP dense workspace (images/, sparse/, stereo/depth_maps/,
+    /// stereo/normal_maps/, stereo/fusion.cfg, stereo/patch-match.cfg) that `colmap
+    /// stereo_fusion` reads.
+    #[arg(long, default_value = "mvsnet", value_parser = ["mvsnet", "colmap"])]
+    pub format: String,
+    /// With `--format colmap`: pixels with confidence at or below this are invalid (0) in the
+    /// `.geometric.bin` depth and normal maps (the `.photometric.bin` ones keep every pixel).
+    #[arg(long, default_value_t = 0.5)]
+    pub colmap_confidence: f32,
 }
 
 /// Parses `0,3-5` into [0, 3, 4, 5].
@@ -85,7 +97,7 @@ pub fn plan_views(scene: &Scene, views: Option<&str>, src_views: usize) -> Resul
         }
         if srcs.is_empty() {
             if wanted.is_some() {
-                return Err(Error::Invalid(format!("view {r} has no source views in pair.txt")));
+                return Err(Error::Invalid(format!("view {r} has no source views in {}", scene.pairs_file().display())));
             }
             continue;
         }
@@ -94,7 +106,7 @@ pub fn plan_views(scene: &Scene, views: Option<&str>, src_views: usize) -> Resul
     if let Some(w) = &wanted {
         for id in w {
             if !plan.iter().any(|(r, _)| r == id) {
-                return Err(Error::Invalid(format!("view {id} is not a reference view in {}", scene.root.join("pair.txt").display())));
+                return Err(Error::Invalid(format!("view {id} is not a reference view in {}", scene.pairs_file().display())));
             }
         }
     }
@@ -104,8 +116,20 @@ pub fn plan_views(scene: &Scene, views: Option<&str>, src_views: usize) -> Resul
     Ok(plan)
 }
 
+/// Opens a scene (either layout) and prints its notes (e.g. images COLMAP did not register).
+pub fn open_scene(root: &Path) -> Result<Scene> {
+    let scene = Scene::open(root)?;
+    for n in &scene.notes {
+        eprintln!("note: {n}");
+    }
+    Ok(scene)
+}
+
 pub fn run(a: &InferArgs) -> Result<()> {
-    let scene = Scene::open(&a.scene)?;
+    if !a.colmap_confidence.is_finite() {
+        return Err(Error::Invalid(format!("--colmap-confidence must be a finite number, got {}", a.colmap_confidence)));
+    }
+    let scene = open_scene(&a.scene)?;
     let plan = plan_views(&scene, a.views.as_deref(), a.src_views)?;
     let weights = Weights::load(&a.weights)?;
     let mut config = EngineConfig::default().with_seed(a.seed);
@@ -124,6 +148,10 @@ pub fn run(a: &InferArgs) -> Result<()> {
     );
     let summary = run_plan(&engine, &scene, &plan, a.max_dim, &a.out, a.dump)?;
     eprintln!("{summary}");
+    if a.format == "colmap" {
+        let dense = crate::io::colmap::dense::write_dense_workspace(&scene, &plan, &a.out, &a.out, a.colmap_confidence)?;
+        eprintln!("{dense}");
+    }
     Ok(())
 }
 
@@ -191,7 +219,7 @@ pub fn run_plan(engine: &Engine, scene: &Scene, plan: &[(u32, Vec<u32>)], max_di
         let res = engine.infer_view(reference, &sources, dump)?;
         peak = peak.max(res.peak_gpu_bytes);
         let (h, w) = (res.depth.shape[0], res.depth.shape[1]);
-        let name = format!("{r:08}");
+        let name = scene.view(*r).map(|v| v.name.clone()).unwrap_or_else(|| format!("{r:08}"));
         write_pfm(&out.join("depth_est").join(format!("{name}.pfm")), w, h, &res.depth.data)?;
         write_pfm(&out.join("confidence").join(format!("{name}.pfm")), w, h, &res.confidence.data)?;
         let cam = &reference.view.camera;

@@ -4,6 +4,7 @@ pub mod convert;
 pub mod devices;
 pub mod eval;
 pub mod fuse;
+pub mod import_colmap;
 pub mod infer;
 pub mod run;
 pub mod synth;
@@ -31,6 +32,8 @@ pub enum Command {
     Devices(devices::DevicesArgs),
     /// Fuse depth maps into a coloured point cloud (PLY) and per-view masks.
     Fuse(fuse::FuseArgs),
+    /// Write a COLMAP workspace (images/, sparse/) in the MVSNet layout (images/, cams/, pair.txt).
+    ImportColmap(import_colmap::ImportColmapArgs),
     /// `infer` on every view, then `fuse` into OUT/fused.ply.
     Run(run::RunArgs),
     /// Render a procedural multi-view scene with exact depth ground truth (MVSNet layout).
@@ -49,6 +52,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Convert(a) => convert::run(&a),
         Command::Devices(a) => devices::run(&a),
         Command::Fuse(a) => fuse::run(&a),
+        Command::ImportColmap(a) => import_colmap::run(&a),
         Command::Run(a) => run::run(&a),
         Command::Synth(a) => synth::run(&a),
         Command::Eval(a) => eval::run(&a),

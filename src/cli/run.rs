@@ -6,15 +6,14 @@ use std::path::PathBuf;
 use crate::engine::{Engine, EngineConfig};
 use crate::error::Result;
 use crate::fusion::FusionParams;
-use crate::io::scene::Scene;
 
 use super::fuse::{FuseThresholds, fuse_to_file};
-use super::infer::{plan_views, run_plan};
+use super::infer::{open_scene, plan_views, run_plan};
 use crate::model::Weights;
 
 #[derive(clap::Args, Debug)]
 pub struct RunArgs {
-    /// Scene folder in the MVSNet layout (images/, cams/, pair.txt).
+    /// Scene folder: the MVSNet layout (images/, cams/, pair.txt) or a COLMAP workspace (images/, sparse/).
     pub scene: PathBuf,
     /// Weights: PatchmatchNet `.ckpt` or its safetensors conversion.
     #[arg(long)]
@@ -27,7 +26,7 @@ pub struct RunArgs {
 }
 
 pub fn run(a: &RunArgs) -> Result<()> {
-    let scene = Scene::open(&a.scene)?;
+    let scene = open_scene(&a.scene)?;
     let plan = plan_views(&scene, None, 4)?;
     let weights = Weights::load(&a.weights)?;
     let engine = Engine::new(&weights, EngineConfig::default())?;
@@ -42,6 +41,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
         &ply,
         params,
         None,
+        false,
         false,
     )?;
     eprintln!("{s}; wrote {}", ply.display());

@@ -1,9 +1,12 @@
-//! Depth maps on disk in PatchmatchNet's layout, next to an MVSNet-layout scene:
+//! Depth maps on disk in PatchmatchNet's layout, next to a scene:
 //!
 //! ```text
-//! DIR/depth_est/{id:08}.pfm    depth
-//! DIR/confidence/{id:08}.pfm   photometric confidence (reference views only)
+//! DIR/depth_est/{name}.pfm    depth
+//! DIR/confidence/{name}.pfm   photometric confidence (reference views only)
 //! ```
+//!
+//! `{name}` is the view's output name ([`crate::io::scene::ViewEntry::name`]): `{id:08}`
+//! for an MVSNet scene, the image's file stem for a COLMAP workspace.
 //!
 //! Each depth map must have its image's size, or the size PatchmatchNet's loader
 //! (`infer --max-dim N`, SPEC 1.3 step 1) gives that image for `N = max(width,
@@ -47,11 +50,15 @@ impl<'a> DepthDir<'a> {
         }
     }
 
+    /// The view's output name (`{id:08}` for a view the scene does not hold).
+    fn name(&self, id: u32) -> String {
+        self.scene.view(id).map(|v| v.name.clone()).unwrap_or_else(|| format!("{id:08}"))
+    }
     pub fn depth_path(&self, id: u32) -> PathBuf {
-        self.root.join("depth_est").join(format!("{id:08}.pfm"))
+        self.root.join("depth_est").join(format!("{}.pfm", self.name(id)))
     }
     pub fn confidence_path(&self, id: u32) -> PathBuf {
-        self.root.join("confidence").join(format!("{id:08}.pfm"))
+        self.root.join("confidence").join(format!("{}.pfm", self.name(id)))
     }
 
     fn read_map(&self, path: &Path, id: u32, what: &str) -> Result<(usize, usize, Vec<f32>)> {
@@ -61,7 +68,7 @@ impl<'a> DepthDir<'a> {
                 None,
                 format!(
                     "{what} map of view {id} is missing ({} lists the view)",
-                    self.scene.root.join("pair.txt").display()
+                    self.scene.pairs_file().display()
                 ),
             ));
         }

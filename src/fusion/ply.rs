@@ -1,5 +1,6 @@
-//! Binary little-endian PLY: one `vertex` element with `x y z` (float) and
-//! `red green blue` (uchar), the layout plyfile, Open3D and MeshLab read. The
+//! Binary little-endian PLY: one `vertex` element with `x y z` (float), optionally
+//! `nx ny nz` (float, unit normals; COLMAP's order), and `red green blue` (uchar), the
+//! layout plyfile, Open3D and MeshLab read. The
 //! writer streams to `<path>.tmp` and renames, so readers never see half a file.
 //! The reader takes any binary little-endian or ASCII-free PLY whose vertex
 //! element has scalar properties including `x y z` (and optionally colours).
@@ -13,15 +14,26 @@ use crate::io::atomic::temp_path_for;
 
 /// The header the writer emits for `n` vertices.
 pub fn header(n: usize) -> String {
+    header_with(n, false)
+}
+
+/// The header for `n` vertices, with `nx ny nz` after `x y z` when `normals`.
+pub fn header_with(n: usize, normals: bool) -> String {
+    let nrm = if normals { "property float nx\nproperty float ny\nproperty float nz\n" } else { "" };
     format!(
         "ply\nformat binary_little_endian 1.0\nelement vertex {n}\n\
-         property float x\nproperty float y\nproperty float z\n\
+         property float x\nproperty float y\nproperty float z\n{nrm}\
          property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
     )
 }
 
 /// Writes `cloud` atomically.
 pub fn write_ply(path: &Path, cloud: &PointCloud) -> Result<()> {
+    write_ply_normals(path, cloud, None)
+}
+
+/// Writes `cloud` atomically, with one normal per point when `normals` is given.
+pub fn write_ply_normals(path: &Path, cloud: &PointCloud, normals: Option<&[[f32; 3]]>) -> Result<()> {
     if cloud.points.len() != cloud.colors.len() {
         return Err(Error::Invalid(format!(
             "{}: {} points but {} colours",
@@ -30,18 +42,25 @@ pub fn write_ply(path: &Path, cloud: &PointCloud) -> Result<()> {
             cloud.colors.len()
         )));
     }
+    if let Some(n) = normals
+        && n.len() != cloud.points.len()
+    {
+        return Err(Error::Invalid(format!("{}: {} points but {} normals", path.display(), cloud.points.len(), n.len())));
+    }
     let tmp = temp_path_for(path);
     let res = (|| -> Result<()> {
         let f = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
         let mut w = BufWriter::with_capacity(1 << 20, f);
         let io = |e| Error::io(&tmp, e);
-        w.write_all(header(cloud.len()).as_bytes()).map_err(io)?;
-        let mut rec = [0u8; 15];
-        for (p, c) in cloud.points.iter().zip(&cloud.colors) {
-            for i in 0..3 {
-                rec[4 * i..4 * i + 4].copy_from_slice(&p[i].to_le_bytes());
+        w.write_all(header_with(cloud.len(), normals.is_some()).as_bytes()).map_err(io)?;
+        let mut rec = Vec::with_capacity(27);
+        for (i, (p, c)) in cloud.points.iter().zip(&cloud.colors).enumerate() {
+            rec.clear();
+            let floats = p.iter().chain(normals.map(|n| &n[i][..]).unwrap_or(&[]));
+            for v in floats {
+                rec.extend(v.to_le_bytes());
             }
-            rec[12..15].copy_from_slice(c);
+            rec.extend(c);
             w.write_all(&rec).map_err(io)?;
         }
         let f = w
@@ -90,6 +109,17 @@ pub fn read_ply(path: &Path) -> Result<PointCloud> {
 }
 
 pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<PointCloud> {
+    Ok(parse_ply_normals(bytes, path)?.0)
+}
+
+/// Reads a PLY file and its normals (`nx ny nz`), if it has them.
+pub fn read_ply_normals(path: &Path) -> Result<(PointCloud, Option<Vec<[f32; 3]>>)> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    parse_ply_normals(&bytes, path)
+}
+
+/// [`parse_ply`], also returning the normals when the vertex element has `nx ny nz`.
+pub fn parse_ply_normals(bytes: &[u8], path: &Path) -> Result<(PointCloud, Option<Vec<[f32; 3]>>)> {
     let bad = |line: usize, m: String| Error::format(path, Some(line), m);
     let end = bytes
         .windows(11)
@@ -166,10 +196,15 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<PointCloud> {
             return Err(Error::format(path, None, "vertex element has no x, y, z"));
         };
         let cols = [get("red"), get("green"), get("blue")];
+        let nrm = match (get("nx"), get("ny"), get("nz")) {
+            (Some(a), Some(b), Some(c)) => Some([a, b, c]),
+            _ => None,
+        };
         let mut cloud = PointCloud {
             points: Vec::with_capacity(*n),
             colors: Vec::with_capacity(*n),
         };
+        let mut normals = nrm.map(|_| Vec::with_capacity(*n));
         for r in 0..*n {
             let rec = &bytes[pos + r * stride..pos + (r + 1) * stride];
             let f = |(t, o): (&str, usize)| read_scalar(t, &rec[o..]);
@@ -177,8 +212,11 @@ pub fn parse_ply(bytes: &[u8], path: &Path) -> Result<PointCloud> {
             cloud
                 .colors
                 .push(cols.map(|c| c.map(|c| f(c) as u8).unwrap_or(0)));
+            if let (Some(v), Some(props)) = (normals.as_mut(), nrm) {
+                v.push(props.map(|p| f(p) as f32));
+            }
         }
-        return Ok(cloud);
+        return Ok((cloud, normals));
     }
     Err(Error::format(path, None, "no vertex element"))
 }
@@ -201,6 +239,12 @@ mod tests {
         assert_eq!(bytes.len(), header(2).len() + 30);
         assert_eq!(read_ply(&p).unwrap(), cloud);
         assert!(!temp_path_for(&p).exists());
+        let normals = [[0.0, 0.0, -1.0], [0.6, -0.8, 0.0]];
+        write_ply_normals(&p, &cloud, Some(&normals)).unwrap();
+        let bytes = std::fs::read(&p).unwrap();
+        assert_eq!(bytes.len(), header_with(2, true).len() + 2 * 27);
+        assert_eq!(read_ply_normals(&p).unwrap(), (cloud.clone(), Some(normals.to_vec())));
+        assert!(write_ply_normals(&p, &cloud, Some(&normals[..1])).is_err());
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

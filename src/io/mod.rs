@@ -1,8 +1,9 @@
-//! Scene, camera, image, checkpoint and depth-map file formats.
+//! Scene, camera, image, checkpoint, depth-map and COLMAP file formats.
 
 pub mod atomic;
 pub mod camera;
 pub mod checkpoint;
+pub mod colmap;
 pub mod exr_io;
 pub mod image;
 pub mod pair;

@@ -1,10 +1,14 @@
-//! An MVSNet-layout scene directory:
+//! A scene directory: the MVSNet layout
 //!
 //! ```text
 //! <root>/images/{id:08}.jpg | .png
 //! <root>/cams/{id:08}_cam.txt
 //! <root>/pair.txt
 //! ```
+//!
+//! or a COLMAP workspace (`images/` and `sparse/` or `sparse/0/`, without `pair.txt`; see
+//! [`crate::io::colmap`]), which gives the same [`Scene`]: cameras, depth ranges and source
+//! views derived from the sparse model, view ids = COLMAP image ids.
 
 use std::path::{Path, PathBuf};
 
@@ -16,12 +20,30 @@ use crate::io::image::{
 use crate::io::pair::read_pair_file;
 use crate::tensor::HostTensor;
 
+/// One view of a scene.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ViewEntry {
     pub id: u32,
     pub image_path: PathBuf,
+    /// The file that holds the view's camera: its `cam.txt`, or the COLMAP `images` file
+    /// (which holds its pose).
     pub cam_path: PathBuf,
     pub camera: Camera,
+    /// Output name stem: `{id:08}` in the MVSNet layout (the image's own stem there), the
+    /// image's file stem in a COLMAP workspace (`IMG_0042` for `IMG_0042.jpg`; images whose
+    /// stems collide get `{path with / as _}_{id}`).
+    pub name: String,
+    /// The image's path under `images/`, `/`-separated (COLMAP's image name).
+    pub image_name: String,
+}
+
+/// Where a scene's cameras and view selection come from.
+#[derive(Clone, Debug, PartialEq)]
+pub enum SceneLayout {
+    /// `cams/*_cam.txt` and `pair.txt`.
+    MvsNet,
+    /// A COLMAP sparse model.
+    Colmap(crate::io::colmap::ModelLocation),
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -31,14 +53,26 @@ pub struct Scene {
     pub views: Vec<ViewEntry>,
     /// `pair.txt` as read: `(reference id, source ids best first)`, including views with no sources.
     pub pairs: Vec<(u32, Vec<u32>)>,
+    pub layout: SceneLayout,
+    /// Things worth telling the user that are not errors (e.g. images COLMAP did not register).
+    pub notes: Vec<String>,
 }
 
 /// Image extensions tried, in order.
 const IMAGE_EXTS: [&str; 2] = ["jpg", "png"];
 
 impl Scene {
-    /// Read `pair.txt` and the camera of every view it names; check each view has an image.
+    /// Opens a scene in either layout: the MVSNet one when `pair.txt` is there, else a
+    /// COLMAP workspace when `images/` and `sparse/` are.
     pub fn open(root: &Path) -> Result<Scene> {
+        if !root.join("pair.txt").exists() && crate::io::colmap::is_workspace(root) {
+            return crate::io::colmap::open_scene(root);
+        }
+        Self::open_mvsnet(root)
+    }
+
+    /// Read `pair.txt` and the camera of every view it names; check each view has an image.
+    pub fn open_mvsnet(root: &Path) -> Result<Scene> {
         let pair_path = root.join("pair.txt");
         let pairs = read_pair_file(&pair_path)?;
         let mut ids: Vec<u32> = pairs
@@ -85,18 +119,31 @@ impl Scene {
                 ));
             }
             let camera = read_cam_file(&cam_path)?;
+            let image_name = image_path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
             views.push(ViewEntry {
                 id,
                 image_path,
                 cam_path,
                 camera,
+                name: stem,
+                image_name,
             });
         }
         Ok(Scene {
             root: root.to_path_buf(),
             views,
             pairs,
+            layout: SceneLayout::MvsNet,
+            notes: Vec::new(),
         })
+    }
+
+    /// The file that lists the view selection (`pair.txt`, or the COLMAP `images` file), for messages.
+    pub fn pairs_file(&self) -> PathBuf {
+        match &self.layout {
+            SceneLayout::MvsNet => self.root.join("pair.txt"),
+            SceneLayout::Colmap(loc) => loc.file("images"),
+        }
     }
 
     pub fn view(&self, id: u32) -> Option<&ViewEntry> {
