@@ -532,6 +532,20 @@ fn normals_of_a_plane_are_exact_and_face_the_camera() {
     }
     println!("plane normals: max 1 - cos(angle to the true normal) {worst:.2e} (tolerance 1e-5), all facing the camera");
     assert!(worst < 1e-5);
+    // normals at masked pixels only are the same values
+    let mask: Vec<u8> = (0..w * h).map(|i| (i % 7 == 0) as u8 * 255).collect();
+    let some = ddlmvs::io::colmap::dense::normals_at(&depth, w, h, &k, &mask);
+    let want: Vec<[f32; 3]> = normals.iter().zip(&mask).filter(|(_, m)| **m != 0).map(|(n, _)| *n).collect();
+    assert_eq!(some, want);
+    // a depth step: the tangent takes the neighbour on the same side, so the normal stays the plane's
+    let mut step = vec![1.0f32; w * h];
+    for v in step.iter_mut().skip(w * h / 2) {
+        *v = 2.0;
+    }
+    let n_step = normals_from_depth(&step, w, h, &k);
+    let edge = n_step[(h / 2) * w + 10];
+    println!("fronto-parallel step: normal at the edge row {edge:?}");
+    assert!(edge[2] < -0.9999, "no normal across a depth edge");
 }
 
 /// Infers views with `engine` and returns the depth map of reference `r`.

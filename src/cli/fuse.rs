@@ -13,7 +13,7 @@ use crate::fusion::load::DepthDir;
 use crate::fusion::ply::write_ply_normals;
 use crate::fusion::{DepthView, Fuser, FusionParams, PointCloud};
 use crate::gpu::Gpu;
-use crate::io::colmap::dense::normals_from_depth;
+use crate::io::colmap::dense::normals_at;
 use crate::io::image::write_gray_png_atomic;
 use crate::io::scene::Scene;
 
@@ -118,16 +118,15 @@ pub fn fuse_scene(
 }
 
 /// World-space normals of the kept pixels of a view (row-major, as its points are):
-/// [`normals_from_depth`] of the reference depth map, rotated by `Rᵀ`.
+/// the normals of the reference depth map ([`normals_at`]), rotated by `Rᵀ`.
 pub fn kept_normals(reference: &DepthView, mask: &[u8]) -> Vec<[f32; 3]> {
-    let n = normals_from_depth(&reference.depth, reference.width, reference.height, &reference.camera.intrinsic);
+    let n = normals_at(&reference.depth, reference.width, reference.height, &reference.camera.intrinsic, mask);
     let e = reference.camera.extrinsic;
-    n.iter()
-        .zip(mask)
-        .filter(|(_, m)| **m != 0)
-        .map(|(c, _)| [0, 1, 2].map(|j| e[0][j] * c[0] + e[1][j] * c[1] + e[2][j] * c[2]))
-        .collect()
+    n.iter().map(|c| [0, 1, 2].map(|j| e[0][j] * c[0] + e[1][j] * c[1] + e[2][j] * c[2])).collect()
 }
+
+/// A fused cloud, its per-point normals (when asked for) and the run's summary.
+pub type FusedScene = (PointCloud, Option<Vec<[f32; 3]>>, FuseSummary);
 
 /// [`fuse_scene`], also returning one normal per point when `normals` ([`kept_normals`]).
 pub fn fuse_scene_normals(
@@ -138,7 +137,7 @@ pub fn fuse_scene_normals(
     nonfinite_as_invalid: bool,
     progress: bool,
     normals: bool,
-) -> Result<(PointCloud, Option<Vec<[f32; 3]>>, FuseSummary)> {
+) -> Result<FusedScene> {
     if let Some(m) = mask_dir {
         std::fs::create_dir_all(m).map_err(|e| Error::io(m, e))?;
     }

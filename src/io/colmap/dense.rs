@@ -36,50 +36,79 @@ use crate::io::scene::{Scene, SceneLayout, ViewEntry, scale_camera};
 /// cross product of the two tangents, flipped to face the camera. Pixels with an invalid
 /// depth (not finite or `<= 0`) or without a valid neighbour on an axis get `[0, 0, 0]`.
 pub fn normals_from_depth(depth: &[f32], w: usize, h: usize, k: &[[f32; 3]; 3]) -> Vec<[f32; 3]> {
-    assert_eq!(depth.len(), w * h, "normals_from_depth: depth holds {} values, not {w}x{h}", depth.len());
-    let (fx, s, cx) = (k[0][0] as f64, k[0][1] as f64, k[0][2] as f64);
-    let (fy, cy) = (k[1][1] as f64, k[1][2] as f64);
-    let valid = |d: f32| d.is_finite() && d > 0.0;
-    let point = |x: usize, y: usize| -> [f64; 3] {
-        let d = depth[y * w + x] as f64;
+    let map = DepthGeometry::new(depth, w, h, k);
+    (0..w * h).map(|i| map.normal(i % w, i / w)).collect()
+}
+
+/// [`normals_from_depth`] at the pixels where `mask` is non-zero only (row-major order).
+pub fn normals_at(depth: &[f32], w: usize, h: usize, k: &[[f32; 3]; 3], mask: &[u8]) -> Vec<[f32; 3]> {
+    assert_eq!(mask.len(), w * h, "normals_at: mask holds {} values, not {w}x{h}", mask.len());
+    let map = DepthGeometry::new(depth, w, h, k);
+    (0..w * h).filter(|&i| mask[i] != 0).map(|i| map.normal(i % w, i / w)).collect()
+}
+
+/// A depth map with its pinhole intrinsics, for back-projection and normals.
+struct DepthGeometry<'a> {
+    depth: &'a [f32],
+    w: usize,
+    h: usize,
+    /// `fx, skew, cx, fy, cy` in f64.
+    k: [f64; 5],
+}
+
+impl<'a> DepthGeometry<'a> {
+    fn new(depth: &'a [f32], w: usize, h: usize, k: &[[f32; 3]; 3]) -> Self {
+        assert_eq!(depth.len(), w * h, "normals: depth holds {} values, not {w}x{h}", depth.len());
+        let k = [k[0][0], k[0][1], k[0][2], k[1][1], k[1][2]].map(|v| v as f64);
+        DepthGeometry { depth, w, h, k }
+    }
+
+    fn d(&self, x: usize, y: usize) -> f32 {
+        self.depth[y * self.w + x]
+    }
+
+    fn valid(&self, x: usize, y: usize) -> bool {
+        let d = self.d(x, y);
+        d.is_finite() && d > 0.0
+    }
+
+    fn point(&self, x: usize, y: usize) -> [f64; 3] {
+        let [fx, s, cx, fy, cy] = self.k;
+        let d = self.d(x, y) as f64;
         let yn = (y as f64 - cy) / fy;
         let xn = (x as f64 - cx - s * yn) / fx;
         [d * xn, d * yn, d]
-    };
-    // Tangent from (x, y) to the closer valid neighbour among `cands` (coordinates, sign).
-    let tangent = |x: usize, y: usize, cands: [(Option<(usize, usize)>, f64); 2]| -> Option<[f64; 3]> {
-        let d = depth[y * w + x];
-        let best = cands
-            .iter()
-            .filter_map(|(c, sign)| c.filter(|&(cx, cy)| valid(depth[cy * w + cx])).map(|c| (c, *sign)))
-            .min_by(|a, b| {
-                let da = (depth[a.0.1 * w + a.0.0] - d).abs();
-                let db = (depth[b.0.1 * w + b.0.0] - d).abs();
-                da.total_cmp(&db)
-            })?;
-        let (p, q) = (point(x, y), point(best.0.0, best.0.1));
-        Some([0, 1, 2].map(|i| best.1 * (q[i] - p[i])))
-    };
-    let mut out = vec![[0f32; 3]; w * h];
-    for y in 0..h {
-        for x in 0..w {
-            if !valid(depth[y * w + x]) {
-                continue;
-            }
-            let tx = tangent(x, y, [((x + 1 < w).then(|| (x + 1, y)), 1.0), (x.checked_sub(1).map(|xm| (xm, y)), -1.0)]);
-            let ty = tangent(x, y, [((y + 1 < h).then(|| (x, y + 1)), 1.0), (y.checked_sub(1).map(|ym| (x, ym)), -1.0)]);
-            let (Some(a), Some(b)) = (tx, ty) else { continue };
-            let n = [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
-            let len = n.iter().map(|v| v * v).sum::<f64>().sqrt();
-            if !(len > 0.0 && len.is_finite()) {
-                continue;
-            }
-            let p = point(x, y);
-            let facing = if n[0] * p[0] + n[1] * p[1] + n[2] * p[2] > 0.0 { -1.0 } else { 1.0 };
-            out[y * w + x] = n.map(|v| (facing * v / len) as f32);
-        }
     }
-    out
+
+    /// Tangent from `(x, y)` to the valid neighbour among `cands` (position, direction sign)
+    /// whose depth is closer.
+    fn tangent(&self, x: usize, y: usize, cands: [(Option<(usize, usize)>, f64); 2]) -> Option<[f64; 3]> {
+        let d = self.d(x, y);
+        let ((nx, ny), sign) = cands
+            .into_iter()
+            .filter_map(|(c, sign)| c.filter(|&(a, b)| self.valid(a, b)).map(|c| (c, sign)))
+            .min_by(|a, b| (self.d(a.0.0, a.0.1) - d).abs().total_cmp(&(self.d(b.0.0, b.0.1) - d).abs()))?;
+        let (p, q) = (self.point(x, y), self.point(nx, ny));
+        Some([0, 1, 2].map(|i| sign * (q[i] - p[i])))
+    }
+
+    fn normal(&self, x: usize, y: usize) -> [f32; 3] {
+        if !self.valid(x, y) {
+            return [0.0; 3];
+        }
+        let (w, h) = (self.w, self.h);
+        let tx = self.tangent(x, y, [((x + 1 < w).then(|| (x + 1, y)), 1.0), (x.checked_sub(1).map(|a| (a, y)), -1.0)]);
+        let ty = self.tangent(x, y, [((y + 1 < h).then(|| (x, y + 1)), 1.0), (y.checked_sub(1).map(|b| (x, b)), -1.0)]);
+        let (Some(a), Some(b)) = (tx, ty) else { return [0.0; 3] };
+        let n = [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+        let len = n.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if !(len > 0.0 && len.is_finite()) {
+            return [0.0; 3];
+        }
+        let p = self.point(x, y);
+        let facing = if n[0] * p[0] + n[1] * p[1] + n[2] * p[2] > 0.0 { -1.0 } else { 1.0 };
+        n.map(|v| (facing * v / len) as f32)
+    }
 }
 
 /// Per-pixel normals as a planar 3-channel array (COLMAP's normal-map layout).
@@ -258,6 +287,7 @@ fn mvsnet_model(scene: &Scene, plan: &[(u32, Vec<u32>)], maps: &[RefMaps], min_c
             return Err(Error::format(&v.cam_path, None, "the intrinsic matrix has skew, which a COLMAP PINHOLE camera cannot hold"));
         }
         let cam_id = k as u32 + 1;
+        let image_id = v.id.checked_add(1).ok_or_else(|| Error::Invalid(format!("view id {} has no COLMAP image id (id + 1 overflows)", v.id)))?;
         model.cameras.insert(cam_id, ColmapCamera {
             id: cam_id,
             model_id: 1,
@@ -267,8 +297,8 @@ fn mvsnet_model(scene: &Scene, plan: &[(u32, Vec<u32>)], maps: &[RefMaps], min_c
         });
         let e = v.camera.extrinsic.map(|r| r.map(|x| x as f64));
         let r = [[e[0][0], e[0][1], e[0][2]], [e[1][0], e[1][1], e[1][2]], [e[2][0], e[2][1], e[2][2]]];
-        model.images.insert(v.id + 1, ColmapImage {
-            id: v.id + 1,
+        model.images.insert(image_id, ColmapImage {
+            id: image_id,
             qvec: rotation_to_quaternion(&r),
             tvec: [e[0][3], e[1][3], e[2][3]],
             camera_id: cam_id,

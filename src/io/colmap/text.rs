@@ -110,7 +110,7 @@ fn split_tokens(s: &str, n: usize) -> (Vec<&str>, &str) {
 
 fn parse_points2d(path: &Path, ln: usize, line: &str, id: u32) -> Result<Vec<Point2D>> {
     let toks: Vec<&str> = line.split_whitespace().collect();
-    if toks.len() % 3 != 0 {
+    if !toks.len().is_multiple_of(3) {
         return Err(Error::format(
             path,
             Some(ln),
@@ -170,7 +170,7 @@ pub fn parse_points(text: &str, path: &Path) -> Result<BTreeMap<u64, ColmapPoint
         }
         let error = parse_f64(path, ln, t.next(), "error")?;
         let rest: Vec<&str> = t.collect();
-        if rest.len() % 2 != 0 {
+        if !rest.len().is_multiple_of(2) {
             return Err(Error::format(path, Some(ln), format!("point {id}: the track holds {} values, not pairs (IMAGE_ID POINT2D_IDX)", rest.len())));
         }
         let track = rest
