@@ -1,25 +1,39 @@
 // Convolution for training (src/nn/conv_train.rs). Every shape is a run-time
-// parameter (uniform block `p`); only the kernel size K, the stride S, the
-// input columns one row of an invocation reads (WIN) and the form
-// (TRANSPOSED) are compile-time constants, so the taps unroll into
-// straight-line code.
+// parameter (uniform block `p`); compile-time constants (set by
+// conv_train.rs) select the variant, so the taps unroll into straight-line
+// code: kernel size K, stride S, padding PAD, the form (TRANSPOSED), the input
+// columns (WIN) and rows (NR) a block reads, and V4: the input rows start at
+// multiples of 4 elements, so a window is read as NV aligned vec4 loads
+// (window value j at element OFF + j) instead of WIN scalar ones (OFF = 0).
 //
 // Direct form (TRANSPOSED = false), zero padding outside x:
-//   y[b, o, oy, ox] = sum_{i, ky, kx} wp[o][i][ky][kx] * x[b, i, oy*S - pad + ky, ox*S - pad + kx]
-// Transposed form (TRANSPOSED = true; stride 2, padding PT = (K - 1) / 2; S = 1 here):
+//   y[b, o, oy, ox] = sum_{i, ky, kx} wp[o][i][ky][kx] * x[b, i, oy*S - PAD + ky, ox*S - PAD + kx]
+// Transposed form (TRANSPOSED = true; stride 2, padding PT = (K - 1) / 2; S = PAD = 1 here):
 //   y[b, o, Y, X] = sum over (i, yi, xi, ky, kx) with Y = 2 yi - PT + ky, X = 2 xi - PT + kx
 //                   of wp[o][i][ky][kx] * x[b, i, yi, xi]
 // then + bias[o] (flags bit 0) and + the old y (flags bit 1: accumulate).
 //
 // Uses: forward of Conv2d (direct) and of ConvTranspose2d (transposed);
-// backward-data of a stride-1 Conv2d (direct, flipped and transposed weights),
-// of a stride-2 Conv2d (transposed) and of ConvTranspose2d (direct, stride 2).
+// backward data of a stride-1 Conv2d (direct, flipped and transposed
+// weights), of a stride-2 Conv2d (transposed) and of ConvTranspose2d (direct,
+// stride 2).
 //
 // wp is the packed weight (conv2d_pack.wgsl): per block of 8 output channels,
 // [cin][K*K] pairs of vec4 (channels 0-3, 4-7), zero past the last channel.
-// One invocation: 8 output channels x 2 rows x 8 columns (direct), or the
-// 2 x 2 outputs of 1 x 8 input pixels (transposed). Every load (storage loads
-// are per-lane gathers on lavapipe) feeds 8 to 16 multiply-adds.
+//
+// One invocation: 8 output channels of 4 rows x 8 columns (direct), or of the
+// 2 x 2 outputs of 2 x 8 input pixels (transposed). Per input channel it
+// loads the K*K weight pairs and the NR input rows the block needs once, then
+// gives every accumulator all its taps at once. On lavapipe every storage
+// load is a per-lane gather and the accumulators live in memory, so both
+// counts matter: 11 to 17 multiply-adds per loaded value (k3, k5),
+// each accumulator read and written once per input channel.
+//
+// The helpers take constant index arguments (j, p, ky, kx, qa, qc): once
+// inlined, every array index and `if` below is a constant, so the arrays stay
+// in registers and the unused taps fold away. They pass pointers to whole
+// variables only (naga 30's SPIR-V writer fails on `&v.field` arguments) and
+// select nothing with `switch` (lavapipe's compile time and memory explode).
 
 struct P {
     batch: u32,
@@ -33,7 +47,6 @@ struct P {
     ow: u32,
     out_off: u32,
     out_bs: u32,
-    pad: u32,
     bias_off: u32,
     flags: u32,
 }
@@ -43,31 +56,25 @@ struct P {
 @group(0) @binding(2) var<storage, read> wp: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> dst: array<f32>;
+// The same buffer as src, for the aligned loads.
+@group(0) @binding(5) var<storage, read> src4: array<vec4<f32>>;
 
 const KK: u32 = K * K;
-// Padding of the transposed form.
+// Padding of the transposed form, and its first input row relative to the block's.
 const PT: u32 = (K - 1u) / 2u;
+const TD0: i32 = -i32(PT / 2u);
 
-// 8 output pixels x 8 channels: p{i}a = channels 0-3 of pixel i, p{i}b = 4-7.
-struct Acc {
-    p0a: vec4<f32>, p0b: vec4<f32>, p1a: vec4<f32>, p1b: vec4<f32>,
-    p2a: vec4<f32>, p2b: vec4<f32>, p3a: vec4<f32>, p3b: vec4<f32>,
-    p4a: vec4<f32>, p4b: vec4<f32>, p5a: vec4<f32>, p5b: vec4<f32>,
-    p6a: vec4<f32>, p6b: vec4<f32>, p7a: vec4<f32>, p7b: vec4<f32>,
-}
+// The window of one input row: value j at element OFF + j (at most 24 elements).
+alias Win = array<vec4<f32>, 6>;
+// The NR input rows of a block (at most 11: k5, stride 2, 4 output rows).
+alias Rows = array<Win, 11>;
+// The K*K weight pairs of one input channel: tap t at [2t] (channels 0-3), [2t + 1] (4-7).
+alias Wk = array<vec4<f32>, 50>;
+// The block's accumulators: output j (a row, or a row pair's quad), pixel i,
+// at [2(8j + i)] and [2(8j + i) + 1].
+alias Acc = array<vec4<f32>, 128>;
 
-// One input value for each of 8 pixels.
-struct X8 {
-    lo: vec4<f32>,
-    hi: vec4<f32>,
-}
-
-// Up to 20 consecutive input values of one row (WIN of them loaded).
-struct Win {
-    q0: vec4<f32>, q1: vec4<f32>, q2: vec4<f32>, q3: vec4<f32>, q4: vec4<f32>,
-}
-
-// Where an invocation reads and writes (per-invocation values, passed down).
+// Where an invocation reads and writes.
 struct Ctx {
     h: u32,
     w: u32,
@@ -77,7 +84,6 @@ struct Ctx {
     oh: u32,
     ow: u32,
     out_base: u32,
-    pad: u32,
     bias_off: u32,
     flags: u32,
     co0: u32,
@@ -85,20 +91,10 @@ struct Ctx {
     live: bool,
 }
 
-fn fma8(a: ptr<function, Acc>, x: X8, wa: vec4<f32>, wb: vec4<f32>) {
-    (*a).p0a += x.lo.x * wa; (*a).p0b += x.lo.x * wb;
-    (*a).p1a += x.lo.y * wa; (*a).p1b += x.lo.y * wb;
-    (*a).p2a += x.lo.z * wa; (*a).p2b += x.lo.z * wb;
-    (*a).p3a += x.lo.w * wa; (*a).p3b += x.lo.w * wb;
-    (*a).p4a += x.hi.x * wa; (*a).p4b += x.hi.x * wb;
-    (*a).p5a += x.hi.y * wa; (*a).p5b += x.hi.y * wb;
-    (*a).p6a += x.hi.z * wa; (*a).p6b += x.hi.z * wb;
-    (*a).p7a += x.hi.w * wa; (*a).p7b += x.hi.w * wb;
-}
+// ---- loads ----
 
-// Input value j of a window starting at column x0 of the row at `rb`
-// (`ok`: the row exists); zero outside the image. j is a constant at every
-// call, so the WIN test folds away.
+// Window value j (element j of the array) of the row at rb, whose column x0
+// is element 0 (ok: the row exists); zero outside the image and past WIN.
 fn ldj(j: u32, rb: u32, ok: bool, x0: i32, w: u32) -> f32 {
     var v = 0.0;
     if (j < WIN) {
@@ -109,40 +105,85 @@ fn ldj(j: u32, rb: u32, ok: bool, x0: i32, w: u32) -> f32 {
     return v;
 }
 
-// The WIN input values of row iy from column x0 on (channel plane at `plane`).
+fn ld4(j: u32, rb: u32, ok: bool, x0: i32, w: u32) -> vec4<f32> {
+    return vec4<f32>(ldj(j, rb, ok, x0, w), ldj(j + 1u, rb, ok, x0, w), ldj(j + 2u, rb, ok, x0, w), ldj(j + 3u, rb, ok, x0, w));
+}
+
+// Aligned vec4 v of the row at rb (a multiple of 4), from column xa = x0 - OFF
+// (a multiple of 4) on; zero outside the image (a row is a whole number of vec4s).
+fn ldv(v: u32, rb: u32, ok: bool, xa: i32, w: u32) -> vec4<f32> {
+    var r = vec4<f32>(0.0);
+    if (v < NV) {
+        let x = xa + 4 * i32(v);
+        let e = src4[(rb + u32(clamp(x, 0, i32(w) - 4))) / 4u];
+        r = select(vec4<f32>(0.0), e, ok && x >= 0 && x < i32(w));
+    }
+    return r;
+}
+
+// The window of row iy of the channel plane at `plane`, from column x0.
 fn load_win(plane: u32, iy: i32, x0: i32, h: u32, w: u32) -> Win {
     let ok = iy >= 0 && iy < i32(h);
     let rb = plane + u32(clamp(iy, 0, i32(h) - 1)) * w;
-    return Win(
-        vec4<f32>(ldj(0u, rb, ok, x0, w), ldj(1u, rb, ok, x0, w), ldj(2u, rb, ok, x0, w), ldj(3u, rb, ok, x0, w)),
-        vec4<f32>(ldj(4u, rb, ok, x0, w), ldj(5u, rb, ok, x0, w), ldj(6u, rb, ok, x0, w), ldj(7u, rb, ok, x0, w)),
-        vec4<f32>(ldj(8u, rb, ok, x0, w), ldj(9u, rb, ok, x0, w), ldj(10u, rb, ok, x0, w), ldj(11u, rb, ok, x0, w)),
-        vec4<f32>(ldj(12u, rb, ok, x0, w), ldj(13u, rb, ok, x0, w), ldj(14u, rb, ok, x0, w), ldj(15u, rb, ok, x0, w)),
-        vec4<f32>(ldj(16u, rb, ok, x0, w), ldj(17u, rb, ok, x0, w), ldj(18u, rb, ok, x0, w), ldj(19u, rb, ok, x0, w)),
-    );
+    if (V4) {
+        let xa = x0 - i32(OFF);
+        return Win(ldv(0u, rb, ok, xa, w), ldv(1u, rb, ok, xa, w), ldv(2u, rb, ok, xa, w), ldv(3u, rb, ok, xa, w),
+            ldv(4u, rb, ok, xa, w), ldv(5u, rb, ok, xa, w));
+    }
+    return Win(ld4(0u, rb, ok, x0, w), ld4(4u, rb, ok, x0, w), ld4(8u, rb, ok, x0, w), ld4(12u, rb, ok, x0, w),
+        ld4(16u, rb, ok, x0, w), ld4(20u, rb, ok, x0, w));
 }
 
-// Window elements S*i + kx for the 8 pixels i (kx a constant at every call).
-fn tap(r: Win, kx: u32) -> X8 {
-    var t = X8(r.q1, r.q2);
-    if (S == 1u) {
-        switch kx {
-            case 0u: { t = X8(r.q0, r.q1); }
-            case 1u: { t = X8(vec4<f32>(r.q0.yzw, r.q1.x), vec4<f32>(r.q1.yzw, r.q2.x)); }
-            case 2u: { t = X8(vec4<f32>(r.q0.zw, r.q1.xy), vec4<f32>(r.q1.zw, r.q2.xy)); }
-            case 3u: { t = X8(vec4<f32>(r.q0.w, r.q1.xyz), vec4<f32>(r.q1.w, r.q2.xyz)); }
-            default: {}
-        }
-    } else {
-        switch kx {
-            case 0u: { t = X8(vec4<f32>(r.q0.xz, r.q1.xz), vec4<f32>(r.q2.xz, r.q3.xz)); }
-            case 1u: { t = X8(vec4<f32>(r.q0.yw, r.q1.yw), vec4<f32>(r.q2.yw, r.q3.yw)); }
-            case 2u: { t = X8(vec4<f32>(r.q0.z, r.q1.xz, r.q2.x), vec4<f32>(r.q2.z, r.q3.xz, r.q4.x)); }
-            case 3u: { t = X8(vec4<f32>(r.q0.w, r.q1.yw, r.q2.y), vec4<f32>(r.q2.w, r.q3.yw, r.q4.y)); }
-            default: { t = X8(vec4<f32>(r.q1.xz, r.q2.xz), vec4<f32>(r.q3.xz, r.q4.xz)); }
-        }
+// Input row i of the block: row iy0 + i (zero past NR).
+fn load_row(i: u32, plane: u32, iy0: i32, x0: i32, c: Ctx) -> Win {
+    var r: Win;
+    if (i < NR) {
+        r = load_win(plane, iy0 + i32(i), x0, c.h, c.w);
     }
-    return t;
+    return r;
+}
+
+fn load_rows(plane: u32, iy0: i32, x0: i32, c: Ctx) -> Rows {
+    return Rows(load_row(0u, plane, iy0, x0, c), load_row(1u, plane, iy0, x0, c), load_row(2u, plane, iy0, x0, c),
+        load_row(3u, plane, iy0, x0, c), load_row(4u, plane, iy0, x0, c), load_row(5u, plane, iy0, x0, c),
+        load_row(6u, plane, iy0, x0, c), load_row(7u, plane, iy0, x0, c), load_row(8u, plane, iy0, x0, c),
+        load_row(9u, plane, iy0, x0, c), load_row(10u, plane, iy0, x0, c));
+}
+
+// Weight vec4 j of the channel's K*K pairs (from vec4 index wi; zero past them).
+fn wl(j: u32, wi: u32) -> vec4<f32> {
+    var v = vec4<f32>(0.0);
+    if (j < 2u * KK) {
+        v = wp[wi + j];
+    }
+    return v;
+}
+
+fn wl10(j: u32, wi: u32, wk: ptr<function, Wk>) {
+    (*wk)[j] = wl(j, wi);
+    (*wk)[j + 1u] = wl(j + 1u, wi);
+    (*wk)[j + 2u] = wl(j + 2u, wi);
+    (*wk)[j + 3u] = wl(j + 3u, wi);
+    (*wk)[j + 4u] = wl(j + 4u, wi);
+    (*wk)[j + 5u] = wl(j + 5u, wi);
+    (*wk)[j + 6u] = wl(j + 6u, wi);
+    (*wk)[j + 7u] = wl(j + 7u, wi);
+    (*wk)[j + 8u] = wl(j + 8u, wi);
+    (*wk)[j + 9u] = wl(j + 9u, wi);
+}
+
+fn load_wk(wi: u32, wk: ptr<function, Wk>) {
+    wl10(0u, wi, wk);
+    wl10(10u, wi, wk);
+    wl10(20u, wi, wk);
+    wl10(30u, wi, wk);
+    wl10(40u, wi, wk);
+}
+
+// Accumulator pair k += v * weight pair t.
+fn mac(a: ptr<function, Acc>, k: u32, v: f32, wk: ptr<function, Wk>, t: u32) {
+    (*a)[2u * k] += v * (*wk)[2u * t];
+    (*a)[2u * k + 1u] += v * (*wk)[2u * t + 1u];
 }
 
 // ---- stores ----
@@ -163,8 +204,10 @@ fn store1(v: f32, oy: u32, ox: u32, co: u32, c: Ctx) {
     }
 }
 
-// Channels co0..co0+7 of pixel (oy, ox).
-fn store_px(va: vec4<f32>, vb: vec4<f32>, oy: u32, ox: u32, c: Ctx) {
+// Channels co0..co0+7 of pixel (oy, ox): accumulator pair k.
+fn store_px(a: ptr<function, Acc>, k: u32, oy: u32, ox: u32, c: Ctx) {
+    let va = (*a)[2u * k];
+    let vb = (*a)[2u * k + 1u];
     store1(va.x, oy, ox, c.co0, c);
     store1(va.y, oy, ox, c.co0 + 1u, c);
     store1(va.z, oy, ox, c.co0 + 2u, c);
@@ -175,121 +218,156 @@ fn store_px(va: vec4<f32>, vb: vec4<f32>, oy: u32, ox: u32, c: Ctx) {
     store1(vb.w, oy, ox, c.co0 + 7u, c);
 }
 
-// Pixel i of the block at column ox0 + i * step.
-fn store_acc(a: Acc, oy: u32, ox0: u32, step: u32, c: Ctx) {
-    store_px(a.p0a, a.p0b, oy, ox0, c);
-    store_px(a.p1a, a.p1b, oy, ox0 + step, c);
-    store_px(a.p2a, a.p2b, oy, ox0 + 2u * step, c);
-    store_px(a.p3a, a.p3b, oy, ox0 + 3u * step, c);
-    store_px(a.p4a, a.p4b, oy, ox0 + 4u * step, c);
-    store_px(a.p5a, a.p5b, oy, ox0 + 5u * step, c);
-    store_px(a.p6a, a.p6b, oy, ox0 + 6u * step, c);
-    store_px(a.p7a, a.p7b, oy, ox0 + 7u * step, c);
+// Output j of the block: pixel i at row oy, column ox0 + i * step.
+fn store_out(a: ptr<function, Acc>, j: u32, oy: u32, ox0: u32, step: u32, c: Ctx) {
+    store_px(a, 8u * j, oy, ox0, c);
+    store_px(a, 8u * j + 1u, oy, ox0 + step, c);
+    store_px(a, 8u * j + 2u, oy, ox0 + 2u * step, c);
+    store_px(a, 8u * j + 3u, oy, ox0 + 3u * step, c);
+    store_px(a, 8u * j + 4u, oy, ox0 + 4u * step, c);
+    store_px(a, 8u * j + 5u, oy, ox0 + 5u * step, c);
+    store_px(a, 8u * j + 6u, oy, ox0 + 6u * step, c);
+    store_px(a, 8u * j + 7u, oy, ox0 + 7u * step, c);
 }
 
-// ---- direct form ----
+// ---- direct form: output row j of the block reads input rows j*S + ky ----
 
-// Tap kx of one kernel row for both output rows (weights at vec4 index wi).
-fn dtap(kx: u32, a0: ptr<function, Acc>, a1: ptr<function, Acc>, r0: Win, r1: Win, wi: u32) {
+fn d_tap(kx: u32, ky: u32, j: u32, i: u32, a: ptr<function, Acc>, rs: ptr<function, Rows>, wk: ptr<function, Wk>) {
     if (kx < K) {
-        let wa = wp[wi + 2u * kx];
-        let wb = wp[wi + 2u * kx + 1u];
-        fma8(a0, tap(r0, kx), wa, wb);
-        fma8(a1, tap(r1, kx), wa, wb);
+        let e = OFF + i * S + kx;
+        mac(a, 8u * j + i, (*rs)[j * S + ky][e / 4u][e % 4u], wk, ky * K + kx);
     }
+}
+
+fn d_row(ky: u32, j: u32, i: u32, a: ptr<function, Acc>, rs: ptr<function, Rows>, wk: ptr<function, Wk>) {
+    if (ky < K) {
+        d_tap(0u, ky, j, i, a, rs, wk);
+        d_tap(1u, ky, j, i, a, rs, wk);
+        d_tap(2u, ky, j, i, a, rs, wk);
+        d_tap(3u, ky, j, i, a, rs, wk);
+        d_tap(4u, ky, j, i, a, rs, wk);
+    }
+}
+
+// All taps of the channel for output row j, pixel i.
+fn d_px(j: u32, i: u32, a: ptr<function, Acc>, rs: ptr<function, Rows>, wk: ptr<function, Wk>) {
+    d_row(0u, j, i, a, rs, wk);
+    d_row(1u, j, i, a, rs, wk);
+    d_row(2u, j, i, a, rs, wk);
+    d_row(3u, j, i, a, rs, wk);
+    d_row(4u, j, i, a, rs, wk);
+}
+
+fn d_out(j: u32, a: ptr<function, Acc>, rs: ptr<function, Rows>, wk: ptr<function, Wk>) {
+    d_px(j, 0u, a, rs, wk);
+    d_px(j, 1u, a, rs, wk);
+    d_px(j, 2u, a, rs, wk);
+    d_px(j, 3u, a, rs, wk);
+    d_px(j, 4u, a, rs, wk);
+    d_px(j, 5u, a, rs, wk);
+    d_px(j, 6u, a, rs, wk);
+    d_px(j, 7u, a, rs, wk);
 }
 
 fn direct(oy0: u32, ox0: u32, c: Ctx) {
-    var a0: Acc;
-    var a1: Acc;
-    let x0 = i32(ox0 * S) - i32(c.pad);
+    var a: Acc;
+    let x0 = i32(ox0 * S) - i32(PAD);
+    let iy0 = i32(oy0 * S) - i32(PAD);
     let hw = c.h * c.w;
     var plane = c.in_base;
     var wi = c.wbase;
     for (var ci = 0u; ci < c.cin; ci++) {
-        for (var ky = 0u; ky < K; ky++) {
-            let iy0 = i32(oy0 * S + ky) - i32(c.pad);
-            let r0 = load_win(plane, iy0, x0, c.h, c.w);
-            let r1 = load_win(plane, iy0 + i32(S), x0, c.h, c.w);
-            dtap(0u, &a0, &a1, r0, r1, wi);
-            dtap(1u, &a0, &a1, r0, r1, wi);
-            dtap(2u, &a0, &a1, r0, r1, wi);
-            dtap(3u, &a0, &a1, r0, r1, wi);
-            dtap(4u, &a0, &a1, r0, r1, wi);
-            wi += 2u * K;
-        }
-        plane += hw;
-    }
-    store_acc(a0, oy0, ox0, 1u, c);
-    store_acc(a1, oy0 + 1u, ox0, 1u, c);
-}
-
-// ---- transposed form ----
-
-// Output quads: q{a}{c} holds row parity a, column parity c.
-struct Quads {
-    q00: Acc,
-    q01: Acc,
-    q10: Acc,
-    q11: Acc,
-}
-
-// Tap (ky, kx) for output row parity a: column parity c = (kx + PT) % 2 reads
-// the input column offset dx = (c + PT - kx) / 2 (-1, 0 or 1).
-fn ttap(kx: u32, a: u32, q: ptr<function, Quads>, r: Win, wi: u32) {
-    if (kx < K) {
-        let c = (kx + PT) % 2u;
-        let dx = (i32(c + PT) - i32(kx)) / 2;
-        let t = tap(r, u32(1 + dx));
-        let wa = wp[wi + 2u * kx];
-        let wb = wp[wi + 2u * kx + 1u];
-        if (a == 0u && c == 0u) {
-            fma8(&(*q).q00, t, wa, wb);
-        } else if (a == 0u) {
-            fma8(&(*q).q01, t, wa, wb);
-        } else if (c == 0u) {
-            fma8(&(*q).q10, t, wa, wb);
-        } else {
-            fma8(&(*q).q11, t, wa, wb);
-        }
-    }
-}
-
-// Kernel row ky feeds output row parity a = (ky + PT) % 2 from input row
-// m + dy, dy = (a + PT - ky) / 2.
-fn trow(ky: u32, q: ptr<function, Quads>, plane: u32, m: u32, x0: i32, c: Ctx, wi: u32) {
-    if (ky < K) {
-        let a = (ky + PT) % 2u;
-        let dy = (i32(a + PT) - i32(ky)) / 2;
-        let r = load_win(plane, i32(m) + dy, x0, c.h, c.w);
-        let wk = wi + 2u * K * ky;
-        ttap(0u, a, q, r, wk);
-        ttap(1u, a, q, r, wk);
-        ttap(2u, a, q, r, wk);
-        ttap(3u, a, q, r, wk);
-        ttap(4u, a, q, r, wk);
-    }
-}
-
-fn transposed(m: u32, n0: u32, c: Ctx) {
-    var q: Quads;
-    let x0 = i32(n0) - 1;
-    let hw = c.h * c.w;
-    var plane = c.in_base;
-    var wi = c.wbase;
-    for (var ci = 0u; ci < c.cin; ci++) {
-        trow(0u, &q, plane, m, x0, c, wi);
-        trow(1u, &q, plane, m, x0, c, wi);
-        trow(2u, &q, plane, m, x0, c, wi);
-        trow(3u, &q, plane, m, x0, c, wi);
-        trow(4u, &q, plane, m, x0, c, wi);
+        var wk: Wk;
+        load_wk(wi, &wk);
+        var rs = load_rows(plane, iy0, x0, c);
+        d_out(0u, &a, &rs, &wk);
+        d_out(1u, &a, &rs, &wk);
+        d_out(2u, &a, &rs, &wk);
+        d_out(3u, &a, &rs, &wk);
         plane += hw;
         wi += 2u * KK;
     }
-    store_acc(q.q00, 2u * m, 2u * n0, 2u, c);
-    store_acc(q.q01, 2u * m, 2u * n0 + 1u, 2u, c);
-    store_acc(q.q10, 2u * m + 1u, 2u * n0, 2u, c);
-    store_acc(q.q11, 2u * m + 1u, 2u * n0 + 1u, 2u, c);
+    store_out(&a, 0u, oy0, ox0, 1u, c);
+    store_out(&a, 1u, oy0 + 1u, ox0, 1u, c);
+    store_out(&a, 2u, oy0 + 2u, ox0, 1u, c);
+    store_out(&a, 3u, oy0 + 3u, ox0, 1u, c);
+}
+
+// ---- transposed form: input rows m0 + r (r = 0, 1) give output quads
+// j = 4r + 2 qa + qc; pixel i of quad j is output (2(m0 + r) + qa, 2(n0 + i) + qc).
+// It takes the taps with ky = qa + PT and kx = qc + PT (mod 2), from input
+// (m0 + r + dy, n0 + i + dx), dy = (qa + PT - ky) / 2, dx = (qc + PT - kx) / 2
+// (each -1, 0 or 1). The block's rows start at input row m0 + TD0, its
+// columns at n0 - 1. ----
+
+fn t_tap(kx: u32, ky: u32, r: u32, qa: u32, qc: u32, i: u32, a: ptr<function, Acc>, rs: ptr<function, Rows>, wk: ptr<function, Wk>) {
+    if (ky < K && kx < K && (ky + PT) % 2u == qa && (kx + PT) % 2u == qc) {
+        let dy = (i32(qa + PT) - i32(ky)) / 2;
+        let dx = (i32(qc + PT) - i32(kx)) / 2;
+        let e = OFF + u32(i32(i) + 1 + dx);
+        mac(a, 8u * (4u * r + 2u * qa + qc) + i, (*rs)[u32(i32(r) + dy - TD0)][e / 4u][e % 4u], wk, ky * K + kx);
+    }
+}
+
+fn t_row(ky: u32, r: u32, qa: u32, qc: u32, i: u32, a: ptr<function, Acc>, rs: ptr<function, Rows>, wk: ptr<function, Wk>) {
+    t_tap(0u, ky, r, qa, qc, i, a, rs, wk);
+    t_tap(1u, ky, r, qa, qc, i, a, rs, wk);
+    t_tap(2u, ky, r, qa, qc, i, a, rs, wk);
+    t_tap(3u, ky, r, qa, qc, i, a, rs, wk);
+    t_tap(4u, ky, r, qa, qc, i, a, rs, wk);
+}
+
+fn t_px(r: u32, qa: u32, qc: u32, i: u32, a: ptr<function, Acc>, rs: ptr<function, Rows>, wk: ptr<function, Wk>) {
+    t_row(0u, r, qa, qc, i, a, rs, wk);
+    t_row(1u, r, qa, qc, i, a, rs, wk);
+    t_row(2u, r, qa, qc, i, a, rs, wk);
+    t_row(3u, r, qa, qc, i, a, rs, wk);
+    t_row(4u, r, qa, qc, i, a, rs, wk);
+}
+
+fn t_out(r: u32, qa: u32, qc: u32, a: ptr<function, Acc>, rs: ptr<function, Rows>, wk: ptr<function, Wk>) {
+    t_px(r, qa, qc, 0u, a, rs, wk);
+    t_px(r, qa, qc, 1u, a, rs, wk);
+    t_px(r, qa, qc, 2u, a, rs, wk);
+    t_px(r, qa, qc, 3u, a, rs, wk);
+    t_px(r, qa, qc, 4u, a, rs, wk);
+    t_px(r, qa, qc, 5u, a, rs, wk);
+    t_px(r, qa, qc, 6u, a, rs, wk);
+    t_px(r, qa, qc, 7u, a, rs, wk);
+}
+
+fn transposed(m0: u32, n0: u32, c: Ctx) {
+    var a: Acc;
+    let x0 = i32(n0) - i32(PAD);
+    let iy0 = i32(m0) + TD0;
+    let hw = c.h * c.w;
+    var plane = c.in_base;
+    var wi = c.wbase;
+    for (var ci = 0u; ci < c.cin; ci++) {
+        var wk: Wk;
+        load_wk(wi, &wk);
+        var rs = load_rows(plane, iy0, x0, c);
+        t_out(0u, 0u, 0u, &a, &rs, &wk);
+        t_out(0u, 0u, 1u, &a, &rs, &wk);
+        t_out(0u, 1u, 0u, &a, &rs, &wk);
+        t_out(0u, 1u, 1u, &a, &rs, &wk);
+        t_out(1u, 0u, 0u, &a, &rs, &wk);
+        t_out(1u, 0u, 1u, &a, &rs, &wk);
+        t_out(1u, 1u, 0u, &a, &rs, &wk);
+        t_out(1u, 1u, 1u, &a, &rs, &wk);
+        plane += hw;
+        wi += 2u * KK;
+    }
+    let oy = 2u * m0;
+    let ox = 2u * n0;
+    store_out(&a, 0u, oy, ox, 2u, c);
+    store_out(&a, 1u, oy, ox + 1u, 2u, c);
+    store_out(&a, 2u, oy + 1u, ox, 2u, c);
+    store_out(&a, 3u, oy + 1u, ox + 1u, 2u, c);
+    store_out(&a, 4u, oy + 2u, ox, 2u, c);
+    store_out(&a, 5u, oy + 2u, ox + 1u, 2u, c);
+    store_out(&a, 6u, oy + 3u, ox, 2u, c);
+    store_out(&a, 7u, oy + 3u, ox + 1u, 2u, c);
 }
 
 @compute @workgroup_size(64)
@@ -305,13 +383,13 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let ow = p.ow;
     let out_off = p.out_off;
     let out_bs = p.out_bs;
-    let pad = p.pad;
     let bias_off = p.bias_off;
     let flags = p.flags;
     // invocations: (channel block, batch item, row block, column block)
-    let nyb = (oh + 1u) / 2u;
+    var nyb = (oh + 3u) / 4u;
     var nxb = (ow + 7u) / 8u;
     if (TRANSPOSED) {
+        nyb = (oh + 3u) / 4u;
         nxb = ((ow + 1u) / 2u + 7u) / 8u;
     }
     let ncb = (cout + 7u) / 8u;
@@ -322,11 +400,11 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let yb = (id / nxb) % nyb;
     let b = (id / (nxb * nyb)) % batch;
     let cb = id / (nxb * nyb * batch);
-    let c = Ctx(h, w, cin, in_off + b * in_bs, cout, oh, ow, out_off + b * out_bs, pad, bias_off, flags,
+    let c = Ctx(h, w, cin, in_off + b * in_bs, cout, oh, ow, out_off + b * out_bs, bias_off, flags,
         cb * 8u, cb * cin * KK * 2u, live);
     if (TRANSPOSED) {
-        transposed(yb, xb * 8u, c);
+        transposed(yb * 2u, xb * 8u, c);
     } else {
-        direct(yb * 2u, xb * 8u, c);
+        direct(yb * 4u, xb * 8u, c);
     }
 }

@@ -191,6 +191,23 @@ fn channel_ranges_of_larger_buffers_match_cpu() {
 }
 
 #[test]
+fn aligned_maps_match_cpu() {
+    // widths and offsets that are multiples of 4: the kernels read rows as aligned vec4s
+    let views = Opts { x: Place { pre: 8, c0: 2, extra_c: 3 }, y: Place { pre: 4, c0: 1, extra_c: 2 }, accumulate: false };
+    check_layer("aligned k3s1 16->24 2x10x20", ConvGeom::conv(16, 24, 3, 1, 1, false), 2, 10, 20, PLAIN, 41);
+    check_layer("aligned views k3s1 8->8 2x9x12", ConvGeom::conv(8, 8, 3, 1, 1, false), 2, 9, 12, views, 42);
+    check_layer("aligned k5s2 16->32 2x16x24", ConvGeom::conv(16, 32, 5, 2, 2, false), 2, 16, 24, PLAIN, 43);
+    check_layer("aligned views k5s2 8->16 2x12x16", ConvGeom::conv(8, 16, 5, 2, 2, false), 2, 12, 16, views, 44);
+    check_layer("aligned k1 +bias 32->6 2x8x16", ConvGeom::conv(32, 6, 1, 1, 0, true), 2, 8, 16, views, 45);
+    check_layer("aligned transposed 16->8 2x6x8", ConvGeom::transposed(16, 8), 2, 6, 8, views, 46);
+    check_layer("aligned transposed 8->8 1x3x4 (4 wide)", ConvGeom::transposed(8, 8), 1, 3, 4, PLAIN, 47);
+    check_layer("aligned k3s1 8->8 1x5x4 (4 wide)", ConvGeom::conv(8, 8, 3, 1, 1, false), 1, 5, 4, PLAIN, 48);
+    check_layer("aligned k3s2 8->8 2x8x12", ConvGeom::conv(8, 8, 3, 2, 1, false), 2, 8, 12, PLAIN, 49);
+    let acc = Opts { accumulate: true, ..views };
+    check_layer("aligned accumulate k3s1 8->16 2x8x8", ConvGeom::conv(8, 16, 3, 1, 1, false), 2, 8, 8, acc, 50);
+}
+
+#[test]
 fn backward_data_accumulates() {
     let o = Opts { accumulate: true, ..PLAIN };
     check_layer("k3s1 8->8 2x8x9", ConvGeom::conv(8, 8, 3, 1, 1, false), 2, 8, 9, o, 17);
@@ -264,24 +281,59 @@ fn replayed_list_follows_new_weights() {
     assert!(worst <= TOL_REL);
 }
 
+/// The kernel instances recording every supported geometry gives, on maps
+/// whose rows are aligned to 4 elements (width 8) and on maps that are not (width 7).
+fn recorded_specs() -> Vec<KernelSpec> {
+    let g = gpu();
+    let mut geoms = vec![ConvGeom::transposed(8, 8)];
+    for k in [1, 3, 5] {
+        for pad in 0..k {
+            geoms.push(ConvGeom::conv(8, 8, k, 1, pad, k == 1));
+        }
+    }
+    geoms.push(ConvGeom::conv(8, 8, 3, 2, 1, false));
+    geoms.push(ConvGeom::conv(8, 16, 5, 2, 2, false));
+    let mut specs: Vec<KernelSpec> = Vec::new();
+    for geom in geoms {
+        for w in [8, 7] {
+            let h = 6;
+            let (oh, ow) = geom.out_size(h, w);
+            let x = Fmap::new(&g, 1, geom.cin, h, w);
+            let dx = Fmap::new(&g, 1, geom.cin, h, w);
+            let y = Fmap::new(&g, 1, geom.cout, oh, ow);
+            let dy = Fmap::new(&g, 1, geom.cout, oh, ow);
+            let mut rng = Rng::new(1);
+            let wt = param(&g, &mut rng, &vec![0.0; geom.weight_len()], 0);
+            let b = geom.bias.then(|| param(&g, &mut rng, &vec![0.0; geom.cout], 0));
+            let mut list = CommandList::new();
+            record_conv_forward(&g, &mut list, "v", &geom, &x, &wt, b.as_ref(), &y);
+            record_conv_backward_data(&g, &mut list, "v", &geom, &dy, &wt, &dx, true);
+            record_conv_backward_weight(&g, &mut list, "v", &geom, &x, &dy, &wt, b.as_ref());
+            for d in list.dispatches {
+                if !specs.contains(&d.kernel) {
+                    specs.push(d.kernel);
+                }
+            }
+        }
+    }
+    specs
+}
+
 #[test]
 fn every_kernel_variant_validates() {
     use ddlmvs::gpu::registry::parse_and_validate;
-    let mut specs = vec![KernelSpec::new("conv2d_pack"), KernelSpec::new("conv2d_bwd_bias")];
-    for (k, s) in [(1, 1), (3, 1), (5, 1), (3, 2), (5, 2)] {
-        specs.push(KernelSpec::new("conv2d_train").u("K", k).u("S", s).u("WIN", 7 * s + k).b("TRANSPOSED", false));
-        let r = match k {
-            1 => 16,
-            3 => 8,
-            _ => 4,
-        };
-        specs.push(KernelSpec::new("conv2d_bwd_weight").u("K", k).u("S", s).u("WIN", 7 * s + k).u("R", r));
-    }
-    for k in [3, 5] {
-        specs.push(KernelSpec::new("conv2d_train").u("K", k).u("S", 1).u("WIN", 10).b("TRANSPOSED", true));
-    }
-    let failures: Vec<String> = specs.iter().filter_map(|s| parse_and_validate(&s.source()).err().map(|e| format!("{}: {e}", s.key()))).collect();
-    println!("{} kernel instances validated, {} failures", specs.len(), failures.len());
+    // through naga's SPIR-V writer too (Vulkan): it has failed on WGSL that validates
+    let spirv = |s: &KernelSpec| -> Result<(), String> {
+        let module = parse_and_validate(&s.source())?;
+        let info = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty()).validate(&module).map_err(|e| e.to_string())?;
+        let opts = naga::back::spv::Options::default();
+        std::panic::catch_unwind(|| naga::back::spv::write_vec(&module, &info, &opts, None).map(|_| ()).map_err(|e| e.to_string()))
+            .unwrap_or_else(|_| Err("naga's SPIR-V writer panicked".into()))
+    };
+    let specs = recorded_specs();
+    let failures: Vec<String> = specs.iter().filter_map(|s| spirv(s).err().map(|e| format!("{}: {e}", s.key()))).collect();
+    println!("{} kernel instances validated and written as SPIR-V, {} failures", specs.len(), failures.len());
+    assert!(specs.len() > 20, "expected the aligned and unaligned variants of every kind, got {}", specs.len());
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
 

@@ -71,8 +71,10 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
     template!("reduce_rows", []),
     // -- convolution training kernels (src/nn/conv_train.rs) --
     template!("conv2d_pack", []),
-    template!("conv2d_train", ["K" = U(3), "S" = U(1), "WIN" = U(10), "TRANSPOSED" = B(false)]),
-    template!("conv2d_bwd_weight", ["K" = U(5), "S" = U(2), "WIN" = U(19), "R" = U(4)]),
+    template!("conv2d_train", ["K" = U(3), "S" = U(1), "PAD" = U(1), "WIN" = U(10), "OFF" = U(3), "NV" = U(4), "NR" = U(6),
+        "V4" = B(true), "TRANSPOSED" = B(false)]),
+    template!("conv2d_bwd_weight", ["K" = U(5), "S" = U(2), "PAD" = U(2), "WIN" = U(19), "OFF" = U(2), "NV" = U(6), "R" = U(4),
+        "GB" = U(16), "V4" = B(true)]),
     template!("conv2d_bwd_bias", []),
     // -- BatchNorm, activations, optimizer (src/nn/batchnorm.rs, src/train/adam.rs) --
     // -- DDL output activations and losses (src/train/loss.rs) --

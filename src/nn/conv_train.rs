@@ -179,16 +179,45 @@ struct Form {
     pad: usize,
 }
 
+/// Whether the rows of `f` start at multiples of 4 elements (then kernels
+/// read them as aligned vec4s).
+fn rows_aligned(f: &Fmap) -> bool {
+    f.offset % 4 == 0 && (f.b <= 1 || f.bstride % 4 == 0) && f.w % 4 == 0
+}
+
+/// The compile-time constants of a kernel instance that reads windows of
+/// `win` input columns from column `x0 = block start * stride - pad`:
+/// (PAD, OFF, NV) with OFF the aligned-load shift, NV the vec4s per window.
+fn window_consts(pad: usize, win: usize, aligned: bool) -> (usize, usize, usize) {
+    let off = if aligned { (4 - pad % 4) % 4 } else { 0 };
+    (pad, off, (win + off).div_ceil(4))
+}
+
 impl Form {
-    fn spec(&self) -> KernelSpec {
-        let (s, win) = if self.transposed { (1, 10) } else { (self.stride, 7 * self.stride + self.k) };
-        KernelSpec::new("conv2d_train").u("K", self.k).u("S", s).u("WIN", win).b("TRANSPOSED", self.transposed)
+    fn spec(&self, aligned: bool) -> KernelSpec {
+        // stride, padding, and the columns and rows of input one block reads
+        let (s, pad, win, rows) = if self.transposed {
+            (1, 1, 10, if self.k == 5 { 4 } else { 3 })
+        } else {
+            (self.stride, self.pad, 7 * self.stride + self.k, 3 * self.stride + self.k)
+        };
+        let (pad, off, nv) = window_consts(pad, win, aligned);
+        KernelSpec::new("conv2d_train")
+            .u("K", self.k)
+            .u("S", s)
+            .u("PAD", pad)
+            .u("WIN", win)
+            .u("OFF", off)
+            .u("NV", nv)
+            .u("NR", rows)
+            .b("V4", aligned)
+            .b("TRANSPOSED", self.transposed)
     }
 
     /// Invocations covering an output of `oh` x `ow` with `cout` channels.
     fn invocations(&self, batch: usize, cout: usize, oh: usize, ow: usize) -> usize {
         let cols = if self.transposed { ow.div_ceil(2).div_ceil(8) } else { ow.div_ceil(8) };
-        cout.div_ceil(8) * batch * oh.div_ceil(2) * cols
+        cout.div_ceil(8) * batch * oh.div_ceil(4) * cols
     }
 }
 
@@ -208,15 +237,14 @@ fn record_form(gpu: &Gpu, list: &mut CommandList, label: &'static str, form: For
         .u(y.w)
         .u(y.offset)
         .u(y.bstride)
-        .u(form.pad)
         .u(bias.map_or(0, |b| b.offset))
         .u(flags);
     let bias_binding = match bias {
         Some(b) => b.binding(),
         None => (&gpu.dummy_storage()).into(),
     };
-    let bindings = vec![p.upload(gpu), x.binding(), packed.into(), bias_binding, y.binding()];
-    list.push(label, form.spec(), bindings, form.invocations(x.b, y.c, y.h, y.w), macs);
+    let bindings = vec![p.upload(gpu), x.binding(), packed.into(), bias_binding, y.binding(), x.binding()];
+    list.push(label, form.spec(rows_aligned(x)), bindings, form.invocations(x.b, y.c, y.h, y.w), macs);
 }
 
 /// Records `y = conv(x) (+ bias)` for a batch of `x` (`[B, cin, H, W]`) into
@@ -305,7 +333,8 @@ pub fn record_conv_backward_weight(gpu: &Gpu, list: &mut CommandList, label: &'s
         3 => 8,
         _ => 4,
     };
-    let per_chunk = grid.c.div_ceil(8) * (window.c * k).div_ceil(groups_per_invocation);
+    let grid_channels = std::env::var("XX_GB").ok().and_then(|v| v.parse().ok()).unwrap_or(if grid.c > 8 { 16 } else { 8 });
+    let per_chunk = grid.c.div_ceil(grid_channels) * (window.c * k).div_ceil(groups_per_invocation);
     let (chunk_rows, nchunks) = chunk_plan(batch * grid.h, per_chunk, BWD_WEIGHT_INVOCATIONS);
     let rows = g.weight_len();
     let part = gpu.buffer((rows * nchunks) as u64 * 4);
@@ -321,11 +350,22 @@ pub fn record_conv_backward_weight(gpu: &Gpu, list: &mut CommandList, label: &'s
         .u(window.w)
         .u(window.offset)
         .u(window.bstride)
-        .u(pad)
         .u(chunk_rows)
         .u(nchunks);
-    let spec = KernelSpec::new("conv2d_bwd_weight").u("K", k).u("S", stride).u("WIN", 7 * stride + k).u("R", groups_per_invocation);
-    let bindings = vec![p.upload(gpu), grid.binding(), window.binding(), (&part).into()];
+    let aligned = rows_aligned(grid) && rows_aligned(window);
+    let win = 7 * stride + k;
+    let (pad, off, nv) = window_consts(pad, win, aligned);
+    let spec = KernelSpec::new("conv2d_bwd_weight")
+        .u("K", k)
+        .u("S", stride)
+        .u("PAD", pad)
+        .u("WIN", win)
+        .u("OFF", off)
+        .u("NV", nv)
+        .u("R", groups_per_invocation)
+        .u("GB", grid_channels)
+        .b("V4", aligned);
+    let bindings = vec![p.upload(gpu), grid.binding(), window.binding(), (&part).into(), grid.binding(), window.binding()];
     list.push(label, spec, bindings, nchunks * per_chunk, g.macs(batch, x.h, x.w));
     record_reduce_rows(gpu, list, label, &part, 0, rows, nchunks, &dw.buf, dw.offset, 1.0, false);
     if let Some(db) = db {
