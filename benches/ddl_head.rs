@@ -7,9 +7,9 @@ use std::time::Instant;
 
 use ddlmvs::gpu::{CommandList, Gpu};
 use ddlmvs::io::safetensors_io::load_weights;
+use ddlmvs::model::Weights;
 use ddlmvs::model::ddl_head::{DdlHead, DdlLayers};
 use ddlmvs::model::refinement::FrontOutputs;
-use ddlmvs::model::Weights;
 
 fn main() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared");
@@ -34,13 +34,22 @@ fn main() {
             })
             .collect()
     };
-    let front = FrontOutputs { up: g.upload(&[8, h, w], &rnd(8 * h * w)), image: g.upload(&[8, h, w], &rnd(8 * h * w)), depth_norm: g.upload(&[h / 2, w / 2], &rnd(h * w / 4)) };
+    let front = FrontOutputs {
+        up: g.upload(&[8, h, w], &rnd(8 * h * w)),
+        image: g.upload(&[8, h, w], &rnd(8 * h * w)),
+        depth_norm: g.upload(&[h / 2, w / 2], &rnd(h * w / 4)),
+    };
     let range = g.uniform(bytemuck::cast_slice(&[500.0f32, 160.0, 0.0, 0.0]));
     let head = DdlHead::from_layers(&layers, &g);
     let mut list = CommandList::new();
     let _out = head.record(&g, &mut list, &front, &range);
     let macs = list.total_macs();
-    println!("head: {:.2} GMAC = {:.2} GFLOP per {w}x{h} view, {} dispatches", macs as f64 / 1e9, 2.0 * macs as f64 / 1e9, list.dispatches.len());
+    println!(
+        "head: {:.2} GMAC = {:.2} GFLOP per {w}x{h} view, {} dispatches",
+        macs as f64 / 1e9,
+        2.0 * macs as f64 / 1e9,
+        list.dispatches.len()
+    );
 
     let t = Instant::now();
     g.prepare(&list).unwrap();
@@ -67,13 +76,20 @@ fn main() {
         while j < d.len() && d[j].kernel.key() == key {
             j += 1;
         }
-        let part = CommandList { dispatches: d[i..j].to_vec() };
+        let part = CommandList {
+            dispatches: d[i..j].to_vec(),
+        };
         let t = Instant::now();
         g.run(&part).unwrap();
         let secs = t.elapsed().as_secs_f64();
         total += secs;
         let gflop = 2.0 * part.total_macs() as f64 / 1e9;
-        let short: String = key.split(';').filter(|kv| ["CIN", "COUT", "H", "W", "K", "S"].iter().any(|p| kv.starts_with(&format!("{p}=")))).map(|kv| kv.replace("U32(", "").replace(')', "")).collect::<Vec<_>>().join(" ");
+        let short: String = key
+            .split(';')
+            .filter(|kv| ["CIN", "COUT", "H", "W", "K", "S"].iter().any(|p| kv.starts_with(&format!("{p}="))))
+            .map(|kv| kv.replace("U32(", "").replace(')', ""))
+            .collect::<Vec<_>>()
+            .join(" ");
         let name = format!("{} {short}", d[i].kernel.name);
         let gfs = if gflop > 0.0 { format!("{:.1}", gflop / secs) } else { "-".into() };
         println!("{name:<44} {gflop:>9.3} {secs:>9.4} {gfs:>9}");

@@ -79,7 +79,11 @@ fn main() {
         &gpu.queue,
         &wgpu::TextureDescriptor {
             label: Some("loads.texture"),
-            size: wgpu::Extent3d { width: 1024, height: ELEMENTS / 4 / 1024, depth_or_array_layers: 1 },
+            size: wgpu::Extent3d {
+                width: 1024,
+                height: ELEMENTS / 4 / 1024,
+                depth_or_array_layers: 1,
+            },
             mip_level_count: 1,
             sample_count: 1,
             dimension: wgpu::TextureDimension::D2,
@@ -114,7 +118,10 @@ fn main() {
             position = case.position,
             body = case.body
         );
-        let module = d.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some(case.name), source: wgpu::ShaderSource::Wgsl(code.into()) });
+        let module = d.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(case.name),
+            source: wgpu::ShaderSource::Wgsl(code.into()),
+        });
         let pipeline = d.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
             label: Some(case.name),
             layout: None,
@@ -123,13 +130,23 @@ fn main() {
             compilation_options: Default::default(),
             cache: None,
         });
-        let source = if case.decl.contains("texture") { wgpu::BindingResource::TextureView(&texture_view) } else { buffer.as_entire_binding() };
+        let source = if case.decl.contains("texture") {
+            wgpu::BindingResource::TextureView(&texture_view)
+        } else {
+            buffer.as_entire_binding()
+        };
         let bind_group = d.create_bind_group(&wgpu::BindGroupDescriptor {
             label: None,
             layout: &pipeline.get_bind_group_layout(0),
             entries: &[
-                wgpu::BindGroupEntry { binding: 0, resource: source },
-                wgpu::BindGroupEntry { binding: 1, resource: out.as_entire_binding() },
+                wgpu::BindGroupEntry {
+                    binding: 0,
+                    resource: source,
+                },
+                wgpu::BindGroupEntry {
+                    binding: 1,
+                    resource: out.as_entire_binding(),
+                },
             ],
         });
         // one warm-up, then the fastest of five
@@ -150,6 +167,12 @@ fn main() {
             }
         }
         let loads = INVOCATIONS as f64 * LOADS as f64;
-        println!("{:<30} {:>10.4} {:>16.2} {:>14.2}", case.name, best, best * 1e9 / loads, best * 1e9 / loads / case.width as f64);
+        println!(
+            "{:<30} {:>10.4} {:>16.2} {:>14.2}",
+            case.name,
+            best,
+            best * 1e9 / loads,
+            best * 1e9 / loads / case.width as f64
+        );
     }
 }

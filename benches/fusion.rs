@@ -16,16 +16,9 @@ use ddlmvs::io::scene::Scene;
 
 fn main() {
     let shared = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared"));
-    let (refdir, data) = (
-        shared.join("reference/fusion/temple"),
-        shared.join("data/temple"),
-    );
+    let (refdir, data) = (shared.join("reference/fusion/temple"), shared.join("data/temple"));
     if !refdir.is_dir() || !data.is_dir() {
-        println!(
-            "skipped: {} or {} not found",
-            refdir.display(),
-            data.display()
-        );
+        println!("skipped: {} or {} not found", refdir.display(), data.display());
         return;
     }
     let with_cpu = std::env::args().any(|a| a == "--cpu");
@@ -50,22 +43,12 @@ fn main() {
         best_io = best_io.min(t.elapsed().as_secs_f64());
         points = cloud.len();
     }
-    println!(
-        "fusion of 16 temple views incl. reading PFM/PNG: {best_io:.3} s (best of 3), {points} points"
-    );
+    println!("fusion of 16 temple views incl. reading PFM/PNG: {best_io:.3} s (best of 3), {points} points");
 
     // in memory: the library API on preloaded depth maps
     let mut dir = DepthDir::new(&scene, &refdir);
-    let views: HashMap<u32, DepthView> = scene
-        .pairs
-        .iter()
-        .map(|(r, _)| (*r, dir.reference(*r).unwrap()))
-        .collect();
-    let get = |id: u32| {
-        views
-            .get(&id)
-            .ok_or_else(|| ddlmvs::Error::Invalid(format!("no view {id}")))
-    };
+    let views: HashMap<u32, DepthView> = scene.pairs.iter().map(|(r, _)| (*r, dir.reference(*r).unwrap())).collect();
+    let get = |id: u32| views.get(&id).ok_or_else(|| ddlmvs::Error::Invalid(format!("no view {id}")));
     let mut best = f64::MAX;
     for _ in 0..3 {
         let t = Instant::now();

@@ -6,9 +6,9 @@ use std::path::Path;
 use std::time::Instant;
 
 use ddlmvs::cli::infer::{plan_views, run_plan};
-use ddlmvs::model::Weights;
 use ddlmvs::engine::{Engine, EngineConfig, ImageInput};
 use ddlmvs::io::scene::Scene;
+use ddlmvs::model::Weights;
 
 fn main() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared");
@@ -30,7 +30,11 @@ fn main() {
 
     // Timings on a shared 2-core VM vary by +-20 % from run to run (and more
     // between processes), so the scene is run several times: min and median.
-    let runs: usize = std::env::var("DDLMVS_BENCH_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(3).max(1);
+    let runs: usize = std::env::var("DDLMVS_BENCH_RUNS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(3)
+        .max(1);
     let mut per_view = Vec::new();
     for run in 0..runs {
         let t = Instant::now();
@@ -62,15 +66,28 @@ fn main() {
     println!("\nper kernel group (one view; FeatureNet for one image; fastest of 3):");
     println!("{:<22} {:>9} {:>9}", "kernel", "seconds", "GFLOP/s");
     let mut conv = (0.0, 0u64);
-    for (label, secs, macs) in feat.iter().map(|(l, s, m)| (format!("featurenet.{l}"), *s, *m)).chain(view.iter().map(|(l, s, m)| (l.to_string(), *s, *m))) {
-        let gf = if macs > 0 { format!("{:.1}", 2.0 * macs as f64 / secs / 1e9) } else { "-".into() };
+    for (label, secs, macs) in feat
+        .iter()
+        .map(|(l, s, m)| (format!("featurenet.{l}"), *s, *m))
+        .chain(view.iter().map(|(l, s, m)| (l.to_string(), *s, *m)))
+    {
+        let gf = if macs > 0 {
+            format!("{:.1}", 2.0 * macs as f64 / secs / 1e9)
+        } else {
+            "-".into()
+        };
         println!("{label:<22} {secs:>9.4} {gf:>9}");
         if label.ends_with("conv") {
             conv.0 += secs;
             conv.1 += macs;
         }
     }
-    println!("RESULT conv_gflops {:.1} ({:.2} GFLOP in {:.3} s)", 2.0 * conv.1 as f64 / conv.0 / 1e9, 2.0 * conv.1 as f64 / 1e9, conv.0);
+    println!(
+        "RESULT conv_gflops {:.1} ({:.2} GFLOP in {:.3} s)",
+        2.0 * conv.1 as f64 / conv.0 / 1e9,
+        2.0 * conv.1 as f64 / 1e9,
+        conv.0
+    );
 }
 
 /// Runs a profile three times and keeps each kernel group's fastest time.

@@ -8,13 +8,13 @@ use std::collections::BTreeMap;
 use std::time::Instant;
 
 use ddlmvs::gpu::{CommandList, Gpu};
+use ddlmvs::model::Weights;
 use ddlmvs::model::ddl_head::DdlHead;
 use ddlmvs::model::refinement::RefinementFront;
-use ddlmvs::model::Weights;
 use ddlmvs::nn::fmap::ParamSlice;
 use ddlmvs::nn::reduce::record_fill;
 use ddlmvs::train::adam::{Adam, AdamConfig};
-use ddlmvs::train::head::{HeadParams, TrainGraph, BACKWARD, FORWARD, LOSS};
+use ddlmvs::train::head::{BACKWARD, FORWARD, HeadParams, LOSS, TrainGraph};
 use ddlmvs::train::init::init_head;
 use ddlmvs::train::loss::LossConfig;
 use ddlmvs::train::rng::Rng;
@@ -52,7 +52,11 @@ fn main() {
     let zeros = |list: &mut CommandList| {
         let buf = g.buffer(hp.n_params as u64 * 4);
         record_fill(&g, list, "adam", &buf, 0, hp.n_params, 0.0);
-        ParamSlice { buf, offset: 0, len: hp.n_params }
+        ParamSlice {
+            buf,
+            offset: 0,
+            len: hp.n_params,
+        }
     };
     let (m, v) = (zeros(&mut opt), zeros(&mut opt));
     g.run(&opt).unwrap();
@@ -69,7 +73,11 @@ fn main() {
     let mut step = graph.list.clone();
     step.append(opt.clone());
     g.prepare(&step).unwrap();
-    println!("recording + compiling the step: {:.2} s ({} dispatches)", t.elapsed().as_secs_f64(), step.dispatches.len());
+    println!(
+        "recording + compiling the step: {:.2} s ({} dispatches)",
+        t.elapsed().as_secs_f64(),
+        step.dispatches.len()
+    );
     g.run(&step).unwrap();
     let runs = 3;
     let mut best = f64::INFINITY;

@@ -6,10 +6,10 @@
 
 use std::sync::Arc;
 
+use ddlmvs::HostTensor;
 use ddlmvs::engine::{Engine, EngineConfig, ImageInput};
 use ddlmvs::gpu::Gpu;
-use ddlmvs::synth::{render_scene, SynthParams};
-use ddlmvs::HostTensor;
+use ddlmvs::synth::{SynthParams, render_scene};
 
 fn main() -> ddlmvs::Result<()> {
     let weights_path = std::env::args().nth(1).map(std::path::PathBuf::from);
@@ -23,7 +23,16 @@ fn main() -> ddlmvs::Result<()> {
 
     // The engine shares that device: wrap it once, use it for rendering and inference.
     let gpu: Arc<Gpu> = Gpu::from_device(device, queue, adapter.get_info().name);
-    let scene = render_scene(&gpu, &SynthParams { seed: 3, views: 3, width: 160, height: 120, lighting_changes: false })?;
+    let scene = render_scene(
+        &gpu,
+        &SynthParams {
+            seed: 3,
+            views: 3,
+            width: 160,
+            height: 120,
+            lighting_changes: false,
+        },
+    )?;
 
     let weights = ddlmvs::model::Weights::load_or_bundled(weights_path.as_deref())?;
     let engine = Engine::with_gpu(gpu.clone(), &weights, EngineConfig::default())?;
@@ -41,7 +50,10 @@ fn main() -> ddlmvs::Result<()> {
                     chw[c * w * h + i] = px[c] as f32 / 255.0;
                 }
             }
-            ImageInput { image: HostTensor::new(vec![3, h, w], chw), camera: *cam }
+            ImageInput {
+                image: HostTensor::new(vec![3, h, w], chw),
+                camera: *cam,
+            }
         })
         .collect();
     let result = engine.infer(&inputs[1], &[inputs[0].clone(), inputs[2].clone()])?;

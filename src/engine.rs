@@ -11,12 +11,11 @@ use crate::model::ddl_head::MIXTURE_CHANNELS;
 use crate::model::network::{PreparedView, ViewTensors};
 use crate::model::patchmatch::Jitter;
 use crate::model::{HeadKind, NetworkConfig, PatchmatchNet, Weights};
-use crate::nn::resize::{record_resize, Filter};
+use crate::nn::resize::{Filter, record_resize};
 use crate::tensor::HostTensor;
 
 /// Engine options.
-#[derive(Clone, Copy, Debug)]
-#[derive(Default)]
+#[derive(Clone, Copy, Debug, Default)]
 pub struct EngineConfig {
     pub network: NetworkConfig,
     /// Refinement head; `None` picks it from the tensor names (DDL-MVS when
@@ -27,7 +26,6 @@ pub struct EngineConfig {
     /// `network.propagate_stage3_first` when the engine is made.
     pub stage3_propagation: Option<bool>,
 }
-
 
 impl EngineConfig {
     /// Seeded random jitter for the stratified initialisation (default: fixed 0.5).
@@ -182,7 +180,10 @@ impl Engine {
         };
         let features = self.net.feature.record(g, &mut list, &image);
         g.submit(&list)?;
-        Ok(PreparedImage { view: PreparedView { image, features, camera }, original_size: (h, w) })
+        Ok(PreparedImage {
+            view: PreparedView { image, features, camera },
+            original_size: (h, w),
+        })
     }
 
     /// Runs the network for one reference view. With `dump`, every
@@ -202,7 +203,9 @@ impl Engine {
         let mut list = CommandList::new();
         let srcs: Vec<&PreparedView> = sources.iter().map(|s| &s.view).collect();
         let submit = |l: &CommandList| g.submit(l);
-        let out = self.net.record_view(g, &mut list, &reference.view, &srcs, &self.config.network, Some(&submit))?;
+        let out = self
+            .net
+            .record_view(g, &mut list, &reference.view, &srcs, &self.config.network, Some(&submit))?;
         let (oh, ow) = reference.original_size;
         let (depth_t, conf_t) = if (oh, ow) == size {
             (out.depth.clone(), out.confidence.clone())
@@ -249,8 +252,18 @@ impl Engine {
             None => None,
         };
         let peak = g.peak_bytes();
-        let tensors = if dump { self.download_intermediates(reference, &out)? } else { Vec::new() };
-        Ok(ViewResult { depth, confidence, mixture, tensors, peak_gpu_bytes: peak })
+        let tensors = if dump {
+            self.download_intermediates(reference, &out)?
+        } else {
+            Vec::new()
+        };
+        Ok(ViewResult {
+            depth,
+            confidence,
+            mixture,
+            tensors,
+            peak_gpu_bytes: peak,
+        })
     }
 
     /// The backbone's stage-1 depth `[H/2, W/2]` of a view at network size
@@ -261,9 +274,14 @@ impl Engine {
         let mut list = CommandList::new();
         let srcs: Vec<&PreparedView> = sources.iter().map(|s| &s.view).collect();
         let submit = |l: &CommandList| g.submit(l);
-        let out = self.net.record_view(g, &mut list, &reference.view, &srcs, &self.config.network, Some(&submit))?;
+        let out = self
+            .net
+            .record_view(g, &mut list, &reference.view, &srcs, &self.config.network, Some(&submit))?;
         g.submit(&list)?;
-        let stage1 = out.stages[0].depths.last().ok_or_else(|| Error::Gpu("stage 1 produced no depth".into()))?;
+        let stage1 = out.stages[0]
+            .depths
+            .last()
+            .ok_or_else(|| Error::Gpu("stage 1 produced no depth".into()))?;
         Ok([read(g, stage1)?, read(g, &out.depth)?, read(g, &out.confidence)?])
     }
 
@@ -280,7 +298,8 @@ impl Engine {
     pub fn profile_view(&self, reference: &PreparedImage, sources: &[&PreparedImage]) -> Result<Vec<(&'static str, f64, u64)>> {
         let mut list = CommandList::new();
         let srcs: Vec<&PreparedView> = sources.iter().map(|s| &s.view).collect();
-        self.net.record_view(&self.gpu, &mut list, &reference.view, &srcs, &self.config.network, None)?;
+        self.net
+            .record_view(&self.gpu, &mut list, &reference.view, &srcs, &self.config.network, None)?;
         self.gpu.run_timed(&list)
     }
 
@@ -295,7 +314,10 @@ impl Engine {
         let g = &self.gpu;
         let mut v = Vec::new();
         for s in 1..=3 {
-            v.push((format!("feature.stage{s}"), hwc_to_chw(reference.view.features.stage(s), &g.read(reference.view.features.stage(s))?)));
+            v.push((
+                format!("feature.stage{s}"),
+                hwc_to_chw(reference.view.features.stage(s), &g.read(reference.view.features.stage(s))?),
+            ));
         }
         for (i, so) in out.stages.iter().enumerate() {
             let s = i + 1;

@@ -34,12 +34,22 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
     pub fn io(path: impl AsRef<Path>, source: std::io::Error) -> Self {
-        Error::Io { path: path.as_ref().to_path_buf(), source }
+        Error::Io {
+            path: path.as_ref().to_path_buf(),
+            source,
+        }
     }
     pub fn format(path: impl AsRef<Path>, line: Option<usize>, message: impl Into<String>) -> Self {
-        Error::Format { path: path.as_ref().to_path_buf(), line, message: message.into() }
+        Error::Format {
+            path: path.as_ref().to_path_buf(),
+            line,
+            message: message.into(),
+        }
     }
     pub fn tensor(name: impl Into<String>, message: impl Into<String>) -> Self {
-        Error::Tensor { name: name.into(), message: message.into() }
+        Error::Tensor {
+            name: name.into(),
+            message: message.into(),
+        }
     }
 }

@@ -104,10 +104,7 @@ impl DepthMetrics {
         ratio(self.boundary_above as f64, self.boundary_predicted)
     }
     pub fn smooth_ratio_above(&self) -> f64 {
-        ratio(
-            (self.above - self.boundary_above) as f64,
-            self.predicted - self.boundary_predicted,
-        )
+        ratio((self.above - self.boundary_above) as f64, self.predicted - self.boundary_predicted)
     }
     /// Share of valid pixels with a prediction.
     pub fn coverage(&self) -> f64 {
@@ -128,13 +125,7 @@ pub fn valid_pixels(gt: &[f32], mask: Option<&[bool]>) -> Vec<bool> {
 }
 
 /// The boundary region of a `w`×`h` GT map (see the module docs).
-pub fn boundary_mask(
-    gt: &[f32],
-    valid: &[bool],
-    w: usize,
-    h: usize,
-    edge_threshold: f32,
-) -> Vec<bool> {
+pub fn boundary_mask(gt: &[f32], valid: &[bool], w: usize, h: usize, edge_threshold: f32) -> Vec<bool> {
     assert_eq!(gt.len(), w * h);
     assert_eq!(valid.len(), w * h);
     let mut out = vec![false; w * h];
@@ -166,14 +157,7 @@ pub fn boundary_mask(
 }
 
 /// Metrics of one predicted map against GT (all maps `w`×`h`, row-major).
-pub fn evaluate_depth(
-    pred: &[f32],
-    gt: &[f32],
-    mask: Option<&[bool]>,
-    w: usize,
-    h: usize,
-    t: &Thresholds,
-) -> DepthMetrics {
+pub fn evaluate_depth(pred: &[f32], gt: &[f32], mask: Option<&[bool]>, w: usize, h: usize, t: &Thresholds) -> DepthMetrics {
     assert_eq!(pred.len(), w * h, "prediction size");
     let valid = valid_pixels(gt, mask);
     let edge = boundary_mask(gt, &valid, w, h, t.edge_threshold);
@@ -232,11 +216,7 @@ pub fn read_mask(path: &Path) -> Result<(usize, usize, Vec<bool>)> {
         .map_err(|e| Error::format(path, None, format!("cannot read mask: {e}")))?
         .to_luma8();
     let (w, h) = img.dimensions();
-    Ok((
-        w as usize,
-        h as usize,
-        img.as_raw().iter().map(|&v| v != 0).collect(),
-    ))
+    Ok((w as usize, h as usize, img.as_raw().iter().map(|&v| v != 0).collect()))
 }
 
 fn gt_ids(scene: &Path) -> Result<Vec<u32>> {
@@ -246,16 +226,15 @@ fn gt_ids(scene: &Path) -> Result<Vec<u32>> {
     for e in rd {
         let e = e.map_err(|e| Error::io(&dir, e))?;
         let name = e.file_name().to_string_lossy().to_string();
-        if let Some(stem) = name.strip_suffix(".pfm") && let Ok(id) = stem.parse::<u32>() {
+        if let Some(stem) = name.strip_suffix(".pfm")
+            && let Ok(id) = stem.parse::<u32>()
+        {
             ids.push(id);
         }
     }
     ids.sort_unstable();
     if ids.is_empty() {
-        return Err(Error::Invalid(format!(
-            "{}: no depth_gt/{{id:08}}.pfm files",
-            scene.display()
-        )));
+        return Err(Error::Invalid(format!("{}: no depth_gt/{{id:08}}.pfm files", scene.display())));
     }
     Ok(ids)
 }
@@ -282,21 +261,14 @@ pub fn evaluate_dirs(pred: &Path, scene: &Path, opts: &EvalOptions) -> Result<Ev
             return Err(Error::format(
                 &pred_path,
                 None,
-                format!(
-                    "prediction is {pw}x{ph}, ground truth {} is {w}x{h}",
-                    gt_path.display()
-                ),
+                format!("prediction is {pw}x{ph}, ground truth {} is {w}x{h}", gt_path.display()),
             ));
         }
         let mask_path: PathBuf = scene.join("mask").join(format!("{stem}.png"));
         let mask = if mask_path.is_file() {
             let (mw, mh, m) = read_mask(&mask_path)?;
             if (mw, mh) != (w, h) {
-                return Err(Error::format(
-                    &mask_path,
-                    None,
-                    format!("mask is {mw}x{mh}, depth {w}x{h}"),
-                ));
+                return Err(Error::format(&mask_path, None, format!("mask is {mw}x{mh}, depth {w}x{h}")));
             }
             Some(m)
         } else {
@@ -329,19 +301,11 @@ pub fn evaluate_dirs(pred: &Path, scene: &Path, opts: &EvalOptions) -> Result<Ev
 }
 
 fn pct(x: f64) -> String {
-    if x.is_nan() {
-        "-".into()
-    } else {
-        format!("{:.2}", 100.0 * x)
-    }
+    if x.is_nan() { "-".into() } else { format!("{:.2}", 100.0 * x) }
 }
 
 fn num(x: f64) -> String {
-    if x.is_nan() {
-        "-".into()
-    } else {
-        format!("{x:.4}")
-    }
+    if x.is_nan() { "-".into() } else { format!("{x:.4}") }
 }
 
 impl EvalReport {
@@ -376,12 +340,7 @@ impl EvalReport {
         }
         row(&mut s, "total", &self.total, None);
         if !self.missing.is_empty() {
-            writeln!(
-                s,
-                "no prediction for views {:?} (not in the total)",
-                self.missing
-            )
-            .unwrap();
+            writeln!(s, "no prediction for views {:?} (not in the total)", self.missing).unwrap();
         }
         s
     }
@@ -389,11 +348,7 @@ impl EvalReport {
     /// The report as JSON.
     pub fn json(&self) -> String {
         fn f(x: f64) -> String {
-            if x.is_finite() {
-                format!("{x}")
-            } else {
-                "null".into()
-            }
+            if x.is_finite() { format!("{x}") } else { "null".into() }
         }
         fn m(x: &DepthMetrics) -> String {
             format!(
@@ -417,7 +372,12 @@ impl EvalReport {
             .map(|v| {
                 format!(
                     "    {{\"id\": {}, \"threshold\": {}, \"edge_threshold\": {}, \"depth_min\": {}, \"depth_max\": {}, \"metrics\": {}}}",
-                    v.id, f(v.thresholds.threshold as f64), f(v.thresholds.edge_threshold as f64), f(v.depth_min as f64), f(v.depth_max as f64), m(&v.metrics)
+                    v.id,
+                    f(v.thresholds.threshold as f64),
+                    f(v.thresholds.edge_threshold as f64),
+                    f(v.depth_min as f64),
+                    f(v.depth_max as f64),
+                    m(&v.metrics)
                 )
             })
             .collect();

@@ -3,15 +3,15 @@
 pub mod cli;
 pub mod engine;
 pub mod error;
+pub mod eval;
 pub mod fusion;
 pub mod gpu;
-pub mod nn;
 pub mod io;
 pub mod model;
+pub mod nn;
+pub mod synth;
 pub mod tensor;
 pub mod train;
-pub mod synth;
-pub mod eval;
 
 pub use error::{Error, Result};
 pub use tensor::HostTensor;

@@ -10,8 +10,8 @@ use common::fixture;
 use ddlmvs::io::checkpoint::{load_torch_checkpoint, normalise_state_dict};
 use ddlmvs::io::pfm::read_pfm;
 use ddlmvs::io::safetensors_io::parse_safetensors;
-use ddlmvs::model::weights::{BUNDLED_PATCHMATCHNET, BUNDLED_PATCHMATCHNET_NAME};
 use ddlmvs::model::Weights;
+use ddlmvs::model::weights::{BUNDLED_PATCHMATCHNET, BUNDLED_PATCHMATCHNET_NAME};
 
 const CKPT: &str = "weights/patchmatchnet/params_000007.ckpt";
 
@@ -37,23 +37,38 @@ fn s(p: &Path) -> String {
 fn bundled_weights_equal_the_checkpoint_bit_for_bit() {
     let bundled = Weights::bundled_patchmatchnet().unwrap();
     let (_, meta) = parse_safetensors(BUNDLED_PATCHMATCHNET, Path::new("bundled")).unwrap();
-    println!("bundled: {} bytes, {} tensors, metadata {meta:?}", BUNDLED_PATCHMATCHNET.len(), bundled.tensors.len());
+    println!(
+        "bundled: {} bytes, {} tensors, metadata {meta:?}",
+        BUNDLED_PATCHMATCHNET.len(),
+        bundled.tensors.len()
+    );
     assert_eq!(meta.get("source").map(String::as_str), Some("params_000007.ckpt"));
     let values: usize = bundled.tensors.values().map(|t| t.data.len()).sum();
-    assert_eq!((bundled.tensors.len(), values), (208, 223_848), "tensor and value counts of the bundled file");
+    assert_eq!(
+        (bundled.tensors.len(), values),
+        (208, 223_848),
+        "tensor and value counts of the bundled file"
+    );
     let Some(ck) = fixture(CKPT) else { return };
     // the checkpoint as the reader gives it: `module.` stripped, num_batches_tracked (int64) dropped
     let reference = normalise_state_dict(load_torch_checkpoint(&ck).unwrap()).unwrap();
     assert_eq!(reference.len(), bundled.tensors.len(), "same number of tensors");
     let mut compared = 0usize;
     for (name, want) in reference.iter() {
-        let got = bundled.tensors.get(name).unwrap_or_else(|| panic!("`{name}` missing from the bundled weights"));
+        let got = bundled
+            .tensors
+            .get(name)
+            .unwrap_or_else(|| panic!("`{name}` missing from the bundled weights"));
         assert_eq!(got.shape, want.shape, "shape of `{name}`");
         let differing = got.data.iter().zip(&want.data).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
         assert_eq!(differing, 0, "`{name}`: {differing} values differ in their bits");
         compared += got.data.len();
     }
-    println!("{} tensors, {compared} values: all bit-identical to {}", reference.len(), ck.display());
+    println!(
+        "{} tensors, {compared} values: all bit-identical to {}",
+        reference.len(),
+        ck.display()
+    );
     // what library users and the CLI get without a path
     let default = Weights::load_or_bundled(None).unwrap();
     assert_eq!(default.tensors, bundled.tensors);
@@ -77,12 +92,21 @@ fn converting_the_checkpoint_again_gives_the_bundled_file() {
     assert_eq!(bytes.len(), BUNDLED_PATCHMATCHNET.len(), "file size");
     assert_eq!(meta_again, meta, "metadata");
     let bits = |sd: &ddlmvs::io::checkpoint::StateDict| -> Vec<(String, Vec<usize>, Vec<u32>)> {
-        sd.iter().map(|(n, t)| (n.to_string(), t.shape.clone(), t.data.iter().map(|v| v.to_bits()).collect())).collect()
+        sd.iter()
+            .map(|(n, t)| (n.to_string(), t.shape.clone(), t.data.iter().map(|v| v.to_bits()).collect()))
+            .collect()
     };
     assert!(bits(&again) == bits(&bundled), "re-converted tensors differ from the bundled ones");
     let data_start = |b: &[u8]| 8 + u64::from_le_bytes(b[..8].try_into().unwrap()) as usize;
-    assert!(bytes[data_start(&bytes)..] == BUNDLED_PATCHMATCHNET[data_start(BUNDLED_PATCHMATCHNET)..], "tensor data bytes differ");
-    println!("re-conversion: {} bytes, {} tensors, data bytes and metadata identical to the bundled file", bytes.len(), again.len());
+    assert!(
+        bytes[data_start(&bytes)..] == BUNDLED_PATCHMATCHNET[data_start(BUNDLED_PATCHMATCHNET)..],
+        "tensor data bytes differ"
+    );
+    println!(
+        "re-conversion: {} bytes, {} tensors, data bytes and metadata identical to the bundled file",
+        bytes.len(),
+        again.len()
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -93,7 +117,10 @@ fn help_names_the_default_weights() {
         assert!(ok, "{cmd} --help failed");
         let line: String = text.split("--weights").nth(1).unwrap_or("").chars().take(260).collect();
         println!("{cmd} --weights{}", line.split_whitespace().collect::<Vec<_>>().join(" "));
-        assert!(line.contains("bundled PatchmatchNet weights"), "{cmd} --help must say what the default is: {line}");
+        assert!(
+            line.contains("bundled PatchmatchNet weights"),
+            "{cmd} --help must say what the default is: {line}"
+        );
     }
 }
 
@@ -112,13 +139,26 @@ fn infer_runs_without_weights() {
     let out = dir.join("out");
     let t0 = std::time::Instant::now();
     let (ok, text) = ddlmvs(&["infer", &s(&scene), "--out", &s(&out), "--views", "0"]);
-    println!("infer without --weights ({:.1} s): {}", t0.elapsed().as_secs_f64(), text.lines().filter(|l| l.contains("weights") || l.contains("views in")).collect::<Vec<_>>().join(" | "));
+    println!(
+        "infer without --weights ({:.1} s): {}",
+        t0.elapsed().as_secs_f64(),
+        text.lines()
+            .filter(|l| l.contains("weights") || l.contains("views in"))
+            .collect::<Vec<_>>()
+            .join(" | ")
+    );
     assert!(ok, "infer without --weights failed: {text}");
-    assert!(text.contains(BUNDLED_PATCHMATCHNET_NAME), "infer should say it uses the bundled weights: {text}");
+    assert!(
+        text.contains(BUNDLED_PATCHMATCHNET_NAME),
+        "infer should say it uses the bundled weights: {text}"
+    );
     let (w, h, depth) = read_pfm(&out.join("depth_est/00000000.pfm")).unwrap();
     assert_eq!((w, h), (128, 96));
     let cam = ddlmvs::io::camera::read_cam_file(&scene.join("cams/00000000_cam.txt")).unwrap();
-    let inside = depth.iter().filter(|d| d.is_finite() && **d >= cam.depth_min && **d <= cam.depth_max).count();
+    let inside = depth
+        .iter()
+        .filter(|d| d.is_finite() && **d >= cam.depth_min && **d <= cam.depth_max)
+        .count();
     let share = inside as f64 / depth.len() as f64;
     println!("{:.1} % of the depths lie in [{}, {}]", 100.0 * share, cam.depth_min, cam.depth_max);
     assert!(share > 0.99, "depth map should lie in the scene's depth range");
@@ -132,14 +172,36 @@ fn train_runs_without_weights() {
     let scene = synth_scene(&dir);
     let out = dir.join("run");
     let t0 = std::time::Instant::now();
-    let args = ["train", &s(&scene), "--out", &s(&out), "--steps", "2", "--batch", "1", "--crop", "32x48", "--src-views", "2", "--checkpoint-every", "2"];
+    let args = [
+        "train",
+        &s(&scene),
+        "--out",
+        &s(&out),
+        "--steps",
+        "2",
+        "--batch",
+        "1",
+        "--crop",
+        "32x48",
+        "--src-views",
+        "2",
+        "--checkpoint-every",
+        "2",
+    ];
     let (ok, text) = ddlmvs(&args);
-    println!("train without --weights ({:.1} s): {}", t0.elapsed().as_secs_f64(), text.lines().filter(|l| l.contains("wrote")).collect::<Vec<_>>().join(" | "));
+    println!(
+        "train without --weights ({:.1} s): {}",
+        t0.elapsed().as_secs_f64(),
+        text.lines().filter(|l| l.contains("wrote")).collect::<Vec<_>>().join(" | ")
+    );
     assert!(ok, "train without --weights failed: {text}");
     let (sd, meta) = ddlmvs::io::safetensors_io::load_safetensors_with_metadata(&out.join("ddlmvs.safetensors")).unwrap();
     let config = meta.get("config").cloned().unwrap_or_default();
     println!("run record: {config}");
-    assert!(config.contains(BUNDLED_PATCHMATCHNET_NAME), "the run should record the bundled backbone: {config}");
+    assert!(
+        config.contains(BUNDLED_PATCHMATCHNET_NAME),
+        "the run should record the bundled backbone: {config}"
+    );
     // the backbone in the trained file is the bundled one, unchanged
     let bundled = Weights::bundled_patchmatchnet().unwrap();
     let w = sd.get("feature.conv0.conv.weight").expect("backbone tensor in the trained file");

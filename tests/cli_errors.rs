@@ -39,7 +39,15 @@ fn weights() -> Option<PathBuf> {
 
 fn expect_error(args: &[&str], must_contain: &[&str]) {
     let (ok, stderr) = ddlmvs(args);
-    println!("ddlmvs {}\n  -> {}", args.join(" "), stderr.lines().filter(|l| !l.contains("XDG_RUNTIME_DIR")).collect::<Vec<_>>().join(" | "));
+    println!(
+        "ddlmvs {}\n  -> {}",
+        args.join(" "),
+        stderr
+            .lines()
+            .filter(|l| !l.contains("XDG_RUNTIME_DIR"))
+            .collect::<Vec<_>>()
+            .join(" | ")
+    );
     assert!(!ok, "expected a non-zero exit");
     for s in must_contain {
         assert!(stderr.contains(s), "stderr should mention `{s}`: {stderr}");
@@ -53,14 +61,22 @@ fn s(p: &Path) -> String {
 #[test]
 fn missing_scene_and_weights_are_named() {
     let Some(w) = weights() else { return };
-    expect_error(&["infer", "/nonexistent/scene", "--weights", &s(&w), "--out", "/tmp/x"], &["/nonexistent/scene"]);
+    expect_error(
+        &["infer", "/nonexistent/scene", "--weights", &s(&w), "--out", "/tmp/x"],
+        &["/nonexistent/scene"],
+    );
     let Some(scene) = small_scene("noweights") else { return };
-    expect_error(&["infer", &s(&scene), "--weights", "/nonexistent.ckpt", "--out", "/tmp/x"], &["/nonexistent.ckpt"]);
+    expect_error(
+        &["infer", &s(&scene), "--weights", "/nonexistent.ckpt", "--out", "/tmp/x"],
+        &["/nonexistent.ckpt"],
+    );
 }
 
 #[test]
 fn malformed_cam_files_name_file_and_line() {
-    let (Some(w), Some(scene)) = (weights(), small_scene("badcam")) else { return };
+    let (Some(w), Some(scene)) = (weights(), small_scene("badcam")) else {
+        return;
+    };
     let cam = scene.join("cams/00000001_cam.txt");
     let good = std::fs::read_to_string(&cam).unwrap();
     let out = scene.join("out");
@@ -87,43 +103,74 @@ fn malformed_cam_files_name_file_and_line() {
 
 #[test]
 fn corrupt_and_foreign_checkpoints_are_refused() {
-    let (Some(w), Some(scene)) = (weights(), small_scene("badckpt")) else { return };
+    let (Some(w), Some(scene)) = (weights(), small_scene("badckpt")) else {
+        return;
+    };
     let bytes = std::fs::read(&w).unwrap();
     let trunc = scene.join("truncated.ckpt");
     std::fs::write(&trunc, &bytes[..bytes.len() / 2]).unwrap();
-    expect_error(&["infer", &s(&scene), "--weights", &s(&trunc), "--out", &s(&scene.join("o"))], &["truncated.ckpt"]);
+    expect_error(
+        &["infer", &s(&scene), "--weights", &s(&trunc), "--out", &s(&scene.join("o"))],
+        &["truncated.ckpt"],
+    );
     let foreign = scene.join("images/00000000.png");
-    expect_error(&["infer", &s(&scene), "--weights", &s(&foreign), "--out", &s(&scene.join("o"))], &["00000000.png"]);
+    expect_error(
+        &["infer", &s(&scene), "--weights", &s(&foreign), "--out", &s(&scene.join("o"))],
+        &["00000000.png"],
+    );
 }
 
 #[test]
 fn bad_view_selection_and_image_sizes_are_reported() {
-    let (Some(w), Some(scene)) = (weights(), small_scene("badviews")) else { return };
+    let (Some(w), Some(scene)) = (weights(), small_scene("badviews")) else {
+        return;
+    };
     let out = s(&scene.join("o"));
-    expect_error(&["infer", &s(&scene), "--weights", &s(&w), "--out", &out, "--views", "7"], &["view 7"]);
-    expect_error(&["infer", &s(&scene), "--weights", &s(&w), "--out", &out, "--views", "x-2"], &["--views"]);
-    expect_error(&["infer", &s(&scene), "--weights", &s(&w), "--out", &out, "--src-views", "0"], &["--src-views"]);
+    expect_error(
+        &["infer", &s(&scene), "--weights", &s(&w), "--out", &out, "--views", "7"],
+        &["view 7"],
+    );
+    expect_error(
+        &["infer", &s(&scene), "--weights", &s(&w), "--out", &out, "--views", "x-2"],
+        &["--views"],
+    );
+    expect_error(
+        &["infer", &s(&scene), "--weights", &s(&w), "--out", &out, "--src-views", "0"],
+        &["--src-views"],
+    );
     // a source image of another size
     let img = image::RgbImage::from_pixel(320, 240, image::Rgb([100, 120, 140]));
     img.save(scene.join("images/00000009.png")).unwrap();
-    expect_error(&["infer", &s(&scene), "--weights", &s(&w), "--out", &out, "--views", "0"], &["size"]);
+    expect_error(
+        &["infer", &s(&scene), "--weights", &s(&w), "--out", &out, "--views", "0"],
+        &["size"],
+    );
 }
 
 #[test]
 fn outputs_written_before_a_failure_stay_whole() {
-    let (Some(w), Some(scene)) = (weights(), small_scene("partial")) else { return };
+    let (Some(w), Some(scene)) = (weights(), small_scene("partial")) else {
+        return;
+    };
     // View 1 is the second reference; its image is corrupt, so the run fails
     // there, after view 0's maps were written.
     std::fs::write(scene.join("images/00000001.png"), b"\x89PNG\r\n\x1a\n not really").unwrap();
     std::fs::write(scene.join("pair.txt"), "2\n0\n1 9 1.0\n1\n1 0 1.0\n").unwrap();
     let out = scene.join("out");
-    expect_error(&["infer", &s(&scene), "--weights", &s(&w), "--out", &s(&out), "--max-dim", "160"], &["00000001.png"]);
+    expect_error(
+        &["infer", &s(&scene), "--weights", &s(&w), "--out", &s(&out), "--max-dim", "160"],
+        &["00000001.png"],
+    );
     let (w0, h0, d) = ddlmvs::io::pfm::read_pfm(&out.join("depth_est/00000000.pfm")).unwrap();
     let finite = d.iter().filter(|v| v.is_finite() && **v > 0.0).count();
     println!("view 0 depth map survived the failure: {w0}x{h0}, {finite} finite positive depths");
     assert_eq!((w0, h0), (160, 120));
     assert_eq!(finite, w0 * h0);
-    let leftovers: Vec<_> = std::fs::read_dir(out.join("depth_est")).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().contains("tmp")).collect();
+    let leftovers: Vec<_> = std::fs::read_dir(out.join("depth_est"))
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().contains("tmp"))
+        .collect();
     assert!(leftovers.is_empty(), "temporary files left behind");
 }
 
@@ -133,11 +180,15 @@ fn misshaped_weight_tensor_is_named() {
     let mut weights = ddlmvs::model::Weights::load(&w).unwrap();
     let t = weights.tensors.get_mut("patchmatch_2.eval_conv.weight").unwrap();
     t.shape = vec![18, 16, 3, 6];
-    let err = ddlmvs::model::PatchmatchNet::load(&weights, &common::gpu()).err().expect("must fail");
+    let err = ddlmvs::model::PatchmatchNet::load(&weights, &common::gpu())
+        .err()
+        .expect("must fail");
     println!("mis-shaped tensor: {err}");
     assert!(err.to_string().contains("patchmatch_2.eval_conv.weight") && err.to_string().contains("shape"));
     weights.tensors.remove("feature.conv3.bn.running_var");
-    let err = ddlmvs::model::PatchmatchNet::load(&weights, &common::gpu()).err().expect("must fail");
+    let err = ddlmvs::model::PatchmatchNet::load(&weights, &common::gpu())
+        .err()
+        .expect("must fail");
     println!("missing tensor: {err}");
     assert!(err.to_string().contains("feature.conv3.bn.running_var"));
 }

@@ -75,8 +75,27 @@ fn temple_model(scene: &Scene, refdir: &Path, stride: usize, views: &[u32]) -> C
         let v = scene.view(id).unwrap();
         let (k, r, t) = f64m(&v.camera);
         let m = &maps[&id];
-        model.cameras.insert(id + 1, ColmapCamera { id: id + 1, model_id: 1, width: m.w as u64, height: m.h as u64, params: vec![k[0][0], k[1][1], k[0][2], k[1][2]] });
-        model.images.insert(id + 1, ColmapImage { id: id + 1, qvec: rotation_to_quaternion(&r), tvec: t, camera_id: id + 1, name: colmap_name(id), points2d: vec![] });
+        model.cameras.insert(
+            id + 1,
+            ColmapCamera {
+                id: id + 1,
+                model_id: 1,
+                width: m.w as u64,
+                height: m.h as u64,
+                params: vec![k[0][0], k[1][1], k[0][2], k[1][2]],
+            },
+        );
+        model.images.insert(
+            id + 1,
+            ColmapImage {
+                id: id + 1,
+                qvec: rotation_to_quaternion(&r),
+                tvec: t,
+                camera_id: id + 1,
+                name: colmap_name(id),
+                points2d: vec![],
+            },
+        );
     }
     let mut next = 1u64;
     for &id in views {
@@ -116,9 +135,21 @@ fn temple_model(scene: &Scene, refdir: &Path, stride: usize, views: &[u32]) -> C
                 for (o, xy) in obs {
                     let img = model.images.get_mut(&(o + 1)).unwrap();
                     track.push((o + 1, img.points2d.len() as u32));
-                    img.points2d.push(Point2D { xy, point3d_id: Some(next) });
+                    img.points2d.push(Point2D {
+                        xy,
+                        point3d_id: Some(next),
+                    });
                 }
-                model.points.insert(next, ColmapPoint { id: next, xyz: world, color: [200, 180, 160], error: 0.5, track });
+                model.points.insert(
+                    next,
+                    ColmapPoint {
+                        id: next,
+                        xyz: world,
+                        color: [200, 180, 160],
+                        error: 0.5,
+                        track,
+                    },
+                );
                 next += 1;
             }
         }
@@ -157,7 +188,12 @@ fn write_rigs_frames(model: &ColmapModel, dir: &Path, format: ModelFormat) {
             let frames: String = model
                 .images
                 .values()
-                .map(|i| format!("{} {} {} {} {} {} {} {} {} 1 CAMERA {} {}\n", i.id, i.camera_id, i.qvec[0], i.qvec[1], i.qvec[2], i.qvec[3], i.tvec[0], i.tvec[1], i.tvec[2], i.camera_id, i.id))
+                .map(|i| {
+                    format!(
+                        "{} {} {} {} {} {} {} {} {} 1 CAMERA {} {}\n",
+                        i.id, i.camera_id, i.qvec[0], i.qvec[1], i.qvec[2], i.qvec[3], i.tvec[0], i.tvec[1], i.tvec[2], i.camera_id, i.id
+                    )
+                })
                 .collect();
             std::fs::write(dir.join("rigs.txt"), format!("# Rig calib list\n{rigs}")).unwrap();
             std::fs::write(dir.join("frames.txt"), format!("# Frame list\n{frames}")).unwrap();
@@ -206,8 +242,17 @@ fn binary_and_text_models_round_trip_and_agree() {
     for format in [ModelFormat::Binary, ModelFormat::Text] {
         let loc = write_model(&model, &dir.join(format.ext()), format).unwrap();
         let back = read_model(&loc).unwrap();
-        println!("{:?}: {} cameras, {} images, {} points, {obs} observations read back identical", format, back.cameras.len(), back.images.len(), back.points.len());
-        assert_eq!(back, model, "{format:?} model must read back exactly (shortest round-trip numbers in text)");
+        println!(
+            "{:?}: {} cameras, {} images, {} points, {obs} observations read back identical",
+            format,
+            back.cameras.len(),
+            back.images.len(),
+            back.points.len()
+        );
+        assert_eq!(
+            back, model,
+            "{format:?} model must read back exactly (shortest round-trip numbers in text)"
+        );
     }
     // quaternion <-> rotation: orthonormal round trip
     let mut worst = 0f64;
@@ -216,7 +261,9 @@ fn binary_and_text_models_round_trip_and_agree() {
         let back = quaternion_to_rotation(rotation_to_quaternion(&r)).unwrap();
         worst = worst.max((0..9).map(|i| (back[i / 3][i % 3] - r[i / 3][i % 3]).abs()).fold(0.0, f64::max));
     }
-    println!("rotation -> quaternion -> rotation: max |diff| {worst:.2e} over 16 cam.txt rotations (tolerance 1e-6, cam.txt has 10 decimals)");
+    println!(
+        "rotation -> quaternion -> rotation: max |diff| {worst:.2e} over 16 cam.txt rotations (tolerance 1e-6, cam.txt has 10 decimals)"
+    );
     assert!(worst < 1e-6);
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -234,11 +281,18 @@ fn workspace_gives_the_scene_cameras_ranges_and_pairs() {
     let b = Scene::open(&dir.join("txt")).unwrap();
     assert_eq!((a.views.len(), b.views.len()), (16, 16));
     for (va, vb) in a.views.iter().zip(&b.views) {
-        assert_eq!((va.id, &va.name, va.camera), (vb.id, &vb.name, vb.camera), "binary and text models must give the same scene");
+        assert_eq!(
+            (va.id, &va.name, va.camera),
+            (vb.id, &vb.name, vb.camera),
+            "binary and text models must give the same scene"
+        );
     }
     assert_eq!(a.pairs, b.pairs);
     println!("notes: {:?}", a.notes);
-    assert!(a.notes.len() == 1 && a.notes[0].contains("not_registered.png"), "an unregistered image is skipped with a note");
+    assert!(
+        a.notes.len() == 1 && a.notes[0].contains("not_registered.png"),
+        "an unregistered image is skipped with a note"
+    );
     assert!(b.notes.is_empty());
 
     println!("view  name      depth range: derived (cam.txt)         sources: derived | pair.txt");
@@ -256,18 +310,34 @@ fn workspace_gives_the_scene_cameras_ranges_and_pairs() {
         let listed = t.scene.sources_of(v.id - 1).unwrap();
         println!(
             "{:>4}  {}  {:.4}..{:.4} ({:.4}..{:.4})   {:?} | {:?}",
-            v.id - 1, v.name, v.camera.depth_min, v.camera.depth_max, m.camera.depth_min, m.camera.depth_max,
-            &derived[..4.min(derived.len())], &listed[..4]
+            v.id - 1,
+            v.name,
+            v.camera.depth_min,
+            v.camera.depth_max,
+            m.camera.depth_min,
+            m.camera.depth_max,
+            &derived[..4.min(derived.len())],
+            &listed[..4]
         );
         // The derived range holds the view's own reference depths (it sees its own points).
         let (_, _, d) = read_pfm(&t.refdir.join(format!("depth_est/{:08}.pfm", v.id - 1))).unwrap();
         let mut ds: Vec<f32> = d.into_iter().filter(|x| *x > 0.0).collect();
         ds.sort_by(f32::total_cmp);
         let (p5, p95) = (ds[ds.len() / 20], ds[ds.len() * 19 / 20]);
-        assert!(v.camera.depth_min < p5 && v.camera.depth_max > p95, "view {}: derived range must hold the 5-95 % depths {p5}..{p95}", v.id);
+        assert!(
+            v.camera.depth_min < p5 && v.camera.depth_max > p95,
+            "view {}: derived range must hold the 5-95 % depths {p5}..{p95}",
+            v.id
+        );
         // The scene ranks by the angle at the box centre alone, the workspace by angles at
         // shared points: the best two derived sources are among the scene's best three.
-        assert!(derived[..2].iter().all(|s| listed[..3].contains(s)), "view {}: best two sources {:?} vs {:?}", v.id - 1, &derived[..2], &listed[..3]);
+        assert!(
+            derived[..2].iter().all(|s| listed[..3].contains(s)),
+            "view {}: best two sources {:?} vs {:?}",
+            v.id - 1,
+            &derived[..2],
+            &listed[..3]
+        );
     }
     println!("extrinsics vs cam.txt: max |diff| {worst_e:.2e} (tolerance 1e-6: quaternion round trip in f64, then f32)");
     assert!(worst_e <= 1e-6);
@@ -350,9 +420,23 @@ fn bad_workspaces_are_refused_naming_the_file() {
         let good = std::fs::read(&p).unwrap();
         let cases: Vec<(&str, Vec<u8>)> = vec![
             ("truncated", good[..good.len() * 2 / 3].to_vec()),
-            ("count + 1", { let mut b = good.clone(); let n = u64::from_le_bytes(b[..8].try_into().unwrap()); b[..8].copy_from_slice(&(n + 1).to_le_bytes()); b }),
-            ("count - 1", { let mut b = good.clone(); let n = u64::from_le_bytes(b[..8].try_into().unwrap()); b[..8].copy_from_slice(&(n - 1).to_le_bytes()); b }),
-            ("count 2^60", { let mut b = good.clone(); b[..8].copy_from_slice(&(1u64 << 60).to_le_bytes()); b }),
+            ("count + 1", {
+                let mut b = good.clone();
+                let n = u64::from_le_bytes(b[..8].try_into().unwrap());
+                b[..8].copy_from_slice(&(n + 1).to_le_bytes());
+                b
+            }),
+            ("count - 1", {
+                let mut b = good.clone();
+                let n = u64::from_le_bytes(b[..8].try_into().unwrap());
+                b[..8].copy_from_slice(&(n - 1).to_le_bytes());
+                b
+            }),
+            ("count 2^60", {
+                let mut b = good.clone();
+                b[..8].copy_from_slice(&(1u64 << 60).to_le_bytes());
+                b
+            }),
             ("empty", vec![]),
         ];
         for (what, bytes) in cases {
@@ -437,9 +521,25 @@ fn mutate(rng: &mut Rng, b: &[u8]) -> Vec<u8> {
 fn fuzzed_model_files_never_panic() {
     let Some(t) = temple() else { return };
     let model = temple_model(&t.scene, &t.refdir, 80, &[0, 1, 9]);
-    let bins = [binary::encode_cameras(&model), binary::encode_images(&model), binary::encode_points(&model)];
-    let texts = [text::format_cameras(&model), text::format_images(&model), text::format_points(&model)];
-    println!("fuzz seeds: binary {} / {} / {} bytes, text {} / {} / {} bytes", bins[0].len(), bins[1].len(), bins[2].len(), texts[0].len(), texts[1].len(), texts[2].len());
+    let bins = [
+        binary::encode_cameras(&model),
+        binary::encode_images(&model),
+        binary::encode_points(&model),
+    ];
+    let texts = [
+        text::format_cameras(&model),
+        text::format_images(&model),
+        text::format_points(&model),
+    ];
+    println!(
+        "fuzz seeds: binary {} / {} / {} bytes, text {} / {} / {} bytes",
+        bins[0].len(),
+        bins[1].len(),
+        bins[2].len(),
+        texts[0].len(),
+        texts[1].len(),
+        texts[2].len()
+    );
     let p = Path::new("fuzz.bin");
     let mut rng = Rng::new(20240611);
     let (mut cases, mut ok, mut panics) = (0usize, 0usize, 0usize);
@@ -466,7 +566,10 @@ fn fuzzed_model_files_never_panic() {
         }
     }
     std::panic::set_hook(hook);
-    println!("fuzz: {cases} mutated files parsed, {ok} accepted, {} refused, {panics} panics (tolerance 0)", cases - ok - 2 * panics);
+    println!(
+        "fuzz: {cases} mutated files parsed, {ok} accepted, {} refused, {panics} panics (tolerance 0)",
+        cases - ok - 2 * panics
+    );
     assert_eq!(panics, 0);
     assert!(cases >= 6000);
 }
@@ -482,8 +585,16 @@ fn array_format_matches_a_hand_made_file() {
     let p = Path::new("hand.bin");
     let a = parse_array(&bytes, p).unwrap();
     assert_eq!((a.width, a.height, a.channels), (3, 2, 2));
-    assert_eq!((a.get(0, 2, 0), a.get(1, 0, 0), a.get(1, 2, 1)), (3.0, 4.0, -6.0), "(row, col, channel) at channel*W*H + row*W + col");
-    assert_eq!(encode_array(3, 2, 2, &vals).unwrap(), bytes, "writer must produce the hand-made bytes");
+    assert_eq!(
+        (a.get(0, 2, 0), a.get(1, 0, 0), a.get(1, 2, 1)),
+        (3.0, 4.0, -6.0),
+        "(row, col, channel) at channel*W*H + row*W + col"
+    );
+    assert_eq!(
+        encode_array(3, 2, 2, &vals).unwrap(),
+        bytes,
+        "writer must produce the hand-made bytes"
+    );
     let dir = tmp("array");
     ddlmvs::io::colmap::array::write_array(&dir.join("a.bin"), 3, 2, 2, &vals).unwrap();
     assert_eq!(read_array(&dir.join("a.bin")).unwrap(), a);
@@ -559,7 +670,9 @@ fn infer_one(engine: &ddlmvs::engine::Engine, scene: &Scene, r: u32, srcs: &[u32
 #[test]
 fn infer_on_a_workspace_matches_the_mvsnet_layout_and_writes_colmap_dense() {
     let Some(t) = temple() else { return };
-    let Some(weights) = fixture("weights/patchmatchnet/params_000007.ckpt") else { return };
+    let Some(weights) = fixture("weights/patchmatchnet/params_000007.ckpt") else {
+        return;
+    };
     let model = temple_model(&t.scene, &t.refdir, 16, &all_views());
     let dir = tmp("infer");
     let ws = dir.join("ws");
@@ -571,13 +684,34 @@ fn infer_on_a_workspace_matches_the_mvsnet_layout_and_writes_colmap_dense() {
 
     // The CLI on the workspace, with the COLMAP dense output.
     let out = dir.join("out");
-    let (ok, log) = ddlmvs(&["infer", &s(&ws), "--weights", &s(&weights), "--out", &s(&out), "--views", "1", "--max-dim", "320", "--format", "colmap"]);
-    println!("ddlmvs infer --format colmap: {}", log.lines().filter(|l| !l.contains("XDG")).collect::<Vec<_>>().join(" | "));
+    let (ok, log) = ddlmvs(&[
+        "infer",
+        &s(&ws),
+        "--weights",
+        &s(&weights),
+        "--out",
+        &s(&out),
+        "--views",
+        "1",
+        "--max-dim",
+        "320",
+        "--format",
+        "colmap",
+    ]);
+    println!(
+        "ddlmvs infer --format colmap: {}",
+        log.lines().filter(|l| !l.contains("XDG")).collect::<Vec<_>>().join(" | ")
+    );
     assert!(ok);
     let (w, h, colmap_depth) = read_pfm(&out.join("depth_est/IMG_0000.pfm")).unwrap();
     assert_eq!((w, h), (320, 240));
 
-    let engine = ddlmvs::engine::Engine::with_gpu(common::gpu(), &ddlmvs::model::Weights::load(&weights).unwrap(), ddlmvs::engine::EngineConfig::default()).unwrap();
+    let engine = ddlmvs::engine::Engine::with_gpu(
+        common::gpu(),
+        &ddlmvs::model::Weights::load(&weights).unwrap(),
+        ddlmvs::engine::EngineConfig::default(),
+    )
+    .unwrap();
     // The MVSNet layout with its own depth range (cam.txt), same sources.
     let (_, _, mvs_depth) = infer_one(&engine, &t.scene, 0, &mvs_srcs, &dir.join("mvs"));
     // The workspace with cam.txt's depth ranges substituted for the derived ones.
@@ -594,15 +728,24 @@ fn infer_on_a_workspace_matches_the_mvsnet_layout_and_writes_colmap_dense() {
     let sub_01 = share_within(&sub_depth, &mvs_depth, 1e-3 * range);
     println!(
         "same depth range (cam.txt {:.4}..{:.4}): workspace vs MVSNet layout {:.3} % of pixels within 0.1 % of the range (tolerance >= 99.5 %)",
-        cam.depth_min, cam.depth_max, 100.0 * sub_01
+        cam.depth_min,
+        cam.depth_max,
+        100.0 * sub_01
     );
-    assert!(sub_01 >= 0.995, "with the same depth range the workspace must give the MVSNet layout's depth map");
+    assert!(
+        sub_01 >= 0.995,
+        "with the same depth range the workspace must give the MVSNet layout's depth map"
+    );
     // With the derived (wider) range the maps differ where PatchMatch settles differently;
     // both must be as accurate against the full-size reference depth map (confident pixels).
     let d_1 = share_within(&colmap_depth, &mvs_depth, 1e-2 * range);
     let (_, _, full) = read_pfm(&t.refdir.join("depth_est/00000000.pfm")).unwrap();
     let (_, _, fconf) = read_pfm(&t.refdir.join("confidence/00000000.pfm")).unwrap();
-    let px: Vec<(usize, f32)> = (0..w * h).map(|i| (i, 2 * (i / w) * 640 + 2 * (i % w))).filter(|(_, j)| fconf[*j] > 0.5).map(|(i, j)| (i, full[j])).collect();
+    let px: Vec<(usize, f32)> = (0..w * h)
+        .map(|i| (i, 2 * (i / w) * 640 + 2 * (i % w)))
+        .filter(|(_, j)| fconf[*j] > 0.5)
+        .map(|(i, j)| (i, full[j]))
+        .collect();
     let err = |d: &[f32]| {
         let mut e: Vec<f32> = px.iter().map(|(i, t)| (d[*i] - t).abs() / t).collect();
         e.sort_by(f32::total_cmp);
@@ -613,9 +756,19 @@ fn infer_on_a_workspace_matches_the_mvsnet_layout_and_writes_colmap_dense() {
         "derived depth range {:.4}..{:.4}: {:.1} % of pixels within 1 % of the cam.txt range of the MVSNet layout's map; \
          against the full-size reference ({} confident pixels) median / p90 relative error {:.3} % / {:.2} % (MVSNet layout {:.3} % / {:.2} %; \
          tolerance: median <= 1.25 x + 0.1 %, p90 <= 1.5 x + 1 %)",
-        derived.depth_min, derived.depth_max, 100.0 * d_1, px.len(), 100.0 * m_ws, 100.0 * p_ws, 100.0 * m_mvs, 100.0 * p_mvs
+        derived.depth_min,
+        derived.depth_max,
+        100.0 * d_1,
+        px.len(),
+        100.0 * m_ws,
+        100.0 * p_ws,
+        100.0 * m_mvs,
+        100.0 * p_mvs
     );
-    assert!(m_ws <= 1.25 * m_mvs + 1e-3 && p_ws <= 1.5 * p_mvs + 1e-2, "the derived range must not cost accuracy");
+    assert!(
+        m_ws <= 1.25 * m_mvs + 1e-3 && p_ws <= 1.5 * p_mvs + 1e-2,
+        "the derived range must not cost accuracy"
+    );
 
     // The dense workspace: maps equal the PFM, normals unit and facing the camera, cfg files.
     let photo = read_array(&out.join("stereo/depth_maps/IMG_0000.png.photometric.bin")).unwrap();
@@ -644,7 +797,13 @@ fn infer_on_a_workspace_matches_the_mvsnet_layout_and_writes_colmap_dense() {
     let want_srcs: Vec<String> = srcs.iter().map(|x| colmap_name(x - 1)).collect();
     assert_eq!(pm, format!("IMG_0000.png\n{}\n", want_srcs.join(", ")));
     assert_eq!(std::fs::read_to_string(out.join("stereo/fusion.cfg")).unwrap(), "IMG_0000.png\n");
-    for f in ["sparse/cameras.bin", "sparse/images.bin", "sparse/points3D.bin", "sparse/rigs.bin", "images/IMG_0005.png"] {
+    for f in [
+        "sparse/cameras.bin",
+        "sparse/images.bin",
+        "sparse/points3D.bin",
+        "sparse/rigs.bin",
+        "images/IMG_0005.png",
+    ] {
         assert!(out.join(f).exists(), "dense workspace lacks {f}");
     }
     let _ = std::fs::remove_dir_all(&dir);
@@ -661,10 +820,14 @@ fn share_near(points: &[[f32; 3]], reference: &[[f32; 3]], tol: f32) -> f64 {
         .iter()
         .filter(|p| {
             let k = key(p);
-            (-1..=1).any(|dx| (-1..=1).any(|dy| (-1..=1).any(|dz| {
-                grid.get(&[k[0] + dx, k[1] + dy, k[2] + dz])
-                    .is_some_and(|v| v.iter().any(|q| (0..3).map(|a| (p[a] - q[a]).powi(2)).sum::<f32>() <= tol * tol))
-            })))
+            (-1..=1).any(|dx| {
+                (-1..=1).any(|dy| {
+                    (-1..=1).any(|dz| {
+                        grid.get(&[k[0] + dx, k[1] + dy, k[2] + dz])
+                            .is_some_and(|v| v.iter().any(|q| (0..3).map(|a| (p[a] - q[a]).powi(2)).sum::<f32>() <= tol * tol))
+                    })
+                })
+            })
         })
         .count();
     near as f64 / points.len().max(1) as f64
@@ -680,11 +843,16 @@ fn pycolmap_fusion(ws: &Path, ply: &Path) -> Option<Result<String, String>> {
         "import pycolmap\nopts = pycolmap.StereoFusionOptions()\nopts.min_num_pixels = 3\n\
          rec = pycolmap.stereo_fusion({:?}, {:?}, workspace_format='COLMAP', input_type='geometric', options=opts, output_type='PLY')\n\
          print('pycolmap', pycolmap.__version__, 'fused', rec.num_points3D(), 'points')\n",
-        s(ply), s(ws)
+        s(ply),
+        s(ws)
     );
     let out = Command::new("python3").args(["-c", &script]).output().ok()?;
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    Some(if out.status.success() { Ok(stdout.lines().last().unwrap_or("").to_string()) } else { Err(stdout + &String::from_utf8_lossy(&out.stderr)) })
+    Some(if out.status.success() {
+        Ok(stdout.lines().last().unwrap_or("").to_string())
+    } else {
+        Err(stdout + &String::from_utf8_lossy(&out.stderr))
+    })
 }
 
 #[test]
@@ -697,7 +865,11 @@ fn mvsnet_scene_depths_become_a_colmap_dense_workspace_and_fuse_with_normals() {
     assert_eq!(summary.views, 16);
     assert!(summary.sparse_points > 1000);
     // the sparse model written for the MVSNet scene reads back with the scene's cameras
-    let back = read_model(&ddlmvs::io::colmap::ModelLocation { dir: dir.join("sparse"), format: ModelFormat::Text }).unwrap();
+    let back = read_model(&ddlmvs::io::colmap::ModelLocation {
+        dir: dir.join("sparse"),
+        format: ModelFormat::Text,
+    })
+    .unwrap();
     let mut shared = 0usize;
     for v in &t.scene.views {
         let img = &back.images[&(v.id + 1)];
@@ -708,7 +880,10 @@ fn mvsnet_scene_depths_become_a_colmap_dense_workspace_and_fuse_with_normals() {
         assert!(d < 1e-6, "view {}: rotation differs by {d}", v.id);
         shared += img.points2d.len();
     }
-    println!("sparse model: {} points, {shared} observations; rotations within 1e-6 of cam.txt", back.points.len());
+    println!(
+        "sparse model: {} points, {shared} observations; rotations within 1e-6 of cam.txt",
+        back.points.len()
+    );
     // our own depth maps through the COLMAP array files: the photometric one is the PFM
     let a = read_array(&dir.join("stereo/depth_maps/00000003.png.photometric.bin")).unwrap();
     let (_, _, d) = read_pfm(&t.refdir.join("depth_est/00000003.pfm")).unwrap();
@@ -721,10 +896,18 @@ fn mvsnet_scene_depths_become_a_colmap_dense_workspace_and_fuse_with_normals() {
             let near = share_near(&cloud.points, &reference.points, 2e-3);
             println!(
                 "{out}: {} points (normals: {}), {:.2} % within 2 mm of PatchmatchNet's fused cloud of the same depth maps (tolerance >= 95 %)",
-                cloud.len(), normals.is_some(), 100.0 * near
+                cloud.len(),
+                normals.is_some(),
+                100.0 * near
             );
-            assert!(cloud.len() > 10_000 && normals.is_some(), "COLMAP's fusion of our maps should give a real cloud");
-            assert!(near >= 0.95, "COLMAP must see the same geometry: cameras, poses and pixel convention agree");
+            assert!(
+                cloud.len() > 10_000 && normals.is_some(),
+                "COLMAP's fusion of our maps should give a real cloud"
+            );
+            assert!(
+                near >= 0.95,
+                "COLMAP must see the same geometry: cameras, poses and pixel convention agree"
+            );
         }
         Some(Err(e)) => panic!("pycolmap stereo_fusion failed: {e}"),
     }
@@ -737,31 +920,61 @@ fn mvsnet_scene_depths_become_a_colmap_dense_workspace_and_fuse_with_normals() {
     for sub in ["depth_est", "confidence"] {
         std::fs::create_dir_all(depths.join(sub)).unwrap();
         for id in 0..16 {
-            std::fs::copy(t.refdir.join(format!("{sub}/{id:08}.pfm")), depths.join(format!("{sub}/IMG_{id:04}.pfm"))).unwrap();
+            std::fs::copy(
+                t.refdir.join(format!("{sub}/{id:08}.pfm")),
+                depths.join(format!("{sub}/IMG_{id:04}.pfm")),
+            )
+            .unwrap();
         }
     }
     let ply = dir.join("fused.ply");
-    let (ok, log) = ddlmvs(&["fuse", &s(&ws), "--depths", &s(&depths), "--out", &s(&ply), "--normals", "--geo-views", "2"]);
-    println!("ddlmvs fuse --normals: {}", log.lines().filter(|l| !l.contains("XDG")).collect::<Vec<_>>().join(" | "));
+    let (ok, log) = ddlmvs(&[
+        "fuse",
+        &s(&ws),
+        "--depths",
+        &s(&depths),
+        "--out",
+        &s(&ply),
+        "--normals",
+        "--geo-views",
+        "2",
+    ]);
+    println!(
+        "ddlmvs fuse --normals: {}",
+        log.lines().filter(|l| !l.contains("XDG")).collect::<Vec<_>>().join(" | ")
+    );
     assert!(ok);
     let (cloud, normals) = ddlmvs::fusion::ply::read_ply_normals(&ply).unwrap();
     let normals = normals.expect("--normals writes nx ny nz");
     assert_eq!(normals.len(), cloud.len());
-    assert!(dir.join("mask/IMG_0000_final.png").exists(), "masks are named after the image stems");
+    assert!(
+        dir.join("mask/IMG_0000_final.png").exists(),
+        "masks are named after the image stems"
+    );
     // every normal is unit length and faces the camera of the view that produced the point
     let mut facing = 0usize;
-    let centers: Vec<[f64; 3]> = t.scene.views.iter().map(|v| {
-        let (_, r, tt) = f64m(&v.camera);
-        [0, 1, 2].map(|j| -(r[0][j] * tt[0] + r[1][j] * tt[1] + r[2][j] * tt[2]))
-    }).collect();
+    let centers: Vec<[f64; 3]> = t
+        .scene
+        .views
+        .iter()
+        .map(|v| {
+            let (_, r, tt) = f64m(&v.camera);
+            [0, 1, 2].map(|j| -(r[0][j] * tt[0] + r[1][j] * tt[1] + r[2][j] * tt[2]))
+        })
+        .collect();
     let mut unit = 0usize;
     for (p, n) in cloud.points.iter().zip(&normals) {
         let l = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
         unit += ((l - 1.0).abs() < 1e-4) as usize;
         // some temple camera sees the point from the normal's side
-        facing += centers.iter().any(|c| (0..3).map(|a| (c[a] - p[a] as f64) * n[a] as f64).sum::<f64>() > 0.0) as usize;
+        facing += centers
+            .iter()
+            .any(|c| (0..3).map(|a| (c[a] - p[a] as f64) * n[a] as f64).sum::<f64>() > 0.0) as usize;
     }
-    println!("fused {} points with normals: {unit} unit length, {facing} facing a camera (tolerance: all)", cloud.len());
+    println!(
+        "fused {} points with normals: {unit} unit length, {facing} facing a camera (tolerance: all)",
+        cloud.len()
+    );
     assert!(cloud.len() > 100_000 && unit == cloud.len() && facing == cloud.len());
     let _ = std::fs::remove_dir_all(&dir);
 }

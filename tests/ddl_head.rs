@@ -2,13 +2,13 @@
 //! error reporting for bad head tensors, and parity with the reference.
 
 mod common;
-use common::{ddl_check, fixture, gpu, max_diff, share_within, Rng};
+use common::{Rng, ddl_check, fixture, gpu, max_diff, share_within};
+use ddlmvs::HostTensor;
 use ddlmvs::gpu::CommandList;
 use ddlmvs::io::safetensors_io::load_weights;
-use ddlmvs::model::ddl_head::{output_cpu, record_output, DdlHead, DdlLayers, MixtureTensors};
-use ddlmvs::model::refinement::RefinementFront;
 use ddlmvs::model::Weights;
-use ddlmvs::HostTensor;
+use ddlmvs::model::ddl_head::{DdlHead, DdlLayers, MixtureTensors, output_cpu, record_output};
+use ddlmvs::model::refinement::RefinementFront;
 
 /// Head tensor names and shapes (PyTorch layout), BatchNorm included.
 fn head_shapes() -> Vec<(String, Vec<usize>)> {
@@ -19,11 +19,26 @@ fn head_shapes() -> Vec<(String, Vec<usize>)> {
             v.push((format!("{name}.{s}"), vec![c]));
         }
     };
-    for (i, (ci, co, k)) in [(16, 16, 3), (16, 32, 5), (32, 32, 3), (32, 64, 5), (64, 64, 3), (64, 128, 5), (128, 128, 3)].into_iter().enumerate() {
+    for (i, (ci, co, k)) in [
+        (16, 16, 3),
+        (16, 32, 5),
+        (32, 32, 3),
+        (32, 64, 5),
+        (64, 64, 3),
+        (64, 128, 5),
+        (128, 128, 3),
+    ]
+    .into_iter()
+    .enumerate()
+    {
         v.push((format!("{p}.mlpconv{i}.conv.weight"), vec![co, ci, k, k]));
         bn(&mut v, format!("{p}.mlpconv{i}.bn"), co);
     }
-    for (d, b, ci, co) in [("mlpdeconv6", "bn64", 128, 64), ("mlpdeconv4", "bn32", 128, 32), ("mlpdeconv3", "bn16", 64, 16)] {
+    for (d, b, ci, co) in [
+        ("mlpdeconv6", "bn64", 128, 64),
+        ("mlpdeconv4", "bn32", 128, 32),
+        ("mlpdeconv3", "bn16", 64, 16),
+    ] {
         v.push((format!("{p}.{d}.weight"), vec![ci, co, 3, 3]));
         bn(&mut v, format!("{p}.{b}"), co);
     }
@@ -65,7 +80,11 @@ fn output_kernel_matches_cpu() {
     let zt = g.upload(&[6, h, w], &z);
     let dt = g.upload(&[h / 2, w / 2], &dn);
     let range = g.uniform(bytemuck::cast_slice(&[dmin, r, 0.0, 0.0]));
-    let out = MixtureTensors { depth: g.tensor(&[h, w]), mixture: g.tensor(&[6, h, w]), mode: g.tensor(&[h, w]) };
+    let out = MixtureTensors {
+        depth: g.tensor(&[h, w]),
+        mixture: g.tensor(&[6, h, w]),
+        mode: g.tensor(&[h, w]),
+    };
     let mut list = CommandList::new();
     record_output(&mut list, &range, &dt, &zt, &out);
     g.run(&list).unwrap();
@@ -75,7 +94,9 @@ fn output_kernel_matches_cpu() {
     let (da, dr) = max_diff(&depth, &want.depth);
     let (ma, mr) = max_diff(&mix, &want.mixture);
     let agree = share_within(&mode, &want.mode, 0.0);
-    println!("ddl_output {w}x{h}: max |gpu-cpu| depth {da:.3e} (rel {dr:.1e}), mixture {ma:.3e} (rel {mr:.1e}); tolerance 1e-6 relative to the largest value; mode agreement {agree:.4} (tolerance >= 0.995)");
+    println!(
+        "ddl_output {w}x{h}: max |gpu-cpu| depth {da:.3e} (rel {dr:.1e}), mixture {ma:.3e} (rel {mr:.1e}); tolerance 1e-6 relative to the largest value; mode agreement {agree:.4} (tolerance >= 0.995)"
+    );
     assert!(dr <= 1e-6 && mr <= 1e-6);
     assert!(mix.iter().all(|v| v.is_finite()));
     assert!(agree >= 0.995);
@@ -96,7 +117,10 @@ fn unet_matches_cpu() {
     g.run(&list).unwrap();
     let got = g.read(&z).unwrap();
     let (abs, rel) = max_diff(&got, &want);
-    println!("DDL U-Net {w}x{h}: max |gpu-cpu| = {abs:.3e} (rel {rel:.3e}), tolerance 1e-4 rel; {} MMAC", head.macs(h, w) as f64 / 1e6);
+    println!(
+        "DDL U-Net {w}x{h}: max |gpu-cpu| = {abs:.3e} (rel {rel:.3e}), tolerance 1e-4 rel; {} MMAC",
+        head.macs(h, w) as f64 / 1e6
+    );
     assert!(rel < 1e-4);
 }
 
@@ -104,7 +128,12 @@ fn unet_matches_cpu() {
 fn bad_head_tensors_are_named() {
     let base = random_head_weights(5);
     assert!(DdlLayers::load(&base).is_ok());
-    for name in ["upsample_net.mlpconv5.conv.weight", "upsample_net.bn32.running_var", "upsample_net.mlpconvOut.bias", "upsample_net.mlpdeconv4.weight"] {
+    for name in [
+        "upsample_net.mlpconv5.conv.weight",
+        "upsample_net.bn32.running_var",
+        "upsample_net.mlpconvOut.bias",
+        "upsample_net.mlpdeconv4.weight",
+    ] {
         let mut w = base.clone();
         w.tensors.remove(name);
         let e = DdlLayers::load(&w).unwrap_err().to_string();
@@ -138,7 +167,10 @@ fn head_matches_reference_seed23() {
     let head = DdlHead::load(&weights, &g).unwrap();
     let img = tensor(&r, "eval.input.image");
     let d1 = tensor(&r, "eval.input.depth");
-    let (dmin, dmax) = (tensor(&r, "eval.input.depth_min").data[0], tensor(&r, "eval.input.depth_max").data[0]);
+    let (dmin, dmax) = (
+        tensor(&r, "eval.input.depth_min").data[0],
+        tensor(&r, "eval.input.depth_max").data[0],
+    );
     let range = dmax - dmin;
     let it = g.upload(&img.shape, &img.data);
     let dt = g.upload(&d1.shape, &d1.data);

@@ -6,14 +6,14 @@
 mod common;
 use common::{ddl_check, fixture, gpu};
 use ddlmvs::cli::infer::run_plan;
-use ddlmvs::model::Weights;
 use ddlmvs::engine::{Engine, EngineConfig, ImageInput, PreparedImage};
 use ddlmvs::io::exr_io::read_exr_channels;
 use ddlmvs::io::pfm::read_pfm;
 use ddlmvs::io::safetensors_io::{load_safetensors, load_weights};
 use ddlmvs::io::scene::Scene;
-use ddlmvs::model::ddl_head::DDL_MARKER;
 use ddlmvs::model::HeadKind;
+use ddlmvs::model::Weights;
+use ddlmvs::model::ddl_head::DDL_MARKER;
 
 const VIEWS: [u32; 5] = [0, 9, 1, 8, 13];
 
@@ -29,7 +29,10 @@ fn whole_model_matches_reference_seed23() {
     let weights = Weights::load(&ck).unwrap();
     let engine = Engine::with_gpu(gpu(), &weights, EngineConfig::default()).unwrap();
     assert_eq!(engine.head(), HeadKind::Ddl, "head picked from the tensor names");
-    assert!(!engine.config.network.propagate_stage3_first, "DDL-MVS control flow: no propagation at stage 3 iteration 1");
+    assert!(
+        !engine.config.network.propagate_stage3_first,
+        "DDL-MVS control flow: no propagation at stage 3 iteration 1"
+    );
     let scene = Scene::open(&scene_dir).unwrap();
     let scale = 1000.0f32; // metadata depth_scale: world units x 1000
     let prepared: Vec<PreparedImage> = VIEWS
@@ -49,7 +52,11 @@ fn whole_model_matches_reference_seed23() {
     let srcs: Vec<&PreparedImage> = prepared[1..].iter().collect();
     let t = std::time::Instant::now();
     let res = engine.infer_view(&prepared[0], &srcs, true).unwrap();
-    println!("whole DDL-MVS model, 640x480, 4 sources: {:.2} s on {}", t.elapsed().as_secs_f64(), engine.gpu.adapter_name);
+    println!(
+        "whole DDL-MVS model, 640x480, 4 sources: {:.2} s on {}",
+        t.elapsed().as_secs_f64(),
+        engine.gpu.adapter_name
+    );
     let r = load_safetensors(&rp).unwrap();
     let mix = res.mixture.as_ref().expect("the DDL head returns its mixture");
     let mut got: Vec<(&str, &[f32])> = Vec::new();
@@ -70,13 +77,23 @@ fn whole_model_matches_reference_seed23() {
     // (summed in another order than oneDNN's) moves a few percent of pixels by
     // more than 1e-3 although every depth agrees; the share within 1e-2 is printed.
     let relaxed = [("confidence", 0.96)];
-    let fails = ddl_check("model", &got, &|k| r.get(k).unwrap_or_else(|| panic!("reference lacks {k}")).data.clone(), range, false, &relaxed);
+    let fails = ddl_check(
+        "model",
+        &got,
+        &|k| r.get(k).unwrap_or_else(|| panic!("reference lacks {k}")).data.clone(),
+        range,
+        false,
+        &relaxed,
+    );
     assert!(fails.is_empty(), "out of tolerance: {fails:?}");
 }
 
 #[test]
 fn head_selection_and_missing_head_weights() {
-    let (Some(pm), Some(ddl)) = (fixture("weights/patchmatchnet/params_000007.ckpt"), fixture("reference/ddl/ddlmvs_seed23.ckpt")) else {
+    let (Some(pm), Some(ddl)) = (
+        fixture("weights/patchmatchnet/params_000007.ckpt"),
+        fixture("reference/ddl/ddlmvs_seed23.ckpt"),
+    ) else {
         return;
     };
     let pm_w = Weights::load(&pm).unwrap();
@@ -85,19 +102,36 @@ fn head_selection_and_missing_head_weights() {
     assert_eq!(HeadKind::detect(&ddl_w), HeadKind::Ddl);
     // The checkpoint's safetensors conversion (`ddlmvs convert`) is detected the same way.
     let st = std::env::temp_dir().join(format!("ddlmvs_seed23_{}.safetensors", std::process::id()));
-    ddlmvs::cli::convert::run(&ddlmvs::cli::convert::ConvertArgs { input: ddl.clone(), output: st.clone() }).unwrap();
+    ddlmvs::cli::convert::run(&ddlmvs::cli::convert::ConvertArgs {
+        input: ddl.clone(),
+        output: st.clone(),
+    })
+    .unwrap();
     let conv_w = Weights::load(&st).unwrap();
     std::fs::remove_file(&st).unwrap();
     assert_eq!(HeadKind::detect(&conv_w), HeadKind::Ddl);
     assert_eq!(conv_w.tensors.len(), ddl_w.tensors.len());
-    println!("DDL-MVS checkpoint: {} tensors after stripping module. (safetensors conversion: {})", ddl_w.tensors.len(), conv_w.tensors.len());
+    println!(
+        "DDL-MVS checkpoint: {} tensors after stripping module. (safetensors conversion: {})",
+        ddl_w.tensors.len(),
+        conv_w.tensors.len()
+    );
     // --head ddl on PatchmatchNet weights: an error naming the head's tensor.
-    let cfg = EngineConfig { head: Some(HeadKind::Ddl), ..EngineConfig::default() };
-    let e = Engine::with_gpu(gpu(), &pm_w, cfg).err().expect("PatchmatchNet weights have no DDL head").to_string();
+    let cfg = EngineConfig {
+        head: Some(HeadKind::Ddl),
+        ..EngineConfig::default()
+    };
+    let e = Engine::with_gpu(gpu(), &pm_w, cfg)
+        .err()
+        .expect("PatchmatchNet weights have no DDL head")
+        .to_string();
     println!("--head ddl with PatchmatchNet weights: {e}");
     assert!(e.contains(DDL_MARKER), "{e}");
     // --head patchmatchnet on DDL-MVS weights works (conv3 / res are in its state dict).
-    let cfg = EngineConfig { head: Some(HeadKind::PatchmatchNet), ..EngineConfig::default() };
+    let cfg = EngineConfig {
+        head: Some(HeadKind::PatchmatchNet),
+        ..EngineConfig::default()
+    };
     let eng = Engine::with_gpu(gpu(), &ddl_w, cfg).unwrap();
     assert_eq!(eng.head(), HeadKind::PatchmatchNet);
     assert!(eng.config.network.propagate_stage3_first);
@@ -111,12 +145,18 @@ fn head_selection_and_missing_head_weights() {
     for name in ["upsample_net.mlpconv3.bn.running_mean", "upsample_net.mlpdeconv6.weight"] {
         let mut w = ddl_w.clone();
         w.tensors.remove(name);
-        let e = Engine::with_gpu(gpu(), &w, EngineConfig::default()).err().expect("tensor missing").to_string();
+        let e = Engine::with_gpu(gpu(), &w, EngineConfig::default())
+            .err()
+            .expect("tensor missing")
+            .to_string();
         println!("DDL checkpoint without {name}: {e}");
         assert!(e.contains(name) && e.contains("missing"), "{e}");
         let mut w = ddl_w.clone();
         w.tensors.get_mut(name).unwrap().shape.insert(0, 1);
-        let e = Engine::with_gpu(gpu(), &w, EngineConfig::default()).err().expect("tensor mis-shaped").to_string();
+        let e = Engine::with_gpu(gpu(), &w, EngineConfig::default())
+            .err()
+            .expect("tensor mis-shaped")
+            .to_string();
         println!("DDL checkpoint with mis-shaped {name}: {e}");
         assert!(e.contains(name) && e.contains("shape"), "{e}");
     }
@@ -146,11 +186,26 @@ fn infer_writes_ddl_outputs() {
     assert_eq!(names, ["edge", "mode", "mu0", "mu1", "pi0", "sigma0", "sigma1"]);
     let exr_edge = &chans.iter().find(|(n, _)| n == "edge").unwrap().1;
     assert_eq!(exr_edge, &edge, "EXR edge = PFM edge");
-    for p in ["preview/00000000_edge.png", "preview/00000000_pi0.png", "preview/00000000_depth.png"] {
+    for p in [
+        "preview/00000000_edge.png",
+        "preview/00000000_pi0.png",
+        "preview/00000000_depth.png",
+    ] {
         assert!(out.join(p).is_file(), "{p} missing");
     }
     let dump = load_safetensors(&out.join("tensors/00000000.safetensors")).unwrap();
-    for k in ["edge", "pi0", "mu0", "mu1", "sigma0", "sigma1", "mode_mask", "depth", "confidence", "patchmatch1.iter0.depth"] {
+    for k in [
+        "edge",
+        "pi0",
+        "mu0",
+        "mu1",
+        "sigma0",
+        "sigma1",
+        "mode_mask",
+        "depth",
+        "confidence",
+        "patchmatch1.iter0.depth",
+    ] {
         assert!(dump.contains(k), "dump lacks {k}");
     }
     std::fs::remove_dir_all(&out).unwrap();

@@ -2,7 +2,7 @@
 
 mod common;
 use common::gpu;
-use ddlmvs::gpu::probe::{fma_rounding, FmaRounding};
+use ddlmvs::gpu::probe::{FmaRounding, fma_rounding};
 
 #[test]
 fn fma_probe_gives_one_of_the_two_roundings() {

@@ -42,15 +42,7 @@ fn good_scene_fuses() {
     let root = scene_dir("good");
     let scene = Scene::open(&root).unwrap();
     let fuser = Fuser::new(common::gpu(), PARAMS).unwrap();
-    let (cloud, s) = fuse_scene(
-        &fuser,
-        &scene,
-        &root.join("out"),
-        Some(&root.join("mask")),
-        false,
-        false,
-    )
-    .unwrap();
+    let (cloud, s) = fuse_scene(&fuser, &scene, &root.join("out"), Some(&root.join("mask")), false, false).unwrap();
     println!("{s}");
     assert!(cloud.len() > 500 && s.views == 3);
     assert!(root.join("mask/00000002_final.png").is_file());
@@ -62,10 +54,7 @@ fn missing_depth_map_names_the_file() {
     let root = scene_dir("missing");
     std::fs::remove_file(root.join("out/depth_est/00000002.pfm")).unwrap();
     let e = fuse_err(&root);
-    assert!(
-        e.contains("depth_est/00000002.pfm") && e.contains("missing"),
-        "{e}"
-    );
+    assert!(e.contains("depth_est/00000002.pfm") && e.contains("missing"), "{e}");
     std::fs::remove_file(root.join("out/confidence/00000000.pfm")).unwrap();
     let e = fuse_err(&root);
     assert!(e.contains("confidence/00000000.pfm"), "{e}");
@@ -84,18 +73,9 @@ fn wrong_size_depth_map_names_the_file() {
     );
     // confidence of another size than its depth map
     let root2 = scene_dir("confsize");
-    write_pfm(
-        &root2.join("out/confidence/00000000.pfm"),
-        16,
-        12,
-        &vec![1.0; 16 * 12],
-    )
-    .unwrap();
+    write_pfm(&root2.join("out/confidence/00000000.pfm"), 16, 12, &vec![1.0; 16 * 12]).unwrap();
     let e = fuse_err(&root2);
-    assert!(
-        e.contains("confidence/00000000.pfm") && e.contains("16x12"),
-        "{e}"
-    );
+    assert!(e.contains("confidence/00000000.pfm") && e.contains("16x12"), "{e}");
     let _ = std::fs::remove_dir_all(&root);
     let _ = std::fs::remove_dir_all(&root2);
 }
@@ -133,9 +113,7 @@ fn nan_depths_are_refused_or_reported() {
     write_pfm(&p, w, h, &d).unwrap();
     let e = fuse_err(&root);
     assert!(
-        e.contains("depth_est/00000001.pfm")
-            && e.contains("2 non-finite")
-            && e.contains("column 10, row 0"),
+        e.contains("depth_est/00000001.pfm") && e.contains("2 non-finite") && e.contains("column 10, row 0"),
         "{e}"
     );
     // accepted as invalid pixels when asked, and reported
@@ -145,9 +123,7 @@ fn nan_depths_are_refused_or_reported() {
     let (_, s) = fuse_scene(&fuser, &scene, &root.join("out"), Some(&masks), true, false).unwrap();
     println!("with nonfinite_as_invalid: {s}");
     assert_eq!(s.nonfinite_values, 2);
-    let m = image::open(masks.join("00000001_final.png"))
-        .unwrap()
-        .to_luma8();
+    let m = image::open(masks.join("00000001_final.png")).unwrap().to_luma8();
     assert_eq!((m.get_pixel(4, 3).0[0], m.get_pixel(10, 0).0[0]), (0, 0));
     let _ = std::fs::remove_dir_all(&root);
 }
@@ -183,9 +159,6 @@ fn cli_fuse_writes_ply_and_masks_or_fails_cleanly() {
     let err = String::from_utf8_lossy(&o.stderr);
     println!("{err}");
     assert_eq!(o.status.code(), Some(1));
-    assert!(
-        err.contains("depth_est/00000001.pfm") && !err.contains("panicked"),
-        "{err}"
-    );
+    assert!(err.contains("depth_est/00000001.pfm") && !err.contains("panicked"), "{err}");
     let _ = std::fs::remove_dir_all(&root);
 }

@@ -8,23 +8,14 @@ use ddlmvs::fusion::{DepthView, Fuser, FusionParams};
 fn compare(views: &[DepthView], params: FusionParams, label: &str) {
     let gpu = Fuser::new(common::gpu(), params).unwrap();
     let cpu = Fuser::cpu(params).unwrap();
-    let (mut mism, mut cmism, mut total, mut kept, mut maxd) =
-        (0usize, 0usize, 0usize, 0usize, 0f32);
+    let (mut mism, mut cmism, mut total, mut kept, mut maxd) = (0usize, 0usize, 0usize, 0usize, 0f32);
     for r in 0..views.len() {
-        let srcs: Vec<&DepthView> = (0..views.len())
-            .filter(|&j| j != r)
-            .map(|j| &views[j])
-            .collect();
+        let srcs: Vec<&DepthView> = (0..views.len()).filter(|&j| j != r).map(|j| &views[j]).collect();
         let a = gpu.fuse_view(&views[r], &srcs).unwrap();
         let b = cpu.fuse_view(&views[r], &srcs).unwrap();
         assert_eq!(a.nonfinite_depth, b.nonfinite_depth);
         mism += a.mask.iter().zip(&b.mask).filter(|(x, y)| x != y).count();
-        cmism += a
-            .consistent
-            .iter()
-            .zip(&b.consistent)
-            .filter(|(x, y)| x != y)
-            .count();
+        cmism += a.consistent.iter().zip(&b.consistent).filter(|(x, y)| x != y).count();
         total += a.mask.len();
         kept += b.points.len();
         if a.mask == b.mask {
@@ -40,10 +31,7 @@ fn compare(views: &[DepthView], params: FusionParams, label: &str) {
         "{label}: {kept} of {total} pixels kept; mask mismatches GPU vs CPU {mism} (tolerance 0.2 %), \
          consistent-count mismatches {cmism} (tolerance 0.5 %); max |point diff| {maxd:e} (tolerance 1e-5)"
     );
-    assert!(
-        kept > total / 20,
-        "synthetic case keeps too little to test anything"
-    );
+    assert!(kept > total / 20, "synthetic case keeps too little to test anything");
     assert!(mism as f64 <= 0.002 * total as f64);
     assert!(cmism as f64 <= 0.005 * total as f64);
     assert!(maxd <= 1e-5);
@@ -86,14 +74,7 @@ fn gpu_matches_cpu_mixed_sizes_and_nan() {
         "non-finite reported: depth {}, confidence {}, sources {}",
         v.nonfinite_depth, v.nonfinite_confidence, v.nonfinite_source_depth
     );
-    assert_eq!(
-        (
-            v.nonfinite_depth,
-            v.nonfinite_confidence,
-            v.nonfinite_source_depth
-        ),
-        (2, 1, 1)
-    );
+    assert_eq!((v.nonfinite_depth, v.nonfinite_confidence, v.nonfinite_source_depth), (2, 1, 1));
     assert_eq!((v.mask[5], v.mask[100], v.mask[7]), (0, 0, 0));
     assert!(v.points.iter().flatten().all(|x| x.is_finite()));
 }

@@ -37,23 +37,19 @@ fn share_near(ours: &PointCloud, reference: &PointCloud, tol: f32) -> (f64, f64)
                 }
             }
         }
-        if let Some((d2, i)) = best && d2.sqrt() <= tol {
+        if let Some((d2, i)) = best
+            && d2.sqrt() <= tol
+        {
             near += 1;
             same_colour += (reference.colors[i as usize] == *c) as usize;
         }
     }
-    (
-        near as f64 / ours.len().max(1) as f64,
-        same_colour as f64 / near.max(1) as f64,
-    )
+    (near as f64 / ours.len().max(1) as f64, same_colour as f64 / near.max(1) as f64)
 }
 
 #[test]
 fn temple_matches_patchmatchnet_fusion() {
-    let (Some(refdir), Some(data)) = (
-        common::fixture("reference/fusion/temple"),
-        common::fixture("data/temple"),
-    ) else {
+    let (Some(refdir), Some(data)) = (common::fixture("reference/fusion/temple"), common::fixture("data/temple")) else {
         return;
     };
     let scene = Scene::open(&data).unwrap();
@@ -70,10 +66,7 @@ fn temple_matches_patchmatchnet_fusion() {
     let masks = tmp.join("mask");
     let t = Instant::now();
     let (cloud, summary) = fuse_scene(&fuser, &scene, &refdir, Some(&masks), false, false).unwrap();
-    println!(
-        "fused {summary} (wall {:.2} s incl. I/O)",
-        t.elapsed().as_secs_f64()
-    );
+    println!("fused {summary} (wall {:.2} s incl. I/O)", t.elapsed().as_secs_f64());
     // streaming: one reference and one source view on the device, whatever the view count
     let per_pixel = gpu.peak_bytes() as f64 / (640.0 * 480.0);
     println!(
@@ -107,15 +100,9 @@ fn temple_matches_patchmatchnet_fusion() {
     for (id, _) in scene.pairs.iter().filter(|(_, s)| !s.is_empty()) {
         let name = format!("{id:08}_final.png");
         let a = image::open(masks.join(&name)).unwrap().to_luma8();
-        let b = image::open(refdir.join("mask").join(&name))
-            .unwrap()
-            .to_luma8();
+        let b = image::open(refdir.join("mask").join(&name)).unwrap().to_luma8();
         assert_eq!(a.dimensions(), b.dimensions());
-        let same = a
-            .pixels()
-            .zip(b.pixels())
-            .filter(|(x, y)| (x.0[0] > 127) == (y.0[0] > 127))
-            .count();
+        let same = a.pixels().zip(b.pixels()).filter(|(x, y)| (x.0[0] > 127) == (y.0[0] > 127)).count();
         let n = a.pixels().len();
         worst = worst.min(same as f64 / n as f64);
         agree += same;

@@ -92,13 +92,25 @@ fn admit(size: usize) -> bool {
 
 unsafe impl GlobalAlloc for Guard {
     unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        if admit(l.size()) { unsafe { System.alloc(l) } } else { std::ptr::null_mut() }
+        if admit(l.size()) {
+            unsafe { System.alloc(l) }
+        } else {
+            std::ptr::null_mut()
+        }
     }
     unsafe fn alloc_zeroed(&self, l: Layout) -> *mut u8 {
-        if admit(l.size()) { unsafe { System.alloc_zeroed(l) } } else { std::ptr::null_mut() }
+        if admit(l.size()) {
+            unsafe { System.alloc_zeroed(l) }
+        } else {
+            std::ptr::null_mut()
+        }
     }
     unsafe fn realloc(&self, p: *mut u8, l: Layout, new: usize) -> *mut u8 {
-        if admit(new) { unsafe { System.realloc(p, l, new) } } else { std::ptr::null_mut() }
+        if admit(new) {
+            unsafe { System.realloc(p, l, new) }
+        } else {
+            std::ptr::null_mut()
+        }
     }
     unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
         unsafe { System.dealloc(p, l) }
@@ -149,18 +161,55 @@ const INTERESTING_BYTES: [u8; 4] = [0x00, 0xff, 0x7f, 0x80];
 /// Values written over length and count fields.
 fn interesting_ints(len: usize) -> Vec<u64> {
     let l = len as u64;
-    vec![0, 1, 2, 0x7f, 0x80, 0xff, 0xffff, 0x7fff_ffff, 0x8000_0000, 0xffff_ffff, l, l + 1, l.saturating_sub(1), 1 << 32, 1 << 40, 1 << 62, u64::MAX, u64::MAX - 7]
+    vec![
+        0,
+        1,
+        2,
+        0x7f,
+        0x80,
+        0xff,
+        0xffff,
+        0x7fff_ffff,
+        0x8000_0000,
+        0xffff_ffff,
+        l,
+        l + 1,
+        l.saturating_sub(1),
+        1 << 32,
+        1 << 40,
+        1 << 62,
+        u64::MAX,
+        u64::MAX - 7,
+    ]
 }
 
 /// Text put in place of a number token.
 const INTERESTING_TOKENS: [&str; 16] = [
-    "0", "-1", "1", "nan", "inf", "-inf", "1e39", "-0", "4294967295", "4294967296", "18446744073709551615",
-    "99999999999999999999", "9223372036854775807", "", "0x10", "2.5",
+    "0",
+    "-1",
+    "1",
+    "nan",
+    "inf",
+    "-inf",
+    "1e39",
+    "-0",
+    "4294967295",
+    "4294967296",
+    "18446744073709551615",
+    "99999999999999999999",
+    "9223372036854775807",
+    "",
+    "0x10",
+    "2.5",
 ];
 
 /// Overwrites `w` bytes at `at` (clamped) with `v`, little- or big-endian.
 fn write_int(d: &mut [u8], at: usize, w: usize, v: u64, big: bool) {
-    let bytes = if big { v.to_be_bytes()[8 - w..].to_vec() } else { v.to_le_bytes()[..w].to_vec() };
+    let bytes = if big {
+        v.to_be_bytes()[8 - w..].to_vec()
+    } else {
+        v.to_le_bytes()[..w].to_vec()
+    };
     for (k, b) in bytes.into_iter().enumerate() {
         if let Some(slot) = d.get_mut(at + k) {
             *slot = b;
@@ -248,7 +297,11 @@ fn mutate_once(g: &mut Gen, d: &mut Vec<u8>, kind: Kind) {
         3 => {
             let at = g.below(len + 1);
             let n = 1 + g.below(16);
-            let ins = if g.below(2) == 0 { g.bytes(n) } else { vec![*g.pick(&INTERESTING_BYTES); n] };
+            let ins = if g.below(2) == 0 {
+                g.bytes(n)
+            } else {
+                vec![*g.pick(&INTERESTING_BYTES); n]
+            };
             d.splice(at..at, ins);
         }
         4 if len > 0 => {
@@ -371,7 +424,11 @@ intrinsic
 ";
 
 fn cam_corpus() -> Vec<Vec<u8>> {
-    vec![CAM.as_bytes().to_vec(), CAM.replace('\n', "\r\n").into_bytes(), format!("\u{feff}{CAM}").into_bytes()]
+    vec![
+        CAM.as_bytes().to_vec(),
+        CAM.replace('\n', "\r\n").into_bytes(),
+        format!("\u{feff}{CAM}").into_bytes(),
+    ]
 }
 
 fn pair_corpus() -> Vec<Vec<u8>> {
@@ -450,7 +507,10 @@ struct Pickle {
 
 impl Pickle {
     fn new() -> Self {
-        Pickle { out: vec![0x80, 2], memo: 0 }
+        Pickle {
+            out: vec![0x80, 2],
+            memo: 0,
+        }
     }
     fn put(&mut self) {
         if self.memo < 256 {
@@ -597,18 +657,83 @@ fn zip_bytes(entries: &[(String, Vec<u8>)]) -> Vec<u8> {
 fn torch_corpus() -> Vec<Vec<(String, Vec<u8>)>> {
     let f32s = |n: usize| -> Vec<u8> { (0..n).flat_map(|i| (i as f32 * 0.5).to_le_bytes()).collect() };
     let tensors = [
-        TorchTensor { name: "module.conv.weight", storage: "FloatStorage", key: "0", numel: 6, offset: 0, size: &[2, 3], stride: &[3, 1] },
-        TorchTensor { name: "module.conv.t", storage: "FloatStorage", key: "0", numel: 6, offset: 0, size: &[3, 2], stride: &[1, 3] },
-        TorchTensor { name: "module.bn.bias", storage: "FloatStorage", key: "1", numel: 4, offset: 1, size: &[3], stride: &[1] },
-        TorchTensor { name: "module.bn.num_batches_tracked", storage: "LongStorage", key: "2", numel: 1, offset: 0, size: &[], stride: &[] },
-        TorchTensor { name: "module.half", storage: "HalfStorage", key: "3", numel: 4, offset: 0, size: &[2, 2], stride: &[2, 1] },
-        TorchTensor { name: "module.double", storage: "DoubleStorage", key: "4", numel: 2, offset: 0, size: &[1, 1, 1, 2], stride: &[2, 2, 2, 1] },
+        TorchTensor {
+            name: "module.conv.weight",
+            storage: "FloatStorage",
+            key: "0",
+            numel: 6,
+            offset: 0,
+            size: &[2, 3],
+            stride: &[3, 1],
+        },
+        TorchTensor {
+            name: "module.conv.t",
+            storage: "FloatStorage",
+            key: "0",
+            numel: 6,
+            offset: 0,
+            size: &[3, 2],
+            stride: &[1, 3],
+        },
+        TorchTensor {
+            name: "module.bn.bias",
+            storage: "FloatStorage",
+            key: "1",
+            numel: 4,
+            offset: 1,
+            size: &[3],
+            stride: &[1],
+        },
+        TorchTensor {
+            name: "module.bn.num_batches_tracked",
+            storage: "LongStorage",
+            key: "2",
+            numel: 1,
+            offset: 0,
+            size: &[],
+            stride: &[],
+        },
+        TorchTensor {
+            name: "module.half",
+            storage: "HalfStorage",
+            key: "3",
+            numel: 4,
+            offset: 0,
+            size: &[2, 2],
+            stride: &[2, 1],
+        },
+        TorchTensor {
+            name: "module.double",
+            storage: "DoubleStorage",
+            key: "4",
+            numel: 2,
+            offset: 0,
+            size: &[1, 1, 1, 2],
+            stride: &[2, 2, 2, 1],
+        },
     ];
     let half: Vec<u8> = [0x3c00u16, 0xc000, 0x0001, 0x7bff].iter().flat_map(|v| v.to_le_bytes()).collect();
     let double: Vec<u8> = [1.5f64, -0.25].iter().flat_map(|v| v.to_le_bytes()).collect();
-    let blobs = [("0", f32s(6)), ("1", f32s(4)), ("2", 3i64.to_le_bytes().to_vec()), ("3", half), ("4", double)];
-    let one = [TorchTensor { name: "w", storage: "FloatStorage", key: "0", numel: 2, offset: 0, size: &[2], stride: &[1] }];
-    vec![torch_entries("archive", &tensors, &blobs), torch_entries("a", &one, &[("0", f32s(2))])]
+    let blobs = [
+        ("0", f32s(6)),
+        ("1", f32s(4)),
+        ("2", 3i64.to_le_bytes().to_vec()),
+        ("3", half),
+        ("4", double),
+    ];
+    let one = [TorchTensor {
+        name: "w",
+        storage: "FloatStorage",
+        key: "0",
+        numel: 2,
+        offset: 0,
+        size: &[2],
+        stride: &[1],
+    }];
+    vec![
+        torch_entries("archive", &tensors, &blobs),
+        torch_entries("a", &one, &[("0", f32s(2))]),
+    ]
 }
 
 /// The entries of the real PatchmatchNet checkpoint, when the fixture is there.
@@ -630,7 +755,10 @@ fn real_torch_entries() -> Option<Vec<(String, Vec<u8>)>> {
 /// Two tensors of `load_checkpoint_expecting`'s list: a learnable weight (with moments)
 /// and a running mean (without).
 fn small_train_expected() -> Vec<(String, Vec<usize>, TensorRole)> {
-    vec![("conv.weight".into(), vec![2, 1, 1, 2], TensorRole::Weight), ("bn.running_mean".into(), vec![2], TensorRole::RunningMean)]
+    vec![
+        ("conv.weight".into(), vec![2, 1, 1, 2], TensorRole::Weight),
+        ("bn.running_mean".into(), vec![2], TensorRole::RunningMean),
+    ]
 }
 
 fn train_corpus(dir: &Path) -> Vec<u8> {
@@ -641,7 +769,14 @@ fn train_corpus(dir: &Path) -> Vec<u8> {
     m.insert("conv.weight", HostTensor::new(vec![2, 1, 1, 2], vec![0.1; 4]));
     let mut v = StateDict::new();
     v.insert("conv.weight", HostTensor::new(vec![2, 1, 1, 2], vec![0.01; 4]));
-    let state = TrainState { step: 42, params, adam_m: m, adam_v: v, rng: TrainRng::new(9), config: "{\"lr\":0.001}".into() };
+    let state = TrainState {
+        step: 42,
+        params,
+        adam_m: m,
+        adam_v: v,
+        rng: TrainRng::new(9),
+        config: "{\"lr\":0.001}".into(),
+    };
     saved_canonically(dir, &state)
 }
 
@@ -686,7 +821,12 @@ fn canonical_safetensors(sd: &StateDict, meta: &BTreeMap<String, String>) -> Vec
         let start = data.len();
         data.extend(t.data.iter().flat_map(|v| v.to_le_bytes()));
         let shape: Vec<String> = t.shape.iter().map(usize::to_string).collect();
-        entries.push(format!("{}:{{\"dtype\":\"F32\",\"shape\":[{}],\"data_offsets\":[{start},{}]}}", json_string(name), shape.join(","), data.len()));
+        entries.push(format!(
+            "{}:{{\"dtype\":\"F32\",\"shape\":[{}],\"data_offsets\":[{start},{}]}}",
+            json_string(name),
+            shape.join(","),
+            data.len()
+        ));
     }
     let mut header = format!("{{{}}}", entries.join(",")).into_bytes();
     header.resize(header.len().next_multiple_of(8), b' ');
@@ -841,7 +981,8 @@ impl Target {
 }
 
 fn fxhash(s: &str) -> u64 {
-    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3))
+    s.bytes()
+        .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3))
 }
 
 /// Per-parser figures.
@@ -893,7 +1034,10 @@ fn guarded(read: Reader, path: &Path, name: &'static str, i: u64) -> (Result<Res
     ACTIVE.with(|a| a.set(false));
     let seconds = t0.elapsed().as_secs_f64();
     let result = result.map_err(|e| {
-        e.downcast_ref::<String>().cloned().or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string())).unwrap_or_default()
+        e.downcast_ref::<String>()
+            .cloned()
+            .or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string()))
+            .unwrap_or_default()
     });
     (result, PEAK.with(Cell::get), seconds)
 }
@@ -911,7 +1055,12 @@ fn run_target(t: &Target, dir: &Path, only: Option<&Pick>) -> Tally {
     for (i, recipe) in recipes.iter().enumerate() {
         let bytes = t.input(recipe);
         if only.is_some() {
-            println!("{} case {recipe}: {} bytes: {:02x?}", t.name, bytes.len(), &bytes[..bytes.len().min(512)]);
+            println!(
+                "{} case {recipe}: {} bytes: {:02x?}",
+                t.name,
+                bytes.len(),
+                &bytes[..bytes.len().min(512)]
+            );
         }
         std::fs::write(&path, &bytes).unwrap();
         let case = format!("parser {} case {recipe} (#{i})", t.name);
@@ -925,7 +1074,9 @@ fn run_target(t: &Target, dir: &Path, only: Option<&Pick>) -> Tally {
             tally.worst_alloc = (peak, budget);
         }
         if peak > budget {
-            tally.failures.push(format!("{case}: allocated {peak} bytes at once for a {}-byte file", bytes.len()));
+            tally
+                .failures
+                .push(format!("{case}: allocated {peak} bytes at once for a {}-byte file", bytes.len()));
         }
         if seconds > 1.0 {
             tally.failures.push(format!("{case}: took {seconds:.2} s"));
@@ -1101,7 +1252,10 @@ fn parsers_survive_mutated_and_random_inputs() {
     let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tmp_dir("run");
     let only = std::env::var("DDLMVS_FUZZ_CASE").ok();
-    let only = only.as_deref().and_then(|s| s.split_once(':')).map(|(p, r)| (p.to_string(), parse_pick(r).expect("DDLMVS_FUZZ_CASE: bad case")));
+    let only = only
+        .as_deref()
+        .and_then(|s| s.split_once(':'))
+        .map(|(p, r)| (p.to_string(), parse_pick(r).expect("DDLMVS_FUZZ_CASE: bad case")));
     let t_all = Instant::now();
     let mut failures = Vec::new();
     let mut total = 0;
@@ -1154,7 +1308,15 @@ fn find(hay: &[u8], needle: &[u8]) -> usize {
 /// A one-tensor checkpoint `w` of `size`/`stride` on a FloatStorage of `numel` elements
 /// whose blob has `blob` bytes.
 fn one_tensor_ckpt(numel: u32, size: &'static [u32], stride: &'static [u32], blob: usize) -> Vec<(String, Vec<u8>)> {
-    let t = [TorchTensor { name: "w", storage: "FloatStorage", key: "0", numel, offset: 0, size, stride }];
+    let t = [TorchTensor {
+        name: "w",
+        storage: "FloatStorage",
+        key: "0",
+        numel,
+        offset: 0,
+        size,
+        stride,
+    }];
     torch_entries("a", &t, &[("0", vec![0u8; blob])])
 }
 
@@ -1206,7 +1368,10 @@ fn regressions_of_fixed_bugs() {
         b.extend_from_slice(&[0; 30]);
         b
     };
-    let repeated_calls = zip_bytes(&[("a/data.pkl".to_string(), repeated_call_pickle(200_000, 20_000)), ("a/data/0".to_string(), vec![0; 4])]);
+    let repeated_calls = zip_bytes(&[
+        ("a/data.pkl".to_string(), repeated_call_pickle(200_000, 20_000)),
+        ("a/data/0".to_string(), vec![0; 4]),
+    ]);
     let declared_size = {
         // the storage entry's central-directory size says 64 MiB; the file has 4 bytes of it
         let mut b = zip_bytes(&one_tensor_ckpt(1 << 24, &[1], &[1], 4));
@@ -1228,14 +1393,50 @@ fn regressions_of_fixed_bugs() {
     };
     let exr_dwa = exr_with(&dir, b"compression\0compression\0", 0, &[8]);
     let cases: Vec<(&'static str, &'static str, Reader, Vec<u8>, &str)> = vec![
-        ("ply: vertex count whose byte size wraps around", "regress.ply", |p| err(read_ply(p)), ply_overflow, "do not fit"),
-        ("zip: entry size field far beyond the file", "regress_size.ckpt", |p| err(load_weights(p)), declared_size, "regress_size.ckpt"),
-        ("pickle: stride-0 view of 16M elements on a 1-element storage", "regress_stride.ckpt", |p| err(load_weights(p)), stride_zero, "can hold"),
-        ("exr: data window of 6 x 8323076 in a 700-byte file", "regress_window.exr", |p| err(read_exr_channels(p)), exr_window, "can hold"),
+        (
+            "ply: vertex count whose byte size wraps around",
+            "regress.ply",
+            |p| err(read_ply(p)),
+            ply_overflow,
+            "do not fit",
+        ),
+        (
+            "zip: entry size field far beyond the file",
+            "regress_size.ckpt",
+            |p| err(load_weights(p)),
+            declared_size,
+            "regress_size.ckpt",
+        ),
+        (
+            "pickle: stride-0 view of 16M elements on a 1-element storage",
+            "regress_stride.ckpt",
+            |p| err(load_weights(p)),
+            stride_zero,
+            "can hold",
+        ),
+        (
+            "exr: data window of 6 x 8323076 in a 700-byte file",
+            "regress_window.exr",
+            |p| err(read_exr_channels(p)),
+            exr_window,
+            "can hold",
+        ),
         // not a bug before, a rule now: compressions without a bound on their expansion
-        ("exr: DWAA compression (no bound on its expansion)", "regress_dwa.exr", |p| err(read_exr_channels(p)), exr_dwa, "not supported"),
+        (
+            "exr: DWAA compression (no bound on its expansion)",
+            "regress_dwa.exr",
+            |p| err(read_exr_channels(p)),
+            exr_dwa,
+            "not supported",
+        ),
         // last: before the fix it hung (the watchdog ends the run)
-        ("pickle: one long argument tuple called 20000 times", "regress_calls.ckpt", |p| err(load_weights(p)), repeated_calls, "not a state dict"),
+        (
+            "pickle: one long argument tuple called 20000 times",
+            "regress_calls.ckpt",
+            |p| err(load_weights(p)),
+            repeated_calls,
+            "not a state dict",
+        ),
     ];
     start_watchdog();
     let mut failures = Vec::new();
@@ -1258,7 +1459,10 @@ fn regressions_of_fixed_bugs() {
             "{what}: {} bytes, {:.1} ms, largest allocation {peak} B: {}",
             bytes.len(),
             seconds * 1e3,
-            result.as_ref().map(|r| r.as_ref().err().cloned().unwrap_or_default()).unwrap_or_default()
+            result
+                .as_ref()
+                .map(|r| r.as_ref().err().cloned().unwrap_or_default())
+                .unwrap_or_default()
         );
         if !verdict.is_empty() {
             println!("  FAIL {verdict}");

@@ -7,9 +7,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use ddlmvs::io::checkpoint::{StateDict, load_torch_checkpoint, normalise_state_dict};
-use ddlmvs::io::safetensors_io::{
-    WeightFormat, load_safetensors, load_weights, save_safetensors, sniff_weight_format,
-};
+use ddlmvs::io::safetensors_io::{WeightFormat, load_safetensors, load_weights, save_safetensors, sniff_weight_format};
 
 fn tmp_dir(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("ddlmvs_io_ckpt_{tag}_{}", std::process::id()));
@@ -49,10 +47,7 @@ fn patchmatchnet_checkpoint_loads_with_spec_shapes() {
     let sd = normalise_state_dict(raw).unwrap();
     let means = sd.names().filter(|n| n.ends_with(".running_mean")).count();
     let vars = sd.names().filter(|n| n.ends_with(".running_var")).count();
-    println!(
-        "running_mean {means}, running_var {vars}, other {}",
-        sd.len() - means - vars
-    );
+    println!("running_mean {means}, running_var {vars}, other {}", sd.len() - means - vars);
     assert_eq!((means, vars, sd.len() - means - vars), (34, 34, 140));
 
     let shapes: &[(&str, &[usize])] = &[
@@ -64,22 +59,10 @@ fn patchmatchnet_checkpoint_loads_with_spec_shapes() {
         ("feature.inner1.weight", &[64, 32, 1, 1]),
         ("feature.inner2.bias", &[64]),
         ("feature.output3.weight", &[16, 64, 1, 1]),
-        (
-            "patchmatch_1.evaluation.pixel_wise_net.conv0.conv.weight",
-            &[16, 4, 1, 1, 1],
-        ),
-        (
-            "patchmatch_3.evaluation.pixel_wise_net.conv0.conv.weight",
-            &[16, 8, 1, 1, 1],
-        ),
-        (
-            "patchmatch_2.evaluation.similarity_net.similarity.weight",
-            &[1, 8, 1, 1, 1],
-        ),
-        (
-            "patchmatch_2.feature_weight_net.conv1.conv.weight",
-            &[8, 16, 1, 1, 1],
-        ),
+        ("patchmatch_1.evaluation.pixel_wise_net.conv0.conv.weight", &[16, 4, 1, 1, 1]),
+        ("patchmatch_3.evaluation.pixel_wise_net.conv0.conv.weight", &[16, 8, 1, 1, 1]),
+        ("patchmatch_2.evaluation.similarity_net.similarity.weight", &[1, 8, 1, 1, 1]),
+        ("patchmatch_2.feature_weight_net.conv1.conv.weight", &[8, 16, 1, 1, 1]),
         ("patchmatch_1.propa_conv.weight", &[1, 16, 3, 3]),
         ("patchmatch_2.propa_conv.weight", &[16, 32, 3, 3]),
         ("patchmatch_3.propa_conv.bias", &[32]),
@@ -95,10 +78,7 @@ fn patchmatchnet_checkpoint_loads_with_spec_shapes() {
         assert_eq!(&t.shape[..], *shape, "{name}");
     }
     // Values, against torch.load of the same file.
-    assert_eq!(
-        sd.get("feature.conv0.conv.weight").unwrap().data[0],
-        -0.39544785f32
-    );
+    assert_eq!(sd.get("feature.conv0.conv.weight").unwrap().data[0], -0.39544785f32);
     assert_eq!(
         sd.get("upsample_net.bn.running_var").unwrap().data,
         [
@@ -114,13 +94,7 @@ fn patchmatchnet_checkpoint_loads_with_spec_shapes() {
         .map(|v| v as f32)
         .to_vec()
     );
-    assert!(
-        sd.get("patchmatch_1.propa_conv.weight")
-            .unwrap()
-            .data
-            .iter()
-            .all(|&v| v == 0.0)
-    );
+    assert!(sd.get("patchmatch_1.propa_conv.weight").unwrap().data.iter().all(|&v| v == 0.0));
     let (n, abs, weighted) = checksums(&sd);
     println!("values {n}, sum|v| {abs}, weighted {weighted}");
     assert_eq!(n, 223_848);
@@ -137,10 +111,7 @@ fn ddl_checkpoint_loads() {
     // 274 entries - 40 `num_batches_tracked` counters.
     println!("DDL float tensors: {}", sd.len());
     assert_eq!(sd.len(), 234);
-    assert_eq!(
-        sd.get("upsample_net.mlpconv0.conv.weight").unwrap().shape,
-        vec![16, 16, 3, 3]
-    );
+    assert_eq!(sd.get("upsample_net.mlpconv0.conv.weight").unwrap().shape, vec![16, 16, 3, 3]);
     assert!(sd.contains("upsample_net.mlpconvOut.bias"));
     assert!(!sd.contains("patchmatch_1.propa_conv.weight"));
     let (n, abs, weighted) = checksums(&sd);
@@ -161,31 +132,17 @@ fn safetensors_round_trip_is_identical() {
     let mut meta = std::collections::BTreeMap::new();
     meta.insert("source".to_string(), "params_000007.ckpt".to_string());
     save_safetensors(&out, &sd, Some(&meta)).unwrap();
-    assert_eq!(
-        sniff_weight_format(&out).unwrap(),
-        WeightFormat::Safetensors
-    );
+    assert_eq!(sniff_weight_format(&out).unwrap(), WeightFormat::Safetensors);
     assert_eq!(sniff_weight_format(&p).unwrap(), WeightFormat::TorchZip);
     // Content, not extension, decides.
     let disguised = dir.join("pm.ckpt");
     std::fs::copy(&out, &disguised).unwrap();
-    for back in [
-        load_weights(&disguised).unwrap(),
-        load_safetensors(&out).unwrap(),
-    ] {
+    for back in [load_weights(&disguised).unwrap(), load_safetensors(&out).unwrap()] {
         assert_eq!(back.len(), sd.len());
         for (name, t) in sd.iter() {
-            let b = back
-                .get(name)
-                .unwrap_or_else(|| panic!("{name} missing after round trip"));
+            let b = back.get(name).unwrap_or_else(|| panic!("{name} missing after round trip"));
             assert_eq!(b.shape, t.shape, "{name}");
-            assert!(
-                b.data
-                    .iter()
-                    .zip(&t.data)
-                    .all(|(x, y)| x.to_bits() == y.to_bits()),
-                "{name}"
-            );
+            assert!(b.data.iter().zip(&t.data).all(|(x, y)| x.to_bits() == y.to_bits()), "{name}");
         }
     }
     println!("round trip of {} tensors bit-identical", sd.len());
@@ -261,8 +218,7 @@ fn tensor_pickle(numel: u32, offset: u32, size: &[u32], stride: &[u32]) -> Vec<u
 fn write_zip(path: &Path, entries: &[(&str, &[u8])]) {
     let f = std::fs::File::create(path).unwrap();
     let mut z = zip::ZipWriter::new(f);
-    let opts =
-        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    let opts = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
     for (name, data) in entries {
         z.start_file(*name, opts).unwrap();
         z.write_all(data).unwrap();
@@ -300,40 +256,25 @@ fn handmade_checkpoints_strides_and_bounds() {
     );
     let sd = load_weights(&p).unwrap();
     assert_eq!(sd.get("w").unwrap().shape, vec![3, 2]);
-    assert_eq!(
-        sd.get("w").unwrap().data,
-        vec![0.0, 3.0, 1.0, 4.0, 2.0, 5.0]
-    );
+    assert_eq!(sd.get("w").unwrap().data, vec![0.0, 3.0, 1.0, 4.0, 2.0, 5.0]);
     // offset and stride
     write_zip(
         &p,
-        &[
-            ("arch/data.pkl", &tensor_pickle(6, 1, &[2], &[3])),
-            ("arch/data/0", &floats(6)),
-        ],
+        &[("arch/data.pkl", &tensor_pickle(6, 1, &[2], &[3])), ("arch/data/0", &floats(6))],
     );
-    assert_eq!(
-        load_weights(&p).unwrap().get("w").unwrap().data,
-        vec![1.0, 4.0]
-    );
+    assert_eq!(load_weights(&p).unwrap().get("w").unwrap().data, vec![1.0, 4.0]);
 
     let oob = dir.join("oob.ckpt");
     write_zip(
         &oob,
-        &[
-            ("a/data.pkl", &tensor_pickle(4, 0, &[3, 2], &[2, 1])),
-            ("a/data/0", &floats(4)),
-        ],
+        &[("a/data.pkl", &tensor_pickle(4, 0, &[3, 2], &[2, 1])), ("a/data/0", &floats(4))],
     );
     expect_err(&oob, &["storage with 4 elements"]);
 
     let short = dir.join("short.ckpt");
     write_zip(
         &short,
-        &[
-            ("a/data.pkl", &tensor_pickle(10, 0, &[10], &[1])),
-            ("a/data/0", &floats(8)),
-        ],
+        &[("a/data.pkl", &tensor_pickle(10, 0, &[10], &[1])), ("a/data/0", &floats(8))],
     );
     expect_err(&short, &["a/data/0", "32 bytes"]);
 
@@ -342,10 +283,7 @@ fn handmade_checkpoints_strides_and_bounds() {
     write_zip(
         &huge,
         &[
-            (
-                "a/data.pkl",
-                &tensor_pickle(0x7fff_ffff, 0, &[0x7fff_ffff], &[1]),
-            ),
+            ("a/data.pkl", &tensor_pickle(0x7fff_ffff, 0, &[0x7fff_ffff], &[1])),
             ("a/data/0", &floats(8)),
         ],
     );
@@ -377,13 +315,7 @@ fn handmade_checkpoints_strides_and_bounds() {
         size: &[3],
         stride: &[1],
     };
-    write_zip(
-        &shared,
-        &[
-            ("a/data.pkl", &state_pickle(&[a, b])),
-            ("a/data/0", &floats(6)),
-        ],
-    );
+    write_zip(&shared, &[("a/data.pkl", &state_pickle(&[a, b])), ("a/data/0", &floats(6))]);
     let sd = load_weights(&shared).unwrap();
     assert_eq!(sd.get("b").unwrap().data, vec![3.0, 4.0, 5.0]);
     let a = T {
@@ -402,20 +334,11 @@ fn handmade_checkpoints_strides_and_bounds() {
         size: &[3],
         stride: &[1],
     };
-    write_zip(
-        &shared,
-        &[
-            ("a/data.pkl", &state_pickle(&[a, b])),
-            ("a/data/0", &floats(6)),
-        ],
-    );
+    write_zip(&shared, &[("a/data.pkl", &state_pickle(&[a, b])), ("a/data/0", &floats(6))]);
     expect_err(&shared, &["storage `0`", "600"]);
 
     let missing = dir.join("missing.ckpt");
-    write_zip(
-        &missing,
-        &[("a/data.pkl", &tensor_pickle(6, 0, &[6], &[1]))],
-    );
+    write_zip(&missing, &[("a/data.pkl", &tensor_pickle(6, 0, &[6], &[1]))]);
     expect_err(&missing, &["a/data/0"]);
 
     let no_pkl = dir.join("nopkl.ckpt");
@@ -431,10 +354,7 @@ fn hostile_pickle_global_is_refused() {
     let mut pkl = b"\x80\x02cos\nsystem\n(".to_vec();
     unicode(&mut pkl, "echo pwned > /tmp/ddlmvs_pwned");
     pkl.extend_from_slice(b"tR.");
-    write_zip(
-        &p,
-        &[("archive/data.pkl", &pkl), ("archive/version", b"3\n")],
-    );
+    write_zip(&p, &[("archive/data.pkl", &pkl), ("archive/version", b"3\n")]);
     expect_err(&p, &["os.system", "refusing"]);
     assert!(!Path::new("/tmp/ddlmvs_pwned").exists());
 
@@ -487,10 +407,7 @@ fn truncated_random_and_mutated_files_never_panic() {
             std::io::Read::read_to_end(&mut f, &mut b).unwrap();
             entries.push((f.name().to_string(), b));
         }
-        let pkl_idx = entries
-            .iter()
-            .position(|(n, _)| n.ends_with("data.pkl"))
-            .unwrap();
+        let pkl_idx = entries.iter().position(|(n, _)| n.ends_with("data.pkl")).unwrap();
         let original = entries[pkl_idx].1.clone();
         let mp = dir.join("mutated_real.ckpt");
         let (mut ok, mut bad) = (0, 0);
@@ -505,10 +422,7 @@ fn truncated_random_and_mutated_files_never_panic() {
                 }
             }
             entries[pkl_idx].1 = m;
-            let refs: Vec<(&str, &[u8])> = entries
-                .iter()
-                .map(|(n, b)| (n.as_str(), b.as_slice()))
-                .collect();
+            let refs: Vec<(&str, &[u8])> = entries.iter().map(|(n, b)| (n.as_str(), b.as_slice())).collect();
             write_zip(&mp, &refs);
             match load_weights(&mp) {
                 Ok(_) => ok += 1,

@@ -3,7 +3,6 @@
 mod common;
 use common::fixture;
 
-
 use ddlmvs::io::camera::read_cam_file;
 use ddlmvs::io::pair::read_pair_file;
 use ddlmvs::io::pfm::{read_pfm, write_pfm};
@@ -28,14 +27,9 @@ fn temple_cams_and_pairs() {
         }
     }
     let c0 = read_cam_file(&root.join("cams/00000000_cam.txt")).unwrap();
-    println!(
-        "view 0: K = {:?}, depth {}..{}",
-        c0.intrinsic, c0.depth_min, c0.depth_max
-    );
+    println!("view 0: K = {:?}, depth {}..{}", c0.intrinsic, c0.depth_min, c0.depth_max);
     assert_eq!(c0.intrinsic[0], [1520.4, 0.0, 302.32]);
-    let e = read_cam_file(&root.join("cams/no_such_cam.txt"))
-        .unwrap_err()
-        .to_string();
+    let e = read_cam_file(&root.join("cams/no_such_cam.txt")).unwrap_err().to_string();
     assert!(e.contains("no_such_cam.txt"), "{e}");
 }
 
@@ -45,11 +39,7 @@ fn reference_pfm_reads_and_round_trips() {
         return;
     };
     let (w, h, d) = read_pfm(&p).unwrap();
-    let (lo, hi) = d
-        .iter()
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| {
-            (a.min(v), b.max(v))
-        });
+    let (lo, hi) = d.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
     println!("{w}x{h}, depth range {lo}..{hi}");
     assert_eq!((w, h), (640, 480));
     assert!(lo > 0.45 && hi < 0.7 && lo < 0.52 && hi > 0.62, "{lo} {hi}");

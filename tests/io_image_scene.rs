@@ -61,14 +61,8 @@ fn resize_matches_reference_loader() {
     // The reference resizes float32 images (after /255), so its values are quarter-LSB
     // averages: a uint8 resize can only be within half an LSB of it.
     assert!(max_lsb_u8 <= 0.5 + 1e-3, "{max_lsb_u8}");
-    assert!(
-        share_f32 >= 0.99 && max_abs_f32 <= 1.0 / 255.0,
-        "{share_f32} {max_abs_f32}"
-    );
-    assert_eq!(
-        exact_f32, n,
-        "float path should reproduce the reference bit for bit"
-    );
+    assert!(share_f32 >= 0.99 && max_abs_f32 <= 1.0 / 255.0, "{share_f32} {max_abs_f32}");
+    assert_eq!(exact_f32, n, "float path should reproduce the reference bit for bit");
 }
 
 #[test]
@@ -80,11 +74,7 @@ fn scene_opens_and_loads_like_reference() {
         return;
     };
     let scene = Scene::open(&root).unwrap();
-    println!(
-        "temple: {} views, {} pair entries",
-        scene.views.len(),
-        scene.pairs.len()
-    );
+    println!("temple: {} views, {} pair entries", scene.views.len(), scene.pairs.len());
     assert_eq!(scene.views.len(), 16);
     assert_eq!(scene.pairs.len(), 16);
     assert_eq!(&scene.sources_of(3).unwrap()[..4], &VIEWS[1..]);
@@ -97,18 +87,9 @@ fn scene_opens_and_loads_like_reference() {
     for (vi, (t, cam)) in views.iter().enumerate() {
         assert_eq!(t.shape, vec![3, 240, 320]);
         let k: Vec<f32> = cam.intrinsic.iter().flatten().copied().collect();
-        assert_eq!(
-            &k[..],
-            &k_ref.data[vi * 9..(vi + 1) * 9],
-            "K of view {}",
-            VIEWS[vi]
-        );
+        assert_eq!(&k[..], &k_ref.data[vi * 9..(vi + 1) * 9], "K of view {}", VIEWS[vi]);
         let n = 3 * 240 * 320;
-        assert!(
-            t.data == images.data[vi * n..(vi + 1) * n],
-            "image of view {}",
-            VIEWS[vi]
-        );
+        assert!(t.data == images.data[vi * n..(vi + 1) * n], "image of view {}", VIEWS[vi]);
     }
     let (img, cam) = scene.load_image(3, Some(320)).unwrap();
     assert_eq!((img.width, img.height), (320, 240));
@@ -119,10 +100,7 @@ fn scene_opens_and_loads_like_reference() {
     assert_eq!(cam, scene.view(3).unwrap().camera);
     // Non-integer ratio: truncation of r*W, r*H.
     let (img, cam) = scene.load_image(3, Some(333)).unwrap();
-    println!(
-        "max_dim 333 -> {}x{}, fx {}",
-        img.width, img.height, cam.intrinsic[0][0]
-    );
+    println!("max_dim 333 -> {}x{}, fx {}", img.width, img.height, cam.intrinsic[0][0]);
     assert_eq!((img.width, img.height), (333, 249));
     assert!(scene.load_image(99, None).is_err());
 }
@@ -155,52 +133,25 @@ fn scene_errors_name_the_missing_file() {
         e.contains("00000005.jpg") && e.contains("00000005.png") && e.contains("view 5"),
         "{e}"
     );
-    std::fs::copy(
-        root.join("images/00000005.png"),
-        tmp.join("images/00000005.png"),
-    )
-    .unwrap();
+    std::fs::copy(root.join("images/00000005.png"), tmp.join("images/00000005.png")).unwrap();
 
     std::fs::remove_file(tmp.join("cams/00000007_cam.txt")).unwrap();
     let e = Scene::open(&tmp).unwrap_err().to_string();
     println!("{e}");
-    assert!(
-        e.contains("00000007_cam.txt") && e.contains("missing"),
-        "{e}"
-    );
+    assert!(e.contains("00000007_cam.txt") && e.contains("missing"), "{e}");
     std::fs::write(tmp.join("cams/00000007_cam.txt"), "extrinsic\n1 0 0 0\n").unwrap();
     let e = Scene::open(&tmp).unwrap_err().to_string();
     println!("{e}");
     assert!(e.contains("00000007_cam.txt:3"), "{e}");
-    std::fs::copy(
-        root.join("cams/00000007_cam.txt"),
-        tmp.join("cams/00000007_cam.txt"),
-    )
-    .unwrap();
+    std::fs::copy(root.join("cams/00000007_cam.txt"), tmp.join("cams/00000007_cam.txt")).unwrap();
 
     // A different-sized image in the set is caught when loading.
-    let small = resize_linear_cv(
-        &load_rgb(&root.join("images/00000002.png")).unwrap(),
-        320,
-        240,
-    );
-    ddlmvs::io::image::write_png_atomic(
-        &tmp.join("images/00000002.png"),
-        small.width,
-        small.height,
-        &small.data,
-    )
-    .unwrap();
+    let small = resize_linear_cv(&load_rgb(&root.join("images/00000002.png")).unwrap(), 320, 240);
+    ddlmvs::io::image::write_png_atomic(&tmp.join("images/00000002.png"), small.width, small.height, &small.data).unwrap();
     let scene = Scene::open(&tmp).unwrap();
-    let e = scene
-        .load_network_views(&VIEWS, None)
-        .unwrap_err()
-        .to_string();
+    let e = scene.load_network_views(&VIEWS, None).unwrap_err().to_string();
     println!("{e}");
-    assert!(
-        e.contains("00000002.png") && e.contains("320x240") && e.contains("640x480"),
-        "{e}"
-    );
+    assert!(e.contains("00000002.png") && e.contains("320x240") && e.contains("640x480"), "{e}");
     // ...but with max_dim 320 both end up 320x240.
     assert!(scene.load_network_views(&VIEWS, Some(320)).is_ok());
 

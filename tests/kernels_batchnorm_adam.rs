@@ -8,7 +8,8 @@ use std::time::Instant;
 use common::{Rng, gpu, max_diff};
 use ddlmvs::gpu::{CommandList, Gpu, GpuTensor};
 use ddlmvs::nn::batchnorm::{
-    BN_EPS, BN_MOMENTUM, BnParams, BnStats, bn_backward_cpu, bn_forward_train_cpu, bn_running_update_cpu, record_bn_backward, record_bn_forward_train,
+    BN_EPS, BN_MOMENTUM, BnParams, BnStats, bn_backward_cpu, bn_forward_train_cpu, bn_running_update_cpu, record_bn_backward,
+    record_bn_forward_train,
 };
 use ddlmvs::nn::fmap::{Fmap, ParamSlice};
 use ddlmvs::train::adam::{Adam, AdamConfig, adam_step_cpu, step_scalars};
@@ -38,7 +39,15 @@ fn concat(g: &Gpu, (b, c, h, w): Shape, ctot: usize, lead: usize, parts: &[(usiz
         }
     }
     let tensor = g.upload(&[initial.len()], &initial);
-    let view = |c0: usize| Fmap { buf: tensor.buffer.clone(), offset: lead + c0 * hw, bstride, b, c, h, w };
+    let view = |c0: usize| Fmap {
+        buf: tensor.buffer.clone(),
+        offset: lead + c0 * hw,
+        bstride,
+        b,
+        c,
+        h,
+        w,
+    };
     let views = parts.iter().map(|&(c0, _)| view(c0)).collect();
     Concat { tensor, views, initial }
 }
@@ -50,7 +59,9 @@ impl Concat {
         let f = &self.views[i];
         let per = f.c * f.plane();
         let inside = |k: usize| k >= f.offset && (k - f.offset) % f.bstride < per && (k - f.offset) / f.bstride < f.b;
-        let touched = (0..all.len()).filter(|&k| !inside(k) && all[k].to_bits() != self.initial[k].to_bits()).count();
+        let touched = (0..all.len())
+            .filter(|&k| !inside(k) && all[k].to_bits() != self.initial[k].to_bits())
+            .count();
         assert_eq!(touched, 0, "{what}: {touched} elements outside the view changed");
         f.read(g).unwrap()
     }
@@ -67,16 +78,36 @@ struct Layer {
 
 fn layer(g: &Gpu, rng: &mut Rng, c: usize) -> Layer {
     let lead = 5;
-    let (gamma, beta, rmean, rvar) = (rng.vec(c, 0.5, 1.5), rng.vec(c, -0.3, 0.3), rng.vec(c, -0.2, 0.2), rng.vec(c, 0.5, 2.0));
+    let (gamma, beta, rmean, rvar) = (
+        rng.vec(c, 0.5, 1.5),
+        rng.vec(c, -0.3, 0.3),
+        rng.vec(c, -0.2, 0.2),
+        rng.vec(c, 0.5, 2.0),
+    );
     let mut flat = rng.vec(lead, -1.0, 1.0);
     for v in [&gamma, &beta, &rmean, &rvar] {
         flat.extend_from_slice(v);
     }
     flat.extend(rng.vec(3, -1.0, 1.0));
     let t = g.upload(&[flat.len()], &flat);
-    let s = |k: usize| ParamSlice { buf: t.buffer.clone(), offset: lead + k * c, len: c };
-    let p = BnParams { gamma: s(0), beta: s(1), running_mean: s(2), running_var: s(3) };
-    Layer { gamma, beta, rmean, rvar, p }
+    let s = |k: usize| ParamSlice {
+        buf: t.buffer.clone(),
+        offset: lead + k * c,
+        len: c,
+    };
+    let p = BnParams {
+        gamma: s(0),
+        beta: s(1),
+        running_mean: s(2),
+        running_var: s(3),
+    };
+    Layer {
+        gamma,
+        beta,
+        rmean,
+        rvar,
+        p,
+    }
 }
 
 fn read_slice(g: &Gpu, s: &ParamSlice) -> Vec<f32> {
@@ -132,7 +163,10 @@ fn check_forward(shape: Shape, relu: bool, update: bool, seed: u64) {
     assert!(ry < 2e-5 && rm < 1e-5 && ri < 1e-5, "forward mismatch");
     assert!(rrm < 1e-5 && rrv < 1e-5, "running statistics mismatch");
     if !update {
-        assert!(rm_got == l.rmean && rv_got == l.rvar, "running statistics changed without update_running");
+        assert!(
+            rm_got == l.rmean && rv_got == l.rvar,
+            "running statistics changed without update_running"
+        );
     }
     let (g2, b2) = (read_slice(&g, &l.p.gamma), read_slice(&g, &l.p.beta));
     assert!(g2 == l.gamma && b2 == l.beta, "gamma / beta changed");
@@ -177,12 +211,28 @@ fn graph(g: &Gpu, l: &Layer, x: &[f32], dy: &[f32], shape: Shape, relu: bool, up
     let dxy = concat(g, shape, 2 * c + 4, 5, &[(c + 3, dy), (1, &vec![SENTINEL; x.len()])]);
     let (xv, yv, dyv, dxv) = (&xy.views[0], &xy.views[1], &dxy.views[0], &dxy.views[1]);
     let grads = g.upload(&[2 * c + 9], &vec![SENTINEL; 2 * c + 9]);
-    let dgamma = ParamSlice { buf: grads.buffer.clone(), offset: 3, len: c };
-    let dbeta = ParamSlice { buf: grads.buffer.clone(), offset: 5 + c, len: c };
+    let dgamma = ParamSlice {
+        buf: grads.buffer.clone(),
+        offset: 3,
+        len: c,
+    };
+    let dbeta = ParamSlice {
+        buf: grads.buffer.clone(),
+        offset: 5 + c,
+        len: c,
+    };
     let mut list = CommandList::new();
     let stats = record_bn_forward_train(g, &mut list, "bn_fwd", xv, &l.p, update, relu, yv);
     record_bn_backward(g, &mut list, "bn_bwd", xv, yv, dyv, &l.p, &stats, relu, dxv, &dgamma, &dbeta);
-    Graph { list, xy, dxy, grads, dgamma, dbeta, _stats: stats }
+    Graph {
+        list,
+        xy,
+        dxy,
+        grads,
+        dgamma,
+        dbeta,
+        _stats: stats,
+    }
 }
 
 impl Graph {
@@ -192,8 +242,18 @@ impl Graph {
         let all = g.read(&self.grads).unwrap();
         let c = self.dgamma.len;
         let outside = |k: usize| !(3..3 + c).contains(&k) && !(5 + c..5 + 2 * c).contains(&k);
-        assert!((0..all.len()).filter(|&k| outside(k)).all(|k| all[k] == SENTINEL), "gradient buffer written outside dgamma / dbeta");
-        (y, Backward { dx, dgamma: read_slice(g, &self.dgamma), dbeta: read_slice(g, &self.dbeta) })
+        assert!(
+            (0..all.len()).filter(|&k| outside(k)).all(|k| all[k] == SENTINEL),
+            "gradient buffer written outside dgamma / dbeta"
+        );
+        (
+            y,
+            Backward {
+                dx,
+                dgamma: read_slice(g, &self.dgamma),
+                dbeta: read_slice(g, &self.dbeta),
+            },
+        )
     }
 }
 
@@ -267,7 +327,10 @@ fn bn_big_map_matches_cpu_and_is_deterministic() {
     for _ in 0..2 {
         bn_running_update_cpu(&mut rm, &mut rv, &mean, &var, b * h * w, BN_MOMENTUM);
     }
-    let (rrm, rrv) = (rel(&read_slice(&g, &l.p.running_mean), &rm), rel(&read_slice(&g, &l.p.running_var), &rv));
+    let (rrm, rrv) = (
+        rel(&read_slice(&g, &l.p.running_mean), &rm),
+        rel(&read_slice(&g, &l.p.running_var), &rv),
+    );
     println!("big map running statistics after two runs: rel. diff mean {rrm:.2e}, var {rrv:.2e} (tolerance 1e-5)");
     assert!(rrm < 1e-5 && rrv < 1e-5);
 
@@ -316,7 +379,10 @@ fn fd_check(relu: bool, seed: u64) {
     let (x64, g64, b64, r64) = (to64(&x), to64(&gamma), to64(&beta), to64(&r));
     let (_, pre) = bn_f64(&x64, shape, &g64, &b64, relu);
     let kink = pre.iter().map(|v| v.abs()).fold(f64::MAX, f64::min);
-    assert!(!relu || kink > 1e-3, "a pre-activation ({kink:e}) is too close to the ReLU kink for finite differences");
+    assert!(
+        !relu || kink > 1e-3,
+        "a pre-activation ({kink:e}) is too close to the ReLU kink for finite differences"
+    );
     let loss = |x: &[f64], gm: &[f64], bt: &[f64]| bn_f64(x, shape, gm, bt, relu).0.iter().zip(&r64).map(|(a, b)| a * b).sum::<f64>();
     let step = 1e-5;
     let central = |f: &dyn Fn(f64) -> f64| (f(step) - f(-step)) / (2.0 * step);
@@ -353,7 +419,10 @@ fn fd_check(relu: bool, seed: u64) {
         "finite differences (f64, h = {step:e}) vs CPU backward, relu {relu}: rel. max error dx {ex:.2e}, dgamma {eg:.2e}, dbeta {eb:.2e}; \
          tolerance 1e-4; closest pre-activation to 0: {kink:.3e}"
     );
-    assert!(ex < 1e-4 && eg < 1e-4 && eb < 1e-4, "analytic gradient disagrees with finite differences");
+    assert!(
+        ex < 1e-4 && eg < 1e-4 && eb < 1e-4,
+        "analytic gradient disagrees with finite differences"
+    );
 }
 
 #[test]
@@ -399,10 +468,26 @@ fn adam_gpu_matches_cpu_over_three_steps() {
     let pt = g.upload(&[n + 11], &[vec![0.5; 11], p.clone()].concat());
     let mvt = g.upload(&[2 * n + 4], &vec![0.0; 2 * n + 4]);
     let gt = g.tensor(&[n + 2]);
-    let ps = ParamSlice { buf: pt.buffer.clone(), offset: 11, len: n };
-    let gs = ParamSlice { buf: gt.buffer.clone(), offset: 2, len: n };
-    let ms = ParamSlice { buf: mvt.buffer.clone(), offset: 1, len: n };
-    let vs = ParamSlice { buf: mvt.buffer.clone(), offset: n + 3, len: n };
+    let ps = ParamSlice {
+        buf: pt.buffer.clone(),
+        offset: 11,
+        len: n,
+    };
+    let gs = ParamSlice {
+        buf: gt.buffer.clone(),
+        offset: 2,
+        len: n,
+    };
+    let ms = ParamSlice {
+        buf: mvt.buffer.clone(),
+        offset: 1,
+        len: n,
+    };
+    let vs = ParamSlice {
+        buf: mvt.buffer.clone(),
+        offset: n + 3,
+        len: n,
+    };
     let cfg = AdamConfig::default();
     let adam = Adam::new(&g, cfg);
     let mut list = CommandList::new();
@@ -428,13 +513,24 @@ fn adam_gpu_matches_cpu_over_three_steps() {
         assert!(up <= limit && um <= limit && uv <= limit, "Adam step {t} differs");
     }
     assert_eq!(g.read_range(&pt.buffer, 0, 11).unwrap(), vec![0.5; 11], "Adam wrote outside params");
-    println!("Adam over {n} parameters: {:.1} / {:.1} / {:.1} ms per step (run and wait)", step_ms[0], step_ms[1], step_ms[2]);
+    println!(
+        "Adam over {n} parameters: {:.1} / {:.1} / {:.1} ms per step (run and wait)",
+        step_ms[0], step_ms[1], step_ms[2]
+    );
 }
 
 #[test]
 fn adam_cpu_first_step_matches_hand_computation() {
     let cfg = AdamConfig::default();
-    assert_eq!(cfg, AdamConfig { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8 });
+    assert_eq!(
+        cfg,
+        AdamConfig {
+            lr: 1e-3,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8
+        }
+    );
     let (step_size, bc2_sqrt) = step_scalars(&cfg, 1);
     println!("step 1 scalars: step_size {step_size:e} (want 1e-2), bc2_sqrt {bc2_sqrt:e} (want sqrt(1e-3))");
     assert!((step_size as f64 / 1e-2 - 1.0).abs() < 1e-7 && (bc2_sqrt as f64 / 1e-3f64.sqrt() - 1.0).abs() < 1e-7);
@@ -456,7 +552,10 @@ fn adam_cpu_first_step_matches_hand_computation() {
     }
     let moved: Vec<String> = (0..g.len()).map(|i| format!("{:.3e}", p[i] - p0[i])).collect();
     println!("first-step moves for g = {g:?}: {moved:?}; worst error / tolerance {worst:.3}");
-    assert!(((p[0] - p0[0]) as f64 + 1e-3).abs() < 1e-7 && p[5] == p0[5], "first step is not ≈ -lr·sign(g)");
+    assert!(
+        ((p[0] - p0[0]) as f64 + 1e-3).abs() < 1e-7 && p[5] == p0[5],
+        "first step is not ≈ -lr·sign(g)"
+    );
 }
 
 #[test]

@@ -1,7 +1,7 @@
 //! Convolution kernels on the GPU against the CPU reference, on small random inputs.
 
 mod common;
-use common::{gpu, max_diff, Rng};
+use common::{Rng, gpu, max_diff};
 use ddlmvs::gpu::CommandList;
 use ddlmvs::nn::conv::View;
 use ddlmvs::nn::{Conv2d, ConvKind, Layout};
@@ -11,8 +11,21 @@ fn random_conv(rng: &mut Rng, cin: usize, cout: usize, kind: ConvKind, relu: boo
         ConvKind::Conv { k, .. } => k,
         ConvKind::Transposed => 3,
     };
-    let mut c = Conv2d::new("test", cin, cout, kind, relu, rng.vec(cout * cin * k * k, -0.5, 0.5), vec![0.0; cout]);
-    let (g, b, m, v) = (rng.vec(cout, 0.5, 1.5), rng.vec(cout, -0.2, 0.2), rng.vec(cout, -0.1, 0.1), rng.vec(cout, 0.5, 1.5));
+    let mut c = Conv2d::new(
+        "test",
+        cin,
+        cout,
+        kind,
+        relu,
+        rng.vec(cout * cin * k * k, -0.5, 0.5),
+        vec![0.0; cout],
+    );
+    let (g, b, m, v) = (
+        rng.vec(cout, 0.5, 1.5),
+        rng.vec(cout, -0.2, 0.2),
+        rng.vec(cout, -0.1, 0.1),
+        rng.vec(cout, 0.5, 1.5),
+    );
     c.fold_batchnorm(&g, &b, &m, &v);
     c
 }
@@ -30,48 +43,114 @@ fn check(conv: &Conv2d, h: usize, w: usize, lin: Layout, lout: Layout, seed: u64
     let tout = g.tensor(&[conv.cout * oh * ow + 5]);
     let gc = conv.to_gpu(&g);
     let mut list = CommandList::new();
-    let vin = View { tensor: &tin, offset: pad_in, layout: lin };
-    let vout = View { tensor: &tout, offset: 5, layout: lout };
+    let vin = View {
+        tensor: &tin,
+        offset: pad_in,
+        layout: lin,
+    };
+    let vout = View {
+        tensor: &tout,
+        offset: 5,
+        layout: lout,
+    };
     gc.record(&mut list, vin, h, w, vout);
     g.run(&list).unwrap();
     let got = g.read(&tout).unwrap()[5..].to_vec();
     let (abs, rel) = max_diff(&got, &want);
-    println!("{:?} {}->{} {h}x{w} {lin:?}->{lout:?}: max |gpu-cpu| = {abs:.3e} (rel {rel:.3e}), tolerance 1e-4 rel", conv.kind, conv.cin, conv.cout);
+    println!(
+        "{:?} {}->{} {h}x{w} {lin:?}->{lout:?}: max |gpu-cpu| = {abs:.3e} (rel {rel:.3e}), tolerance 1e-4 rel",
+        conv.kind, conv.cin, conv.cout
+    );
     assert!(rel < 1e-4, "conv mismatch: rel {rel}");
 }
 
 #[test]
 fn conv3x3_matches_cpu() {
     let mut rng = Rng::new(1);
-    let c = random_conv(&mut rng, 8, 16, ConvKind::Conv { k: 3, stride: 1, pad: 1, dil: 1 }, true);
+    let c = random_conv(
+        &mut rng,
+        8,
+        16,
+        ConvKind::Conv {
+            k: 3,
+            stride: 1,
+            pad: 1,
+            dil: 1,
+        },
+        true,
+    );
     check(&c, 13, 17, Layout::Chw, Layout::Chw, 2);
 }
 
 #[test]
 fn conv5x5_stride2_matches_cpu() {
     let mut rng = Rng::new(3);
-    let c = random_conv(&mut rng, 16, 32, ConvKind::Conv { k: 5, stride: 2, pad: 2, dil: 1 }, true);
+    let c = random_conv(
+        &mut rng,
+        16,
+        32,
+        ConvKind::Conv {
+            k: 5,
+            stride: 2,
+            pad: 2,
+            dil: 1,
+        },
+        true,
+    );
     check(&c, 15, 21, Layout::Chw, Layout::Chw, 4);
 }
 
 #[test]
 fn conv_dilated_hwc_odd_channels_matches_cpu() {
     let mut rng = Rng::new(5);
-    let c = random_conv(&mut rng, 16, 18, ConvKind::Conv { k: 3, stride: 1, pad: 4, dil: 4 }, false);
+    let c = random_conv(
+        &mut rng,
+        16,
+        18,
+        ConvKind::Conv {
+            k: 3,
+            stride: 1,
+            pad: 4,
+            dil: 4,
+        },
+        false,
+    );
     check(&c, 12, 19, Layout::Hwc, Layout::Chw, 6);
 }
 
 #[test]
 fn conv1x1_to_hwc_matches_cpu() {
     let mut rng = Rng::new(7);
-    let c = random_conv(&mut rng, 64, 32, ConvKind::Conv { k: 1, stride: 1, pad: 0, dil: 1 }, false);
+    let c = random_conv(
+        &mut rng,
+        64,
+        32,
+        ConvKind::Conv {
+            k: 1,
+            stride: 1,
+            pad: 0,
+            dil: 1,
+        },
+        false,
+    );
     check(&c, 9, 10, Layout::Chw, Layout::Hwc, 8);
 }
 
 #[test]
 fn conv_wide_input_uses_small_blocks() {
     let mut rng = Rng::new(9);
-    let c = random_conv(&mut rng, 128, 20, ConvKind::Conv { k: 3, stride: 1, pad: 1, dil: 1 }, true);
+    let c = random_conv(
+        &mut rng,
+        128,
+        20,
+        ConvKind::Conv {
+            k: 3,
+            stride: 1,
+            pad: 1,
+            dil: 1,
+        },
+        true,
+    );
     check(&c, 6, 9, Layout::Chw, Layout::Chw, 10);
 }
 
@@ -88,7 +167,12 @@ fn transposed_conv_matches_cpu() {
 fn transposed_conv_wide_matches_cpu() {
     // The DDL head's decoder shapes: 128 -> 64, 128 -> 32, 64 -> 16, odd sizes.
     let mut rng = Rng::new(17);
-    for (cin, cout, h, w, seed) in [(128usize, 64usize, 3usize, 5usize, 18u64), (128, 32, 4, 3, 19), (64, 16, 6, 7, 20), (3, 5, 1, 1, 21)] {
+    for (cin, cout, h, w, seed) in [
+        (128usize, 64usize, 3usize, 5usize, 18u64),
+        (128, 32, 4, 3, 19),
+        (64, 16, 6, 7, 20),
+        (3, 5, 1, 1, 21),
+    ] {
         let c = random_conv(&mut rng, cin, cout, ConvKind::Transposed, true);
         check(&c, h, w, Layout::Chw, Layout::Chw, seed);
     }
@@ -100,7 +184,20 @@ fn conv_on_two_part_concatenation_matches_cpu() {
     let g = gpu();
     let mut rng = Rng::new(21);
     let (h, w) = (11, 14);
-    for kind in [ConvKind::Conv { k: 3, stride: 1, pad: 1, dil: 1 }, ConvKind::Conv { k: 1, stride: 1, pad: 0, dil: 1 }] {
+    for kind in [
+        ConvKind::Conv {
+            k: 3,
+            stride: 1,
+            pad: 1,
+            dil: 1,
+        },
+        ConvKind::Conv {
+            k: 1,
+            stride: 1,
+            pad: 0,
+            dil: 1,
+        },
+    ] {
         let conv = random_conv(&mut rng, 16, 12, kind, true);
         let x = rng.vec(16 * h * w, -1.0, 1.0);
         let want = conv.cpu(&x, h, w, Layout::Chw, Layout::Chw);
@@ -108,7 +205,8 @@ fn conv_on_two_part_concatenation_matches_cpu() {
         let (oh, ow) = conv.out_size(h, w);
         let out = g.tensor(&[conv.cout, oh, ow]);
         let mut list = CommandList::new();
-        conv.to_gpu(&g).record_concat(&mut list, "conv", View::chw(&ta), Some(&tb), h, w, View::chw(&out));
+        conv.to_gpu(&g)
+            .record_concat(&mut list, "conv", View::chw(&ta), Some(&tb), h, w, View::chw(&out));
         g.run(&list).unwrap();
         let (abs, rel) = max_diff(&g.read(&out).unwrap(), &want);
         println!("{kind:?} on concat(6 + 10 channels): max |gpu-cpu| = {abs:.3e} (rel {rel:.3e}), tolerance 1e-4 rel");

@@ -4,7 +4,7 @@
 //! against the adjoint identity and central differences (f64).
 
 mod common;
-use common::{gpu, max_diff, Rng};
+use common::{Rng, gpu, max_diff};
 use ddlmvs::gpu::{CommandList, Gpu, KernelSpec};
 use ddlmvs::nn::conv_train::*;
 use ddlmvs::nn::fmap::{Fmap, ParamSlice};
@@ -39,7 +39,15 @@ fn place(g: &Gpu, rng: &mut Rng, data: &[f32], (b, c, h, w): (usize, usize, usiz
     }
     let buf = g.buffer(all.len() as u64 * 4);
     g.queue.write_buffer(buf.raw(), 0, bytemuck::cast_slice(&all));
-    let view = Fmap { buf, offset: at.pre + at.c0 * h * w, bstride: if b > 1 { item } else { c * h * w }, b, c, h, w };
+    let view = Fmap {
+        buf,
+        offset: at.pre + at.c0 * h * w,
+        bstride: if b > 1 { item } else { c * h * w },
+        b,
+        c,
+        h,
+        w,
+    };
     Placed { view, junk: all }
 }
 
@@ -53,7 +61,12 @@ impl Placed {
             let s = v.offset + bi * v.bstride;
             inside[s..s + v.c * v.h * v.w].iter_mut().for_each(|x| *x = true);
         }
-        let stray = all.iter().zip(&self.junk).zip(&inside).filter(|((a, j), ins)| !**ins && a.to_bits() != j.to_bits()).count();
+        let stray = all
+            .iter()
+            .zip(&self.junk)
+            .zip(&inside)
+            .filter(|((a, j), ins)| !**ins && a.to_bits() != j.to_bits())
+            .count();
         assert_eq!(stray, 0, "{what}: {stray} elements outside the view changed");
         v.read(g).unwrap()
     }
@@ -65,7 +78,11 @@ fn param(g: &Gpu, rng: &mut Rng, data: &[f32], pre: usize) -> ParamSlice {
     all[pre..pre + data.len()].copy_from_slice(data);
     let buf = g.buffer(all.len() as u64 * 4);
     g.queue.write_buffer(buf.raw(), 0, bytemuck::cast_slice(&all));
-    ParamSlice { buf, offset: pre, len: data.len() }
+    ParamSlice {
+        buf,
+        offset: pre,
+        len: data.len(),
+    }
 }
 
 fn read_param(g: &Gpu, s: &ParamSlice) -> Vec<f32> {
@@ -86,7 +103,11 @@ struct Opts {
     accumulate: bool,
 }
 
-const PLAIN: Opts = Opts { x: DENSE, y: DENSE, accumulate: false };
+const PLAIN: Opts = Opts {
+    x: DENSE,
+    y: DENSE,
+    accumulate: false,
+};
 
 /// Forward, backward data and backward weight (and bias) of one layer on the
 /// GPU against the CPU twins; returns the worst relative difference.
@@ -156,7 +177,15 @@ fn conv_k3s1_wide_layer_matches_cpu() {
 
 #[test]
 fn conv_k5s2_matches_cpu() {
-    check_layer("k5s2 16->32 2x15x21 (odd)", ConvGeom::conv(16, 32, 5, 2, 2, false), 2, 15, 21, PLAIN, 5);
+    check_layer(
+        "k5s2 16->32 2x15x21 (odd)",
+        ConvGeom::conv(16, 32, 5, 2, 2, false),
+        2,
+        15,
+        21,
+        PLAIN,
+        5,
+    );
     check_layer("k5s2 64->128 1x8x10", ConvGeom::conv(64, 128, 5, 2, 2, false), 1, 8, 10, PLAIN, 6);
 }
 
@@ -182,29 +211,131 @@ fn other_supported_geometries_match_cpu() {
 #[test]
 fn channel_ranges_of_larger_buffers_match_cpu() {
     // x / dx: channels 3..11 of a 20-channel buffer 13 elements in; y / dy: channels 5..21 of a 24-channel one
-    let o = Opts { x: Place { pre: 13, c0: 3, extra_c: 12 }, y: Place { pre: 7, c0: 5, extra_c: 8 }, accumulate: false };
+    let o = Opts {
+        x: Place {
+            pre: 13,
+            c0: 3,
+            extra_c: 12,
+        },
+        y: Place { pre: 7, c0: 5, extra_c: 8 },
+        accumulate: false,
+    };
     check_layer("views k3s1 8->16 2x9x14", ConvGeom::conv(8, 16, 3, 1, 1, false), 2, 9, 14, o, 13);
     check_layer("views k5s2 8->16 2x9x14", ConvGeom::conv(8, 16, 5, 2, 2, false), 2, 9, 14, o, 14);
     check_layer("views transposed 8->16 2x5x7", ConvGeom::transposed(8, 16), 2, 5, 7, o, 15);
-    let o1 = Opts { x: Place { pre: 1, c0: 16, extra_c: 16 }, ..o };
-    check_layer("views k1 32->6 +bias 2x6x10", ConvGeom::conv(32, 6, 1, 1, 0, true), 2, 6, 10, Opts { y: Place { pre: 2, c0: 1, extra_c: 3 }, ..o1 }, 16);
+    let o1 = Opts {
+        x: Place {
+            pre: 1,
+            c0: 16,
+            extra_c: 16,
+        },
+        ..o
+    };
+    check_layer(
+        "views k1 32->6 +bias 2x6x10",
+        ConvGeom::conv(32, 6, 1, 1, 0, true),
+        2,
+        6,
+        10,
+        Opts {
+            y: Place { pre: 2, c0: 1, extra_c: 3 },
+            ..o1
+        },
+        16,
+    );
 }
 
 #[test]
 fn aligned_maps_match_cpu() {
     // widths and offsets that are multiples of 4: the kernels read rows as aligned vec4s
-    let views = Opts { x: Place { pre: 8, c0: 2, extra_c: 3 }, y: Place { pre: 4, c0: 1, extra_c: 2 }, accumulate: false };
-    check_layer("aligned k3s1 16->24 2x10x20", ConvGeom::conv(16, 24, 3, 1, 1, false), 2, 10, 20, PLAIN, 41);
-    check_layer("aligned views k3s1 8->8 2x9x12", ConvGeom::conv(8, 8, 3, 1, 1, false), 2, 9, 12, views, 42);
-    check_layer("aligned k5s2 16->32 2x16x24", ConvGeom::conv(16, 32, 5, 2, 2, false), 2, 16, 24, PLAIN, 43);
-    check_layer("aligned views k5s2 8->16 2x12x16", ConvGeom::conv(8, 16, 5, 2, 2, false), 2, 12, 16, views, 44);
-    check_layer("aligned k1 +bias 32->6 2x8x16", ConvGeom::conv(32, 6, 1, 1, 0, true), 2, 8, 16, views, 45);
+    let views = Opts {
+        x: Place { pre: 8, c0: 2, extra_c: 3 },
+        y: Place { pre: 4, c0: 1, extra_c: 2 },
+        accumulate: false,
+    };
+    check_layer(
+        "aligned k3s1 16->24 2x10x20",
+        ConvGeom::conv(16, 24, 3, 1, 1, false),
+        2,
+        10,
+        20,
+        PLAIN,
+        41,
+    );
+    check_layer(
+        "aligned views k3s1 8->8 2x9x12",
+        ConvGeom::conv(8, 8, 3, 1, 1, false),
+        2,
+        9,
+        12,
+        views,
+        42,
+    );
+    check_layer(
+        "aligned k5s2 16->32 2x16x24",
+        ConvGeom::conv(16, 32, 5, 2, 2, false),
+        2,
+        16,
+        24,
+        PLAIN,
+        43,
+    );
+    check_layer(
+        "aligned views k5s2 8->16 2x12x16",
+        ConvGeom::conv(8, 16, 5, 2, 2, false),
+        2,
+        12,
+        16,
+        views,
+        44,
+    );
+    check_layer(
+        "aligned k1 +bias 32->6 2x8x16",
+        ConvGeom::conv(32, 6, 1, 1, 0, true),
+        2,
+        8,
+        16,
+        views,
+        45,
+    );
     check_layer("aligned transposed 16->8 2x6x8", ConvGeom::transposed(16, 8), 2, 6, 8, views, 46);
-    check_layer("aligned transposed 8->8 1x3x4 (4 wide)", ConvGeom::transposed(8, 8), 1, 3, 4, PLAIN, 47);
-    check_layer("aligned k3s1 8->8 1x5x4 (4 wide)", ConvGeom::conv(8, 8, 3, 1, 1, false), 1, 5, 4, PLAIN, 48);
-    check_layer("aligned k3s2 8->8 2x8x12", ConvGeom::conv(8, 8, 3, 2, 1, false), 2, 8, 12, PLAIN, 49);
+    check_layer(
+        "aligned transposed 8->8 1x3x4 (4 wide)",
+        ConvGeom::transposed(8, 8),
+        1,
+        3,
+        4,
+        PLAIN,
+        47,
+    );
+    check_layer(
+        "aligned k3s1 8->8 1x5x4 (4 wide)",
+        ConvGeom::conv(8, 8, 3, 1, 1, false),
+        1,
+        5,
+        4,
+        PLAIN,
+        48,
+    );
+    check_layer(
+        "aligned k3s2 8->8 2x8x12",
+        ConvGeom::conv(8, 8, 3, 2, 1, false),
+        2,
+        8,
+        12,
+        PLAIN,
+        49,
+    );
     let acc = Opts { accumulate: true, ..views };
-    check_layer("aligned accumulate k3s1 8->16 2x8x8", ConvGeom::conv(8, 16, 3, 1, 1, false), 2, 8, 8, acc, 50);
+    check_layer(
+        "aligned accumulate k3s1 8->16 2x8x8",
+        ConvGeom::conv(8, 16, 3, 1, 1, false),
+        2,
+        8,
+        8,
+        acc,
+        50,
+    );
 }
 
 #[test]
@@ -247,7 +378,10 @@ fn two_runs_give_identical_bits() {
         let b = run_bits(geom, 2, h, w, 21);
         let differ = |p: &[u32], q: &[u32]| p.iter().zip(q).filter(|(x, y)| x != y).count();
         let (dy, dx, dw) = (differ(&a.0, &b.0), differ(&a.1, &b.1), differ(&a.2, &b.2));
-        println!("{name}: elements whose bits differ between two runs: y {dy}, dx {dx}, dw {dw} of {} weights (tolerance 0)", a.2.len());
+        println!(
+            "{name}: elements whose bits differ between two runs: y {dy}, dx {dx}, dw {dw} of {} weights (tolerance 0)",
+            a.2.len()
+        );
         assert_eq!((dy, dx, dw), (0, 0, 0), "{name}: runs differ");
     }
 }
@@ -325,15 +459,32 @@ fn every_kernel_variant_validates() {
     // through naga's SPIR-V writer too (Vulkan): it has failed on WGSL that validates
     let spirv = |s: &KernelSpec| -> Result<(), String> {
         let module = parse_and_validate(&s.source())?;
-        let info = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty()).validate(&module).map_err(|e| e.to_string())?;
+        let info = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty())
+            .validate(&module)
+            .map_err(|e| e.to_string())?;
         let opts = naga::back::spv::Options::default();
-        std::panic::catch_unwind(|| naga::back::spv::write_vec(&module, &info, &opts, None).map(|_| ()).map_err(|e| e.to_string()))
-            .unwrap_or_else(|_| Err("naga's SPIR-V writer panicked".into()))
+        std::panic::catch_unwind(|| {
+            naga::back::spv::write_vec(&module, &info, &opts, None)
+                .map(|_| ())
+                .map_err(|e| e.to_string())
+        })
+        .unwrap_or_else(|_| Err("naga's SPIR-V writer panicked".into()))
     };
     let specs = recorded_specs();
-    let failures: Vec<String> = specs.iter().filter_map(|s| spirv(s).err().map(|e| format!("{}: {e}", s.key()))).collect();
-    println!("{} kernel instances validated and written as SPIR-V, {} failures", specs.len(), failures.len());
-    assert!(specs.len() > 20, "expected the aligned and unaligned variants of every kind, got {}", specs.len());
+    let failures: Vec<String> = specs
+        .iter()
+        .filter_map(|s| spirv(s).err().map(|e| format!("{}: {e}", s.key())))
+        .collect();
+    println!(
+        "{} kernel instances validated and written as SPIR-V, {} failures",
+        specs.len(),
+        failures.len()
+    );
+    assert!(
+        specs.len() > 20,
+        "expected the aligned and unaligned variants of every kind, got {}",
+        specs.len()
+    );
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
 
@@ -436,14 +587,32 @@ fn bad_setup(cin: usize) -> (std::sync::Arc<Gpu>, Fmap, Fmap, ParamSlice) {
 #[should_panic(expected = "expected a [1, 4, 6, 8] map")]
 fn wrong_input_channels_panic() {
     let (g, x, y, w) = bad_setup(5);
-    record_conv_forward(&g, &mut CommandList::new(), "bad", &ConvGeom::conv(4, 8, 3, 1, 1, false), &x, &w, None, &y);
+    record_conv_forward(
+        &g,
+        &mut CommandList::new(),
+        "bad",
+        &ConvGeom::conv(4, 8, 3, 1, 1, false),
+        &x,
+        &w,
+        None,
+        &y,
+    );
 }
 
 #[test]
 #[should_panic(expected = "expected a [1, 8, 3, 4] map")]
 fn wrong_output_size_panics() {
     let (g, x, y, w) = bad_setup(4);
-    record_conv_forward(&g, &mut CommandList::new(), "bad", &ConvGeom::conv(4, 8, 3, 2, 1, false), &x, &w, None, &y);
+    record_conv_forward(
+        &g,
+        &mut CommandList::new(),
+        "bad",
+        &ConvGeom::conv(4, 8, 3, 2, 1, false),
+        &x,
+        &w,
+        None,
+        &y,
+    );
 }
 
 #[test]
@@ -452,12 +621,30 @@ fn short_weight_slice_panics() {
     let (g, x, _, w) = bad_setup(4);
     let dw = ParamSlice { len: 287, ..w };
     let dy = Fmap::new(&g, 1, 8, 6, 8);
-    record_conv_backward_weight(&g, &mut CommandList::new(), "bad", &ConvGeom::conv(4, 8, 3, 1, 1, false), &x, &dy, &dw, None);
+    record_conv_backward_weight(
+        &g,
+        &mut CommandList::new(),
+        "bad",
+        &ConvGeom::conv(4, 8, 3, 1, 1, false),
+        &x,
+        &dy,
+        &dw,
+        None,
+    );
 }
 
 #[test]
 #[should_panic(expected = "unsupported geometry")]
 fn unsupported_geometry_panics() {
     let (g, x, y, w) = bad_setup(4);
-    record_conv_forward(&g, &mut CommandList::new(), "bad", &ConvGeom::conv(4, 8, 3, 2, 0, false), &x, &w, None, &y);
+    record_conv_forward(
+        &g,
+        &mut CommandList::new(),
+        "bad",
+        &ConvGeom::conv(4, 8, 3, 2, 0, false),
+        &x,
+        &w,
+        None,
+        &y,
+    );
 }

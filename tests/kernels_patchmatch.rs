@@ -3,19 +3,40 @@
 
 mod common;
 
-use common::{gpu, max_diff, Rng};
+use common::{Rng, gpu, max_diff};
 use ddlmvs::gpu::{CommandList, Gpu, GpuTensor};
-use ddlmvs::nn::patchmatch_ops::*;
-use ddlmvs::nn::resize::{cpu_resize, record_resize, Filter};
 use ddlmvs::nn::Mlp;
+use ddlmvs::nn::patchmatch_ops::*;
+use ddlmvs::nn::resize::{Filter, cpu_resize, record_resize};
 
 const DMIN: f32 = 0.5;
 const DMAX: f32 = 0.8;
 
 fn random_mlp(rng: &mut Rng, g: usize) -> Mlp {
-    let bn = |rng: &mut Rng, n: usize| [rng.vec(n, 0.5, 1.5), rng.vec(n, -0.3, 0.3), rng.vec(n, -0.2, 0.2), rng.vec(n, 0.5, 1.5)];
-    let (w0, b0, w1, b1, w2) = (rng.vec(16 * g, -0.8, 0.8), bn(rng, 16), rng.vec(128, -0.5, 0.5), bn(rng, 8), rng.vec(8, -1.0, 1.0));
-    Mlp::fold(g, &w0, [&b0[0], &b0[1], &b0[2], &b0[3]], &w1, [&b1[0], &b1[1], &b1[2], &b1[3]], &w2, 0.1)
+    let bn = |rng: &mut Rng, n: usize| {
+        [
+            rng.vec(n, 0.5, 1.5),
+            rng.vec(n, -0.3, 0.3),
+            rng.vec(n, -0.2, 0.2),
+            rng.vec(n, 0.5, 1.5),
+        ]
+    };
+    let (w0, b0, w1, b1, w2) = (
+        rng.vec(16 * g, -0.8, 0.8),
+        bn(rng, 16),
+        rng.vec(128, -0.5, 0.5),
+        bn(rng, 8),
+        rng.vec(8, -1.0, 1.0),
+    );
+    Mlp::fold(
+        g,
+        &w0,
+        [&b0[0], &b0[1], &b0[2], &b0[3]],
+        &w1,
+        [&b1[0], &b1[1], &b1[2], &b1[3]],
+        &w2,
+        0.1,
+    )
 }
 
 fn depths(rng: &mut Rng, n: usize) -> Vec<f32> {
@@ -25,8 +46,18 @@ fn depths(rng: &mut Rng, n: usize) -> Vec<f32> {
 /// A plausible source-from-reference warp: near identity, positive depth.
 fn warp_rows(rng: &mut Rng) -> [[f32; 4]; 3] {
     [
-        [1.0 + rng.range(-0.05, 0.05), rng.range(-0.02, 0.02), rng.range(-0.5, 0.5), rng.range(-1.0, 1.0)],
-        [rng.range(-0.02, 0.02), 1.0 + rng.range(-0.05, 0.05), rng.range(-0.5, 0.5), rng.range(-1.0, 1.0)],
+        [
+            1.0 + rng.range(-0.05, 0.05),
+            rng.range(-0.02, 0.02),
+            rng.range(-0.5, 0.5),
+            rng.range(-1.0, 1.0),
+        ],
+        [
+            rng.range(-0.02, 0.02),
+            1.0 + rng.range(-0.05, 0.05),
+            rng.range(-0.5, 0.5),
+            rng.range(-1.0, 1.0),
+        ],
         [rng.range(-0.002, 0.002), rng.range(-0.002, 0.002), 1.0, rng.range(-0.05, 0.05)],
     ]
 }
@@ -53,7 +84,13 @@ fn hypotheses_all_modes_match_cpu() {
         let pb = g.uniform(&prm.bytes());
         let offs = rng.vec(32 * hw, -2.0, 2.0);
         let prev = depths(&mut rng, hw);
-        for (init, ns, p, pd) in [(true, 48usize, 16usize, 2usize), (true, 48, 0, 2), (false, 16, 16, 2), (false, 8, 8, 4), (false, 8, 0, 6)] {
+        for (init, ns, p, pd) in [
+            (true, 48usize, 16usize, 2usize),
+            (true, 48, 0, 2),
+            (false, 16, 16, 2),
+            (false, 8, 8, 4),
+            (false, 8, 0, 6),
+        ] {
             let t_off = up(&g, &[2 * p.max(1), S.h, S.w], &offs[..2 * p.max(1) * hw]);
             let t_prev = up(&g, &[S.h, S.w], &prev);
             let out = g.tensor(&[ns + p, S.h, S.w]);
@@ -61,7 +98,12 @@ fn hypotheses_all_modes_match_cpu() {
             record_hypotheses(&g, &mut list, &pb, (!init).then_some(&t_prev), Some(&t_off), &out, S, ns, pd);
             g.run(&list).unwrap();
             let want = hypotheses_cpu(&prm, (!init).then_some(&prev[..]), &offs, S, ns, p, pd);
-            check(&format!("hypotheses init={init} ns={ns} p={p} jitter={jitter:?}"), &g.read(&out).unwrap(), &want, 1e-5);
+            check(
+                &format!("hypotheses init={init} ns={ns} p={p} jitter={jitter:?}"),
+                &g.read(&out).unwrap(),
+                &want,
+                1e-5,
+            );
         }
     }
 }
@@ -79,7 +121,10 @@ fn seeded_jitter_differs_between_seeds_and_stays_in_strata() {
     for (i, d) in a.iter().enumerate() {
         let k = (i / 20) as f32;
         let inv = 1.0 / d;
-        assert!(inv >= lo + k / 48.0 * (hi - lo) - 1e-6 && inv <= lo + (k + 1.0) / 48.0 * (hi - lo) + 1e-6, "sample {i} outside its stratum");
+        assert!(
+            inv >= lo + k / 48.0 * (hi - lo) - 1e-6 && inv <= lo + (k + 1.0) / 48.0 * (hi - lo) + 1e-6,
+            "sample {i} outside its stratum"
+        );
     }
 }
 
@@ -93,9 +138,22 @@ fn feature_weights_match_cpu() {
     let mlp = random_mlp(&mut rng, S.g);
     let out = g.tensor(&[9, S.h, S.w]);
     let mut list = CommandList::new();
-    record_feature_weights(&mut list, &up(&g, &[S.h, S.w, S.c], &feat), &up(&g, &[18, S.h, S.w], &offs), &mlp.to_gpu(&g), &out, S, 3);
+    record_feature_weights(
+        &mut list,
+        &up(&g, &[S.h, S.w, S.c], &feat),
+        &up(&g, &[18, S.h, S.w], &offs),
+        &mlp.to_gpu(&g),
+        &out,
+        S,
+        3,
+    );
     g.run(&list).unwrap();
-    check("feature weights", &g.read(&out).unwrap(), &feature_weights_cpu(&feat, &offs, &mlp, S, 3), 1e-5);
+    check(
+        "feature weights",
+        &g.read(&out).unwrap(),
+        &feature_weights_cpu(&feat, &offs, &mlp, S, 3),
+        1e-5,
+    );
 }
 
 #[test]
@@ -108,7 +166,11 @@ fn view_weight_warp_similarity_match_cpu() {
     let hyp = depths(&mut rng, nh * hw);
     let rows = warp_rows(&mut rng);
     let mlp = random_mlp(&mut rng, S.g);
-    let (t_rf, t_sf, t_hyp) = (up(&g, &[S.h, S.w, S.c], &rf), up(&g, &[S.h, S.w, S.c], &sf), up(&g, &[nh, S.h, S.w], &hyp));
+    let (t_rf, t_sf, t_hyp) = (
+        up(&g, &[S.h, S.w, S.c], &rf),
+        up(&g, &[S.h, S.w, S.c], &sf),
+        up(&g, &[nh, S.h, S.w], &hyp),
+    );
     let mlp_b = mlp.to_gpu(&g);
     // view weights of two views (index 0 and 1) into one [2, H, W] tensor
     let vw = g.tensor(&[2, S.h, S.w]);
@@ -116,10 +178,26 @@ fn view_weight_warp_similarity_match_cpu() {
     let mut list = CommandList::new();
     for v in 0..2u32 {
         let wb = g.uniform(&warp_bytes(&rows, v, v == 0));
-        record_view_weight(&g, &mut list, &wb, &t_rf, if v == 0 { &t_sf } else { &t_rf }, &t_hyp, &mlp_b, &vw, &sims[v as usize], S);
+        record_view_weight(
+            &g,
+            &mut list,
+            &wb,
+            &t_rf,
+            if v == 0 { &t_sf } else { &t_rf },
+            &t_hyp,
+            &mlp_b,
+            &vw,
+            &sims[v as usize],
+            S,
+        );
     }
     g.run(&list).unwrap();
-    check("stored correlations of view 0", &g.read(&sims[0]).unwrap(), &correlations_cpu(&rows, &rf, &sf, &hyp, S), 1e-5);
+    check(
+        "stored correlations of view 0",
+        &g.read(&sims[0]).unwrap(),
+        &correlations_cpu(&rows, &rf, &sf, &hyp, S),
+        1e-5,
+    );
     let mut want = view_weight_cpu(&rows, &rf, &sf, &hyp, &mlp, S);
     want.extend(view_weight_cpu(&rows, &rf, &rf, &hyp, &mlp, S));
     let vw_host = g.read(&vw).unwrap();
@@ -138,16 +216,33 @@ fn view_weight_warp_similarity_match_cpu() {
     let mut agg_cpu = vec![0f32; S.g * nh * hw];
     warp_accumulate_cpu(&rows, &rf, &sf, &hyp, &vw_host, 0, true, &mut agg_cpu, S);
     warp_accumulate_cpu(&rows, &rf, &rf, &hyp, &vw_host, 1, false, &mut agg_cpu, S);
-    check("warp + group correlation + weighted accumulation", &g.read(&agg).unwrap(), &agg_cpu, 1e-5);
+    check(
+        "warp + group correlation + weighted accumulation",
+        &g.read(&agg).unwrap(),
+        &agg_cpu,
+        1e-5,
+    );
     // the same sum from the stored correlations
     let agg2 = g.tensor(&[S.g, nh, S.h, S.w]);
     let mut list = CommandList::new();
     for v in 0..2u32 {
-        record_accumulate(&mut list, &g.uniform(&warp_bytes(&rows, v, v == 0)), &sims[v as usize], &vw, &agg2, S);
+        record_accumulate(
+            &mut list,
+            &g.uniform(&warp_bytes(&rows, v, v == 0)),
+            &sims[v as usize],
+            &vw,
+            &agg2,
+            S,
+        );
     }
     g.run(&list).unwrap();
     check("weighted sum of stored correlations", &g.read(&agg2).unwrap(), &agg_cpu, 1e-5);
-    check("similarity MLP", &g.read(&cost).unwrap(), &similarity_cpu(&agg_cpu, &vw_host, &mlp, S, nh), 1e-5);
+    check(
+        "similarity MLP",
+        &g.read(&cost).unwrap(),
+        &similarity_cpu(&agg_cpu, &vw_host, &mlp, S, nh),
+        1e-5,
+    );
 }
 
 #[test]
@@ -167,11 +262,19 @@ fn warp_behind_camera_samples_zero() {
     let out = g.tensor(&[S.g, 2, S.h, S.w]);
     let mut list = CommandList::new();
     let wb = g.uniform(&warp_bytes(&rows, 0, true));
-    let (t_rf, t_sf, t_hyp, t_vw) = (up(&g, &[S.h, S.w, S.c], &rf), up(&g, &[S.h, S.w, S.c], &sf), up(&g, &[2, S.h, S.w], &hyp), up(&g, &[1, S.h, S.w], &vec![1.0; hw]));
+    let (t_rf, t_sf, t_hyp, t_vw) = (
+        up(&g, &[S.h, S.w, S.c], &rf),
+        up(&g, &[S.h, S.w, S.c], &sf),
+        up(&g, &[2, S.h, S.w], &hyp),
+        up(&g, &[1, S.h, S.w], &vec![1.0; hw]),
+    );
     record_warp_accumulate(&mut list, &wb, &t_rf, &t_sf, &t_hyp, &t_vw, &out, S);
     g.run(&list).unwrap();
     let got = g.read(&out).unwrap();
-    println!("behind-camera warp: max |agg| = {:e} (must be 0)", got.iter().fold(0f32, |a, v| a.max(v.abs())));
+    println!(
+        "behind-camera warp: max |agg| = {:e} (must be 0)",
+        got.iter().fold(0f32, |a, v| a.max(v.abs()))
+    );
     assert!(got.iter().all(|v| *v == 0.0));
 }
 
@@ -199,7 +302,20 @@ fn score_softmax_regression_and_confidence_match_cpu() {
         let conf = g.tensor(&[S.h, S.w]);
         let mut list = CommandList::new();
         let t_hyp = up(&g, &[nh, S.h, S.w], &hyp);
-        record_score(&mut list, &pb, &t_hyp, &up(&g, &[nh, S.h, S.w], &cost), &up(&g, &[9, S.h, S.w], &fw), &up(&g, &[18, S.h, S.w], &offs), &prob, &depth, S, 3, 0.025, inverse);
+        record_score(
+            &mut list,
+            &pb,
+            &t_hyp,
+            &up(&g, &[nh, S.h, S.w], &cost),
+            &up(&g, &[9, S.h, S.w], &fw),
+            &up(&g, &[18, S.h, S.w], &offs),
+            &prob,
+            &depth,
+            S,
+            3,
+            0.025,
+            inverse,
+        );
         record_confidence(&mut list, &prob, &conf);
         g.run(&list).unwrap();
         let (p_cpu, d_cpu) = score_cpu(&prm, &hyp, &cost, &fw, &offs, S, 3, 0.025, inverse);
@@ -214,15 +330,29 @@ fn score_softmax_regression_and_confidence_match_cpu() {
 fn resize_kernels_match_cpu() {
     let g = gpu();
     let mut rng = Rng::new(6);
-    for ((ih, iw), (oh, ow), filter) in [((7, 9), (14, 18), Filter::Bilinear), ((7, 9), (14, 18), Filter::Nearest), ((13, 17), (16, 16), Filter::Bilinear), ((16, 24), (13, 19), Filter::Nearest)] {
+    for ((ih, iw), (oh, ow), filter) in [
+        ((7, 9), (14, 18), Filter::Bilinear),
+        ((7, 9), (14, 18), Filter::Nearest),
+        ((13, 17), (16, 16), Filter::Bilinear),
+        ((16, 24), (13, 19), Filter::Nearest),
+    ] {
         let x = rng.vec(3 * ih * iw, -1.0, 1.0);
         let base = rng.vec(3 * oh * ow, -1.0, 1.0);
         let out = g.upload(&[3, oh, ow], &base);
         let mut list = CommandList::new();
         record_resize(&mut list, &up(&g, &[3, ih, iw], &x), 3, (ih, iw), &out, (oh, ow), filter, true);
         g.run(&list).unwrap();
-        let want: Vec<f32> = cpu_resize(&x, 3, (ih, iw), (oh, ow), filter).iter().zip(&base).map(|(a, b)| a + b).collect();
-        check(&format!("resize {filter:?} {iw}x{ih} -> {ow}x{oh} (accumulate)"), &g.read(&out).unwrap(), &want, 1e-6);
+        let want: Vec<f32> = cpu_resize(&x, 3, (ih, iw), (oh, ow), filter)
+            .iter()
+            .zip(&base)
+            .map(|(a, b)| a + b)
+            .collect();
+        check(
+            &format!("resize {filter:?} {iw}x{ih} -> {ow}x{oh} (accumulate)"),
+            &g.read(&out).unwrap(),
+            &want,
+            1e-6,
+        );
     }
 }
 
@@ -251,12 +381,26 @@ fn refinement_elementwise_kernels_match_cpu() {
     let (dn, out) = (g.tensor(&[h / 2, w / 2]), g.tensor(&[h, w]));
     let mut list = CommandList::new();
     let td = up(&g, &[h / 2, w / 2], &d);
-    list.push("refine", KernelSpec::new("affine").u("N", d.len()), vec![(&coef).into(), (&td.buffer).into(), (&dn.buffer).into()], d.len(), 0);
+    list.push(
+        "refine",
+        KernelSpec::new("affine").u("N", d.len()),
+        vec![(&coef).into(), (&td.buffer).into(), (&dn.buffer).into()],
+        d.len(),
+        0,
+    );
     let tr = up(&g, &[h, w], &res);
-    list.push("refine", KernelSpec::new("refine_output").u("H", h).u("W", w), vec![(&coef).into(), (&dn.buffer).into(), (&tr.buffer).into(), (&out.buffer).into()], h * w, 0);
+    list.push(
+        "refine",
+        KernelSpec::new("refine_output").u("H", h).u("W", w),
+        vec![(&coef).into(), (&dn.buffer).into(), (&tr.buffer).into(), (&out.buffer).into()],
+        h * w,
+        0,
+    );
     g.run(&list).unwrap();
     let dn_cpu: Vec<f32> = d.iter().map(|v| (v - dmin) / range).collect();
     check("depth normalisation (d - dmin) / R", &g.read(&dn).unwrap(), &dn_cpu, 1e-6);
-    let out_cpu: Vec<f32> = (0..h * w).map(|i| (dn_cpu[(i / w / 2) * (w / 2) + (i % w) / 2] + res[i]) * range + dmin).collect();
+    let out_cpu: Vec<f32> = (0..h * w)
+        .map(|i| (dn_cpu[(i / w / 2) * (w / 2) + (i % w) / 2] + res[i]) * range + dmin)
+        .collect();
     check("residual output (up2(Dn) + r) R + dmin", &g.read(&out).unwrap(), &out_cpu, 1e-6);
 }

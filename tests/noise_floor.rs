@@ -13,7 +13,9 @@ use ddlmvs::model::Weights;
 
 #[test]
 fn one_ulp_input_change_keeps_depths_and_sets_the_confidence_noise_floor() {
-    let (Some(w), Some(dir)) = (fixture("weights/patchmatchnet/params_000007.ckpt"), fixture("data/temple")) else { return };
+    let (Some(w), Some(dir)) = (fixture("weights/patchmatchnet/params_000007.ckpt"), fixture("data/temple")) else {
+        return;
+    };
     let eng = Engine::with_gpu(gpu(), &Weights::load(&w).unwrap(), EngineConfig::default()).unwrap();
     let scene = Scene::open(&dir).unwrap();
     let cam = scene.view(0).unwrap().camera;
@@ -31,16 +33,31 @@ fn one_ulp_input_change_keeps_depths_and_sets_the_confidence_noise_floor() {
     };
     let (a, b) = (run(1.0), run(1.0 + 1.2e-7));
     let get = |r: &ViewResult, n: &str| r.tensors.iter().find(|(k, _)| k == n).unwrap().1.data.clone();
-    for n in ["patchmatch3.iter1.depth", "patchmatch2.iter0.depth", "patchmatch2.iter1.depth", "patchmatch1.iter0.depth"] {
+    for n in [
+        "patchmatch3.iter1.depth",
+        "patchmatch2.iter0.depth",
+        "patchmatch2.iter1.depth",
+        "patchmatch1.iter0.depth",
+    ] {
         let share = share_within(&get(&a, n), &get(&b, n), 1e-3 * range);
-        println!("{n:26} {:.3} % within 0.1 % of the range (max diff {:.2e})", share * 100.0, max_diff(&get(&a, n), &get(&b, n)).0);
+        println!(
+            "{n:26} {:.3} % within 0.1 % of the range (max diff {:.2e})",
+            share * 100.0,
+            max_diff(&get(&a, n), &get(&b, n)).0
+        );
         assert!(share >= 0.995, "{n} unstable under one-ulp noise");
     }
     let depth = share_within(&a.depth.data, &b.depth.data, 1e-3 * range);
     println!("refined depth              {:.3} %", depth * 100.0);
     assert!(depth >= 0.995);
     for n in ["patchmatch2.score", "patchmatch1.score"] {
-        println!("{n:26} {:.3} % within 1e-3 (noise floor)", share_within(&get(&a, n), &get(&b, n), 1e-3) * 100.0);
+        println!(
+            "{n:26} {:.3} % within 1e-3 (noise floor)",
+            share_within(&get(&a, n), &get(&b, n), 1e-3) * 100.0
+        );
     }
-    println!("confidence                 {:.3} % within 1e-3 (noise floor)", share_within(&a.confidence.data, &b.confidence.data, 1e-3) * 100.0);
+    println!(
+        "confidence                 {:.3} % within 1e-3 (noise floor)",
+        share_within(&a.confidence.data, &b.confidence.data, 1e-3) * 100.0
+    );
 }

@@ -11,11 +11,11 @@ mod common;
 use std::collections::BTreeMap;
 
 use common::{fixture, gpu, share_within};
+use ddlmvs::HostTensor;
 use ddlmvs::engine::{Engine, EngineConfig, ImageInput};
 use ddlmvs::io::camera::Camera;
 use ddlmvs::io::safetensors_io::load_safetensors;
 use ddlmvs::io::scene::Scene;
-use ddlmvs::HostTensor;
 
 type Tensors = BTreeMap<String, HostTensor>;
 
@@ -34,7 +34,12 @@ fn camera_from(r: &Tensors, v: usize) -> Camera {
     let e = &r["extrinsics"].data[v * 16..v * 16 + 16];
     Camera {
         intrinsic: [[k[0], k[1], k[2]], [k[3], k[4], k[5]], [k[6], k[7], k[8]]],
-        extrinsic: [[e[0], e[1], e[2], e[3]], [e[4], e[5], e[6], e[7]], [e[8], e[9], e[10], e[11]], [e[12], e[13], e[14], e[15]]],
+        extrinsic: [
+            [e[0], e[1], e[2], e[3]],
+            [e[4], e[5], e[6], e[7]],
+            [e[8], e[9], e[10], e[11]],
+            [e[12], e[13], e[14], e[15]],
+        ],
         depth_min: r["depth_min"].data[0],
         depth_max: r["depth_max"].data[0],
     }
@@ -63,7 +68,11 @@ fn compare(label: &str, r: &Tensors, got: &Tensors, relaxed: &[(&str, f64)]) -> 
         let Some(g) = got.get(name) else { continue };
         let (share, tol) = score(name, g, want, range);
         let need = relaxed.iter().find(|(n, _)| n == name).map(|(_, s)| *s).unwrap_or(0.995);
-        println!("{label} {name:28} {:7.3} % within {tol:.2e} (need {:.1} %)", share * 100.0, need * 100.0);
+        println!(
+            "{label} {name:28} {:7.3} % within {tol:.2e} (need {:.1} %)",
+            share * 100.0,
+            need * 100.0
+        );
         if share < need {
             failures.push(format!("{label} {name}: {:.3} % < {:.1} %", share * 100.0, need * 100.0));
         }
@@ -75,14 +84,19 @@ fn compare(label: &str, r: &Tensors, got: &Tensors, relaxed: &[(&str, f64)]) -> 
 
 #[test]
 fn view03_max320_matches_reference_tensor_for_tensor() {
-    let (Some(eng), Some(path)) = (engine(), fixture("reference/patchmatchnet/temple_view03_max320.safetensors")) else { return };
+    let (Some(eng), Some(path)) = (engine(), fixture("reference/patchmatchnet/temple_view03_max320.safetensors")) else {
+        return;
+    };
     let r = load(&path);
     let imgs = &r["images"];
     let (h, w) = (imgs.shape[2], imgs.shape[3]);
     let n = 3 * h * w;
     // In-memory inputs: the reference's own resized images and cameras.
     let inputs: Vec<ImageInput> = (0..5)
-        .map(|v| ImageInput { image: HostTensor::new(vec![3, h, w], imgs.data[v * n..(v + 1) * n].to_vec()), camera: camera_from(&r, v) })
+        .map(|v| ImageInput {
+            image: HostTensor::new(vec![3, h, w], imgs.data[v * n..(v + 1) * n].to_vec()),
+            camera: camera_from(&r, v),
+        })
         .collect();
     let prepared: Vec<_> = inputs.iter().map(|i| eng.prepare(i).unwrap()).collect();
     let srcs: Vec<_> = prepared[1..].iter().collect();
@@ -103,9 +117,11 @@ fn view03_max320_matches_reference_tensor_for_tensor() {
 /// reported in the README; the 320x240 view meets the full rule.
 #[test]
 fn view00_full_size_matches_reference() {
-    let (Some(eng), Some(path), Some(scene_dir)) =
-        (engine(), fixture("reference/patchmatchnet/temple_view00.safetensors"), fixture("data/temple"))
-    else {
+    let (Some(eng), Some(path), Some(scene_dir)) = (
+        engine(),
+        fixture("reference/patchmatchnet/temple_view00.safetensors"),
+        fixture("data/temple"),
+    ) else {
         return;
     };
     let r = load(&path);
@@ -120,7 +136,12 @@ fn view00_full_size_matches_reference() {
         .collect();
     for (v, p) in prepared.iter().enumerate() {
         let want = camera_from(&r, v);
-        assert_eq!((p.view.camera.intrinsic, p.view.camera.extrinsic), (want.intrinsic, want.extrinsic), "camera of view {} differs from the reference's", ids[v]);
+        assert_eq!(
+            (p.view.camera.intrinsic, p.view.camera.extrinsic),
+            (want.intrinsic, want.extrinsic),
+            "camera of view {} differs from the reference's",
+            ids[v]
+        );
     }
     let srcs: Vec<_> = prepared[1..].iter().collect();
     let res = eng.infer_view(&prepared[0], &srcs, true).unwrap();

@@ -2,7 +2,7 @@
 //! validates with naga, and stays within WebGPU's default of 8 storage
 //! buffers per shader stage; no kernel returns early past its last item.
 
-use ddlmvs::gpu::registry::{binding_layout, example_specs, parse_and_validate, TEMPLATES};
+use ddlmvs::gpu::registry::{TEMPLATES, binding_layout, example_specs, parse_and_validate};
 
 #[test]
 fn every_shader_validates_with_naga() {
@@ -14,7 +14,15 @@ fn every_shader_validates_with_naga() {
             Ok(module) => {
                 let storage = binding_layout(&module)
                     .iter()
-                    .filter(|e| matches!(e.ty, wgpu::BindingType::Buffer { ty: wgpu::BufferBindingType::Storage { .. }, .. }))
+                    .filter(|e| {
+                        matches!(
+                            e.ty,
+                            wgpu::BindingType::Buffer {
+                                ty: wgpu::BufferBindingType::Storage { .. },
+                                ..
+                            }
+                        )
+                    })
                     .count();
                 if storage > most.0 {
                     most = (storage, spec.name);

@@ -3,9 +3,7 @@
 
 mod common;
 
-use ddlmvs::eval::{
-    EvalOptions, Thresholds, boundary_mask, evaluate_depth, evaluate_dirs, valid_pixels,
-};
+use ddlmvs::eval::{EvalOptions, Thresholds, boundary_mask, evaluate_depth, evaluate_dirs, valid_pixels};
 
 fn close(a: f64, b: f64) -> bool {
     (a - b).abs() <= 1e-9 * b.abs().max(1.0)
@@ -43,9 +41,7 @@ fn boundary_region_of_a_step() {
     let b3 = boundary_mask(&gt, &valid, 6, 4, 2.5);
     assert_eq!(b3.iter().filter(|&&v| v).count(), 2);
     // a slanted plane d = x + 2y has zero Laplacian, also at the border (the cross-border term is left out)
-    let ramp: Vec<f32> = (0..24)
-        .map(|i| 1.0 + (i % 6) as f32 + 2.0 * (i / 6) as f32)
-        .collect();
+    let ramp: Vec<f32> = (0..24).map(|i| 1.0 + (i % 6) as f32 + 2.0 * (i / 6) as f32).collect();
     let br = boundary_mask(&ramp, &[true; 24], 6, 4, 0.5);
     assert!(br.iter().all(|v| !v));
     println!("boundary masks of a step, a step with a hole and a ramp: as constructed (exact)");
@@ -73,11 +69,7 @@ fn metrics_with_known_answers() {
     assert_eq!(m.boundary_predicted, 9);
     assert!(close(m.coverage(), 21.0 / 23.0));
     let e = [0.5f64, (4.0f32 - (4.0f32 - 0.1)) as f64, 1.0];
-    assert!(
-        close(m.mae(), (e[0] + e[1] + e[2]) / 21.0),
-        "mae {}",
-        m.mae()
-    );
+    assert!(close(m.mae(), (e[0] + e[1] + e[2]) / 21.0), "mae {}", m.mae());
     assert!(close(m.ratio_above(), 2.0 / 21.0));
     assert!(close(m.boundary_mae(), 1.0 / 9.0));
     assert!(close(m.smooth_mae(), (e[0] + e[1]) / 12.0));
@@ -119,10 +111,7 @@ fn directory_evaluation_of_a_synthetic_scene() {
     // prediction: GT of view 0 shifted by +0.1 everywhere it is valid, none for view 1
     let pred = dir.join("pred");
     std::fs::create_dir_all(pred.join("depth_est")).unwrap();
-    let shifted: Vec<f32> = s.depths[0]
-        .iter()
-        .map(|d| if *d > 0.0 { d + 0.1 } else { 0.0 })
-        .collect();
+    let shifted: Vec<f32> = s.depths[0].iter().map(|d| if *d > 0.0 { d + 0.1 } else { 0.0 }).collect();
     ddlmvs::io::pfm::write_pfm(&pred.join("depth_est/00000000.pfm"), 64, 48, &shifted).unwrap();
     let r = evaluate_dirs(
         &pred,
@@ -140,9 +129,7 @@ fn directory_evaluation_of_a_synthetic_scene() {
     assert_eq!(m.ratio_above(), 1.0);
     assert_eq!(m.coverage(), 1.0);
     let c = &s.cameras[0];
-    assert!(
-        (r.views[0].thresholds.edge_threshold - 0.01 * (c.depth_max - c.depth_min)).abs() < 1e-6
-    );
+    assert!((r.views[0].thresholds.edge_threshold - 0.01 * (c.depth_max - c.depth_min)).abs() < 1e-6);
     let json = r.json();
     assert!(json.contains("\"missing\": [1]") && json.contains("\"mae\": 0.1"));
     println!("{}", r.table());

@@ -25,8 +25,7 @@ fn gpu_kernel_matches_cpu_twin() {
     let gpu = common::gpu();
     let (w, h) = (160, 120);
     let mut worst_depth = 0f32;
-    let (mut n, mut id_diff, mut depth_bad, mut colour_bad, mut colour_max) =
-        (0usize, 0usize, 0usize, 0usize, 0i32);
+    let (mut n, mut id_diff, mut depth_bad, mut colour_bad, mut colour_max) = (0usize, 0usize, 0usize, 0usize, 0i32);
     for (seed, lighting) in [(11u64, false), (12, true)] {
         let desc = scene::generate(seed);
         let rig = scene::cameras(&desc, 3, w, h, lighting, seed);
@@ -75,18 +74,8 @@ fn same_seed_same_bytes_different_seed_different_scene() {
     let c = render_scene(&gpu, &params(6, 2, 96, 72, true)).unwrap();
     assert_eq!(scene::generate(5), scene::generate(5));
     assert!(a == b, "same seed, different render");
-    let differ = a.images[0]
-        .iter()
-        .zip(&c.images[0])
-        .filter(|(x, y)| x != y)
-        .count() as f64
-        / a.images[0].len() as f64;
-    let depth_differ = a.depths[0]
-        .iter()
-        .zip(&c.depths[0])
-        .filter(|(x, y)| x != y)
-        .count() as f64
-        / a.depths[0].len() as f64;
+    let differ = a.images[0].iter().zip(&c.images[0]).filter(|(x, y)| x != y).count() as f64 / a.images[0].len() as f64;
+    let depth_differ = a.depths[0].iter().zip(&c.depths[0]).filter(|(x, y)| x != y).count() as f64 / a.depths[0].len() as f64;
     println!(
         "same seed: identical images, depths, masks, cameras; seed 5 vs 6: {:.1} % of colour bytes and {:.1} % of depths differ (need > 50 % and > 20 %: wall and floor stay)",
         100.0 * differ,
@@ -105,17 +94,12 @@ fn backproject(c: &Camera, x: f64, y: f64, z: f64) -> [f64; 3] {
         z,
     ];
     let e = &c.extrinsic;
-    [0, 1, 2].map(|j| {
-        (0..3)
-            .map(|r| e[r][j] as f64 * (xc[r] - e[r][3] as f64))
-            .sum()
-    })
+    [0, 1, 2].map(|j| (0..3).map(|r| e[r][j] as f64 * (xc[r] - e[r][3] as f64)).sum())
 }
 
 fn project(c: &Camera, p: [f64; 3]) -> (f64, f64, f64) {
     let e = &c.extrinsic;
-    let xc: [f64; 3] =
-        [0, 1, 2].map(|r| (0..3).map(|j| e[r][j] as f64 * p[j]).sum::<f64>() + e[r][3] as f64);
+    let xc: [f64; 3] = [0, 1, 2].map(|r| (0..3).map(|j| e[r][j] as f64 * p[j]).sum::<f64>() + e[r][3] as f64);
     let k = &c.intrinsic;
     (
         k[0][0] as f64 * xc[0] / xc[2] + k[0][2] as f64,
@@ -134,18 +118,12 @@ fn surface_distance(pr: &scene::Primitive, p: [f64; 3]) -> f64 {
         RECT => d(pr.axes[2]).abs(),
         BOX => {
             // on the surface: inside all slabs, on one of them
-            let l = [
-                d(pr.axes[0]).abs() - s[0],
-                d(pr.axes[1]).abs() - s[1],
-                d(pr.axes[2]).abs() - s[2],
-            ];
+            let l = [d(pr.axes[0]).abs() - s[0], d(pr.axes[1]).abs() - s[1], d(pr.axes[2]).abs() - s[2]];
             l.iter().cloned().fold(f64::MIN, f64::max).abs()
         }
         CYLINDER => {
             let a = d(pr.axes[0]);
-            let radial = ((q[0] * q[0] + q[1] * q[1] + q[2] * q[2]) - a * a)
-                .max(0.0)
-                .sqrt();
+            let radial = ((q[0] * q[0] + q[1] * q[1] + q[2] * q[2]) - a * a).max(0.0).sqrt();
             ((radial - s[0]).abs()).min((a.abs() - s[1]).abs())
         }
         _ => f64::INFINITY,
@@ -219,17 +197,11 @@ fn reproject(s: &SynthScene, i: usize, j: usize, r: &mut Reproj) {
                 (x0, y0 + 1, (1.0 - fx) * fy),
                 (x0 + 1, y0 + 1, fx * fy),
             ];
-            if taps
-                .iter()
-                .any(|&(tx, ty, _)| s.prim_ids[j][ty * w + tx] != id)
-            {
+            if taps.iter().any(|&(tx, ty, _)| s.prim_ids[j][ty * w + tx] != id) {
                 continue;
             }
             // inverse depth is affine in pixel coordinates on a plane: bilinear interpolation is exact there
-            let inv: f64 = taps
-                .iter()
-                .map(|&(tx, ty, wt)| wt / s.depths[j][ty * w + tx] as f64)
-                .sum();
+            let inv: f64 = taps.iter().map(|&(tx, ty, wt)| wt / s.depths[j][ty * w + tx] as f64).sum();
             let dj = 1.0 / inv;
             let rel = (dj - zj).abs() / zj;
             if rel > 1e-2 {
@@ -310,19 +282,11 @@ fn written_scene_round_trips() {
         let (w, h, d) = read_pfm(&dir.join("depth_gt").join(format!("{v:08}.pfm"))).unwrap();
         assert_eq!((w, h), (64, 48));
         assert_eq!(d, s.depths[v]);
-        let (mw, mh, m) =
-            ddlmvs::eval::read_mask(&dir.join("mask").join(format!("{v:08}.png"))).unwrap();
+        let (mw, mh, m) = ddlmvs::eval::read_mask(&dir.join("mask").join(format!("{v:08}.png"))).unwrap();
         assert_eq!((mw, mh), (64, 48));
         assert_eq!(m, s.masks[v]);
-        let valid: Vec<f32> = d
-            .iter()
-            .zip(&m)
-            .filter(|(_, m)| **m)
-            .map(|(d, _)| *d)
-            .collect();
-        let (lo, hi) = valid
-            .iter()
-            .fold((f32::INFINITY, 0f32), |(l, h), &v| (l.min(v), h.max(v)));
+        let valid: Vec<f32> = d.iter().zip(&m).filter(|(_, m)| **m).map(|(d, _)| *d).collect();
+        let (lo, hi) = valid.iter().fold((f32::INFINITY, 0f32), |(l, h), &v| (l.min(v), h.max(v)));
         assert!(
             cam.depth_min < lo && cam.depth_max > hi,
             "depth bounds {}..{} do not enclose {lo}..{hi}",
@@ -338,8 +302,6 @@ fn written_scene_round_trips() {
     }
     let (img, _) = scene.load_image(0, None).unwrap();
     assert_eq!(img.data, s.images[0]);
-    println!(
-        "cam.txt (exact f32), depth_gt PFM, mask PNG, images and pair.txt (3 sources each) round-trip; Scene::open reads the folder"
-    );
+    println!("cam.txt (exact f32), depth_gt PFM, mask PNG, images and pair.txt (3 sources each) round-trip; Scene::open reads the folder");
     std::fs::remove_dir_all(&dir).unwrap();
 }

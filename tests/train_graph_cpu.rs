@@ -91,7 +91,17 @@ fn random_inputs(seed: u64, h: usize, w: usize) -> StepInputs {
         }
         range.extend([dmin, r]);
     }
-    StepInputs { batch: B, h, w, image, depth, depth_gt: gt, mask, range, batched: true }
+    StepInputs {
+        batch: B,
+        h,
+        w,
+        image,
+        depth,
+        depth_gt: gt,
+        mask,
+        range,
+        batched: true,
+    }
 }
 
 /// Item `i` of a batch, alone.
@@ -159,7 +169,13 @@ fn case() -> &'static Case {
         let t = std::time::Instant::now();
         let gpu = gpu_step(&head, &inputs);
         let tg = t.elapsed().as_secs_f64();
-        Case { head, inputs, cpu, gpu, secs: (tc, tg) }
+        Case {
+            head,
+            inputs,
+            cpu,
+            gpu,
+            secs: (tc, tg),
+        }
     })
 }
 
@@ -170,7 +186,11 @@ fn cosine(a: &[f32], b: &[f32]) -> f64 {
         aa += *x as f64 * *x as f64;
         bb += *y as f64 * *y as f64;
     }
-    if aa == 0.0 && bb == 0.0 { 1.0 } else { ab / (aa.sqrt() * bb.sqrt()).max(1e-300) }
+    if aa == 0.0 && bb == 0.0 {
+        1.0
+    } else {
+        ab / (aa.sqrt() * bb.sqrt()).max(1e-300)
+    }
 }
 
 /// The rule: >= 99.5 % of elements within 1e-3 of the CPU tensor's largest
@@ -205,7 +225,11 @@ fn relu_disagreements(c: &Case) -> (usize, usize) {
     for (layer, (name, y)) in c.cpu.layers.iter().zip(&c.gpu.activations) {
         assert_eq!(&layer.name, name, "the CPU twin's layers are not in the GPU graph's order");
         let differ = layer.y.iter().zip(y).filter(|(a, b)| (**a > 0.0) != (**b > 0.0)).count();
-        println!("  {name}: {} activations, {} near ties (|z| < 1e-5), {differ} decisions differ", y.len(), ties[name]);
+        println!(
+            "  {name}: {} activations, {} near ties (|z| < 1e-5), {differ} decisions differ",
+            y.len(),
+            ties[name]
+        );
         total += differ;
     }
     (total, ties.values().sum())
@@ -225,7 +249,10 @@ fn relu_disagreements(c: &Case) -> (usize, usize) {
 #[test]
 fn gpu_training_step_matches_cpu_twin_at_batch_2() {
     let c = case();
-    println!("CPU twin step {:.2} s, GPU step (lavapipe, with recording and compilation) {:.2} s", c.secs.0, c.secs.1);
+    println!(
+        "CPU twin step {:.2} s, GPU step (lavapipe, with recording and compilation) {:.2} s",
+        c.secs.0, c.secs.1
+    );
     let mut fails = Vec::new();
     let mut check = |name: &str, got: &[f32], want: &[f32]| {
         if !rule_ok(name, got, want) {
@@ -241,17 +268,31 @@ fn gpu_training_step_matches_cpu_twin_at_batch_2() {
         ("bimodal", g.bimodal, k.bimodal),
         ("count", g.count, k.count),
     ] {
-        println!("loss {name}: gpu {got:.6}, cpu {want:.6}, relative difference {:.2e}", ((got - want) / want).abs());
+        println!(
+            "loss {name}: gpu {got:.6}, cpu {want:.6}, relative difference {:.2e}",
+            ((got - want) / want).abs()
+        );
         check(&format!("loss.{name}"), &[got], &[want]);
     }
     let names: Vec<&str> = OUTPUT_CHANNELS.iter().copied().chain(["mode_mask"]).collect();
     for (ki, name) in names.iter().enumerate() {
         check(&format!("output.{name}"), &channel(&c.gpu.out, 8, ki), &channel(&c.cpu.out, 8, ki));
     }
-    let modes_differ = c.gpu.out.iter().zip(&c.cpu.out).enumerate().filter(|(i, (a, b))| i / (H * W) % 8 == 7 && a != b).count();
+    let modes_differ = c
+        .gpu
+        .out
+        .iter()
+        .zip(&c.cpu.out)
+        .enumerate()
+        .filter(|(i, (a, b))| i / (H * W) % 8 == 7 && a != b)
+        .count();
     println!("mode decisions differing: {modes_differ} of {}", B * H * W);
     for (ki, name) in OUTPUT_CHANNELS.iter().enumerate() {
-        check(&format!("grad_output.{name}"), &channel(&c.gpu.dout, 7, ki), &channel(&c.cpu.dout, 7, ki));
+        check(
+            &format!("grad_output.{name}"),
+            &channel(&c.gpu.dout, 7, ki),
+            &channel(&c.cpu.dout, 7, ki),
+        );
     }
     let learnable = head_tensors().iter().filter(|(_, _, r)| r.is_learnable()).count();
     assert_eq!(c.cpu.grads.len(), learnable, "the CPU twin must produce every parameter gradient");
@@ -267,8 +308,15 @@ fn gpu_training_step_matches_cpu_twin_at_batch_2() {
     let (differ, ties) = relu_disagreements(c);
     let all: usize = c.cpu.layers.iter().map(|l| l.y.len()).sum();
     println!("ReLU decisions: {all}, of which {ties} near ties (|z| < 1e-5); differing between GPU and CPU: {differ}");
-    assert!(fails.is_empty(), "out of tolerance: {fails:?} (ReLU decisions differing: {differ}, mode decisions differing: {modes_differ})");
-    assert_eq!(differ + modes_differ, 0, "decisions fall differently with these seeds: choose others");
+    assert!(
+        fails.is_empty(),
+        "out of tolerance: {fails:?} (ReLU decisions differing: {differ}, mode decisions differing: {modes_differ})"
+    );
+    assert_eq!(
+        differ + modes_differ,
+        0,
+        "decisions fall differently with these seeds: choose others"
+    );
 }
 
 /// Largest |a - b| relative to max |b|.
@@ -293,7 +341,12 @@ fn batchnorm_statistics_span_the_batch_and_running_stats_match() {
     let mut least = f64::INFINITY;
     for (li, l) in c.cpu.layers.iter().enumerate() {
         let (l0, l1) = (&alone[0].layers[li], &alone[1].layers[li]);
-        let d = [rel_diff(&l.mean, &l0.mean), rel_diff(&l.mean, &l1.mean), rel_diff(&l.var, &l0.var), rel_diff(&l.var, &l1.var)];
+        let d = [
+            rel_diff(&l.mean, &l0.mean),
+            rel_diff(&l.mean, &l1.mean),
+            rel_diff(&l.var, &l0.var),
+            rel_diff(&l.var, &l1.var),
+        ];
         let smallest = d.iter().copied().fold(f64::INFINITY, f64::min);
         println!(
             "{}: batch-of-2 statistics vs item 0 / item 1 alone: mean differs by {:.3e} / {:.3e}, var by {:.3e} / {:.3e} (of max)",
@@ -303,10 +356,19 @@ fn batchnorm_statistics_span_the_batch_and_running_stats_match() {
         assert!(smallest > 1e-3, "{}: the batch statistics equal those of one item alone", l.name);
         if li < 2 {
             let pooled_mean: Vec<f32> = l0.mean.iter().zip(&l1.mean).map(|(a, b)| (a + b) / 2.0).collect();
-            let pooled_var: Vec<f32> = (0..l.var.len()).map(|k| (l0.var[k] + l1.var[k]) / 2.0 + ((l0.mean[k] - l1.mean[k]) / 2.0).powi(2)).collect();
+            let pooled_var: Vec<f32> = (0..l.var.len())
+                .map(|k| (l0.var[k] + l1.var[k]) / 2.0 + ((l0.mean[k] - l1.mean[k]) / 2.0).powi(2))
+                .collect();
             let (em, ev) = (rel_diff(&pooled_mean, &l.mean), rel_diff(&pooled_var, &l.var));
-            println!("  {}: pooled statistics of the two items vs the batch's: mean {em:.2e}, var {ev:.2e} of max (tolerance 1e-5)", l.name);
-            assert!(em <= 1e-5 && ev <= 1e-5, "{}: batch statistics are not the pooled statistics of the two items", l.name);
+            println!(
+                "  {}: pooled statistics of the two items vs the batch's: mean {em:.2e}, var {ev:.2e} of max (tolerance 1e-5)",
+                l.name
+            );
+            assert!(
+                em <= 1e-5 && ev <= 1e-5,
+                "{}: batch statistics are not the pooled statistics of the two items",
+                l.name
+            );
         }
     }
     println!("smallest difference from a single item's statistics: {least:.3e} (required > 1e-3)");
@@ -317,14 +379,19 @@ fn batchnorm_statistics_span_the_batch_and_running_stats_match() {
             let (abs, rel) = max_diff(&t.data, &want.data);
             worst = worst.max(rel as f64);
             compared += 1;
-            assert!(rel <= 1e-5, "{name}: GPU running statistics differ from the CPU's by {abs:.3e} ({rel:.3e} of the largest value)");
+            assert!(
+                rel <= 1e-5,
+                "{name}: GPU running statistics differ from the CPU's by {abs:.3e} ({rel:.3e} of the largest value)"
+            );
         } else {
             let before = &c.head[name];
             assert_eq!(t.data, before.data, "{name}: a learnable tensor changed in the step");
         }
     }
     assert_eq!(compared, c.cpu.running.len(), "every running statistic must be compared");
-    println!("{compared} running-statistics tensors: GPU vs CPU largest difference {worst:.3e} of the tensor's largest value (tolerance 1e-5)");
+    println!(
+        "{compared} running-statistics tensors: GPU vs CPU largest difference {worst:.3e} of the tensor's largest value (tolerance 1e-5)"
+    );
 }
 
 /// The element of `name` with the largest |gradient| and another one chosen at random.
@@ -365,8 +432,14 @@ fn cpu_step_gradients_match_f64_finite_differences() {
         .chain(step.out.chunks(FD_H * FD_W).skip(7).step_by(8).flatten().map(|&v| v > 0.5))
         .collect();
     let differ = f32_decisions.iter().zip(&base.decisions).filter(|(a, b)| a != b).count();
-    println!("ReLU / mode decisions of the f32 twin differing from the f64 forward: {differ} of {}", base.decisions.len());
-    assert_eq!(differ, 0, "a decision of the f32 forward differs from the f64 one: choose other seeds");
+    println!(
+        "ReLU / mode decisions of the f32 twin differing from the f64 forward: {differ} of {}",
+        base.decisions.len()
+    );
+    assert_eq!(
+        differ, 0,
+        "a decision of the f32 forward differs from the f64 one: choose other seeds"
+    );
     let names = [
         "conv0.conv.weight",
         "conv1.conv.weight",
@@ -404,7 +477,10 @@ fn cpu_step_gradients_match_f64_finite_differences() {
                 };
                 let (lp, lm) = (eval(wp), eval(wm));
                 if lp.decisions == lm.decisions || tries == 4 {
-                    assert!(lp.decisions == lm.decisions, "{name}[{idx}]: a decision changes within ±{h:.1e} even after 4 reductions");
+                    assert!(
+                        lp.decisions == lm.decisions,
+                        "{name}[{idx}]: a decision changes within ±{h:.1e} even after 4 reductions"
+                    );
                     break ((lp.terms[0] - lm.terms[0]) / (wp as f64 - wm as f64), h);
                 }
                 h /= 4.0;
@@ -421,5 +497,9 @@ fn cpu_step_gradients_match_f64_finite_differences() {
             assert!(err <= tol, "{name}[{idx}]: gradient {an} vs finite difference {fd}");
         }
     }
-    println!("{} probes; largest |diff| / tolerance {worst:.3}; {:.1} s", 2 * names.len(), t0.elapsed().as_secs_f64());
+    println!(
+        "{} probes; largest |diff| / tolerance {worst:.3}; {:.1} s",
+        2 * names.len(),
+        t0.elapsed().as_secs_f64()
+    );
 }

@@ -10,20 +10,13 @@ use std::path::{Path, PathBuf};
 
 use ddlmvs::HostTensor;
 use ddlmvs::io::checkpoint::StateDict;
-use ddlmvs::io::safetensors_io::{
-    load_safetensors, load_safetensors_with_metadata, save_safetensors,
-};
+use ddlmvs::io::safetensors_io::{load_safetensors, load_safetensors_with_metadata, save_safetensors};
 use ddlmvs::train::checkpoint::{
-    TrainState, checkpoint_path, latest_checkpoint, list_checkpoints, load_checkpoint,
-    prune_checkpoints, save_checkpoint,
+    TrainState, checkpoint_path, latest_checkpoint, list_checkpoints, load_checkpoint, prune_checkpoints, save_checkpoint,
 };
-use ddlmvs::train::data::{
-    Batch, TrainView, UnitScale, crop_at, depth_scale_for, sample_batch, sample_crop, stack_batch,
-};
+use ddlmvs::train::data::{Batch, TrainView, UnitScale, crop_at, depth_scale_for, sample_batch, sample_crop, stack_batch};
 use ddlmvs::train::init::{TensorRole, conv_fan_in, head_tensors, init_head, init_tensor, role_of};
-use ddlmvs::train::plot::{
-    JsonValue, append_jsonl, json_object, render_loss_curve, series_colour, write_loss_curve_png,
-};
+use ddlmvs::train::plot::{JsonValue, append_jsonl, json_object, render_loss_curve, series_colour, write_loss_curve_png};
 use ddlmvs::train::rng::Rng;
 
 fn tmp_dir(tag: &str) -> PathBuf {
@@ -49,12 +42,7 @@ fn rng_matches_published_sequences_and_restores_its_state() {
     let mut r = Rng::new(42);
     assert_eq!(
         r.state(),
-        [
-            0xbdd732262feb6e95,
-            0x28efe333b266f103,
-            0x47526757130f9f52,
-            0x581ce1ff0e4ae394
-        ]
+        [0xbdd732262feb6e95, 0x28efe333b266f103, 0x47526757130f9f52, 0x581ce1ff0e4ae394]
     );
     assert_eq!(
         [r.next_u64(), r.next_u64(), r.next_u64()],
@@ -76,16 +64,9 @@ fn rng_matches_published_sequences_and_restores_its_state() {
     }
     let mut b = Rng::from_state(a.state()).unwrap();
     for i in 0..500 {
-        assert_eq!(
-            a.uniform_f32().to_bits(),
-            b.uniform_f32().to_bits(),
-            "draw {i}"
-        );
+        assert_eq!(a.uniform_f32().to_bits(), b.uniform_f32().to_bits(), "draw {i}");
         assert_eq!(a.below(1 + i), b.below(1 + i));
-        assert_eq!(
-            a.range_f32(-2.0, 3.0).to_bits(),
-            b.range_f32(-2.0, 3.0).to_bits()
-        );
+        assert_eq!(a.range_f32(-2.0, 3.0).to_bits(), b.range_f32(-2.0, 3.0).to_bits());
     }
     assert_eq!(a, b);
     let e = Rng::from_state([0; 4]).unwrap_err().to_string();
@@ -114,10 +95,7 @@ fn rng_draws_are_in_range_and_uniform() {
         bins[r.below(10)] += 1;
     }
     let expect = n as f64 / 10.0;
-    let chi2: f64 = bins
-        .iter()
-        .map(|&c| (c as f64 - expect).powi(2) / expect)
-        .sum();
+    let chi2: f64 = bins.iter().map(|&c| (c as f64 - expect).powi(2) / expect).sum();
     println!("below(10) bins {bins:?}, chi-square {chi2:.2} (tolerance < 27.9)");
     assert!(chi2 < 27.9);
     assert!((0..1000).all(|_| r.below(1) == 0));
@@ -158,15 +136,9 @@ fn check_uniform(name: &str, v: &[f32], b: f64, reach: f64) {
         1.0 - reach
     );
     assert!(mean.abs() < 5.0 * sd_mean, "{name}: mean {mean}");
-    assert!(
-        (var / (b * b / 3.0) - 1.0).abs() < 0.02,
-        "{name}: variance {var}"
-    );
+    assert!((var / (b * b / 3.0) - 1.0).abs() < 0.02, "{name}: variance {var}");
     assert!(max < b, "{name}: |v| {max} reaches the bound {b}");
-    assert!(
-        max > b * (1.0 - reach),
-        "{name}: |v| {max} stays far from the bound {b}"
-    );
+    assert!(max > b * (1.0 - reach), "{name}: |v| {max} stays far from the bound {b}");
 }
 
 #[test]
@@ -186,36 +158,16 @@ fn init_follows_pytorch_default_distributions() {
     for _ in 0..20_000 {
         bias.extend(init_tensor("upsample_net.mlpconvOut.bias", &[6], &mut rng));
     }
-    check_uniform(
-        "mlpconvOut.bias (many draws)",
-        &bias,
-        1.0 / 32f64.sqrt(),
-        1e-3,
-    );
+    check_uniform("mlpconvOut.bias (many draws)", &bias, 1.0 / 32f64.sqrt(), 1e-3);
     // BatchNorm.
-    for (leaf, want) in [
-        ("weight", 1.0),
-        ("bias", 0.0),
-        ("running_mean", 0.0),
-        ("running_var", 1.0),
-    ] {
-        for bn in [
-            "upsample_net.bn",
-            "upsample_net.bn64",
-            "upsample_net.mlpconv2.bn",
-        ] {
+    for (leaf, want) in [("weight", 1.0), ("bias", 0.0), ("running_mean", 0.0), ("running_var", 1.0)] {
+        for bn in ["upsample_net.bn", "upsample_net.bn64", "upsample_net.mlpconv2.bn"] {
             let v = init_tensor(&format!("{bn}.{leaf}"), &[32], &mut rng);
             assert!(v.iter().all(|x| *x == want), "{bn}.{leaf}");
         }
     }
-    assert_eq!(
-        role_of("upsample_net.bn16.weight"),
-        Some(TensorRole::BnWeight)
-    );
-    assert_eq!(
-        role_of("upsample_net.deconv.weight"),
-        Some(TensorRole::Weight)
-    );
+    assert_eq!(role_of("upsample_net.bn16.weight"), Some(TensorRole::BnWeight));
+    assert_eq!(role_of("upsample_net.deconv.weight"), Some(TensorRole::Weight));
     assert_eq!(role_of("upsample_net.bnx.weight"), Some(TensorRole::Weight));
     assert_eq!(role_of("upsample_net.conv0.bn.num_batches_tracked"), None);
 
@@ -234,11 +186,7 @@ fn init_follows_pytorch_default_distributions() {
 #[test]
 #[should_panic(expected = "cannot tell what `upsample_net.conv0.bn.num_batches_tracked` is")]
 fn init_refuses_an_unknown_name() {
-    init_tensor(
-        "upsample_net.conv0.bn.num_batches_tracked",
-        &[],
-        &mut Rng::new(1),
-    );
+    init_tensor("upsample_net.conv0.bn.num_batches_tracked", &[], &mut Rng::new(1));
 }
 
 #[test]
@@ -264,10 +212,7 @@ fn head_tensor_list_matches_the_reference_state_dict() {
     );
     assert_eq!(front, 1504);
     assert_eq!(unet, 585_798);
-    assert_eq!(
-        stats,
-        2 * (4 * 8 + 16 + 32 + 32 + 64 + 64 + 128 + 128 + 64 + 32 + 16)
-    );
+    assert_eq!(stats, 2 * (4 * 8 + 16 + 32 + 32 + 64 + 64 + 128 + 128 + 64 + 32 + 16));
     let mut names: Vec<&str> = list.iter().map(|(n, _, _)| n.as_str()).collect();
     names.sort();
     names.dedup();
@@ -275,10 +220,7 @@ fn head_tensor_list_matches_the_reference_state_dict() {
     for (n, s, r) in &list {
         assert!(n.starts_with("upsample_net."), "{n}");
         assert_eq!(role_of(n), Some(*r), "{n}");
-        assert_eq!(
-            init_tensor(n, s, &mut Rng::new(0)).len(),
-            s.iter().product::<usize>()
-        );
+        assert_eq!(init_tensor(n, s, &mut Rng::new(0)).len(), s.iter().product::<usize>());
     }
 
     let Some(p) = fixture("reference/ddl/ddl_head_seed23.weights.safetensors") else {
@@ -286,29 +228,18 @@ fn head_tensor_list_matches_the_reference_state_dict() {
     };
     let sd = load_safetensors(&p).unwrap();
     for (n, s, _) in &list {
-        let t = sd
-            .get(n)
-            .unwrap_or_else(|| panic!("{n} is not in the reference state dict"));
+        let t = sd.get(n).unwrap_or_else(|| panic!("{n} is not in the reference state dict"));
         assert_eq!(&t.shape, s, "{n}");
     }
-    let extra: Vec<&str> = sd
-        .names()
-        .filter(|n| !list.iter().any(|(m, _, _)| m == n))
-        .collect();
-    println!(
-        "reference tensors not listed (float only; num_batches_tracked is int64 and dropped on load): {extra:?}"
-    );
+    let extra: Vec<&str> = sd.names().filter(|n| !list.iter().any(|(m, _, _)| m == n)).collect();
+    println!("reference tensors not listed (float only; num_batches_tracked is int64 and dropped on load): {extra:?}");
     assert!(
-        extra.iter().all(|n| n.starts_with("upsample_net.conv3.")
-            || n.starts_with("upsample_net.res.")
-            || n.ends_with("num_batches_tracked")),
+        extra
+            .iter()
+            .all(|n| n.starts_with("upsample_net.conv3.") || n.starts_with("upsample_net.res.") || n.ends_with("num_batches_tracked")),
         "{extra:?}"
     );
-    assert_eq!(
-        extra.len(),
-        6,
-        "conv3.conv.weight, conv3.bn.* (4) and res.weight"
-    );
+    assert_eq!(extra.len(), 6, "conv3.conv.weight, conv3.bn.* (4) and res.weight");
 }
 
 // ---------------------------------------------------------------------------------------
@@ -327,19 +258,12 @@ fn sample_state() -> TrainState {
         }
     }
     // Values whose bits must survive: a subnormal, negative zero, a huge value.
-    let w = s
-        .params
-        .get("upsample_net.conv0.conv.weight")
-        .unwrap()
-        .clone();
+    let w = s.params.get("upsample_net.conv0.conv.weight").unwrap().clone();
     let mut d = w.data.clone();
     d[0] = f32::from_bits(1);
     d[1] = -0.0;
     d[2] = 3.0e38;
-    s.params.insert(
-        "upsample_net.conv0.conv.weight",
-        HostTensor::new(w.shape, d),
-    );
+    s.params.insert("upsample_net.conv0.conv.weight", HostTensor::new(w.shape, d));
     for _ in 0..5 {
         s.rng.next_u64();
     }
@@ -351,13 +275,7 @@ fn sample_state() -> TrainState {
 fn same_bits(a: &StateDict, b: &StateDict) -> bool {
     a.len() == b.len()
         && a.iter().zip(b.iter()).all(|((na, ta), (nb, tb))| {
-            na == nb
-                && ta.shape == tb.shape
-                && ta
-                    .data
-                    .iter()
-                    .zip(&tb.data)
-                    .all(|(x, y)| x.to_bits() == y.to_bits())
+            na == nb && ta.shape == tb.shape && ta.data.iter().zip(&tb.data).all(|(x, y)| x.to_bits() == y.to_bits())
         })
 }
 
@@ -398,9 +316,7 @@ fn checkpoint_round_trip_is_bit_exact() {
 fn refusal(dir: &Path, name: &str, write: impl FnOnce(&Path)) -> String {
     let p = dir.join(name);
     write(&p);
-    let e = load_checkpoint(&p)
-        .expect_err("a bad checkpoint was accepted")
-        .to_string();
+    let e = load_checkpoint(&p).expect_err("a bad checkpoint was accepted").to_string();
     println!("{name}: {e}");
     assert!(e.contains(name), "the error does not name the file: {e}");
     e
@@ -423,10 +339,7 @@ fn checkpoint_refuses_bad_files_naming_file_and_tensor() {
         s.params.remove("upsample_net.mlpconv3.bn.running_var");
         save_checkpoint(p, &s).unwrap();
     });
-    assert!(
-        e.contains("`upsample_net.mlpconv3.bn.running_var`") && e.contains("missing"),
-        "{e}"
-    );
+    assert!(e.contains("`upsample_net.mlpconv3.bn.running_var`") && e.contains("missing"), "{e}");
 
     let e = refusal(&dir, "missing_moment.safetensors", |p| {
         let s = good.clone();
@@ -434,10 +347,7 @@ fn checkpoint_refuses_bad_files_naming_file_and_tensor() {
         sd.remove("adam.v.upsample_net.mlpconvOut.bias");
         save_safetensors(p, &sd, Some(&meta)).unwrap();
     });
-    assert!(
-        e.contains("`adam.v.upsample_net.mlpconvOut.bias`") && e.contains("missing"),
-        "{e}"
-    );
+    assert!(e.contains("`adam.v.upsample_net.mlpconvOut.bias`") && e.contains("missing"), "{e}");
 
     let e = refusal(&dir, "shape.safetensors", |p| {
         let mut s = good.clone();
@@ -449,9 +359,7 @@ fn checkpoint_refuses_bad_files_naming_file_and_tensor() {
         save_checkpoint(p, &s).unwrap();
     });
     assert!(
-        e.contains("`upsample_net.mlpconv1.conv.weight`")
-            && e.contains("[32, 16, 3, 3]")
-            && e.contains("[32, 16, 5, 5]"),
+        e.contains("`upsample_net.mlpconv1.conv.weight`") && e.contains("[32, 16, 3, 3]") && e.contains("[32, 16, 5, 5]"),
         "{e}"
     );
 
@@ -464,9 +372,7 @@ fn checkpoint_refuses_bad_files_naming_file_and_tensor() {
         save_checkpoint(p, &s).unwrap();
     });
     assert!(
-        e.contains("`adam.v.upsample_net.mlpconv4.conv.weight`")
-            && e.contains("NaN")
-            && e.contains("index 17"),
+        e.contains("`adam.v.upsample_net.mlpconv4.conv.weight`") && e.contains("NaN") && e.contains("index 17"),
         "{e}"
     );
 
@@ -478,34 +384,20 @@ fn checkpoint_refuses_bad_files_naming_file_and_tensor() {
         s.adam_v.insert(name, t);
         save_checkpoint(p, &s).unwrap();
     });
-    assert!(
-        e.contains("`adam.v.upsample_net.bn.weight`") && e.contains("negative"),
-        "{e}"
-    );
+    assert!(e.contains("`adam.v.upsample_net.bn.weight`") && e.contains("negative"), "{e}");
 
     let e = refusal(&dir, "extra.safetensors", |p| {
         let mut s = good.clone();
-        s.params.insert(
-            "upsample_net.res.weight",
-            HostTensor::zeros(vec![1, 8, 3, 3]),
-        );
+        s.params.insert("upsample_net.res.weight", HostTensor::zeros(vec![1, 8, 3, 3]));
         save_checkpoint(p, &s).unwrap();
     });
-    assert!(
-        e.contains("`upsample_net.res.weight`") && e.contains("not expected"),
-        "{e}"
-    );
+    assert!(e.contains("`upsample_net.res.weight`") && e.contains("not expected"), "{e}");
 
     for (file, key, value, needle) in [
         ("bad_step.safetensors", "step", "12x", "step `12x`"),
         ("bad_rng.safetensors", "rng", "1,2,3", "rng state"),
         ("zero_rng.safetensors", "rng", "0,0,0,0", "all zero"),
-        (
-            "bad_format.safetensors",
-            "format",
-            "something-else",
-            "format `something-else`",
-        ),
+        ("bad_format.safetensors", "format", "something-else", "format `something-else`"),
     ] {
         let e = refusal(&dir, file, |p| {
             let (sd, mut meta) = encode_raw(&good);
@@ -517,16 +409,10 @@ fn checkpoint_refuses_bad_files_naming_file_and_tensor() {
 
     // Saving refuses moments that do not match the parameters.
     let mut s = good.clone();
-    s.adam_m
-        .insert("upsample_net.bn.bias", HostTensor::zeros(vec![9]));
-    let e = save_checkpoint(&dir.join("never.safetensors"), &s)
-        .unwrap_err()
-        .to_string();
+    s.adam_m.insert("upsample_net.bn.bias", HostTensor::zeros(vec![9]));
+    let e = save_checkpoint(&dir.join("never.safetensors"), &s).unwrap_err().to_string();
     println!("save refusal: {e}");
-    assert!(
-        e.contains("upsample_net.bn.bias") && e.contains("[9]"),
-        "{e}"
-    );
+    assert!(e.contains("upsample_net.bn.bias") && e.contains("[9]"), "{e}");
     assert!(!dir.join("never.safetensors").exists());
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -557,27 +443,13 @@ fn checkpoint_listing_latest_and_pruning() {
     ] {
         std::fs::write(dir.join(other), b"x").unwrap();
     }
-    let steps: Vec<u64> = list_checkpoints(&dir)
-        .unwrap()
-        .into_iter()
-        .map(|(s, _)| s)
-        .collect();
+    let steps: Vec<u64> = list_checkpoints(&dir).unwrap().into_iter().map(|(s, _)| s).collect();
     println!("listed steps {steps:?}");
     assert_eq!(steps, [2, 10, 100, 123_456_789]);
-    assert_eq!(
-        latest_checkpoint(&dir).unwrap(),
-        Some(checkpoint_path(&dir, 123_456_789))
-    );
+    assert_eq!(latest_checkpoint(&dir).unwrap(), Some(checkpoint_path(&dir, 123_456_789)));
     let removed = prune_checkpoints(&dir, 2).unwrap();
-    assert_eq!(
-        removed,
-        [checkpoint_path(&dir, 2), checkpoint_path(&dir, 10)]
-    );
-    let steps: Vec<u64> = list_checkpoints(&dir)
-        .unwrap()
-        .into_iter()
-        .map(|(s, _)| s)
-        .collect();
+    assert_eq!(removed, [checkpoint_path(&dir, 2), checkpoint_path(&dir, 10)]);
+    let steps: Vec<u64> = list_checkpoints(&dir).unwrap().into_iter().map(|(s, _)| s).collect();
     assert_eq!(steps, [100, 123_456_789]);
     assert!(dir.join("notes.txt").exists());
     assert!(prune_checkpoints(&dir, 5).unwrap().is_empty());
@@ -600,17 +472,8 @@ fn loss_series() -> Vec<(&'static str, Vec<(u64, f32)>)> {
             let pts = (0..400u64)
                 .map(|k| {
                     let step = k * 25;
-                    let v = s
-                        * (0.05 + (-(step as f32) / 3000.0).exp())
-                        * (1.0 + 0.1 * ((k as f32) * 0.7).sin());
-                    (
-                        step,
-                        if *n == "edge" && (100..110).contains(&k) {
-                            f32::NAN
-                        } else {
-                            v
-                        },
-                    )
+                    let v = s * (0.05 + (-(step as f32) / 3000.0).exp()) * (1.0 + 0.1 * ((k as f32) * 0.7).sin());
+                    (step, if *n == "edge" && (100..110).contains(&k) { f32::NAN } else { v })
                 })
                 .collect();
             (*n, pts)
@@ -622,8 +485,7 @@ fn loss_series() -> Vec<(&'static str, Vec<(u64, f32)>)> {
 fn loss_curve_png_is_written_and_drawn() {
     let dir = tmp_dir("plot");
     let owned = loss_series();
-    let series: Vec<(&str, &[(u64, f32)])> =
-        owned.iter().map(|(n, p)| (*n, p.as_slice())).collect();
+    let series: Vec<(&str, &[(u64, f32)])> = owned.iter().map(|(n, p)| (*n, p.as_slice())).collect();
     let p = dir.join("loss.png");
     let t0 = std::time::Instant::now();
     write_loss_curve_png(&p, &series, "DDL head training loss").unwrap();
@@ -633,14 +495,8 @@ fn loss_curve_png_is_written_and_drawn() {
     let px: Vec<[u8; 3]> = img.pixels().map(|p| p.0).collect();
     let non_white = px.iter().filter(|c| **c != [255, 255, 255]).count();
     let dark = px.iter().filter(|c| c.iter().all(|v| *v < 80)).count();
-    println!(
-        "non-white pixels {non_white} of {}, dark (text, axes) {dark}",
-        px.len()
-    );
-    assert!(
-        non_white > 20_000 && non_white < px.len() / 2,
-        "{non_white}"
-    );
+    println!("non-white pixels {non_white} of {}, dark (text, axes) {dark}", px.len());
+    assert!(non_white > 20_000 && non_white < px.len() / 2, "{non_white}");
     assert!(dark > 3_000, "too little text and frame: {dark}");
     for (i, (name, _)) in series.iter().enumerate() {
         let c = series_colour(i);
@@ -655,12 +511,7 @@ fn loss_curve_png_is_written_and_drawn() {
         }
     }
     let mean_row = |c: [u8; 3]| {
-        let rows: Vec<usize> = px
-            .iter()
-            .enumerate()
-            .filter(|(_, p)| **p == c)
-            .map(|(k, _)| k / 900)
-            .collect();
+        let rows: Vec<usize> = px.iter().enumerate().filter(|(_, p)| **p == c).map(|(k, _)| k / 900).collect();
         rows.iter().sum::<usize>() as f64 / rows.len() as f64
     };
     let (r_total, r_smooth) = (mean_row(series_colour(0)), mean_row(series_colour(3)));
@@ -678,9 +529,7 @@ fn loss_curve_png_is_written_and_drawn() {
         let rgb = render_loss_curve(&s, "edge cases", 400, 240).unwrap();
         assert_eq!(rgb.len(), 400 * 240 * 3);
     }
-    let e = render_loss_curve(&series, "t", 100, 100)
-        .unwrap_err()
-        .to_string();
+    let e = render_loss_curve(&series, "t", 100, 100).unwrap_err().to_string();
     assert!(e.contains("100x100"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -715,10 +564,7 @@ fn metrics_lines_are_valid_json() {
     let text = std::fs::read_to_string(&p).unwrap();
     println!("{text}");
     let lines: Vec<&str> = text.lines().collect();
-    assert_eq!(
-        lines[0],
-        r#"{"step":3,"loss":0.125,"bad":null,"name":"a\"b\\c\n"}"#
-    );
+    assert_eq!(lines[0], r#"{"step":3,"loss":0.125,"bad":null,"name":"a\"b\\c\n"}"#);
     assert_eq!(
         lines[1],
         r#"{"x":0.1,"tiny":1e-30,"huge":3e20,"inf":null,"neg":-7,"ok":true,"none":null}"#
@@ -736,11 +582,7 @@ fn metrics_lines_are_valid_json() {
         let d = f64::from_bits(r.next_u64());
         if d.is_finite() {
             let s = json_object(&[("v", d.into())]);
-            assert_eq!(
-                s[5..s.len() - 1].parse::<f64>().unwrap().to_bits(),
-                d.to_bits(),
-                "{s}"
-            );
+            assert_eq!(s[5..s.len() - 1].parse::<f64>().unwrap().to_bits(), d.to_bits(), "{s}");
         }
     }
     let _ = std::fs::remove_dir_all(&dir);
@@ -759,12 +601,8 @@ fn coded_view(h: usize, w: usize) -> TrainView {
         })
         .collect();
     let gt = (0..h * w).map(|k| ((k / w) * 100 + k % w) as f32).collect();
-    let mask = (0..h * w)
-        .map(|k| (k % w).is_multiple_of(3) as u8 as f32)
-        .collect();
-    let half = (0..h * w / 4)
-        .map(|k| (1000 + (k / (w / 2)) * 100 + k % (w / 2)) as f32)
-        .collect();
+    let mask = (0..h * w).map(|k| (k % w).is_multiple_of(3) as u8 as f32).collect();
+    let half = (0..h * w / 4).map(|k| (1000 + (k / (w / 2)) * 100 + k % (w / 2)) as f32).collect();
     TrainView::new(
         HostTensor::new(vec![3, h, w], image),
         HostTensor::new(vec![h / 2, w / 2], half),
@@ -785,23 +623,14 @@ fn crops_are_even_inside_and_aligned() {
     for k in 0..400 {
         let (ch, cw) = ([8, 16, 24, 40][k % 4], [8, 24, 32, 56][k / 4 % 4]);
         let c = sample_crop(&view, ch, cw, k % 3 == 0, &mut rng).unwrap();
-        assert!(
-            c.y0.is_multiple_of(2) && c.x0.is_multiple_of(2),
-            "odd corner {} {}",
-            c.y0,
-            c.x0
-        );
+        assert!(c.y0.is_multiple_of(2) && c.x0.is_multiple_of(2), "odd corner {} {}", c.y0, c.x0);
         assert!(c.y0 + ch <= 40 && c.x0 + cw <= 58);
         assert_eq!(c.view.image.shape, [3, ch, cw]);
         assert_eq!(c.view.depth_stage1.shape, [ch / 2, cw / 2]);
         // Every pixel's value names its source pixel; the half-size depth lies under it.
         for y in 0..ch {
             for x in 0..cw {
-                let sx = if c.flipped {
-                    c.x0 + cw - 1 - x
-                } else {
-                    c.x0 + x
-                };
+                let sx = if c.flipped { c.x0 + cw - 1 - x } else { c.x0 + x };
                 let sy = c.y0 + y;
                 assert_eq!(c.view.depth_gt.data[y * cw + x], (sy * 100 + sx) as f32);
                 assert_eq!(
@@ -840,9 +669,7 @@ fn crop_refusals_name_the_sizes() {
         (16, 64, &["16x64", "40x58", "larger"]),
     ];
     for (h, w, needles) in cases {
-        let e = sample_crop(&view, h, w, false, &mut rng)
-            .unwrap_err()
-            .to_string();
+        let e = sample_crop(&view, h, w, false, &mut rng).unwrap_err().to_string();
         println!("crop {h}x{w}: {e}");
         for n in needles {
             assert!(e.contains(n), "{e}");
@@ -870,28 +697,19 @@ fn flip_mirrors_a_hand_made_view() {
     let c = crop_at(&view, 0, 4, 8, 8, true).unwrap();
     assert!(c.flipped);
     // depth_gt row 0 holds x; row 7 holds 700 + x; mirrored: 11, 10, ..., 4.
-    assert_eq!(
-        &c.view.depth_gt.data[0..8],
-        &[11.0, 10.0, 9.0, 8.0, 7.0, 6.0, 5.0, 4.0]
-    );
+    assert_eq!(&c.view.depth_gt.data[0..8], &[11.0, 10.0, 9.0, 8.0, 7.0, 6.0, 5.0, 4.0]);
     assert_eq!(
         &c.view.depth_gt.data[56..64],
         &[711.0, 710.0, 709.0, 708.0, 707.0, 706.0, 705.0, 704.0]
     );
     // mask is x % 3 == 0 at source columns 11..4: 9 and 6 are multiples of 3.
-    assert_eq!(
-        &c.view.mask.data[0..8],
-        &[0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0]
-    );
+    assert_eq!(&c.view.mask.data[0..8], &[0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0]);
     // image channel 2, row 1: 20000 + 100 + (11..4), times 1e-6.
     let want: Vec<f32> = (4..12).rev().map(|x| (20100 + x) as f32 * 1e-6).collect();
     assert_eq!(&c.view.image.data[2 * 64 + 8..2 * 64 + 16], want.as_slice());
     // stage-1 depth: half-size columns 2..6 mirrored, row 3 = 1300 + (5, 4, 3, 2).
     assert_eq!(c.view.depth_stage1.shape, [4, 4]);
-    assert_eq!(
-        &c.view.depth_stage1.data[12..16],
-        &[1305.0, 1304.0, 1303.0, 1302.0]
-    );
+    assert_eq!(&c.view.depth_stage1.data[12..16], &[1305.0, 1304.0, 1303.0, 1302.0]);
     // Nearest 2x upsampling commutes with the mirror: up2(flip(half)) == flip(up2(half)).
     let up = |half: &[f32], w2: usize, y: usize, x: usize| half[(y / 2) * w2 + x / 2];
     let plain = crop_at(&view, 0, 4, 8, 8, false).unwrap();
@@ -901,10 +719,7 @@ fn flip_mirrors_a_hand_made_view() {
                 up(&c.view.depth_stage1.data, 4, y, x),
                 up(&plain.view.depth_stage1.data, 4, y, 7 - x)
             );
-            assert_eq!(
-                c.view.depth_gt.data[y * 8 + x],
-                plain.view.depth_gt.data[y * 8 + 7 - x]
-            );
+            assert_eq!(c.view.depth_gt.data[y * 8 + x], plain.view.depth_gt.data[y * 8 + 7 - x]);
         }
     }
     // Flipping twice is the identity.
@@ -928,14 +743,8 @@ fn batches_stack_in_order_with_ranges() {
     assert_eq!(batch.depth_gt.shape, [2, 8, 16]);
     assert_eq!(batch.mask.shape, [2, 8, 16]);
     assert_eq!(&batch.image.data[3 * 128..], cb.view.image.data.as_slice());
-    assert_eq!(
-        &batch.depth_gt.data[..128],
-        ca.view.depth_gt.data.as_slice()
-    );
-    assert_eq!(
-        &batch.depth_stage1.data[32..],
-        cb.view.depth_stage1.data.as_slice()
-    );
+    assert_eq!(&batch.depth_gt.data[..128], ca.view.depth_gt.data.as_slice());
+    assert_eq!(&batch.depth_stage1.data[32..], cb.view.depth_stage1.data.as_slice());
     assert_eq!(batch.range, [[-1.0, 9001.0], [100.0, 500.0]]);
     assert_eq!(batch.range_flat(), [-1.0, 9001.0, 100.0, 500.0]);
 
@@ -944,9 +753,7 @@ fn batches_stack_in_order_with_ranges() {
     let x = sample_batch(&views, 4, 8, 8, true, &mut Rng::new(9)).unwrap();
     let y = sample_batch(&views, 4, 8, 8, true, &mut Rng::new(9)).unwrap();
     assert_eq!(x, y);
-    let e = sample_batch(&views, 4, 8, 32, true, &mut Rng::new(9))
-        .unwrap_err()
-        .to_string();
+    let e = sample_batch(&views, 4, 8, 32, true, &mut Rng::new(9)).unwrap_err().to_string();
     assert!(e.contains("8x32"), "{e}");
     println!("batch of 2 stacked, sample_batch deterministic");
 }
@@ -955,10 +762,7 @@ fn batches_stack_in_order_with_ranges() {
 #[should_panic(expected = "crop 1 is 8x8 but crop 0 is 8x16")]
 fn stack_batch_refuses_mixed_sizes() {
     let v = coded_view(16, 24);
-    stack_batch(&[
-        crop_at(&v, 0, 0, 8, 16, false).unwrap(),
-        crop_at(&v, 0, 0, 8, 8, false).unwrap(),
-    ]);
+    stack_batch(&[crop_at(&v, 0, 0, 8, 16, false).unwrap(), crop_at(&v, 0, 0, 8, 8, false).unwrap()]);
 }
 
 #[test]
@@ -980,12 +784,7 @@ fn unit_scale_maps_the_range_to_500_and_keeps_normalised_depth() {
     // The head's input, (D - dmin) / (dmax - dmin), does not change (to f32 round-off).
     let norm = |v: &TrainView, d: f32| (d - v.depth_min) / (v.depth_max - v.depth_min);
     let mut worst = 0f32;
-    for (a, b) in before
-        .depth_stage1
-        .data
-        .iter()
-        .zip(&scaled.depth_stage1.data)
-    {
+    for (a, b) in before.depth_stage1.data.iter().zip(&scaled.depth_stage1.data) {
         let (na, nb) = (norm(&before, *a), norm(&scaled, *b));
         worst = worst.max((na - nb).abs() / na.abs().max(1.0));
     }

@@ -8,8 +8,8 @@ use std::path::{Path, PathBuf};
 
 use common::{fixture, gpu};
 use ddlmvs::io::safetensors_io::load_safetensors;
-use ddlmvs::synth::{render_scene, SynthParams};
-use ddlmvs::train::run::{train, Event, TrainOptions};
+use ddlmvs::synth::{SynthParams, render_scene};
+use ddlmvs::train::run::{Event, TrainOptions, train};
 
 const BACKBONE: &str = "weights/patchmatchnet/params_000007.ckpt";
 
@@ -22,7 +22,17 @@ fn scratch(name: &str) -> PathBuf {
 
 /// A small synthetic scene with ground truth (seed, 4 views of 128x96).
 fn scene(dir: &Path, seed: u64) -> PathBuf {
-    let s = render_scene(&gpu(), &SynthParams { seed, views: 4, width: 128, height: 96, lighting_changes: false }).unwrap();
+    let s = render_scene(
+        &gpu(),
+        &SynthParams {
+            seed,
+            views: 4,
+            width: 128,
+            height: 96,
+            lighting_changes: false,
+        },
+    )
+    .unwrap();
     let p = dir.join(format!("scene{seed}"));
     s.write_mvsnet(&p).unwrap();
     p
@@ -51,7 +61,12 @@ fn options(scenes: Vec<PathBuf>, weights: PathBuf, out: PathBuf, steps: u64) -> 
 fn quiet(_: Event) {}
 
 fn bits(path: &Path) -> Vec<(String, Vec<u32>)> {
-    load_safetensors(path).unwrap().into_vec().into_iter().map(|(k, t)| (k, t.data.iter().map(|v| v.to_bits()).collect())).collect()
+    load_safetensors(path)
+        .unwrap()
+        .into_vec()
+        .into_iter()
+        .map(|(k, t)| (k, t.data.iter().map(|v| v.to_bits()).collect()))
+        .collect()
 }
 
 /// 100 steps, stop, resume to 200 = 200 steps in one go, bit for bit.
@@ -71,7 +86,11 @@ fn resume_continues_bit_for_bit() {
     let (a, b) = (bits(&one), bits(&two));
     assert_eq!(a.len(), b.len());
     let differing: Vec<&String> = a.iter().zip(&b).filter(|(x, y)| x != y).map(|(x, _)| &x.0).collect();
-    println!("200 steps in one go ({secs:.1} s incl. backbone cache) vs 100 + resumed 100: {} tensors, {} differ", a.len(), differing.len());
+    println!(
+        "200 steps in one go ({secs:.1} s incl. backbone cache) vs 100 + resumed 100: {} tensors, {} differ",
+        a.len(),
+        differing.len()
+    );
     assert!(differing.is_empty(), "tensors differ after resuming: {differing:?}");
     let curve = two_dir.join("loss_curve.png");
     assert!(curve.is_file(), "loss curve written");
@@ -91,7 +110,12 @@ fn trained_weights_drive_infer() {
     let mut vals = 0;
     let path = train(&o, &mut |e| {
         if let Event::Validation { v, .. } = e {
-            println!("validation: DDL MAE {:.4}, PatchmatchNet MAE {:.4} on {} views", v.ddl.mae(), v.pm.mae(), v.views);
+            println!(
+                "validation: DDL MAE {:.4}, PatchmatchNet MAE {:.4} on {} views",
+                v.ddl.mae(),
+                v.pm.mae(),
+                v.views
+            );
             assert!(v.ddl.mae().is_finite());
             vals += 1;
         }
@@ -103,7 +127,16 @@ fn trained_weights_drive_infer() {
     assert_eq!(ddlmvs::model::HeadKind::detect(&weights), ddlmvs::model::HeadKind::Ddl);
     let out = dir.join("pred");
     let st = std::process::Command::new(env!("CARGO_BIN_EXE_ddlmvs"))
-        .args(["infer", sc.to_str().unwrap(), "--weights", path.to_str().unwrap(), "--out", out.to_str().unwrap(), "--views", "0"])
+        .args([
+            "infer",
+            sc.to_str().unwrap(),
+            "--weights",
+            path.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--views",
+            "0",
+        ])
         .output()
         .unwrap();
     println!("{}", String::from_utf8_lossy(&st.stderr));
@@ -128,7 +161,9 @@ fn bad_training_input_is_refused() {
         }
     }
     std::fs::copy(sc.join("pair.txt"), nogt.join("pair.txt")).unwrap();
-    let err = train(&options(vec![nogt], w.clone(), dir.join("o1"), 2), &mut quiet).unwrap_err().to_string();
+    let err = train(&options(vec![nogt], w.clone(), dir.join("o1"), 2), &mut quiet)
+        .unwrap_err()
+        .to_string();
     println!("no ground truth: {err}");
     assert!(err.contains("depth_gt"), "{err}");
     // a crop larger than the images
@@ -166,7 +201,9 @@ fn non_finite_loss_stops_and_keeps_the_last_checkpoint() {
     let err = train(&o, &mut quiet).unwrap_err().to_string();
     println!("{err}");
     assert!(err.contains("step 11") && err.contains("term"), "{err}");
-    let last = ddlmvs::train::checkpoint::latest_checkpoint(&out).unwrap().expect("a checkpoint remains");
+    let last = ddlmvs::train::checkpoint::latest_checkpoint(&out)
+        .unwrap()
+        .expect("a checkpoint remains");
     let state = ddlmvs::train::checkpoint::load_checkpoint(&last).unwrap();
     println!("last good checkpoint: {} (step {})", last.display(), state.step);
     assert_eq!(state.step, 10);

@@ -103,7 +103,11 @@ fn mixture_forward_and_backward_match_cpu() {
     let mode_c = channel(&want, b, 8, plane, ch::MODE);
     let agree = share_within(&mode_g, &mode_c, 0.0);
     let ties_ok = ties.iter().all(|&q| mode_g[q] == 0.0 && mode_c[q] == 0.0);
-    println!("mixture forward B={b} {h}x{w}: mode agreement {:.4} (tolerance 1), {} exact ties all choose mode 1: {ties_ok}", agree, ties.len());
+    println!(
+        "mixture forward B={b} {h}x{w}: mode agreement {:.4} (tolerance 1), {} exact ties all choose mode 1: {ties_ok}",
+        agree,
+        ties.len()
+    );
     assert!(agree == 1.0 && ties_ok);
     let mut worst = 0f32;
     for k in 0..7 {
@@ -121,7 +125,9 @@ fn mixture_forward_and_backward_match_cpu() {
         worst = worst.max(rel);
     }
     // Z2 = -30 / -6 is clamped: no gradient at all
-    let clamped: Vec<usize> = (0..b * plane).filter(|&q| z[(q / plane * 6 + 2) * plane + q % plane] <= -6.0).collect();
+    let clamped: Vec<usize> = (0..b * plane)
+        .filter(|&q| z[(q / plane * 6 + 2) * plane + q % plane] <= -6.0)
+        .collect();
     let zero = clamped.iter().all(|&q| got_dz[(q / plane * 6 + 2) * plane + q % plane] == 0.0);
     println!(
         "mixture backward: max |gpu - cpu| relative to each channel's largest value {worst:.2e} (tolerance 1e-5); dZ2 = 0 on all {} clamped pixels: {zero}",
@@ -184,19 +190,39 @@ fn record_case(g: &Arc<Gpu>, cfg: &LossConfig, c: &Case) -> GpuLoss {
     let terms = g.buffer(32);
     let dout = Fmap::new(g, b, 7, h, w);
     let mut list = CommandList::new();
-    record_loss(g, &mut list, "loss", cfg, &out, &both.channels(0..1), &both.channels(1..2), &terms, &dout);
-    GpuLoss { list, terms, dout, gt: both }
+    record_loss(
+        g,
+        &mut list,
+        "loss",
+        cfg,
+        &out,
+        &both.channels(0..1),
+        &both.channels(1..2),
+        &terms,
+        &dout,
+    );
+    GpuLoss {
+        list,
+        terms,
+        dout,
+        gt: both,
+    }
 }
 
 fn terms_rel(a: &LossTerms, b: &LossTerms) -> f32 {
     let fa = [a.total, a.depth, a.smooth, a.edge, a.bimodal, a.count];
     let fb = [b.total, b.depth, b.smooth, b.edge, b.bimodal, b.count];
-    fa.iter().zip(fb).map(|(x, y)| (x - y).abs() / y.abs().max(1e-6)).fold(0.0, f32::max)
+    fa.iter()
+        .zip(fb)
+        .map(|(x, y)| (x - y).abs() / y.abs().max(1e-6))
+        .fold(0.0, f32::max)
 }
 
 /// Largest |gpu - cpu| over the 7 channels, relative to each channel's largest magnitude.
 fn dout_rel(got: &[f32], want: &[f32], b: usize, plane: usize) -> f32 {
-    (0..7).map(|k| max_diff(&channel(got, b, 7, plane, k), &channel(want, b, 7, plane, k)).1).fold(0.0, f32::max)
+    (0..7)
+        .map(|k| max_diff(&channel(got, b, 7, plane, k), &channel(want, b, 7, plane, k)).1)
+        .fold(0.0, f32::max)
 }
 
 #[test]
@@ -218,7 +244,10 @@ fn loss_matches_cpu_and_replays() {
         "loss: max relative term difference {rt:.2e} (tolerance 1e-5); dout max |gpu - cpu| relative to each channel's largest value {rd:.2e} (tolerance 1e-5)"
     );
     assert!(rt <= 1e-5 && rd <= 1e-5);
-    assert!(want.smooth > 0.0 && want.edge > 0.0 && want.count > 0.0, "the case must exercise every term");
+    assert!(
+        want.smooth > 0.0 && want.edge > 0.0 && want.count > 0.0,
+        "the case must exercise every term"
+    );
     // replay: same bits; then new GT/mask in the same buffers, the same list
     g.run(&run.list).unwrap();
     let again = (read_terms(&g, &run.terms).unwrap(), run.dout.read(&g).unwrap());
@@ -307,7 +336,10 @@ fn chain_gradient_matches_central_differences() {
         let out = mixture_forward_t(&z, &dn, &range, b, h, w);
         let margin = kink_margin(&z, &out, &gt, &mask, b, h, w, &range);
         if margin > 100.0 * step {
-            println!("finite differences: seed {seed}, nearest kink {margin:.2e} away in Z units (required > 100 x step = {:.0e})", 100.0 * step);
+            println!(
+                "finite differences: seed {seed}, nearest kink {margin:.2e} away in Z units (required > 100 x step = {:.0e})",
+                100.0 * step
+            );
             break (z, dn, gt, mask);
         }
         seed += 1;
@@ -379,7 +411,10 @@ fn kink_margin(z: &[f64], out: &[f64], gt: &[f64], mask: &[f64], b: usize, h: us
 }
 
 fn ref_tensor(sd: &ddlmvs::io::checkpoint::StateDict, name: &str) -> Vec<f32> {
-    sd.get(name).unwrap_or_else(|| panic!("reference tensor {name} missing")).data.clone()
+    sd.get(name)
+        .unwrap_or_else(|| panic!("reference tensor {name} missing"))
+        .data
+        .clone()
 }
 
 /// The reference training step: its outputs (mode rebuilt from pi0 / sigma)
@@ -398,14 +433,26 @@ fn loss_matches_reference_step() {
     for k in NAMES {
         out.extend(ref_tensor(&sd, &format!("train.output.{k}")));
     }
-    let mode: Vec<f32> = (0..n).map(|i| if out[5 * n + i] / out[3 * n + i] > (1.0 - out[5 * n + i]) / out[4 * n + i] { 1.0 } else { 0.0 }).collect();
-    let ties = (0..n).filter(|&i| out[5 * n + i] / out[3 * n + i] == (1.0 - out[5 * n + i]) / out[4 * n + i]).count();
+    let mode: Vec<f32> = (0..n)
+        .map(|i| {
+            if out[5 * n + i] / out[3 * n + i] > (1.0 - out[5 * n + i]) / out[4 * n + i] {
+                1.0
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let ties = (0..n)
+        .filter(|&i| out[5 * n + i] / out[3 * n + i] == (1.0 - out[5 * n + i]) / out[4 * n + i])
+        .count();
     let chosen_ok = (0..n).all(|i| out[i] == if mode[i] == 1.0 { out[n + i] } else { out[2 * n + i] });
     out.extend(&mode);
     let gt = ref_tensor(&sd, "train.input.depth_gt");
     let mask = ref_tensor(&sd, "train.input.mask");
     let loss = ref_tensor(&sd, "train.loss")[0];
-    println!("reference: depth = the mode chosen by pi0 / sigma0 > pi1 / sigma1 on every pixel: {chosen_ok}; exact ties in the crop: {ties}");
+    println!(
+        "reference: depth = the mode chosen by pi0 / sigma0 > pi1 / sigma1 on every pixel: {chosen_ok}; exact ties in the crop: {ties}"
+    );
     assert!(chosen_ok);
     let cfg = LossConfig::default();
     let c = Case { b: 1, h, w, out, gt, mask };
@@ -417,7 +464,10 @@ fn loss_matches_reference_step() {
     let t = read_terms(&g, &run.terms).unwrap();
     let dout = run.dout.read(&g).unwrap();
     let rel = ((t.total - loss) / loss).abs();
-    println!("reference loss: total {:.4} vs train.loss {loss:.4} (relative {rel:.2e}, tolerance 1e-4); N = {}", t.total, t.count);
+    println!(
+        "reference loss: total {:.4} vs train.loss {loss:.4} (relative {rel:.2e}, tolerance 1e-4); N = {}",
+        t.total, t.count
+    );
     println!(
         "terms (ours / reference print): depth {:.3} / 51.331, smoothness {:.3} / 0.114, edge {:.3} / 1.170, bimodal {:.3} / 5.728; GPU loss forward + gradient {:.2} ms on 1x{h}x{w} (second run)",
         t.depth,
@@ -428,7 +478,10 @@ fn loss_matches_reference_step() {
     );
     assert!(rel <= 1e-4);
     for (want, printed) in [(t.depth, 51.331), (t.smooth, 0.114), (t.edge, 1.170), (t.bimodal, 5.728)] {
-        assert!((want - printed).abs() <= 5e-4 * printed.max(1.0), "a term differs from the reference's print");
+        assert!(
+            (want - printed).abs() <= 5e-4 * printed.max(1.0),
+            "a term differs from the reference's print"
+        );
     }
     let mut fails = Vec::new();
     for (k, name) in NAMES.iter().enumerate() {
@@ -449,7 +502,9 @@ fn loss_matches_reference_step() {
     let gd = ref_tensor(&sd, "train.grad_output.depth");
     let folded: Vec<f32> = (0..n).map(|i| dout[n + i] + if mode[i] == 1.0 { gd[i] } else { 0.0 }).collect();
     let cos_folded = cosine(&folded, &ref_tensor(&sd, "train.grad_output.mu0"));
-    println!("grad_output.mu0 against ours with the depth gradient folded in: cosine {cos_folded:.4} (D0 is a separate tensor in the reference)");
+    println!(
+        "grad_output.mu0 against ours with the depth gradient folded in: cosine {cos_folded:.4} (D0 is a separate tensor in the reference)"
+    );
     assert!(fails.is_empty(), "dout channels out of tolerance: {fails:?}");
     assert!(cos_folded < 0.999);
     // the CPU twin on the same data

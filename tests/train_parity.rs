@@ -11,7 +11,7 @@ use ddlmvs::io::checkpoint::StateDict;
 use ddlmvs::io::safetensors_io::load_safetensors;
 use ddlmvs::train::head::OUTPUT_CHANNELS;
 use ddlmvs::train::loss::read_terms;
-use ddlmvs::train::step::{train_step, StepInputs};
+use ddlmvs::train::step::{StepInputs, train_step};
 
 const REF: &str = "reference/ddl/ddl_head_seed23.temple_view00.safetensors";
 const WEIGHTS: &str = "reference/ddl/ddl_head_seed23.weights.safetensors";
@@ -23,7 +23,11 @@ fn cosine(a: &[f32], b: &[f32]) -> f64 {
         aa += *x as f64 * *x as f64;
         bb += *y as f64 * *y as f64;
     }
-    if aa == 0.0 && bb == 0.0 { 1.0 } else { ab / (aa.sqrt() * bb.sqrt()).max(1e-300) }
+    if aa == 0.0 && bb == 0.0 {
+        1.0
+    } else {
+        ab / (aa.sqrt() * bb.sqrt()).max(1e-300)
+    }
 }
 
 /// Gradient rule of issue 9: >= 99.5 % of elements within 1e-3 of the
@@ -47,7 +51,10 @@ fn load(rel: &str) -> Option<StateDict> {
 }
 
 fn head_weights(sd: &StateDict) -> BTreeMap<String, ddlmvs::HostTensor> {
-    sd.iter().filter(|(k, _)| !k.ends_with("num_batches_tracked")).map(|(k, v)| (k.to_string(), v.clone())).collect()
+    sd.iter()
+        .filter(|(k, _)| !k.ends_with("num_batches_tracked"))
+        .map(|(k, v)| (k.to_string(), v.clone()))
+        .collect()
 }
 
 /// The training graph on the reference crop, with the backward part
@@ -62,7 +69,7 @@ struct Session {
 impl Session {
     fn new(r: &StateDict, wsd: &StateDict) -> Session {
         use ddlmvs::gpu::CommandList;
-        use ddlmvs::train::head::{HeadParams, TrainGraph, BACKWARD};
+        use ddlmvs::train::head::{BACKWARD, HeadParams, TrainGraph};
         use ddlmvs::train::loss::LossConfig;
         let i = StepInputs::from_state_dict(r, &fixture(REF).unwrap()).unwrap();
         let g = gpu();
@@ -70,15 +77,24 @@ impl Session {
         let graph = TrainGraph::record(&g, &hp, i.batch, i.h, i.w, &LossConfig::default(), true).unwrap();
         graph.write_inputs(&g, &i.image, &i.depth, &i.depth_gt, &i.mask, &i.range).unwrap();
         let split = graph.list.dispatches.iter().position(|d| d.label == BACKWARD).unwrap();
-        let forward = CommandList { dispatches: graph.list.dispatches[..split].to_vec() };
-        let backward = CommandList { dispatches: graph.list.dispatches[split..].to_vec() };
+        let forward = CommandList {
+            dispatches: graph.list.dispatches[..split].to_vec(),
+        };
+        let backward = CommandList {
+            dispatches: graph.list.dispatches[split..].to_vec(),
+        };
         g.run(&forward).unwrap();
         g.run(&backward).unwrap();
         Session { g, hp, graph, backward }
     }
 
     fn grads(&self) -> Vec<(String, Vec<f32>)> {
-        self.hp.download_grads(&self.g).unwrap().into_iter().map(|(n, t)| (format!("train.grad.{n}"), t.data)).collect()
+        self.hp
+            .download_grads(&self.g)
+            .unwrap()
+            .into_iter()
+            .map(|(n, t)| (format!("train.grad.{n}"), t.data))
+            .collect()
     }
 
     /// ReLU decisions within the float noise floor: (layer, flat index in
@@ -163,8 +179,14 @@ fn training_step_matches_reference_seed23() {
     let t = read_terms(&s.g, &s.graph.terms).unwrap();
     let ref_loss = want("train.loss")[0];
     let rel = ((t.total - ref_loss) / ref_loss).abs();
-    println!("loss {:.6} vs reference {ref_loss:.6}: relative difference {rel:.2e} (tolerance 1e-4)", t.total);
-    println!("  depth {:.4} (reference 51.331), smoothness {:.4} (0.114), edge {:.4} (1.170), bimodal {:.4} (5.728); {} valid pixels", t.depth, t.smooth, t.edge, t.bimodal, t.count);
+    println!(
+        "loss {:.6} vs reference {ref_loss:.6}: relative difference {rel:.2e} (tolerance 1e-4)",
+        t.total
+    );
+    println!(
+        "  depth {:.4} (reference 51.331), smoothness {:.4} (0.114), edge {:.4} (1.170), bimodal {:.4} (5.728); {} valid pixels",
+        t.depth, t.smooth, t.edge, t.bimodal, t.count
+    );
     let mut fails = Vec::new();
     if rel > 1e-4 {
         fails.push("train.loss".to_string());
@@ -173,9 +195,20 @@ fn training_step_matches_reference_seed23() {
     let out = s.graph.out.read(&s.g).unwrap();
     let dout = s.graph.dout.read(&s.g).unwrap();
     let n = s.graph.h * s.graph.w;
-    let outs: Vec<(String, Vec<f32>)> = OUTPUT_CHANNELS.iter().enumerate().map(|(k, name)| (name.to_string(), out[k * n..(k + 1) * n].to_vec())).collect();
+    let outs: Vec<(String, Vec<f32>)> = OUTPUT_CHANNELS
+        .iter()
+        .enumerate()
+        .map(|(k, name)| (name.to_string(), out[k * n..(k + 1) * n].to_vec()))
+        .collect();
     let got: Vec<(&str, &[f32])> = outs.iter().map(|(k, v)| (k.as_str(), v.as_slice())).collect();
-    fails.extend(ddl_check("train.output", &got, &|k| want(&format!("train.output.{k}")), dmax - dmin, true, &[]));
+    fails.extend(ddl_check(
+        "train.output",
+        &got,
+        &|k| want(&format!("train.output.{k}")),
+        dmax - dmin,
+        true,
+        &[],
+    ));
     for (k, name) in OUTPUT_CHANNELS.iter().enumerate() {
         let full = format!("train.grad_output.{name}");
         if !grad_ok(&full, &dout[k * n..(k + 1) * n], &want(&full)) {
@@ -188,7 +221,11 @@ fn training_step_matches_reference_seed23() {
     assert_eq!(grads.len(), n_ref, "every parameter gradient of the reference must be produced");
     let raw_fails = all_grads_ok(&grads, &r, true);
     let worst_cos = grads.iter().map(|(n, d)| cosine(d, &want(n))).fold(1f64, f64::min);
-    println!("as computed: {} of {} gradients pass; lowest cosine {worst_cos:.7}", grads.len() - raw_fails.len(), grads.len());
+    println!(
+        "as computed: {} of {} gradients pass; lowest cosine {worst_cos:.7}",
+        grads.len() - raw_fails.len(),
+        grads.len()
+    );
     assert!(fails.is_empty(), "out of tolerance: {fails:?}");
     if raw_fails.is_empty() {
         return;
@@ -201,7 +238,10 @@ fn training_step_matches_reference_seed23() {
         let ok = all_grads_ok(&s.grads(), &r, false).is_empty();
         if ok {
             found = Some((layer, index, z));
-            println!("with the decision of {} at element {index} (z = {z:.3e}) taken the other way:", s.graph.activations[layer].0);
+            println!(
+                "with the decision of {} at element {index} (z = {z:.3e}) taken the other way:",
+                s.graph.activations[layer].0
+            );
             assert!(all_grads_ok(&s.grads(), &r, true).is_empty());
         }
         s.restore(layer, index, old);
@@ -210,7 +250,10 @@ fn training_step_matches_reference_seed23() {
         }
     }
     assert!(worst_cos >= 0.999, "as computed, a gradient's cosine similarity is {worst_cos}");
-    assert!(found.is_some(), "no single near-tie ReLU decision explains the gradient differences: {raw_fails:?}");
+    assert!(
+        found.is_some(),
+        "no single near-tie ReLU decision explains the gradient differences: {raw_fails:?}"
+    );
 }
 
 /// Same inputs, same bits: the step is deterministic (no float atomics).
@@ -240,7 +283,7 @@ fn overfitting_one_crop_lowers_the_loss() {
     use ddlmvs::nn::reduce::record_fill;
     use ddlmvs::train::adam::{Adam, AdamConfig};
     use ddlmvs::train::head::{HeadParams, TrainGraph};
-    use ddlmvs::train::loss::{read_terms, LossConfig};
+    use ddlmvs::train::loss::{LossConfig, read_terms};
     let (Some(r), Some(wsd)) = (load(REF), load(WEIGHTS)) else { return };
     let i = StepInputs::from_state_dict(&r, &fixture(REF).unwrap()).unwrap();
     let g = gpu();
@@ -252,7 +295,11 @@ fn overfitting_one_crop_lowers_the_loss() {
     let mut zeros = || {
         let buf = g.buffer(hp.n_params as u64 * 4);
         record_fill(&g, &mut init, "adam", &buf, 0, hp.n_params, 0.0);
-        ParamSlice { buf, offset: 0, len: hp.n_params }
+        ParamSlice {
+            buf,
+            offset: 0,
+            len: hp.n_params,
+        }
     };
     let (m, v) = (zeros(), zeros());
     g.run(&init).unwrap();
@@ -265,8 +312,14 @@ fn overfitting_one_crop_lowers_the_loss() {
         losses.push(read_terms(&g, &graph.terms).unwrap().total);
     }
     let (first, last) = (losses[0], *losses.last().unwrap());
-    println!("loss over 40 steps on one crop: {first:.3} -> {last:.3} (factor {:.2}; required >= 5)", first / last);
-    println!("every 5th: {:?}", losses.iter().step_by(5).map(|l| format!("{l:.2}")).collect::<Vec<_>>());
+    println!(
+        "loss over 40 steps on one crop: {first:.3} -> {last:.3} (factor {:.2}; required >= 5)",
+        first / last
+    );
+    println!(
+        "every 5th: {:?}",
+        losses.iter().step_by(5).map(|l| format!("{l:.2}")).collect::<Vec<_>>()
+    );
     assert!(losses.iter().all(|l| l.is_finite()));
     assert!(first / last >= 5.0, "the loss fell only from {first} to {last}");
 }
@@ -275,10 +328,21 @@ fn overfitting_one_crop_lowers_the_loss() {
 /// and one Adam step moves each parameter by about lr in the gradient's direction.
 #[test]
 fn train_step_cli_writes_the_reference_names() {
-    let (Some(refp), Some(wp)) = (fixture(REF), fixture(WEIGHTS)) else { return };
+    let (Some(refp), Some(wp)) = (fixture(REF), fixture(WEIGHTS)) else {
+        return;
+    };
     let out = std::env::temp_dir().join(format!("ddlmvs_train_step_{}.safetensors", std::process::id()));
     let st = std::process::Command::new(env!("CARGO_BIN_EXE_ddlmvs"))
-        .args(["train-step", "--weights", wp.to_str().unwrap(), "--inputs", refp.to_str().unwrap(), "--adam-step", "--out", out.to_str().unwrap()])
+        .args([
+            "train-step",
+            "--weights",
+            wp.to_str().unwrap(),
+            "--inputs",
+            refp.to_str().unwrap(),
+            "--adam-step",
+            "--out",
+            out.to_str().unwrap(),
+        ])
         .output()
         .unwrap();
     println!("{}", String::from_utf8_lossy(&st.stderr));
@@ -294,7 +358,9 @@ fn train_step_cli_writes_the_reference_names() {
     }
     let (mut adam, mut worst) = (0, 0f32);
     for e in ddlmvs::train::init::head_tensors() {
-        let after = got.get(&format!("adam1.{}", e.0)).unwrap_or_else(|| panic!("adam1.{} missing", e.0));
+        let after = got
+            .get(&format!("adam1.{}", e.0))
+            .unwrap_or_else(|| panic!("adam1.{} missing", e.0));
         assert_eq!(after.shape, e.1);
         adam += 1;
         if e.2.is_learnable() {
@@ -307,7 +373,9 @@ fn train_step_cli_writes_the_reference_names() {
             }
         }
     }
-    println!("{checked} train.* tensors with the reference's shapes, {adam} adam1.* tensors; first step vs p - lr*g/(|g|+eps): max |diff| {worst:.2e} (tolerance 1e-6)");
+    println!(
+        "{checked} train.* tensors with the reference's shapes, {adam} adam1.* tensors; first step vs p - lr*g/(|g|+eps): max |diff| {worst:.2e} (tolerance 1e-6)"
+    );
     assert!(worst <= 1e-6);
     let _ = std::fs::remove_file(&out);
 }

@@ -11,7 +11,10 @@ pub fn run(_: &DevicesArgs) -> Result<()> {
     let adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
     for a in &adapters {
         let i = a.get_info();
-        println!("adapter: {} ({:?}, {:?}, driver {} {})", i.name, i.device_type, i.backend, i.driver, i.driver_info);
+        println!(
+            "adapter: {} ({:?}, {:?}, driver {} {})",
+            i.name, i.device_type, i.backend, i.driver, i.driver_info
+        );
     }
     let gpu = Gpu::new()?;
     println!("engine uses: {}", gpu.adapter_name);

@@ -30,22 +30,15 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     let report = evaluate_dirs(&a.pred, &a.scene, &opts)?;
     println!(
         "T (error threshold): {}; E (boundary: |4-neighbour Laplacian of GT| > E, or an invalid neighbour): {}",
-        a.threshold
-            .map(|t| format!("{t} (given)"))
-            .unwrap_or(format!(
-                "{} % of the view's depth range (default)",
-                100.0 * DEFAULT_THRESHOLD_FRACTION
-            )),
+        a.threshold.map(|t| format!("{t} (given)")).unwrap_or(format!(
+            "{} % of the view's depth range (default)",
+            100.0 * DEFAULT_THRESHOLD_FRACTION
+        )),
         a.edge_threshold
             .map(|t| format!("{t} (given)"))
-            .unwrap_or(format!(
-                "{} % of the view's depth range (default)",
-                100.0 * DEFAULT_EDGE_FRACTION
-            )),
+            .unwrap_or(format!("{} % of the view's depth range (default)", 100.0 * DEFAULT_EDGE_FRACTION)),
     );
-    println!(
-        "MAE and >T over valid GT pixels with a prediction; bd = boundary region, sm = smooth rest; total pools pixels of all views"
-    );
+    println!("MAE and >T over valid GT pixels with a prediction; bd = boundary region, sm = smooth rest; total pools pixels of all views");
     print!("{}", report.table());
     if let Some(p) = &a.json {
         crate::io::atomic::write_atomic(p, report.json().as_bytes())

@@ -80,17 +80,9 @@ pub struct FuseSummary {
 
 impl std::fmt::Display for FuseSummary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "{} points from {} views in {:.2} s",
-            self.points, self.views, self.seconds
-        )?;
+        write!(f, "{} points from {} views in {:.2} s", self.points, self.views, self.seconds)?;
         if self.skipped_no_sources > 0 {
-            write!(
-                f,
-                "; {} views without source views skipped",
-                self.skipped_no_sources
-            )?;
+            write!(f, "; {} views without source views skipped", self.skipped_no_sources)?;
         }
         if self.nonfinite_values > 0 {
             write!(
@@ -120,9 +112,17 @@ pub fn fuse_scene(
 /// World-space normals of the kept pixels of a view (row-major, as its points are):
 /// the normals of the reference depth map ([`normals_at`]), rotated by `Rᵀ`.
 pub fn kept_normals(reference: &DepthView, mask: &[u8]) -> Vec<[f32; 3]> {
-    let n = normals_at(&reference.depth, reference.width, reference.height, &reference.camera.intrinsic, mask);
+    let n = normals_at(
+        &reference.depth,
+        reference.width,
+        reference.height,
+        &reference.camera.intrinsic,
+        mask,
+    );
     let e = reference.camera.extrinsic;
-    n.iter().map(|c| [0, 1, 2].map(|j| e[0][j] * c[0] + e[1][j] * c[1] + e[2][j] * c[2])).collect()
+    n.iter()
+        .map(|c| [0, 1, 2].map(|j| e[0][j] * c[0] + e[1][j] * c[1] + e[2][j] * c[2]))
+        .collect()
 }
 
 /// A fused cloud, its per-point normals (when asked for) and the run's summary.
@@ -153,22 +153,14 @@ pub fn fuse_scene_normals(
     } else {
         ProgressBar::hidden()
     };
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} views  {msg}",
-        )
-        .unwrap(),
-    );
+    bar.set_style(ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} views  {msg}").unwrap());
     let t0 = Instant::now();
     let mut cloud = PointCloud::default();
     let mut all_normals: Option<Vec<[f32; 3]>> = normals.then(Vec::new);
     for (r, srcs) in todo {
         bar.set_message(format!("view {r}"));
         let reference = dir.reference(*r)?;
-        let sources = srcs
-            .iter()
-            .map(|s| dir.source(*s))
-            .collect::<Result<Vec<_>>>()?;
+        let sources = srcs.iter().map(|s| dir.source(*s)).collect::<Result<Vec<_>>>()?;
         let refs: Vec<&DepthView> = sources.iter().map(|v| &**v).collect();
         let mut vc = fuser.fuse_view(&reference, &refs)?;
         summary.nonfinite_values += vc.nonfinite_depth + vc.nonfinite_confidence;
@@ -177,12 +169,7 @@ pub fn fuse_scene_normals(
         }
         if let Some(m) = mask_dir {
             let name = scene.view(*r).map(|v| v.name.clone()).unwrap_or_else(|| format!("{r:08}"));
-            write_gray_png_atomic(
-                &m.join(format!("{name}_final.png")),
-                vc.width,
-                vc.height,
-                &vc.mask,
-            )?;
+            write_gray_png_atomic(&m.join(format!("{name}_final.png")), vc.width, vc.height, &vc.mask)?;
         }
         cloud.append(&mut vc);
         summary.views += 1;
@@ -194,7 +181,11 @@ pub fn fuse_scene_normals(
     if let Some(n) = &all_normals
         && n.len() != cloud.len()
     {
-        return Err(Error::Invalid(format!("fusion kept {} points but {} mask pixels", cloud.len(), n.len())));
+        return Err(Error::Invalid(format!(
+            "fusion kept {} points but {} mask pixels",
+            cloud.len(),
+            n.len()
+        )));
     }
     Ok((cloud, all_normals, summary))
 }
@@ -220,18 +211,8 @@ pub fn fuse_to_file(
     normals: bool,
 ) -> Result<FuseSummary> {
     let fuser = Fuser::new(gpu, params)?;
-    let masks = mask_dir
-        .map(Path::to_path_buf)
-        .unwrap_or_else(|| default_mask_dir(out));
-    let (cloud, point_normals, mut summary) = fuse_scene_normals(
-        &fuser,
-        scene,
-        depths,
-        Some(&masks),
-        nonfinite_as_invalid,
-        true,
-        normals,
-    )?;
+    let masks = mask_dir.map(Path::to_path_buf).unwrap_or_else(|| default_mask_dir(out));
+    let (cloud, point_normals, mut summary) = fuse_scene_normals(&fuser, scene, depths, Some(&masks), nonfinite_as_invalid, true, normals)?;
     let t = Instant::now();
     write_ply_normals(out, &cloud, point_normals.as_deref())?;
     summary.seconds += t.elapsed().as_secs_f64();

@@ -93,12 +93,17 @@ pub fn plan_views(scene: &Scene, views: Option<&str>, src_views: usize) -> Resul
     let wanted: Option<Vec<u32>> = views.map(parse_view_list).transpose()?;
     let mut plan = Vec::new();
     for (r, srcs) in &scene.pairs {
-        if let Some(w) = &wanted && !w.contains(r) {
+        if let Some(w) = &wanted
+            && !w.contains(r)
+        {
             continue;
         }
         if srcs.is_empty() {
             if wanted.is_some() {
-                return Err(Error::Invalid(format!("view {r} has no source views in {}", scene.pairs_file().display())));
+                return Err(Error::Invalid(format!(
+                    "view {r} has no source views in {}",
+                    scene.pairs_file().display()
+                )));
             }
             continue;
         }
@@ -107,7 +112,10 @@ pub fn plan_views(scene: &Scene, views: Option<&str>, src_views: usize) -> Resul
     if let Some(w) = &wanted {
         for id in w {
             if !plan.iter().any(|(r, _)| r == id) {
-                return Err(Error::Invalid(format!("view {id} is not a reference view in {}", scene.pairs_file().display())));
+                return Err(Error::Invalid(format!(
+                    "view {id} is not a reference view in {}",
+                    scene.pairs_file().display()
+                )));
             }
         }
     }
@@ -128,7 +136,10 @@ pub fn open_scene(root: &Path) -> Result<Scene> {
 
 pub fn run(a: &InferArgs) -> Result<()> {
     if !a.colmap_confidence.is_finite() {
-        return Err(Error::Invalid(format!("--colmap-confidence must be a finite number, got {}", a.colmap_confidence)));
+        return Err(Error::Invalid(format!(
+            "--colmap-confidence must be a finite number, got {}",
+            a.colmap_confidence
+        )));
     }
     let scene = open_scene(&a.scene)?;
     let plan = plan_views(&scene, a.views.as_deref(), a.src_views)?;
@@ -146,7 +157,11 @@ pub fn run(a: &InferArgs) -> Result<()> {
         engine.gpu.adapter_name,
         Weights::source_name(a.weights.as_deref()),
         engine.head().name(),
-        if engine.config.network.propagate_stage3_first { "on" } else { "off" }
+        if engine.config.network.propagate_stage3_first {
+            "on"
+        } else {
+            "off"
+        }
     );
     let summary = run_plan(&engine, &scene, &plan, a.max_dim, &a.out, a.dump)?;
     eprintln!("{summary}");
@@ -185,9 +200,20 @@ impl std::fmt::Display for RunSummary {
 }
 
 /// Runs every planned view, reusing each image's features while later views need them.
-pub fn run_plan(engine: &Engine, scene: &Scene, plan: &[(u32, Vec<u32>)], max_dim: Option<u32>, out: &Path, dump: bool) -> Result<RunSummary> {
+pub fn run_plan(
+    engine: &Engine,
+    scene: &Scene,
+    plan: &[(u32, Vec<u32>)],
+    max_dim: Option<u32>,
+    out: &Path,
+    dump: bool,
+) -> Result<RunSummary> {
     let ddl = engine.head() == HeadKind::Ddl;
-    let subs: &[&str] = if ddl { &["depth_est", "confidence", "preview", "edge", "mixture"] } else { &["depth_est", "confidence", "preview"] };
+    let subs: &[&str] = if ddl {
+        &["depth_est", "confidence", "preview", "edge", "mixture"]
+    } else {
+        &["depth_est", "confidence", "preview"]
+    };
     for sub in subs {
         std::fs::create_dir_all(out.join(sub)).map_err(|e| Error::io(out.join(sub), e))?;
     }
@@ -226,12 +252,29 @@ pub fn run_plan(engine: &Engine, scene: &Scene, plan: &[(u32, Vec<u32>)], max_di
         write_pfm(&out.join("confidence").join(format!("{name}.pfm")), w, h, &res.confidence.data)?;
         let cam = &reference.view.camera;
         let (lo, hi) = finite_range(&res.depth.data).unwrap_or((cam.depth_min, cam.depth_max));
-        write_preview_png(&out.join("preview").join(format!("{name}_depth.png")), &res.depth.data, w, h, lo, hi)?;
-        write_preview_png(&out.join("preview").join(format!("{name}_confidence.png")), &res.confidence.data, w, h, 0.0, 1.0)?;
+        write_preview_png(
+            &out.join("preview").join(format!("{name}_depth.png")),
+            &res.depth.data,
+            w,
+            h,
+            lo,
+            hi,
+        )?;
+        write_preview_png(
+            &out.join("preview").join(format!("{name}_confidence.png")),
+            &res.confidence.data,
+            w,
+            h,
+            0.0,
+            1.0,
+        )?;
         if let Some(m) = &res.mixture {
             write_pfm(&out.join("edge").join(format!("{name}.pfm")), w, h, &m.edge.data)?;
-            let channels: Vec<(&str, &[f32])> =
-                m.named().iter().map(|(k, t)| (if *k == "mode_mask" { "mode" } else { *k }, t.data.as_slice())).collect();
+            let channels: Vec<(&str, &[f32])> = m
+                .named()
+                .iter()
+                .map(|(k, t)| (if *k == "mode_mask" { "mode" } else { *k }, t.data.as_slice()))
+                .collect();
             write_exr_channels(&out.join("mixture").join(format!("{name}.exr")), w, h, &channels)?;
             write_preview_png(&out.join("preview").join(format!("{name}_edge.png")), &m.edge.data, w, h, 0.0, 1.0)?;
             write_preview_png(&out.join("preview").join(format!("{name}_pi0.png")), &m.pi0.data, w, h, 0.0, 1.0)?;
@@ -254,6 +297,11 @@ pub fn run_plan(engine: &Engine, scene: &Scene, plan: &[(u32, Vec<u32>)], max_di
         bar.inc(1);
     }
     bar.finish_and_clear();
-    Ok(RunSummary { views: plan.len(), feature_extractions: extracted, seconds: t0.elapsed().as_secs_f64(), peak_gpu_bytes: peak, out: out.to_path_buf() })
+    Ok(RunSummary {
+        views: plan.len(),
+        feature_extractions: extracted,
+        seconds: t0.elapsed().as_secs_f64(),
+        peak_gpu_bytes: peak,
+        out: out.to_path_buf(),
+    })
 }
-

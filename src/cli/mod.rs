@@ -16,7 +16,11 @@ use clap::{Parser, Subcommand};
 use crate::error::Result;
 
 #[derive(Parser, Debug)]
-#[command(name = "ddlmvs", version, about = "Learned multi-view stereo (PatchmatchNet, DDL-MVS) on any GPU through wgpu")]
+#[command(
+    name = "ddlmvs",
+    version,
+    about = "Learned multi-view stereo (PatchmatchNet, DDL-MVS) on any GPU through wgpu"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,

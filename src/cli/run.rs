@@ -31,20 +31,15 @@ pub fn run(a: &RunArgs) -> Result<()> {
     let plan = plan_views(&scene, None, 4)?;
     let weights = Weights::load_or_bundled(a.weights.as_deref())?;
     let engine = Engine::new(&weights, EngineConfig::default())?;
-    eprintln!("device: {}; weights: {}", engine.gpu.adapter_name, Weights::source_name(a.weights.as_deref()));
+    eprintln!(
+        "device: {}; weights: {}",
+        engine.gpu.adapter_name,
+        Weights::source_name(a.weights.as_deref())
+    );
     eprintln!("{}", run_plan(&engine, &scene, &plan, None, &a.out, false)?);
     let ply = a.out.join("fused.ply");
     let params: FusionParams = a.thresholds.into();
-    let s = fuse_to_file(
-        engine.gpu.clone(),
-        &scene,
-        &a.out,
-        &ply,
-        params,
-        None,
-        false,
-        false,
-    )?;
+    let s = fuse_to_file(engine.gpu.clone(), &scene, &a.out, &ply, params, None, false, false)?;
     eprintln!("{s}; wrote {}", ply.display());
     Ok(())
 }

@@ -30,10 +30,7 @@ pub struct SynthArgs {
 pub fn parse_size(s: &str) -> Result<(usize, usize)> {
     let bad = || Error::Invalid(format!("--size: `{s}` is not WIDTHxHEIGHT, e.g. 640x480"));
     let (w, h) = s.split_once(['x', 'X']).ok_or_else(bad)?;
-    let (w, h): (usize, usize) = (
-        w.trim().parse().map_err(|_| bad())?,
-        h.trim().parse().map_err(|_| bad())?,
-    );
+    let (w, h): (usize, usize) = (w.trim().parse().map_err(|_| bad())?, h.trim().parse().map_err(|_| bad())?);
     if w == 0 || h == 0 {
         return Err(bad());
     }
@@ -58,10 +55,7 @@ pub fn run(a: &SynthArgs) -> Result<()> {
         lighting_changes: a.lighting,
     };
     let bar = ProgressBar::new(2 * a.views as u64);
-    bar.set_style(
-        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} {msg}")
-            .unwrap(),
-    );
+    bar.set_style(ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} {msg}").unwrap());
     let t0 = Instant::now();
     bar.set_message("rendering");
     let scene = render_scene_with_progress(&gpu, &p, |i, _| bar.set_position(i as u64))?;
@@ -69,17 +63,11 @@ pub fn run(a: &SynthArgs) -> Result<()> {
     bar.set_message("writing");
     scene.write_mvsnet_with_progress(&a.out, |i, n| bar.set_position((n + i) as u64))?;
     bar.finish_and_clear();
-    let valid: usize = scene
-        .masks
-        .iter()
-        .map(|m| m.iter().filter(|&&v| v).count())
-        .sum();
+    let valid: usize = scene.masks.iter().map(|m| m.iter().filter(|&&v| v).count()).sum();
     let (lo, hi) = scene
         .cameras
         .iter()
-        .fold((f32::INFINITY, 0f32), |(l, h), c| {
-            (l.min(c.depth_min), h.max(c.depth_max))
-        });
+        .fold((f32::INFINITY, 0f32), |(l, h), c| (l.min(c.depth_min), h.max(c.depth_max)));
     eprintln!(
         "seed {}: {} primitives, {} views of {width}x{height} rendered in {t_render:.2} s ({:.1} ms per view), {:.2} % valid pixels, depth bounds {lo:.3}..{hi:.3}; written to {}",
         a.seed,

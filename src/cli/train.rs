@@ -6,7 +6,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::cli::synth::parse_size;
 use crate::error::Result;
-use crate::train::run::{train, Event, TrainOptions};
+use crate::train::run::{Event, TrainOptions, train};
 
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
@@ -83,7 +83,8 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     bar.set_style(ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} {msg}").unwrap());
     let mut rate = 0.0f64;
     let opts_steps = opts.steps;
-    let path = train(&opts, &mut |e| match e {
+    let path = train(&opts, &mut |e| {
+        match e {
         Event::Cache(scene, done, total, cached) => {
             bar.set_length(total as u64);
             bar.set_position(done as u64);
@@ -125,9 +126,14 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             100.0 * v.pm.ratio_above()
         )),
         Event::Checkpoint(p) => bar.set_message(format!("checkpoint {}", p.display())),
+    }
     });
     bar.finish_and_clear();
     let path = path?;
-    println!("wrote {} (backbone + trained DDL head; `ddlmvs infer --weights {}` uses it)", path.display(), path.display());
+    println!(
+        "wrote {} (backbone + trained DDL head; `ddlmvs infer --weights {}` uses it)",
+        path.display(),
+        path.display()
+    );
     Ok(())
 }

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::io::safetensors_io::{load_safetensors, load_weights, save_safetensors};
-use crate::train::step::{train_step, StepInputs};
+use crate::train::step::{StepInputs, train_step};
 
 #[derive(clap::Args, Debug)]
 pub struct TrainStepArgs {
@@ -33,7 +33,11 @@ pub fn run(a: &TrainStepArgs) -> Result<()> {
         .filter(|(k, _)| k.starts_with("upsample_net."))
         .collect();
     if head.is_empty() {
-        return Err(Error::format(&a.weights, None, "no `upsample_net.*` tensors: not a DDL head's weights"));
+        return Err(Error::format(
+            &a.weights,
+            None,
+            "no `upsample_net.*` tensors: not a DDL head's weights",
+        ));
     }
     let sd = load_safetensors(&a.inputs)?;
     let inputs = StepInputs::from_state_dict(&sd, &a.inputs)?;

@@ -89,10 +89,8 @@ impl CameraF64 {
     pub fn new(cam: &Camera, name: &str) -> Result<CameraF64> {
         let k: M3 = cam.intrinsic.map(|r| r.map(f64::from));
         let e: M4 = cam.extrinsic.map(|r| r.map(f64::from));
-        let k_inv = inverse(&k)
-            .ok_or_else(|| Error::Invalid(format!("{name}: intrinsic matrix is singular")))?;
-        let e_inv = inverse(&e)
-            .ok_or_else(|| Error::Invalid(format!("{name}: extrinsic matrix is singular")))?;
+        let k_inv = inverse(&k).ok_or_else(|| Error::Invalid(format!("{name}: intrinsic matrix is singular")))?;
+        let e_inv = inverse(&e).ok_or_else(|| Error::Invalid(format!("{name}: extrinsic matrix is singular")))?;
         Ok(CameraF64 { k, k_inv, e, e_inv })
     }
 }

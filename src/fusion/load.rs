@@ -91,26 +91,13 @@ impl<'a> DepthDir<'a> {
     }
 
     /// The camera at the depth map's size, and the `max_dim` that resizes the image to it.
-    fn camera_for(
-        &self,
-        id: u32,
-        depth_path: &Path,
-        w: usize,
-        h: usize,
-    ) -> Result<(Camera, Option<u32>)> {
-        let v = self.scene.view(id).ok_or_else(|| {
-            Error::Invalid(format!(
-                "view {id} is not part of the scene at {}",
-                self.scene.root.display()
-            ))
-        })?;
-        let (iw, ih) = ::image::image_dimensions(&v.image_path).map_err(|e| {
-            Error::format(
-                &v.image_path,
-                None,
-                format!("cannot read the image size: {e}"),
-            )
-        })?;
+    fn camera_for(&self, id: u32, depth_path: &Path, w: usize, h: usize) -> Result<(Camera, Option<u32>)> {
+        let v = self
+            .scene
+            .view(id)
+            .ok_or_else(|| Error::Invalid(format!("view {id} is not part of the scene at {}", self.scene.root.display())))?;
+        let (iw, ih) = ::image::image_dimensions(&v.image_path)
+            .map_err(|e| Error::format(&v.image_path, None, format!("cannot read the image size: {e}")))?;
         let (iw, ih) = (iw as usize, ih as usize);
         if (iw, ih) == (w, h) {
             return Ok((v.camera, None));
@@ -144,10 +131,7 @@ impl<'a> DepthDir<'a> {
             return Err(Error::format(
                 &cp,
                 None,
-                format!(
-                    "confidence map is {cw}x{ch} but the depth map {} is {w}x{h}",
-                    dp.display()
-                ),
+                format!("confidence map is {cw}x{ch} but the depth map {} is {w}x{h}", dp.display()),
             ));
         }
         let (_, max_dim) = self.camera_for(id, &dp, w, h)?;
@@ -156,10 +140,7 @@ impl<'a> DepthDir<'a> {
             return Err(Error::format(
                 &dp,
                 None,
-                format!(
-                    "depth map is {w}x{h} but the image loads as {:?}",
-                    &img.shape[1..]
-                ),
+                format!("depth map is {w}x{h} but the image loads as {:?}", &img.shape[1..]),
             ));
         }
         let n = w * h;

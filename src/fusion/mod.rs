@@ -53,9 +53,7 @@ impl Default for FusionParams {
 
 impl FusionParams {
     pub fn validate(&self) -> Result<()> {
-        let finite = [self.photo, self.geo_pixel, self.geo_depth]
-            .iter()
-            .all(|v| v.is_finite());
+        let finite = [self.photo, self.geo_pixel, self.geo_depth].iter().all(|v| v.is_finite());
         if !finite || self.geo_pixel <= 0.0 || self.geo_depth <= 0.0 {
             return Err(Error::Invalid(format!(
                 "fusion thresholds must be finite with geo_pixel > 0 and geo_depth > 0, got {self:?}"
@@ -278,12 +276,7 @@ impl Fuser {
                         .u("SW", s.width)
                         .b("FIRST", i == 0);
                     let mut list = CommandList::new();
-                    let bindings = vec![
-                        (&u).into(),
-                        (&dref.buffer).into(),
-                        (&t.buffer).into(),
-                        (&acc.buffer).into(),
-                    ];
+                    let bindings = vec![(&u).into(), (&dref.buffer).into(), (&t.buffer).into(), (&acc.buffer).into()];
                     list.push("fuse_reproject", spec, bindings, h * w, 0);
                     gpu.submit(&list)?;
                     uniforms.push(u);
@@ -291,10 +284,7 @@ impl Fuser {
                 }
                 let out = gpu.tensor(&[h * w, 4]);
                 let u = gpu.uniform(&fin);
-                let spec = KernelSpec::new("fuse_final")
-                    .u("H", h)
-                    .u("W", w)
-                    .b("HAS_ACC", !sources.is_empty());
+                let spec = KernelSpec::new("fuse_final").u("H", h).u("W", w).b("HAS_ACC", !sources.is_empty());
                 let mut list = CommandList::new();
                 let bindings = vec![
                     (&u).into(),
@@ -369,12 +359,7 @@ impl Fuser {
     /// sources alike; the caller decides what to keep in memory. References with no
     /// sources are skipped, as PatchmatchNet does. `on_view` sees each view's result
     /// (its points already moved into the cloud).
-    pub fn fuse_all<V, F, G>(
-        &self,
-        pairs: &[(u32, Vec<u32>)],
-        mut views: F,
-        mut on_view: G,
-    ) -> Result<PointCloud>
+    pub fn fuse_all<V, F, G>(&self, pairs: &[(u32, Vec<u32>)], mut views: F, mut on_view: G) -> Result<PointCloud>
     where
         V: std::ops::Deref<Target = DepthView>,
         F: FnMut(u32) -> Result<V>,
@@ -451,11 +436,7 @@ pub mod cpu {
     ) {
         let hw = w * h;
         for p in 0..hw {
-            let (mut n, mut sum) = if first {
-                (0.0, 0.0)
-            } else {
-                (acc[p], acc[hw + p])
-            };
+            let (mut n, mut sum) = if first { (0.0, 0.0) } else { (acc[p], acc[hw + p]) };
             let d = depth[p];
             if d != 0.0 && d > INVALID_BELOW {
                 let (x, y) = ((p % w) as f32, (p / w) as f32);

@@ -19,7 +19,11 @@ pub fn header(n: usize) -> String {
 
 /// The header for `n` vertices, with `nx ny nz` after `x y z` when `normals`.
 pub fn header_with(n: usize, normals: bool) -> String {
-    let nrm = if normals { "property float nx\nproperty float ny\nproperty float nz\n" } else { "" };
+    let nrm = if normals {
+        "property float nx\nproperty float ny\nproperty float nz\n"
+    } else {
+        ""
+    };
     format!(
         "ply\nformat binary_little_endian 1.0\nelement vertex {n}\n\
          property float x\nproperty float y\nproperty float z\n{nrm}\
@@ -45,7 +49,12 @@ pub fn write_ply_normals(path: &Path, cloud: &PointCloud, normals: Option<&[[f32
     if let Some(n) = normals
         && n.len() != cloud.points.len()
     {
-        return Err(Error::Invalid(format!("{}: {} points but {} normals", path.display(), cloud.points.len(), n.len())));
+        return Err(Error::Invalid(format!(
+            "{}: {} points but {} normals",
+            path.display(),
+            cloud.points.len(),
+            n.len()
+        )));
     }
     let tmp = temp_path_for(path);
     let res = (|| -> Result<()> {
@@ -63,9 +72,7 @@ pub fn write_ply_normals(path: &Path, cloud: &PointCloud, normals: Option<&[[f32
             rec.extend(c);
             w.write_all(&rec).map_err(io)?;
         }
-        let f = w
-            .into_inner()
-            .map_err(|e| Error::io(&tmp, e.into_error()))?;
+        let f = w.into_inner().map_err(|e| Error::io(&tmp, e.into_error()))?;
         f.sync_all().map_err(io)?;
         drop(f);
         std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
@@ -125,8 +132,7 @@ pub fn parse_ply_normals(bytes: &[u8], path: &Path) -> Result<(PointCloud, Optio
         .windows(11)
         .position(|w| w == b"end_header\n")
         .ok_or_else(|| bad(1, "no `end_header` line".into()))?;
-    let head =
-        std::str::from_utf8(&bytes[..end]).map_err(|_| bad(1, "header is not text".into()))?;
+    let head = std::str::from_utf8(&bytes[..end]).map_err(|_| bad(1, "header is not text".into()))?;
     let mut lines = head.lines().enumerate();
     if lines.next().map(|(_, l)| l.trim()) != Some("ply") {
         return Err(bad(1, "not a PLY file (first line is not `ply`)".into()));
@@ -138,16 +144,11 @@ pub fn parse_ply_normals(bytes: &[u8], path: &Path) -> Result<(PointCloud, Optio
         match t.as_slice() {
             ["format", f, _] => {
                 if *f != "binary_little_endian" {
-                    return Err(bad(
-                        i + 1,
-                        format!("format `{f}` is not supported (binary_little_endian only)"),
-                    ));
+                    return Err(bad(i + 1, format!("format `{f}` is not supported (binary_little_endian only)")));
                 }
             }
             ["element", name, n] => {
-                let n = n
-                    .parse()
-                    .map_err(|_| bad(i + 1, format!("bad element count `{n}`")))?;
+                let n = n.parse().map_err(|_| bad(i + 1, format!("bad element count `{n}`")))?;
                 elements.push((name.to_string(), n, Vec::new()));
             }
             ["property", "list", ..] => {
@@ -169,18 +170,13 @@ pub fn parse_ply_normals(bytes: &[u8], path: &Path) -> Result<(PointCloud, Optio
     let mut pos = end + 11;
     for (name, n, props) in &elements {
         let stride: usize = props.iter().map(|(t, _)| scalar_size(t).unwrap()).sum();
-        let size = n
-            .checked_mul(stride)
-            .filter(|&s| s <= bytes.len() - pos)
-            .ok_or_else(|| {
-                Error::format(
-                    path,
-                    None,
-                    format!(
-                        "element `{name}`: {n} records of {stride} bytes do not fit in the file"
-                    ),
-                )
-            })?;
+        let size = n.checked_mul(stride).filter(|&s| s <= bytes.len() - pos).ok_or_else(|| {
+            Error::format(
+                path,
+                None,
+                format!("element `{name}`: {n} records of {stride} bytes do not fit in the file"),
+            )
+        })?;
         if name != "vertex" {
             pos += size;
             continue;
@@ -209,9 +205,7 @@ pub fn parse_ply_normals(bytes: &[u8], path: &Path) -> Result<(PointCloud, Optio
             let rec = &bytes[pos + r * stride..pos + (r + 1) * stride];
             let f = |(t, o): (&str, usize)| read_scalar(t, &rec[o..]);
             cloud.points.push([f(x) as f32, f(y) as f32, f(z) as f32]);
-            cloud
-                .colors
-                .push(cols.map(|c| c.map(|c| f(c) as u8).unwrap_or(0)));
+            cloud.colors.push(cols.map(|c| c.map(|c| f(c) as u8).unwrap_or(0)));
             if let (Some(v), Some(props)) = (normals.as_mut(), nrm) {
                 v.push(props.map(|p| f(p) as f32));
             }

@@ -73,19 +73,28 @@ pub(crate) fn take_or_create(device: &wgpu::Device, pool: &Pool, kind: BufferKin
         Some(x) => x,
         None => {
             let usage = match kind {
-                BufferKind::Storage => {
-                    wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST
-                }
+                BufferKind::Storage => wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
                 BufferKind::Uniform => wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
             };
-            let raw = device.create_buffer(&wgpu::BufferDescriptor { label: None, size, usage, mapped_at_creation: false });
+            let raw = device.create_buffer(&wgpu::BufferDescriptor {
+                label: None,
+                size,
+                usage,
+                mapped_at_creation: false,
+            });
             p.created_bytes += size;
             (NEXT_ID.fetch_add(1, Ordering::Relaxed), raw)
         }
     };
     p.live_bytes += size;
     p.peak_bytes = p.peak_bytes.max(p.live_bytes);
-    GpuBuffer { raw: Some(raw), id, size, kind, pool: Arc::downgrade(pool) }
+    GpuBuffer {
+        raw: Some(raw),
+        id,
+        size,
+        kind,
+        pool: Arc::downgrade(pool),
+    }
 }
 
 /// A dense f32 tensor on the device. `offset` (in elements) lets several

@@ -21,7 +21,11 @@ pub struct Binding {
 
 impl From<&Arc<GpuBuffer>> for Binding {
     fn from(b: &Arc<GpuBuffer>) -> Self {
-        Binding { buffer: b.clone(), offset: 0, size: None }
+        Binding {
+            buffer: b.clone(),
+            offset: 0,
+            size: None,
+        }
     }
 }
 
@@ -59,7 +63,13 @@ impl CommandList {
     }
     /// Records a kernel over `invocations` threads.
     pub fn push(&mut self, label: &'static str, kernel: KernelSpec, bindings: Vec<Binding>, invocations: usize, macs: u64) {
-        self.dispatches.push(Dispatch { kernel, bindings, groups: groups_for(invocations), label, macs });
+        self.dispatches.push(Dispatch {
+            kernel,
+            bindings,
+            groups: groups_for(invocations),
+            label,
+            macs,
+        });
     }
     pub fn append(&mut self, other: CommandList) {
         self.dispatches.extend(other.dispatches);
@@ -69,7 +79,12 @@ impl CommandList {
     }
     /// Largest single buffer bound by any dispatch, in bytes.
     pub fn max_binding_bytes(&self) -> u64 {
-        self.dispatches.iter().flat_map(|d| d.bindings.iter()).map(|b| b.size.unwrap_or(b.buffer.size - b.offset)).max().unwrap_or(0)
+        self.dispatches
+            .iter()
+            .flat_map(|d| d.bindings.iter())
+            .map(|b| b.size.unwrap_or(b.buffer.size - b.offset))
+            .max()
+            .unwrap_or(0)
     }
     /// Bytes of the distinct buffers the list touches.
     pub fn distinct_bytes(&self) -> u64 {

@@ -4,7 +4,7 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
-use super::buffer::{take_or_create, BufferKind, GpuBuffer, GpuTensor, Pool, PoolState};
+use super::buffer::{BufferKind, GpuBuffer, GpuTensor, Pool, PoolState, take_or_create};
 use super::command::{CommandList, Dispatch};
 use super::registry::KernelSpec;
 use crate::error::{Error, Result};
@@ -109,7 +109,10 @@ impl Gpu {
     /// A tensor with unspecified contents.
     pub fn tensor(&self, shape: &[usize]) -> GpuTensor {
         let n: usize = shape.iter().product();
-        GpuTensor { buffer: self.buffer(n as u64 * 4), shape: shape.to_vec() }
+        GpuTensor {
+            buffer: self.buffer(n as u64 * 4),
+            shape: shape.to_vec(),
+        }
     }
 
     pub fn upload(&self, shape: &[usize], data: &[f32]) -> GpuTensor {
@@ -153,7 +156,9 @@ impl Gpu {
         staging.slice(..).map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
-        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| Error::Gpu(format!("poll: {e}")))?;
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::Gpu(format!("poll: {e}")))?;
         rx.recv()
             .map_err(|_| Error::Gpu("readback callback never ran".into()))?
             .map_err(|e| Error::Gpu(format!("readback: {e}")))?;
@@ -192,7 +197,10 @@ impl Gpu {
         let source = spec.source();
         let module = super::registry::parse_and_validate(&source).map_err(|e| Error::Gpu(format!("kernel {key}: {e}")))?;
         let entries = super::registry::binding_layout(&module);
-        let layout = self.device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(spec.name), entries: &entries });
+        let layout = self.device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some(spec.name),
+            entries: &entries,
+        });
         let pl = self.device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
             label: Some(spec.name),
             bind_group_layouts: &[Some(&layout)],
@@ -202,11 +210,18 @@ impl Gpu {
         // and strength-reducing our fixed-trip loops; every kernel's loops have
         // constant bounds and divide by non-zero constants, so both are off.
         // Buffer bounds checks stay on.
-        let checks = wgpu::ShaderRuntimeChecks { force_loop_bounding: false, int_div_checks: false, ..wgpu::ShaderRuntimeChecks::checked() };
+        let checks = wgpu::ShaderRuntimeChecks {
+            force_loop_bounding: false,
+            int_div_checks: false,
+            ..wgpu::ShaderRuntimeChecks::checked()
+        };
         // SAFETY: see above; the kernels are validated by naga first.
         let shader = unsafe {
             self.device.create_shader_module_trusted(
-                wgpu::ShaderModuleDescriptor { label: Some(spec.name), source: wgpu::ShaderSource::Wgsl(source.into()) },
+                wgpu::ShaderModuleDescriptor {
+                    label: Some(spec.name),
+                    source: wgpu::ShaderSource::Wgsl(source.into()),
+                },
                 checks,
             )
         };
@@ -219,7 +234,11 @@ impl Gpu {
             cache: None,
         });
         self.check_errors().map_err(|e| Error::Gpu(format!("kernel {key}: {e}")))?;
-        let k = Arc::new(Kernel { pipeline, layout, bindings: entries.len() });
+        let k = Arc::new(Kernel {
+            pipeline,
+            layout,
+            bindings: entries.len(),
+        });
         self.pipelines.lock().unwrap().insert(key, k.clone());
         Ok(k)
     }
@@ -236,7 +255,10 @@ impl Gpu {
         }
         let key: BindKey = (
             d.kernel.key(),
-            d.bindings.iter().map(|b| (b.buffer.id, b.offset, b.size.unwrap_or(u64::MAX))).collect(),
+            d.bindings
+                .iter()
+                .map(|b| (b.buffer.id, b.offset, b.size.unwrap_or(u64::MAX)))
+                .collect(),
         );
         let mut cache = self.bind_groups.lock().unwrap();
         if let Some(bg) = cache.get(&key) {
@@ -285,7 +307,10 @@ impl Gpu {
         }
         let mut enc = self.device.create_command_encoder(&Default::default());
         {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor { label: None, timestamp_writes: None });
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: None,
+                timestamp_writes: None,
+            });
             for (k, bg, g) in &resolved {
                 pass.set_pipeline(&k.pipeline);
                 pass.set_bind_group(0, bg, &[]);
@@ -298,7 +323,9 @@ impl Gpu {
 
     /// Blocks until all submitted work is done.
     pub fn wait(&self) -> Result<()> {
-        self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| Error::Gpu(format!("poll: {e}")))?;
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::Gpu(format!("poll: {e}")))?;
         self.check_errors()
     }
 
@@ -315,7 +342,9 @@ impl Gpu {
             while j < list.dispatches.len() && list.dispatches[j].label == label {
                 j += 1;
             }
-            let part = CommandList { dispatches: list.dispatches[i..j].to_vec() };
+            let part = CommandList {
+                dispatches: list.dispatches[i..j].to_vec(),
+            };
             let t = std::time::Instant::now();
             self.run(&part)?;
             let dt = t.elapsed().as_secs_f64();

@@ -29,6 +29,8 @@ pub fn fma_rounding(gpu: &Gpu) -> Result<FmaRounding> {
     } else if r == a * a + c {
         Ok(FmaRounding::Unfused)
     } else {
-        Err(Error::Gpu(format!("fma probe returned {r:e}, neither the fused (2^-24) nor the unfused (0) result")))
+        Err(Error::Gpu(format!(
+            "fma probe returned {r:e}, neither the fused (2^-24) nor the unfused (0) result"
+        )))
     }
 }

@@ -42,27 +42,109 @@ use ConstValue::{Bool as B, F32 as F, U32 as U};
 
 /// Every shader of the engine, with an example instantiation.
 pub static TEMPLATES: &[ShaderTemplate] = &[
-    template!("conv2d", ["CIN" = U(16), "COUT" = U(32), "H" = U(20), "W" = U(24), "OH" = U(10), "OW" = U(12),
-        "K" = U(5), "S" = U(2), "P" = U(2), "D" = U(1), "COB" = U(16), "PX" = U(4), "RELU" = B(true),
-        "IN_HWC" = B(false), "OUT_HWC" = B(false), "IN_OFF" = U(0), "OUT_OFF" = U(0), "CIN_A" = U(8)]),
-    template!("deconv2d", ["CIN" = U(8), "COUT" = U(8), "H" = U(10), "W" = U(12), "COB" = U(8),
-        "RELU" = B(true), "IN_OFF" = U(0), "OUT_OFF" = U(0)]),
-    template!("resize", ["C" = U(3), "IH" = U(7), "IW" = U(9), "OH" = U(8), "OW" = U(16),
-        "BILINEAR" = B(true), "ACCUMULATE" = B(false), "IN_OFF" = U(0)]),
+    template!(
+        "conv2d",
+        [
+            "CIN" = U(16),
+            "COUT" = U(32),
+            "H" = U(20),
+            "W" = U(24),
+            "OH" = U(10),
+            "OW" = U(12),
+            "K" = U(5),
+            "S" = U(2),
+            "P" = U(2),
+            "D" = U(1),
+            "COB" = U(16),
+            "PX" = U(4),
+            "RELU" = B(true),
+            "IN_HWC" = B(false),
+            "OUT_HWC" = B(false),
+            "IN_OFF" = U(0),
+            "OUT_OFF" = U(0),
+            "CIN_A" = U(8)
+        ]
+    ),
+    template!(
+        "deconv2d",
+        [
+            "CIN" = U(8),
+            "COUT" = U(8),
+            "H" = U(10),
+            "W" = U(12),
+            "COB" = U(8),
+            "RELU" = B(true),
+            "IN_OFF" = U(0),
+            "OUT_OFF" = U(0)
+        ]
+    ),
+    template!(
+        "resize",
+        [
+            "C" = U(3),
+            "IH" = U(7),
+            "IW" = U(9),
+            "OH" = U(8),
+            "OW" = U(16),
+            "BILINEAR" = B(true),
+            "ACCUMULATE" = B(false),
+            "IN_OFF" = U(0)
+        ]
+    ),
     template!("affine", ["N" = U(100)]),
     template!("refine_output", ["H" = U(8), "W" = U(8)]),
     template!("fma_probe", []),
-    template!("pm_hypotheses", ["H" = U(6), "W" = U(8), "NS" = U(16), "INIT" = B(false), "P" = U(16), "PD" = U(2),
-        "NH" = U(32)]),
-    template!("pm_feature_weights", ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "ED" = U(1)], includes = &["mlp", "eval_taps"]),
-    template!("pm_view_weight", ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)], includes = &["mlp", "warp_source"]),
+    template!(
+        "pm_hypotheses",
+        [
+            "H" = U(6),
+            "W" = U(8),
+            "NS" = U(16),
+            "INIT" = B(false),
+            "P" = U(16),
+            "PD" = U(2),
+            "NH" = U(32)
+        ]
+    ),
+    template!(
+        "pm_feature_weights",
+        ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "ED" = U(1)],
+        includes = &["mlp", "eval_taps"]
+    ),
+    template!(
+        "pm_view_weight",
+        ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)],
+        includes = &["mlp", "warp_source"]
+    ),
     template!("pm_view_weight_max", ["H" = U(6), "W" = U(8), "NDG" = U(4)]),
-    template!("pm_warp_accumulate", ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)], includes = &["warp_source"]),
+    template!(
+        "pm_warp_accumulate",
+        ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)],
+        includes = &["warp_source"]
+    ),
     template!("pm_accumulate", ["H" = U(6), "W" = U(8), "G" = U(8), "NH" = U(32)]),
-    template!("pm_similarity", ["H" = U(6), "W" = U(8), "G" = U(8), "NH" = U(32), "V" = U(4)], includes = &["mlp"]),
-    template!("pm_score", ["H" = U(6), "W" = U(8), "NH" = U(32), "ED" = U(1), "SIGMA" = F(0.025), "INVERSE" = B(false)], includes = &["eval_taps"]),
+    template!(
+        "pm_similarity",
+        ["H" = U(6), "W" = U(8), "G" = U(8), "NH" = U(32), "V" = U(4)],
+        includes = &["mlp"]
+    ),
+    template!(
+        "pm_score",
+        [
+            "H" = U(6),
+            "W" = U(8),
+            "NH" = U(32),
+            "ED" = U(1),
+            "SIGMA" = F(0.025),
+            "INVERSE" = B(false)
+        ],
+        includes = &["eval_taps"]
+    ),
     template!("pm_confidence", ["H" = U(6), "W" = U(8), "NH" = U(8)]),
-    template!("fuse_reproject", ["H" = U(6), "W" = U(8), "SH" = U(5), "SW" = U(7), "FIRST" = B(true)]),
+    template!(
+        "fuse_reproject",
+        ["H" = U(6), "W" = U(8), "SH" = U(5), "SW" = U(7), "FIRST" = B(true)]
+    ),
     template!("fuse_final", ["H" = U(6), "W" = U(8), "HAS_ACC" = B(true)]),
     template!("synth_render", ["W" = U(32), "H" = U(24), "NPRIM" = U(20)]),
     template!("ddl_output", ["H" = U(8), "W" = U(8)]),
@@ -72,10 +154,34 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
     template!("depth_normalise", []),
     // -- convolution training kernels (src/nn/conv_train.rs) --
     template!("conv2d_pack", []),
-    template!("conv2d_train", ["K" = U(3), "S" = U(1), "PAD" = U(1), "WIN" = U(10), "OFF" = U(3), "NV" = U(4), "NR" = U(6),
-        "V4" = B(true), "TRANSPOSED" = B(false)]),
-    template!("conv2d_bwd_weight", ["K" = U(5), "S" = U(2), "PAD" = U(2), "WIN" = U(19), "OFF" = U(2), "NV" = U(6), "R" = U(4),
-        "GB" = U(16), "V4" = B(true)]),
+    template!(
+        "conv2d_train",
+        [
+            "K" = U(3),
+            "S" = U(1),
+            "PAD" = U(1),
+            "WIN" = U(10),
+            "OFF" = U(3),
+            "NV" = U(4),
+            "NR" = U(6),
+            "V4" = B(true),
+            "TRANSPOSED" = B(false)
+        ]
+    ),
+    template!(
+        "conv2d_bwd_weight",
+        [
+            "K" = U(5),
+            "S" = U(2),
+            "PAD" = U(2),
+            "WIN" = U(19),
+            "OFF" = U(2),
+            "NV" = U(6),
+            "R" = U(4),
+            "GB" = U(16),
+            "V4" = B(true)
+        ]
+    ),
     template!("conv2d_bwd_bias", []),
     // -- BatchNorm, activations, optimizer (src/nn/batchnorm.rs, src/train/adam.rs) --
     template!("batchnorm_stats", []),
@@ -112,7 +218,8 @@ impl KernelSpec {
         KernelSpec { name, consts: Vec::new() }
     }
     pub fn u(mut self, k: &'static str, v: usize) -> Self {
-        self.consts.push((k, ConstValue::U32(u32::try_from(v).expect("shape constant exceeds u32"))));
+        self.consts
+            .push((k, ConstValue::U32(u32::try_from(v).expect("shape constant exceeds u32"))));
         self
     }
     pub fn f(mut self, k: &'static str, v: f32) -> Self {
@@ -176,7 +283,10 @@ impl KernelSpec {
 }
 
 pub fn template(name: &str) -> &'static ShaderTemplate {
-    TEMPLATES.iter().find(|t| t.name == name).unwrap_or_else(|| panic!("no shader template named {name}"))
+    TEMPLATES
+        .iter()
+        .find(|t| t.name == name)
+        .unwrap_or_else(|| panic!("no shader template named {name}"))
 }
 
 /// Parses and validates WGSL with naga, as wgpu would before compiling it.
@@ -206,7 +316,11 @@ pub fn binding_layout(module: &naga::Module) -> Vec<wgpu::BindGroupLayoutEntry> 
             Some(wgpu::BindGroupLayoutEntry {
                 binding: rb.binding,
                 visibility: wgpu::ShaderStages::COMPUTE,
-                ty: wgpu::BindingType::Buffer { ty, has_dynamic_offset: false, min_binding_size: None },
+                ty: wgpu::BindingType::Buffer {
+                    ty,
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
                 count: None,
             })
         })
@@ -217,5 +331,11 @@ pub fn binding_layout(module: &naga::Module) -> Vec<wgpu::BindGroupLayoutEntry> 
 
 /// The example instance of every template.
 pub fn example_specs() -> Vec<KernelSpec> {
-    TEMPLATES.iter().map(|t| KernelSpec { name: t.name, consts: t.example.to_vec() }).collect()
+    TEMPLATES
+        .iter()
+        .map(|t| KernelSpec {
+            name: t.name,
+            consts: t.example.to_vec(),
+        })
+        .collect()
 }

@@ -32,7 +32,13 @@ pub fn conv2d_body(get: Shape) -> String {
         for kx in 0..k {
             for p in 0..px {
                 for g in 0..cb4 {
-                    writeln!(b, "                a{p}_{g} = fma(r{}, wts[wb + {}u], a{p}_{g});", p * s + kx * d, kx * cb4 + g).unwrap();
+                    writeln!(
+                        b,
+                        "                a{p}_{g} = fma(r{}, wts[wb + {}u], a{p}_{g});",
+                        p * s + kx * d,
+                        kx * cb4 + g
+                    )
+                    .unwrap();
                 }
             }
         }
@@ -114,7 +120,14 @@ pub fn deconv2d_body(get: Shape) -> String {
         writeln!(b, "    if (live && x0 + {p}u < W) {{").unwrap();
         for q in 0..4 {
             for g in 0..cb4 {
-                writeln!(b, "        store_out(2u * y + {}u, 2u * (x0 + {p}u) + {}u, {}u, a{p}_{q}_{g});", q / 2, q % 2, g * 4).unwrap();
+                writeln!(
+                    b,
+                    "        store_out(2u * y + {}u, 2u * (x0 + {p}u) + {}u, {}u, a{p}_{q}_{g});",
+                    q / 2,
+                    q % 2,
+                    g * 4
+                )
+                .unwrap();
             }
         }
         writeln!(b, "    }}").unwrap();

@@ -51,8 +51,7 @@ impl Camera {
 /// Read and validate a `cam.txt` file.
 pub fn read_cam_file(path: &Path) -> Result<Camera> {
     let text = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let text = String::from_utf8(text)
-        .map_err(|e| Error::format(path, None, format!("not UTF-8 text: {e}")))?;
+    let text = String::from_utf8(text).map_err(|e| Error::format(path, None, format!("not UTF-8 text: {e}")))?;
     parse_cam_str(&text, path)
 }
 
@@ -93,11 +92,7 @@ fn parse_number(path: &Path, line: usize, tok: &str, what: &str) -> Result<f32> 
         .map_err(|_| Error::format(path, Some(line), format!("{what}: `{tok}` is not a number")))?;
     let v32 = v as f32;
     if !v.is_finite() || !v32.is_finite() {
-        return Err(Error::format(
-            path,
-            Some(line),
-            format!("{what}: `{tok}` is not a finite number"),
-        ));
+        return Err(Error::format(path, Some(line), format!("{what}: `{tok}` is not a finite number")));
     }
     Ok(v32)
 }
@@ -180,13 +175,9 @@ pub fn parse_cam_str(text: &str, path: &Path) -> Result<Camera> {
         ));
     }
     let kd = |r: usize, c: usize| k[r][c] as f64;
-    let det = kd(0, 0) * (kd(1, 1) * kd(2, 2) - kd(1, 2) * kd(2, 1))
-        - kd(0, 1) * (kd(1, 0) * kd(2, 2) - kd(1, 2) * kd(2, 0))
+    let det = kd(0, 0) * (kd(1, 1) * kd(2, 2) - kd(1, 2) * kd(2, 1)) - kd(0, 1) * (kd(1, 0) * kd(2, 2) - kd(1, 2) * kd(2, 0))
         + kd(0, 2) * (kd(1, 0) * kd(2, 1) - kd(1, 1) * kd(2, 0));
-    let scale = k
-        .iter()
-        .flatten()
-        .fold(0f64, |m, &v| m.max((v as f64).abs()));
+    let scale = k.iter().flatten().fold(0f64, |m, &v| m.max((v as f64).abs()));
     if det.is_nan() || det.abs() <= 1e-10 * scale * scale * scale {
         return Err(Error::format(
             path,
@@ -201,20 +192,13 @@ pub fn parse_cam_str(text: &str, path: &Path) -> Result<Camera> {
         return Err(Error::format(
             path,
             Some(ln),
-            format!(
-                "depth range: expected `DEPTH_MIN DEPTH_MAX`, found {} token(s)",
-                toks.len()
-            ),
+            format!("depth range: expected `DEPTH_MIN DEPTH_MAX`, found {} token(s)", toks.len()),
         ));
     }
     let depth_min = parse_number(path, ln, toks[0], "DEPTH_MIN")?;
     let depth_max = parse_number(path, ln, toks[1], "DEPTH_MAX")?;
     if depth_min <= 0.0 {
-        return Err(Error::format(
-            path,
-            Some(ln),
-            format!("DEPTH_MIN = {depth_min} must be > 0"),
-        ));
+        return Err(Error::format(path, Some(ln), format!("DEPTH_MIN = {depth_min} must be > 0")));
     }
     if depth_min >= depth_max {
         return Err(Error::format(
@@ -313,10 +297,7 @@ intrinsic
         assert!(s.contains(":12:"), "{s}");
         let s = err_of(GOOD.split("0.490550").next().unwrap());
         assert!(s.contains(":12:") && s.contains("end of file"), "{s}");
-        let s = err_of(&GOOD.replace(
-            "0.0000000000 0.0000000000 0.0000000000 1.0000000000",
-            "0 0 0 2",
-        ));
+        let s = err_of(&GOOD.replace("0.0000000000 0.0000000000 0.0000000000 1.0000000000", "0 0 0 2"));
         assert!(s.contains(":5:") && s.contains("bottom row"), "{s}");
         let s = err_of(&GOOD.replace("intrinsic", "K"));
         assert!(s.contains(":7:"), "{s}");

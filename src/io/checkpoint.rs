@@ -91,15 +91,9 @@ impl FromIterator<(String, HostTensor)> for StateDict {
 pub fn normalise_state_dict(sd: StateDict) -> Result<StateDict> {
     let mut out = StateDict::new();
     for (name, t) in sd.into_vec() {
-        let stripped = name
-            .strip_prefix("module.")
-            .map(str::to_owned)
-            .unwrap_or(name);
+        let stripped = name.strip_prefix("module.").map(str::to_owned).unwrap_or(name);
         if out.contains(&stripped) {
-            return Err(Error::tensor(
-                stripped,
-                "appears both with and without the `module.` prefix",
-            ));
+            return Err(Error::tensor(stripped, "appears both with and without the `module.` prefix"));
         }
         out.insert(stripped, t);
     }
@@ -267,12 +261,7 @@ impl<'a> Machine<'a> {
             .pos
             .checked_add(n)
             .filter(|&e| e <= self.code.len())
-            .ok_or_else(|| {
-                format!(
-                    "pickle truncated: opcode needs {n} more bytes, {} left",
-                    self.code.len() - self.pos
-                )
-            })?;
+            .ok_or_else(|| format!("pickle truncated: opcode needs {n} more bytes, {} left", self.code.len() - self.pos))?;
         let s = &self.code[self.pos..end];
         self.pos = end;
         Ok(s)
@@ -324,15 +313,10 @@ impl<'a> Machine<'a> {
         if self.stack.len() <= floor {
             return Err("pickle stack underflow".into());
         }
-        self.stack
-            .pop()
-            .ok_or_else(|| "pickle stack underflow".into())
+        self.stack.pop().ok_or_else(|| "pickle stack underflow".into())
     }
     fn pop_mark(&mut self) -> PResult<Vec<Value>> {
-        let m = self
-            .marks
-            .pop()
-            .ok_or("opcode needs a MARK but none is set")?;
+        let m = self.marks.pop().ok_or("opcode needs a MARK but none is set")?;
         if m > self.stack.len() {
             return Err("corrupt MARK".into());
         }
@@ -353,11 +337,7 @@ impl<'a> Machine<'a> {
         Ok(())
     }
     fn memo_put(&mut self, idx: u32) -> PResult<()> {
-        let v = self
-            .stack
-            .last()
-            .cloned()
-            .ok_or("memo store on an empty stack")?;
+        let v = self.stack.last().cloned().ok_or("memo store on an empty stack")?;
         if self.memo.len() >= MAX_MEMO && !self.memo.contains_key(&idx) {
             return Err("pickle memo too large".into());
         }
@@ -403,15 +383,9 @@ impl<'a> Machine<'a> {
         match v {
             Value::Obj(i) => match self.arena.get(*i) {
                 Some(Obj::Tuple(t)) | Some(Obj::List(t)) => Ok(t),
-                _ => Err(format!(
-                    "{what}: expected a tuple, found a {}",
-                    self.kind(v)
-                )),
+                _ => Err(format!("{what}: expected a tuple, found a {}", self.kind(v))),
             },
-            _ => Err(format!(
-                "{what}: expected a tuple, found a {}",
-                self.kind(v)
-            )),
+            _ => Err(format!("{what}: expected a tuple, found a {}", self.kind(v))),
         }
     }
 
@@ -464,9 +438,7 @@ impl<'a> Machine<'a> {
 
     fn as_index(&self, v: &Value, what: &str) -> PResult<usize> {
         match v {
-            Value::Int(n) if *n >= 0 => {
-                usize::try_from(*n).map_err(|_| format!("{what} {n} too large"))
-            }
+            Value::Int(n) if *n >= 0 => usize::try_from(*n).map_err(|_| format!("{what} {n} too large")),
             Value::Int(n) => Err(format!("{what} is negative ({n})")),
             _ => Err(format!("{what}: expected an int, found a {}", self.kind(v))),
         }
@@ -512,20 +484,14 @@ impl<'a> Machine<'a> {
     fn int_tuple(&self, v: &Value, what: &str) -> PResult<Vec<usize>> {
         let items = self.tuple_items(v, what)?;
         if items.len() > MAX_NDIM {
-            return Err(format!(
-                "{what} has {} dimensions (at most {MAX_NDIM} supported)",
-                items.len()
-            ));
+            return Err(format!("{what} has {} dimensions (at most {MAX_NDIM} supported)", items.len()));
         }
         items.iter().map(|x| self.as_index(x, what)).collect()
     }
 
     fn call(&mut self, f: Value, args: Value) -> PResult<Value> {
         let Value::Global(g) = f else {
-            return Err(format!(
-                "REDUCE on a {}, which is not callable",
-                self.kind(&f)
-            ));
+            return Err(format!("REDUCE on a {}, which is not callable", self.kind(&f)));
         };
         let all = self.tuple_items(&args, "call arguments")?;
         let n_args = all.len();
@@ -540,9 +506,7 @@ impl<'a> Machine<'a> {
             }
             Global::RebuildTensorV2 => {
                 if n_args < 4 {
-                    return Err(format!(
-                        "_rebuild_tensor_v2 needs at least 4 arguments, got {n_args}"
-                    ));
+                    return Err(format!("_rebuild_tensor_v2 needs at least 4 arguments, got {n_args}"));
                 }
                 let storage = match &args[0] {
                     Value::Obj(i) => match self.arena.get(*i) {
@@ -565,11 +529,7 @@ impl<'a> Machine<'a> {
                 let size = self.int_tuple(&args[2], "tensor size")?;
                 let stride = self.int_tuple(&args[3], "tensor stride")?;
                 if size.len() != stride.len() {
-                    return Err(format!(
-                        "tensor size has {} dimensions but stride has {}",
-                        size.len(),
-                        stride.len()
-                    ));
+                    return Err(format!("tensor size has {} dimensions but stride has {}", size.len(), stride.len()));
                 }
                 self.alloc(Obj::Tensor(TensorRef {
                     storage,
@@ -579,24 +539,17 @@ impl<'a> Machine<'a> {
                 }))
             }
             Global::RebuildParameter => match args.first() {
-                Some(v @ Value::Obj(i)) if matches!(self.arena.get(*i), Some(Obj::Tensor(_))) => {
-                    Ok(v.clone())
-                }
+                Some(v @ Value::Obj(i)) if matches!(self.arena.get(*i), Some(Obj::Tensor(_))) => Ok(v.clone()),
                 _ => Err("_rebuild_parameter: first argument is not a tensor".into()),
             },
-            Global::Storage(d) => Err(format!(
-                "calling the storage class for {} is not supported",
-                d.name()
-            )),
+            Global::Storage(d) => Err(format!("calling the storage class for {} is not supported", d.name())),
         }
     }
 
     fn run(&mut self) -> PResult<Value> {
         loop {
             self.op_pos = self.pos;
-            let op = self
-                .u8()
-                .map_err(|_| "pickle ends without STOP".to_string())?;
+            let op = self.u8().map_err(|_| "pickle ends without STOP".to_string())?;
             match op {
                 0x80 => {
                     // PROTO
@@ -667,8 +620,7 @@ impl<'a> Machine<'a> {
                 }
                 0x94 => {
                     // MEMOIZE
-                    let i =
-                        u32::try_from(self.memo.len()).map_err(|_| "memo too large".to_string())?;
+                    let i = u32::try_from(self.memo.len()).map_err(|_| "memo too large".to_string())?;
                     self.memo_put(i)?;
                 }
                 b'h' => {
@@ -750,11 +702,7 @@ impl<'a> Machine<'a> {
                 }
                 b'u' => {
                     let kvs = self.pop_mark()?;
-                    let d = self
-                        .stack
-                        .last()
-                        .cloned()
-                        .ok_or("SETITEMS without a dict")?;
+                    let d = self.stack.last().cloned().ok_or("SETITEMS without a dict")?;
                     self.set_items(&d, kvs)?;
                 }
                 b'a' => {
@@ -780,8 +728,7 @@ impl<'a> Machine<'a> {
                 b'c' => {
                     let module = self.line()?;
                     let name = self.line()?;
-                    let g =
-                        resolve_global(module, name).ok_or_else(|| refused_global(module, name))?;
+                    let g = resolve_global(module, name).ok_or_else(|| refused_global(module, name))?;
                     self.push(Value::Global(g))?;
                 }
                 0x93 => {
@@ -812,10 +759,7 @@ impl<'a> Machine<'a> {
                     self.push(v)?;
                 }
                 other => {
-                    return Err(format!(
-                        "unsupported pickle opcode 0x{other:02x} ({:?})",
-                        other as char
-                    ));
+                    return Err(format!("unsupported pickle opcode 0x{other:02x} ({:?})", other as char));
                 }
             }
         }
@@ -838,13 +782,7 @@ fn refused_global(module: &str, name: &str) -> String {
 /// Reads the archive entry `name`, refusing more than `limit` bytes. Entries are stored
 /// (not compressed), so none can hold more than the archive's `archive_len` bytes: the
 /// buffer reserved up front is bounded by that, whatever size the entry's header claims.
-fn read_entry(
-    archive: &mut zip::ZipArchive<File>,
-    name: &str,
-    limit: u64,
-    archive_len: u64,
-    path: &Path,
-) -> Result<Vec<u8>> {
+fn read_entry(archive: &mut zip::ZipArchive<File>, name: &str, limit: u64, archive_len: u64, path: &Path) -> Result<Vec<u8>> {
     let mut f = archive
         .by_name(name)
         .map_err(|e| Error::format(path, None, format!("checkpoint entry `{name}`: {e}")))?;
@@ -853,22 +791,17 @@ fn read_entry(
         return Err(Error::format(
             path,
             None,
-            format!(
-                "checkpoint entry `{name}` is {declared} bytes, more than the {limit} expected"
-            ),
+            format!("checkpoint entry `{name}` is {declared} bytes, more than the {limit} expected"),
         ));
     }
     let mut buf = Vec::with_capacity(declared.min(archive_len).min(64 << 20) as usize);
-    f.by_ref()
-        .take(limit + 1)
-        .read_to_end(&mut buf)
-        .map_err(|e| {
-            Error::format(
-                path,
-                None,
-                format!("checkpoint entry `{name}` cannot be read (truncated or compressed?): {e}"),
-            )
-        })?;
+    f.by_ref().take(limit + 1).read_to_end(&mut buf).map_err(|e| {
+        Error::format(
+            path,
+            None,
+            format!("checkpoint entry `{name}` cannot be read (truncated or compressed?): {e}"),
+        )
+    })?;
     if buf.len() as u64 > limit {
         return Err(Error::format(
             path,
@@ -915,7 +848,10 @@ pub(crate) enum FloatFormat {
 /// element is ignored; callers check sizes).
 pub(crate) fn decode_le_floats(bytes: &[u8], format: FloatFormat) -> Vec<f32> {
     match format {
-        FloatFormat::F32 => bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
+        FloatFormat::F32 => bytes
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect(),
         FloatFormat::F64 => bytes
             .chunks_exact(8)
             .map(|b| {
@@ -924,8 +860,14 @@ pub(crate) fn decode_le_floats(bytes: &[u8], format: FloatFormat) -> Vec<f32> {
                 f64::from_le_bytes(a) as f32
             })
             .collect(),
-        FloatFormat::F16 => bytes.chunks_exact(2).map(|b| f16_to_f32(u16::from_le_bytes([b[0], b[1]]))).collect(),
-        FloatFormat::BF16 => bytes.chunks_exact(2).map(|b| f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16)).collect(),
+        FloatFormat::F16 => bytes
+            .chunks_exact(2)
+            .map(|b| f16_to_f32(u16::from_le_bytes([b[0], b[1]])))
+            .collect(),
+        FloatFormat::BF16 => bytes
+            .chunks_exact(2)
+            .map(|b| f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16))
+            .collect(),
     }
 }
 
@@ -1018,9 +960,7 @@ pub fn load_torch_checkpoint(path: &Path) -> Result<StateDict> {
         Error::format(
             path,
             None,
-            format!(
-                "not a readable zip archive (truncated or not a PyTorch ≥1.6 checkpoint?): {e}"
-            ),
+            format!("not a readable zip archive (truncated or not a PyTorch ≥1.6 checkpoint?): {e}"),
         )
     })?;
 
@@ -1029,13 +969,7 @@ pub fn load_torch_checkpoint(path: &Path) -> Result<StateDict> {
         .filter(|n| *n == "data.pkl" || (n.ends_with("/data.pkl") && n.matches('/').count() == 1))
         .min_by_key(|n| n.len())
         .map(str::to_owned)
-        .ok_or_else(|| {
-            Error::format(
-                path,
-                None,
-                "zip archive has no `<name>/data.pkl`: not a PyTorch checkpoint",
-            )
-        })?;
+        .ok_or_else(|| Error::format(path, None, "zip archive has no `<name>/data.pkl`: not a PyTorch checkpoint"))?;
     let prefix = pkl_name.strip_suffix("data.pkl").unwrap_or("").to_owned();
 
     let bo_name = format!("{prefix}byteorder");
@@ -1045,10 +979,7 @@ pub fn load_torch_checkpoint(path: &Path) -> Result<StateDict> {
             return Err(Error::format(
                 path,
                 None,
-                format!(
-                    "byte order `{}` is not supported (only little)",
-                    String::from_utf8_lossy(&bo)
-                ),
+                format!("byte order `{}` is not supported (only little)", String::from_utf8_lossy(&bo)),
             ));
         }
     }
@@ -1069,32 +1000,19 @@ pub fn load_torch_checkpoint(path: &Path) -> Result<StateDict> {
             _ => None,
         }
     };
-    let is_tensor =
-        |v: &Value| matches!(v, Value::Obj(i) if matches!(m.arena.get(*i), Some(Obj::Tensor(_))));
-    let top_dict = dict_of(&top).ok_or_else(|| {
-        fail(format!(
-            "top-level object is a {}, expected a dict",
-            m.kind(&top)
-        ))
-    })?;
+    let is_tensor = |v: &Value| matches!(v, Value::Obj(i) if matches!(m.arena.get(*i), Some(Obj::Tensor(_))));
+    let top_dict = dict_of(&top).ok_or_else(|| fail(format!("top-level object is a {}, expected a dict", m.kind(&top))))?;
     let mut sd_dict = None;
     for want in ["model", "state_dict"] {
         if let Some(&i) = top_dict.index.get(&Key::Str(Rc::from(want))) {
             let v = &top_dict.items[i].1;
-            sd_dict = Some(dict_of(v).ok_or_else(|| {
-                fail(format!(
-                    "top-level `{want}` entry is a {}, expected a dict",
-                    m.kind(v)
-                ))
-            })?);
+            sd_dict = Some(dict_of(v).ok_or_else(|| fail(format!("top-level `{want}` entry is a {}, expected a dict", m.kind(v))))?);
             break;
         }
     }
     let sd_dict = match sd_dict {
         Some(d) => d,
-        None if !top_dict.items.is_empty() && top_dict.items.iter().all(|(_, v)| is_tensor(v)) => {
-            top_dict
-        }
+        None if !top_dict.items.is_empty() && top_dict.items.iter().all(|(_, v)| is_tensor(v)) => top_dict,
         None => {
             let keys: Vec<String> = top_dict
                 .items
@@ -1117,27 +1035,18 @@ pub fn load_torch_checkpoint(path: &Path) -> Result<StateDict> {
     let mut total = 0usize;
     for (k, v) in &sd_dict.items {
         let Value::Str(name) = k else {
-            return Err(fail(format!(
-                "state dict key is a {}, not a str",
-                m.kind(k)
-            )));
+            return Err(fail(format!("state dict key is a {}, not a str", m.kind(k))));
         };
         let name: &str = name;
         let t = match v {
             Value::Obj(i) => match m.arena.get(*i) {
                 Some(Obj::Tensor(t)) => t,
                 _ => {
-                    return Err(fail(format!(
-                        "state dict entry `{name}` is a {}, not a tensor",
-                        m.kind(v)
-                    )));
+                    return Err(fail(format!("state dict entry `{name}` is a {}, not a tensor", m.kind(v))));
                 }
             },
             _ => {
-                return Err(fail(format!(
-                    "state dict entry `{name}` is a {}, not a tensor",
-                    m.kind(v)
-                )));
+                return Err(fail(format!("state dict entry `{name}` is a {}, not a tensor", m.kind(v))));
             }
         };
         let numel = check_tensor(t, name).map_err(|e| fail(e.to_string()))?;
@@ -1188,9 +1097,7 @@ pub fn load_torch_checkpoint(path: &Path) -> Result<StateDict> {
         }
         total = total.saturating_add(numel);
         if total > MAX_TOTAL_VALUES {
-            return Err(fail(format!(
-                "checkpoint holds more than {MAX_TOTAL_VALUES} values"
-            )));
+            return Err(fail(format!("checkpoint holds more than {MAX_TOTAL_VALUES} values")));
         }
         // Each value is stored in the file (in 2 bytes at least) unless views overlap or
         // share a storage: allow one value per byte of the file (a few views of one
@@ -1228,9 +1135,7 @@ mod tests {
     #[test]
     fn tiny_pickles() {
         // {'a': (1, -2, 3.5)}
-        let mut p = vec![
-            0x80, 2, b'}', b'q', 0, 0x8c, 1, b'a', b'K', 1, 0x8a, 1, 0xfe,
-        ];
+        let mut p = vec![0x80, 2, b'}', b'q', 0, 0x8c, 1, b'a', b'K', 1, 0x8a, 1, 0xfe];
         p.push(b'G');
         p.extend_from_slice(&3.5f64.to_be_bytes());
         p.extend_from_slice(&[0x87, b's', b'.']);
@@ -1238,12 +1143,8 @@ mod tests {
         let top = m.run().unwrap();
         let Value::Obj(i) = top else { panic!() };
         let Obj::Dict(d) = &m.arena[i] else { panic!() };
-        let Value::Obj(j) = &d.items[0].1 else {
-            panic!()
-        };
-        let Obj::Tuple(t) = &m.arena[*j] else {
-            panic!()
-        };
+        let Value::Obj(j) = &d.items[0].1 else { panic!() };
+        let Obj::Tuple(t) = &m.arena[*j] else { panic!() };
         assert!(matches!(t[..], [Value::Int(1), Value::Int(-2), Value::Float(f)] if f == 3.5));
     }
 
@@ -1251,10 +1152,7 @@ mod tests {
     fn hostile_pickles_are_refused() {
         let cases: Vec<(Vec<u8>, &str)> = vec![
             (b"\x80\x02cos\nsystem\n.".to_vec(), "os.system"),
-            (
-                b"\x80\x02\x8c\x08builtins\x8c\x04eval\x93.".to_vec(),
-                "builtins.eval",
-            ),
+            (b"\x80\x02\x8c\x08builtins\x8c\x04eval\x93.".to_vec(), "builtins.eval"),
             (b"\x80\x02".to_vec(), "without STOP"),
             (b"\x80\x02X\xff\xff\xff\xff".to_vec(), "truncated"),
             (b"\x80\x02h\x05.".to_vec(), "memo entry 5"),
@@ -1265,10 +1163,7 @@ mod tests {
             (b"\x80\x02\x81.".to_vec(), "opcode 0x81"),
             (b"\x80\x09.".to_vec(), "protocol"),
             (b"\x80\x02K\x01Q.".to_vec(), "persistent id"),
-            (
-                b"\x80\x02ccollections\nOrderedDict\nK\x01\x85R.".to_vec(),
-                "arguments",
-            ),
+            (b"\x80\x02ccollections\nOrderedDict\nK\x01\x85R.".to_vec(), "arguments"),
         ];
         for (code, want) in cases {
             let e = run(&code).expect_err("must be refused");
@@ -1338,17 +1233,12 @@ mod tests {
     #[test]
     fn normalise_strips_prefix_and_detects_collisions() {
         let t = HostTensor::zeros(vec![1]);
-        let sd: StateDict = [
-            ("module.a".to_string(), t.clone()),
-            ("b".to_string(), t.clone()),
-        ]
-        .into_iter()
-        .collect();
-        let n = normalise_state_dict(sd).unwrap();
-        assert_eq!(n.names().collect::<Vec<_>>(), vec!["a", "b"]);
-        let sd: StateDict = [("module.a".to_string(), t.clone()), ("a".to_string(), t)]
+        let sd: StateDict = [("module.a".to_string(), t.clone()), ("b".to_string(), t.clone())]
             .into_iter()
             .collect();
+        let n = normalise_state_dict(sd).unwrap();
+        assert_eq!(n.names().collect::<Vec<_>>(), vec!["a", "b"]);
+        let sd: StateDict = [("module.a".to_string(), t.clone()), ("a".to_string(), t)].into_iter().collect();
         assert!(normalise_state_dict(sd).is_err());
     }
 }

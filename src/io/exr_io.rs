@@ -13,19 +13,31 @@ use crate::io::atomic::write_atomic;
 /// layer of float channels, atomically. EXR stores channels sorted by name.
 pub fn write_exr_channels(path: &Path, w: usize, h: usize, channels: &[(&str, &[f32])]) -> Result<()> {
     if channels.is_empty() {
-        return Err(Error::Invalid(format!("{}: an EXR file needs at least one channel", path.display())));
+        return Err(Error::Invalid(format!(
+            "{}: an EXR file needs at least one channel",
+            path.display()
+        )));
     }
     for (name, data) in channels {
         if data.len() != w * h {
-            return Err(Error::format(path, None, format!("EXR channel {name}: {w}x{h} needs {} values, got {}", w * h, data.len())));
+            return Err(Error::format(
+                path,
+                None,
+                format!("EXR channel {name}: {w}x{h} needs {} values, got {}", w * h, data.len()),
+            ));
         }
     }
-    let list: SmallVec<[AnyChannel<FlatSamples>; 4]> =
-        channels.iter().map(|(name, data)| AnyChannel::new(*name, FlatSamples::F32(data.to_vec()))).collect();
+    let list: SmallVec<[AnyChannel<FlatSamples>; 4]> = channels
+        .iter()
+        .map(|(name, data)| AnyChannel::new(*name, FlatSamples::F32(data.to_vec())))
+        .collect();
     let layer = Layer::new((w, h), LayerAttributes::default(), Encoding::FAST_LOSSLESS, AnyChannels::sort(list));
     let image = Image::from_layer(layer);
     let mut bytes = Cursor::new(Vec::new());
-    image.write().to_buffered(&mut bytes).map_err(|e| Error::format(path, None, format!("EXR encoding failed: {e}")))?;
+    image
+        .write()
+        .to_buffered(&mut bytes)
+        .map_err(|e| Error::format(path, None, format!("EXR encoding failed: {e}")))?;
     write_atomic(path, bytes.get_ref())
 }
 
@@ -72,9 +84,9 @@ pub fn parse_exr_channels(bytes: &[u8], path: &Path) -> Result<ExrImage> {
 fn max_expansion(c: Compression) -> Option<u64> {
     Some(match c {
         Compression::Uncompressed => 1,
-        Compression::RLE => 64,                  // runs of at most 127 bytes in 2
-        Compression::B44 | Compression::B44A => 11, // a flat 4x4 block of halves: 32 bytes in 3
-        Compression::PIZ => 1024,                // Huffman with run codes: ~410:1 at most
+        Compression::RLE => 64,                                              // runs of at most 127 bytes in 2
+        Compression::B44 | Compression::B44A => 11,                          // a flat 4x4 block of halves: 32 bytes in 3
+        Compression::PIZ => 1024,                                            // Huffman with run codes: ~410:1 at most
         Compression::ZIP1 | Compression::ZIP16 | Compression::PXR24 => 1400, // deflate: 1032:1; PXR24 keeps 3 of 4 bytes
         _ => return None,
     })
@@ -96,7 +108,14 @@ fn check_declared_sizes(bytes: &[u8], path: &Path) -> Result<()> {
             continue; // deep layers are not read (an error follows)
         }
         let ratio = max_expansion(h.compression).ok_or_else(|| {
-            Error::format(path, None, format!("EXR layer {i}: {} is not supported (its expansion has no useful bound)", h.compression))
+            Error::format(
+                path,
+                None,
+                format!(
+                    "EXR layer {i}: {} is not supported (its expansion has no useful bound)",
+                    h.compression
+                ),
+            )
         })?;
         let (w, ht) = (h.layer_size.x() as u64, h.layer_size.y() as u64);
         let mut decoded = 0u64;

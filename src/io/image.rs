@@ -45,11 +45,7 @@ pub fn load_rgb(path: &Path) -> Result<RgbImage> {
         .with_guessed_format()
         .map_err(|e| Error::io(path, e))?;
     if reader.format().is_none() {
-        return Err(Error::format(
-            path,
-            None,
-            "not a recognised image format (expected PNG or JPEG)",
-        ));
+        return Err(Error::format(path, None, "not a recognised image format (expected PNG or JPEG)"));
     }
     let img = reader
         .decode()
@@ -228,14 +224,7 @@ pub fn hwc_to_chw(data: &[f32], w: usize, h: usize, cn: usize) -> HostTensor {
 /// is the path that reproduces its network input.)
 ///
 /// A zero-sized target gives an empty vector; a source whose length is not `w·h·cn` gives zeros.
-pub fn resize_linear_cv_f32(
-    src: &[f32],
-    w: usize,
-    h: usize,
-    cn: usize,
-    new_w: usize,
-    new_h: usize,
-) -> Vec<f32> {
+pub fn resize_linear_cv_f32(src: &[f32], w: usize, h: usize, cn: usize, new_w: usize, new_h: usize) -> Vec<f32> {
     let out_len = new_w * new_h * cn;
     if out_len == 0 {
         return Vec::new();
@@ -262,7 +251,10 @@ pub fn resize_linear_cv_f32(
         return out;
     }
     let taps = |src_len: usize, dst_len: usize, clamp_weights: bool| -> Vec<(usize, usize, f32, f32)> {
-        linear_positions(src_len, dst_len, clamp_weights).into_iter().map(|(i0, i1, frac)| (i0, i1, 1.0 - frac, frac)).collect()
+        linear_positions(src_len, dst_len, clamp_weights)
+            .into_iter()
+            .map(|(i0, i1, frac)| (i0, i1, 1.0 - frac, frac))
+            .collect()
     };
     let xt = taps(w, new_w, true);
     let yt = taps(h, new_h, false);
@@ -304,25 +296,11 @@ pub fn to_chw_f32(img: &RgbImage) -> HostTensor {
     }
 }
 
-fn encode_png(
-    path: &Path,
-    width: usize,
-    height: usize,
-    pixels: &[u8],
-    colour: ::image::ExtendedColorType,
-    cn: usize,
-) -> Result<Vec<u8>> {
+fn encode_png(path: &Path, width: usize, height: usize, pixels: &[u8], colour: ::image::ExtendedColorType, cn: usize) -> Result<Vec<u8>> {
     let (Ok(w32), Ok(h32)) = (u32::try_from(width), u32::try_from(height)) else {
-        return Err(Error::format(
-            path,
-            None,
-            format!("image size {width}x{height} too large for PNG"),
-        ));
+        return Err(Error::format(path, None, format!("image size {width}x{height} too large for PNG")));
     };
-    if width == 0
-        || height == 0
-        || width.checked_mul(height).and_then(|n| n.checked_mul(cn)) != Some(pixels.len())
-    {
+    if width == 0 || height == 0 || width.checked_mul(height).and_then(|n| n.checked_mul(cn)) != Some(pixels.len()) {
         return Err(Error::format(
             path,
             None,
@@ -342,14 +320,7 @@ fn encode_png(
 
 /// Write an 8-bit RGB (HWC) PNG atomically.
 pub fn write_png_atomic(path: &Path, width: usize, height: usize, rgb: &[u8]) -> Result<()> {
-    let bytes = encode_png(
-        path,
-        width,
-        height,
-        rgb,
-        ::image::ExtendedColorType::Rgb8,
-        3,
-    )?;
+    let bytes = encode_png(path, width, height, rgb, ::image::ExtendedColorType::Rgb8, 3)?;
     write_atomic(path, &bytes)
 }
 
@@ -401,33 +372,19 @@ pub fn colourise(values: &[f32], w: usize, h: usize, lo: f32, hi: f32) -> Vec<u8
 
 /// Smallest and largest finite value, if any (a convenient default range for previews).
 pub fn finite_range(values: &[f32]) -> Option<(f32, f32)> {
-    values
-        .iter()
-        .filter(|v| v.is_finite())
-        .fold(None, |acc, &v| match acc {
-            None => Some((v, v)),
-            Some((a, b)) => Some((a.min(v), b.max(v))),
-        })
+    values.iter().filter(|v| v.is_finite()).fold(None, |acc, &v| match acc {
+        None => Some((v, v)),
+        Some((a, b)) => Some((a.min(v), b.max(v))),
+    })
 }
 
 /// Colourise a scalar map (see [`colourise`]) and write it as an RGB PNG atomically.
-pub fn write_preview_png(
-    path: &Path,
-    values: &[f32],
-    w: usize,
-    h: usize,
-    lo: f32,
-    hi: f32,
-) -> Result<()> {
+pub fn write_preview_png(path: &Path, values: &[f32], w: usize, h: usize, lo: f32, hi: f32) -> Result<()> {
     if w.checked_mul(h) != Some(values.len()) {
         return Err(Error::format(
             path,
             None,
-            format!(
-                "preview: {w}x{h} map needs {} values, got {}",
-                w.saturating_mul(h),
-                values.len()
-            ),
+            format!("preview: {w}x{h} map needs {} values, got {}", w.saturating_mul(h), values.len()),
         ));
     }
     write_png_atomic(path, w, h, &colourise(values, w, h, lo, hi))
@@ -459,10 +416,7 @@ mod tests {
         for (w, h) in [(3, 2), (23, 13), (7, 11)] {
             let r = resize_linear_cv(&c, w, h);
             assert_eq!(r.data.len(), w * h * 3);
-            assert!(
-                r.data.iter().all(|&v| v == 200),
-                "constant image must stay constant at {w}x{h}"
-            );
+            assert!(r.data.iter().all(|&v| v == 200), "constant image must stay constant at {w}x{h}");
         }
         // factor-2 reduction = rounded 2x2 average
         let mut s = RgbImage::new(2, 2);
@@ -486,8 +440,7 @@ mod tests {
                 let (ax, ay) = (fx - x0 as f32, fy - y0 as f32);
                 for c in 0..3 {
                     let p = |xx: usize, yy: usize| g.data[(yy * 13 + xx) * 3 + c] as f32;
-                    let v = (1.0 - ay) * ((1.0 - ax) * p(x0, y0) + ax * p(x1, y0))
-                        + ay * ((1.0 - ax) * p(x0, y1) + ax * p(x1, y1));
+                    let v = (1.0 - ay) * ((1.0 - ax) * p(x0, y0) + ax * p(x1, y0)) + ay * ((1.0 - ax) * p(x0, y1) + ax * p(x1, y1));
                     maxd = maxd.max((v - r.data[(y * nw + x) * 3 + c] as f32).abs());
                 }
             }

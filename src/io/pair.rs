@@ -18,19 +18,13 @@ const MAX_VIEWS: usize = 10_000_000;
 
 pub fn read_pair_file(path: &Path) -> Result<Pairs> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let text = String::from_utf8(bytes)
-        .map_err(|e| Error::format(path, None, format!("not UTF-8 text: {e}")))?;
+    let text = String::from_utf8(bytes).map_err(|e| Error::format(path, None, format!("not UTF-8 text: {e}")))?;
     parse_pair_str(&text, path)
 }
 
 fn parse_id(path: &Path, line: usize, tok: &str, what: &str) -> Result<u32> {
-    tok.parse::<u32>().map_err(|_| {
-        Error::format(
-            path,
-            Some(line),
-            format!("{what}: `{tok}` is not a non-negative integer"),
-        )
-    })
+    tok.parse::<u32>()
+        .map_err(|_| Error::format(path, Some(line), format!("{what}: `{tok}` is not a non-negative integer")))
 }
 
 /// Parse the text of a `pair.txt`; `path` is only used in error messages.
@@ -42,22 +36,12 @@ pub fn parse_pair_str(text: &str, path: &Path) -> Result<Pairs> {
         .map(|(i, l)| (i + 1, l.trim()))
         .filter(|(_, l)| !l.is_empty());
     let total_lines = text.lines().count();
-    let eof = |what: &str| {
-        Error::format(
-            path,
-            Some(total_lines + 1),
-            format!("unexpected end of file: expected {what}"),
-        )
-    };
+    let eof = |what: &str| Error::format(path, Some(total_lines + 1), format!("unexpected end of file: expected {what}"));
 
     let (ln, t) = lines.next().ok_or_else(|| eof("the number of views"))?;
     let m = parse_id(path, ln, t, "number of views")? as usize;
     if m > MAX_VIEWS {
-        return Err(Error::format(
-            path,
-            Some(ln),
-            format!("number of views {m} is implausibly large"),
-        ));
+        return Err(Error::format(path, Some(ln), format!("number of views {m} is implausibly large")));
     }
     let mut out: Pairs = Vec::with_capacity(m.min(4096));
     let mut seen = HashSet::new();
@@ -67,29 +51,16 @@ pub fn parse_pair_str(text: &str, path: &Path) -> Result<Pairs> {
         let mut toks = t.split_whitespace();
         let ref_id = parse_id(path, ln, toks.next().unwrap_or(""), "reference id")?;
         if toks.next().is_some() {
-            return Err(Error::format(
-                path,
-                Some(ln),
-                "reference id line must hold a single integer",
-            ));
+            return Err(Error::format(path, Some(ln), "reference id line must hold a single integer"));
         }
         if !seen.insert(ref_id) {
-            return Err(Error::format(
-                path,
-                Some(ln),
-                format!("reference view {ref_id} listed twice"),
-            ));
+            return Err(Error::format(path, Some(ln), format!("reference view {ref_id} listed twice")));
         }
 
         let what = format!("the source list of reference view {ref_id}");
         let (ln, t) = lines.next().ok_or_else(|| eof(&what))?;
         let toks: Vec<&str> = t.split_whitespace().collect();
-        let n = parse_id(
-            path,
-            ln,
-            toks.first().copied().unwrap_or(""),
-            "number of source views",
-        )? as usize;
+        let n = parse_id(path, ln, toks.first().copied().unwrap_or(""), "number of source views")? as usize;
         let want = n.checked_mul(2).and_then(|x| x.checked_add(1));
         if want != Some(toks.len()) {
             return Err(Error::format(
@@ -98,8 +69,7 @@ pub fn parse_pair_str(text: &str, path: &Path) -> Result<Pairs> {
                 format!(
                     "source list of view {ref_id} declares {n} sources, so it needs {} tokens \
                      (`n id score ...`), found {}",
-                    want.map(|w| w.to_string())
-                        .unwrap_or_else(|| "too many".into()),
+                    want.map(|w| w.to_string()).unwrap_or_else(|| "too many".into()),
                     toks.len()
                 ),
             ));
@@ -140,9 +110,7 @@ mod tests {
         Path::new("pair_test.txt")
     }
     fn err_of(t: &str) -> String {
-        let s = parse_pair_str(t, p())
-            .expect_err("must be refused")
-            .to_string();
+        let s = parse_pair_str(t, p()).expect_err("must be refused").to_string();
         println!("{s}");
         assert!(s.contains("pair_test.txt"));
         s

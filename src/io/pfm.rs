@@ -9,32 +9,15 @@ use crate::error::{Error, Result};
 use crate::io::atomic::write_atomic;
 
 /// Split off one header line (up to `\n`) starting at `*pos`.
-fn header_line<'a>(
-    path: &Path,
-    bytes: &'a [u8],
-    pos: &mut usize,
-    line: usize,
-    what: &str,
-) -> Result<&'a str> {
+fn header_line<'a>(path: &Path, bytes: &'a [u8], pos: &mut usize, line: usize, what: &str) -> Result<&'a str> {
     let rest = bytes.get(*pos..).unwrap_or(&[]);
     let limit = rest.len().min(256);
     let end = rest[..limit]
         .iter()
         .position(|&b| b == b'\n')
-        .ok_or_else(|| {
-            Error::format(
-                path,
-                Some(line),
-                format!("PFM header: missing or over-long {what} line"),
-            )
-        })?;
-    let s = std::str::from_utf8(&rest[..end]).map_err(|_| {
-        Error::format(
-            path,
-            Some(line),
-            format!("PFM header: {what} line is not text"),
-        )
-    })?;
+        .ok_or_else(|| Error::format(path, Some(line), format!("PFM header: missing or over-long {what} line")))?;
+    let s =
+        std::str::from_utf8(&rest[..end]).map_err(|_| Error::format(path, Some(line), format!("PFM header: {what} line is not text")))?;
     *pos += end + 1;
     Ok(s.trim())
 }
@@ -52,11 +35,7 @@ pub fn parse_pfm(bytes: &[u8], path: &Path) -> Result<(usize, usize, Vec<f32>)> 
     match magic {
         "Pf" => {}
         "PF" => {
-            return Err(Error::format(
-                path,
-                Some(1),
-                "3-channel PFM (`PF`) is not supported; expected `Pf`",
-            ));
+            return Err(Error::format(path, Some(1), "3-channel PFM (`PF`) is not supported; expected `Pf`"));
         }
         other => {
             let shown: String = other.chars().take(16).collect();
@@ -72,11 +51,7 @@ pub fn parse_pfm(bytes: &[u8], path: &Path) -> Result<(usize, usize, Vec<f32>)> 
     let parse_dim = |t: &str, what: &str| -> Result<usize> {
         match t.parse::<usize>() {
             Ok(v) if v > 0 => Ok(v),
-            _ => Err(Error::format(
-                path,
-                Some(2),
-                format!("PFM {what} `{t}` is not a positive integer"),
-            )),
+            _ => Err(Error::format(path, Some(2), format!("PFM {what} `{t}` is not a positive integer"))),
         }
     };
     if toks.len() != 2 {
@@ -93,13 +68,7 @@ pub fn parse_pfm(bytes: &[u8], path: &Path) -> Result<(usize, usize, Vec<f32>)> 
         .parse()
         .ok()
         .filter(|s: &f64| s.is_finite() && *s != 0.0)
-        .ok_or_else(|| {
-            Error::format(
-                path,
-                Some(3),
-                format!("PFM scale `{scale_s}` is not a non-zero number"),
-            )
-        })?;
+        .ok_or_else(|| Error::format(path, Some(3), format!("PFM scale `{scale_s}` is not a non-zero number")))?;
     let little = scale < 0.0;
 
     let n = w
@@ -115,11 +84,7 @@ pub fn parse_pfm(bytes: &[u8], path: &Path) -> Result<(usize, usize, Vec<f32>)> 
                 "PFM {w}x{h} needs {} bytes of float data, file has {} ({})",
                 n * 4,
                 payload.len(),
-                if payload.len() < n * 4 {
-                    "truncated"
-                } else {
-                    "trailing bytes"
-                }
+                if payload.len() < n * 4 { "truncated" } else { "trailing bytes" }
             ),
         ));
     }
@@ -129,11 +94,7 @@ pub fn parse_pfm(bytes: &[u8], path: &Path) -> Result<(usize, usize, Vec<f32>)> 
         let dst = &mut data[y * w..(y + 1) * w];
         for (d, b) in dst.iter_mut().zip(chunk.chunks_exact(4)) {
             let arr = [b[0], b[1], b[2], b[3]];
-            *d = if little {
-                f32::from_le_bytes(arr)
-            } else {
-                f32::from_be_bytes(arr)
-            };
+            *d = if little { f32::from_le_bytes(arr) } else { f32::from_be_bytes(arr) };
         }
     }
     Ok((w, h, data))
@@ -213,10 +174,7 @@ mod tests {
         for (bytes, want) in cases {
             let e = parse_pfm(&bytes, p()).expect_err("must fail").to_string();
             println!("{e}");
-            assert!(
-                e.contains("t.pfm") && e.contains(want),
-                "{e} (wanted {want})"
-            );
+            assert!(e.contains("t.pfm") && e.contains(want), "{e} (wanted {want})");
         }
         assert!(encode_pfm(3, 3, &[0.0; 6]).is_err());
     }

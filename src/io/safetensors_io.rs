@@ -9,7 +9,7 @@ use safetensors::{Dtype, SafeTensors};
 
 use crate::error::{Error, Result};
 use crate::io::atomic::write_atomic;
-use crate::io::checkpoint::{decode_le_floats, load_torch_checkpoint, FloatFormat, StateDict};
+use crate::io::checkpoint::{FloatFormat, StateDict, decode_le_floats, load_torch_checkpoint};
 use crate::tensor::HostTensor;
 
 /// Load a safetensors file. Float32 tensors are kept, float64/float16/bfloat16 converted
@@ -20,21 +20,14 @@ pub fn load_safetensors(path: &Path) -> Result<StateDict> {
 }
 
 /// Like [`load_safetensors`], also returning the `__metadata__` string map.
-pub fn load_safetensors_with_metadata(
-    path: &Path,
-) -> Result<(StateDict, BTreeMap<String, String>)> {
+pub fn load_safetensors_with_metadata(path: &Path) -> Result<(StateDict, BTreeMap<String, String>)> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     parse_safetensors(&bytes, path)
 }
 
 /// Parse safetensors bytes; `path` is only used in error messages.
-pub fn parse_safetensors(
-    bytes: &[u8],
-    path: &Path,
-) -> Result<(StateDict, BTreeMap<String, String>)> {
-    let bad = |e: safetensors::SafeTensorError| {
-        Error::format(path, None, format!("not a valid safetensors file: {e}"))
-    };
+pub fn parse_safetensors(bytes: &[u8], path: &Path) -> Result<(StateDict, BTreeMap<String, String>)> {
+    let bad = |e: safetensors::SafeTensorError| Error::format(path, None, format!("not a valid safetensors file: {e}"));
     let (_, meta) = SafeTensors::read_metadata(bytes).map_err(bad)?;
     let st = SafeTensors::deserialize(bytes).map_err(bad)?;
     let metadata: BTreeMap<String, String> = meta
@@ -43,11 +36,7 @@ pub fn parse_safetensors(
         .map(|m| m.iter().map(|(k, v)| (k.clone(), v.clone())).collect())
         .unwrap_or_default();
     let mut named: Vec<(String, TensorView<'_>)> = st.tensors();
-    named.sort_by_key(|(n, _)| {
-        meta.info(n)
-            .map(|i| i.data_offsets)
-            .unwrap_or((usize::MAX, usize::MAX))
-    });
+    named.sort_by_key(|(n, _)| meta.info(n).map(|i| i.data_offsets).unwrap_or((usize::MAX, usize::MAX)));
     let mut out = StateDict::new();
     for (name, view) in named {
         let shape = view.shape().to_vec();
@@ -57,15 +46,7 @@ pub fn parse_safetensors(
             Dtype::F64 => FloatFormat::F64,
             Dtype::F16 => FloatFormat::F16,
             Dtype::BF16 => FloatFormat::BF16,
-            Dtype::BOOL
-            | Dtype::U8
-            | Dtype::I8
-            | Dtype::I16
-            | Dtype::U16
-            | Dtype::I32
-            | Dtype::U32
-            | Dtype::I64
-            | Dtype::U64 => {
+            Dtype::BOOL | Dtype::U8 | Dtype::I8 | Dtype::I16 | Dtype::U16 | Dtype::I32 | Dtype::U32 | Dtype::I64 | Dtype::U64 => {
                 continue;
             }
             other => {
@@ -90,10 +71,7 @@ pub fn parse_safetensors(
 }
 
 /// Serialise a state dict (float32) with optional string metadata to safetensors bytes.
-pub fn encode_safetensors(
-    sd: &StateDict,
-    metadata: Option<&BTreeMap<String, String>>,
-) -> Result<Vec<u8>> {
+pub fn encode_safetensors(sd: &StateDict, metadata: Option<&BTreeMap<String, String>>) -> Result<Vec<u8>> {
     let bufs: Vec<(String, Vec<usize>, Vec<u8>)> = sd
         .iter()
         .map(|(n, t)| {
@@ -106,24 +84,17 @@ pub fn encode_safetensors(
         .collect();
     let mut views = Vec::with_capacity(bufs.len());
     for (n, shape, bytes) in &bufs {
-        let v = TensorView::new(Dtype::F32, shape.clone(), bytes)
-            .map_err(|e| Error::tensor(n.clone(), format!("cannot serialise: {e}")))?;
+        let v =
+            TensorView::new(Dtype::F32, shape.clone(), bytes).map_err(|e| Error::tensor(n.clone(), format!("cannot serialise: {e}")))?;
         views.push((n.clone(), v));
     }
-    let info: Option<HashMap<String, String>> =
-        metadata.map(|m| m.iter().map(|(k, v)| (k.clone(), v.clone())).collect());
-    safetensors::serialize(views, info)
-        .map_err(|e| Error::Invalid(format!("safetensors serialisation failed: {e}")))
+    let info: Option<HashMap<String, String>> = metadata.map(|m| m.iter().map(|(k, v)| (k.clone(), v.clone())).collect());
+    safetensors::serialize(views, info).map_err(|e| Error::Invalid(format!("safetensors serialisation failed: {e}")))
 }
 
 /// Write a state dict as safetensors, atomically (`<path>.tmp` then rename).
-pub fn save_safetensors(
-    path: &Path,
-    sd: &StateDict,
-    metadata: Option<&BTreeMap<String, String>>,
-) -> Result<()> {
-    let bytes =
-        encode_safetensors(sd, metadata).map_err(|e| Error::format(path, None, e.to_string()))?;
+pub fn save_safetensors(path: &Path, sd: &StateDict, metadata: Option<&BTreeMap<String, String>>) -> Result<()> {
+    let bytes = encode_safetensors(sd, metadata).map_err(|e| Error::format(path, None, e.to_string()))?;
     write_atomic(path, &bytes)
 }
 
@@ -161,9 +132,7 @@ pub fn sniff_weight_format(path: &Path) -> Result<WeightFormat> {
             return Err(Error::format(
                 path,
                 None,
-                format!(
-                    "safetensors header claims {hlen} bytes but the file has only {len}: truncated?"
-                ),
+                format!("safetensors header claims {hlen} bytes but the file has only {len}: truncated?"),
             ));
         }
     }
@@ -203,10 +172,7 @@ mod tests {
     #[test]
     fn roundtrip_in_memory_and_dtype_handling() {
         let mut sd = StateDict::new();
-        sd.insert(
-            "b",
-            HostTensor::new(vec![2, 2], vec![1.0, -2.0, 3.5, f32::MIN_POSITIVE]),
-        );
+        sd.insert("b", HostTensor::new(vec![2, 2], vec![1.0, -2.0, 3.5, f32::MIN_POSITIVE]));
         sd.insert("a", HostTensor::new(vec![], vec![7.0]));
         let mut meta = BTreeMap::new();
         meta.insert("k".to_string(), "v".to_string());
@@ -217,10 +183,7 @@ mod tests {
         assert_eq!(m.get("k").map(String::as_str), Some("v"));
 
         // f64 converted, i64 dropped
-        let f64b: Vec<u8> = [1.5f64, -0.25]
-            .iter()
-            .flat_map(|v| v.to_le_bytes())
-            .collect();
+        let f64b: Vec<u8> = [1.5f64, -0.25].iter().flat_map(|v| v.to_le_bytes()).collect();
         let i64b: Vec<u8> = 5i64.to_le_bytes().to_vec();
         let views = vec![
             ("d", TensorView::new(Dtype::F64, vec![2], &f64b).unwrap()),

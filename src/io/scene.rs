@@ -14,9 +14,7 @@ use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
 use crate::io::camera::{Camera, read_cam_file};
-use crate::io::image::{
-    RgbImage, hwc_to_chw, load_rgb, resize_linear_cv, resize_linear_cv_f32, to_chw_f32, to_hwc_f32,
-};
+use crate::io::image::{RgbImage, hwc_to_chw, load_rgb, resize_linear_cv, resize_linear_cv_f32, to_chw_f32, to_hwc_f32};
 use crate::io::pair::read_pair_file;
 use crate::tensor::HostTensor;
 
@@ -84,38 +82,24 @@ impl Scene {
         let mut views = Vec::with_capacity(ids.len());
         for id in ids {
             let stem = format!("{id:08}");
-            let candidates: Vec<PathBuf> = IMAGE_EXTS
-                .iter()
-                .map(|e| root.join("images").join(format!("{stem}.{e}")))
-                .collect();
-            let image_path = candidates
-                .iter()
-                .find(|p| p.is_file())
-                .cloned()
-                .ok_or_else(|| {
-                    Error::format(
-                        &candidates[0],
-                        None,
-                        format!(
-                            "view {id} is listed in {} but its image is missing (looked for {})",
-                            pair_path.display(),
-                            candidates
-                                .iter()
-                                .map(|p| p.display().to_string())
-                                .collect::<Vec<_>>()
-                                .join(" and ")
-                        ),
-                    )
-                })?;
+            let candidates: Vec<PathBuf> = IMAGE_EXTS.iter().map(|e| root.join("images").join(format!("{stem}.{e}"))).collect();
+            let image_path = candidates.iter().find(|p| p.is_file()).cloned().ok_or_else(|| {
+                Error::format(
+                    &candidates[0],
+                    None,
+                    format!(
+                        "view {id} is listed in {} but its image is missing (looked for {})",
+                        pair_path.display(),
+                        candidates.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" and ")
+                    ),
+                )
+            })?;
             let cam_path = root.join("cams").join(format!("{stem}_cam.txt"));
             if !cam_path.is_file() {
                 return Err(Error::format(
                     &cam_path,
                     None,
-                    format!(
-                        "view {id} is listed in {} but its camera file is missing",
-                        pair_path.display()
-                    ),
+                    format!("view {id} is listed in {} but its camera file is missing", pair_path.display()),
                 ));
             }
             let camera = read_cam_file(&cam_path)?;
@@ -147,27 +131,17 @@ impl Scene {
     }
 
     pub fn view(&self, id: u32) -> Option<&ViewEntry> {
-        self.views
-            .binary_search_by_key(&id, |v| v.id)
-            .ok()
-            .map(|i| &self.views[i])
+        self.views.binary_search_by_key(&id, |v| v.id).ok().map(|i| &self.views[i])
     }
 
     fn view_or_err(&self, id: u32) -> Result<&ViewEntry> {
-        self.view(id).ok_or_else(|| {
-            Error::Invalid(format!(
-                "view {id} is not part of the scene at {}",
-                self.root.display()
-            ))
-        })
+        self.view(id)
+            .ok_or_else(|| Error::Invalid(format!("view {id} is not part of the scene at {}", self.root.display())))
     }
 
     /// Source ids of reference view `id` from `pair.txt` (best first), if it is a reference.
     pub fn sources_of(&self, id: u32) -> Option<&[u32]> {
-        self.pairs
-            .iter()
-            .find(|(r, _)| *r == id)
-            .map(|(_, s)| s.as_slice())
+        self.pairs.iter().find(|(r, _)| *r == id).map(|(_, s)| s.as_slice())
     }
 
     /// Decode view `id` and apply PatchmatchNet's loader resize (SPEC §1.3 step 1) on the
@@ -186,11 +160,7 @@ impl Scene {
     /// The network input of view `id` exactly as PatchmatchNet's loader makes it:
     /// `float32(uint8) / 255` first, then (if needed) the float INTER_LINEAR resize of
     /// SPEC §1.3 step 1. Returns `[3, H, W]` and the camera with K scaled.
-    pub fn load_network_image(
-        &self,
-        id: u32,
-        max_dim: Option<u32>,
-    ) -> Result<(HostTensor, Camera)> {
+    pub fn load_network_image(&self, id: u32, max_dim: Option<u32>) -> Result<(HostTensor, Camera)> {
         let v = self.view_or_err(id)?;
         let img = load_rgb(&v.image_path)?;
         let Some((nw, nh)) = target_size(&v.image_path, img.width, img.height, max_dim)? else {
@@ -203,19 +173,12 @@ impl Scene {
 
     /// Load several views (e.g. reference + sources) with [`Scene::load_network_image`] and
     /// check they all end up the same size.
-    pub fn load_network_views(
-        &self,
-        ids: &[u32],
-        max_dim: Option<u32>,
-    ) -> Result<Vec<(HostTensor, Camera)>> {
+    pub fn load_network_views(&self, ids: &[u32], max_dim: Option<u32>) -> Result<Vec<(HostTensor, Camera)>> {
         let mut out = Vec::with_capacity(ids.len());
         let mut sizes = Vec::with_capacity(ids.len());
         for &id in ids {
             let (t, c) = self.load_network_image(id, max_dim)?;
-            let (w, h) = (
-                t.shape.get(2).copied().unwrap_or(0),
-                t.shape.get(1).copied().unwrap_or(0),
-            );
+            let (w, h) = (t.shape.get(2).copied().unwrap_or(0), t.shape.get(1).copied().unwrap_or(0));
             sizes.push((self.view_or_err(id)?.image_path.clone(), w, h));
             out.push((t, c));
         }
@@ -225,12 +188,7 @@ impl Scene {
 }
 
 /// `Some(new size)` when `max_dim` asks for a reduction, `None` to keep the image as is.
-fn target_size(
-    path: &Path,
-    w: usize,
-    h: usize,
-    max_dim: Option<u32>,
-) -> Result<Option<(usize, usize)>> {
+fn target_size(path: &Path, w: usize, h: usize, max_dim: Option<u32>) -> Result<Option<(usize, usize)>> {
     let Some(md) = max_dim else { return Ok(None) };
     if md == 0 {
         return Err(Error::Invalid("max_dim must be positive".into()));
@@ -253,10 +211,7 @@ fn target_size(
 
 /// K rows 0 and 1 multiplied by `new/old` (ratio in f64, applied in f32 like numpy).
 pub fn scale_camera(cam: &Camera, w: usize, h: usize, new_w: usize, new_h: usize) -> Camera {
-    cam.scaled(
-        (new_w as f64 / w as f64) as f32,
-        (new_h as f64 / h as f64) as f32,
-    )
+    cam.scaled((new_w as f64 / w as f64) as f32, (new_h as f64 / h as f64) as f32)
 }
 
 /// All images of one network call must share a size: `(path, width, height)` per view.

@@ -38,8 +38,15 @@ pub struct DdlLayers {
 impl DdlLayers {
     pub fn load(w: &Weights) -> Result<Self> {
         let p = "upsample_net";
-        let spec: [(usize, usize, usize, usize); 7] =
-            [(16, 16, 3, 1), (16, 32, 5, 2), (32, 32, 3, 1), (32, 64, 5, 2), (64, 64, 3, 1), (64, 128, 5, 2), (128, 128, 3, 1)];
+        let spec: [(usize, usize, usize, usize); 7] = [
+            (16, 16, 3, 1),
+            (16, 32, 5, 2),
+            (32, 32, 3, 1),
+            (32, 64, 5, 2),
+            (64, 64, 3, 1),
+            (64, 128, 5, 2),
+            (128, 128, 3, 1),
+        ];
         let enc = spec
             .iter()
             .enumerate()
@@ -50,7 +57,18 @@ impl DdlLayers {
             w.deconv_bn_relu(&format!("{p}.mlpdeconv4"), &format!("{p}.bn32"), 128, 32)?,
             w.deconv_bn_relu(&format!("{p}.mlpdeconv3"), &format!("{p}.bn16"), 64, 16)?,
         ];
-        let out = w.conv(&format!("{p}.mlpconvOut"), 32, 6, ConvKind::Conv { k: 1, stride: 1, pad: 0, dil: 1 }, true)?;
+        let out = w.conv(
+            &format!("{p}.mlpconvOut"),
+            32,
+            6,
+            ConvKind::Conv {
+                k: 1,
+                stride: 1,
+                pad: 0,
+                dil: 1,
+            },
+            true,
+        )?;
         Ok(DdlLayers { enc, dec, out })
     }
 
@@ -170,7 +188,11 @@ impl DdlHead {
     pub fn record(&self, gpu: &Gpu, list: &mut CommandList, front: &FrontOutputs, range: &Arc<GpuBuffer>) -> MixtureTensors {
         let z = self.record_unet(gpu, list, &front.up, &front.image);
         let (h, w) = (z.shape[1], z.shape[2]);
-        let out = MixtureTensors { depth: gpu.tensor(&[h, w]), mixture: gpu.tensor(&[6, h, w]), mode: gpu.tensor(&[h, w]) };
+        let out = MixtureTensors {
+            depth: gpu.tensor(&[h, w]),
+            mixture: gpu.tensor(&[6, h, w]),
+            mode: gpu.tensor(&[h, w]),
+        };
         record_output(list, range, &front.depth_norm, &z, &out);
         out
     }
@@ -214,7 +236,11 @@ pub fn output_cpu(z: &[f32], depth_norm: &[f32], h: usize, w: usize, dmin: f32, 
     let n = h * w;
     assert_eq!(z.len(), 6 * n, "Z must be [6, H, W]");
     assert_eq!(depth_norm.len(), n / 4, "Dn must be [H/2, W/2]");
-    let mut o = OutputMaps { depth: vec![0.0; n], mixture: vec![0.0; 6 * n], mode: vec![0.0; n] };
+    let mut o = OutputMaps {
+        depth: vec![0.0; n],
+        mixture: vec![0.0; 6 * n],
+        mode: vec![0.0; n],
+    };
     for i in 0..n {
         let (y, x) = (i / w, i % w);
         let up = depth_norm[(y / 2) * (w / 2) + x / 2];

@@ -3,11 +3,11 @@
 
 use crate::error::Result;
 use crate::gpu::{CommandList, Gpu, GpuTensor};
-use crate::nn::GpuConv;
 use crate::model::weights::Weights;
+use crate::nn::GpuConv;
 use crate::nn::conv::View;
-use crate::nn::resize::{record_resize, record_resize_from, Filter};
-use crate::nn::{ConvKind, Conv2d};
+use crate::nn::resize::{Filter, record_resize, record_resize_from};
+use crate::nn::{Conv2d, ConvKind};
 
 /// The three pyramid levels of one image, resident on the device.
 pub struct FeatureMaps {
@@ -55,7 +55,12 @@ const LAYERS: [(usize, usize, usize, usize); 11] = [
     (64, 64, 3, 1),
 ];
 
-const ONE: ConvKind = ConvKind::Conv { k: 1, stride: 1, pad: 0, dil: 1 };
+const ONE: ConvKind = ConvKind::Conv {
+    k: 1,
+    stride: 1,
+    pad: 0,
+    dil: 1,
+};
 
 impl FeatureNet {
     pub fn layers(w: &Weights) -> Result<Vec<Conv2d>> {
@@ -75,12 +80,22 @@ impl FeatureNet {
         let mut host = Self::layers(w)?;
         let output3 = host.pop().unwrap().to_gpu(gpu);
         let inner2 = host.pop().unwrap();
-        let inner2 = [inner2.output_channels(0..32).to_gpu(gpu), inner2.output_channels(32..64).to_gpu(gpu)];
+        let inner2 = [
+            inner2.output_channels(0..32).to_gpu(gpu),
+            inner2.output_channels(32..64).to_gpu(gpu),
+        ];
         let mut layers: Vec<GpuConv> = host.iter().map(|c| c.to_gpu(gpu)).collect();
         let output2 = layers.pop().unwrap();
         let inner1 = layers.pop().unwrap();
         let output1 = layers.pop().unwrap();
-        Ok(FeatureNet { convs: layers, output1, inner1, output2, inner2, output3 })
+        Ok(FeatureNet {
+            convs: layers,
+            output1,
+            inner1,
+            output2,
+            inner2,
+            output3,
+        })
     }
 
     /// Records FeatureNet on a planar `[3, H, W]` image (H, W multiples of 8).
@@ -115,7 +130,12 @@ impl FeatureNet {
             record_resize_from(list, &t2, 32 * half, 32, (h4, w4), t, (h2, w2), Filter::Bilinear, true);
         }
         let f1 = gpu.tensor(&[h2, w2, 16]);
-        self.output3.record_concat(list, "conv", View::chw(&t1[0]), Some(&t1[1]), h2, w2, View::hwc(&f1));
-        FeatureMaps { levels: [f1, f2, f3], height: h, width: w }
+        self.output3
+            .record_concat(list, "conv", View::chw(&t1[0]), Some(&t1[1]), h2, w2, View::hwc(&f1));
+        FeatureMaps {
+            levels: [f1, f2, f3],
+            height: h,
+            width: w,
+        }
     }
 }

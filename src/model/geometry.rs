@@ -103,9 +103,17 @@ mod tests {
 
     #[test]
     fn f32_inverse_inverts() {
-        let m: Mat4f = [[1520.4, 0.0, 302.3, 12.0], [0.0, 1525.9, 246.9, -3.0], [0.05, -0.18, -0.98, 0.61], [0.0, 0.0, 0.0, 1.0]];
+        let m: Mat4f = [
+            [1520.4, 0.0, 302.3, 12.0],
+            [0.0, 1525.9, 246.9, -3.0],
+            [0.05, -0.18, -0.98, 0.61],
+            [0.0, 0.0, 0.0, 1.0],
+        ];
         let p = mul_f32(&m, &invert_f32(&m).unwrap());
-        let err = (0..4).flat_map(|r| (0..4).map(move |c| (r, c))).map(|(r, c)| (p[r][c] - if r == c { 1.0 } else { 0.0 }).abs()).fold(0f32, f32::max);
+        let err = (0..4)
+            .flat_map(|r| (0..4).map(move |c| (r, c)))
+            .map(|(r, c)| (p[r][c] - if r == c { 1.0 } else { 0.0 }).abs())
+            .fold(0f32, f32::max);
         println!("max |M M^-1 - I| = {err:e}");
         assert!(err < 1e-4);
         assert!(invert_f32(&[[0.0; 4]; 4]).is_none());

@@ -6,14 +6,14 @@ use std::sync::Arc;
 use crate::error::{Error, Result};
 use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor};
 use crate::io::camera::Camera;
+use crate::model::ddl_head::{DDL_MARKER, DdlHead, MixtureTensors};
 use crate::model::featurenet::{FeatureMaps, FeatureNet};
 use crate::model::geometry::warp_rows;
-use crate::model::patchmatch::{Jitter, PatchMatchStage, StageOutputs, StageUniforms, STAGES};
-use crate::nn::patchmatch_ops::{self as ops, warp_bytes, PmParams};
-use crate::model::ddl_head::{DdlHead, MixtureTensors, DDL_MARKER};
-use crate::model::refinement::{ResidualHead, RefinementFront};
+use crate::model::patchmatch::{Jitter, PatchMatchStage, STAGES, StageOutputs, StageUniforms};
+use crate::model::refinement::{RefinementFront, ResidualHead};
 use crate::model::weights::Weights;
-use crate::nn::resize::{record_resize, Filter};
+use crate::nn::patchmatch_ops::{self as ops, PmParams, warp_bytes};
+use crate::nn::resize::{Filter, record_resize};
 
 #[derive(Clone, Copy, Debug)]
 pub struct NetworkConfig {
@@ -26,7 +26,10 @@ pub struct NetworkConfig {
 
 impl Default for NetworkConfig {
     fn default() -> Self {
-        NetworkConfig { propagate_stage3_first: true, jitter: Jitter::Fixed(0.5) }
+        NetworkConfig {
+            propagate_stage3_first: true,
+            jitter: Jitter::Fixed(0.5),
+        }
     }
 }
 
@@ -42,7 +45,11 @@ pub enum HeadKind {
 impl HeadKind {
     /// From the tensor names: DDL-MVS when its head is present.
     pub fn detect(w: &Weights) -> HeadKind {
-        if w.contains(DDL_MARKER) { HeadKind::Ddl } else { HeadKind::PatchmatchNet }
+        if w.contains(DDL_MARKER) {
+            HeadKind::Ddl
+        } else {
+            HeadKind::PatchmatchNet
+        }
     }
 
     /// The control flow the head's model was trained with (SPEC 3.6, 10.1):
@@ -137,8 +144,16 @@ impl PatchmatchNet {
             }
         };
         let feature = FeatureNet::load(w, gpu)?;
-        let stages = STAGES.iter().map(|c| PatchMatchStage::load(w, gpu, *c)).collect::<Result<Vec<_>>>()?;
-        Ok(PatchmatchNet { feature, stages, front: RefinementFront::load(w, gpu)?, head })
+        let stages = STAGES
+            .iter()
+            .map(|c| PatchMatchStage::load(w, gpu, *c))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(PatchmatchNet {
+            feature,
+            stages,
+            front: RefinementFront::load(w, gpu)?,
+            head,
+        })
     }
 
     pub fn head_kind(&self) -> HeadKind {
@@ -180,8 +195,8 @@ impl PatchmatchNet {
             let params = gpu.uniform(&PmParams::new(cam.depth_min, cam.depth_max, stage.cfg.interval_scale, fixed, seed).bytes());
             let mut warps = Vec::new();
             for (v, src) in sources.iter().enumerate() {
-                let rows = warp_rows(cam, &src.camera, s)
-                    .ok_or_else(|| Error::Invalid("reference projection matrix is singular".into()))?;
+                let rows =
+                    warp_rows(cam, &src.camera, s).ok_or_else(|| Error::Invalid("reference projection matrix is singular".into()))?;
                 warps.push(gpu.uniform(&warp_bytes(&rows, v as u32, v == 0)));
             }
             let uni = StageUniforms { params, warps };
@@ -198,7 +213,16 @@ impl PatchmatchNet {
             if s > 1 {
                 let (h, w) = (out.view_weights.shape[1], out.view_weights.shape[2]);
                 let d = gpu.tensor(&[2 * h, 2 * w]);
-                record_resize(list, out.depths.last().unwrap(), 1, (h, w), &d, (2 * h, 2 * w), Filter::Nearest, false);
+                record_resize(
+                    list,
+                    out.depths.last().unwrap(),
+                    1,
+                    (h, w),
+                    &d,
+                    (2 * h, 2 * w),
+                    Filter::Nearest,
+                    false,
+                );
                 let nv = out.view_weights.shape[0];
                 let vw = gpu.tensor(&[nv, 2 * h, 2 * w]);
                 record_resize(list, &out.view_weights, nv, (h, w), &vw, (2 * h, 2 * w), Filter::Nearest, false);
@@ -219,14 +243,22 @@ impl PatchmatchNet {
             }
         };
         let confidence = record_confidence(gpu, list, &outs[0].prob);
-        Ok(ViewTensors { stages: outs, depth, confidence, mixture })
+        Ok(ViewTensors {
+            stages: outs,
+            depth,
+            confidence,
+            mixture,
+        })
     }
 }
 
 /// Adds which head needed a missing or mis-shaped tensor.
 fn for_head(e: Error, kind: HeadKind) -> Error {
     match e {
-        Error::Tensor { name, message } => Error::Tensor { name, message: format!("{message} (needed by the {} head)", kind.name()) },
+        Error::Tensor { name, message } => Error::Tensor {
+            name,
+            message: format!("{message} (needed by the {} head)", kind.name()),
+        },
         e => e,
     }
 }

@@ -5,9 +5,9 @@ use std::sync::Arc;
 
 use crate::error::Result;
 use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor};
-use crate::nn::patchmatch_ops::{self as ops, PmShape};
 use crate::model::weights::Weights;
 use crate::nn::conv::View;
+use crate::nn::patchmatch_ops::{self as ops, PmShape};
 use crate::nn::{ConvKind, GpuConv};
 
 /// Hyper-parameters of one stage (SPEC 3.1).
@@ -26,9 +26,36 @@ pub struct StageConfig {
 }
 
 pub const STAGES: [StageConfig; 3] = [
-    StageConfig { stage: 1, channels: 16, groups: 4, iterations: 1, samples: 8, interval_scale: 0.005, range: 6, prop_neighbors: 0 },
-    StageConfig { stage: 2, channels: 32, groups: 8, iterations: 2, samples: 8, interval_scale: 0.0125, range: 4, prop_neighbors: 8 },
-    StageConfig { stage: 3, channels: 64, groups: 8, iterations: 2, samples: 16, interval_scale: 0.025, range: 2, prop_neighbors: 16 },
+    StageConfig {
+        stage: 1,
+        channels: 16,
+        groups: 4,
+        iterations: 1,
+        samples: 8,
+        interval_scale: 0.005,
+        range: 6,
+        prop_neighbors: 0,
+    },
+    StageConfig {
+        stage: 2,
+        channels: 32,
+        groups: 8,
+        iterations: 2,
+        samples: 8,
+        interval_scale: 0.0125,
+        range: 4,
+        prop_neighbors: 8,
+    },
+    StageConfig {
+        stage: 3,
+        channels: 64,
+        groups: 8,
+        iterations: 2,
+        samples: 16,
+        interval_scale: 0.025,
+        range: 2,
+        prop_neighbors: 16,
+    },
 ];
 
 /// Stratified samples of the random initialisation (stage 3, iteration 1).
@@ -78,9 +105,17 @@ impl PatchMatchStage {
     pub fn load(w: &Weights, gpu: &Gpu, cfg: StageConfig) -> Result<Self> {
         let p = format!("patchmatch_{}", cfg.stage);
         let (c, g, d) = (cfg.channels, cfg.groups, cfg.range);
-        let dilated = ConvKind::Conv { k: 3, stride: 1, pad: d, dil: d };
+        let dilated = ConvKind::Conv {
+            k: 3,
+            stride: 1,
+            pad: d,
+            dil: d,
+        };
         let propa_conv = if cfg.prop_neighbors > 0 {
-            Some(w.conv(&format!("{p}.propa_conv"), c, 2 * cfg.prop_neighbors, dilated, true)?.to_gpu(gpu))
+            Some(
+                w.conv(&format!("{p}.propa_conv"), c, 2 * cfg.prop_neighbors, dilated, true)?
+                    .to_gpu(gpu),
+            )
         } else {
             None
         };
@@ -92,7 +127,14 @@ impl PatchMatchStage {
         } else {
             None
         };
-        Ok(PatchMatchStage { cfg, propa_conv, eval_conv, feature_weight_mlp, similarity_mlp, pixel_wise_mlp })
+        Ok(PatchMatchStage {
+            cfg,
+            propa_conv,
+            eval_conv,
+            feature_weight_mlp,
+            similarity_mlp,
+            pixel_wise_mlp,
+        })
     }
 
     /// Records the stage. `prev` is the upsampled (depth, view weights) of the
@@ -110,7 +152,12 @@ impl PatchMatchStage {
     ) -> StageOutputs {
         let cfg = self.cfg;
         let (h, w) = (ref_feat.shape[0], ref_feat.shape[1]);
-        let shape = PmShape { h, w, c: cfg.channels, g: cfg.groups };
+        let shape = PmShape {
+            h,
+            w,
+            c: cfg.channels,
+            g: cfg.groups,
+        };
         let ed = cfg.range - 1;
 
         // Set-up: offsets and feature weights, shared by all iterations.
@@ -133,12 +180,26 @@ impl PatchMatchStage {
             let init = depth.is_none();
             let ns = if init { INIT_SAMPLES } else { cfg.samples };
             let last_of_stage1 = cfg.stage == 1 && iter + 1 == cfg.iterations;
-            let p = if (init && !propagate_first) || last_of_stage1 { 0 } else { cfg.prop_neighbors };
+            let p = if (init && !propagate_first) || last_of_stage1 {
+                0
+            } else {
+                cfg.prop_neighbors
+            };
             let nh = ns + p;
 
             // (a, b) hypotheses with propagation.
             let hyp = gpu.tensor(&[nh, h, w]);
-            ops::record_hypotheses(gpu, list, &uni.params, depth.as_ref(), prop_offsets.as_ref(), &hyp, shape, ns, cfg.range);
+            ops::record_hypotheses(
+                gpu,
+                list,
+                &uni.params,
+                depth.as_ref(),
+                prop_offsets.as_ref(),
+                &hyp,
+                shape,
+                ns,
+                cfg.range,
+            );
 
             // (d3) pixel-wise view weights, once, at the first iteration of stage 3.
             // That pass keeps each view's correlations, so this iteration's
@@ -172,13 +233,32 @@ impl PatchMatchStage {
             ops::record_similarity(list, &agg, vw, &self.similarity_mlp, &cost, shape);
             let pr = gpu.tensor(&[nh, h, w]);
             let d = gpu.tensor(&[h, w]);
-            ops::record_score(list, &uni.params, &hyp, &cost, &fw, &eval_offsets, &pr, &d, shape, ed, cfg.interval_scale, last_of_stage1);
+            ops::record_score(
+                list,
+                &uni.params,
+                &hyp,
+                &cost,
+                &fw,
+                &eval_offsets,
+                &pr,
+                &d,
+                shape,
+                ed,
+                cfg.interval_scale,
+                last_of_stage1,
+            );
             depths.push(d.clone());
             hypotheses.push(hyp);
             depth = Some(d);
             prob = Some(pr);
         }
-        StageOutputs { hypotheses, prop_offsets, eval_offsets, depths, prob: prob.unwrap(), view_weights: view_weights.unwrap() }
+        StageOutputs {
+            hypotheses,
+            prop_offsets,
+            eval_offsets,
+            depths,
+            prob: prob.unwrap(),
+            view_weights: view_weights.unwrap(),
+        }
     }
 }
-

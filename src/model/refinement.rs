@@ -38,7 +38,14 @@ impl RefinementFront {
     }
 
     /// `image` [3, H, W], `depth` [H/2, W/2]; `range` is a uniform (dmin, dmax - dmin).
-    pub fn record(&self, gpu: &Gpu, list: &mut CommandList, image: &GpuTensor, depth: &GpuTensor, range: &std::sync::Arc<crate::gpu::GpuBuffer>) -> FrontOutputs {
+    pub fn record(
+        &self,
+        gpu: &Gpu,
+        list: &mut CommandList,
+        image: &GpuTensor,
+        depth: &GpuTensor,
+        range: &std::sync::Arc<crate::gpu::GpuBuffer>,
+    ) -> FrontOutputs {
         let (h, w) = (image.shape[1], image.shape[2]);
         let (h2, w2) = (h / 2, w / 2);
         let depth_norm = gpu.tensor(&[h2, w2]);
@@ -57,7 +64,11 @@ impl RefinementFront {
         self.conv2.record(list, View::chw(&c1), h2, w2, View::chw(&c2));
         let up = gpu.tensor(&[8, h, w]);
         self.deconv.record(list, View::chw(&c2), h2, w2, View::chw(&up));
-        FrontOutputs { up, image: image_branch, depth_norm }
+        FrontOutputs {
+            up,
+            image: image_branch,
+            depth_norm,
+        }
     }
 }
 
@@ -71,22 +82,47 @@ impl ResidualHead {
     pub fn load(w: &Weights, gpu: &Gpu) -> Result<Self> {
         Ok(ResidualHead {
             conv3: w.conv_bn_relu("upsample_net.conv3", 16, 8, 3, 1)?.to_gpu(gpu),
-            res: w.conv("upsample_net.res", 8, 1, ConvKind::Conv { k: 3, stride: 1, pad: 1, dil: 1 }, false)?.to_gpu(gpu),
+            res: w
+                .conv(
+                    "upsample_net.res",
+                    8,
+                    1,
+                    ConvKind::Conv {
+                        k: 3,
+                        stride: 1,
+                        pad: 1,
+                        dil: 1,
+                    },
+                    false,
+                )?
+                .to_gpu(gpu),
         })
     }
 
     /// Refined full-size depth `D0 = (up2(Dn) + r) R + dmin`.
-    pub fn record(&self, gpu: &Gpu, list: &mut CommandList, front: &FrontOutputs, range: &std::sync::Arc<crate::gpu::GpuBuffer>) -> GpuTensor {
+    pub fn record(
+        &self,
+        gpu: &Gpu,
+        list: &mut CommandList,
+        front: &FrontOutputs,
+        range: &std::sync::Arc<crate::gpu::GpuBuffer>,
+    ) -> GpuTensor {
         let (h, w) = (front.up.shape[1], front.up.shape[2]);
         let c3 = gpu.tensor(&[8, h, w]);
-        self.conv3.record_concat(list, "conv", View::chw(&front.up), Some(&front.image), h, w, View::chw(&c3));
+        self.conv3
+            .record_concat(list, "conv", View::chw(&front.up), Some(&front.image), h, w, View::chw(&c3));
         let r = gpu.tensor(&[1, h, w]);
         self.res.record(list, View::chw(&c3), h, w, View::chw(&r));
         let out = gpu.tensor(&[h, w]);
         list.push(
             "refine",
             KernelSpec::new("refine_output").u("H", h).u("W", w),
-            vec![range.into(), (&front.depth_norm.buffer).into(), (&r.buffer).into(), (&out.buffer).into()],
+            vec![
+                range.into(),
+                (&front.depth_norm.buffer).into(),
+                (&r.buffer).into(),
+                (&out.buffer).into(),
+            ],
             h * w,
             0,
         );

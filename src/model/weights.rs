@@ -16,8 +16,7 @@ pub struct Weights {
 /// PatchmatchNet's published checkpoint (`params_000007.ckpt`, MIT licence) converted to
 /// safetensors by `ddlmvs convert`: `assets/weights/patchmatchnet.safetensors`, compiled into
 /// the library (see `assets/weights/README.md`).
-pub const BUNDLED_PATCHMATCHNET: &[u8] =
-    include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/assets/weights/patchmatchnet.safetensors"));
+pub const BUNDLED_PATCHMATCHNET: &[u8] = include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/assets/weights/patchmatchnet.safetensors"));
 
 /// The name the bundled weights go by in messages and run records.
 pub const BUNDLED_PATCHMATCHNET_NAME: &str = "bundled PatchmatchNet weights (params_000007)";
@@ -41,7 +40,8 @@ impl Weights {
 
     /// How [`Weights::load_or_bundled`] names its source: the path, or the bundled weights.
     pub fn source_name(path: Option<&std::path::Path>) -> String {
-        path.map(|p| p.display().to_string()).unwrap_or_else(|| BUNDLED_PATCHMATCHNET_NAME.to_string())
+        path.map(|p| p.display().to_string())
+            .unwrap_or_else(|| BUNDLED_PATCHMATCHNET_NAME.to_string())
     }
 
     /// Reads a PyTorch checkpoint (`.ckpt`, zip) or safetensors file, chosen by
@@ -68,7 +68,10 @@ impl Weights {
 
     /// The tensor `name`, which must have exactly `shape`.
     pub fn get(&self, name: &str, shape: &[usize]) -> Result<&[f32]> {
-        let t = self.tensors.get(name).ok_or_else(|| Error::tensor(name, "missing from the weights file"))?;
+        let t = self
+            .tensors
+            .get(name)
+            .ok_or_else(|| Error::tensor(name, "missing from the weights file"))?;
         if t.shape != shape {
             return Err(Error::tensor(name, format!("has shape {:?}, expected {:?}", t.shape, shape)));
         }
@@ -90,7 +93,20 @@ impl Weights {
     /// `Conv2d` (no bias) + BatchNorm + ReLU under `prefix.conv` / `prefix.bn`.
     pub fn conv_bn_relu(&self, prefix: &str, cin: usize, cout: usize, k: usize, stride: usize) -> Result<Conv2d> {
         let w = self.get(&format!("{prefix}.conv.weight"), &[cout, cin, k, k])?;
-        let mut c = Conv2d::new(prefix, cin, cout, ConvKind::Conv { k, stride, pad: k / 2, dil: 1 }, true, w.to_vec(), vec![0.0; cout]);
+        let mut c = Conv2d::new(
+            prefix,
+            cin,
+            cout,
+            ConvKind::Conv {
+                k,
+                stride,
+                pad: k / 2,
+                dil: 1,
+            },
+            true,
+            w.to_vec(),
+            vec![0.0; cout],
+        );
         let [g, b, m, v] = self.bn(&format!("{prefix}.bn"), cout)?;
         c.fold_batchnorm(g, b, m, v);
         Ok(c)
@@ -103,7 +119,11 @@ impl Weights {
             ConvKind::Transposed => 3,
         };
         let w = self.get(&format!("{prefix}.weight"), &[cout, cin, k, k])?;
-        let b = if bias { self.get(&format!("{prefix}.bias"), &[cout])?.to_vec() } else { vec![0.0; cout] };
+        let b = if bias {
+            self.get(&format!("{prefix}.bias"), &[cout])?.to_vec()
+        } else {
+            vec![0.0; cout]
+        };
         Ok(Conv2d::new(prefix, cin, cout, kind, false, w.to_vec(), b))
     }
 

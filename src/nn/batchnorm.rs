@@ -74,7 +74,12 @@ pub struct BnParams {
 
 impl BnParams {
     fn check(&self, c: usize) {
-        for (name, s) in [("gamma", &self.gamma), ("beta", &self.beta), ("running_mean", &self.running_mean), ("running_var", &self.running_var)] {
+        for (name, s) in [
+            ("gamma", &self.gamma),
+            ("beta", &self.beta),
+            ("running_mean", &self.running_mean),
+            ("running_var", &self.running_var),
+        ] {
             assert_eq!(s.len, c, "batchnorm: {name} has {} elements for {c} channels", s.len);
             check_slice(s, name);
         }
@@ -82,12 +87,19 @@ impl BnParams {
 }
 
 fn check_slice(s: &ParamSlice, name: &str) {
-    assert!(((s.offset + s.len) * 4) as u64 <= s.buf.size, "batchnorm: {name} range ends past its buffer");
+    assert!(
+        ((s.offset + s.len) * 4) as u64 <= s.buf.size,
+        "batchnorm: {name} range ends past its buffer"
+    );
 }
 
 fn check_view(f: &Fmap, name: &str) {
     assert!(f.b > 0 && f.c > 0 && f.plane() > 0, "batchnorm: {name} is empty");
-    assert!(f.bstride >= f.c * f.plane(), "batchnorm: {name} batch stride {} below C*H*W", f.bstride);
+    assert!(
+        f.bstride >= f.c * f.plane(),
+        "batchnorm: {name} batch stride {} below C*H*W",
+        f.bstride
+    );
     let end = f.offset + (f.b - 1) * f.bstride + f.c * f.plane();
     assert!((end * 4) as u64 <= f.buf.size, "batchnorm: {name} view ends past its buffer");
 }
@@ -110,7 +122,11 @@ struct Chunks {
 fn chunks(b: usize, hw: usize) -> Chunks {
     let len = CHUNK.min(hw);
     let per_plane = hw.div_ceil(len);
-    Chunks { len, per_plane, per_channel: b * per_plane }
+    Chunks {
+        len,
+        per_plane,
+        per_channel: b * per_plane,
+    }
 }
 
 /// Appends a view's element offset and batch stride to a parameter block.
@@ -150,7 +166,13 @@ pub fn record_bn_forward_train(
     let groups = x.plane().div_ceil(PER_INVOCATION);
     let prm = Params::new().u(x.c).u(x.b).u(x.plane()).u(groups).view(x).view(y).u(relu as usize);
     let bindings = vec![prm.upload(gpu), x.binding(), (&stats).into(), y.binding()];
-    list.push(label, KernelSpec::new("batchnorm_train"), bindings, x.b * x.c * groups, x.len() as u64);
+    list.push(
+        label,
+        KernelSpec::new("batchnorm_train"),
+        bindings,
+        x.b * x.c * groups,
+        x.len() as u64,
+    );
     BnStats { buf: stats, c: x.c }
 }
 
@@ -159,16 +181,40 @@ fn record_sums(gpu: &Gpu, list: &mut CommandList, label: &'static str, x: &Fmap,
     let (c, ch) = (x.c, chunks(x.b, x.plane()));
     let part = gpu.buffer((c * ch.per_channel * 4) as u64);
     for (pass, dst) in [(0, SUM), (1, VAR_SUM)] {
-        let prm = Params::new().u(c).u(x.b).u(x.plane()).u(ch.len).u(ch.per_plane).view(x).u(pass).u(x.b * x.plane()).u(SUM * c);
+        let prm = Params::new()
+            .u(c)
+            .u(x.b)
+            .u(x.plane())
+            .u(ch.len)
+            .u(ch.per_plane)
+            .view(x)
+            .u(pass)
+            .u(x.b * x.plane())
+            .u(SUM * c);
         let bindings = vec![prm.upload(gpu), x.binding(), stats.into(), (&part).into()];
-        list.push(label, KernelSpec::new("batchnorm_stats"), bindings, c * ch.per_channel, x.len() as u64);
+        list.push(
+            label,
+            KernelSpec::new("batchnorm_stats"),
+            bindings,
+            c * ch.per_channel,
+            x.len() as u64,
+        );
         record_reduce_rows(gpu, list, label, &part, 0, c, ch.per_channel, stats, dst * c, 1.0, false);
     }
 }
 
 /// Mean, invstd, α and shift from the channel sums; the running update.
 #[allow(clippy::too_many_arguments)]
-fn record_finalize(gpu: &Gpu, list: &mut CommandList, label: &'static str, stats: &Arc<GpuBuffer>, c: usize, n: usize, p: &BnParams, update: bool) {
+fn record_finalize(
+    gpu: &Gpu,
+    list: &mut CommandList,
+    label: &'static str,
+    stats: &Arc<GpuBuffer>,
+    c: usize,
+    n: usize,
+    p: &BnParams,
+    update: bool,
+) {
     let prm = Params::new()
         .u(c)
         .u(n)
@@ -180,7 +226,14 @@ fn record_finalize(gpu: &Gpu, list: &mut CommandList, label: &'static str, stats
         .f(BN_MOMENTUM)
         .f(1.0 - BN_MOMENTUM)
         .f(BN_EPS);
-    let bindings = vec![prm.upload(gpu), stats.into(), p.gamma.binding(), p.beta.binding(), p.running_mean.binding(), p.running_var.binding()];
+    let bindings = vec![
+        prm.upload(gpu),
+        stats.into(),
+        p.gamma.binding(),
+        p.beta.binding(),
+        p.running_mean.binding(),
+        p.running_var.binding(),
+    ];
     list.push(label, KernelSpec::new("batchnorm_finalize"), bindings, c, 0);
 }
 
@@ -216,12 +269,40 @@ pub fn record_bn_backward(
     }
     let coef = gpu.buffer((BWD_LEN * c * 4) as u64);
     record_grad_sums(gpu, list, label, x, y, dy, stats, relu, &coef);
-    let prm = Params::new().u(c).u(x.b * x.plane()).u(p.gamma.offset).u(dgamma.offset).u(dbeta.offset);
-    let bindings = vec![prm.upload(gpu), (&stats.buf).into(), p.gamma.binding(), (&coef).into(), dgamma.binding(), dbeta.binding()];
+    let prm = Params::new()
+        .u(c)
+        .u(x.b * x.plane())
+        .u(p.gamma.offset)
+        .u(dgamma.offset)
+        .u(dbeta.offset);
+    let bindings = vec![
+        prm.upload(gpu),
+        (&stats.buf).into(),
+        p.gamma.binding(),
+        (&coef).into(),
+        dgamma.binding(),
+        dbeta.binding(),
+    ];
     list.push(label, KernelSpec::new("batchnorm_bwd_finalize"), bindings, c, 0);
     let groups = x.plane().div_ceil(PER_INVOCATION);
-    let prm = Params::new().u(c).u(x.b).u(x.plane()).u(groups).view(x).view(y).view(dy).view(dx).u(relu as usize);
-    let bindings = vec![prm.upload(gpu), x.binding(), y.binding(), dy.binding(), (&coef).into(), dx.binding()];
+    let prm = Params::new()
+        .u(c)
+        .u(x.b)
+        .u(x.plane())
+        .u(groups)
+        .view(x)
+        .view(y)
+        .view(dy)
+        .view(dx)
+        .u(relu as usize);
+    let bindings = vec![
+        prm.upload(gpu),
+        x.binding(),
+        y.binding(),
+        dy.binding(),
+        (&coef).into(),
+        dx.binding(),
+    ];
     list.push(label, KernelSpec::new("batchnorm_bwd"), bindings, x.b * c * groups, x.len() as u64);
 }
 
@@ -240,9 +321,31 @@ fn record_grad_sums(
 ) {
     let (c, ch) = (x.c, chunks(x.b, x.plane()));
     let part = gpu.buffer((2 * c * ch.per_channel * 4) as u64);
-    let prm = Params::new().u(c).u(x.b).u(x.plane()).u(ch.len).u(ch.per_plane).view(x).view(y).view(dy).u(relu as usize);
-    let bindings = vec![prm.upload(gpu), x.binding(), y.binding(), dy.binding(), (&stats.buf).into(), (&part).into()];
-    list.push(label, KernelSpec::new("batchnorm_bwd_reduce"), bindings, c * ch.per_channel, x.len() as u64);
+    let prm = Params::new()
+        .u(c)
+        .u(x.b)
+        .u(x.plane())
+        .u(ch.len)
+        .u(ch.per_plane)
+        .view(x)
+        .view(y)
+        .view(dy)
+        .u(relu as usize);
+    let bindings = vec![
+        prm.upload(gpu),
+        x.binding(),
+        y.binding(),
+        dy.binding(),
+        (&stats.buf).into(),
+        (&part).into(),
+    ];
+    list.push(
+        label,
+        KernelSpec::new("batchnorm_bwd_reduce"),
+        bindings,
+        c * ch.per_channel,
+        x.len() as u64,
+    );
     record_reduce_rows(gpu, list, label, &part, 0, 2 * c, ch.per_channel, coef, BWD_SUMS * c, 1.0, false);
 }
 
@@ -311,7 +414,10 @@ pub fn bn_forward_train_cpu(
 pub fn bn_running_update_cpu(running_mean: &mut [f32], running_var: &mut [f32], mean: &[f32], var: &[f32], n: usize, momentum: f32) {
     assert!(n > 1, "batchnorm cpu: running variance needs n > 1");
     let c = running_mean.len();
-    assert!(running_var.len() == c && mean.len() == c && var.len() == c, "batchnorm cpu: running statistics of different lengths");
+    assert!(
+        running_var.len() == c && mean.len() == c && var.len() == c,
+        "batchnorm cpu: running statistics of different lengths"
+    );
     // PyTorch's momentum is a Python float: take the decimal the f32 was written as (0.1, not 0.1f32)
     let m: f64 = momentum.to_string().parse().expect("an f32 prints as a decimal");
     for ch in 0..c {
@@ -336,7 +442,10 @@ pub fn bn_backward_cpu(
     relu: bool,
 ) -> (Vec<f32> /* dx */, Vec<f32> /* dgamma */, Vec<f32> /* dbeta */) {
     check_dense(x, b, c, h, w, gamma);
-    assert!(y.len() == x.len() && dy.len() == x.len(), "batchnorm cpu: x, y and dy differ in length");
+    assert!(
+        y.len() == x.len() && dy.len() == x.len(),
+        "batchnorm cpu: x, y and dy differ in length"
+    );
     let (hw, nf) = (h * w, (b * h * w) as f32);
     let g = |k: usize| if relu && y[k] <= 0.0 { 0.0 } else { dy[k] };
     let mut dx = vec![0f32; x.len()];

@@ -43,7 +43,16 @@ pub struct Conv2d {
 impl Conv2d {
     /// A layer without BatchNorm (scale 1).
     pub fn new(name: &str, cin: usize, cout: usize, kind: ConvKind, relu: bool, weight: Vec<f32>, bias: Vec<f32>) -> Self {
-        Conv2d { name: name.to_string(), cin, cout, kind, relu, weight, scale: vec![1.0; cout], bias }
+        Conv2d {
+            name: name.to_string(),
+            cin,
+            cout,
+            kind,
+            relu,
+            weight,
+            scale: vec![1.0; cout],
+            bias,
+        }
     }
 
     /// The layer restricted to output channels `range` (same arithmetic per channel).
@@ -118,14 +127,17 @@ impl Conv2d {
                                     ConvKind::Conv { stride, pad, dil, .. } => {
                                         let iy = (oy * stride + ky * dil) as isize - pad as isize;
                                         let ix = (ox * stride + kx * dil) as isize - pad as isize;
-                                        (iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w)
-                                            .then_some((iy as usize, ix as usize))
+                                        (iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w).then_some((iy as usize, ix as usize))
                                     }
                                     ConvKind::Transposed => {
                                         let ty = oy as isize + 1 - ky as isize;
                                         let tx = ox as isize + 1 - kx as isize;
-                                        (ty >= 0 && tx >= 0 && ty % 2 == 0 && tx % 2 == 0
-                                            && ((ty / 2) as usize) < h && ((tx / 2) as usize) < w)
+                                        (ty >= 0
+                                            && tx >= 0
+                                            && ty % 2 == 0
+                                            && tx % 2 == 0
+                                            && ((ty / 2) as usize) < h
+                                            && ((tx / 2) as usize) < w)
                                             .then_some(((ty / 2) as usize, (tx / 2) as usize))
                                     }
                                 };
@@ -207,7 +219,13 @@ impl Conv2d {
     }
 
     fn clone_shape(&self) -> Conv2d {
-        Conv2d { weight: Vec::new(), scale: Vec::new(), bias: Vec::new(), name: self.name.clone(), ..*self }
+        Conv2d {
+            weight: Vec::new(),
+            scale: Vec::new(),
+            bias: Vec::new(),
+            name: self.name.clone(),
+            ..*self
+        }
     }
 }
 
@@ -232,10 +250,18 @@ pub struct View<'a> {
 
 impl<'a> View<'a> {
     pub fn chw(t: &'a GpuTensor) -> Self {
-        View { tensor: t, offset: 0, layout: Layout::Chw }
+        View {
+            tensor: t,
+            offset: 0,
+            layout: Layout::Chw,
+        }
     }
     pub fn hwc(t: &'a GpuTensor) -> Self {
-        View { tensor: t, offset: 0, layout: Layout::Hwc }
+        View {
+            tensor: t,
+            offset: 0,
+            layout: Layout::Hwc,
+        }
     }
     pub fn at(self, offset: usize) -> Self {
         View { offset, ..self }
@@ -248,7 +274,11 @@ impl GpuConv {
     /// 1.2-1.4x faster than 4; 12-16 px a little faster still, but their
     /// unrolled bodies took several times longer to compile.
     fn pixels_per_invocation(&self) -> usize {
-        std::env::var("DDLMVS_PX").ok().and_then(|v| v.parse().ok()).filter(|p| (1..=16).contains(p)).unwrap_or(8)
+        std::env::var("DDLMVS_PX")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .filter(|p| (1..=16).contains(p))
+            .unwrap_or(8)
     }
 
     /// Records the layer on an input of size h x w.
@@ -265,11 +295,23 @@ impl GpuConv {
     /// given, `second` (planar `[C_b, H, W]`, the channels after `input`'s).
     /// The two parts stay separate buffers, each within the binding limit.
     #[allow(clippy::too_many_arguments)]
-    pub fn record_concat(&self, list: &mut CommandList, label: &'static str, input: View, second: Option<&GpuTensor>, h: usize, w: usize, output: View) {
+    pub fn record_concat(
+        &self,
+        list: &mut CommandList,
+        label: &'static str,
+        input: View,
+        second: Option<&GpuTensor>,
+        h: usize,
+        w: usize,
+        output: View,
+    ) {
         let l = &self.layer;
         let cin_a = match second {
             Some(b) => {
-                assert!(matches!(l.kind, ConvKind::Conv { .. }), "a two-part input is supported by conv2d only");
+                assert!(
+                    matches!(l.kind, ConvKind::Conv { .. }),
+                    "a two-part input is supported by conv2d only"
+                );
                 assert_eq!(b.len(), b.shape[0] * h * w, "second input must be planar [C, H, W]");
                 l.cin - b.shape[0]
             }
@@ -297,7 +339,10 @@ impl GpuConv {
                 .u("OUT_OFF", output.offset)
                 .u("CIN_A", cin_a),
             ConvKind::Transposed => {
-                assert!(input.layout == Layout::Chw && output.layout == Layout::Chw, "transposed conv is planar only");
+                assert!(
+                    input.layout == Layout::Chw && output.layout == Layout::Chw,
+                    "transposed conv is planar only"
+                );
                 KernelSpec::new("deconv2d")
                     .u("CIN", l.cin)
                     .u("COUT", l.cout)
@@ -315,7 +360,11 @@ impl GpuConv {
         };
         let macs_per_block = l.macs(h, w) / self.nblocks as u64;
         for b in 0..self.nblocks {
-            let weights = Binding { buffer: self.buffer.clone(), offset: b as u64 * self.stride_bytes, size: Some(self.block_bytes) };
+            let weights = Binding {
+                buffer: self.buffer.clone(),
+                offset: b as u64 * self.stride_bytes,
+                size: Some(self.block_bytes),
+            };
             let mut bindings = vec![(&input.tensor.buffer).into(), (&output.tensor.buffer).into(), weights];
             if let ConvKind::Conv { .. } = l.kind {
                 // without a second part, `input` is bound again and never read there

@@ -48,12 +48,22 @@ const BWD_BIAS_INVOCATIONS: usize = 256;
 impl ConvGeom {
     /// A `Conv2d(cin, cout, k, stride, pad)` (dilation 1).
     pub fn conv(cin: usize, cout: usize, k: usize, stride: usize, pad: usize, bias: bool) -> Self {
-        ConvGeom { cin, cout, kind: ConvKind::Conv { k, stride, pad, dil: 1 }, bias }
+        ConvGeom {
+            cin,
+            cout,
+            kind: ConvKind::Conv { k, stride, pad, dil: 1 },
+            bias,
+        }
     }
 
     /// A `ConvTranspose2d(cin, cout, 3, stride 2, padding 1, output_padding 1)` without bias.
     pub fn transposed(cin: usize, cout: usize) -> Self {
-        ConvGeom { cin, cout, kind: ConvKind::Transposed, bias: false }
+        ConvGeom {
+            cin,
+            cout,
+            kind: ConvKind::Transposed,
+            bias: false,
+        }
     }
 
     /// Kernel size (3 for the transposed convolution).
@@ -70,7 +80,10 @@ impl ConvGeom {
         match self.kind {
             ConvKind::Conv { k, stride, pad, dil } => {
                 let span = dil * (k - 1) + 1;
-                assert!(stride > 0 && h + 2 * pad >= span && w + 2 * pad >= span, "convolution k{k} s{stride} p{pad} d{dil} does not fit a {h}x{w} input");
+                assert!(
+                    stride > 0 && h + 2 * pad >= span && w + 2 * pad >= span,
+                    "convolution k{k} s{stride} p{pad} d{dil} does not fit a {h}x{w} input"
+                );
                 ((h + 2 * pad - span) / stride + 1, (w + 2 * pad - span) / stride + 1)
             }
             ConvKind::Transposed => (2 * h, 2 * w),
@@ -118,8 +131,15 @@ impl ConvGeom {
     }
 
     fn assert_gpu_supported(&self) {
-        assert!(self.gpu_supported(), "convolution training kernels: unsupported geometry {:?} (need dilation 1, k1/k3/k5 at stride 1 with padding < k, or k3 p1 / k5 p2 at stride 2)", self.kind);
-        assert!(!(self.bias && self.kind == ConvKind::Transposed), "convolution training kernels: a transposed convolution has no bias here");
+        assert!(
+            self.gpu_supported(),
+            "convolution training kernels: unsupported geometry {:?} (need dilation 1, k1/k3/k5 at stride 1 with padding < k, or k3 p1 / k5 p2 at stride 2)",
+            self.kind
+        );
+        assert!(
+            !(self.bias && self.kind == ConvKind::Transposed),
+            "convolution training kernels: a transposed convolution has no bias here"
+        );
     }
 }
 
@@ -136,19 +156,37 @@ fn check_map(what: &str, f: &Fmap, (b, c, h, w): (usize, usize, usize, usize)) {
         f.w
     );
     let item = c * h * w;
-    assert!(b <= 1 || f.bstride >= item, "{what}: batch stride {} is smaller than one item ({item})", f.bstride);
+    assert!(
+        b <= 1 || f.bstride >= item,
+        "{what}: batch stride {} is smaller than one item ({item})",
+        f.bstride
+    );
     let end = f.offset + b.saturating_sub(1) * f.bstride + item;
-    assert!(end as u64 * 4 <= f.buf.size, "{what}: the view ends at element {end}, past its buffer ({} elements)", f.buf.size / 4);
+    assert!(
+        end as u64 * 4 <= f.buf.size,
+        "{what}: the view ends at element {end}, past its buffer ({} elements)",
+        f.buf.size / 4
+    );
 }
 
 /// Panics unless `s` holds at least `need` elements inside its buffer.
 fn check_param(what: &str, s: &ParamSlice, need: usize) {
-    assert!(s.len >= need, "{what}: parameter slice of {} elements, the layer needs {need}", s.len);
-    assert!((s.offset + need) as u64 * 4 <= s.buf.size, "{what}: parameter slice ends past its buffer");
+    assert!(
+        s.len >= need,
+        "{what}: parameter slice of {} elements, the layer needs {need}",
+        s.len
+    );
+    assert!(
+        (s.offset + need) as u64 * 4 <= s.buf.size,
+        "{what}: parameter slice ends past its buffer"
+    );
 }
 
 fn check_distinct(what: &str, read: &Fmap, written: &Fmap) {
-    assert!(read.buf.id != written.buf.id, "{what}: input and output views share a buffer (wgpu cannot bind one buffer for reading and writing)");
+    assert!(
+        read.buf.id != written.buf.id,
+        "{what}: input and output views share a buffer (wgpu cannot bind one buffer for reading and writing)"
+    );
 }
 
 /// The batch size shared by two maps.
@@ -161,12 +199,33 @@ fn same_batch(what: &str, a: &Fmap, b: &Fmap) -> usize {
 /// buffer: blocks of 8 over the second index when `over_second`, else over
 /// the first; taps reversed when `flip`.
 #[allow(clippy::too_many_arguments)]
-fn record_pack(gpu: &Gpu, list: &mut CommandList, label: &'static str, w: &ParamSlice, first: usize, second: usize, kk: usize, over_second: bool, flip: bool) -> Arc<GpuBuffer> {
+fn record_pack(
+    gpu: &Gpu,
+    list: &mut CommandList,
+    label: &'static str,
+    w: &ParamSlice,
+    first: usize,
+    second: usize,
+    kk: usize,
+    over_second: bool,
+    flip: bool,
+) -> Arc<GpuBuffer> {
     let (blocked, other) = if over_second { (second, first) } else { (first, second) };
     let n = blocked.div_ceil(8) * 8 * other * kk;
     let packed = gpu.buffer(n as u64 * 4);
-    let p = Params::new().u(first).u(second).u(kk).u(w.offset).u(over_second as usize | (flip as usize) << 1);
-    list.push(label, KernelSpec::new("conv2d_pack"), vec![p.upload(gpu), w.binding(), (&packed).into()], n, 0);
+    let p = Params::new()
+        .u(first)
+        .u(second)
+        .u(kk)
+        .u(w.offset)
+        .u(over_second as usize | (flip as usize) << 1);
+    list.push(
+        label,
+        KernelSpec::new("conv2d_pack"),
+        vec![p.upload(gpu), w.binding(), (&packed).into()],
+        n,
+        0,
+    );
     packed
 }
 
@@ -216,14 +275,29 @@ impl Form {
 
     /// Invocations covering an output of `oh` x `ow` with `cout` channels.
     fn invocations(&self, batch: usize, cout: usize, oh: usize, ow: usize) -> usize {
-        let cols = if self.transposed { ow.div_ceil(2).div_ceil(8) } else { ow.div_ceil(8) };
+        let cols = if self.transposed {
+            ow.div_ceil(2).div_ceil(8)
+        } else {
+            ow.div_ceil(8)
+        };
         cout.div_ceil(8) * batch * oh.div_ceil(4) * cols
     }
 }
 
 /// Records `y (+)= form(x; packed) (+ bias)`.
 #[allow(clippy::too_many_arguments)]
-fn record_form(gpu: &Gpu, list: &mut CommandList, label: &'static str, form: Form, x: &Fmap, packed: &Arc<GpuBuffer>, bias: Option<&ParamSlice>, y: &Fmap, accumulate: bool, macs: u64) {
+fn record_form(
+    gpu: &Gpu,
+    list: &mut CommandList,
+    label: &'static str,
+    form: Form,
+    x: &Fmap,
+    packed: &Arc<GpuBuffer>,
+    bias: Option<&ParamSlice>,
+    y: &Fmap,
+    accumulate: bool,
+    macs: u64,
+) {
     let flags = bias.is_some() as usize | (accumulate as usize) << 1;
     let p = Params::new()
         .u(x.b)
@@ -244,7 +318,13 @@ fn record_form(gpu: &Gpu, list: &mut CommandList, label: &'static str, form: For
         None => (&gpu.dummy_storage()).into(),
     };
     let bindings = vec![p.upload(gpu), x.binding(), packed.into(), bias_binding, y.binding(), x.binding()];
-    list.push(label, form.spec(rows_aligned(x)), bindings, form.invocations(x.b, y.c, y.h, y.w), macs);
+    list.push(
+        label,
+        form.spec(rows_aligned(x)),
+        bindings,
+        form.invocations(x.b, y.c, y.h, y.w),
+        macs,
+    );
 }
 
 /// Records `y = conv(x) (+ bias)` for a batch of `x` (`[B, cin, H, W]`) into
@@ -253,7 +333,16 @@ fn record_form(gpu: &Gpu, list: &mut CommandList, label: &'static str, form: For
 /// ([`ConvGeom::weight_shape`]); `bias` must be given exactly when `g.bias`.
 /// Panics on mismatched shapes or a short slice (programming errors).
 #[allow(clippy::too_many_arguments)]
-pub fn record_conv_forward(gpu: &Gpu, list: &mut CommandList, label: &'static str, g: &ConvGeom, x: &Fmap, w: &ParamSlice, bias: Option<&ParamSlice>, y: &Fmap) {
+pub fn record_conv_forward(
+    gpu: &Gpu,
+    list: &mut CommandList,
+    label: &'static str,
+    g: &ConvGeom,
+    x: &Fmap,
+    w: &ParamSlice,
+    bias: Option<&ParamSlice>,
+    y: &Fmap,
+) {
     g.assert_gpu_supported();
     let batch = same_batch("conv forward", x, y);
     check_map("conv forward: x", x, (batch, g.cin, x.h, x.w));
@@ -261,7 +350,11 @@ pub fn record_conv_forward(gpu: &Gpu, list: &mut CommandList, label: &'static st
     check_map("conv forward: y", y, (batch, g.cout, oh, ow));
     check_distinct("conv forward", x, y);
     check_param("conv forward: weight", w, g.weight_len());
-    assert_eq!(bias.is_some(), g.bias, "conv forward: a bias must be given exactly when the layer has one");
+    assert_eq!(
+        bias.is_some(),
+        g.bias,
+        "conv forward: a bias must be given exactly when the layer has one"
+    );
     if let Some(b) = bias {
         check_param("conv forward: bias", b, g.cout);
     }
@@ -270,11 +363,43 @@ pub fn record_conv_forward(gpu: &Gpu, list: &mut CommandList, label: &'static st
     match g.kind {
         ConvKind::Conv { stride, pad, .. } => {
             let packed = record_pack(gpu, list, label, w, g.cout, g.cin, k * k, false, false);
-            record_form(gpu, list, label, Form { transposed: false, k, stride, pad }, x, &packed, bias, y, false, macs);
+            record_form(
+                gpu,
+                list,
+                label,
+                Form {
+                    transposed: false,
+                    k,
+                    stride,
+                    pad,
+                },
+                x,
+                &packed,
+                bias,
+                y,
+                false,
+                macs,
+            );
         }
         ConvKind::Transposed => {
             let packed = record_pack(gpu, list, label, w, g.cin, g.cout, 9, true, false);
-            record_form(gpu, list, label, Form { transposed: true, k: 3, stride: 2, pad: 1 }, x, &packed, None, y, false, macs);
+            record_form(
+                gpu,
+                list,
+                label,
+                Form {
+                    transposed: true,
+                    k: 3,
+                    stride: 2,
+                    pad: 1,
+                },
+                x,
+                &packed,
+                None,
+                y,
+                false,
+                macs,
+            );
         }
     }
 }
@@ -283,7 +408,16 @@ pub fn record_conv_forward(gpu: &Gpu, list: &mut CommandList, label: &'static st
 /// tensor that feeds two layers) from `dy = dL/dy`. `dx` is `[B, cin, H, W]`
 /// (the input's size), `dy` `[B, cout, OH, OW]`.
 #[allow(clippy::too_many_arguments)]
-pub fn record_conv_backward_data(gpu: &Gpu, list: &mut CommandList, label: &'static str, g: &ConvGeom, dy: &Fmap, w: &ParamSlice, dx: &Fmap, accumulate: bool) {
+pub fn record_conv_backward_data(
+    gpu: &Gpu,
+    list: &mut CommandList,
+    label: &'static str,
+    g: &ConvGeom,
+    dy: &Fmap,
+    w: &ParamSlice,
+    dx: &Fmap,
+    accumulate: bool,
+) {
     g.assert_gpu_supported();
     let batch = same_batch("conv backward data", dy, dx);
     check_map("conv backward data: dx", dx, (batch, g.cin, dx.h, dx.w));
@@ -294,11 +428,33 @@ pub fn record_conv_backward_data(gpu: &Gpu, list: &mut CommandList, label: &'sta
     let k = g.ksize();
     let macs = g.macs(batch, dx.h, dx.w);
     let (packed, form) = match g.kind {
-        ConvKind::Conv { stride: 1, pad, .. } => {
-            (record_pack(gpu, list, label, w, g.cout, g.cin, k * k, true, true), Form { transposed: false, k, stride: 1, pad: k - 1 - pad })
-        }
-        ConvKind::Conv { pad, .. } => (record_pack(gpu, list, label, w, g.cout, g.cin, k * k, true, false), Form { transposed: true, k, stride: 2, pad }),
-        ConvKind::Transposed => (record_pack(gpu, list, label, w, g.cin, g.cout, 9, false, false), Form { transposed: false, k: 3, stride: 2, pad: 1 }),
+        ConvKind::Conv { stride: 1, pad, .. } => (
+            record_pack(gpu, list, label, w, g.cout, g.cin, k * k, true, true),
+            Form {
+                transposed: false,
+                k,
+                stride: 1,
+                pad: k - 1 - pad,
+            },
+        ),
+        ConvKind::Conv { pad, .. } => (
+            record_pack(gpu, list, label, w, g.cout, g.cin, k * k, true, false),
+            Form {
+                transposed: true,
+                k,
+                stride: 2,
+                pad,
+            },
+        ),
+        ConvKind::Transposed => (
+            record_pack(gpu, list, label, w, g.cin, g.cout, 9, false, false),
+            Form {
+                transposed: false,
+                k: 3,
+                stride: 2,
+                pad: 1,
+            },
+        ),
     };
     record_form(gpu, list, label, form, dy, &packed, None, dx, accumulate, macs);
 }
@@ -316,7 +472,16 @@ fn chunk_plan(rows: usize, per_chunk: usize, target: usize) -> (usize, usize) {
 /// (the layer must have a bias then). Deterministic: fixed chunks of partial
 /// sums, added in chunk order by `reduce_rows`.
 #[allow(clippy::too_many_arguments)]
-pub fn record_conv_backward_weight(gpu: &Gpu, list: &mut CommandList, label: &'static str, g: &ConvGeom, x: &Fmap, dy: &Fmap, dw: &ParamSlice, db: Option<&ParamSlice>) {
+pub fn record_conv_backward_weight(
+    gpu: &Gpu,
+    list: &mut CommandList,
+    label: &'static str,
+    g: &ConvGeom,
+    x: &Fmap,
+    dy: &Fmap,
+    dw: &ParamSlice,
+    db: Option<&ParamSlice>,
+) {
     g.assert_gpu_supported();
     let batch = same_batch("conv backward weight", x, dy);
     check_map("conv backward weight: x", x, (batch, g.cin, x.h, x.w));
@@ -333,7 +498,10 @@ pub fn record_conv_backward_weight(gpu: &Gpu, list: &mut CommandList, label: &'s
         3 => 8,
         _ => 4,
     };
-    let grid_channels = std::env::var("XX_GB").ok().and_then(|v| v.parse().ok()).unwrap_or(if grid.c > 8 { 16 } else { 8 });
+    let grid_channels = std::env::var("XX_GB")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(if grid.c > 8 { 16 } else { 8 });
     let per_chunk = grid.c.div_ceil(grid_channels) * (window.c * k).div_ceil(groups_per_invocation);
     let (chunk_rows, nchunks) = chunk_plan(batch * grid.h, per_chunk, BWD_WEIGHT_INVOCATIONS);
     let rows = g.weight_len();
@@ -365,7 +533,14 @@ pub fn record_conv_backward_weight(gpu: &Gpu, list: &mut CommandList, label: &'s
         .u("R", groups_per_invocation)
         .u("GB", grid_channels)
         .b("V4", aligned);
-    let bindings = vec![p.upload(gpu), grid.binding(), window.binding(), (&part).into(), grid.binding(), window.binding()];
+    let bindings = vec![
+        p.upload(gpu),
+        grid.binding(),
+        window.binding(),
+        (&part).into(),
+        grid.binding(),
+        window.binding(),
+    ];
     list.push(label, spec, bindings, nchunks * per_chunk, g.macs(batch, x.h, x.w));
     record_reduce_rows(gpu, list, label, &part, 0, rows, nchunks, &dw.buf, dw.offset, 1.0, false);
     if let Some(db) = db {
@@ -379,8 +554,22 @@ pub fn record_conv_backward_weight(gpu: &Gpu, list: &mut CommandList, label: &'s
 fn record_bias_grad(gpu: &Gpu, list: &mut CommandList, label: &'static str, dy: &Fmap, db: &ParamSlice) {
     let (chunk_rows, nchunks) = chunk_plan(dy.b * dy.h, dy.c, BWD_BIAS_INVOCATIONS);
     let part = gpu.buffer((dy.c * nchunks) as u64 * 4);
-    let p = Params::new().u(dy.b).u(dy.c).u(dy.h).u(dy.w).u(dy.offset).u(dy.bstride).u(chunk_rows).u(nchunks);
-    list.push(label, KernelSpec::new("conv2d_bwd_bias"), vec![p.upload(gpu), dy.binding(), (&part).into()], dy.c * nchunks, 0);
+    let p = Params::new()
+        .u(dy.b)
+        .u(dy.c)
+        .u(dy.h)
+        .u(dy.w)
+        .u(dy.offset)
+        .u(dy.bstride)
+        .u(chunk_rows)
+        .u(nchunks);
+    list.push(
+        label,
+        KernelSpec::new("conv2d_bwd_bias"),
+        vec![p.upload(gpu), dy.binding(), (&part).into()],
+        dy.c * nchunks,
+        0,
+    );
     record_reduce_rows(gpu, list, label, &part, 0, dy.c, nchunks, &db.buf, db.offset, 1.0, false);
 }
 

@@ -32,7 +32,15 @@ impl Fmap {
     /// A fresh, densely packed map (contents unspecified: pooled buffers are reused).
     pub fn new(gpu: &Gpu, b: usize, c: usize, h: usize, w: usize) -> Fmap {
         let n = b * c * h * w;
-        Fmap { buf: gpu.buffer(n.max(1) as u64 * 4), offset: 0, bstride: c * h * w, b, c, h, w }
+        Fmap {
+            buf: gpu.buffer(n.max(1) as u64 * 4),
+            offset: 0,
+            bstride: c * h * w,
+            b,
+            c,
+            h,
+            w,
+        }
     }
 
     /// A densely packed map holding `data` (`[B, C, H, W]` row-major).
@@ -53,13 +61,25 @@ impl Fmap {
             4 => (s[0], s[1], s[2], s[3]),
             _ => panic!("Fmap::from_tensor: shape {s:?} is not [C, H, W] or [B, C, H, W]"),
         };
-        Fmap { buf: t.buffer.clone(), offset: 0, bstride: c * h * w, b, c, h, w }
+        Fmap {
+            buf: t.buffer.clone(),
+            offset: 0,
+            bstride: c * h * w,
+            b,
+            c,
+            h,
+            w,
+        }
     }
 
     /// The view of channels `range` (same batch stride).
     pub fn channels(&self, range: std::ops::Range<usize>) -> Fmap {
         assert!(range.end <= self.c, "channel range {range:?} outside {} channels", self.c);
-        Fmap { offset: self.offset + range.start * self.h * self.w, c: range.len(), ..self.clone() }
+        Fmap {
+            offset: self.offset + range.start * self.h * self.w,
+            c: range.len(),
+            ..self.clone()
+        }
     }
 
     /// Elements of one plane.
@@ -115,7 +135,11 @@ impl ParamSlice {
     /// The sub-range `[start, start + len)` of this slice.
     pub fn sub(&self, start: usize, len: usize) -> ParamSlice {
         assert!(start + len <= self.len, "parameter sub-range outside its slice");
-        ParamSlice { buf: self.buf.clone(), offset: self.offset + start, len }
+        ParamSlice {
+            buf: self.buf.clone(),
+            offset: self.offset + start,
+            len,
+        }
     }
 }
 

@@ -142,18 +142,34 @@ fn check_z_out(what: &str, z: &Fmap, out: &Fmap) {
 
 /// A kernel must not read and write the same buffer (wgpu refuses the dispatch).
 fn check_distinct(what: &str, written: &Fmap, read: &[&Arc<GpuBuffer>]) {
-    assert!(!read.iter().any(|b| Arc::ptr_eq(b, &written.buf)), "{what}: the output must not share a buffer with an input");
+    assert!(
+        !read.iter().any(|b| Arc::ptr_eq(b, &written.buf)),
+        "{what}: the output must not share a buffer with an input"
+    );
 }
 
 fn check_range(what: &str, range: &GpuBuffer, b: usize) {
-    assert!(range.size >= (8 * b) as u64, "{what}: the range buffer holds {} bytes, {b} items need (dmin, R) each ({} bytes)", range.size, 8 * b);
+    assert!(
+        range.size >= (8 * b) as u64,
+        "{what}: the range buffer holds {} bytes, {b} items need (dmin, R) each ({} bytes)",
+        range.size,
+        8 * b
+    );
 }
 
 /// Records the training forward of the output activations: `out [B, 8, H, W]`
 /// from `z [B, 6, H, W]`, `dn [B, 1, ⌈H/2⌉, ⌈W/2⌉]` and `range` (`(dmin, R)`
 /// per item, f32). Views may be channel ranges of larger buffers; `out` must not
 /// share a buffer with the inputs.
-pub fn record_mixture_forward(gpu: &Gpu, list: &mut CommandList, label: &'static str, z: &Fmap, dn: &Fmap, range: &Arc<GpuBuffer>, out: &Fmap) {
+pub fn record_mixture_forward(
+    gpu: &Gpu,
+    list: &mut CommandList,
+    label: &'static str,
+    z: &Fmap,
+    dn: &Fmap,
+    range: &Arc<GpuBuffer>,
+    out: &Fmap,
+) {
     check_z_out("record_mixture_forward", z, out);
     let (dh, dw) = (z.h.div_ceil(2), z.w.div_ceil(2));
     assert!(
@@ -168,7 +184,18 @@ pub fn record_mixture_forward(gpu: &Gpu, list: &mut CommandList, label: &'static
     check_range("record_mixture_forward", range, z.b);
     check_distinct("record_mixture_forward", out, &[&z.buf, &dn.buf, range]);
     let n = z.b * z.plane();
-    let p = Params::new().u(n).u(z.h).u(z.w).u(dh).u(dw).u(z.offset).u(z.bstride).u(dn.offset).u(dn.bstride).u(out.offset).u(out.bstride);
+    let p = Params::new()
+        .u(n)
+        .u(z.h)
+        .u(z.w)
+        .u(dh)
+        .u(dw)
+        .u(z.offset)
+        .u(z.bstride)
+        .u(dn.offset)
+        .u(dn.bstride)
+        .u(out.offset)
+        .u(out.bstride);
     let bindings = vec![p.upload(gpu), z.binding(), dn.binding(), range.into(), out.binding()];
     list.push(label, KernelSpec::new("ddl_output_train"), bindings, n, 0);
 }
@@ -195,7 +222,13 @@ pub fn record_mixture_backward(
         z.h,
         z.w
     );
-    assert!(dz.c == ch::Z && (dz.b, dz.h, dz.w) == (z.b, z.h, z.w), "record_mixture_backward: dZ must be [{}, 6, {}, {}]", z.b, z.h, z.w);
+    assert!(
+        dz.c == ch::Z && (dz.b, dz.h, dz.w) == (z.b, z.h, z.w),
+        "record_mixture_backward: dZ must be [{}, 6, {}, {}]",
+        z.b,
+        z.h,
+        z.w
+    );
     check_range("record_mixture_backward", range, z.b);
     check_distinct("record_mixture_backward", dz, &[&z.buf, &out.buf, range, &dout.buf]);
     let n = z.b * z.plane();
@@ -211,7 +244,14 @@ pub fn record_mixture_backward(
         .u(dout.bstride)
         .u(dz.offset)
         .u(dz.bstride);
-    let bindings = vec![p.upload(gpu), z.binding(), out.binding(), range.into(), dout.binding(), dz.binding()];
+    let bindings = vec![
+        p.upload(gpu),
+        z.binding(),
+        out.binding(),
+        range.into(),
+        dout.binding(),
+        dz.binding(),
+    ];
     list.push(label, KernelSpec::new("ddl_output_bwd"), bindings, n, 0);
 }
 
@@ -265,7 +305,11 @@ pub fn mixture_backward_t<T: Real>(z: &[T], out: &[T], range: &[T], dout: &[T], 
     check_host("mixture_backward_cpu", z.len(), b, h, w, range.len());
     let n = h * w;
     assert_eq!(out.len(), b * ch::OUT * n, "mixture_backward_cpu: out must be [{b}, 8, {h}, {w}]");
-    assert_eq!(dout.len(), b * ch::GRAD * n, "mixture_backward_cpu: dout must be [{b}, 7, {h}, {w}]");
+    assert_eq!(
+        dout.len(),
+        b * ch::GRAD * n,
+        "mixture_backward_cpu: dout must be [{b}, 7, {h}, {w}]"
+    );
     let one = T::of(1.0);
     let zero = T::of(0.0);
     let mut dz = vec![zero; b * ch::Z * n];

@@ -100,11 +100,28 @@ pub struct PmParams {
 impl PmParams {
     pub fn new(depth_min: f32, depth_max: f32, interval_scale: f32, fixed_jitter: Option<f32>, seed: u32) -> Self {
         let (inv_dmax, inv_dmin) = (1.0 / depth_max, 1.0 / depth_min);
-        PmParams { inv_dmax, inv_dmin, depth_min, depth_max, step: (inv_dmin - inv_dmax) * interval_scale, fixed_jitter, seed }
+        PmParams {
+            inv_dmax,
+            inv_dmin,
+            depth_min,
+            depth_max,
+            step: (inv_dmin - inv_dmax) * interval_scale,
+            fixed_jitter,
+            seed,
+        }
     }
 
     pub fn bytes(&self) -> Vec<u8> {
-        let f = [self.inv_dmax, self.inv_dmin, self.depth_min, self.depth_max, self.step, self.fixed_jitter.unwrap_or(-1.0), 0.0, 0.0];
+        let f = [
+            self.inv_dmax,
+            self.inv_dmin,
+            self.depth_min,
+            self.depth_max,
+            self.step,
+            self.fixed_jitter.unwrap_or(-1.0),
+            0.0,
+            0.0,
+        ];
         let mut v: Vec<u8> = bytemuck::cast_slice(&f).to_vec();
         v.extend_from_slice(bytemuck::cast_slice(&[self.seed, 0, 0, 0]));
         v
@@ -156,13 +173,34 @@ pub fn record_hypotheses(
     let p = out.shape[0] - ns;
     let init = prev_depth.is_none();
     let dummy = &gpu.dummy_storage(); // bound where this instance reads nothing
-    let spec = KernelSpec::new("pm_hypotheses").u("H", s.h).u("W", s.w).u("NS", ns).b("INIT", init).u("P", p).u("PD", prop_dilation).u("NH", ns + p);
+    let spec = KernelSpec::new("pm_hypotheses")
+        .u("H", s.h)
+        .u("W", s.w)
+        .u("NS", ns)
+        .b("INIT", init)
+        .u("P", p)
+        .u("PD", prop_dilation)
+        .u("NH", ns + p);
     let prev = prev_depth.map(|t| &t.buffer).unwrap_or(dummy);
     let offs = prop_offsets.filter(|_| p > 0).map(|t| &t.buffer).unwrap_or(dummy);
-    list.push("hypotheses", spec, vec![params.into(), prev.into(), offs.into(), (&out.buffer).into()], s.hw(), 0);
+    list.push(
+        "hypotheses",
+        spec,
+        vec![params.into(), prev.into(), offs.into(), (&out.buffer).into()],
+        s.hw(),
+        0,
+    );
 }
 
-pub fn hypotheses_cpu(prm: &PmParams, prev_depth: Option<&[f32]>, prop_offsets: &[f32], s: PmShape, ns: usize, p: usize, pd: usize) -> Vec<f32> {
+pub fn hypotheses_cpu(
+    prm: &PmParams,
+    prev_depth: Option<&[f32]>,
+    prop_offsets: &[f32],
+    s: PmShape,
+    ns: usize,
+    p: usize,
+    pd: usize,
+) -> Vec<f32> {
     let hw = s.hw();
     let nh = ns + p;
     let stratum = |pixel: usize, k: usize| {
@@ -173,7 +211,13 @@ pub fn hypotheses_cpu(prm: &PmParams, prev_depth: Option<&[f32]>, prop_offsets: 
         let k = i as f32 - (ns / 2) as f32;
         1.0 / (1.0 / prev_depth.unwrap()[pixel] + k * prm.step).clamp(prm.inv_dmax, prm.inv_dmin)
     };
-    let hyp = |pixel: usize, i: usize| if prev_depth.is_none() { stratum(pixel, i) } else { perturbed(pixel, i) };
+    let hyp = |pixel: usize, i: usize| {
+        if prev_depth.is_none() {
+            stratum(pixel, i)
+        } else {
+            perturbed(pixel, i)
+        }
+    };
     let mut out = vec![0f32; nh * hw];
     for px in 0..hw {
         let (x, y) = ((px % s.w) as f32, (px / s.w) as f32);
@@ -200,7 +244,9 @@ pub fn hypotheses_cpu(prm: &PmParams, prev_depth: Option<&[f32]>, prop_offsets: 
 
 fn correlate(a: &[f32], b: &[f32], g: usize) -> Vec<f32> {
     let cg = a.len() / g;
-    (0..g).map(|gi| (0..cg).map(|j| a[gi * cg + j] * b[gi * cg + j]).sum::<f32>() / cg as f32).collect()
+    (0..g)
+        .map(|gi| (0..cg).map(|j| a[gi * cg + j] * b[gi * cg + j]).sum::<f32>() / cg as f32)
+        .collect()
 }
 
 fn sample_hwc(feat: &[f32], c: usize, t: &Taps) -> Vec<f32> {
@@ -216,10 +262,34 @@ fn eval_taps(offsets: &[f32], s: PmShape, ed: usize, px: usize, k: usize) -> Tap
     taps_variant_b(x, y, s.w, s.h)
 }
 
-pub fn record_feature_weights(list: &mut CommandList, feat: &GpuTensor, eval_offsets: &GpuTensor, mlp: &Arc<GpuBuffer>, out: &GpuTensor, s: PmShape, ed: usize) {
-    let spec = KernelSpec::new("pm_feature_weights").u("H", s.h).u("W", s.w).u("C", s.c).u("G", s.g).u("ED", ed);
+pub fn record_feature_weights(
+    list: &mut CommandList,
+    feat: &GpuTensor,
+    eval_offsets: &GpuTensor,
+    mlp: &Arc<GpuBuffer>,
+    out: &GpuTensor,
+    s: PmShape,
+    ed: usize,
+) {
+    let spec = KernelSpec::new("pm_feature_weights")
+        .u("H", s.h)
+        .u("W", s.w)
+        .u("C", s.c)
+        .u("G", s.g)
+        .u("ED", ed);
     let macs = (s.hw() * 9 * (5 * s.c + 16 * s.g + 136)) as u64;
-    list.push("feature_weights", spec, vec![(&feat.buffer).into(), (&eval_offsets.buffer).into(), mlp.into(), (&out.buffer).into()], s.hw(), macs);
+    list.push(
+        "feature_weights",
+        spec,
+        vec![
+            (&feat.buffer).into(),
+            (&eval_offsets.buffer).into(),
+            mlp.into(),
+            (&out.buffer).into(),
+        ],
+        s.hw(),
+        macs,
+    );
 }
 
 pub fn feature_weights_cpu(feat: &[f32], offsets: &[f32], mlp: &Mlp, s: PmShape, ed: usize) -> Vec<f32> {
@@ -269,20 +339,58 @@ pub fn record_view_weight(
     let dpi = WARP_HYPOTHESES_PER_INVOCATION;
     let ndg = nh.div_ceil(dpi);
     let part = gpu.tensor(&[ndg, s.h, s.w]);
-    let spec = KernelSpec::new("pm_view_weight").u("H", s.h).u("W", s.w).u("C", s.c).u("G", s.g).u("NH", nh).u("DPI", dpi);
+    let spec = KernelSpec::new("pm_view_weight")
+        .u("H", s.h)
+        .u("W", s.w)
+        .u("C", s.c)
+        .u("G", s.g)
+        .u("NH", nh)
+        .u("DPI", dpi);
     let macs = (s.hw() * nh * (5 * s.c + 16 * s.g + 136)) as u64;
-    let b = vec![warp.into(), (&ref_feat.buffer).into(), (&src_feat.buffer).into(), (&hyp.buffer).into(), mlp.into(), (&part.buffer).into(), (&sim.buffer).into()];
+    let b = vec![
+        warp.into(),
+        (&ref_feat.buffer).into(),
+        (&src_feat.buffer).into(),
+        (&hyp.buffer).into(),
+        mlp.into(),
+        (&part.buffer).into(),
+        (&sim.buffer).into(),
+    ];
     list.push("view_weights", spec, b, s.hw() * ndg, macs);
     let spec = KernelSpec::new("pm_view_weight_max").u("H", s.h).u("W", s.w).u("NDG", ndg);
-    list.push("view_weights", spec, vec![warp.into(), (&part.buffer).into(), (&out.buffer).into()], s.hw(), 0);
+    list.push(
+        "view_weights",
+        spec,
+        vec![warp.into(), (&part.buffer).into(), (&out.buffer).into()],
+        s.hw(),
+        0,
+    );
 }
 
 /// `agg (+)= VW_v * sim_v` from correlations stored by `record_view_weight`.
-pub fn record_accumulate(list: &mut CommandList, warp: &Arc<GpuBuffer>, sim: &GpuTensor, view_weights: &GpuTensor, agg: &GpuTensor, s: PmShape) {
+pub fn record_accumulate(
+    list: &mut CommandList,
+    warp: &Arc<GpuBuffer>,
+    sim: &GpuTensor,
+    view_weights: &GpuTensor,
+    agg: &GpuTensor,
+    s: PmShape,
+) {
     let n = sim.len();
     let nh = sim.shape[1];
     let spec = KernelSpec::new("pm_accumulate").u("H", s.h).u("W", s.w).u("G", s.g).u("NH", nh);
-    list.push("accumulate", spec, vec![warp.into(), (&sim.buffer).into(), (&view_weights.buffer).into(), (&agg.buffer).into()], n, n as u64);
+    list.push(
+        "accumulate",
+        spec,
+        vec![
+            warp.into(),
+            (&sim.buffer).into(),
+            (&view_weights.buffer).into(),
+            (&agg.buffer).into(),
+        ],
+        n,
+        n as u64,
+    );
 }
 
 /// CPU twin of `record_view_weight`'s correlation output for one view.
@@ -292,7 +400,10 @@ pub fn correlations_cpu(rows: &[[f32; 4]; 3], ref_feat: &[f32], src_feat: &[f32]
     let mut out = vec![0f32; s.g * nh * hw];
     for d in 0..nh {
         for px in 0..hw {
-            for (g, c) in warped_correlation(rows, ref_feat, src_feat, s, px, hyp[d * hw + px]).into_iter().enumerate() {
+            for (g, c) in warped_correlation(rows, ref_feat, src_feat, s, px, hyp[d * hw + px])
+                .into_iter()
+                .enumerate()
+            {
                 out[(g * nh + d) * hw + px] = c;
             }
         }
@@ -305,7 +416,11 @@ pub fn view_weight_cpu(rows: &[[f32; 4]; 3], ref_feat: &[f32], src_feat: &[f32],
     let hw = s.hw();
     let nh = hyp.len() / hw;
     (0..hw)
-        .map(|px| (0..nh).map(|d| sigmoid(mlp.cpu(&warped_correlation(rows, ref_feat, src_feat, s, px, hyp[d * hw + px])))).fold(0f32, f32::max))
+        .map(|px| {
+            (0..nh)
+                .map(|d| sigmoid(mlp.cpu(&warped_correlation(rows, ref_feat, src_feat, s, px, hyp[d * hw + px]))))
+                .fold(0f32, f32::max)
+        })
         .collect()
 }
 
@@ -316,16 +431,54 @@ pub const WARP_HYPOTHESES_PER_INVOCATION: usize = 8;
 const _: () = assert!(WARP_HYPOTHESES_PER_INVOCATION >= 1 && WARP_HYPOTHESES_PER_INVOCATION <= 8);
 
 #[allow(clippy::too_many_arguments)]
-pub fn record_warp_accumulate(list: &mut CommandList, warp: &Arc<GpuBuffer>, ref_feat: &GpuTensor, src_feat: &GpuTensor, hyp: &GpuTensor, view_weights: &GpuTensor, agg: &GpuTensor, s: PmShape) {
+pub fn record_warp_accumulate(
+    list: &mut CommandList,
+    warp: &Arc<GpuBuffer>,
+    ref_feat: &GpuTensor,
+    src_feat: &GpuTensor,
+    hyp: &GpuTensor,
+    view_weights: &GpuTensor,
+    agg: &GpuTensor,
+    s: PmShape,
+) {
     let nh = hyp.shape[0];
-    let spec = KernelSpec::new("pm_warp_accumulate").u("H", s.h).u("W", s.w).u("C", s.c).u("G", s.g).u("NH", nh).u("DPI", WARP_HYPOTHESES_PER_INVOCATION);
-    let b = vec![warp.into(), (&ref_feat.buffer).into(), (&src_feat.buffer).into(), (&hyp.buffer).into(), (&view_weights.buffer).into(), (&agg.buffer).into()];
-    list.push("warp_accumulate", spec, b, s.hw() * nh.div_ceil(WARP_HYPOTHESES_PER_INVOCATION), (s.hw() * nh * 5 * s.c) as u64);
+    let spec = KernelSpec::new("pm_warp_accumulate")
+        .u("H", s.h)
+        .u("W", s.w)
+        .u("C", s.c)
+        .u("G", s.g)
+        .u("NH", nh)
+        .u("DPI", WARP_HYPOTHESES_PER_INVOCATION);
+    let b = vec![
+        warp.into(),
+        (&ref_feat.buffer).into(),
+        (&src_feat.buffer).into(),
+        (&hyp.buffer).into(),
+        (&view_weights.buffer).into(),
+        (&agg.buffer).into(),
+    ];
+    list.push(
+        "warp_accumulate",
+        spec,
+        b,
+        s.hw() * nh.div_ceil(WARP_HYPOTHESES_PER_INVOCATION),
+        (s.hw() * nh * 5 * s.c) as u64,
+    );
 }
 
 /// `agg [G, NH, H, W]` (+)= VW_v * Sim_v for view `view` (overwrites when `first`).
 #[allow(clippy::too_many_arguments)]
-pub fn warp_accumulate_cpu(rows: &[[f32; 4]; 3], ref_feat: &[f32], src_feat: &[f32], hyp: &[f32], view_weights: &[f32], view: usize, first: bool, agg: &mut [f32], s: PmShape) {
+pub fn warp_accumulate_cpu(
+    rows: &[[f32; 4]; 3],
+    ref_feat: &[f32],
+    src_feat: &[f32],
+    hyp: &[f32],
+    view_weights: &[f32],
+    view: usize,
+    first: bool,
+    agg: &mut [f32],
+    s: PmShape,
+) {
     let hw = s.hw();
     let nh = hyp.len() / hw;
     for d in 0..nh {
@@ -342,10 +495,27 @@ pub fn warp_accumulate_cpu(rows: &[[f32; 4]; 3], ref_feat: &[f32], src_feat: &[f
 
 // ---- similarity, score, confidence ----------------------------------------------------
 
-pub fn record_similarity(list: &mut CommandList, agg: &GpuTensor, view_weights: &GpuTensor, mlp: &Arc<GpuBuffer>, cost: &GpuTensor, s: PmShape) {
+pub fn record_similarity(
+    list: &mut CommandList,
+    agg: &GpuTensor,
+    view_weights: &GpuTensor,
+    mlp: &Arc<GpuBuffer>,
+    cost: &GpuTensor,
+    s: PmShape,
+) {
     let (nh, nv) = (cost.shape[0], view_weights.shape[0]);
-    let spec = KernelSpec::new("pm_similarity").u("H", s.h).u("W", s.w).u("G", s.g).u("NH", nh).u("V", nv);
-    let b = vec![(&agg.buffer).into(), (&view_weights.buffer).into(), mlp.into(), (&cost.buffer).into()];
+    let spec = KernelSpec::new("pm_similarity")
+        .u("H", s.h)
+        .u("W", s.w)
+        .u("G", s.g)
+        .u("NH", nh)
+        .u("V", nv);
+    let b = vec![
+        (&agg.buffer).into(),
+        (&view_weights.buffer).into(),
+        mlp.into(),
+        (&cost.buffer).into(),
+    ];
     list.push("similarity", spec, b, s.hw() * nh, (s.hw() * nh * (16 * s.g + 136)) as u64);
 }
 
@@ -380,7 +550,13 @@ pub fn record_score(
     inverse: bool,
 ) {
     let nh = hyp.shape[0];
-    let spec = KernelSpec::new("pm_score").u("H", s.h).u("W", s.w).u("NH", nh).u("ED", ed).f("SIGMA", interval_scale).b("INVERSE", inverse);
+    let spec = KernelSpec::new("pm_score")
+        .u("H", s.h)
+        .u("W", s.w)
+        .u("NH", nh)
+        .u("ED", ed)
+        .f("SIGMA", interval_scale)
+        .b("INVERSE", inverse);
     let b = vec![
         params.into(),
         (&hyp.buffer).into(),
@@ -394,7 +570,17 @@ pub fn record_score(
 }
 
 #[allow(clippy::too_many_arguments)]
-pub fn score_cpu(prm: &PmParams, hyp: &[f32], cost: &[f32], fw: &[f32], offsets: &[f32], s: PmShape, ed: usize, sigma: f32, inverse: bool) -> (Vec<f32>, Vec<f32>) {
+pub fn score_cpu(
+    prm: &PmParams,
+    hyp: &[f32],
+    cost: &[f32],
+    fw: &[f32],
+    offsets: &[f32],
+    s: PmShape,
+    ed: usize,
+    sigma: f32,
+    inverse: bool,
+) -> (Vec<f32>, Vec<f32>) {
     let hw = s.hw();
     let nh = hyp.len() / hw;
     let mut prob = vec![0f32; nh * hw];
@@ -448,7 +634,10 @@ pub fn confidence_cpu(prob: &[f32], nh: usize) -> Vec<f32> {
         .map(|px| {
             let e: f32 = (0..nh).map(|d| d as f32 * prob[d * hw + px]).sum();
             let idx = e.trunc().clamp(0.0, (nh - 1) as f32) as i64;
-            (idx - 1..=idx + 2).filter(|&d| d >= 0 && d < nh as i64).map(|d| prob[d as usize * hw + px]).sum()
+            (idx - 1..=idx + 2)
+                .filter(|&d| d >= 0 && d < nh as i64)
+                .map(|d| prob[d as usize * hw + px])
+                .sum()
         })
         .collect()
 }

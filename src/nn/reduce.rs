@@ -27,7 +27,13 @@ pub fn record_reduce_rows(
     accumulate: bool,
 ) {
     let p = Params::new().u(rows).u(chunks).u(in_off).u(out_off).f(scale).u(accumulate as usize);
-    list.push(label, KernelSpec::new("reduce_rows"), vec![p.upload(gpu), part.into(), dst.into()], rows, (rows * chunks) as u64);
+    list.push(
+        label,
+        KernelSpec::new("reduce_rows"),
+        vec![p.upload(gpu), part.into(), dst.into()],
+        rows,
+        (rows * chunks) as u64,
+    );
 }
 
 /// CPU twin of [`record_reduce_rows`] (same order of additions).

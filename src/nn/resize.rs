@@ -45,7 +45,13 @@ pub fn record_resize_from(
         .u("OW", ow)
         .b("BILINEAR", filter == Filter::Bilinear)
         .b("ACCUMULATE", accumulate);
-    list.push("resize", spec, vec![(&input.buffer).into(), (&output.buffer).into()], c * oh * ow, 0);
+    list.push(
+        "resize",
+        spec,
+        vec![(&input.buffer).into(), (&output.buffer).into()],
+        c * oh * ow,
+        0,
+    );
 }
 
 /// CPU reference of the resize kernel.

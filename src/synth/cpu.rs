@@ -28,11 +28,7 @@ fn lerp1(a: f32, b: f32, t: f32) -> f32 {
     a + (b - a) * t
 }
 fn guard(x: f32) -> f32 {
-    if x.abs() < 1e-12 {
-        if x < 0.0 { -1e-12 } else { 1e-12 }
-    } else {
-        x
-    }
+    if x.abs() < 1e-12 { if x < 0.0 { -1e-12 } else { 1e-12 } } else { x }
 }
 
 /// `(t, normal)` of the nearest hit with `t > TMIN`; `t = 1e30` when missed.
@@ -146,10 +142,7 @@ fn pcg(v: u32) -> u32 {
 }
 
 fn lattice(x: i32, y: i32, z: i32, salt: u32) -> f32 {
-    let h = pcg(((x as u32).wrapping_mul(73856093))
-        ^ ((y as u32).wrapping_mul(19349663))
-        ^ ((z as u32).wrapping_mul(83492791))
-        ^ salt);
+    let h = pcg(((x as u32).wrapping_mul(73856093)) ^ ((y as u32).wrapping_mul(19349663)) ^ ((z as u32).wrapping_mul(83492791)) ^ salt);
     (h >> 8) as f32 / 16777216.0
 }
 
@@ -164,21 +157,9 @@ pub fn noise(p: V, salt: u32) -> f32 {
     let (ix, iy, iz) = (fl[0] as i32, fl[1] as i32, fl[2] as i32);
     let (u, v, w) = (fade(f[0]), fade(f[1]), fade(f[2]));
     let x00 = lerp1(lattice(ix, iy, iz, salt), lattice(ix + 1, iy, iz, salt), u);
-    let x10 = lerp1(
-        lattice(ix, iy + 1, iz, salt),
-        lattice(ix + 1, iy + 1, iz, salt),
-        u,
-    );
-    let x01 = lerp1(
-        lattice(ix, iy, iz + 1, salt),
-        lattice(ix + 1, iy, iz + 1, salt),
-        u,
-    );
-    let x11 = lerp1(
-        lattice(ix, iy + 1, iz + 1, salt),
-        lattice(ix + 1, iy + 1, iz + 1, salt),
-        u,
-    );
+    let x10 = lerp1(lattice(ix, iy + 1, iz, salt), lattice(ix + 1, iy + 1, iz, salt), u);
+    let x01 = lerp1(lattice(ix, iy, iz + 1, salt), lattice(ix + 1, iy, iz + 1, salt), u);
+    let x11 = lerp1(lattice(ix, iy + 1, iz + 1, salt), lattice(ix + 1, iy + 1, iz + 1, salt), u);
     lerp1(lerp1(x00, x10, v), lerp1(x01, x11, v), w)
 }
 
@@ -267,12 +248,7 @@ pub fn shade_pixel(desc: &SceneDesc, cam: &SynthCamera, x: usize, y: usize) -> (
 }
 
 /// A whole view on the CPU: `(rgb HWC, primitive ids, depth)`.
-pub fn render_view_cpu(
-    desc: &SceneDesc,
-    cam: &SynthCamera,
-    width: usize,
-    height: usize,
-) -> (Vec<u8>, Vec<u8>, Vec<f32>) {
+pub fn render_view_cpu(desc: &SceneDesc, cam: &SynthCamera, width: usize, height: usize) -> (Vec<u8>, Vec<u8>, Vec<f32>) {
     let n = width * height;
     let (mut rgb, mut ids, mut depth) = (vec![0u8; n * 3], vec![0u8; n], vec![0f32; n]);
     for y in 0..height {

@@ -65,25 +65,13 @@ pub const DEPTH_MARGIN: f32 = 0.05;
 
 /// The kernel that renders one view.
 pub fn render_kernel(width: usize, height: usize, nprim: usize) -> KernelSpec {
-    KernelSpec::new("synth_render")
-        .u("W", width)
-        .u("H", height)
-        .u("NPRIM", nprim)
+    KernelSpec::new("synth_render").u("W", width).u("H", height).u("NPRIM", nprim)
 }
 
 /// Records the rendering of every camera of `rig`; returns the list and one output buffer per view
 /// (`2·W·H` words: packed RGB + id, then depth bits).
-fn record(
-    gpu: &Gpu,
-    desc: &SceneDesc,
-    rig: &[SynthCamera],
-    width: usize,
-    height: usize,
-) -> (CommandList, Vec<crate::gpu::GpuTensor>) {
-    let prims = gpu.upload(
-        &[desc.primitives.len() * scene::PRIM_VEC4S * 4],
-        &desc.packed(),
-    );
+fn record(gpu: &Gpu, desc: &SceneDesc, rig: &[SynthCamera], width: usize, height: usize) -> (CommandList, Vec<crate::gpu::GpuTensor>) {
+    let prims = gpu.upload(&[desc.primitives.len() * scene::PRIM_VEC4S * 4], &desc.packed());
     let spec = render_kernel(width, height, desc.primitives.len());
     let mut list = CommandList::new();
     let mut outs = Vec::new();
@@ -104,13 +92,7 @@ fn record(
 }
 
 /// Renders one camera on the GPU: `(rgb, primitive ids, depth)`.
-pub fn render_view(
-    gpu: &Gpu,
-    desc: &SceneDesc,
-    cam: &SynthCamera,
-    width: usize,
-    height: usize,
-) -> Result<(Vec<u8>, Vec<u8>, Vec<f32>)> {
+pub fn render_view(gpu: &Gpu, desc: &SceneDesc, cam: &SynthCamera, width: usize, height: usize) -> Result<(Vec<u8>, Vec<u8>, Vec<f32>)> {
     let (list, outs) = record(gpu, desc, std::slice::from_ref(cam), width, height);
     gpu.run(&list)?;
     unpack(&gpu.read(&outs[0])?, width * height)
@@ -137,11 +119,7 @@ pub fn mvsnet_camera(cam: &SynthCamera, depth: &[f32], mask: &[bool]) -> Camera 
         e[r] = [cam.rot[r][0], cam.rot[r][1], cam.rot[r][2], t[r] as f32];
     }
     e[3] = [0.0, 0.0, 0.0, 1.0];
-    let k = [
-        [cam.focal, 0.0, cam.cx],
-        [0.0, cam.focal, cam.cy],
-        [0.0, 0.0, 1.0],
-    ];
+    let k = [[cam.focal, 0.0, cam.cx], [0.0, cam.focal, cam.cy], [0.0, 0.0, 1.0]];
     let (mut lo, mut hi) = (f32::INFINITY, 0f32);
     for (&d, &m) in depth.iter().zip(mask) {
         if m {
@@ -167,11 +145,7 @@ pub fn render_scene(gpu: &Arc<Gpu>, p: &SynthParams) -> Result<SynthScene> {
 }
 
 /// As [`render_scene`], calling `progress(done, total)` after each view.
-pub fn render_scene_with_progress(
-    gpu: &Arc<Gpu>,
-    p: &SynthParams,
-    mut progress: impl FnMut(usize, usize),
-) -> Result<SynthScene> {
+pub fn render_scene_with_progress(gpu: &Arc<Gpu>, p: &SynthParams, mut progress: impl FnMut(usize, usize)) -> Result<SynthScene> {
     if p.views == 0 || p.width == 0 || p.height == 0 {
         return Err(Error::Invalid(format!(
             "synth: need at least one view and a non-empty image, got {} views of {}x{}",
@@ -179,14 +153,7 @@ pub fn render_scene_with_progress(
         )));
     }
     let desc = scene::generate(p.seed);
-    let rig = scene::cameras(
-        &desc,
-        p.views,
-        p.width,
-        p.height,
-        p.lighting_changes,
-        p.seed,
-    );
+    let rig = scene::cameras(&desc, p.views, p.width, p.height, p.lighting_changes, p.seed);
     let n = p.width * p.height;
     let mut s = SynthScene {
         params: p.clone(),
@@ -244,10 +211,7 @@ pub fn rank_pairs(cameras: &[Camera], centre: [f32; 3]) -> Vec<Vec<(usize, f64)>
             let mut v: Vec<(usize, f64)> = (0..cameras.len())
                 .filter(|&j| j != i)
                 .map(|j| {
-                    let cosang = (0..3)
-                        .map(|k| dirs[i][k] * dirs[j][k])
-                        .sum::<f64>()
-                        .clamp(-1.0, 1.0);
+                    let cosang = (0..3).map(|k| dirs[i][k] * dirs[j][k]).sum::<f64>().clamp(-1.0, 1.0);
                     (j, pair_score(cosang.acos().to_degrees()))
                 })
                 .collect();
@@ -296,37 +260,20 @@ impl SynthScene {
         self.write_mvsnet_with_progress(dir, |_, _| {})
     }
 
-    pub fn write_mvsnet_with_progress(
-        &self,
-        dir: &Path,
-        mut progress: impl FnMut(usize, usize),
-    ) -> Result<()> {
+    pub fn write_mvsnet_with_progress(&self, dir: &Path, mut progress: impl FnMut(usize, usize)) -> Result<()> {
         for sub in ["images", "cams", "depth_gt", "mask"] {
             std::fs::create_dir_all(dir.join(sub)).map_err(|e| Error::io(dir.join(sub), e))?;
         }
         let (w, h) = (self.width(), self.height());
         for i in 0..self.images.len() {
             let stem = format!("{i:08}");
-            write_png_atomic(
-                &dir.join("images").join(format!("{stem}.png")),
-                w,
-                h,
-                &self.images[i],
-            )?;
+            write_png_atomic(&dir.join("images").join(format!("{stem}.png")), w, h, &self.images[i])?;
             crate::io::atomic::write_atomic(
                 &dir.join("cams").join(format!("{stem}_cam.txt")),
                 cam_text(&self.cameras[i]).as_bytes(),
             )?;
-            write_pfm(
-                &dir.join("depth_gt").join(format!("{stem}.pfm")),
-                w,
-                h,
-                &self.depths[i],
-            )?;
-            let m: Vec<u8> = self.masks[i]
-                .iter()
-                .map(|&v| if v { 255 } else { 0 })
-                .collect();
+            write_pfm(&dir.join("depth_gt").join(format!("{stem}.pfm")), w, h, &self.depths[i])?;
+            let m: Vec<u8> = self.masks[i].iter().map(|&v| if v { 255 } else { 0 }).collect();
             write_gray_png_atomic(&dir.join("mask").join(format!("{stem}.png")), w, h, &m)?;
             progress(i + 1, self.images.len());
         }

@@ -52,27 +52,12 @@ impl Primitive {
     pub fn pack(&self) -> [[f32; 4]; PRIM_VEC4S] {
         let a = &self.axes;
         [
-            [
-                self.centre[0],
-                self.centre[1],
-                self.centre[2],
-                self.kind as f32,
-            ],
+            [self.centre[0], self.centre[1], self.centre[2], self.kind as f32],
             [a[0][0], a[0][1], a[0][2], self.s[0]],
             [a[1][0], a[1][1], a[1][2], self.s[1]],
             [a[2][0], a[2][1], a[2][2], self.s[2]],
-            [
-                self.colour_a[0],
-                self.colour_a[1],
-                self.colour_a[2],
-                self.pattern as f32,
-            ],
-            [
-                self.colour_b[0],
-                self.colour_b[1],
-                self.colour_b[2],
-                self.scale,
-            ],
+            [self.colour_a[0], self.colour_a[1], self.colour_a[2], self.pattern as f32],
+            [self.colour_b[0], self.colour_b[1], self.colour_b[2], self.scale],
         ]
     }
 }
@@ -99,9 +84,7 @@ impl SynthCamera {
     pub fn translation(&self) -> [f64; 3] {
         let mut t = [0f64; 3];
         for (r, tr) in t.iter_mut().enumerate() {
-            *tr = -(0..3)
-                .map(|k| self.rot[r][k] as f64 * self.centre[k] as f64)
-                .sum::<f64>();
+            *tr = -(0..3).map(|k| self.rot[r][k] as f64 * self.centre[k] as f64).sum::<f64>();
         }
         t
     }
@@ -131,11 +114,7 @@ pub struct SceneDesc {
 impl SceneDesc {
     /// The storage-buffer contents: 6 vec4 per primitive.
     pub fn packed(&self) -> Vec<f32> {
-        self.primitives
-            .iter()
-            .flat_map(|p| p.pack())
-            .flatten()
-            .collect()
+        self.primitives.iter().flat_map(|p| p.pack()).flatten().collect()
     }
 }
 
@@ -175,11 +154,7 @@ fn norm(v: V3) -> V3 {
 }
 
 fn cross(a: V3, b: V3) -> V3 {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 }
 
 fn f32v(v: V3) -> [f32; 3] {
@@ -215,11 +190,7 @@ fn frame(yaw: f64, pitch: f64, roll: f64) -> [V3; 3] {
 /// An orthonormal frame whose first axis is `a`.
 fn frame_from_axis(a: V3) -> [V3; 3] {
     let a = norm(a);
-    let helper = if a[1].abs() < 0.9 {
-        [0.0, 1.0, 0.0]
-    } else {
-        [1.0, 0.0, 0.0]
-    };
+    let helper = if a[1].abs() < 0.9 { [0.0, 1.0, 0.0] } else { [1.0, 0.0, 0.0] };
     let b = norm(cross(a, helper));
     let c = cross(a, b);
     [a, b, c]
@@ -231,11 +202,7 @@ fn colour(rng: &mut Prng) -> [f32; 3] {
     let sat = rng.range(0.35, 0.85);
     let val = rng.range(0.45, 0.95);
     let f = h - h.floor();
-    let (p, q, t) = (
-        val * (1.0 - sat),
-        val * (1.0 - sat * f),
-        val * (1.0 - sat * (1.0 - f)),
-    );
+    let (p, q, t) = (val * (1.0 - sat), val * (1.0 - sat * f), val * (1.0 - sat * (1.0 - f)));
     let rgb = match h as u32 {
         0 => [val, t, p],
         1 => [q, val, p],
@@ -252,21 +219,9 @@ fn darker(c: [f32; 3], rng: &mut Prng) -> [f32; 3] {
     [c[0] * k, c[1] * k, c[2] * k]
 }
 
-fn textured(
-    rng: &mut Prng,
-    kind: u32,
-    centre: V3,
-    axes: [V3; 3],
-    s: V3,
-    pattern: Option<u32>,
-    scale: (f64, f64),
-) -> Primitive {
+fn textured(rng: &mut Prng, kind: u32, centre: V3, axes: [V3; 3], s: V3, pattern: Option<u32>, scale: (f64, f64)) -> Primitive {
     let colour_a = colour(rng);
-    let colour_b = if rng.unit() < 0.5 {
-        darker(colour_a, rng)
-    } else {
-        colour(rng)
-    };
+    let colour_b = if rng.unit() < 0.5 { darker(colour_a, rng) } else { colour(rng) };
     let pattern = pattern.unwrap_or_else(|| rng.int(0, 3));
     Primitive {
         kind,
@@ -310,16 +265,8 @@ pub fn generate(seed: u64) -> SceneDesc {
     ));
     // boxes: resting on the floor or floating, yawed, some tilted
     for _ in 0..rng.int(4, 6) {
-        let s = [
-            rng.range(0.2, 0.6),
-            rng.range(0.15, 0.6),
-            rng.range(0.2, 0.5),
-        ];
-        let tilt = if rng.unit() < 0.3 {
-            rng.range(-0.5, 0.5)
-        } else {
-            0.0
-        };
+        let s = [rng.range(0.2, 0.6), rng.range(0.15, 0.6), rng.range(0.2, 0.5)];
+        let tilt = if rng.unit() < 0.3 { rng.range(-0.5, 0.5) } else { 0.0 };
         let ax = frame(rng.range(-1.2, 1.2), tilt, 0.0);
         let floating = rng.unit() < 0.35;
         let y = if floating {
@@ -333,34 +280,14 @@ pub fn generate(seed: u64) -> SceneDesc {
     // spheres
     for _ in 0..rng.int(3, 5) {
         let r = rng.range(0.18, 0.55);
-        let y = if rng.unit() < 0.5 {
-            FLOOR_Y - r
-        } else {
-            rng.range(-1.8, 0.6)
-        };
+        let y = if rng.unit() < 0.5 { FLOOR_Y - r } else { rng.range(-1.8, 0.6) };
         let c = [rng.range(-2.2, 2.2), y, rng.range(-1.2, 2.3)];
-        prims.push(textured(
-            &mut rng,
-            SPHERE,
-            c,
-            id,
-            [r, 0.0, 0.0],
-            None,
-            (2.0, 6.0),
-        ));
+        prims.push(textured(&mut rng, SPHERE, c, id, [r, 0.0, 0.0], None, (2.0, 6.0)));
     }
     // slanted rectangles (strongly inclined to the viewing direction)
     for _ in 0..rng.int(2, 3) {
-        let ax = frame(
-            rng.range(-1.1, 1.1),
-            rng.range(-0.9, 0.9),
-            rng.range(-0.6, 0.6),
-        );
-        let c = [
-            rng.range(-2.0, 2.0),
-            rng.range(-1.5, 0.5),
-            rng.range(-0.5, 2.3),
-        ];
+        let ax = frame(rng.range(-1.1, 1.1), rng.range(-0.9, 0.9), rng.range(-0.6, 0.6));
+        let c = [rng.range(-2.0, 2.0), rng.range(-1.5, 0.5), rng.range(-0.5, 2.3)];
         let s = [rng.range(0.3, 0.8), rng.range(0.25, 0.6), 0.0];
         prims.push(textured(&mut rng, RECT, c, ax, s, None, (2.0, 5.0)));
     }
@@ -369,53 +296,21 @@ pub fn generate(seed: u64) -> SceneDesc {
         let axis = norm([rng.range(-0.15, 0.15), -1.0, rng.range(-0.15, 0.15)]);
         let top_y = -2.8;
         let half = (FLOOR_Y - top_y) * 0.5 / axis[1].abs();
-        let c = [
-            rng.range(-2.4, 2.4),
-            (FLOOR_Y + top_y) * 0.5,
-            rng.range(-1.5, 2.5),
-        ];
+        let c = [rng.range(-2.4, 2.4), (FLOOR_Y + top_y) * 0.5, rng.range(-1.5, 2.5)];
         let fr = frame_from_axis(axis);
         let r = rng.range(0.025, 0.07);
-        prims.push(textured(
-            &mut rng,
-            CYLINDER,
-            c,
-            fr,
-            [r, half, 0.0],
-            Some(PAT_STRIPES),
-            (3.0, 7.0),
-        ));
+        prims.push(textured(&mut rng, CYLINDER, c, fr, [r, half, 0.0], Some(PAT_STRIPES), (3.0, 7.0)));
     }
     // near occluders: thin horizontal bars and a small panel close to the cameras
     for _ in 0..rng.int(1, 2) {
         let axis = norm([1.0, rng.range(-0.25, 0.25), rng.range(-0.2, 0.2)]);
-        let c = [
-            rng.range(-0.8, 0.8),
-            rng.range(-1.2, 0.4),
-            rng.range(-2.6, -1.8),
-        ];
+        let c = [rng.range(-0.8, 0.8), rng.range(-1.2, 0.4), rng.range(-2.6, -1.8)];
         let fr = frame_from_axis(axis);
         let s = [rng.range(0.03, 0.06), rng.range(0.8, 1.6), 0.0];
-        prims.push(textured(
-            &mut rng,
-            CYLINDER,
-            c,
-            fr,
-            s,
-            Some(PAT_STRIPES),
-            (4.0, 8.0),
-        ));
+        prims.push(textured(&mut rng, CYLINDER, c, fr, s, Some(PAT_STRIPES), (4.0, 8.0)));
     }
-    let ax = frame(
-        rng.range(-0.4, 0.4),
-        rng.range(-0.3, 0.3),
-        rng.range(-0.3, 0.3),
-    );
-    let c = [
-        rng.range(-1.6, 1.6),
-        rng.range(-1.0, 0.3),
-        rng.range(-2.4, -1.6),
-    ];
+    let ax = frame(rng.range(-0.4, 0.4), rng.range(-0.3, 0.3), rng.range(-0.3, 0.3));
+    let c = [rng.range(-1.6, 1.6), rng.range(-1.0, 0.3), rng.range(-2.4, -1.6)];
     let s = [rng.range(0.15, 0.3), rng.range(0.15, 0.35), 0.0];
     prims.push(textured(&mut rng, RECT, c, ax, s, None, (3.0, 6.0)));
     assert!(prims.len() <= MAX_PRIMS);
@@ -429,20 +324,9 @@ pub fn generate(seed: u64) -> SceneDesc {
 /// `step` apart (at most 8°, the whole arc at most 48°), alternating slightly in
 /// height, all looking at the centre. fx = fy so that the horizontal field of
 /// view is 52°; principal point at the image centre ((W−1)/2, (H−1)/2).
-pub fn cameras(
-    desc: &SceneDesc,
-    views: usize,
-    width: usize,
-    height: usize,
-    lighting_changes: bool,
-    seed: u64,
-) -> Vec<SynthCamera> {
+pub fn cameras(desc: &SceneDesc, views: usize, width: usize, height: usize, lighting_changes: bool, seed: u64) -> Vec<SynthCamera> {
     let c = desc.centre.map(|v| v as f64);
-    let step = if views > 1 {
-        (48.0f64 / (views - 1) as f64).min(8.0)
-    } else {
-        0.0
-    };
+    let step = if views > 1 { (48.0f64 / (views - 1) as f64).min(8.0) } else { 0.0 };
     let focal = (width as f64 * 0.5) / 26f64.to_radians().tan();
     let mut light_rng = Prng::new(seed ^ 0x11_9417);
     let base_light = norm([-0.45, -0.8, -0.55]);
@@ -451,11 +335,7 @@ pub fn cameras(
             let phi = ((i as f64) - (views - 1) as f64 * 0.5) * step;
             let phi = phi.to_radians();
             let lift = if i % 2 == 0 { -0.25 } else { 0.15 };
-            let pos = [
-                c[0] + 6.5 * phi.sin(),
-                c[1] - 0.9 + lift,
-                c[2] - 6.5 * phi.cos(),
-            ];
+            let pos = [c[0] + 6.5 * phi.sin(), c[1] - 0.9 + lift, c[2] - 6.5 * phi.cos()];
             let f = norm([c[0] - pos[0], c[1] - pos[1], c[2] - pos[2]]);
             let r = norm(cross([0.0, 1.0, 0.0], f));
             let d = cross(f, r);
@@ -467,20 +347,13 @@ pub fn cameras(
                     base_light[2] + 0.6 * r[2] - 0.3,
                 ]);
                 let k = 0.75 + 0.45 * r[3];
-                let tint = [
-                    k * (0.9 + 0.2 * r[4]),
-                    k * (0.9 + 0.2 * r[5]),
-                    k * (0.9 + 0.2 * r[6]),
-                ];
+                let tint = [k * (0.9 + 0.2 * r[4]), k * (0.9 + 0.2 * r[5]), k * (0.9 + 0.2 * r[6])];
                 (
                     [l[0], l[1], l[2], 0.55 + 0.25 * r[7]],
                     [tint[0], tint[1], tint[2], 0.25 + 0.2 * r[8]],
                 )
             } else {
-                (
-                    [base_light[0], base_light[1], base_light[2], 0.7],
-                    [1.0, 1.0, 1.0, 0.35],
-                )
+                ([base_light[0], base_light[1], base_light[2], 0.7], [1.0, 1.0, 1.0, 0.35])
             };
             SynthCamera {
                 rot: [f32v(r), f32v(d), f32v(f)],
@@ -488,18 +361,8 @@ pub fn cameras(
                 focal: focal as f32,
                 cx: ((width as f64 - 1.0) * 0.5) as f32,
                 cy: ((height as f64 - 1.0) * 0.5) as f32,
-                light: [
-                    light[0] as f32,
-                    light[1] as f32,
-                    light[2] as f32,
-                    light[3] as f32,
-                ],
-                tint: [
-                    tint[0] as f32,
-                    tint[1] as f32,
-                    tint[2] as f32,
-                    tint[3] as f32,
-                ],
+                light: [light[0] as f32, light[1] as f32, light[2] as f32, light[3] as f32],
+                tint: [tint[0] as f32, tint[1] as f32, tint[2] as f32, tint[3] as f32],
             }
         })
         .collect()

@@ -33,7 +33,12 @@ pub struct AdamConfig {
 
 impl Default for AdamConfig {
     fn default() -> Self {
-        AdamConfig { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8 }
+        AdamConfig {
+            lr: 1e-3,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
     }
 }
 
@@ -67,7 +72,10 @@ pub struct Adam {
 impl Adam {
     /// An optimizer whose per-step uniform holds step 1's scalars until [`Adam::set_step`].
     pub fn new(gpu: &Gpu, cfg: AdamConfig) -> Adam {
-        let adam = Adam { cfg, step: gpu.uniform(&[0u8; 16]) };
+        let adam = Adam {
+            cfg,
+            step: gpu.uniform(&[0u8; 16]),
+        };
         adam.set_step(gpu, 1);
         adam
     }
@@ -78,14 +86,34 @@ impl Adam {
         let n = params.len;
         for (s, name) in [(params, "params"), (grads, "grads"), (m, "m"), (v, "v")] {
             assert_eq!(s.len, n, "Adam: {name} has {} elements, params {n}", s.len);
-            assert!(((s.offset + s.len) * 4) as u64 <= s.buf.size, "Adam: {name} range ends past its buffer");
+            assert!(
+                ((s.offset + s.len) * 4) as u64 <= s.buf.size,
+                "Adam: {name} range ends past its buffer"
+            );
         }
         if n == 0 {
             return;
         }
         let [b1, omb1, b2, omb2, eps] = constants(&self.cfg);
-        let prm = Params::new().u(n).u(params.offset).u(grads.offset).u(m.offset).u(v.offset).f(b1).f(omb1).f(b2).f(omb2).f(eps);
-        let bindings = vec![prm.upload(gpu), (&self.step).into(), params.binding(), grads.binding(), m.binding(), v.binding()];
+        let prm = Params::new()
+            .u(n)
+            .u(params.offset)
+            .u(grads.offset)
+            .u(m.offset)
+            .u(v.offset)
+            .f(b1)
+            .f(omb1)
+            .f(b2)
+            .f(omb2)
+            .f(eps);
+        let bindings = vec![
+            prm.upload(gpu),
+            (&self.step).into(),
+            params.binding(),
+            grads.binding(),
+            m.binding(),
+            v.binding(),
+        ];
         list.push("adam", KernelSpec::new("adam"), bindings, n, n as u64);
     }
 
@@ -99,7 +127,10 @@ impl Adam {
 
 /// CPU twin of one recorded step at step `t` (1-based), same f32 arithmetic in the same order.
 pub fn adam_step_cpu(cfg: &AdamConfig, t: u64, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
-    assert!(g.len() == p.len() && m.len() == p.len() && v.len() == p.len(), "Adam cpu: p, g, m, v differ in length");
+    assert!(
+        g.len() == p.len() && m.len() == p.len() && v.len() == p.len(),
+        "Adam cpu: p, g, m, v differ in length"
+    );
     let [b1, omb1, b2, omb2, eps] = constants(cfg);
     let (step_size, bc2_sqrt) = step_scalars(cfg, t);
     for i in 0..p.len() {

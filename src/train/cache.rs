@@ -81,7 +81,11 @@ pub fn load_ground_truth(scene: &Path, id: u32, w: usize, h: usize) -> Result<(H
     }
     let (gw, gh, gt) = read_pfm(&gt_path)?;
     if (gw, gh) != (w, h) {
-        return Err(Error::format(&gt_path, None, format!("ground truth is {gw}x{gh}, the image {w}x{h}")));
+        return Err(Error::format(
+            &gt_path,
+            None,
+            format!("ground truth is {gw}x{gh}, the image {w}x{h}"),
+        ));
     }
     let mask_path = scene.join("mask").join(format!("{id:08}.png"));
     let valid: Vec<f32> = if mask_path.is_file() {
@@ -89,7 +93,10 @@ pub fn load_ground_truth(scene: &Path, id: u32, w: usize, h: usize) -> Result<(H
         if (mw, mh) != (w, h) {
             return Err(Error::format(&mask_path, None, format!("mask is {mw}x{mh}, the image {w}x{h}")));
         }
-        m.iter().zip(&gt).map(|(&v, &d)| (v && d.is_finite() && d > 0.0) as u8 as f32).collect()
+        m.iter()
+            .zip(&gt)
+            .map(|(&v, &d)| (v && d.is_finite() && d > 0.0) as u8 as f32)
+            .collect()
     } else {
         gt.iter().map(|&d| (d.is_finite() && d > 0.0) as u8 as f32).collect()
     };
@@ -121,22 +128,40 @@ pub fn load_scene_views(
         .ok()
         .and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
         .unwrap_or_else(|| "scene".into());
-    let refs: Vec<(u32, Vec<u32>)> =
-        scene.pairs.iter().filter(|(_, s)| !s.is_empty()).map(|(r, s)| (*r, s.iter().take(src_views).copied().collect())).collect();
+    let refs: Vec<(u32, Vec<u32>)> = scene
+        .pairs
+        .iter()
+        .filter(|(_, s)| !s.is_empty())
+        .map(|(r, s)| (*r, s.iter().take(src_views).copied().collect()))
+        .collect();
     if refs.is_empty() {
-        return Err(Error::Invalid(format!("{}: pair.txt lists no view with source views", scene_dir.display())));
+        return Err(Error::Invalid(format!(
+            "{}: pair.txt lists no view with source views",
+            scene_dir.display()
+        )));
     }
     let mut out = Vec::with_capacity(refs.len());
     for (i, (id, srcs)) in refs.iter().enumerate() {
         let mut key = fnv1a(&backbone_hash.to_le_bytes(), FNV_OFFSET);
-        key = fnv1a(format!("prop3={};jitter=0.5;", engine.config.network.propagate_stage3_first).as_bytes(), key);
+        key = fnv1a(
+            format!("prop3={};jitter=0.5;", engine.config.network.propagate_stage3_first).as_bytes(),
+            key,
+        );
         for v in std::iter::once(id).chain(srcs) {
-            let e = scene.view(*v).ok_or_else(|| Error::Invalid(format!("{}: view {v} has no entry", scene_dir.display())))?;
+            let e = scene
+                .view(*v)
+                .ok_or_else(|| Error::Invalid(format!("{}: view {v} has no entry", scene_dir.display())))?;
             key = file_hash(&e.image_path, key)?;
             key = file_hash(&e.cam_path, key)?;
         }
         let key = format!("{key:016x}");
-        let dir = cache_root.join(format!("{name}-{:08x}", fnv1a(scene_dir.canonicalize().unwrap_or_default().to_string_lossy().as_bytes(), FNV_OFFSET) as u32));
+        let dir = cache_root.join(format!(
+            "{name}-{:08x}",
+            fnv1a(
+                scene_dir.canonicalize().unwrap_or_default().to_string_lossy().as_bytes(),
+                FNV_OFFSET
+            ) as u32
+        ));
         let path = dir.join(format!("{id:08}.safetensors"));
         let (image, cam) = scene.load_network_image(*id, None)?;
         let (h, w) = (image.shape[1], image.shape[2]);
@@ -151,7 +176,10 @@ pub fn load_scene_views(
         let [stage1, pm_depth, confidence] = match cached {
             Some(m) => m,
             None => {
-                let reference = engine.prepare(&ImageInput { image: image.clone(), camera: cam })?;
+                let reference = engine.prepare(&ImageInput {
+                    image: image.clone(),
+                    camera: cam,
+                })?;
                 let mut prepared = Vec::new();
                 for s in srcs {
                     let (img, c) = scene.load_network_image(*s, None)?;
@@ -193,6 +221,14 @@ fn read_cache(path: &Path, key: &str, h: usize, w: usize) -> Option<[HostTensor;
     if meta.get("key").map(String::as_str) != Some(key) {
         return None;
     }
-    let get = |n: &str, shape: &[usize]| sd.get(n).filter(|t| t.shape == shape && t.data.iter().all(|v| v.is_finite())).cloned();
-    Some([get("stage1", &[h / 2, w / 2])?, get("pm_depth", &[h, w])?, get("confidence", &[h, w])?])
+    let get = |n: &str, shape: &[usize]| {
+        sd.get(n)
+            .filter(|t| t.shape == shape && t.data.iter().all(|v| v.is_finite()))
+            .cloned()
+    };
+    Some([
+        get("stage1", &[h / 2, w / 2])?,
+        get("pm_depth", &[h, w])?,
+        get("confidence", &[h, w])?,
+    ])
 }

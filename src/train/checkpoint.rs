@@ -66,28 +66,20 @@ impl TrainState {
 /// Check that the moments name parameters that exist, with the same shapes, and that
 /// `m` and `v` cover the same tensors.
 fn check_consistent(state: &TrainState) -> Result<()> {
-    for (what, sd, other) in [
-        ("adam.m", &state.adam_m, &state.adam_v),
-        ("adam.v", &state.adam_v, &state.adam_m),
-    ] {
+    for (what, sd, other) in [("adam.m", &state.adam_m, &state.adam_v), ("adam.v", &state.adam_v, &state.adam_m)] {
         for (name, t) in sd.iter() {
-            let p = state.params.get(name).ok_or_else(|| {
-                Error::tensor(name, format!("has an {what} moment but is not a parameter"))
-            })?;
+            let p = state
+                .params
+                .get(name)
+                .ok_or_else(|| Error::tensor(name, format!("has an {what} moment but is not a parameter")))?;
             if p.shape != t.shape {
                 return Err(Error::tensor(
                     name,
-                    format!(
-                        "{what} moment has shape {:?}, the parameter {:?}",
-                        t.shape, p.shape
-                    ),
+                    format!("{what} moment has shape {:?}, the parameter {:?}", t.shape, p.shape),
                 ));
             }
             if !other.contains(name) {
-                return Err(Error::tensor(
-                    name,
-                    format!("has an {what} moment but not the other one"),
-                ));
+                return Err(Error::tensor(name, format!("has an {what} moment but not the other one")));
             }
         }
     }
@@ -96,25 +88,18 @@ fn check_consistent(state: &TrainState) -> Result<()> {
 
 /// The rng state as metadata text: four 16-digit hex words joined by commas.
 fn format_rng(rng: &Rng) -> String {
-    rng.state()
-        .iter()
-        .map(|w| format!("{w:016x}"))
-        .collect::<Vec<_>>()
-        .join(",")
+    rng.state().iter().map(|w| format!("{w:016x}")).collect::<Vec<_>>().join(",")
 }
 
 /// Parse [`format_rng`]'s text back into a generator.
 fn parse_rng(text: &str) -> std::result::Result<Rng, String> {
     let words: Vec<&str> = text.split(',').collect();
     if words.len() != 4 {
-        return Err(format!(
-            "rng state `{text}` should be 4 comma-separated hex words"
-        ));
+        return Err(format!("rng state `{text}` should be 4 comma-separated hex words"));
     }
     let mut s = [0u64; 4];
     for (slot, w) in s.iter_mut().zip(&words) {
-        *slot = u64::from_str_radix(w.trim(), 16)
-            .map_err(|_| format!("rng state word `{w}` is not a hex u64"))?;
+        *slot = u64::from_str_radix(w.trim(), 16).map_err(|_| format!("rng state word `{w}` is not a hex u64"))?;
     }
     Rng::from_state(s).map_err(|e| e.to_string())
 }
@@ -148,17 +133,9 @@ pub fn load_checkpoint(path: &Path) -> Result<TrainState> {
 
 /// Take tensor `name` out of `sd`, checking its shape and that every value is finite
 /// (and, for second moments, not negative).
-fn take_checked(
-    path: &Path,
-    sd: &mut StateDict,
-    name: &str,
-    shape: &[usize],
-    non_negative: bool,
-) -> Result<HostTensor> {
+fn take_checked(path: &Path, sd: &mut StateDict, name: &str, shape: &[usize], non_negative: bool) -> Result<HostTensor> {
     let bad = |msg: String| Error::format(path, None, format!("tensor `{name}`: {msg}"));
-    let t = sd
-        .remove(name)
-        .ok_or_else(|| bad("missing from the checkpoint".into()))?;
+    let t = sd.remove(name).ok_or_else(|| bad("missing from the checkpoint".into()))?;
     if t.shape != shape {
         return Err(bad(format!("has shape {:?}, expected {shape:?}", t.shape)));
     }
@@ -166,22 +143,16 @@ fn take_checked(
         return Err(bad(format!("value {v} at flat index {i} is not finite")));
     }
     if non_negative && let Some((i, v)) = t.data.iter().enumerate().find(|(_, v)| **v < 0.0) {
-        return Err(bad(format!(
-            "second moment {v} at flat index {i} is negative"
-        )));
+        return Err(bad(format!("second moment {v} at flat index {i} is negative")));
     }
     Ok(t)
 }
 
 /// One metadata entry, or an error naming the file and the key.
 fn meta_entry<'a>(path: &Path, meta: &'a BTreeMap<String, String>, key: &str) -> Result<&'a str> {
-    meta.get(key).map(String::as_str).ok_or_else(|| {
-        Error::format(
-            path,
-            None,
-            format!("checkpoint metadata has no `{key}` entry"),
-        )
-    })
+    meta.get(key)
+        .map(String::as_str)
+        .ok_or_else(|| Error::format(path, None, format!("checkpoint metadata has no `{key}` entry")))
 }
 
 /// Load and validate a checkpoint holding exactly the tensors `expected` (each with
@@ -189,10 +160,7 @@ fn meta_entry<'a>(path: &Path, meta: &'a BTreeMap<String, String>, key: &str) ->
 /// present with its shape, every value finite, second moments not negative, no
 /// unexpected tensor, and the `format`, `step` and `rng` metadata parse. Errors name
 /// the file and the tensor or entry.
-pub fn load_checkpoint_expecting(
-    path: &Path,
-    expected: &[(String, Vec<usize>, TensorRole)],
-) -> Result<TrainState> {
+pub fn load_checkpoint_expecting(path: &Path, expected: &[(String, Vec<usize>, TensorRole)]) -> Result<TrainState> {
     let (mut sd, meta) = load_safetensors_with_metadata(path)?;
     let format = meta_entry(path, &meta, "format")?;
     if format != CHECKPOINT_FORMAT {
@@ -203,15 +171,10 @@ pub fn load_checkpoint_expecting(
         ));
     }
     let step_text = meta_entry(path, &meta, "step")?;
-    let step = step_text.parse::<u64>().map_err(|_| {
-        Error::format(
-            path,
-            None,
-            format!("checkpoint step `{step_text}` is not an unsigned integer"),
-        )
-    })?;
-    let rng = parse_rng(meta_entry(path, &meta, "rng")?)
-        .map_err(|e| Error::format(path, None, format!("checkpoint metadata: {e}")))?;
+    let step = step_text
+        .parse::<u64>()
+        .map_err(|_| Error::format(path, None, format!("checkpoint step `{step_text}` is not an unsigned integer")))?;
+    let rng = parse_rng(meta_entry(path, &meta, "rng")?).map_err(|e| Error::format(path, None, format!("checkpoint metadata: {e}")))?;
     let config = meta.get("config").cloned().unwrap_or_default();
 
     let mut state = TrainState {
@@ -226,20 +189,8 @@ pub fn load_checkpoint_expecting(
         let p = take_checked(path, &mut sd, name, shape, false)?;
         state.params.insert(name.clone(), p);
         if role.is_learnable() {
-            let m = take_checked(
-                path,
-                &mut sd,
-                &format!("{ADAM_M_PREFIX}{name}"),
-                shape,
-                false,
-            )?;
-            let v = take_checked(
-                path,
-                &mut sd,
-                &format!("{ADAM_V_PREFIX}{name}"),
-                shape,
-                true,
-            )?;
+            let m = take_checked(path, &mut sd, &format!("{ADAM_M_PREFIX}{name}"), shape, false)?;
+            let v = take_checked(path, &mut sd, &format!("{ADAM_V_PREFIX}{name}"), shape, true)?;
             state.adam_m.insert(name.clone(), m);
             state.adam_v.insert(name.clone(), v);
         }
@@ -248,10 +199,7 @@ pub fn load_checkpoint_expecting(
         return Err(Error::format(
             path,
             None,
-            format!(
-                "tensor `{extra}`: not expected in this checkpoint ({} unexpected in all)",
-                sd.len()
-            ),
+            format!("tensor `{extra}`: not expected in this checkpoint ({} unexpected in all)", sd.len()),
         ));
     }
     Ok(state)
@@ -264,9 +212,7 @@ pub fn checkpoint_path(dir: &Path, step: u64) -> PathBuf {
 
 /// The step of a checkpoint file name (`ckpt_` + at least 8 digits + `.safetensors`).
 pub fn checkpoint_step(file_name: &str) -> Option<u64> {
-    let digits = file_name
-        .strip_prefix("ckpt_")?
-        .strip_suffix(".safetensors")?;
+    let digits = file_name.strip_prefix("ckpt_")?.strip_suffix(".safetensors")?;
     if digits.len() < 8 || !digits.bytes().all(|b| b.is_ascii_digit()) {
         return None;
     }

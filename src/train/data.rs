@@ -42,9 +42,7 @@ fn check_shape(field: &str, t: &HostTensor, want: &[usize]) -> Result<()> {
 /// Check that every value of `t` is finite, naming the field and the first bad value.
 fn check_finite(field: &str, t: &HostTensor) -> Result<()> {
     match t.data.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-        Some((i, v)) => Err(Error::Invalid(format!(
-            "training view: `{field}` holds {v} at flat index {i}"
-        ))),
+        Some((i, v)) => Err(Error::Invalid(format!("training view: `{field}` holds {v} at flat index {i}"))),
         None => Ok(()),
     }
 }
@@ -75,13 +73,7 @@ impl TrainView {
     /// Check the invariants listed on [`TrainView::new`].
     pub fn validate(&self) -> Result<()> {
         let s = &self.image.shape;
-        if s.len() != 3
-            || s[0] != 3
-            || s[1] == 0
-            || s[2] == 0
-            || !s[1].is_multiple_of(2)
-            || !s[2].is_multiple_of(2)
-        {
+        if s.len() != 3 || s[0] != 3 || s[1] == 0 || s[2] == 0 || !s[1].is_multiple_of(2) || !s[2].is_multiple_of(2) {
             return Err(Error::Invalid(format!(
                 "training view: `image` has shape {s:?}, expected [3, H, W] with H and W even and positive"
             )));
@@ -90,13 +82,7 @@ impl TrainView {
         check_shape("depth_stage1", &self.depth_stage1, &[h / 2, w / 2])?;
         check_shape("depth_gt", &self.depth_gt, &[h, w])?;
         check_shape("mask", &self.mask, &[h, w])?;
-        if let Some((i, v)) = self
-            .image
-            .data
-            .iter()
-            .enumerate()
-            .find(|(_, v)| !(0.0..=1.0).contains(*v))
-        {
+        if let Some((i, v)) = self.image.data.iter().enumerate().find(|(_, v)| !(0.0..=1.0).contains(*v)) {
             return Err(Error::Invalid(format!(
                 "training view: `image` value {v} at flat index {i} is outside [0, 1]"
             )));
@@ -164,11 +150,7 @@ fn crop_planes(
 
 /// Check a crop size: positive multiples of [`CROP_MULTIPLE`] that fit the view.
 fn check_crop_size(view: &TrainView, crop_h: usize, crop_w: usize) -> Result<()> {
-    if crop_h == 0
-        || crop_w == 0
-        || !crop_h.is_multiple_of(CROP_MULTIPLE)
-        || !crop_w.is_multiple_of(CROP_MULTIPLE)
-    {
+    if crop_h == 0 || crop_w == 0 || !crop_h.is_multiple_of(CROP_MULTIPLE) || !crop_w.is_multiple_of(CROP_MULTIPLE) {
         return Err(Error::Invalid(format!(
             "crop size {crop_h}x{crop_w} (h x w): both must be positive multiples of {CROP_MULTIPLE}"
         )));
@@ -189,14 +171,7 @@ fn check_crop_size(view: &TrainView, crop_h: usize, crop_w: usize) -> Result<()>
 /// (⌊y/2⌋, ⌊x/2⌋) after cropping and after mirroring (W even: column x ↦ W−1−x
 /// maps ⌊x/2⌋ ↦ W/2−1−⌊x/2⌋). Mirroring is a legitimate augmentation here: the head
 /// sees only the image and the depth, never a camera.
-pub fn crop_at(
-    view: &TrainView,
-    y0: usize,
-    x0: usize,
-    crop_h: usize,
-    crop_w: usize,
-    flip: bool,
-) -> Result<Crop> {
+pub fn crop_at(view: &TrainView, y0: usize, x0: usize, crop_h: usize, crop_w: usize, flip: bool) -> Result<Crop> {
     check_crop_size(view, crop_h, crop_w)?;
     let (h, w) = (view.height(), view.width());
     if !y0.is_multiple_of(2) || !x0.is_multiple_of(2) || y0 + crop_h > h || x0 + crop_w > w {
@@ -204,9 +179,7 @@ pub fn crop_at(
             "crop {crop_h}x{crop_w} at (y0 {y0}, x0 {x0}) needs an even corner and must lie inside the view, {h}x{w}"
         )));
     }
-    let full = |t: &HostTensor, planes: usize| {
-        crop_planes(&t.data, planes, (h, w), (y0, x0), (crop_h, crop_w), flip)
-    };
+    let full = |t: &HostTensor, planes: usize| crop_planes(&t.data, planes, (h, w), (y0, x0), (crop_h, crop_w), flip);
     let half = crop_planes(
         &view.depth_stage1.data,
         1,
@@ -235,13 +208,7 @@ pub fn crop_at(
 /// uniformly among the even positions that fit, mirrored when `flip` (the caller
 /// draws the flip, e.g. `rng.below(2) == 1`). Errors, naming the sizes, when a size
 /// is not a positive multiple of 8 or is larger than the view.
-pub fn sample_crop(
-    view: &TrainView,
-    crop_h: usize,
-    crop_w: usize,
-    flip: bool,
-    rng: &mut Rng,
-) -> Result<Crop> {
+pub fn sample_crop(view: &TrainView, crop_h: usize, crop_w: usize, flip: bool, rng: &mut Rng) -> Result<Crop> {
     check_crop_size(view, crop_h, crop_w)?;
     let y0 = 2 * rng.below((view.height() - crop_h) / 2 + 1);
     let x0 = 2 * rng.below((view.width() - crop_w) / 2 + 1);
@@ -293,10 +260,7 @@ impl Batch {
 /// Stack crops (all the same size, at least one) into a [`Batch`], in order.
 /// Panics with the sizes when the crops differ in size or there are none.
 pub fn stack_batch(crops: &[Crop]) -> Batch {
-    assert!(
-        !crops.is_empty(),
-        "stack_batch: a batch needs at least one crop"
-    );
+    assert!(!crops.is_empty(), "stack_batch: a batch needs at least one crop");
     let (h, w) = (crops[0].view.height(), crops[0].view.width());
     for (i, c) in crops.iter().enumerate() {
         let (ch, cw) = (c.view.height(), c.view.width());
@@ -307,10 +271,7 @@ pub fn stack_batch(crops: &[Crop]) -> Batch {
     }
     let b = crops.len();
     let cat = |f: fn(&TrainView) -> &HostTensor, item: &[usize]| {
-        let data: Vec<f32> = crops
-            .iter()
-            .flat_map(|c| f(&c.view).data.iter().copied())
-            .collect();
+        let data: Vec<f32> = crops.iter().flat_map(|c| f(&c.view).data.iter().copied()).collect();
         HostTensor::new([&[b][..], item].concat(), data)
     };
     Batch {
@@ -328,14 +289,7 @@ pub fn stack_batch(crops: &[Crop]) -> Batch {
 /// A random batch of `batch` crops: for each item, a view drawn uniformly from
 /// `views`, then — when `random_flip` — a fair coin for mirroring, then its crop
 /// position ([`sample_crop`]). Deterministic for a given `rng` state.
-pub fn sample_batch(
-    views: &[TrainView],
-    batch: usize,
-    crop_h: usize,
-    crop_w: usize,
-    random_flip: bool,
-    rng: &mut Rng,
-) -> Result<Batch> {
+pub fn sample_batch(views: &[TrainView], batch: usize, crop_h: usize, crop_w: usize, random_flip: bool, rng: &mut Rng) -> Result<Batch> {
     if views.is_empty() || batch == 0 {
         return Err(Error::Invalid(format!(
             "sample_batch: need at least one view and one item (got {} views, batch {batch})",
@@ -420,12 +374,7 @@ impl UnitScale {
 
     /// Scale a view's stage-1 depth, ground truth and depth range (image and mask unchanged).
     pub fn apply(self, view: &mut TrainView) {
-        for d in view
-            .depth_stage1
-            .data
-            .iter_mut()
-            .chain(view.depth_gt.data.iter_mut())
-        {
+        for d in view.depth_stage1.data.iter_mut().chain(view.depth_gt.data.iter_mut()) {
             *d *= self.factor;
         }
         view.depth_min *= self.factor;

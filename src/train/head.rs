@@ -12,15 +12,15 @@ use std::sync::Arc;
 
 use crate::error::{Error, Result};
 use crate::gpu::{CommandList, Gpu, GpuBuffer};
-use crate::nn::batchnorm::{record_bn_backward, record_bn_forward_train, BnParams, BnStats};
-use crate::nn::conv_train::{record_conv_backward_data, record_conv_backward_weight, record_conv_forward, ConvGeom};
+use crate::nn::ConvKind;
+use crate::nn::batchnorm::{BnParams, BnStats, record_bn_backward, record_bn_forward_train};
+use crate::nn::conv_train::{ConvGeom, record_conv_backward_data, record_conv_backward_weight, record_conv_forward};
 use crate::nn::fmap::{Fmap, ParamSlice, Params};
 use crate::nn::mixture::{record_mixture_backward, record_mixture_forward};
 use crate::nn::reduce::record_fill;
-use crate::nn::ConvKind;
 use crate::tensor::HostTensor;
-use crate::train::init::{head_tensors, TensorRole};
-use crate::train::loss::{record_loss, LossConfig};
+use crate::train::init::{TensorRole, head_tensors};
+use crate::train::loss::{LossConfig, record_loss};
 
 /// Timing labels of the training step's parts.
 pub const FORWARD: &str = "train_forward";
@@ -72,7 +72,12 @@ impl HeadParams {
         let mut entries = Vec::new();
         let (mut np, mut ns) = (0, 0);
         for (name, shape, role) in head_tensors() {
-            let e = ParamEntry { name, shape, role, offset: 0 };
+            let e = ParamEntry {
+                name,
+                shape,
+                role,
+                offset: 0,
+            };
             let off = if e.learnable() { &mut np } else { &mut ns };
             let len = e.len();
             entries.push(ParamEntry { offset: *off, ..e });
@@ -81,7 +86,9 @@ impl HeadParams {
         let mut host_p = vec![0f32; np];
         let mut host_s = vec![0f32; ns];
         for e in &entries {
-            let t = tensors.get(&e.name).ok_or_else(|| Error::tensor(&e.name, "missing from the head's weights"))?;
+            let t = tensors
+                .get(&e.name)
+                .ok_or_else(|| Error::tensor(&e.name, "missing from the head's weights"))?;
             if t.shape != e.shape {
                 return Err(Error::tensor(&e.name, format!("has shape {:?}, expected {:?}", t.shape, e.shape)));
             }
@@ -117,22 +124,38 @@ impl HeadParams {
     pub fn slice(&self, name: &str) -> ParamSlice {
         let e = self.entry(name);
         let buf = if e.learnable() { &self.params } else { &self.stats };
-        ParamSlice { buf: buf.clone(), offset: e.offset, len: e.len() }
+        ParamSlice {
+            buf: buf.clone(),
+            offset: e.offset,
+            len: e.len(),
+        }
     }
 
     /// The gradient of learnable tensor `name`.
     pub fn grad(&self, name: &str) -> ParamSlice {
         let e = self.entry(name);
         assert!(e.learnable(), "{name} has no gradient");
-        ParamSlice { buf: self.grads.clone(), offset: e.offset, len: e.len() }
+        ParamSlice {
+            buf: self.grads.clone(),
+            offset: e.offset,
+            len: e.len(),
+        }
     }
 
     /// All learnable parameters, and all gradients, as one slice each.
     pub fn all_params(&self) -> ParamSlice {
-        ParamSlice { buf: self.params.clone(), offset: 0, len: self.n_params }
+        ParamSlice {
+            buf: self.params.clone(),
+            offset: 0,
+            len: self.n_params,
+        }
     }
     pub fn all_grads(&self) -> ParamSlice {
-        ParamSlice { buf: self.grads.clone(), offset: 0, len: self.n_params }
+        ParamSlice {
+            buf: self.grads.clone(),
+            offset: 0,
+            len: self.n_params,
+        }
     }
 
     fn bn(&self, prefix: &str) -> BnParams {
@@ -153,7 +176,10 @@ impl HeadParams {
             .iter()
             .map(|e| {
                 let src = if e.learnable() { &p } else { &s };
-                (e.name.clone(), HostTensor::new(e.shape.clone(), src[e.offset..e.offset + e.len()].to_vec()))
+                (
+                    e.name.clone(),
+                    HostTensor::new(e.shape.clone(), src[e.offset..e.offset + e.len()].to_vec()),
+                )
             })
             .collect())
     }
@@ -165,7 +191,12 @@ impl HeadParams {
             .entries
             .iter()
             .filter(|e| e.learnable())
-            .map(|e| (e.name.clone(), HostTensor::new(e.shape.clone(), g[e.offset..e.offset + e.len()].to_vec())))
+            .map(|e| {
+                (
+                    e.name.clone(),
+                    HostTensor::new(e.shape.clone(), g[e.offset..e.offset + e.len()].to_vec()),
+                )
+            })
             .collect())
     }
 }
@@ -221,9 +252,19 @@ impl TrainGraph {
     /// Records forward, loss and backward for batches of `batch` crops of
     /// `h` x `w` (multiples of 8). Running statistics are updated in the
     /// forward when `update_running` (PyTorch's train mode).
-    pub fn record(gpu: &Gpu, hp: &HeadParams, batch: usize, h: usize, w: usize, cfg: &LossConfig, update_running: bool) -> Result<TrainGraph> {
+    pub fn record(
+        gpu: &Gpu,
+        hp: &HeadParams,
+        batch: usize,
+        h: usize,
+        w: usize,
+        cfg: &LossConfig,
+        update_running: bool,
+    ) -> Result<TrainGraph> {
         if h % 8 != 0 || w % 8 != 0 || h < 16 || w < 16 || batch == 0 {
-            return Err(Error::Invalid(format!("training crops must be multiples of 8 and at least 16x16, got {w}x{h} (batch {batch})")));
+            return Err(Error::Invalid(format!(
+                "training crops must be multiples of 8 and at least 16x16, got {w}x{h} (batch {batch})"
+            )));
         }
         let big = batch as u64 * 32 * (h * w) as u64 * 4;
         if big > 128 << 20 {
@@ -250,19 +291,41 @@ impl TrainGraph {
         let cat3 = f(32, h, w); // (f0, u3)
         let cat2 = f(64, h2, w2); // (f1, u2)
         let cat1 = f(128, h4, w4); // (f2, u1)
-        let conv = |k: usize, s: usize| ConvKind::Conv { k, stride: s, pad: k / 2, dil: 1 };
+        let conv = |k: usize, s: usize| ConvKind::Conv {
+            k,
+            stride: s,
+            pad: k / 2,
+            dil: 1,
+        };
         let node = |l: &mut CommandList, name: &str, bn: &str, cin: usize, cout: usize, kind: ConvKind, x: &Fmap, y: Fmap| -> ConvBn {
-            let geom = ConvGeom { cin, cout, kind, bias: false };
+            let geom = ConvGeom {
+                cin,
+                cout,
+                kind,
+                bias: false,
+            };
             let (oh, ow) = geom.out_size(x.h, x.w);
             let pre = Fmap::new(gpu, b, cout, oh, ow);
             let weight = match kind {
                 ConvKind::Transposed => format!("{P}.{name}.weight"),
                 _ => format!("{P}.{name}.conv.weight"),
             };
-            let bn = if bn.is_empty() { format!("{P}.{name}.bn") } else { format!("{P}.{bn}") };
+            let bn = if bn.is_empty() {
+                format!("{P}.{name}.bn")
+            } else {
+                format!("{P}.{bn}")
+            };
             record_conv_forward(gpu, l, FORWARD, &geom, x, &hp.slice(&weight), None, &pre);
             let stats = record_bn_forward_train(gpu, l, FORWARD, &pre, &hp.bn(&bn), update_running, true, &y);
-            ConvBn { weight, bn, geom, x: x.clone(), pre, y, stats }
+            ConvBn {
+                weight,
+                bn,
+                geom,
+                x: x.clone(),
+                pre,
+                y,
+                stats,
+            }
         };
         let c0 = node(l, "conv0", "", 3, 8, conv(3, 1), &image, cat0.channels(8..16));
         let c1 = node(l, "conv1", "", 1, 8, conv(3, 1), &dn, f(8, h2, w2));
@@ -275,10 +338,24 @@ impl TrainGraph {
         let e4 = node(l, "mlpconv4", "", 64, 64, conv(3, 1), &e3.y.clone(), cat1.channels(0..64));
         let e5 = node(l, "mlpconv5", "", 64, 128, conv(5, 2), &e4.y.clone(), f(128, h8, w8));
         let e6 = node(l, "mlpconv6", "", 128, 128, conv(3, 1), &e5.y.clone(), f(128, h8, w8));
-        let d6 = node(l, "mlpdeconv6", "bn64", 128, 64, ConvKind::Transposed, &e6.y.clone(), cat1.channels(64..128));
+        let d6 = node(
+            l,
+            "mlpdeconv6",
+            "bn64",
+            128,
+            64,
+            ConvKind::Transposed,
+            &e6.y.clone(),
+            cat1.channels(64..128),
+        );
         let d4 = node(l, "mlpdeconv4", "bn32", 128, 32, ConvKind::Transposed, &cat1, cat2.channels(32..64));
         let d3 = node(l, "mlpdeconv3", "bn16", 64, 16, ConvKind::Transposed, &cat2, cat3.channels(16..32));
-        let out_geom = ConvGeom { cin: 32, cout: 6, kind: conv(1, 1), bias: true };
+        let out_geom = ConvGeom {
+            cin: 32,
+            cout: 6,
+            kind: conv(1, 1),
+            bias: true,
+        };
         let z = f(6, h, w);
         let (wo, bo) = (format!("{P}.mlpconvOut.weight"), format!("{P}.mlpconvOut.bias"));
         record_conv_forward(gpu, l, FORWARD, &out_geom, &cat3, &hp.slice(&wo), Some(&hp.slice(&bo)), &z);
@@ -340,7 +417,22 @@ impl TrainGraph {
             .iter()
             .map(|n| (n.bn.clone(), n.pre.clone(), n.y.clone()))
             .collect();
-        Ok(TrainGraph { batch, h, w, image, depth, depth_gt, mask, range, out, dout, terms, list, forward_macs, activations })
+        Ok(TrainGraph {
+            batch,
+            h,
+            w,
+            image,
+            depth,
+            depth_gt,
+            mask,
+            range,
+            out,
+            dout,
+            terms,
+            list,
+            forward_macs,
+            activations,
+        })
     }
 
     /// Writes one batch of inputs (dense [B,...] arrays, `range` = (dmin, R) per item).

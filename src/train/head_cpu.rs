@@ -58,16 +58,23 @@ impl<T: Copy + std::ops::Add<Output = T>> Dense<T> {
     /// A copy of channels `range`.
     pub fn channels(&self, range: Range<usize>) -> Dense<T> {
         assert!(range.end <= self.c, "Dense: channels {range:?} of a {}-channel map", self.c);
-        let data = (0..self.b).flat_map(|bi| self.item_channels(bi, range.clone()).iter().copied()).collect();
+        let data = (0..self.b)
+            .flat_map(|bi| self.item_channels(bi, range.clone()).iter().copied())
+            .collect();
         Dense::new(self.b, range.len(), self.h, self.w, data)
     }
 
     /// The channel concatenation of `parts` (same batch and plane).
     pub fn concat(parts: &[&Dense<T>]) -> Dense<T> {
         let first = parts[0];
-        assert!(parts.iter().all(|p| (p.b, p.h, p.w) == (first.b, first.h, first.w)), "Dense::concat: parts differ in batch or plane size");
+        assert!(
+            parts.iter().all(|p| (p.b, p.h, p.w) == (first.b, first.h, first.w)),
+            "Dense::concat: parts differ in batch or plane size"
+        );
         let c = parts.iter().map(|p| p.c).sum();
-        let data = (0..first.b).flat_map(|bi| parts.iter().flat_map(move |p| p.item_channels(bi, 0..p.c).iter().copied())).collect();
+        let data = (0..first.b)
+            .flat_map(|bi| parts.iter().flat_map(move |p| p.item_channels(bi, 0..p.c).iter().copied()))
+            .collect();
         Dense::new(first.b, c, first.h, first.w, data)
     }
 
@@ -153,32 +160,68 @@ struct Weights<'a>(&'a BTreeMap<String, HostTensor>);
 
 impl Weights<'_> {
     fn get<T: Real>(&self, name: &str) -> Vec<T> {
-        let t = self.0.get(name).unwrap_or_else(|| panic!("train_step_cpu: the head has no tensor {name}"));
+        let t = self
+            .0
+            .get(name)
+            .unwrap_or_else(|| panic!("train_step_cpu: the head has no tensor {name}"));
         t.data.iter().map(|&v| T::of(v)).collect()
     }
 }
 
 fn conv(k: usize, stride: usize) -> ConvKind {
-    ConvKind::Conv { k, stride, pad: k / 2, dil: 1 }
+    ConvKind::Conv {
+        k,
+        stride,
+        pad: k / 2,
+        dil: 1,
+    }
 }
 
 /// The forward of node `name` (its BatchNorm `bn`, or `name.bn` when empty) on `x`.
 fn node<T: Twin>(wt: &Weights, name: &str, bn: &str, cout: usize, kind: ConvKind, x: &Dense<T>) -> Node<T> {
-    let geom = ConvGeom { cin: x.c, cout, kind, bias: false };
+    let geom = ConvGeom {
+        cin: x.c,
+        cout,
+        kind,
+        bias: false,
+    };
     let (oh, ow) = geom.out_size(x.h, x.w);
     let weight = match kind {
         ConvKind::Transposed => format!("{P}.{name}.weight"),
         _ => format!("{P}.{name}.conv.weight"),
     };
-    let bn = if bn.is_empty() { format!("{P}.{name}.bn") } else { format!("{P}.{bn}") };
+    let bn = if bn.is_empty() {
+        format!("{P}.{name}.bn")
+    } else {
+        format!("{P}.{bn}")
+    };
     let pre = Dense::new(x.b, cout, oh, ow, T::conv(&geom, x, &wt.get(&weight), None));
     let (y, mean, var) = T::bn_relu(&pre, &wt.get(&format!("{bn}.weight")), &wt.get(&format!("{bn}.bias")));
     let y = Dense::new(x.b, cout, oh, ow, y);
-    Node { bn, weight, geom, x: x.clone(), pre, y, mean, var }
+    Node {
+        bn,
+        weight,
+        geom,
+        x: x.clone(),
+        pre,
+        y,
+        mean,
+        var,
+    }
 }
 
 /// The 1x1 output convolution (with bias).
-const OUT_GEOM: ConvGeom = ConvGeom { cin: 32, cout: 6, kind: ConvKind::Conv { k: 1, stride: 1, pad: 0, dil: 1 }, bias: true };
+const OUT_GEOM: ConvGeom = ConvGeom {
+    cin: 32,
+    cout: 6,
+    kind: ConvKind::Conv {
+        k: 1,
+        stride: 1,
+        pad: 0,
+        dil: 1,
+    },
+    bias: true,
+};
 
 /// The forward pass up to the mixture outputs.
 struct Forward<T> {
@@ -195,7 +238,10 @@ struct Forward<T> {
 impl<T> Forward<T> {
     fn node(&self, bn: &str) -> &Node<T> {
         let full = format!("{P}.{bn}");
-        self.nodes.iter().find(|n| n.bn == full).unwrap_or_else(|| panic!("no node with BatchNorm {full}"))
+        self.nodes
+            .iter()
+            .find(|n| n.bn == full)
+            .unwrap_or_else(|| panic!("no node with BatchNorm {full}"))
     }
 }
 
@@ -207,7 +253,12 @@ fn inputs_as<T: Real>(i: &StepInputs) -> (Dense<T>, Dense<T>, Vec<T>) {
     let range = cv(&i.range);
     // SPEC 4: Dn = (D1 - dmin) / R per item, as `depth_normalise`
     let per = (h / 2) * (w / 2);
-    let dn = i.depth.iter().enumerate().map(|(k, &d)| (T::of(d) - range[2 * (k / per)]) / range[2 * (k / per) + 1]).collect();
+    let dn = i
+        .depth
+        .iter()
+        .enumerate()
+        .map(|(k, &d)| (T::of(d) - range[2 * (k / per)]) / range[2 * (k / per) + 1])
+        .collect();
     (image, Dense::new(b, 1, h / 2, w / 2, dn), range)
 }
 
@@ -249,7 +300,9 @@ fn forward<T: Twin>(wt: &Weights, inputs: &StepInputs) -> Forward<T> {
 /// [`head_tensors`] with its shape and `inputs` fit a training step.
 fn check(head: &BTreeMap<String, HostTensor>, i: &StepInputs) {
     for (name, shape, _) in head_tensors() {
-        let t = head.get(&name).unwrap_or_else(|| panic!("train_step_cpu: the head has no tensor {name}"));
+        let t = head
+            .get(&name)
+            .unwrap_or_else(|| panic!("train_step_cpu: the head has no tensor {name}"));
         assert_eq!(t.shape, shape, "train_step_cpu: {name} has shape {:?}, expected {shape:?}", t.shape);
     }
     let (b, h, w) = (i.batch, i.h, i.w);
@@ -265,7 +318,10 @@ fn check(head: &BTreeMap<String, HostTensor>, i: &StepInputs) {
         ("mask", i.mask.len(), n),
         ("range", i.range.len(), 2 * b),
     ] {
-        assert_eq!(got, want, "train_step_cpu: {name} has {got} elements, a batch of {b} crops of {w}x{h} needs {want}");
+        assert_eq!(
+            got, want,
+            "train_step_cpu: {name} has {got} elements, a batch of {b} crops of {w}x{h} needs {want}"
+        );
     }
     for bi in 0..b {
         let r = i.range[2 * bi + 1];
@@ -319,7 +375,10 @@ impl CpuStep {
         self.layers
             .iter()
             .map(|l| {
-                let (gamma, beta) = (wt.get::<f64>(&format!("{}.weight", l.name)), wt.get::<f64>(&format!("{}.bias", l.name)));
+                let (gamma, beta) = (
+                    wt.get::<f64>(&format!("{}.weight", l.name)),
+                    wt.get::<f64>(&format!("{}.bias", l.name)),
+                );
                 let [_, c, h, w] = l.shape;
                 let count = l
                     .pre
@@ -390,23 +449,49 @@ pub fn train_step_cpu_with(head: &BTreeMap<String, HostTensor>, inputs: &StepInp
     let mut running = BTreeMap::new();
     let mut layers = Vec::new();
     for n in &f.nodes {
-        let (mut rm, mut rv) = (wt.get::<f32>(&format!("{}.running_mean", n.bn)), wt.get::<f32>(&format!("{}.running_var", n.bn)));
+        let (mut rm, mut rv) = (
+            wt.get::<f32>(&format!("{}.running_mean", n.bn)),
+            wt.get::<f32>(&format!("{}.running_var", n.bn)),
+        );
         bn_running_update_cpu(&mut rm, &mut rv, &n.mean, &n.var, b * n.pre.plane(), BN_MOMENTUM);
         running.insert(format!("{}.running_mean", n.bn), HostTensor::new(vec![n.pre.c], rm));
         running.insert(format!("{}.running_var", n.bn), HostTensor::new(vec![n.pre.c], rv));
         let shape = [b, n.pre.c, n.pre.h, n.pre.w];
-        layers.push(BnLayer { name: n.bn.clone(), shape, pre: n.pre.data.clone(), y: n.y.data.clone(), mean: n.mean.clone(), var: n.var.clone() });
+        layers.push(BnLayer {
+            name: n.bn.clone(),
+            shape,
+            pre: n.pre.data.clone(),
+            y: n.y.data.clone(),
+            mean: n.mean.clone(),
+            var: n.var.clone(),
+        });
     }
-    CpuStep { terms, out: f.out, dout, grads, running, layers }
+    CpuStep {
+        terms,
+        out: f.out,
+        dout,
+        grads,
+        running,
+        layers,
+    }
 }
 
 /// The backward of `TrainGraph::record`, in its order: every learnable gradient.
 fn backward(wt: &Weights, f: &Forward<f32>, inputs: &StepInputs, dout: &[f32]) -> BTreeMap<String, HostTensor> {
     let (b, h, w) = (inputs.batch, inputs.h, inputs.w);
     let mut g = BTreeMap::new();
-    let dz = Dense::new(b, ch::Z, h, w, mixture_backward_cpu(&f.z.data, &f.out, &inputs.range, dout, b, h, w));
+    let dz = Dense::new(
+        b,
+        ch::Z,
+        h,
+        w,
+        mixture_backward_cpu(&f.z.data, &f.out, &inputs.range, dout, b, h, w),
+    );
     let (dwo, dbo) = conv_backward_weight_cpu(&OUT_GEOM, &f.cat3.data, &dz.data, b, h, w);
-    g.insert(format!("{P}.mlpconvOut.weight"), HostTensor::new(OUT_GEOM.weight_shape().to_vec(), dwo));
+    g.insert(
+        format!("{P}.mlpconvOut.weight"),
+        HostTensor::new(OUT_GEOM.weight_shape().to_vec(), dwo),
+    );
     g.insert(format!("{P}.mlpconvOut.bias"), HostTensor::new(vec![OUT_GEOM.cout], dbo));
     let wo = wt.get::<f32>(&format!("{P}.mlpconvOut.weight"));
     let mut dcat3 = Dense::new(b, 32, h, w, conv_backward_data_cpu(&OUT_GEOM, &dz.data, b, h, w, &wo));

@@ -128,14 +128,10 @@ fn bias_fan_in(bias_name: &str) -> usize {
 /// 4-D, and for a conv bias whose weight is not one of [`head_tensors`].
 pub fn init_tensor(name: &str, shape: &[usize], rng: &mut Rng) -> Vec<f32> {
     let n: usize = shape.iter().product();
-    let role = role_of(name)
-        .unwrap_or_else(|| panic!("init_tensor: cannot tell what `{name}` is from its name"));
+    let role = role_of(name).unwrap_or_else(|| panic!("init_tensor: cannot tell what `{name}` is from its name"));
     match role {
         TensorRole::Weight => {
-            assert!(
-                shape.len() == 4,
-                "init_tensor: weight `{name}` should be 4-D, got shape {shape:?}"
-            );
+            assert!(shape.len() == 4, "init_tensor: weight `{name}` should be 4-D, got shape {shape:?}");
             let bound = 1.0 / (conv_fan_in(shape) as f32).sqrt();
             uniform_symmetric(n, bound, rng)
         }
@@ -150,11 +146,7 @@ pub fn init_tensor(name: &str, shape: &[usize], rng: &mut Rng) -> Vec<f32> {
 
 /// Push a conv weight with the given shape.
 fn push_weight(out: &mut Vec<(String, Vec<usize>, TensorRole)>, name: &str, shape: [usize; 4]) {
-    out.push((
-        format!("{HEAD_PREFIX}{name}.weight"),
-        shape.to_vec(),
-        TensorRole::Weight,
-    ));
+    out.push((format!("{HEAD_PREFIX}{name}.weight"), shape.to_vec(), TensorRole::Weight));
 }
 
 /// Push the four tensors of a BatchNorm2d(`c`) named `bn`.
@@ -170,13 +162,7 @@ fn push_bn(out: &mut Vec<(String, Vec<usize>, TensorRole)>, bn: &str, c: usize) 
 }
 
 /// Push a ConvBnReLU `name` (`name.conv.weight` [co, ci, k, k] and `name.bn.*`).
-fn push_conv_bn(
-    out: &mut Vec<(String, Vec<usize>, TensorRole)>,
-    name: &str,
-    ci: usize,
-    co: usize,
-    k: usize,
-) {
+fn push_conv_bn(out: &mut Vec<(String, Vec<usize>, TensorRole)>, name: &str, ci: usize, co: usize, k: usize) {
     push_weight(out, &format!("{name}.conv"), [co, ci, k, k]);
     push_bn(out, &format!("{name}.bn"), co);
 }
@@ -212,11 +198,7 @@ pub fn head_tensors() -> Vec<(String, Vec<usize>, TensorRole)> {
     push_weight(&mut t, "mlpdeconv3", [64, 16, 3, 3]);
     push_bn(&mut t, "bn16", 16);
     push_weight(&mut t, "mlpconvOut", [6, 32, 1, 1]);
-    t.push((
-        format!("{HEAD_PREFIX}mlpconvOut.bias"),
-        vec![6],
-        TensorRole::Bias,
-    ));
+    t.push((format!("{HEAD_PREFIX}mlpconvOut.bias"), vec![6], TensorRole::Bias));
     t
 }
 

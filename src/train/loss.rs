@@ -70,7 +70,15 @@ pub struct LossConfig {
 
 impl Default for LossConfig {
     fn default() -> Self {
-        LossConfig { tau: 5.0, huber_beta: 1.0, w_depth: 2.0, w_smooth: 2.5, w_edge: 8.0, smooth_beta: -20.0, w_bimodal: 1.0 }
+        LossConfig {
+            tau: 5.0,
+            huber_beta: 1.0,
+            w_depth: 2.0,
+            w_smooth: 2.5,
+            w_edge: 8.0,
+            smooth_beta: -20.0,
+            w_bimodal: 1.0,
+        }
     }
 }
 
@@ -93,19 +101,40 @@ pub struct LossTerms {
 
 impl LossTerms {
     fn from_slice(v: &[f32]) -> LossTerms {
-        LossTerms { total: v[0], depth: v[1], smooth: v[2], edge: v[3], bimodal: v[4], count: v[5] }
+        LossTerms {
+            total: v[0],
+            depth: v[1],
+            smooth: v[2],
+            edge: v[3],
+            bimodal: v[4],
+            count: v[5],
+        }
     }
 }
 
 fn check_maps(out: &Fmap, gt: &Fmap, mask: &Fmap, dout: &Fmap) {
     let (b, h, w) = (out.b, out.h, out.w);
     assert!(b * h * w > 0, "record_loss: empty maps");
-    assert!(out.c >= ch::GRAD, "record_loss: the mixture output needs channels 0..7 (D0 .. edge), has {}", out.c);
+    assert!(
+        out.c >= ch::GRAD,
+        "record_loss: the mixture output needs channels 0..7 (D0 .. edge), has {}",
+        out.c
+    );
     for (name, m, c) in [("gt", gt, 1), ("mask", mask, 1), ("dout", dout, ch::GRAD)] {
-        assert!((m.b, m.c, m.h, m.w) == (b, c, h, w), "record_loss: {name} must be [{b}, {c}, {h}, {w}], is [{}, {}, {}, {}]", m.b, m.c, m.h, m.w);
+        assert!(
+            (m.b, m.c, m.h, m.w) == (b, c, h, w),
+            "record_loss: {name} must be [{b}, {c}, {h}, {w}], is [{}, {}, {}, {}]",
+            m.b,
+            m.c,
+            m.h,
+            m.w
+        );
     }
     for m in [out, gt, mask] {
-        assert!(!Arc::ptr_eq(&dout.buf, &m.buf), "record_loss: dout must not share a buffer with the inputs");
+        assert!(
+            !Arc::ptr_eq(&dout.buf, &m.buf),
+            "record_loss: dout must not share a buffer with the inputs"
+        );
     }
 }
 
@@ -125,20 +154,52 @@ pub fn record_loss(
     dout: &Fmap,
 ) {
     check_maps(out, gt, mask, dout);
-    assert!(terms.size >= (4 * TERMS_LEN) as u64, "record_loss: the terms buffer needs {TERMS_LEN} floats");
+    assert!(
+        terms.size >= (4 * TERMS_LEN) as u64,
+        "record_loss: the terms buffer needs {TERMS_LEN} floats"
+    );
     let n = out.b * out.plane();
     let nchunks = n.div_ceil(LOSS_CHUNK);
     let part = gpu.buffer((ROWS * nchunks * 4) as u64);
     let sums = gpu.buffer((ROWS * 4) as u64);
-    let p = geometry(out, gt, mask).u(LOSS_CHUNK).u(nchunks).f(cfg.tau).f(cfg.huber_beta).f(cfg.smooth_beta);
+    let p = geometry(out, gt, mask)
+        .u(LOSS_CHUNK)
+        .u(nchunks)
+        .f(cfg.tau)
+        .f(cfg.huber_beta)
+        .f(cfg.smooth_beta);
     let b = vec![p.upload(gpu), out.binding(), gt.binding(), mask.binding(), (&part).into()];
     list.push(label, KernelSpec::new("ddl_loss_partials"), b, nchunks, 0);
     record_reduce_rows(gpu, list, label, &part, 0, ROWS, nchunks, &sums, 0, 1.0, false);
-    let p = Params::new().f(n as f32).f(cfg.w_depth).f(cfg.w_smooth).f(cfg.w_edge).f(cfg.w_bimodal);
-    list.push(label, KernelSpec::new("ddl_loss_finalize"), vec![p.upload(gpu), (&sums).into(), terms.into()], 1, 0);
-    let p = geometry(out, gt, mask).u(dout.offset).u(dout.bstride).f(n as f32).f(cfg.tau).f(cfg.huber_beta).f(cfg.smooth_beta);
+    let p = Params::new()
+        .f(n as f32)
+        .f(cfg.w_depth)
+        .f(cfg.w_smooth)
+        .f(cfg.w_edge)
+        .f(cfg.w_bimodal);
+    list.push(
+        label,
+        KernelSpec::new("ddl_loss_finalize"),
+        vec![p.upload(gpu), (&sums).into(), terms.into()],
+        1,
+        0,
+    );
+    let p = geometry(out, gt, mask)
+        .u(dout.offset)
+        .u(dout.bstride)
+        .f(n as f32)
+        .f(cfg.tau)
+        .f(cfg.huber_beta)
+        .f(cfg.smooth_beta);
     let p = p.f(cfg.w_depth).f(cfg.w_smooth).f(cfg.w_edge).f(cfg.w_bimodal);
-    let b = vec![p.upload(gpu), out.binding(), gt.binding(), mask.binding(), terms.into(), dout.binding()];
+    let b = vec![
+        p.upload(gpu),
+        out.binding(),
+        gt.binding(),
+        mask.binding(),
+        terms.into(),
+        dout.binding(),
+    ];
     list.push(label, KernelSpec::new("ddl_loss_grad"), b, n, 0);
 }
 
@@ -146,13 +207,22 @@ pub fn record_loss(
 /// pixels, H, W and the offsets / batch strides of out, gt, mask.
 fn geometry(out: &Fmap, gt: &Fmap, mask: &Fmap) -> Params {
     let p = Params::new().u(out.b * out.plane()).u(out.h).u(out.w);
-    p.u(out.offset).u(out.bstride).u(gt.offset).u(gt.bstride).u(mask.offset).u(mask.bstride)
+    p.u(out.offset)
+        .u(out.bstride)
+        .u(gt.offset)
+        .u(gt.bstride)
+        .u(mask.offset)
+        .u(mask.bstride)
 }
 
 /// Reads the terms buffer written by [`record_loss`] (waits for the device).
 pub fn read_terms(gpu: &Gpu, terms: &Arc<GpuBuffer>) -> Result<LossTerms> {
     if terms.size < (4 * TERMS_LEN) as u64 {
-        return Err(Error::Invalid(format!("read_terms: the terms buffer holds {} bytes, needs {}", terms.size, 4 * TERMS_LEN)));
+        return Err(Error::Invalid(format!(
+            "read_terms: the terms buffer holds {} bytes, needs {}",
+            terms.size,
+            4 * TERMS_LEN
+        )));
     }
     Ok(LossTerms::from_slice(&gpu.read_range(terms, 0, TERMS_LEN)?))
 }
@@ -170,7 +240,14 @@ pub fn loss_cpu_t<T: Real>(cfg: &LossConfig, out: &[T], gt: &[T], mask: &[T], b:
     let n = b * h * w;
     assert_eq!(out.len(), b * ch::OUT * h * w, "loss_cpu: out must be [{b}, 8, {h}, {w}]");
     assert!(gt.len() == n && mask.len() == n, "loss_cpu: gt and mask must be [{b}, 1, {h}, {w}]");
-    let m = Maps { out, gt, mask, h, w, c: Consts::of(cfg) };
+    let m = Maps {
+        out,
+        gt,
+        mask,
+        h,
+        w,
+        c: Consts::of(cfg),
+    };
     // forward: per-chunk sums in pixel order, then the chunks in order (as the GPU)
     let mut sums = [T::of(0.0); ROWS];
     for c0 in (0..n).step_by(LOSS_CHUNK) {
@@ -240,7 +317,11 @@ impl<T: Real> Consts<T> {
     /// PyTorch's smooth-L1.
     fn sl1(&self, e: T) -> T {
         let a = e.abs();
-        if a < self.beta { T::of(0.5) * a * a / self.beta } else { a - T::of(0.5) * self.beta }
+        if a < self.beta {
+            T::of(0.5) * a * a / self.beta
+        } else {
+            a - T::of(0.5) * self.beta
+        }
     }
 
     /// Its derivative (sign(0) = 0).
@@ -337,7 +418,8 @@ impl<T: Real> Maps<'_, T> {
         let (w, h) = (self.w, self.h);
         let centre = self.arm(q, 1, in_x) + self.arm(q, w, in_y);
         let side = |ok: bool, c: usize, step: usize| if ok { self.arm(c, step, true) } else { T::of(0.0) };
-        let around = side(x >= 2, q.wrapping_sub(1), 1) + side(x + 2 < w, q + 1, 1) + side(y >= 2, q.wrapping_sub(w), w) + side(y + 2 < h, q + w, w);
+        let around =
+            side(x >= 2, q.wrapping_sub(1), 1) + side(x + 2 < w, q + 1, 1) + side(y >= 2, q.wrapping_sub(w), w) + side(y + 2 < h, q + w, w);
         T::of(2.0) * centre - around
     }
 
@@ -363,6 +445,14 @@ impl<T: Real> Maps<'_, T> {
         let k = -(c.w_bimodal * inv_n) / (pi0 * a0 + (one - pi0) * a1 + T::of(1e-5));
         let k0 = k * pi0 * a0;
         let k1 = k * (one - pi0) * a1;
-        [g_depth, -k0 * e0.sign() / s0, -k1 * e1.sign() / s1, k0 * (e0.abs() / s0 - one) / s0, k1 * (e1.abs() / s1 - one) / s1, k * (a0 - a1), g_edge]
+        [
+            g_depth,
+            -k0 * e0.sign() / s0,
+            -k1 * e1.sign() / s1,
+            k0 * (e0.abs() / s0 - one) / s0,
+            k1 * (e1.abs() / s1 - one) / s1,
+            k * (a0 - a1),
+            g_edge,
+        ]
     }
 }

@@ -349,12 +349,10 @@ struct Frame {
 
 impl Frame {
     fn px_x(&self, x: f64) -> f64 {
-        self.left as f64
-            + (x - self.x_lo) / (self.x_hi - self.x_lo) * (self.right - self.left) as f64
+        self.left as f64 + (x - self.x_lo) / (self.x_hi - self.x_lo) * (self.right - self.left) as f64
     }
     fn px_y(&self, log_y: f64) -> f64 {
-        self.bottom as f64
-            - (log_y - self.ly_lo) / (self.ly_hi - self.ly_lo) * (self.bottom - self.top) as f64
+        self.bottom as f64 - (log_y - self.ly_lo) / (self.ly_hi - self.ly_lo) * (self.bottom - self.top) as f64
     }
     fn inside(&self, x: i64, y: i64) -> bool {
         x >= self.left && x <= self.right && y >= self.top && y <= self.bottom
@@ -448,12 +446,7 @@ fn x_ticks(lo: f64, hi: f64) -> Vec<f64> {
 fn draw_axes(c: &mut Canvas, f: &Frame) {
     for (l, m, e, major) in y_ticks(f.ly_lo, f.ly_hi) {
         let y = f.px_y(l).round() as i64;
-        c.hline(
-            f.left,
-            f.right,
-            y,
-            if major { GRID_MAJOR } else { GRID_MINOR },
-        );
+        c.hline(f.left, f.right, y, if major { GRID_MAJOR } else { GRID_MINOR });
         if major {
             let label = y_tick_label(m, e);
             let x = f.left - 6 - text_width(&label, 1) as i64;
@@ -466,13 +459,7 @@ fn draw_axes(c: &mut Canvas, f: &Frame) {
         c.vline(x, f.top, f.bottom, GRID_MAJOR);
         c.vline(x, f.bottom, f.bottom + 4, INK);
         let label = format!("{}", s as u64);
-        c.text(
-            x - text_width(&label, 1) as i64 / 2,
-            f.bottom + 8,
-            &label,
-            1,
-            INK,
-        );
+        c.text(x - text_width(&label, 1) as i64 / 2, f.bottom + 8, &label, 1, INK);
     }
     c.hline(f.left, f.right, f.top, INK);
     c.hline(f.left, f.right, f.bottom, INK);
@@ -499,9 +486,8 @@ fn stamp(c: &mut Canvas, f: &Frame, x: f64, y: f64, r: i64, col: Rgb) {
 /// One series as a 2-pixel line; non-positive or non-finite values leave gaps, and
 /// isolated points are drawn as dots.
 fn draw_series(c: &mut Canvas, f: &Frame, pts: &[(u64, f32)], col: Rgb) {
-    let to_px = |(s, v): (u64, f32)| -> Option<(f64, f64)> {
-        (v.is_finite() && v > 0.0).then(|| (f.px_x(s as f64), f.px_y((v as f64).log10())))
-    };
+    let to_px =
+        |(s, v): (u64, f32)| -> Option<(f64, f64)> { (v.is_finite() && v > 0.0).then(|| (f.px_x(s as f64), f.px_y((v as f64).log10()))) };
     let mapped: Vec<Option<(f64, f64)>> = pts.iter().map(|p| to_px(*p)).collect();
     for (i, p) in mapped.iter().enumerate() {
         let Some((x, y)) = *p else { continue };
@@ -547,12 +533,7 @@ fn draw_legend(c: &mut Canvas, f: &Frame, names: &[&str]) {
 /// (series `i` in [`series_colour`]`(i)`) and `title` on top. Values that are not
 /// finite and positive are left out (gaps in the line). `width` ≥ 320 and
 /// `height` ≥ 200 are needed for the layout.
-pub fn render_loss_curve(
-    series: &[(&str, &[(u64, f32)])],
-    title: &str,
-    width: usize,
-    height: usize,
-) -> Result<Vec<u8>> {
+pub fn render_loss_curve(series: &[(&str, &[(u64, f32)])], title: &str, width: usize, height: usize) -> Result<Vec<u8>> {
     if width < 320 || height < 200 {
         return Err(Error::Invalid(format!(
             "loss chart of {width}x{height} pixels is too small (at least 320x200)"
@@ -585,11 +566,7 @@ pub fn render_loss_curve(
 pub const LOSS_CURVE_SIZE: (usize, usize) = (900, 500);
 
 /// Write the loss chart of [`render_loss_curve`] as a 900×500 PNG, atomically.
-pub fn write_loss_curve_png(
-    path: &Path,
-    series: &[(&str, &[(u64, f32)])],
-    title: &str,
-) -> Result<()> {
+pub fn write_loss_curve_png(path: &Path, series: &[(&str, &[(u64, f32)])], title: &str) -> Result<()> {
     let (w, h) = LOSS_CURVE_SIZE;
     let rgb = render_loss_curve(series, title, w, h)?;
     write_png_atomic(path, w, h, &rgb)

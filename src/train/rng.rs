@@ -26,12 +26,7 @@ impl Rng {
     /// (never all zero, for any seed).
     pub fn new(seed: u64) -> Rng {
         let mut x = seed;
-        let s = [
-            splitmix64(&mut x),
-            splitmix64(&mut x),
-            splitmix64(&mut x),
-            splitmix64(&mut x),
-        ];
+        let s = [splitmix64(&mut x), splitmix64(&mut x), splitmix64(&mut x), splitmix64(&mut x)];
         Rng { s }
     }
 
@@ -80,11 +75,7 @@ impl Rng {
         );
         let v = lo + (hi - lo) * self.uniform_f32();
         // Rounding of the product can land exactly on `hi`; keep the interval half-open.
-        if v >= hi && hi > lo {
-            hi.next_down()
-        } else {
-            v
-        }
+        if v >= hi && hi > lo { hi.next_down() } else { v }
     }
 
     /// Uniform integer in [0, n), without modulo bias (Lemire's multiply-and-reject).

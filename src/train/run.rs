@@ -16,13 +16,13 @@ use crate::model::{HeadKind, Weights};
 use crate::nn::fmap::ParamSlice;
 use crate::tensor::HostTensor;
 use crate::train::adam::{Adam, AdamConfig};
-use crate::train::cache::{load_scene_views, weights_hash, ViewData};
-use crate::train::checkpoint::{checkpoint_path, latest_checkpoint, load_checkpoint, prune_checkpoints, save_checkpoint, TrainState};
-use crate::train::data::{depth_scale_for, sample_crop, stack_batch, TrainView};
+use crate::train::cache::{ViewData, load_scene_views, weights_hash};
+use crate::train::checkpoint::{TrainState, checkpoint_path, latest_checkpoint, load_checkpoint, prune_checkpoints, save_checkpoint};
+use crate::train::data::{TrainView, depth_scale_for, sample_crop, stack_batch};
 use crate::train::head::{HeadParams, TrainGraph};
-use crate::train::loss::{read_terms, LossConfig, LossTerms};
-use crate::train::plot::{append_jsonl, write_loss_curve_png, JsonValue};
-use crate::train::validate::{validate, Validation};
+use crate::train::loss::{LossConfig, LossTerms, read_terms};
+use crate::train::plot::{JsonValue, append_jsonl, write_loss_curve_png};
+use crate::train::validate::{Validation, validate};
 
 /// Everything `ddlmvs train` is told.
 #[derive(Clone, Debug)]
@@ -54,9 +54,21 @@ pub enum Event<'a> {
     /// Backbone maps of a scene: (scene, done, total, cached).
     Cache(&'a Path, usize, usize, bool),
     /// The loop starts at `from` (0 unless resumed) and runs to `to`.
-    Start { from: u64, to: u64, views: usize, params: usize },
-    Step { step: u64, terms: &'a LossTerms, seconds: f64 },
-    Validation { step: u64, v: &'a Validation },
+    Start {
+        from: u64,
+        to: u64,
+        views: usize,
+        params: usize,
+    },
+    Step {
+        step: u64,
+        terms: &'a LossTerms,
+        seconds: f64,
+    },
+    Validation {
+        step: u64,
+        v: &'a Validation,
+    },
     Checkpoint(&'a Path),
 }
 
@@ -72,18 +84,38 @@ pub fn train(opts: &TrainOptions, report: &mut dyn FnMut(Event)) -> Result<PathB
     let engine = Engine::with_gpu(
         gpu.clone(),
         &backbone,
-        EngineConfig { head: Some(HeadKind::PatchmatchNet), stage3_propagation: Some(false), ..Default::default() },
+        EngineConfig {
+            head: Some(HeadKind::PatchmatchNet),
+            stage3_propagation: Some(false),
+            ..Default::default()
+        },
     )
     .or_else(|_| {
         // a DDL-MVS checkpoint has no residual head: run it with its own head (the backbone is what matters)
-        Engine::with_gpu(gpu.clone(), &backbone, EngineConfig { stage3_propagation: Some(false), ..Default::default() })
+        Engine::with_gpu(
+            gpu.clone(),
+            &backbone,
+            EngineConfig {
+                stage3_propagation: Some(false),
+                ..Default::default()
+            },
+        )
     })?;
-    let bhash = weights_hash(&backbone.tensors.iter().filter(|(k, _)| !k.starts_with(PREFIX)).map(|(k, v)| (k.clone(), v.clone())).collect());
+    let bhash = weights_hash(
+        &backbone
+            .tensors
+            .iter()
+            .filter(|(k, _)| !k.starts_with(PREFIX))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect(),
+    );
     let cache = opts.out.join("cache");
     let load = |scenes: &[PathBuf], report: &mut dyn FnMut(Event)| -> Result<Vec<ViewData>> {
         let mut all = Vec::new();
         for s in scenes {
-            all.extend(load_scene_views(&engine, s, &cache, opts.src_views, bhash, &mut |d, n, c| report(Event::Cache(s, d, n, c)))?);
+            all.extend(load_scene_views(&engine, s, &cache, opts.src_views, bhash, &mut |d, n, c| {
+                report(Event::Cache(s, d, n, c))
+            })?);
         }
         Ok(all)
     };
@@ -106,7 +138,11 @@ pub fn train(opts: &TrainOptions, report: &mut dyn FnMut(Event)) -> Result<PathB
     let config = config_text(opts);
     let mut state = match &opts.resume {
         Some(dir) => {
-            let p = if dir.is_file() { Some(dir.clone()) } else { latest_checkpoint(dir)? };
+            let p = if dir.is_file() {
+                Some(dir.clone())
+            } else {
+                latest_checkpoint(dir)?
+            };
             let p = p.ok_or_else(|| Error::Invalid(format!("--resume {}: no checkpoint found there", dir.display())))?;
             load_checkpoint(&p)?
         }
@@ -119,25 +155,43 @@ pub fn train(opts: &TrainOptions, report: &mut dyn FnMut(Event)) -> Result<PathB
         for e in hp.entries.iter().filter(|e| e.learnable()) {
             if let Some(t) = sd.get(&e.name) {
                 if t.shape != e.shape {
-                    return Err(Error::tensor(&e.name, format!("Adam moment has shape {:?}, expected {:?}", t.shape, e.shape)));
+                    return Err(Error::tensor(
+                        &e.name,
+                        format!("Adam moment has shape {:?}, expected {:?}", t.shape, e.shape),
+                    ));
                 }
                 flat[e.offset..e.offset + e.len()].copy_from_slice(&t.data);
             }
         }
         let buf = gpu.buffer(hp.n_params as u64 * 4);
         gpu.queue.write_buffer(buf.raw(), 0, bytemuck::cast_slice(&flat));
-        Ok(ParamSlice { buf, offset: 0, len: hp.n_params })
+        Ok(ParamSlice {
+            buf,
+            offset: 0,
+            len: hp.n_params,
+        })
     };
     let (m, v) = (moment(&state.adam_m)?, moment(&state.adam_v)?);
     let graph = TrainGraph::record(&gpu, &hp, opts.batch, ch, cw, &LossConfig::default(), true)?;
-    let adam = Adam::new(&gpu, AdamConfig { lr: opts.lr, ..AdamConfig::default() });
+    let adam = Adam::new(
+        &gpu,
+        AdamConfig {
+            lr: opts.lr,
+            ..AdamConfig::default()
+        },
+    );
     let mut list = graph.list.clone();
     let mut opt_list = CommandList::new();
     adam.record_step(&gpu, &mut opt_list, &hp.all_params(), &hp.all_grads(), &m, &v);
     list.append(opt_list);
 
     let mut history = read_history(&opts.out.join("loss.jsonl"), state.step)?;
-    report(Event::Start { from: state.step, to: opts.steps, views: scaled.len(), params: hp.n_params });
+    report(Event::Start {
+        from: state.step,
+        to: opts.steps,
+        views: scaled.len(),
+        params: hp.n_params,
+    });
     let mut rng = state.rng.clone();
     while state.step < opts.steps {
         let t0 = Instant::now();
@@ -149,7 +203,14 @@ pub fn train(opts: &TrainOptions, report: &mut dyn FnMut(Event)) -> Result<PathB
             crops.push(sample_crop(&scaled[i], ch, cw, flip, &mut rng)?);
         }
         let b = stack_batch(&crops);
-        graph.write_inputs(&gpu, &b.image.data, &b.depth_stage1.data, &b.depth_gt.data, &b.mask.data, &b.range_flat())?;
+        graph.write_inputs(
+            &gpu,
+            &b.image.data,
+            &b.depth_stage1.data,
+            &b.depth_gt.data,
+            &b.mask.data,
+            &b.range_flat(),
+        )?;
         adam.set_step(&gpu, step);
         gpu.run(&list)?;
         let terms = read_terms(&gpu, &graph.terms)?;
@@ -167,7 +228,11 @@ pub fn train(opts: &TrainOptions, report: &mut dyn FnMut(Event)) -> Result<PathB
         state.step = step;
         history.push((step, terms));
         append_jsonl(&opts.out.join("loss.jsonl"), &loss_fields(step, &terms))?;
-        report(Event::Step { step, terms: &terms, seconds: t0.elapsed().as_secs_f64() });
+        report(Event::Step {
+            step,
+            terms: &terms,
+            seconds: t0.elapsed().as_secs_f64(),
+        });
         let last = step == opts.steps;
         if step % opts.checkpoint_every == 0 || last {
             state.rng = rng.clone();
@@ -213,7 +278,9 @@ fn check_options(o: &TrainOptions) -> Result<()> {
     }
     let (h, w) = o.crop;
     if h % 8 != 0 || w % 8 != 0 || h < 16 || w < 16 {
-        return Err(Error::Invalid(format!("--crop {w}x{h}: both sides must be multiples of 8, at least 16")));
+        return Err(Error::Invalid(format!(
+            "--crop {w}x{h}: both sides must be multiples of 8, at least 16"
+        )));
     }
     if !(o.lr.is_finite() && o.lr > 0.0) {
         return Err(Error::Invalid(format!("--lr {} must be a positive number", o.lr)));
@@ -262,8 +329,14 @@ fn save_state(gpu: &Gpu, hp: &HeadParams, m: &ParamSlice, v: &ParamSlice, state:
     let vv = gpu.read_range(&v.buf, 0, hp.n_params)?;
     let (mut sm, mut sv) = (StateDict::new(), StateDict::new());
     for e in hp.entries.iter().filter(|e| e.learnable()) {
-        sm.insert(e.name.clone(), HostTensor::new(e.shape.clone(), mm[e.offset..e.offset + e.len()].to_vec()));
-        sv.insert(e.name.clone(), HostTensor::new(e.shape.clone(), vv[e.offset..e.offset + e.len()].to_vec()));
+        sm.insert(
+            e.name.clone(),
+            HostTensor::new(e.shape.clone(), mm[e.offset..e.offset + e.len()].to_vec()),
+        );
+        sv.insert(
+            e.name.clone(),
+            HostTensor::new(e.shape.clone(), vv[e.offset..e.offset + e.len()].to_vec()),
+        );
     }
     state.adam_m = sm;
     state.adam_v = sv;
@@ -271,19 +344,32 @@ fn save_state(gpu: &Gpu, hp: &HeadParams, m: &ParamSlice, v: &ParamSlice, state:
 }
 
 fn non_finite_term(t: &LossTerms) -> Option<&'static str> {
-    [("depth", t.depth), ("smoothness", t.smooth), ("edge", t.edge), ("bimodal", t.bimodal), ("total", t.total)]
-        .into_iter()
-        .find(|(_, v)| !v.is_finite())
-        .map(|(n, _)| n)
+    [
+        ("depth", t.depth),
+        ("smoothness", t.smooth),
+        ("edge", t.edge),
+        ("bimodal", t.bimodal),
+        ("total", t.total),
+    ]
+    .into_iter()
+    .find(|(_, v)| !v.is_finite())
+    .map(|(n, _)| n)
 }
 
 fn config_text(o: &TrainOptions) -> String {
-    let list = |v: &[PathBuf]| v.iter().map(|p| format!("\"{}\"", p.display().to_string().replace('\\', "\\\\").replace('"', "\\\""))).collect::<Vec<_>>().join(",");
+    let list = |v: &[PathBuf]| {
+        v.iter()
+            .map(|p| format!("\"{}\"", p.display().to_string().replace('\\', "\\\\").replace('"', "\\\"")))
+            .collect::<Vec<_>>()
+            .join(",")
+    };
     format!(
         "{{\"scenes\":[{}],\"val\":[{}],\"weights\":\"{}\",\"steps\":{},\"batch\":{},\"crop\":[{},{}],\"lr\":{},\"seed\":{},\"src_views\":{},\"flip\":{},\"depth_units\":\"scaled to a 500-unit range\"}}",
         list(&o.scenes),
         list(&o.val),
-        Weights::source_name(o.weights.as_deref()).replace('\\', "\\\\").replace('"', "\\\""),
+        Weights::source_name(o.weights.as_deref())
+            .replace('\\', "\\\\")
+            .replace('"', "\\\""),
         o.steps,
         o.batch,
         o.crop.0,
@@ -323,7 +409,9 @@ fn val_fields(step: u64, v: &Validation) -> Vec<(&'static str, JsonValue)> {
 
 /// The loss log up to `upto` (a resumed run drops what came after its checkpoint).
 fn read_history(path: &Path, upto: u64) -> Result<Vec<(u64, LossTerms)>> {
-    let Ok(text) = std::fs::read_to_string(path) else { return Ok(Vec::new()) };
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(Vec::new());
+    };
     let mut out = Vec::new();
     let mut kept = String::new();
     for line in text.lines() {
@@ -340,7 +428,14 @@ fn read_history(path: &Path, upto: u64) -> Result<Vec<(u64, LossTerms)>> {
         let f = |k: &str| num(k).unwrap_or(f64::NAN) as f32;
         out.push((
             step as u64,
-            LossTerms { total: f("total"), depth: f("depth"), smooth: f("smooth"), edge: f("edge"), bimodal: f("bimodal"), count: 0.0 },
+            LossTerms {
+                total: f("total"),
+                depth: f("depth"),
+                smooth: f("smooth"),
+                edge: f("edge"),
+                bimodal: f("bimodal"),
+                count: 0.0,
+            },
         ));
         kept.push_str(line);
         kept.push('\n');
@@ -356,7 +451,12 @@ fn write_curve(dir: &Path, history: &[(u64, LossTerms)]) -> Result<()> {
     let smooth = pick(|t| t.smooth);
     let edge = pick(|t| t.edge);
     let bimodal = pick(|t| t.bimodal);
-    let series: Vec<(&str, &[(u64, f32)])> =
-        vec![("total", &total), ("2 x depth", &depth), ("smoothness", &smooth), ("edge", &edge), ("bimodal", &bimodal)];
+    let series: Vec<(&str, &[(u64, f32)])> = vec![
+        ("total", &total),
+        ("2 x depth", &depth),
+        ("smoothness", &smooth),
+        ("edge", &edge),
+        ("bimodal", &bimodal),
+    ];
     write_loss_curve_png(&dir.join("loss_curve.png"), &series, "DDL head training loss")
 }

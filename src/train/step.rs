@@ -11,8 +11,8 @@ use crate::nn::fmap::ParamSlice;
 use crate::nn::reduce::record_fill;
 use crate::tensor::HostTensor;
 use crate::train::adam::{Adam, AdamConfig};
-use crate::train::head::{HeadParams, TrainGraph, OUTPUT_CHANNELS};
-use crate::train::loss::{read_terms, LossConfig, LossTerms};
+use crate::train::head::{HeadParams, OUTPUT_CHANNELS, TrainGraph};
+use crate::train::loss::{LossConfig, LossTerms, read_terms};
 
 /// The inputs of one step, batched: image [B,3,H,W], stage-1 depth
 /// [B,1,H/2,W/2], ground truth and mask [B,1,H,W], (dmin, R) per item.
@@ -34,19 +34,35 @@ impl StepInputs {
     /// leading batch axis) and the depth range from `train.input.depth_min/max`,
     /// else `eval.input.depth_min/max` (one value, or one per item).
     pub fn from_state_dict(sd: &StateDict, path: &Path) -> Result<StepInputs> {
-        let get = |n: &str| sd.get(n).ok_or_else(|| Error::format(path, None, format!("tensor `{n}` is missing")));
+        let get = |n: &str| {
+            sd.get(n)
+                .ok_or_else(|| Error::format(path, None, format!("tensor `{n}` is missing")))
+        };
         let image = get("train.input.image")?;
         let batched = image.shape.len() == 4;
         let (b, h, w) = match image.shape.as_slice() {
             [3, h, w] => (1, *h, *w),
             [b, 3, h, w] => (*b, *h, *w),
-            s => return Err(Error::format(path, None, format!("`train.input.image` has shape {s:?}, expected [3, H, W] or [B, 3, H, W]"))),
+            s => {
+                return Err(Error::format(
+                    path,
+                    None,
+                    format!("`train.input.image` has shape {s:?}, expected [3, H, W] or [B, 3, H, W]"),
+                ));
+            }
         };
         let plane = |n: &str, hh: usize, ww: usize| -> Result<Vec<f32>> {
             let t = get(n)?;
             let ok = t.shape == [hh, ww] || t.shape == [b, hh, ww] || t.shape == [b, 1, hh, ww] || (b == 1 && t.shape == [1, hh, ww]);
             if !ok {
-                return Err(Error::format(path, None, format!("`{n}` has shape {:?}, expected [{b}, {hh}, {ww}] (or without the batch axis)", t.shape)));
+                return Err(Error::format(
+                    path,
+                    None,
+                    format!(
+                        "`{n}` has shape {:?}, expected [{b}, {hh}, {ww}] (or without the batch axis)",
+                        t.shape
+                    ),
+                ));
             }
             if let Some(i) = t.data.iter().position(|v| !v.is_finite()) {
                 return Err(Error::format(path, None, format!("`{n}` element {i} is not finite")));
@@ -59,10 +75,17 @@ impl StepInputs {
         let depth = plane("train.input.depth", h / 2, w / 2)?;
         let depth_gt = plane("train.input.depth_gt", h, w)?;
         let mask = plane("train.input.mask", h, w)?;
-        let scalar = |n: &str| -> Option<&HostTensor> { sd.get(&format!("train.input.{n}")).or_else(|| sd.get(&format!("eval.input.{n}"))) };
+        let scalar =
+            |n: &str| -> Option<&HostTensor> { sd.get(&format!("train.input.{n}")).or_else(|| sd.get(&format!("eval.input.{n}"))) };
         let (dmin, dmax) = match (scalar("depth_min"), scalar("depth_max")) {
             (Some(a), Some(z)) => (a, z),
-            _ => return Err(Error::format(path, None, "no depth range: neither `train.input.depth_min/max` nor `eval.input.depth_min/max`")),
+            _ => {
+                return Err(Error::format(
+                    path,
+                    None,
+                    "no depth range: neither `train.input.depth_min/max` nor `eval.input.depth_min/max`",
+                ));
+            }
         };
         let mut range = Vec::with_capacity(2 * b);
         for i in 0..b {
@@ -75,11 +98,25 @@ impl StepInputs {
             };
             let (lo, hi) = (pick(dmin, "depth_min")?, pick(dmax, "depth_max")?);
             if !(lo.is_finite() && hi.is_finite() && hi > lo) {
-                return Err(Error::format(path, None, format!("depth range {lo}..{hi} of item {i} is not a finite, increasing range")));
+                return Err(Error::format(
+                    path,
+                    None,
+                    format!("depth range {lo}..{hi} of item {i} is not a finite, increasing range"),
+                ));
             }
             range.extend([lo, hi - lo]);
         }
-        Ok(StepInputs { batch: b, h, w, image: image.data.clone(), depth, depth_gt, mask, range, batched })
+        Ok(StepInputs {
+            batch: b,
+            h,
+            w,
+            image: image.data.clone(),
+            depth,
+            depth_gt,
+            mask,
+            range,
+            batched,
+        })
     }
 }
 
@@ -104,13 +141,21 @@ pub fn train_step(gpu: &Gpu, head: &BTreeMap<String, HostTensor>, inputs: &StepI
     let shape = |batched: bool| if batched { vec![b, h, w] } else { vec![h, w] };
     let n = h * w;
     let split = |all: &[f32], channels: usize, k: usize| -> Vec<f32> {
-        (0..b).flat_map(|i| all[(i * channels + k) * n..(i * channels + k + 1) * n].iter().copied()).collect()
+        (0..b)
+            .flat_map(|i| all[(i * channels + k) * n..(i * channels + k + 1) * n].iter().copied())
+            .collect()
     };
     let outs = graph.out.read(gpu)?;
     let douts = graph.dout.read(gpu)?;
     for (k, name) in OUTPUT_CHANNELS.iter().enumerate() {
-        out.insert(format!("train.output.{name}"), HostTensor::new(shape(inputs.batched), split(&outs, 8, k)));
-        out.insert(format!("train.grad_output.{name}"), HostTensor::new(shape(inputs.batched), split(&douts, 7, k)));
+        out.insert(
+            format!("train.output.{name}"),
+            HostTensor::new(shape(inputs.batched), split(&outs, 8, k)),
+        );
+        out.insert(
+            format!("train.grad_output.{name}"),
+            HostTensor::new(shape(inputs.batched), split(&douts, 7, k)),
+        );
     }
     out.insert("train.output.mode_mask", HostTensor::new(shape(inputs.batched), split(&outs, 8, 7)));
     for (name, t) in hp.download_grads(gpu)? {
@@ -121,7 +166,11 @@ pub fn train_step(gpu: &Gpu, head: &BTreeMap<String, HostTensor>, inputs: &StepI
         let zeros = |gpu: &Gpu, list: &mut CommandList| {
             let buf = gpu.buffer(hp.n_params as u64 * 4);
             record_fill(gpu, list, "adam", &buf, 0, hp.n_params, 0.0);
-            ParamSlice { buf, offset: 0, len: hp.n_params }
+            ParamSlice {
+                buf,
+                offset: 0,
+                len: hp.n_params,
+            }
         };
         let mut list = CommandList::new();
         let (m, v) = (zeros(gpu, &mut list), zeros(gpu, &mut list));

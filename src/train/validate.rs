@@ -4,12 +4,12 @@
 //! PatchmatchNet's own refinement of the same backbone depth.
 
 use crate::error::Result;
-use crate::eval::{evaluate_depth, DepthMetrics, Thresholds};
+use crate::eval::{DepthMetrics, Thresholds, evaluate_depth};
 use crate::gpu::{CommandList, Gpu};
+use crate::model::Weights;
 use crate::model::ddl_head::DdlHead;
 use crate::model::network::range_uniform;
 use crate::model::refinement::RefinementFront;
-use crate::model::Weights;
 use crate::tensor::HostTensor;
 use crate::train::cache::ViewData;
 

@@ -9,7 +9,8 @@ use ddlmvs::gpu::Gpu;
 /// One device per test binary (tests in a binary run on threads).
 pub fn gpu() -> Arc<Gpu> {
     static GPU: OnceLock<Arc<Gpu>> = OnceLock::new();
-    GPU.get_or_init(|| Gpu::new().expect("no GPU adapter: install mesa-vulkan-drivers (lavapipe)")).clone()
+    GPU.get_or_init(|| Gpu::new().expect("no GPU adapter: install mesa-vulkan-drivers (lavapipe)"))
+        .clone()
 }
 
 /// Deterministic pseudo-random numbers in [lo, hi).
@@ -69,7 +70,14 @@ pub fn fixture(rel: &str) -> Option<PathBuf> {
 /// its head outputs too); `mode_mask` agreeing on >= 99.5 %. Returns the names
 /// out of tolerance.
 /// `relaxed` lowers the required share for the named maps (documented at the call).
-pub fn ddl_check(what: &str, got: &[(&str, &[f32])], want: &dyn Fn(&str) -> Vec<f32>, range: f32, strict: bool, relaxed: &[(&str, f64)]) -> Vec<String> {
+pub fn ddl_check(
+    what: &str,
+    got: &[(&str, &[f32])],
+    want: &dyn Fn(&str) -> Vec<f32>,
+    range: f32,
+    strict: bool,
+    relaxed: &[(&str, f64)],
+) -> Vec<String> {
     let mut fails = Vec::new();
     for (k, g) in got {
         let w = want(k);
@@ -79,12 +87,19 @@ pub fn ddl_check(what: &str, got: &[(&str, &[f32])], want: &dyn Fn(&str) -> Vec<
         let ok = if depth_like {
             let tol = 1e-3 * range;
             let s = share_within(g, &w, tol);
-            println!("{what} {k}: {:.3} % of pixels within 0.1 % of the depth range ({tol:.4}); tolerance >= 99.5 %; max |diff| {abs:.4}", 100.0 * s);
+            println!(
+                "{what} {k}: {:.3} % of pixels within 0.1 % of the depth range ({tol:.4}); tolerance >= 99.5 %; max |diff| {abs:.4}",
+                100.0 * s
+            );
             s >= 0.995
         } else if *k == "mode_mask" {
             let s = share_within(g, &w, 0.0);
             let m0 = g.iter().filter(|v| **v > 0.5).count() as f64 / g.len() as f64;
-            println!("{what} {k}: agreement {:.3} % (tolerance >= 99.5 %); mode 0 chosen on {:.2} % of pixels", 100.0 * s, 100.0 * m0);
+            println!(
+                "{what} {k}: agreement {:.3} % (tolerance >= 99.5 %); mode 0 chosen on {:.2} % of pixels",
+                100.0 * s,
+                100.0 * m0
+            );
             s >= 0.995
         } else {
             let scale = if k.starts_with("sigma") { range } else { 1.0 };
@@ -92,9 +107,22 @@ pub fn ddl_check(what: &str, got: &[(&str, &[f32])], want: &dyn Fn(&str) -> Vec<
             let ws: Vec<f32> = w.iter().map(|v| v / scale).collect();
             let s = share_within(&gs, &ws, 1e-3);
             let s2 = share_within(&gs, &ws, 1e-2);
-            let unit = if scale != 1.0 { format!(" (metric sigma / R, R = {range})") } else { String::new() };
-            let rule = if strict { "everywhere".to_string() } else { format!("on >= {:.1} %", 100.0 * need) };
-            println!("{what} {k}{unit}: max |diff| {:.3e}, {:.3} % of pixels within 1e-3 ({:.3} % within 1e-2); tolerance 1e-3 {rule}", abs / scale, 100.0 * s, 100.0 * s2);
+            let unit = if scale != 1.0 {
+                format!(" (metric sigma / R, R = {range})")
+            } else {
+                String::new()
+            };
+            let rule = if strict {
+                "everywhere".to_string()
+            } else {
+                format!("on >= {:.1} %", 100.0 * need)
+            };
+            println!(
+                "{what} {k}{unit}: max |diff| {:.3e}, {:.3} % of pixels within 1e-3 ({:.3} % within 1e-2); tolerance 1e-3 {rule}",
+                abs / scale,
+                100.0 * s,
+                100.0 * s2
+            );
             if strict { abs / scale <= 1e-3 } else { s >= need }
         };
         if !ok {

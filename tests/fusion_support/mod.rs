@@ -33,11 +33,7 @@ fn rotation(ax: f32, ay: f32, az: f32) -> [[f32; 3]; 3] {
 
 /// A camera at `centre` (world), looking roughly along +z, for a `w`x`h` image.
 pub fn camera(rng: &mut Rng, i: usize, w: usize, h: usize) -> Camera {
-    let r = rotation(
-        rng.range(-0.08, 0.08),
-        rng.range(-0.08, 0.08),
-        rng.range(-0.1, 0.1),
-    );
+    let r = rotation(rng.range(-0.08, 0.08), rng.range(-0.08, 0.08), rng.range(-0.1, 0.1));
     let centre = [0.08 * (i as f32 - 2.0), 0.05 * ((i % 2) as f32 - 0.5), 0.0];
     // t = -R c
     let t: [f32; 3] = [0, 1, 2].map(|a| -(0..3).map(|k| r[a][k] * centre[k]).sum::<f32>());
@@ -49,11 +45,7 @@ pub fn camera(rng: &mut Rng, i: usize, w: usize, h: usize) -> Camera {
             [r[2][0], r[2][1], r[2][2], t[2]],
             [0.0, 0.0, 0.0, 1.0],
         ],
-        intrinsic: [
-            [f, 0.0, 0.5 * w as f32],
-            [0.0, f, 0.5 * h as f32],
-            [0.0, 0.0, 1.0],
-        ],
+        intrinsic: [[f, 0.0, 0.5 * w as f32], [0.0, f, 0.5 * h as f32], [0.0, 0.0, 1.0]],
         depth_min: 0.5,
         depth_max: 2.0,
     }
@@ -76,16 +68,10 @@ pub fn plane_depth(rng: &mut Rng, cam: &Camera, w: usize, h: usize, noise: f32) 
             // X_w = R^T (dc d - t);  n . X_w = hh
             let rt = |v: [f64; 3]| [0, 1, 2].map(|a| (0..3).map(|b| e[b][a] * v[b]).sum::<f64>());
             let nd: f64 = (0..3).map(|a| n[a] * rt(dc)[a]).sum();
-            let nt: f64 = (0..3)
-                .map(|a| n[a] * rt([e[0][3], e[1][3], e[2][3]])[a])
-                .sum();
+            let nt: f64 = (0..3).map(|a| n[a] * rt([e[0][3], e[1][3], e[2][3]])[a]).sum();
             let d = (hh + nt) / nd;
             let jitter = 1.0 + rng.range(-noise, noise);
-            out.push(if rng.next_f32() < 0.03 {
-                0.0
-            } else {
-                (d as f32) * jitter
-            });
+            out.push(if rng.next_f32() < 0.03 { 0.0 } else { (d as f32) * jitter });
         }
     }
     out
@@ -101,9 +87,7 @@ pub fn views(seed: u64, sizes: &[(usize, usize)], noise: f32) -> Vec<DepthView> 
             let camera = camera(&mut rng, i, w, h);
             let depth = plane_depth(&mut rng, &camera, w, h, noise);
             let confidence = rng.vec(w * h, 0.0, 1.0);
-            let colors = (0..3 * w * h)
-                .map(|_| (rng.next_f32() * 256.0) as u8)
-                .collect();
+            let colors = (0..3 * w * h).map(|_| (rng.next_f32() * 256.0) as u8).collect();
             DepthView {
                 name: format!("synthetic view {i}"),
                 camera,
@@ -140,26 +124,10 @@ pub fn write_scene(root: &Path, views: &[DepthView]) {
     let mut pair = format!("{n}\n");
     for (i, v) in views.iter().enumerate() {
         let name = format!("{i:08}");
-        write_png_atomic(
-            &root.join("images").join(format!("{name}.png")),
-            v.width,
-            v.height,
-            &v.colors,
-        )
-        .unwrap();
+        write_png_atomic(&root.join("images").join(format!("{name}.png")), v.width, v.height, &v.colors).unwrap();
         // the camera text round-trips through f32 parsing
-        std::fs::write(
-            root.join("cams").join(format!("{name}_cam.txt")),
-            cam_text(&v.camera),
-        )
-        .unwrap();
-        write_pfm(
-            &root.join("out/depth_est").join(format!("{name}.pfm")),
-            v.width,
-            v.height,
-            &v.depth,
-        )
-        .unwrap();
+        std::fs::write(root.join("cams").join(format!("{name}_cam.txt")), cam_text(&v.camera)).unwrap();
+        write_pfm(&root.join("out/depth_est").join(format!("{name}.pfm")), v.width, v.height, &v.depth).unwrap();
         write_pfm(
             &root.join("out/confidence").join(format!("{name}.pfm")),
             v.width,

@@ -36,7 +36,11 @@ impl ColmapArray {
 pub fn encode_array(w: usize, h: usize, c: usize, data: &[f32]) -> Result<Vec<u8>> {
     let n = w.checked_mul(h).and_then(|n| n.checked_mul(c));
     if w == 0 || h == 0 || c == 0 || n != Some(data.len()) {
-        return Err(Error::Invalid(format!("a {w}x{h}x{c} array needs {} values, got {}", n.map(|n| n.to_string()).unwrap_or("too many".into()), data.len())));
+        return Err(Error::Invalid(format!(
+            "a {w}x{h}x{c} array needs {} values, got {}",
+            n.map(|n| n.to_string()).unwrap_or("too many".into()),
+            data.len()
+        )));
     }
     let mut b = format!("{w}&{h}&{c}&").into_bytes();
     b.reserve(4 * data.len());
@@ -69,9 +73,14 @@ pub fn parse_array(bytes: &[u8], path: &Path) -> Result<ColmapArray> {
             pos += 1;
         }
         if pos == start || pos >= bytes.len() || bytes[pos] != b'&' {
-            return Err(bad(format!("header: expected the {what} as decimal digits followed by `&` at byte {start}")));
+            return Err(bad(format!(
+                "header: expected the {what} as decimal digits followed by `&` at byte {start}"
+            )));
         }
-        let v: usize = std::str::from_utf8(&bytes[start..pos]).ok().and_then(|s| s.parse().ok()).unwrap_or(0);
+        let v: usize = std::str::from_utf8(&bytes[start..pos])
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(0);
         if v == 0 {
             return Err(bad(format!("header: {what} must be a positive integer")));
         }
@@ -87,6 +96,14 @@ pub fn parse_array(bytes: &[u8], path: &Path) -> Result<ColmapArray> {
             need.map(|n| n.to_string()).unwrap_or("too many".into())
         )));
     }
-    let data = bytes[pos..].chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
-    Ok(ColmapArray { width: w, height: h, channels: c, data })
+    let data = bytes[pos..]
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    Ok(ColmapArray {
+        width: w,
+        height: h,
+        channels: c,
+        data,
+    })
 }

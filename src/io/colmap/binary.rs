@@ -17,8 +17,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use super::model::{
-    ColmapCamera, ColmapImage, ColmapModel, ColmapPoint, INVALID_POINT3D_ID, Point2D,
-    camera_model_by_id, check_image_name,
+    ColmapCamera, ColmapImage, ColmapModel, ColmapPoint, INVALID_POINT3D_ID, Point2D, camera_model_by_id, check_image_name,
 };
 use crate::error::{Error, Result};
 
@@ -152,7 +151,13 @@ pub fn parse_cameras(buf: &[u8], path: &Path) -> Result<BTreeMap<u32, ColmapCame
         for _ in 0..k {
             params.push(r.f64(&format!("camera {id}'s parameters"))?);
         }
-        let cam = ColmapCamera { id, model_id, width, height, params };
+        let cam = ColmapCamera {
+            id,
+            model_id,
+            width,
+            height,
+            params,
+        };
         if out.insert(id, cam).is_some() {
             return Err(r.err(format!("camera {id} is listed twice")));
         }
@@ -178,9 +183,19 @@ pub fn parse_images(buf: &[u8], path: &Path) -> Result<BTreeMap<u32, ColmapImage
         for _ in 0..m {
             let xy = r.f64s::<2>(&format!("a 2-D point of image {id}"))?;
             let pid = r.u64(&format!("a 3-D point id of image {id}"))?;
-            points2d.push(Point2D { xy, point3d_id: (pid != INVALID_POINT3D_ID).then_some(pid) });
+            points2d.push(Point2D {
+                xy,
+                point3d_id: (pid != INVALID_POINT3D_ID).then_some(pid),
+            });
         }
-        let img = ColmapImage { id, qvec, tvec, camera_id, name, points2d };
+        let img = ColmapImage {
+            id,
+            qvec,
+            tvec,
+            camera_id,
+            name,
+            points2d,
+        };
         if out.insert(id, img).is_some() {
             return Err(r.err(format!("image {id} is listed twice")));
         }
@@ -206,7 +221,13 @@ pub fn parse_points(buf: &[u8], path: &Path) -> Result<BTreeMap<u64, ColmapPoint
             let idx = r.u32("a track element's point index")?;
             track.push((image, idx));
         }
-        let p = ColmapPoint { id, xyz, color, error, track };
+        let p = ColmapPoint {
+            id,
+            xyz,
+            color,
+            error,
+            track,
+        };
         if out.insert(id, p).is_some() {
             return Err(r.err(format!("point {id} is listed twice")));
         }

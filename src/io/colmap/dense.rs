@@ -97,8 +97,16 @@ impl<'a> DepthGeometry<'a> {
             return [0.0; 3];
         }
         let (w, h) = (self.w, self.h);
-        let tx = self.tangent(x, y, [((x + 1 < w).then(|| (x + 1, y)), 1.0), (x.checked_sub(1).map(|a| (a, y)), -1.0)]);
-        let ty = self.tangent(x, y, [((y + 1 < h).then(|| (x, y + 1)), 1.0), (y.checked_sub(1).map(|b| (x, b)), -1.0)]);
+        let tx = self.tangent(
+            x,
+            y,
+            [((x + 1 < w).then(|| (x + 1, y)), 1.0), (x.checked_sub(1).map(|a| (a, y)), -1.0)],
+        );
+        let ty = self.tangent(
+            x,
+            y,
+            [((y + 1 < h).then(|| (x, y + 1)), 1.0), (y.checked_sub(1).map(|b| (x, b)), -1.0)],
+        );
         let (Some(a), Some(b)) = (tx, ty) else { return [0.0; 3] };
         let n = [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
         let len = n.iter().map(|v| v * v).sum::<f64>().sqrt();
@@ -130,7 +138,13 @@ pub struct DenseSummary {
 
 impl std::fmt::Display for DenseSummary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "COLMAP dense workspace in {}: {} depth/normal map pairs, {} images", self.out.display(), self.views, self.images)?;
+        write!(
+            f,
+            "COLMAP dense workspace in {}: {} depth/normal map pairs, {} images",
+            self.out.display(),
+            self.views,
+            self.images
+        )?;
         if self.sparse_points > 0 {
             write!(f, ", sparse model with {} points from the depth maps", self.sparse_points)?;
         }
@@ -148,7 +162,11 @@ fn image_size(view: &ViewEntry) -> Result<(usize, usize)> {
 /// A view's camera at a depth map's size (K scaled from the image size).
 fn camera_at(view: &ViewEntry, w: usize, h: usize) -> Result<Camera> {
     let (iw, ih) = image_size(view)?;
-    Ok(if (iw, ih) == (w, h) { view.camera } else { scale_camera(&view.camera, iw, ih, w, h) })
+    Ok(if (iw, ih) == (w, h) {
+        view.camera
+    } else {
+        scale_camera(&view.camera, iw, ih, w, h)
+    })
 }
 
 fn mkdir(d: &Path) -> Result<()> {
@@ -215,21 +233,39 @@ struct RefMaps {
 }
 
 fn read_maps(scene: &Scene, depths: &Path, id: u32) -> Result<RefMaps> {
-    let v = scene.view(id).ok_or_else(|| Error::Invalid(format!("view {id} is not part of the scene at {}", scene.root.display())))?;
+    let v = scene
+        .view(id)
+        .ok_or_else(|| Error::Invalid(format!("view {id} is not part of the scene at {}", scene.root.display())))?;
     let dp = depths.join("depth_est").join(format!("{}.pfm", v.name));
     let cp = depths.join("confidence").join(format!("{}.pfm", v.name));
     let (w, h, depth) = read_pfm(&dp)?;
     let (cw, ch, confidence) = read_pfm(&cp)?;
     if (cw, ch) != (w, h) {
-        return Err(Error::format(&cp, None, format!("confidence map is {cw}x{ch} but the depth map {} is {w}x{h}", dp.display())));
+        return Err(Error::format(
+            &cp,
+            None,
+            format!("confidence map is {cw}x{ch} but the depth map {} is {w}x{h}", dp.display()),
+        ));
     }
     let camera = camera_at(v, w, h)?;
-    Ok(RefMaps { id, w, h, depth, confidence, camera })
+    Ok(RefMaps {
+        id,
+        w,
+        h,
+        depth,
+        confidence,
+        camera,
+    })
 }
 
 /// Writes one view's depth and normal maps (photometric and geometric).
 fn write_maps(stereo: &Path, image_name: &str, m: &RefMaps, min_confidence: f32) -> Result<()> {
-    let geometric: Vec<f32> = m.depth.iter().zip(&m.confidence).map(|(&d, &c)| if c > min_confidence && d.is_finite() { d } else { 0.0 }).collect();
+    let geometric: Vec<f32> = m
+        .depth
+        .iter()
+        .zip(&m.confidence)
+        .map(|(&d, &c)| if c > min_confidence && d.is_finite() { d } else { 0.0 })
+        .collect();
     let photometric: Vec<f32> = m.depth.iter().map(|&d| if d.is_finite() { d } else { 0.0 }).collect();
     for (kind, depth) in [("photometric", &photometric), ("geometric", &geometric)] {
         let file = format!("{image_name}.{kind}.bin");
@@ -284,32 +320,50 @@ fn mvsnet_model(scene: &Scene, plan: &[(u32, Vec<u32>)], maps: &[RefMaps], min_c
     for (k, (v, (w, h))) in sizes.iter().enumerate() {
         let kk = v.camera.intrinsic;
         if kk[0][1] != 0.0 || kk[1][0] != 0.0 || kk[2] != [0.0, 0.0, 1.0] {
-            return Err(Error::format(&v.cam_path, None, "the intrinsic matrix has skew, which a COLMAP PINHOLE camera cannot hold"));
+            return Err(Error::format(
+                &v.cam_path,
+                None,
+                "the intrinsic matrix has skew, which a COLMAP PINHOLE camera cannot hold",
+            ));
         }
         let cam_id = k as u32 + 1;
-        let image_id = v.id.checked_add(1).ok_or_else(|| Error::Invalid(format!("view id {} has no COLMAP image id (id + 1 overflows)", v.id)))?;
-        model.cameras.insert(cam_id, ColmapCamera {
-            id: cam_id,
-            model_id: 1,
-            width: *w as u64,
-            height: *h as u64,
-            params: vec![kk[0][0] as f64, kk[1][1] as f64, kk[0][2] as f64, kk[1][2] as f64],
-        });
+        let image_id =
+            v.id.checked_add(1)
+                .ok_or_else(|| Error::Invalid(format!("view id {} has no COLMAP image id (id + 1 overflows)", v.id)))?;
+        model.cameras.insert(
+            cam_id,
+            ColmapCamera {
+                id: cam_id,
+                model_id: 1,
+                width: *w as u64,
+                height: *h as u64,
+                params: vec![kk[0][0] as f64, kk[1][1] as f64, kk[0][2] as f64, kk[1][2] as f64],
+            },
+        );
         let e = v.camera.extrinsic.map(|r| r.map(|x| x as f64));
-        let r = [[e[0][0], e[0][1], e[0][2]], [e[1][0], e[1][1], e[1][2]], [e[2][0], e[2][1], e[2][2]]];
-        model.images.insert(image_id, ColmapImage {
-            id: image_id,
-            qvec: rotation_to_quaternion(&r),
-            tvec: [e[0][3], e[1][3], e[2][3]],
-            camera_id: cam_id,
-            name: v.image_name.clone(),
-            points2d: Vec::new(),
-        });
+        let r = [
+            [e[0][0], e[0][1], e[0][2]],
+            [e[1][0], e[1][1], e[1][2]],
+            [e[2][0], e[2][1], e[2][2]],
+        ];
+        model.images.insert(
+            image_id,
+            ColmapImage {
+                id: image_id,
+                qvec: rotation_to_quaternion(&r),
+                tvec: [e[0][3], e[1][3], e[2][3]],
+                camera_id: cam_id,
+                name: v.image_name.clone(),
+                points2d: Vec::new(),
+            },
+        );
         index.insert(v.id, k);
     }
     let mut next_id = 1u64;
     for m in maps {
-        let Some((_, srcs)) = plan.iter().find(|(r, _)| *r == m.id) else { continue };
+        let Some((_, srcs)) = plan.iter().find(|(r, _)| *r == m.id) else {
+            continue;
+        };
         let stride = ((m.w * m.h) as f64 / POINTS_PER_VIEW as f64).sqrt().max(1.0) as usize;
         let k = m.camera.intrinsic.map(|r| r.map(|v| v as f64));
         for y in (stride / 2..m.h).step_by(stride) {
@@ -325,7 +379,9 @@ fn mvsnet_model(scene: &Scene, plan: &[(u32, Vec<u32>)], maps: &[RefMaps], min_c
                 for id in std::iter::once(&m.id).chain(srcs) {
                     let Some(&vi) = index.get(id) else { continue };
                     let (v, (w, h)) = &sizes[vi];
-                    if let Some([u, vv]) = project(&v.camera, &world).filter(|[u, vv]| *u >= 0.0 && *vv >= 0.0 && *u < *w as f64 && *vv < *h as f64) {
+                    if let Some([u, vv]) =
+                        project(&v.camera, &world).filter(|[u, vv]| *u >= 0.0 && *vv >= 0.0 && *u < *w as f64 && *vv < *h as f64)
+                    {
                         obs.push((v.id + 1, [u, vv]));
                     }
                 }
@@ -336,9 +392,21 @@ fn mvsnet_model(scene: &Scene, plan: &[(u32, Vec<u32>)], maps: &[RefMaps], min_c
                 for (img_id, xy) in obs {
                     let img = model.images.get_mut(&img_id).expect("image inserted above");
                     track.push((img_id, img.points2d.len() as u32));
-                    img.points2d.push(Point2D { xy, point3d_id: Some(next_id) });
+                    img.points2d.push(Point2D {
+                        xy,
+                        point3d_id: Some(next_id),
+                    });
                 }
-                model.points.insert(next_id, ColmapPoint { id: next_id, xyz: world, color: [128, 128, 128], error: 0.0, track });
+                model.points.insert(
+                    next_id,
+                    ColmapPoint {
+                        id: next_id,
+                        xyz: world,
+                        color: [128, 128, 128],
+                        error: 0.0,
+                        track,
+                    },
+                );
                 next_id += 1;
             }
         }
@@ -349,15 +417,26 @@ fn mvsnet_model(scene: &Scene, plan: &[(u32, Vec<u32>)], maps: &[RefMaps], min_c
 /// Makes `out` a COLMAP dense workspace from the depth maps `infer` wrote to `depths`
 /// (`depth_est/{name}.pfm`, `confidence/{name}.pfm`) for the reference views of `plan`.
 /// Pixels with `confidence <= min_confidence` are invalid (0) in the `.geometric` maps.
-pub fn write_dense_workspace(scene: &Scene, plan: &[(u32, Vec<u32>)], depths: &Path, out: &Path, min_confidence: f32) -> Result<DenseSummary> {
+pub fn write_dense_workspace(
+    scene: &Scene,
+    plan: &[(u32, Vec<u32>)],
+    depths: &Path,
+    out: &Path,
+    min_confidence: f32,
+) -> Result<DenseSummary> {
     if !min_confidence.is_finite() {
-        return Err(Error::Invalid(format!("the COLMAP confidence threshold must be finite, got {min_confidence}")));
+        return Err(Error::Invalid(format!(
+            "the COLMAP confidence threshold must be finite, got {min_confidence}"
+        )));
     }
     let stereo = out.join("stereo");
     mkdir(&stereo.join("depth_maps"))?;
     mkdir(&stereo.join("normal_maps"))?;
     let name_of = |id: u32| -> Result<&str> {
-        scene.view(id).map(|v| v.image_name.as_str()).ok_or_else(|| Error::Invalid(format!("view {id} is not part of the scene at {}", scene.root.display())))
+        scene
+            .view(id)
+            .map(|v| v.image_name.as_str())
+            .ok_or_else(|| Error::Invalid(format!("view {id} is not part of the scene at {}", scene.root.display())))
     };
     let mut maps = Vec::with_capacity(plan.len());
     let (mut pm_cfg, mut fusion_cfg) = (String::new(), String::new());
@@ -374,7 +453,12 @@ pub fn write_dense_workspace(scene: &Scene, plan: &[(u32, Vec<u32>)], depths: &P
     for v in &scene.views {
         link_or_copy(&v.image_path, &out.join("images").join(&v.image_name))?;
     }
-    let mut summary = DenseSummary { views: plan.len(), images: scene.views.len(), sparse_points: 0, out: out.to_path_buf() };
+    let mut summary = DenseSummary {
+        views: plan.len(),
+        images: scene.views.len(),
+        sparse_points: 0,
+        out: out.to_path_buf(),
+    };
     match &scene.layout {
         SceneLayout::Colmap(loc) => copy_model(loc, &out.join("sparse"))?,
         SceneLayout::MvsNet => {

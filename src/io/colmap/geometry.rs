@@ -88,7 +88,11 @@ pub fn intrinsic_matrix(cam: &ColmapCamera, cameras_file: &Path) -> Result<Mat3>
         }
     };
     if !(fx > 0.0 && fy > 0.0) {
-        return Err(Error::format(cameras_file, None, format!("camera {}: focal lengths must be > 0, found {fx}, {fy}", cam.id)));
+        return Err(Error::format(
+            cameras_file,
+            None,
+            format!("camera {}: focal lengths must be > 0, found {fx}, {fy}", cam.id),
+        ));
     }
     Ok([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 }
@@ -96,7 +100,11 @@ pub fn intrinsic_matrix(cam: &ColmapCamera, cameras_file: &Path) -> Result<Mat3>
 /// World-to-camera rotation and translation of an image; refuses a degenerate quaternion.
 pub fn image_pose(img: &ColmapImage, images_file: &Path) -> Result<(Mat3, [f64; 3])> {
     let r = quaternion_to_rotation(img.qvec).ok_or_else(|| {
-        Error::format(images_file, None, format!("image {} ({}) has a zero rotation quaternion {:?}", img.id, img.name, img.qvec))
+        Error::format(
+            images_file,
+            None,
+            format!("image {} ({}) has a zero rotation quaternion {:?}", img.id, img.name, img.qvec),
+        )
     })?;
     Ok((r, img.tvec))
 }
@@ -163,7 +171,11 @@ pub struct ViewScore {
 
 impl Default for ViewScore {
     fn default() -> Self {
-        ViewScore { theta0: 5.0, sigma1: 1.0, sigma2: 10.0 }
+        ViewScore {
+            theta0: 5.0,
+            sigma1: 1.0,
+            sigma2: 10.0,
+        }
     }
 }
 

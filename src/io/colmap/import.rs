@@ -46,7 +46,10 @@ pub fn cam_text(v: &ColmapView, k: &super::geometry::Mat3) -> String {
 
 /// The image extension the MVSNet layout takes for a COLMAP image name.
 fn mvsnet_ext(v: &ViewEntry) -> Result<&'static str> {
-    let ext = Path::new(&v.image_name).extension().map(|e| e.to_string_lossy().to_lowercase()).unwrap_or_default();
+    let ext = Path::new(&v.image_name)
+        .extension()
+        .map(|e| e.to_string_lossy().to_lowercase())
+        .unwrap_or_default();
     match ext.as_str() {
         "jpg" | "jpeg" => Ok("jpg"),
         "png" => Ok("png"),
@@ -102,5 +105,9 @@ pub fn import_colmap(workspace: &Path, out: &Path) -> Result<ImportSummary> {
     }
     write_atomic(&out.join("pair.txt"), pair.as_bytes())?;
     write_atomic(&out.join("image_names.txt"), names.as_bytes())?;
-    Ok(ImportSummary { views: scene.views.len(), out: out.to_path_buf(), notes: scene.notes })
+    Ok(ImportSummary {
+        views: scene.views.len(),
+        out: out.to_path_buf(),
+        notes: scene.notes,
+    })
 }

@@ -70,7 +70,10 @@ pub fn read_model(loc: &ModelLocation) -> Result<ColmapModel> {
 /// Writes the three model files into `dir` (created if needed) in `format`, atomically each.
 pub fn write_model(model: &ColmapModel, dir: &Path, format: ModelFormat) -> Result<ModelLocation> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    let loc = ModelLocation { dir: dir.to_path_buf(), format };
+    let loc = ModelLocation {
+        dir: dir.to_path_buf(),
+        format,
+    };
     let files: [(&str, Vec<u8>); 3] = match format {
         ModelFormat::Binary => [
             ("cameras", binary::encode_cameras(model)),
@@ -140,9 +143,22 @@ pub fn derive_views(model: &ColmapModel, loc: &ModelLocation) -> Result<ColmapVi
             depth_min: lo as f32,
             depth_max: hi as f32,
         };
-        views.insert(img.id, ColmapView { id: img.id, name: img.name.clone(), camera, rotation: r, translation: t, depth_range: (lo, hi) });
+        views.insert(
+            img.id,
+            ColmapView {
+                id: img.id,
+                name: img.name.clone(),
+                camera,
+                rotation: r,
+                translation: t,
+                depth_range: (lo, hi),
+            },
+        );
     }
-    let centers: BTreeMap<u32, [f64; 3]> = views.iter().map(|(id, v)| (*id, camera_center(&v.rotation, &v.translation))).collect();
+    let centers: BTreeMap<u32, [f64; 3]> = views
+        .iter()
+        .map(|(id, v)| (*id, camera_center(&v.rotation, &v.translation)))
+        .collect();
     let sources = select_views(model, &centers, ViewScore::default(), MAX_SOURCES);
     Ok(ColmapViews { views, sources })
 }
@@ -150,7 +166,12 @@ pub fn derive_views(model: &ColmapModel, loc: &ModelLocation) -> Result<ColmapVi
 /// Output stems of images named `names` (by id): the file stem, or for stems that collide
 /// `{path without extension, / as _}_{id}`. Errors if even that collides.
 pub fn output_names(names: &BTreeMap<u32, String>, images_file: &Path) -> Result<BTreeMap<u32, String>> {
-    let stem = |n: &str| Path::new(n).file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| n.to_string());
+    let stem = |n: &str| {
+        Path::new(n)
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| n.to_string())
+    };
     let mut count: HashMap<String, usize> = HashMap::new();
     for n in names.values() {
         *count.entry(stem(n)).or_default() += 1;
@@ -167,7 +188,11 @@ pub fn output_names(names: &BTreeMap<u32, String>, images_file: &Path) -> Result
             format!("{}_{id}", no_ext.to_string_lossy().replace('/', "_"))
         };
         if !used.insert(name.clone()) {
-            return Err(Error::format(images_file, None, format!("two images would both write outputs named `{name}`; rename one")));
+            return Err(Error::format(
+                images_file,
+                None,
+                format!("two images would both write outputs named `{name}`; rename one"),
+            ));
         }
         out.insert(*id, name);
     }
@@ -184,11 +209,19 @@ fn image_files(dir: &Path) -> Vec<String> {
         let Ok(rd) = std::fs::read_dir(&d) else { continue };
         for e in rd.flatten() {
             let name = e.file_name().to_string_lossy().into_owned();
-            let rel = if prefix.is_empty() { name.clone() } else { format!("{prefix}/{name}") };
+            let rel = if prefix.is_empty() {
+                name.clone()
+            } else {
+                format!("{prefix}/{name}")
+            };
             let p = e.path();
             if p.is_dir() && depth < 8 {
                 stack.push((p, rel, depth + 1));
-            } else if p.extension().map(|x| EXTS.contains(&x.to_string_lossy().to_lowercase().as_str())).unwrap_or(false) {
+            } else if p
+                .extension()
+                .map(|x| EXTS.contains(&x.to_string_lossy().to_lowercase().as_str()))
+                .unwrap_or(false)
+            {
                 out.push(rel);
             }
         }
@@ -203,7 +236,12 @@ fn check_image(path: &Path, img: &model::ColmapImage, cam: &model::ColmapCamera,
         return Err(Error::format(
             path,
             None,
-            format!("image {} `{}` of {} is missing from images/", img.id, img.name, images_file.display()),
+            format!(
+                "image {} `{}` of {} is missing from images/",
+                img.id,
+                img.name,
+                images_file.display()
+            ),
         ));
     }
     let (w, h) = ::image::image_dimensions(path).map_err(|e| Error::format(path, None, format!("cannot read the image size: {e}")))?;
@@ -211,7 +249,10 @@ fn check_image(path: &Path, img: &model::ColmapImage, cam: &model::ColmapCamera,
         return Err(Error::format(
             path,
             None,
-            format!("image is {w}x{h} but its camera {} in the model is {}x{}", cam.id, cam.width, cam.height),
+            format!(
+                "image is {w}x{h} but its camera {} in the model is {}x{}",
+                cam.id, cam.width, cam.height
+            ),
         ));
     }
     Ok(())
@@ -247,9 +288,16 @@ pub fn open_scene_with_views(root: &Path) -> Result<(Scene, ColmapViews)> {
             image_name: img.name.clone(),
         });
     }
-    let pairs = derived.sources.iter().map(|(id, s)| (*id, s.iter().map(|(j, _)| *j).collect())).collect();
+    let pairs = derived
+        .sources
+        .iter()
+        .map(|(id, s)| (*id, s.iter().map(|(j, _)| *j).collect()))
+        .collect();
     let registered: HashSet<&str> = model.images.values().map(|i| i.name.as_str()).collect();
-    let skipped: Vec<String> = image_files(&images_dir).into_iter().filter(|n| !registered.contains(n.as_str())).collect();
+    let skipped: Vec<String> = image_files(&images_dir)
+        .into_iter()
+        .filter(|n| !registered.contains(n.as_str()))
+        .collect();
     let mut notes = Vec::new();
     if !skipped.is_empty() {
         let shown: Vec<&str> = skipped.iter().take(5).map(String::as_str).collect();
@@ -261,5 +309,14 @@ pub fn open_scene_with_views(root: &Path) -> Result<(Scene, ColmapViews)> {
             if skipped.len() > shown.len() { ", ..." } else { "" }
         ));
     }
-    Ok((Scene { root: root.to_path_buf(), views, pairs, layout: SceneLayout::Colmap(loc), notes }, derived))
+    Ok((
+        Scene {
+            root: root.to_path_buf(),
+            views,
+            pairs,
+            layout: SceneLayout::Colmap(loc),
+            notes,
+        },
+        derived,
+    ))
 }

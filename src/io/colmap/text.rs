@@ -18,8 +18,7 @@ use std::path::Path;
 use std::str::FromStr;
 
 use super::model::{
-    ColmapCamera, ColmapImage, ColmapModel, ColmapPoint, Point2D, camera_model_by_id,
-    camera_model_by_name, check_image_name,
+    ColmapCamera, ColmapImage, ColmapModel, ColmapPoint, Point2D, camera_model_by_id, camera_model_by_name, check_image_name,
 };
 use crate::error::{Error, Result};
 
@@ -50,12 +49,7 @@ fn parse_f64(path: &Path, line: usize, tok: Option<&str>, what: &str) -> Result<
     Ok(v)
 }
 
-fn parse_f64s<'a, const N: usize>(
-    path: &Path,
-    line: usize,
-    toks: &mut impl Iterator<Item = &'a str>,
-    what: &str,
-) -> Result<[f64; N]> {
+fn parse_f64s<'a, const N: usize>(path: &Path, line: usize, toks: &mut impl Iterator<Item = &'a str>, what: &str) -> Result<[f64; N]> {
     let mut a = [0f64; N];
     for v in a.iter_mut() {
         *v = parse_f64(path, line, toks.next(), what)?;
@@ -76,7 +70,11 @@ pub fn parse_cameras(text: &str, path: &Path) -> Result<BTreeMap<u32, ColmapCame
         let width: u64 = parse(path, ln, t.next(), "width")?;
         let height: u64 = parse(path, ln, t.next(), "height")?;
         if width == 0 || height == 0 || width > 1 << 20 || height > 1 << 20 {
-            return Err(Error::format(path, Some(ln), format!("camera {id} has an implausible size {width}x{height}")));
+            return Err(Error::format(
+                path,
+                Some(ln),
+                format!("camera {id} has an implausible size {width}x{height}"),
+            ));
         }
         let params = t
             .map(|tok| parse_f64(path, ln, Some(tok), "camera parameter"))
@@ -89,7 +87,19 @@ pub fn parse_cameras(text: &str, path: &Path) -> Result<BTreeMap<u32, ColmapCame
                 format!("camera {id}: the {m} model has {k} parameters, found {}", params.len()),
             ));
         }
-        if out.insert(id, ColmapCamera { id, model_id, width, height, params }).is_some() {
+        if out
+            .insert(
+                id,
+                ColmapCamera {
+                    id,
+                    model_id,
+                    width,
+                    height,
+                    params,
+                },
+            )
+            .is_some()
+        {
             return Err(Error::format(path, Some(ln), format!("camera {id} is listed twice")));
         }
     }
@@ -114,14 +124,21 @@ fn parse_points2d(path: &Path, ln: usize, line: &str, id: u32) -> Result<Vec<Poi
         return Err(Error::format(
             path,
             Some(ln),
-            format!("image {id}: the 2-D point line holds {} values, not a multiple of 3 (X Y POINT3D_ID)", toks.len()),
+            format!(
+                "image {id}: the 2-D point line holds {} values, not a multiple of 3 (X Y POINT3D_ID)",
+                toks.len()
+            ),
         ));
     }
     toks.chunks(3)
         .map(|c| {
             let x = parse_f64(path, ln, Some(c[0]), "2-D point x")?;
             let y = parse_f64(path, ln, Some(c[1]), "2-D point y")?;
-            let point3d_id = if c[2] == "-1" { None } else { Some(parse::<u64>(path, ln, Some(c[2]), "3-D point id")?) };
+            let point3d_id = if c[2] == "-1" {
+                None
+            } else {
+                Some(parse::<u64>(path, ln, Some(c[2]), "3-D point id")?)
+            };
             Ok(Point2D { xy: [x, y], point3d_id })
         })
         .collect()
@@ -149,7 +166,14 @@ pub fn parse_images(text: &str, path: &Path) -> Result<BTreeMap<u32, ColmapImage
             Some((pln, pl)) => parse_points2d(path, pln, pl, id)?,
             None => Vec::new(),
         };
-        let img = ColmapImage { id, qvec, tvec, camera_id, name: name.to_string(), points2d };
+        let img = ColmapImage {
+            id,
+            qvec,
+            tvec,
+            camera_id,
+            name: name.to_string(),
+            points2d,
+        };
         if out.insert(id, img).is_some() {
             return Err(Error::format(path, Some(ln), format!("image {id} is listed twice")));
         }
@@ -171,13 +195,37 @@ pub fn parse_points(text: &str, path: &Path) -> Result<BTreeMap<u64, ColmapPoint
         let error = parse_f64(path, ln, t.next(), "error")?;
         let rest: Vec<&str> = t.collect();
         if !rest.len().is_multiple_of(2) {
-            return Err(Error::format(path, Some(ln), format!("point {id}: the track holds {} values, not pairs (IMAGE_ID POINT2D_IDX)", rest.len())));
+            return Err(Error::format(
+                path,
+                Some(ln),
+                format!(
+                    "point {id}: the track holds {} values, not pairs (IMAGE_ID POINT2D_IDX)",
+                    rest.len()
+                ),
+            ));
         }
         let track = rest
             .chunks(2)
-            .map(|c| Ok((parse::<u32>(path, ln, Some(c[0]), "track image id")?, parse::<u32>(path, ln, Some(c[1]), "track point index")?)))
+            .map(|c| {
+                Ok((
+                    parse::<u32>(path, ln, Some(c[0]), "track image id")?,
+                    parse::<u32>(path, ln, Some(c[1]), "track point index")?,
+                ))
+            })
             .collect::<Result<Vec<_>>>()?;
-        if out.insert(id, ColmapPoint { id, xyz, color, error, track }).is_some() {
+        if out
+            .insert(
+                id,
+                ColmapPoint {
+                    id,
+                    xyz,
+                    color,
+                    error,
+                    track,
+                },
+            )
+            .is_some()
+        {
             return Err(Error::format(path, Some(ln), format!("point {id} is listed twice")));
         }
     }
@@ -230,7 +278,11 @@ pub fn format_points(model: &ColmapModel) -> String {
     );
     let _ = writeln!(s, "# Number of points: {}", model.points.len());
     for p in model.points.values() {
-        let _ = write!(s, "{} {:?} {:?} {:?} {} {} {} {:?}", p.id, p.xyz[0], p.xyz[1], p.xyz[2], p.color[0], p.color[1], p.color[2], p.error);
+        let _ = write!(
+            s,
+            "{} {:?} {:?} {:?} {} {} {} {:?}",
+            p.id, p.xyz[0], p.xyz[1], p.xyz[2], p.color[0], p.color[1], p.color[2], p.error
+        );
         for (img, idx) in &p.track {
             let _ = write!(s, " {img} {idx}");
         }
