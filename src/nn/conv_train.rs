@@ -241,7 +241,7 @@ struct Form {
 /// Whether the rows of `f` start at multiples of 4 elements (then kernels
 /// read them as aligned vec4s).
 fn rows_aligned(f: &Fmap) -> bool {
-    f.offset % 4 == 0 && (f.b <= 1 || f.bstride % 4 == 0) && f.w % 4 == 0
+    f.offset.is_multiple_of(4) && (f.b <= 1 || f.bstride.is_multiple_of(4)) && f.w.is_multiple_of(4)
 }
 
 /// The compile-time constants of a kernel instance that reads windows of

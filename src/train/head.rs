@@ -261,7 +261,7 @@ impl TrainGraph {
         cfg: &LossConfig,
         update_running: bool,
     ) -> Result<TrainGraph> {
-        if h % 8 != 0 || w % 8 != 0 || h < 16 || w < 16 || batch == 0 {
+        if !h.is_multiple_of(8) || !w.is_multiple_of(8) || h < 16 || w < 16 || batch == 0 {
             return Err(Error::Invalid(format!(
                 "training crops must be multiples of 8 and at least 16x16, got {w}x{h} (batch {batch})"
             )));

@@ -313,10 +313,11 @@ fn fresh_state(opts: &TrainOptions, backbone: &Weights, config: String) -> Train
     let mut head = std::mem::take(&mut state.params);
     let names: Vec<String> = head.names().map(str::to_string).collect();
     for n in names {
-        if let Some(t) = backbone.tensors.get(&n) {
-            if head.get(&n).map(|h| h.shape == t.shape).unwrap_or(false) && t.data.iter().all(|v| v.is_finite()) {
-                head.insert(n, t.clone());
-            }
+        if let Some(t) = backbone.tensors.get(&n)
+            && head.get(&n).is_some_and(|h| h.shape == t.shape)
+            && t.data.iter().all(|v| v.is_finite())
+        {
+            head.insert(n, t.clone());
         }
     }
     state.params = head;
