@@ -7,7 +7,7 @@ mod common;
 use std::collections::BTreeMap;
 use std::sync::OnceLock;
 
-use common::{Rng, gpu, max_diff, share_within};
+use common::{Rng, cosine, gpu, gradient_rule, max_diff};
 use ddlmvs::tensor::HostTensor;
 use ddlmvs::train::head::{HeadParams, OUTPUT_CHANNELS, TrainGraph};
 use ddlmvs::train::head_cpu::{CpuStep, loss_f64, train_step_cpu};
@@ -179,37 +179,6 @@ fn case() -> &'static Case {
     })
 }
 
-fn cosine(a: &[f32], b: &[f32]) -> f64 {
-    let (mut ab, mut aa, mut bb) = (0f64, 0f64, 0f64);
-    for (x, y) in a.iter().zip(b) {
-        ab += *x as f64 * *y as f64;
-        aa += *x as f64 * *x as f64;
-        bb += *y as f64 * *y as f64;
-    }
-    if aa == 0.0 && bb == 0.0 {
-        1.0
-    } else {
-        ab / (aa.sqrt() * bb.sqrt()).max(1e-300)
-    }
-}
-
-/// The rule: >= 99.5 % of elements within 1e-3 of the CPU tensor's largest
-/// magnitude, and cosine similarity >= 0.9999. Prints the figures.
-fn rule_ok(name: &str, got: &[f32], want: &[f32]) -> bool {
-    assert_eq!(got.len(), want.len(), "{name}: lengths differ");
-    let m = want.iter().fold(0f32, |a, v| a.max(v.abs()));
-    let s = share_within(got, want, 1e-3 * m.max(1e-30));
-    let c = cosine(got, want);
-    let (abs, rel) = max_diff(got, want);
-    let ok = s >= 0.995 && c >= 0.9999;
-    println!(
-        "{}{name}: {:.3} % within 1e-3 x max |cpu| ({m:.3e}), cosine {c:.8}, max |diff| {abs:.3e} ({rel:.2e} of max); tolerance 99.5 %, 0.9999",
-        if ok { "" } else { "FAIL " },
-        100.0 * s
-    );
-    ok
-}
-
 /// Channel `k` of a `[B, C, H, W]` array, all items concatenated.
 fn channel(v: &[f32], c: usize, k: usize) -> Vec<f32> {
     let n = H * W;
@@ -255,7 +224,7 @@ fn gpu_training_step_matches_cpu_twin_at_batch_2() {
     );
     let mut fails = Vec::new();
     let mut check = |name: &str, got: &[f32], want: &[f32]| {
-        if !rule_ok(name, got, want) {
+        if !gradient_rule(name, got, want, "cpu") {
             fails.push(name.to_string());
         }
     };

@@ -6,7 +6,7 @@
 mod common;
 use std::collections::BTreeMap;
 
-use common::{ddl_check, fixture, gpu, max_diff, share_within};
+use common::{cosine, ddl_check, fixture, gpu, gradient_rule, share_within};
 use ddlmvs::io::checkpoint::StateDict;
 use ddlmvs::io::safetensors_io::load_safetensors;
 use ddlmvs::train::head::OUTPUT_CHANNELS;
@@ -15,36 +15,6 @@ use ddlmvs::train::step::{StepInputs, train_step};
 
 const REF: &str = "reference/ddl/ddl_head_seed23.temple_view00.safetensors";
 const WEIGHTS: &str = "reference/ddl/ddl_head_seed23.weights.safetensors";
-
-fn cosine(a: &[f32], b: &[f32]) -> f64 {
-    let (mut ab, mut aa, mut bb) = (0f64, 0f64, 0f64);
-    for (x, y) in a.iter().zip(b) {
-        ab += *x as f64 * *y as f64;
-        aa += *x as f64 * *x as f64;
-        bb += *y as f64 * *y as f64;
-    }
-    if aa == 0.0 && bb == 0.0 {
-        1.0
-    } else {
-        ab / (aa.sqrt() * bb.sqrt()).max(1e-300)
-    }
-}
-
-/// Gradient rule of issue 9: >= 99.5 % of elements within 1e-3 of the
-/// reference tensor's largest magnitude, and cosine similarity >= 0.9999.
-fn grad_ok(name: &str, got: &[f32], want: &[f32]) -> bool {
-    let m = want.iter().fold(0f32, |a, v| a.max(v.abs()));
-    let s = share_within(got, want, 1e-3 * m.max(1e-30));
-    let c = cosine(got, want);
-    let (abs, rel) = max_diff(got, want);
-    let ok = s >= 0.995 && c >= 0.9999;
-    println!(
-        "{}{name}: {:.3} % within 1e-3 x max |ref| ({m:.3e}), cosine {c:.7}, max |diff| {abs:.3e} ({rel:.2e} of max); tolerance 99.5 %, 0.9999",
-        if ok { "" } else { "FAIL " },
-        100.0 * s
-    );
-    ok
-}
 
 fn load(rel: &str) -> Option<StateDict> {
     Some(load_safetensors(&fixture(rel)?).unwrap())
@@ -151,7 +121,7 @@ fn all_grads_ok(got: &[(String, Vec<f32>)], r: &StateDict, print: bool) -> Vec<S
     for (name, data) in got {
         let want = &r.get(name).unwrap_or_else(|| panic!("reference lacks {name}")).data;
         let ok = if print {
-            grad_ok(name, data, want)
+            gradient_rule(name, data, want, "ref")
         } else {
             let m = want.iter().fold(0f32, |a, v| a.max(v.abs()));
             share_within(data, want, 1e-3 * m.max(1e-30)) >= 0.995 && cosine(data, want) >= 0.9999
@@ -211,7 +181,7 @@ fn training_step_matches_reference_seed23() {
     ));
     for (k, name) in OUTPUT_CHANNELS.iter().enumerate() {
         let full = format!("train.grad_output.{name}");
-        if !grad_ok(&full, &dout[k * n..(k + 1) * n], &want(&full)) {
+        if !gradient_rule(&full, &dout[k * n..(k + 1) * n], &want(&full), "ref") {
             fails.push(full);
         }
     }

@@ -131,3 +131,36 @@ pub fn ddl_check(
     }
     fails
 }
+
+/// Cosine similarity of two tensors (1 when both are zero), in f64.
+pub fn cosine(a: &[f32], b: &[f32]) -> f64 {
+    let (mut ab, mut aa, mut bb) = (0f64, 0f64, 0f64);
+    for (x, y) in a.iter().zip(b) {
+        ab += *x as f64 * *y as f64;
+        aa += *x as f64 * *x as f64;
+        bb += *y as f64 * *y as f64;
+    }
+    if aa == 0.0 && bb == 0.0 {
+        1.0
+    } else {
+        ab / (aa.sqrt() * bb.sqrt()).max(1e-300)
+    }
+}
+
+/// Issue 9's gradient rule: >= 99.5 % of elements within 1e-3 of the
+/// reference tensor's largest magnitude, and cosine similarity >= 0.9999.
+/// Prints the figures (`what` names the reference in the message).
+pub fn gradient_rule(name: &str, got: &[f32], want: &[f32], what: &str) -> bool {
+    assert_eq!(got.len(), want.len(), "{name}: lengths differ");
+    let m = want.iter().fold(0f32, |a, v| a.max(v.abs()));
+    let s = share_within(got, want, 1e-3 * m.max(1e-30));
+    let c = cosine(got, want);
+    let (abs, rel) = max_diff(got, want);
+    let ok = s >= 0.995 && c >= 0.9999;
+    println!(
+        "{}{name}: {:.3} % within 1e-3 x max |{what}| ({m:.3e}), cosine {c:.7}, max |diff| {abs:.3e} ({rel:.2e} of max); tolerance 99.5 %, 0.9999",
+        if ok { "" } else { "FAIL " },
+        100.0 * s
+    );
+    ok
+}
