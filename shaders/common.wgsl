@@ -20,6 +20,12 @@ fn sigmoid(x: f32) -> f32 {
     return 1.0 / (1.0 + exp(-x));
 }
 
+// tanh that stays finite for large |x| (exp(2x) overflows in the naive form).
+fn tanh_stable(x: f32) -> f32 {
+    let e = exp(-2.0 * abs(x));
+    return sign(x) * (1.0 - e) / (1.0 + e);
+}
+
 // Four bilinear taps into a plane of `w` x `h` texels: flat indices y*w+x and weights.
 struct Taps {
     idx: vec4<u32>,

@@ -26,12 +26,6 @@ struct P {
 @group(0) @binding(4) var<storage, read> dout: array<f32>;
 @group(0) @binding(5) var<storage, read_write> dz: array<f32>;
 
-// The forward's tanh (ddl_output_train.wgsl).
-fn tanh_stable(x: f32) -> f32 {
-    let e = exp(-2.0 * abs(x));
-    return sign(x) * (1.0 - e) / (1.0 + e);
-}
-
 // d sigma / d Z * upstream for sigma = clamp(s, 0.01, 1) * r.
 fn sigma_grad(zv: f32, g: f32, r: f32) -> f32 {
     let s = sigmoid(zv);

@@ -27,12 +27,6 @@ struct P {
 @group(0) @binding(3) var<storage, read> drange: array<f32>;
 @group(0) @binding(4) var<storage, read_write> out: array<f32>;
 
-// tanh that stays finite for large |x| (exp(2x) overflow in naive forms).
-fn tanh_stable(x: f32) -> f32 {
-    let e = exp(-2.0 * abs(x));
-    return sign(x) * (1.0 - e) / (1.0 + e);
-}
-
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let n = p.n;
