@@ -4,7 +4,7 @@
 //
 // Both kinds of convolution share one form. A "grid" map g (channels ng,
 // size gh x gw) and a "window" map x (channels nwc, size wh x ww):
-//   dw[i][c][ky][kx] = sum_{b, gy, gx} g[b, i, gy, gx] * x[b, c, gy*S - pad + ky, gx*S - pad + kx]
+//   dw[i][c][ky][kx] = sum_{b, gy, gx} g[b, i, gy, gx] * x[b, c, gy*S - PAD + ky, gx*S - PAD + kx]
 // (zero outside x). Conv2d: g = dy, x = its input. ConvTranspose2d
 // (stride 2, padding 1): g = its (low-resolution) input, x = dy. Either way
 // the row index ((i * nwc + c) * K + ky) * K + kx is PyTorch's weight layout.

@@ -2,9 +2,10 @@
 // parameter (uniform block `p`); compile-time constants (set by
 // conv_train.rs) select the variant, so the taps unroll into straight-line
 // code: kernel size K, stride S, padding PAD, the form (TRANSPOSED), the input
-// columns (WIN) and rows (NR) a block reads, and V4: the input rows start at
-// multiples of 4 elements, so a window is read as NV aligned vec4 loads
-// (window value j at element OFF + j) instead of WIN scalar ones (OFF = 0).
+// columns (WIN) and rows (NR) a block reads, and V4: the input and output
+// rows start at multiples of 4 elements, so a window is read as NV aligned
+// vec4 loads (window value j at element OFF + j) instead of WIN scalar ones
+// (OFF = 0), and 4 output columns of a channel are stored as one vec4.
 //
 // Direct form (TRANSPOSED = false), zero padding outside x:
 //   y[b, o, oy, ox] = sum_{i, ky, kx} wp[o][i][ky][kx] * x[b, i, oy*S - PAD + ky, ox*S - PAD + kx]
@@ -25,9 +26,10 @@
 // 2 x 2 outputs of 2 x 8 input pixels (transposed). Per input channel it
 // loads the K*K weight pairs and the NR input rows the block needs once, then
 // gives every accumulator all its taps at once. On lavapipe every storage
-// load is a per-lane gather and the accumulators live in memory, so both
-// counts matter: 11 to 17 multiply-adds per loaded value (k3, k5),
-// each accumulator read and written once per input channel.
+// load is a per-lane gather (a vec4 costs about what a scalar does) and the
+// accumulators live in memory, so both counts matter: with V4, 36 to 55
+// multiply-adds per load instruction (k3, k5; 25 for k1), each accumulator
+// read and written once per input channel.
 //
 // The helpers take constant index arguments (j, p, ky, kx, qa, qc): once
 // inlined, every array index and `if` below is a constant, so the arrays stay
@@ -56,8 +58,9 @@ struct P {
 @group(0) @binding(2) var<storage, read> wp: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> dst: array<f32>;
-// The same buffer as src, for the aligned loads.
+// The same buffers as src and dst, for the aligned loads and stores.
 @group(0) @binding(5) var<storage, read> src4: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read_write> dst4: array<vec4<f32>>;
 
 const KK: u32 = K * K;
 // Padding of the transposed form, and its first input row relative to the block's.
@@ -230,6 +233,73 @@ fn store_out(a: ptr<function, Acc>, j: u32, oy: u32, ox0: u32, step: u32, c: Ctx
     store_px(a, 8u * j + 7u, oy, ox0 + 7u * step, c);
 }
 
+// (V4) Columns ox..ox+3 (ox a multiple of 4) of channel co, row oy.
+fn store4(v: vec4<f32>, oy: u32, ox: u32, co: u32, c: Ctx) {
+    let ok = c.live && oy < c.oh && ox < c.ow && co < c.cout;
+    let cc = min(co, c.cout - 1u);
+    let idx = c.out_base + (cc * c.oh + min(oy, c.oh - 1u)) * c.ow + min(ox, c.ow - 4u);
+    var r = v;
+    if ((c.flags & 1u) != 0u) {
+        r += vec4<f32>(bias[c.bias_off + cc]);
+    }
+    if ((c.flags & 2u) != 0u) {
+        r += dst4[idx / 4u];
+    }
+    if (ok) {
+        dst4[idx / 4u] = r;
+    }
+}
+
+// Channel ch of accumulator group k (of pixel group k .. k + 3).
+fn ch4(a: ptr<function, Acc>, k: u32, ch: u32) -> vec4<f32> {
+    let q = ch / 4u;
+    let e = ch % 4u;
+    return vec4<f32>((*a)[2u * k + q][e], (*a)[2u * (k + 1u) + q][e], (*a)[2u * (k + 2u) + q][e], (*a)[2u * (k + 3u) + q][e]);
+}
+
+// (V4) Channel ch of direct output row j: columns ox0..ox0+7.
+fn d_store_ch(ch: u32, j: u32, a: ptr<function, Acc>, oy: u32, ox0: u32, c: Ctx) {
+    store4(ch4(a, 8u * j, ch), oy, ox0, c.co0 + ch, c);
+    store4(ch4(a, 8u * j + 4u, ch), oy, ox0 + 4u, c.co0 + ch, c);
+}
+
+// (V4) Channel ch of the transposed block's output row 2 rr + qa: columns
+// ox0..ox0+15 interleave quads j (even columns) and j + 1 (odd).
+fn t_store_ch(ch: u32, rr: u32, qa: u32, a: ptr<function, Acc>, oy: u32, ox0: u32, c: Ctx) {
+    let j = 4u * rr + 2u * qa;
+    let ev0 = ch4(a, 8u * j, ch);
+    let ev1 = ch4(a, 8u * j + 4u, ch);
+    let od0 = ch4(a, 8u * (j + 1u), ch);
+    let od1 = ch4(a, 8u * (j + 1u) + 4u, ch);
+    store4(vec4<f32>(ev0.x, od0.x, ev0.y, od0.y), oy, ox0, c.co0 + ch, c);
+    store4(vec4<f32>(ev0.z, od0.z, ev0.w, od0.w), oy, ox0 + 4u, c.co0 + ch, c);
+    store4(vec4<f32>(ev1.x, od1.x, ev1.y, od1.y), oy, ox0 + 8u, c.co0 + ch, c);
+    store4(vec4<f32>(ev1.z, od1.z, ev1.w, od1.w), oy, ox0 + 12u, c.co0 + ch, c);
+}
+
+// (V4) All 8 channels of one output row.
+fn d_store_row(j: u32, a: ptr<function, Acc>, oy: u32, ox0: u32, c: Ctx) {
+    d_store_ch(0u, j, a, oy, ox0, c);
+    d_store_ch(1u, j, a, oy, ox0, c);
+    d_store_ch(2u, j, a, oy, ox0, c);
+    d_store_ch(3u, j, a, oy, ox0, c);
+    d_store_ch(4u, j, a, oy, ox0, c);
+    d_store_ch(5u, j, a, oy, ox0, c);
+    d_store_ch(6u, j, a, oy, ox0, c);
+    d_store_ch(7u, j, a, oy, ox0, c);
+}
+
+fn t_store_row(rr: u32, qa: u32, a: ptr<function, Acc>, oy: u32, ox0: u32, c: Ctx) {
+    t_store_ch(0u, rr, qa, a, oy, ox0, c);
+    t_store_ch(1u, rr, qa, a, oy, ox0, c);
+    t_store_ch(2u, rr, qa, a, oy, ox0, c);
+    t_store_ch(3u, rr, qa, a, oy, ox0, c);
+    t_store_ch(4u, rr, qa, a, oy, ox0, c);
+    t_store_ch(5u, rr, qa, a, oy, ox0, c);
+    t_store_ch(6u, rr, qa, a, oy, ox0, c);
+    t_store_ch(7u, rr, qa, a, oy, ox0, c);
+}
+
 // ---- direct form: output row j of the block reads input rows j*S + ky ----
 
 fn d_tap(kx: u32, ky: u32, j: u32, i: u32, a: ptr<function, Acc>, rs: ptr<function, Rows>, wk: ptr<function, Wk>) {
@@ -287,10 +357,17 @@ fn direct(oy0: u32, ox0: u32, c: Ctx) {
         plane += hw;
         wi += 2u * KK;
     }
-    store_out(&a, 0u, oy0, ox0, 1u, c);
-    store_out(&a, 1u, oy0 + 1u, ox0, 1u, c);
-    store_out(&a, 2u, oy0 + 2u, ox0, 1u, c);
-    store_out(&a, 3u, oy0 + 3u, ox0, 1u, c);
+    if (V4) {
+        d_store_row(0u, &a, oy0, ox0, c);
+        d_store_row(1u, &a, oy0 + 1u, ox0, c);
+        d_store_row(2u, &a, oy0 + 2u, ox0, c);
+        d_store_row(3u, &a, oy0 + 3u, ox0, c);
+    } else {
+        store_out(&a, 0u, oy0, ox0, 1u, c);
+        store_out(&a, 1u, oy0 + 1u, ox0, 1u, c);
+        store_out(&a, 2u, oy0 + 2u, ox0, 1u, c);
+        store_out(&a, 3u, oy0 + 3u, ox0, 1u, c);
+    }
 }
 
 // ---- transposed form: input rows m0 + r (r = 0, 1) give output quads
@@ -360,14 +437,21 @@ fn transposed(m0: u32, n0: u32, c: Ctx) {
     }
     let oy = 2u * m0;
     let ox = 2u * n0;
-    store_out(&a, 0u, oy, ox, 2u, c);
-    store_out(&a, 1u, oy, ox + 1u, 2u, c);
-    store_out(&a, 2u, oy + 1u, ox, 2u, c);
-    store_out(&a, 3u, oy + 1u, ox + 1u, 2u, c);
-    store_out(&a, 4u, oy + 2u, ox, 2u, c);
-    store_out(&a, 5u, oy + 2u, ox + 1u, 2u, c);
-    store_out(&a, 6u, oy + 3u, ox, 2u, c);
-    store_out(&a, 7u, oy + 3u, ox + 1u, 2u, c);
+    if (V4) {
+        t_store_row(0u, 0u, &a, oy, ox, c);
+        t_store_row(0u, 1u, &a, oy + 1u, ox, c);
+        t_store_row(1u, 0u, &a, oy + 2u, ox, c);
+        t_store_row(1u, 1u, &a, oy + 3u, ox, c);
+    } else {
+        store_out(&a, 0u, oy, ox, 2u, c);
+        store_out(&a, 1u, oy, ox + 1u, 2u, c);
+        store_out(&a, 2u, oy + 1u, ox, 2u, c);
+        store_out(&a, 3u, oy + 1u, ox + 1u, 2u, c);
+        store_out(&a, 4u, oy + 2u, ox, 2u, c);
+        store_out(&a, 5u, oy + 2u, ox + 1u, 2u, c);
+        store_out(&a, 6u, oy + 3u, ox, 2u, c);
+        store_out(&a, 7u, oy + 3u, ox + 1u, 2u, c);
+    }
 }
 
 @compute @workgroup_size(64)

@@ -4,7 +4,7 @@
 //! against the adjoint identity and central differences (f64).
 
 mod common;
-use common::{gpu, max_diff, Rng};
+use common::{Rng, gpu, max_diff};
 use ddlmvs::gpu::{CommandList, Gpu, KernelSpec};
 use ddlmvs::nn::conv_train::*;
 use ddlmvs::nn::fmap::{Fmap, ParamSlice};
@@ -187,7 +187,15 @@ fn channel_ranges_of_larger_buffers_match_cpu() {
     check_layer("views k5s2 8->16 2x9x14", ConvGeom::conv(8, 16, 5, 2, 2, false), 2, 9, 14, o, 14);
     check_layer("views transposed 8->16 2x5x7", ConvGeom::transposed(8, 16), 2, 5, 7, o, 15);
     let o1 = Opts { x: Place { pre: 1, c0: 16, extra_c: 16 }, ..o };
-    check_layer("views k1 32->6 +bias 2x6x10", ConvGeom::conv(32, 6, 1, 1, 0, true), 2, 6, 10, Opts { y: Place { pre: 2, c0: 1, extra_c: 3 }, ..o1 }, 16);
+    check_layer(
+        "views k1 32->6 +bias 2x6x10",
+        ConvGeom::conv(32, 6, 1, 1, 0, true),
+        2,
+        6,
+        10,
+        Opts { y: Place { pre: 2, c0: 1, extra_c: 3 }, ..o1 },
+        16,
+    );
 }
 
 #[test]
@@ -285,7 +293,8 @@ fn replayed_list_follows_new_weights() {
 /// whose rows are aligned to 4 elements (width 8) and on maps that are not (width 7).
 fn recorded_specs() -> Vec<KernelSpec> {
     let g = gpu();
-    let mut geoms = vec![ConvGeom::transposed(8, 8)];
+    // 8 and 16 channels: 8 or 16 grid channels per weight-gradient invocation
+    let mut geoms = vec![ConvGeom::transposed(8, 8), ConvGeom::transposed(16, 16), ConvGeom::conv(16, 16, 3, 1, 1, false)];
     for k in [1, 3, 5] {
         for pad in 0..k {
             geoms.push(ConvGeom::conv(8, 8, k, 1, pad, k == 1));
@@ -325,7 +334,9 @@ fn every_kernel_variant_validates() {
     // through naga's SPIR-V writer too (Vulkan): it has failed on WGSL that validates
     let spirv = |s: &KernelSpec| -> Result<(), String> {
         let module = parse_and_validate(&s.source())?;
-        let info = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty()).validate(&module).map_err(|e| e.to_string())?;
+        let info = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty())
+            .validate(&module)
+            .map_err(|e| e.to_string())?;
         let opts = naga::back::spv::Options::default();
         std::panic::catch_unwind(|| naga::back::spv::write_vec(&module, &info, &opts, None).map(|_| ()).map_err(|e| e.to_string()))
             .unwrap_or_else(|_| Err("naga's SPIR-V writer panicked".into()))

@@ -5,8 +5,9 @@
 //! Weights stay in PyTorch's layouts: `[cout, cin, k, k]` for a convolution,
 //! `[cin, cout, 3, 3]` for the transposed one.
 //!
-//! Four WGSL kernels do the work, every shape a run-time parameter; the kernel
-//! size and stride select one of a few compiled variants:
+//! Four WGSL kernels do the work, every shape a run-time parameter; kernel
+//! size, stride, padding and whether rows are 4-aligned (then rows are loaded
+//! and stored as vec4s) select one of a few compiled variants:
 //! * `conv2d_pack`: copies the weight into the layout the next kernel reads
 //!   (8 output channels side by side per tap), flipped and transposed for the
 //!   backward data of a stride-1 convolution. It is recorded before every use,
@@ -70,7 +71,10 @@ impl ConvGeom {
         match self.kind {
             ConvKind::Conv { k, stride, pad, dil } => {
                 let span = dil * (k - 1) + 1;
-                assert!(stride > 0 && h + 2 * pad >= span && w + 2 * pad >= span, "convolution k{k} s{stride} p{pad} d{dil} does not fit a {h}x{w} input");
+                assert!(
+                    stride > 0 && h + 2 * pad >= span && w + 2 * pad >= span,
+                    "convolution k{k} s{stride} p{pad} d{dil} does not fit a {h}x{w} input"
+                );
                 ((h + 2 * pad - span) / stride + 1, (w + 2 * pad - span) / stride + 1)
             }
             ConvKind::Transposed => (2 * h, 2 * w),
@@ -118,8 +122,15 @@ impl ConvGeom {
     }
 
     fn assert_gpu_supported(&self) {
-        assert!(self.gpu_supported(), "convolution training kernels: unsupported geometry {:?} (need dilation 1, k1/k3/k5 at stride 1 with padding < k, or k3 p1 / k5 p2 at stride 2)", self.kind);
-        assert!(!(self.bias && self.kind == ConvKind::Transposed), "convolution training kernels: a transposed convolution has no bias here");
+        assert!(
+            self.gpu_supported(),
+            "convolution training kernels: unsupported geometry {:?} (need dilation 1, k1/k3/k5 at stride 1 with padding < k, or k3 p1 / k5 p2 at stride 2)",
+            self.kind
+        );
+        assert!(
+            !(self.bias && self.kind == ConvKind::Transposed),
+            "convolution training kernels: a transposed convolution has no bias here"
+        );
     }
 }
 
@@ -127,14 +138,7 @@ impl ConvGeom {
 
 /// Panics unless `f` is a `[b, c, h, w]` view that lies inside its buffer.
 fn check_map(what: &str, f: &Fmap, (b, c, h, w): (usize, usize, usize, usize)) {
-    assert!(
-        (f.b, f.c, f.h, f.w) == (b, c, h, w),
-        "{what}: expected a [{b}, {c}, {h}, {w}] map, got [{}, {}, {}, {}]",
-        f.b,
-        f.c,
-        f.h,
-        f.w
-    );
+    assert!((f.b, f.c, f.h, f.w) == (b, c, h, w), "{what}: expected a [{b}, {c}, {h}, {w}] map, got [{}, {}, {}, {}]", f.b, f.c, f.h, f.w);
     let item = c * h * w;
     assert!(b <= 1 || f.bstride >= item, "{what}: batch stride {} is smaller than one item ({item})", f.bstride);
     let end = f.offset + b.saturating_sub(1) * f.bstride + item;
@@ -148,7 +152,10 @@ fn check_param(what: &str, s: &ParamSlice, need: usize) {
 }
 
 fn check_distinct(what: &str, read: &Fmap, written: &Fmap) {
-    assert!(read.buf.id != written.buf.id, "{what}: input and output views share a buffer (wgpu cannot bind one buffer for reading and writing)");
+    assert!(
+        read.buf.id != written.buf.id,
+        "{what}: input and output views share a buffer (wgpu cannot bind one buffer for reading and writing)"
+    );
 }
 
 /// The batch size shared by two maps.
@@ -157,11 +164,21 @@ fn same_batch(what: &str, a: &Fmap, b: &Fmap) -> usize {
     a.b
 }
 
-/// Records the packing of weight `w` (`[first][second][kk]`) into a fresh
-/// buffer: blocks of 8 over the second index when `over_second`, else over
-/// the first; taps reversed when `flip`.
-#[allow(clippy::too_many_arguments)]
-fn record_pack(gpu: &Gpu, list: &mut CommandList, label: &'static str, w: &ParamSlice, first: usize, second: usize, kk: usize, over_second: bool, flip: bool) -> Arc<GpuBuffer> {
+/// How `conv2d_pack` lays out a weight `[first][second][kk]` for one
+/// `conv2d_train` dispatch: blocks of 8 channels over the second index when
+/// `over_second`, else over the first; taps reversed when `flip`.
+#[derive(Clone, Copy)]
+struct Packing {
+    first: usize,
+    second: usize,
+    kk: usize,
+    over_second: bool,
+    flip: bool,
+}
+
+/// Records the packing of weight `w` into a fresh buffer.
+fn record_pack(gpu: &Gpu, list: &mut CommandList, label: &'static str, w: &ParamSlice, pk: Packing) -> Arc<GpuBuffer> {
+    let Packing { first, second, kk, over_second, flip } = pk;
     let (blocked, other) = if over_second { (second, first) } else { (first, second) };
     let n = blocked.div_ceil(8) * 8 * other * kk;
     let packed = gpu.buffer(n as u64 * 4);
@@ -170,7 +187,8 @@ fn record_pack(gpu: &Gpu, list: &mut CommandList, label: &'static str, w: &Param
     packed
 }
 
-/// One dispatch of `conv2d_train`: its form and geometry.
+/// One dispatch of `conv2d_train`: its form and geometry (the transposed form
+/// always has stride 2 and padding (k - 1) / 2).
 #[derive(Clone, Copy)]
 struct Form {
     transposed: bool,
@@ -182,15 +200,15 @@ struct Form {
 /// Whether the rows of `f` start at multiples of 4 elements (then kernels
 /// read them as aligned vec4s).
 fn rows_aligned(f: &Fmap) -> bool {
-    f.offset % 4 == 0 && (f.b <= 1 || f.bstride % 4 == 0) && f.w % 4 == 0
+    f.offset.is_multiple_of(4) && (f.b <= 1 || f.bstride.is_multiple_of(4)) && f.w.is_multiple_of(4)
 }
 
-/// The compile-time constants of a kernel instance that reads windows of
-/// `win` input columns from column `x0 = block start * stride - pad`:
-/// (PAD, OFF, NV) with OFF the aligned-load shift, NV the vec4s per window.
-fn window_consts(pad: usize, win: usize, aligned: bool) -> (usize, usize, usize) {
+/// For a kernel that reads windows of `win` input columns from column
+/// `block start * stride - pad`: (OFF, NV), the shift of the window in its
+/// aligned vec4s and their count (OFF = 0 when not aligned).
+fn window_consts(pad: usize, win: usize, aligned: bool) -> (usize, usize) {
     let off = if aligned { (4 - pad % 4) % 4 } else { 0 };
-    (pad, off, (win + off).div_ceil(4))
+    (off, (win + off).div_ceil(4))
 }
 
 impl Form {
@@ -201,7 +219,7 @@ impl Form {
         } else {
             (self.stride, self.pad, 7 * self.stride + self.k, 3 * self.stride + self.k)
         };
-        let (pad, off, nv) = window_consts(pad, win, aligned);
+        let (off, nv) = window_consts(pad, win, aligned);
         KernelSpec::new("conv2d_train")
             .u("K", self.k)
             .u("S", s)
@@ -221,9 +239,22 @@ impl Form {
     }
 }
 
-/// Records `y (+)= form(x; packed) (+ bias)`.
+/// Records the packing of `w` and `y (+)= form(x; packed w) (+ bias)`.
 #[allow(clippy::too_many_arguments)]
-fn record_form(gpu: &Gpu, list: &mut CommandList, label: &'static str, form: Form, x: &Fmap, packed: &Arc<GpuBuffer>, bias: Option<&ParamSlice>, y: &Fmap, accumulate: bool, macs: u64) {
+fn record_form(
+    gpu: &Gpu,
+    list: &mut CommandList,
+    label: &'static str,
+    form: Form,
+    x: &Fmap,
+    w: &ParamSlice,
+    packing: Packing,
+    bias: Option<&ParamSlice>,
+    y: &Fmap,
+    accumulate: bool,
+    macs: u64,
+) {
+    let packed = record_pack(gpu, list, label, w, packing);
     let flags = bias.is_some() as usize | (accumulate as usize) << 1;
     let p = Params::new()
         .u(x.b)
@@ -243,8 +274,8 @@ fn record_form(gpu: &Gpu, list: &mut CommandList, label: &'static str, form: For
         Some(b) => b.binding(),
         None => (&gpu.dummy_storage()).into(),
     };
-    let bindings = vec![p.upload(gpu), x.binding(), packed.into(), bias_binding, y.binding(), x.binding()];
-    list.push(label, form.spec(rows_aligned(x)), bindings, form.invocations(x.b, y.c, y.h, y.w), macs);
+    let bindings = vec![p.upload(gpu), x.binding(), (&packed).into(), bias_binding, y.binding(), x.binding(), y.binding()];
+    list.push(label, form.spec(rows_aligned(x) && rows_aligned(y)), bindings, form.invocations(x.b, y.c, y.h, y.w), macs);
 }
 
 /// Records `y = conv(x) (+ bias)` for a batch of `x` (`[B, cin, H, W]`) into
@@ -253,7 +284,16 @@ fn record_form(gpu: &Gpu, list: &mut CommandList, label: &'static str, form: For
 /// ([`ConvGeom::weight_shape`]); `bias` must be given exactly when `g.bias`.
 /// Panics on mismatched shapes or a short slice (programming errors).
 #[allow(clippy::too_many_arguments)]
-pub fn record_conv_forward(gpu: &Gpu, list: &mut CommandList, label: &'static str, g: &ConvGeom, x: &Fmap, w: &ParamSlice, bias: Option<&ParamSlice>, y: &Fmap) {
+pub fn record_conv_forward(
+    gpu: &Gpu,
+    list: &mut CommandList,
+    label: &'static str,
+    g: &ConvGeom,
+    x: &Fmap,
+    w: &ParamSlice,
+    bias: Option<&ParamSlice>,
+    y: &Fmap,
+) {
     g.assert_gpu_supported();
     let batch = same_batch("conv forward", x, y);
     check_map("conv forward: x", x, (batch, g.cin, x.h, x.w));
@@ -267,23 +307,33 @@ pub fn record_conv_forward(gpu: &Gpu, list: &mut CommandList, label: &'static st
     }
     let k = g.ksize();
     let macs = g.macs(batch, x.h, x.w);
-    match g.kind {
-        ConvKind::Conv { stride, pad, .. } => {
-            let packed = record_pack(gpu, list, label, w, g.cout, g.cin, k * k, false, false);
-            record_form(gpu, list, label, Form { transposed: false, k, stride, pad }, x, &packed, bias, y, false, macs);
-        }
-        ConvKind::Transposed => {
-            let packed = record_pack(gpu, list, label, w, g.cin, g.cout, 9, true, false);
-            record_form(gpu, list, label, Form { transposed: true, k: 3, stride: 2, pad: 1 }, x, &packed, None, y, false, macs);
-        }
-    }
+    let (form, packing) = match g.kind {
+        ConvKind::Conv { stride, pad, .. } => (
+            Form { transposed: false, k, stride, pad },
+            Packing { first: g.cout, second: g.cin, kk: k * k, over_second: false, flip: false },
+        ),
+        ConvKind::Transposed => (
+            Form { transposed: true, k: 3, stride: 2, pad: 1 },
+            Packing { first: g.cin, second: g.cout, kk: 9, over_second: true, flip: false },
+        ),
+    };
+    record_form(gpu, list, label, form, x, w, packing, bias, y, false, macs);
 }
 
 /// Records `dx = dL/dx` (or `dx += dL/dx` when `accumulate`, e.g. for a
 /// tensor that feeds two layers) from `dy = dL/dy`. `dx` is `[B, cin, H, W]`
 /// (the input's size), `dy` `[B, cout, OH, OW]`.
 #[allow(clippy::too_many_arguments)]
-pub fn record_conv_backward_data(gpu: &Gpu, list: &mut CommandList, label: &'static str, g: &ConvGeom, dy: &Fmap, w: &ParamSlice, dx: &Fmap, accumulate: bool) {
+pub fn record_conv_backward_data(
+    gpu: &Gpu,
+    list: &mut CommandList,
+    label: &'static str,
+    g: &ConvGeom,
+    dy: &Fmap,
+    w: &ParamSlice,
+    dx: &Fmap,
+    accumulate: bool,
+) {
     g.assert_gpu_supported();
     let batch = same_batch("conv backward data", dy, dx);
     check_map("conv backward data: dx", dx, (batch, g.cin, dx.h, dx.w));
@@ -293,14 +343,18 @@ pub fn record_conv_backward_data(gpu: &Gpu, list: &mut CommandList, label: &'sta
     check_param("conv backward data: weight", w, g.weight_len());
     let k = g.ksize();
     let macs = g.macs(batch, dx.h, dx.w);
-    let (packed, form) = match g.kind {
-        ConvKind::Conv { stride: 1, pad, .. } => {
-            (record_pack(gpu, list, label, w, g.cout, g.cin, k * k, true, true), Form { transposed: false, k, stride: 1, pad: k - 1 - pad })
-        }
-        ConvKind::Conv { pad, .. } => (record_pack(gpu, list, label, w, g.cout, g.cin, k * k, true, false), Form { transposed: true, k, stride: 2, pad }),
-        ConvKind::Transposed => (record_pack(gpu, list, label, w, g.cin, g.cout, 9, false, false), Form { transposed: false, k: 3, stride: 2, pad: 1 }),
+    // a stride-1 conv's: the direct form with flipped, transposed weights; a
+    // stride-2 conv's: the transposed form; ConvTranspose2d's: a stride-2 conv
+    let conv_weight = |flip| Packing { first: g.cout, second: g.cin, kk: k * k, over_second: true, flip };
+    let (form, packing) = match g.kind {
+        ConvKind::Conv { stride: 1, pad, .. } => (Form { transposed: false, k, stride: 1, pad: k - 1 - pad }, conv_weight(true)),
+        ConvKind::Conv { pad, .. } => (Form { transposed: true, k, stride: 2, pad }, conv_weight(false)),
+        ConvKind::Transposed => (
+            Form { transposed: false, k: 3, stride: 2, pad: 1 },
+            Packing { first: g.cin, second: g.cout, kk: 9, over_second: false, flip: false },
+        ),
     };
-    record_form(gpu, list, label, form, dy, &packed, None, dx, accumulate, macs);
+    record_form(gpu, list, label, form, dy, w, packing, None, dx, accumulate, macs);
 }
 
 /// Rows per chunk and chunk count for `rows` rows when each chunk spreads
@@ -316,30 +370,62 @@ fn chunk_plan(rows: usize, per_chunk: usize, target: usize) -> (usize, usize) {
 /// (the layer must have a bias then). Deterministic: fixed chunks of partial
 /// sums, added in chunk order by `reduce_rows`.
 #[allow(clippy::too_many_arguments)]
-pub fn record_conv_backward_weight(gpu: &Gpu, list: &mut CommandList, label: &'static str, g: &ConvGeom, x: &Fmap, dy: &Fmap, dw: &ParamSlice, db: Option<&ParamSlice>) {
+pub fn record_conv_backward_weight(
+    gpu: &Gpu,
+    list: &mut CommandList,
+    label: &'static str,
+    g: &ConvGeom,
+    x: &Fmap,
+    dy: &Fmap,
+    dw: &ParamSlice,
+    db: Option<&ParamSlice>,
+) {
     g.assert_gpu_supported();
     let batch = same_batch("conv backward weight", x, dy);
     check_map("conv backward weight: x", x, (batch, g.cin, x.h, x.w));
     let (oh, ow) = g.out_size(x.h, x.w);
     check_map("conv backward weight: dy", dy, (batch, g.cout, oh, ow));
     check_param("conv backward weight: dw", dw, g.weight_len());
-    let k = g.ksize();
     let (grid, window, stride, pad) = match g.kind {
         ConvKind::Conv { stride, pad, .. } => (dy, x, stride, pad),
         ConvKind::Transposed => (x, dy, 2, 1),
     };
+    let rows = g.weight_len();
+    let (part, nchunks) = record_weight_partials(gpu, list, label, g.ksize(), stride, pad, grid, window, g.macs(batch, x.h, x.w));
+    record_reduce_rows(gpu, list, label, &part, 0, rows, nchunks, &dw.buf, dw.offset, 1.0, false);
+    if let Some(db) = db {
+        assert!(g.bias, "conv backward weight: a bias gradient asked of a layer without bias");
+        check_param("conv backward weight: db", db, g.cout);
+        record_bias_grad(gpu, list, label, dy, db);
+    }
+}
+
+/// Records the partial sums `part[row * nchunks + chunk]` of
+/// `dw[i][c][ky][kx] = Σ grid[b, i, gy, gx] · window[b, c, gy·stride - pad + ky, gx·stride - pad + kx]`
+/// (see conv2d_bwd_weight.wgsl) and returns (part, nchunks).
+#[allow(clippy::too_many_arguments)]
+fn record_weight_partials(
+    gpu: &Gpu,
+    list: &mut CommandList,
+    label: &'static str,
+    k: usize,
+    stride: usize,
+    pad: usize,
+    grid: &Fmap,
+    window: &Fmap,
+    macs: u64,
+) -> (Arc<GpuBuffer>, usize) {
     let groups_per_invocation = match k {
         1 => 16,
         3 => 8,
         _ => 4,
     };
-    let grid_channels = std::env::var("XX_GB").ok().and_then(|v| v.parse().ok()).unwrap_or(if grid.c > 8 { 16 } else { 8 });
+    let grid_channels = if grid.c > 8 { 16 } else { 8 };
     let per_chunk = grid.c.div_ceil(grid_channels) * (window.c * k).div_ceil(groups_per_invocation);
-    let (chunk_rows, nchunks) = chunk_plan(batch * grid.h, per_chunk, BWD_WEIGHT_INVOCATIONS);
-    let rows = g.weight_len();
-    let part = gpu.buffer((rows * nchunks) as u64 * 4);
+    let (chunk_rows, nchunks) = chunk_plan(grid.b * grid.h, per_chunk, BWD_WEIGHT_INVOCATIONS);
+    let part = gpu.buffer((grid.c * window.c * k * k * nchunks) as u64 * 4);
     let p = Params::new()
-        .u(batch)
+        .u(grid.b)
         .u(grid.c)
         .u(grid.h)
         .u(grid.w)
@@ -354,7 +440,7 @@ pub fn record_conv_backward_weight(gpu: &Gpu, list: &mut CommandList, label: &'s
         .u(nchunks);
     let aligned = rows_aligned(grid) && rows_aligned(window);
     let win = 7 * stride + k;
-    let (pad, off, nv) = window_consts(pad, win, aligned);
+    let (off, nv) = window_consts(pad, win, aligned);
     let spec = KernelSpec::new("conv2d_bwd_weight")
         .u("K", k)
         .u("S", stride)
@@ -366,13 +452,8 @@ pub fn record_conv_backward_weight(gpu: &Gpu, list: &mut CommandList, label: &'s
         .u("GB", grid_channels)
         .b("V4", aligned);
     let bindings = vec![p.upload(gpu), grid.binding(), window.binding(), (&part).into(), grid.binding(), window.binding()];
-    list.push(label, spec, bindings, nchunks * per_chunk, g.macs(batch, x.h, x.w));
-    record_reduce_rows(gpu, list, label, &part, 0, rows, nchunks, &dw.buf, dw.offset, 1.0, false);
-    if let Some(db) = db {
-        assert!(g.bias, "conv backward weight: a bias gradient asked of a layer without bias");
-        check_param("conv backward weight: db", db, g.cout);
-        record_bias_grad(gpu, list, label, dy, db);
-    }
+    list.push(label, spec, bindings, nchunks * per_chunk, macs);
+    (part, nchunks)
 }
 
 /// Records `db[o] = Σ_{b, y, x} dy[b, o, y, x]` (deterministic, like the weights).
