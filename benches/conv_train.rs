@@ -71,8 +71,7 @@ fn cpu_seconds() -> f64 {
 
 /// (wall, CPU) seconds of a list: the fastest of RUNS warm runs each (after
 /// one run that compiles and warms up). On a shared machine the wall time
-/// includes waiting for the cores; the CPU time divided by the cores lavapipe
-/// uses does not.
+/// includes waiting for a core; the CPU time does not.
 fn time(g: &Gpu, list: &CommandList) -> (f64, f64) {
     g.prepare(list).unwrap();
     g.run(list).unwrap();
@@ -101,18 +100,17 @@ fn inference_list(g: &Gpu, geom: &ConvGeom, h: usize, w: usize) -> (CommandList,
 
 fn main() {
     let g = Gpu::new().expect("no GPU adapter");
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as f64;
     let only = std::env::var("CONV_TRAIN_LAYERS").ok();
     println!("device: {}", g.adapter_name);
     println!("batch {BATCH}, 256x320 crops; fastest of {RUNS} warm runs; GFLOP = 2 x MACs of one pass");
-    println!("per pass: wall ms, GFLOP/s by wall time, and GFLOP/s by CPU time / {cores} cores (what a machine of our own would give)");
+    println!("per pass: wall ms, GFLOP/s by wall time, and GFLOP per CPU-second of this process (the wall rate of an uncontended run)");
     println!(
         "{:<11} {:<19} {:>6} | {:^20} | {:^20} | {:^20} | {:^20}",
         "layer", "shape", "GFLOP", "forward", "backward data", "backward weight", "inference fwd"
     );
     let mut totals = [(0f64, 0f64); 4];
     let mut total_gflop = 0.0;
-    let cell = |gflop: f64, (wall, cpu): (f64, f64)| format!(" | {:>7.1} {:>5.1} {:>5.1}", wall * 1e3, gflop / wall, gflop / (cpu / cores));
+    let cell = |gflop: f64, (wall, cpu): (f64, f64)| format!(" | {:>7.1} {:>5.1} {:>5.1}", wall * 1e3, gflop / wall, gflop / cpu);
     for (name, geom, h, w) in layers() {
         if only.as_ref().is_some_and(|o| !o.split(',').any(|n| n == name)) {
             continue;
@@ -154,9 +152,9 @@ fn main() {
     }
     println!("{line}");
     let step = (totals[0].0 + totals[1].0 + totals[2].0, totals[0].1 + totals[1].1 + totals[2].1);
+    println!("CPU time / wall time: {:.2} (cores this process kept busy on average)", step.1 / step.0);
     println!(
-        "RESULT conv_train_step_seconds {:.3} wall, {:.3} CPU / {cores} cores (forward + backward data + backward weight of these layers, batch {BATCH}, 256x320)",
-        step.0,
-        step.1 / cores
+        "RESULT conv_train_step_seconds {:.3} wall, {:.3} CPU (forward + backward data + backward weight of these layers, batch {BATCH}, 256x320)",
+        step.0, step.1
     );
 }
