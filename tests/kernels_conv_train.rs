@@ -419,7 +419,12 @@ fn replayed_list_follows_new_weights() {
 /// whose rows are aligned to 4 elements (width 8) and on maps that are not (width 7).
 fn recorded_specs() -> Vec<KernelSpec> {
     let g = gpu();
-    let mut geoms = vec![ConvGeom::transposed(8, 8)];
+    // 8 and 16 channels: 8 or 16 grid channels per weight-gradient invocation
+    let mut geoms = vec![
+        ConvGeom::transposed(8, 8),
+        ConvGeom::transposed(16, 16),
+        ConvGeom::conv(16, 16, 3, 1, 1, false),
+    ];
     for k in [1, 3, 5] {
         for pad in 0..k {
             geoms.push(ConvGeom::conv(8, 8, k, 1, pad, k == 1));

@@ -5,8 +5,9 @@
 //! Weights stay in PyTorch's layouts: `[cout, cin, k, k]` for a convolution,
 //! `[cin, cout, 3, 3]` for the transposed one.
 //!
-//! Four WGSL kernels do the work, every shape a run-time parameter; the kernel
-//! size and stride select one of a few compiled variants:
+//! Four WGSL kernels do the work, every shape a run-time parameter; kernel
+//! size, stride, padding and whether rows are 4-aligned (then rows are loaded
+//! and stored as vec4s) select one of a few compiled variants:
 //! * `conv2d_pack`: copies the weight into the layout the next kernel reads
 //!   (8 output channels side by side per tap), flipped and transposed for the
 //!   backward data of a stride-1 convolution. It is recorded before every use,
@@ -195,21 +196,27 @@ fn same_batch(what: &str, a: &Fmap, b: &Fmap) -> usize {
     a.b
 }
 
-/// Records the packing of weight `w` (`[first][second][kk]`) into a fresh
-/// buffer: blocks of 8 over the second index when `over_second`, else over
-/// the first; taps reversed when `flip`.
-#[allow(clippy::too_many_arguments)]
-fn record_pack(
-    gpu: &Gpu,
-    list: &mut CommandList,
-    label: &'static str,
-    w: &ParamSlice,
+/// How `conv2d_pack` lays out a weight `[first][second][kk]` for one
+/// `conv2d_train` dispatch: blocks of 8 channels over the second index when
+/// `over_second`, else over the first; taps reversed when `flip`.
+#[derive(Clone, Copy)]
+struct Packing {
     first: usize,
     second: usize,
     kk: usize,
     over_second: bool,
     flip: bool,
-) -> Arc<GpuBuffer> {
+}
+
+/// Records the packing of weight `w` into a fresh buffer.
+fn record_pack(gpu: &Gpu, list: &mut CommandList, label: &'static str, w: &ParamSlice, pk: Packing) -> Arc<GpuBuffer> {
+    let Packing {
+        first,
+        second,
+        kk,
+        over_second,
+        flip,
+    } = pk;
     let (blocked, other) = if over_second { (second, first) } else { (first, second) };
     let n = blocked.div_ceil(8) * 8 * other * kk;
     let packed = gpu.buffer(n as u64 * 4);
@@ -229,7 +236,8 @@ fn record_pack(
     packed
 }
 
-/// One dispatch of `conv2d_train`: its form and geometry.
+/// One dispatch of `conv2d_train`: its form and geometry (the transposed form
+/// always has stride 2 and padding (k - 1) / 2).
 #[derive(Clone, Copy)]
 struct Form {
     transposed: bool,
@@ -244,12 +252,12 @@ fn rows_aligned(f: &Fmap) -> bool {
     f.offset.is_multiple_of(4) && (f.b <= 1 || f.bstride.is_multiple_of(4)) && f.w.is_multiple_of(4)
 }
 
-/// The compile-time constants of a kernel instance that reads windows of
-/// `win` input columns from column `x0 = block start * stride - pad`:
-/// (PAD, OFF, NV) with OFF the aligned-load shift, NV the vec4s per window.
-fn window_consts(pad: usize, win: usize, aligned: bool) -> (usize, usize, usize) {
+/// For a kernel that reads windows of `win` input columns from column
+/// `block start * stride - pad`: (OFF, NV), the shift of the window in its
+/// aligned vec4s and their count (OFF = 0 when not aligned).
+fn window_consts(pad: usize, win: usize, aligned: bool) -> (usize, usize) {
     let off = if aligned { (4 - pad % 4) % 4 } else { 0 };
-    (pad, off, (win + off).div_ceil(4))
+    (off, (win + off).div_ceil(4))
 }
 
 impl Form {
@@ -260,7 +268,7 @@ impl Form {
         } else {
             (self.stride, self.pad, 7 * self.stride + self.k, 3 * self.stride + self.k)
         };
-        let (pad, off, nv) = window_consts(pad, win, aligned);
+        let (off, nv) = window_consts(pad, win, aligned);
         KernelSpec::new("conv2d_train")
             .u("K", self.k)
             .u("S", s)
@@ -284,7 +292,7 @@ impl Form {
     }
 }
 
-/// Records `y (+)= form(x; packed) (+ bias)`.
+/// Records the packing of `w` and `y (+)= form(x; packed w) (+ bias)`.
 #[allow(clippy::too_many_arguments)]
 fn record_form(
     gpu: &Gpu,
@@ -292,12 +300,14 @@ fn record_form(
     label: &'static str,
     form: Form,
     x: &Fmap,
-    packed: &Arc<GpuBuffer>,
+    w: &ParamSlice,
+    packing: Packing,
     bias: Option<&ParamSlice>,
     y: &Fmap,
     accumulate: bool,
     macs: u64,
 ) {
+    let packed = record_pack(gpu, list, label, w, packing);
     let flags = bias.is_some() as usize | (accumulate as usize) << 1;
     let p = Params::new()
         .u(x.b)
@@ -317,10 +327,18 @@ fn record_form(
         Some(b) => b.binding(),
         None => (&gpu.dummy_storage()).into(),
     };
-    let bindings = vec![p.upload(gpu), x.binding(), packed.into(), bias_binding, y.binding(), x.binding()];
+    let bindings = vec![
+        p.upload(gpu),
+        x.binding(),
+        (&packed).into(),
+        bias_binding,
+        y.binding(),
+        x.binding(),
+        y.binding(),
+    ];
     list.push(
         label,
-        form.spec(rows_aligned(x)),
+        form.spec(rows_aligned(x) && rows_aligned(y)),
         bindings,
         form.invocations(x.b, y.c, y.h, y.w),
         macs,
@@ -360,48 +378,39 @@ pub fn record_conv_forward(
     }
     let k = g.ksize();
     let macs = g.macs(batch, x.h, x.w);
-    match g.kind {
-        ConvKind::Conv { stride, pad, .. } => {
-            let packed = record_pack(gpu, list, label, w, g.cout, g.cin, k * k, false, false);
-            record_form(
-                gpu,
-                list,
-                label,
-                Form {
-                    transposed: false,
-                    k,
-                    stride,
-                    pad,
-                },
-                x,
-                &packed,
-                bias,
-                y,
-                false,
-                macs,
-            );
-        }
-        ConvKind::Transposed => {
-            let packed = record_pack(gpu, list, label, w, g.cin, g.cout, 9, true, false);
-            record_form(
-                gpu,
-                list,
-                label,
-                Form {
-                    transposed: true,
-                    k: 3,
-                    stride: 2,
-                    pad: 1,
-                },
-                x,
-                &packed,
-                None,
-                y,
-                false,
-                macs,
-            );
-        }
-    }
+    let (form, packing) = match g.kind {
+        ConvKind::Conv { stride, pad, .. } => (
+            Form {
+                transposed: false,
+                k,
+                stride,
+                pad,
+            },
+            Packing {
+                first: g.cout,
+                second: g.cin,
+                kk: k * k,
+                over_second: false,
+                flip: false,
+            },
+        ),
+        ConvKind::Transposed => (
+            Form {
+                transposed: true,
+                k: 3,
+                stride: 2,
+                pad: 1,
+            },
+            Packing {
+                first: g.cin,
+                second: g.cout,
+                kk: 9,
+                over_second: true,
+                flip: false,
+            },
+        ),
+    };
+    record_form(gpu, list, label, form, x, w, packing, bias, y, false, macs);
 }
 
 /// Records `dx = dL/dx` (or `dx += dL/dx` when `accumulate`, e.g. for a
@@ -427,36 +436,51 @@ pub fn record_conv_backward_data(
     check_param("conv backward data: weight", w, g.weight_len());
     let k = g.ksize();
     let macs = g.macs(batch, dx.h, dx.w);
-    let (packed, form) = match g.kind {
+    // a stride-1 conv's: the direct form with flipped, transposed weights; a
+    // stride-2 conv's: the transposed form; ConvTranspose2d's: a stride-2 conv
+    let conv_weight = |flip| Packing {
+        first: g.cout,
+        second: g.cin,
+        kk: k * k,
+        over_second: true,
+        flip,
+    };
+    let (form, packing) = match g.kind {
         ConvKind::Conv { stride: 1, pad, .. } => (
-            record_pack(gpu, list, label, w, g.cout, g.cin, k * k, true, true),
             Form {
                 transposed: false,
                 k,
                 stride: 1,
                 pad: k - 1 - pad,
             },
+            conv_weight(true),
         ),
         ConvKind::Conv { pad, .. } => (
-            record_pack(gpu, list, label, w, g.cout, g.cin, k * k, true, false),
             Form {
                 transposed: true,
                 k,
                 stride: 2,
                 pad,
             },
+            conv_weight(false),
         ),
         ConvKind::Transposed => (
-            record_pack(gpu, list, label, w, g.cin, g.cout, 9, false, false),
             Form {
                 transposed: false,
                 k: 3,
                 stride: 2,
                 pad: 1,
             },
+            Packing {
+                first: g.cin,
+                second: g.cout,
+                kk: 9,
+                over_second: false,
+                flip: false,
+            },
         ),
     };
-    record_form(gpu, list, label, form, dy, &packed, None, dx, accumulate, macs);
+    record_form(gpu, list, label, form, dy, w, packing, None, dx, accumulate, macs);
 }
 
 /// Rows per chunk and chunk count for `rows` rows when each chunk spreads
@@ -488,26 +512,46 @@ pub fn record_conv_backward_weight(
     let (oh, ow) = g.out_size(x.h, x.w);
     check_map("conv backward weight: dy", dy, (batch, g.cout, oh, ow));
     check_param("conv backward weight: dw", dw, g.weight_len());
-    let k = g.ksize();
     let (grid, window, stride, pad) = match g.kind {
         ConvKind::Conv { stride, pad, .. } => (dy, x, stride, pad),
         ConvKind::Transposed => (x, dy, 2, 1),
     };
+    let rows = g.weight_len();
+    let (part, nchunks) = record_weight_partials(gpu, list, label, g.ksize(), stride, pad, grid, window, g.macs(batch, x.h, x.w));
+    record_reduce_rows(gpu, list, label, &part, 0, rows, nchunks, &dw.buf, dw.offset, 1.0, false);
+    if let Some(db) = db {
+        assert!(g.bias, "conv backward weight: a bias gradient asked of a layer without bias");
+        check_param("conv backward weight: db", db, g.cout);
+        record_bias_grad(gpu, list, label, dy, db);
+    }
+}
+
+/// Records the partial sums `part[row * nchunks + chunk]` of
+/// `dw[i][c][ky][kx] = Σ grid[b, i, gy, gx] · window[b, c, gy·stride - pad + ky, gx·stride - pad + kx]`
+/// (see conv2d_bwd_weight.wgsl) and returns (part, nchunks).
+#[allow(clippy::too_many_arguments)]
+fn record_weight_partials(
+    gpu: &Gpu,
+    list: &mut CommandList,
+    label: &'static str,
+    k: usize,
+    stride: usize,
+    pad: usize,
+    grid: &Fmap,
+    window: &Fmap,
+    macs: u64,
+) -> (Arc<GpuBuffer>, usize) {
     let groups_per_invocation = match k {
         1 => 16,
         3 => 8,
         _ => 4,
     };
-    let grid_channels = std::env::var("XX_GB")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(if grid.c > 8 { 16 } else { 8 });
+    let grid_channels = if grid.c > 8 { 16 } else { 8 };
     let per_chunk = grid.c.div_ceil(grid_channels) * (window.c * k).div_ceil(groups_per_invocation);
-    let (chunk_rows, nchunks) = chunk_plan(batch * grid.h, per_chunk, BWD_WEIGHT_INVOCATIONS);
-    let rows = g.weight_len();
-    let part = gpu.buffer((rows * nchunks) as u64 * 4);
+    let (chunk_rows, nchunks) = chunk_plan(grid.b * grid.h, per_chunk, BWD_WEIGHT_INVOCATIONS);
+    let part = gpu.buffer((grid.c * window.c * k * k * nchunks) as u64 * 4);
     let p = Params::new()
-        .u(batch)
+        .u(grid.b)
         .u(grid.c)
         .u(grid.h)
         .u(grid.w)
@@ -522,7 +566,7 @@ pub fn record_conv_backward_weight(
         .u(nchunks);
     let aligned = rows_aligned(grid) && rows_aligned(window);
     let win = 7 * stride + k;
-    let (pad, off, nv) = window_consts(pad, win, aligned);
+    let (off, nv) = window_consts(pad, win, aligned);
     let spec = KernelSpec::new("conv2d_bwd_weight")
         .u("K", k)
         .u("S", stride)
@@ -541,13 +585,8 @@ pub fn record_conv_backward_weight(
         grid.binding(),
         window.binding(),
     ];
-    list.push(label, spec, bindings, nchunks * per_chunk, g.macs(batch, x.h, x.w));
-    record_reduce_rows(gpu, list, label, &part, 0, rows, nchunks, &dw.buf, dw.offset, 1.0, false);
-    if let Some(db) = db {
-        assert!(g.bias, "conv backward weight: a bias gradient asked of a layer without bias");
-        check_param("conv backward weight: db", db, g.cout);
-        record_bias_grad(gpu, list, label, dy, db);
-    }
+    list.push(label, spec, bindings, nchunks * per_chunk, macs);
+    (part, nchunks)
 }
 
 /// Records `db[o] = Σ_{b, y, x} dy[b, o, y, x]` (deterministic, like the weights).
