@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use common::{fixture, gpu};
 use ddlmvs::io::safetensors_io::load_safetensors;
 use ddlmvs::synth::{SynthParams, render_scene};
-use ddlmvs::train::run::{Event, TrainOptions, train};
+use ddlmvs::train::run::{Event, TrainOptions, train_on};
 
 const BACKBONE: &str = "weights/patchmatchnet/params_000007.ckpt";
 
@@ -76,13 +76,13 @@ fn resume_continues_bit_for_bit() {
     let dir = scratch("resume");
     let sc = scene(&dir, 3);
     let t = std::time::Instant::now();
-    let one = train(&options(vec![sc.clone()], w.clone(), dir.join("one"), 200), &mut quiet).unwrap();
+    let one = train_on(&gpu(), &options(vec![sc.clone()], w.clone(), dir.join("one"), 200), &mut quiet).unwrap();
     let secs = t.elapsed().as_secs_f64();
     let two_dir = dir.join("two");
-    train(&options(vec![sc.clone()], w.clone(), two_dir.clone(), 100), &mut quiet).unwrap();
+    train_on(&gpu(), &options(vec![sc.clone()], w.clone(), two_dir.clone(), 100), &mut quiet).unwrap();
     let mut o = options(vec![sc], w, two_dir.clone(), 200);
     o.resume = Some(two_dir.clone());
-    let two = train(&o, &mut quiet).unwrap();
+    let two = train_on(&gpu(), &o, &mut quiet).unwrap();
     let (a, b) = (bits(&one), bits(&two));
     assert_eq!(a.len(), b.len());
     let differing: Vec<&String> = a.iter().zip(&b).filter(|(x, y)| x != y).map(|(x, _)| &x.0).collect();
@@ -108,7 +108,7 @@ fn trained_weights_drive_infer() {
     o.val = vec![sc.clone()];
     o.val_every = 3;
     let mut vals = 0;
-    let path = train(&o, &mut |e| {
+    let path = train_on(&gpu(), &o, &mut |e| {
         if let Event::Validation { v, .. } = e {
             println!(
                 "validation: DDL MAE {:.4}, PatchmatchNet MAE {:.4} on {} views",
@@ -161,7 +161,7 @@ fn bad_training_input_is_refused() {
         }
     }
     std::fs::copy(sc.join("pair.txt"), nogt.join("pair.txt")).unwrap();
-    let err = train(&options(vec![nogt], w.clone(), dir.join("o1"), 2), &mut quiet)
+    let err = train_on(&gpu(), &options(vec![nogt], w.clone(), dir.join("o1"), 2), &mut quiet)
         .unwrap_err()
         .to_string();
     println!("no ground truth: {err}");
@@ -169,13 +169,13 @@ fn bad_training_input_is_refused() {
     // a crop larger than the images
     let mut o = options(vec![sc.clone()], w.clone(), dir.join("o2"), 2);
     o.crop = (128, 160);
-    let err = train(&o, &mut quiet).unwrap_err().to_string();
+    let err = train_on(&gpu(), &o, &mut quiet).unwrap_err().to_string();
     println!("crop too large: {err}");
     assert!(err.contains("larger than"), "{err}");
     // a crop that is not a multiple of 8
     let mut o = options(vec![sc], w, dir.join("o3"), 2);
     o.crop = (30, 48);
-    let err = train(&o, &mut quiet).unwrap_err().to_string();
+    let err = train_on(&gpu(), &o, &mut quiet).unwrap_err().to_string();
     println!("odd crop: {err}");
     assert!(err.contains("multiples of 8"), "{err}");
 }
@@ -188,7 +188,7 @@ fn non_finite_loss_stops_and_keeps_the_last_checkpoint() {
     let dir = scratch("nan");
     let sc = scene(&dir, 6);
     let out = dir.join("run");
-    train(&options(vec![sc.clone()], w.clone(), out.clone(), 10), &mut quiet).unwrap();
+    train_on(&gpu(), &options(vec![sc.clone()], w.clone(), out.clone(), 10), &mut quiet).unwrap();
     // ground truth far beyond f32's range once squared: the depth term overflows
     for e in std::fs::read_dir(sc.join("depth_gt")).unwrap() {
         let p = e.unwrap().path();
@@ -198,7 +198,7 @@ fn non_finite_loss_stops_and_keeps_the_last_checkpoint() {
     }
     let mut o = options(vec![sc], w, out.clone(), 20);
     o.resume = Some(out.clone());
-    let err = train(&o, &mut quiet).unwrap_err().to_string();
+    let err = train_on(&gpu(), &o, &mut quiet).unwrap_err().to_string();
     println!("{err}");
     assert!(err.contains("step 11") && err.contains("term"), "{err}");
     let last = ddlmvs::train::checkpoint::latest_checkpoint(&out)

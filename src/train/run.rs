@@ -78,8 +78,15 @@ const PREFIX: &str = "upsample_net.";
 /// Runs the whole training and returns the path of the final weights.
 pub fn train(opts: &TrainOptions, report: &mut dyn FnMut(Event)) -> Result<PathBuf> {
     check_options(opts)?;
+    train_on(&Gpu::new()?, opts, report)
+}
+
+/// As [`train`], on a device the caller already holds (its compiled
+/// pipelines are reused: one process that trains several times compiles once).
+pub fn train_on(gpu: &Arc<Gpu>, opts: &TrainOptions, report: &mut dyn FnMut(Event)) -> Result<PathBuf> {
+    let gpu = gpu.clone();
+    check_options(opts)?;
     std::fs::create_dir_all(&opts.out).map_err(|e| Error::io(&opts.out, e))?;
-    let gpu = Gpu::new()?;
     let backbone = Weights::load_or_bundled(opts.weights.as_deref())?;
     let engine = Engine::with_gpu(
         gpu.clone(),
@@ -265,7 +272,6 @@ pub fn train(opts: &TrainOptions, report: &mut dyn FnMut(Event)) -> Result<PathB
     meta.insert("config".to_string(), config);
     let path = opts.out.join("ddlmvs.safetensors");
     save_safetensors(&path, &sd, Some(&meta))?;
-    let _ = Arc::clone(&gpu);
     Ok(path)
 }
 
