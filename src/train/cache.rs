@@ -50,9 +50,15 @@ pub fn fnv1a(bytes: &[u8], mut h: u64) -> u64 {
 
 pub const FNV_OFFSET: u64 = 0xcbf29ce484222325;
 
-fn file_hash(path: &Path, h: u64) -> Result<u64> {
+/// The content hash of a file, read once per scene however many views use it.
+fn file_hash(path: &Path, seen: &mut BTreeMap<PathBuf, u64>) -> Result<u64> {
+    if let Some(h) = seen.get(path) {
+        return Ok(*h);
+    }
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    Ok(fnv1a(&bytes, h))
+    let h = fnv1a(&bytes, FNV_OFFSET);
+    seen.insert(path.to_path_buf(), h);
+    Ok(h)
 }
 
 /// Hash of a set of weights (names, shapes and values), for cache keys.
@@ -123,11 +129,16 @@ pub fn load_scene_views(
             scene_dir.display()
         )));
     }
-    let name = scene_dir
-        .canonicalize()
-        .ok()
-        .and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
+    let canonical = scene_dir.canonicalize().unwrap_or_default();
+    let name = canonical
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| "scene".into());
+    let dir = cache_root.join(format!(
+        "{name}-{:08x}",
+        fnv1a(canonical.to_string_lossy().as_bytes(), FNV_OFFSET) as u32
+    ));
+    let mut hashes = BTreeMap::new();
     let refs: Vec<(u32, Vec<u32>)> = scene
         .pairs
         .iter()
@@ -151,17 +162,10 @@ pub fn load_scene_views(
             let e = scene
                 .view(*v)
                 .ok_or_else(|| Error::Invalid(format!("{}: view {v} has no entry", scene_dir.display())))?;
-            key = file_hash(&e.image_path, key)?;
-            key = file_hash(&e.cam_path, key)?;
+            key = fnv1a(&file_hash(&e.image_path, &mut hashes)?.to_le_bytes(), key);
+            key = fnv1a(&file_hash(&e.cam_path, &mut hashes)?.to_le_bytes(), key);
         }
         let key = format!("{key:016x}");
-        let dir = cache_root.join(format!(
-            "{name}-{:08x}",
-            fnv1a(
-                scene_dir.canonicalize().unwrap_or_default().to_string_lossy().as_bytes(),
-                FNV_OFFSET
-            ) as u32
-        ));
         let path = dir.join(format!("{id:08}.safetensors"));
         let (image, cam) = scene.load_network_image(*id, None)?;
         let (h, w) = (image.shape[1], image.shape[2]);
