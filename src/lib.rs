@@ -9,6 +9,7 @@ pub mod gpu;
 pub mod io;
 pub mod model;
 pub mod nn;
+pub mod plot;
 pub mod synth;
 pub mod tensor;
 pub mod train;

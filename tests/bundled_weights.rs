@@ -102,8 +102,10 @@ fn converting_the_checkpoint_again_gives_the_bundled_file() {
         bytes[data_start(&bytes)..] == BUNDLED_PATCHMATCHNET[data_start(BUNDLED_PATCHMATCHNET)..],
         "tensor data bytes differ"
     );
+    // Metadata entries are written in key order, so the whole file is reproducible.
+    assert!(bytes == BUNDLED_PATCHMATCHNET, "re-converted file differs from the bundled one");
     println!(
-        "re-conversion: {} bytes, {} tensors, data bytes and metadata identical to the bundled file",
+        "re-conversion: {} bytes, {} tensors, identical to the bundled file byte for byte",
         bytes.len(),
         again.len()
     );
@@ -206,5 +208,71 @@ fn train_runs_without_weights() {
     let bundled = Weights::bundled_patchmatchnet().unwrap();
     let w = sd.get("feature.conv0.conv.weight").expect("backbone tensor in the trained file");
     assert_eq!(w.data, bundled.tensors["feature.conv0.conv.weight"].data);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The bundled DDL-MVS model: PatchmatchNet's backbone unchanged plus a complete DDL head
+/// (every tensor the training writes), finite, picked as the DDL head by the names.
+#[test]
+fn bundled_ddl_weights_are_the_backbone_plus_a_trained_head() {
+    use ddlmvs::model::HeadKind;
+    use ddlmvs::train::init::head_tensors;
+    let ddl = Weights::bundled_ddl().unwrap();
+    let pm = Weights::bundled_patchmatchnet().unwrap();
+    assert_eq!(HeadKind::detect(&ddl), HeadKind::Ddl);
+    let mut backbone = 0;
+    for (k, t) in &pm.tensors {
+        if k.starts_with("upsample_net.") {
+            continue;
+        }
+        let d = ddl
+            .tensors
+            .get(k)
+            .unwrap_or_else(|| panic!("{k} missing from the bundled DDL model"));
+        assert_eq!(d.data, t.data, "{k} differs from PatchmatchNet's");
+        backbone += 1;
+    }
+    let head = head_tensors();
+    for (name, shape, _) in &head {
+        let t = ddl.tensors.get(name).unwrap_or_else(|| panic!("{name} missing"));
+        assert_eq!(&t.shape, shape, "{name}");
+        assert!(t.data.iter().all(|v| v.is_finite()), "{name} has a non-finite value");
+    }
+    println!(
+        "bundled DDL model: {} tensors = {backbone} backbone (bit-identical to PatchmatchNet's) + {} head",
+        ddl.tensors.len(),
+        head.len()
+    );
+    assert_eq!(ddl.tensors.len(), backbone + head.len(), "no stray tensors");
+}
+
+/// `ddlmvs convert` turns a training checkpoint into a model file: the backbone, then
+/// the checkpoint's head tensors bit for bit, without the Adam moments.
+#[test]
+fn convert_exports_a_training_checkpoint_as_a_model() {
+    use ddlmvs::model::HeadKind;
+    use ddlmvs::train::checkpoint::{TrainState, save_checkpoint};
+    let dir = tmp_dir("export");
+    let ckpt = dir.join("ckpt_00000000.safetensors");
+    let state = TrainState::fresh(7, "{\"test\":true}");
+    save_checkpoint(&ckpt, &state).unwrap();
+    let out = dir.join("model.safetensors");
+    let (ok, text) = ddlmvs(&["convert", &s(&ckpt), &s(&out)]);
+    println!("{text}");
+    assert!(ok, "{text}");
+    let m = Weights::load(&out).unwrap();
+    assert_eq!(HeadKind::detect(&m), HeadKind::Ddl);
+    for (name, t) in state.params.iter() {
+        assert_eq!(m.tensors.get(name).map(|x| &x.data), Some(&t.data), "{name}");
+    }
+    assert!(m.tensors.keys().all(|k| !k.starts_with("adam.")), "moments must not be exported");
+    assert!(m.tensors.contains_key("feature.conv0.conv.weight") || m.tensors.keys().any(|k| k.starts_with("feature.")));
+    // A damaged checkpoint is refused with its name.
+    let bad = dir.join("ckpt_00000001.safetensors");
+    let bytes = std::fs::read(&ckpt).unwrap();
+    std::fs::write(&bad, &bytes[..bytes.len() / 2]).unwrap();
+    let (ok, text) = ddlmvs(&["convert", &s(&bad), &s(&dir.join("x.safetensors"))]);
+    println!("{text}");
+    assert!(!ok && text.contains("ckpt_00000001"), "{text}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -105,6 +105,7 @@ fn head_selection_and_missing_head_weights() {
     ddlmvs::cli::convert::run(&ddlmvs::cli::convert::ConvertArgs {
         input: ddl.clone(),
         output: st.clone(),
+        weights: None,
     })
     .unwrap();
     let conv_w = Weights::load(&st).unwrap();

@@ -1,21 +1,54 @@
-//! `ddlmvs convert IN OUT`: checkpoint to safetensors.
+//! `ddlmvs convert IN OUT`: a PyTorch checkpoint to safetensors, or a training
+//! checkpoint of `ddlmvs train` to a model file (backbone + trained DDL head).
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use crate::error::Result;
 use crate::io::checkpoint::{StateDict, normalise_state_dict};
-use crate::io::safetensors_io::{load_weights, save_safetensors};
+use crate::io::safetensors_io::{load_safetensors_with_metadata, load_weights, save_safetensors};
+use crate::model::Weights;
+use crate::train::checkpoint::{CHECKPOINT_FORMAT, load_checkpoint};
+use crate::train::run::model_weights;
 
 #[derive(clap::Args, Debug)]
 pub struct ConvertArgs {
-    /// PyTorch checkpoint (`.ckpt`, zip format) or safetensors file.
+    /// PyTorch checkpoint (`.ckpt`, zip format), safetensors file, or a training
+    /// checkpoint of `ddlmvs train` (`ckpt_*.safetensors`).
     pub input: PathBuf,
     /// Output `.safetensors` file (written atomically).
     pub output: PathBuf,
+    /// With a training checkpoint: the backbone it was trained on (default: the bundled
+    /// PatchmatchNet weights).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+}
+
+/// Whether `path` is a training checkpoint (safetensors with `format` metadata).
+fn is_training_checkpoint(path: &Path) -> bool {
+    load_safetensors_with_metadata(path).is_ok_and(|(_, meta)| meta.get("format").is_some_and(|f| f == CHECKPOINT_FORMAT))
+}
+
+fn export_training_checkpoint(a: &ConvertArgs) -> Result<()> {
+    let state = load_checkpoint(&a.input)?;
+    let backbone = Weights::load_or_bundled(a.weights.as_deref())?;
+    let (sd, meta) = model_weights(&backbone, state.params.into_vec(), state.step, &state.config);
+    save_safetensors(&a.output, &sd, Some(&meta))?;
+    println!(
+        "wrote the model of training step {} ({} tensors, {} values; backbone: {}) to {}",
+        state.step,
+        sd.len(),
+        sd.num_values(),
+        Weights::source_name(a.weights.as_deref()),
+        a.output.display()
+    );
+    Ok(())
 }
 
 pub fn run(a: &ConvertArgs) -> Result<()> {
+    if is_training_checkpoint(&a.input) {
+        return export_training_checkpoint(a);
+    }
     let sd = normalise_state_dict(load_weights(&a.input)?)?;
     let sd: StateDict = sd
         .into_vec()

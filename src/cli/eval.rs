@@ -1,13 +1,16 @@
-//! `ddlmvs eval`: depth maps against synthetic (or any) ground truth.
+//! `ddlmvs eval`: depth maps (and edge maps) against synthetic (or any) ground
+//! truth, one prediction folder or two side by side.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
-use crate::eval::{DEFAULT_EDGE_FRACTION, DEFAULT_THRESHOLD_FRACTION, EvalOptions, evaluate_dirs};
+use crate::eval::compare::comparison_table;
+use crate::eval::{DEFAULT_EDGE_FRACTION, DEFAULT_THRESHOLD_FRACTION, EvalOptions, EvalReport, evaluate_dirs};
+use crate::plot::{XyChart, write_xy_chart_png};
 
 #[derive(clap::Args, Debug)]
 pub struct EvalArgs {
-    /// Folder with depth_est/{id:08}.pfm (the output of `ddlmvs infer`).
+    /// Folder with depth_est/{id:08}.pfm (the output of `ddlmvs infer`), and edge/ with the DDL head.
     pub pred: PathBuf,
     /// Scene folder with depth_gt/{id:08}.pfm, mask/{id:08}.png and cams/.
     pub scene: PathBuf,
@@ -17,17 +20,43 @@ pub struct EvalArgs {
     /// Boundary threshold E on |Laplacian of GT depth| (default: 1 % of each view's depth range).
     #[arg(long)]
     pub edge_threshold: Option<f32>,
-    /// Also write the report as JSON here.
+    /// Also write the report as JSON here (with --compare: the report of PRED).
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// A second prediction folder of the same scene: prints both and the differences.
+    #[arg(long, value_name = "PRED_B")]
+    pub compare: Option<PathBuf>,
+    /// Names of PRED and PRED_B in the comparison and the charts (default: the folder names).
+    #[arg(long, value_name = "A,B")]
+    pub labels: Option<String>,
+    /// Write the edge map's precision-recall curve as a PNG (needs edge/ maps).
+    #[arg(long, value_name = "FILE.png")]
+    pub pr_curve: Option<PathBuf>,
 }
 
-pub fn run(a: &EvalArgs) -> Result<()> {
-    let opts = EvalOptions {
-        threshold: a.threshold,
-        edge_threshold: a.edge_threshold,
-    };
-    let report = evaluate_dirs(&a.pred, &a.scene, &opts)?;
+fn folder_label(p: &Path) -> String {
+    p.file_name()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_else(|| p.display().to_string())
+}
+
+fn labels(a: &EvalArgs) -> Result<Vec<String>> {
+    let mut names = vec![folder_label(&a.pred)];
+    names.extend(a.compare.as_deref().map(folder_label));
+    if let Some(l) = &a.labels {
+        let given: Vec<String> = l.split(',').map(|s| s.trim().to_string()).collect();
+        if given.len() != names.len() || given.iter().any(String::is_empty) {
+            return Err(Error::Invalid(format!(
+                "--labels {l:?}: give {} non-empty name(s), comma-separated",
+                names.len()
+            )));
+        }
+        names = given;
+    }
+    Ok(names)
+}
+
+fn print_thresholds(a: &EvalArgs) {
     println!(
         "T (error threshold): {}; E (boundary: |4-neighbour Laplacian of GT| > E, or an invalid neighbour): {}",
         a.threshold.map(|t| format!("{t} (given)")).unwrap_or(format!(
@@ -39,11 +68,67 @@ pub fn run(a: &EvalArgs) -> Result<()> {
             .unwrap_or(format!("{} % of the view's depth range (default)", 100.0 * DEFAULT_EDGE_FRACTION)),
     );
     println!("MAE and >T over valid GT pixels with a prediction; bd = boundary region, sm = smooth rest; total pools pixels of all views");
+}
+
+/// Writes the precision-recall curves of the reports that have edge maps.
+fn write_pr_curve(path: &Path, reports: &[(&str, &EvalReport)]) -> Result<()> {
+    let curves: Vec<(String, Vec<(f64, f64)>)> = reports
+        .iter()
+        .filter_map(|(name, r)| r.edges.as_ref().map(|e| (name, e)))
+        .flat_map(|(name, e)| {
+            let s = e.score();
+            [
+                (format!("{name} (F1 {:.3} at 0.5)", s.f1), e.pr_curve()),
+                (format!("{name} at p = 0.5"), vec![(s.recall, s.precision)]),
+            ]
+        })
+        .collect();
+    if curves.is_empty() {
+        return Err(Error::Invalid(format!(
+            "--pr-curve {}: no prediction has edge maps (edge/{{id:08}}.pfm, written by `infer --head ddl`)",
+            path.display()
+        )));
+    }
+    let series: Vec<(&str, &[(f64, f64)])> = curves.iter().map(|(n, c)| (n.as_str(), c.as_slice())).collect();
+    let chart = XyChart {
+        title: "Edge map: precision vs recall",
+        x_caption: "recall (share of GT discontinuities found)",
+        y_caption: "precision",
+        x_range: (0.0, 1.0),
+        y_range: (0.0, 1.0),
+    };
+    write_xy_chart_png(path, &chart, &series, 700, 560)?;
+    println!("precision-recall curve written to {}", path.display());
+    Ok(())
+}
+
+pub fn run(a: &EvalArgs) -> Result<()> {
+    let names = labels(a)?;
+    let opts = EvalOptions {
+        threshold: a.threshold,
+        edge_threshold: a.edge_threshold,
+    };
+    let report = evaluate_dirs(&a.pred, &a.scene, &opts)?;
+    let other = a.compare.as_deref().map(|b| evaluate_dirs(b, &a.scene, &opts)).transpose()?;
+    print_thresholds(a);
+    if other.is_some() {
+        println!("A: {}", names[0]);
+    }
     print!("{}", report.table());
+    let mut reports = vec![(names[0].as_str(), &report)];
+    if let Some(b) = &other {
+        println!("B: {}", names[1]);
+        print!("{}", b.table());
+        print!("{}", comparison_table([&names[0], &names[1]], &report, b));
+        reports.push((names[1].as_str(), b));
+    }
     if let Some(p) = &a.json {
         crate::io::atomic::write_atomic(p, report.json().as_bytes())
             .map_err(|e| Error::Invalid(format!("writing {}: {e}", p.display())))?;
         println!("JSON written to {}", p.display());
+    }
+    if let Some(p) = &a.pr_curve {
+        write_pr_curve(p, &reports)?;
     }
     Ok(())
 }

@@ -21,8 +21,9 @@ pub struct InferArgs {
     /// Scene folder: the MVSNet layout (images/, cams/, pair.txt) or a COLMAP workspace
     /// (images/ and sparse/ or sparse/0/ with cameras, images, points3D as .bin or .txt).
     pub scene: PathBuf,
-    /// Weights: a PatchmatchNet or DDL-MVS `.ckpt` or its safetensors conversion
-    /// (default: the bundled PatchmatchNet weights, params_000007, compiled into the binary).
+    /// Weights: a PatchmatchNet or DDL-MVS `.ckpt` or its safetensors conversion (default:
+    /// the bundled PatchmatchNet weights, params_000007; with `--head ddl`, our bundled
+    /// trained DDL-MVS weights; both compiled into the binary).
     #[arg(long)]
     pub weights: Option<PathBuf>,
     /// Output folder.
@@ -42,7 +43,8 @@ pub struct InferArgs {
     #[arg(long)]
     pub seed: Option<u32>,
     /// Refinement head (default: from the tensor names; DDL-MVS checkpoints
-    /// have `upsample_net.mlpconv*`). With `ddl`, also writes edge/, mixture/
+    /// have `upsample_net.mlpconv*`; without --weights, PatchmatchNet's). With `ddl`
+    /// (bundled trained weights unless --weights is given), also writes edge/, mixture/
     /// (EXR: mu0, mu1, sigma0, sigma1, pi0, edge, mode) and edge / pi0 previews.
     #[arg(long, value_parser = ["patchmatchnet", "ddl"])]
     pub head: Option<String>,
@@ -143,9 +145,9 @@ pub fn run(a: &InferArgs) -> Result<()> {
     }
     let scene = open_scene(&a.scene)?;
     let plan = plan_views(&scene, a.views.as_deref(), a.src_views)?;
-    let weights = Weights::load_or_bundled(a.weights.as_deref())?;
     let mut config = EngineConfig::default().with_seed(a.seed);
     config.head = a.head.as_deref().map(str::parse).transpose()?;
+    let weights = Weights::load_for_head(a.weights.as_deref(), config.head)?;
     config.stage3_propagation = match a.stage3_propagation.as_str() {
         "on" => Some(true),
         "off" => Some(false),
@@ -155,7 +157,7 @@ pub fn run(a: &InferArgs) -> Result<()> {
     eprintln!(
         "device: {}; weights: {}; head: {}; stage-3 first-iteration propagation: {}",
         engine.gpu.adapter_name,
-        Weights::source_name(a.weights.as_deref()),
+        Weights::source_name_for_head(a.weights.as_deref(), config.head),
         engine.head().name(),
         if engine.config.network.propagate_stage3_first {
             "on"

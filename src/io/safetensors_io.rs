@@ -88,8 +88,58 @@ pub fn encode_safetensors(sd: &StateDict, metadata: Option<&BTreeMap<String, Str
             TensorView::new(Dtype::F32, shape.clone(), bytes).map_err(|e| Error::tensor(n.clone(), format!("cannot serialise: {e}")))?;
         views.push((n.clone(), v));
     }
-    let info: Option<HashMap<String, String>> = metadata.map(|m| m.iter().map(|(k, v)| (k.clone(), v.clone())).collect());
-    safetensors::serialize(views, info).map_err(|e| Error::Invalid(format!("safetensors serialisation failed: {e}")))
+    let bytes = safetensors::serialize(views, None::<HashMap<String, String>>)
+        .map_err(|e| Error::Invalid(format!("safetensors serialisation failed: {e}")))?;
+    Ok(match metadata {
+        Some(m) if !m.is_empty() => with_metadata(bytes, m),
+        _ => bytes,
+    })
+}
+
+/// A JSON string literal of `s`.
+fn json_string(s: &str) -> String {
+    let mut out = String::from("\"");
+    for c in s.chars() {
+        match c {
+            '"' => out.push_str("\\\""),
+            '\\' => out.push_str("\\\\"),
+            c if (c as u32) < 0x20 => out.push_str(&format!("\\u{:04x}", c as u32)),
+            c => out.push(c),
+        }
+    }
+    out.push('"');
+    out
+}
+
+/// Puts `metadata` into a serialised file's header, entries in key order (the
+/// safetensors crate writes them from a hash map, in a different order each run), so
+/// that the same tensors and metadata always give the same bytes. Data offsets are
+/// relative to the end of the header, so only the header changes.
+fn with_metadata(bytes: Vec<u8>, metadata: &BTreeMap<String, String>) -> Vec<u8> {
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8-byte length")) as usize;
+    let header = std::str::from_utf8(&bytes[8..8 + n])
+        .expect("the crate writes UTF-8 JSON")
+        .trim_end();
+    let entries: Vec<String> = metadata
+        .iter()
+        .map(|(k, v)| format!("{}:{}", json_string(k), json_string(v)))
+        .collect();
+    let mut h = format!("{{\"__metadata__\":{{{}}}", entries.join(","));
+    match header.strip_prefix('{').map(str::trim_start) {
+        Some(rest) if rest != "}" => {
+            h.push(',');
+            h.push_str(rest);
+        }
+        _ => h.push('}'),
+    }
+    while h.len() % 8 != 0 {
+        h.push(' ');
+    }
+    let mut out = Vec::with_capacity(8 + h.len() + bytes.len() - 8 - n);
+    out.extend_from_slice(&(h.len() as u64).to_le_bytes());
+    out.extend_from_slice(h.as_bytes());
+    out.extend_from_slice(&bytes[8 + n..]);
+    out
 }
 
 /// Write a state dict as safetensors, atomically (`<path>.tmp` then rename).

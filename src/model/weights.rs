@@ -21,6 +21,14 @@ pub const BUNDLED_PATCHMATCHNET: &[u8] = include_bytes!(concat!(env!("CARGO_MANI
 /// The name the bundled weights go by in messages and run records.
 pub const BUNDLED_PATCHMATCHNET_NAME: &str = "bundled PatchmatchNet weights (params_000007)";
 
+/// Our trained DDL-MVS model: the PatchmatchNet backbone above with the DDL head trained
+/// by `ddlmvs train` on synthetic scenes (`assets/weights/ddlmvs.safetensors`, compiled in;
+/// how it was made: `assets/weights/README.md`).
+pub const BUNDLED_DDL: &[u8] = include_bytes!(concat!(env!("CARGO_MANIFEST_DIR"), "/assets/weights/ddlmvs.safetensors"));
+
+/// The name the bundled DDL-MVS weights go by in messages and run records.
+pub const BUNDLED_DDL_NAME: &str = "bundled DDL-MVS weights (ddlmvs.safetensors, trained by ddlmvs)";
+
 impl Weights {
     /// The bundled PatchmatchNet weights ([`BUNDLED_PATCHMATCHNET`]), the default of every
     /// command that takes `--weights`.
@@ -30,18 +38,41 @@ impl Weights {
         Ok(Self::from_pairs(sd.into_vec()))
     }
 
+    /// The bundled DDL-MVS model ([`BUNDLED_DDL`]): backbone and trained DDL head, the
+    /// default of `infer --head ddl` when no `--weights` is given.
+    pub fn bundled_ddl() -> Result<Weights> {
+        let name = std::path::Path::new("<bundled>/ddlmvs.safetensors");
+        let (sd, _) = crate::io::safetensors_io::parse_safetensors(BUNDLED_DDL, name)?;
+        Ok(Self::from_pairs(sd.into_vec()))
+    }
+
     /// [`Weights::load`] of `path`, or the bundled PatchmatchNet weights when there is none.
     pub fn load_or_bundled(path: Option<&std::path::Path>) -> Result<Weights> {
-        match path {
-            Some(p) => Self::load(p),
-            None => Self::bundled_patchmatchnet(),
+        Self::load_for_head(path, None)
+    }
+
+    /// [`Weights::load`] of `path`; without one, the bundled weights of `head`: DDL-MVS's
+    /// for [`HeadKind::Ddl`], PatchmatchNet's otherwise.
+    pub fn load_for_head(path: Option<&std::path::Path>, head: Option<crate::model::HeadKind>) -> Result<Weights> {
+        match (path, head) {
+            (Some(p), _) => Self::load(p),
+            (None, Some(crate::model::HeadKind::Ddl)) => Self::bundled_ddl(),
+            (None, _) => Self::bundled_patchmatchnet(),
         }
     }
 
     /// How [`Weights::load_or_bundled`] names its source: the path, or the bundled weights.
     pub fn source_name(path: Option<&std::path::Path>) -> String {
-        path.map(|p| p.display().to_string())
-            .unwrap_or_else(|| BUNDLED_PATCHMATCHNET_NAME.to_string())
+        Self::source_name_for_head(path, None)
+    }
+
+    /// How [`Weights::load_for_head`] names its source.
+    pub fn source_name_for_head(path: Option<&std::path::Path>, head: Option<crate::model::HeadKind>) -> String {
+        match (path, head) {
+            (Some(p), _) => p.display().to_string(),
+            (None, Some(crate::model::HeadKind::Ddl)) => BUNDLED_DDL_NAME.to_string(),
+            (None, _) => BUNDLED_PATCHMATCHNET_NAME.to_string(),
+        }
     }
 
     /// Reads a PyTorch checkpoint (`.ckpt`, zip) or safetensors file, chosen by

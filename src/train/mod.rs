@@ -10,7 +10,8 @@ pub mod head;
 pub mod head_cpu;
 pub mod init;
 pub mod loss;
-pub mod plot;
+/// Charts and JSON lines moved to [`crate::plot`]; re-exported under the old path.
+pub use crate::plot;
 pub mod rng;
 pub mod run;
 pub mod step;

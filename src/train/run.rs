@@ -14,6 +14,7 @@ use crate::io::checkpoint::StateDict;
 use crate::io::safetensors_io::save_safetensors;
 use crate::model::{HeadKind, Weights};
 use crate::nn::fmap::ParamSlice;
+use crate::plot::{JsonValue, append_jsonl, write_loss_curve_png};
 use crate::tensor::HostTensor;
 use crate::train::adam::{Adam, AdamConfig};
 use crate::train::cache::{ViewData, load_scene_views, weights_hash};
@@ -21,7 +22,6 @@ use crate::train::checkpoint::{TrainState, checkpoint_path, latest_checkpoint, l
 use crate::train::data::{TrainView, depth_scale_for, sample_crop, stack_batch};
 use crate::train::head::{HeadParams, TrainGraph};
 use crate::train::loss::{LossConfig, LossTerms, read_terms};
-use crate::train::plot::{JsonValue, append_jsonl, write_loss_curve_png};
 use crate::train::validate::{Validation, validate};
 
 /// Everything `ddlmvs train` is told.
@@ -257,22 +257,36 @@ pub fn train_on(gpu: &Arc<Gpu>, opts: &TrainOptions, report: &mut dyn FnMut(Even
         }
     }
     // ---- final weights: the backbone and the trained head ----
+    let (sd, meta) = model_weights(&backbone, hp.download(&gpu)?, state.step, &config);
+    let path = opts.out.join("ddlmvs.safetensors");
+    save_safetensors(&path, &sd, Some(&meta))?;
+    Ok(path)
+}
+
+/// The model file of a trained head: every backbone tensor except PatchmatchNet's
+/// refinement (`upsample_net.*`), then the head's tensors (learnable ones and BatchNorm
+/// running statistics), with metadata naming the step and the run's configuration.
+/// `ddlmvs infer` picks the DDL head from such a file.
+pub fn model_weights(
+    backbone: &Weights,
+    head: impl IntoIterator<Item = (String, HostTensor)>,
+    step: u64,
+    config: &str,
+) -> (StateDict, BTreeMap<String, String>) {
     let mut sd = StateDict::new();
     for (k, t) in &backbone.tensors {
         if !k.starts_with(PREFIX) {
             sd.insert(k.clone(), t.clone());
         }
     }
-    for (k, t) in hp.download(&gpu)? {
+    for (k, t) in head {
         sd.insert(k, t);
     }
     let mut meta = BTreeMap::new();
     meta.insert("source".to_string(), format!("ddlmvs {} train", env!("CARGO_PKG_VERSION")));
-    meta.insert("steps".to_string(), state.step.to_string());
-    meta.insert("config".to_string(), config);
-    let path = opts.out.join("ddlmvs.safetensors");
-    save_safetensors(&path, &sd, Some(&meta))?;
-    Ok(path)
+    meta.insert("steps".to_string(), step.to_string());
+    meta.insert("config".to_string(), config.to_string());
+    (sd, meta)
 }
 
 fn check_options(o: &TrainOptions) -> Result<()> {

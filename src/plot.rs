@@ -1,6 +1,6 @@
-//! Training-run outputs for people: a loss-curve PNG (log-scale line chart drawn
-//! with a tiny built-in bitmap font, no font crate) and `metrics.jsonl` lines
-//! (hand-written JSON).
+//! Outputs for people: line charts as PNG (a log-scale loss curve, linear x-y charts
+//! such as precision-recall curves), drawn with a tiny built-in bitmap font (no font
+//! crate), and JSON lines such as `metrics.jsonl` (hand-written JSON).
 
 use std::fmt::Write as _;
 use std::io::Write as _;
@@ -223,6 +223,9 @@ const GLYPHS: &[(char, &str)] = &[
     (')', ".#... ..#.. ...#. ...#. ...#. ..#.. .#..."),
     ('%', "##..# ##.#. ...#. ..#.. .#... .#.## #..##"),
     ('?', ".###. #...# ....# ...#. ..#.. ..... ..#.."),
+    ('|', "..#.. ..#.. ..#.. ..#.. ..#.. ..#.. ..#.."),
+    ('<', "...#. ..#.. .#... #.... .#... ..#.. ...#."),
+    ('>', ".#... ..#.. ...#. ....# ...#. ..#.. .#..."),
 ];
 
 /// Horizontal advance of one character at scale 1 (5 columns + 1 of spacing).
@@ -489,6 +492,11 @@ fn draw_series(c: &mut Canvas, f: &Frame, pts: &[(u64, f32)], col: Rgb) {
     let to_px =
         |(s, v): (u64, f32)| -> Option<(f64, f64)> { (v.is_finite() && v > 0.0).then(|| (f.px_x(s as f64), f.px_y((v as f64).log10()))) };
     let mapped: Vec<Option<(f64, f64)>> = pts.iter().map(|p| to_px(*p)).collect();
+    draw_polyline(c, f, &mapped, col);
+}
+
+/// Pixel points joined by a 2-pixel line; `None` leaves a gap, isolated points are dots.
+fn draw_polyline(c: &mut Canvas, f: &Frame, mapped: &[Option<(f64, f64)>], col: Rgb) {
     for (i, p) in mapped.iter().enumerate() {
         let Some((x, y)) = *p else { continue };
         let prev = i.checked_sub(1).and_then(|j| mapped[j]);
@@ -570,4 +578,177 @@ pub fn write_loss_curve_png(path: &Path, series: &[(&str, &[(u64, f32)])], title
     let (w, h) = LOSS_CURVE_SIZE;
     let rgb = render_loss_curve(series, title, w, h)?;
     write_png_atomic(path, w, h, &rgb)
+}
+
+// ---------------------------------------------------------------------------------------
+// Linear x-y charts
+
+/// A chart with linear axes over fixed ranges, e.g. a precision-recall curve.
+#[derive(Clone, Copy, Debug)]
+pub struct XyChart<'a> {
+    pub title: &'a str,
+    pub x_caption: &'a str,
+    pub y_caption: &'a str,
+    /// Axis ranges (lo < hi); points outside are clipped.
+    pub x_range: (f64, f64),
+    pub y_range: (f64, f64),
+}
+
+/// Ticks at multiples of 1, 2 or 5 ·10^k, about `n` over the range, with their labels.
+fn linear_ticks(lo: f64, hi: f64, n: f64) -> Vec<(f64, String)> {
+    let raw = (hi - lo) / n;
+    let mag = 10f64.powf(raw.log10().floor());
+    let step = [1.0, 2.0, 5.0, 10.0]
+        .into_iter()
+        .map(|m| m * mag)
+        .find(|s| *s >= raw)
+        .unwrap_or(10.0 * mag);
+    let decimals = (-step.log10().floor()).max(0.0) as usize;
+    let (first, last) = ((lo / step - 1e-9).ceil() as i64, (hi / step + 1e-9).floor() as i64);
+    (first..=last)
+        .map(|k| (k as f64 * step, format!("{:.*}", decimals, k as f64 * step)))
+        .collect()
+}
+
+fn draw_linear_axes(c: &mut Canvas, f: &Frame, chart: &XyChart) {
+    for (v, label) in linear_ticks(f.ly_lo, f.ly_hi, 6.0) {
+        let y = f.px_y(v).round() as i64;
+        c.hline(f.left, f.right, y, GRID_MAJOR);
+        c.hline(f.left - 4, f.left, y, INK);
+        c.text(f.left - 6 - text_width(&label, 1) as i64, y - 3, &label, 1, INK);
+    }
+    for (v, label) in linear_ticks(f.x_lo, f.x_hi, 8.0) {
+        let x = f.px_x(v).round() as i64;
+        c.vline(x, f.top, f.bottom, GRID_MAJOR);
+        c.vline(x, f.bottom, f.bottom + 4, INK);
+        c.text(x - text_width(&label, 1) as i64 / 2, f.bottom + 8, &label, 1, INK);
+    }
+    c.hline(f.left, f.right, f.top, INK);
+    c.hline(f.left, f.right, f.bottom, INK);
+    c.vline(f.left, f.top, f.bottom, INK);
+    c.vline(f.right, f.top, f.bottom, INK);
+    let cx = (f.left + f.right) / 2 - text_width(chart.x_caption, 1) as i64 / 2;
+    c.text(cx, f.bottom + 24, chart.x_caption, 1, INK);
+    c.text(f.left - 60, f.top - 14, chart.y_caption, 1, INK);
+}
+
+/// Draw `series` (x, y points; non-finite ones leave gaps, a lone point is a dot) on
+/// linear axes, with grid, tick labels, a legend (series `i` in [`series_colour`]`(i)`)
+/// and the title. RGB8, row-major; `width` ≥ 320 and `height` ≥ 200.
+pub fn render_xy_chart(chart: &XyChart, series: &[(&str, &[(f64, f64)])], width: usize, height: usize) -> Result<Vec<u8>> {
+    if width < 320 || height < 200 {
+        return Err(Error::Invalid(format!(
+            "chart of {width}x{height} pixels is too small (at least 320x200)"
+        )));
+    }
+    let ((x_lo, x_hi), (y_lo, y_hi)) = (chart.x_range, chart.y_range);
+    if !(x_lo < x_hi && y_lo < y_hi) {
+        return Err(Error::Invalid(format!(
+            "chart ranges {:?} x {:?} are empty",
+            chart.x_range, chart.y_range
+        )));
+    }
+    let mut c = Canvas::new(width, height);
+    let f = Frame {
+        left: 80,
+        right: width as i64 - 20,
+        top: 44,
+        bottom: height as i64 - 46,
+        x_lo,
+        x_hi,
+        ly_lo: y_lo,
+        ly_hi: y_hi,
+    };
+    draw_linear_axes(&mut c, &f, chart);
+    for (i, (_, pts)) in series.iter().enumerate() {
+        let mapped: Vec<Option<(f64, f64)>> = pts
+            .iter()
+            .map(|&(x, y)| (x.is_finite() && y.is_finite()).then(|| (f.px_x(x), f.px_y(y))))
+            .collect();
+        draw_polyline(&mut c, &f, &mapped, series_colour(i));
+    }
+    let names: Vec<&str> = series.iter().map(|(n, _)| *n).collect();
+    draw_legend(&mut c, &f, &names);
+    let tx = (width as i64 - text_width(chart.title, 2) as i64) / 2;
+    c.text(tx.max(4), 10, chart.title, 2, INK);
+    Ok(c.px)
+}
+
+/// [`render_xy_chart`] at `width`×`height`, written as a PNG atomically.
+pub fn write_xy_chart_png(path: &Path, chart: &XyChart, series: &[(&str, &[(f64, f64)])], width: usize, height: usize) -> Result<()> {
+    let rgb = render_xy_chart(chart, series, width, height)?;
+    write_png_atomic(path, width, height, &rgb)
+}
+
+// ---------------------------------------------------------------------------------------
+// Image panels
+
+/// A false-colour ramp for `t` in [0, 1] (dark blue → cyan → yellow → dark red);
+/// non-finite values are black.
+pub fn colour_ramp(t: f32) -> [u8; 3] {
+    const STOPS: [(f32, [f32; 3]); 5] = [
+        (0.0, [48.0, 18.0, 120.0]),
+        (0.3, [30.0, 150.0, 230.0]),
+        (0.55, [120.0, 230.0, 110.0]),
+        (0.8, [250.0, 200.0, 40.0]),
+        (1.0, [150.0, 20.0, 10.0]),
+    ];
+    if !t.is_finite() {
+        return [0, 0, 0];
+    }
+    let t = t.clamp(0.0, 1.0);
+    let k = STOPS.iter().rposition(|(s, _)| *s <= t).unwrap_or(0).min(STOPS.len() - 2);
+    let ((t0, a), (t1, b)) = (STOPS[k], STOPS[k + 1]);
+    let u = (t - t0) / (t1 - t0);
+    [0, 1, 2].map(|c| (a[c] + u * (b[c] - a[c])).round() as u8)
+}
+
+/// A scalar map `w`×`h` in false colour between `lo` and `hi` (RGB8).
+pub fn false_colour(values: &[f32], lo: f32, hi: f32) -> Vec<u8> {
+    let span = if hi > lo { hi - lo } else { 1.0 };
+    values.iter().flat_map(|v| colour_ramp((v - lo) / span)).collect()
+}
+
+/// One tile of [`render_panel`]: a caption and an RGB8 image.
+pub struct Tile<'a> {
+    pub caption: &'a str,
+    pub width: usize,
+    pub height: usize,
+    pub rgb: &'a [u8],
+}
+
+/// Tiles in a grid of `columns`, each enlarged `scale` times (nearest neighbour) with its
+/// caption above, and a title on top. Returns (width, height, RGB8).
+pub fn render_panel(title: &str, tiles: &[Tile], columns: usize, scale: usize) -> Result<(usize, usize, Vec<u8>)> {
+    let (Some(first), true) = (tiles.first(), columns > 0 && scale > 0) else {
+        return Err(Error::Invalid("a panel needs at least one tile, one column and scale 1".into()));
+    };
+    let (tw, th) = (first.width * scale, first.height * scale);
+    if let Some(t) = tiles
+        .iter()
+        .find(|t| (t.width, t.height) != (first.width, first.height) || t.rgb.len() != 3 * t.width * t.height)
+    {
+        return Err(Error::Invalid(format!(
+            "panel tile `{}` differs in size from the first or is malformed",
+            t.caption
+        )));
+    }
+    let (gap, cap, head) = (8usize, 16usize, 30usize);
+    let rows = tiles.len().div_ceil(columns);
+    let w = columns * (tw + gap) + gap;
+    let h = head + rows * (th + cap + gap) + gap;
+    let mut c = Canvas::new(w.max(text_width(title, 2) + 16), h);
+    c.text(8, 8, title, 2, INK);
+    for (i, t) in tiles.iter().enumerate() {
+        let x0 = (gap + (i % columns) * (tw + gap)) as i64;
+        let y0 = (head + (i / columns) * (th + cap + gap)) as i64;
+        c.text(x0, y0, t.caption, 1, INK);
+        for y in 0..th {
+            for x in 0..tw {
+                let s = 3 * ((y / scale) * t.width + x / scale);
+                c.set(x0 + x as i64, y0 + cap as i64 + y as i64, [t.rgb[s], t.rgb[s + 1], t.rgb[s + 2]]);
+            }
+        }
+    }
+    Ok((c.w, c.h, c.px))
 }

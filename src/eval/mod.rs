@@ -13,6 +13,16 @@
 //!
 //! Totals pool pixels over views (sums of errors over sums of counts), so large
 //! views weigh more than small ones.
+//!
+//! Where the prediction has an edge map (`edge/{id:08}.pfm`, written by the DDL
+//! head), it is scored against the ground-truth discontinuities ([`edges`]).
+//! [`compare`] sets two predictions of the same scene side by side.
+
+pub mod compare;
+pub mod edges;
+pub mod heldout;
+
+pub use edges::{EDGE_GT_FRACTION, EdgeMetrics, EdgeScore, edge_ground_truth};
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -200,12 +210,16 @@ pub struct ViewReport {
     pub depth_min: f32,
     pub depth_max: f32,
     pub metrics: DepthMetrics,
+    /// The edge map's scores, when the prediction has one.
+    pub edges: Option<EdgeMetrics>,
 }
 
 #[derive(Clone, Debug)]
 pub struct EvalReport {
     pub views: Vec<ViewReport>,
     pub total: DepthMetrics,
+    /// Edge scores pooled over the views with an edge map (`None` when none has one).
+    pub edges: Option<EdgeMetrics>,
     /// GT views without a prediction file (not in the totals).
     pub missing: Vec<u32>,
 }
@@ -245,6 +259,7 @@ pub fn evaluate_dirs(pred: &Path, scene: &Path, opts: &EvalOptions) -> Result<Ev
     let mut report = EvalReport {
         views: vec![],
         total: DepthMetrics::default(),
+        edges: None,
         missing: vec![],
     };
     for id in gt_ids(scene)? {
@@ -282,12 +297,17 @@ pub fn evaluate_dirs(pred: &Path, scene: &Path, opts: &EvalOptions) -> Result<Ev
         };
         let metrics = evaluate_depth(&pd, &gt, mask.as_deref(), w, h, &t);
         report.total.merge(&metrics);
+        let edges = evaluate_edge_file(&pred.join("edge").join(format!("{stem}.pfm")), &gt, mask.as_deref(), w, h, &cam)?;
+        if let Some(e) = &edges {
+            report.edges.get_or_insert_with(EdgeMetrics::default).merge(e);
+        }
         report.views.push(ViewReport {
             id,
             thresholds: t,
             depth_min: cam.depth_min,
             depth_max: cam.depth_max,
             metrics,
+            edges,
         });
     }
     if report.views.is_empty() {
@@ -298,6 +318,28 @@ pub fn evaluate_dirs(pred: &Path, scene: &Path, opts: &EvalOptions) -> Result<Ev
         )));
     }
     Ok(report)
+}
+
+/// Scores `path` (an edge-probability PFM) when it exists, against the edge ground
+/// truth of `gt` with τ = [`EDGE_GT_FRACTION`] of the camera's depth range.
+fn evaluate_edge_file(
+    path: &Path,
+    gt: &[f32],
+    mask: Option<&[bool]>,
+    w: usize,
+    h: usize,
+    cam: &crate::io::camera::Camera,
+) -> Result<Option<EdgeMetrics>> {
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let (ew, eh, edge) = read_pfm(path)?;
+    if (ew, eh) != (w, h) {
+        return Err(Error::format(path, None, format!("edge map is {ew}x{eh}, ground truth is {w}x{h}")));
+    }
+    let tau = EDGE_GT_FRACTION * (cam.depth_max - cam.depth_min).abs();
+    let gt_edge = edge_ground_truth(gt, w, h, tau);
+    Ok(Some(EdgeMetrics::of_view(&edge, &gt_edge, &valid_pixels(gt, mask))))
 }
 
 fn pct(x: f64) -> String {
@@ -342,6 +384,51 @@ impl EvalReport {
         if !self.missing.is_empty() {
             writeln!(s, "no prediction for views {:?} (not in the total)", self.missing).unwrap();
         }
+        if self.edges.is_some() {
+            s.push_str(&self.edge_table());
+        }
+        s
+    }
+
+    /// The edge map's precision, recall and F1 at 0.5 per view and pooled.
+    pub fn edge_table(&self) -> String {
+        let mut s = String::new();
+        writeln!(
+            s,
+            "edge map vs GT discontinuities (SPEC 7.2, tau = {} % of the depth range), edge = p >= {}:",
+            100.0 * EDGE_GT_FRACTION,
+            edges::EDGE_THRESHOLD
+        )
+        .unwrap();
+        writeln!(
+            s,
+            "{:>6} {:>9} {:>9} {:>9} {:>9} {:>12}",
+            "view", "precision", "recall", "F1", "GT edge %", "best F1 @ p"
+        )
+        .unwrap();
+        let row = |s: &mut String, name: &str, e: &EdgeMetrics| {
+            let (sc, best) = (e.score(), e.best_f1());
+            let share = ratio(e.gt_edges() as f64, e.pixels());
+            writeln!(
+                s,
+                "{name:>6} {:>9} {:>9} {:>9} {:>9} {:>7} @ {:.2}",
+                num(sc.precision),
+                num(sc.recall),
+                num(sc.f1),
+                pct(share),
+                num(best.f1),
+                best.threshold
+            )
+            .unwrap();
+        };
+        for v in &self.views {
+            if let Some(e) = &v.edges {
+                row(&mut s, &v.id.to_string(), e);
+            }
+        }
+        if let Some(e) = &self.edges {
+            row(&mut s, "total", e);
+        }
         s
     }
 
@@ -366,27 +453,51 @@ impl EvalReport {
                 x.boundary_valid
             )
         }
+        fn e(x: &Option<EdgeMetrics>, curve: bool) -> String {
+            let Some(x) = x else { return "null".into() };
+            let (sc, best) = (x.score(), x.best_f1());
+            let mut out = format!(
+                "{{\"threshold\": {}, \"precision\": {}, \"recall\": {}, \"f1\": {}, \"best_f1\": {}, \"best_f1_threshold\": {}, \"gt_edge_pixels\": {}, \"pixels\": {}",
+                sc.threshold,
+                f(sc.precision),
+                f(sc.recall),
+                f(sc.f1),
+                f(best.f1),
+                best.threshold,
+                x.gt_edges(),
+                x.pixels()
+            );
+            if curve {
+                let pts: Vec<String> = x.pr_curve().iter().map(|(r, p)| format!("[{}, {}]", f(*r), f(*p))).collect();
+                out.push_str(&format!(", \"pr_curve_recall_precision\": [{}]", pts.join(", ")));
+            }
+            out.push('}');
+            out
+        }
         let views: Vec<String> = self
             .views
             .iter()
             .map(|v| {
                 format!(
-                    "    {{\"id\": {}, \"threshold\": {}, \"edge_threshold\": {}, \"depth_min\": {}, \"depth_max\": {}, \"metrics\": {}}}",
+                    "    {{\"id\": {}, \"threshold\": {}, \"edge_threshold\": {}, \"depth_min\": {}, \"depth_max\": {}, \"metrics\": {}, \"edges\": {}}}",
                     v.id,
                     f(v.thresholds.threshold as f64),
                     f(v.thresholds.edge_threshold as f64),
                     f(v.depth_min as f64),
                     f(v.depth_max as f64),
-                    m(&v.metrics)
+                    m(&v.metrics),
+                    e(&v.edges, false)
                 )
             })
             .collect();
         format!(
-            "{{\n  \"threshold_fraction_default\": {},\n  \"edge_threshold_fraction_default\": {},\n  \"views\": [\n{}\n  ],\n  \"total\": {},\n  \"missing\": {:?}\n}}\n",
+            "{{\n  \"threshold_fraction_default\": {},\n  \"edge_threshold_fraction_default\": {},\n  \"edge_gt_fraction\": {},\n  \"views\": [\n{}\n  ],\n  \"total\": {},\n  \"edges\": {},\n  \"missing\": {:?}\n}}\n",
             DEFAULT_THRESHOLD_FRACTION,
             DEFAULT_EDGE_FRACTION,
+            EDGE_GT_FRACTION,
             views.join(",\n"),
             m(&self.total),
+            e(&self.edges, true),
             self.missing
         )
     }
