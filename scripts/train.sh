@@ -20,7 +20,8 @@ TRAIN_SEEDS="${TRAIN_SEEDS:-$(seq -s ' ' 1 24)}"   # training scenes (seeds belo
 VAL_SEEDS="${VAL_SEEDS:-1000 1001}"                # held out: seeds 1000 and above are never trained on
 SIZE="${SIZE:-640x480}"
 VIEWS="${VIEWS:-8}"
-STEPS="${STEPS:-20000}"
+STEPS="${STEPS:-7000}"
+LR_MILESTONES="${LR_MILESTONES:-5600,6400}"   # the learning rate halves after each
 BATCH="${BATCH:-4}"
 CROP="${CROP:-128x160}"
 SEED="${SEED:-1}"
@@ -40,6 +41,6 @@ for s in $VAL_SEEDS; do scene "$s" "$DATA/val/s$s"; val_dirs+=("$DATA/val/s$s");
 resume=()
 if ls "$OUT"/ckpt_*.safetensors >/dev/null 2>&1; then resume=(--resume "$OUT"); fi
 "$BIN" train "${train_dirs[@]}" --val "${val_dirs[@]}" "${weights[@]}" --out "$OUT" \
-    --steps "$STEPS" --batch "$BATCH" --crop "$CROP" --seed "$SEED" \
+    --steps "$STEPS" ${LR_MILESTONES:+--lr-milestones "$LR_MILESTONES"} --batch "$BATCH" --crop "$CROP" --seed "$SEED" \
     --val-every "${VAL_EVERY:-1000}" --checkpoint-every "${CKPT_EVERY:-100}" "${resume[@]}"
 echo "trained weights: $OUT/ddlmvs.safetensors; curve: $OUT/loss_curve.png; validation: $OUT/metrics.jsonl"

@@ -48,6 +48,8 @@ fn options(scenes: Vec<PathBuf>, weights: PathBuf, out: PathBuf, steps: u64) -> 
         batch: 2,
         crop: (32, 48),
         lr: 1e-3,
+        // halvings on both sides of the resume test's stop at 100
+        lr_milestones: vec![60, 150],
         seed: 7,
         resume: None,
         src_views: 2,
@@ -69,7 +71,19 @@ fn bits(path: &Path) -> Vec<(String, Vec<u32>)> {
         .collect()
 }
 
-/// 100 steps, stop, resume to 200 = 200 steps in one go, bit for bit.
+/// The schedule: step t uses lr · 0.5^(milestones below t), like PyTorch's MultiStepLR.
+#[test]
+fn learning_rate_halves_after_each_milestone() {
+    use ddlmvs::train::run::lr_at;
+    let m = [60, 150];
+    let got: Vec<f32> = [1, 60, 61, 150, 151, 1000].iter().map(|&t| lr_at(1e-3, &m, t)).collect();
+    println!("lr at steps 1, 60, 61, 150, 151, 1000: {got:?}");
+    assert_eq!(got, vec![1e-3, 1e-3, 5e-4, 5e-4, 2.5e-4, 2.5e-4]);
+    assert_eq!(lr_at(1e-3, &[], 10_000), 1e-3);
+}
+
+/// 100 steps, stop, resume to 200 = 200 steps in one go, bit for bit (the learning
+/// rate halves at 60 and 150, on both sides of the stop).
 #[test]
 fn resume_continues_bit_for_bit() {
     let Some(w) = fixture(BACKBONE) else { return };

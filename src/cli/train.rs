@@ -30,6 +30,9 @@ pub struct TrainArgs {
     pub crop: String,
     #[arg(long, default_value_t = 1e-3)]
     pub lr: f32,
+    /// Steps after which the learning rate halves, comma-separated (e.g. 6500,7300).
+    #[arg(long, value_delimiter = ',')]
+    pub lr_milestones: Vec<u64>,
     /// Seed of the head's initialisation and of the crop sampling.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -66,6 +69,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         batch: a.batch,
         crop: (h, w),
         lr: a.lr,
+        lr_milestones: a.lr_milestones.clone(),
         seed: a.seed,
         resume: a.resume.clone(),
         src_views: a.src_views,

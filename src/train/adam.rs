@@ -119,7 +119,13 @@ impl Adam {
 
     /// Writes the scalars of step t (1-based) before the list runs.
     pub fn set_step(&self, gpu: &Gpu, t: u64) {
-        let (step_size, bc2_sqrt) = step_scalars(&self.cfg, t);
+        self.set_step_lr(gpu, t, self.cfg.lr);
+    }
+
+    /// As [`Adam::set_step`] with learning rate `lr` for this step (a schedule).
+    pub fn set_step_lr(&self, gpu: &Gpu, t: u64, lr: f32) {
+        let cfg = AdamConfig { lr, ..self.cfg };
+        let (step_size, bc2_sqrt) = step_scalars(&cfg, t);
         let words = [step_size, bc2_sqrt, 0.0, 0.0];
         gpu.queue.write_buffer(self.step.raw(), 0, bytemuck::cast_slice(&words));
     }

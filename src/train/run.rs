@@ -38,6 +38,9 @@ pub struct TrainOptions {
     /// Crop height and width (multiples of 8).
     pub crop: (usize, usize),
     pub lr: f32,
+    /// Steps after which the learning rate halves (PyTorch's MultiStepLR with γ = 0.5):
+    /// step t uses `lr · 0.5^(number of milestones below t)`.
+    pub lr_milestones: Vec<u64>,
     pub seed: u64,
     /// Continue from the latest checkpoint in this folder (usually `out`).
     pub resume: Option<PathBuf>,
@@ -218,7 +221,7 @@ pub fn train_on(gpu: &Arc<Gpu>, opts: &TrainOptions, report: &mut dyn FnMut(Even
             &b.mask.data,
             &b.range_flat(),
         )?;
-        adam.set_step(&gpu, step);
+        adam.set_step_lr(&gpu, step, lr_at(opts.lr, &opts.lr_milestones, step));
         gpu.run(&list)?;
         let terms = read_terms(&gpu, &graph.terms)?;
         if let Some(bad) = non_finite_term(&terms) {
@@ -377,6 +380,11 @@ fn non_finite_term(t: &LossTerms) -> Option<&'static str> {
     .map(|(n, _)| n)
 }
 
+/// The learning rate of step `t` (1-based) under [`TrainOptions::lr_milestones`].
+pub fn lr_at(lr: f32, milestones: &[u64], t: u64) -> f32 {
+    milestones.iter().filter(|m| **m < t).fold(lr, |lr, _| 0.5 * lr)
+}
+
 fn config_text(o: &TrainOptions) -> String {
     let list = |v: &[PathBuf]| {
         v.iter()
@@ -385,7 +393,7 @@ fn config_text(o: &TrainOptions) -> String {
             .join(",")
     };
     format!(
-        "{{\"scenes\":[{}],\"val\":[{}],\"weights\":\"{}\",\"steps\":{},\"batch\":{},\"crop\":[{},{}],\"lr\":{},\"seed\":{},\"src_views\":{},\"flip\":{},\"depth_units\":\"scaled to a 500-unit range\"}}",
+        "{{\"scenes\":[{}],\"val\":[{}],\"weights\":\"{}\",\"steps\":{},\"batch\":{},\"crop\":[{},{}],\"lr\":{},\"lr_milestones\":{:?},\"seed\":{},\"src_views\":{},\"flip\":{},\"depth_units\":\"scaled to a 500-unit range\"}}",
         list(&o.scenes),
         list(&o.val),
         Weights::source_name(o.weights.as_deref())
@@ -396,6 +404,7 @@ fn config_text(o: &TrainOptions) -> String {
         o.crop.0,
         o.crop.1,
         o.lr,
+        o.lr_milestones,
         o.seed,
         o.src_views,
         o.flip
