@@ -39,6 +39,13 @@ pub struct FuseArgs {
     /// at the point's pixel, in world coordinates, facing the reference camera.
     #[arg(long)]
     pub normals: bool,
+    /// Also draw the cloud as a PNG: seen by the first reference view's camera turned by
+    /// --preview-yaw degrees about the cloud's median point.
+    #[arg(long, value_name = "FILE.png")]
+    pub preview: Option<PathBuf>,
+    /// Turn of the preview camera about its vertical axis, in degrees.
+    #[arg(long, default_value_t = 25.0)]
+    pub preview_yaw: f32,
 }
 
 #[derive(clap::Args, Debug, Clone, Copy)]
@@ -234,5 +241,28 @@ pub fn run(a: &FuseArgs) -> Result<()> {
         a.normals,
     )?;
     eprintln!("{s}; wrote {}", a.out.display());
+    if let Some(p) = &a.preview {
+        let cloud = crate::fusion::ply::read_ply(&a.out)?;
+        write_preview(&scene, &a.depths, &cloud, a.preview_yaw, p)?;
+        eprintln!("preview of {} points written to {}", cloud.len(), p.display());
+    }
     Ok(())
+}
+
+/// Draws `cloud` from the first reference view's camera turned by `yaw` degrees about the
+/// cloud's median point ([`crate::fusion::preview`]) and writes it as a PNG.
+pub fn write_preview(scene: &Scene, depths: &Path, cloud: &PointCloud, yaw: f32, path: &Path) -> Result<()> {
+    use crate::fusion::preview::{median_point, orbit, render_cloud};
+    let Some((id, _)) = scene.pairs.iter().find(|(_, s)| !s.is_empty()) else {
+        return Err(Error::Invalid("preview: the scene has no reference view with sources".into()));
+    };
+    if !yaw.is_finite() {
+        return Err(Error::Invalid(format!(
+            "--preview-yaw must be a finite number of degrees, got {yaw}"
+        )));
+    }
+    let view = DepthDir::new(scene, depths).reference(*id)?;
+    let cam = orbit(&view.camera, median_point(cloud), yaw);
+    let rgb = render_cloud(cloud, &cam, view.width, view.height);
+    crate::io::image::write_png_atomic(path, view.width, view.height, &rgb)
 }

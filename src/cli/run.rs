@@ -1,5 +1,6 @@
 //! `ddlmvs run`: `infer` on every view with its defaults, then `fuse` into
-//! `OUT/fused.ply` (masks in `OUT/mask/`), PatchmatchNet's output layout.
+//! `OUT/fused.ply` (masks in `OUT/mask/`), PatchmatchNet's output layout, and a
+//! picture of the cloud, `OUT/fused_preview.png`.
 
 use std::path::PathBuf;
 
@@ -15,11 +16,14 @@ use crate::model::Weights;
 pub struct RunArgs {
     /// Scene folder: the MVSNet layout (images/, cams/, pair.txt) or a COLMAP workspace (images/, sparse/).
     pub scene: PathBuf,
-    /// Weights: PatchmatchNet `.ckpt` or its safetensors conversion
-    /// (default: the bundled PatchmatchNet weights, params_000007, compiled into the binary).
+    /// Weights: a PatchmatchNet or DDL-MVS `.ckpt` or its safetensors conversion (default:
+    /// the bundled PatchmatchNet weights; with `--head ddl`, the bundled trained DDL-MVS weights).
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Output folder: depth_est/, confidence/, preview/, mask/, fused.ply.
+    /// Refinement head (default: from the tensor names; without --weights, PatchmatchNet's).
+    #[arg(long, value_parser = ["patchmatchnet", "ddl"])]
+    pub head: Option<String>,
+    /// Output folder: depth_est/, confidence/, preview/, mask/, fused.ply, fused_preview.png.
     #[arg(long)]
     pub out: PathBuf,
     #[command(flatten)]
@@ -29,17 +33,28 @@ pub struct RunArgs {
 pub fn run(a: &RunArgs) -> Result<()> {
     let scene = open_scene(&a.scene)?;
     let plan = plan_views(&scene, None, 4)?;
-    let weights = Weights::load_or_bundled(a.weights.as_deref())?;
-    let engine = Engine::new(&weights, EngineConfig::default())?;
+    let head = a.head.as_deref().map(str::parse).transpose()?;
+    let weights = Weights::load_for_head(a.weights.as_deref(), head)?;
+    let engine = Engine::new(
+        &weights,
+        EngineConfig {
+            head,
+            ..Default::default()
+        },
+    )?;
     eprintln!(
-        "device: {}; weights: {}",
+        "device: {}; weights: {}; head: {}",
         engine.gpu.adapter_name,
-        Weights::source_name(a.weights.as_deref())
+        Weights::source_name_for_head(a.weights.as_deref(), head),
+        engine.head().name()
     );
     eprintln!("{}", run_plan(&engine, &scene, &plan, None, &a.out, false)?);
     let ply = a.out.join("fused.ply");
     let params: FusionParams = a.thresholds.into();
     let s = fuse_to_file(engine.gpu.clone(), &scene, &a.out, &ply, params, None, false, false)?;
     eprintln!("{s}; wrote {}", ply.display());
+    let preview = a.out.join("fused_preview.png");
+    super::fuse::write_preview(&scene, &a.out, &crate::fusion::ply::read_ply(&ply)?, 25.0, &preview)?;
+    eprintln!("picture of the cloud: {}", preview.display());
     Ok(())
 }

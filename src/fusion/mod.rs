@@ -18,6 +18,7 @@
 pub mod geometry;
 pub mod load;
 pub mod ply;
+pub mod preview;
 
 use std::sync::Arc;
 
