@@ -49,7 +49,7 @@ pub fn render_cloud(cloud: &PointCloud, cam: &Camera, width: usize, height: usiz
     let (e, k) = (cam.extrinsic, cam.intrinsic);
     for (p, col) in cloud.points.iter().zip(&cloud.colors) {
         let xc: [f32; 3] = [0, 1, 2].map(|i| e[i][0] * p[0] + e[i][1] * p[1] + e[i][2] * p[2] + e[i][3]);
-        if !(xc[2] > 0.0) {
+        if xc[2].is_nan() || xc[2] <= 0.0 {
             continue;
         }
         let u = (k[0][0] * xc[0] + k[0][1] * xc[1]) / xc[2] + k[0][2];
