@@ -2,13 +2,15 @@
 //! and its configuration, and turns images + cameras (from memory) into depth
 //! and confidence maps.
 
-use std::sync::Arc;
+use std::cell::RefCell;
+use std::collections::HashSet;
+use std::sync::{Arc, Mutex};
 
 use crate::error::{Error, Result};
-use crate::gpu::{CommandList, Gpu, GpuTensor};
+use crate::gpu::{CommandList, CompileStats, Gpu, GpuTensor, KernelSpec};
 use crate::io::camera::Camera;
 use crate::model::ddl_head::MIXTURE_CHANNELS;
-use crate::model::network::{PreparedView, ViewTensors};
+use crate::model::network::{Flush, PreparedView, ViewTensors};
 use crate::model::patchmatch::Jitter;
 use crate::model::{HeadKind, NetworkConfig, PatchmatchNet, Weights};
 use crate::nn::resize::{Filter, record_resize};
@@ -115,6 +117,28 @@ pub struct Engine {
     pub gpu: Arc<Gpu>,
     pub net: PatchmatchNet,
     pub config: EngineConfig,
+    /// (image size, source views) whose pipelines `precompile` compiled.
+    compiled_for: Mutex<HashSet<((usize, usize), usize)>>,
+}
+
+/// What `record_infer` leaves: the network's tensors, depth and confidence at
+/// the input size, and the mixture with its mode mask.
+type Recorded = (ViewTensors, GpuTensor, GpuTensor, Option<(GpuTensor, GpuTensor)>);
+
+/// A camera looking down +z with a centred principal point: enough to
+/// record a view's kernels (its values only reach uniform buffers).
+fn synthetic_camera(h: usize, w: usize) -> Camera {
+    let f = w.max(h) as f32;
+    let mut extrinsic = [[0f32; 4]; 4];
+    for (i, row) in extrinsic.iter_mut().enumerate() {
+        row[i] = 1.0;
+    }
+    Camera {
+        extrinsic,
+        intrinsic: [[f, 0.0, w as f32 / 2.0], [0.0, f, h as f32 / 2.0], [0.0, 0.0, 1.0]],
+        depth_min: 1.0,
+        depth_max: 2.0,
+    }
 }
 
 /// Python's round-half-to-even of `n / 8`, times 8 (PatchmatchNet's size rule).
@@ -139,7 +163,12 @@ impl Engine {
     pub fn with_gpu(gpu: Arc<Gpu>, weights: &Weights, mut config: EngineConfig) -> Result<Engine> {
         let net = PatchmatchNet::load_with_head(weights, &gpu, config.head)?;
         config.network.propagate_stage3_first = config.stage3_propagation.unwrap_or(net.head_kind().propagate_stage3_first());
-        Ok(Engine { gpu, net, config })
+        Ok(Engine {
+            gpu,
+            net,
+            config,
+            compiled_for: Mutex::default(),
+        })
     }
 
     /// The refinement head in use.
@@ -161,16 +190,27 @@ impl Engine {
         if let Some(i) = t.data.iter().position(|v| !v.is_finite()) {
             return Err(Error::Invalid(format!("image pixel value {i} is not finite")));
         }
+        let mut list = CommandList::new();
+        let raw = self.gpu.upload(&[3, h, w], &t.data);
+        let view = self.record_image(&mut list, raw, input.camera);
+        self.gpu.submit(&list)?;
+        Ok(PreparedImage {
+            view,
+            original_size: (h, w),
+        })
+    }
+
+    /// Records the resize to a multiple of 8 (with the intrinsics scaled) and
+    /// the features of an uploaded `[3, H, W]` image.
+    fn record_image(&self, list: &mut CommandList, raw: GpuTensor, mut camera: Camera) -> PreparedView {
+        let (h, w) = (raw.shape[1], raw.shape[2]);
         let (nh, nw) = (round_to_8(h), round_to_8(w));
         let g = &self.gpu;
-        let mut list = CommandList::new();
-        let raw = g.upload(&[3, h, w], &t.data);
-        let mut camera = input.camera;
         let image = if (nh, nw) == (h, w) {
             raw
         } else {
             let out = g.tensor(&[3, nh, nw]);
-            record_resize(&mut list, &raw, 3, (h, w), &out, (nh, nw), Filter::Bilinear, false);
+            record_resize(list, &raw, 3, (h, w), &out, (nh, nw), Filter::Bilinear, false);
             let (sx, sy) = (nw as f32 / w as f32, nh as f32 / h as f32);
             for c in 0..3 {
                 camera.intrinsic[0][c] *= sx;
@@ -178,12 +218,50 @@ impl Engine {
             }
             out
         };
-        let features = self.net.feature.record(g, &mut list, &image);
-        g.submit(&list)?;
-        Ok(PreparedImage {
-            view: PreparedView { image, features, camera },
-            original_size: (h, w),
-        })
+        let features = self.net.feature.record(g, list, &image);
+        PreparedView { image, features, camera }
+    }
+
+    /// Every kernel a view of `size` (height, width, before rounding) with
+    /// `sources` source views needs, features included, recorded on scratch
+    /// tensors and a synthetic camera: nothing is submitted.
+    pub fn kernels_for(&self, size: (usize, usize), sources: usize) -> Result<Vec<KernelSpec>> {
+        let (h, w) = size;
+        let specs = RefCell::new(Vec::new());
+        let keep = |l: &CommandList| {
+            specs.borrow_mut().extend(l.dispatches.iter().map(|d| d.kernel.clone()));
+        };
+        let mut list = CommandList::new();
+        let view = self.record_image(&mut list, self.gpu.tensor(&[3, h, w]), synthetic_camera(h, w));
+        keep(&list);
+        let image = PreparedImage {
+            view,
+            original_size: size,
+        };
+        let srcs = vec![&image; sources.max(1)];
+        let mut list = CommandList::new();
+        let flush = |l: &CommandList| {
+            keep(l);
+            Ok(())
+        };
+        self.record_infer(&mut list, &image, &srcs, Some(&flush))?;
+        keep(&list);
+        Ok(specs.into_inner())
+    }
+
+    /// Compiles, all at once and in parallel, every pipeline a view of `size`
+    /// (height, width) with `sources` source views needs, unless done before;
+    /// returns what this call compiled. `infer_view` calls it by itself; call
+    /// it first to keep compilation out of the first view's time.
+    pub fn precompile(&self, size: (usize, usize), sources: usize) -> Result<CompileStats> {
+        let key = (size, sources.max(1));
+        if self.compiled_for.lock().unwrap().contains(&key) {
+            return Ok(CompileStats::default());
+        }
+        let specs = self.kernels_for(size, sources)?;
+        let stats = self.gpu.prepare_specs(&specs)?;
+        self.compiled_for.lock().unwrap().insert(key);
+        Ok(stats)
     }
 
     /// Runs the network for one reference view. With `dump`, every
@@ -198,36 +276,13 @@ impl Engine {
                 )));
             }
         }
+        self.precompile(reference.original_size, sources.len())?;
         let g = &self.gpu;
         g.reset_peak();
         let mut list = CommandList::new();
-        let srcs: Vec<&PreparedView> = sources.iter().map(|s| &s.view).collect();
         let submit = |l: &CommandList| g.submit(l);
-        let out = self
-            .net
-            .record_view(g, &mut list, &reference.view, &srcs, &self.config.network, Some(&submit))?;
+        let (out, depth_t, conf_t, mix_t) = self.record_infer(&mut list, reference, sources, Some(&submit))?;
         let (oh, ow) = reference.original_size;
-        let (depth_t, conf_t) = if (oh, ow) == size {
-            (out.depth.clone(), out.confidence.clone())
-        } else {
-            let d = g.tensor(&[oh, ow]);
-            record_resize(&mut list, &out.depth, 1, size, &d, (oh, ow), Filter::Bilinear, false);
-            let c = g.tensor(&[oh, ow]);
-            record_resize(&mut list, &out.confidence, 1, size, &c, (oh, ow), Filter::Nearest, false);
-            (d, c)
-        };
-        // Mixture: continuous maps bilinear, the mode mask nearest, as depth / confidence.
-        let mix_t = out.mixture.as_ref().map(|m| {
-            if (oh, ow) == size {
-                (m.mixture.clone(), m.mode.clone())
-            } else {
-                let x = g.tensor(&[6, oh, ow]);
-                record_resize(&mut list, &m.mixture, 6, size, &x, (oh, ow), Filter::Bilinear, false);
-                let md = g.tensor(&[oh, ow]);
-                record_resize(&mut list, &m.mode, 1, size, &md, (oh, ow), Filter::Nearest, false);
-                (x, md)
-            }
-        });
         g.submit(&list)?;
         let depth = HostTensor::new(vec![oh, ow], g.read(&depth_t)?);
         let confidence = HostTensor::new(vec![oh, ow], g.read(&conf_t)?);
@@ -266,10 +321,43 @@ impl Engine {
         })
     }
 
+    /// Records the network for one view and the resizes back to the input
+    /// size: (tensors, depth, confidence, mixture and mode mask).
+    fn record_infer(&self, list: &mut CommandList, reference: &PreparedImage, sources: &[&PreparedImage], flush: Option<Flush>) -> Result<Recorded> {
+        let g = &self.gpu;
+        let size = reference.network_size();
+        let srcs: Vec<&PreparedView> = sources.iter().map(|s| &s.view).collect();
+        let out = self.net.record_view(g, list, &reference.view, &srcs, &self.config.network, flush)?;
+        let (oh, ow) = reference.original_size;
+        let (depth_t, conf_t) = if (oh, ow) == size {
+            (out.depth.clone(), out.confidence.clone())
+        } else {
+            let d = g.tensor(&[oh, ow]);
+            record_resize(list, &out.depth, 1, size, &d, (oh, ow), Filter::Bilinear, false);
+            let c = g.tensor(&[oh, ow]);
+            record_resize(list, &out.confidence, 1, size, &c, (oh, ow), Filter::Nearest, false);
+            (d, c)
+        };
+        // Mixture: continuous maps bilinear, the mode mask nearest, as depth / confidence.
+        let mix_t = out.mixture.as_ref().map(|m| {
+            if (oh, ow) == size {
+                (m.mixture.clone(), m.mode.clone())
+            } else {
+                let x = g.tensor(&[6, oh, ow]);
+                record_resize(list, &m.mixture, 6, size, &x, (oh, ow), Filter::Bilinear, false);
+                let md = g.tensor(&[oh, ow]);
+                record_resize(list, &m.mode, 1, size, &md, (oh, ow), Filter::Nearest, false);
+                (x, md)
+            }
+        });
+        Ok((out, depth_t, conf_t, mix_t))
+    }
+
     /// The backbone's stage-1 depth `[H/2, W/2]` of a view at network size
     /// (what the refinement heads read), with the head's depth and the
     /// confidence `[H, W]`: what a training cache keeps of a view.
     pub fn backbone_maps(&self, reference: &PreparedImage, sources: &[&PreparedImage]) -> Result<[HostTensor; 3]> {
+        self.precompile(reference.original_size, sources.len())?;
         let g = &self.gpu;
         let mut list = CommandList::new();
         let srcs: Vec<&PreparedView> = sources.iter().map(|s| &s.view).collect();
@@ -287,6 +375,10 @@ impl Engine {
 
     /// Convenience: prepares the images and runs one view.
     pub fn infer(&self, reference: &ImageInput, sources: &[ImageInput]) -> Result<ViewResult> {
+        let shape = &reference.image.shape;
+        if shape.len() == 3 {
+            self.precompile((shape[1], shape[2]), sources.len())?;
+        }
         let r = self.prepare(reference)?;
         let s: Vec<PreparedImage> = sources.iter().map(|x| self.prepare(x)).collect::<Result<_>>()?;
         let refs: Vec<&PreparedImage> = s.iter().collect();

@@ -8,6 +8,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::engine::{Engine, EngineConfig, ImageInput, PreparedImage};
 use crate::error::{Error, Result};
+use crate::gpu::CompileStats;
 use crate::io::checkpoint::StateDict;
 use crate::io::exr_io::write_exr_channels;
 use crate::io::image::{finite_range, write_preview_png};
@@ -178,7 +179,10 @@ pub struct RunSummary {
     pub views: usize,
     /// Images whose features were computed (each at most once while needed).
     pub feature_extractions: usize,
+    /// Wall seconds of the whole run, compilation included.
     pub seconds: f64,
+    /// Pipelines compiled ahead of the views (their time is part of `seconds`).
+    pub compile: CompileStats,
     /// Highest device memory held while a view ran (features cached for later views included).
     pub peak_gpu_bytes: u64,
     pub out: PathBuf,
@@ -186,12 +190,16 @@ pub struct RunSummary {
 
 impl std::fmt::Display for RunSummary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let run = self.seconds - self.compile.seconds;
+        if self.compile.pipelines > 0 {
+            write!(f, "{}; ", self.compile)?;
+        }
         write!(
             f,
             "{} views in {:.1} s ({:.2} s per view), {} feature extractions, peak GPU memory {:.1} MiB; outputs in {}",
             self.views,
-            self.seconds,
-            self.seconds / self.views.max(1) as f64,
+            run,
+            run / self.views.max(1) as f64,
             self.feature_extractions,
             self.peak_gpu_bytes as f64 / 1048576.0,
             self.out.display()
@@ -233,11 +241,20 @@ pub fn run_plan(
     let mut extracted = 0usize;
     let t0 = Instant::now();
     let mut peak = 0u64;
+    let mut compile = CompileStats::default();
     for (i, (r, srcs)) in plan.iter().enumerate() {
         bar.set_message(format!("view {r}"));
         for id in std::iter::once(r).chain(srcs) {
             if !cache.contains_key(id) {
                 let (image, camera) = scene.load_network_image(*id, max_dim)?;
+                // The first image of a size compiles every kernel of its views at once.
+                let c = engine.precompile((image.shape[1], image.shape[2]), srcs.len())?;
+                if c.pipelines > 0 {
+                    bar.suspend(|| eprintln!("{c}"));
+                    compile.pipelines += c.pipelines;
+                    compile.seconds += c.seconds;
+                    compile.threads = c.threads;
+                }
                 cache.insert(*id, engine.prepare(&ImageInput { image, camera })?);
                 extracted += 1;
             }
@@ -301,6 +318,7 @@ pub fn run_plan(
         views: plan.len(),
         feature_extractions: extracted,
         seconds: t0.elapsed().as_secs_f64(),
+        compile,
         peak_gpu_bytes: peak,
         out: out.to_path_buf(),
     })

@@ -2,10 +2,14 @@
 //! uploads, downloads and submission.
 
 use std::collections::HashMap;
-use std::sync::{Arc, Mutex};
+use std::path::Path;
+use std::sync::{Arc, Mutex, OnceLock};
+use std::time::Instant;
 
 use super::buffer::{BufferKind, GpuBuffer, GpuTensor, Pool, PoolState, take_or_create};
 use super::command::{CommandList, Dispatch};
+use super::compile::{CompileStats, WarmBuffers, build_kernel, compile_threads, mesa_cache_disabled, parallel_map, warm_on_helpers};
+use super::pipeline_cache::{DiskCache, default_cache_dir};
 use super::registry::KernelSpec;
 use crate::error::{Error, Result};
 
@@ -31,6 +35,27 @@ pub struct Gpu {
     pool: Pool,
     errors: Arc<Mutex<Vec<String>>>,
     dummy: Mutex<Option<Arc<GpuBuffer>>>,
+    /// The adapter, when this context opened the device (for helper devices).
+    adapter: Option<wgpu::Adapter>,
+    /// The driver compiles pipelines at their first dispatch (CPU adapters).
+    lazy_compile: bool,
+    disk_cache: OnceLock<DiskCache>,
+    stats: Mutex<CompileStats>,
+}
+
+/// Environment variable: `0` or `off` disables the pipeline-cache file.
+pub const PIPELINE_CACHE_ENV: &str = "DDLMVS_PIPELINE_CACHE";
+
+fn disk_cache_wanted() -> bool {
+    !std::env::var(PIPELINE_CACHE_ENV).is_ok_and(|v| matches!(v.trim(), "0" | "off" | "false" | "no"))
+}
+
+impl Drop for Gpu {
+    fn drop(&mut self) {
+        if let Some(c) = self.disk_cache.get() {
+            c.save();
+        }
+    }
 }
 
 const BIND_GROUP_CACHE_LIMIT: usize = 8192;
@@ -51,21 +76,49 @@ impl Gpu {
             ))
         })?;
         let info = adapter.get_info();
-        let limits = wgpu::Limits::default();
+        let cache_dir = default_cache_dir().filter(|_| disk_cache_wanted());
+        let features = if cache_dir.is_some() {
+            adapter.features() & wgpu::Features::PIPELINE_CACHE
+        } else {
+            wgpu::Features::empty()
+        };
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("ddlmvs"),
-            required_features: wgpu::Features::empty(),
-            required_limits: limits,
+            required_features: features,
+            required_limits: wgpu::Limits::default(),
             ..Default::default()
         }))
         .map_err(|e| Error::Gpu(format!("adapter {} refused a device: {e}", info.name)))?;
-        let name = format!("{} ({:?}, {} {})", info.name, info.backend, info.driver, info.driver_info);
-        Ok(Self::from_device(device, queue, name))
+        Ok(Self::from_adapter_device(device, queue, &adapter, cache_dir.as_deref()))
     }
 
     /// Builds the context on a device and queue the host application already owns
-    /// (e.g. a renderer). The engine needs only WebGPU's default limits.
+    /// (e.g. a renderer). The engine needs only WebGPU's default limits. No
+    /// pipeline-cache file is used and pipelines are not warmed up by a dispatch
+    /// (see [`Gpu::from_adapter_device`] for both).
     pub fn from_device(device: wgpu::Device, queue: wgpu::Queue, adapter_name: String) -> Arc<Gpu> {
+        Self::build(device, queue, adapter_name, None, false)
+    }
+
+    /// Like [`Gpu::from_device`], knowing the adapter the device came from:
+    /// drivers that compile at first dispatch (CPU adapters such as lavapipe)
+    /// get their pipelines warmed up in `prepare`, and with `cache_dir` (and a
+    /// device created with `Features::PIPELINE_CACHE`) pipelines go through a
+    /// cache file per adapter in that folder (see [`default_cache_dir`]).
+    pub fn from_adapter_device(device: wgpu::Device, queue: wgpu::Queue, adapter: &wgpu::Adapter, cache_dir: Option<&Path>) -> Arc<Gpu> {
+        let info = adapter.get_info();
+        let name = format!("{} ({:?}, {} {})", info.name, info.backend, info.driver, info.driver_info);
+        let lazy = info.device_type == wgpu::DeviceType::Cpu;
+        let gpu = Self::build(device, queue, name, Some(adapter.clone()), lazy);
+        if let Some(dir) = cache_dir
+            && let Some(c) = DiskCache::open(&gpu.device, &info, dir)
+        {
+            let _ = gpu.disk_cache.set(c);
+        }
+        gpu
+    }
+
+    fn build(device: wgpu::Device, queue: wgpu::Queue, adapter_name: String, adapter: Option<wgpu::Adapter>, lazy_compile: bool) -> Arc<Gpu> {
         let errors: Arc<Mutex<Vec<String>>> = Arc::default();
         let sink = errors.clone();
         device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
@@ -80,6 +133,10 @@ impl Gpu {
             pool: Arc::new(Mutex::new(PoolState::default())),
             errors,
             dummy: Mutex::default(),
+            adapter,
+            lazy_compile,
+            disk_cache: OnceLock::new(),
+            stats: Mutex::default(),
         })
     }
 
@@ -189,58 +246,29 @@ impl Gpu {
 
     // ---- kernels --------------------------------------------------------
 
+    /// The compiled pipeline of `spec`, compiling it now (on this thread) if
+    /// no `prepare` call did; counted in [`Gpu::compile_stats`].
     pub fn pipeline(&self, spec: &KernelSpec) -> Result<Arc<Kernel>> {
         let key = spec.key();
         if let Some(p) = self.pipelines.lock().unwrap().get(&key) {
             return Ok(p.clone());
         }
-        let source = spec.source();
-        let module = super::registry::parse_and_validate(&source).map_err(|e| Error::Gpu(format!("kernel {key}: {e}")))?;
-        let entries = super::registry::binding_layout(&module);
-        let layout = self.device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-            label: Some(spec.name),
-            entries: &entries,
-        });
-        let pl = self.device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-            label: Some(spec.name),
-            bind_group_layouts: &[Some(&layout)],
-            immediate_size: 0,
-        });
-        // Loop bounding and integer-division guards stop drivers from unrolling
-        // and strength-reducing our fixed-trip loops; every kernel's loops have
-        // constant bounds and divide by non-zero constants, so both are off.
-        // Buffer bounds checks stay on.
-        let checks = wgpu::ShaderRuntimeChecks {
-            force_loop_bounding: false,
-            int_div_checks: false,
-            ..wgpu::ShaderRuntimeChecks::checked()
-        };
-        // SAFETY: see above; the kernels are validated by naga first.
-        let shader = unsafe {
-            self.device.create_shader_module_trusted(
-                wgpu::ShaderModuleDescriptor {
-                    label: Some(spec.name),
-                    source: wgpu::ShaderSource::Wgsl(source.into()),
-                },
-                checks,
-            )
-        };
-        let pipeline = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-            label: Some(spec.name),
-            layout: Some(&pl),
-            module: &shader,
-            entry_point: Some("main"),
-            compilation_options: Default::default(),
-            cache: None,
-        });
+        let t = Instant::now();
+        let k = Arc::new(build_kernel(&self.device, spec, self.cache())?);
         self.check_errors().map_err(|e| Error::Gpu(format!("kernel {key}: {e}")))?;
-        let k = Arc::new(Kernel {
-            pipeline,
-            layout,
-            bindings: entries.len(),
-        });
         self.pipelines.lock().unwrap().insert(key, k.clone());
+        let mut st = self.stats.lock().unwrap();
+        st.pipelines += 1;
+        st.seconds += t.elapsed().as_secs_f64();
+        st.threads = st.threads.max(1);
+        if let Some(c) = self.disk_cache.get() {
+            c.mark_dirty();
+        }
         Ok(k)
+    }
+
+    fn cache(&self) -> Option<&wgpu::PipelineCache> {
+        self.disk_cache.get().map(|c| &c.cache)
     }
 
     fn bind_group(&self, d: &Dispatch, kernel: &Kernel) -> Result<wgpu::BindGroup> {
@@ -289,12 +317,84 @@ impl Gpu {
         Ok(bg)
     }
 
-    /// Compiles (once) every pipeline a list needs, so timings exclude compilation.
-    pub fn prepare(&self, list: &CommandList) -> Result<()> {
-        for d in &list.dispatches {
-            self.pipeline(&d.kernel)?;
+    /// Compiles (once) every pipeline a list needs, in parallel, so that
+    /// submitting it compiles nothing; returns what this call compiled.
+    pub fn prepare(&self, list: &CommandList) -> Result<CompileStats> {
+        let specs: Vec<&KernelSpec> = list.dispatches.iter().map(|d| &d.kernel).collect();
+        self.prepare_refs(&specs)
+    }
+
+    /// [`Gpu::prepare`] for a list of specs (duplicates and specs compiled
+    /// before are skipped).
+    pub fn prepare_specs(&self, specs: &[KernelSpec]) -> Result<CompileStats> {
+        let refs: Vec<&KernelSpec> = specs.iter().collect();
+        self.prepare_refs(&refs)
+    }
+
+    fn prepare_refs(&self, specs: &[&KernelSpec]) -> Result<CompileStats> {
+        let t = Instant::now();
+        let missing = self.missing(specs);
+        if missing.is_empty() {
+            return Ok(CompileStats::default());
         }
-        Ok(())
+        let threads = compile_threads().min(missing.len());
+        // The driver may compile at first dispatch (lavapipe): with a disk
+        // cache behind it, helper devices fill the cache in parallel first.
+        if self.lazy_compile && threads > 1 && !mesa_cache_disabled()
+            && let Some(adapter) = &self.adapter
+        {
+            let specs: Vec<&KernelSpec> = missing.iter().map(|(_, s)| *s).collect();
+            warm_on_helpers(adapter, &specs, threads);
+        }
+        let built = parallel_map(&missing, threads, |(_, spec)| build_kernel(&self.device, spec, self.cache()));
+        self.check_errors()?;
+        let kernels: Vec<Arc<Kernel>> = built.into_iter().map(|k| k.map(Arc::new)).collect::<Result<_>>()?;
+        if self.lazy_compile {
+            let refs: Vec<&Kernel> = kernels.iter().map(|k| k.as_ref()).collect();
+            WarmBuffers::new(&self.device).warm(&self.device, &self.queue, &refs)?;
+            self.check_errors()?;
+        }
+        {
+            let mut map = self.pipelines.lock().unwrap();
+            for ((key, _), k) in missing.into_iter().zip(kernels.iter()) {
+                map.insert(key, k.clone());
+            }
+        }
+        if let Some(c) = self.disk_cache.get() {
+            c.mark_dirty();
+            c.save();
+        }
+        let done = CompileStats {
+            pipelines: kernels.len(),
+            seconds: t.elapsed().as_secs_f64(),
+            threads,
+        };
+        let mut st = self.stats.lock().unwrap();
+        st.pipelines += done.pipelines;
+        st.seconds += done.seconds;
+        st.threads = threads;
+        Ok(done)
+    }
+
+    /// The distinct specs (by key, first occurrence first) not compiled yet.
+    fn missing<'a>(&self, specs: &[&'a KernelSpec]) -> Vec<(String, &'a KernelSpec)> {
+        let map = self.pipelines.lock().unwrap();
+        let mut seen = std::collections::HashSet::new();
+        specs
+            .iter()
+            .map(|s| (s.key(), *s))
+            .filter(|(k, _)| !map.contains_key(k) && seen.insert(k.clone()))
+            .collect()
+    }
+
+    /// Pipelines compiled by this context so far and the time it took.
+    pub fn compile_stats(&self) -> CompileStats {
+        *self.stats.lock().unwrap()
+    }
+
+    /// The pipeline-cache file this context reads and writes, if any.
+    pub fn pipeline_cache_path(&self) -> Option<&Path> {
+        self.disk_cache.get().map(|c| c.path.as_path())
     }
 
     /// Encodes and submits a command list; does not wait.

@@ -4,12 +4,15 @@
 
 pub mod buffer;
 pub mod command;
+pub mod compile;
 pub mod context;
+pub mod pipeline_cache;
 pub mod probe;
 pub mod registry;
 pub mod unroll;
 
 pub use buffer::{GpuBuffer, GpuTensor};
 pub use command::{CommandList, Dispatch};
+pub use compile::CompileStats;
 pub use context::Gpu;
 pub use registry::{ConstValue, KernelSpec};

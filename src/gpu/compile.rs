@@ -1,0 +1,243 @@
+//! Pipeline compilation: one kernel spec to a compute pipeline, many of them
+//! in parallel, the warm-up dispatch that makes lazily compiling drivers
+//! (lavapipe compiles a pipeline at its first dispatch) compile up front, and
+//! the counters that report compile time apart from run time.
+
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use super::context::Kernel;
+use super::registry::{self, KernelSpec};
+use crate::error::{Error, Result};
+
+/// Environment variable that overrides the number of compile threads.
+pub const THREADS_ENV: &str = "DDLMVS_COMPILE_THREADS";
+
+/// Bytes of each placeholder buffer a warm-up dispatch binds (WebGPU's
+/// default uniform binding limit, so one size fits uniform and storage slots).
+const WARM_BUFFER_BYTES: u64 = 65536;
+
+/// Pipelines compiled by a context and the wall time spent compiling them.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct CompileStats {
+    /// Distinct pipelines compiled (each key at most once per context).
+    pub pipelines: usize,
+    /// Wall seconds spent in `prepare` calls and in lazy compiles at submit.
+    pub seconds: f64,
+    /// Threads the last `prepare` that compiled anything used.
+    pub threads: usize,
+}
+
+impl CompileStats {
+    /// The change since an earlier reading (threads: the later one's).
+    pub fn since(&self, earlier: &CompileStats) -> CompileStats {
+        CompileStats {
+            pipelines: self.pipelines - earlier.pipelines,
+            seconds: self.seconds - earlier.seconds,
+            threads: self.threads,
+        }
+    }
+}
+
+impl std::fmt::Display for CompileStats {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let t = if self.threads == 1 { "thread" } else { "threads" };
+        write!(
+            f,
+            "compiled {} kernels in {:.1} s ({} {t})",
+            self.pipelines, self.seconds, self.threads
+        )
+    }
+}
+
+/// Compile threads: `DDLMVS_COMPILE_THREADS` when set to a positive integer,
+/// else the number of cores.
+pub fn compile_threads() -> usize {
+    std::env::var(THREADS_ENV)
+        .ok()
+        .and_then(|v| v.trim().parse::<usize>().ok())
+        .filter(|n| *n > 0)
+        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
+}
+
+/// Whether Mesa's on-disk shader cache is switched off by the environment.
+pub fn mesa_cache_disabled() -> bool {
+    ["MESA_SHADER_CACHE_DISABLE", "MESA_GLSL_CACHE_DISABLE"]
+        .iter()
+        .any(|k| std::env::var(k).is_ok_and(|v| matches!(v.trim(), "1" | "true" | "yes" | "TRUE")))
+}
+
+/// Applies `f` to every item on up to `threads` scoped threads; results come
+/// back in item order whatever the scheduling.
+pub fn parallel_map<T: Sync, R: Send>(items: &[T], threads: usize, f: impl Fn(&T) -> R + Sync) -> Vec<R> {
+    let threads = threads.clamp(1, items.len().max(1));
+    if threads == 1 {
+        return items.iter().map(&f).collect();
+    }
+    let next = AtomicUsize::new(0);
+    let slots: Vec<Mutex<Option<R>>> = items.iter().map(|_| Mutex::new(None)).collect();
+    std::thread::scope(|s| {
+        for _ in 0..threads {
+            s.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(item) = items.get(i) else { break };
+                    let r = f(item);
+                    *slots[i].lock().unwrap() = Some(r);
+                }
+            });
+        }
+    });
+    slots
+        .into_iter()
+        .map(|m| m.into_inner().unwrap().expect("every item is processed"))
+        .collect()
+}
+
+/// Validates a spec's WGSL with naga and creates its pipeline on `device`.
+/// Device errors go to the device's error handler (the caller checks them).
+pub fn build_kernel(device: &wgpu::Device, spec: &KernelSpec, cache: Option<&wgpu::PipelineCache>) -> Result<Kernel> {
+    let key = spec.key();
+    let source = spec.source();
+    let module = registry::parse_and_validate(&source).map_err(|e| Error::Gpu(format!("kernel {key}: {e}")))?;
+    let entries = registry::binding_layout(&module);
+    let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+        label: Some(spec.name),
+        entries: &entries,
+    });
+    let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+        label: Some(spec.name),
+        bind_group_layouts: &[Some(&layout)],
+        immediate_size: 0,
+    });
+    // Loop bounding and integer-division guards stop drivers from unrolling
+    // and strength-reducing our fixed-trip loops; every kernel's loops have
+    // constant bounds and divide by non-zero constants, so both are off.
+    // Buffer bounds checks stay on.
+    let checks = wgpu::ShaderRuntimeChecks {
+        force_loop_bounding: false,
+        int_div_checks: false,
+        ..wgpu::ShaderRuntimeChecks::checked()
+    };
+    // SAFETY: see above; the kernels are validated by naga first.
+    let shader = unsafe {
+        device.create_shader_module_trusted(
+            wgpu::ShaderModuleDescriptor {
+                label: Some(spec.name),
+                source: wgpu::ShaderSource::Wgsl(source.into()),
+            },
+            checks,
+        )
+    };
+    let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+        label: Some(spec.name),
+        layout: Some(&pl),
+        module: &shader,
+        entry_point: Some("main"),
+        compilation_options: Default::default(),
+        cache,
+    });
+    Ok(Kernel {
+        pipeline,
+        layout,
+        bindings: entries.len(),
+    })
+}
+
+/// Placeholder buffers, one per binding slot, for warm-up dispatches.
+pub struct WarmBuffers {
+    buffers: Vec<wgpu::Buffer>,
+}
+
+impl WarmBuffers {
+    pub fn new(device: &wgpu::Device) -> Self {
+        WarmBuffers { buffers: Vec::new() }.grown(device, 8)
+    }
+
+    fn grown(mut self, device: &wgpu::Device, n: usize) -> Self {
+        while self.buffers.len() < n {
+            self.buffers.push(device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("warm-up placeholder"),
+                size: WARM_BUFFER_BYTES,
+                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::UNIFORM,
+                // wgpu zero-fills new buffers: parameter structs read as
+                // zeros, so loops over run-time sizes do not iterate.
+                mapped_at_creation: false,
+            }));
+        }
+        self
+    }
+
+    /// Records one single-workgroup dispatch of each kernel (outputs land in
+    /// the placeholders), submits and waits: a driver that compiles at first
+    /// dispatch compiles them here.
+    pub fn warm(mut self, device: &wgpu::Device, queue: &wgpu::Queue, kernels: &[&Kernel]) -> Result<Self> {
+        let most = kernels.iter().map(|k| k.bindings).max().unwrap_or(0);
+        self = self.grown(device, most);
+        let groups: Vec<wgpu::BindGroup> = kernels
+            .iter()
+            .map(|k| {
+                let entries: Vec<wgpu::BindGroupEntry> = (0..k.bindings)
+                    .map(|i| wgpu::BindGroupEntry {
+                        binding: i as u32,
+                        resource: self.buffers[i].as_entire_binding(),
+                    })
+                    .collect();
+                device.create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: Some("warm-up"),
+                    layout: &k.layout,
+                    entries: &entries,
+                })
+            })
+            .collect();
+        let mut enc = device.create_command_encoder(&Default::default());
+        {
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            for (k, bg) in kernels.iter().zip(&groups) {
+                pass.set_pipeline(&k.pipeline);
+                pass.set_bind_group(0, bg, &[]);
+                pass.dispatch_workgroups(1, 1, 1);
+            }
+        }
+        queue.submit([enc.finish()]);
+        device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::Gpu(format!("poll after warm-up: {e}")))?;
+        Ok(self)
+    }
+}
+
+/// Compiles and warms `specs` on helper devices of `adapter`, one per thread,
+/// so that a lazily compiling driver with an on-disk cache (lavapipe with
+/// Mesa's shader cache) compiles them in parallel and the main device's own
+/// warm-up then reads them from that cache. Errors here are not fatal: the
+/// main device compiles whatever this missed.
+pub fn warm_on_helpers(adapter: &wgpu::Adapter, specs: &[&KernelSpec], threads: usize) {
+    let threads = threads.clamp(1, specs.len().max(1));
+    let next = AtomicUsize::new(0);
+    std::thread::scope(|s| {
+        for _ in 0..threads {
+            s.spawn(|| {
+                let Ok((device, queue)) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+                    label: Some("ddlmvs compile helper"),
+                    required_features: wgpu::Features::empty(),
+                    required_limits: wgpu::Limits::default(),
+                    ..Default::default()
+                })) else {
+                    return;
+                };
+                device.on_uncaptured_error(std::sync::Arc::new(|_e: wgpu::Error| {}));
+                let mut bufs = WarmBuffers::new(&device);
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(spec) = specs.get(i) else { break };
+                    let Ok(k) = build_kernel(&device, spec, None) else { continue };
+                    match bufs.warm(&device, &queue, &[&k]) {
+                        Ok(b) => bufs = b,
+                        Err(_) => return,
+                    }
+                }
+            });
+        }
+    });
+}
