@@ -51,10 +51,11 @@ fn main() {
         list.dispatches.len()
     );
 
+    let compiled = g.prepare(&list).unwrap();
+    println!("RESULT ddl_head_compile {compiled}");
     let t = Instant::now();
-    g.prepare(&list).unwrap();
     g.run(&list).unwrap();
-    println!("first run (pipeline compilation + 1 view): {:.2} s", t.elapsed().as_secs_f64());
+    println!("first run (after compilation): {:.2} s", t.elapsed().as_secs_f64());
     let runs = 3;
     let t = Instant::now();
     for _ in 0..runs {

@@ -23,10 +23,13 @@ fn main() {
     let plan = plan_views(&scene, None, 4).unwrap();
     let out = std::env::temp_dir().join("ddlmvs-bench-temple");
 
-    // Warm-up: one view compiles every pipeline.
+    // Every pipeline of a view of this size, compiled at once before any view runs.
+    let (image, _) = scene.load_network_image(plan[0].0, None).unwrap();
+    let compiled = engine.precompile((image.shape[1], image.shape[2]), plan[0].1.len()).unwrap();
+    println!("RESULT temple_compile {compiled}");
     let t = Instant::now();
     run_plan(&engine, &scene, &plan[..1], None, &out, false).unwrap();
-    println!("warm-up (pipeline compilation + 1 view): {:.2} s", t.elapsed().as_secs_f64());
+    println!("warm-up (1 view after compilation): {:.2} s", t.elapsed().as_secs_f64());
 
     // Timings on a shared 2-core VM vary by +-20 % from run to run (and more
     // between processes), so the scene is run several times: min and median.

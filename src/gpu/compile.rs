@@ -50,6 +50,72 @@ impl std::fmt::Display for CompileStats {
     }
 }
 
+/// Environment variable: when set, `prepare` prints the seconds of each of
+/// its phases on stderr.
+pub const LOG_ENV: &str = "DDLMVS_COMPILE_LOG";
+
+/// Environment variable: `1` compiles on helper devices first when the
+/// driver compiles at first dispatch (see [`warm_on_helpers`]); off by default.
+pub const HELPERS_ENV: &str = "DDLMVS_COMPILE_HELPERS";
+
+/// Whether `DDLMVS_COMPILE_HELPERS` asks for helper devices.
+pub fn helpers_wanted() -> bool {
+    std::env::var(HELPERS_ENV).is_ok_and(|v| matches!(v.trim(), "1" | "on" | "true" | "yes"))
+}
+
+/// CPU seconds (user + system) this process used so far; 0 where
+/// `/proc/self/stat` is unavailable. For the compile log only.
+fn process_cpu_seconds() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else { return 0.0 };
+    // Fields after the command name (which ends with ')'): utime and stime are 14 and 15.
+    let rest = stat.rsplit_once(')').map(|(_, r)| r).unwrap_or("");
+    let f: Vec<f64> = rest.split_whitespace().filter_map(|x| x.parse().ok()).collect();
+    // rest starts at field 3 (state, not numeric): numeric fields 4.. map to f[0..].
+    if f.len() > 12 { (f[10] + f[11]) / 100.0 } else { 0.0 }
+}
+
+/// Wall and CPU seconds per phase of one `prepare`, printed when
+/// `DDLMVS_COMPILE_LOG` is set (CPU / wall above 1 means parallel work).
+pub struct PhaseLog {
+    last: std::time::Instant,
+    last_cpu: f64,
+    phases: Vec<(&'static str, f64, f64)>,
+}
+
+impl PhaseLog {
+    pub fn new() -> Self {
+        PhaseLog {
+            last: std::time::Instant::now(),
+            last_cpu: process_cpu_seconds(),
+            phases: Vec::new(),
+        }
+    }
+    /// Ends the current phase under `name`.
+    pub fn mark(&mut self, name: &'static str) {
+        let now = std::time::Instant::now();
+        let cpu = process_cpu_seconds();
+        self.phases.push((name, (now - self.last).as_secs_f64(), cpu - self.last_cpu));
+        self.last = now;
+        self.last_cpu = cpu;
+    }
+    pub fn print(&self, pipelines: usize, threads: usize) {
+        if std::env::var_os(LOG_ENV).is_some() {
+            let parts: Vec<String> = self
+                .phases
+                .iter()
+                .map(|(n, s, c)| format!("{n} {s:.2} s (cpu {c:.2} s)"))
+                .collect();
+            eprintln!("prepare: {pipelines} pipelines, {threads} threads: {}", parts.join(", "));
+        }
+    }
+}
+
+impl Default for PhaseLog {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
 /// Compile threads: `DDLMVS_COMPILE_THREADS` when set to a positive integer,
 /// else the number of cores.
 pub fn compile_threads() -> usize {
@@ -215,9 +281,13 @@ impl WarmBuffers {
 pub fn warm_on_helpers(adapter: &wgpu::Adapter, specs: &[&KernelSpec], threads: usize) {
     let threads = threads.clamp(1, specs.len().max(1));
     let next = AtomicUsize::new(0);
+    let info = adapter.get_info();
     std::thread::scope(|s| {
         for _ in 0..threads {
             s.spawn(|| {
+                // A separate instance per helper: a driver may serialise work
+                // per instance (llvmpipe shares one screen, and its locks, per instance).
+                let Some(adapter) = same_adapter_new_instance(&info) else { return };
                 let Ok((device, queue)) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
                     label: Some("ddlmvs compile helper"),
                     required_features: wgpu::Features::empty(),
@@ -240,4 +310,15 @@ pub fn warm_on_helpers(adapter: &wgpu::Adapter, specs: &[&KernelSpec], threads: 
             });
         }
     });
+}
+
+/// The adapter described by `info`, opened through a new wgpu instance.
+fn same_adapter_new_instance(info: &wgpu::AdapterInfo) -> Option<wgpu::Adapter> {
+    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle());
+    pollster::block_on(instance.enumerate_adapters(info.backend.into()))
+        .into_iter()
+        .find(|a| {
+            let i = a.get_info();
+            i.name == info.name && i.device == info.device && i.vendor == info.vendor && i.driver_info == info.driver_info
+        })
 }

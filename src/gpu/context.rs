@@ -8,8 +8,9 @@ use std::time::Instant;
 
 use super::buffer::{BufferKind, GpuBuffer, GpuTensor, Pool, PoolState, take_or_create};
 use super::command::{CommandList, Dispatch};
-use super::compile::{CompileStats, WarmBuffers, build_kernel, compile_threads, mesa_cache_disabled, parallel_map, warm_on_helpers};
+use super::compile::{CompileStats, PhaseLog, WarmBuffers, build_kernel, helpers_wanted, mesa_cache_disabled, parallel_map, warm_on_helpers};
 use super::pipeline_cache::{DiskCache, default_cache_dir};
+use super::compile::compile_threads;
 use super::registry::KernelSpec;
 use crate::error::{Error, Result};
 
@@ -321,39 +322,51 @@ impl Gpu {
     /// submitting it compiles nothing; returns what this call compiled.
     pub fn prepare(&self, list: &CommandList) -> Result<CompileStats> {
         let specs: Vec<&KernelSpec> = list.dispatches.iter().map(|d| &d.kernel).collect();
-        self.prepare_refs(&specs)
+        self.prepare_refs(&specs, compile_threads())
     }
 
     /// [`Gpu::prepare`] for a list of specs (duplicates and specs compiled
-    /// before are skipped).
+    /// before are skipped), on [`compile_threads`] threads.
     pub fn prepare_specs(&self, specs: &[KernelSpec]) -> Result<CompileStats> {
-        let refs: Vec<&KernelSpec> = specs.iter().collect();
-        self.prepare_refs(&refs)
+        self.prepare_specs_threads(specs, compile_threads())
     }
 
-    fn prepare_refs(&self, specs: &[&KernelSpec]) -> Result<CompileStats> {
+    /// [`Gpu::prepare_specs`] on at most `threads` threads (at least one).
+    pub fn prepare_specs_threads(&self, specs: &[KernelSpec], threads: usize) -> Result<CompileStats> {
+        let refs: Vec<&KernelSpec> = specs.iter().collect();
+        self.prepare_refs(&refs, threads)
+    }
+
+    fn prepare_refs(&self, specs: &[&KernelSpec], threads: usize) -> Result<CompileStats> {
         let t = Instant::now();
         let missing = self.missing(specs);
         if missing.is_empty() {
             return Ok(CompileStats::default());
         }
-        let threads = compile_threads().min(missing.len());
+        let threads = threads.clamp(1, missing.len());
+        let mut phases = PhaseLog::new();
         // The driver may compile at first dispatch (lavapipe): with a disk
-        // cache behind it, helper devices fill the cache in parallel first.
-        if self.lazy_compile && threads > 1 && !mesa_cache_disabled()
+        // cache behind it, helper devices can fill the cache in parallel
+        // first. Opt-in: on the shared 2-core VM it cost 1.5x the CPU time
+        // and was no faster (README, "Pipeline compilation").
+        if self.lazy_compile && threads > 1 && helpers_wanted() && !mesa_cache_disabled()
             && let Some(adapter) = &self.adapter
         {
             let specs: Vec<&KernelSpec> = missing.iter().map(|(_, s)| *s).collect();
             warm_on_helpers(adapter, &specs, threads);
+            phases.mark("helper devices");
         }
         let built = parallel_map(&missing, threads, |(_, spec)| build_kernel(&self.device, spec, self.cache()));
         self.check_errors()?;
         let kernels: Vec<Arc<Kernel>> = built.into_iter().map(|k| k.map(Arc::new)).collect::<Result<_>>()?;
+        phases.mark("create pipelines");
         if self.lazy_compile {
             let refs: Vec<&Kernel> = kernels.iter().map(|k| k.as_ref()).collect();
             WarmBuffers::new(&self.device).warm(&self.device, &self.queue, &refs)?;
             self.check_errors()?;
+            phases.mark("warm-up dispatch");
         }
+        phases.print(kernels.len(), threads);
         {
             let mut map = self.pipelines.lock().unwrap();
             for ((key, _), k) in missing.into_iter().zip(kernels.iter()) {
