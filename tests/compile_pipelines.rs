@@ -133,3 +133,29 @@ fn corrupt_or_unwritable_cache_is_ignored_with_a_warning() {
     assert!(warning.contains("cannot write"), "{warning}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn precompile_covers_every_kernel_of_a_view() {
+    use ddlmvs::engine::{Engine, EngineConfig, ImageInput};
+    use ddlmvs::io::scene::Scene;
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
+    let scene = Scene::open(&root).unwrap();
+    let (g, _) = fresh_gpu(None);
+    let engine = Engine::with_gpu(g.clone(), &ddlmvs::model::Weights::bundled_patchmatchnet().unwrap(), EngineConfig::default()).unwrap();
+    // 100x75: not a multiple of 8, so the resizes in and out are recorded too.
+    let load = |id: u32| {
+        let (image, camera) = scene.load_network_image(id, Some(100)).unwrap();
+        ImageInput { image, camera }
+    };
+    let (reference, sources) = (load(0), vec![load(1), load(2)]);
+    let size = (reference.image.shape[1], reference.image.shape[2]);
+    let first = engine.precompile(size, sources.len()).unwrap();
+    println!("precompile {size:?}, 2 sources: {first}");
+    assert!(first.pipelines > 10, "a view needs many kernels");
+    assert_eq!(engine.precompile(size, sources.len()).unwrap().pipelines, 0, "second call compiles nothing");
+    let res = engine.infer(&reference, &sources).unwrap();
+    assert_eq!(res.depth.shape, vec![size.0, size.1]);
+    let after = g.compile_stats();
+    println!("after one view: {after}");
+    assert_eq!(after.pipelines, first.pipelines, "the view compiled nothing precompile missed");
+}

@@ -125,6 +125,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             v.pm.smooth_mae(),
             100.0 * v.pm.ratio_above()
         )),
+        Event::Compiled(c) => bar.suspend(|| eprintln!("{c}")),
         Event::Checkpoint(p) => bar.set_message(format!("checkpoint {}", p.display())),
     }
     });

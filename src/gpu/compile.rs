@@ -54,13 +54,23 @@ impl std::fmt::Display for CompileStats {
 /// its phases on stderr.
 pub const LOG_ENV: &str = "DDLMVS_COMPILE_LOG";
 
-/// Environment variable: `1` compiles on helper devices first when the
-/// driver compiles at first dispatch (see [`warm_on_helpers`]); off by default.
+/// Environment variable: `1` / `0` forces compiling on helper devices first
+/// on or off when the driver compiles at first dispatch (see
+/// [`warm_on_helpers`]); unset, batches of at least [`HELPER_MIN_BATCH`]
+/// pipelines use them.
 pub const HELPERS_ENV: &str = "DDLMVS_COMPILE_HELPERS";
 
-/// Whether `DDLMVS_COMPILE_HELPERS` asks for helper devices.
-pub fn helpers_wanted() -> bool {
-    std::env::var(HELPERS_ENV).is_ok_and(|v| matches!(v.trim(), "1" | "on" | "true" | "yes"))
+/// Smallest batch that uses helper devices by default: opening them costs
+/// a device each, worth it for a view's worth of kernels, not for a few.
+pub const HELPER_MIN_BATCH: usize = 16;
+
+/// Whether a batch of `n` new pipelines goes through helper devices.
+pub fn helpers_wanted(n: usize) -> bool {
+    match std::env::var(HELPERS_ENV).as_deref().map(str::trim) {
+        Ok("1" | "on" | "true" | "yes") => true,
+        Ok("0" | "off" | "false" | "no") => false,
+        _ => n >= HELPER_MIN_BATCH,
+    }
 }
 
 /// CPU seconds (user + system) this process used so far; 0 where

@@ -44,6 +44,17 @@ pub struct Gpu {
     stats: Mutex<CompileStats>,
 }
 
+/// The first few keys of a compile batch, for error messages.
+fn key_list(specs: &[(String, &KernelSpec)]) -> String {
+    let shown: Vec<&str> = specs.iter().take(3).map(|(k, _)| k.as_str()).collect();
+    let more = specs.len().saturating_sub(shown.len());
+    if more > 0 {
+        format!("{} and {more} more kernels", shown.join(", "))
+    } else {
+        shown.join(", ")
+    }
+}
+
 /// Environment variable: `0` or `off` disables the pipeline-cache file.
 pub const PIPELINE_CACHE_ENV: &str = "DDLMVS_PIPELINE_CACHE";
 
@@ -346,10 +357,10 @@ impl Gpu {
         let threads = threads.clamp(1, missing.len());
         let mut phases = PhaseLog::new();
         // The driver may compile at first dispatch (lavapipe): with a disk
-        // cache behind it, helper devices can fill the cache in parallel
-        // first. Opt-in: on the shared 2-core VM it cost 1.5x the CPU time
-        // and was no faster (README, "Pipeline compilation").
-        if self.lazy_compile && threads > 1 && helpers_wanted() && !mesa_cache_disabled()
+        // cache behind it, helper devices fill the cache in parallel first
+        // (1.4x faster on 2 free cores; on the shared, saturated 2-core VM
+        // they were 0-30 % slower: README, troubleshooting).
+        if self.lazy_compile && threads > 1 && helpers_wanted(missing.len()) && !mesa_cache_disabled()
             && let Some(adapter) = &self.adapter
         {
             let specs: Vec<&KernelSpec> = missing.iter().map(|(_, s)| *s).collect();
@@ -357,7 +368,7 @@ impl Gpu {
             phases.mark("helper devices");
         }
         let built = parallel_map(&missing, threads, |(_, spec)| build_kernel(&self.device, spec, self.cache()));
-        self.check_errors()?;
+        self.check_errors().map_err(|e| Error::Gpu(format!("compiling {}: {e}", key_list(&missing))))?;
         let kernels: Vec<Arc<Kernel>> = built.into_iter().map(|k| k.map(Arc::new)).collect::<Result<_>>()?;
         phases.mark("create pipelines");
         if self.lazy_compile {

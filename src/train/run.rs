@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use crate::engine::{Engine, EngineConfig};
 use crate::error::{Error, Result};
-use crate::gpu::{CommandList, Gpu};
+use crate::gpu::{CommandList, CompileStats, Gpu};
 use crate::io::checkpoint::StateDict;
 use crate::io::safetensors_io::save_safetensors;
 use crate::model::{HeadKind, Weights};
@@ -70,6 +70,8 @@ pub enum Event<'a> {
         v: &'a Validation,
     },
     Checkpoint(&'a Path),
+    /// The step's pipelines were compiled (all at once, before the first step).
+    Compiled(CompileStats),
 }
 
 /// The learnable head's name prefix.
@@ -191,6 +193,10 @@ pub fn train_on(gpu: &Arc<Gpu>, opts: &TrainOptions, report: &mut dyn FnMut(Even
     let mut opt_list = CommandList::new();
     adam.record_step(&gpu, &mut opt_list, &hp.all_params(), &hp.all_grads(), &m, &v);
     list.append(opt_list);
+    let compiled = gpu.prepare(&list)?;
+    if compiled.pipelines > 0 {
+        report(Event::Compiled(compiled));
+    }
 
     let mut history = read_history(&opts.out.join("loss.jsonl"), state.step)?;
     report(Event::Start {

@@ -134,6 +134,7 @@ pub fn train_step(gpu: &Gpu, head: &BTreeMap<String, HostTensor>, inputs: &StepI
     let (b, h, w) = (inputs.batch, inputs.h, inputs.w);
     let graph = TrainGraph::record(gpu, &hp, b, h, w, &LossConfig::default(), true)?;
     graph.write_inputs(gpu, &inputs.image, &inputs.depth, &inputs.depth_gt, &inputs.mask, &inputs.range)?;
+    gpu.prepare(&graph.list)?;
     gpu.run(&graph.list)?;
     let terms = read_terms(gpu, &graph.terms)?;
     let mut out = StateDict::new();
