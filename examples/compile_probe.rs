@@ -31,12 +31,20 @@ fn main() -> ddlmvs::Result<()> {
                 parallel_map(&sources, threads, |src| parse_and_validate(src).map(|_| ()).unwrap());
             }
             let (wall, cpu) = (t.elapsed().as_secs_f64(), cpu_seconds() - c);
-            println!("RESULT naga x3 over {} kernels, {threads} thread(s): wall {wall:.2} s, cpu {cpu:.2} s, cpu/wall {:.2}", sources.len(), cpu / wall);
+            println!(
+                "RESULT naga x3 over {} kernels, {threads} thread(s): wall {wall:.2} s, cpu {cpu:.2} s, cpu/wall {:.2}",
+                sources.len(),
+                cpu / wall
+            );
         }
         return Ok(());
     }
     let t = Instant::now();
     let stats = engine.gpu.prepare_specs(&specs)?;
-    println!("RESULT {stats}; wall {:.2} s; {} specs recorded", t.elapsed().as_secs_f64(), specs.len());
+    println!(
+        "RESULT {stats}; wall {:.2} s; {} specs recorded",
+        t.elapsed().as_secs_f64(),
+        specs.len()
+    );
     Ok(())
 }

@@ -234,10 +234,7 @@ impl Engine {
         let mut list = CommandList::new();
         let view = self.record_image(&mut list, self.gpu.tensor(&[3, h, w]), synthetic_camera(h, w));
         keep(&list);
-        let image = PreparedImage {
-            view,
-            original_size: size,
-        };
+        let image = PreparedImage { view, original_size: size };
         let srcs = vec![&image; sources.max(1)];
         let mut list = CommandList::new();
         let flush = |l: &CommandList| {
@@ -323,7 +320,13 @@ impl Engine {
 
     /// Records the network for one view and the resizes back to the input
     /// size: (tensors, depth, confidence, mixture and mode mask).
-    fn record_infer(&self, list: &mut CommandList, reference: &PreparedImage, sources: &[&PreparedImage], flush: Option<Flush>) -> Result<Recorded> {
+    fn record_infer(
+        &self,
+        list: &mut CommandList,
+        reference: &PreparedImage,
+        sources: &[&PreparedImage],
+        flush: Option<Flush>,
+    ) -> Result<Recorded> {
         let g = &self.gpu;
         let size = reference.network_size();
         let srcs: Vec<&PreparedView> = sources.iter().map(|s| &s.view).collect();

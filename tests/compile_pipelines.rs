@@ -100,8 +100,7 @@ fn parallel_compilation_gives_working_pipelines() {
 #[test]
 fn corrupt_or_unwritable_cache_is_ignored_with_a_warning() {
     let (probe, info) = fresh_gpu(None);
-    let Some(name) = cache_file_name(&info).filter(|_| probe.device.features().contains(wgpu::Features::PIPELINE_CACHE))
-    else {
+    let Some(name) = cache_file_name(&info).filter(|_| probe.device.features().contains(wgpu::Features::PIPELINE_CACHE)) else {
         println!("skipped: adapter {} has no pipeline cache", info.name);
         return;
     };
@@ -141,7 +140,12 @@ fn precompile_covers_every_kernel_of_a_view() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
     let scene = Scene::open(&root).unwrap();
     let (g, _) = fresh_gpu(None);
-    let engine = Engine::with_gpu(g.clone(), &ddlmvs::model::Weights::bundled_patchmatchnet().unwrap(), EngineConfig::default()).unwrap();
+    let engine = Engine::with_gpu(
+        g.clone(),
+        &ddlmvs::model::Weights::bundled_patchmatchnet().unwrap(),
+        EngineConfig::default(),
+    )
+    .unwrap();
     // 100x75: not a multiple of 8, so the resizes in and out are recorded too.
     let load = |id: u32| {
         let (image, camera) = scene.load_network_image(id, Some(100)).unwrap();
@@ -152,7 +156,11 @@ fn precompile_covers_every_kernel_of_a_view() {
     let first = engine.precompile(size, sources.len()).unwrap();
     println!("precompile {size:?}, 2 sources: {first}");
     assert!(first.pipelines > 10, "a view needs many kernels");
-    assert_eq!(engine.precompile(size, sources.len()).unwrap().pipelines, 0, "second call compiles nothing");
+    assert_eq!(
+        engine.precompile(size, sources.len()).unwrap().pipelines,
+        0,
+        "second call compiles nothing"
+    );
     let res = engine.infer(&reference, &sources).unwrap();
     assert_eq!(res.depth.shape, vec![size.0, size.1]);
     let after = g.compile_stats();

@@ -54,29 +54,23 @@ impl std::fmt::Display for CompileStats {
 /// its phases on stderr.
 pub const LOG_ENV: &str = "DDLMVS_COMPILE_LOG";
 
-/// Environment variable: `1` / `0` forces compiling on helper devices first
-/// on or off when the driver compiles at first dispatch (see
-/// [`warm_on_helpers`]); unset, batches of at least [`HELPER_MIN_BATCH`]
-/// pipelines use them.
+/// Environment variable: `1` compiles on helper devices first when the
+/// driver compiles at first dispatch (see [`warm_on_helpers`]). Off by
+/// default: on the shared, saturated 2-core VM helpers made cold starts
+/// slower (117 against 92 s for the demo); with free cores they were faster.
 pub const HELPERS_ENV: &str = "DDLMVS_COMPILE_HELPERS";
 
-/// Smallest batch that uses helper devices by default: opening them costs
-/// a device each, worth it for a view's worth of kernels, not for a few.
-pub const HELPER_MIN_BATCH: usize = 16;
-
-/// Whether a batch of `n` new pipelines goes through helper devices.
-pub fn helpers_wanted(n: usize) -> bool {
-    match std::env::var(HELPERS_ENV).as_deref().map(str::trim) {
-        Ok("1" | "on" | "true" | "yes") => true,
-        Ok("0" | "off" | "false" | "no") => false,
-        _ => n >= HELPER_MIN_BATCH,
-    }
+/// Whether `DDLMVS_COMPILE_HELPERS` asks for helper devices.
+pub fn helpers_wanted() -> bool {
+    std::env::var(HELPERS_ENV).is_ok_and(|v| matches!(v.trim(), "1" | "on" | "true" | "yes"))
 }
 
 /// CPU seconds (user + system) this process used so far; 0 where
 /// `/proc/self/stat` is unavailable. For the compile log only.
 fn process_cpu_seconds() -> f64 {
-    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else { return 0.0 };
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
     // Fields after the command name (which ends with ')'): utime and stime are 14 and 15.
     let rest = stat.rsplit_once(')').map(|(_, r)| r).unwrap_or("");
     let f: Vec<f64> = rest.split_whitespace().filter_map(|x| x.parse().ok()).collect();
@@ -110,11 +104,7 @@ impl PhaseLog {
     }
     pub fn print(&self, pipelines: usize, threads: usize) {
         if std::env::var_os(LOG_ENV).is_some() {
-            let parts: Vec<String> = self
-                .phases
-                .iter()
-                .map(|(n, s, c)| format!("{n} {s:.2} s (cpu {c:.2} s)"))
-                .collect();
+            let parts: Vec<String> = self.phases.iter().map(|(n, s, c)| format!("{n} {s:.2} s (cpu {c:.2} s)")).collect();
             eprintln!("prepare: {pipelines} pipelines, {threads} threads: {}", parts.join(", "));
         }
     }

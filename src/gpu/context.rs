@@ -8,9 +8,11 @@ use std::time::Instant;
 
 use super::buffer::{BufferKind, GpuBuffer, GpuTensor, Pool, PoolState, take_or_create};
 use super::command::{CommandList, Dispatch};
-use super::compile::{CompileStats, PhaseLog, WarmBuffers, build_kernel, helpers_wanted, mesa_cache_disabled, parallel_map, warm_on_helpers};
-use super::pipeline_cache::{DiskCache, default_cache_dir};
 use super::compile::compile_threads;
+use super::compile::{
+    CompileStats, PhaseLog, WarmBuffers, build_kernel, helpers_wanted, mesa_cache_disabled, parallel_map, warm_on_helpers,
+};
+use super::pipeline_cache::{DiskCache, default_cache_dir};
 use super::registry::KernelSpec;
 use crate::error::{Error, Result};
 
@@ -130,7 +132,13 @@ impl Gpu {
         gpu
     }
 
-    fn build(device: wgpu::Device, queue: wgpu::Queue, adapter_name: String, adapter: Option<wgpu::Adapter>, lazy_compile: bool) -> Arc<Gpu> {
+    fn build(
+        device: wgpu::Device,
+        queue: wgpu::Queue,
+        adapter_name: String,
+        adapter: Option<wgpu::Adapter>,
+        lazy_compile: bool,
+    ) -> Arc<Gpu> {
         let errors: Arc<Mutex<Vec<String>>> = Arc::default();
         let sink = errors.clone();
         device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
@@ -357,10 +365,12 @@ impl Gpu {
         let threads = threads.clamp(1, missing.len());
         let mut phases = PhaseLog::new();
         // The driver may compile at first dispatch (lavapipe): with a disk
-        // cache behind it, helper devices fill the cache in parallel first
-        // (1.4x faster on 2 free cores; on the shared, saturated 2-core VM
-        // they were 0-30 % slower: README, troubleshooting).
-        if self.lazy_compile && threads > 1 && helpers_wanted(missing.len()) && !mesa_cache_disabled()
+        // cache behind it, helper devices can fill the cache in parallel
+        // first (opt-in, see `compile::HELPERS_ENV`).
+        if self.lazy_compile
+            && threads > 1
+            && helpers_wanted()
+            && !mesa_cache_disabled()
             && let Some(adapter) = &self.adapter
         {
             let specs: Vec<&KernelSpec> = missing.iter().map(|(_, s)| *s).collect();
@@ -368,7 +378,8 @@ impl Gpu {
             phases.mark("helper devices");
         }
         let built = parallel_map(&missing, threads, |(_, spec)| build_kernel(&self.device, spec, self.cache()));
-        self.check_errors().map_err(|e| Error::Gpu(format!("compiling {}: {e}", key_list(&missing))))?;
+        self.check_errors()
+            .map_err(|e| Error::Gpu(format!("compiling {}: {e}", key_list(&missing))))?;
         let kernels: Vec<Arc<Kernel>> = built.into_iter().map(|k| k.map(Arc::new)).collect::<Result<_>>()?;
         phases.mark("create pipelines");
         if self.lazy_compile {

@@ -5,8 +5,8 @@
 //! stderr), never handed to the driver, never an error.
 
 use std::path::{Path, PathBuf};
-use std::sync::{Mutex, Once};
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Mutex, Once};
 
 /// Overrides the cache folder.
 pub const CACHE_DIR_ENV: &str = "DDLMVS_CACHE_DIR";
@@ -45,7 +45,13 @@ pub fn cache_file_name(info: &wgpu::AdapterInfo) -> Option<String> {
     let raw = format!("{key}_{}_{}_wgpu30", info.driver, info.driver_info);
     let safe: String = raw
         .chars()
-        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '.' { c } else { '_' })
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '.' {
+                c
+            } else {
+                '_'
+            }
+        })
         .collect();
     Some(format!("{safe}.bin"))
 }
