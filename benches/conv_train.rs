@@ -105,7 +105,7 @@ fn inference_list(g: &Gpu, geom: &ConvGeom, h: usize, w: usize) -> (CommandList,
     let y = g.tensor(&[geom.cout, oh, ow]);
     let mut list = CommandList::new();
     for _ in 0..BATCH {
-        gc.record(&mut list, View::chw(&x), h, w, View::chw(&y));
+        gc.record(g, &mut list, View::chw(&x), h, w, View::chw(&y));
     }
     (list, vec![x, y])
 }

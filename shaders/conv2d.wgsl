@@ -12,7 +12,6 @@
 
 const CB4: u32 = COB / 4u;
 const NW: u32 = CIN * K * K * CB4;
-const NXG: u32 = (OW + PX - 1u) / PX;
 
 @group(0) @binding(0) var<storage, read> src: array<f32>;
 @group(0) @binding(1) var<storage, read_write> dst: array<f32>;

@@ -11,7 +11,6 @@
 @group(0) @binding(4) var<storage, read_write> mix: array<f32>;
 @group(0) @binding(5) var<storage, read_write> mode: array<f32>;
 
-const N: u32 = H * W;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {

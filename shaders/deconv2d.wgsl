@@ -7,11 +7,8 @@
 
 const CB4: u32 = COB / 4u;
 const NW: u32 = CIN * 9u * CB4;
-const OH: u32 = 2u * H;
-const OW: u32 = 2u * W;
 // Input pixels per invocation along x, and invocations per row.
 const PX: u32 = {{PX}}u;
-const XG: u32 = (W + PX - 1u) / PX;
 
 @group(0) @binding(0) var<storage, read> src: array<f32>;
 @group(0) @binding(1) var<storage, read_write> dst: array<f32>;

@@ -14,7 +14,6 @@ struct FinalParams {
 @group(0) @binding(3) var<storage, read> acc: array<f32>;         // [2, H, W] (unread when !HAS_ACC)
 @group(0) @binding(4) var<storage, read_write> out: array<vec4<f32>>; // [H, W]
 
-const HW: u32 = H * W;
 const INVALID_BELOW: f32 = -1.0e37;
 
 @compute @workgroup_size(64)

@@ -17,7 +17,6 @@ struct PairParams {
 @group(0) @binding(2) var<storage, read> src_depth: array<f32>;   // [SH, SW]
 @group(0) @binding(3) var<storage, read_write> acc: array<f32>;   // [2, H, W]: count, depth sum
 
-const HW: u32 = H * W;
 // Non-finite input values arrive as this sentinel (anything below -1e37).
 const INVALID_BELOW: f32 = -1.0e37;
 

@@ -7,7 +7,6 @@
 @group(0) @binding(2) var<storage, read> view_weights: array<f32>;    // [V, H, W]
 @group(0) @binding(3) var<storage, read_write> agg: array<f32>;       // [G, NH, H, W]
 
-const HW: u32 = H * W;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {

@@ -7,7 +7,6 @@
 @group(0) @binding(2) var<uniform> mlpw: array<vec4<f32>, 4u * G + 45u>;
 @group(0) @binding(3) var<storage, read_write> fw_out: array<f32>; // [9, H, W]
 
-const HW: u32 = H * W;
 const C4: u32 = C / 4u;
 const CG4: u32 = C4 / G;
 

@@ -10,7 +10,6 @@
 @group(0) @binding(2) var<storage, read> prop_offsets: array<f32>; // [2P, H, W] (unused when P = 0)
 @group(0) @binding(3) var<storage, read_write> hyp_out: array<f32>; // [NH, H, W]
 
-const HW: u32 = H * W;
 
 fn jitter(pixel: u32, k: u32) -> f32 {
     if (prm.misc.y >= 0.0) {

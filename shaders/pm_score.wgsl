@@ -11,7 +11,6 @@
 @group(0) @binding(5) var<storage, read_write> prob: array<f32>;   // [NH, H, W]
 @group(0) @binding(6) var<storage, read_write> depth: array<f32>;  // [H, W]
 
-const HW: u32 = H * W;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {

@@ -6,7 +6,6 @@
 @group(0) @binding(2) var<uniform> mlpw: array<vec4<f32>, 4u * G + 45u>;
 @group(0) @binding(3) var<storage, read_write> cost: array<f32>;    // [NH, H, W]
 
-const HW: u32 = H * W;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {

@@ -5,7 +5,6 @@
 @group(0) @binding(1) var<storage, read> part: array<f32>;            // [NDG, H, W]
 @group(0) @binding(2) var<storage, read_write> vw_out: array<f32>;    // [V, H, W]
 
-const HW: u32 = H * W;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {

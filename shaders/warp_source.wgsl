@@ -6,7 +6,6 @@
 @group(0) @binding(2) var<storage, read> src_feat: array<vec4<f32>>;  // [H, W, C/4]
 @group(0) @binding(3) var<storage, read> hyp: array<f32>;             // [NH, H, W]
 
-const HW: u32 = H * W;
 const C4: u32 = C / 4u;
 const CG4: u32 = C4 / G;
 

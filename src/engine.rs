@@ -170,7 +170,7 @@ impl Engine {
             raw
         } else {
             let out = g.tensor(&[3, nh, nw]);
-            record_resize(&mut list, &raw, 3, (h, w), &out, (nh, nw), Filter::Bilinear, false);
+            record_resize(g, &mut list, &raw, 3, (h, w), &out, (nh, nw), Filter::Bilinear, false);
             let (sx, sy) = (nw as f32 / w as f32, nh as f32 / h as f32);
             for c in 0..3 {
                 camera.intrinsic[0][c] *= sx;
@@ -211,9 +211,9 @@ impl Engine {
             (out.depth.clone(), out.confidence.clone())
         } else {
             let d = g.tensor(&[oh, ow]);
-            record_resize(&mut list, &out.depth, 1, size, &d, (oh, ow), Filter::Bilinear, false);
+            record_resize(g, &mut list, &out.depth, 1, size, &d, (oh, ow), Filter::Bilinear, false);
             let c = g.tensor(&[oh, ow]);
-            record_resize(&mut list, &out.confidence, 1, size, &c, (oh, ow), Filter::Nearest, false);
+            record_resize(g, &mut list, &out.confidence, 1, size, &c, (oh, ow), Filter::Nearest, false);
             (d, c)
         };
         // Mixture: continuous maps bilinear, the mode mask nearest, as depth / confidence.
@@ -222,9 +222,9 @@ impl Engine {
                 (m.mixture.clone(), m.mode.clone())
             } else {
                 let x = g.tensor(&[6, oh, ow]);
-                record_resize(&mut list, &m.mixture, 6, size, &x, (oh, ow), Filter::Bilinear, false);
+                record_resize(g, &mut list, &m.mixture, 6, size, &x, (oh, ow), Filter::Bilinear, false);
                 let md = g.tensor(&[oh, ow]);
-                record_resize(&mut list, &m.mode, 1, size, &md, (oh, ow), Filter::Nearest, false);
+                record_resize(g, &mut list, &m.mode, 1, size, &md, (oh, ow), Filter::Nearest, false);
                 (x, md)
             }
         });

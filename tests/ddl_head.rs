@@ -86,7 +86,7 @@ fn output_kernel_matches_cpu() {
         mode: g.tensor(&[h, w]),
     };
     let mut list = CommandList::new();
-    record_output(&mut list, &range, &dt, &zt, &out);
+    record_output(&g, &mut list, &range, &dt, &zt, &out);
     g.run(&list).unwrap();
     let depth = g.read(&out.depth).unwrap();
     let mix = g.read(&out.mixture).unwrap();

@@ -53,7 +53,7 @@ fn check(conv: &Conv2d, h: usize, w: usize, lin: Layout, lout: Layout, seed: u64
         offset: 5,
         layout: lout,
     };
-    gc.record(&mut list, vin, h, w, vout);
+    gc.record(&g, &mut list, vin, h, w, vout);
     g.run(&list).unwrap();
     let got = g.read(&tout).unwrap()[5..].to_vec();
     let (abs, rel) = max_diff(&got, &want);
@@ -206,7 +206,7 @@ fn conv_on_two_part_concatenation_matches_cpu() {
         let out = g.tensor(&[conv.cout, oh, ow]);
         let mut list = CommandList::new();
         conv.to_gpu(&g)
-            .record_concat(&mut list, "conv", View::chw(&ta), Some(&tb), h, w, View::chw(&out));
+            .record_concat(&g, &mut list, "conv", View::chw(&ta), Some(&tb), h, w, View::chw(&out));
         g.run(&list).unwrap();
         let (abs, rel) = max_diff(&g.read(&out).unwrap(), &want);
         println!("{kind:?} on concat(6 + 10 channels): max |gpu-cpu| = {abs:.3e} (rel {rel:.3e}), tolerance 1e-4 rel");

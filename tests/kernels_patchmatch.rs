@@ -139,6 +139,7 @@ fn feature_weights_match_cpu() {
     let out = g.tensor(&[9, S.h, S.w]);
     let mut list = CommandList::new();
     record_feature_weights(
+        &g,
         &mut list,
         &up(&g, &[S.h, S.w, S.c], &feat),
         &up(&g, &[18, S.h, S.w], &offs),
@@ -208,10 +209,10 @@ fn view_weight_warp_similarity_match_cpu() {
     let mut list = CommandList::new();
     for v in 0..2u32 {
         let wb = g.uniform(&warp_bytes(&rows, v, v == 0));
-        record_warp_accumulate(&mut list, &wb, &t_rf, if v == 0 { &t_sf } else { &t_rf }, &t_hyp, &vw, &agg, S);
+        record_warp_accumulate(&g, &mut list, &wb, &t_rf, if v == 0 { &t_sf } else { &t_rf }, &t_hyp, &vw, &agg, S);
     }
     let cost = g.tensor(&[nh, S.h, S.w]);
-    record_similarity(&mut list, &agg, &vw, &mlp_b, &cost, S);
+    record_similarity(&g, &mut list, &agg, &vw, &mlp_b, &cost, S);
     g.run(&list).unwrap();
     let mut agg_cpu = vec![0f32; S.g * nh * hw];
     warp_accumulate_cpu(&rows, &rf, &sf, &hyp, &vw_host, 0, true, &mut agg_cpu, S);
@@ -227,6 +228,7 @@ fn view_weight_warp_similarity_match_cpu() {
     let mut list = CommandList::new();
     for v in 0..2u32 {
         record_accumulate(
+            &g,
             &mut list,
             &g.uniform(&warp_bytes(&rows, v, v == 0)),
             &sims[v as usize],
@@ -268,7 +270,7 @@ fn warp_behind_camera_samples_zero() {
         up(&g, &[2, S.h, S.w], &hyp),
         up(&g, &[1, S.h, S.w], &vec![1.0; hw]),
     );
-    record_warp_accumulate(&mut list, &wb, &t_rf, &t_sf, &t_hyp, &t_vw, &out, S);
+    record_warp_accumulate(&g, &mut list, &wb, &t_rf, &t_sf, &t_hyp, &t_vw, &out, S);
     g.run(&list).unwrap();
     let got = g.read(&out).unwrap();
     println!(
@@ -303,6 +305,7 @@ fn score_softmax_regression_and_confidence_match_cpu() {
         let mut list = CommandList::new();
         let t_hyp = up(&g, &[nh, S.h, S.w], &hyp);
         record_score(
+            &g,
             &mut list,
             &pb,
             &t_hyp,
@@ -316,7 +319,7 @@ fn score_softmax_regression_and_confidence_match_cpu() {
             0.025,
             inverse,
         );
-        record_confidence(&mut list, &prob, &conf);
+        record_confidence(&g, &mut list, &prob, &conf);
         g.run(&list).unwrap();
         let (p_cpu, d_cpu) = score_cpu(&prm, &hyp, &cost, &fw, &offs, S, 3, 0.025, inverse);
         let p_gpu = g.read(&prob).unwrap();
@@ -340,7 +343,7 @@ fn resize_kernels_match_cpu() {
         let base = rng.vec(3 * oh * ow, -1.0, 1.0);
         let out = g.upload(&[3, oh, ow], &base);
         let mut list = CommandList::new();
-        record_resize(&mut list, &up(&g, &[3, ih, iw], &x), 3, (ih, iw), &out, (oh, ow), filter, true);
+        record_resize(&g, &mut list, &up(&g, &[3, ih, iw], &x), 3, (ih, iw), &out, (oh, ow), filter, true);
         g.run(&list).unwrap();
         let want: Vec<f32> = cpu_resize(&x, 3, (ih, iw), (oh, ow), filter)
             .iter()
@@ -381,7 +384,8 @@ fn refinement_elementwise_kernels_match_cpu() {
     let (dn, out) = (g.tensor(&[h / 2, w / 2]), g.tensor(&[h, w]));
     let mut list = CommandList::new();
     let td = up(&g, &[h / 2, w / 2], &d);
-    list.push(
+    list.push_shaped(
+        &g,
         "refine",
         KernelSpec::new("affine").u("N", d.len()),
         vec![(&coef).into(), (&td.buffer).into(), (&dn.buffer).into()],
@@ -389,7 +393,8 @@ fn refinement_elementwise_kernels_match_cpu() {
         0,
     );
     let tr = up(&g, &[h, w], &res);
-    list.push(
+    list.push_shaped(
+        &g,
         "refine",
         KernelSpec::new("refine_output").u("H", h).u("W", w),
         vec![(&coef).into(), (&dn.buffer).into(), (&tr.buffer).into(), (&out.buffer).into()],

@@ -23,7 +23,12 @@ const MAX_NEW_PIPELINES: usize = 0;
 fn camera(w: usize, h: usize, dx: f32) -> Camera {
     let f = w as f32;
     Camera {
-        extrinsic: [[1.0, 0.0, 0.0, -dx], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
+        extrinsic: [
+            [1.0, 0.0, 0.0, -dx],
+            [0.0, 1.0, 0.0, 0.0],
+            [0.0, 0.0, 1.0, 0.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ],
         intrinsic: [[f, 0.0, w as f32 / 2.0], [0.0, f, h as f32 / 2.0], [0.0, 0.0, 1.0]],
         depth_min: 1.0,
         depth_max: 10.0,

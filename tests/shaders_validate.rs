@@ -8,7 +8,13 @@ use ddlmvs::gpu::registry::{TEMPLATES, binding_layout, example_specs, parse_and_
 fn every_shader_validates_with_naga() {
     let mut failures = Vec::new();
     let mut most = (0, "");
-    for spec in example_specs() {
+    // every template in both forms: run-time shape values read from their
+    // uniform block, and baked in as constants (benchmarks compare the two)
+    let both = example_specs().into_iter().flat_map(|s| {
+        let baked = ddlmvs::gpu::KernelSpec { bake: true, ..s.clone() };
+        [s, baked]
+    });
+    for spec in both {
         match parse_and_validate(&spec.source()) {
             Err(e) => failures.push(format!("{}: {e}", spec.name)),
             Ok(module) => {

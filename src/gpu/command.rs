@@ -4,6 +4,7 @@
 use std::sync::Arc;
 
 use super::buffer::GpuBuffer;
+use super::context::Gpu;
 use super::registry::KernelSpec;
 
 /// Invocations per workgroup of every kernel (1-D).
@@ -70,6 +71,20 @@ impl CommandList {
             label,
             macs,
         });
+    }
+    /// Records a kernel whose template may read run-time shape values: their
+    /// uniform block ([`KernelSpec::dims_binding`]) is bound after `bindings`.
+    pub fn push_shaped(
+        &mut self,
+        gpu: &Gpu,
+        label: &'static str,
+        kernel: KernelSpec,
+        mut bindings: Vec<Binding>,
+        invocations: usize,
+        macs: u64,
+    ) {
+        bindings.extend(kernel.dims_binding(gpu));
+        self.push(label, kernel, bindings, invocations, macs);
     }
     pub fn append(&mut self, other: CommandList) {
         self.dispatches.extend(other.dispatches);

@@ -3,6 +3,7 @@
 //! as constants lets the driver unroll loops and keep indices in registers.
 
 use std::fmt::Write;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// One template per file in `shaders/`.
 pub struct ShaderTemplate {
@@ -12,17 +13,37 @@ pub struct ShaderTemplate {
     pub includes: &'static [&'static str],
     /// Constants that make a representative instance, used to validate the file.
     pub example: &'static [(&'static str, ConstValue)],
+    /// Values read at run time from a uniform block (image sizes, plane
+    /// offsets): plain names, set by the recording code, and derived ones,
+    /// `"NAME = expression"` of the others and the constants, computed at the
+    /// top of `main`. One pipeline then serves every image size.
+    pub runtime: &'static [&'static str],
+}
+
+impl ShaderTemplate {
+    /// The run-time values the recording code sets, in block order.
+    pub fn runtime_names(&self) -> impl Iterator<Item = &'static str> {
+        self.runtime.iter().filter(|r| !r.contains('=')).copied()
+    }
+    /// The derived run-time values: (name, WGSL expression).
+    pub fn derived(&self) -> impl Iterator<Item = (&'static str, &'static str)> {
+        self.runtime
+            .iter()
+            .filter_map(|r| r.split_once('='))
+            .map(|(n, e)| (n.trim(), e.trim()))
+    }
 }
 
 macro_rules! template {
     (@inc) => { &[] };
     (@inc $inc:expr) => { $inc };
-    ($name:literal, [$($k:literal = $v:expr),* $(,)?] $(, includes = $inc:expr)?) => {
+    ($name:literal, [$($k:literal = $v:expr),* $(,)?] $(, includes = $inc:expr)? $(, runtime = $rt:expr)?) => {
         ShaderTemplate {
             name: $name,
             source: include_str!(concat!("../../shaders/", $name, ".wgsl")),
             includes: template!(@inc $($inc)?),
             example: &[$(($k, $v)),*],
+            runtime: template!(@inc $($rt)?),
         }
     };
 }
@@ -63,7 +84,8 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
             "IN_OFF" = U(0),
             "OUT_OFF" = U(0),
             "CIN_A" = U(8)
-        ]
+        ],
+        runtime = &["H", "W", "OH", "OW", "IN_OFF", "OUT_OFF", "NXG = (OW + PX - 1u) / PX"]
     ),
     template!(
         "deconv2d",
@@ -76,6 +98,15 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
             "RELU" = B(true),
             "IN_OFF" = U(0),
             "OUT_OFF" = U(0)
+        ],
+        runtime = &[
+            "H",
+            "W",
+            "IN_OFF",
+            "OUT_OFF",
+            "OH = 2u * H",
+            "OW = 2u * W",
+            "XG = (W + PX - 1u) / PX"
         ]
     ),
     template!(
@@ -89,10 +120,11 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
             "BILINEAR" = B(true),
             "ACCUMULATE" = B(false),
             "IN_OFF" = U(0)
-        ]
+        ],
+        runtime = &["IN_OFF", "IH", "IW", "OH", "OW"]
     ),
-    template!("affine", ["N" = U(100)]),
-    template!("refine_output", ["H" = U(8), "W" = U(8)]),
+    template!("affine", ["N" = U(100)], runtime = &["N"]),
+    template!("refine_output", ["H" = U(8), "W" = U(8)], runtime = &["H", "W"]),
     template!("fma_probe", []),
     template!(
         "pm_hypotheses",
@@ -104,29 +136,42 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
             "P" = U(16),
             "PD" = U(2),
             "NH" = U(32)
-        ]
+        ],
+        runtime = &["H", "W", "HW = H * W"]
     ),
     template!(
         "pm_feature_weights",
         ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "ED" = U(1)],
-        includes = &["mlp", "eval_taps"]
+        includes = &["mlp", "eval_taps"],
+        runtime = &["H", "W", "HW = H * W"]
     ),
     template!(
         "pm_view_weight",
         ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)],
-        includes = &["mlp", "warp_source"]
+        includes = &["mlp", "warp_source"],
+        runtime = &["H", "W", "HW = H * W"]
     ),
-    template!("pm_view_weight_max", ["H" = U(6), "W" = U(8), "NDG" = U(4)]),
+    template!(
+        "pm_view_weight_max",
+        ["H" = U(6), "W" = U(8), "NDG" = U(4)],
+        runtime = &["H", "W", "HW = H * W"]
+    ),
     template!(
         "pm_warp_accumulate",
         ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)],
-        includes = &["warp_source"]
+        includes = &["warp_source"],
+        runtime = &["H", "W", "HW = H * W"]
     ),
-    template!("pm_accumulate", ["H" = U(6), "W" = U(8), "G" = U(8), "NH" = U(32)]),
+    template!(
+        "pm_accumulate",
+        ["H" = U(6), "W" = U(8), "G" = U(8), "NH" = U(32)],
+        runtime = &["H", "W", "HW = H * W"]
+    ),
     template!(
         "pm_similarity",
         ["H" = U(6), "W" = U(8), "G" = U(8), "NH" = U(32), "V" = U(4)],
-        includes = &["mlp"]
+        includes = &["mlp"],
+        runtime = &["H", "W", "HW = H * W"]
     ),
     template!(
         "pm_score",
@@ -138,16 +183,26 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
             "SIGMA" = F(0.025),
             "INVERSE" = B(false)
         ],
-        includes = &["eval_taps"]
+        includes = &["eval_taps"],
+        runtime = &["H", "W", "HW = H * W"]
     ),
-    template!("pm_confidence", ["H" = U(6), "W" = U(8), "NH" = U(8)]),
+    template!(
+        "pm_confidence",
+        ["H" = U(6), "W" = U(8), "NH" = U(8)],
+        runtime = &["H", "W", "HW = H * W"]
+    ),
     template!(
         "fuse_reproject",
-        ["H" = U(6), "W" = U(8), "SH" = U(5), "SW" = U(7), "FIRST" = B(true)]
+        ["H" = U(6), "W" = U(8), "SH" = U(5), "SW" = U(7), "FIRST" = B(true)],
+        runtime = &["H", "W", "SH", "SW", "HW = H * W"]
     ),
-    template!("fuse_final", ["H" = U(6), "W" = U(8), "HAS_ACC" = B(true)]),
+    template!(
+        "fuse_final",
+        ["H" = U(6), "W" = U(8), "HAS_ACC" = B(true)],
+        runtime = &["H", "W", "HW = H * W"]
+    ),
     template!("synth_render", ["W" = U(32), "H" = U(24), "NPRIM" = U(20)]),
-    template!("ddl_output", ["H" = U(8), "W" = U(8)]),
+    template!("ddl_output", ["H" = U(8), "W" = U(8)], runtime = &["H", "W", "N = H * W"]),
     // ---- training kernels: shapes are run-time parameters (uniform at binding 0) ----
     template!("fill", []),
     template!("reduce_rows", []),
@@ -206,20 +261,51 @@ pub enum ConstValue {
     Bool(bool),
 }
 
+/// When set, run-time shape values are baked in as constants again (one
+/// pipeline per shape, as before issue 12). For benchmarks that compare the
+/// two forms in one process; read when a [`KernelSpec`] is made.
+static BAKE_SHAPES: AtomicBool = AtomicBool::new(false);
+
+/// Makes kernel specs created from now on bake their run-time shape values
+/// (`true`) or read them from their uniform block (`false`, the default).
+/// For benchmarks only.
+pub fn set_bake_shapes(bake: bool) {
+    BAKE_SHAPES.store(bake, Ordering::SeqCst);
+}
+
 /// A template plus the constants of one instance: the key of a compiled pipeline.
+/// Values the template lists as run-time ([`ShaderTemplate::runtime`]) are kept
+/// apart in `dims`: they are not part of the key, and the kernel reads them
+/// from a uniform block bound after the template's own bindings
+/// ([`KernelSpec::dims_binding`]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct KernelSpec {
     pub name: &'static str,
     pub consts: Vec<(&'static str, ConstValue)>,
+    /// Run-time shape values (image sizes, plane offsets), by name.
+    pub dims: Vec<(&'static str, u32)>,
+    /// Bake `dims` in as constants (see [`set_bake_shapes`]).
+    pub bake: bool,
 }
 
 impl KernelSpec {
     pub fn new(name: &'static str) -> Self {
-        KernelSpec { name, consts: Vec::new() }
+        KernelSpec {
+            name,
+            consts: Vec::new(),
+            dims: Vec::new(),
+            bake: BAKE_SHAPES.load(Ordering::SeqCst),
+        }
     }
+    /// An integer value: a run-time shape value when the template lists `k`
+    /// as one, else a constant.
     pub fn u(mut self, k: &'static str, v: usize) -> Self {
-        self.consts
-            .push((k, ConstValue::U32(u32::try_from(v).expect("shape constant exceeds u32"))));
+        let v = u32::try_from(v).expect("shape constant exceeds u32");
+        if template(self.name).runtime_names().any(|n| n == k) {
+            self.dims.push((k, v));
+        } else {
+            self.consts.push((k, ConstValue::U32(v)));
+        }
         self
     }
     pub fn f(mut self, k: &'static str, v: f32) -> Self {
@@ -229,6 +315,31 @@ impl KernelSpec {
     pub fn b(mut self, k: &'static str, v: bool) -> Self {
         self.consts.push((k, ConstValue::Bool(v)));
         self
+    }
+
+    /// The run-time values in the template's order; panics when one is
+    /// missing (a programming error in the recording code).
+    pub fn dims_words(&self) -> Vec<u32> {
+        template(self.name)
+            .runtime_names()
+            .map(|n| {
+                self.dims
+                    .iter()
+                    .find(|(k, _)| *k == n)
+                    .map(|(_, v)| *v)
+                    .unwrap_or_else(|| panic!("kernel {}: run-time value {n} missing", self.name))
+            })
+            .collect()
+    }
+
+    /// The uniform block of the run-time values, or `None` for a template
+    /// without any. Bind it after the template's own bindings.
+    pub fn dims_binding(&self, gpu: &super::Gpu) -> Option<super::command::Binding> {
+        if template(self.name).runtime.is_empty() {
+            return None;
+        }
+        let words = self.dims_words();
+        Some((&gpu.uniform(bytemuck::cast_slice(&words))).into())
     }
 
     /// The full WGSL text of this instance.
@@ -244,22 +355,67 @@ impl KernelSpec {
             }
             .unwrap();
         }
+        let body = self.template_body(t);
+        let main_prologue = self.write_runtime_decls(t, &mut s, &body);
         s.push_str(PRELUDE);
         for inc in t.includes {
             let (_, text) = SNIPPETS.iter().find(|(n, _)| n == inc).expect("unknown shader snippet");
             s.push_str(text);
         }
+        s.push_str(&inject_prologue(&body, &main_prologue));
+        s
+    }
+
+    /// The template text with its generated parts filled in.
+    fn template_body(&self, t: &ShaderTemplate) -> String {
         let get = |k: &str| self.get_u32(k);
         match self.name {
-            "conv2d" => s.push_str(&t.source.replace("{{BODY}}", &super::unroll::conv2d_body(&get))),
-            "deconv2d" => s.push_str(
-                &t.source
-                    .replace("{{PX}}", &super::unroll::DECONV_PX.to_string())
-                    .replace("{{BODY}}", &super::unroll::deconv2d_body(&get)),
-            ),
-            _ => s.push_str(t.source),
+            "conv2d" => t.source.replace("{{BODY}}", &super::unroll::conv2d_body(&get)),
+            "deconv2d" => t
+                .source
+                .replace("{{PX}}", &super::unroll::DECONV_PX.to_string())
+                .replace("{{BODY}}", &super::unroll::deconv2d_body(&get)),
+            _ => t.source.to_string(),
         }
-        s
+    }
+
+    /// Declares the run-time values: the uniform block (binding after the
+    /// template's last) and, unless baked, one private variable per value,
+    /// which the returned prologue sets at the top of `main`.
+    fn write_runtime_decls(&self, t: &ShaderTemplate, s: &mut String, body: &str) -> String {
+        let mut prologue = String::new();
+        if t.runtime.is_empty() {
+            return prologue;
+        }
+        let mut text = body.to_string();
+        for inc in t.includes {
+            text.push_str(SNIPPETS.iter().find(|(n, _)| n == inc).map_or("", |(_, x)| x));
+        }
+        let binding = next_binding(&text);
+        writeln!(s, "struct Dims {{").unwrap();
+        for n in t.runtime_names() {
+            writeln!(s, "    {n}: u32,").unwrap();
+        }
+        writeln!(s, "}}").unwrap();
+        writeln!(s, "@group(0) @binding({binding}) var<uniform> dims: Dims;").unwrap();
+        let words = if self.bake { self.dims_words() } else { Vec::new() };
+        for (i, n) in t.runtime_names().enumerate() {
+            if self.bake {
+                writeln!(s, "const {n}: u32 = {}u;", words[i]).unwrap();
+            } else {
+                writeln!(s, "var<private> {n}: u32;").unwrap();
+                writeln!(prologue, "    {n} = dims.{n};").unwrap();
+            }
+        }
+        for (n, expr) in t.derived() {
+            if self.bake {
+                writeln!(s, "const {n}: u32 = {expr};").unwrap();
+            } else {
+                writeln!(s, "var<private> {n}: u32;").unwrap();
+                writeln!(prologue, "    {n} = {expr};").unwrap();
+            }
+        }
+        prologue
     }
 
     /// An integer (or boolean) constant of this instance; panics when absent,
@@ -272,14 +428,43 @@ impl KernelSpec {
         }
     }
 
-    /// Cache key: the template name plus the constants, as text.
+    /// Cache key: the template name plus the constants, as text (plus the
+    /// run-time values when they are baked).
     pub fn key(&self) -> String {
         let mut s = self.name.to_string();
         for (k, v) in &self.consts {
             write!(s, ";{k}={v:?}").unwrap();
         }
+        if self.bake {
+            for (k, v) in &self.dims {
+                write!(s, ";{k}={v}").unwrap();
+            }
+        }
         s
     }
+}
+
+/// The binding after the highest `@binding(n)` in `text`.
+fn next_binding(text: &str) -> u32 {
+    text.match_indices("@binding(")
+        .filter_map(|(i, m)| {
+            let rest = &text[i + m.len()..];
+            rest[..rest.find(')')?].trim().parse::<u32>().ok()
+        })
+        .max()
+        .map_or(0, |b| b + 1)
+}
+
+/// Places `prologue` at the top of the body of `fn main`.
+fn inject_prologue(body: &str, prologue: &str) -> String {
+    if prologue.is_empty() {
+        return body.to_string();
+    }
+    let at = body
+        .find("fn main(")
+        .and_then(|m| body[m..].find('{').map(|b| m + b + 1))
+        .expect("template without fn main");
+    format!("{}\n{prologue}{}", &body[..at], &body[at..])
 }
 
 pub fn template(name: &str) -> &'static ShaderTemplate {
@@ -333,9 +518,12 @@ pub fn binding_layout(module: &naga::Module) -> Vec<wgpu::BindGroupLayoutEntry> 
 pub fn example_specs() -> Vec<KernelSpec> {
     TEMPLATES
         .iter()
-        .map(|t| KernelSpec {
-            name: t.name,
-            consts: t.example.to_vec(),
+        .map(|t| {
+            t.example.iter().fold(KernelSpec::new(t.name), |k, &(n, v)| match v {
+                ConstValue::U32(x) => k.u(n, x as usize),
+                ConstValue::F32(x) => k.f(n, x),
+                ConstValue::Bool(x) => k.b(n, x),
+            })
         })
         .collect()
 }

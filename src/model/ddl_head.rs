@@ -167,8 +167,9 @@ impl DdlHead {
         let t5 = gpu.tensor(&[128, lv[3].0, lv[3].1]);
         let f3 = gpu.tensor(&[128, lv[3].0, lv[3].1]);
         let e = &self.enc;
-        let rec = |list: &mut CommandList, c: &GpuConv, i: View, l: usize, o: View| c.record_labeled(list, LABEL, i, lv[l].0, lv[l].1, o);
-        e[0].record_concat(list, LABEL, View::chw(up), Some(image), h, w, View::chw(&f0));
+        let rec =
+            |list: &mut CommandList, c: &GpuConv, i: View, l: usize, o: View| c.record_labeled(gpu, list, LABEL, i, lv[l].0, lv[l].1, o);
+        e[0].record_concat(gpu, list, LABEL, View::chw(up), Some(image), h, w, View::chw(&f0));
         rec(list, &e[1], View::chw(&f0), 0, View::chw(&t1));
         rec(list, &e[2], View::chw(&t1), 1, View::chw(&cat2)); // f1
         rec(list, &e[3], View::chw(&cat2), 1, View::chw(&t3));
@@ -180,7 +181,8 @@ impl DdlHead {
         rec(list, &d[1], View::chw(&cat1), 2, View::chw(&cat2).at(32 * n(1))); // u2
         rec(list, &d[2], View::chw(&cat2), 1, View::chw(&u3)); // u3
         let z = gpu.tensor(&[6, h, w]);
-        self.out.record_concat(list, LABEL, View::chw(&f0), Some(&u3), h, w, View::chw(&z));
+        self.out
+            .record_concat(gpu, list, LABEL, View::chw(&f0), Some(&u3), h, w, View::chw(&z));
         z
     }
 
@@ -193,16 +195,24 @@ impl DdlHead {
             mixture: gpu.tensor(&[6, h, w]),
             mode: gpu.tensor(&[h, w]),
         };
-        record_output(list, range, &front.depth_norm, &z, &out);
+        record_output(gpu, list, range, &front.depth_norm, &z, &out);
         out
     }
 }
 
 /// Records the output kernel: `Z` [6, H, W] and `Dn` [H/2, W/2] into `out`.
 /// `range` is the uniform (dmin, dmax - dmin).
-pub fn record_output(list: &mut CommandList, range: &Arc<GpuBuffer>, depth_norm: &GpuTensor, z: &GpuTensor, out: &MixtureTensors) {
+pub fn record_output(
+    gpu: &Gpu,
+    list: &mut CommandList,
+    range: &Arc<GpuBuffer>,
+    depth_norm: &GpuTensor,
+    z: &GpuTensor,
+    out: &MixtureTensors,
+) {
     let (h, w) = (z.shape[1], z.shape[2]);
-    list.push(
+    list.push_shaped(
+        gpu,
         LABEL,
         KernelSpec::new("ddl_output").u("H", h).u("W", w),
         vec![

@@ -107,7 +107,7 @@ impl FeatureNet {
         for (i, conv) in self.convs.iter().enumerate() {
             let (oh, ow) = conv.layer.out_size(ch, cw);
             let y = gpu.tensor(&[conv.layer.cout, oh, ow]);
-            conv.record(list, View::chw(&x), ch, cw, View::chw(&y));
+            conv.record(gpu, list, View::chw(&x), ch, cw, View::chw(&y));
             x = y;
             (ch, cw) = (oh, ow);
             if i == 4 || i == 7 || i == 10 {
@@ -118,20 +118,20 @@ impl FeatureNet {
         let (c7, h4, w4) = taps[1].clone();
         let (c10, h8, w8) = taps[2].clone();
         let f3 = gpu.tensor(&[h8, w8, 64]);
-        self.output1.record(list, View::chw(&c10), h8, w8, View::hwc(&f3));
+        self.output1.record(gpu, list, View::chw(&c10), h8, w8, View::hwc(&f3));
         let t2 = gpu.tensor(&[64, h4, w4]);
-        self.inner1.record(list, View::chw(&c7), h4, w4, View::chw(&t2));
-        record_resize(list, &c10, 64, (h8, w8), &t2, (h4, w4), Filter::Bilinear, true);
+        self.inner1.record(gpu, list, View::chw(&c7), h4, w4, View::chw(&t2));
+        record_resize(gpu, list, &c10, 64, (h8, w8), &t2, (h4, w4), Filter::Bilinear, true);
         let f2 = gpu.tensor(&[h4, w4, 32]);
-        self.output2.record(list, View::chw(&t2), h4, w4, View::hwc(&f2));
+        self.output2.record(gpu, list, View::chw(&t2), h4, w4, View::hwc(&f2));
         let t1 = [gpu.tensor(&[32, h2, w2]), gpu.tensor(&[32, h2, w2])];
         for (half, t) in t1.iter().enumerate() {
-            self.inner2[half].record(list, View::chw(&c4), h2, w2, View::chw(t));
-            record_resize_from(list, &t2, 32 * half, 32, (h4, w4), t, (h2, w2), Filter::Bilinear, true);
+            self.inner2[half].record(gpu, list, View::chw(&c4), h2, w2, View::chw(t));
+            record_resize_from(gpu, list, &t2, 32 * half, 32, (h4, w4), t, (h2, w2), Filter::Bilinear, true);
         }
         let f1 = gpu.tensor(&[h2, w2, 16]);
         self.output3
-            .record_concat(list, "conv", View::chw(&t1[0]), Some(&t1[1]), h2, w2, View::hwc(&f1));
+            .record_concat(gpu, list, "conv", View::chw(&t1[0]), Some(&t1[1]), h2, w2, View::hwc(&f1));
         FeatureMaps {
             levels: [f1, f2, f3],
             height: h,

@@ -214,6 +214,7 @@ impl PatchmatchNet {
                 let (h, w) = (out.view_weights.shape[1], out.view_weights.shape[2]);
                 let d = gpu.tensor(&[2 * h, 2 * w]);
                 record_resize(
+                    gpu,
                     list,
                     out.depths.last().unwrap(),
                     1,
@@ -225,7 +226,17 @@ impl PatchmatchNet {
                 );
                 let nv = out.view_weights.shape[0];
                 let vw = gpu.tensor(&[nv, 2 * h, 2 * w]);
-                record_resize(list, &out.view_weights, nv, (h, w), &vw, (2 * h, 2 * w), Filter::Nearest, false);
+                record_resize(
+                    gpu,
+                    list,
+                    &out.view_weights,
+                    nv,
+                    (h, w),
+                    &vw,
+                    (2 * h, 2 * w),
+                    Filter::Nearest,
+                    false,
+                );
                 prev = Some((d, vw));
             }
             outs.push(out);
@@ -273,8 +284,8 @@ pub fn range_uniform(gpu: &Gpu, cam: &Camera) -> Arc<GpuBuffer> {
 pub fn record_confidence(gpu: &Gpu, list: &mut CommandList, prob: &GpuTensor) -> GpuTensor {
     let (h, w) = (prob.shape[1], prob.shape[2]);
     let half = gpu.tensor(&[h, w]);
-    ops::record_confidence(list, prob, &half);
+    ops::record_confidence(gpu, list, prob, &half);
     let full = gpu.tensor(&[2 * h, 2 * w]);
-    record_resize(list, &half, 1, (h, w), &full, (2 * h, 2 * w), Filter::Nearest, false);
+    record_resize(gpu, list, &half, 1, (h, w), &full, (2 * h, 2 * w), Filter::Nearest, false);
     full
 }

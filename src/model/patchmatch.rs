@@ -163,13 +163,14 @@ impl PatchMatchStage {
         // Set-up: offsets and feature weights, shared by all iterations.
         let prop_offsets = self.propa_conv.as_ref().map(|conv| {
             let t = gpu.tensor(&[2 * cfg.prop_neighbors, h, w]);
-            conv.record(list, View::hwc(ref_feat), h, w, View::chw(&t));
+            conv.record(gpu, list, View::hwc(ref_feat), h, w, View::chw(&t));
             t
         });
         let eval_offsets = gpu.tensor(&[18, h, w]);
-        self.eval_conv.record(list, View::hwc(ref_feat), h, w, View::chw(&eval_offsets));
+        self.eval_conv
+            .record(gpu, list, View::hwc(ref_feat), h, w, View::chw(&eval_offsets));
         let fw = gpu.tensor(&[9, h, w]);
-        ops::record_feature_weights(list, ref_feat, &eval_offsets, &self.feature_weight_mlp, &fw, shape, ed);
+        ops::record_feature_weights(gpu, list, ref_feat, &eval_offsets, &self.feature_weight_mlp, &fw, shape, ed);
 
         let mut depth: Option<GpuTensor> = prev.map(|(d, _)| d.clone());
         let mut view_weights: Option<GpuTensor> = prev.map(|(_, v)| v.clone());
@@ -209,7 +210,7 @@ impl PatchMatchStage {
                 Some(vw) => {
                     // (d1, d2, d4) fused warping + correlation + weighted accumulation.
                     for (v, src) in src_feats.iter().enumerate() {
-                        ops::record_warp_accumulate(list, &uni.warps[v], ref_feat, src, &hyp, vw, &agg, shape);
+                        ops::record_warp_accumulate(gpu, list, &uni.warps[v], ref_feat, src, &hyp, vw, &agg, shape);
                     }
                     vw.clone()
                 }
@@ -221,7 +222,7 @@ impl PatchMatchStage {
                         ops::record_view_weight(gpu, list, &uni.warps[v], ref_feat, src, &hyp, mlp, &vw, &sims[v], shape);
                     }
                     for (v, sim) in sims.iter().enumerate() {
-                        ops::record_accumulate(list, &uni.warps[v], sim, &vw, &agg, shape);
+                        ops::record_accumulate(gpu, list, &uni.warps[v], sim, &vw, &agg, shape);
                     }
                     view_weights = Some(vw.clone());
                     vw
@@ -230,10 +231,11 @@ impl PatchMatchStage {
             let vw = &vw;
             // (d5) similarity MLP; (c, d6-d8) depth weights, spatial aggregation, softmax, regression.
             let cost = gpu.tensor(&[nh, h, w]);
-            ops::record_similarity(list, &agg, vw, &self.similarity_mlp, &cost, shape);
+            ops::record_similarity(gpu, list, &agg, vw, &self.similarity_mlp, &cost, shape);
             let pr = gpu.tensor(&[nh, h, w]);
             let d = gpu.tensor(&[h, w]);
             ops::record_score(
+                gpu,
                 list,
                 &uni.params,
                 &hyp,

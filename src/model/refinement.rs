@@ -49,7 +49,8 @@ impl RefinementFront {
         let (h, w) = (image.shape[1], image.shape[2]);
         let (h2, w2) = (h / 2, w / 2);
         let depth_norm = gpu.tensor(&[h2, w2]);
-        list.push(
+        list.push_shaped(
+            gpu,
             "refine",
             KernelSpec::new("affine").u("N", h2 * w2),
             vec![range.into(), (&depth.buffer).into(), (&depth_norm.buffer).into()],
@@ -57,13 +58,13 @@ impl RefinementFront {
             0,
         );
         let image_branch = gpu.tensor(&[8, h, w]);
-        self.conv0.record(list, View::chw(image), h, w, View::chw(&image_branch));
+        self.conv0.record(gpu, list, View::chw(image), h, w, View::chw(&image_branch));
         let c1 = gpu.tensor(&[8, h2, w2]);
-        self.conv1.record(list, View::chw(&depth_norm), h2, w2, View::chw(&c1));
+        self.conv1.record(gpu, list, View::chw(&depth_norm), h2, w2, View::chw(&c1));
         let c2 = gpu.tensor(&[8, h2, w2]);
-        self.conv2.record(list, View::chw(&c1), h2, w2, View::chw(&c2));
+        self.conv2.record(gpu, list, View::chw(&c1), h2, w2, View::chw(&c2));
         let up = gpu.tensor(&[8, h, w]);
-        self.deconv.record(list, View::chw(&c2), h2, w2, View::chw(&up));
+        self.deconv.record(gpu, list, View::chw(&c2), h2, w2, View::chw(&up));
         FrontOutputs {
             up,
             image: image_branch,
@@ -110,11 +111,12 @@ impl ResidualHead {
         let (h, w) = (front.up.shape[1], front.up.shape[2]);
         let c3 = gpu.tensor(&[8, h, w]);
         self.conv3
-            .record_concat(list, "conv", View::chw(&front.up), Some(&front.image), h, w, View::chw(&c3));
+            .record_concat(gpu, list, "conv", View::chw(&front.up), Some(&front.image), h, w, View::chw(&c3));
         let r = gpu.tensor(&[1, h, w]);
-        self.res.record(list, View::chw(&c3), h, w, View::chw(&r));
+        self.res.record(gpu, list, View::chw(&c3), h, w, View::chw(&r));
         let out = gpu.tensor(&[h, w]);
-        list.push(
+        list.push_shaped(
+            gpu,
             "refine",
             KernelSpec::new("refine_output").u("H", h).u("W", w),
             vec![

@@ -282,13 +282,14 @@ impl GpuConv {
     }
 
     /// Records the layer on an input of size h x w.
-    pub fn record(&self, list: &mut CommandList, input: View, h: usize, w: usize, output: View) {
-        self.record_labeled(list, "conv", input, h, w, output)
+    pub fn record(&self, gpu: &Gpu, list: &mut CommandList, input: View, h: usize, w: usize, output: View) {
+        self.record_labeled(gpu, list, "conv", input, h, w, output)
     }
 
     /// As [`GpuConv::record`], with the timing label `label`.
-    pub fn record_labeled(&self, list: &mut CommandList, label: &'static str, input: View, h: usize, w: usize, output: View) {
-        self.record_concat(list, label, input, None, h, w, output)
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_labeled(&self, gpu: &Gpu, list: &mut CommandList, label: &'static str, input: View, h: usize, w: usize, output: View) {
+        self.record_concat(gpu, list, label, input, None, h, w, output)
     }
 
     /// Records the layer on the channel concatenation of `input` and, when
@@ -297,6 +298,7 @@ impl GpuConv {
     #[allow(clippy::too_many_arguments)]
     pub fn record_concat(
         &self,
+        gpu: &Gpu,
         list: &mut CommandList,
         label: &'static str,
         input: View,
@@ -359,6 +361,8 @@ impl GpuConv {
             ConvKind::Transposed => h * w.div_ceil(crate::gpu::unroll::DECONV_PX as usize),
         };
         let macs_per_block = l.macs(h, w) / self.nblocks as u64;
+        // one block of run-time shape values serves every channel block
+        let dims = spec.dims_binding(gpu);
         for b in 0..self.nblocks {
             let weights = Binding {
                 buffer: self.buffer.clone(),
@@ -370,6 +374,7 @@ impl GpuConv {
                 // without a second part, `input` is bound again and never read there
                 bindings.push((&second.unwrap_or(input.tensor).buffer).into());
             }
+            bindings.extend(dims.clone());
             list.push(label, spec.clone(), bindings, invocations, macs_per_block);
         }
     }

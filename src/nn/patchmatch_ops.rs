@@ -183,7 +183,8 @@ pub fn record_hypotheses(
         .u("NH", ns + p);
     let prev = prev_depth.map(|t| &t.buffer).unwrap_or(dummy);
     let offs = prop_offsets.filter(|_| p > 0).map(|t| &t.buffer).unwrap_or(dummy);
-    list.push(
+    list.push_shaped(
+        gpu,
         "hypotheses",
         spec,
         vec![params.into(), prev.into(), offs.into(), (&out.buffer).into()],
@@ -263,6 +264,7 @@ fn eval_taps(offsets: &[f32], s: PmShape, ed: usize, px: usize, k: usize) -> Tap
 }
 
 pub fn record_feature_weights(
+    gpu: &Gpu,
     list: &mut CommandList,
     feat: &GpuTensor,
     eval_offsets: &GpuTensor,
@@ -278,7 +280,8 @@ pub fn record_feature_weights(
         .u("G", s.g)
         .u("ED", ed);
     let macs = (s.hw() * 9 * (5 * s.c + 16 * s.g + 136)) as u64;
-    list.push(
+    list.push_shaped(
+        gpu,
         "feature_weights",
         spec,
         vec![
@@ -356,9 +359,10 @@ pub fn record_view_weight(
         (&part.buffer).into(),
         (&sim.buffer).into(),
     ];
-    list.push("view_weights", spec, b, s.hw() * ndg, macs);
+    list.push_shaped(gpu, "view_weights", spec, b, s.hw() * ndg, macs);
     let spec = KernelSpec::new("pm_view_weight_max").u("H", s.h).u("W", s.w).u("NDG", ndg);
-    list.push(
+    list.push_shaped(
+        gpu,
         "view_weights",
         spec,
         vec![warp.into(), (&part.buffer).into(), (&out.buffer).into()],
@@ -369,6 +373,7 @@ pub fn record_view_weight(
 
 /// `agg (+)= VW_v * sim_v` from correlations stored by `record_view_weight`.
 pub fn record_accumulate(
+    gpu: &Gpu,
     list: &mut CommandList,
     warp: &Arc<GpuBuffer>,
     sim: &GpuTensor,
@@ -379,7 +384,8 @@ pub fn record_accumulate(
     let n = sim.len();
     let nh = sim.shape[1];
     let spec = KernelSpec::new("pm_accumulate").u("H", s.h).u("W", s.w).u("G", s.g).u("NH", nh);
-    list.push(
+    list.push_shaped(
+        gpu,
         "accumulate",
         spec,
         vec![
@@ -432,6 +438,7 @@ const _: () = assert!(WARP_HYPOTHESES_PER_INVOCATION >= 1 && WARP_HYPOTHESES_PER
 
 #[allow(clippy::too_many_arguments)]
 pub fn record_warp_accumulate(
+    gpu: &Gpu,
     list: &mut CommandList,
     warp: &Arc<GpuBuffer>,
     ref_feat: &GpuTensor,
@@ -457,7 +464,8 @@ pub fn record_warp_accumulate(
         (&view_weights.buffer).into(),
         (&agg.buffer).into(),
     ];
-    list.push(
+    list.push_shaped(
+        gpu,
         "warp_accumulate",
         spec,
         b,
@@ -496,6 +504,7 @@ pub fn warp_accumulate_cpu(
 // ---- similarity, score, confidence ----------------------------------------------------
 
 pub fn record_similarity(
+    gpu: &Gpu,
     list: &mut CommandList,
     agg: &GpuTensor,
     view_weights: &GpuTensor,
@@ -516,7 +525,7 @@ pub fn record_similarity(
         mlp.into(),
         (&cost.buffer).into(),
     ];
-    list.push("similarity", spec, b, s.hw() * nh, (s.hw() * nh * (16 * s.g + 136)) as u64);
+    list.push_shaped(gpu, "similarity", spec, b, s.hw() * nh, (s.hw() * nh * (16 * s.g + 136)) as u64);
 }
 
 pub fn similarity_cpu(agg: &[f32], view_weights: &[f32], mlp: &Mlp, s: PmShape, nh: usize) -> Vec<f32> {
@@ -536,6 +545,7 @@ pub fn similarity_cpu(agg: &[f32], view_weights: &[f32], mlp: &Mlp, s: PmShape, 
 /// Spatial aggregation, softmax and regression into `prob [NH, H, W]` and `depth [H, W]`.
 #[allow(clippy::too_many_arguments)]
 pub fn record_score(
+    gpu: &Gpu,
     list: &mut CommandList,
     params: &Arc<GpuBuffer>,
     hyp: &GpuTensor,
@@ -566,7 +576,7 @@ pub fn record_score(
         (&prob.buffer).into(),
         (&depth.buffer).into(),
     ];
-    list.push("score", spec, b, s.hw(), (s.hw() * nh * 9 * 10) as u64);
+    list.push_shaped(gpu, "score", spec, b, s.hw(), (s.hw() * nh * 9 * 10) as u64);
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -622,10 +632,17 @@ pub fn score_cpu(
     (prob, depth)
 }
 
-pub fn record_confidence(list: &mut CommandList, prob: &GpuTensor, conf: &GpuTensor) {
+pub fn record_confidence(gpu: &Gpu, list: &mut CommandList, prob: &GpuTensor, conf: &GpuTensor) {
     let (nh, h, w) = (prob.shape[0], prob.shape[1], prob.shape[2]);
     let spec = KernelSpec::new("pm_confidence").u("H", h).u("W", w).u("NH", nh);
-    list.push("confidence", spec, vec![(&prob.buffer).into(), (&conf.buffer).into()], h * w, 0);
+    list.push_shaped(
+        gpu,
+        "confidence",
+        spec,
+        vec![(&prob.buffer).into(), (&conf.buffer).into()],
+        h * w,
+        0,
+    );
 }
 
 pub fn confidence_cpu(prob: &[f32], nh: usize) -> Vec<f32> {

@@ -1,6 +1,6 @@
 //! Resizing planes: bilinear (align_corners=False) and nearest, on the GPU and CPU.
 
-use crate::gpu::{CommandList, GpuTensor, KernelSpec};
+use crate::gpu::{CommandList, Gpu, GpuTensor, KernelSpec};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Filter {
@@ -11,6 +11,7 @@ pub enum Filter {
 /// Records `out (+)= resize(input)` for `c` planes.
 #[allow(clippy::too_many_arguments)]
 pub fn record_resize(
+    gpu: &Gpu,
     list: &mut CommandList,
     input: &GpuTensor,
     c: usize,
@@ -20,12 +21,13 @@ pub fn record_resize(
     filter: Filter,
     accumulate: bool,
 ) {
-    record_resize_from(list, input, 0, c, (ih, iw), output, (oh, ow), filter, accumulate)
+    record_resize_from(gpu, list, input, 0, c, (ih, iw), output, (oh, ow), filter, accumulate)
 }
 
 /// As [`record_resize`], reading `c` planes of `input` from plane `first_plane` on.
 #[allow(clippy::too_many_arguments)]
 pub fn record_resize_from(
+    gpu: &Gpu,
     list: &mut CommandList,
     input: &GpuTensor,
     first_plane: usize,
@@ -45,7 +47,8 @@ pub fn record_resize_from(
         .u("OW", ow)
         .b("BILINEAR", filter == Filter::Bilinear)
         .b("ACCUMULATE", accumulate);
-    list.push(
+    list.push_shaped(
+        gpu,
         "resize",
         spec,
         vec![(&input.buffer).into(), (&output.buffer).into()],

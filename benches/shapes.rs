@@ -1,0 +1,197 @@
+//! Benchmark for issue 12: inference kernels with their image-size values read
+//! at run time (a uniform block, one pipeline for every size) against the
+//! same kernels with those values baked in as constants (one pipeline per
+//! size, as before), in one process.
+//!
+//! Records the whole inference of one reference view against four sources
+//! (FeatureNet on five images, PatchMatch stages 3-1, PatchmatchNet's and the
+//! DDL head) in both forms, then:
+//! * compile time: pipelines of the run-time form at a first and a second
+//!   image size, and of the baked form;
+//! * kernel time: per template, the runs of consecutive dispatches of that
+//!   template, the two forms interleaved (A B, then B A), summed per
+//!   repetition; medians over the repetitions.
+//!
+//! Run: `cargo bench --bench shapes` (DDLMVS_BENCH_SIZE=WxH, default 320x240;
+//! DDLMVS_BENCH_REPS, default 5). Uses the bundled PatchmatchNet weights and a
+//! freshly initialised DDL head: timings do not depend on the weights' values.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use ddlmvs::gpu::registry::set_bake_shapes;
+use ddlmvs::gpu::{CommandList, Gpu, GpuTensor};
+use ddlmvs::io::camera::Camera;
+use ddlmvs::model::network::PreparedView;
+use ddlmvs::model::{HeadKind, NetworkConfig, PatchmatchNet, Weights};
+use ddlmvs::train::init::init_head;
+use ddlmvs::train::rng::Rng;
+
+fn camera(w: usize, h: usize, dx: f32) -> Camera {
+    let f = w as f32;
+    Camera {
+        extrinsic: [
+            [1.0, 0.0, 0.0, -dx],
+            [0.0, 1.0, 0.0, 0.0],
+            [0.0, 0.0, 1.0, 0.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ],
+        intrinsic: [[f, 0.0, w as f32 / 2.0], [0.0, f, h as f32 / 2.0], [0.0, 0.0, 1.0]],
+        depth_min: 2.0,
+        depth_max: 8.0,
+    }
+}
+
+/// The whole inference of one view at `w` x `h`, both heads, on `images`.
+fn record(gpu: &Gpu, nets: &[PatchmatchNet], images: &[GpuTensor], w: usize, h: usize) -> CommandList {
+    let mut list = CommandList::new();
+    let views: Vec<PreparedView> = images
+        .iter()
+        .enumerate()
+        .map(|(i, image)| PreparedView {
+            image: image.clone(),
+            features: nets[0].feature.record(gpu, &mut list, image),
+            camera: camera(w, h, 0.05 * i as f32),
+        })
+        .collect();
+    let sources: Vec<&PreparedView> = views[1..].iter().collect();
+    for net in nets {
+        let cfg = NetworkConfig {
+            propagate_stage3_first: net.head_kind().propagate_stage3_first(),
+            ..NetworkConfig::default()
+        };
+        net.record_view(gpu, &mut list, &views[0], &sources, &cfg, None).unwrap();
+    }
+    list
+}
+
+fn images(gpu: &Gpu, w: usize, h: usize) -> Vec<GpuTensor> {
+    let mut rng = Rng::new(11);
+    (0..5)
+        .map(|_| {
+            let data: Vec<f32> = (0..3 * h * w).map(|_| rng.uniform_f32()).collect();
+            gpu.upload(&[3, h, w], &data)
+        })
+        .collect()
+}
+
+/// Compiles the list's pipelines; seconds.
+fn compile(gpu: &Gpu, list: &CommandList) -> f64 {
+    let t = Instant::now();
+    gpu.prepare(list).unwrap();
+    t.elapsed().as_secs_f64()
+}
+
+/// Runs of consecutive dispatches of one template: (template, start, end).
+fn segments(list: &CommandList) -> Vec<(&'static str, usize, usize)> {
+    let d = &list.dispatches;
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i < d.len() {
+        let mut j = i;
+        while j < d.len() && d[j].kernel.name == d[i].kernel.name {
+            j += 1;
+        }
+        out.push((d[i].kernel.name, i, j));
+        i = j;
+    }
+    out
+}
+
+fn run_part(gpu: &Gpu, list: &CommandList, a: usize, b: usize) -> f64 {
+    let part = CommandList {
+        dispatches: list.dispatches[a..b].to_vec(),
+    };
+    let t = Instant::now();
+    gpu.run(&part).unwrap();
+    t.elapsed().as_secs_f64()
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+fn parse_size() -> (usize, usize) {
+    let s = std::env::var("DDLMVS_BENCH_SIZE").unwrap_or_else(|_| "320x240".into());
+    let (w, h) = s.split_once('x').expect("DDLMVS_BENCH_SIZE is WxH");
+    (w.parse().unwrap(), h.parse().unwrap())
+}
+
+fn main() {
+    let (w, h) = parse_size();
+    let reps: usize = std::env::var("DDLMVS_BENCH_REPS").ok().and_then(|v| v.parse().ok()).unwrap_or(5);
+    let gpu = Gpu::new().unwrap();
+    println!("device: {}", gpu.adapter_name);
+    let mut pairs = Weights::bundled_patchmatchnet().unwrap().tensors;
+    pairs.extend(init_head(&mut Rng::new(7)).into_vec());
+    let weights = Weights::from_pairs(pairs);
+    let nets: Vec<PatchmatchNet> = [HeadKind::PatchmatchNet, HeadKind::Ddl]
+        .iter()
+        .map(|&k| PatchmatchNet::load_with_head(&weights, &gpu, Some(k)).unwrap())
+        .collect();
+    let imgs = images(&gpu, w, h);
+    let (w2, h2) = (w * 2, h * 2);
+    let imgs2 = images(&gpu, w2, h2);
+
+    set_bake_shapes(false);
+    let run_time = record(&gpu, &nets, &imgs, w, h);
+    let run_time2 = record(&gpu, &nets, &imgs2, w2, h2);
+    set_bake_shapes(true);
+    let baked = record(&gpu, &nets, &imgs, w, h);
+    set_bake_shapes(false);
+    let distinct = |l: &CommandList| {
+        l.dispatches
+            .iter()
+            .map(|d| d.kernel.key())
+            .collect::<std::collections::BTreeSet<_>>()
+            .len()
+    };
+    let c1 = compile(&gpu, &run_time);
+    let c2 = compile(&gpu, &run_time2);
+    let cb = compile(&gpu, &baked);
+    println!(
+        "RESULT compile_runtime_first_size_s {c1:.1} ({} pipelines, {w}x{h}, both heads)",
+        distinct(&run_time)
+    );
+    println!("RESULT compile_runtime_second_size_s {c2:.2} ({w2}x{h2}, same engine)");
+    println!("RESULT compile_baked_s {cb:.1} ({} pipelines, {w}x{h})", distinct(&baked));
+
+    let segs = segments(&run_time);
+    assert_eq!(segs, segments(&baked), "the two forms record the same dispatches");
+    // warm-up: one run of each
+    gpu.run(&baked).unwrap();
+    gpu.run(&run_time).unwrap();
+    let mut per: BTreeMap<&str, (Vec<f64>, Vec<f64>)> = BTreeMap::new();
+    for r in 0..reps {
+        let mut sums: BTreeMap<&str, (f64, f64)> = BTreeMap::new();
+        for &(name, a, b) in &segs {
+            let (ta, tb) = if r % 2 == 0 {
+                let ta = run_part(&gpu, &baked, a, b);
+                (ta, run_part(&gpu, &run_time, a, b))
+            } else {
+                let tb = run_part(&gpu, &run_time, a, b);
+                (run_part(&gpu, &baked, a, b), tb)
+            };
+            let e = sums.entry(name).or_default();
+            e.0 += ta;
+            e.1 += tb;
+        }
+        for (name, (a, b)) in sums {
+            let e = per.entry(name).or_default();
+            e.0.push(a);
+            e.1.push(b);
+        }
+    }
+    println!("\nper template, {w}x{h}, one view of both heads (median of {reps} interleaved repetitions):");
+    println!("{:<20} {:>10} {:>10} {:>8}", "template", "baked ms", "run-time", "ratio");
+    let (mut ta, mut tb) = (0.0, 0.0);
+    for (name, (a, b)) in per.iter_mut() {
+        let (ma, mb) = (median(a), median(b));
+        ta += ma;
+        tb += mb;
+        println!("{name:<20} {:>10.1} {:>10.1} {:>8.3}", ma * 1e3, mb * 1e3, mb / ma);
+    }
+    println!("{:<20} {:>10.1} {:>10.1} {:>8.3}", "total", ta * 1e3, tb * 1e3, tb / ta);
+    println!("RESULT runtime_over_baked {:.3}", tb / ta);
+}
