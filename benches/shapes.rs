@@ -147,18 +147,39 @@ fn main() {
             .collect::<std::collections::BTreeSet<_>>()
             .len()
     };
-    let c1 = compile(&gpu, &run_time);
-    let c2 = compile(&gpu, &run_time2);
-    let cb = compile(&gpu, &baked);
-    println!(
-        "RESULT compile_runtime_first_size_s {c1:.1} ({} pipelines, {w}x{h}, both heads)",
-        distinct(&run_time)
-    );
-    println!("RESULT compile_runtime_second_size_s {c2:.2} ({w2}x{h2}, same engine)");
-    println!("RESULT compile_baked_s {cb:.1} ({} pipelines, {w}x{h})", distinct(&baked));
+    // lavapipe compiles a pipeline's code at its first dispatch: a list's
+    // compile time is its first run less its second
+    let first_runs = |what: &str, l: &CommandList| {
+        let t0 = compile(&gpu, l);
+        let t = Instant::now();
+        gpu.run(l).unwrap();
+        let first = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        gpu.run(l).unwrap();
+        let second = t.elapsed().as_secs_f64();
+        println!(
+            "RESULT compile_{what}_s {:.1} ({} pipelines; create {t0:.1} s, first run {first:.1} s, second {second:.1} s)",
+            t0 + first - second,
+            distinct(l)
+        );
+    };
+    if std::env::var("DDLMVS_BENCH_ONLY").is_err() {
+        first_runs(&format!("runtime_first_size_{w}x{h}"), &run_time);
+        first_runs(&format!("runtime_second_size_{w2}x{h2}"), &run_time2);
+        first_runs(&format!("baked_{w}x{h}"), &baked);
+    }
+    drop(run_time2);
 
     let segs = segments(&run_time);
     assert_eq!(segs, segments(&baked), "the two forms record the same dispatches");
+    // DDLMVS_BENCH_ONLY=resize,pm_score times only those templates
+    let only: Option<Vec<String>> = std::env::var("DDLMVS_BENCH_ONLY")
+        .ok()
+        .map(|v| v.split(',').map(str::to_string).collect());
+    let segs: Vec<_> = segs
+        .into_iter()
+        .filter(|(n, _, _)| only.as_ref().is_none_or(|o| o.iter().any(|x| x == n)))
+        .collect();
     // warm-up: one run of each
     gpu.run(&baked).unwrap();
     gpu.run(&run_time).unwrap();

@@ -16,6 +16,17 @@ fn clamped_id(gid: vec3<u32>, nwg: vec3<u32>, n: u32) -> u32 {
     return min(linear_id(gid, nwg), n - 1u);
 }
 
+// a / b for a divisor known only at run time (a < 2^28, a / b < 2^20): an f32
+// division, off by at most one, then one correction step. lavapipe has no
+// vector integer division and divides lane by lane: the resize kernel's index
+// decoding (two divisions) ran 1.4-1.5x slower with u32 division than with
+// baked divisors.
+fn div_rt(a: u32, b: u32) -> u32 {
+    let q = u32(f32(a) / f32(b));
+    let r = i32(a - q * b);
+    return select(select(q, q + 1u, r >= i32(b)), q - 1u, r < 0);
+}
+
 fn sigmoid(x: f32) -> f32 {
     return 1.0 / (1.0 + exp(-x));
 }

@@ -12,7 +12,7 @@
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let live = linear_id(gid, nwg) < G * NH * HW;
     let id = clamped_id(gid, nwg, G * NH * HW);
-    let p = id % HW;
+    let p = id - div_rt(id, HW) * HW; // id % HW, HW known at run time
     let view = bitcast<u32>(warp[3].x);
     let first = bitcast<u32>(warp[3].y) != 0u;
     let contrib = view_weights[view * HW + p] * sim[id];

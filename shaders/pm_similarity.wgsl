@@ -11,8 +11,8 @@
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let live = linear_id(gid, nwg) < NH * HW;
     let id = clamped_id(gid, nwg, NH * HW);
-    let d = id / HW;
-    let p = id % HW;
+    let d = div_rt(id, HW); // HW known at run time
+    let p = id - d * HW;
     var wsum = 1e-5;
     for (var v = 0u; v < V; v++) {
         wsum += view_weights[v * HW + p];

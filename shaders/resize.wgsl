@@ -2,7 +2,8 @@
 // (half-pixel centres, negative source coordinates clamped to 0), or nearest
 // (source = floor(dst * in / out)). ACCUMULATE adds into the destination instead
 // of overwriting it (the FPN's "upsample + lateral"). The source planes start
-// at element IN_OFF.
+// at element IN_OFF. The sizes and IN_OFF are run-time values (one pipeline
+// for every image size), C and the flags constants.
 
 @group(0) @binding(0) var<storage, read> src: array<f32>;
 @group(0) @binding(1) var<storage, read_write> dst: array<f32>;
@@ -11,9 +12,11 @@
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let live = linear_id(gid, nwg) < C * OH * OW;
     let id = clamped_id(gid, nwg, C * OH * OW);
-    let c = id / (OH * OW);
-    let oy = (id / OW) % OH;
-    let ox = id % OW;
+    // id = (c * OH + oy) * OW + ox, divided by run-time sizes (see div_rt)
+    let row = div_rt(id, OW);
+    let ox = id - row * OW;
+    let c = div_rt(row, OH);
+    let oy = row - c * OH;
     let base = IN_OFF + c * IH * IW;
     var val: f32;
     if (BILINEAR) {
