@@ -13,12 +13,15 @@
 //!   repetition; medians over the repetitions.
 //!
 //! Run: `cargo bench --bench shapes` (DDLMVS_BENCH_SIZE=WxH, default 320x240;
-//! DDLMVS_BENCH_REPS, default 5). Uses the bundled PatchmatchNet weights and a
+//! DDLMVS_BENCH_REPS, default 5; DDLMVS_BENCH_ONLY=resize,pm_score to time some
+//! templates only; DDLMVS_BENCH_REPEAT=n to run each run of dispatches n times
+//! in one submission). Uses the bundled PatchmatchNet weights and a
 //! freshly initialised DDL head: timings do not depend on the weights' values.
 
 use std::collections::BTreeMap;
 use std::time::Instant;
 
+use ddlmvs::fusion::{DepthView, Fuser, FusionParams};
 use ddlmvs::gpu::registry::set_bake_shapes;
 use ddlmvs::gpu::{CommandList, Gpu, GpuTensor};
 use ddlmvs::io::camera::Camera;
@@ -98,13 +101,14 @@ fn segments(list: &CommandList) -> Vec<(&'static str, usize, usize)> {
     out
 }
 
-fn run_part(gpu: &Gpu, list: &CommandList, a: usize, b: usize) -> f64 {
+/// Runs dispatches `a..b` of `list`, `repeat` times over in one submission; seconds per time.
+fn run_part(gpu: &Gpu, list: &CommandList, a: usize, b: usize, repeat: usize) -> f64 {
     let part = CommandList {
-        dispatches: list.dispatches[a..b].to_vec(),
+        dispatches: (0..repeat).flat_map(|_| list.dispatches[a..b].iter().cloned()).collect(),
     };
     let t = Instant::now();
     gpu.run(&part).unwrap();
-    t.elapsed().as_secs_f64()
+    t.elapsed().as_secs_f64() / repeat as f64
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -121,6 +125,8 @@ fn parse_size() -> (usize, usize) {
 fn main() {
     let (w, h) = parse_size();
     let reps: usize = std::env::var("DDLMVS_BENCH_REPS").ok().and_then(|v| v.parse().ok()).unwrap_or(5);
+    // each run of dispatches this many times over in one submission (less submission overhead)
+    let repeat: usize = std::env::var("DDLMVS_BENCH_REPEAT").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
     let gpu = Gpu::new().unwrap();
     println!("device: {}", gpu.adapter_name);
     let mut pairs = Weights::bundled_patchmatchnet().unwrap().tensors;
@@ -188,11 +194,11 @@ fn main() {
         let mut sums: BTreeMap<&str, (f64, f64)> = BTreeMap::new();
         for &(name, a, b) in &segs {
             let (ta, tb) = if r % 2 == 0 {
-                let ta = run_part(&gpu, &baked, a, b);
-                (ta, run_part(&gpu, &run_time, a, b))
+                let ta = run_part(&gpu, &baked, a, b, repeat);
+                (ta, run_part(&gpu, &run_time, a, b, repeat))
             } else {
-                let tb = run_part(&gpu, &run_time, a, b);
-                (run_part(&gpu, &baked, a, b), tb)
+                let tb = run_part(&gpu, &run_time, a, b, repeat);
+                (run_part(&gpu, &baked, a, b, repeat), tb)
             };
             let e = sums.entry(name).or_default();
             e.0 += ta;
@@ -215,4 +221,57 @@ fn main() {
     }
     println!("{:<20} {:>10.1} {:>10.1} {:>8.3}", "total", ta * 1e3, tb * 1e3, tb / ta);
     println!("RESULT runtime_over_baked {:.3}", tb / ta);
+    if only.is_none() {
+        fusion(gpu.clone(), w2, h2, reps);
+    }
+}
+
+/// Fusion of one reference against four sources at `w` x `h` (fuse_reproject,
+/// fuse_final; uploads, read-back and the host's point extraction included),
+/// the two forms interleaved.
+fn fusion(gpu: std::sync::Arc<Gpu>, w: usize, h: usize, reps: usize) {
+    let params = FusionParams {
+        photo: 0.5,
+        geo_views: 2,
+        geo_pixel: 1.0,
+        geo_depth: 0.01,
+    };
+    let fuser = Fuser::new(gpu, params).unwrap();
+    let mut rng = Rng::new(5);
+    let views: Vec<DepthView> = (0..5)
+        .map(|i| DepthView {
+            name: format!("view{i}"),
+            camera: camera(w, h, 0.05 * i as f32),
+            width: w,
+            height: h,
+            depth: (0..w * h).map(|_| 4.0 + 0.01 * rng.uniform_f32()).collect(),
+            confidence: vec![0.9; w * h],
+            colors: vec![128; 3 * w * h],
+        })
+        .collect();
+    let sources: Vec<&DepthView> = views[1..].iter().collect();
+    let fuse = |bake: bool| {
+        set_bake_shapes(bake);
+        let t = Instant::now();
+        let cloud = fuser.fuse_view(&views[0], &sources).unwrap();
+        set_bake_shapes(false);
+        (t.elapsed().as_secs_f64(), cloud)
+    };
+    fuse(true);
+    fuse(false);
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    for r in 0..reps {
+        let order = if r % 2 == 0 { [true, false] } else { [false, true] };
+        for bake in order {
+            let (t, _) = fuse(bake);
+            if bake { a.push(t) } else { b.push(t) }
+        }
+    }
+    let (ma, mb) = (median(&mut a), median(&mut b));
+    println!(
+        "fusion, 1 reference + 4 sources at {w}x{h}: baked {:.1} ms, run-time {:.1} ms, ratio {:.3} (median of {reps})",
+        ma * 1e3,
+        mb * 1e3,
+        mb / ma
+    );
 }
