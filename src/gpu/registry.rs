@@ -1,6 +1,12 @@
 //! The kernel registry: every WGSL file in `shaders/` is a template whose
-//! shape parameters are `const` declarations that Rust prepends. Baking shapes
-//! as constants lets the driver unroll loops and keep indices in registers.
+//! shape parameters are `const` declarations that Rust prepends. Baking the
+//! values that set loop trip counts and array sizes (channel counts, kernel
+//! sizes, unroll factors, flags) lets the driver unroll loops and keep arrays
+//! in registers. Values that change with the image (sizes, plane offsets) are
+//! read at run time instead: a template lists them ([`ShaderTemplate::runtime`]),
+//! [`KernelSpec::source`] declares them as private variables set from a
+//! uniform block at the top of `main`, and they stay out of the pipeline key,
+//! so one pipeline serves every image size.
 
 use std::fmt::Write;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -526,4 +532,51 @@ pub fn example_specs() -> Vec<KernelSpec> {
             })
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn resize(ih: usize, iw: usize, bake: bool) -> KernelSpec {
+        let s = KernelSpec {
+            bake,
+            ..KernelSpec::new("resize")
+        };
+        s.u("IN_OFF", 0)
+            .u("C", 3)
+            .u("IH", ih)
+            .u("IW", iw)
+            .u("OH", 2 * ih)
+            .u("OW", 2 * iw)
+            .b("BILINEAR", true)
+            .b("ACCUMULATE", false)
+    }
+
+    #[test]
+    fn run_time_values_stay_out_of_the_key_and_the_source() {
+        let (a, b) = (resize(6, 8, false), resize(60, 80, false));
+        assert_eq!(a.key(), b.key());
+        assert_eq!(a.source(), b.source());
+        assert_eq!(a.dims_words(), vec![0, 6, 8, 12, 16], "block order: the template's");
+        let src = a.source();
+        assert!(
+            src.contains("@group(0) @binding(2) var<uniform> dims: Dims;"),
+            "after bindings 0, 1"
+        );
+        let main = src.find("fn main(").unwrap();
+        assert!(src[main..].contains("{\n    IN_OFF = dims.IN_OFF;"), "set at the top of main");
+        // baked: one key per size, the values as constants
+        let (c, d) = (resize(6, 8, true), resize(60, 80, true));
+        assert_ne!(c.key(), d.key());
+        assert!(c.source().contains("const IH: u32 = 6u;"));
+        parse_and_validate(&a.source()).unwrap();
+        parse_and_validate(&c.source()).unwrap();
+    }
+
+    #[test]
+    fn next_binding_follows_the_highest() {
+        assert_eq!(next_binding("@binding(0) x @binding( 3 ) y @binding(1)"), 4);
+        assert_eq!(next_binding("no bindings"), 0);
+    }
 }
