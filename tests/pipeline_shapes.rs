@@ -16,7 +16,8 @@ use ddlmvs::train::init::init_head;
 use ddlmvs::train::rng::Rng;
 
 /// New pipelines a second image size may add to an engine that already ran
-/// one size (the two heads together).
+/// one size (the two heads together): none, every image-size value is a
+/// run-time value (before issue 12: 65 of 73).
 const MAX_NEW_PIPELINES: usize = 0;
 
 /// A pinhole camera for a `w` x `h` image, `dx` to the side of the reference.
@@ -96,8 +97,9 @@ fn a_second_image_size_adds_few_pipelines() {
         all_b.len(),
         all_a.intersection(&all_b).count()
     );
-    assert!(
-        total_new <= MAX_NEW_PIPELINES,
+    // `<=` against a bound of 0 is `==` (clippy: absurd comparison)
+    assert_eq!(
+        total_new, MAX_NEW_PIPELINES,
         "a second image size compiles {total_new} new pipelines (bound {MAX_NEW_PIPELINES})"
     );
 }

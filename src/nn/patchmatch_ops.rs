@@ -263,6 +263,7 @@ fn eval_taps(offsets: &[f32], s: PmShape, ed: usize, px: usize, k: usize) -> Tap
     taps_variant_b(x, y, s.w, s.h)
 }
 
+#[allow(clippy::too_many_arguments)]
 pub fn record_feature_weights(
     gpu: &Gpu,
     list: &mut CommandList,
