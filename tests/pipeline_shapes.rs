@@ -90,6 +90,11 @@ fn a_second_image_size_adds_few_pipelines() {
         all_a.extend(a);
         all_b.extend(b);
     }
+    let mut per_template: std::collections::BTreeMap<&str, usize> = Default::default();
+    for k in &all_a {
+        *per_template.entry(k.split(';').next().unwrap()).or_default() += 1;
+    }
+    println!("pipelines per template (both heads): {per_template:?}");
     let total_new = all_b.difference(&all_a).count();
     println!(
         "both heads: {} pipelines at the first size, {} at the second, {} shared, {total_new} new (bound {MAX_NEW_PIPELINES})",
