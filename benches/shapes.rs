@@ -15,7 +15,8 @@
 //! Run: `cargo bench --bench shapes` (DDLMVS_BENCH_SIZE=WxH, default 320x240;
 //! DDLMVS_BENCH_REPS, default 5; DDLMVS_BENCH_ONLY=resize,pm_score to time some
 //! templates only; DDLMVS_BENCH_REPEAT=n to run each run of dispatches n times
-//! in one submission). Uses the bundled PatchmatchNet weights and a
+//! in one submission; DDLMVS_BENCH_COMPILE_SPLIT=1 with
+//! MESA_SHADER_CACHE_DISABLE=true: compile time per template only). Uses the bundled PatchmatchNet weights and a
 //! freshly initialised DDL head: timings do not depend on the weights' values.
 
 use std::collections::BTreeMap;
@@ -169,6 +170,13 @@ fn main() {
             distinct(l)
         );
     };
+    if std::env::var("DDLMVS_BENCH_COMPILE_SPLIT").is_ok() {
+        println!("run-time sizes:");
+        compile_split(&gpu, &run_time);
+        println!("baked sizes:");
+        compile_split(&gpu, &baked);
+        return;
+    }
     if std::env::var("DDLMVS_BENCH_ONLY").is_err() {
         first_runs(&format!("runtime_first_size_{w}x{h}"), &run_time);
         first_runs(&format!("runtime_second_size_{w2}x{h2}"), &run_time2);
@@ -224,6 +232,40 @@ fn main() {
     if only.is_none() {
         fusion(gpu.clone(), w2, h2, reps);
     }
+}
+
+/// Compile time per template (run with an empty shader cache,
+/// `MESA_SHADER_CACHE_DISABLE=true`): the first run of each run of
+/// dispatches less its second run, summed per template.
+fn compile_split(gpu: &Gpu, list: &CommandList) {
+    let only = std::env::var("DDLMVS_BENCH_ONLY").ok();
+    let segs: Vec<_> = segments(list)
+        .into_iter()
+        .filter(|(n, _, _)| only.as_ref().is_none_or(|o| o.split(',').any(|x| x == *n)))
+        .collect();
+    let first: Vec<f64> = segs.iter().map(|&(_, a, b)| run_part(gpu, list, a, b, 1)).collect();
+    let mut per: BTreeMap<&str, f64> = BTreeMap::new();
+    for (i, &(name, a, b)) in segs.iter().enumerate() {
+        *per.entry(name).or_default() += first[i] - run_part(gpu, list, a, b, 1);
+    }
+    let pipelines = |name: &str| {
+        let keys: std::collections::BTreeSet<String> = list
+            .dispatches
+            .iter()
+            .filter(|d| d.kernel.name == name)
+            .map(|d| d.kernel.key())
+            .collect();
+        keys.len()
+    };
+    let mut rows: Vec<(&str, f64)> = per.into_iter().collect();
+    rows.sort_by(|a, b| b.1.partial_cmp(&a.1).unwrap());
+    println!("compile time per template (first run less second):");
+    let mut total = 0.0;
+    for (name, t) in rows {
+        total += t;
+        println!("{name:<20} {:>3} pipelines {t:>7.1} s", pipelines(name));
+    }
+    println!("total {total:.1} s");
 }
 
 /// Fusion of one reference against four sources at `w` x `h` (fuse_reproject,

@@ -35,17 +35,27 @@ fn correlations(p: u32, k: u32) -> array<f32, 8> {
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let live = linear_id(gid, nwg) < HW;
     let p = clamped_id(gid, nwg, HW);
-    // the nine MLPs unrolled, outside any loop (see mlp_eval)
+    // The nine positions' correlations three at a time in a loop, then the
+    // nine MLPs unrolled, outside any loop (see mlp_eval). With all nine
+    // correlations unrolled, a pipeline took 12-20 s to compile on lavapipe
+    // (three of them over half the inference's compile time); in threes about
+    // 2.7 s, and in the same process 0.96x and 1.14x the unrolled time per view.
+    var c: array<array<f32, 8>, 9>;
+    for (var r = 0u; r < 3u; r++) {
+        c[3u * r] = correlations(p, 3u * r);
+        c[3u * r + 1u] = correlations(p, 3u * r + 1u);
+        c[3u * r + 2u] = correlations(p, 3u * r + 2u);
+    }
     let w = array<f32, 9>(
-        sigmoid(mlp_eval(correlations(p, 0u))),
-        sigmoid(mlp_eval(correlations(p, 1u))),
-        sigmoid(mlp_eval(correlations(p, 2u))),
-        sigmoid(mlp_eval(correlations(p, 3u))),
-        sigmoid(mlp_eval(correlations(p, 4u))),
-        sigmoid(mlp_eval(correlations(p, 5u))),
-        sigmoid(mlp_eval(correlations(p, 6u))),
-        sigmoid(mlp_eval(correlations(p, 7u))),
-        sigmoid(mlp_eval(correlations(p, 8u))),
+        sigmoid(mlp_eval(c[0])),
+        sigmoid(mlp_eval(c[1])),
+        sigmoid(mlp_eval(c[2])),
+        sigmoid(mlp_eval(c[3])),
+        sigmoid(mlp_eval(c[4])),
+        sigmoid(mlp_eval(c[5])),
+        sigmoid(mlp_eval(c[6])),
+        sigmoid(mlp_eval(c[7])),
+        sigmoid(mlp_eval(c[8])),
     );
     if (live) {
         for (var k = 0u; k < 9u; k++) {
