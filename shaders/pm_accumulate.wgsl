@@ -7,13 +7,12 @@
 @group(0) @binding(2) var<storage, read> view_weights: array<f32>;    // [V, H, W]
 @group(0) @binding(3) var<storage, read_write> agg: array<f32>;       // [G, NH, H, W]
 
-const HW: u32 = H * W;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let live = linear_id(gid, nwg) < G * NH * HW;
     let id = clamped_id(gid, nwg, G * NH * HW);
-    let p = id % HW;
+    let p = id - div_rt(id, HW) * HW; // id % HW, HW known at run time
     let view = bitcast<u32>(warp[3].x);
     let first = bitcast<u32>(warp[3].y) != 0u;
     let contrib = view_weights[view * HW + p] * sim[id];

@@ -6,14 +6,13 @@
 @group(0) @binding(2) var<uniform> mlpw: array<vec4<f32>, 4u * G + 45u>;
 @group(0) @binding(3) var<storage, read_write> cost: array<f32>;    // [NH, H, W]
 
-const HW: u32 = H * W;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let live = linear_id(gid, nwg) < NH * HW;
     let id = clamped_id(gid, nwg, NH * HW);
-    let d = id / HW;
-    let p = id % HW;
+    let d = div_rt(id, HW); // HW known at run time
+    let p = id - d * HW;
     var wsum = 1e-5;
     for (var v = 0u; v < V; v++) {
         wsum += view_weights[v * HW + p];
