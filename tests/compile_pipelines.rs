@@ -39,7 +39,8 @@ fn run_affine(g: &Gpu, x: &[f32]) -> Vec<f32> {
     let src = g.upload(&[x.len()], x);
     let dst = g.tensor(&[x.len()]);
     let mut list = CommandList::new();
-    list.push(
+    list.push_shaped(
+        g,
         "affine",
         affine(x.len()),
         vec![(&coef).into(), (&src.buffer).into(), (&dst.buffer).into()],
@@ -53,10 +54,17 @@ fn run_affine(g: &Gpu, x: &[f32]) -> Vec<f32> {
 #[test]
 fn prepare_compiles_each_distinct_spec_once() {
     let (g, _) = fresh_gpu(None);
-    let specs = vec![affine(100), affine(100), affine(200), KernelSpec::new("fma_probe"), affine(200)];
+    // N is a run-time size of `affine`: affine(100) and affine(200) share one pipeline.
+    let specs = vec![
+        affine(100),
+        affine(100),
+        affine(200),
+        KernelSpec::new("fma_probe"),
+        KernelSpec::new("fill"),
+    ];
     let first = g.prepare_specs_threads(&specs, 2).unwrap();
     println!("first prepare: {first}");
-    assert_eq!(first.pipelines, 3, "3 distinct specs among 5");
+    assert_eq!(first.pipelines, 3, "3 distinct pipelines among 5 specs");
     let again = g.prepare_specs(&specs).unwrap();
     assert_eq!(again.pipelines, 0, "nothing left to compile");
     // A list of already compiled kernels compiles nothing, at prepare or at submit.
@@ -66,26 +74,29 @@ fn prepare_compiles_each_distinct_spec_once() {
     let total = g.compile_stats();
     println!("context total: {total}");
     assert_eq!(total.pipelines, 3, "running a prepared kernel compiled nothing more");
-    // A new spec met at submit is compiled lazily and counted.
+    // Another size of a compiled kernel compiles nothing, at submit either.
     run_affine(&g, &x[..37]);
-    assert_eq!(g.compile_stats().pipelines, 4);
+    assert_eq!(g.compile_stats().pipelines, 3);
 }
 
 #[test]
 fn parallel_compilation_gives_working_pipelines() {
     let sizes = [64usize, 100, 129, 257, 1000];
-    let specs: Vec<KernelSpec> = sizes.iter().map(|&n| affine(n)).collect();
+    let specs: Vec<KernelSpec> = ["affine", "fma_probe", "fill", "reduce_rows", "depth_normalise"]
+        .into_iter()
+        .map(KernelSpec::new)
+        .collect();
     let mut outputs = Vec::new();
     for threads in [1usize, 2] {
         let (g, _) = fresh_gpu(None);
         let s = g.prepare_specs_threads(&specs, threads).unwrap();
         println!("{threads} thread(s): {s}");
-        assert_eq!((s.pipelines, s.threads), (sizes.len(), threads));
+        assert_eq!((s.pipelines, s.threads), (specs.len(), threads));
         let per_size: Vec<Vec<f32>> = sizes
             .iter()
             .map(|&n| run_affine(&g, &(0..n).map(|i| (i as f32).sin()).collect::<Vec<_>>()))
             .collect();
-        assert_eq!(g.compile_stats().pipelines, sizes.len(), "no kernel compiled twice");
+        assert_eq!(g.compile_stats().pipelines, specs.len(), "no kernel compiled twice");
         outputs.push(per_size);
     }
     assert_eq!(outputs[0], outputs[1], "1- and 2-thread pipelines compute the same bits");
