@@ -205,7 +205,7 @@ pub fn default_mask_dir(ply: &Path) -> PathBuf {
         .join("mask")
 }
 
-/// Fuses and writes the PLY (with normals when `normals`); returns the summary.
+/// Fuses and writes the PLY (with normals when `normals`); returns the summary and the cloud.
 #[allow(clippy::too_many_arguments)]
 pub fn fuse_to_file(
     gpu: std::sync::Arc<Gpu>,
@@ -216,21 +216,21 @@ pub fn fuse_to_file(
     mask_dir: Option<&Path>,
     nonfinite_as_invalid: bool,
     normals: bool,
-) -> Result<FuseSummary> {
+) -> Result<(FuseSummary, PointCloud)> {
     let fuser = Fuser::new(gpu, params)?;
     let masks = mask_dir.map(Path::to_path_buf).unwrap_or_else(|| default_mask_dir(out));
     let (cloud, point_normals, mut summary) = fuse_scene_normals(&fuser, scene, depths, Some(&masks), nonfinite_as_invalid, true, normals)?;
     let t = Instant::now();
     write_ply_normals(out, &cloud, point_normals.as_deref())?;
     summary.seconds += t.elapsed().as_secs_f64();
-    Ok(summary)
+    Ok((summary, cloud))
 }
 
 pub fn run(a: &FuseArgs) -> Result<()> {
     let scene = super::infer::open_scene(&a.scene)?;
     let gpu = Gpu::new()?;
     eprintln!("device: {}", gpu.adapter_name);
-    let s = fuse_to_file(
+    let (s, cloud) = fuse_to_file(
         gpu,
         &scene,
         &a.depths,
@@ -242,7 +242,6 @@ pub fn run(a: &FuseArgs) -> Result<()> {
     )?;
     eprintln!("{s}; wrote {}", a.out.display());
     if let Some(p) = &a.preview {
-        let cloud = crate::fusion::ply::read_ply(&a.out)?;
         write_preview(&scene, &a.depths, &cloud, a.preview_yaw, p)?;
         eprintln!("preview of {} points written to {}", cloud.len(), p.display());
     }

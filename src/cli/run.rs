@@ -51,10 +51,10 @@ pub fn run(a: &RunArgs) -> Result<()> {
     eprintln!("{}", run_plan(&engine, &scene, &plan, None, &a.out, false)?);
     let ply = a.out.join("fused.ply");
     let params: FusionParams = a.thresholds.into();
-    let s = fuse_to_file(engine.gpu.clone(), &scene, &a.out, &ply, params, None, false, false)?;
+    let (s, cloud) = fuse_to_file(engine.gpu.clone(), &scene, &a.out, &ply, params, None, false, false)?;
     eprintln!("{s}; wrote {}", ply.display());
     let preview = a.out.join("fused_preview.png");
-    super::fuse::write_preview(&scene, &a.out, &crate::fusion::ply::read_ply(&ply)?, 25.0, &preview)?;
+    super::fuse::write_preview(&scene, &a.out, &cloud, 25.0, &preview)?;
     eprintln!("picture of the cloud: {}", preview.display());
     Ok(())
 }

@@ -36,16 +36,7 @@ pub struct ViewTruth {
 pub fn read_truth(scene: &Scene, id: u32) -> Result<ViewTruth> {
     let stem = format!("{id:08}");
     let (w, h, depth) = read_pfm(&scene.root.join("depth_gt").join(format!("{stem}.pfm")))?;
-    let mask_path = scene.root.join("mask").join(format!("{stem}.png"));
-    let mask = if mask_path.is_file() {
-        let (mw, mh, m) = super::read_mask(&mask_path)?;
-        if (mw, mh) != (w, h) {
-            return Err(Error::format(&mask_path, None, format!("mask is {mw}x{mh}, depth {w}x{h}")));
-        }
-        Some(m)
-    } else {
-        None
-    };
+    let mask = super::read_view_mask(&scene.root, &stem, w, h)?;
     let cam = &scene
         .view(id)
         .ok_or_else(|| Error::Invalid(format!("view {id} is not in the scene")))?

@@ -233,6 +233,19 @@ pub fn read_mask(path: &Path) -> Result<(usize, usize, Vec<bool>)> {
     Ok((w as usize, h as usize, img.as_raw().iter().map(|&v| v != 0).collect()))
 }
 
+/// `SCENE/mask/{stem}.png` when it exists, which must be `w`×`h`; `None` without one.
+pub fn read_view_mask(scene: &Path, stem: &str, w: usize, h: usize) -> Result<Option<Vec<bool>>> {
+    let mask_path: PathBuf = scene.join("mask").join(format!("{stem}.png"));
+    if !mask_path.is_file() {
+        return Ok(None);
+    }
+    let (mw, mh, m) = read_mask(&mask_path)?;
+    if (mw, mh) != (w, h) {
+        return Err(Error::format(&mask_path, None, format!("mask is {mw}x{mh}, depth {w}x{h}")));
+    }
+    Ok(Some(m))
+}
+
 fn gt_ids(scene: &Path) -> Result<Vec<u32>> {
     let dir = scene.join("depth_gt");
     let rd = std::fs::read_dir(&dir).map_err(|e| Error::io(&dir, e))?;
@@ -279,16 +292,7 @@ pub fn evaluate_dirs(pred: &Path, scene: &Path, opts: &EvalOptions) -> Result<Ev
                 format!("prediction is {pw}x{ph}, ground truth {} is {w}x{h}", gt_path.display()),
             ));
         }
-        let mask_path: PathBuf = scene.join("mask").join(format!("{stem}.png"));
-        let mask = if mask_path.is_file() {
-            let (mw, mh, m) = read_mask(&mask_path)?;
-            if (mw, mh) != (w, h) {
-                return Err(Error::format(&mask_path, None, format!("mask is {mw}x{mh}, depth {w}x{h}")));
-            }
-            Some(m)
-        } else {
-            None
-        };
+        let mask = read_view_mask(scene, &stem, w, h)?;
         let cam = read_cam_file(&scene.join("cams").join(format!("{stem}_cam.txt")))?;
         let d = Thresholds::for_range(cam.depth_min, cam.depth_max);
         let t = Thresholds {

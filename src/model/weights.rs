@@ -33,17 +33,19 @@ impl Weights {
     /// The bundled PatchmatchNet weights ([`BUNDLED_PATCHMATCHNET`]), the default of every
     /// command that takes `--weights`.
     pub fn bundled_patchmatchnet() -> Result<Weights> {
-        let name = std::path::Path::new("<bundled>/patchmatchnet.safetensors");
-        let (sd, _) = crate::io::safetensors_io::parse_safetensors(BUNDLED_PATCHMATCHNET, name)?;
+        Self::bundled(BUNDLED_PATCHMATCHNET, "<bundled>/patchmatchnet.safetensors")
+    }
+
+    /// Weights from safetensors bytes compiled into the binary, named `name` in errors.
+    fn bundled(bytes: &[u8], name: &str) -> Result<Weights> {
+        let (sd, _) = crate::io::safetensors_io::parse_safetensors(bytes, std::path::Path::new(name))?;
         Ok(Self::from_pairs(sd.into_vec()))
     }
 
     /// The bundled DDL-MVS model ([`BUNDLED_DDL`]): backbone and trained DDL head, the
     /// default of `infer --head ddl` when no `--weights` is given.
     pub fn bundled_ddl() -> Result<Weights> {
-        let name = std::path::Path::new("<bundled>/ddlmvs.safetensors");
-        let (sd, _) = crate::io::safetensors_io::parse_safetensors(BUNDLED_DDL, name)?;
-        Ok(Self::from_pairs(sd.into_vec()))
+        Self::bundled(BUNDLED_DDL, "<bundled>/ddlmvs.safetensors")
     }
 
     /// [`Weights::load`] of `path`, or the bundled PatchmatchNet weights when there is none.
