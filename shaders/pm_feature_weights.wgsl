@@ -7,8 +7,8 @@
 @group(0) @binding(2) var<uniform> mlpw: array<vec4<f32>, 4u * G + 45u>;
 @group(0) @binding(3) var<storage, read_write> fw_out: array<f32>; // [9, H, W]
 
-const C4: u32 = C / 4u;
-const CG4: u32 = C4 / G;
+// C4 = C / 4 and CG4 = C4 / G are run-time values, like C and ED (one
+// pipeline per group count G).
 
 fn sample_feat(t: Taps, v: u32) -> vec4<f32> {
     return t.wt[0] * feat[t.idx[0] * C4 + v] + t.wt[1] * feat[t.idx[1] * C4 + v]

@@ -44,6 +44,8 @@ pub struct Gpu {
     lazy_compile: bool,
     disk_cache: OnceLock<DiskCache>,
     stats: Mutex<CompileStats>,
+    /// Kernels may use subgroup operations (see [`Gpu::subgroups`]).
+    subgroups: bool,
 }
 
 /// The first few keys of a compile batch, for error messages.
@@ -74,6 +76,14 @@ impl Drop for Gpu {
 
 const BIND_GROUP_CACHE_LIMIT: usize = 8192;
 
+/// Environment variable: `0` or `off` keeps kernels off subgroup operations.
+pub const SUBGROUPS_ENV: &str = "DDLMVS_SUBGROUPS";
+
+fn subgroups_usable(device: &wgpu::Device, adapter: Option<&wgpu::Adapter>) -> bool {
+    let off = std::env::var(SUBGROUPS_ENV).is_ok_and(|v| matches!(v.trim(), "0" | "off" | "false" | "no"));
+    !off && device.features().contains(wgpu::Features::SUBGROUP) && adapter.is_some_and(|a| a.get_info().subgroup_min_size >= 8)
+}
+
 impl Gpu {
     /// Opens the best available adapter with WebGPU's default limits.
     pub fn new() -> Result<Arc<Gpu>> {
@@ -91,11 +101,10 @@ impl Gpu {
         })?;
         let info = adapter.get_info();
         let cache_dir = default_cache_dir().filter(|_| disk_cache_wanted());
-        let features = if cache_dir.is_some() {
-            adapter.features() & wgpu::Features::PIPELINE_CACHE
-        } else {
-            wgpu::Features::empty()
-        };
+        let mut features = adapter.features() & wgpu::Features::SUBGROUP;
+        if cache_dir.is_some() {
+            features |= adapter.features() & wgpu::Features::PIPELINE_CACHE;
+        }
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("ddlmvs"),
             required_features: features,
@@ -144,7 +153,9 @@ impl Gpu {
         device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
             sink.lock().unwrap().push(e.to_string());
         }));
+        let subgroups = subgroups_usable(&device, adapter.as_ref());
         Arc::new(Gpu {
+            subgroups,
             device,
             queue,
             adapter_name,
@@ -158,6 +169,15 @@ impl Gpu {
             disk_cache: OnceLock::new(),
             stats: Mutex::default(),
         })
+    }
+
+    /// Whether kernels may use subgroup operations: the device was created
+    /// with `Features::SUBGROUP` and the adapter's subgroups hold at least 8
+    /// invocations (the convolutions share weights across 8 lanes). Unknown,
+    /// hence false, on a host-owned device without its adapter
+    /// ([`Gpu::from_device`]). `DDLMVS_SUBGROUPS=0` turns them off.
+    pub fn subgroups(&self) -> bool {
+        self.subgroups
     }
 
     /// Fails with the first device error recorded since the last check.
@@ -197,6 +217,15 @@ impl Gpu {
         let t = self.tensor(shape);
         self.queue.write_buffer(t.buffer.raw(), 0, bytemuck::cast_slice(data));
         t
+    }
+
+    /// A storage buffer holding `data` (read-only data such as weights).
+    pub fn storage(&self, data: &[u8]) -> Arc<GpuBuffer> {
+        let b = self.buffer(data.len().div_ceil(16) as u64 * 16);
+        let mut padded = data.to_vec();
+        padded.resize(data.len().div_ceil(16) * 16, 0);
+        self.queue.write_buffer(b.raw(), 0, &padded);
+        b
     }
 
     /// A uniform buffer holding `data` (padded to 16 bytes).

@@ -73,25 +73,50 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
         "conv2d",
         [
             "CIN" = U(16),
+            "NCI" = U(16),
+            "CI0" = U(0),
             "COUT" = U(32),
             "H" = U(20),
             "W" = U(24),
             "OH" = U(10),
             "OW" = U(12),
+            "P" = U(2),
+            "DIL" = U(1),
+            "IN_OFF" = U(0),
+            "IN_CS" = U(480),
+            "IN_XS" = U(1),
+            "OUT_OFF" = U(0),
+            "OUT_CS" = U(1),
+            "OUT_XS" = U(32),
+            "FLAGS" = U(1),
             "K" = U(5),
             "S" = U(2),
-            "P" = U(2),
             "D" = U(1),
             "COB" = U(16),
             "PX" = U(4),
-            "RELU" = B(true),
-            "IN_HWC" = B(false),
-            "OUT_HWC" = B(false),
-            "IN_OFF" = U(0),
-            "OUT_OFF" = U(0),
-            "CIN_A" = U(8)
+            "SG" = B(true),
+            "ACC" = B(false)
         ],
-        runtime = &["H", "W", "OH", "OW", "IN_OFF", "OUT_OFF", "NXG = (OW + PX - 1u) / PX"]
+        runtime = &[
+            "CIN",
+            "NCI",
+            "CI0",
+            "COUT",
+            "H",
+            "W",
+            "OH",
+            "OW",
+            "P",
+            "DIL",
+            "IN_OFF",
+            "IN_CS",
+            "IN_XS",
+            "OUT_OFF",
+            "OUT_CS",
+            "OUT_XS",
+            "FLAGS",
+            "NXG = (OW + PX - 1u) / PX"
+        ]
     ),
     template!(
         "deconv2d",
@@ -100,16 +125,21 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
             "COUT" = U(8),
             "H" = U(10),
             "W" = U(12),
-            "COB" = U(8),
-            "RELU" = B(true),
             "IN_OFF" = U(0),
-            "OUT_OFF" = U(0)
+            "OUT_OFF" = U(0),
+            "FLAGS" = U(1),
+            "COB" = U(8),
+            "PX" = U(2),
+            "SG" = B(true)
         ],
         runtime = &[
+            "CIN",
+            "COUT",
             "H",
             "W",
             "IN_OFF",
             "OUT_OFF",
+            "FLAGS",
             "OH = 2u * H",
             "OW = 2u * W",
             "XG = (W + PX - 1u) / PX"
@@ -149,7 +179,7 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
         "pm_feature_weights",
         ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "ED" = U(1)],
         includes = &["mlp", "eval_taps"],
-        runtime = &["H", "W", "HW = H * W"]
+        runtime = &["H", "W", "C", "ED", "HW = H * W", "C4 = C / 4u", "CG4 = C / 4u / G"]
     ),
     template!(
         "pm_view_weight",
@@ -372,14 +402,27 @@ impl KernelSpec {
         s
     }
 
+    /// The lane-index argument of `main` for kernels that share loads across
+    /// a subgroup (constant SG), else nothing.
+    fn sg_arg(&self) -> &'static str {
+        if self.get_u32("SG") != 0 {
+            ", @builtin(subgroup_invocation_id) sgl: u32"
+        } else {
+            ""
+        }
+    }
+
     /// The template text with its generated parts filled in.
     fn template_body(&self, t: &ShaderTemplate) -> String {
         let get = |k: &str| self.get_u32(k);
         match self.name {
-            "conv2d" => t.source.replace("{{BODY}}", &super::unroll::conv2d_body(&get)),
+            "conv2d" => t
+                .source
+                .replace("{{SG_ARG}}", self.sg_arg())
+                .replace("{{BODY}}", &super::unroll::conv2d_body(&get)),
             "deconv2d" => t
                 .source
-                .replace("{{PX}}", &super::unroll::DECONV_PX.to_string())
+                .replace("{{SG_ARG}}", self.sg_arg())
                 .replace("{{BODY}}", &super::unroll::deconv2d_body(&get)),
             _ => t.source.to_string(),
         }
@@ -483,7 +526,10 @@ pub fn template(name: &str) -> &'static ShaderTemplate {
 /// Parses and validates WGSL with naga, as wgpu would before compiling it.
 pub fn parse_and_validate(source: &str) -> Result<naga::Module, String> {
     let module = naga::front::wgsl::parse_str(source).map_err(|e| e.emit_to_string(source))?;
-    naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty())
+    // subgroup operations: only in kernel variants chosen where the device has them
+    naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::SUBGROUP)
+        .subgroup_stages(naga::valid::ShaderStages::COMPUTE)
+        .subgroup_operations(naga::valid::SubgroupOperationSet::all())
         .validate(&module)
         .map_err(|e| e.emit_to_string(source))?;
     Ok(module)

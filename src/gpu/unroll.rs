@@ -10,52 +10,102 @@ pub type Shape<'a> = &'a dyn Fn(&str) -> u32;
 
 pub fn conv2d_body(get: Shape) -> String {
     let (k, s, d, cob) = (get("K"), get("S"), get("D"), get("COB"));
-    let px = get("PX");
+    let (px, sg) = (get("PX"), get("SG") != 0);
     let cb4 = cob / 4;
-    let rl = (px - 1) * s + (k - 1) * d + 1;
+    let per_row = k * cb4;
+    // The input columns one kernel row of the block reads, and which of them
+    // tap (p, kx) takes. With a baked dilation neighbouring pixels share
+    // columns; D = 0 stands for a run-time dilation (DIL), one column per tap.
+    let (cols, col_of): (Vec<String>, Box<dyn Fn(u32, u32) -> u32>) = if d > 0 {
+        let rl = (px - 1) * s + (k - 1) * d + 1;
+        (
+            (0..rl).map(|j| format!("ix0 + {j}")).collect(),
+            Box::new(move |p, kx| p * s + kx * d),
+        )
+    } else {
+        let cols = (0..px)
+            .flat_map(|p| (0..k).map(move |kx| format!("ix0 + {} + {kx} * i32(DIL)", p * s)))
+            .collect();
+        (cols, Box::new(move |p, kx| p * k + kx))
+    };
+    let dil = if d > 0 { format!("{d}u") } else { "DIL".to_string() };
     let mut b = String::new();
-    for p in 0..px {
-        for g in 0..cb4 {
-            writeln!(b, "    var a{p}_{g} = vec4<f32>(0.0);").unwrap();
+    // per column and kernel row: clamped offset and whether it is inside
+    writeln!(b, "    let ix0 = i32(ox0 * S) - i32(P);").unwrap();
+    for (j, c) in cols.iter().enumerate() {
+        writeln!(b, "    let xo{j} = u32(clamp({c}, 0, i32(W) - 1)) * IN_XS;").unwrap();
+        writeln!(b, "    let xk{j} = {c} >= 0 && {c} < i32(W);").unwrap();
+    }
+    for ky in 0..k {
+        writeln!(b, "    let iy{ky} = i32(oy * S + {ky}u * {dil}) - i32(P);").unwrap();
+        writeln!(b, "    let yo{ky} = u32(clamp(iy{ky}, 0, i32(H) - 1)) * W * IN_XS;").unwrap();
+        writeln!(b, "    let yk{ky} = iy{ky} >= 0 && iy{ky} < i32(H);").unwrap();
+    }
+    if sg {
+        for q in 0..per_row.div_ceil(8) {
+            writeln!(b, "    let l{q} = min({}u + sgl, {}u);", q * 8, per_row - 1).unwrap();
         }
     }
-    writeln!(b, "    let ix0 = i32(ox0 * S) - i32(P);").unwrap();
-    writeln!(b, "    for (var ci = 0u; ci < CIN; ci++) {{").unwrap();
+    let from_dst = get("ACC") != 0;
+    for p in 0..px {
+        for g in 0..cb4 {
+            if from_dst {
+                writeln!(b, "    var a{p}_{g} = load_out(ox0 + {p}u, oy, co0 + {}u, live);", g * 4).unwrap();
+            } else {
+                writeln!(b, "    var a{p}_{g} = vec4<f32>(0.0);").unwrap();
+            }
+        }
+    }
+    writeln!(b, "    for (var ci = 0u; ci < NCI; ci++) {{").unwrap();
+    writeln!(b, "        let cb = IN_OFF + ci * IN_CS;").unwrap();
+    writeln!(b, "        let wc = (CI0 + ci) * WPC;").unwrap();
     for ky in 0..k {
         writeln!(b, "        {{").unwrap();
-        writeln!(b, "            let iy = i32(oy * S + {}u) - i32(P);", ky * d).unwrap();
-        writeln!(b, "            if (iy >= 0 && iy < i32(H)) {{").unwrap();
-        for j in 0..rl {
-            writeln!(b, "                let r{j} = vec4<f32>(load_in(ci, u32(iy), ix0 + {j}));").unwrap();
+        writeln!(b, "            let rb = cb + yo{ky};").unwrap();
+        for j in 0..cols.len() {
+            writeln!(
+                b,
+                "            let r{j} = vec4<f32>(select(0.0, src[rb + xo{j}], yk{ky} && xk{j}));"
+            )
+            .unwrap();
         }
-        writeln!(b, "                let wb = (ci * K * K + {}u) * CB4;", ky * k).unwrap();
+        writeln!(b, "            let wr = wc + {}u;", ky * per_row).unwrap();
+        for i in 0..per_row {
+            if sg {
+                if i % 8 == 0 {
+                    writeln!(b, "            let q{} = wts[wr + l{}];", i / 8, i / 8).unwrap();
+                }
+                writeln!(b, "            let w{i} = subgroupBroadcast(q{}, {}u);", i / 8, i % 8).unwrap();
+            } else {
+                writeln!(b, "            let w{i} = wts[wr + {i}u];").unwrap();
+            }
+        }
         for kx in 0..k {
             for p in 0..px {
                 for g in 0..cb4 {
-                    writeln!(
-                        b,
-                        "                a{p}_{g} = fma(r{}, wts[wb + {}u], a{p}_{g});",
-                        p * s + kx * d,
-                        kx * cb4 + g
-                    )
-                    .unwrap();
+                    writeln!(b, "            a{p}_{g} = fma(r{}, w{}, a{p}_{g});", col_of(p, kx), kx * cb4 + g).unwrap();
                 }
             }
         }
-        writeln!(b, "            }}").unwrap();
         writeln!(b, "        }}").unwrap();
     }
     writeln!(b, "    }}").unwrap();
+    for g in 0..cb4 {
+        writeln!(b, "    let sc{g} = wts[nw + {g}u];").unwrap();
+        writeln!(b, "    let sh{g} = wts[nw + CB4 + {g}u];").unwrap();
+    }
     for p in 0..px {
         for g in 0..cb4 {
-            writeln!(b, "    store_out(ox0 + {p}u, oy, {}u, a{p}_{g}, live);", g * 4).unwrap();
+            writeln!(b, "    store_out(ox0 + {p}u, oy, co0 + {}u, a{p}_{g}, sc{g}, sh{g}, live);", g * 4).unwrap();
         }
     }
     b
 }
 
-/// Input pixels per invocation of the transposed convolution (along x).
-pub const DECONV_PX: u32 = 2;
+/// Flag bits of the convolution kernel (its `FLAGS` run-time value).
+pub const FLAG_RELU: u32 = 1;
+/// Store raw sums: no scale, shift or ReLU (the first part of a concatenation).
+pub const FLAG_RAW: u32 = 4;
 
 /// The transposed-convolution body (k3, s2, p1, op1) in its sub-pixel form:
 /// each invocation owns DECONV_PX input pixels (y, x0 + p) and writes their
@@ -67,7 +117,8 @@ pub fn deconv2d_body(get: Shape) -> String {
     /// (output quad index, input neighbour (dy, dx), tap (ky, kx))
     type DeconvTap = (u32, (u32, u32), (u32, u32));
     let cb4 = get("COB") / 4;
-    let px = DECONV_PX;
+    let (px, sg) = (get("PX"), get("SG") != 0);
+    let per_ci = 9 * cb4;
     let mut taps: Vec<DeconvTap> = Vec::new();
     for a in 0..2u32 {
         for bb in 0..2u32 {
@@ -102,12 +153,21 @@ pub fn deconv2d_body(get: Shape) -> String {
         writeln!(b, "        let v1_{j} = vec4<f32>(select(0.0, src[i1_{j} + o], h{j} && hy));").unwrap();
     }
     writeln!(b, "        let wb = ci * 9u * CB4;").unwrap();
+    if sg {
+        for q in 0..per_ci.div_ceil(8) {
+            writeln!(b, "        let q{q} = wts[wb + min({}u + sgl, {}u)];", q * 8, per_ci - 1).unwrap();
+        }
+    }
     let mut last = None;
     for (q, (dy, dx), (ky, kx)) in taps {
         for g in 0..cb4 {
             let widx = (ky * 3 + kx) * cb4 + g;
             if last != Some(widx) {
-                writeln!(b, "        let w{widx} = wts[wb + {widx}u];").unwrap();
+                if sg {
+                    writeln!(b, "        let w{widx} = subgroupBroadcast(q{}, {}u);", widx / 8, widx % 8).unwrap();
+                } else {
+                    writeln!(b, "        let w{widx} = wts[wb + {widx}u];").unwrap();
+                }
             }
             for p in 0..px {
                 writeln!(b, "        a{p}_{q}_{g} = fma(v{dy}_{}, w{widx}, a{p}_{q}_{g});", p + dx).unwrap();

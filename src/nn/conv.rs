@@ -1,7 +1,7 @@
 //! 2-D convolution and transposed convolution (k3, s2, p1, op1), BatchNorm
 //! folded, optional ReLU.
 
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use crate::gpu::command::Binding;
 use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor, KernelSpec};
@@ -162,24 +162,11 @@ impl Conv2d {
         out
     }
 
-    /// Output channels per invocation: as many as fit a 64 KiB uniform block.
-    fn block_channels(&self) -> usize {
-        let k2 = self.ksize() * self.ksize();
-        for cob in [16usize, 8, 4] {
-            if cob > 4 && self.cout <= cob / 2 {
-                continue;
-            }
-            let vec4s = self.cin * k2 * cob / 4 + 2 * (cob / 4) + 1;
-            if vec4s * 16 <= 65536 {
-                return cob;
-            }
-        }
-        4
-    }
-
-    /// Uploads the weights as uniform blocks for the GPU kernel.
-    pub fn to_gpu(&self, gpu: &Gpu) -> GpuConv {
-        let cob = self.block_channels();
+    /// Packs the weights in blocks of `cob` output channels, each block
+    /// `[cin][k][k][cob / 4]` vec4, then scale, shift and the block's first
+    /// channel, blocks `stride` floats apart (256-byte aligned). Returns the
+    /// data, the floats per block and the stride.
+    fn pack_blocks(&self, cob: usize) -> (Vec<f32>, usize, usize) {
         let k2 = self.ksize() * self.ksize();
         let nblocks = self.cout.div_ceil(cob);
         let block_floats = (self.cin * k2 * cob / 4 + 2 * (cob / 4) + 1) * 4;
@@ -207,15 +194,19 @@ impl Conv2d {
             }
             blk[nw + 2 * cob] = f32::from_bits(co0 as u32);
         }
-        let buffer = gpu.uniform(bytemuck::cast_slice(&data));
-        GpuConv {
+        (data, block_floats, stride_floats)
+    }
+
+    /// Uploads the weights for the GPU kernels.
+    pub fn to_gpu(&self, gpu: &Gpu) -> GpuConv {
+        let c = GpuConv {
             layer: self.clone_shape(),
-            cob,
-            buffer,
-            block_bytes: block_floats as u64 * 4,
-            stride_bytes: stride_floats as u64 * 4,
-            nblocks,
-        }
+            host: Arc::new(self.clone()),
+            packed: Mutex::default(),
+        };
+        // the default packing now; the tuner may add others on first use
+        c.pack(gpu, ConvTiling::default_for(gpu, self.cout).cob);
+        c
     }
 
     fn clone_shape(&self) -> Conv2d {
@@ -229,15 +220,53 @@ impl Conv2d {
     }
 }
 
-/// A convolution ready to dispatch: its weights in uniform blocks.
-pub struct GpuConv {
-    /// Shape information (weights not kept on the host).
-    pub layer: Conv2d,
+/// One packing of a layer's weights: blocks of `cob` output channels.
+#[derive(Clone)]
+struct Packed {
     cob: usize,
     buffer: Arc<GpuBuffer>,
     block_bytes: u64,
     stride_bytes: u64,
     nblocks: usize,
+}
+
+/// How a direct convolution is cut into invocations: `px` output pixels of a
+/// row times `cob` output channels each, weights shared through subgroups
+/// (`sg`) or loaded by every invocation. Chosen per layer shape by the tuner
+/// (src/nn/conv_tune.rs), else [`ConvTiling::default_for`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct ConvTiling {
+    pub px: usize,
+    pub cob: usize,
+    pub sg: bool,
+}
+
+impl ConvTiling {
+    /// The tiling used when the tuner has not measured a layer: 8 pixels x 16
+    /// channels (8 channels for layers of at most 8 outputs), subgroups where
+    /// the device has them. `DDLMVS_PX` overrides the pixels (4, 8 or 16).
+    pub fn default_for(gpu: &Gpu, cout: usize) -> ConvTiling {
+        let px = std::env::var("DDLMVS_PX")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .filter(|p| [4, 8, 16].contains(p))
+            .unwrap_or(8);
+        ConvTiling {
+            px,
+            cob: if cout <= 8 { 8 } else { 16 },
+            sg: gpu.subgroups(),
+        }
+    }
+}
+
+/// A convolution ready to dispatch: its weights packed on the GPU.
+pub struct GpuConv {
+    /// Shape information (weights not kept here; see `host`).
+    pub layer: Conv2d,
+    /// The weights, for packing them for another tiling.
+    host: Arc<Conv2d>,
+    /// Packings by channels per block.
+    packed: Mutex<Vec<Packed>>,
 }
 
 /// Where a layer reads or writes: a tensor, an element offset and a layout.
@@ -269,16 +298,24 @@ impl<'a> View<'a> {
 }
 
 impl GpuConv {
-    /// Output pixels along x per invocation: more pixels share each row load
-    /// (lavapipe pays per lane for every storage load). On lavapipe 8 px ran
-    /// 1.2-1.4x faster than 4; 12-16 px a little faster still, but their
-    /// unrolled bodies took several times longer to compile.
-    fn pixels_per_invocation(&self) -> usize {
-        std::env::var("DDLMVS_PX")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .filter(|p| (1..=16).contains(p))
-            .unwrap_or(8)
+    /// The weights packed in blocks of `cob` channels, uploaded on first use.
+    fn pack(&self, gpu: &Gpu, cob: usize) -> Packed {
+        let mut packed = self.packed.lock().unwrap();
+        if let Some(p) = packed.iter().find(|p| p.cob == cob) {
+            return p.clone();
+        }
+        let (data, block_floats, stride_floats) = self.host.pack_blocks(cob);
+        let bytes: &[u8] = bytemuck::cast_slice(&data);
+        let buffer = gpu.storage(bytes);
+        let p = Packed {
+            cob,
+            buffer,
+            block_bytes: block_floats as u64 * 4,
+            stride_bytes: stride_floats as u64 * 4,
+            nblocks: self.layer.cout.div_ceil(cob),
+        };
+        packed.push(p.clone());
+        p
     }
 
     /// Records the layer on an input of size h x w.
@@ -307,75 +344,149 @@ impl GpuConv {
         w: usize,
         output: View,
     ) {
+        match self.layer.kind {
+            ConvKind::Conv { .. } => {
+                let tiling = super::conv_tune::tiling_for(gpu, &self.layer, h, w);
+                self.record_tiled(gpu, list, label, input, second, (h, w), output, tiling)
+            }
+            ConvKind::Transposed => {
+                assert!(second.is_none(), "a two-part input is supported by conv2d only");
+                self.record_transposed(gpu, list, label, input, h, w, output)
+            }
+        }
+    }
+
+    /// Records the direct convolution with a given tiling (the tuner times
+    /// the candidates through this).
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_tiled(
+        &self,
+        gpu: &Gpu,
+        list: &mut CommandList,
+        label: &'static str,
+        input: View,
+        second: Option<&GpuTensor>,
+        (h, w): (usize, usize),
+        output: View,
+        tiling: ConvTiling,
+    ) {
         let l = &self.layer;
+        let ConvKind::Conv { k, stride, pad, dil } = l.kind else {
+            panic!("record_tiled: {} is not a direct convolution", l.name)
+        };
         let cin_a = match second {
             Some(b) => {
-                assert!(
-                    matches!(l.kind, ConvKind::Conv { .. }),
-                    "a two-part input is supported by conv2d only"
-                );
                 assert_eq!(b.len(), b.shape[0] * h * w, "second input must be planar [C, H, W]");
                 l.cin - b.shape[0]
             }
             None => l.cin,
         };
         let (oh, ow) = l.out_size(h, w);
-        let spec = match l.kind {
-            ConvKind::Conv { k, stride, pad, dil } => KernelSpec::new("conv2d")
+        let packed = self.pack(gpu, tiling.cob);
+        let (out_cs, out_xs) = match output.layout {
+            Layout::Chw => (oh * ow, 1),
+            Layout::Hwc => (1, l.cout),
+        };
+        let flags = if l.relu { crate::gpu::unroll::FLAG_RELU } else { 0 };
+        let part = |ci0: usize, nci: usize, off: usize, (cs, xs): (usize, usize), acc: bool, flags: u32| {
+            KernelSpec::new("conv2d")
                 .u("CIN", l.cin)
+                .u("NCI", nci)
+                .u("CI0", ci0)
                 .u("COUT", l.cout)
                 .u("H", h)
                 .u("W", w)
                 .u("OH", oh)
                 .u("OW", ow)
+                .u("P", pad)
+                .u("DIL", dil)
+                .u("IN_OFF", off)
+                .u("IN_CS", cs)
+                .u("IN_XS", xs)
+                .u("OUT_OFF", output.offset)
+                .u("OUT_CS", out_cs)
+                .u("OUT_XS", out_xs)
+                .u("FLAGS", flags as usize)
                 .u("K", k)
                 .u("S", stride)
-                .u("P", pad)
-                .u("D", dil)
-                .u("COB", self.cob)
-                .u("PX", self.pixels_per_invocation())
-                .b("RELU", l.relu)
-                .b("IN_HWC", input.layout == Layout::Hwc)
-                .b("OUT_HWC", output.layout == Layout::Hwc)
-                .u("IN_OFF", input.offset)
-                .u("OUT_OFF", output.offset)
-                .u("CIN_A", cin_a),
-            ConvKind::Transposed => {
-                assert!(
-                    input.layout == Layout::Chw && output.layout == Layout::Chw,
-                    "transposed conv is planar only"
-                );
-                KernelSpec::new("deconv2d")
-                    .u("CIN", l.cin)
-                    .u("COUT", l.cout)
-                    .u("H", h)
-                    .u("W", w)
-                    .u("COB", self.cob)
-                    .b("RELU", l.relu)
-                    .u("IN_OFF", input.offset)
-                    .u("OUT_OFF", output.offset)
+                // dilated layers share one pipeline, the dilation a run-time value
+                .u("D", if dil == 1 { 1 } else { 0 })
+                .u("COB", tiling.cob)
+                .u("PX", tiling.px)
+                .b("SG", tiling.sg)
+                .b("ACC", acc)
+        };
+        let in_strides = match input.layout {
+            Layout::Chw => (h * w, 1),
+            Layout::Hwc => (1, cin_a),
+        };
+        // a concatenation: raw sums of the first part, then the second part on top
+        let mut parts = vec![(
+            part(
+                0,
+                cin_a,
+                input.offset,
+                in_strides,
+                false,
+                if second.is_some() { crate::gpu::unroll::FLAG_RAW } else { flags },
+            ),
+            input.tensor,
+            cin_a,
+        )];
+        if let Some(b) = second {
+            parts.push((part(cin_a, l.cin - cin_a, 0, (h * w, 1), true, flags), b, l.cin - cin_a));
+        }
+        let invocations = ow.div_ceil(tiling.px) * oh;
+        for (spec, src, nci) in parts {
+            let macs_per_block = (oh * ow * nci * l.cout * k * k) as u64 / packed.nblocks as u64;
+            let dims = spec.dims_binding(gpu);
+            for b in 0..packed.nblocks {
+                let mut bindings = vec![(&src.buffer).into(), (&output.tensor.buffer).into(), packed.block(b)];
+                bindings.extend(dims.clone());
+                list.push(label, spec.clone(), bindings, invocations, macs_per_block);
             }
-        };
-        let invocations = match l.kind {
-            ConvKind::Conv { .. } => ow.div_ceil(self.pixels_per_invocation()) * oh,
-            ConvKind::Transposed => h * w.div_ceil(crate::gpu::unroll::DECONV_PX as usize),
-        };
-        let macs_per_block = l.macs(h, w) / self.nblocks as u64;
-        // one block of run-time shape values serves every channel block
+        }
+    }
+
+    /// Records the transposed convolution (planar in and out).
+    #[allow(clippy::too_many_arguments)]
+    fn record_transposed(&self, gpu: &Gpu, list: &mut CommandList, label: &'static str, input: View, h: usize, w: usize, output: View) {
+        let l = &self.layer;
+        let tiling = super::conv_tune::tiling_for(gpu, l, h, w);
+        let packed = self.pack(gpu, tiling.cob);
+        assert!(
+            input.layout == Layout::Chw && output.layout == Layout::Chw,
+            "transposed conv is planar only"
+        );
+        let spec = KernelSpec::new("deconv2d")
+            .u("CIN", l.cin)
+            .u("COUT", l.cout)
+            .u("H", h)
+            .u("W", w)
+            .u("IN_OFF", input.offset)
+            .u("OUT_OFF", output.offset)
+            .u("FLAGS", if l.relu { crate::gpu::unroll::FLAG_RELU as usize } else { 0 })
+            .u("COB", tiling.cob)
+            .u("PX", tiling.px)
+            .b("SG", tiling.sg);
+        let invocations = h * w.div_ceil(tiling.px);
+        let macs_per_block = l.macs(h, w) / packed.nblocks as u64;
         let dims = spec.dims_binding(gpu);
-        for b in 0..self.nblocks {
-            let weights = Binding {
-                buffer: self.buffer.clone(),
-                offset: b as u64 * self.stride_bytes,
-                size: Some(self.block_bytes),
-            };
-            let mut bindings = vec![(&input.tensor.buffer).into(), (&output.tensor.buffer).into(), weights];
-            if let ConvKind::Conv { .. } = l.kind {
-                // without a second part, `input` is bound again and never read there
-                bindings.push((&second.unwrap_or(input.tensor).buffer).into());
-            }
+        for b in 0..packed.nblocks {
+            let mut bindings = vec![(&input.tensor.buffer).into(), (&output.tensor.buffer).into(), packed.block(b)];
             bindings.extend(dims.clone());
             list.push(label, spec.clone(), bindings, invocations, macs_per_block);
+        }
+    }
+}
+
+impl Packed {
+    /// The binding of block `b`'s weights.
+    fn block(&self, b: usize) -> Binding {
+        Binding {
+            buffer: self.buffer.clone(),
+            offset: b as u64 * self.stride_bytes,
+            size: Some(self.block_bytes),
         }
     }
 }

@@ -5,6 +5,7 @@
 pub mod batchnorm;
 pub mod conv;
 pub mod conv_train;
+pub mod conv_tune;
 pub mod fmap;
 pub mod mixture;
 pub mod mlp;
@@ -12,5 +13,5 @@ pub mod patchmatch_ops;
 pub mod reduce;
 pub mod resize;
 
-pub use conv::{Conv2d, ConvKind, GpuConv, Layout};
+pub use conv::{Conv2d, ConvKind, ConvTiling, GpuConv, Layout};
 pub use mlp::Mlp;
