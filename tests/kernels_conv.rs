@@ -213,3 +213,72 @@ fn conv_on_two_part_concatenation_matches_cpu() {
         assert!(rel < 1e-4);
     }
 }
+
+#[test]
+fn every_tiling_the_tuner_tries_matches_cpu() {
+    // Each candidate (pixels x channels per invocation, weights shared through
+    // subgroups or loaded per lane) computes the same layer; odd sizes and
+    // channel counts exercise the partial blocks.
+    let g = gpu();
+    let mut rng = Rng::new(31);
+    let layers = [
+        (
+            ConvKind::Conv {
+                k: 3,
+                stride: 1,
+                pad: 1,
+                dil: 1,
+            },
+            12usize,
+            20usize,
+            Layout::Chw,
+            Layout::Hwc,
+        ),
+        (
+            ConvKind::Conv {
+                k: 5,
+                stride: 2,
+                pad: 2,
+                dil: 1,
+            },
+            8,
+            36,
+            Layout::Hwc,
+            Layout::Chw,
+        ),
+        (ConvKind::Transposed, 16, 12, Layout::Chw, Layout::Chw),
+    ];
+    let (h, w) = (9, 21);
+    for (kind, cin, cout, lin, lout) in layers {
+        let conv = random_conv(&mut rng, cin, cout, kind, true);
+        let x = rng.vec(cin * h * w, -1.0, 1.0);
+        let want = conv.cpu(&x, h, w, lin, lout);
+        let (oh, ow) = conv.out_size(h, w);
+        let tin = g.upload(&[x.len()], &x);
+        let gc = conv.to_gpu(&g);
+        let candidates = ddlmvs::nn::conv_tune::candidates(&g, &gc);
+        assert!(candidates.len() >= 4, "{kind:?}: only {} candidates", candidates.len());
+        let mut worst = 0f32;
+        for t in &candidates {
+            let tout = g.tensor(&[cout * oh * ow]);
+            let mut list = CommandList::new();
+            let vin = View {
+                layout: lin,
+                ..View::chw(&tin)
+            };
+            let vout = View {
+                layout: lout,
+                ..View::chw(&tout)
+            };
+            gc.record_with(&g, &mut list, "conv", vin, None, (h, w), vout, *t);
+            g.run(&list).unwrap();
+            let (_, rel) = max_diff(&g.read(&tout).unwrap(), &want);
+            assert!(rel < 1e-4, "{kind:?} with {t:?}: rel {rel}");
+            worst = worst.max(rel);
+        }
+        println!(
+            "{kind:?} {cin}->{cout} {lin:?}->{lout:?}: {} tilings, worst rel |gpu-cpu| {worst:.3e}, tolerance 1e-4",
+            candidates.len()
+        );
+    }
+}

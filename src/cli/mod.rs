@@ -10,6 +10,7 @@ pub mod run;
 pub mod synth;
 pub mod train;
 pub mod train_step;
+pub mod tune;
 
 use clap::{Parser, Subcommand};
 
@@ -48,6 +49,8 @@ pub enum Command {
     Train(train::TrainArgs),
     /// One training step of the DDL head from a file (loss, outputs, every gradient; optionally one Adam step).
     TrainStep(train_step::TrainStepArgs),
+    /// Time the convolution variants of every layer on this device and remember the fastest.
+    Tune(tune::TuneArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -58,6 +61,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Fuse(a) => fuse::run(&a),
         Command::ImportColmap(a) => import_colmap::run(&a),
         Command::Run(a) => run::run(&a),
+        Command::Tune(a) => tune::run(&a),
         Command::Synth(a) => synth::run(&a),
         Command::Eval(a) => eval::run(&a),
         Command::Train(a) => train::run(&a),

@@ -205,7 +205,7 @@ impl Conv2d {
             packed: Mutex::default(),
         };
         // the default packing now; the tuner may add others on first use
-        c.pack(gpu, ConvTiling::default_for(gpu, self.cout).cob);
+        c.pack(gpu, ConvTiling::default_for(gpu, self).cob);
         c
     }
 
@@ -242,18 +242,22 @@ pub struct ConvTiling {
 }
 
 impl ConvTiling {
-    /// The tiling used when the tuner has not measured a layer: 8 pixels x 16
-    /// channels (8 channels for layers of at most 8 outputs), subgroups where
-    /// the device has them. `DDLMVS_PX` overrides the pixels (4, 8 or 16).
-    pub fn default_for(gpu: &Gpu, cout: usize) -> ConvTiling {
+    /// The tiling used when the tuner has not measured a layer: 16 channels
+    /// (8 for layers of at most 8 outputs) times 8 pixels, 4 for strided and
+    /// transposed layers (whose rows of input per pixel are longer, and which
+    /// `ddlmvs tune` found 1.1-1.7x faster so on lavapipe); weights shared
+    /// through subgroups where the device has them. `DDLMVS_PX` overrides the
+    /// pixels (2, 4, 8 or 16).
+    pub fn default_for(gpu: &Gpu, layer: &Conv2d) -> ConvTiling {
+        let strided = !matches!(layer.kind, ConvKind::Conv { stride: 1, .. });
         let px = std::env::var("DDLMVS_PX")
             .ok()
             .and_then(|v| v.parse().ok())
-            .filter(|p| [4, 8, 16].contains(p))
-            .unwrap_or(8);
+            .filter(|p| [2, 4, 8, 16].contains(p))
+            .unwrap_or(if strided { 4 } else { 8 });
         ConvTiling {
             px,
-            cob: if cout <= 8 { 8 } else { 16 },
+            cob: if layer.cout <= 8 { 8 } else { 16 },
             sg: gpu.subgroups(),
         }
     }
@@ -344,22 +348,35 @@ impl GpuConv {
         w: usize,
         output: View,
     ) {
+        let tiling = super::conv_tune::tiling_for(gpu, self, h, w, input.layout, output.layout);
+        self.record_with(gpu, list, label, input, second, (h, w), output, tiling)
+    }
+
+    /// [`GpuConv::record_concat`] with a given tiling (the tuner times the
+    /// candidates through this).
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_with(
+        &self,
+        gpu: &Gpu,
+        list: &mut CommandList,
+        label: &'static str,
+        input: View,
+        second: Option<&GpuTensor>,
+        hw: (usize, usize),
+        output: View,
+        tiling: ConvTiling,
+    ) {
         match self.layer.kind {
-            ConvKind::Conv { .. } => {
-                let tiling = super::conv_tune::tiling_for(gpu, &self.layer, h, w);
-                self.record_tiled(gpu, list, label, input, second, (h, w), output, tiling)
-            }
+            ConvKind::Conv { .. } => self.record_direct(gpu, list, label, input, second, hw, output, tiling),
             ConvKind::Transposed => {
                 assert!(second.is_none(), "a two-part input is supported by conv2d only");
-                self.record_transposed(gpu, list, label, input, h, w, output)
+                self.record_transposed(gpu, list, label, input, hw, output, tiling)
             }
         }
     }
 
-    /// Records the direct convolution with a given tiling (the tuner times
-    /// the candidates through this).
     #[allow(clippy::too_many_arguments)]
-    pub fn record_tiled(
+    fn record_direct(
         &self,
         gpu: &Gpu,
         list: &mut CommandList,
@@ -372,7 +389,7 @@ impl GpuConv {
     ) {
         let l = &self.layer;
         let ConvKind::Conv { k, stride, pad, dil } = l.kind else {
-            panic!("record_tiled: {} is not a direct convolution", l.name)
+            panic!("record_direct: {} is not a direct convolution", l.name)
         };
         let cin_a = match second {
             Some(b) => {
@@ -450,9 +467,17 @@ impl GpuConv {
 
     /// Records the transposed convolution (planar in and out).
     #[allow(clippy::too_many_arguments)]
-    fn record_transposed(&self, gpu: &Gpu, list: &mut CommandList, label: &'static str, input: View, h: usize, w: usize, output: View) {
+    fn record_transposed(
+        &self,
+        gpu: &Gpu,
+        list: &mut CommandList,
+        label: &'static str,
+        input: View,
+        (h, w): (usize, usize),
+        output: View,
+        tiling: ConvTiling,
+    ) {
         let l = &self.layer;
-        let tiling = super::conv_tune::tiling_for(gpu, l, h, w);
         let packed = self.pack(gpu, tiling.cob);
         assert!(
             input.layout == Layout::Chw && output.layout == Layout::Chw,

@@ -1,14 +1,318 @@
-//! The convolution tuner: which [`ConvTiling`] a layer shape runs with on
-//! the device at hand.
+//! The convolution tuner: for each layer shape, the fastest [`ConvTiling`]
+//! on the device at hand, measured once and remembered in a text file per
+//! adapter (`<cache dir>/conv_tuning/<adapter>.txt`, the cache folder of
+//! [`default_cache_dir`]).
+//!
+//! Tuning compiles and times every candidate, so it is not part of a normal
+//! run (a first run must stay short): `ddlmvs tune` measures the layers of a
+//! model at an image size, or `DDLMVS_TUNE=1` measures each layer shape a
+//! run meets that the file does not hold yet. Later runs read the file; shapes
+//! it lacks run with [`ConvTiling::default_for`].
 
-use super::conv::{Conv2d, ConvTiling};
-use crate::gpu::Gpu;
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
 
-/// The tiling for `layer` on an `h` x `w` input.
-pub fn tiling_for(gpu: &Gpu, layer: &Conv2d, _h: usize, _w: usize) -> ConvTiling {
-    let mut t = ConvTiling::default_for(gpu, layer.cout);
-    if layer.kind == super::ConvKind::Transposed {
-        t.px = 2;
+use super::conv::{ConvKind, ConvTiling, GpuConv, Layout, View};
+use crate::error::{Error, Result};
+use crate::gpu::pipeline_cache::default_cache_dir;
+use crate::gpu::{CommandList, Gpu};
+
+/// Environment variable: `1` measures layer shapes missing from the file.
+pub const TUNE_ENV: &str = "DDLMVS_TUNE";
+
+static TUNING: AtomicBool = AtomicBool::new(false);
+
+/// Turns measuring of unknown layer shapes on or off for this process
+/// (`ddlmvs tune` turns it on; `DDLMVS_TUNE=1` does the same).
+pub fn set_tuning(on: bool) {
+    TUNING.store(on, Ordering::SeqCst);
+}
+
+fn tuning() -> bool {
+    TUNING.load(Ordering::SeqCst) || std::env::var(TUNE_ENV).is_ok_and(|v| v.trim() == "1")
+}
+
+/// One candidate's time on one layer.
+#[derive(Clone, Debug)]
+pub struct Trial {
+    pub tiling: ConvTiling,
+    /// Best of the timed runs, seconds.
+    pub seconds: f64,
+}
+
+/// What measuring one layer shape found.
+#[derive(Clone, Debug)]
+pub struct Tuned {
+    pub key: String,
+    pub macs: u64,
+    pub trials: Vec<Trial>,
+    pub best: ConvTiling,
+}
+
+/// The winners by layer key, for one adapter, and the file they live in.
+#[derive(Default)]
+struct Table {
+    path: Option<PathBuf>,
+    entries: BTreeMap<String, ConvTiling>,
+}
+
+/// Tables by adapter name, loaded on first use; and every layer measured in
+/// this process, in order.
+static TABLES: Mutex<BTreeMap<String, Table>> = Mutex::new(BTreeMap::new());
+static LOG: Mutex<Vec<Tuned>> = Mutex::new(Vec::new());
+
+/// The layers measured in this process so far (for `ddlmvs tune`'s report).
+pub fn measured() -> Vec<Tuned> {
+    LOG.lock().unwrap().clone()
+}
+
+/// The tuning file of an adapter (None without a cache folder).
+pub fn table_path(adapter: &str) -> Option<PathBuf> {
+    let safe: String = adapter
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '.' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    Some(default_cache_dir()?.join("conv_tuning").join(format!("{safe}.txt")))
+}
+
+/// The key of a layer shape: geometry, channels, input size and layouts.
+pub fn layer_key(conv: &GpuConv, h: usize, w: usize, lin: Layout, lout: Layout) -> String {
+    let l = &conv.layer;
+    let geom = match l.kind {
+        ConvKind::Conv { k, stride, pad, dil } => format!("conv k{k} s{stride} p{pad} d{dil}"),
+        ConvKind::Transposed => "deconv k3 s2".to_string(),
+    };
+    let lay = |x: Layout| if x == Layout::Chw { "chw" } else { "hwc" };
+    format!("{geom} {}>{} {w}x{h} {}>{}", l.cin, l.cout, lay(lin), lay(lout))
+}
+
+fn format_tiling(t: &ConvTiling) -> String {
+    format!("px{} cob{} {}", t.px, t.cob, if t.sg { "subgroup" } else { "lane" })
+}
+
+/// Parses `px8 cob16 subgroup`.
+fn parse_tiling(text: &str) -> Option<ConvTiling> {
+    let mut it = text.split_whitespace();
+    let px = it.next()?.strip_prefix("px")?.parse().ok()?;
+    let cob = it.next()?.strip_prefix("cob")?.parse().ok()?;
+    let sg = match it.next()? {
+        "subgroup" => true,
+        "lane" => false,
+        _ => return None,
+    };
+    (it.next().is_none() && [2, 4, 8, 16].contains(&px) && [8, 16, 32].contains(&cob)).then_some(ConvTiling { px, cob, sg })
+}
+
+/// Reads a tuning file: `key<TAB>tiling` lines, `#` comments. A line that
+/// does not parse is skipped with a warning naming the file and line.
+fn read_table(path: &std::path::Path) -> BTreeMap<String, ConvTiling> {
+    let mut entries = BTreeMap::new();
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return entries;
+    };
+    for (n, line) in text.lines().enumerate() {
+        if line.trim().is_empty() || line.starts_with('#') {
+            continue;
+        }
+        match line.split_once('\t').and_then(|(k, t)| Some((k, parse_tiling(t)?))) {
+            Some((k, t)) => {
+                entries.insert(k.to_string(), t);
+            }
+            None => eprintln!("warning: {}:{}: not a convolution tuning line, ignored", path.display(), n + 1),
+        }
     }
-    t
+    entries
+}
+
+/// Writes the table whole to a temporary file, then renames it over the old
+/// one, so a reader never sees half a file.
+fn write_table(path: &std::path::Path, adapter: &str, entries: &BTreeMap<String, ConvTiling>) -> std::io::Result<()> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let mut text = format!("# ddlmvs convolution tuning for {adapter}\n# layer\ttiling (written by the tuner)\n");
+    for (k, t) in entries {
+        text.push_str(&format!("{k}\t{}\n", format_tiling(t)));
+    }
+    let tmp = path.with_extension("txt.tmp");
+    std::fs::write(&tmp, text)?;
+    std::fs::rename(&tmp, path)
+}
+
+fn with_table<R>(gpu: &Gpu, f: impl FnOnce(&mut Table) -> R) -> R {
+    let mut tables = TABLES.lock().unwrap();
+    let table = tables.entry(gpu.adapter_name.clone()).or_insert_with(|| {
+        let path = table_path(&gpu.adapter_name);
+        let entries = path.as_deref().map(read_table).unwrap_or_default();
+        Table { path, entries }
+    });
+    f(table)
+}
+
+/// Whether the device can run a tiling (subgroup tilings need subgroups).
+fn runnable(gpu: &Gpu, t: &ConvTiling) -> bool {
+    !t.sg || gpu.subgroups()
+}
+
+/// The tiling for `conv` on an `h` x `w` input: the file's winner, else (when
+/// tuning) a measurement now, else the default.
+pub fn tiling_for(gpu: &Gpu, conv: &GpuConv, h: usize, w: usize, lin: Layout, lout: Layout) -> ConvTiling {
+    let key = layer_key(conv, h, w, lin, lout);
+    if let Some(t) = with_table(gpu, |t| t.entries.get(&key).copied()).filter(|t| runnable(gpu, t)) {
+        return t;
+    }
+    let default = ConvTiling::default_for(gpu, &conv.layer);
+    if !tuning() {
+        return default;
+    }
+    match tune(gpu, conv, h, w, lin, lout) {
+        Ok(tuned) => tuned.best,
+        Err(e) => {
+            eprintln!("warning: tuning {key} failed ({e}); using {}", format_tiling(&default));
+            default
+        }
+    }
+}
+
+/// The tilings the tuner tries for a layer: the default first, then pixels x
+/// channels per invocation, weights shared across a subgroup or loaded by
+/// each lane.
+pub fn candidates(gpu: &Gpu, conv: &GpuConv) -> Vec<ConvTiling> {
+    let blocks: &[(usize, usize)] = match conv.layer.kind {
+        ConvKind::Conv { .. } => &[(8, 16), (4, 16), (8, 8), (4, 32), (16, 8)],
+        ConvKind::Transposed => &[(2, 16), (2, 8), (4, 8), (4, 16)],
+    };
+    let mut out = vec![ConvTiling::default_for(gpu, &conv.layer)];
+    for sg in [true, false] {
+        if sg && !gpu.subgroups() {
+            continue;
+        }
+        for &(px, cob) in blocks {
+            // a block much wider than the layer only adds idle channels
+            if cob > 8 && conv.layer.cout <= cob / 2 {
+                continue;
+            }
+            let t = ConvTiling { px, cob, sg };
+            if !out.contains(&t) {
+                out.push(t);
+            }
+        }
+    }
+    out
+}
+
+/// Times every candidate on `conv` (random input, warm pipelines, best of 3
+/// runs each), records the winner in the adapter's table and file, and
+/// returns what was measured.
+pub fn tune(gpu: &Gpu, conv: &GpuConv, h: usize, w: usize, lin: Layout, lout: Layout) -> Result<Tuned> {
+    let l = &conv.layer;
+    let (oh, ow) = l.out_size(h, w);
+    let input: Vec<f32> = (0..l.cin * h * w).map(|i| ((i * 7919 % 2003) as f32 / 1001.5) - 1.0).collect();
+    let x = gpu.upload(&[input.len()], &input);
+    let y = gpu.tensor(&[l.cout * oh * ow]);
+    let (vin, vout) = (
+        View {
+            layout: lin,
+            ..View::chw(&x)
+        },
+        View {
+            layout: lout,
+            ..View::chw(&y)
+        },
+    );
+    let mut trials = Vec::new();
+    for tiling in candidates(gpu, conv) {
+        let mut list = CommandList::new();
+        conv.record_with(gpu, &mut list, "tune", vin, None, (h, w), vout, tiling);
+        gpu.prepare(&list)?;
+        gpu.run(&list)?;
+        let mut best = f64::INFINITY;
+        for _ in 0..3 {
+            let t = Instant::now();
+            gpu.run(&list)?;
+            best = best.min(t.elapsed().as_secs_f64());
+        }
+        trials.push(Trial { tiling, seconds: best });
+    }
+    let best = trials
+        .iter()
+        .min_by(|a, b| a.seconds.total_cmp(&b.seconds))
+        .map(|t| t.tiling)
+        .ok_or_else(|| Error::Gpu(format!("no convolution tiling runs on {}", gpu.adapter_name)))?;
+    let key = layer_key(conv, h, w, lin, lout);
+    with_table(gpu, |t| {
+        t.entries.insert(key.clone(), best);
+        if let Some(path) = &t.path
+            && let Err(e) = write_table(path, &gpu.adapter_name, &t.entries)
+        {
+            eprintln!(
+                "warning: could not write {}: {e} (the tuning holds for this run only)",
+                path.display()
+            );
+        }
+    });
+    let tuned = Tuned {
+        key,
+        macs: l.macs(h, w),
+        trials,
+        best,
+    };
+    let secs = tuned.trials.iter().map(|t| t.seconds).fold(f64::INFINITY, f64::min);
+    eprintln!(
+        "tuned {}: {} ({:.1} ms, {:.1} GFLOP/s; {} candidates)",
+        tuned.key,
+        format_tiling(&best),
+        secs * 1e3,
+        2.0 * tuned.macs as f64 / secs / 1e9,
+        tuned.trials.len()
+    );
+    LOG.lock().unwrap().push(tuned.clone());
+    Ok(tuned)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tilings_round_trip_and_bad_lines_are_refused() {
+        let t = ConvTiling { px: 8, cob: 16, sg: true };
+        assert_eq!(parse_tiling(&format_tiling(&t)), Some(t));
+        for bad in [
+            "",
+            "px8 cob16",
+            "px3 cob16 lane",
+            "px8 cob12 lane",
+            "px8 cob16 lane extra",
+            "x8 cob16 lane",
+        ] {
+            assert_eq!(parse_tiling(bad), None, "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn table_files_survive_a_round_trip_and_skip_garbage() {
+        let dir = std::env::temp_dir().join(format!("ddlmvs-tune-test-{}", std::process::id()));
+        let path = dir.join("t.txt");
+        let mut entries = BTreeMap::new();
+        entries.insert(
+            "conv k3 s1 p1 d1 16>16 640x480 chw>chw".to_string(),
+            ConvTiling { px: 4, cob: 32, sg: false },
+        );
+        write_table(&path, "test adapter", &entries).unwrap();
+        let mut text = std::fs::read_to_string(&path).unwrap();
+        text.push_str("garbage line\nconv k1\tpx9 cob16 lane\n");
+        std::fs::write(&path, text).unwrap();
+        assert_eq!(read_table(&path), entries, "garbage lines skipped, the good one kept");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
