@@ -16,18 +16,15 @@ pub fn conv2d_body(get: Shape) -> String {
     // The input columns one kernel row of the block reads, and which of them
     // tap (p, kx) takes. With a baked dilation neighbouring pixels share
     // columns; D = 0 stands for a run-time dilation (DIL), one column per tap.
-    let (cols, col_of): (Vec<String>, Box<dyn Fn(u32, u32) -> u32>) = if d > 0 {
+    let cols: Vec<String> = if d > 0 {
         let rl = (px - 1) * s + (k - 1) * d + 1;
-        (
-            (0..rl).map(|j| format!("ix0 + {j}")).collect(),
-            Box::new(move |p, kx| p * s + kx * d),
-        )
+        (0..rl).map(|j| format!("ix0 + {j}")).collect()
     } else {
-        let cols = (0..px)
+        (0..px)
             .flat_map(|p| (0..k).map(move |kx| format!("ix0 + {} + {kx} * i32(DIL)", p * s)))
-            .collect();
-        (cols, Box::new(move |p, kx| p * k + kx))
+            .collect()
     };
+    let col_of = |p: u32, kx: u32| if d > 0 { p * s + kx * d } else { p * k + kx };
     let dil = if d > 0 { format!("{d}u") } else { "DIL".to_string() };
     let mut b = String::new();
     // per column and kernel row: clamped offset and whether it is inside
