@@ -464,9 +464,7 @@ fn every_kernel_variant_validates() {
     // through naga's SPIR-V writer too (Vulkan): it has failed on WGSL that validates
     let spirv = |s: &KernelSpec| -> Result<(), String> {
         let module = parse_and_validate(&s.source())?;
-        let info = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty())
-            .validate(&module)
-            .map_err(|e| e.to_string())?;
+        let info = ddlmvs::gpu::registry::validator().validate(&module).map_err(|e| e.to_string())?;
         let opts = naga::back::spv::Options::default();
         std::panic::catch_unwind(|| {
             naga::back::spv::write_vec(&module, &info, &opts, None)

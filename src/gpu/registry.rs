@@ -256,7 +256,8 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
             "NV" = U(4),
             "NR" = U(6),
             "V4" = B(true),
-            "TRANSPOSED" = B(false)
+            "TRANSPOSED" = B(false),
+            "SG" = B(true)
         ]
     ),
     template!(
@@ -416,6 +417,11 @@ impl KernelSpec {
     fn template_body(&self, t: &ShaderTemplate) -> String {
         let get = |k: &str| self.get_u32(k);
         match self.name {
+            "conv2d_train" => t
+                .source
+                .replace("{{SG_ARG}}", self.sg_arg())
+                .replace("{{LANE}}", if self.get_u32("SG") != 0 { "sgl" } else { "0u" })
+                .replace("{{LOAD_WK_SG}}", &super::unroll::conv_train_weights_sg(&get)),
             "conv2d" => t
                 .source
                 .replace("{{SG_ARG}}", self.sg_arg())
@@ -523,15 +529,20 @@ pub fn template(name: &str) -> &'static ShaderTemplate {
         .unwrap_or_else(|| panic!("no shader template named {name}"))
 }
 
+/// naga's validator with the capabilities the kernels may use: subgroup
+/// operations, in the variants chosen only where the device has them
+/// ([`super::Gpu::subgroups`]).
+pub fn validator() -> naga::valid::Validator {
+    let mut v = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::SUBGROUP);
+    v.subgroup_stages(naga::valid::ShaderStages::COMPUTE)
+        .subgroup_operations(naga::valid::SubgroupOperationSet::all());
+    v
+}
+
 /// Parses and validates WGSL with naga, as wgpu would before compiling it.
 pub fn parse_and_validate(source: &str) -> Result<naga::Module, String> {
     let module = naga::front::wgsl::parse_str(source).map_err(|e| e.emit_to_string(source))?;
-    // subgroup operations: only in kernel variants chosen where the device has them
-    naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::SUBGROUP)
-        .subgroup_stages(naga::valid::ShaderStages::COMPUTE)
-        .subgroup_operations(naga::valid::SubgroupOperationSet::all())
-        .validate(&module)
-        .map_err(|e| e.emit_to_string(source))?;
+    validator().validate(&module).map_err(|e| e.emit_to_string(source))?;
     Ok(module)
 }
 

@@ -191,3 +191,25 @@ pub fn deconv2d_body(get: Shape) -> String {
     }
     b
 }
+
+/// conv2d_train's weight loading: `load_wk_any(wi, lane, wk)` fills the
+/// K*K weight pairs of one input channel. With SG the lanes of a subgroup
+/// load them between them (lane l the pairs' vec4s l, l + 8, ...) and
+/// broadcast each; without, every lane loads them all (`load_wk`).
+pub fn conv_train_weights_sg(get: Shape) -> String {
+    let n = 2 * get("K") * get("K");
+    let mut b = String::new();
+    writeln!(b, "fn load_wk_any(wi: u32, lane: u32, wk: ptr<function, Wk>) {{").unwrap();
+    if get("SG") == 0 {
+        writeln!(b, "    load_wk(wi, wk);").unwrap();
+    } else {
+        for q in 0..n.div_ceil(8) {
+            writeln!(b, "    let q{q} = wp[wi + min({}u + lane, {}u)];", q * 8, n - 1).unwrap();
+        }
+        for j in 0..n {
+            writeln!(b, "    (*wk)[{j}] = subgroupBroadcast(q{}, {}u);", j / 8, j % 8).unwrap();
+        }
+    }
+    writeln!(b, "}}").unwrap();
+    b
+}

@@ -261,7 +261,7 @@ fn window_consts(pad: usize, win: usize, aligned: bool) -> (usize, usize) {
 }
 
 impl Form {
-    fn spec(&self, aligned: bool) -> KernelSpec {
+    fn spec(&self, aligned: bool, sg: bool) -> KernelSpec {
         // stride, padding, and the columns and rows of input one block reads
         let (s, pad, win, rows) = if self.transposed {
             (1, 1, 10, if self.k == 5 { 4 } else { 3 })
@@ -279,16 +279,20 @@ impl Form {
             .u("NR", rows)
             .b("V4", aligned)
             .b("TRANSPOSED", self.transposed)
+            .b("SG", sg)
     }
 
     /// Invocations covering an output of `oh` x `ow` with `cout` channels.
-    fn invocations(&self, batch: usize, cout: usize, oh: usize, ow: usize) -> usize {
+    /// With `sg` each channel block's invocations are padded to a multiple of
+    /// 64, so that no subgroup spans two blocks.
+    fn invocations(&self, batch: usize, cout: usize, oh: usize, ow: usize, sg: bool) -> usize {
         let cols = if self.transposed {
             ow.div_ceil(2).div_ceil(8)
         } else {
             ow.div_ceil(8)
         };
-        cout.div_ceil(8) * batch * oh.div_ceil(4) * cols
+        let per = batch * oh.div_ceil(4) * cols;
+        cout.div_ceil(8) * if sg { per.div_ceil(64) * 64 } else { per }
     }
 }
 
@@ -338,9 +342,9 @@ fn record_form(
     ];
     list.push(
         label,
-        form.spec(rows_aligned(x) && rows_aligned(y)),
+        form.spec(rows_aligned(x) && rows_aligned(y), gpu.subgroups()),
         bindings,
-        form.invocations(x.b, y.c, y.h, y.w),
+        form.invocations(x.b, y.c, y.h, y.w, gpu.subgroups()),
         macs,
     );
 }
