@@ -1,10 +1,12 @@
 //! Benchmark: the DDL-MVS refinement head (SPEC 4.2, after the shared front
-//! end) on one 640x480 view: seconds per view, GFLOP/s, and a per-layer split.
+//! end) on one 640x480 view: seconds per view, GFLOP/s, and a per-layer split
+//! with each layer's ratio to the device's FMA peak, measured in the same run.
 //! Run: `cargo bench --bench ddl_head` (needs ../shared for the head weights).
 
 use std::path::Path;
 use std::time::Instant;
 
+use ddlmvs::gpu::peak::measure_fma_peak;
 use ddlmvs::gpu::{CommandList, Gpu};
 use ddlmvs::io::safetensors_io::load_weights;
 use ddlmvs::model::Weights;
@@ -52,7 +54,9 @@ fn main() {
     );
 
     let compiled = g.prepare(&list).unwrap();
-    println!("RESULT ddl_head_compile {compiled}");
+    println!("{compiled}");
+    println!("RESULT ddl_head_compile_seconds {:.2}", compiled.seconds);
+    println!("RESULT ddl_head_compile_pipelines {}", compiled.pipelines);
     let t = Instant::now();
     g.run(&list).unwrap();
     println!("first run (after compilation): {:.2} s", t.elapsed().as_secs_f64());
@@ -65,9 +69,17 @@ fn main() {
     println!("RESULT ddl_head_seconds_per_view {dt:.3} ({w}x{h}, warm, mean of {runs} runs, one submission each)");
     println!("RESULT ddl_head_gflops {:.1}", 2.0 * macs as f64 / dt / 1e9);
 
+    let peak = measure_fma_peak(&g).unwrap();
+    println!("FMA peak: {peak}");
+    println!("RESULT fma_peak_gflops {:.1}", peak.gflops);
+    println!("RESULT ddl_head_peak_ratio {:.3}", 2.0 * macs as f64 / dt / 1e9 / peak.gflops);
+
     // Per layer: consecutive dispatches of one kernel instance are one layer's blocks.
-    println!("\nper layer (each timed on its own, adds sync overhead):");
-    println!("{:<44} {:>9} {:>9} {:>9}", "kernel", "GFLOP", "seconds", "GFLOP/s");
+    println!(
+        "\nper layer (each timed on its own, adds sync overhead; of peak: GFLOP/s / {:.1}):",
+        peak.gflops
+    );
+    println!("{:<44} {:>9} {:>9} {:>9} {:>8}", "kernel", "GFLOP", "seconds", "GFLOP/s", "of peak");
     let d = &list.dispatches;
     let mut i = 0;
     let mut total = 0.0;
@@ -92,8 +104,15 @@ fn main() {
             .collect::<Vec<_>>()
             .join(" ");
         let name = format!("{} {short}", d[i].kernel.name);
-        let gfs = if gflop > 0.0 { format!("{:.1}", gflop / secs) } else { "-".into() };
-        println!("{name:<44} {gflop:>9.3} {secs:>9.4} {gfs:>9}");
+        let (gfs, ratio) = if gflop > 0.0 {
+            (
+                format!("{:.1}", gflop / secs),
+                format!("{:.1} %", 100.0 * gflop / secs / peak.gflops),
+            )
+        } else {
+            ("-".into(), "-".into())
+        };
+        println!("{name:<44} {gflop:>9.3} {secs:>9.4} {gfs:>9} {ratio:>8}");
         i = j;
     }
     println!("sum of per-layer times: {total:.3} s");

@@ -6,6 +6,7 @@ pub mod buffer;
 pub mod command;
 pub mod compile;
 pub mod context;
+pub mod peak;
 pub mod pipeline_cache;
 pub mod probe;
 pub mod registry;

@@ -132,6 +132,7 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
     template!("affine", ["N" = U(100)], runtime = &["N"]),
     template!("refine_output", ["H" = U(8), "W" = U(8)], runtime = &["H", "W"]),
     template!("fma_probe", []),
+    template!("fma_peak", ["NACC" = U(8), "V4" = B(true), "ITERS" = U(16)]),
     template!(
         "pm_hypotheses",
         [
@@ -381,6 +382,7 @@ impl KernelSpec {
                 .source
                 .replace("{{PX}}", &super::unroll::DECONV_PX.to_string())
                 .replace("{{BODY}}", &super::unroll::deconv2d_body(&get)),
+            "fma_peak" => super::peak::fill_template(t.source, &get),
             _ => t.source.to_string(),
         }
     }

@@ -1,0 +1,40 @@
+// FMA throughput probe (src/gpu/peak.rs): every invocation runs NACC
+// independent chains `acc = fma(acc, m, c)` of type VT (f32 or vec4<f32>,
+// generated), ITERS times (a baked trip count), and writes the sum of its
+// chains so that nothing is eliminated. m, c and the start values come from
+// a uniform and the invocation index: the compiler cannot fold the chains.
+// With 0 < m < 1 every chain contracts towards c / (1 - m): values stay
+// finite for any trip count.
+
+struct Params {
+    m: f32,
+    c: f32,
+    step: f32,
+    n: u32,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read_write> dst: array<f32>;
+
+{{TYPE}}
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let m0 = params.m;
+    let c0 = params.c;
+    let step = params.step;
+    let n = params.n;
+    let live = linear_id(gid, nwg) < n;
+    let id = clamped_id(gid, nwg, n);
+    let m = VT(m0);
+    let c = VT(c0);
+    let x = f32(id) * step;
+{{INIT}}
+    for (var i = 0u; i < ITERS; i = i + 1u) {
+{{BODY}}
+    }
+    let s = {{SUM}};
+    if (live) {
+        dst[id] = s;
+    }
+}
