@@ -6,7 +6,7 @@
 use std::path::Path;
 use std::time::Instant;
 
-use ddlmvs::gpu::peak::measure_fma_peak;
+use ddlmvs::gpu::peak::{bracketing_peak, measure_fma_peak};
 use ddlmvs::gpu::{CommandList, Gpu};
 use ddlmvs::io::safetensors_io::load_weights;
 use ddlmvs::model::Weights;
@@ -60,6 +60,7 @@ fn main() {
     let t = Instant::now();
     g.run(&list).unwrap();
     println!("first run (after compilation): {:.2} s", t.elapsed().as_secs_f64());
+    let before = measure_fma_peak(&g).unwrap();
     let runs = 3;
     let t = Instant::now();
     for _ in 0..runs {
@@ -67,22 +68,49 @@ fn main() {
     }
     let dt = t.elapsed().as_secs_f64() / runs as f64;
     println!("RESULT ddl_head_seconds_per_view {dt:.3} ({w}x{h}, warm, mean of {runs} runs, one submission each)");
-    println!("RESULT ddl_head_gflops {:.1}", 2.0 * macs as f64 / dt / 1e9);
-
-    let peak = measure_fma_peak(&g).unwrap();
-    println!("FMA peak: {peak}");
-    println!("RESULT fma_peak_gflops {:.1}", peak.gflops);
-    println!("RESULT ddl_head_peak_ratio {:.3}", 2.0 * macs as f64 / dt / 1e9 / peak.gflops);
+    let head_gflops = 2.0 * macs as f64 / dt / 1e9;
+    println!("RESULT ddl_head_gflops {head_gflops:.1}");
 
     // Per layer: consecutive dispatches of one kernel instance are one layer's blocks.
+    let rows = per_layer(&g, &list);
+    let after = measure_fma_peak(&g).unwrap();
+    let (peak, warning) = bracketing_peak(&before, &after);
+    println!(
+        "FMA peak (the larger of the readings before and after the head, {:.1} and {:.1}): {peak}",
+        before.gflops, after.gflops
+    );
+    if let Some(w) = &warning {
+        println!("warning: {w}");
+    }
+    println!("RESULT fma_peak_gflops {:.1}", peak.gflops);
+    println!("RESULT ddl_head_peak_ratio {:.3}", head_gflops / peak.gflops);
     println!(
         "\nper layer (each timed on its own, adds sync overhead; of peak: GFLOP/s / {:.1}):",
         peak.gflops
     );
     println!("{:<44} {:>9} {:>9} {:>9} {:>8}", "kernel", "GFLOP", "seconds", "GFLOP/s", "of peak");
-    let d = &list.dispatches;
-    let mut i = 0;
     let mut total = 0.0;
+    for (name, gflop, secs) in rows {
+        total += secs;
+        let (gfs, ratio) = if gflop > 0.0 {
+            (
+                format!("{:.1}", gflop / secs),
+                format!("{:.1} %", 100.0 * gflop / secs / peak.gflops),
+            )
+        } else {
+            ("-".into(), "-".into())
+        };
+        println!("{name:<44} {gflop:>9.3} {secs:>9.4} {gfs:>9} {ratio:>8}");
+    }
+    println!("sum of per-layer times: {total:.3} s");
+}
+
+/// Times each layer (consecutive dispatches of one kernel instance) on its
+/// own: (name with its shape constants, GFLOP, seconds).
+fn per_layer(g: &Gpu, list: &CommandList) -> Vec<(String, f64, f64)> {
+    let d = &list.dispatches;
+    let mut rows = Vec::new();
+    let mut i = 0;
     while i < d.len() {
         let key = d[i].kernel.key();
         let mut j = i;
@@ -95,7 +123,6 @@ fn main() {
         let t = Instant::now();
         g.run(&part).unwrap();
         let secs = t.elapsed().as_secs_f64();
-        total += secs;
         let gflop = 2.0 * part.total_macs() as f64 / 1e9;
         let short: String = key
             .split(';')
@@ -103,17 +130,8 @@ fn main() {
             .map(|kv| kv.replace("U32(", "").replace(')', ""))
             .collect::<Vec<_>>()
             .join(" ");
-        let name = format!("{} {short}", d[i].kernel.name);
-        let (gfs, ratio) = if gflop > 0.0 {
-            (
-                format!("{:.1}", gflop / secs),
-                format!("{:.1} %", 100.0 * gflop / secs / peak.gflops),
-            )
-        } else {
-            ("-".into(), "-".into())
-        };
-        println!("{name:<44} {gflop:>9.3} {secs:>9.4} {gfs:>9} {ratio:>8}");
+        rows.push((format!("{} {short}", d[i].kernel.name), gflop, secs));
         i = j;
     }
-    println!("sum of per-layer times: {total:.3} s");
+    rows
 }

@@ -6,7 +6,7 @@
 //! Run: `cargo bench --bench temple` (needs ../shared). Environment:
 //! `DDLMVS_BENCH_COLD=0` skips the cold run (it costs minutes),
 //! `DDLMVS_BENCH_RUNS=N` warm PatchmatchNet runs (default 3),
-//! `DDLMVS_BENCH_DDL_RUNS=N` warm DDL-head runs (default 1).
+//! `DDLMVS_BENCH_DDL_RUNS=N` warm DDL-head runs (default 1, 0 skips).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -14,7 +14,8 @@ use std::time::Instant;
 
 use ddlmvs::cli::infer::{RunSummary, plan_views, run_plan};
 use ddlmvs::engine::{Engine, EngineConfig, ImageInput};
-use ddlmvs::gpu::peak::{PeakFma, measure_fma_peak};
+use ddlmvs::gpu::peak::{PeakFma, bracketing_peak, measure_fma_peak};
+use ddlmvs::gpu::probe::FmaRounding;
 use ddlmvs::io::scene::Scene;
 use ddlmvs::model::{HeadKind, Weights};
 
@@ -23,9 +24,10 @@ const CHILD_ENV: &str = "DDLMVS_BENCH_COLD_CHILD";
 
 type Plan = Vec<(u32, Vec<u32>)>;
 
-/// Figures for the final table: (name, value, conditions).
+/// Figures for the final tables: (name, value, conditions), and per kernel
+/// group (label, seconds, GFLOP/s, share of the peak).
 #[derive(Default)]
-struct Table(Vec<(String, String, String)>);
+struct Table(Vec<(String, String, String)>, Vec<[String; 4]>);
 
 impl Table {
     /// Prints `RESULT name value` and keeps the row for the table.
@@ -37,6 +39,10 @@ impl Table {
         println!("\n| figure | value | conditions |\n|---|---|---|");
         for (n, v, c) in &self.0 {
             println!("| {n} | {v} | {c} |");
+        }
+        println!("\n| kernel group (one view) | seconds | GFLOP/s | of FMA peak |\n|---|---:|---:|---:|");
+        for [l, s, g, r] in &self.1 {
+            println!("| {l} | {s} | {g} | {r} |");
         }
     }
 }
@@ -78,7 +84,11 @@ fn main() {
     kernel_groups(&engine, &scene, &plan, &mut table);
     let gpu = engine.gpu.clone();
     drop(engine);
-    ddl_scene(gpu, &scene, &plan, &mut table);
+    if std::env::var("DDLMVS_BENCH_DDL_RUNS").is_ok_and(|v| v.trim() == "0") {
+        println!("DDL head skipped (DDLMVS_BENCH_DDL_RUNS=0)");
+    } else {
+        ddl_scene(gpu, &scene, &plan, &mut table);
+    }
     table.print_markdown();
 }
 
@@ -195,7 +205,7 @@ fn warm_scene(engine: &Engine, scene: &Scene, plan: &Plan, table: &mut Table) {
 
 /// Per kernel group on one view (FeatureNet on one image), each group timed
 /// on its own, fastest of 3; GFLOP/s and the ratio to the FMA peak measured
-/// just before.
+/// just before and just after (the larger reading).
 fn kernel_groups(engine: &Engine, scene: &Scene, plan: &Plan, table: &mut Table) {
     let load = |id: u32| {
         let (image, camera) = scene.load_network_image(id, None).unwrap();
@@ -205,11 +215,29 @@ fn kernel_groups(engine: &Engine, scene: &Scene, plan: &Plan, table: &mut Table)
     let reference = load(*r);
     let sources: Vec<_> = srcs.iter().map(|&s| load(s)).collect();
     let src_refs: Vec<_> = sources.iter().collect();
-    let peak = measure_fma_peak(&engine.gpu).unwrap();
-    println!("\nFMA peak: {peak}");
-    table.add("fma_peak_gflops", peak.gflops, 1, "fp32, 2 FLOP per fma (not fused on lavapipe)");
+    let before = measure_fma_peak(&engine.gpu).unwrap();
     let feat = fastest_of_three(|| engine.profile_features(&reference).unwrap());
     let view = fastest_of_three(|| engine.profile_view(&reference, &src_refs).unwrap());
+    let after = measure_fma_peak(&engine.gpu).unwrap();
+    let (peak, warning) = bracketing_peak(&before, &after);
+    println!(
+        "\nFMA peak (the larger of the readings before and after the kernel groups, {:.1} and {:.1}): {peak}",
+        before.gflops, after.gflops
+    );
+    if let Some(w) = &warning {
+        println!("warning: {w}");
+    }
+    let fused = match peak.rounding {
+        FmaRounding::Fused => "fused",
+        FmaRounding::Unfused => "not fused here: a multiply and an add",
+    };
+    let note = format!(
+        "fp32, {} accumulators, 2 FLOP per fma ({fused}); larger of 2 readings",
+        peak.shape.label()
+    );
+    table.add("fma_peak_gflops", peak.gflops, 1, &note);
+    table.add("fma_peak_gflops_before", before.gflops, 1, "reading before the kernel groups");
+    table.add("fma_peak_gflops_after", after.gflops, 1, "reading after the kernel groups");
     println!("per kernel group (one view; FeatureNet for one image; fastest of 3):");
     println!("{:<22} {:>9} {:>9} {:>8}", "kernel", "seconds", "GFLOP/s", "of peak");
     let mut conv = (0.0, 0u64);
@@ -233,20 +261,18 @@ fn kernel_groups(engine: &Engine, scene: &Scene, plan: &Plan, table: &mut Table)
 /// One kernel group's line and RESULT figures (GFLOP/s and peak ratio for
 /// groups that count multiply-accumulates).
 fn group_line(label: &str, secs: f64, macs: u64, peak: &PeakFma, table: &mut Table) {
-    let name = label.replace('.', "_");
+    let name = format!("group_{}", label.replace('.', "_"));
+    println!("RESULT {name}_seconds {secs:.4}");
     let (gf, ratio) = if macs > 0 {
         let gf = 2.0 * macs as f64 / secs / 1e9;
+        println!("RESULT {name}_gflops {gf:.1}");
+        println!("RESULT {name}_peak_ratio {:.3}", gf / peak.gflops);
         (format!("{gf:.1}"), format!("{:.1} %", 100.0 * gf / peak.gflops))
     } else {
         ("-".into(), "-".into())
     };
     println!("{label:<22} {secs:>9.4} {gf:>9} {ratio:>8}");
-    table.add(&format!("group_{name}_seconds"), secs, 4, "one view, fastest of 3");
-    if macs > 0 {
-        let gf = 2.0 * macs as f64 / secs / 1e9;
-        table.add(&format!("group_{name}_gflops"), gf, 1, "one view, fastest of 3");
-        table.add(&format!("group_{name}_peak_ratio"), gf / peak.gflops, 3, "of fma_peak_gflops");
-    }
+    table.1.push([label.to_string(), format!("{secs:.4}"), gf, ratio]);
 }
 
 /// The DDL head (`--head ddl`: bundled DDL-MVS weights) over the same views,

@@ -245,3 +245,26 @@ pub fn measure_fma(gpu: &Gpu, shape: FmaShape) -> Result<PeakFma> {
 pub fn measure_fma_peak(gpu: &Gpu) -> Result<PeakFma> {
     measure_fma(gpu, PEAK_SHAPE)
 }
+
+/// Spread between two peak readings above which the device is taken to have
+/// been shared (another process took cores) while kernels were timed.
+pub const PEAK_SPREAD: f64 = 0.15;
+
+/// The peak to compare kernels timed between two readings, `before` and
+/// `after`: the larger, so that ratios to it are not overstated when another
+/// process took part of the device during one reading; with a warning when the
+/// two differ by more than [`PEAK_SPREAD`].
+pub fn bracketing_peak(before: &PeakFma, after: &PeakFma) -> (PeakFma, Option<String>) {
+    let (hi, lo) = if before.gflops >= after.gflops {
+        (before, after)
+    } else {
+        (after, before)
+    };
+    let warning = (lo.gflops < hi.gflops * (1.0 - PEAK_SPREAD)).then(|| {
+        format!(
+            "FMA peak {:.1} GFLOP/s before the kernels, {:.1} after: the device was shared, timings and ratios are unreliable",
+            before.gflops, after.gflops
+        )
+    });
+    (*hi, warning)
+}
