@@ -162,6 +162,7 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
     template!("affine", ["N" = U(100)], runtime = &["N"]),
     template!("refine_output", ["H" = U(8), "W" = U(8)], runtime = &["H", "W"]),
     template!("fma_probe", []),
+    template!("fma_peak", ["NACC" = U(8), "V4" = B(true), "ITERS" = U(16)]),
     template!(
         "pm_hypotheses",
         [
@@ -430,6 +431,7 @@ impl KernelSpec {
                 .source
                 .replace("{{SG_ARG}}", self.sg_arg())
                 .replace("{{BODY}}", &super::unroll::deconv2d_body(&get)),
+            "fma_peak" => super::peak::fill_template(t.source, &get),
             _ => t.source.to_string(),
         }
     }
