@@ -105,16 +105,18 @@ fn main() {
     println!("sum of per-layer times: {total:.3} s");
 }
 
-/// Times each layer (consecutive dispatches of one kernel instance) on its
-/// own: (name with its shape constants, GFLOP, seconds).
+/// Times each layer (consecutive dispatches of one kernel instance with the
+/// same run-time shape values, e.g. one layer's channel blocks) on its own:
+/// (name with its shape values, GFLOP, seconds).
 fn per_layer(g: &Gpu, list: &CommandList) -> Vec<(String, f64, f64)> {
     let d = &list.dispatches;
     let mut rows = Vec::new();
     let mut i = 0;
     while i < d.len() {
         let key = d[i].kernel.key();
+        let layer = |k: &ddlmvs::gpu::KernelSpec| (k.key(), k.dims.clone());
         let mut j = i;
-        while j < d.len() && d[j].kernel.key() == key {
+        while j < d.len() && layer(&d[j].kernel) == layer(&d[i].kernel) {
             j += 1;
         }
         let part = CommandList {
@@ -124,10 +126,12 @@ fn per_layer(g: &Gpu, list: &CommandList) -> Vec<(String, f64, f64)> {
         g.run(&part).unwrap();
         let secs = t.elapsed().as_secs_f64();
         let gflop = 2.0 * part.total_macs() as f64 / 1e9;
+        let dims = d[i].kernel.dims.iter().map(|(k, v)| format!("{k}={v}"));
         let short: String = key
             .split(';')
-            .filter(|kv| ["CIN", "COUT", "H", "W", "K", "S"].iter().any(|p| kv.starts_with(&format!("{p}="))))
             .map(|kv| kv.replace("U32(", "").replace(')', ""))
+            .chain(dims)
+            .filter(|kv| ["CIN", "NCI", "COUT", "H", "W", "K", "S"].iter().any(|p| kv.starts_with(&format!("{p}="))))
             .collect::<Vec<_>>()
             .join(" ");
         rows.push((format!("{} {short}", d[i].kernel.name), gflop, secs));
