@@ -27,6 +27,16 @@ fn div_rt(a: u32, b: u32) -> u32 {
     return select(select(q, q + 1u, r >= i32(b)), q - 1u, r < 0);
 }
 
+// A run-time value as the kernel reads it: `v`, in a form the driver cannot
+// trace back to the uniform buffer alone (num_workgroups is never 0).
+// lavapipe (Mesa 22.3) inlines uniform values that steer loops and branches
+// and compiles a new shader variant whenever they change, at each dispatch:
+// with run-time channel counts that made every convolution layer a compile
+// (3 s per demo view with the shader cache off, against 0.4 s).
+fn opaque(v: u32, nwg: vec3<u32>) -> u32 {
+    return select(v, 0u, nwg.x == 0u);
+}
+
 fn sigmoid(x: f32) -> f32 {
     return 1.0 / (1.0 + exp(-x));
 }

@@ -461,7 +461,9 @@ impl KernelSpec {
                 writeln!(s, "const {n}: u32 = {}u;", words[i]).unwrap();
             } else {
                 writeln!(s, "var<private> {n}: u32;").unwrap();
-                writeln!(prologue, "    {n} = dims.{n};").unwrap();
+                // through `opaque`, so that lavapipe does not inline the value
+                // into a variant compiled at each dispatch (see common.wgsl)
+                writeln!(prologue, "    {n} = opaque(dims.{n}, nwg);").unwrap();
             }
         }
         for (n, expr) in t.derived() {
@@ -624,7 +626,10 @@ mod tests {
             "after bindings 0, 1"
         );
         let main = src.find("fn main(").unwrap();
-        assert!(src[main..].contains("{\n    IN_OFF = dims.IN_OFF;"), "set at the top of main");
+        assert!(
+            src[main..].contains("{\n    IN_OFF = opaque(dims.IN_OFF, nwg);"),
+            "set at the top of main, opaque to the driver"
+        );
         // baked: one key per size, the values as constants
         let (c, d) = (resize(6, 8, true), resize(60, 80, true));
         assert_ne!(c.key(), d.key());
