@@ -131,7 +131,11 @@ fn per_layer(g: &Gpu, list: &CommandList) -> Vec<(String, f64, f64)> {
             .split(';')
             .map(|kv| kv.replace("U32(", "").replace(')', ""))
             .chain(dims)
-            .filter(|kv| ["CIN", "NCI", "COUT", "H", "W", "K", "S"].iter().any(|p| kv.starts_with(&format!("{p}="))))
+            .filter(|kv| {
+                ["CIN", "NCI", "COUT", "H", "W", "K", "S"]
+                    .iter()
+                    .any(|p| kv.starts_with(&format!("{p}=")))
+            })
             .collect::<Vec<_>>()
             .join(" ");
         rows.push((format!("{} {short}", d[i].kernel.name), gflop, secs));
