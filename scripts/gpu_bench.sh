@@ -5,7 +5,7 @@
 # again), wall time and the engine's own compile / per-view figures, as a Markdown
 # table ready for the README, with the adapter's name. Needs nothing outside the
 # repository. Environment: SIZES (default "640x480 1600x1200"), VIEWS (default 4),
-# OUT (default out/gpu_bench).
+# OUT (default out/gpu_bench). Ends with the FMA peak (benches/peak.rs) in OUT/peak.txt.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 [ -f scripts/env.sh ] && source scripts/env.sh
@@ -48,3 +48,6 @@ done
     echo "|---|---|---|---|---|---|"
     printf '%s\n' "${rows[@]}"
 } | tee "$OUT/table.md"
+# the device's fp32 FMA peak and the DDL head's layers against it (kept apart
+# from the table: a failure here does not lose the figures above)
+cargo bench --bench peak 2>&1 | grep -E '^RESULT|best' | tee "$OUT/peak.txt" || true

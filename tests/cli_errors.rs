@@ -192,3 +192,10 @@ fn misshaped_weight_tensor_is_named() {
     println!("missing tensor: {err}");
     assert!(err.to_string().contains("feature.conv3.bn.running_var"));
 }
+
+#[test]
+fn tune_refuses_a_bad_size_and_head() {
+    expect_error(&["tune", "--size", "640by480"], &["--size", "640by480"]);
+    expect_error(&["tune", "--size", "0x480"], &["--size"]);
+    expect_error(&["tune", "--head", "mvsnet"], &["mvsnet"]);
+}
