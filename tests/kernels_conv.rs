@@ -247,6 +247,18 @@ fn every_tiling_the_tuner_tries_matches_cpu() {
             Layout::Chw,
         ),
         (ConvKind::Transposed, 16, 12, Layout::Chw, Layout::Chw),
+        (
+            ConvKind::Conv {
+                k: 3,
+                stride: 1,
+                pad: 4,
+                dil: 4,
+            },
+            16,
+            18,
+            Layout::Hwc,
+            Layout::Chw,
+        ),
     ];
     let (h, w) = (9, 21);
     for (kind, cin, cout, lin, lout) in layers {
