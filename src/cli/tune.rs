@@ -46,7 +46,7 @@ pub fn run(a: &TuneArgs) -> Result<()> {
     );
     for t in &tuned {
         let default = t.trials.first().map_or(f64::NAN, |x| x.seconds);
-        let best = t.trials.iter().map(|x| x.seconds).fold(f64::INFINITY, f64::min);
+        let best = t.best_seconds();
         let gflop = 2.0 * t.macs as f64 / 1e9;
         println!(
             "{:<44} {gflop:>8.3} {:>7.1}ms {:>7.1}ms {:>8.1}  px{} cob{} {}",

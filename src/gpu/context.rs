@@ -222,19 +222,22 @@ impl Gpu {
     /// A storage buffer holding `data` (read-only data such as weights).
     pub fn storage(&self, data: &[u8]) -> Arc<GpuBuffer> {
         let b = self.buffer(data.len().div_ceil(16) as u64 * 16);
-        let mut padded = data.to_vec();
-        padded.resize(data.len().div_ceil(16) * 16, 0);
-        self.queue.write_buffer(b.raw(), 0, &padded);
+        self.write_padded(&b, data);
         b
     }
 
     /// A uniform buffer holding `data` (padded to 16 bytes).
     pub fn uniform(&self, data: &[u8]) -> Arc<GpuBuffer> {
         let b = take_or_create(&self.device, &self.pool, BufferKind::Uniform, data.len() as u64);
+        self.write_padded(&b, data);
+        Arc::new(b)
+    }
+
+    /// Writes `data` at the start of `b`, zero-padded to a multiple of 16 bytes.
+    fn write_padded(&self, b: &GpuBuffer, data: &[u8]) {
         let mut padded = data.to_vec();
         padded.resize(data.len().div_ceil(16) * 16, 0);
         self.queue.write_buffer(b.raw(), 0, &padded);
-        Arc::new(b)
     }
 
     pub fn write(&self, t: &GpuTensor, data: &[f32]) {

@@ -43,8 +43,13 @@ pub fn default_cache_dir() -> Option<PathBuf> {
 pub fn cache_file_name(info: &wgpu::AdapterInfo) -> Option<String> {
     let key = wgpu::util::pipeline_cache_key(info)?;
     let raw = format!("{key}_{}_{}_wgpu30", info.driver, info.driver_info);
-    let safe: String = raw
-        .chars()
+    Some(format!("{}.bin", file_safe(&raw)))
+}
+
+/// `text` as a file name: every character but ASCII letters, digits, `-` and
+/// `.` replaced by `_` (for the per-adapter cache files).
+pub fn file_safe(text: &str) -> String {
+    text.chars()
         .map(|c| {
             if c.is_ascii_alphanumeric() || c == '-' || c == '.' {
                 c
@@ -52,8 +57,7 @@ pub fn cache_file_name(info: &wgpu::AdapterInfo) -> Option<String> {
                 '_'
             }
         })
-        .collect();
-    Some(format!("{safe}.bin"))
+        .collect()
 }
 
 /// FNV-1a, 64 bit: enough to catch truncation and bit rot.

@@ -455,13 +455,8 @@ impl GpuConv {
         }
         let invocations = ow.div_ceil(tiling.px) * oh;
         for (spec, src, nci) in parts {
-            let macs_per_block = (oh * ow * nci * l.cout * k * k) as u64 / packed.nblocks as u64;
-            let dims = spec.dims_binding(gpu);
-            for b in 0..packed.nblocks {
-                let mut bindings = vec![(&src.buffer).into(), (&output.tensor.buffer).into(), packed.block(b)];
-                bindings.extend(dims.clone());
-                list.push(label, spec.clone(), bindings, invocations, macs_per_block);
-            }
+            let macs = (oh * ow * nci * l.cout * k * k) as u64;
+            packed.push_blocks(gpu, list, label, spec, (src, output.tensor), invocations, macs);
         }
     }
 
@@ -495,23 +490,36 @@ impl GpuConv {
             .u("PX", tiling.px)
             .b("SG", tiling.sg);
         let invocations = h * w.div_ceil(tiling.px);
-        let macs_per_block = l.macs(h, w) / packed.nblocks as u64;
-        let dims = spec.dims_binding(gpu);
-        for b in 0..packed.nblocks {
-            let mut bindings = vec![(&input.tensor.buffer).into(), (&output.tensor.buffer).into(), packed.block(b)];
-            bindings.extend(dims.clone());
-            list.push(label, spec.clone(), bindings, invocations, macs_per_block);
-        }
+        packed.push_blocks(gpu, list, label, spec, (input.tensor, output.tensor), invocations, l.macs(h, w));
     }
 }
 
 impl Packed {
-    /// The binding of block `b`'s weights.
-    fn block(&self, b: usize) -> Binding {
-        Binding {
-            buffer: self.buffer.clone(),
-            offset: b as u64 * self.stride_bytes,
-            size: Some(self.block_bytes),
+    /// Records one dispatch of `spec` per block of output channels, reading
+    /// `src` and writing `dst` with that block's weights; `macs` is the whole
+    /// layer's, shared evenly between the blocks.
+    #[allow(clippy::too_many_arguments)]
+    fn push_blocks(
+        &self,
+        gpu: &Gpu,
+        list: &mut CommandList,
+        label: &'static str,
+        spec: KernelSpec,
+        (src, dst): (&GpuTensor, &GpuTensor),
+        invocations: usize,
+        macs: u64,
+    ) {
+        // one block of run-time values serves every channel block
+        let dims = spec.dims_binding(gpu);
+        for b in 0..self.nblocks {
+            let weights = Binding {
+                buffer: self.buffer.clone(),
+                offset: b as u64 * self.stride_bytes,
+                size: Some(self.block_bytes),
+            };
+            let mut bindings = vec![(&src.buffer).into(), (&dst.buffer).into(), weights];
+            bindings.extend(dims.clone());
+            list.push(label, spec.clone(), bindings, invocations, macs / self.nblocks as u64);
         }
     }
 }

@@ -17,7 +17,7 @@ use std::time::Instant;
 
 use super::conv::{ConvKind, ConvTiling, GpuConv, Layout, View};
 use crate::error::{Error, Result};
-use crate::gpu::pipeline_cache::default_cache_dir;
+use crate::gpu::pipeline_cache::{default_cache_dir, file_safe};
 use crate::gpu::{CommandList, Gpu};
 
 /// Environment variable: `1` measures layer shapes missing from the file.
@@ -52,6 +52,13 @@ pub struct Tuned {
     pub best: ConvTiling,
 }
 
+impl Tuned {
+    /// The winner's time, seconds.
+    pub fn best_seconds(&self) -> f64 {
+        self.trials.iter().find(|t| t.tiling == self.best).map_or(f64::NAN, |t| t.seconds)
+    }
+}
+
 /// The winners by layer key, for one adapter, and the file they live in.
 #[derive(Default)]
 struct Table {
@@ -71,17 +78,8 @@ pub fn measured() -> Vec<Tuned> {
 
 /// The tuning file of an adapter (None without a cache folder).
 pub fn table_path(adapter: &str) -> Option<PathBuf> {
-    let safe: String = adapter
-        .chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || c == '-' || c == '.' {
-                c
-            } else {
-                '_'
-            }
-        })
-        .collect();
-    Some(default_cache_dir()?.join("conv_tuning").join(format!("{safe}.txt")))
+    let name = format!("{}.txt", file_safe(adapter));
+    Some(default_cache_dir()?.join("conv_tuning").join(name))
 }
 
 /// The key of a layer shape: geometry, channels, input size and layouts.
@@ -243,11 +241,12 @@ pub fn tune(gpu: &Gpu, conv: &GpuConv, h: usize, w: usize, lin: Layout, lout: La
         }
         trials.push(Trial { tiling, seconds: best });
     }
-    let best = trials
+    let fastest = trials
         .iter()
         .min_by(|a, b| a.seconds.total_cmp(&b.seconds))
-        .map(|t| t.tiling)
+        .cloned()
         .ok_or_else(|| Error::Gpu(format!("no convolution tiling runs on {}", gpu.adapter_name)))?;
+    let best = fastest.tiling;
     let key = layer_key(conv, h, w, lin, lout);
     with_table(gpu, |t| {
         t.entries.insert(key.clone(), best);
@@ -266,7 +265,7 @@ pub fn tune(gpu: &Gpu, conv: &GpuConv, h: usize, w: usize, lin: Layout, lout: La
         trials,
         best,
     };
-    let secs = tuned.trials.iter().map(|t| t.seconds).fold(f64::INFINITY, f64::min);
+    let secs = fastest.seconds;
     eprintln!(
         "tuned {}: {} ({:.1} ms, {:.1} GFLOP/s; {} candidates)",
         tuned.key,
