@@ -10,14 +10,17 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
 ensure_lavapipe
-cargo build --release --locked
-BIN=./target/release/ddlmvs
+# BIN=PATH: a binary built before (a long run keeps its own copy while the tree is rebuilt)
+if [ -z "${BIN:-}" ]; then
+    cargo build --release --locked
+    BIN=./target/release/ddlmvs
+fi
 # WEIGHTS=FILE: another backbone than the bundled PatchmatchNet weights
 weights=(); if [ -n "${WEIGHTS:-}" ]; then weights=(--weights "$WEIGHTS"); fi
 DATA="${DATA:-data}"
 OUT="${OUT:-runs/ddl}"
-TRAIN_SEEDS="${TRAIN_SEEDS:-$(seq -s ' ' 1 24)}"   # training scenes (seeds below 1000)
-VAL_SEEDS="${VAL_SEEDS:-1000 1001}"                # held out: seeds 1000 and above are never trained on
+TRAIN_SEEDS="${TRAIN_SEEDS-$(seq -s ' ' 1 24)}"   # training scenes (seeds below 1000; "" for none)
+VAL_SEEDS="${VAL_SEEDS-1000 1001}"                # held out: seeds 1000 and above are never trained on ("" for none)
 SIZE="${SIZE:-640x480}"
 VIEWS="${VIEWS:-8}"
 STEPS="${STEPS:-5000}"
@@ -25,6 +28,13 @@ LR_MILESTONES="${LR_MILESTONES:-4000,4600}"   # the learning rate halves after e
 BATCH="${BATCH:-4}"
 CROP="${CROP:-128x160}"
 SEED="${SEED:-1}"
+# Real photographs (issue 18): REAL="DIR..." scenes with ground truth for some
+# views (the Middlebury layout), REAL_SHARE of the crops taken from them when
+# synthetic seeds are given too (TRAIN_SEEDS="" trains on REAL alone), and
+# VAL_REAL="DIR..." held-out real scenes added to the validation.
+REAL="${REAL:-}"
+REAL_SHARE="${REAL_SHARE:-0.5}"
+VAL_REAL="${VAL_REAL:-}"
 
 scene() { # seed folder
     if [ ! -f "$2/pair.txt" ]; then
@@ -37,10 +47,13 @@ for s in $TRAIN_SEEDS; do
     scene "$s" "$DATA/train/s$s"; train_dirs+=("$DATA/train/s$s")
 done
 for s in $VAL_SEEDS; do scene "$s" "$DATA/val/s$s"; val_dirs+=("$DATA/val/s$s"); done
+real=(); for d in $REAL; do real+=("$d"); done
+for d in $VAL_REAL; do val_dirs+=("$d"); done
+if [ ${#real[@]} -gt 0 ]; then real=(--real "${real[@]}" --real-share "$REAL_SHARE"); fi
 
 resume=()
 if ls "$OUT"/ckpt_*.safetensors >/dev/null 2>&1; then resume=(--resume "$OUT"); fi
-"$BIN" train "${train_dirs[@]}" --val "${val_dirs[@]}" "${weights[@]}" --out "$OUT" \
+"$BIN" train "${train_dirs[@]}" "${real[@]}" --val "${val_dirs[@]}" "${weights[@]}" --out "$OUT" \
     --steps "$STEPS" ${LR_MILESTONES:+--lr-milestones "$LR_MILESTONES"} --batch "$BATCH" --crop "$CROP" --seed "$SEED" \
-    --val-every "${VAL_EVERY:-1000}" --checkpoint-every "${CKPT_EVERY:-100}" "${resume[@]}"
+    --val-every "${VAL_EVERY:-1000}" --checkpoint-every "${CKPT_EVERY:-100}" --lr "${LR:-1e-3}" "${resume[@]}"
 echo "trained weights: $OUT/ddlmvs.safetensors; curve: $OUT/loss_curve.png; validation: $OUT/metrics.jsonl"

@@ -37,16 +37,16 @@ struct Step {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let n = p.n;
-    let p_off = p.p_off;
-    let g_off = p.g_off;
-    let m_off = p.m_off;
-    let v_off = p.v_off;
-    let beta1 = p.beta1;
-    let omb1 = p.omb1;
-    let beta2 = p.beta2;
-    let omb2 = p.omb2;
-    let eps = p.eps;
+    let n = opaque(p.n, nwg);
+    let p_off = opaque(p.p_off, nwg);
+    let g_off = opaque(p.g_off, nwg);
+    let m_off = opaque(p.m_off, nwg);
+    let v_off = opaque(p.v_off, nwg);
+    let beta1 = opaque_f32(p.beta1, nwg);
+    let omb1 = opaque_f32(p.omb1, nwg);
+    let beta2 = opaque_f32(p.beta2, nwg);
+    let omb2 = opaque_f32(p.omb2, nwg);
+    let eps = opaque_f32(p.eps, nwg);
     let step_size = s.step_size;
     let bc2_sqrt = s.bc2_sqrt;
     let live = linear_id(gid, nwg) < n;

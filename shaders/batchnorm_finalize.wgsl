@@ -33,16 +33,16 @@ struct P {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let c = p.c;
-    let n = p.n;
-    let gamma_off = p.gamma_off;
-    let beta_off = p.beta_off;
-    let rmean_off = p.rmean_off;
-    let rvar_off = p.rvar_off;
-    let update = p.update != 0u;
-    let momentum = p.momentum;
-    let keep = p.keep;
-    let eps = p.eps;
+    let c = opaque(p.c, nwg);
+    let n = opaque(p.n, nwg);
+    let gamma_off = opaque(p.gamma_off, nwg);
+    let beta_off = opaque(p.beta_off, nwg);
+    let rmean_off = opaque(p.rmean_off, nwg);
+    let rvar_off = opaque(p.rvar_off, nwg);
+    let update = opaque(p.update, nwg) != 0u;
+    let momentum = opaque_f32(p.momentum, nwg);
+    let keep = opaque_f32(p.keep, nwg);
+    let eps = opaque_f32(p.eps, nwg);
     let live = linear_id(gid, nwg) < c;
     let ch = clamped_id(gid, nwg, c);
     let sum = stats[4u * c + ch];

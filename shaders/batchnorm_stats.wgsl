@@ -27,16 +27,16 @@ struct P {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let c = p.c;
-    let b = p.b;
-    let hw = p.hw;
-    let chunk = p.chunk;
-    let cpp = p.cpp;
-    let x_off = p.x_off;
-    let x_bstride = p.x_bstride;
-    let squares = p.pass_ == 1u;
-    let n = p.n;
-    let sum_off = p.sum_off;
+    let c = opaque(p.c, nwg);
+    let b = opaque(p.b, nwg);
+    let hw = opaque(p.hw, nwg);
+    let chunk = opaque(p.chunk, nwg);
+    let cpp = opaque(p.cpp, nwg);
+    let x_off = opaque(p.x_off, nwg);
+    let x_bstride = opaque(p.x_bstride, nwg);
+    let squares = opaque(p.pass_, nwg) == 1u;
+    let n = opaque(p.n, nwg);
+    let sum_off = opaque(p.sum_off, nwg);
     let total = c * b * cpp;
     let live = linear_id(gid, nwg) < total;
     let id = clamped_id(gid, nwg, total);

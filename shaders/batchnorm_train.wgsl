@@ -26,15 +26,15 @@ struct P {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let c = p.c;
-    let b = p.b;
-    let hw = p.hw;
-    let groups = p.groups;
-    let x_off = p.x_off;
-    let x_bstride = p.x_bstride;
-    let y_off = p.y_off;
-    let y_bstride = p.y_bstride;
-    let relu = p.relu != 0u;
+    let c = opaque(p.c, nwg);
+    let b = opaque(p.b, nwg);
+    let hw = opaque(p.hw, nwg);
+    let groups = opaque(p.groups, nwg);
+    let x_off = opaque(p.x_off, nwg);
+    let x_bstride = opaque(p.x_bstride, nwg);
+    let y_off = opaque(p.y_off, nwg);
+    let y_bstride = opaque(p.y_bstride, nwg);
+    let relu = opaque(p.relu, nwg) != 0u;
     let total = b * c * groups;
     let live = linear_id(gid, nwg) < total;
     let id = clamped_id(gid, nwg, total);

@@ -37,6 +37,11 @@ fn opaque(v: u32, nwg: vec3<u32>) -> u32 {
     return select(v, 0u, nwg.x == 0u);
 }
 
+// The same for a float run-time value (a loss weight, a threshold).
+fn opaque_f32(v: f32, nwg: vec3<u32>) -> f32 {
+    return select(v, 0.0, nwg.x == 0u);
+}
+
 fn sigmoid(x: f32) -> f32 {
     return 1.0 / (1.0 + exp(-x));
 }

@@ -21,7 +21,8 @@
 // elements, so grid rows and windows are read as aligned vec4 loads (window
 // value j at element OFF + j; NV vec4s) instead of scalar ones (OFF = 0). The
 // helpers' index arguments are constants at every call, so every array index
-// and `if` folds (no `switch`: see conv2d_train.wgsl).
+// and `if` folds (no `switch`: see conv2d_train.wgsl); blocks that hold calls
+// and depend on constants only are `//#if` blocks, dropped from the text.
 
 struct P {
     batch: u32,
@@ -98,13 +99,14 @@ fn ldv(v: u32, rb: u32, ok: bool, xa: i32, w: u32) -> vec4<f32> {
 fn load_win(plane: u32, iy: i32, x0: i32, h: u32, w: u32) -> Win {
     let ok = iy >= 0 && iy < i32(h);
     let rb = plane + u32(clamp(iy, 0, i32(h) - 1)) * w;
-    if (V4) {
-        let xa = x0 - i32(OFF);
-        return Win(ldv(0u, rb, ok, xa, w), ldv(1u, rb, ok, xa, w), ldv(2u, rb, ok, xa, w), ldv(3u, rb, ok, xa, w),
-            ldv(4u, rb, ok, xa, w), ldv(5u, rb, ok, xa, w));
-    }
+//#if V4
+    let xa = x0 - i32(OFF);
+    return Win(ldv(0u, rb, ok, xa, w), ldv(1u, rb, ok, xa, w), ldv(2u, rb, ok, xa, w), ldv(3u, rb, ok, xa, w),
+        ldv(4u, rb, ok, xa, w), ldv(5u, rb, ok, xa, w));
+//#else
     return Win(ld4(0u, rb, ok, x0, w), ld4(4u, rb, ok, x0, w), ld4(8u, rb, ok, x0, w), ld4(12u, rb, ok, x0, w),
         ld4(16u, rb, ok, x0, w), ld4(20u, rb, ok, x0, w));
+//#endif
 }
 
 // Grid value of pixel gx (zero past gw) in the row at r.
@@ -124,13 +126,13 @@ fn grid_channel(c: u32, g: ptr<function, Grid>, rb: u32, step: u32, cmax: u32, g
         let r = rb + min(c, cmax) * step;
         var v0: vec4<f32>;
         var v1: vec4<f32>;
-        if (V4) {
-            v0 = gvec(r, gx0, gw);
-            v1 = gvec(r, gx0 + 4u, gw);
-        } else {
-            v0 = vec4<f32>(gval(r, gx0, gw), gval(r, gx0 + 1u, gw), gval(r, gx0 + 2u, gw), gval(r, gx0 + 3u, gw));
-            v1 = vec4<f32>(gval(r, gx0 + 4u, gw), gval(r, gx0 + 5u, gw), gval(r, gx0 + 6u, gw), gval(r, gx0 + 7u, gw));
-        }
+//#if V4
+        v0 = gvec(r, gx0, gw);
+        v1 = gvec(r, gx0 + 4u, gw);
+//#else
+        v0 = vec4<f32>(gval(r, gx0, gw), gval(r, gx0 + 1u, gw), gval(r, gx0 + 2u, gw), gval(r, gx0 + 3u, gw));
+        v1 = vec4<f32>(gval(r, gx0 + 4u, gw), gval(r, gx0 + 5u, gw), gval(r, gx0 + 6u, gw), gval(r, gx0 + 7u, gw));
+//#endif
         (*g)[c / 4u][c % 4u] = v0.x;
         (*g)[4u + c / 4u][c % 4u] = v0.y;
         (*g)[8u + c / 4u][c % 4u] = v0.z;
@@ -170,8 +172,10 @@ fn dot_tap(kx: u32, j: u32, r: Win, a: ptr<function, Slots>, g: ptr<function, Gr
     if (kx < K) {
         dot_quad(0u, j * K + kx, kx, r, a, g);
         dot_quad(1u, j * K + kx, kx, r, a, g);
+//#if GB > 8
         dot_quad(2u, j * K + kx, kx, r, a, g);
         dot_quad(3u, j * K + kx, kx, r, a, g);
+//#endif
     }
 }
 
@@ -189,10 +193,14 @@ fn group_step(j: u32, a: ptr<function, Slots>, g: ptr<function, Grid>, wbase: u3
         let iy = i32(gy * S + ck.y) - i32(PAD);
         let r = load_win(wbase + ck.x * c.wh * c.ww, iy, x0, c.wh, c.ww);
         dot_tap(0u, j, r, a, g);
+//#if K > 1
         dot_tap(1u, j, r, a, g);
         dot_tap(2u, j, r, a, g);
+//#endif
+//#if K > 3
         dot_tap(3u, j, r, a, g);
         dot_tap(4u, j, r, a, g);
+//#endif
     }
 }
 
@@ -214,8 +222,10 @@ fn store_tap(kx: u32, j: u32, a: ptr<function, Slots>, row0: u32, i_stride: u32,
     if (kx < K) {
         store_quad(0u, j * K + kx, a, row0 + kx, i_stride, n_i, ok, chunk, nchunks);
         store_quad(1u, j * K + kx, a, row0 + kx, i_stride, n_i, ok, chunk, nchunks);
+//#if GB > 8
         store_quad(2u, j * K + kx, a, row0 + kx, i_stride, n_i, ok, chunk, nchunks);
         store_quad(3u, j * K + kx, a, row0 + kx, i_stride, n_i, ok, chunk, nchunks);
+//#endif
     }
 }
 
@@ -227,28 +237,32 @@ fn group_store(j: u32, a: ptr<function, Slots>, g0: u32, n_i: u32, chunk: u32, n
         let row0 = ((g0 * c.nwc + ck.x) * K + ck.y) * K;
         let i_stride = c.nwc * KK;
         store_tap(0u, j, a, row0, i_stride, n_i, ok, chunk, nchunks);
+//#if K > 1
         store_tap(1u, j, a, row0, i_stride, n_i, ok, chunk, nchunks);
         store_tap(2u, j, a, row0, i_stride, n_i, ok, chunk, nchunks);
+//#endif
+//#if K > 3
         store_tap(3u, j, a, row0, i_stride, n_i, ok, chunk, nchunks);
         store_tap(4u, j, a, row0, i_stride, n_i, ok, chunk, nchunks);
+//#endif
     }
 }
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let batch = p.batch;
-    let ng = p.ng;
-    let gh = p.gh;
-    let gw = p.gw;
-    let g_off = p.g_off;
-    let g_bs = p.g_bs;
-    let nwc = p.nwc;
-    let wh = p.wh;
-    let ww = p.ww;
-    let w_off = p.w_off;
-    let w_bs = p.w_bs;
-    let chunk_rows = p.chunk_rows;
-    let nchunks = p.nchunks;
+    let batch = opaque(p.batch, nwg);
+    let ng = opaque(p.ng, nwg);
+    let gh = opaque(p.gh, nwg);
+    let gw = opaque(p.gw, nwg);
+    let g_off = opaque(p.g_off, nwg);
+    let g_bs = opaque(p.g_bs, nwg);
+    let nwc = opaque(p.nwc, nwg);
+    let wh = opaque(p.wh, nwg);
+    let ww = opaque(p.ww, nwg);
+    let w_off = opaque(p.w_off, nwg);
+    let w_bs = opaque(p.w_bs, nwg);
+    let chunk_rows = opaque(p.chunk_rows, nwg);
+    let nchunks = opaque(p.nchunks, nwg);
     // invocations: (chunk, row-group block, grid-channel block), the last fastest
     let ngb = (ng + GB - 1u) / GB;
     let nrg = nwc * K;
@@ -276,17 +290,22 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             var g: Grid;
             grid_quad(0u, &g, grb, ghw, cmax, gx0, gw);
             grid_quad(1u, &g, grb, ghw, cmax, gx0, gw);
+//#if GB > 8
             grid_quad(2u, &g, grb, ghw, cmax, gx0, gw);
             grid_quad(3u, &g, grb, ghw, cmax, gx0, gw);
+//#endif
             let x0 = i32(gx0 * S) - i32(PAD);
             group_step(0u, &a, &g, wbase, gy, x0, c);
             group_step(1u, &a, &g, wbase, gy, x0, c);
             group_step(2u, &a, &g, wbase, gy, x0, c);
             group_step(3u, &a, &g, wbase, gy, x0, c);
+//#if R > 4
             group_step(4u, &a, &g, wbase, gy, x0, c);
             group_step(5u, &a, &g, wbase, gy, x0, c);
             group_step(6u, &a, &g, wbase, gy, x0, c);
             group_step(7u, &a, &g, wbase, gy, x0, c);
+//#endif
+//#if R > 8
             group_step(8u, &a, &g, wbase, gy, x0, c);
             group_step(9u, &a, &g, wbase, gy, x0, c);
             group_step(10u, &a, &g, wbase, gy, x0, c);
@@ -295,6 +314,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             group_step(13u, &a, &g, wbase, gy, x0, c);
             group_step(14u, &a, &g, wbase, gy, x0, c);
             group_step(15u, &a, &g, wbase, gy, x0, c);
+//#endif
         }
     }
     let n_i = min(ng - g0, GB);
@@ -302,10 +322,13 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     group_store(1u, &a, g0, n_i, chunk, nchunks, live, c);
     group_store(2u, &a, g0, n_i, chunk, nchunks, live, c);
     group_store(3u, &a, g0, n_i, chunk, nchunks, live, c);
+//#if R > 4
     group_store(4u, &a, g0, n_i, chunk, nchunks, live, c);
     group_store(5u, &a, g0, n_i, chunk, nchunks, live, c);
     group_store(6u, &a, g0, n_i, chunk, nchunks, live, c);
     group_store(7u, &a, g0, n_i, chunk, nchunks, live, c);
+//#endif
+//#if R > 8
     group_store(8u, &a, g0, n_i, chunk, nchunks, live, c);
     group_store(9u, &a, g0, n_i, chunk, nchunks, live, c);
     group_store(10u, &a, g0, n_i, chunk, nchunks, live, c);
@@ -314,4 +337,5 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     group_store(13u, &a, g0, n_i, chunk, nchunks, live, c);
     group_store(14u, &a, g0, n_i, chunk, nchunks, live, c);
     group_store(15u, &a, g0, n_i, chunk, nchunks, live, c);
+//#endif
 }

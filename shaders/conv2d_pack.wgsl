@@ -22,12 +22,12 @@ struct P {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let first = p.first;
-    let second = p.second;
-    let kk = p.kk;
-    let w_off = p.w_off;
-    let over_second = (p.flags & 1u) != 0u;
-    let flip = (p.flags & 2u) != 0u;
+    let first = opaque(p.first, nwg);
+    let second = opaque(p.second, nwg);
+    let kk = opaque(p.kk, nwg);
+    let w_off = opaque(p.w_off, nwg);
+    let over_second = (opaque(p.flags, nwg) & 1u) != 0u;
+    let flip = (opaque(p.flags, nwg) & 2u) != 0u;
     let nblocked = select(first, second, over_second);
     let other = select(second, first, over_second);
     let n = (nblocked + 7u) / 8u * 8u * other * kk;

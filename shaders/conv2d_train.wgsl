@@ -36,6 +36,9 @@
 // in registers and the unused taps fold away. They pass pointers to whole
 // variables only (naga 30's SPIR-V writer fails on `&v.field` arguments) and
 // select nothing with `switch` (lavapipe's compile time and memory explode).
+// Branches on constants that hold calls are `//#if` blocks (src/gpu/preprocess.rs),
+// dropped from the text: lavapipe inlines every call before it folds, so a dead
+// branch costs as much pipeline-creation time as a live one.
 
 struct P {
     batch: u32,
@@ -130,13 +133,14 @@ fn ldv(v: u32, rb: u32, ok: bool, xa: i32, w: u32) -> vec4<f32> {
 fn load_win(plane: u32, iy: i32, x0: i32, h: u32, w: u32) -> Win {
     let ok = iy >= 0 && iy < i32(h);
     let rb = plane + u32(clamp(iy, 0, i32(h) - 1)) * w;
-    if (V4) {
-        let xa = x0 - i32(OFF);
-        return Win(ldv(0u, rb, ok, xa, w), ldv(1u, rb, ok, xa, w), ldv(2u, rb, ok, xa, w), ldv(3u, rb, ok, xa, w),
-            ldv(4u, rb, ok, xa, w), ldv(5u, rb, ok, xa, w));
-    }
+//#if V4
+    let xa = x0 - i32(OFF);
+    return Win(ldv(0u, rb, ok, xa, w), ldv(1u, rb, ok, xa, w), ldv(2u, rb, ok, xa, w), ldv(3u, rb, ok, xa, w),
+        ldv(4u, rb, ok, xa, w), ldv(5u, rb, ok, xa, w));
+//#else
     return Win(ld4(0u, rb, ok, x0, w), ld4(4u, rb, ok, x0, w), ld4(8u, rb, ok, x0, w), ld4(12u, rb, ok, x0, w),
         ld4(16u, rb, ok, x0, w), ld4(20u, rb, ok, x0, w));
+//#endif
 }
 
 // Input row i of the block: row iy0 + i (zero past NR).
@@ -185,10 +189,14 @@ fn wl10(j: u32, wi: u32, wk: ptr<function, Wk>) {
 
 fn load_wk(wi: u32, wk: ptr<function, Wk>) {
     wl10(0u, wi, wk);
+//#if K > 1
     wl10(10u, wi, wk);
+//#endif
+//#if K > 3
     wl10(20u, wi, wk);
     wl10(30u, wi, wk);
     wl10(40u, wi, wk);
+//#endif
 }
 
 // Accumulator pair k += v * weight pair t.
@@ -320,20 +328,28 @@ fn d_tap(kx: u32, ky: u32, j: u32, i: u32, a: ptr<function, Acc>, rs: ptr<functi
 fn d_row(ky: u32, j: u32, i: u32, a: ptr<function, Acc>, rs: ptr<function, Rows>, wk: ptr<function, Wk>) {
     if (ky < K) {
         d_tap(0u, ky, j, i, a, rs, wk);
+//#if K > 1
         d_tap(1u, ky, j, i, a, rs, wk);
         d_tap(2u, ky, j, i, a, rs, wk);
+//#endif
+//#if K > 3
         d_tap(3u, ky, j, i, a, rs, wk);
         d_tap(4u, ky, j, i, a, rs, wk);
+//#endif
     }
 }
 
 // All taps of the channel for output row j, pixel i.
 fn d_px(j: u32, i: u32, a: ptr<function, Acc>, rs: ptr<function, Rows>, wk: ptr<function, Wk>) {
     d_row(0u, j, i, a, rs, wk);
+//#if K > 1
     d_row(1u, j, i, a, rs, wk);
     d_row(2u, j, i, a, rs, wk);
+//#endif
+//#if K > 3
     d_row(3u, j, i, a, rs, wk);
     d_row(4u, j, i, a, rs, wk);
+//#endif
 }
 
 fn d_out(j: u32, a: ptr<function, Acc>, rs: ptr<function, Rows>, wk: ptr<function, Wk>) {
@@ -365,17 +381,17 @@ fn direct(oy0: u32, ox0: u32, c: Ctx) {
         plane += hw;
         wi += 2u * KK;
     }
-    if (V4) {
-        d_store_row(0u, &a, oy0, ox0, c);
-        d_store_row(1u, &a, oy0 + 1u, ox0, c);
-        d_store_row(2u, &a, oy0 + 2u, ox0, c);
-        d_store_row(3u, &a, oy0 + 3u, ox0, c);
-    } else {
-        store_out(&a, 0u, oy0, ox0, 1u, c);
-        store_out(&a, 1u, oy0 + 1u, ox0, 1u, c);
-        store_out(&a, 2u, oy0 + 2u, ox0, 1u, c);
-        store_out(&a, 3u, oy0 + 3u, ox0, 1u, c);
-    }
+//#if V4
+    d_store_row(0u, &a, oy0, ox0, c);
+    d_store_row(1u, &a, oy0 + 1u, ox0, c);
+    d_store_row(2u, &a, oy0 + 2u, ox0, c);
+    d_store_row(3u, &a, oy0 + 3u, ox0, c);
+//#else
+    store_out(&a, 0u, oy0, ox0, 1u, c);
+    store_out(&a, 1u, oy0 + 1u, ox0, 1u, c);
+    store_out(&a, 2u, oy0 + 2u, ox0, 1u, c);
+    store_out(&a, 3u, oy0 + 3u, ox0, 1u, c);
+//#endif
 }
 
 // ---- transposed form: input rows m0 + r (r = 0, 1) give output quads
@@ -396,18 +412,26 @@ fn t_tap(kx: u32, ky: u32, r: u32, qa: u32, qc: u32, i: u32, a: ptr<function, Ac
 
 fn t_row(ky: u32, r: u32, qa: u32, qc: u32, i: u32, a: ptr<function, Acc>, rs: ptr<function, Rows>, wk: ptr<function, Wk>) {
     t_tap(0u, ky, r, qa, qc, i, a, rs, wk);
+//#if K > 1
     t_tap(1u, ky, r, qa, qc, i, a, rs, wk);
     t_tap(2u, ky, r, qa, qc, i, a, rs, wk);
+//#endif
+//#if K > 3
     t_tap(3u, ky, r, qa, qc, i, a, rs, wk);
     t_tap(4u, ky, r, qa, qc, i, a, rs, wk);
+//#endif
 }
 
 fn t_px(r: u32, qa: u32, qc: u32, i: u32, a: ptr<function, Acc>, rs: ptr<function, Rows>, wk: ptr<function, Wk>) {
     t_row(0u, r, qa, qc, i, a, rs, wk);
+//#if K > 1
     t_row(1u, r, qa, qc, i, a, rs, wk);
     t_row(2u, r, qa, qc, i, a, rs, wk);
+//#endif
+//#if K > 3
     t_row(3u, r, qa, qc, i, a, rs, wk);
     t_row(4u, r, qa, qc, i, a, rs, wk);
+//#endif
 }
 
 fn t_out(r: u32, qa: u32, qc: u32, a: ptr<function, Acc>, rs: ptr<function, Rows>, wk: ptr<function, Wk>) {
@@ -445,38 +469,38 @@ fn transposed(m0: u32, n0: u32, c: Ctx) {
     }
     let oy = 2u * m0;
     let ox = 2u * n0;
-    if (V4) {
-        t_store_row(0u, 0u, &a, oy, ox, c);
-        t_store_row(0u, 1u, &a, oy + 1u, ox, c);
-        t_store_row(1u, 0u, &a, oy + 2u, ox, c);
-        t_store_row(1u, 1u, &a, oy + 3u, ox, c);
-    } else {
-        store_out(&a, 0u, oy, ox, 2u, c);
-        store_out(&a, 1u, oy, ox + 1u, 2u, c);
-        store_out(&a, 2u, oy + 1u, ox, 2u, c);
-        store_out(&a, 3u, oy + 1u, ox + 1u, 2u, c);
-        store_out(&a, 4u, oy + 2u, ox, 2u, c);
-        store_out(&a, 5u, oy + 2u, ox + 1u, 2u, c);
-        store_out(&a, 6u, oy + 3u, ox, 2u, c);
-        store_out(&a, 7u, oy + 3u, ox + 1u, 2u, c);
-    }
+//#if V4
+    t_store_row(0u, 0u, &a, oy, ox, c);
+    t_store_row(0u, 1u, &a, oy + 1u, ox, c);
+    t_store_row(1u, 0u, &a, oy + 2u, ox, c);
+    t_store_row(1u, 1u, &a, oy + 3u, ox, c);
+//#else
+    store_out(&a, 0u, oy, ox, 2u, c);
+    store_out(&a, 1u, oy, ox + 1u, 2u, c);
+    store_out(&a, 2u, oy + 1u, ox, 2u, c);
+    store_out(&a, 3u, oy + 1u, ox + 1u, 2u, c);
+    store_out(&a, 4u, oy + 2u, ox, 2u, c);
+    store_out(&a, 5u, oy + 2u, ox + 1u, 2u, c);
+    store_out(&a, 6u, oy + 3u, ox, 2u, c);
+    store_out(&a, 7u, oy + 3u, ox + 1u, 2u, c);
+//#endif
 }
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>{{SG_ARG}}) {
-    let batch = p.batch;
-    let cin = p.cin;
-    let h = p.h;
-    let w = p.w;
-    let in_off = p.in_off;
-    let in_bs = p.in_bs;
-    let cout = p.cout;
-    let oh = p.oh;
-    let ow = p.ow;
-    let out_off = p.out_off;
-    let out_bs = p.out_bs;
-    let bias_off = p.bias_off;
-    let flags = p.flags;
+    let batch = opaque(p.batch, nwg);
+    let cin = opaque(p.cin, nwg);
+    let h = opaque(p.h, nwg);
+    let w = opaque(p.w, nwg);
+    let in_off = opaque(p.in_off, nwg);
+    let in_bs = opaque(p.in_bs, nwg);
+    let cout = opaque(p.cout, nwg);
+    let oh = opaque(p.oh, nwg);
+    let ow = opaque(p.ow, nwg);
+    let out_off = opaque(p.out_off, nwg);
+    let out_bs = opaque(p.out_bs, nwg);
+    let bias_off = opaque(p.bias_off, nwg);
+    let flags = opaque(p.flags, nwg);
     // invocations: (channel block, batch item, row block, column block)
     var nyb = (oh + 3u) / 4u;
     var nxb = (ow + 7u) / 8u;
@@ -499,9 +523,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let b = id / (nxb * nyb);
     let c = Ctx(h, w, cin, in_off + b * in_bs, cout, oh, ow, out_off + b * out_bs, bias_off, flags,
         cb * 8u, cb * cin * KK * 2u, live, {{LANE}});
-    if (TRANSPOSED) {
-        transposed(yb * 2u, xb * 8u, c);
-    } else {
-        direct(yb * 4u, xb * 8u, c);
-    }
+//#if TRANSPOSED
+    transposed(yb * 2u, xb * 8u, c);
+//#else
+    direct(yb * 4u, xb * 8u, c);
+//#endif
 }

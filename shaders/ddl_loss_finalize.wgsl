@@ -19,11 +19,11 @@ struct P {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let npx = p.npx;
-    let w_depth = p.w_depth;
-    let w_smooth = p.w_smooth;
-    let w_edge = p.w_edge;
-    let w_bimodal = p.w_bimodal;
+    let npx = opaque_f32(p.npx, nwg);
+    let w_depth = opaque_f32(p.w_depth, nwg);
+    let w_smooth = opaque_f32(p.w_smooth, nwg);
+    let w_edge = opaque_f32(p.w_edge, nwg);
+    let w_bimodal = opaque_f32(p.w_bimodal, nwg);
     let live = linear_id(gid, nwg) < 1u;
     let i = clamped_id(gid, nwg, 1u);
     let count = sums[i];

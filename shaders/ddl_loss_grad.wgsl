@@ -62,25 +62,25 @@ fn arm(c: f32, m: f32, q: f32, wgt: f32, on: bool) -> f32 {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let n = p.n;
-    let h = p.h;
-    let w = p.w;
-    let out_off = p.out_off;
-    let out_bs = p.out_bs;
-    let gt_off = p.gt_off;
-    let gt_bs = p.gt_bs;
-    let mask_off = p.mask_off;
-    let mask_bs = p.mask_bs;
-    let dout_off = p.dout_off;
-    let dout_bs = p.dout_bs;
-    let npx = p.npx;
-    let tau = p.tau;
-    let beta = p.beta;
-    let sbeta = p.smooth_beta;
-    let w_depth = p.w_depth;
-    let w_smooth = p.w_smooth;
-    let w_edge = p.w_edge;
-    let w_bimodal = p.w_bimodal;
+    let n = opaque(p.n, nwg);
+    let h = opaque(p.h, nwg);
+    let w = opaque(p.w, nwg);
+    let out_off = opaque(p.out_off, nwg);
+    let out_bs = opaque(p.out_bs, nwg);
+    let gt_off = opaque(p.gt_off, nwg);
+    let gt_bs = opaque(p.gt_bs, nwg);
+    let mask_off = opaque(p.mask_off, nwg);
+    let mask_bs = opaque(p.mask_bs, nwg);
+    let dout_off = opaque(p.dout_off, nwg);
+    let dout_bs = opaque(p.dout_bs, nwg);
+    let npx = opaque_f32(p.npx, nwg);
+    let tau = opaque_f32(p.tau, nwg);
+    let beta = opaque_f32(p.beta, nwg);
+    let sbeta = opaque_f32(p.smooth_beta, nwg);
+    let w_depth = opaque_f32(p.w_depth, nwg);
+    let w_smooth = opaque_f32(p.w_smooth, nwg);
+    let w_edge = opaque_f32(p.w_edge, nwg);
+    let w_bimodal = opaque_f32(p.w_bimodal, nwg);
     let live = linear_id(gid, nwg) < n;
     let id = clamped_id(gid, nwg, n);
     let count = terms[5];

@@ -116,10 +116,10 @@ fn pixel_terms(q: u32, g: Geo) -> Terms {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let n = p.n;
-    let chunk = p.chunk;
-    let nchunks = p.nchunks;
-    let g = Geo(p.h, p.w, p.out_off, p.out_bs, p.gt_off, p.gt_bs, p.mask_off, p.mask_bs, p.tau, p.beta, p.smooth_beta);
+    let n = opaque(p.n, nwg);
+    let chunk = opaque(p.chunk, nwg);
+    let nchunks = opaque(p.nchunks, nwg);
+    let g = Geo(opaque(p.h, nwg), opaque(p.w, nwg), opaque(p.out_off, nwg), opaque(p.out_bs, nwg), opaque(p.gt_off, nwg), opaque(p.gt_bs, nwg), opaque(p.mask_off, nwg), opaque(p.mask_bs, nwg), opaque_f32(p.tau, nwg), opaque_f32(p.beta, nwg), opaque_f32(p.smooth_beta, nwg));
     let live = linear_id(gid, nwg) < nchunks;
     let c = clamped_id(gid, nwg, nchunks);
     var acc = Terms(0.0, 0.0, 0.0, 0.0, 0.0);

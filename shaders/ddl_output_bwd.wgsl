@@ -35,17 +35,17 @@ fn sigma_grad(zv: f32, g: f32, r: f32) -> f32 {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let n = p.n;
-    let h = p.h;
-    let w = p.w;
-    let z_off = p.z_off;
-    let z_bs = p.z_bs;
-    let out_off = p.out_off;
-    let out_bs = p.out_bs;
-    let dout_off = p.dout_off;
-    let dout_bs = p.dout_bs;
-    let dz_off = p.dz_off;
-    let dz_bs = p.dz_bs;
+    let n = opaque(p.n, nwg);
+    let h = opaque(p.h, nwg);
+    let w = opaque(p.w, nwg);
+    let z_off = opaque(p.z_off, nwg);
+    let z_bs = opaque(p.z_bs, nwg);
+    let out_off = opaque(p.out_off, nwg);
+    let out_bs = opaque(p.out_bs, nwg);
+    let dout_off = opaque(p.dout_off, nwg);
+    let dout_bs = opaque(p.dout_bs, nwg);
+    let dz_off = opaque(p.dz_off, nwg);
+    let dz_bs = opaque(p.dz_bs, nwg);
     let live = linear_id(gid, nwg) < n;
     let id = clamped_id(gid, nwg, n);
     let plane = h * w;

@@ -18,12 +18,12 @@ struct P {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let rows = p.rows;
-    let chunks = p.chunks;
-    let in_off = p.in_off;
-    let out_off = p.out_off;
-    let scale = p.scale;
-    let accumulate = p.accumulate != 0u;
+    let rows = opaque(p.rows, nwg);
+    let chunks = opaque(p.chunks, nwg);
+    let in_off = opaque(p.in_off, nwg);
+    let out_off = opaque(p.out_off, nwg);
+    let scale = opaque_f32(p.scale, nwg);
+    let accumulate = opaque(p.accumulate, nwg) != 0u;
     let live = linear_id(gid, nwg) < rows;
     let r = clamped_id(gid, nwg, rows);
     var acc = 0.0;

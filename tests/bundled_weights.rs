@@ -184,7 +184,7 @@ fn train_runs_without_weights() {
         "--batch",
         "1",
         "--crop",
-        "32x48",
+        "32x64",
         "--src-views",
         "2",
         "--checkpoint-every",

@@ -199,3 +199,39 @@ fn tune_refuses_a_bad_size_and_head() {
     expect_error(&["tune", "--size", "0x480"], &["--size"]);
     expect_error(&["tune", "--head", "mvsnet"], &["mvsnet"]);
 }
+
+#[test]
+fn precompile_and_train_refuse_bad_shapes_and_shares() {
+    expect_error(&["precompile", "--train", "2x30x64"], &["--train 2x30x64", "multiples of 8"]);
+    expect_error(&["precompile", "--train", "0x32x64"], &["--train 0x32x64"]);
+    expect_error(
+        &["train", "--real", "nowhere", "--out", "/tmp/ddlmvs-never", "--real-share", "1.5"],
+        &["--real-share 1.5", "[0, 1]"],
+    );
+}
+
+/// `DDLMVS_DUMP_WGSL=DIR` writes every kernel a run builds, as the driver gets it:
+/// constants first, `//#if` blocks resolved.
+#[test]
+fn dump_wgsl_writes_every_assembled_kernel() {
+    let dir = std::env::temp_dir().join(format!("ddlmvs-dump-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_ddlmvs"))
+        .args(["precompile", "--size", "64x48", "--src-views", "1", "--train", "1x16x32"])
+        .env("DDLMVS_DUMP_WGSL", &dir)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{text}");
+    let files: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).collect();
+    let train: Vec<_> = files.iter().filter(|p| p.to_string_lossy().contains("conv2d_train")).collect();
+    println!("{} kernels dumped, {} of them conv2d_train", files.len(), train.len());
+    assert!(files.len() > 20 && !train.is_empty());
+    for f in &files {
+        let src = std::fs::read_to_string(f).unwrap();
+        assert!(src.contains("fn main("), "{}: no entry point", f.display());
+        let directive = src.lines().any(|l| l.trim_start().starts_with("//#"));
+        assert!(!directive, "{}: a //#if directive was left in", f.display());
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

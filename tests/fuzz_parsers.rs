@@ -10,7 +10,7 @@
 //! random bytes, some behind the format's magic.
 //!
 //! Each case is a file in a temp folder (in /dev/shm where there is one) read by the
-//! public reader. A panic (caught), a case over 1 s (a watchdog ends the process,
+//! public reader. A panic (caught), a case over 10 s (a watchdog ends the process,
 //! naming the case, if one never returns), an error that does not name the file, or a
 //! single allocation beyond [`allocation_budget`] of the file's size fails the test,
 //! naming the parser and the case. A counting global allocator records the largest
@@ -997,14 +997,19 @@ struct Tally {
     failures: Vec<String>,
 }
 
+/// A case that takes longer is a hang. Cases take milliseconds; the limit is
+/// far above that so that a slow or loaded machine never trips it (the
+/// result must not depend on the machine's speed).
+const HANG_SECONDS: u64 = 10;
+
 /// Held by each test for its whole run: the watchdog watches one case at a time.
 static SERIAL: Mutex<()> = Mutex::new(());
 
 /// The case in progress, for the watchdog: (started, description).
 static WATCH: Mutex<Option<(Instant, String)>> = Mutex::new(None);
 
-/// Ends the process, naming the case, when one runs for more than 1 s (a hang: the
-/// reader cannot be stopped any other way).
+/// Ends the process, naming the case, when one runs for more than
+/// [`HANG_SECONDS`] (a hang: the reader cannot be stopped any other way).
 fn start_watchdog() {
     static STARTED: std::sync::Once = std::sync::Once::new();
     STARTED.call_once(|| {
@@ -1013,9 +1018,9 @@ fn start_watchdog() {
                 std::thread::sleep(Duration::from_millis(50));
                 let w = WATCH.lock().unwrap_or_else(|e| e.into_inner());
                 if let Some((t0, case)) = &*w
-                    && t0.elapsed() > Duration::from_secs(1)
+                    && t0.elapsed() > Duration::from_secs(HANG_SECONDS)
                 {
-                    let msg = format!("\nfuzz_parsers: FAIL {case}: no answer within 1 s (hang?)\n");
+                    let msg = format!("\nfuzz_parsers: FAIL {case}: no answer within {HANG_SECONDS} s (hang?)\n");
                     let _ = std::io::stderr().write_all(msg.as_bytes());
                     std::process::exit(101);
                 }

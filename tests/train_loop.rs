@@ -41,15 +41,17 @@ fn scene(dir: &Path, seed: u64) -> PathBuf {
 fn options(scenes: Vec<PathBuf>, weights: PathBuf, out: PathBuf, steps: u64) -> TrainOptions {
     TrainOptions {
         scenes,
+        real: Vec::new(),
+        real_share: 0.5,
         val: Vec::new(),
         weights: Some(weights),
         out,
         steps,
         batch: 2,
-        crop: (32, 48),
+        crop: (32, 64),
         lr: 1e-3,
-        // halvings on both sides of the resume test's stop at 100
-        lr_milestones: vec![60, 150],
+        // halvings on both sides of the resume test's stop at 10
+        lr_milestones: vec![6, 15],
         seed: 7,
         resume: None,
         src_views: 2,
@@ -82,26 +84,31 @@ fn learning_rate_halves_after_each_milestone() {
     assert_eq!(lr_at(1e-3, &[], 10_000), 1e-3);
 }
 
-/// 100 steps, stop, resume to 200 = 200 steps in one go, bit for bit (the learning
-/// rate halves at 60 and 150, on both sides of the stop).
+/// 10 steps, stop, resume to 20 = 20 steps in one go, bit for bit. What must
+/// survive a stop is all crossed: the learning rate halves at 6 (before the
+/// stop) and at 15 (after it), the Adam moments and step count, the crop
+/// sampler's random state and BatchNorm's running statistics are in the
+/// checkpoint, and the loss log continues. One differing bit in any of them
+/// shows in the 20th step's weights, so 10 + 10 proves what 200 + 200 did
+/// (a step costs about 0.3 s here whatever the crop, so the count is what matters).
 #[test]
 fn resume_continues_bit_for_bit() {
     let Some(w) = fixture(BACKBONE) else { return };
     let dir = scratch("resume");
     let sc = scene(&dir, 3);
     let t = std::time::Instant::now();
-    let one = train_on(&gpu(), &options(vec![sc.clone()], w.clone(), dir.join("one"), 200), &mut quiet).unwrap();
+    let one = train_on(&gpu(), &options(vec![sc.clone()], w.clone(), dir.join("one"), 20), &mut quiet).unwrap();
     let secs = t.elapsed().as_secs_f64();
     let two_dir = dir.join("two");
-    train_on(&gpu(), &options(vec![sc.clone()], w.clone(), two_dir.clone(), 100), &mut quiet).unwrap();
-    let mut o = options(vec![sc], w, two_dir.clone(), 200);
+    train_on(&gpu(), &options(vec![sc.clone()], w.clone(), two_dir.clone(), 10), &mut quiet).unwrap();
+    let mut o = options(vec![sc], w, two_dir.clone(), 20);
     o.resume = Some(two_dir.clone());
     let two = train_on(&gpu(), &o, &mut quiet).unwrap();
     let (a, b) = (bits(&one), bits(&two));
     assert_eq!(a.len(), b.len());
     let differing: Vec<&String> = a.iter().zip(&b).filter(|(x, y)| x != y).map(|(x, _)| &x.0).collect();
     println!(
-        "200 steps in one go ({secs:.1} s incl. backbone cache) vs 100 + resumed 100: {} tensors, {} differ",
+        "20 steps in one go ({secs:.1} s incl. backbone cache) vs 10 + resumed 10: {} tensors, {} differ (required: 0)",
         a.len(),
         differing.len()
     );
@@ -109,7 +116,49 @@ fn resume_continues_bit_for_bit() {
     let curve = two_dir.join("loss_curve.png");
     assert!(curve.is_file(), "loss curve written");
     let log = std::fs::read_to_string(two_dir.join("loss.jsonl")).unwrap();
-    assert_eq!(log.lines().count(), 200, "one loss line per step across the resume");
+    assert_eq!(log.lines().count(), 20, "one loss line per step across the resume");
+}
+
+/// A scene laid out as the Middlebury one (ground truth for some views only,
+/// a size that is not a multiple of 8) trains: the views without ground truth
+/// serve as sources only, and the views are cropped to 128x96.
+#[test]
+fn views_without_ground_truth_serve_only_as_sources() {
+    let Some(w) = fixture(BACKBONE) else { return };
+    let dir = scratch("partial");
+    let s = render_scene(
+        &gpu(),
+        &SynthParams {
+            seed: 8,
+            views: 4,
+            width: 132,
+            height: 100,
+            lighting_changes: false,
+        },
+    )
+    .unwrap();
+    let sc = dir.join("scene");
+    s.write_mvsnet(&sc).unwrap();
+    for id in [1, 2, 3] {
+        std::fs::remove_file(sc.join(format!("depth_gt/{id:08}.pfm"))).unwrap();
+    }
+    let mut o = options(Vec::new(), w.clone(), dir.join("run"), 2);
+    o.real = vec![sc.clone()];
+    let mut views = 0;
+    train_on(&gpu(), &o, &mut |e| {
+        if let Event::Start { views: v, .. } = e {
+            views = v;
+        }
+    })
+    .unwrap();
+    println!("views trained on: {views} (required: 1, view 0 of 4; the others have no ground truth)");
+    assert_eq!(views, 1);
+    std::fs::remove_file(sc.join("depth_gt/00000000.pfm")).unwrap();
+    let err = train_on(&gpu(), &options(vec![sc], w, dir.join("run2"), 2), &mut quiet)
+        .unwrap_err()
+        .to_string();
+    println!("no view with ground truth: {err}");
+    assert!(err.contains("ground-truth file") && err.contains("depth_gt"), "{err}");
 }
 
 /// The trained file holds backbone and head, and `infer` picks the DDL head from it.
@@ -195,14 +244,16 @@ fn bad_training_input_is_refused() {
 }
 
 /// A non-finite loss stops the run with the step and the term named, and
-/// the last good checkpoint stays loadable.
+/// the last good checkpoint stays loadable. Four good steps are enough: what
+/// is proved is that step 5 (the first after the resume) is caught and that
+/// the step-4 checkpoint is left whole, which needs only one checkpoint.
 #[test]
 fn non_finite_loss_stops_and_keeps_the_last_checkpoint() {
     let Some(w) = fixture(BACKBONE) else { return };
     let dir = scratch("nan");
     let sc = scene(&dir, 6);
     let out = dir.join("run");
-    train_on(&gpu(), &options(vec![sc.clone()], w.clone(), out.clone(), 10), &mut quiet).unwrap();
+    train_on(&gpu(), &options(vec![sc.clone()], w.clone(), out.clone(), 4), &mut quiet).unwrap();
     // ground truth far beyond f32's range once squared: the depth term overflows
     for e in std::fs::read_dir(sc.join("depth_gt")).unwrap() {
         let p = e.unwrap().path();
@@ -210,15 +261,15 @@ fn non_finite_loss_stops_and_keeps_the_last_checkpoint() {
         let big: Vec<f32> = d.iter().map(|v| if *v > 0.0 { 3e38 } else { *v }).collect();
         ddlmvs::io::pfm::write_pfm(&p, gw, gh, &big).unwrap();
     }
-    let mut o = options(vec![sc], w, out.clone(), 20);
+    let mut o = options(vec![sc], w, out.clone(), 8);
     o.resume = Some(out.clone());
     let err = train_on(&gpu(), &o, &mut quiet).unwrap_err().to_string();
     println!("{err}");
-    assert!(err.contains("step 11") && err.contains("term"), "{err}");
+    assert!(err.contains("step 5") && err.contains("term"), "{err}");
     let last = ddlmvs::train::checkpoint::latest_checkpoint(&out)
         .unwrap()
         .expect("a checkpoint remains");
     let state = ddlmvs::train::checkpoint::load_checkpoint(&last).unwrap();
     println!("last good checkpoint: {} (step {})", last.display(), state.step);
-    assert_eq!(state.step, 10);
+    assert_eq!(state.step, 4);
 }

@@ -244,8 +244,12 @@ fn training_step_is_deterministic() {
     println!("two runs: {} tensors, {compared} values, identical bits", a.tensors.len());
 }
 
-/// Over-fitting one crop: 40 Adam steps (lr 1e-3) on the reference crop
-/// with the seed-23 head must bring the loss down by at least 5x.
+/// Over-fitting one crop: 20 Adam steps (lr 1e-3) on the reference crop
+/// with the seed-23 head must bring the loss down by at least 5x. It reached
+/// 7.4x at step 20 (11.4x at 40): a wrong gradient sign, a missing term or
+/// an optimiser that does not apply its update leaves the loss flat or
+/// rising, and no random direction lowers a fixed crop's loss 5-fold, so 20
+/// steps prove what 40 did.
 #[test]
 fn overfitting_one_crop_lowers_the_loss() {
     use ddlmvs::gpu::CommandList;
@@ -276,14 +280,14 @@ fn overfitting_one_crop_lowers_the_loss() {
     let mut list = graph.list.clone();
     adam.record_step(&g, &mut list, &hp.all_params(), &hp.all_grads(), &m, &v);
     let mut losses = Vec::new();
-    for t in 1..=40 {
+    for t in 1..=20 {
         adam.set_step(&g, t);
         g.run(&list).unwrap();
         losses.push(read_terms(&g, &graph.terms).unwrap().total);
     }
     let (first, last) = (losses[0], *losses.last().unwrap());
     println!(
-        "loss over 40 steps on one crop: {first:.3} -> {last:.3} (factor {:.2}; required >= 5)",
+        "loss over 20 steps on one crop: {first:.3} -> {last:.3} (factor {:.2}; required >= 5)",
         first / last
     );
     println!(

@@ -6,6 +6,7 @@ pub mod eval;
 pub mod fuse;
 pub mod import_colmap;
 pub mod infer;
+pub mod precompile;
 pub mod run;
 pub mod synth;
 pub mod train;
@@ -49,6 +50,8 @@ pub enum Command {
     Train(train::TrainArgs),
     /// One training step of the DDL head from a file (loss, outputs, every gradient; optionally one Adam step).
     TrainStep(train_step::TrainStepArgs),
+    /// Compile the kernels of inference and training up front (fills the driver's shader cache).
+    Precompile(precompile::PrecompileArgs),
     /// Time the convolution variants of every layer on this device and remember the fastest.
     Tune(tune::TuneArgs),
 }
@@ -62,6 +65,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::ImportColmap(a) => import_colmap::run(&a),
         Command::Run(a) => run::run(&a),
         Command::Tune(a) => tune::run(&a),
+        Command::Precompile(a) => precompile::run(&a),
         Command::Synth(a) => synth::run(&a),
         Command::Eval(a) => eval::run(&a),
         Command::Train(a) => train::run(&a),

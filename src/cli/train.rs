@@ -11,8 +11,15 @@ use crate::train::run::{Event, TrainOptions, train};
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
     /// Training scenes (MVSNet layout with depth_gt/, e.g. from `ddlmvs synth`).
-    #[arg(required = true)]
+    #[arg(required_unless_present = "real")]
     pub scenes: Vec<PathBuf>,
+    /// Scenes of real photographs with ground truth for some views (e.g. the Middlebury
+    /// layout: depth_gt/ for views 1 and 5); views without it serve only as sources.
+    #[arg(long, num_args = 1..)]
+    pub real: Vec<PathBuf>,
+    /// Share of the crops taken from the --real scenes when synthetic scenes are given too.
+    #[arg(long, default_value_t = 0.5)]
+    pub real_share: f32,
     /// Backbone weights: PatchmatchNet's checkpoint, whose refinement front end starts the head
     /// (default: the bundled PatchmatchNet weights, params_000007, compiled into the binary).
     #[arg(long)]
@@ -62,6 +69,8 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     let (h, w) = parse_size(&a.crop)?;
     let opts = TrainOptions {
         scenes: a.scenes.clone(),
+        real: a.real.clone(),
+        real_share: a.real_share,
         val: a.val.clone(),
         weights: a.weights.clone(),
         out: a.out.clone(),
@@ -117,7 +126,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             }
             bar.set_message(msg);
         }
-        Event::Validation { step, v } => bar.suspend(|| eprintln!(
+        Event::Validation { step, v } => bar.suspend(|| { eprintln!(
             "step {step}: validation on {} views: DDL head MAE {:.4} (boundary {:.4}, smooth {:.4}, above T {:.2} %), PatchmatchNet MAE {:.4} (boundary {:.4}, smooth {:.4}, above T {:.2} %)",
             v.views,
             v.ddl.mae(),
@@ -128,7 +137,17 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             v.pm.boundary_mae(),
             v.pm.smooth_mae(),
             100.0 * v.pm.ratio_above()
-        )),
+        ); eprintln!(
+            "  per scene DDL/PatchmatchNet: MAE {:.3}, boundary {:.3} (means of {} scenes; worst {}); mean signed error DDL {:+.4}, PatchmatchNet {:+.4}; edge contrast {:.2}; mixture: {}",
+            v.mean_scene_ratios().0,
+            v.mean_scene_ratios().1,
+            v.scenes.len(),
+            v.worst_scene().map_or("-".to_string(), |(s, r)| format!("{r:.3} on {s}")),
+            v.ddl.mean_signed(),
+            v.pm.mean_signed(),
+            v.contrast.contrast(),
+            v.health.summary()
+        )}),
         Event::Compiled(c) => bar.suspend(|| eprintln!("{c}")),
         Event::Checkpoint(p) => bar.set_message(format!("checkpoint {}", p.display())),
     }

@@ -20,6 +20,7 @@
 
 pub mod compare;
 pub mod edges;
+pub mod health;
 pub mod heldout;
 
 pub use edges::{EDGE_GT_FRACTION, EdgeMetrics, EdgeScore, edge_ground_truth};
@@ -71,6 +72,8 @@ pub struct DepthMetrics {
     /// Of those, |error| > threshold.
     pub above: u64,
     pub abs_err_sum: f64,
+    /// Sum of (prediction − ground truth): a bias shows as a mean far from 0.
+    pub signed_err_sum: f64,
     /// Valid GT pixels in the boundary region, and of them predicted.
     pub boundary_valid: u64,
     pub boundary_predicted: u64,
@@ -88,6 +91,7 @@ impl DepthMetrics {
         self.predicted += o.predicted;
         self.above += o.above;
         self.abs_err_sum += o.abs_err_sum;
+        self.signed_err_sum += o.signed_err_sum;
         self.boundary_valid += o.boundary_valid;
         self.boundary_predicted += o.boundary_predicted;
         self.boundary_above += o.boundary_above;
@@ -96,6 +100,10 @@ impl DepthMetrics {
     /// Mean |error| over predicted valid pixels (NaN when none).
     pub fn mae(&self) -> f64 {
         ratio(self.abs_err_sum, self.predicted)
+    }
+    /// Mean (prediction − ground truth) over predicted valid pixels: the bias.
+    pub fn mean_signed(&self) -> f64 {
+        ratio(self.signed_err_sum, self.predicted)
     }
     /// Share of predicted valid pixels with |error| > T.
     pub fn ratio_above(&self) -> f64 {
@@ -182,7 +190,9 @@ pub fn evaluate_depth(pred: &[f32], gt: &[f32], mask: Option<&[bool]>, w: usize,
         if !(p.is_finite() && p > 0.0) {
             continue;
         }
-        let e = (p as f64 - gt[i] as f64).abs();
+        let signed = p as f64 - gt[i] as f64;
+        let e = signed.abs();
+        m.signed_err_sum += signed;
         let above = e > t.threshold as f64;
         m.predicted += 1;
         m.abs_err_sum += e;
@@ -364,8 +374,9 @@ impl EvalReport {
                 .unwrap_or_else(|| format!("{:>8} {:>8}", "", ""));
             writeln!(
                 s,
-                "{name:>6} {th} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}",
+                "{name:>6} {th} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}",
                 num(m.mae()),
+                num(m.mean_signed()),
                 pct(m.ratio_above()),
                 num(m.boundary_mae()),
                 num(m.smooth_mae()),
@@ -377,8 +388,8 @@ impl EvalReport {
         };
         writeln!(
             s,
-            "{:>6} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}",
-            "view", "T", "E", "MAE", ">T %", "MAE_bd", "MAE_sm", "bd %", "cover %", "valid"
+            "{:>6} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7}",
+            "view", "T", "E", "MAE", "bias", ">T %", "MAE_bd", "MAE_sm", "bd %", "cover %", "valid"
         )
         .unwrap();
         for v in &self.views {
@@ -443,8 +454,9 @@ impl EvalReport {
         }
         fn m(x: &DepthMetrics) -> String {
             format!(
-                "{{\"mae\": {}, \"ratio_above_threshold\": {}, \"mae_boundary\": {}, \"mae_smooth\": {}, \"ratio_above_threshold_boundary\": {}, \"ratio_above_threshold_smooth\": {}, \"coverage\": {}, \"boundary_share\": {}, \"valid_pixels\": {}, \"predicted_pixels\": {}, \"boundary_pixels\": {}}}",
+                "{{\"mae\": {}, \"mean_signed_error\": {}, \"ratio_above_threshold\": {}, \"mae_boundary\": {}, \"mae_smooth\": {}, \"ratio_above_threshold_boundary\": {}, \"ratio_above_threshold_smooth\": {}, \"coverage\": {}, \"boundary_share\": {}, \"valid_pixels\": {}, \"predicted_pixels\": {}, \"boundary_pixels\": {}}}",
                 f(x.mae()),
+                f(x.mean_signed()),
                 f(x.ratio_above()),
                 f(x.boundary_mae()),
                 f(x.smooth_mae()),

@@ -160,11 +160,30 @@ pub fn parallel_map<T: Sync, R: Send>(items: &[T], threads: usize, f: impl Fn(&T
         .collect()
 }
 
+/// Environment variable: a folder where every assembled kernel is written as
+/// `<key>.wgsl` when its pipeline is built, so a generated body can be read and diffed.
+pub const DUMP_ENV: &str = "DDLMVS_DUMP_WGSL";
+
+/// Writes `source` to `$DDLMVS_DUMP_WGSL/<key>.wgsl` when the variable is set
+/// (a failure is one warning: dumping is a debugging aid, never an error).
+fn dump_source(key: &str, source: &str) {
+    let Some(dir) = std::env::var_os(DUMP_ENV).filter(|d| !d.is_empty()) else {
+        return;
+    };
+    let dir = std::path::PathBuf::from(dir);
+    let path = dir.join(format!("{}.wgsl", super::pipeline_cache::file_safe(key)));
+    if let Err(e) = std::fs::create_dir_all(&dir).and_then(|_| std::fs::write(&path, source)) {
+        eprintln!("warning: {DUMP_ENV}: cannot write {}: {e}", path.display());
+    }
+}
+
 /// Validates a spec's WGSL with naga and creates its pipeline on `device`.
 /// Device errors go to the device's error handler (the caller checks them).
 pub fn build_kernel(device: &wgpu::Device, spec: &KernelSpec, cache: Option<&wgpu::PipelineCache>) -> Result<Kernel> {
+    let t0 = std::time::Instant::now();
     let key = spec.key();
     let source = spec.source();
+    dump_source(&key, &source);
     let module = registry::parse_and_validate(&source).map_err(|e| Error::Gpu(format!("kernel {key}: {e}")))?;
     let entries = registry::binding_layout(&module);
     let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
@@ -203,7 +222,15 @@ pub fn build_kernel(device: &wgpu::Device, spec: &KernelSpec, cache: Option<&wgp
         compilation_options: Default::default(),
         cache,
     });
+    if std::env::var_os(LOG_ENV).is_some() && t0.elapsed().as_secs_f64() > 0.25 {
+        eprintln!(
+            "create pipeline {key}: {:.2} s ({} bytes of WGSL)",
+            t0.elapsed().as_secs_f64(),
+            spec.source().len()
+        );
+    }
     Ok(Kernel {
+        label: key,
         pipeline,
         layout,
         bindings: entries.len(),
@@ -256,19 +283,30 @@ impl WarmBuffers {
                 })
             })
             .collect();
-        let mut enc = device.create_command_encoder(&Default::default());
-        {
-            let mut pass = enc.begin_compute_pass(&Default::default());
-            for (k, bg) in kernels.iter().zip(&groups) {
-                pass.set_pipeline(&k.pipeline);
-                pass.set_bind_group(0, bg, &[]);
-                pass.dispatch_workgroups(1, 1, 1);
+        // with the compile log on, one submission per kernel, each timed
+        let each = std::env::var_os(LOG_ENV).is_some();
+        let batches: Vec<&[&Kernel]> = if each { kernels.chunks(1).collect() } else { vec![kernels] };
+        let mut at = 0;
+        for batch in batches {
+            let t0 = std::time::Instant::now();
+            let mut enc = device.create_command_encoder(&Default::default());
+            {
+                let mut pass = enc.begin_compute_pass(&Default::default());
+                for (k, bg) in batch.iter().zip(&groups[at..]) {
+                    pass.set_pipeline(&k.pipeline);
+                    pass.set_bind_group(0, bg, &[]);
+                    pass.dispatch_workgroups(1, 1, 1);
+                }
             }
+            queue.submit([enc.finish()]);
+            device
+                .poll(wgpu::PollType::wait_indefinitely())
+                .map_err(|e| Error::Gpu(format!("poll after warm-up: {e}")))?;
+            if each && t0.elapsed().as_secs_f64() > 0.25 {
+                eprintln!("warm-up of {}: {:.2} s", batch[0].label, t0.elapsed().as_secs_f64());
+            }
+            at += batch.len();
         }
-        queue.submit([enc.finish()]);
-        device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| Error::Gpu(format!("poll after warm-up: {e}")))?;
         Ok(self)
     }
 }
@@ -288,9 +326,11 @@ pub fn warm_on_helpers(adapter: &wgpu::Adapter, specs: &[&KernelSpec], threads: 
                 // A separate instance per helper: a driver may serialise work
                 // per instance (llvmpipe shares one screen, and its locks, per instance).
                 let Some(adapter) = same_adapter_new_instance(&info) else { return };
+                // the kernels that share loads across a subgroup need the feature
+                let features = adapter.features() & wgpu::Features::SUBGROUP;
                 let Ok((device, queue)) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
                     label: Some("ddlmvs compile helper"),
-                    required_features: wgpu::Features::empty(),
+                    required_features: features,
                     required_limits: wgpu::Limits::default(),
                     ..Default::default()
                 })) else {

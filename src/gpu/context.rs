@@ -22,6 +22,8 @@ type BindKey = (String, Vec<(u64, u64, u64)>);
 /// from the shader's own declarations so that every binding exists even when a
 /// kernel instance does not read it.
 pub struct Kernel {
+    /// The spec's key, for logs.
+    pub label: String,
     pub pipeline: wgpu::ComputePipeline,
     pub layout: wgpu::BindGroupLayout,
     pub bindings: usize,
@@ -388,7 +390,19 @@ impl Gpu {
         self.prepare_refs(&refs, threads)
     }
 
+    /// As [`Gpu::prepare_specs`], with the driver's compiles spread over helper
+    /// devices on every compile thread whatever `DDLMVS_COMPILE_HELPERS` says:
+    /// for filling Mesa's shader cache up front (`ddlmvs precompile`).
+    pub fn prepare_specs_on_helpers(&self, specs: &[KernelSpec]) -> Result<CompileStats> {
+        let refs: Vec<&KernelSpec> = specs.iter().collect();
+        self.prepare_refs_with(&refs, compile_threads(), true)
+    }
+
     fn prepare_refs(&self, specs: &[&KernelSpec], threads: usize) -> Result<CompileStats> {
+        self.prepare_refs_with(specs, threads, helpers_wanted())
+    }
+
+    fn prepare_refs_with(&self, specs: &[&KernelSpec], threads: usize, helpers: bool) -> Result<CompileStats> {
         let t = Instant::now();
         let missing = self.missing(specs);
         if missing.is_empty() {
@@ -401,7 +415,7 @@ impl Gpu {
         // first (opt-in, see `compile::HELPERS_ENV`).
         if self.lazy_compile
             && threads > 1
-            && helpers_wanted()
+            && helpers
             && !mesa_cache_disabled()
             && let Some(adapter) = &self.adapter
         {

@@ -8,6 +8,7 @@ pub mod compile;
 pub mod context;
 pub mod peak;
 pub mod pipeline_cache;
+pub mod preprocess;
 pub mod probe;
 pub mod registry;
 pub mod unroll;

@@ -393,7 +393,7 @@ impl KernelSpec {
             }
             .unwrap();
         }
-        let body = self.template_body(t);
+        let body = super::preprocess::resolve(&self.template_body(t), &|n| self.const_u32(n));
         let main_prologue = self.write_runtime_decls(t, &mut s, &body);
         s.push_str(PRELUDE);
         for inc in t.includes {
@@ -475,6 +475,15 @@ impl KernelSpec {
             }
         }
         prologue
+    }
+
+    /// An integer or bool constant (a bool as 0 or 1), if the kernel has it.
+    pub fn const_u32(&self, k: &str) -> Option<u32> {
+        match self.consts.iter().find(|(n, _)| *n == k).map(|(_, v)| *v) {
+            Some(ConstValue::U32(v)) => Some(v),
+            Some(ConstValue::Bool(b)) => Some(b as u32),
+            _ => None,
+        }
     }
 
     /// An integer (or boolean) constant of this instance; panics when absent,

@@ -74,10 +74,41 @@ pub fn weights_hash(tensors: &BTreeMap<String, HostTensor>) -> u64 {
     h
 }
 
+/// The ground-truth file of view `id`: `depth_gt/{id:08}.pfm`.
+pub fn ground_truth_path(scene: &Path, id: u32) -> PathBuf {
+    scene.join("depth_gt").join(format!("{id:08}.pfm"))
+}
+
+/// The top-left `cw×ch` window of a `[C, H, W]` or `[H, W]` tensor. Cropping
+/// from the top-left keeps a pinhole camera's intrinsics unchanged.
+pub fn crop_top_left(t: &HostTensor, ch: usize, cw: usize) -> HostTensor {
+    let n = t.shape.len();
+    let (h, w) = (t.shape[n - 2], t.shape[n - 1]);
+    if (h, w) == (ch, cw) {
+        return t.clone();
+    }
+    let planes: usize = t.shape[..n - 2].iter().product();
+    let mut data = Vec::with_capacity(planes * ch * cw);
+    for p in 0..planes {
+        for y in 0..ch {
+            let row = p * h * w + y * w;
+            data.extend_from_slice(&t.data[row..row + cw]);
+        }
+    }
+    let mut shape = t.shape[..n - 2].to_vec();
+    shape.extend([ch, cw]);
+    HostTensor::new(shape, data)
+}
+
+/// The largest multiple of 8 not above `v` (training views must be multiples of 8).
+fn floor8(v: usize) -> usize {
+    v / 8 * 8
+}
+
 /// Ground truth of view `id`: `depth_gt/{id:08}.pfm` (required) and
 /// `mask/{id:08}.png` (optional; without it, valid = finite and > 0).
 pub fn load_ground_truth(scene: &Path, id: u32, w: usize, h: usize) -> Result<(HostTensor, HostTensor)> {
-    let gt_path = scene.join("depth_gt").join(format!("{id:08}.pfm"));
+    let gt_path = ground_truth_path(scene, id);
     if !gt_path.is_file() {
         return Err(Error::Invalid(format!(
             "{}: no ground truth for view {id} ({} is missing); training scenes need depth_gt/, as `ddlmvs synth` writes",
@@ -114,6 +145,12 @@ pub fn load_ground_truth(scene: &Path, id: u32, w: usize, h: usize) -> Result<(H
 /// Every view of `scene_dir` that has ground truth and at least one source
 /// view, with the backbone's maps from the cache under `cache_root` (computed
 /// and written when missing or stale). `progress(done, total, cached)`.
+///
+/// Views without a ground-truth file serve only as source views (the
+/// Middlebury layout has ground truth for two of seven views); a scene with
+/// none at all is refused. Views whose size is not a multiple of 8 are
+/// cropped to one from the top-left (sources, ground truth and mask alike),
+/// which leaves the cameras unchanged.
 pub fn load_scene_views(
     engine: &Engine,
     scene_dir: &Path,
@@ -151,6 +188,18 @@ pub fn load_scene_views(
             scene_dir.display()
         )));
     }
+    let listed = refs.len();
+    let refs: Vec<(u32, Vec<u32>)> = refs
+        .into_iter()
+        .filter(|(r, _)| ground_truth_path(scene_dir, *r).is_file())
+        .collect();
+    if refs.is_empty() {
+        return Err(Error::Invalid(format!(
+            "{}: none of the {listed} views with source views has a ground-truth file in depth_gt/ ({} is missing, for one)",
+            scene_dir.display(),
+            ground_truth_path(scene_dir, scene.pairs.first().map(|p| p.0).unwrap_or(0)).display()
+        )));
+    }
     let mut out = Vec::with_capacity(refs.len());
     for (i, (id, srcs)) in refs.iter().enumerate() {
         let mut key = fnv1a(&backbone_hash.to_le_bytes(), FNV_OFFSET);
@@ -167,14 +216,16 @@ pub fn load_scene_views(
         }
         let key = format!("{key:016x}");
         let path = dir.join(format!("{id:08}.safetensors"));
-        let (image, cam) = scene.load_network_image(*id, None)?;
-        let (h, w) = (image.shape[1], image.shape[2]);
-        if h % 8 != 0 || w % 8 != 0 || h < 16 || w < 16 {
+        let (full, cam) = scene.load_network_image(*id, None)?;
+        let (fh, fw) = (full.shape[1], full.shape[2]);
+        let (h, w) = (floor8(fh), floor8(fw));
+        if h < 16 || w < 16 {
             return Err(Error::Invalid(format!(
-                "{}: view {id} is {w}x{h}; training views must be multiples of 8 (at least 16x16)",
+                "{}: view {id} is {fw}x{fh}; training views must be at least 16x16",
                 scene_dir.display()
             )));
         }
+        let image = crop_top_left(&full, h, w);
         let cached = read_cache(&path, &key, h, w);
         let hit = cached.is_some();
         let [stage1, pm_depth, confidence] = match cached {
@@ -187,6 +238,12 @@ pub fn load_scene_views(
                 let mut prepared = Vec::new();
                 for s in srcs {
                     let (img, c) = scene.load_network_image(*s, None)?;
+                    // a source of another size is left for the engine to refuse with its message
+                    let img = if img.shape[1] >= h && img.shape[2] >= w {
+                        crop_top_left(&img, h, w)
+                    } else {
+                        img
+                    };
                     prepared.push(engine.prepare(&ImageInput { image: img, camera: c })?);
                 }
                 let maps = engine.backbone_maps(&reference, &prepared.iter().collect::<Vec<_>>())?;
@@ -201,7 +258,8 @@ pub fn load_scene_views(
                 maps
             }
         };
-        let (depth_gt, mask) = load_ground_truth(scene_dir, *id, w, h)?;
+        let (depth_gt, mask) = load_ground_truth(scene_dir, *id, fw, fh)?;
+        let (depth_gt, mask) = (crop_top_left(&depth_gt, h, w), crop_top_left(&mask, h, w));
         out.push(ViewData {
             scene: scene_dir.to_path_buf(),
             id: *id,

@@ -22,12 +22,18 @@ use crate::train::checkpoint::{TrainState, checkpoint_path, latest_checkpoint, l
 use crate::train::data::{TrainView, depth_scale_for, sample_crop, stack_batch};
 use crate::train::head::{HeadParams, TrainGraph};
 use crate::train::loss::{LossConfig, LossTerms, read_terms};
+use crate::train::rng::Rng;
 use crate::train::validate::{Validation, validate};
 
 /// Everything `ddlmvs train` is told.
 #[derive(Clone, Debug)]
 pub struct TrainOptions {
     pub scenes: Vec<PathBuf>,
+    /// Scenes of real photographs (views without ground truth serve only as sources),
+    /// drawn from with probability `real_share` per crop when `scenes` is not empty too.
+    pub real: Vec<PathBuf>,
+    /// Share of the crops drawn from `real` when both sets are given (0 to 1).
+    pub real_share: f32,
     pub val: Vec<PathBuf>,
     /// Backbone weights (PatchmatchNet's checkpoint, or a DDL-MVS file to continue from);
     /// `None`: the bundled PatchmatchNet weights.
@@ -131,7 +137,10 @@ pub fn train_on(gpu: &Arc<Gpu>, opts: &TrainOptions, report: &mut dyn FnMut(Even
         }
         Ok(all)
     };
-    let train_views = load(&opts.scenes, report)?;
+    let mut train_views = load(&opts.scenes, report)?;
+    let n_synth = train_views.len();
+    train_views.extend(load(&opts.real, report)?);
+    let n_real = train_views.len() - n_synth;
     let val_views = load(&opts.val, report)?;
     let (ch, cw) = opts.crop;
     for v in &train_views {
@@ -214,7 +223,7 @@ pub fn train_on(gpu: &Arc<Gpu>, opts: &TrainOptions, report: &mut dyn FnMut(Even
         let step = state.step + 1;
         let mut crops = Vec::with_capacity(opts.batch);
         for _ in 0..opts.batch {
-            let i = rng.below(scaled.len());
+            let i = pick_view(&mut rng, n_synth, n_real, opts.real_share);
             let flip = opts.flip && rng.below(2) == 1;
             crops.push(sample_crop(&scaled[i], ch, cw, flip, &mut rng)?);
         }
@@ -299,8 +308,14 @@ pub fn model_weights(
 }
 
 fn check_options(o: &TrainOptions) -> Result<()> {
-    if o.scenes.is_empty() {
+    if o.scenes.is_empty() && o.real.is_empty() {
         return Err(Error::Invalid("no training scene given".into()));
+    }
+    if !(0.0..=1.0).contains(&o.real_share) {
+        return Err(Error::Invalid(format!(
+            "--real-share {} must lie in [0, 1] (the share of crops taken from the --real scenes)",
+            o.real_share
+        )));
     }
     if o.batch == 0 || o.steps == 0 {
         return Err(Error::Invalid("--batch and --steps must be at least 1".into()));
@@ -386,6 +401,22 @@ fn non_finite_term(t: &LossTerms) -> Option<&'static str> {
     .map(|(n, _)| n)
 }
 
+/// Which training view a crop comes from: views `0..n_synth` are synthetic,
+/// `n_synth..n_synth + n_real` real. With both sets, a real view with
+/// probability `real_share`; with one set, uniform over it (one draw, so
+/// runs without real scenes keep their random stream).
+fn pick_view(rng: &mut Rng, n_synth: usize, n_real: usize, real_share: f32) -> usize {
+    if n_synth == 0 || n_real == 0 {
+        return rng.below(n_synth + n_real);
+    }
+    const STEPS: usize = 1 << 20;
+    if (rng.below(STEPS) as f64) < real_share as f64 * STEPS as f64 {
+        n_synth + rng.below(n_real)
+    } else {
+        rng.below(n_synth)
+    }
+}
+
 /// The learning rate of step `t` (1-based) under [`TrainOptions::lr_milestones`].
 pub fn lr_at(lr: f32, milestones: &[u64], t: u64) -> f32 {
     milestones.iter().filter(|m| **m < t).fold(lr, |lr, _| 0.5 * lr)
@@ -399,8 +430,10 @@ fn config_text(o: &TrainOptions) -> String {
             .join(",")
     };
     format!(
-        "{{\"scenes\":[{}],\"val\":[{}],\"weights\":\"{}\",\"steps\":{},\"batch\":{},\"crop\":[{},{}],\"lr\":{},\"lr_milestones\":{:?},\"seed\":{},\"src_views\":{},\"flip\":{},\"depth_units\":\"scaled to a 500-unit range\"}}",
+        "{{\"scenes\":[{}],\"real\":[{}],\"real_share\":{},\"val\":[{}],\"weights\":\"{}\",\"steps\":{},\"batch\":{},\"crop\":[{},{}],\"lr\":{},\"lr_milestones\":{:?},\"seed\":{},\"src_views\":{},\"flip\":{},\"depth_units\":\"scaled to a 500-unit range\"}}",
         list(&o.scenes),
+        list(&o.real),
+        o.real_share,
         list(&o.val),
         Weights::source_name(o.weights.as_deref())
             .replace('\\', "\\\\")
@@ -440,6 +473,17 @@ fn val_fields(step: u64, v: &Validation) -> Vec<(&'static str, JsonValue)> {
         ("pm_above", JsonValue::F64(v.pm.ratio_above())),
         ("pm_boundary_mae", JsonValue::F64(v.pm.boundary_mae())),
         ("pm_smooth_mae", JsonValue::F64(v.pm.smooth_mae())),
+        ("scene_mae_ratio", JsonValue::F64(v.mean_scene_ratios().0)),
+        ("scene_boundary_ratio", JsonValue::F64(v.mean_scene_ratios().1)),
+        ("worst_scene_mae_ratio", JsonValue::F64(v.worst_scene().map_or(f64::NAN, |w| w.1))),
+        ("edge_contrast", JsonValue::F64(v.contrast.contrast())),
+        ("pi0", JsonValue::F64(v.health.mean_pi0())),
+        ("sigma_ratio", JsonValue::F64(v.health.sigma_ratio())),
+        ("edge_both_modes", JsonValue::F64(v.health.edge_both_share())),
+        ("edge_oracle_better", JsonValue::F64(v.health.edge_oracle_better_share())),
+        ("ddl_signed", JsonValue::F64(v.ddl.mean_signed())),
+        ("pm_signed", JsonValue::F64(v.pm.mean_signed())),
+        ("oracle_mae", JsonValue::F64(v.health.oracle_mae())),
     ]
 }
 

@@ -4,7 +4,8 @@
 //! PatchmatchNet's own refinement of the same backbone depth.
 
 use crate::error::Result;
-use crate::eval::{DepthMetrics, Thresholds, evaluate_depth};
+use crate::eval::health::{EdgeContrast, MixtureHealth, MixtureView};
+use crate::eval::{DepthMetrics, Thresholds, evaluate_depth, valid_pixels};
 use crate::gpu::{CommandList, Gpu};
 use crate::model::Weights;
 use crate::model::ddl_head::DdlHead;
@@ -13,12 +14,36 @@ use crate::model::refinement::RefinementFront;
 use crate::tensor::HostTensor;
 use crate::train::cache::ViewData;
 
-/// Pooled metrics of the DDL head and of PatchmatchNet's refinement.
-#[derive(Clone, Copy, Debug, Default)]
+/// Pooled metrics of the DDL head and of PatchmatchNet's refinement, the
+/// mixture's health and the edge map's texture contrast, and per scene the
+/// DDL/PatchmatchNet ratios (scenes of different depth units pool fairly only
+/// as ratios).
+#[derive(Clone, Debug, Default)]
 pub struct Validation {
     pub ddl: DepthMetrics,
     pub pm: DepthMetrics,
     pub views: usize,
+    pub health: MixtureHealth,
+    pub contrast: EdgeContrast,
+    /// (scene, DDL metrics, PatchmatchNet metrics), in the order met.
+    pub scenes: Vec<(String, DepthMetrics, DepthMetrics)>,
+}
+
+impl Validation {
+    /// Means over scenes of DDL MAE / PatchmatchNet MAE and of the boundary MAE ratio.
+    pub fn mean_scene_ratios(&self) -> (f64, f64) {
+        let n = self.scenes.len().max(1) as f64;
+        let mae = self.scenes.iter().map(|(_, d, p)| d.mae() / p.mae()).sum::<f64>() / n;
+        let bnd = self.scenes.iter().map(|(_, d, p)| d.boundary_mae() / p.boundary_mae()).sum::<f64>() / n;
+        (mae, bnd)
+    }
+    /// The largest per-scene MAE ratio, with its scene.
+    pub fn worst_scene(&self) -> Option<(&str, f64)> {
+        self.scenes
+            .iter()
+            .map(|(s, d, p)| (s.as_str(), d.mae() / p.mae()))
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+    }
 }
 
 /// Runs the head `head` (PyTorch names) on every view and evaluates the depths.
@@ -28,19 +53,45 @@ pub fn validate(gpu: &Gpu, head: &[(String, HostTensor)], views: &[ViewData]) ->
     let ddl = DdlHead::load(&w, gpu)?;
     let mut v = Validation::default();
     for view in views {
-        let depth = predict(gpu, &front, &ddl, view)?;
+        let (depth, mixture) = predict(gpu, &front, &ddl, view)?;
         let (h, wd) = (view.depth_gt.shape[0], view.depth_gt.shape[1]);
         let t = Thresholds::for_range(view.depth_min, view.depth_max);
         let mask: Vec<bool> = view.mask.data.iter().map(|&m| m > 0.5).collect();
-        v.ddl.merge(&evaluate_depth(&depth, &view.depth_gt.data, Some(&mask), wd, h, &t));
-        v.pm.merge(&evaluate_depth(&view.pm_depth.data, &view.depth_gt.data, Some(&mask), wd, h, &t));
+        let d = evaluate_depth(&depth, &view.depth_gt.data, Some(&mask), wd, h, &t);
+        let p = evaluate_depth(&view.pm_depth.data, &view.depth_gt.data, Some(&mask), wd, h, &t);
+        v.ddl.merge(&d);
+        v.pm.merge(&p);
+        let name = view.scene.display().to_string();
+        match v.scenes.iter_mut().find(|(s, _, _)| *s == name) {
+            Some((_, sd, sp)) => {
+                sd.merge(&d);
+                sp.merge(&p);
+            }
+            None => v.scenes.push((name, d, p)),
+        }
+        let valid = valid_pixels(&view.depth_gt.data, Some(&mask));
+        let n = h * wd;
+        let ch = |k: usize| &mixture[k * n..(k + 1) * n];
+        let span = view.depth_max - view.depth_min;
+        let m = MixtureView {
+            mu0: ch(0),
+            mu1: ch(1),
+            sigma0: ch(2),
+            sigma1: ch(3),
+            pi0: ch(4),
+            depth: &depth,
+        };
+        let gt = &view.depth_gt.data;
+        v.health.merge(&MixtureHealth::of_view(&m, gt, &valid, wd, h, span));
+        v.contrast
+            .merge(&EdgeContrast::of_view(ch(5), &view.image.data, gt, &valid, wd, h, span));
         v.views += 1;
     }
     Ok(v)
 }
 
-/// The eval-mode head's refined depth of one view.
-pub fn predict(gpu: &Gpu, front: &RefinementFront, ddl: &DdlHead, view: &ViewData) -> Result<Vec<f32>> {
+/// The eval-mode head's refined depth `[H, W]` and mixture `[6, H, W]` of one view.
+pub fn predict(gpu: &Gpu, front: &RefinementFront, ddl: &DdlHead, view: &ViewData) -> Result<(Vec<f32>, Vec<f32>)> {
     let (h, w) = (view.image.shape[1], view.image.shape[2]);
     let image = gpu.upload(&[3, h, w], &view.image.data);
     let depth1 = gpu.upload(&[h / 2, w / 2], &view.stage1.data);
@@ -55,5 +106,5 @@ pub fn predict(gpu: &Gpu, front: &RefinementFront, ddl: &DdlHead, view: &ViewDat
     let f = front.record(gpu, &mut list, &image, &depth1, &range);
     let m = ddl.record(gpu, &mut list, &f, &range);
     gpu.run(&list)?;
-    gpu.read(&m.depth)
+    Ok((gpu.read(&m.depth)?, gpu.read(&m.mixture)?))
 }

@@ -1,0 +1,95 @@
+//! Compile-time selection in shader templates: lines between `//#if COND`
+//! and `//#else` / `//#endif` are kept or dropped by the kernel's constants
+//! before the text reaches the driver.
+//!
+//! Why: an `if (V4)` on a WGSL `const` is folded by the driver only after it
+//! has inlined both branches. lavapipe inlines every helper call first, so
+//! dead branches full of calls made pipeline creation 10x slower (3.6 s
+//! against 0.36 s for one training convolution). Dropping them from the text
+//! gives the same code for the branch that runs, hence the same bits.
+//!
+//! `COND` is `NAME`, `!NAME` or `NAME OP N` with OP one of `> >= < <= == !=`
+//! and N an unsigned integer; NAME is a constant of the kernel (a bool counts
+//! as 0 or 1). Blocks nest. A malformed directive or an unknown name is a
+//! programming error in a template and panics with the line.
+
+/// Resolves the `//#if` blocks of `text` with `value(name)` (None: unknown).
+pub fn resolve(text: &str, value: &dyn Fn(&str) -> Option<u32>) -> String {
+    let mut out = String::with_capacity(text.len());
+    // per open block: (this branch kept, some enclosing branch dropped)
+    let mut stack: Vec<(bool, bool)> = Vec::new();
+    let dropped = |stack: &[(bool, bool)]| stack.last().is_some_and(|(keep, outer)| !keep || *outer);
+    for (n, line) in text.lines().enumerate() {
+        let t = line.trim_start();
+        if let Some(cond) = t.strip_prefix("//#if ") {
+            let outer = dropped(&stack);
+            let keep = eval(cond.trim(), value).unwrap_or_else(|e| panic!("shader line {}: `{t}`: {e}", n + 1));
+            stack.push((keep, outer));
+        } else if t.starts_with("//#else") {
+            let top = stack
+                .last_mut()
+                .unwrap_or_else(|| panic!("shader line {}: //#else without //#if", n + 1));
+            top.0 = !top.0;
+        } else if t.starts_with("//#endif") {
+            stack
+                .pop()
+                .unwrap_or_else(|| panic!("shader line {}: //#endif without //#if", n + 1));
+        } else if !dropped(&stack) {
+            out.push_str(line);
+            out.push('\n');
+        }
+    }
+    assert!(stack.is_empty(), "shader: {} //#if without //#endif", stack.len());
+    out
+}
+
+fn eval(cond: &str, value: &dyn Fn(&str) -> Option<u32>) -> Result<bool, String> {
+    let get = |name: &str| value(name).ok_or_else(|| format!("unknown constant {name}"));
+    let parts: Vec<&str> = cond.split_whitespace().collect();
+    match parts.as_slice() {
+        [name] => match name.strip_prefix('!') {
+            Some(n) => Ok(get(n)? == 0),
+            None => Ok(get(name)? != 0),
+        },
+        [name, op, num] => {
+            let (a, b) = (get(name)?, num.parse::<u32>().map_err(|e| format!("{num}: {e}"))?);
+            match *op {
+                ">" => Ok(a > b),
+                ">=" => Ok(a >= b),
+                "<" => Ok(a < b),
+                "<=" => Ok(a <= b),
+                "==" => Ok(a == b),
+                "!=" => Ok(a != b),
+                _ => Err(format!("unknown operator {op}")),
+            }
+        }
+        _ => Err("expected NAME, !NAME or NAME OP N".into()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn consts(name: &str) -> Option<u32> {
+        match name {
+            "V4" => Some(1),
+            "K" => Some(3),
+            _ => None,
+        }
+    }
+
+    #[test]
+    fn keeps_the_branch_the_constants_select() {
+        let text = "a\n//#if V4\nb\n//#if K > 3\nc\n//#else\nd\n//#endif\n//#else\ne\n//#endif\n//#if !V4\nf\n//#endif\ng\n";
+        let got = resolve(text, &consts);
+        println!("{got:?}");
+        assert_eq!(got, "a\nb\nd\ng\n");
+    }
+
+    #[test]
+    #[should_panic(expected = "unknown constant NOPE")]
+    fn unknown_names_are_programming_errors() {
+        resolve("//#if NOPE\nx\n//#endif\n", &consts);
+    }
+}
