@@ -34,6 +34,7 @@ fn s(p: &Path) -> String {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn bundled_weights_equal_the_checkpoint_bit_for_bit() {
     let bundled = Weights::bundled_patchmatchnet().unwrap();
     let (_, meta) = parse_safetensors(BUNDLED_PATCHMATCHNET, Path::new("bundled")).unwrap();
@@ -79,6 +80,7 @@ fn bundled_weights_equal_the_checkpoint_bit_for_bit() {
 /// the same order, bit for bit, and the same metadata. (Not always the same bytes: the
 /// safetensors crate writes the metadata entries from a hash map, in any order.)
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn converting_the_checkpoint_again_gives_the_bundled_file() {
     let Some(ck) = fixture(CKPT) else { return };
     let dir = tmp_dir("convert");

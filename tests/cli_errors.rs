@@ -59,6 +59,7 @@ fn s(p: &Path) -> String {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn missing_scene_and_weights_are_named() {
     let Some(w) = weights() else { return };
     expect_error(
@@ -73,6 +74,7 @@ fn missing_scene_and_weights_are_named() {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn malformed_cam_files_name_file_and_line() {
     let (Some(w), Some(scene)) = (weights(), small_scene("badcam")) else {
         return;
@@ -102,6 +104,7 @@ fn malformed_cam_files_name_file_and_line() {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn corrupt_and_foreign_checkpoints_are_refused() {
     let (Some(w), Some(scene)) = (weights(), small_scene("badckpt")) else {
         return;
@@ -121,6 +124,7 @@ fn corrupt_and_foreign_checkpoints_are_refused() {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn bad_view_selection_and_image_sizes_are_reported() {
     let (Some(w), Some(scene)) = (weights(), small_scene("badviews")) else {
         return;
@@ -148,6 +152,7 @@ fn bad_view_selection_and_image_sizes_are_reported() {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn outputs_written_before_a_failure_stay_whole() {
     let (Some(w), Some(scene)) = (weights(), small_scene("partial")) else {
         return;
@@ -175,6 +180,7 @@ fn outputs_written_before_a_failure_stay_whole() {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn misshaped_weight_tensor_is_named() {
     let Some(w) = weights() else { return };
     let mut weights = ddlmvs::model::Weights::load(&w).unwrap();

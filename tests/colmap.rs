@@ -234,6 +234,7 @@ fn all_views() -> Vec<u32> {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn binary_and_text_models_round_trip_and_agree() {
     let Some(t) = temple() else { return };
     let model = temple_model(&t.scene, &t.refdir, 24, &all_views());
@@ -269,6 +270,7 @@ fn binary_and_text_models_round_trip_and_agree() {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn workspace_gives_the_scene_cameras_ranges_and_pairs() {
     let Some(t) = temple() else { return };
     let model = temple_model(&t.scene, &t.refdir, 16, &all_views());
@@ -368,6 +370,7 @@ fn expect_err(root: &Path, must: &[&str]) -> String {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn bad_workspaces_are_refused_naming_the_file() {
     let Some(t) = temple() else { return };
     let views = [0u32, 1, 9];
@@ -518,6 +521,7 @@ fn mutate(rng: &mut Rng, b: &[u8]) -> Vec<u8> {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn fuzzed_model_files_never_panic() {
     let Some(t) = temple() else { return };
     let model = temple_model(&t.scene, &t.refdir, 80, &[0, 1, 9]);
@@ -668,6 +672,7 @@ fn infer_one(engine: &ddlmvs::engine::Engine, scene: &Scene, r: u32, srcs: &[u32
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn infer_on_a_workspace_matches_the_mvsnet_layout_and_writes_colmap_dense() {
     let Some(t) = temple() else { return };
     let Some(weights) = fixture("weights/patchmatchnet/params_000007.ckpt") else {
@@ -856,6 +861,7 @@ fn pycolmap_fusion(ws: &Path, ply: &Path) -> Option<Result<String, String>> {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn mvsnet_scene_depths_become_a_colmap_dense_workspace_and_fuse_with_normals() {
     let Some(t) = temple() else { return };
     let dir = tmp("dense");

@@ -153,6 +153,7 @@ fn tensor<'a>(sd: &'a ddlmvs::io::checkpoint::StateDict, name: &str) -> &'a Host
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn head_matches_reference_seed23() {
     let (Some(wp), Some(rp)) = (
         fixture("reference/ddl/ddl_head_seed23.weights.safetensors"),

@@ -18,6 +18,7 @@ use ddlmvs::model::ddl_head::DDL_MARKER;
 const VIEWS: [u32; 5] = [0, 9, 1, 8, 13];
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn whole_model_matches_reference_seed23() {
     let (Some(ck), Some(rp), Some(scene_dir)) = (
         fixture("reference/ddl/ddlmvs_seed23.ckpt"),
@@ -89,6 +90,7 @@ fn whole_model_matches_reference_seed23() {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn head_selection_and_missing_head_weights() {
     let (Some(pm), Some(ddl)) = (
         fixture("weights/patchmatchnet/params_000007.ckpt"),
@@ -164,6 +166,7 @@ fn head_selection_and_missing_head_weights() {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn infer_writes_ddl_outputs() {
     let (Some(ck), Some(scene_dir)) = (fixture("reference/ddl/ddlmvs_seed23.ckpt"), fixture("data/temple")) else {
         return;

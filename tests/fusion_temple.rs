@@ -48,6 +48,7 @@ fn share_near(ours: &PointCloud, reference: &PointCloud, tol: f32) -> (f64, f64)
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn temple_matches_patchmatchnet_fusion() {
     let (Some(refdir), Some(data)) = (common::fixture("reference/fusion/temple"), common::fixture("data/temple")) else {
         return;

@@ -27,6 +27,7 @@ fn out_dir(name: &str) -> PathBuf {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn scene_run_reuses_features_and_writes_outputs() {
     let (Some(eng), Some(dir)) = (engine(None), fixture("data/temple")) else {
         return;
@@ -77,6 +78,7 @@ fn scene_run_reuses_features_and_writes_outputs() {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn fixed_jitter_is_reproducible_and_seeds_change_the_start() {
     let (Some(fixed), Some(seeded), Some(dir)) = (engine(None), engine(Some(7)), fixture("data/temple")) else {
         return;
@@ -113,6 +115,7 @@ fn fixed_jitter_is_reproducible_and_seeds_change_the_start() {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn sizes_not_multiple_of_8_round_trip() {
     let (Some(eng), Some(path)) = (engine(None), fixture("reference/patchmatchnet/temple_view03_max320.safetensors")) else {
         return;

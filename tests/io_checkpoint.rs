@@ -30,6 +30,7 @@ fn checksums(sd: &StateDict) -> (usize, f64, f64) {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn patchmatchnet_checkpoint_loads_with_spec_shapes() {
     let Some(p) = fixture("weights/patchmatchnet/params_000007.ckpt") else {
         return;
@@ -103,6 +104,7 @@ fn patchmatchnet_checkpoint_loads_with_spec_shapes() {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn ddl_checkpoint_loads() {
     let Some(p) = fixture("reference/ddl/ddlmvs_seed23.ckpt") else {
         return;
@@ -122,6 +124,7 @@ fn ddl_checkpoint_loads() {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn safetensors_round_trip_is_identical() {
     let Some(p) = fixture("weights/patchmatchnet/params_000007.ckpt") else {
         return;
@@ -370,6 +373,7 @@ fn hostile_pickle_global_is_refused() {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn truncated_random_and_mutated_files_never_panic() {
     let dir = tmp_dir("fuzz");
     let mut seed = 0x2545_f491_4f6c_dd1du64;

@@ -8,6 +8,7 @@ use ddlmvs::io::pair::read_pair_file;
 use ddlmvs::io::pfm::{read_pfm, write_pfm};
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn temple_cams_and_pairs() {
     let Some(root) = fixture("data/temple") else {
         return;
@@ -34,6 +35,7 @@ fn temple_cams_and_pairs() {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn reference_pfm_reads_and_round_trips() {
     let Some(p) = fixture("reference/fusion/temple/depth_est/00000000.pfm") else {
         return;

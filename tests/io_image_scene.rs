@@ -12,6 +12,7 @@ use ddlmvs::io::scene::{Scene, check_same_size};
 const VIEWS: [u32; 5] = [3, 2, 4, 13, 12];
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn resize_matches_reference_loader() {
     let (Some(refp), Some(imgdir)) = (
         fixture("reference/patchmatchnet/temple_view03_max320.safetensors"),
@@ -66,6 +67,7 @@ fn resize_matches_reference_loader() {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn scene_opens_and_loads_like_reference() {
     let (Some(root), Some(refp)) = (
         fixture("data/temple"),
@@ -119,6 +121,7 @@ fn copy_dir(src: &Path, dst: &Path) {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn scene_errors_name_the_missing_file() {
     let Some(root) = fixture("data/temple") else {
         return;

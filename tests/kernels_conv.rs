@@ -214,14 +214,12 @@ fn conv_on_two_part_concatenation_matches_cpu() {
     }
 }
 
-#[test]
-fn every_tiling_the_tuner_tries_matches_cpu() {
-    // Each candidate (pixels x channels per invocation, weights shared through
-    // subgroups or loaded per lane) computes the same layer; odd sizes and
-    // channel counts exercise the partial blocks.
-    let g = gpu();
-    let mut rng = Rng::new(31);
-    let layers = [
+/// The layers whose every tiling is checked: the tuner's candidates (pixels x
+/// channels per invocation, weights shared through subgroups or loaded per
+/// lane) must compute the same layer; odd sizes and channel counts exercise
+/// the partial blocks. One test per layer, so that their compiles run side by side.
+fn tiling_layers() -> [(ConvKind, usize, usize, Layout, Layout); 4] {
+    [
         (
             ConvKind::Conv {
                 k: 3,
@@ -259,11 +257,41 @@ fn every_tiling_the_tuner_tries_matches_cpu() {
             Layout::Hwc,
             Layout::Chw,
         ),
-    ];
+    ]
+}
+
+#[test]
+fn every_tiling_of_a_3x3_conv_matches_cpu() {
+    every_tiling_matches_cpu(0);
+}
+
+#[test]
+fn every_tiling_of_a_strided_5x5_conv_matches_cpu() {
+    every_tiling_matches_cpu(1);
+}
+
+#[test]
+fn every_tiling_of_a_transposed_conv_matches_cpu() {
+    every_tiling_matches_cpu(2);
+}
+
+#[test]
+fn every_tiling_of_a_dilated_conv_matches_cpu() {
+    every_tiling_matches_cpu(3);
+}
+
+fn every_tiling_matches_cpu(layer: usize) {
+    let g = gpu();
+    // the same random draws for each layer as when the four ran in one test
+    let mut rng = Rng::new(31);
+    let layers = tiling_layers();
     let (h, w) = (9, 21);
-    for (kind, cin, cout, lin, lout) in layers {
+    for (i, (kind, cin, cout, lin, lout)) in layers.into_iter().enumerate() {
         let conv = random_conv(&mut rng, cin, cout, kind, true);
         let x = rng.vec(cin * h * w, -1.0, 1.0);
+        if i != layer {
+            continue;
+        }
         let want = conv.cpu(&x, h, w, lin, lout);
         let (oh, ow) = conv.out_size(h, w);
         let tin = g.upload(&[x.len()], &x);

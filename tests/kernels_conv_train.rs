@@ -200,11 +200,20 @@ fn transposed_matches_cpu() {
     check_layer("transposed 24->20 1x5x12", ConvGeom::transposed(24, 20), 1, 5, 12, PLAIN, 9);
 }
 
+// Geometries not in the head, but accepted: k3 stride 2, k5 stride 1, padding
+// other than "same" (one test each: each compiles its own kernel variants).
 #[test]
-fn other_supported_geometries_match_cpu() {
-    // not in the head, but accepted: k3 stride 2, k5 stride 1, padding other than "same"
+fn k3_stride_2_matches_cpu() {
     check_layer("k3s2 8->8 2x9x10", ConvGeom::conv(8, 8, 3, 2, 1, false), 2, 9, 10, PLAIN, 10);
+}
+
+#[test]
+fn k5_stride_1_matches_cpu() {
     check_layer("k5s1p2 4->8 1x7x9", ConvGeom::conv(4, 8, 5, 1, 2, false), 1, 7, 9, PLAIN, 11);
+}
+
+#[test]
+fn k3_without_padding_matches_cpu() {
     check_layer("k3s1p0 8->8 1x7x12", ConvGeom::conv(8, 8, 3, 1, 0, false), 1, 7, 12, PLAIN, 12);
 }
 

@@ -71,6 +71,7 @@ fn largest_binding(weights: &str, h: usize, wd: usize, label: &str) -> Option<u6
 const LIMIT: u64 = 128 << 20;
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn dtu_sized_view_fits_default_binding_limit() {
     let Some(max) = largest_binding("weights/patchmatchnet/params_000007.ckpt", 1200, 1600, "PatchmatchNet") else {
         return;
@@ -79,6 +80,7 @@ fn dtu_sized_view_fits_default_binding_limit() {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn tanks_sized_view_fits_default_binding_limit() {
     // PatchmatchNet's Tanks and Temples setting: max_dim 2048
     let Some(max) = largest_binding("weights/patchmatchnet/params_000007.ckpt", 1536, 2048, "PatchmatchNet") else {
@@ -88,6 +90,7 @@ fn tanks_sized_view_fits_default_binding_limit() {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn ddl_head_at_dtu_size_fits_default_binding_limit() {
     let Some(max) = largest_binding("reference/ddl/ddlmvs_seed23.ckpt", 1200, 1600, "DDL-MVS") else {
         return;

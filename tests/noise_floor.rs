@@ -12,6 +12,7 @@ use ddlmvs::io::scene::Scene;
 use ddlmvs::model::Weights;
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn one_ulp_input_change_keeps_depths_and_sets_the_confidence_noise_floor() {
     let (Some(w), Some(dir)) = (fixture("weights/patchmatchnet/params_000007.ckpt"), fixture("data/temple")) else {
         return;

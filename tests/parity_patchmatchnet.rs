@@ -83,6 +83,7 @@ fn compare(label: &str, r: &Tensors, got: &Tensors, relaxed: &[(&str, f64)]) -> 
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn view03_max320_matches_reference_tensor_for_tensor() {
     let (Some(eng), Some(path)) = (engine(), fixture("reference/patchmatchnet/temple_view03_max320.safetensors")) else {
         return;
@@ -116,6 +117,7 @@ fn view03_max320_matches_reference_tensor_for_tensor() {
 /// of entries even though every depth agrees. These figures are printed and
 /// reported in the README; the 320x240 view meets the full rule.
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn view00_full_size_matches_reference() {
     let (Some(eng), Some(path), Some(scene_dir)) = (
         engine(),

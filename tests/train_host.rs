@@ -190,6 +190,7 @@ fn init_refuses_an_unknown_name() {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn head_tensor_list_matches_the_reference_state_dict() {
     let list = head_tensors();
     let count = |pred: &dyn Fn(&str, TensorRole) -> bool| -> usize {

@@ -92,6 +92,7 @@ fn learning_rate_halves_after_each_milestone() {
 /// shows in the 20th step's weights, so 10 + 10 proves what 200 + 200 did
 /// (a step costs about 0.3 s here whatever the crop, so the count is what matters).
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn resume_continues_bit_for_bit() {
     let Some(w) = fixture(BACKBONE) else { return };
     let dir = scratch("resume");
@@ -123,6 +124,7 @@ fn resume_continues_bit_for_bit() {
 /// a size that is not a multiple of 8) trains: the views without ground truth
 /// serve as sources only, and the views are cropped to 128x96.
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn views_without_ground_truth_serve_only_as_sources() {
     let Some(w) = fixture(BACKBONE) else { return };
     let dir = scratch("partial");
@@ -163,6 +165,7 @@ fn views_without_ground_truth_serve_only_as_sources() {
 
 /// The trained file holds backbone and head, and `infer` picks the DDL head from it.
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn trained_weights_drive_infer() {
     let Some(w) = fixture(BACKBONE) else { return };
     let dir = scratch("infer");
@@ -208,6 +211,7 @@ fn trained_weights_drive_infer() {
 }
 
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn bad_training_input_is_refused() {
     let Some(w) = fixture(BACKBONE) else { return };
     let dir = scratch("bad");
@@ -248,6 +252,7 @@ fn bad_training_input_is_refused() {
 /// is proved is that step 5 (the first after the resume) is caught and that
 /// the step-4 checkpoint is left whole, which needs only one checkpoint.
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn non_finite_loss_stops_and_keeps_the_last_checkpoint() {
     let Some(w) = fixture(BACKBONE) else { return };
     let dir = scratch("nan");

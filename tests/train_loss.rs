@@ -421,6 +421,7 @@ fn ref_tensor(sd: &ddlmvs::io::checkpoint::StateDict, name: &str) -> Vec<f32> {
 /// through the GPU loss; total within 1e-4 relative of `train.loss`, and each
 /// dout channel against `train.grad_output.*`.
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn loss_matches_reference_step() {
     let Some(path) = fixture("reference/ddl/ddl_head_seed23.temple_view00.safetensors") else {
         return;

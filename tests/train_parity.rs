@@ -142,6 +142,7 @@ fn all_grads_ok(got: &[(String, Vec<f32>)], r: &StateDict, print: bool) -> Vec<S
 /// the backward with each near-tie decision taken the other way in turn, and
 /// requires that one such change make every gradient pass.
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn training_step_matches_reference_seed23() {
     let (Some(r), Some(wsd)) = (load(REF), load(WEIGHTS)) else { return };
     let s = Session::new(&r, &wsd);
@@ -228,6 +229,7 @@ fn training_step_matches_reference_seed23() {
 
 /// Same inputs, same bits: the step is deterministic (no float atomics).
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn training_step_is_deterministic() {
     let (Some(r), Some(wsd)) = (load(REF), load(WEIGHTS)) else { return };
     let inputs = StepInputs::from_state_dict(&r, &fixture(REF).unwrap()).unwrap();
@@ -251,6 +253,7 @@ fn training_step_is_deterministic() {
 /// rising, and no random direction lowers a fixed crop's loss 5-fold, so 20
 /// steps prove what 40 did.
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn overfitting_one_crop_lowers_the_loss() {
     use ddlmvs::gpu::CommandList;
     use ddlmvs::nn::fmap::ParamSlice;
@@ -301,6 +304,7 @@ fn overfitting_one_crop_lowers_the_loss() {
 /// `ddlmvs train-step --adam-step` writes the reference's names and shapes,
 /// and one Adam step moves each parameter by about lr in the gradient's direction.
 #[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn train_step_cli_writes_the_reference_names() {
     let (Some(refp), Some(wp)) = (fixture(REF), fixture(WEIGHTS)) else {
         return;

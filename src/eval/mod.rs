@@ -24,6 +24,7 @@ pub mod health;
 pub mod heldout;
 
 pub use edges::{EDGE_GT_FRACTION, EdgeMetrics, EdgeScore, edge_ground_truth};
+use health::{EdgeContrast, MixtureHealth, MixtureView};
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -222,6 +223,9 @@ pub struct ViewReport {
     pub metrics: DepthMetrics,
     /// The edge map's scores, when the prediction has one.
     pub edges: Option<EdgeMetrics>,
+    /// The mixture's health and the edge map's texture contrast, when the
+    /// prediction has `mixture/{id:08}.exr` (the DDL head).
+    pub mixture: Option<(MixtureHealth, EdgeContrast)>,
 }
 
 #[derive(Clone, Debug)]
@@ -230,6 +234,8 @@ pub struct EvalReport {
     pub total: DepthMetrics,
     /// Edge scores pooled over the views with an edge map (`None` when none has one).
     pub edges: Option<EdgeMetrics>,
+    /// Pooled mixture health and texture contrast (see [`ViewReport::mixture`]).
+    pub mixture: Option<(MixtureHealth, EdgeContrast)>,
     /// GT views without a prediction file (not in the totals).
     pub missing: Vec<u32>,
 }
@@ -283,6 +289,7 @@ pub fn evaluate_dirs(pred: &Path, scene: &Path, opts: &EvalOptions) -> Result<Ev
         views: vec![],
         total: DepthMetrics::default(),
         edges: None,
+        mixture: None,
         missing: vec![],
     };
     for id in gt_ids(scene)? {
@@ -315,6 +322,12 @@ pub fn evaluate_dirs(pred: &Path, scene: &Path, opts: &EvalOptions) -> Result<Ev
         if let Some(e) = &edges {
             report.edges.get_or_insert_with(EdgeMetrics::default).merge(e);
         }
+        let mixture = evaluate_mixture_file(pred, scene, id, &pd, &gt, mask.as_deref(), w, h, &cam)?;
+        if let Some((hl, c)) = &mixture {
+            let pool = report.mixture.get_or_insert_with(Default::default);
+            pool.0.merge(hl);
+            pool.1.merge(c);
+        }
         report.views.push(ViewReport {
             id,
             thresholds: t,
@@ -322,6 +335,7 @@ pub fn evaluate_dirs(pred: &Path, scene: &Path, opts: &EvalOptions) -> Result<Ev
             depth_max: cam.depth_max,
             metrics,
             edges,
+            mixture,
         });
     }
     if report.views.is_empty() {
@@ -332,6 +346,57 @@ pub fn evaluate_dirs(pred: &Path, scene: &Path, opts: &EvalOptions) -> Result<Ev
         )));
     }
     Ok(report)
+}
+
+/// The mixture's health and the texture contrast of view `id` when the prediction
+/// has `mixture/{id:08}.exr`; the contrast needs the scene's image at the
+/// ground truth's size (otherwise the view has no mixture report).
+#[allow(clippy::too_many_arguments)]
+fn evaluate_mixture_file(
+    pred: &Path,
+    scene: &Path,
+    id: u32,
+    depth: &[f32],
+    gt: &[f32],
+    mask: Option<&[bool]>,
+    w: usize,
+    h: usize,
+    cam: &crate::io::camera::Camera,
+) -> Result<Option<(MixtureHealth, EdgeContrast)>> {
+    let path = pred.join("mixture").join(format!("{id:08}.exr"));
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let ((mw, mh), channels) = crate::io::exr_io::read_exr_channels(&path)?;
+    if (mw, mh) != (w, h) {
+        return Err(Error::format(&path, None, format!("mixture is {mw}x{mh}, ground truth is {w}x{h}")));
+    }
+    let ch = |name: &str| -> Result<&[f32]> {
+        channels.iter().find(|(n, _)| n == name).map(|(_, v)| v.as_slice()).ok_or_else(|| {
+            Error::format(
+                &path,
+                None,
+                format!("no `{name}` channel (expected mu0, mu1, sigma0, sigma1, pi0, edge)"),
+            )
+        })
+    };
+    let (image, _) = crate::io::scene::Scene::open(scene)?.load_network_image(id, None)?;
+    if image.shape != [3, h, w] {
+        return Ok(None);
+    }
+    let valid = valid_pixels(gt, mask);
+    let span = (cam.depth_max - cam.depth_min).abs();
+    let m = MixtureView {
+        mu0: ch("mu0")?,
+        mu1: ch("mu1")?,
+        sigma0: ch("sigma0")?,
+        sigma1: ch("sigma1")?,
+        pi0: ch("pi0")?,
+        depth,
+    };
+    let health = MixtureHealth::of_view(&m, gt, &valid, w, h, span);
+    let contrast = EdgeContrast::of_view(ch("edge")?, &image.data, gt, &valid, w, h, span);
+    Ok(Some((health, contrast)))
 }
 
 /// Scores `path` (an edge-probability PFM) when it exists, against the edge ground
@@ -401,6 +466,15 @@ impl EvalReport {
         }
         if self.edges.is_some() {
             s.push_str(&self.edge_table());
+        }
+        if let Some((hl, c)) = &self.mixture {
+            writeln!(
+                s,
+                "edge map: texture contrast {:.2} (mean edge value on depth edges / on strong image edges 4+ px from them)\nmixture: {}",
+                c.contrast(),
+                hl.summary()
+            )
+            .unwrap();
         }
         s
     }

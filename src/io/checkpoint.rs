@@ -818,23 +818,6 @@ enum Decoded {
     Int,
 }
 
-fn f16_to_f32(h: u16) -> f32 {
-    let sign = if h & 0x8000 != 0 { -1.0f32 } else { 1.0 };
-    let exp = ((h >> 10) & 0x1f) as i32;
-    let man = (h & 0x3ff) as f32;
-    match exp {
-        0 => sign * man * (2f32).powi(-24),
-        31 => {
-            if man == 0.0 {
-                sign * f32::INFINITY
-            } else {
-                f32::NAN
-            }
-        }
-        e => sign * (1.0 + man / 1024.0) * (2f32).powi(e - 15),
-    }
-}
-
 /// Little-endian floating-point element formats of tensor files.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(crate) enum FloatFormat {
@@ -862,7 +845,7 @@ pub(crate) fn decode_le_floats(bytes: &[u8], format: FloatFormat) -> Vec<f32> {
             .collect(),
         FloatFormat::F16 => bytes
             .chunks_exact(2)
-            .map(|b| f16_to_f32(u16::from_le_bytes([b[0], b[1]])))
+            .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
             .collect(),
         FloatFormat::BF16 => bytes
             .chunks_exact(2)
@@ -1223,6 +1206,7 @@ mod tests {
 
     #[test]
     fn half_conversion() {
+        let f16_to_f32 = |h: u16| half::f16::from_bits(h).to_f32();
         assert_eq!(f16_to_f32(0x3c00), 1.0);
         assert_eq!(f16_to_f32(0xc000), -2.0);
         assert_eq!(f16_to_f32(0x0001), 2f32.powi(-24));

@@ -423,31 +423,24 @@ pub fn lr_at(lr: f32, milestones: &[u64], t: u64) -> f32 {
 }
 
 fn config_text(o: &TrainOptions) -> String {
-    let list = |v: &[PathBuf]| {
-        v.iter()
-            .map(|p| format!("\"{}\"", p.display().to_string().replace('\\', "\\\\").replace('"', "\\\"")))
-            .collect::<Vec<_>>()
-            .join(",")
-    };
-    format!(
-        "{{\"scenes\":[{}],\"real\":[{}],\"real_share\":{},\"val\":[{}],\"weights\":\"{}\",\"steps\":{},\"batch\":{},\"crop\":[{},{}],\"lr\":{},\"lr_milestones\":{:?},\"seed\":{},\"src_views\":{},\"flip\":{},\"depth_units\":\"scaled to a 500-unit range\"}}",
-        list(&o.scenes),
-        list(&o.real),
-        o.real_share,
-        list(&o.val),
-        Weights::source_name(o.weights.as_deref())
-            .replace('\\', "\\\\")
-            .replace('"', "\\\""),
-        o.steps,
-        o.batch,
-        o.crop.0,
-        o.crop.1,
-        o.lr,
-        o.lr_milestones,
-        o.seed,
-        o.src_views,
-        o.flip
-    )
+    let paths = |v: &[PathBuf]| v.iter().map(|p| p.display().to_string()).collect::<Vec<_>>();
+    serde_json::json!({
+        "scenes": paths(&o.scenes),
+        "real": paths(&o.real),
+        "real_share": o.real_share,
+        "val": paths(&o.val),
+        "weights": Weights::source_name(o.weights.as_deref()),
+        "steps": o.steps,
+        "batch": o.batch,
+        "crop": [o.crop.0, o.crop.1],
+        "lr": o.lr,
+        "lr_milestones": o.lr_milestones,
+        "seed": o.seed,
+        "src_views": o.src_views,
+        "flip": o.flip,
+        "depth_units": "scaled to a 500-unit range",
+    })
+    .to_string()
 }
 
 fn loss_fields(step: u64, t: &LossTerms) -> Vec<(&'static str, JsonValue)> {
@@ -495,12 +488,11 @@ fn read_history(path: &Path, upto: u64) -> Result<Vec<(u64, LossTerms)>> {
     let mut out = Vec::new();
     let mut kept = String::new();
     for line in text.lines() {
-        let num = |key: &str| -> Option<f64> {
-            let at = line.find(&format!("\"{key}\":"))? + key.len() + 3;
-            let rest = &line[at..];
-            let end = rest.find([',', '}']).unwrap_or(rest.len());
-            rest[..end].trim().parse().ok()
+        // a line that does not parse (a run stopped mid-write) is dropped
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
+            continue;
         };
+        let num = |key: &str| v.get(key).and_then(serde_json::Value::as_f64);
         let Some(step) = num("step") else { continue };
         if step as u64 > upto {
             continue;
