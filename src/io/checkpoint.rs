@@ -549,221 +549,259 @@ impl<'a> Machine<'a> {
     fn run(&mut self) -> PResult<Value> {
         loop {
             self.op_pos = self.pos;
-            let op = self.u8().map_err(|_| "pickle ends without STOP".to_string())?;
-            match op {
-                0x80 => {
-                    // PROTO
-                    let p = self.u8()?;
-                    if !(2..=5).contains(&p) {
-                        return Err(format!("unsupported pickle protocol {p}"));
-                    }
+            let byte = self.u8().map_err(|_| "pickle ends without STOP".to_string())?;
+            let op = Op::from_byte(byte).ok_or_else(|| format!("unsupported pickle opcode 0x{byte:02x} ({:?})", byte as char))?;
+            if op == Op::Stop {
+                return self.pop();
+            }
+            self.step(op)?;
+        }
+    }
+
+    /// One opcode other than STOP.
+    fn step(&mut self, op: Op) -> PResult<()> {
+        match op {
+            Op::Proto => {
+                let p = self.u8()?;
+                if !(2..=5).contains(&p) {
+                    return Err(format!("unsupported pickle protocol {p}"));
                 }
-                0x95 => {
-                    // FRAME: length hint only
-                    self.u64()?;
+            }
+            Op::Frame => {
+                self.u64()?; // a length hint only
+            }
+            Op::Stop => unreachable!("handled by run"),
+            Op::Mark => {
+                if self.marks.len() >= MAX_STACK {
+                    return Err("too many MARKs".into());
                 }
-                b'.' => return self.pop(),
-                b'(' => {
-                    if self.marks.len() >= MAX_STACK {
-                        return Err("too many MARKs".into());
-                    }
-                    self.marks.push(self.stack.len());
+                self.marks.push(self.stack.len());
+            }
+            Op::EmptyDict => {
+                let v = self.alloc(Obj::Dict(Dict::default()))?;
+                self.push(v)?;
+            }
+            Op::EmptyList => {
+                let v = self.alloc(Obj::List(Vec::new()))?;
+                self.push(v)?;
+            }
+            Op::EmptyTuple => {
+                let v = self.tuple(Vec::new())?;
+                self.push(v)?;
+            }
+            Op::None => self.push(Value::None)?,
+            Op::NewTrue => self.push(Value::Bool(true))?,
+            Op::NewFalse => self.push(Value::Bool(false))?,
+            Op::BinUnicode | Op::ShortBinUnicode | Op::BinUnicode8 => {
+                let n = self.length(op)?;
+                let v = self.string(n)?;
+                self.push(v)?;
+            }
+            Op::ShortBinBytes | Op::BinBytes | Op::BinBytes8 => {
+                let n = usize::try_from(self.length(op)?).map_err(|_| "bytes length too large".to_string())?;
+                let b = self.take(n)?;
+                self.push(Value::Bytes(Rc::from(b)))?;
+            }
+            Op::BinPut | Op::LongBinPut | Op::Memoize => {
+                let i = match op {
+                    Op::BinPut => self.u8()? as u32,
+                    Op::LongBinPut => self.u32()?,
+                    _ => u32::try_from(self.memo.len()).map_err(|_| "memo too large".to_string())?,
+                };
+                self.memo_put(i)?;
+            }
+            Op::BinGet | Op::LongBinGet => {
+                let i = if op == Op::BinGet { self.u8()? as u32 } else { self.u32()? };
+                self.memo_get(i)?;
+            }
+            Op::BinInt => {
+                let v = self.u32()? as i32;
+                self.push(Value::Int(v as i64))?;
+            }
+            Op::BinInt1 => {
+                let v = self.u8()?;
+                self.push(Value::Int(v as i64))?;
+            }
+            Op::BinInt2 => {
+                let v = self.u16()?;
+                self.push(Value::Int(v as i64))?;
+            }
+            Op::Long1 => {
+                let v = self.long1()?;
+                self.push(Value::Int(v))?;
+            }
+            Op::BinFloat => {
+                let mut a = [0u8; 8];
+                a.copy_from_slice(self.take(8)?);
+                self.push(Value::Float(f64::from_be_bytes(a)))?;
+            }
+            Op::Tuple1 | Op::Tuple2 | Op::Tuple3 => self.tuple_n(op as usize - Op::Tuple1 as usize + 1)?,
+            Op::Tuple => {
+                let items = self.pop_mark()?;
+                let v = self.tuple(items)?;
+                self.push(v)?;
+            }
+            Op::List => {
+                let items = self.pop_mark()?;
+                self.count_items(items.len())?;
+                let v = self.alloc(Obj::List(items))?;
+                self.push(v)?;
+            }
+            Op::Dict => {
+                let items = self.pop_mark()?;
+                let v = self.alloc(Obj::Dict(Dict::default()))?;
+                self.set_items(&v, items)?;
+                self.push(v)?;
+            }
+            _ => self.step_objects(op)?,
+        }
+        Ok(())
+    }
+
+    /// The opcodes that edit containers, the stack, or build objects.
+    fn step_objects(&mut self, op: Op) -> PResult<()> {
+        match op {
+            Op::SetItem => {
+                let v = self.pop()?;
+                let k = self.pop()?;
+                let d = self.stack.last().cloned().ok_or("SETITEM without a dict")?;
+                self.set_items(&d, vec![k, v])?;
+            }
+            Op::SetItems => {
+                let kvs = self.pop_mark()?;
+                let d = self.stack.last().cloned().ok_or("SETITEMS without a dict")?;
+                self.set_items(&d, kvs)?;
+            }
+            Op::Append => {
+                let v = self.pop()?;
+                let l = self.stack.last().cloned().ok_or("APPEND without a list")?;
+                self.append(&l, vec![v])?;
+            }
+            Op::Appends => {
+                let vals = self.pop_mark()?;
+                let l = self.stack.last().cloned().ok_or("APPENDS without a list")?;
+                self.append(&l, vals)?;
+            }
+            Op::Pop => {
+                self.pop()?;
+            }
+            Op::PopMark => {
+                self.pop_mark()?;
+            }
+            Op::Dup => {
+                let v = self.stack.last().cloned().ok_or("DUP on an empty stack")?;
+                self.push(v)?;
+            }
+            Op::Global => {
+                let module = self.line()?;
+                let name = self.line()?;
+                let g = resolve_global(module, name).ok_or_else(|| refused_global(module, name))?;
+                self.push(Value::Global(g))?;
+            }
+            Op::StackGlobal => {
+                let name = self.pop()?;
+                let module = self.pop()?;
+                let (Value::Str(m), Value::Str(n)) = (&module, &name) else {
+                    return Err("STACK_GLOBAL needs two strings".into());
+                };
+                let g = resolve_global(m, n).ok_or_else(|| refused_global(m, n))?;
+                self.push(Value::Global(g))?;
+            }
+            Op::Reduce => {
+                let args = self.pop()?;
+                let f = self.pop()?;
+                let v = self.call(f, args)?;
+                self.push(v)?;
+            }
+            Op::Build => {
+                // the state (e.g. an OrderedDict's `_metadata`) is not needed
+                self.pop()?;
+                if self.stack.is_empty() {
+                    return Err("BUILD without an object".into());
                 }
-                b'}' => {
-                    let v = self.alloc(Obj::Dict(Dict::default()))?;
-                    self.push(v)?;
-                }
-                b']' => {
-                    let v = self.alloc(Obj::List(Vec::new()))?;
-                    self.push(v)?;
-                }
-                b')' => {
-                    let v = self.tuple(Vec::new())?;
-                    self.push(v)?;
-                }
-                b'N' => self.push(Value::None)?,
-                0x88 => self.push(Value::Bool(true))?,
-                0x89 => self.push(Value::Bool(false))?,
-                b'X' => {
-                    let n = self.u32()? as u64;
-                    let v = self.string(n)?;
-                    self.push(v)?;
-                }
-                0x8c => {
-                    let n = self.u8()? as u64;
-                    let v = self.string(n)?;
-                    self.push(v)?;
-                }
-                0x8d => {
-                    let n = self.u64()?;
-                    let v = self.string(n)?;
-                    self.push(v)?;
-                }
-                b'C' | b'B' | 0x8e => {
-                    // SHORT_BINBYTES, BINBYTES, BINBYTES8
-                    let n = match op {
-                        b'C' => self.u8()? as u64,
-                        b'B' => self.u32()? as u64,
-                        _ => self.u64()?,
-                    };
-                    let n = usize::try_from(n).map_err(|_| "bytes length too large".to_string())?;
-                    let b = self.take(n)?;
-                    self.push(Value::Bytes(Rc::from(b)))?;
-                }
-                b'q' => {
-                    let i = self.u8()? as u32;
-                    self.memo_put(i)?;
-                }
-                b'r' => {
-                    let i = self.u32()?;
-                    self.memo_put(i)?;
-                }
-                0x94 => {
-                    // MEMOIZE
-                    let i = u32::try_from(self.memo.len()).map_err(|_| "memo too large".to_string())?;
-                    self.memo_put(i)?;
-                }
-                b'h' => {
-                    let i = self.u8()? as u32;
-                    self.memo_get(i)?;
-                }
-                b'j' => {
-                    let i = self.u32()?;
-                    self.memo_get(i)?;
-                }
-                b'J' => {
-                    let v = self.u32()? as i32;
-                    self.push(Value::Int(v as i64))?;
-                }
-                b'K' => {
-                    let v = self.u8()?;
-                    self.push(Value::Int(v as i64))?;
-                }
-                b'M' => {
-                    let v = self.u16()?;
-                    self.push(Value::Int(v as i64))?;
-                }
-                0x8a => {
-                    // LONG1: little-endian two's complement
-                    let n = self.u8()? as usize;
-                    if n > 8 {
-                        return Err(format!("integer of {n} bytes is too large"));
-                    }
-                    let b = self.take(n)?;
-                    let mut v: i64 = 0;
-                    for (k, &byte) in b.iter().enumerate() {
-                        v |= (byte as i64) << (8 * k);
-                    }
-                    if n > 0 && n < 8 && b[n - 1] & 0x80 != 0 {
-                        v -= 1i64 << (8 * n);
-                    }
-                    self.push(Value::Int(v))?;
-                }
-                b'G' => {
-                    let b = self.take(8)?;
-                    let mut a = [0u8; 8];
-                    a.copy_from_slice(b);
-                    self.push(Value::Float(f64::from_be_bytes(a)))?;
-                }
-                0x85..=0x87 => {
-                    let n = (op - 0x84) as usize;
-                    let floor = self.marks.last().copied().unwrap_or(0);
-                    if self.stack.len() < floor + n {
-                        return Err("pickle stack underflow".into());
-                    }
-                    let items = self.stack.split_off(self.stack.len() - n);
-                    let v = self.tuple(items)?;
-                    self.push(v)?;
-                }
-                b't' => {
-                    let items = self.pop_mark()?;
-                    let v = self.tuple(items)?;
-                    self.push(v)?;
-                }
-                b'l' => {
-                    // LIST (from mark)
-                    let items = self.pop_mark()?;
-                    self.count_items(items.len())?;
-                    let v = self.alloc(Obj::List(items))?;
-                    self.push(v)?;
-                }
-                b'd' => {
-                    // DICT (from mark)
-                    let items = self.pop_mark()?;
-                    let v = self.alloc(Obj::Dict(Dict::default()))?;
-                    self.set_items(&v, items)?;
-                    self.push(v)?;
-                }
-                b's' => {
-                    let v = self.pop()?;
-                    let k = self.pop()?;
-                    let d = self.stack.last().cloned().ok_or("SETITEM without a dict")?;
-                    self.set_items(&d, vec![k, v])?;
-                }
-                b'u' => {
-                    let kvs = self.pop_mark()?;
-                    let d = self.stack.last().cloned().ok_or("SETITEMS without a dict")?;
-                    self.set_items(&d, kvs)?;
-                }
-                b'a' => {
-                    let v = self.pop()?;
-                    let l = self.stack.last().cloned().ok_or("APPEND without a list")?;
-                    self.append(&l, vec![v])?;
-                }
-                b'e' => {
-                    let vals = self.pop_mark()?;
-                    let l = self.stack.last().cloned().ok_or("APPENDS without a list")?;
-                    self.append(&l, vals)?;
-                }
-                b'0' => {
-                    self.pop()?;
-                }
-                b'1' => {
-                    self.pop_mark()?;
-                }
-                b'2' => {
-                    let v = self.stack.last().cloned().ok_or("DUP on an empty stack")?;
-                    self.push(v)?;
-                }
-                b'c' => {
-                    let module = self.line()?;
-                    let name = self.line()?;
-                    let g = resolve_global(module, name).ok_or_else(|| refused_global(module, name))?;
-                    self.push(Value::Global(g))?;
-                }
-                0x93 => {
-                    let name = self.pop()?;
-                    let module = self.pop()?;
-                    let (Value::Str(m), Value::Str(n)) = (&module, &name) else {
-                        return Err("STACK_GLOBAL needs two strings".into());
-                    };
-                    let g = resolve_global(m, n).ok_or_else(|| refused_global(m, n))?;
-                    self.push(Value::Global(g))?;
-                }
-                b'R' => {
-                    let args = self.pop()?;
-                    let f = self.pop()?;
-                    let v = self.call(f, args)?;
-                    self.push(v)?;
-                }
-                b'b' => {
-                    // BUILD: the state (e.g. an OrderedDict's `_metadata`) is not needed.
-                    self.pop()?;
-                    if self.stack.is_empty() {
-                        return Err("BUILD without an object".into());
-                    }
-                }
-                b'Q' => {
-                    let pid = self.pop()?;
-                    let v = self.persistent_load(pid)?;
-                    self.push(v)?;
-                }
-                other => {
-                    return Err(format!("unsupported pickle opcode 0x{other:02x} ({:?})", other as char));
+            }
+            Op::BinPersId => {
+                let pid = self.pop()?;
+                let v = self.persistent_load(pid)?;
+                self.push(v)?;
+            }
+            other => unreachable!("{other:?} is handled by step"),
+        }
+        Ok(())
+    }
+
+    /// The length operand of a string or bytes opcode: 1, 4 or 8 bytes.
+    fn length(&mut self, op: Op) -> PResult<u64> {
+        Ok(match op {
+            Op::ShortBinUnicode | Op::ShortBinBytes => self.u8()? as u64,
+            Op::BinUnicode | Op::BinBytes => self.u32()? as u64,
+            _ => self.u64()?,
+        })
+    }
+
+    /// LONG1: a little-endian two's-complement integer of at most 8 bytes.
+    fn long1(&mut self) -> PResult<i64> {
+        let n = self.u8()? as usize;
+        if n > 8 {
+            return Err(format!("integer of {n} bytes is too large"));
+        }
+        let b = self.take(n)?;
+        let mut v: i64 = 0;
+        for (k, &byte) in b.iter().enumerate() {
+            v |= (byte as i64) << (8 * k);
+        }
+        if n > 0 && n < 8 && b[n - 1] & 0x80 != 0 {
+            v -= 1i64 << (8 * n);
+        }
+        Ok(v)
+    }
+
+    /// TUPLE1..3: the top `n` values become a tuple.
+    fn tuple_n(&mut self, n: usize) -> PResult<()> {
+        let floor = self.marks.last().copied().unwrap_or(0);
+        if self.stack.len() < floor + n {
+            return Err("pickle stack underflow".into());
+        }
+        let items = self.stack.split_off(self.stack.len() - n);
+        let v = self.tuple(items)?;
+        self.push(v)
+    }
+}
+
+/// Declares [`Op`] and its byte values in one table.
+macro_rules! pickle_ops {
+    ($($name:ident = $byte:expr),* $(,)?) => {
+        /// The pickle opcodes the interpreter knows (protocols 2 to 5, what
+        /// `torch.save` writes); any other byte is refused.
+        #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+        #[repr(u8)]
+        enum Op {
+            $($name = $byte),*
+        }
+
+        impl Op {
+            fn from_byte(b: u8) -> Option<Op> {
+                match b {
+                    $(x if x == $byte => Some(Op::$name),)*
+                    _ => None,
                 }
             }
         }
-    }
+    };
+}
+
+pickle_ops! {
+    Proto = 0x80, Frame = 0x95, Stop = b'.', Mark = b'(',
+    EmptyDict = b'}', EmptyList = b']', EmptyTuple = b')',
+    None = b'N', NewTrue = 0x88, NewFalse = 0x89,
+    BinUnicode = b'X', ShortBinUnicode = 0x8c, BinUnicode8 = 0x8d,
+    ShortBinBytes = b'C', BinBytes = b'B', BinBytes8 = 0x8e,
+    BinPut = b'q', LongBinPut = b'r', Memoize = 0x94, BinGet = b'h', LongBinGet = b'j',
+    BinInt = b'J', BinInt1 = b'K', BinInt2 = b'M', Long1 = 0x8a, BinFloat = b'G',
+    Tuple1 = 0x85, Tuple2 = 0x86, Tuple3 = 0x87, Tuple = b't', List = b'l', Dict = b'd',
+    SetItem = b's', SetItems = b'u', Append = b'a', Appends = b'e',
+    Pop = b'0', PopMark = b'1', Dup = b'2',
+    Global = b'c', StackGlobal = 0x93, Reduce = b'R', Build = b'b', BinPersId = b'Q',
 }
 
 fn refused_global(module: &str, name: &str) -> String {
