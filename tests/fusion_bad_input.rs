@@ -162,3 +162,32 @@ fn cli_fuse_writes_ply_and_masks_or_fails_cleanly() {
     assert!(err.contains("depth_est/00000001.pfm") && !err.contains("panicked"), "{err}");
     let _ = std::fs::remove_dir_all(&root);
 }
+
+/// `fuse` says where each view's pixels went: every pixel counted once, the kept count
+/// equal to the mask's, and a warning naming the threshold to change when a view keeps
+/// under 5 % of its pixels (here forced by an unreachable --photo, then --geo-views).
+#[test]
+fn filter_report_counts_every_pixel_and_names_the_threshold() {
+    let root = scene_dir("report");
+    let scene = Scene::open(&root).unwrap();
+    let fuse = |p: FusionParams| {
+        let fuser = Fuser::cpu(p).unwrap();
+        let (cloud, s) = fuse_scene(&fuser, &scene, &root.join("out"), None, false, false).unwrap();
+        let report = s.filter_report(&p);
+        println!("{report}");
+        (cloud, s, report)
+    };
+    let (cloud, s, report) = fuse(PARAMS);
+    assert_eq!(s.per_view.len(), 3);
+    for (_, st) in &s.per_view {
+        assert_eq!(st.no_depth + st.low_confidence + st.inconsistent + st.kept, st.pixels, "{st:?}");
+    }
+    assert_eq!(s.per_view.iter().map(|(_, st)| st.kept).sum::<usize>(), cloud.len());
+    assert!(!report.contains("warning"), "a well-fused scene warns: {report}");
+    let (_, _, report) = fuse(FusionParams { photo: 2.0, ..PARAMS });
+    assert_eq!(report.matches("warning").count(), 3, "{report}");
+    assert!(report.contains("--photo (now 2)"), "{report}");
+    let (_, _, report) = fuse(FusionParams { geo_views: 9, ..PARAMS });
+    assert!(report.contains("--geo-views (now 9)"), "{report}");
+    let _ = std::fs::remove_dir_all(&root);
+}

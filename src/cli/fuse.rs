@@ -11,7 +11,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use crate::error::{Error, Result};
 use crate::fusion::load::DepthDir;
 use crate::fusion::ply::write_ply_normals;
-use crate::fusion::{DepthView, Fuser, FusionParams, PointCloud};
+use crate::fusion::{DepthView, FilterStats, Fuser, FusionParams, PointCloud, consensus_depth};
 use crate::gpu::Gpu;
 use crate::io::colmap::dense::normals_at;
 use crate::io::image::write_gray_png_atomic;
@@ -19,7 +19,7 @@ use crate::io::scene::Scene;
 
 #[derive(clap::Args, Debug)]
 pub struct FuseArgs {
-    /// Scene folder: the MVSNet layout (images/, cams/, pair.txt) or a COLMAP workspace (images/, sparse/).
+    /// Scene folder: the MVSNet layout (images/, cams/, pair.txt), a COLMAP workspace (images/, sparse/) or a transforms.json folder; missing depth ranges and pairs are derived.
     pub scene: PathBuf,
     /// Folder with depth_est/{name}.pfm and confidence/{name}.pfm (what `infer` writes).
     #[arg(long)]
@@ -35,8 +35,9 @@ pub struct FuseArgs {
     /// Fuse non-finite depth / confidence values as invalid pixels (reported) instead of refusing the file.
     #[arg(long)]
     pub nonfinite_as_invalid: bool,
-    /// Also write a unit normal per point (`nx ny nz`): the normal of the reference depth map
-    /// at the point's pixel, in world coordinates, facing the reference camera.
+    /// Also write a unit normal per point (`nx ny nz`): a plane fit at the point's pixel to the
+    /// reference depth averaged with its agreeing sources, in world coordinates, facing the
+    /// reference camera.
     #[arg(long)]
     pub normals: bool,
     /// Also draw the cloud as a PNG: seen by the first reference view's camera turned by
@@ -83,6 +84,26 @@ pub struct FuseSummary {
     pub points: usize,
     pub seconds: f64,
     pub nonfinite_values: usize,
+    /// Per fused view: its name and where its pixels went.
+    pub per_view: Vec<(String, FilterStats)>,
+}
+
+impl FuseSummary {
+    /// One line per view with the share each filter removed, then a warning for each
+    /// view that keeps under 5 % of its pixels, naming the threshold to change.
+    pub fn filter_report(&self, params: &FusionParams) -> String {
+        let width = self.per_view.iter().map(|(n, _)| n.len()).max().unwrap_or(4).max(4);
+        let mut out = format!("{:width$}  pixels removed by each filter (in this order) and kept\n", "view");
+        for (name, st) in &self.per_view {
+            out += &format!("{name:width$}  {st}\n");
+        }
+        for (name, st) in &self.per_view {
+            if let Some(a) = st.advice(params) {
+                out += &format!("warning: view {name} {a}\n");
+            }
+        }
+        out
+    }
 }
 
 impl std::fmt::Display for FuseSummary {
@@ -117,15 +138,10 @@ pub fn fuse_scene(
 }
 
 /// World-space normals of the kept pixels of a view (row-major, as its points are):
-/// the normals of the reference depth map ([`normals_at`]), rotated by `Rᵀ`.
-pub fn kept_normals(reference: &DepthView, mask: &[u8]) -> Vec<[f32; 3]> {
-    let n = normals_at(
-        &reference.depth,
-        reference.width,
-        reference.height,
-        &reference.camera.intrinsic,
-        mask,
-    );
+/// the plane-fit normals ([`normals_at`]) of `shape` (the reference's depth, or its
+/// multi-view consensus), rotated by `Rᵀ`.
+pub fn kept_normals(reference: &DepthView, shape: &[f32], mask: &[u8]) -> Vec<[f32; 3]> {
+    let n = normals_at(shape, reference.width, reference.height, &reference.camera.intrinsic, mask);
     let e = reference.camera.extrinsic;
     n.iter()
         .map(|c| [0, 1, 2].map(|j| e[0][j] * c[0] + e[1][j] * c[1] + e[2][j] * c[2]))
@@ -172,12 +188,14 @@ pub fn fuse_scene_normals(
         let mut vc = fuser.fuse_view(&reference, &refs)?;
         summary.nonfinite_values += vc.nonfinite_depth + vc.nonfinite_confidence;
         if let Some(all) = all_normals.as_mut() {
-            all.extend(kept_normals(&reference, &vc.mask));
+            let shape = consensus_depth(&reference, &refs, &fuser.params)?;
+            all.extend(kept_normals(&reference, &shape, &vc.mask));
         }
+        let name = scene.view(*r).map(|v| v.name.clone()).unwrap_or_else(|| format!("{r:08}"));
         if let Some(m) = mask_dir {
-            let name = scene.view(*r).map(|v| v.name.clone()).unwrap_or_else(|| format!("{r:08}"));
             write_gray_png_atomic(&m.join(format!("{name}_final.png")), vc.width, vc.height, &vc.mask)?;
         }
+        summary.per_view.push((name, vc.stats));
         cloud.append(&mut vc);
         summary.views += 1;
         bar.inc(1);
@@ -240,6 +258,7 @@ pub fn run(a: &FuseArgs) -> Result<()> {
         a.nonfinite_as_invalid,
         a.normals,
     )?;
+    eprint!("{}", s.filter_report(&a.thresholds.into()));
     eprintln!("{s}; wrote {}", a.out.display());
     if let Some(p) = &a.preview {
         write_preview(&scene, &a.depths, &cloud, a.preview_yaw, p)?;

@@ -19,8 +19,10 @@ use crate::model::{HeadKind, Weights};
 
 #[derive(clap::Args, Debug)]
 pub struct InferArgs {
-    /// Scene folder: the MVSNet layout (images/, cams/, pair.txt) or a COLMAP workspace
-    /// (images/ and sparse/ or sparse/0/ with cameras, images, points3D as .bin or .txt).
+    /// Scene folder: the MVSNet layout (images/, cams/, pair.txt), a COLMAP workspace
+    /// (images/ and sparse/ or sparse/0/ with cameras, images, points3D as .bin or .txt), or a
+    /// transforms.json folder (instant-ngp / nerfstudio). Depth ranges and source views that
+    /// the files lack (cam.txt without a range, no pair.txt) are derived from the cameras.
     pub scene: PathBuf,
     /// Weights: a PatchmatchNet or DDL-MVS `.ckpt` or its safetensors conversion (default:
     /// the bundled PatchmatchNet weights, params_000007; with `--head ddl`, our bundled
@@ -169,10 +171,38 @@ pub fn run(a: &InferArgs) -> Result<()> {
     let summary = run_plan(&engine, &scene, &plan, a.max_dim, &a.out, a.dump)?;
     eprintln!("{summary}");
     if a.format == "colmap" {
-        let dense = crate::io::colmap::dense::write_dense_workspace(&scene, &plan, &a.out, &a.out, a.colmap_confidence)?;
+        let shape = consensus_shape(&scene, &a.out, &plan);
+        let dense = crate::io::colmap::dense::write_dense_workspace(&scene, &plan, &a.out, &a.out, a.colmap_confidence, &shape)?;
         eprintln!("{dense}");
     }
     Ok(())
+}
+
+/// For `--format colmap`: each view's depth averaged with its sources' agreeing depths
+/// ([`crate::fusion::consensus_depth`], default fusion thresholds), the map its written
+/// normals are fitted to. Sources without a depth map in `depths` are left out.
+pub fn consensus_shape<'a>(
+    scene: &'a Scene,
+    depths: &'a Path,
+    plan: &'a [(u32, Vec<u32>)],
+) -> impl Fn(u32) -> Result<Option<Vec<f32>>> + 'a {
+    use crate::fusion::{DepthView, FusionParams, consensus_depth, load::DepthDir};
+    let dir = std::cell::RefCell::new(DepthDir::new(scene, depths));
+    move |id| {
+        let mut dir = dir.borrow_mut();
+        let Some((_, srcs)) = plan.iter().find(|(r, _)| *r == id) else {
+            return Ok(None);
+        };
+        let reference = dir.reference(id)?;
+        let mut held = Vec::with_capacity(srcs.len());
+        for &s in srcs {
+            if dir.depth_path(s).is_file() {
+                held.push(dir.source(s)?);
+            }
+        }
+        let refs: Vec<&DepthView> = held.iter().map(|v| &**v).collect();
+        Ok(Some(consensus_depth(&reference, &refs, &FusionParams::default())?))
+    }
 }
 
 /// What a run did.

@@ -14,7 +14,7 @@ use crate::model::Weights;
 
 #[derive(clap::Args, Debug)]
 pub struct RunArgs {
-    /// Scene folder: the MVSNet layout (images/, cams/, pair.txt) or a COLMAP workspace (images/, sparse/).
+    /// Scene folder: the MVSNet layout (images/, cams/, pair.txt), a COLMAP workspace (images/, sparse/) or a transforms.json folder; missing depth ranges and pairs are derived.
     pub scene: PathBuf,
     /// Weights: a PatchmatchNet or DDL-MVS `.ckpt` or its safetensors conversion (default:
     /// the bundled PatchmatchNet weights; with `--head ddl`, the bundled trained DDL-MVS weights).
@@ -52,6 +52,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
     let ply = a.out.join("fused.ply");
     let params: FusionParams = a.thresholds.into();
     let (s, cloud) = fuse_to_file(engine.gpu.clone(), &scene, &a.out, &ply, params, None, false, false)?;
+    eprint!("{}", s.filter_report(&params));
     eprintln!("{s}; wrote {}", ply.display());
     let preview = a.out.join("fused_preview.png");
     super::fuse::write_preview(&scene, &a.out, &cloud, 25.0, &preview)?;

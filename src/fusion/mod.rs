@@ -136,6 +136,92 @@ pub struct ViewCloud {
     pub nonfinite_depth: usize,
     pub nonfinite_confidence: usize,
     pub nonfinite_source_depth: usize,
+    /// Which filter removed how many pixels.
+    pub stats: FilterStats,
+}
+
+/// Where a view's pixels went: each removed pixel is counted once, under the first
+/// filter it fails in the order the fields are listed.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct FilterStats {
+    pub pixels: usize,
+    /// No usable depth: non-finite, zero or negative.
+    pub no_depth: usize,
+    /// `confidence <= photo`.
+    pub low_confidence: usize,
+    /// Fewer than `geo_views` geometrically consistent source views.
+    pub inconsistent: usize,
+    pub kept: usize,
+}
+
+/// Share of a view's pixels below which [`FilterStats::advice`] speaks up.
+pub const FEW_KEPT: f64 = 0.05;
+
+impl FilterStats {
+    /// Counts the filters of `params` over a fused view (`depth`, `conf` sanitised).
+    pub fn count(params: &FusionParams, depth: &[f32], conf: &[f32], mask: &[u8]) -> FilterStats {
+        let mut s = FilterStats {
+            pixels: depth.len(),
+            ..Default::default()
+        };
+        for p in 0..depth.len() {
+            if mask[p] != 0 {
+                s.kept += 1;
+            } else if depth[p].is_nan() || depth[p] <= 0.0 {
+                s.no_depth += 1;
+            } else if conf[p] <= params.photo {
+                s.low_confidence += 1;
+            } else {
+                s.inconsistent += 1;
+            }
+        }
+        s
+    }
+
+    pub fn kept_share(&self) -> f64 {
+        self.kept as f64 / self.pixels.max(1) as f64
+    }
+
+    /// A warning naming the option to change when fewer than [`FEW_KEPT`] of the
+    /// pixels are kept; `None` otherwise.
+    pub fn advice(&self, params: &FusionParams) -> Option<String> {
+        if self.kept_share() >= FEW_KEPT {
+            return None;
+        }
+        let worst = [self.no_depth, self.low_confidence, self.inconsistent]
+            .into_iter()
+            .max()
+            .unwrap_or(0);
+        let hint = if worst == 0 {
+            "the view has no pixels".to_string()
+        } else if worst == self.inconsistent {
+            format!(
+                "most fail the geometric check: lower --geo-views (now {}) or raise --geo-pixel (now {}) / --geo-depth (now {}); \
+                 check that pair.txt lists overlapping views",
+                params.geo_views, params.geo_pixel, params.geo_depth
+            )
+        } else if worst == self.low_confidence {
+            format!("most have confidence <= --photo (now {}): lower it", params.photo)
+        } else {
+            "most have no depth (zero, negative or non-finite): check the --depths folder and the infer run".to_string()
+        };
+        Some(format!("keeps {:.1} % of its pixels; {hint}", 100.0 * self.kept_share()))
+    }
+}
+
+impl std::fmt::Display for FilterStats {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let pc = |n: usize| 100.0 * n as f64 / self.pixels.max(1) as f64;
+        write!(
+            f,
+            "no depth {:5.1} %  confidence {:5.1} %  geometric {:5.1} %  kept {:5.1} % ({} px)",
+            pc(self.no_depth),
+            pc(self.low_confidence),
+            pc(self.inconsistent),
+            pc(self.kept),
+            self.kept
+        )
+    }
 }
 
 /// A coloured point cloud.
@@ -301,24 +387,8 @@ impl Fuser {
                 v
             }
             Backend::Cpu => {
-                let mut acc = vec![0f32; 2 * h * w];
-                for (i, (s, pm)) in sources.iter().zip(&pairs).enumerate() {
-                    let (sd, bad) = sanitize_depth(&s.depth);
-                    nonfinite_source_depth += bad;
-                    cpu::reproject(
-                        pm,
-                        self.params.geo_pixel,
-                        self.params.geo_depth,
-                        &depth,
-                        w,
-                        h,
-                        &sd,
-                        s.width,
-                        s.height,
-                        i == 0,
-                        &mut acc,
-                    );
-                }
+                let (acc, bad) = accumulate_cpu(&self.params, &pairs, &depth, w, h, sources);
+                nonfinite_source_depth += bad;
                 let to_w = to_world(&rc);
                 cpu::finalize(
                     &to_w,
@@ -352,6 +422,7 @@ impl Fuser {
                 vc.colors.push([c[0], c[1], c[2]]);
             }
         }
+        vc.stats = FilterStats::count(&self.params, &depth, &conf, &vc.mask);
         Ok(vc)
     }
 
@@ -385,6 +456,67 @@ impl Fuser {
         }
         Ok(cloud)
     }
+}
+
+/// The geometric check of every source on the host ([`cpu::reproject`] in turn): the
+/// per-pixel accumulators `[count; sum]` and the number of non-finite source depths.
+fn accumulate_cpu(
+    params: &FusionParams,
+    pairs: &[PairMatrices],
+    depth: &[f32],
+    w: usize,
+    h: usize,
+    sources: &[&DepthView],
+) -> (Vec<f32>, usize) {
+    let (mut acc, mut bad) = (vec![0f32; 2 * w * h], 0);
+    for (i, (s, pm)) in sources.iter().zip(pairs).enumerate() {
+        let (sd, b) = sanitize_depth(&s.depth);
+        bad += b;
+        cpu::reproject(
+            pm,
+            params.geo_pixel,
+            params.geo_depth,
+            depth,
+            w,
+            h,
+            &sd,
+            s.width,
+            s.height,
+            i == 0,
+            &mut acc,
+        );
+    }
+    (acc, bad)
+}
+
+/// The reference's depth averaged with the depths of the source views that agree with it
+/// (the geometric check of the fusion with `params`; pixels no source confirms keep their
+/// own depth), on the host. Normals fitted to this map share the other views' evidence, so
+/// two views' normals of one surface agree far more often than those of single-view depths.
+pub fn consensus_depth(reference: &DepthView, sources: &[&DepthView], params: &FusionParams) -> Result<Vec<f32>> {
+    reference.check_depth()?;
+    let (w, h) = (reference.width, reference.height);
+    let rc = CameraF64::new(&reference.camera, &reference.name)?;
+    let (depth, _) = sanitize_depth(&reference.depth);
+    let pairs = sources
+        .iter()
+        .map(|s| {
+            s.check_depth()?;
+            Ok(PairMatrices::new(&rc, &CameraF64::new(&s.camera, &s.name)?))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let (acc, _) = accumulate_cpu(params, &pairs, &depth, w, h, sources);
+    let hw = w * h;
+    Ok((0..hw)
+        .map(|p| {
+            let d = reference.depth[p];
+            if sources.is_empty() || d.is_nan() || d <= 0.0 || !d.is_finite() {
+                d
+            } else {
+                (acc[hw + p] + d) / (acc[p] + 1.0)
+            }
+        })
+        .collect())
 }
 
 /// The kernels' arithmetic in plain Rust, on sanitised inputs.

@@ -33,6 +33,20 @@ pub struct Camera {
 }
 
 impl Camera {
+    /// The depth range of a camera whose range is not known yet (`0, 0`).
+    pub const NO_RANGE: (f32, f32) = (0.0, 0.0);
+
+    /// Whether the camera carries a usable depth range (`0 < depth_min < depth_max`).
+    pub fn has_depth_range(&self) -> bool {
+        self.depth_min > 0.0 && self.depth_min < self.depth_max
+    }
+
+    /// Camera centre in world coordinates, `-Rᵀ t` (f64).
+    pub fn center(&self) -> [f64; 3] {
+        let e = &self.extrinsic;
+        [0, 1, 2].map(|j| -(0..3).map(|i| e[i][j] as f64 * e[i][3] as f64).sum::<f64>())
+    }
+
     /// The same camera for an image resized by `sx` horizontally and `sy` vertically:
     /// row 0 of K is multiplied by `sx`, row 1 by `sy` (float32 arithmetic, as numpy does
     /// for a float32 array times a Python float).
@@ -67,6 +81,10 @@ impl<'a> Lines<'a> {
             inner: text.lines().enumerate(),
             last_line: 0,
         }
+    }
+    /// Whether a non-blank line is left.
+    fn any_left(&self) -> bool {
+        self.inner.clone().any(|(_, l)| !l.trim().is_empty())
     }
     /// Next non-blank line (1-based number, trimmed text), or an error saying what was expected.
     fn next_nonblank(&mut self, path: &Path, expected: &str) -> Result<(usize, &'a str)> {
@@ -128,6 +146,19 @@ fn expect_keyword(path: &Path, lines: &mut Lines<'_>, word: &str) -> Result<()> 
 
 /// Parse the text of a `cam.txt`; `path` is only used in error messages.
 pub fn parse_cam_str(text: &str, path: &Path) -> Result<Camera> {
+    parse_cam(text, path, false)
+}
+
+/// Read a `cam.txt` whose depth-range line may be missing (posed images without a
+/// sparse model): the camera then has [`Camera::NO_RANGE`], to be derived
+/// ([`crate::io::posed`]).
+pub fn read_cam_file_posed(path: &Path) -> Result<Camera> {
+    let text = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let text = String::from_utf8(text).map_err(|e| Error::format(path, None, format!("not UTF-8 text: {e}")))?;
+    parse_cam(&text, path, true)
+}
+
+fn parse_cam(text: &str, path: &Path, range_optional: bool) -> Result<Camera> {
     let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     let mut lines = Lines::new(text);
 
@@ -186,6 +217,14 @@ pub fn parse_cam_str(text: &str, path: &Path) -> Result<Camera> {
         ));
     }
 
+    if range_optional && !lines.any_left() {
+        return Ok(Camera {
+            extrinsic,
+            intrinsic,
+            depth_min: 0.0,
+            depth_max: 0.0,
+        });
+    }
     let (ln, t) = lines.next_nonblank(path, "the line `DEPTH_MIN DEPTH_MAX`")?;
     let toks: Vec<&str> = t.split_whitespace().collect();
     if toks.len() < 2 {

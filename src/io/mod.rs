@@ -8,5 +8,7 @@ pub mod exr_io;
 pub mod image;
 pub mod pair;
 pub mod pfm;
+pub mod posed;
 pub mod safetensors_io;
 pub mod scene;
+pub mod transforms;

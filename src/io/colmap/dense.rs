@@ -30,21 +30,42 @@ use crate::io::scene::{Scene, SceneLayout, ViewEntry, scale_camera};
 
 /// Per-pixel unit normals (camera coordinates) of a row-major depth map seen through `k`.
 ///
-/// Each pixel is back-projected to `P = d · K⁻¹ (x, y, 1)`. Along each image axis the
-/// tangent goes to whichever valid neighbour (left/right, up/down) has the closer depth, so
-/// a normal is never taken across a depth edge when one side is smooth; the normal is the
-/// cross product of the two tangents, flipped to face the camera. Pixels with an invalid
-/// depth (not finite or `<= 0`) or without a valid neighbour on an axis get `[0, 0, 0]`.
+/// Each pixel is back-projected to `P = d · K⁻¹ (x, y, 1)`. The normal is the least-squares
+/// plane through the points of the [`FIT_RADIUS`] window around the pixel that lie on its side
+/// of any depth edge: a neighbour `q` counts when `|d_q − d| ≤ (0.5 % + 1 % · r) · d` for
+/// `r` its distance in pixels (a step larger than that is an edge). The plane's normal is the
+/// covariance's eigenvector of the smallest eigenvalue, flipped to face the camera. Fewer
+/// than [`FIT_MIN_POINTS`] points, or an ill-conditioned fit (a line of points), fall back to
+/// the finite-difference normal: along each axis the tangent to whichever valid neighbour has
+/// the closer depth. Noise in a network's depth is averaged over the window, so the normals of
+/// two views of one surface agree the way COLMAP's fusion checks (within 10° by default);
+/// finite differences of one pixel did not. Pixels with an invalid depth (not finite or
+/// `<= 0`) or no valid neighbour on an axis get `[0, 0, 0]`.
 pub fn normals_from_depth(depth: &[f32], w: usize, h: usize, k: &[[f32; 3]; 3]) -> Vec<[f32; 3]> {
+    let map = DepthGeometry::new(depth, w, h, k);
+    (0..w * h).map(|i| map.fitted_normal(i % w, i / w)).collect()
+}
+
+/// The finite-difference normals [`normals_from_depth`] falls back to (one pixel each way,
+/// to the closer neighbour along each axis): noisier, kept for comparison.
+pub fn finite_difference_normals(depth: &[f32], w: usize, h: usize, k: &[[f32; 3]; 3]) -> Vec<[f32; 3]> {
     let map = DepthGeometry::new(depth, w, h, k);
     (0..w * h).map(|i| map.normal(i % w, i / w)).collect()
 }
+
+/// Half-size of the plane-fit window of [`normals_from_depth`] (7×7 pixels).
+pub const FIT_RADIUS: usize = 3;
+/// Fewest points of a plane fit.
+pub const FIT_MIN_POINTS: usize = 6;
 
 /// [`normals_from_depth`] at the pixels where `mask` is non-zero only (row-major order).
 pub fn normals_at(depth: &[f32], w: usize, h: usize, k: &[[f32; 3]; 3], mask: &[u8]) -> Vec<[f32; 3]> {
     assert_eq!(mask.len(), w * h, "normals_at: mask holds {} values, not {w}x{h}", mask.len());
     let map = DepthGeometry::new(depth, w, h, k);
-    (0..w * h).filter(|&i| mask[i] != 0).map(|i| map.normal(i % w, i / w)).collect()
+    (0..w * h)
+        .filter(|&i| mask[i] != 0)
+        .map(|i| map.fitted_normal(i % w, i / w))
+        .collect()
 }
 
 /// A depth map with its pinhole intrinsics, for back-projection and normals.
@@ -92,6 +113,68 @@ impl<'a> DepthGeometry<'a> {
         Some([0, 1, 2].map(|i| sign * (q[i] - p[i])))
     }
 
+    /// The plane-fit normal of [`normals_from_depth`].
+    fn fitted_normal(&self, x: usize, y: usize) -> [f32; 3] {
+        if !self.valid(x, y) {
+            return [0.0; 3];
+        }
+        let d0 = self.d(x, y) as f64;
+        let r = FIT_RADIUS as isize;
+        let mut pts = Vec::with_capacity((2 * FIT_RADIUS + 1).pow(2));
+        for dy in -r..=r {
+            for dx in -r..=r {
+                let (qx, qy) = (x as isize + dx, y as isize + dy);
+                if qx < 0 || qy < 0 || qx >= self.w as isize || qy >= self.h as isize {
+                    continue;
+                }
+                let (qx, qy) = (qx as usize, qy as usize);
+                let dist = ((dx * dx + dy * dy) as f64).sqrt();
+                if self.valid(qx, qy) && (self.d(qx, qy) as f64 - d0).abs() <= (0.005 + 0.01 * dist) * d0 {
+                    pts.push(self.point(qx, qy));
+                }
+            }
+        }
+        let fallback = || self.normal(x, y);
+        if pts.len() < FIT_MIN_POINTS {
+            return fallback();
+        }
+        let n = pts.len() as f64;
+        let mean = [0, 1, 2].map(|i| pts.iter().map(|p| p[i]).sum::<f64>() / n);
+        let mut cov = [[0f64; 3]; 3];
+        for p in &pts {
+            let c = [0, 1, 2].map(|i| p[i] - mean[i]);
+            for i in 0..3 {
+                for j in 0..3 {
+                    cov[i][j] += c[i] * c[j];
+                }
+            }
+        }
+        let (vals, vecs) = symmetric_eigen3(cov);
+        let order = {
+            let mut o = [0usize, 1, 2];
+            o.sort_by(|&a, &b| vals[a].total_cmp(&vals[b]));
+            o
+        };
+        // a plane needs two large eigenvalues and a clearly smaller third
+        if vals[order[1]].is_nan()
+            || vals[order[1]] <= 0.0
+            || vals[order[1]] < 1e-6 * vals[order[2]]
+            || vals[order[0]] > 0.5 * vals[order[1]]
+        {
+            return fallback();
+        }
+        let nv = [0, 1, 2].map(|i| vecs[i][order[0]]);
+        let p = self.point(x, y);
+        let facing = if nv[0] * p[0] + nv[1] * p[1] + nv[2] * p[2] > 0.0 {
+            -1.0
+        } else {
+            1.0
+        };
+        let len = nv.iter().map(|v| v * v).sum::<f64>().sqrt();
+        nv.map(|v| (facing * v / len) as f32)
+    }
+
+    /// The finite-difference normal (see [`normals_from_depth`]).
     fn normal(&self, x: usize, y: usize) -> [f32; 3] {
         if !self.valid(x, y) {
             return [0.0; 3];
@@ -117,6 +200,43 @@ impl<'a> DepthGeometry<'a> {
         let facing = if n[0] * p[0] + n[1] * p[1] + n[2] * p[2] > 0.0 { -1.0 } else { 1.0 };
         n.map(|v| (facing * v / len) as f32)
     }
+}
+
+/// Eigenvalues and eigenvectors (columns) of a symmetric 3×3 matrix by cyclic Jacobi rotations.
+fn symmetric_eigen3(mut a: [[f64; 3]; 3]) -> ([f64; 3], [[f64; 3]; 3]) {
+    let mut v = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    for _ in 0..32 {
+        let off = a[0][1].abs() + a[0][2].abs() + a[1][2].abs();
+        let scale = a[0][0].abs() + a[1][1].abs() + a[2][2].abs();
+        if off <= 1e-15 * scale || off == 0.0 {
+            break;
+        }
+        for (p, q) in [(0, 1), (0, 2), (1, 2)] {
+            if a[p][q] == 0.0 {
+                continue;
+            }
+            let theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
+            let sign = if theta >= 0.0 { 1.0 } else { -1.0 };
+            let t = sign / (theta.abs() + (theta * theta + 1.0).sqrt());
+            let (c, s) = (1.0 / (t * t + 1.0).sqrt(), t / (t * t + 1.0).sqrt());
+            for row in a.iter_mut() {
+                let (akp, akq) = (row[p], row[q]);
+                row[p] = c * akp - s * akq;
+                row[q] = s * akp + c * akq;
+            }
+            let (rp, rq) = (a[p], a[q]);
+            for k in 0..3 {
+                a[p][k] = c * rp[k] - s * rq[k];
+                a[q][k] = s * rp[k] + c * rq[k];
+            }
+            for row in v.iter_mut() {
+                let (vp, vq) = (row[p], row[q]);
+                row[p] = c * vp - s * vq;
+                row[q] = s * vp + c * vq;
+            }
+        }
+    }
+    ([a[0][0], a[1][1], a[2][2]], v)
 }
 
 /// Per-pixel normals as a planar 3-channel array (COLMAP's normal-map layout).
@@ -258,8 +378,13 @@ fn read_maps(scene: &Scene, depths: &Path, id: u32) -> Result<RefMaps> {
     })
 }
 
-/// Writes one view's depth and normal maps (photometric and geometric).
-fn write_maps(stereo: &Path, image_name: &str, m: &RefMaps, min_confidence: f32) -> Result<()> {
+/// The depth map whose normals are written for a view (e.g. a multi-view consensus,
+/// `crate::fusion::consensus_depth`), or `None` for the view's own depth.
+pub type NormalShape<'a> = &'a dyn Fn(u32) -> Result<Option<Vec<f32>>>;
+
+/// Writes one view's depth and normal maps (photometric and geometric): the normals are
+/// fitted to `shape` where given (zero where the written depth is 0).
+fn write_maps(stereo: &Path, image_name: &str, m: &RefMaps, min_confidence: f32, shape: Option<Vec<f32>>) -> Result<()> {
     let geometric: Vec<f32> = m
         .depth
         .iter()
@@ -277,7 +402,12 @@ fn write_maps(stereo: &Path, image_name: &str, m: &RefMaps, min_confidence: f32)
             }
         }
         write_array(&dp, m.w, m.h, 1, depth)?;
-        let normals = normals_from_depth(depth, m.w, m.h, &m.camera.intrinsic);
+        let mut normals = normals_from_depth(shape.as_deref().unwrap_or(depth), m.w, m.h, &m.camera.intrinsic);
+        for (n, &d) in normals.iter_mut().zip(depth.iter()) {
+            if d == 0.0 {
+                *n = [0.0; 3];
+            }
+        }
         write_array(&np, m.w, m.h, 3, &planar_normals(&normals))?;
     }
     Ok(())
@@ -423,6 +553,7 @@ pub fn write_dense_workspace(
     depths: &Path,
     out: &Path,
     min_confidence: f32,
+    shape: NormalShape<'_>,
 ) -> Result<DenseSummary> {
     if !min_confidence.is_finite() {
         return Err(Error::Invalid(format!(
@@ -442,7 +573,7 @@ pub fn write_dense_workspace(
     let (mut pm_cfg, mut fusion_cfg) = (String::new(), String::new());
     for (r, srcs) in plan {
         let m = read_maps(scene, depths, *r)?;
-        write_maps(&stereo, name_of(*r)?, &m, min_confidence)?;
+        write_maps(&stereo, name_of(*r)?, &m, min_confidence, shape(*r)?)?;
         maps.push(m);
         let names = srcs.iter().map(|s| name_of(*s)).collect::<Result<Vec<_>>>()?;
         pm_cfg.push_str(&format!("{}\n{}\n", name_of(*r)?, names.join(", ")));
@@ -461,7 +592,7 @@ pub fn write_dense_workspace(
     };
     match &scene.layout {
         SceneLayout::Colmap(loc) => copy_model(loc, &out.join("sparse"))?,
-        SceneLayout::MvsNet => {
+        SceneLayout::MvsNet | SceneLayout::Transforms(_) => {
             let model = mvsnet_model(scene, plan, &maps, min_confidence)?;
             summary.sparse_points = model.points.len();
             let sparse = out.join("sparse");
