@@ -25,6 +25,13 @@ pub enum Error {
     /// No usable GPU adapter, or the device refused a request.
     #[error("gpu: {0}")]
     Gpu(String),
+    /// A buffer larger than the device allows in one storage binding.
+    #[error(
+        "device limit: a buffer of {} MiB is over this device's {} MiB per storage binding (WebGPU's default is 128 MiB)",
+        needed >> 20,
+        limit >> 20
+    )]
+    DeviceLimit { needed: u64, limit: u64 },
     /// Caller passed arguments that cannot work together.
     #[error("{0}")]
     Invalid(String),

@@ -241,3 +241,20 @@ fn dump_wgsl_writes_every_assembled_kernel() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A photo too large for one storage binding is refused as a device limit, not as a
+/// compile failure: the message names the image, its size, the limit and the --max-dim
+/// that fits (1800×1200 with the DDL head, whose largest tensor holds 64 bytes a pixel).
+#[test]
+fn image_over_the_binding_limit_names_the_image_and_max_dim() {
+    let dir = std::env::temp_dir().join(format!("ddlmvs-cli-big-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (ok, log) = ddlmvs(&["synth", &s(&dir), "--views", "2", "--size", "1800x1200"]);
+    assert!(ok, "{log}");
+    let (scene, out) = (s(&dir), s(&dir.join("out")));
+    let args = ["infer", &scene, "--views", "0", "--src-views", "1", "--head", "ddl", "--out", &out];
+    expect_error(&args, &["00000000.png", "1800x1200", "MiB per storage binding", "--max-dim"]);
+    let (_, log) = ddlmvs(&args);
+    assert!(!log.contains("compiling"), "a device limit is not a compile error: {log}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -205,6 +205,25 @@ pub fn consensus_shape<'a>(
     }
 }
 
+/// A [`Error::DeviceLimit`] of view `id` (network input `size` = `(h, w)`) as a message that
+/// names the image, its size, the limit and the `--max-dim` that fits; other errors unchanged.
+fn over_limit_context(e: Error, scene: &Scene, id: u32, size: (usize, usize)) -> Error {
+    let Error::DeviceLimit { needed, limit } = e else { return e };
+    let path = scene.view(id).map(|v| v.image_path.display().to_string()).unwrap_or_default();
+    let side = size.0.max(size.1) as f64;
+    // buffers grow with the pixel count; 10 % of room for the rounding to multiples of 8
+    let fit = ((side * (limit as f64 / needed as f64).sqrt() * 0.9) as usize / 8 * 8).max(8);
+    Error::Invalid(format!(
+        "view {id} ({path}): at {}x{} ({:.1} MP) one of its tensors needs {} MiB, over this device's {} MiB per storage \
+         binding (WebGPU's default 128 MiB); run it smaller with --max-dim {fit} (full-resolution tiling is not implemented yet)",
+        size.1,
+        size.0,
+        (size.0 * size.1) as f64 / 1e6,
+        needed >> 20,
+        limit >> 20
+    ))
+}
+
 /// What a run did.
 #[derive(Clone, Debug)]
 pub struct RunSummary {
@@ -279,21 +298,26 @@ pub fn run_plan(
         for id in std::iter::once(r).chain(srcs) {
             if !cache.contains_key(id) {
                 let (image, camera) = scene.load_network_image(*id, max_dim)?;
+                let size = (image.shape[1], image.shape[2]);
+                let at = |e| over_limit_context(e, scene, *r, size);
                 // The first image of a size compiles every kernel of its views at once.
-                let c = engine.precompile((image.shape[1], image.shape[2]), srcs.len())?;
+                let c = engine.precompile(size, srcs.len()).map_err(at)?;
                 if c.pipelines > 0 {
                     bar.suspend(|| eprintln!("{c}"));
                     compile.pipelines += c.pipelines;
                     compile.seconds += c.seconds;
                     compile.threads = c.threads;
                 }
-                cache.insert(*id, engine.prepare(&ImageInput { image, camera })?);
+                cache.insert(*id, engine.prepare(&ImageInput { image, camera }).map_err(at)?);
                 extracted += 1;
             }
         }
         let reference = &cache[r];
         let sources: Vec<&PreparedImage> = srcs.iter().map(|s| &cache[s]).collect();
-        let res = engine.infer_view(reference, &sources, dump)?;
+        let size = reference.original_size;
+        let res = engine
+            .infer_view(reference, &sources, dump)
+            .map_err(|e| over_limit_context(e, scene, *r, size))?;
         peak = peak.max(res.peak_gpu_bytes);
         let (h, w) = (res.depth.shape[0], res.depth.shape[1]);
         let name = scene.view(*r).map(|v| v.name.clone()).unwrap_or_else(|| format!("{r:08}"));

@@ -39,6 +39,9 @@ pub struct Gpu {
     bind_groups: Mutex<HashMap<BindKey, wgpu::BindGroup>>,
     pool: Pool,
     errors: Arc<Mutex<Vec<String>>>,
+    /// The largest buffer asked for beyond the device's binding limit since the last check
+    /// (`needed`, `limit` in bytes); reported by [`Gpu::check_errors`] before anything else.
+    over_limit: Mutex<Option<(u64, u64)>>,
     dummy: Mutex<Option<Arc<GpuBuffer>>>,
     /// The adapter, when this context opened the device (for helper devices).
     adapter: Option<wgpu::Adapter>,
@@ -165,6 +168,7 @@ impl Gpu {
             bind_groups: Mutex::default(),
             pool: Arc::new(Mutex::new(PoolState::default())),
             errors,
+            over_limit: Mutex::default(),
             dummy: Mutex::default(),
             adapter,
             lazy_compile,
@@ -185,6 +189,11 @@ impl Gpu {
     /// Fails with the first device error recorded since the last check.
     pub fn check_errors(&self) -> Result<()> {
         let mut errs = self.errors.lock().unwrap();
+        if let Some((needed, limit)) = self.over_limit.lock().unwrap().take() {
+            // what follows from a buffer that could not be made is not worth reporting
+            errs.clear();
+            return Err(Error::DeviceLimit { needed, limit });
+        }
         if errs.is_empty() {
             Ok(())
         } else {
@@ -196,7 +205,24 @@ impl Gpu {
 
     // ---- memory ---------------------------------------------------------
 
+    /// The most bytes one storage buffer may hold here: the smaller of the device's buffer
+    /// and storage-binding limits.
+    pub fn max_binding_bytes(&self) -> u64 {
+        let l = self.device.limits();
+        l.max_buffer_size.min(l.max_storage_buffer_binding_size)
+    }
+
+    /// A storage buffer of `bytes`. Beyond [`Gpu::max_binding_bytes`] a 16-byte stand-in is
+    /// returned and the next [`Gpu::check_errors`] fails with [`Error::DeviceLimit`].
     pub fn buffer(&self, bytes: u64) -> Arc<GpuBuffer> {
+        let limit = self.max_binding_bytes();
+        if bytes > limit {
+            let mut o = self.over_limit.lock().unwrap();
+            if o.is_none_or(|(n, _)| bytes > n) {
+                *o = Some((bytes, limit));
+            }
+            return Arc::new(take_or_create(&self.device, &self.pool, BufferKind::Storage, 16));
+        }
         Arc::new(take_or_create(&self.device, &self.pool, BufferKind::Storage, bytes))
     }
 
@@ -309,7 +335,10 @@ impl Gpu {
         }
         let t = Instant::now();
         let k = Arc::new(build_kernel(&self.device, spec, self.cache())?);
-        self.check_errors().map_err(|e| Error::Gpu(format!("kernel {key}: {e}")))?;
+        self.check_errors().map_err(|e| match e {
+            Error::DeviceLimit { .. } => e,
+            e => Error::Gpu(format!("kernel {key}: {e}")),
+        })?;
         self.pipelines.lock().unwrap().insert(key, k.clone());
         let mut st = self.stats.lock().unwrap();
         st.pipelines += 1;
@@ -424,8 +453,10 @@ impl Gpu {
             phases.mark("helper devices");
         }
         let built = parallel_map(&missing, threads, |(_, spec)| build_kernel(&self.device, spec, self.cache()));
-        self.check_errors()
-            .map_err(|e| Error::Gpu(format!("compiling {}: {e}", key_list(&missing))))?;
+        self.check_errors().map_err(|e| match e {
+            Error::DeviceLimit { .. } => e,
+            e => Error::Gpu(format!("compiling {}: {e}", key_list(&missing))),
+        })?;
         let kernels: Vec<Arc<Kernel>> = built.into_iter().map(|k| k.map(Arc::new)).collect::<Result<_>>()?;
         phases.mark("create pipelines");
         if self.lazy_compile {
