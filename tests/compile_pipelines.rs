@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use ddlmvs::gpu::pipeline_cache::{cache_file_name, last_warning, unwrap_blob};
-use ddlmvs::gpu::{CommandList, Gpu, KernelSpec};
+use ddlmvs::gpu::{CommandList, Gpu, KernelSpec, Shader};
 
 /// A fresh context (its own counters and pipelines) whose cache file, if the
 /// adapter supports pipeline caches, lives in `cache_dir`.
@@ -30,7 +30,7 @@ fn temp_dir(name: &str) -> PathBuf {
 }
 
 fn affine(n: usize) -> KernelSpec {
-    KernelSpec::new("affine").u("N", n)
+    KernelSpec::new(Shader::Affine).u("N", n)
 }
 
 /// Runs `affine` over `x` with (a, b) = (0.25, 2) and returns the output.
@@ -59,8 +59,8 @@ fn prepare_compiles_each_distinct_spec_once() {
         affine(100),
         affine(100),
         affine(200),
-        KernelSpec::new("fma_probe"),
-        KernelSpec::new("fill"),
+        KernelSpec::new(Shader::FmaProbe),
+        KernelSpec::new(Shader::Fill),
     ];
     let first = g.prepare_specs_threads(&specs, 2).unwrap();
     println!("first prepare: {first}");
@@ -82,10 +82,16 @@ fn prepare_compiles_each_distinct_spec_once() {
 #[test]
 fn parallel_compilation_gives_working_pipelines() {
     let sizes = [64usize, 100, 129, 257, 1000];
-    let specs: Vec<KernelSpec> = ["affine", "fma_probe", "fill", "reduce_rows", "depth_normalise"]
-        .into_iter()
-        .map(KernelSpec::new)
-        .collect();
+    let specs: Vec<KernelSpec> = [
+        Shader::Affine,
+        Shader::FmaProbe,
+        Shader::Fill,
+        Shader::ReduceRows,
+        Shader::DepthNormalise,
+    ]
+    .into_iter()
+    .map(KernelSpec::new)
+    .collect();
     let mut outputs = Vec::new();
     for threads in [1usize, 2] {
         let (g, _) = fresh_gpu(None);

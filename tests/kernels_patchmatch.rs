@@ -4,7 +4,7 @@
 mod common;
 
 use common::{Rng, gpu, max_diff};
-use ddlmvs::gpu::{CommandList, Gpu, GpuTensor};
+use ddlmvs::gpu::{CommandList, Gpu, GpuTensor, Shader};
 use ddlmvs::nn::Mlp;
 use ddlmvs::nn::patchmatch_ops::*;
 use ddlmvs::nn::resize::{Filter, cpu_resize, record_resize};
@@ -387,7 +387,7 @@ fn refinement_elementwise_kernels_match_cpu() {
     list.push_shaped(
         &g,
         "refine",
-        KernelSpec::new("affine").u("N", d.len()),
+        KernelSpec::new(Shader::Affine).u("N", d.len()),
         vec![(&coef).into(), (&td.buffer).into(), (&dn.buffer).into()],
         d.len(),
         0,
@@ -396,7 +396,7 @@ fn refinement_elementwise_kernels_match_cpu() {
     list.push_shaped(
         &g,
         "refine",
-        KernelSpec::new("refine_output").u("H", h).u("W", w),
+        KernelSpec::new(Shader::RefineOutput).u("H", h).u("W", w),
         vec![(&coef).into(), (&dn.buffer).into(), (&tr.buffer).into(), (&out.buffer).into()],
         h * w,
         0,

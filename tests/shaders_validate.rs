@@ -39,9 +39,12 @@ fn every_shader_validates_with_naga() {
             }
         }
     }
-    let on_disk = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/shaders")).unwrap().count();
+    let on_disk = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/shaders"))
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().path().is_file())
+        .count();
     println!(
-        "validated {} templates ({} files in shaders/ with prelude and snippets); most storage buffers: {} ({}), limit 8",
+        "validated {} templates ({} kernel files in shaders/, prelude and snippets in shaders/shared/); most storage buffers: {} ({}), limit 8",
         TEMPLATES.len(),
         on_disk,
         most.0,
@@ -50,24 +53,36 @@ fn every_shader_validates_with_naga() {
     assert!(failures.is_empty(), "{}", failures.join("\n\n"));
 }
 
+/// The typed list build.rs writes from `shaders/*.wgsl`, the templates and the snippets in
+/// `shaders/shared/` agree one to one.
 #[test]
 fn every_shader_file_is_registered() {
-    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/shaders");
-    let mut missing = Vec::new();
-    for entry in std::fs::read_dir(dir).unwrap() {
-        let name = entry.unwrap().file_name().to_string_lossy().trim_end_matches(".wgsl").to_string();
-        let is_snippet = name == "common" || ddlmvs::gpu::registry::SNIPPETS.iter().any(|(n, _)| *n == name);
-        if !is_snippet && !TEMPLATES.iter().any(|t| t.name == name) {
-            missing.push(name);
-        }
-    }
-    println!("unregistered shader files: {missing:?}");
-    assert!(missing.is_empty());
+    use ddlmvs::gpu::Shader;
+    let missing: Vec<&str> = Shader::ALL
+        .iter()
+        .map(|s| s.name())
+        .filter(|n| !TEMPLATES.iter().any(|t| t.name == *n))
+        .collect();
+    let extra: Vec<&str> = TEMPLATES
+        .iter()
+        .map(|t| t.name)
+        .filter(|n| !Shader::ALL.iter().any(|s| s.name() == *n))
+        .collect();
+    let shared = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/shaders/shared")).unwrap();
+    let loose: Vec<String> = shared
+        .map(|e| e.unwrap().file_name().to_string_lossy().trim_end_matches(".wgsl").to_string())
+        .filter(|n| n != "common" && !ddlmvs::gpu::registry::SNIPPETS.iter().any(|(s, _)| s == n))
+        .collect();
+    println!(
+        "{} kernels in the typed list; without a template: {missing:?}; templates without a file: {extra:?}; unused snippets: {loose:?}",
+        Shader::ALL.len()
+    );
+    assert!(missing.is_empty() && extra.is_empty() && loose.is_empty());
 }
 
 /// Kernels must not return early for the invocations past their last item:
 /// on lavapipe all code after a divergent return runs masked and loads
-/// uniforms lane by lane (shaders/common.wgsl). Each kernel clamps its index
+/// uniforms lane by lane (shaders/shared/common.wgsl). Each kernel clamps its index
 /// with `clamped_id` instead, and no `if (a >= b) { return; }` is left.
 #[test]
 fn kernels_clamp_their_index_instead_of_returning_early() {
@@ -76,6 +91,9 @@ fn kernels_clamp_their_index_instead_of_returning_early() {
     let mut kernels = 0;
     for entry in std::fs::read_dir(dir).unwrap() {
         let path = entry.unwrap().path();
+        if !path.is_file() {
+            continue; // shaders/shared/: the prelude and snippets
+        }
         let name = path.file_name().unwrap().to_string_lossy().to_string();
         let text = std::fs::read_to_string(&path).unwrap();
         if !text.contains("@compute") || name == "fma_probe.wgsl" {

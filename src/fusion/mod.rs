@@ -23,7 +23,7 @@ pub mod preview;
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::{CommandList, Gpu, GpuTensor, KernelSpec};
+use crate::gpu::{CommandList, Gpu, GpuTensor, KernelSpec, Shader};
 use crate::io::camera::Camera;
 use geometry::{CameraF64, PairMatrices, final_bytes, to_world};
 
@@ -356,7 +356,7 @@ impl Fuser {
                     // one, so one source buffer serves every pair in turn.
                     gpu.write(&t, &sd);
                     let u = gpu.uniform(&pm.bytes(self.params.geo_pixel, self.params.geo_depth));
-                    let spec = KernelSpec::new("fuse_reproject")
+                    let spec = KernelSpec::new(Shader::FuseReproject)
                         .u("H", h)
                         .u("W", w)
                         .u("SH", s.height)
@@ -371,7 +371,10 @@ impl Fuser {
                 }
                 let out = gpu.tensor(&[h * w, 4]);
                 let u = gpu.uniform(&fin);
-                let spec = KernelSpec::new("fuse_final").u("H", h).u("W", w).b("HAS_ACC", !sources.is_empty());
+                let spec = KernelSpec::new(Shader::FuseFinal)
+                    .u("H", h)
+                    .u("W", w)
+                    .b("HAS_ACC", !sources.is_empty());
                 let mut list = CommandList::new();
                 let bindings = vec![
                     (&u).into(),

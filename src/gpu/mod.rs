@@ -17,4 +17,4 @@ pub use buffer::{GpuBuffer, GpuTensor};
 pub use command::{CommandList, Dispatch};
 pub use compile::CompileStats;
 pub use context::Gpu;
-pub use registry::{ConstValue, KernelSpec};
+pub use registry::{ConstValue, KernelSpec, Shader};

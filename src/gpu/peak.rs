@@ -4,6 +4,7 @@
 //! Every `fma` counts 2 FLOP, whether or not the device fuses it (lavapipe
 //! does not: a multiply and an add, see [`super::probe::fma_rounding`]).
 
+use crate::gpu::Shader;
 use std::fmt::Write;
 use std::time::Instant;
 
@@ -83,7 +84,7 @@ impl FmaShape {
     }
     /// The kernel instance of this shape.
     pub fn spec(&self) -> KernelSpec {
-        KernelSpec::new("fma_peak")
+        KernelSpec::new(Shader::FmaPeak)
             .u("NACC", self.accumulators as usize)
             .b("V4", self.vec4)
             .u("ITERS", FMA_ITERS as usize)

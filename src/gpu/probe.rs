@@ -2,6 +2,7 @@
 //! results can match PyTorch's CPU kernels bit for bit.
 
 use crate::error::{Error, Result};
+use crate::gpu::Shader;
 
 use super::{CommandList, Gpu, KernelSpec};
 
@@ -21,7 +22,7 @@ pub fn fma_rounding(gpu: &Gpu) -> Result<FmaRounding> {
     let c = -(1.0f32 + 2f32.powi(-11));
     let values = gpu.upload(&[4], &[a, a, c, f32::NAN]);
     let mut list = CommandList::new();
-    list.push("probe", KernelSpec::new("fma_probe"), vec![(&values.buffer).into()], 1, 0);
+    list.push("probe", KernelSpec::new(Shader::FmaProbe), vec![(&values.buffer).into()], 1, 0);
     gpu.run(&list)?;
     let r = gpu.read(&values)?[3];
     if r == a.mul_add(a, c) {

@@ -56,13 +56,15 @@ macro_rules! template {
 
 /// Prepended to every kernel: index helpers, the two bilinear sampling
 /// conventions, PatchMatch parameter layout.
-pub static PRELUDE: &str = include_str!("../../shaders/common.wgsl");
+pub static PRELUDE: &str = include_str!("../../shaders/shared/common.wgsl");
+
+include!(concat!(env!("OUT_DIR"), "/shaders.rs"));
 
 /// Snippets a template may include.
 pub static SNIPPETS: &[(&str, &str)] = &[
-    ("mlp", include_str!("../../shaders/mlp.wgsl")),
-    ("warp_source", include_str!("../../shaders/warp_source.wgsl")),
-    ("eval_taps", include_str!("../../shaders/eval_taps.wgsl")),
+    ("mlp", include_str!("../../shaders/shared/mlp.wgsl")),
+    ("warp_source", include_str!("../../shaders/shared/warp_source.wgsl")),
+    ("eval_taps", include_str!("../../shaders/shared/eval_taps.wgsl")),
 ];
 
 use ConstValue::{Bool as B, F32 as F, U32 as U};
@@ -327,9 +329,9 @@ pub struct KernelSpec {
 }
 
 impl KernelSpec {
-    pub fn new(name: &'static str) -> Self {
+    pub fn new(shader: Shader) -> Self {
         KernelSpec {
-            name,
+            name: shader.name(),
             consts: Vec::new(),
             dims: Vec::new(),
             bake: BAKE_SHAPES.load(Ordering::SeqCst),
@@ -535,6 +537,14 @@ fn inject_prologue(body: &str, prologue: &str) -> String {
     format!("{}\n{prologue}{}", &body[..at], &body[at..])
 }
 
+/// The typed name of a template (every template has one; `tests/shaders_validate.rs`).
+pub fn shader_named(name: &str) -> Shader {
+    *Shader::ALL
+        .iter()
+        .find(|s| s.name() == name)
+        .unwrap_or_else(|| panic!("no shaders/{name}.wgsl"))
+}
+
 pub fn template(name: &str) -> &'static ShaderTemplate {
     TEMPLATES
         .iter()
@@ -595,7 +605,7 @@ pub fn example_specs() -> Vec<KernelSpec> {
     TEMPLATES
         .iter()
         .map(|t| {
-            t.example.iter().fold(KernelSpec::new(t.name), |k, &(n, v)| match v {
+            t.example.iter().fold(KernelSpec::new(shader_named(t.name)), |k, &(n, v)| match v {
                 ConstValue::U32(x) => k.u(n, x as usize),
                 ConstValue::F32(x) => k.f(n, x),
                 ConstValue::Bool(x) => k.b(n, x),
@@ -611,7 +621,7 @@ mod tests {
     fn resize(ih: usize, iw: usize, bake: bool) -> KernelSpec {
         let s = KernelSpec {
             bake,
-            ..KernelSpec::new("resize")
+            ..KernelSpec::new(Shader::Resize)
         };
         s.u("IN_OFF", 0)
             .u("C", 3)

@@ -9,7 +9,7 @@
 use std::sync::Arc;
 
 use crate::error::Result;
-use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor, KernelSpec};
+use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor, KernelSpec, Shader};
 use crate::model::refinement::FrontOutputs;
 use crate::model::weights::Weights;
 use crate::nn::conv::View;
@@ -214,7 +214,7 @@ pub fn record_output(
     list.push_shaped(
         gpu,
         LABEL,
-        KernelSpec::new("ddl_output").u("H", h).u("W", w),
+        KernelSpec::new(Shader::DdlOutput).u("H", h).u("W", w),
         vec![
             range.into(),
             (&depth_norm.buffer).into(),

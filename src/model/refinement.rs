@@ -2,7 +2,7 @@
 //! front end that DDL-MVS's head also starts with.
 
 use crate::error::Result;
-use crate::gpu::{CommandList, Gpu, GpuTensor, KernelSpec};
+use crate::gpu::{CommandList, Gpu, GpuTensor, KernelSpec, Shader};
 use crate::model::weights::Weights;
 use crate::nn::conv::View;
 use crate::nn::{ConvKind, GpuConv};
@@ -52,7 +52,7 @@ impl RefinementFront {
         list.push_shaped(
             gpu,
             "refine",
-            KernelSpec::new("affine").u("N", h2 * w2),
+            KernelSpec::new(Shader::Affine).u("N", h2 * w2),
             vec![range.into(), (&depth.buffer).into(), (&depth_norm.buffer).into()],
             h2 * w2,
             0,
@@ -118,7 +118,7 @@ impl ResidualHead {
         list.push_shaped(
             gpu,
             "refine",
-            KernelSpec::new("refine_output").u("H", h).u("W", w),
+            KernelSpec::new(Shader::RefineOutput).u("H", h).u("W", w),
             vec![
                 range.into(),
                 (&front.depth_norm.buffer).into(),

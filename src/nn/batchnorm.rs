@@ -23,7 +23,7 @@
 
 use std::sync::Arc;
 
-use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec};
+use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec, Shader};
 use crate::nn::fmap::{Fmap, ParamSlice, Params};
 use crate::nn::reduce::record_reduce_rows;
 
@@ -168,7 +168,7 @@ pub fn record_bn_forward_train(
     let bindings = vec![prm.upload(gpu), x.binding(), (&stats).into(), y.binding()];
     list.push(
         label,
-        KernelSpec::new("batchnorm_train"),
+        KernelSpec::new(Shader::BatchnormTrain),
         bindings,
         x.b * x.c * groups,
         x.len() as u64,
@@ -194,7 +194,7 @@ fn record_sums(gpu: &Gpu, list: &mut CommandList, label: &'static str, x: &Fmap,
         let bindings = vec![prm.upload(gpu), x.binding(), stats.into(), (&part).into()];
         list.push(
             label,
-            KernelSpec::new("batchnorm_stats"),
+            KernelSpec::new(Shader::BatchnormStats),
             bindings,
             c * ch.per_channel,
             x.len() as u64,
@@ -234,7 +234,7 @@ fn record_finalize(
         p.running_mean.binding(),
         p.running_var.binding(),
     ];
-    list.push(label, KernelSpec::new("batchnorm_finalize"), bindings, c, 0);
+    list.push(label, KernelSpec::new(Shader::BatchnormFinalize), bindings, c, 0);
 }
 
 /// Backward: dx from dy (dy w.r.t. the post-ReLU output y when `relu`); dγ, dβ overwritten.
@@ -283,7 +283,7 @@ pub fn record_bn_backward(
         dgamma.binding(),
         dbeta.binding(),
     ];
-    list.push(label, KernelSpec::new("batchnorm_bwd_finalize"), bindings, c, 0);
+    list.push(label, KernelSpec::new(Shader::BatchnormBwdFinalize), bindings, c, 0);
     let groups = x.plane().div_ceil(PER_INVOCATION);
     let prm = Params::new()
         .u(c)
@@ -303,7 +303,13 @@ pub fn record_bn_backward(
         (&coef).into(),
         dx.binding(),
     ];
-    list.push(label, KernelSpec::new("batchnorm_bwd"), bindings, x.b * c * groups, x.len() as u64);
+    list.push(
+        label,
+        KernelSpec::new(Shader::BatchnormBwd),
+        bindings,
+        x.b * c * groups,
+        x.len() as u64,
+    );
 }
 
 /// Σg and Σ(x - mean) g per channel into `coef[5C .. 7C]`.
@@ -341,7 +347,7 @@ fn record_grad_sums(
     ];
     list.push(
         label,
-        KernelSpec::new("batchnorm_bwd_reduce"),
+        KernelSpec::new(Shader::BatchnormBwdReduce),
         bindings,
         c * ch.per_channel,
         x.len() as u64,

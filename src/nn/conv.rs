@@ -4,7 +4,7 @@
 use std::sync::{Arc, Mutex};
 
 use crate::gpu::command::Binding;
-use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor, KernelSpec};
+use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor, KernelSpec, Shader};
 
 /// Memory layout of a feature map: planar `[C, H, W]` or interleaved `[H, W, C]`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -406,7 +406,7 @@ impl GpuConv {
         };
         let flags = if l.relu { crate::gpu::unroll::FLAG_RELU } else { 0 };
         let part = |ci0: usize, nci: usize, off: usize, (cs, xs): (usize, usize), acc: bool, flags: u32| {
-            KernelSpec::new("conv2d")
+            KernelSpec::new(Shader::Conv2d)
                 .u("CIN", l.cin)
                 .u("NCI", nci)
                 .u("CI0", ci0)
@@ -478,7 +478,7 @@ impl GpuConv {
             input.layout == Layout::Chw && output.layout == Layout::Chw,
             "transposed conv is planar only"
         );
-        let spec = KernelSpec::new("deconv2d")
+        let spec = KernelSpec::new(Shader::Deconv2d)
             .u("CIN", l.cin)
             .u("COUT", l.cout)
             .u("H", h)

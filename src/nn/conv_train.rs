@@ -24,7 +24,7 @@
 
 use std::sync::Arc;
 
-use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec};
+use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec, Shader};
 use crate::nn::conv::ConvKind;
 use crate::nn::fmap::{Fmap, ParamSlice, Params};
 use crate::nn::reduce::record_reduce_rows;
@@ -228,7 +228,7 @@ fn record_pack(gpu: &Gpu, list: &mut CommandList, label: &'static str, w: &Param
         .u(over_second as usize | (flip as usize) << 1);
     list.push(
         label,
-        KernelSpec::new("conv2d_pack"),
+        KernelSpec::new(Shader::Conv2dPack),
         vec![p.upload(gpu), w.binding(), (&packed).into()],
         n,
         0,
@@ -269,7 +269,7 @@ impl Form {
             (self.stride, self.pad, 7 * self.stride + self.k, 3 * self.stride + self.k)
         };
         let (off, nv) = window_consts(pad, win, aligned);
-        KernelSpec::new("conv2d_train")
+        KernelSpec::new(Shader::Conv2dTrain)
             .u("K", self.k)
             .u("S", s)
             .u("PAD", pad)
@@ -571,7 +571,7 @@ fn record_weight_partials(
     let aligned = rows_aligned(grid) && rows_aligned(window);
     let win = 7 * stride + k;
     let (off, nv) = window_consts(pad, win, aligned);
-    let spec = KernelSpec::new("conv2d_bwd_weight")
+    let spec = KernelSpec::new(Shader::Conv2dBwdWeight)
         .u("K", k)
         .u("S", stride)
         .u("PAD", pad)
@@ -608,7 +608,7 @@ fn record_bias_grad(gpu: &Gpu, list: &mut CommandList, label: &'static str, dy: 
         .u(nchunks);
     list.push(
         label,
-        KernelSpec::new("conv2d_bwd_bias"),
+        KernelSpec::new(Shader::Conv2dBwdBias),
         vec![p.upload(gpu), dy.binding(), (&part).into()],
         dy.c * nchunks,
         0,

@@ -25,7 +25,7 @@
 use std::ops::{Add, AddAssign, Div, Mul, Neg, Sub};
 use std::sync::Arc;
 
-use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec};
+use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec, Shader};
 use crate::nn::fmap::{Fmap, Params};
 
 /// Channel indices of the mixture output `[B, 8, H, W]`; `dout` uses 0..7.
@@ -197,7 +197,7 @@ pub fn record_mixture_forward(
         .u(out.offset)
         .u(out.bstride);
     let bindings = vec![p.upload(gpu), z.binding(), dn.binding(), range.into(), out.binding()];
-    list.push(label, KernelSpec::new("ddl_output_train"), bindings, n, 0);
+    list.push(label, KernelSpec::new(Shader::DdlOutputTrain), bindings, n, 0);
 }
 
 /// Records the backward of the output activations: `dz [B, 6, H, W]` from
@@ -252,7 +252,7 @@ pub fn record_mixture_backward(
         dout.binding(),
         dz.binding(),
     ];
-    list.push(label, KernelSpec::new("ddl_output_bwd"), bindings, n, 0);
+    list.push(label, KernelSpec::new(Shader::DdlOutputBwd), bindings, n, 0);
 }
 
 fn check_host(what: &str, z: usize, b: usize, h: usize, w: usize, range: usize) {

@@ -60,7 +60,7 @@ impl Mlp {
         out
     }
 
-    /// The GPU layout (shaders/mlp.wgsl): W0 transposed `[G][16]`, b0,
+    /// The GPU layout (shaders/shared/mlp.wgsl): W0 transposed `[G][16]`, b0,
     /// W1 transposed `[16][8]`, b1, w2, b2 padded to a vec4.
     pub fn gpu_layout(&self) -> Vec<f32> {
         let g = self.groups;

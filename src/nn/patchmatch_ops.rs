@@ -3,10 +3,10 @@
 
 use std::sync::Arc;
 
-use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor, KernelSpec};
+use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor, KernelSpec, Shader};
 use crate::nn::Mlp;
 
-// ---- sampling, mirrored from shaders/common.wgsl ------------------------------
+// ---- sampling, mirrored from shaders/shared/common.wgsl ------------------------------
 
 /// Four bilinear taps (flat indices y*w+x) and their weights; taps outside
 /// the plane have weight 0 and a clamped index.
@@ -173,7 +173,7 @@ pub fn record_hypotheses(
     let p = out.shape[0] - ns;
     let init = prev_depth.is_none();
     let dummy = &gpu.dummy_storage(); // bound where this instance reads nothing
-    let spec = KernelSpec::new("pm_hypotheses")
+    let spec = KernelSpec::new(Shader::PmHypotheses)
         .u("H", s.h)
         .u("W", s.w)
         .u("NS", ns)
@@ -274,7 +274,7 @@ pub fn record_feature_weights(
     s: PmShape,
     ed: usize,
 ) {
-    let spec = KernelSpec::new("pm_feature_weights")
+    let spec = KernelSpec::new(Shader::PmFeatureWeights)
         .u("H", s.h)
         .u("W", s.w)
         .u("C", s.c)
@@ -343,7 +343,7 @@ pub fn record_view_weight(
     let dpi = WARP_HYPOTHESES_PER_INVOCATION;
     let ndg = nh.div_ceil(dpi);
     let part = gpu.tensor(&[ndg, s.h, s.w]);
-    let spec = KernelSpec::new("pm_view_weight")
+    let spec = KernelSpec::new(Shader::PmViewWeight)
         .u("H", s.h)
         .u("W", s.w)
         .u("C", s.c)
@@ -361,7 +361,7 @@ pub fn record_view_weight(
         (&sim.buffer).into(),
     ];
     list.push_shaped(gpu, "view_weights", spec, b, s.hw() * ndg, macs);
-    let spec = KernelSpec::new("pm_view_weight_max").u("H", s.h).u("W", s.w).u("NDG", ndg);
+    let spec = KernelSpec::new(Shader::PmViewWeightMax).u("H", s.h).u("W", s.w).u("NDG", ndg);
     list.push_shaped(
         gpu,
         "view_weights",
@@ -384,7 +384,11 @@ pub fn record_accumulate(
 ) {
     let n = sim.len();
     let nh = sim.shape[1];
-    let spec = KernelSpec::new("pm_accumulate").u("H", s.h).u("W", s.w).u("G", s.g).u("NH", nh);
+    let spec = KernelSpec::new(Shader::PmAccumulate)
+        .u("H", s.h)
+        .u("W", s.w)
+        .u("G", s.g)
+        .u("NH", nh);
     list.push_shaped(
         gpu,
         "accumulate",
@@ -450,7 +454,7 @@ pub fn record_warp_accumulate(
     s: PmShape,
 ) {
     let nh = hyp.shape[0];
-    let spec = KernelSpec::new("pm_warp_accumulate")
+    let spec = KernelSpec::new(Shader::PmWarpAccumulate)
         .u("H", s.h)
         .u("W", s.w)
         .u("C", s.c)
@@ -514,7 +518,7 @@ pub fn record_similarity(
     s: PmShape,
 ) {
     let (nh, nv) = (cost.shape[0], view_weights.shape[0]);
-    let spec = KernelSpec::new("pm_similarity")
+    let spec = KernelSpec::new(Shader::PmSimilarity)
         .u("H", s.h)
         .u("W", s.w)
         .u("G", s.g)
@@ -561,7 +565,7 @@ pub fn record_score(
     inverse: bool,
 ) {
     let nh = hyp.shape[0];
-    let spec = KernelSpec::new("pm_score")
+    let spec = KernelSpec::new(Shader::PmScore)
         .u("H", s.h)
         .u("W", s.w)
         .u("NH", nh)
@@ -635,7 +639,7 @@ pub fn score_cpu(
 
 pub fn record_confidence(gpu: &Gpu, list: &mut CommandList, prob: &GpuTensor, conf: &GpuTensor) {
     let (nh, h, w) = (prob.shape[0], prob.shape[1], prob.shape[2]);
-    let spec = KernelSpec::new("pm_confidence").u("H", h).u("W", w).u("NH", nh);
+    let spec = KernelSpec::new(Shader::PmConfidence).u("H", h).u("W", w).u("NH", nh);
     list.push_shaped(
         gpu,
         "confidence",

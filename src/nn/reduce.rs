@@ -7,7 +7,7 @@
 
 use std::sync::Arc;
 
-use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec};
+use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec, Shader};
 use crate::nn::fmap::Params;
 
 /// Records `dst[out_off + r] = scale * Σ_c part[in_off + r * chunks + c]`
@@ -29,7 +29,7 @@ pub fn record_reduce_rows(
     let p = Params::new().u(rows).u(chunks).u(in_off).u(out_off).f(scale).u(accumulate as usize);
     list.push(
         label,
-        KernelSpec::new("reduce_rows"),
+        KernelSpec::new(Shader::ReduceRows),
         vec![p.upload(gpu), part.into(), dst.into()],
         rows,
         (rows * chunks) as u64,
@@ -52,5 +52,5 @@ pub fn reduce_rows_cpu(part: &[f32], rows: usize, chunks: usize, scale: f32) -> 
 /// Records `dst[off..off + n] = value`.
 pub fn record_fill(gpu: &Gpu, list: &mut CommandList, label: &'static str, dst: &Arc<GpuBuffer>, off: usize, n: usize, value: f32) {
     let p = Params::new().u(n).u(off).f(value);
-    list.push(label, KernelSpec::new("fill"), vec![p.upload(gpu), dst.into()], n, 0);
+    list.push(label, KernelSpec::new(Shader::Fill), vec![p.upload(gpu), dst.into()], n, 0);
 }

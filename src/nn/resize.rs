@@ -1,6 +1,6 @@
 //! Resizing planes: bilinear (align_corners=False) and nearest, on the GPU and CPU.
 
-use crate::gpu::{CommandList, Gpu, GpuTensor, KernelSpec};
+use crate::gpu::{CommandList, Gpu, GpuTensor, KernelSpec, Shader};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Filter {
@@ -38,7 +38,7 @@ pub fn record_resize_from(
     filter: Filter,
     accumulate: bool,
 ) {
-    let spec = KernelSpec::new("resize")
+    let spec = KernelSpec::new(Shader::Resize)
         .u("IN_OFF", first_plane * ih * iw)
         .u("C", c)
         .u("IH", ih)

@@ -14,7 +14,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::{CommandList, Gpu, KernelSpec};
+use crate::gpu::{CommandList, Gpu, KernelSpec, Shader};
 use crate::io::camera::Camera;
 use crate::io::image::{write_gray_png_atomic, write_png_atomic};
 use crate::io::pfm::write_pfm;
@@ -65,7 +65,7 @@ pub const DEPTH_MARGIN: f32 = 0.05;
 
 /// The kernel that renders one view.
 pub fn render_kernel(width: usize, height: usize, nprim: usize) -> KernelSpec {
-    KernelSpec::new("synth_render").u("W", width).u("H", height).u("NPRIM", nprim)
+    KernelSpec::new(Shader::SynthRender).u("W", width).u("H", height).u("NPRIM", nprim)
 }
 
 /// Records the rendering of every camera of `rig`; returns the list and one output buffer per view

@@ -19,7 +19,7 @@
 
 use std::sync::Arc;
 
-use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec};
+use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec, Shader};
 use crate::nn::fmap::{ParamSlice, Params};
 
 /// Adam's hyper-parameters. `Default` = PyTorch's (lr 1e-3, β 0.9 / 0.999, eps 1e-8).
@@ -114,7 +114,7 @@ impl Adam {
             m.binding(),
             v.binding(),
         ];
-        list.push("adam", KernelSpec::new("adam"), bindings, n, n as u64);
+        list.push("adam", KernelSpec::new(Shader::Adam), bindings, n, n as u64);
     }
 
     /// Writes the scalars of step t (1-based) before the list runs.

@@ -11,7 +11,7 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::{CommandList, Gpu, GpuBuffer};
+use crate::gpu::{CommandList, Gpu, GpuBuffer, Shader};
 use crate::nn::ConvKind;
 use crate::nn::batchnorm::{BnParams, BnStats, record_bn_backward, record_bn_forward_train};
 use crate::nn::conv_train::{ConvGeom, record_conv_backward_data, record_conv_backward_weight, record_conv_forward};
@@ -465,7 +465,7 @@ fn record_normalise(gpu: &Gpu, list: &mut CommandList, depth: &Fmap, range: &Arc
     let p = Params::new().u(depth.len()).u(per);
     list.push(
         FORWARD,
-        crate::gpu::KernelSpec::new("depth_normalise"),
+        crate::gpu::KernelSpec::new(Shader::DepthNormalise),
         vec![p.upload(gpu), range.into(), depth.binding(), dn.binding()],
         depth.len(),
         0,

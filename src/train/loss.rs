@@ -35,7 +35,7 @@
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec};
+use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec, Shader};
 use crate::nn::fmap::{Fmap, Params};
 use crate::nn::mixture::{Real, ch};
 use crate::nn::reduce::record_reduce_rows;
@@ -169,7 +169,7 @@ pub fn record_loss(
         .f(cfg.huber_beta)
         .f(cfg.smooth_beta);
     let b = vec![p.upload(gpu), out.binding(), gt.binding(), mask.binding(), (&part).into()];
-    list.push(label, KernelSpec::new("ddl_loss_partials"), b, nchunks, 0);
+    list.push(label, KernelSpec::new(Shader::DdlLossPartials), b, nchunks, 0);
     record_reduce_rows(gpu, list, label, &part, 0, ROWS, nchunks, &sums, 0, 1.0, false);
     let p = Params::new()
         .f(n as f32)
@@ -179,7 +179,7 @@ pub fn record_loss(
         .f(cfg.w_bimodal);
     list.push(
         label,
-        KernelSpec::new("ddl_loss_finalize"),
+        KernelSpec::new(Shader::DdlLossFinalize),
         vec![p.upload(gpu), (&sums).into(), terms.into()],
         1,
         0,
@@ -200,7 +200,7 @@ pub fn record_loss(
         terms.into(),
         dout.binding(),
     ];
-    list.push(label, KernelSpec::new("ddl_loss_grad"), b, n, 0);
+    list.push(label, KernelSpec::new(Shader::DdlLossGrad), b, n, 0);
 }
 
 /// The leading kernel parameters of `ddl_loss_partials` and `ddl_loss_grad`:
