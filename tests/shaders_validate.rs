@@ -114,3 +114,28 @@ fn kernels_clamp_their_index_instead_of_returning_early() {
     assert!(kernels > 15, "expected the engine's kernels, found {kernels}");
     assert!(offenders.is_empty(), "{offenders:?}");
 }
+
+/// Every typed uniform struct of the host has the size naga gives its WGSL twin, so a field
+/// added on one side only fails here instead of shifting every later value on the device.
+#[test]
+fn host_uniform_structs_match_their_wgsl_layout() {
+    use ddlmvs::fusion::geometry::{FinalParams, PairParams};
+    use ddlmvs::gpu::Shader;
+    use ddlmvs::gpu::registry::wgsl_struct_size;
+    use ddlmvs::nn::patchmatch_ops::PmParamsBlock;
+    let pairs = [
+        (Shader::FuseReproject, "PairParams", std::mem::size_of::<PairParams>()),
+        (Shader::FuseFinal, "FinalParams", std::mem::size_of::<FinalParams>()),
+        (Shader::PmHypotheses, "PmParams", std::mem::size_of::<PmParamsBlock>()),
+    ];
+    for (shader, name, host) in pairs {
+        let wgsl = wgsl_struct_size(shader, name);
+        println!("{}: struct {name}: WGSL {wgsl:?} bytes, host {host} bytes", shader.name());
+        assert_eq!(
+            wgsl,
+            Some(host as u32),
+            "{name} differs between shaders/{}.wgsl and the host",
+            shader.name()
+        );
+    }
+}

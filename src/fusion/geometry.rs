@@ -127,13 +127,35 @@ impl PairMatrices {
 
     /// The uniform block of `fuse_reproject.wgsl` with the two thresholds.
     pub fn bytes(&self, geo_pixel: f32, geo_depth: f32) -> Vec<u8> {
-        let mut f: Vec<f32> = Vec::with_capacity(32);
-        f.extend(self.to_src.as_flattened());
-        f.extend(&self.back_z);
-        f.extend(self.to_ref.as_flattened());
-        f.extend([geo_pixel, geo_depth, 0.0, 0.0]);
-        bytemuck::cast_slice(&f).to_vec()
+        let p = PairParams {
+            to_src: self.to_src,
+            back_z: self.back_z,
+            to_ref: self.to_ref,
+            thr: [geo_pixel, geo_depth, 0.0, 0.0],
+        };
+        bytemuck::bytes_of(&p).to_vec()
     }
+}
+
+/// `struct PairParams` of `shaders/fuse_reproject.wgsl`, field for field (its size is
+/// checked against naga's layout of the WGSL struct in `tests/shaders_validate.rs`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct PairParams {
+    pub to_src: [[f32; 4]; 3],
+    pub back_z: [f32; 4],
+    pub to_ref: [[f32; 4]; 3],
+    /// (pixel threshold, relative depth threshold, -, -)
+    pub thr: [f32; 4],
+}
+
+/// `struct FinalParams` of `shaders/fuse_final.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct FinalParams {
+    pub to_world: [[f32; 4]; 3],
+    /// (photometric threshold, minimum consistent views, -, -)
+    pub thr: [f32; 4],
 }
 
 /// `[A | b]`: world position of reference pixel `q` at depth `d` is `d·A·q + b`.
@@ -143,9 +165,11 @@ pub fn to_world(r: &CameraF64) -> [[f32; 4]; 3] {
 
 /// The uniform block of `fuse_final.wgsl`.
 pub fn final_bytes(to_world: &[[f32; 4]; 3], photo: f32, geo_views: u32) -> Vec<u8> {
-    let mut f: Vec<f32> = to_world.as_flattened().to_vec();
-    f.extend([photo, geo_views as f32, 0.0, 0.0]);
-    bytemuck::cast_slice(&f).to_vec()
+    let p = FinalParams {
+        to_world: *to_world,
+        thr: [photo, geo_views as f32, 0.0, 0.0],
+    };
+    bytemuck::bytes_of(&p).to_vec()
 }
 
 #[cfg(test)]

@@ -600,6 +600,16 @@ pub fn binding_layout(module: &naga::Module) -> Vec<wgpu::BindGroupLayoutEntry> 
     entries
 }
 
+/// Size in bytes of the WGSL struct `name` in the example instance of `shader`, by naga's
+/// layout rules; `None` when the kernel declares no such struct. Host-side uniform structs
+/// are checked against it.
+pub fn wgsl_struct_size(shader: Shader, name: &str) -> Option<u32> {
+    let spec = example_specs().into_iter().find(|s| s.name == shader.name())?;
+    let module = naga::front::wgsl::parse_str(&spec.source()).ok()?;
+    let ty = module.types.iter().find(|(_, t)| t.name.as_deref() == Some(name))?.1;
+    Some(ty.inner.size(module.to_ctx()))
+}
+
 /// The example instance of every template.
 pub fn example_specs() -> Vec<KernelSpec> {
     TEMPLATES

@@ -83,6 +83,19 @@ fn sigmoid(x: f32) -> f32 {
 
 // ---- parameters ---------------------------------------------------------------
 
+/// `struct PmParams` of `shaders/shared/common.wgsl`, field for field (its size is checked
+/// against naga's layout in `tests/shaders_validate.rs`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct PmParamsBlock {
+    /// (1/dmax, 1/dmin, dmin, dmax)
+    pub depth: [f32; 4],
+    /// (perturbation step in inverse depth, fixed jitter in [0, 1) or -1 for random, -, -)
+    pub misc: [f32; 4],
+    /// (random seed, -, -, -)
+    pub seed: [u32; 4],
+}
+
 /// Host copy of the `PmParams` uniform.
 #[derive(Clone, Copy, Debug)]
 pub struct PmParams {
@@ -111,20 +124,14 @@ impl PmParams {
         }
     }
 
+    /// The uniform block, [`PmParamsBlock`].
     pub fn bytes(&self) -> Vec<u8> {
-        let f = [
-            self.inv_dmax,
-            self.inv_dmin,
-            self.depth_min,
-            self.depth_max,
-            self.step,
-            self.fixed_jitter.unwrap_or(-1.0),
-            0.0,
-            0.0,
-        ];
-        let mut v: Vec<u8> = bytemuck::cast_slice(&f).to_vec();
-        v.extend_from_slice(bytemuck::cast_slice(&[self.seed, 0, 0, 0]));
-        v
+        let b = PmParamsBlock {
+            depth: [self.inv_dmax, self.inv_dmin, self.depth_min, self.depth_max],
+            misc: [self.step, self.fixed_jitter.unwrap_or(-1.0), 0.0, 0.0],
+            seed: [self.seed, 0, 0, 0],
+        };
+        bytemuck::bytes_of(&b).to_vec()
     }
 
     fn norm_inv(&self, d: f32) -> f32 {
