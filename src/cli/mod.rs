@@ -7,6 +7,7 @@ pub mod fuse;
 pub mod import_colmap;
 pub mod infer;
 pub mod precompile;
+pub mod pseudo_gt;
 pub mod run;
 pub mod synth;
 pub mod train;
@@ -46,6 +47,8 @@ pub enum Command {
     Synth(synth::SynthArgs),
     /// Evaluate depth maps (depth_est/) against a scene's depth_gt/ and mask/.
     Eval(eval::EvalArgs),
+    /// A training scene from photographs without ground truth: the depths several views agree on.
+    PseudoGt(pseudo_gt::PseudoGtArgs),
     /// Train the DDL head on scenes with ground truth (the backbone stays frozen).
     Train(train::TrainArgs),
     /// One training step of the DDL head from a file (loss, outputs, every gradient; optionally one Adam step).
@@ -68,6 +71,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Precompile(a) => precompile::run(&a),
         Command::Synth(a) => synth::run(&a),
         Command::Eval(a) => eval::run(&a),
+        Command::PseudoGt(a) => pseudo_gt::run(&a),
         Command::Train(a) => train::run(&a),
         Command::TrainStep(a) => train_step::run(&a),
     }

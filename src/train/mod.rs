@@ -10,6 +10,7 @@ pub mod head;
 pub mod head_cpu;
 pub mod init;
 pub mod loss;
+pub mod pseudo;
 /// Charts and JSON lines moved to [`crate::plot`]; re-exported under the old path.
 pub use crate::plot;
 pub mod rng;

@@ -164,3 +164,11 @@ pub fn gradient_rule(name: &str, got: &[f32], want: &[f32], what: &str) -> bool 
     );
     ok
 }
+
+/// An empty folder under the system's temp dir, unique to this process and `tag`.
+#[allow(dead_code)]
+pub fn fresh_dir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("ddlmvs-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}

@@ -299,7 +299,7 @@ fn same_file(a: &Path, b: &Path) -> bool {
 
 /// `dst` becomes a link to `src` (a copy where links are not possible); a file already at
 /// `dst` is replaced unless it is `src` itself.
-fn link_or_copy(src: &Path, dst: &Path) -> Result<()> {
+pub fn link_or_copy(src: &Path, dst: &Path) -> Result<()> {
     if same_file(src, dst) {
         return Ok(());
     }
