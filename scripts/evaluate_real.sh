@@ -3,7 +3,8 @@
 # `infer` on the views with ground truth (1 and 5) with 4 sources, then
 # `eval --compare` per scene, into OUT/<scene>/ (eval.txt, eval.json) and a
 # summary table OUT/real_heldout.md. WEIGHTS: the DDL weights to score
-# (default: the bundled ones). Needs ../shared/data/middlebury.
+# (default: the bundled ones); DDL_ARGS: more infer options for the DDL head.
+# Needs ../shared/data/middlebury.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN="${BIN:-./target/release/ddlmvs}"
@@ -11,11 +12,13 @@ M="${MIDDLEBURY:-../shared/data/middlebury}"
 SCENES="${SCENES:-Baby3 Cloth4 Dolls Lampshade1 Wood2}"
 OUT="${OUT:-out/real_heldout}"
 weights=(); if [ -n "${WEIGHTS:-}" ]; then weights=(--weights "$WEIGHTS"); fi
+# DDL_ARGS: more infer options for the DDL head, e.g. "--stage3-propagation on"
+read -r -a ddl_args <<< "${DDL_ARGS:-}"
 mkdir -p "$OUT"
 for s in $SCENES; do
     d="$OUT/$s"
     "$BIN" infer "$M/$s" --views 1,5 --src-views 4 --head patchmatchnet --out "$d/pm" >/dev/null
-    "$BIN" infer "$M/$s" --views 1,5 --src-views 4 --head ddl "${weights[@]}" --out "$d/ddl" >/dev/null
+    "$BIN" infer "$M/$s" --views 1,5 --src-views 4 --head ddl "${weights[@]}" "${ddl_args[@]}" --out "$d/ddl" >/dev/null
     "$BIN" eval "$d/pm" "$M/$s" --compare "$d/ddl" --labels PatchmatchNet,DDL --json "$d/eval.json" > "$d/eval.txt"
     "$BIN" eval "$d/ddl" "$M/$s" > "$d/eval_ddl.txt"
     echo "$s done"
