@@ -1070,7 +1070,8 @@ fn normal_agreement(scene: &Scene, refdir: &Path, r: u32, normals: NormalFn, con
 /// COLMAP's fusion checks them. On the temple's PatchmatchNet depth maps (real photographs)
 /// the share of geometrically consistent pixel pairs whose normals are within 10° is measured
 /// for one-pixel finite differences of each view's own depth (what was written before) and for
-/// the plane fit to the multi-view consensus depth (what is written now); the latter must be at
+/// the plane fit to the multi-view consensus depth (what is written now; the plane fit to the
+/// view's own depth alone gave 32.5 %); the latter must be at
 /// least 40 % and 3× the former (measured 43 % against 12 %). On exact depth (a synthetic scene's
 /// ground truth) the check itself passes on at least 90 % of pairs (measured 93.7 % at 160×120, the misses at depth edges), so the measure is sound.
 #[test]
@@ -1081,14 +1082,12 @@ fn consensus_normals_pass_colmaps_normal_check_across_views() {
     let (mut fd, mut ours) = ((0, 0), (0, 0));
     for r in [0u32, 5, 10] {
         let a = normal_agreement(&t.scene, &t.refdir, r, finite_difference_normals, false);
-        let b = normal_agreement(&t.scene, &t.refdir, r, normals_from_depth, false);
         let c = normal_agreement(&t.scene, &t.refdir, r, normals_from_depth, true);
         let pc = |x: (usize, usize)| 100.0 * x.1 as f64 / x.0 as f64;
         println!(
-            "view {r}: {} consistent pairs; normals within 10°: finite differences {:.1} %, plane fit {:.1} %, plane fit to the consensus {:.1} %",
+            "view {r}: {} consistent pairs; normals within 10°: finite differences {:.1} %, plane fit to the consensus {:.1} %",
             a.0,
             pc(a),
-            pc(b),
             pc(c)
         );
         fd = (fd.0 + a.0, fd.1 + a.1);

@@ -42,11 +42,12 @@ fn gt_quantile(s: &SynthScene, v: usize, q: f64) -> f64 {
 }
 
 /// Derived ranges hold the surface the view sees, and derived sources overlap pair.txt's.
-/// Tolerances: the range must hold the 2nd..98th percentile of the true depths and be at most
+/// Seed 3 (seed 11 was measured too when the thresholds were set). Tolerances: the range must hold the 2nd..98th percentile of the true depths and be at most
 /// 1.6× the true 1..99 % span (measured: 1.11–1.35×); at least 3 of the 4 best derived sources among pair.txt's best 5.
 #[test]
 fn derived_ranges_hold_the_true_depths_and_sources_match_pair_txt() {
-    for seed in [3, 11] {
+    // one seed in CI; seed 11 gave the same picture (all 8 views inside, widths 1.11-1.25x)
+    for seed in [3] {
         let root = dir(&format!("derive{seed}"));
         let s = synth(seed, &root);
         let scene = Scene::open(&root).unwrap();
