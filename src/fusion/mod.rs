@@ -513,7 +513,7 @@ pub fn consensus_depth(reference: &DepthView, sources: &[&DepthView], params: &F
     Ok((0..hw)
         .map(|p| {
             let d = reference.depth[p];
-            if sources.is_empty() || d.is_nan() || d <= 0.0 || !d.is_finite() {
+            if sources.is_empty() || !d.is_finite() || d <= 0.0 {
                 d
             } else {
                 (acc[hw + p] + d) / (acc[p] + 1.0)

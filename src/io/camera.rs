@@ -43,8 +43,9 @@ impl Camera {
 
     /// Camera centre in world coordinates, `-Rᵀ t` (f64).
     pub fn center(&self) -> [f64; 3] {
-        let e = &self.extrinsic;
-        [0, 1, 2].map(|j| -(0..3).map(|i| e[i][j] as f64 * e[i][3] as f64).sum::<f64>())
+        let e = self.extrinsic.map(|row| row.map(|v| v as f64));
+        let r = [0, 1, 2].map(|i| [e[i][0], e[i][1], e[i][2]]);
+        crate::io::colmap::geometry::camera_center(&r, &[e[0][3], e[1][3], e[2][3]])
     }
 
     /// The same camera for an image resized by `sx` horizontally and `sy` vertically:

@@ -13,6 +13,29 @@ use crate::error::{Error, Result};
 /// `(reference id, source ids best first)` per view, in file order.
 pub type Pairs = Vec<(u32, Vec<u32>)>;
 
+/// The text of a `pair.txt`: per reference its id, then its sources with their scores, best
+/// first. `decimals` fixes the scores' digits; `None` writes the shortest text that reads back
+/// as the same f64.
+pub fn pair_text(pairs: &[(u32, Vec<(u32, f64)>)], decimals: Option<usize>) -> String {
+    let mut s = format!("{}\n", pairs.len());
+    for (r, srcs) in pairs {
+        s.push_str(&format!("{r}\n{}", srcs.len()));
+        for (j, score) in srcs {
+            match decimals {
+                Some(d) => s.push_str(&format!(" {j} {score:.d$}")),
+                None => s.push_str(&format!(" {j} {score:?}")),
+            }
+        }
+        s.push('\n');
+    }
+    s
+}
+
+/// `pairs` with every score 1 (for pair files rewritten from [`Pairs`], which keep no scores).
+pub fn unit_scores(pairs: &Pairs) -> Vec<(u32, Vec<(u32, f64)>)> {
+    pairs.iter().map(|(r, s)| (*r, s.iter().map(|&j| (j, 1.0)).collect())).collect()
+}
+
 /// Upper bound on the declared view count, so a hostile header cannot make us reserve memory.
 const MAX_VIEWS: usize = 10_000_000;
 

@@ -243,15 +243,13 @@ pub fn write(scene: &Scene, dir: &Path, ranges: bool, pairs: bool) -> Result<Pat
     let text = serde_json::to_string_pretty(&json!({ "frames": frames })).map_err(|e| Error::Invalid(e.to_string()))?;
     crate::io::atomic::write_atomic(&path, text.as_bytes())?;
     if pairs {
-        let index: std::collections::HashMap<u32, usize> = scene.views.iter().enumerate().map(|(k, v)| (v.id, k)).collect();
-        let mut t = format!("{}\n", scene.pairs.len());
-        for (r, s) in &scene.pairs {
-            t += &format!("{}\n{}", index[r], s.len());
-            for j in s {
-                t += &format!(" {} 1.0", index[j]);
-            }
-            t += "\n";
-        }
+        let index: std::collections::HashMap<u32, u32> = scene.views.iter().enumerate().map(|(k, v)| (v.id, k as u32)).collect();
+        let renumbered: crate::io::pair::Pairs = scene
+            .pairs
+            .iter()
+            .map(|(r, s)| (index[r], s.iter().map(|j| index[j]).collect()))
+            .collect();
+        let t = crate::io::pair::pair_text(&crate::io::pair::unit_scores(&renumbered), None);
         crate::io::atomic::write_atomic(&dir.join("pair.txt"), t.as_bytes())?;
     }
     Ok(path)

@@ -233,17 +233,14 @@ pub fn cam_text(c: &Camera) -> String {
     s
 }
 
-/// `pair.txt` text.
+/// `pair.txt` text of ranked pairs by view index (scores with 4 decimals).
 pub fn pair_text(pairs: &[Vec<(usize, f64)>]) -> String {
-    let mut s = format!("{}\n", pairs.len());
-    for (i, p) in pairs.iter().enumerate() {
-        s.push_str(&format!("{i}\n{}", p.len()));
-        for (j, sc) in p {
-            s.push_str(&format!(" {j} {sc:.4}"));
-        }
-        s.push('\n');
-    }
-    s
+    let by_id: Vec<(u32, Vec<(u32, f64)>)> = pairs
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (i as u32, p.iter().map(|&(j, sc)| (j as u32, sc)).collect()))
+        .collect();
+    crate::io::pair::pair_text(&by_id, Some(4))
 }
 
 impl SynthScene {

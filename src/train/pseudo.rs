@@ -120,13 +120,7 @@ pub fn write_pseudo_ground_truth(
         let cam = crate::synth::cam_text(&v.camera);
         crate::io::atomic::write_atomic(&out.join("cams").join(format!("{:08}_cam.txt", v.id)), cam.as_bytes())?;
     }
-    let mut pairs = format!("{}\n", scene.pairs.len());
     for (r, srcs) in &scene.pairs {
-        pairs += &format!("{r}\n{}", srcs.len());
-        for s in srcs {
-            pairs += &format!(" {s} 1.0");
-        }
-        pairs += "\n";
         if !dir.depth_path(*r).is_file() {
             continue;
         }
@@ -162,6 +156,7 @@ pub fn write_pseudo_ground_truth(
         )?;
         summary.views.push((*r, kept.stats.kept_share()));
     }
+    let pairs = crate::io::pair::pair_text(&crate::io::pair::unit_scores(&scene.pairs), None);
     crate::io::atomic::write_atomic(&out.join("pair.txt"), pairs.as_bytes())?;
     Ok(summary)
 }

@@ -94,15 +94,17 @@ pub fn import_colmap(workspace: &Path, out: &Path) -> Result<ImportSummary> {
         write_atomic(&out.join("cams").join(format!("{id:08}_cam.txt")), cam_text(cv, &k64).as_bytes())?;
         let _ = writeln!(names, "{id} {} {}", v.id, v.image_name);
     }
-    let mut pair = format!("{}\n", scene.views.len());
-    for v in &scene.views {
-        let srcs = &derived.sources[&v.id];
-        let _ = write!(pair, "{}\n{}", new_id[&v.id], srcs.len());
-        for (s, score) in srcs {
-            let _ = write!(pair, " {} {score:?}", new_id[s]);
-        }
-        pair.push('\n');
-    }
+    let renumbered: Vec<(u32, Vec<(u32, f64)>)> = scene
+        .views
+        .iter()
+        .map(|v| {
+            (
+                new_id[&v.id],
+                derived.sources[&v.id].iter().map(|(s, score)| (new_id[s], *score)).collect(),
+            )
+        })
+        .collect();
+    let pair = crate::io::pair::pair_text(&renumbered, None);
     write_atomic(&out.join("pair.txt"), pair.as_bytes())?;
     write_atomic(&out.join("image_names.txt"), names.as_bytes())?;
     Ok(ImportSummary {
