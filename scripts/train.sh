@@ -24,7 +24,7 @@ VAL_SEEDS="${VAL_SEEDS-1000 1001}"                # held out: seeds 1000 and abo
 SIZE="${SIZE:-640x480}"
 VIEWS="${VIEWS:-8}"
 STEPS="${STEPS:-5000}"
-LR_MILESTONES="${LR_MILESTONES:-4000,4600}"   # the learning rate halves after each
+LR_MILESTONES="${LR_MILESTONES-4000,4600}"   # the learning rate halves after each ("" for none)
 BATCH="${BATCH:-4}"
 CROP="${CROP:-128x160}"
 SEED="${SEED:-1}"
@@ -35,6 +35,9 @@ SEED="${SEED:-1}"
 REAL="${REAL:-}"
 REAL_SHARE="${REAL_SHARE:-0.5}"
 VAL_REAL="${VAL_REAL:-}"
+# TRAIN_ARGS="...": further `ddlmvs train` options (e.g. the loss's
+# --edge-pos-weight and --surface-weight), passed as they are
+read -r -a extra <<< "${TRAIN_ARGS:-}"
 
 scene() { # seed folder
     if [ ! -f "$2/pair.txt" ]; then
@@ -55,5 +58,5 @@ resume=()
 if ls "$OUT"/ckpt_*.safetensors >/dev/null 2>&1; then resume=(--resume "$OUT"); fi
 "$BIN" train "${train_dirs[@]}" "${real[@]}" --val "${val_dirs[@]}" "${weights[@]}" --out "$OUT" \
     --steps "$STEPS" ${LR_MILESTONES:+--lr-milestones "$LR_MILESTONES"} --batch "$BATCH" --crop "$CROP" --seed "$SEED" \
-    --val-every "${VAL_EVERY:-1000}" --checkpoint-every "${CKPT_EVERY:-100}" --lr "${LR:-1e-3}" "${resume[@]}"
+    --val-every "${VAL_EVERY:-1000}" --checkpoint-every "${CKPT_EVERY:-100}" --lr "${LR:-1e-3}" "${resume[@]}" "${extra[@]}"
 echo "trained weights: $OUT/ddlmvs.safetensors; curve: $OUT/loss_curve.png; validation: $OUT/metrics.jsonl"

@@ -1,8 +1,9 @@
 // DDL-MVS training loss (SPEC 7), stage 2 of 3: one invocation turns the five
 // sums of ddl_loss_partials (after reduce_rows) into the terms buffer
-// [total, L_d, L_s, L_e, L_b, N, 0, 0]:
+// [total, L_d, L_s, L_e, L_b, N, L_surf, 0]:
 // L_d = S1 / N, L_s = w_smooth S2 / N, L_e = w_edge S3 / (B H W),
-// L_b = w_bimodal S4 / N, total = w_depth L_d + L_s + L_e + L_b.
+// L_b = w_bimodal S4 / N, L_surf = w_surfaces S5 / N,
+// total = w_depth L_d + L_s + L_e + L_b + L_surf.
 // The masked terms are 0 where N = 0.
 
 struct P {
@@ -11,6 +12,7 @@ struct P {
     w_smooth: f32,
     w_edge: f32,
     w_bimodal: f32,
+    w_surfaces: f32,
 }
 
 @group(0) @binding(0) var<uniform> p: P;
@@ -24,6 +26,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let w_smooth = opaque_f32(p.w_smooth, nwg);
     let w_edge = opaque_f32(p.w_edge, nwg);
     let w_bimodal = opaque_f32(p.w_bimodal, nwg);
+    let w_surfaces = opaque_f32(p.w_surfaces, nwg);
     let live = linear_id(gid, nwg) < 1u;
     let i = clamped_id(gid, nwg, 1u);
     let count = sums[i];
@@ -32,7 +35,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let smoothness = w_smooth * sums[i + 2u] * inv;
     let edge = w_edge * (sums[i + 3u] / npx);
     let bimodal = w_bimodal * sums[i + 4u] * inv;
-    let total = w_depth * depth + smoothness + edge + bimodal;
+    let surfaces = w_surfaces * sums[i + 5u] * inv;
+    let total = w_depth * depth + smoothness + edge + bimodal + surfaces;
     if (live) {
         terms[0] = total;
         terms[1] = depth;
@@ -40,7 +44,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         terms[3] = edge;
         terms[4] = bimodal;
         terms[5] = count;
-        terms[6] = 0.0;
+        terms[6] = surfaces;
         terms[7] = 0.0;
     }
 }

@@ -1,6 +1,7 @@
 // DDL-MVS training loss (SPEC 7), stage 3 of 3: dout [B, 7, H, W], the
 // gradient of the total loss with respect to out's channels
-// (D0, Mu0, Mu1, sigma0, sigma1, pi0, edge). N comes from terms[5] (written
+// (D0, Mu0, Mu1, sigma0, sigma1, pi0, edge), the surfaces term included
+// (ddl_loss_partials.wgsl). N comes from terms[5] (written
 // by ddl_loss_finalize on the device), nothing from the host: the list may be
 // replayed every step. One invocation per pixel, gathering the smoothness
 // stencils of the five centres that touch its depth (itself, x -+ 1, y -+ 1).
@@ -26,6 +27,9 @@ struct P {
     w_smooth: f32,
     w_edge: f32,
     w_bimodal: f32,
+    edge_pos: f32,
+    radius: u32,
+    w_surfaces: f32,
 }
 
 @group(0) @binding(0) var<uniform> p: P;
@@ -48,6 +52,28 @@ fn edge_gt(gi: u32, x: u32, y: u32, w: u32, h: u32, tau: f32) -> f32 {
     let hx = abs(c - gt[select(gi, gi - 1u, in_x)] - gt[select(gi, gi + 1u, in_x)]) > tau;
     let hy = abs(c - gt[select(gi, gi - w, in_y)] - gt[select(gi, gi + w, in_y)]) > tau;
     return select(0.0, 1.0, (in_x && hx) || (in_y && hy));
+}
+
+// d [-log(p + 1e-5)] / d (Mu0, Mu1, sigma0, sigma1, pi0) times scale, at the
+// target depth t: p = pi0 a0 + (1 - pi0) a1.
+struct NllGrad {
+    mu0: f32,
+    mu1: f32,
+    s0: f32,
+    s1: f32,
+    pi0: f32,
+}
+
+fn nll_grad(mu0: f32, mu1: f32, s0: f32, s1: f32, pi0: f32, t: f32, scale: f32) -> NllGrad {
+    let e0 = mu0 - t;
+    let e1 = mu1 - t;
+    let a0 = exp(-abs(e0) / s0) / (2.0 * s0);
+    let a1 = exp(-abs(e1) / s1) / (2.0 * s1);
+    let pr = pi0 * a0 + (1.0 - pi0) * a1;
+    let k = -scale / (pr + 1e-5);
+    let k0 = k * pi0 * a0;
+    let k1 = k * (1.0 - pi0) * a1;
+    return NllGrad(-k0 * sign(e0) / s0, -k1 * sign(e1) / s1, k0 * (abs(e0) / s0 - 1.0) / s0, k1 * (abs(e1) / s1 - 1.0) / s1, k * (a0 - a1));
 }
 
 // Flat index base + off (off may be negative).
@@ -81,6 +107,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let w_smooth = opaque_f32(p.w_smooth, nwg);
     let w_edge = opaque_f32(p.w_edge, nwg);
     let w_bimodal = opaque_f32(p.w_bimodal, nwg);
+    let edge_pos = opaque_f32(p.edge_pos, nwg);
+    let radius = opaque(p.radius, nwg);
+    let w_surfaces = opaque_f32(p.w_surfaces, nwg);
     let live = linear_id(gid, nwg) < n;
     let id = clamped_id(gid, nwg, n);
     let count = terms[5];
@@ -141,30 +170,54 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     // depth, edge
     let gv = gt[gi];
     let g_depth = select(0.0, w_depth * inv_n * dsl1(dc - gv, beta), vc) + g_smooth;
-    let g_edge = w_edge * dsl1(ec - edge_gt(gi, x, y, w, h, tau), beta) / npx + g_edge_smooth;
-    // bimodal Laplacian NLL: -log(p + 1e-5), p = pi0 a0 + (1 - pi0) a1
+    let egt = edge_gt(gi, x, y, w, h, tau);
+    let g_edge = w_edge * dsl1(ec - egt, beta) * (1.0 + (edge_pos - 1.0) * egt) / npx + g_edge_smooth;
+    // bimodal Laplacian NLL at GT, and at the other surface where there is one
     let mu0 = out[o + plane];
     let mu1 = out[o + 2u * plane];
     let s0 = out[o + 3u * plane];
     let s1 = out[o + 4u * plane];
     let pi0 = out[o + 5u * plane];
-    let e0 = mu0 - gv;
-    let e1 = mu1 - gv;
-    let a0 = exp(-abs(e0) / s0) / (2.0 * s0);
-    let a1 = exp(-abs(e1) / s1) / (2.0 * s1);
-    let pr = pi0 * a0 + (1.0 - pi0) * a1;
-    let k = -w_bimodal * inv_n / (pr + 1e-5);
-    let k0 = k * pi0 * a0;
-    let k1 = k * (1.0 - pi0) * a1;
+    let gb = nll_grad(mu0, mu1, s0, s1, pi0, gv, w_bimodal * inv_n);
+    let alt = other_surface(gt_off + b * gt_bs, mask_off + b * mask_bs, x, y, gv, w, h, radius, tau);
+    let sa = nll_grad(mu0, mu1, s0, s1, pi0, alt.x, w_surfaces * inv_n);
+    let on = vc && alt.y > 0.5;
     let q = dout_off + b * dout_bs + yx;
     // select, not multiply: a masked-out pixel may hold any values
     if (live) {
         dout[q] = g_depth;
-        dout[q + plane] = select(0.0, -k0 * sign(e0) / s0, vc);
-        dout[q + 2u * plane] = select(0.0, -k1 * sign(e1) / s1, vc);
-        dout[q + 3u * plane] = select(0.0, k0 * (abs(e0) / s0 - 1.0) / s0, vc);
-        dout[q + 4u * plane] = select(0.0, k1 * (abs(e1) / s1 - 1.0) / s1, vc);
-        dout[q + 5u * plane] = select(0.0, k * (a0 - a1), vc);
+        dout[q + plane] = select(0.0, gb.mu0, vc) + select(0.0, sa.mu0, on);
+        dout[q + 2u * plane] = select(0.0, gb.mu1, vc) + select(0.0, sa.mu1, on);
+        dout[q + 3u * plane] = select(0.0, gb.s0, vc) + select(0.0, sa.s0, on);
+        dout[q + 4u * plane] = select(0.0, gb.s1, vc) + select(0.0, sa.s1, on);
+        dout[q + 5u * plane] = select(0.0, gb.pi0, vc) + select(0.0, sa.pi0, on);
         dout[q + 6u * plane] = g_edge;
     }
+}
+
+// The other surface at a valid pixel (x, y) of GT value gv: over the valid
+// pixels of the (2 radius + 1)^2 window (clamped to the map), lo = the least
+// and hi = the greatest GT; where hi - lo > tau the window holds a depth step
+// and the other surface is the farther of hi and lo from gv (hi on a tie).
+// Returns (depth, 1) there, (gv, 0) elsewhere. gb, mb: the batch item's
+// first GT and mask index.
+fn other_surface(gb: u32, mb: u32, x: u32, y: u32, gv: f32, w: u32, h: u32, radius: u32, tau: f32) -> vec2<f32> {
+    let x0 = select(0u, x - radius, x >= radius);
+    let y0 = select(0u, y - radius, y >= radius);
+    let x1 = min(x + radius, w - 1u);
+    let y1 = min(y + radius, h - 1u);
+    var lo = gv;
+    var hi = gv;
+    for (var yy = y0; yy <= y1; yy++) {
+        for (var xx = x0; xx <= x1; xx++) {
+            let i = yy * w + xx;
+            let v = gt[gb + i];
+            let ok = mask[mb + i] > 0.5;
+            lo = select(lo, min(lo, v), ok);
+            hi = select(hi, max(hi, v), ok);
+        }
+    }
+    let step = hi - lo > tau;
+    let alt = select(lo, hi, hi - gv >= gv - lo);
+    return vec2<f32>(select(gv, alt, step), select(0.0, 1.0, step));
 }

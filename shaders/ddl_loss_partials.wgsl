@@ -3,7 +3,9 @@
 // [B, H, W] batch, in order, and writes row k of the [5, nchunks] matrix
 // part: 0 valid-pixel count, 1 smoothness-L1(D0 - GT) over valid pixels,
 // 2 the edge-aware smoothness T over valid centres, 3 smoothness-L1(edge - E_gt)
-// over all pixels, 4 -log(p + 1e-5) of the bimodal Laplacian over valid pixels.
+// over all pixels (times edge_pos where E_gt = 1), 4 -log(p + 1e-5) of the
+// bimodal Laplacian over valid pixels, 5 the same at the other surface's depth
+// where a valid pixel's window holds a depth step (see surfaces.wgsl).
 // reduce_rows then sums the rows and ddl_loss_finalize weights them.
 // out [B, >= 7, H, W] = (D0, Mu0, Mu1, sigma0, sigma1, pi0, edge, ..);
 // gt, mask [B, 1, H, W]; valid where mask > 0.5. The per-pixel maths is the
@@ -24,6 +26,8 @@ struct P {
     tau: f32,
     beta: f32,
     smooth_beta: f32,
+    edge_pos: f32,
+    radius: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: P;
@@ -45,15 +49,18 @@ struct Geo {
     tau: f32,
     beta: f32,
     smooth_beta: f32,
+    edge_pos: f32,
+    radius: u32,
 }
 
-// The five per-pixel terms (rows of part).
+// The six per-pixel terms (rows of part).
 struct Terms {
     count: f32,
     depth: f32,
     smoothness: f32,
     edge: f32,
     nll: f32,
+    surfaces: f32,
 }
 
 // PyTorch's smoothness-L1 with threshold beta.
@@ -109,8 +116,12 @@ fn pixel_terms(q: u32, g: Geo) -> Terms {
     t.count = select(0.0, 1.0, valid);
     t.depth = select(0.0, sl1(d - gv, g.beta), valid);
     t.smoothness = select(0.0, smoothness, valid);
-    t.edge = sl1(edge - edge_gt(gi, x, y, g), g.beta);
+    let egt = edge_gt(gi, x, y, g);
+    t.edge = sl1(edge - egt, g.beta) * (1.0 + (g.edge_pos - 1.0) * egt);
     t.nll = select(0.0, nll, valid);
+    let alt = other_surface(g.gt_off + b * g.gt_bs, g.mask_off + b * g.mask_bs, x, y, gv, g.w, g.h, g.radius, g.tau);
+    let pa = laplace(pi0, mu0 - alt.x, s0) + laplace(1.0 - pi0, mu1 - alt.x, s1);
+    t.surfaces = select(0.0, -log(pa + 1e-5), valid && alt.y > 0.5);
     return t;
 }
 
@@ -119,10 +130,10 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let n = opaque(p.n, nwg);
     let chunk = opaque(p.chunk, nwg);
     let nchunks = opaque(p.nchunks, nwg);
-    let g = Geo(opaque(p.h, nwg), opaque(p.w, nwg), opaque(p.out_off, nwg), opaque(p.out_bs, nwg), opaque(p.gt_off, nwg), opaque(p.gt_bs, nwg), opaque(p.mask_off, nwg), opaque(p.mask_bs, nwg), opaque_f32(p.tau, nwg), opaque_f32(p.beta, nwg), opaque_f32(p.smooth_beta, nwg));
+    let g = Geo(opaque(p.h, nwg), opaque(p.w, nwg), opaque(p.out_off, nwg), opaque(p.out_bs, nwg), opaque(p.gt_off, nwg), opaque(p.gt_bs, nwg), opaque(p.mask_off, nwg), opaque(p.mask_bs, nwg), opaque_f32(p.tau, nwg), opaque_f32(p.beta, nwg), opaque_f32(p.smooth_beta, nwg), opaque_f32(p.edge_pos, nwg), opaque(p.radius, nwg));
     let live = linear_id(gid, nwg) < nchunks;
     let c = clamped_id(gid, nwg, nchunks);
-    var acc = Terms(0.0, 0.0, 0.0, 0.0, 0.0);
+    var acc = Terms(0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
     for (var j = 0u; j < chunk; j++) {
         let q = c * chunk + j;
         let t = pixel_terms(min(q, n - 1u), g);
@@ -132,6 +143,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         acc.smoothness += select(0.0, t.smoothness, inside);
         acc.edge += select(0.0, t.edge, inside);
         acc.nll += select(0.0, t.nll, inside);
+        acc.surfaces += select(0.0, t.surfaces, inside);
     }
     if (live) {
         part[c] = acc.count;
@@ -139,5 +151,33 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         part[2u * nchunks + c] = acc.smoothness;
         part[3u * nchunks + c] = acc.edge;
         part[4u * nchunks + c] = acc.nll;
+        part[5u * nchunks + c] = acc.surfaces;
     }
+}
+
+// The other surface at a valid pixel (x, y) of GT value gv: over the valid
+// pixels of the (2 radius + 1)^2 window (clamped to the map), lo = the least
+// and hi = the greatest GT; where hi - lo > tau the window holds a depth step
+// and the other surface is the farther of hi and lo from gv (hi on a tie).
+// Returns (depth, 1) there, (gv, 0) elsewhere. gb, mb: the batch item's
+// first GT and mask index.
+fn other_surface(gb: u32, mb: u32, x: u32, y: u32, gv: f32, w: u32, h: u32, radius: u32, tau: f32) -> vec2<f32> {
+    let x0 = select(0u, x - radius, x >= radius);
+    let y0 = select(0u, y - radius, y >= radius);
+    let x1 = min(x + radius, w - 1u);
+    let y1 = min(y + radius, h - 1u);
+    var lo = gv;
+    var hi = gv;
+    for (var yy = y0; yy <= y1; yy++) {
+        for (var xx = x0; xx <= x1; xx++) {
+            let i = yy * w + xx;
+            let v = gt[gb + i];
+            let ok = mask[mb + i] > 0.5;
+            lo = select(lo, min(lo, v), ok);
+            hi = select(hi, max(hi, v), ok);
+        }
+    }
+    let step = hi - lo > tau;
+    let alt = select(lo, hi, hi - gv >= gv - lo);
+    return vec2<f32>(select(gv, alt, step), select(0.0, 1.0, step));
 }

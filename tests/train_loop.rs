@@ -59,6 +59,7 @@ fn options(scenes: Vec<PathBuf>, weights: PathBuf, out: PathBuf, steps: u64) -> 
         checkpoint_every: 10,
         keep_checkpoints: 2,
         flip: true,
+        loss: ddlmvs::train::loss::LossConfig::default(),
     }
 }
 

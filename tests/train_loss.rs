@@ -210,8 +210,8 @@ fn record_case(g: &Arc<Gpu>, cfg: &LossConfig, c: &Case) -> GpuLoss {
 }
 
 fn terms_rel(a: &LossTerms, b: &LossTerms) -> f32 {
-    let fa = [a.total, a.depth, a.smooth, a.edge, a.bimodal, a.count];
-    let fb = [b.total, b.depth, b.smooth, b.edge, b.bimodal, b.count];
+    let fa = [a.total, a.depth, a.smooth, a.edge, a.bimodal, a.count, a.surfaces];
+    let fb = [b.total, b.depth, b.smooth, b.edge, b.bimodal, b.count, b.surfaces];
     fa.iter()
         .zip(fb)
         .map(|(x, y)| (x - y).abs() / y.abs().max(1e-6))
@@ -225,10 +225,36 @@ fn dout_rel(got: &[f32], want: &[f32], b: usize, plane: usize) -> f32 {
         .fold(0.0, f32::max)
 }
 
+/// The loss with the two terms beyond SPEC 7 switched on.
+fn extras() -> LossConfig {
+    LossConfig {
+        edge_pos: 5.0,
+        w_surfaces: 0.5,
+        ..LossConfig::default()
+    }
+}
+
 #[test]
 fn loss_matches_cpu_and_replays() {
+    loss_matches_cpu_and_replays_with(&LossConfig::default());
+}
+
+#[test]
+fn loss_with_edge_weight_and_surfaces_matches_cpu_and_replays() {
+    let c = random_case(11, 2, 9, 13);
+    let (base, _) = loss_cpu(&LossConfig::default(), &c.out, &c.gt, &c.mask, 2, 9, 13);
+    let (more, _) = loss_cpu(&extras(), &c.out, &c.gt, &c.mask, 2, 9, 13);
+    println!(
+        "edge term x5 on edges: {:.4} -> {:.4}; surfaces term {:.4} (0 when off: {})",
+        base.edge, more.edge, more.surfaces, base.surfaces
+    );
+    assert!(base.surfaces == 0.0 && more.surfaces > 0.0 && more.edge > base.edge);
+    loss_matches_cpu_and_replays_with(&extras());
+}
+
+fn loss_matches_cpu_and_replays_with(cfg: &LossConfig) {
     let g = gpu();
-    let cfg = LossConfig::default();
+    let cfg = *cfg;
     let (b, h, w) = (2usize, 9usize, 13usize);
     let c = random_case(11, b, h, w);
     let run = record_case(&g, &cfg, &c);
@@ -299,9 +325,18 @@ fn loss_without_valid_pixels_is_finite() {
 /// pixels. Pixels whose Z2 = -6 sit deep in the clamp: both sides must give 0.
 #[test]
 fn chain_gradient_matches_central_differences() {
+    chain_gradient_matches_central_differences_with(&LossConfig::default());
+}
+
+#[test]
+fn chain_gradient_with_edge_weight_and_surfaces_matches_central_differences() {
+    chain_gradient_matches_central_differences_with(&extras());
+}
+
+fn chain_gradient_matches_central_differences_with(cfg: &LossConfig) {
     let (b, h, w) = (2usize, 6usize, 7usize);
     let n = h * w;
-    let cfg = LossConfig::default();
+    let cfg = *cfg;
     let step = 1e-6f64;
     let range = [500.0f64, 40.0, 300.0, 60.0];
     let (dh, dw) = (h.div_ceil(2), w.div_ceil(2));
@@ -383,7 +418,7 @@ fn kink_margin(z: &[f64], out: &[f64], gt: &[f64], mask: &[f64], b: usize, h: us
     let n = h * w;
     let logit = (0.01f64 / 0.99).ln();
     let mut m = f64::INFINITY;
-    for q in 0..b * n {
+    for (q, &valid) in mask.iter().enumerate().take(b * n) {
         let (bi, i) = (q / n, q % n);
         let r = range[2 * bi + 1];
         let o = |c: usize, j: usize| out[(bi * 8 + c) * n + j];
@@ -392,13 +427,20 @@ fn kink_margin(z: &[f64], out: &[f64], gt: &[f64], mask: &[f64], b: usize, h: us
         }
         let (pi0, s0, s1) = (o(ch::PI0, i), o(ch::SIGMA0, i), o(ch::SIGMA1, i));
         m = m.min(((pi0 / s0).ln() - ((1.0 - pi0) / s1).ln()).abs() / 4.0);
-        if mask[q] <= 0.5 {
+        if valid <= 0.5 {
             continue;
         }
-        for c in [ch::MU0, ch::MU1] {
-            m = m.min((o(c, i) - gt[q]).abs() / r);
-        }
         let (x, y) = (i % w, i / w);
+        // |Mu - t| for t = this pixel's GT and every GT of its 5x5 window (the
+        // other-surface term's targets are among them)
+        for yy in y.saturating_sub(2)..=(y + 2).min(h - 1) {
+            for xx in x.saturating_sub(2)..=(x + 2).min(w - 1) {
+                let t = gt[bi * n + yy * w + xx];
+                for c in [ch::MU0, ch::MU1] {
+                    m = m.min((o(c, i) - t).abs() / r);
+                }
+            }
+        }
         let d = |j: usize| o(ch::DEPTH, j);
         if x >= 1 && x + 1 < w {
             m = m.min((2.0 * d(i) - d(i - 1) - d(i + 1)).abs() / (4.0 * r));

@@ -6,6 +6,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::cli::synth::parse_size;
 use crate::error::Result;
+use crate::train::loss::LossConfig;
 use crate::train::run::{Event, TrainOptions, train};
 
 #[derive(clap::Args, Debug)]
@@ -62,6 +63,15 @@ pub struct TrainArgs {
     /// No random horizontal flips.
     #[arg(long)]
     pub no_flip: bool,
+    /// Factor of the edge loss on ground-truth edge pixels (1: the paper's loss;
+    /// about 7 % of the pixels are edges).
+    #[arg(long, default_value_t = 1.0)]
+    pub edge_pos_weight: f32,
+    /// Weight of a term beyond the paper's loss: the mixture's NLL at the other
+    /// surface where a 5x5 window holds a depth step (0: off), against the two
+    /// modes collapsing into one.
+    #[arg(long, default_value_t = 0.0)]
+    pub surface_weight: f32,
 }
 
 pub fn run(a: &TrainArgs) -> Result<()> {
@@ -86,6 +96,11 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         checkpoint_every: a.checkpoint_every,
         keep_checkpoints: a.keep_checkpoints.max(1),
         flip: !a.no_flip,
+        loss: LossConfig {
+            edge_pos: a.edge_pos_weight,
+            w_surfaces: a.surface_weight,
+            ..LossConfig::default()
+        },
     };
     use std::io::IsTerminal;
     // Without a terminal (a log file, a background run) the bar is hidden:

@@ -519,8 +519,8 @@ fn backward(wt: &Weights, f: &Forward<f32>, inputs: &StepInputs, dout: &[f32]) -
 /// The total loss and its discrete decisions from the same graph in f64.
 #[derive(Clone, Debug)]
 pub struct ForwardF64 {
-    /// `[total, L_d, L_s, L_e, L_b, N]` (as `loss_cpu_t`).
-    pub terms: [f64; 6],
+    /// `[total, L_d, L_s, L_e, L_b, N, L_surf]` (as `loss_cpu_t`).
+    pub terms: [f64; 7],
     /// Every ReLU decision (`y > 0`, layers in forward order) and then every
     /// mode decision: two evaluations whose decisions differ straddle a kink
     /// (ReLU) or a jump (mode selection) of the loss.

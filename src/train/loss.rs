@@ -18,7 +18,15 @@
 //!   still get a gradient); `L_s = w_smooth · T / N`;
 //! * `p = pi0 e^{-|Mu0-g|/sigma0} / (2 sigma0) + (1-pi0) e^{-|Mu1-g|/sigma1} / (2 sigma1)`,
 //!   `L_b = w_bimodal · Σ_valid -ln(p + 1e-5) / N`;
-//! * `total = w_depth · L_d + L_s + L_e + L_b`. As the reference prints them,
+//! * two terms beyond SPEC 7, off by default (issue 18: the head's two modes
+//!   collapsed into one and its edge map barely told depth edges from texture):
+//!   `edge_pos` multiplies the edge term where `E_gt = 1` (about 7 % of the
+//!   pixels), and `L_surf = w_surfaces · Σ_valid,step -ln(p(g_alt) + 1e-5) / N`
+//!   asks the mixture to give density also to the *other* surface at a depth
+//!   step: over the valid pixels of the `(2 radius + 1)²` window, `lo` / `hi` are
+//!   the least / greatest GT, and where `hi - lo > tau`, `g_alt` is the one of
+//!   them farther from the pixel's own GT (`hi` on a tie);
+//! * `total = w_depth · L_d + L_s + L_e + L_b + L_surf`. As the reference prints them,
 //!   `L_d` is unweighted (it enters the total twice), the other three include
 //!   their weights.
 //!
@@ -43,10 +51,10 @@ use crate::nn::reduce::record_reduce_rows;
 /// Pixels per partial sum of the forward reduction (GPU and CPU twin alike).
 pub const LOSS_CHUNK: usize = 256;
 
-/// Rows of the partial-sum matrix: count, depth, smoothness, edge, bimodal.
-const ROWS: usize = 5;
+/// Rows of the partial-sum matrix: count, depth, smoothness, edge, bimodal, surfaces.
+const ROWS: usize = 6;
 
-/// Elements of the terms buffer: `[total, L_d, L_s, L_e, L_b, N, 0, 0]`.
+/// Elements of the terms buffer: `[total, L_d, L_s, L_e, L_b, N, L_surf, 0]`.
 pub const TERMS_LEN: usize = 8;
 
 /// Constants of the loss; `Default` is SPEC 7 (DTU-like millimetre depths).
@@ -66,6 +74,20 @@ pub struct LossConfig {
     pub smooth_beta: f32,
     /// Weight of the bimodal NLL (1).
     pub w_bimodal: f32,
+    /// Factor of the edge term on ground-truth edge pixels (1: SPEC 7).
+    pub edge_pos: f32,
+    /// Weight of the other-surface NLL (0: SPEC 7, the term is off).
+    pub w_surfaces: f32,
+    /// Half-size of the other-surface window in pixels (2: a 5×5 window).
+    pub surface_radius: u32,
+}
+
+impl LossConfig {
+    /// The other-surface window's half-size the kernels use: 0 (the centre
+    /// alone, no step ever) where the term is off.
+    pub fn radius(&self) -> u32 {
+        if self.w_surfaces == 0.0 { 0 } else { self.surface_radius }
+    }
 }
 
 impl Default for LossConfig {
@@ -78,6 +100,9 @@ impl Default for LossConfig {
             w_edge: 8.0,
             smooth_beta: -20.0,
             w_bimodal: 1.0,
+            edge_pos: 1.0,
+            w_surfaces: 0.0,
+            surface_radius: 2,
         }
     }
 }
@@ -97,6 +122,8 @@ pub struct LossTerms {
     pub bimodal: f32,
     /// N, valid pixels of the batch.
     pub count: f32,
+    /// L_surf = w_surfaces · mean other-surface NLL (0 where the term is off).
+    pub surfaces: f32,
 }
 
 impl LossTerms {
@@ -108,6 +135,7 @@ impl LossTerms {
             edge: v[3],
             bimodal: v[4],
             count: v[5],
+            surfaces: v[6],
         }
     }
 }
@@ -138,7 +166,7 @@ fn check_maps(out: &Fmap, gt: &Fmap, mask: &Fmap, dout: &Fmap) {
     }
 }
 
-/// Records the loss: `terms` (≥ 8 floats) receives `[total, L_d, L_s, L_e, L_b, N, 0, 0]`
+/// Records the loss: `terms` (≥ 8 floats) receives `[total, L_d, L_s, L_e, L_b, N, L_surf, 0]`
 /// and `dout [B, 7, H, W]` d total / d out channels 0..6 (overwritten). Scratch
 /// buffers live as long as the list. `dout` must be a buffer of its own.
 #[allow(clippy::too_many_arguments)]
@@ -167,7 +195,9 @@ pub fn record_loss(
         .u(nchunks)
         .f(cfg.tau)
         .f(cfg.huber_beta)
-        .f(cfg.smooth_beta);
+        .f(cfg.smooth_beta)
+        .f(cfg.edge_pos)
+        .u(cfg.radius() as usize);
     let b = vec![p.upload(gpu), out.binding(), gt.binding(), mask.binding(), (&part).into()];
     list.push(label, KernelSpec::new(Shader::DdlLossPartials), b, nchunks, 0);
     record_reduce_rows(gpu, list, label, &part, 0, ROWS, nchunks, &sums, 0, 1.0, false);
@@ -176,7 +206,8 @@ pub fn record_loss(
         .f(cfg.w_depth)
         .f(cfg.w_smooth)
         .f(cfg.w_edge)
-        .f(cfg.w_bimodal);
+        .f(cfg.w_bimodal)
+        .f(cfg.w_surfaces);
     list.push(
         label,
         KernelSpec::new(Shader::DdlLossFinalize),
@@ -192,6 +223,7 @@ pub fn record_loss(
         .f(cfg.huber_beta)
         .f(cfg.smooth_beta);
     let p = p.f(cfg.w_depth).f(cfg.w_smooth).f(cfg.w_edge).f(cfg.w_bimodal);
+    let p = p.f(cfg.edge_pos).u(cfg.radius() as usize).f(cfg.w_surfaces);
     let b = vec![
         p.upload(gpu),
         out.binding(),
@@ -235,8 +267,8 @@ pub fn loss_cpu(cfg: &LossConfig, out: &[f32], gt: &[f32], mask: &[f32], b: usiz
 }
 
 /// [`loss_cpu`] in any precision (f64 for finite differences): the terms as
-/// `[total, L_d, L_s, L_e, L_b, N]` and `dout`.
-pub fn loss_cpu_t<T: Real>(cfg: &LossConfig, out: &[T], gt: &[T], mask: &[T], b: usize, h: usize, w: usize) -> ([T; 6], Vec<T>) {
+/// `[total, L_d, L_s, L_e, L_b, N, L_surf]` and `dout`.
+pub fn loss_cpu_t<T: Real>(cfg: &LossConfig, out: &[T], gt: &[T], mask: &[T], b: usize, h: usize, w: usize) -> ([T; 7], Vec<T>) {
     let n = b * h * w;
     assert_eq!(out.len(), b * ch::OUT * h * w, "loss_cpu: out must be [{b}, 8, {h}, {w}]");
     assert!(gt.len() == n && mask.len() == n, "loss_cpu: gt and mask must be [{b}, 1, {h}, {w}]");
@@ -283,6 +315,9 @@ struct Consts<T> {
     w_smooth: T,
     w_edge: T,
     w_bimodal: T,
+    edge_pos: T,
+    w_surfaces: T,
+    radius: usize,
 }
 
 impl<T: Real> Consts<T> {
@@ -296,6 +331,9 @@ impl<T: Real> Consts<T> {
             w_smooth: f(c.w_smooth),
             w_edge: f(c.w_edge),
             w_bimodal: f(c.w_bimodal),
+            edge_pos: f(c.edge_pos),
+            w_surfaces: f(c.w_surfaces),
+            radius: c.radius() as usize,
         }
     }
 
@@ -304,14 +342,21 @@ impl<T: Real> Consts<T> {
         if count > T::of(0.0) { T::of(1.0) / count } else { T::of(0.0) }
     }
 
-    /// `ddl_loss_finalize`: the five sums to `[total, L_d, L_s, L_e, L_b, N]`.
-    fn finalize(&self, s: [T; ROWS], npx: usize) -> [T; 6] {
+    /// `ddl_loss_finalize`: the six sums to `[total, L_d, L_s, L_e, L_b, N, L_surf]`.
+    fn finalize(&self, s: [T; ROWS], npx: usize) -> [T; 7] {
         let inv = self.inv(s[0]);
         let depth = s[1] * inv;
         let smooth = self.w_smooth * s[2] * inv;
         let edge = self.w_edge * (s[3] / T::of(npx as f32));
         let bimodal = self.w_bimodal * s[4] * inv;
-        [self.w_depth * depth + smooth + edge + bimodal, depth, smooth, edge, bimodal, s[0]]
+        let surfaces = self.w_surfaces * s[5] * inv;
+        let total = self.w_depth * depth + smooth + edge + bimodal + surfaces;
+        [total, depth, smooth, edge, bimodal, s[0], surfaces]
+    }
+
+    /// The edge term's factor at a pixel whose edge ground truth is `egt`.
+    fn edge_factor(&self, egt: T) -> T {
+        T::of(1.0) + (self.edge_pos - T::of(1.0)) * egt
     }
 
     /// PyTorch's smooth-L1.
@@ -328,6 +373,25 @@ impl<T: Real> Consts<T> {
     fn dsl1(&self, e: T) -> T {
         if e.abs() < self.beta { e / self.beta } else { e.sign() }
     }
+}
+
+/// d [-ln(p + 1e-5)] / d (Mu0, Mu1, sigma0, sigma1, pi0) times `scale` at the
+/// target depth `t` (as `nll_grad` in ddl_loss_grad.wgsl).
+fn nll_grad<T: Real>(mu: [T; 2], s: [T; 2], pi0: T, t: T, scale: T) -> [T; 5] {
+    let one = T::of(1.0);
+    let (e0, e1) = (mu[0] - t, mu[1] - t);
+    let a0 = laplace(one, e0, s[0]);
+    let a1 = laplace(one, e1, s[1]);
+    let k = -scale / (pi0 * a0 + (one - pi0) * a1 + T::of(1e-5));
+    let k0 = k * pi0 * a0;
+    let k1 = k * (one - pi0) * a1;
+    [
+        -k0 * e0.sign() / s[0],
+        -k1 * e1.sign() / s[1],
+        k0 * (e0.abs() / s[0] - one) / s[0],
+        k1 * (e1.abs() / s[1] - one) / s[1],
+        k * (a0 - a1),
+    ]
 }
 
 /// Laplacian density `pi exp(-|e| / s) / (2 s)`.
@@ -381,24 +445,50 @@ impl<T: Real> Maps<'_, T> {
         let ay = if in_y { self.second(d, q, self.w).abs() } else { zero };
         (ax, ay)
     }
+    /// `other_surface` of ddl_loss_partials.wgsl: the other surface's depth at a
+    /// valid pixel whose window holds a depth step, or `None`.
+    fn other_surface(&self, q: usize) -> Option<T> {
+        let (r, plane) = (self.c.radius, self.h * self.w);
+        let (x, y) = self.xy(q);
+        let base = q - q % plane;
+        let gv = self.gt[q];
+        let (mut lo, mut hi) = (gv, gv);
+        for yy in y.saturating_sub(r)..=(y + r).min(self.h - 1) {
+            for xx in x.saturating_sub(r)..=(x + r).min(self.w - 1) {
+                let i = base + yy * self.w + xx;
+                if self.valid(i) {
+                    lo = if self.gt[i] < lo { self.gt[i] } else { lo };
+                    hi = if self.gt[i] > hi { self.gt[i] } else { hi };
+                }
+            }
+        }
+        (hi - lo > self.c.tau).then_some(if hi - gv >= gv - lo { hi } else { lo })
+    }
+    /// The mixture density at depth `t` at pixel `q`.
+    fn density(&self, q: usize, t: T) -> T {
+        let pi0 = self.o(ch::PI0, q);
+        laplace(pi0, self.o(ch::MU0, q) - t, self.o(ch::SIGMA0, q))
+            + laplace(T::of(1.0) - pi0, self.o(ch::MU1, q) - t, self.o(ch::SIGMA1, q))
+    }
     fn edge_weight(&self, q: usize) -> T {
         (self.c.sbeta * self.o(ch::EDGE, q)).exp()
     }
 
-    /// `ddl_loss_partials` for one pixel: count, SL1 depth, smoothness, SL1 edge, NLL.
+    /// `ddl_loss_partials` for one pixel: count, SL1 depth, smoothness, SL1 edge, NLL,
+    /// other-surface NLL.
     fn pixel_terms(&self, q: usize) -> [T; ROWS] {
         let zero = T::of(0.0);
         let gv = self.gt[q];
-        let edge = self.c.sl1(self.o(ch::EDGE, q) - self.edge_gt(q));
+        let egt = self.edge_gt(q);
+        let edge = self.c.sl1(self.o(ch::EDGE, q) - egt) * self.c.edge_factor(egt);
         if !self.valid(q) {
-            return [zero, zero, zero, edge, zero];
+            return [zero, zero, zero, edge, zero, zero];
         }
         let (ax, ay) = self.smooth_abs(q);
         let smooth = (ay + ax) * self.edge_weight(q);
-        let pr = laplace(self.o(ch::PI0, q), self.o(ch::MU0, q) - gv, self.o(ch::SIGMA0, q))
-            + laplace(T::of(1.0) - self.o(ch::PI0, q), self.o(ch::MU1, q) - gv, self.o(ch::SIGMA1, q));
-        let nll = -(pr + T::of(1e-5)).ln();
-        [T::of(1.0), self.c.sl1(self.o(ch::DEPTH, q) - gv), smooth, edge, nll]
+        let nll = -(self.density(q, gv) + T::of(1e-5)).ln();
+        let surfaces = self.other_surface(q).map_or(zero, |t| -(self.density(q, t) + T::of(1e-5)).ln());
+        [T::of(1.0), self.c.sl1(self.o(ch::DEPTH, q) - gv), smooth, edge, nll, surfaces]
     }
 
     /// d|second difference of D0 at centre c along `step`| / dD0(c) times the
@@ -427,32 +517,25 @@ impl<T: Real> Maps<'_, T> {
     fn pixel_grad(&self, q: usize, inv_n: T, npx: usize) -> [T; ch::GRAD] {
         let c = &self.c;
         let zero = T::of(0.0);
-        let one = T::of(1.0);
         let cs = c.w_smooth * inv_n;
         let gv = self.gt[q];
         let g_smooth = cs * self.smooth_grad(q);
-        let g_edge = c.w_edge * c.dsl1(self.o(ch::EDGE, q) - self.edge_gt(q)) / T::of(npx as f32);
+        let egt = self.edge_gt(q);
+        let g_edge = c.w_edge * c.dsl1(self.o(ch::EDGE, q) - egt) * c.edge_factor(egt) / T::of(npx as f32);
         if !self.valid(q) {
             return [g_smooth, zero, zero, zero, zero, zero, g_edge];
         }
         let (ax, ay) = self.smooth_abs(q);
         let g_edge = g_edge + cs * c.sbeta * self.edge_weight(q) * (ay + ax);
         let g_depth = c.w_depth * inv_n * c.dsl1(self.o(ch::DEPTH, q) - gv) + g_smooth;
-        let (pi0, s0, s1) = (self.o(ch::PI0, q), self.o(ch::SIGMA0, q), self.o(ch::SIGMA1, q));
-        let (e0, e1) = (self.o(ch::MU0, q) - gv, self.o(ch::MU1, q) - gv);
-        let a0 = laplace(one, e0, s0);
-        let a1 = laplace(one, e1, s1);
-        let k = -(c.w_bimodal * inv_n) / (pi0 * a0 + (one - pi0) * a1 + T::of(1e-5));
-        let k0 = k * pi0 * a0;
-        let k1 = k * (one - pi0) * a1;
-        [
-            g_depth,
-            -k0 * e0.sign() / s0,
-            -k1 * e1.sign() / s1,
-            k0 * (e0.abs() / s0 - one) / s0,
-            k1 * (e1.abs() / s1 - one) / s1,
-            k * (a0 - a1),
-            g_edge,
-        ]
+        let mu = [self.o(ch::MU0, q), self.o(ch::MU1, q)];
+        let sg = [self.o(ch::SIGMA0, q), self.o(ch::SIGMA1, q)];
+        let pi0 = self.o(ch::PI0, q);
+        let mut g = nll_grad(mu, sg, pi0, gv, c.w_bimodal * inv_n);
+        if let Some(t) = self.other_surface(q) {
+            let a = nll_grad(mu, sg, pi0, t, c.w_surfaces * inv_n);
+            g.iter_mut().zip(a).for_each(|(g, a)| *g += a);
+        }
+        [g_depth, g[0], g[1], g[2], g[3], g[4], g_edge]
     }
 }

@@ -56,6 +56,9 @@ pub struct TrainOptions {
     pub keep_checkpoints: usize,
     /// Random horizontal flips of the crops.
     pub flip: bool,
+    /// The loss's constants (SPEC 7 by default; see [`LossConfig`] for the two
+    /// terms beyond it).
+    pub loss: LossConfig,
 }
 
 /// What the loop reports as it goes.
@@ -193,7 +196,7 @@ pub fn train_on(gpu: &Arc<Gpu>, opts: &TrainOptions, report: &mut dyn FnMut(Even
         })
     };
     let (m, v) = (moment(&state.adam_m)?, moment(&state.adam_v)?);
-    let graph = TrainGraph::record(&gpu, &hp, opts.batch, ch, cw, &LossConfig::default(), true)?;
+    let graph = TrainGraph::record(&gpu, &hp, opts.batch, ch, cw, &opts.loss, true)?;
     let adam = Adam::new(
         &gpu,
         AdamConfig {
@@ -332,6 +335,11 @@ fn check_options(o: &TrainOptions) -> Result<()> {
     if o.val_every == 0 || o.checkpoint_every == 0 {
         return Err(Error::Invalid("--val-every and --checkpoint-every must be at least 1".into()));
     }
+    for (flag, v) in [("--edge-pos-weight", o.loss.edge_pos), ("--surface-weight", o.loss.w_surfaces)] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(Error::Invalid(format!("{flag} {v} must be a number of at least 0")));
+        }
+    }
     Ok(())
 }
 
@@ -424,7 +432,7 @@ pub fn lr_at(lr: f32, milestones: &[u64], t: u64) -> f32 {
 
 fn config_text(o: &TrainOptions) -> String {
     let paths = |v: &[PathBuf]| v.iter().map(|p| p.display().to_string()).collect::<Vec<_>>();
-    serde_json::json!({
+    let mut v = serde_json::json!({
         "scenes": paths(&o.scenes),
         "real": paths(&o.real),
         "real_share": o.real_share,
@@ -439,8 +447,13 @@ fn config_text(o: &TrainOptions) -> String {
         "src_views": o.src_views,
         "flip": o.flip,
         "depth_units": "scaled to a 500-unit range",
-    })
-    .to_string()
+    });
+    // the loss is named only where it is not SPEC 7's, so older runs' text stays as it was
+    if o.loss != LossConfig::default() {
+        let l = &o.loss;
+        v["loss"] = serde_json::json!({ "edge_pos": l.edge_pos, "w_surfaces": l.w_surfaces, "surface_radius": l.surface_radius });
+    }
+    v.to_string()
 }
 
 fn loss_fields(step: u64, t: &LossTerms) -> Vec<(&'static str, JsonValue)> {
@@ -451,6 +464,7 @@ fn loss_fields(step: u64, t: &LossTerms) -> Vec<(&'static str, JsonValue)> {
         ("smooth", JsonValue::F64(t.smooth as f64)),
         ("edge", JsonValue::F64(t.edge as f64)),
         ("bimodal", JsonValue::F64(t.bimodal as f64)),
+        ("surfaces", JsonValue::F64(t.surfaces as f64)),
     ]
 }
 
@@ -507,6 +521,7 @@ fn read_history(path: &Path, upto: u64) -> Result<Vec<(u64, LossTerms)>> {
                 edge: f("edge"),
                 bimodal: f("bimodal"),
                 count: 0.0,
+                surfaces: num("surfaces").unwrap_or(0.0) as f32,
             },
         ));
         kept.push_str(line);
