@@ -130,8 +130,10 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         Event::Step { step, terms: t, seconds } => {
             rate = if rate == 0.0 { 1.0 / seconds } else { 0.9 * rate + 0.1 / seconds };
             bar.set_position(step);
+            // the other-surface term is named only where it is on
+            let surf = if t.surfaces != 0.0 { format!(" surfaces {:.4}", t.surfaces) } else { String::new() };
             let msg = format!(
-                "loss {:.4} (depth {:.4} smooth {:.4} edge {:.4} bimodal {:.4}) {rate:.2} steps/s",
+                "loss {:.4} (depth {:.4} smooth {:.4} edge {:.4} bimodal {:.4}{surf}) {rate:.2} steps/s",
                 t.total, t.depth, t.smooth, t.edge, t.bimodal
             );
             if plain && (last_line.elapsed().as_secs() >= 30 || step == opts_steps) {
