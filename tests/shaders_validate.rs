@@ -39,12 +39,9 @@ fn every_shader_validates_with_naga() {
             }
         }
     }
-    let on_disk = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/shaders"))
-        .unwrap()
-        .filter(|e| e.as_ref().unwrap().path().is_file())
-        .count();
+    let on_disk = kernel_files().len();
     println!(
-        "validated {} templates ({} kernel files in shaders/, prelude and snippets in shaders/shared/); most storage buffers: {} ({}), limit 8",
+        "validated {} templates ({} kernel files in shaders/<folder>/, prelude and snippets in shaders/shared/); most storage buffers: {} ({}), limit 8",
         TEMPLATES.len(),
         on_disk,
         most.0,
@@ -53,8 +50,23 @@ fn every_shader_validates_with_naga() {
     assert!(failures.is_empty(), "{}", failures.join("\n\n"));
 }
 
-/// The typed list build.rs writes from `shaders/*.wgsl`, the templates and the snippets in
-/// `shaders/shared/` agree one to one.
+/// The kernel files, `shaders/<folder>/*.wgsl` for every folder but `shared/` (the prelude
+/// and the snippets).
+fn kernel_files() -> Vec<std::path::PathBuf> {
+    let folders = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/shaders")).unwrap();
+    let mut files: Vec<std::path::PathBuf> = folders
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.is_dir() && !p.ends_with("shared"))
+        .flat_map(|dir| std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "wgsl"))
+        .collect();
+    files.sort();
+    files
+}
+
+/// The typed list build.rs writes from `shaders/<folder>/*.wgsl` and the templates agree one
+/// to one, each kernel lies where its path says, and every snippet of `shaders/shared/` is
+/// imported by some template.
 #[test]
 fn every_shader_file_is_registered() {
     use ddlmvs::gpu::Shader;
@@ -68,16 +80,30 @@ fn every_shader_file_is_registered() {
         .map(|t| t.name)
         .filter(|n| !Shader::ALL.iter().any(|s| s.name() == *n))
         .collect();
+    let misplaced: Vec<&str> = Shader::ALL
+        .iter()
+        .filter(|s| {
+            let file = format!("{}/shaders/{}.wgsl", env!("CARGO_MANIFEST_DIR"), s.path());
+            std::fs::read_to_string(file).ok().as_deref() != Some(s.source())
+        })
+        .map(|s| s.path())
+        .collect();
     let shared = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/shaders/shared")).unwrap();
     let loose: Vec<String> = shared
         .map(|e| e.unwrap().file_name().to_string_lossy().trim_end_matches(".wgsl").to_string())
-        .filter(|n| n != "common" && !ddlmvs::gpu::registry::SNIPPETS.iter().any(|(s, _)| s == n))
+        .filter(|n| n != "common")
+        .filter(|n| {
+            let line = format!("//#import shared/{n}\n");
+            let snippets = ddlmvs::gpu::registry::SNIPPETS.iter().map(|(_, text)| *text);
+            !TEMPLATES.iter().map(|t| t.source).chain(snippets).any(|text| text.contains(&line))
+        })
         .collect();
     println!(
-        "{} kernels in the typed list; without a template: {missing:?}; templates without a file: {extra:?}; unused snippets: {loose:?}",
+        "{} kernels in the typed list; without a template: {missing:?}; templates without a file: {extra:?}; \
+         not at their path: {misplaced:?}; snippets nothing imports: {loose:?}",
         Shader::ALL.len()
     );
-    assert!(missing.is_empty() && extra.is_empty() && loose.is_empty());
+    assert!(missing.is_empty() && extra.is_empty() && misplaced.is_empty() && loose.is_empty());
 }
 
 /// Kernels must not return early for the invocations past their last item:
@@ -86,18 +112,13 @@ fn every_shader_file_is_registered() {
 /// with `clamped_id` instead, and no `if (a >= b) { return; }` is left.
 #[test]
 fn kernels_clamp_their_index_instead_of_returning_early() {
-    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/shaders");
     let mut offenders = Vec::new();
     let mut kernels = 0;
-    for entry in std::fs::read_dir(dir).unwrap() {
-        let path = entry.unwrap().path();
-        if !path.is_file() {
-            continue; // shaders/shared/: the prelude and snippets
-        }
+    for path in kernel_files() {
         let name = path.file_name().unwrap().to_string_lossy().to_string();
         let text = std::fs::read_to_string(&path).unwrap();
         if !text.contains("@compute") || name == "fma_probe.wgsl" {
-            continue; // snippets; the probe runs one invocation
+            continue; // not a kernel; the probe runs one invocation
         }
         kernels += 1;
         if !text.contains("clamped_id(gid, nwg,") {

@@ -1,6 +1,12 @@
-//! Compile-time selection in shader templates: lines between `//#if COND`
-//! and `//#else` / `//#endif` are kept or dropped by the kernel's constants
-//! before the text reaches the driver.
+//! The two directives of shader templates, resolved before the text reaches
+//! the driver.
+//!
+//! Imports: a line `//#import shared/NAME` is replaced by the text of
+//! `shaders/shared/NAME.wgsl` ([`expand_imports`]). A kernel names the snippets
+//! it uses in its own first lines, so the file says what the kernel is made of.
+//!
+//! Compile-time selection: lines between `//#if COND` and `//#else` /
+//! `//#endif` are kept or dropped by the kernel's constants ([`resolve`]).
 //!
 //! Why: an `if (V4)` on a WGSL `const` is folded by the driver only after it
 //! has inlined both branches. lavapipe inlines every helper call first, so
@@ -12,6 +18,32 @@
 //! and N an unsigned integer; NAME is a constant of the kernel (a bool counts
 //! as 0 or 1). Blocks nest. A malformed directive or an unknown name is a
 //! programming error in a template and panics with the line.
+
+/// Replaces every `//#import PATH` line of `text` by the text of the snippet
+/// `snippet(PATH)` (PATH as `shared/mlp`), its own imports expanded in turn.
+/// A snippet comes in once per kernel: a second import of it adds nothing. An
+/// unknown snippet is a programming error in a template and panics with the line.
+pub fn expand_imports(text: &str, snippet: &dyn Fn(&str) -> Option<&'static str>) -> String {
+    let mut out = String::with_capacity(text.len());
+    import_into(&mut out, text, snippet, &mut Vec::new());
+    out
+}
+
+fn import_into(out: &mut String, text: &str, snippet: &dyn Fn(&str) -> Option<&'static str>, seen: &mut Vec<String>) {
+    for (n, line) in text.lines().enumerate() {
+        let Some(path) = line.trim_start().strip_prefix("//#import ").map(str::trim) else {
+            out.push_str(line);
+            out.push('\n');
+            continue;
+        };
+        if seen.iter().any(|s| s == path) {
+            continue;
+        }
+        seen.push(path.to_string());
+        let body = snippet(path).unwrap_or_else(|| panic!("shader line {}: `{line}`: no snippet shaders/{path}.wgsl", n + 1));
+        import_into(out, body, snippet, seen);
+    }
+}
 
 /// Resolves the `//#if` blocks of `text` with `value(name)` (None: unknown).
 pub fn resolve(text: &str, value: &dyn Fn(&str) -> Option<u32>) -> String {
@@ -85,6 +117,26 @@ mod tests {
         let got = resolve(text, &consts);
         println!("{got:?}");
         assert_eq!(got, "a\nb\nd\ng\n");
+    }
+
+    fn snippets(path: &str) -> Option<&'static str> {
+        match path {
+            "shared/a" => Some("a1\n//#import shared/b\na2\n"),
+            "shared/b" => Some("b\n"),
+            _ => None,
+        }
+    }
+
+    #[test]
+    fn imports_come_in_place_and_once() {
+        let text = "//#import shared/a\n//#import shared/b\nmain\n  //#import shared/a\nend\n";
+        assert_eq!(expand_imports(text, &snippets), "a1\nb\na2\nmain\nend\n");
+    }
+
+    #[test]
+    #[should_panic(expected = "no snippet shaders/shared/nope.wgsl")]
+    fn unknown_snippets_are_programming_errors() {
+        expand_imports("//#import shared/nope\n", &snippets);
     }
 
     #[test]

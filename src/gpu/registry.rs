@@ -1,4 +1,4 @@
-//! The kernel registry: every WGSL file in `shaders/` is a template whose
+//! The kernel registry: every WGSL file in `shaders/<folder>/` is a template whose
 //! shape parameters are `const` declarations that Rust prepends. Baking the
 //! values that set loop trip counts and array sizes (channel counts, kernel
 //! sizes, unroll factors, flags) lets the driver unroll loops and keep arrays
@@ -6,17 +6,18 @@
 //! read at run time instead: a template lists them ([`ShaderTemplate::runtime`]),
 //! [`KernelSpec::source`] declares them as private variables set from a
 //! uniform block at the top of `main`, and they stay out of the pipeline key,
-//! so one pipeline serves every image size.
+//! so one pipeline serves every image size. A template names the snippets of
+//! `shaders/shared/` it uses in its own text, one `//#import shared/NAME` line
+//! each (resolved by [`super::preprocess::expand_imports`]).
 
 use std::fmt::Write;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-/// One template per file in `shaders/`.
+/// One template per kernel file in `shaders/<folder>/`.
 pub struct ShaderTemplate {
     pub name: &'static str,
+    /// The file's text; its `//#import` lines name the snippets it uses.
     pub source: &'static str,
-    /// Snippets from `shaders/` placed between the prelude and the template.
-    pub includes: &'static [&'static str],
     /// Constants that make a representative instance, used to validate the file.
     pub example: &'static [(&'static str, ConstValue)],
     /// Values read at run time from a uniform block (image sizes, plane
@@ -40,16 +41,18 @@ impl ShaderTemplate {
     }
 }
 
+/// `template!(Kernel, [baked constants], runtime = [run-time values], derived = ["N = expr"])`:
+/// every constant and run-time value with its example value, each name written once; the
+/// run-time values in the order of their uniform block.
 macro_rules! template {
-    (@inc) => { &[] };
-    (@inc $inc:expr) => { $inc };
-    ($name:literal, [$($k:literal = $v:expr),* $(,)?] $(, includes = $inc:expr)? $(, runtime = $rt:expr)?) => {
+    ($shader:ident, [$($k:literal = $v:expr),* $(,)?]
+        $(, runtime = [$($rk:literal = $rv:expr),* $(,)?])?
+        $(, derived = [$($d:literal),* $(,)?])? $(,)?) => {
         ShaderTemplate {
-            name: $name,
-            source: include_str!(concat!("../../shaders/", $name, ".wgsl")),
-            includes: template!(@inc $($inc)?),
-            example: &[$(($k, $v)),*],
-            runtime: template!(@inc $($rt)?),
+            name: Shader::$shader.name(),
+            source: Shader::$shader.source(),
+            example: &[$($(($rk, $rv),)*)? $(($k, $v)),*],
+            runtime: &[$($($rk,)*)? $($($d,)*)?],
         }
     };
 }
@@ -60,20 +63,22 @@ pub static PRELUDE: &str = include_str!("../../shaders/shared/common.wgsl");
 
 include!(concat!(env!("OUT_DIR"), "/shaders.rs"));
 
-/// Snippets a template may include.
-pub static SNIPPETS: &[(&str, &str)] = &[
-    ("mlp", include_str!("../../shaders/shared/mlp.wgsl")),
-    ("warp_source", include_str!("../../shaders/shared/warp_source.wgsl")),
-    ("eval_taps", include_str!("../../shaders/shared/eval_taps.wgsl")),
-];
-
 use ConstValue::{Bool as B, F32 as F, U32 as U};
 
 /// Every shader of the engine, with an example instantiation.
 pub static TEMPLATES: &[ShaderTemplate] = &[
     template!(
-        "conv2d",
+        Conv2d,
         [
+            "K" = U(5),
+            "S" = U(2),
+            "D" = U(1),
+            "COB" = U(16),
+            "PX" = U(4),
+            "SG" = B(true),
+            "ACC" = B(false)
+        ],
+        runtime = [
             "CIN" = U(16),
             "NCI" = U(16),
             "CI0" = U(0),
@@ -90,166 +95,109 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
             "OUT_OFF" = U(0),
             "OUT_CS" = U(1),
             "OUT_XS" = U(32),
-            "FLAGS" = U(1),
-            "K" = U(5),
-            "S" = U(2),
-            "D" = U(1),
-            "COB" = U(16),
-            "PX" = U(4),
-            "SG" = B(true),
-            "ACC" = B(false)
+            "FLAGS" = U(1)
         ],
-        runtime = &[
-            "CIN",
-            "NCI",
-            "CI0",
-            "COUT",
-            "H",
-            "W",
-            "OH",
-            "OW",
-            "P",
-            "DIL",
-            "IN_OFF",
-            "IN_CS",
-            "IN_XS",
-            "OUT_OFF",
-            "OUT_CS",
-            "OUT_XS",
-            "FLAGS",
-            "NXG = (OW + PX - 1u) / PX"
-        ]
+        derived = ["NXG = (OW + PX - 1u) / PX"]
     ),
     template!(
-        "deconv2d",
-        [
+        Deconv2d,
+        ["COB" = U(8), "PX" = U(2), "SG" = B(true)],
+        runtime = [
             "CIN" = U(8),
             "COUT" = U(8),
             "H" = U(10),
             "W" = U(12),
             "IN_OFF" = U(0),
             "OUT_OFF" = U(0),
-            "FLAGS" = U(1),
-            "COB" = U(8),
-            "PX" = U(2),
-            "SG" = B(true)
+            "FLAGS" = U(1)
         ],
-        runtime = &[
-            "CIN",
-            "COUT",
-            "H",
-            "W",
-            "IN_OFF",
-            "OUT_OFF",
-            "FLAGS",
-            "OH = 2u * H",
-            "OW = 2u * W",
-            "XG = (W + PX - 1u) / PX"
-        ]
+        derived = ["OH = 2u * H", "OW = 2u * W", "XG = (W + PX - 1u) / PX"]
     ),
     template!(
-        "resize",
-        [
-            "C" = U(3),
-            "IH" = U(7),
-            "IW" = U(9),
-            "OH" = U(8),
-            "OW" = U(16),
-            "BILINEAR" = B(true),
-            "ACCUMULATE" = B(false),
-            "IN_OFF" = U(0)
-        ],
-        runtime = &["IN_OFF", "IH", "IW", "OH", "OW"]
+        Resize,
+        ["C" = U(3), "BILINEAR" = B(true), "ACCUMULATE" = B(false)],
+        runtime = ["IN_OFF" = U(0), "IH" = U(7), "IW" = U(9), "OH" = U(8), "OW" = U(16)]
     ),
-    template!("affine", ["N" = U(100)], runtime = &["N"]),
-    template!("refine_output", ["H" = U(8), "W" = U(8)], runtime = &["H", "W"]),
-    template!("fma_probe", []),
-    template!("fma_peak", ["NACC" = U(8), "V4" = B(true), "ITERS" = U(16)]),
+    template!(Affine, [], runtime = ["N" = U(100)]),
+    template!(RefineOutput, [], runtime = ["H" = U(8), "W" = U(8)]),
+    template!(FmaProbe, []),
+    template!(FmaPeak, ["NACC" = U(8), "V4" = B(true), "ITERS" = U(16)]),
     template!(
-        "pm_hypotheses",
-        [
-            "H" = U(6),
-            "W" = U(8),
-            "NS" = U(16),
-            "INIT" = B(false),
-            "P" = U(16),
-            "PD" = U(2),
-            "NH" = U(32)
-        ],
-        runtime = &["H", "W", "HW = H * W"]
+        PmHypotheses,
+        ["NS" = U(16), "INIT" = B(false), "P" = U(16), "PD" = U(2), "NH" = U(32)],
+        runtime = ["H" = U(6), "W" = U(8)],
+        derived = ["HW = H * W"]
     ),
     template!(
-        "pm_feature_weights",
-        ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "ED" = U(1)],
-        includes = &["mlp", "eval_taps"],
-        runtime = &["H", "W", "C", "ED", "HW = H * W", "C4 = C / 4u", "CG4 = C / 4u / G"]
+        PmFeatureWeights,
+        ["G" = U(8)],
+        runtime = ["H" = U(6), "W" = U(8), "C" = U(32), "ED" = U(1)],
+        derived = ["HW = H * W", "C4 = C / 4u", "CG4 = C / 4u / G"]
     ),
     template!(
-        "pm_view_weight",
-        ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)],
-        includes = &["mlp", "warp_source"],
-        runtime = &["H", "W", "HW = H * W"]
+        PmViewWeight,
+        ["C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)],
+        runtime = ["H" = U(6), "W" = U(8)],
+        derived = ["HW = H * W"]
     ),
     template!(
-        "pm_view_weight_max",
-        ["H" = U(6), "W" = U(8), "NDG" = U(4)],
-        runtime = &["H", "W", "HW = H * W"]
+        PmViewWeightMax,
+        ["NDG" = U(4)],
+        runtime = ["H" = U(6), "W" = U(8)],
+        derived = ["HW = H * W"]
     ),
     template!(
-        "pm_warp_accumulate",
-        ["H" = U(6), "W" = U(8), "C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)],
-        includes = &["warp_source"],
-        runtime = &["H", "W", "HW = H * W"]
+        PmWarpAccumulate,
+        ["C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)],
+        runtime = ["H" = U(6), "W" = U(8)],
+        derived = ["HW = H * W"]
     ),
     template!(
-        "pm_accumulate",
-        ["H" = U(6), "W" = U(8), "G" = U(8), "NH" = U(32)],
-        runtime = &["H", "W", "HW = H * W"]
+        PmAccumulate,
+        ["G" = U(8), "NH" = U(32)],
+        runtime = ["H" = U(6), "W" = U(8)],
+        derived = ["HW = H * W"]
     ),
     template!(
-        "pm_similarity",
-        ["H" = U(6), "W" = U(8), "G" = U(8), "NH" = U(32), "V" = U(4)],
-        includes = &["mlp"],
-        runtime = &["H", "W", "HW = H * W"]
+        PmSimilarity,
+        ["G" = U(8), "NH" = U(32), "V" = U(4)],
+        runtime = ["H" = U(6), "W" = U(8)],
+        derived = ["HW = H * W"]
     ),
     template!(
-        "pm_score",
-        [
-            "H" = U(6),
-            "W" = U(8),
-            "NH" = U(32),
-            "ED" = U(1),
-            "SIGMA" = F(0.025),
-            "INVERSE" = B(false)
-        ],
-        includes = &["eval_taps"],
-        runtime = &["H", "W", "HW = H * W"]
+        PmScore,
+        ["NH" = U(32), "ED" = U(1), "SIGMA" = F(0.025), "INVERSE" = B(false)],
+        runtime = ["H" = U(6), "W" = U(8)],
+        derived = ["HW = H * W"]
     ),
     template!(
-        "pm_confidence",
-        ["H" = U(6), "W" = U(8), "NH" = U(8)],
-        runtime = &["H", "W", "HW = H * W"]
+        PmConfidence,
+        ["NH" = U(8)],
+        runtime = ["H" = U(6), "W" = U(8)],
+        derived = ["HW = H * W"]
     ),
     template!(
-        "fuse_reproject",
-        ["H" = U(6), "W" = U(8), "SH" = U(5), "SW" = U(7), "FIRST" = B(true)],
-        runtime = &["H", "W", "SH", "SW", "HW = H * W"]
+        FuseReproject,
+        ["FIRST" = B(true)],
+        runtime = ["H" = U(6), "W" = U(8), "SH" = U(5), "SW" = U(7)],
+        derived = ["HW = H * W"]
     ),
     template!(
-        "fuse_final",
-        ["H" = U(6), "W" = U(8), "HAS_ACC" = B(true)],
-        runtime = &["H", "W", "HW = H * W"]
+        FuseFinal,
+        ["HAS_ACC" = B(true)],
+        runtime = ["H" = U(6), "W" = U(8)],
+        derived = ["HW = H * W"]
     ),
-    template!("synth_render", ["W" = U(32), "H" = U(24), "NPRIM" = U(20)]),
-    template!("ddl_output", ["H" = U(8), "W" = U(8)], runtime = &["H", "W", "N = H * W"]),
+    template!(SynthRender, ["W" = U(32), "H" = U(24), "NPRIM" = U(20)]),
+    template!(DdlOutput, [], runtime = ["H" = U(8), "W" = U(8)], derived = ["N = H * W"]),
     // ---- training kernels: shapes are run-time parameters (uniform at binding 0) ----
-    template!("fill", []),
-    template!("reduce_rows", []),
-    template!("depth_normalise", []),
+    template!(Fill, []),
+    template!(ReduceRows, []),
+    template!(DepthNormalise, []),
     // -- convolution training kernels (src/nn/conv_train.rs) --
-    template!("conv2d_pack", []),
+    template!(Conv2dPack, []),
     template!(
-        "conv2d_train",
+        Conv2dTrain,
         [
             "K" = U(3),
             "S" = U(1),
@@ -264,7 +212,7 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
         ]
     ),
     template!(
-        "conv2d_bwd_weight",
+        Conv2dBwdWeight,
         [
             "K" = U(5),
             "S" = U(2),
@@ -277,21 +225,21 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
             "V4" = B(true)
         ]
     ),
-    template!("conv2d_bwd_bias", []),
+    template!(Conv2dBwdBias, []),
     // -- BatchNorm, activations, optimizer (src/nn/batchnorm.rs, src/train/adam.rs) --
-    template!("batchnorm_stats", []),
-    template!("batchnorm_finalize", []),
-    template!("batchnorm_train", []),
-    template!("batchnorm_bwd_reduce", []),
-    template!("batchnorm_bwd_finalize", []),
-    template!("batchnorm_bwd", []),
-    template!("adam", []),
+    template!(BatchnormStats, []),
+    template!(BatchnormFinalize, []),
+    template!(BatchnormTrain, []),
+    template!(BatchnormBwdReduce, []),
+    template!(BatchnormBwdFinalize, []),
+    template!(BatchnormBwd, []),
+    template!(Adam, []),
     // -- DDL output activations and losses (src/train/loss.rs) --
-    template!("ddl_output_train", []),
-    template!("ddl_output_bwd", []),
-    template!("ddl_loss_partials", []),
-    template!("ddl_loss_finalize", []),
-    template!("ddl_loss_grad", []),
+    template!(DdlOutputTrain, []),
+    template!(DdlOutputBwd, []),
+    template!(DdlLossPartials, []),
+    template!(DdlLossFinalize, []),
+    template!(DdlLossGrad, []),
 ];
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -395,13 +343,10 @@ impl KernelSpec {
             }
             .unwrap();
         }
-        let body = super::preprocess::resolve(&self.template_body(t), &|n| self.const_u32(n));
+        let text = super::preprocess::expand_imports(t.source, &snippet);
+        let body = super::preprocess::resolve(&self.template_body(&text), &|n| self.const_u32(n));
         let main_prologue = self.write_runtime_decls(t, &mut s, &body);
         s.push_str(PRELUDE);
-        for inc in t.includes {
-            let (_, text) = SNIPPETS.iter().find(|(n, _)| n == inc).expect("unknown shader snippet");
-            s.push_str(text);
-        }
         s.push_str(&inject_prologue(&body, &main_prologue));
         s
     }
@@ -416,25 +361,22 @@ impl KernelSpec {
         }
     }
 
-    /// The template text with its generated parts filled in.
-    fn template_body(&self, t: &ShaderTemplate) -> String {
+    /// The template text (its imports expanded) with its generated parts filled in.
+    fn template_body(&self, text: &str) -> String {
         let get = |k: &str| self.get_u32(k);
         match self.name {
-            "conv2d_train" => t
-                .source
+            "conv2d_train" => text
                 .replace("{{SG_ARG}}", self.sg_arg())
                 .replace("{{LANE}}", if self.get_u32("SG") != 0 { "sgl" } else { "0u" })
                 .replace("{{LOAD_WK_SG}}", &super::unroll::conv_train_weights_sg(&get)),
-            "conv2d" => t
-                .source
+            "conv2d" => text
                 .replace("{{SG_ARG}}", self.sg_arg())
                 .replace("{{BODY}}", &super::unroll::conv2d_body(&get)),
-            "deconv2d" => t
-                .source
+            "deconv2d" => text
                 .replace("{{SG_ARG}}", self.sg_arg())
                 .replace("{{BODY}}", &super::unroll::deconv2d_body(&get)),
-            "fma_peak" => super::peak::fill_template(t.source, &get),
-            _ => t.source.to_string(),
+            "fma_peak" => super::peak::fill_template(text, &get),
+            _ => text.to_string(),
         }
     }
 
@@ -446,11 +388,7 @@ impl KernelSpec {
         if t.runtime.is_empty() {
             return prologue;
         }
-        let mut text = body.to_string();
-        for inc in t.includes {
-            text.push_str(SNIPPETS.iter().find(|(n, _)| n == inc).map_or("", |(_, x)| x));
-        }
-        let binding = next_binding(&text);
+        let binding = next_binding(body);
         writeln!(s, "struct Dims {{").unwrap();
         for n in t.runtime_names() {
             writeln!(s, "    {n}: u32,").unwrap();
@@ -514,6 +452,11 @@ impl KernelSpec {
     }
 }
 
+/// The text of the snippet at `path` (`shared/mlp`), for `//#import` lines.
+pub fn snippet(path: &str) -> Option<&'static str> {
+    SNIPPETS.iter().find(|(p, _)| *p == path).map(|(_, text)| *text)
+}
+
 /// The binding after the highest `@binding(n)` in `text`.
 fn next_binding(text: &str) -> u32 {
     text.match_indices("@binding(")
@@ -542,7 +485,7 @@ pub fn shader_named(name: &str) -> Shader {
     *Shader::ALL
         .iter()
         .find(|s| s.name() == name)
-        .unwrap_or_else(|| panic!("no shaders/{name}.wgsl"))
+        .unwrap_or_else(|| panic!("no shaders/<folder>/{name}.wgsl"))
 }
 
 pub fn template(name: &str) -> &'static ShaderTemplate {

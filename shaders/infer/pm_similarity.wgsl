@@ -1,3 +1,4 @@
+//#import shared/mlp
 // View aggregation (SPEC 3.3 d4) and the similarity MLP (d5): cost[d, p] =
 // MLP(agg[:, d, p] / (1e-5 + sum_v VW_v(p))).
 

@@ -1,3 +1,4 @@
+//#import shared/warp_source
 // Fused homography warping + group-wise correlation + view-weighted
 // accumulation for one source view (SPEC 3.3 d1, d2, d4 numerator). One
 // invocation per (hypothesis, pixel); no warped feature volume is stored, only

@@ -1,3 +1,5 @@
+//#import shared/mlp
+//#import shared/warp_source
 // Pixel-wise view weight of one source view (SPEC 3.3 d3): for every hypothesis,
 // warp the source feature (variant A), group-correlate with the reference, run
 // the pixel-wise MLP and keep the max of its sigmoid over hypotheses. The

@@ -1,3 +1,4 @@
+//#import shared/eval_taps
 // Adaptive spatial aggregation, softmax and depth regression (SPEC 3.3 c, d6-d8).
 // For every hypothesis plane d: depth weights from the normalised inverse depth
 // sampled at the 9 evaluation positions (variant B), times the feature weights,

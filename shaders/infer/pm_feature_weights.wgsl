@@ -1,3 +1,5 @@
+//#import shared/mlp
+//#import shared/eval_taps
 // Feature weights FW [9, H, W] (SPEC 3.2.5): sample the reference feature at the
 // 9 evaluation positions (variant B), group-correlate with the centre feature,
 // then sigmoid(MLP). Features are channel-interleaved [H, W, C] as vec4.
