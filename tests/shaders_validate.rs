@@ -116,7 +116,9 @@ fn kernels_clamp_their_index_instead_of_returning_early() {
     let mut kernels = 0;
     for path in kernel_files() {
         let name = path.file_name().unwrap().to_string_lossy().to_string();
-        let text = std::fs::read_to_string(&path).unwrap();
+        let file = std::fs::read_to_string(&path).unwrap();
+        // with its snippets, where a kernel may take its index (shared/bn_plane.wgsl)
+        let text = ddlmvs::gpu::preprocess::expand_imports(&file, &ddlmvs::gpu::registry::snippet);
         if !text.contains("@compute") || name == "fma_probe.wgsl" {
             continue; // not a kernel; the probe runs one invocation
         }

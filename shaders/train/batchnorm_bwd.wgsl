@@ -1,3 +1,4 @@
+//#import shared/bn_plane
 // BatchNorm backward, input gradient (src/nn/batchnorm.rs), PyTorch's CPU
 // arithmetic: dx = (g - grad_mean - (x - mean) * k) * invstd * gamma, with
 // g = dy, or dy * (y > 0) after a fused ReLU. Per-channel coefficients from
@@ -33,41 +34,23 @@ struct P {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let c = opaque(p.c, nwg);
-    let b = opaque(p.b, nwg);
-    let hw = opaque(p.hw, nwg);
-    let groups = opaque(p.groups, nwg);
-    let x_off = opaque(p.x_off, nwg);
-    let x_bstride = opaque(p.x_bstride, nwg);
-    let y_off = opaque(p.y_off, nwg);
-    let y_bstride = opaque(p.y_bstride, nwg);
-    let dy_off = opaque(p.dy_off, nwg);
-    let dy_bstride = opaque(p.dy_bstride, nwg);
-    let dx_off = opaque(p.dx_off, nwg);
-    let dx_bstride = opaque(p.dx_bstride, nwg);
     let relu = opaque(p.relu, nwg) != 0u;
-    let total = b * c * groups;
-    let live = linear_id(gid, nwg) < total;
-    let id = clamped_id(gid, nwg, total);
-    let k_ = id % groups;
-    let ch = (id / groups) % c;
-    let item = id / (groups * c);
-    let mean = coef[ch];
-    let k = coef[c + ch];
-    let grad_mean = coef[2u * c + ch];
-    let invstd = coef[3u * c + ch];
-    let w = coef[4u * c + ch];
-    let xb = x_off + item * x_bstride + ch * hw;
-    let yb = y_off + item * y_bstride + ch * hw;
-    let db = dy_off + item * dy_bstride + ch * hw;
-    let ob = dx_off + item * dx_bstride + ch * hw;
+    let q = group_plane(gid, nwg, opaque(p.groups, nwg));
+    let mean = coef[q.ch];
+    let k = coef[q.c + q.ch];
+    let grad_mean = coef[2u * q.c + q.ch];
+    let invstd = coef[3u * q.c + q.ch];
+    let w = coef[4u * q.c + q.ch];
+    let xb = plane_at(q, opaque(p.x_off, nwg), opaque(p.x_bstride, nwg));
+    let yb = plane_at(q, opaque(p.y_off, nwg), opaque(p.y_bstride, nwg));
+    let db = plane_at(q, opaque(p.dy_off, nwg), opaque(p.dy_bstride, nwg));
+    let ob = plane_at(q, opaque(p.dx_off, nwg), opaque(p.dx_bstride, nwg));
     for (var j = 0u; j < V; j++) {
-        let i = k_ * V + j;
-        let ii = min(i, hw - 1u);
-        let d = dy[db + ii];
-        let g = select(d, select(d, 0.0, y[yb + ii] <= 0.0), relu);
+        let i = q.k * V + j;
+        let ii = min(i, q.hw - 1u);
+        let g = relu_grad(dy[db + ii], y[yb + ii], relu);
         let v = (g - grad_mean - (x[xb + ii] - mean) * k) * invstd * w;
-        if (live && i < hw) {
+        if (q.live && i < q.hw) {
             dx[ob + i] = v;
         }
     }

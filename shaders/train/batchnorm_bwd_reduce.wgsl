@@ -1,3 +1,4 @@
+//#import shared/bn_plane
 // BatchNorm backward, first stage (src/nn/batchnorm.rs): per channel and
 // fixed chunk, the partial sums of g and of (x - mean) * g, where g = dy, or
 // dy * (y > 0) after a fused ReLU (PyTorch's relu backward reads the output).
@@ -28,41 +29,26 @@ struct P {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let c = opaque(p.c, nwg);
-    let b = opaque(p.b, nwg);
-    let hw = opaque(p.hw, nwg);
     let chunk = opaque(p.chunk, nwg);
     let cpp = opaque(p.cpp, nwg);
-    let x_off = opaque(p.x_off, nwg);
-    let x_bstride = opaque(p.x_bstride, nwg);
-    let y_off = opaque(p.y_off, nwg);
-    let y_bstride = opaque(p.y_bstride, nwg);
-    let dy_off = opaque(p.dy_off, nwg);
-    let dy_bstride = opaque(p.dy_bstride, nwg);
     let relu = opaque(p.relu, nwg) != 0u;
-    let total = c * b * cpp;
-    let live = linear_id(gid, nwg) < total;
-    let id = clamped_id(gid, nwg, total);
-    let k = id % cpp;
-    let item = (id / cpp) % b;
-    let ch = id / (cpp * b);
-    let mean = stats[ch];
-    let xb = x_off + item * x_bstride + ch * hw;
-    let yb = y_off + item * y_bstride + ch * hw;
-    let db = dy_off + item * dy_bstride + ch * hw;
+    let q = chunk_plane(gid, nwg, cpp);
+    let mean = stats[q.ch];
+    let xb = plane_at(q, opaque(p.x_off, nwg), opaque(p.x_bstride, nwg));
+    let yb = plane_at(q, opaque(p.y_off, nwg), opaque(p.y_bstride, nwg));
+    let db = plane_at(q, opaque(p.dy_off, nwg), opaque(p.dy_bstride, nwg));
     var acc_g = 0.0;
     var acc_dot = 0.0;
     for (var j = 0u; j < chunk; j++) {
-        let i = k + j * cpp;
-        let ii = min(i, hw - 1u);
-        let d = dy[db + ii];
-        let g = select(d, select(d, 0.0, y[yb + ii] <= 0.0), relu);
-        let inside = i < hw;
+        let i = q.k + j * cpp;
+        let ii = min(i, q.hw - 1u);
+        let g = relu_grad(dy[db + ii], y[yb + ii], relu);
+        let inside = i < q.hw;
         acc_g += select(0.0, g, inside);
         acc_dot += select(0.0, (x[xb + ii] - mean) * g, inside);
     }
-    if (live) {
-        part[id] = acc_g;
-        part[total + id] = acc_dot;
+    if (q.live) {
+        part[q.id] = acc_g;
+        part[q.total + q.id] = acc_dot;
     }
 }

@@ -1,3 +1,4 @@
+//#import shared/bn_plane
 // BatchNorm training statistics, first stage (src/nn/batchnorm.rs): partial
 // sums per channel over fixed chunks, written to a [C, chunks] matrix that
 // reduce_rows adds up in chunk order.
@@ -27,32 +28,22 @@ struct P {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let c = opaque(p.c, nwg);
-    let b = opaque(p.b, nwg);
-    let hw = opaque(p.hw, nwg);
     let chunk = opaque(p.chunk, nwg);
     let cpp = opaque(p.cpp, nwg);
-    let x_off = opaque(p.x_off, nwg);
-    let x_bstride = opaque(p.x_bstride, nwg);
     let squares = opaque(p.pass_, nwg) == 1u;
     let n = opaque(p.n, nwg);
     let sum_off = opaque(p.sum_off, nwg);
-    let total = c * b * cpp;
-    let live = linear_id(gid, nwg) < total;
-    let id = clamped_id(gid, nwg, total);
-    let k = id % cpp;
-    let item = (id / cpp) % b;
-    let ch = id / (cpp * b);
-    let base = x_off + item * x_bstride + ch * hw;
-    let mean = select(0.0, stats[sum_off + ch] / f32(n), squares);
+    let q = chunk_plane(gid, nwg, cpp);
+    let base = plane_at(q, opaque(p.x_off, nwg), opaque(p.x_bstride, nwg));
+    let mean = select(0.0, stats[sum_off + q.ch] / f32(n), squares);
     var acc = 0.0;
     for (var j = 0u; j < chunk; j++) {
-        let i = k + j * cpp;
-        let d = x[base + min(i, hw - 1u)] - mean;
+        let i = q.k + j * cpp;
+        let d = x[base + min(i, q.hw - 1u)] - mean;
         let t = select(d, d * d, squares);
-        acc += select(0.0, t, i < hw);
+        acc += select(0.0, t, i < q.hw);
     }
-    if (live) {
-        part[id] = acc;
+    if (q.live) {
+        part[q.id] = acc;
     }
 }

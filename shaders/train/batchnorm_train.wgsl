@@ -1,3 +1,4 @@
+//#import shared/bn_plane
 // BatchNorm training-mode output (src/nn/batchnorm.rs): y = fma(x, alpha, shift)
 // per channel with the batch statistics' alpha and shift, then ReLU when
 // relu = 1. Each invocation does V consecutive elements of one plane, so the
@@ -26,30 +27,17 @@ struct P {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let c = opaque(p.c, nwg);
-    let b = opaque(p.b, nwg);
-    let hw = opaque(p.hw, nwg);
-    let groups = opaque(p.groups, nwg);
-    let x_off = opaque(p.x_off, nwg);
-    let x_bstride = opaque(p.x_bstride, nwg);
-    let y_off = opaque(p.y_off, nwg);
-    let y_bstride = opaque(p.y_bstride, nwg);
     let relu = opaque(p.relu, nwg) != 0u;
-    let total = b * c * groups;
-    let live = linear_id(gid, nwg) < total;
-    let id = clamped_id(gid, nwg, total);
-    let k = id % groups;
-    let ch = (id / groups) % c;
-    let item = id / (groups * c);
-    let alpha = stats[2u * c + ch];
-    let shift = stats[3u * c + ch];
-    let xb = x_off + item * x_bstride + ch * hw;
-    let yb = y_off + item * y_bstride + ch * hw;
+    let q = group_plane(gid, nwg, opaque(p.groups, nwg));
+    let alpha = stats[2u * q.c + q.ch];
+    let shift = stats[3u * q.c + q.ch];
+    let xb = plane_at(q, opaque(p.x_off, nwg), opaque(p.x_bstride, nwg));
+    let yb = plane_at(q, opaque(p.y_off, nwg), opaque(p.y_bstride, nwg));
     for (var j = 0u; j < V; j++) {
-        let i = k * V + j;
-        let v = fma(x[xb + min(i, hw - 1u)], alpha, shift);
+        let i = q.k * V + j;
+        let v = fma(x[xb + min(i, q.hw - 1u)], alpha, shift);
         let out = select(v, max(v, 0.0), relu);
-        if (live && i < hw) {
+        if (q.live && i < q.hw) {
             y[yb + i] = out;
         }
     }

@@ -1,3 +1,4 @@
+//#import shared/conv_window
 // Weight gradient of a convolution, deterministic first stage
 // (src/nn/conv_train.rs): partial sums over fixed chunks of rows, added up
 // in chunk order by reduce_rows.wgsl afterwards.
@@ -52,8 +53,6 @@ const KK: u32 = K * K;
 // vec4s of grid channels.
 const GQ: u32 = GB / 4u;
 
-// The window of one row: value j at element OFF + j (at most 24 elements).
-alias Win = array<vec4<f32>, 6>;
 // The grid block: pixel i, channels 4q..4q+3 at [4i + q].
 alias Grid = array<vec4<f32>, 32>;
 // Accumulators: slot s = j * K + kx (row group j, tap kx), channels 4q.. at [4s + q].
@@ -66,47 +65,6 @@ struct Ctx {
     nwc: u32,
     rg0: u32,
     nrg: u32,
-}
-
-// Window value j (element j) of the row at rb, whose column x0 is element 0
-// (ok: the row exists); zero outside the map and past WIN.
-fn ldj(j: u32, rb: u32, ok: bool, x0: i32, w: u32) -> f32 {
-    var v = 0.0;
-    if (j < WIN) {
-        let x = x0 + i32(j);
-        let e = src[rb + u32(clamp(x, 0, i32(w) - 1))];
-        v = select(0.0, e, ok && x >= 0 && x < i32(w));
-    }
-    return v;
-}
-
-fn ld4(j: u32, rb: u32, ok: bool, x0: i32, w: u32) -> vec4<f32> {
-    return vec4<f32>(ldj(j, rb, ok, x0, w), ldj(j + 1u, rb, ok, x0, w), ldj(j + 2u, rb, ok, x0, w), ldj(j + 3u, rb, ok, x0, w));
-}
-
-// Aligned vec4 v of the row at rb from column xa = x0 - OFF on (both multiples
-// of 4); zero outside the map (a row is a whole number of vec4s).
-fn ldv(v: u32, rb: u32, ok: bool, xa: i32, w: u32) -> vec4<f32> {
-    var r = vec4<f32>(0.0);
-    if (v < NV) {
-        let x = xa + 4 * i32(v);
-        let e = src4[(rb + u32(clamp(x, 0, i32(w) - 4))) / 4u];
-        r = select(vec4<f32>(0.0), e, ok && x >= 0 && x < i32(w));
-    }
-    return r;
-}
-
-fn load_win(plane: u32, iy: i32, x0: i32, h: u32, w: u32) -> Win {
-    let ok = iy >= 0 && iy < i32(h);
-    let rb = plane + u32(clamp(iy, 0, i32(h) - 1)) * w;
-//#if V4
-    let xa = x0 - i32(OFF);
-    return Win(ldv(0u, rb, ok, xa, w), ldv(1u, rb, ok, xa, w), ldv(2u, rb, ok, xa, w), ldv(3u, rb, ok, xa, w),
-        ldv(4u, rb, ok, xa, w), ldv(5u, rb, ok, xa, w));
-//#else
-    return Win(ld4(0u, rb, ok, x0, w), ld4(4u, rb, ok, x0, w), ld4(8u, rb, ok, x0, w), ld4(12u, rb, ok, x0, w),
-        ld4(16u, rb, ok, x0, w), ld4(20u, rb, ok, x0, w));
-//#endif
 }
 
 // Grid value of pixel gx (zero past gw) in the row at r.
