@@ -86,6 +86,12 @@ impl CommandList {
         bindings.extend(kernel.dims_binding(gpu));
         self.push(label, kernel, bindings, invocations, macs);
     }
+    /// [`Self::push_shaped`] labelled with the kernel's own name (its [`super::Shader`]'s
+    /// file stem), for callers whose stage name is the kernel's.
+    pub fn push_kernel(&mut self, gpu: &Gpu, kernel: KernelSpec, bindings: Vec<Binding>, invocations: usize, macs: u64) {
+        let label = kernel.name;
+        self.push_shaped(gpu, label, kernel, bindings, invocations, macs);
+    }
     pub fn append(&mut self, other: CommandList) {
         self.dispatches.extend(other.dispatches);
     }

@@ -43,7 +43,8 @@ impl ShaderTemplate {
 
 /// `template!(Kernel, [baked constants], runtime = [run-time values], derived = ["N = expr"])`:
 /// every constant and run-time value with its example value, each name written once; the
-/// run-time values in the order of their uniform block.
+/// run-time values in the order of their uniform block. `template!(Kernel, image_plane,
+/// [baked constants])` is the common form of the kernels over one image plane.
 macro_rules! template {
     ($shader:ident, [$($k:literal = $v:expr),* $(,)?]
         $(, runtime = [$($rk:literal = $rv:expr),* $(,)?])?
@@ -54,6 +55,11 @@ macro_rules! template {
             example: &[$($(($rk, $rv),)*)? $(($k, $v)),*],
             runtime: &[$($($rk,)*)? $($($d,)*)?],
         }
+    };
+    // The form of the PatchMatch and fusion kernels: run-time `H` and `W` (example 6 x 8)
+    // and `HW = H * W`.
+    ($shader:ident, image_plane, [$($k:literal = $v:expr),* $(,)?]) => {
+        template!($shader, [$($k = $v),*], runtime = ["H" = U(6), "W" = U(8)], derived = ["HW = H * W"])
     };
 }
 
@@ -124,9 +130,8 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
     template!(FmaPeak, ["NACC" = U(8), "V4" = B(true), "ITERS" = U(16)]),
     template!(
         PmHypotheses,
-        ["NS" = U(16), "INIT" = B(false), "P" = U(16), "PD" = U(2), "NH" = U(32)],
-        runtime = ["H" = U(6), "W" = U(8)],
-        derived = ["HW = H * W"]
+        image_plane,
+        ["NS" = U(16), "INIT" = B(false), "P" = U(16), "PD" = U(2), "NH" = U(32)]
     ),
     template!(
         PmFeatureWeights,
@@ -134,60 +139,24 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
         runtime = ["H" = U(6), "W" = U(8), "C" = U(32), "ED" = U(1)],
         derived = ["HW = H * W", "C4 = C / 4u", "CG4 = C / 4u / G"]
     ),
-    template!(
-        PmViewWeight,
-        ["C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)],
-        runtime = ["H" = U(6), "W" = U(8)],
-        derived = ["HW = H * W"]
-    ),
-    template!(
-        PmViewWeightMax,
-        ["NDG" = U(4)],
-        runtime = ["H" = U(6), "W" = U(8)],
-        derived = ["HW = H * W"]
-    ),
-    template!(
-        PmWarpAccumulate,
-        ["C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)],
-        runtime = ["H" = U(6), "W" = U(8)],
-        derived = ["HW = H * W"]
-    ),
-    template!(
-        PmAccumulate,
-        ["G" = U(8), "NH" = U(32)],
-        runtime = ["H" = U(6), "W" = U(8)],
-        derived = ["HW = H * W"]
-    ),
-    template!(
-        PmSimilarity,
-        ["G" = U(8), "NH" = U(32), "V" = U(4)],
-        runtime = ["H" = U(6), "W" = U(8)],
-        derived = ["HW = H * W"]
-    ),
+    template!(PmViewWeight, image_plane, ["C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)]),
+    template!(PmViewWeightMax, image_plane, ["NDG" = U(4)]),
+    template!(PmWarpAccumulate, image_plane, ["C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)]),
+    template!(PmAccumulate, image_plane, ["G" = U(8), "NH" = U(32)]),
+    template!(PmSimilarity, image_plane, ["G" = U(8), "NH" = U(32), "V" = U(4)]),
     template!(
         PmScore,
-        ["NH" = U(32), "ED" = U(1), "SIGMA" = F(0.025), "INVERSE" = B(false)],
-        runtime = ["H" = U(6), "W" = U(8)],
-        derived = ["HW = H * W"]
+        image_plane,
+        ["NH" = U(32), "ED" = U(1), "SIGMA" = F(0.025), "INVERSE" = B(false)]
     ),
-    template!(
-        PmConfidence,
-        ["NH" = U(8)],
-        runtime = ["H" = U(6), "W" = U(8)],
-        derived = ["HW = H * W"]
-    ),
+    template!(PmConfidence, image_plane, ["NH" = U(8)]),
     template!(
         FuseReproject,
         ["FIRST" = B(true)],
         runtime = ["H" = U(6), "W" = U(8), "SH" = U(5), "SW" = U(7)],
         derived = ["HW = H * W"]
     ),
-    template!(
-        FuseFinal,
-        ["HAS_ACC" = B(true)],
-        runtime = ["H" = U(6), "W" = U(8)],
-        derived = ["HW = H * W"]
-    ),
+    template!(FuseFinal, image_plane, ["HAS_ACC" = B(true)]),
     template!(SynthRender, ["W" = U(32), "H" = U(24), "NPRIM" = U(20)]),
     template!(DdlOutput, [], runtime = ["H" = U(8), "W" = U(8)], derived = ["N = H * W"]),
     // ---- training kernels: shapes are run-time parameters (uniform at binding 0) ----
