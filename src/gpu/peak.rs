@@ -1,5 +1,5 @@
 //! The device's fp32 multiply-add throughput, for benchmarks that compare
-//! their kernels with it in the same run: `shaders/fma_peak.wgsl` runs many
+//! their kernels with it in the same run: `shaders/probe/fma_peak.wgsl` runs many
 //! independent `fma` chains per invocation, timed warm, best of a few runs.
 //! Every `fma` counts 2 FLOP, whether or not the device fuses it (lavapipe
 //! does not: a multiply and an add, see [`super::probe::fma_rounding`]).
@@ -127,7 +127,7 @@ impl std::fmt::Display for PeakFma {
     }
 }
 
-/// Fills the generated parts of `shaders/fma_peak.wgsl`: the accumulator
+/// Fills the generated parts of `shaders/probe/fma_peak.wgsl`: the accumulator
 /// type, the start values, the straight-line loop body and the final sum.
 pub(crate) fn fill_template(source: &str, get: &dyn Fn(&str) -> u32) -> String {
     let (nacc, v4) = (get("NACC"), get("V4") != 0);
