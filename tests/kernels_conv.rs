@@ -4,13 +4,10 @@ mod common;
 use common::{Rng, gpu, max_diff};
 use ddlmvs::gpu::CommandList;
 use ddlmvs::nn::conv::View;
-use ddlmvs::nn::{Conv2d, ConvKind, Layout};
+use ddlmvs::nn::{Conv2d, ConvCall, ConvKind, Layout};
 
 fn random_conv(rng: &mut Rng, cin: usize, cout: usize, kind: ConvKind, relu: bool) -> Conv2d {
-    let k = match kind {
-        ConvKind::Conv { k, .. } => k,
-        ConvKind::Transposed => 3,
-    };
+    let k = kind.ksize();
     let mut c = Conv2d::new(
         "test",
         cin,
@@ -64,94 +61,98 @@ fn check(conv: &Conv2d, h: usize, w: usize, lin: Layout, lout: Layout, seed: u64
     assert!(rel < 1e-4, "conv mismatch: rel {rel}");
 }
 
+fn conv(k: usize, stride: usize, pad: usize, dil: usize) -> ConvKind {
+    ConvKind::Conv { k, stride, pad, dil }
+}
+
+/// One layer checked against the CPU: the weights drawn from `Rng::new(weights)`,
+/// the input from `Rng::new(input)`.
+struct Case {
+    weights: u64,
+    cin: usize,
+    cout: usize,
+    kind: ConvKind,
+    relu: bool,
+    hw: (usize, usize),
+    layouts: (Layout, Layout),
+    input: u64,
+}
+
+fn run(c: Case) {
+    let conv = random_conv(&mut Rng::new(c.weights), c.cin, c.cout, c.kind, c.relu);
+    check(&conv, c.hw.0, c.hw.1, c.layouts.0, c.layouts.1, c.input);
+}
+
+const PLANAR: (Layout, Layout) = (Layout::Chw, Layout::Chw);
+
 #[test]
 fn conv3x3_matches_cpu() {
-    let mut rng = Rng::new(1);
-    let c = random_conv(
-        &mut rng,
-        8,
-        16,
-        ConvKind::Conv {
-            k: 3,
-            stride: 1,
-            pad: 1,
-            dil: 1,
-        },
-        true,
-    );
-    check(&c, 13, 17, Layout::Chw, Layout::Chw, 2);
+    run(Case {
+        weights: 1,
+        cin: 8,
+        cout: 16,
+        kind: conv(3, 1, 1, 1),
+        relu: true,
+        hw: (13, 17),
+        layouts: PLANAR,
+        input: 2,
+    });
 }
 
 #[test]
 fn conv5x5_stride2_matches_cpu() {
-    let mut rng = Rng::new(3);
-    let c = random_conv(
-        &mut rng,
-        16,
-        32,
-        ConvKind::Conv {
-            k: 5,
-            stride: 2,
-            pad: 2,
-            dil: 1,
-        },
-        true,
-    );
-    check(&c, 15, 21, Layout::Chw, Layout::Chw, 4);
+    run(Case {
+        weights: 3,
+        cin: 16,
+        cout: 32,
+        kind: conv(5, 2, 2, 1),
+        relu: true,
+        hw: (15, 21),
+        layouts: PLANAR,
+        input: 4,
+    });
 }
 
 #[test]
 fn conv_dilated_hwc_odd_channels_matches_cpu() {
-    let mut rng = Rng::new(5);
-    let c = random_conv(
-        &mut rng,
-        16,
-        18,
-        ConvKind::Conv {
-            k: 3,
-            stride: 1,
-            pad: 4,
-            dil: 4,
-        },
-        false,
-    );
-    check(&c, 12, 19, Layout::Hwc, Layout::Chw, 6);
+    run(Case {
+        weights: 5,
+        cin: 16,
+        cout: 18,
+        kind: conv(3, 1, 4, 4),
+        relu: false,
+        hw: (12, 19),
+        layouts: (Layout::Hwc, Layout::Chw),
+        input: 6,
+    });
 }
 
 #[test]
 fn conv1x1_to_hwc_matches_cpu() {
-    let mut rng = Rng::new(7);
-    let c = random_conv(
-        &mut rng,
-        64,
-        32,
-        ConvKind::Conv {
-            k: 1,
-            stride: 1,
-            pad: 0,
-            dil: 1,
-        },
-        false,
-    );
-    check(&c, 9, 10, Layout::Chw, Layout::Hwc, 8);
+    run(Case {
+        weights: 7,
+        cin: 64,
+        cout: 32,
+        kind: conv(1, 1, 0, 1),
+        relu: false,
+        hw: (9, 10),
+        layouts: (Layout::Chw, Layout::Hwc),
+        input: 8,
+    });
 }
 
 #[test]
 fn conv_wide_input_uses_small_blocks() {
-    let mut rng = Rng::new(9);
-    let c = random_conv(
-        &mut rng,
-        128,
-        20,
-        ConvKind::Conv {
-            k: 3,
-            stride: 1,
-            pad: 1,
-            dil: 1,
-        },
-        true,
-    );
-    check(&c, 6, 9, Layout::Chw, Layout::Chw, 10);
+    run(Case {
+        weights: 9,
+        cin: 128,
+        cout: 20,
+        kind: conv(3, 1, 1, 1),
+        relu: true,
+        hw: (6, 9),
+        layouts: PLANAR,
+        input: 10,
+    });
 }
 
 #[test]
@@ -184,20 +185,7 @@ fn conv_on_two_part_concatenation_matches_cpu() {
     let g = gpu();
     let mut rng = Rng::new(21);
     let (h, w) = (11, 14);
-    for kind in [
-        ConvKind::Conv {
-            k: 3,
-            stride: 1,
-            pad: 1,
-            dil: 1,
-        },
-        ConvKind::Conv {
-            k: 1,
-            stride: 1,
-            pad: 0,
-            dil: 1,
-        },
-    ] {
+    for kind in [conv(3, 1, 1, 1), conv(1, 1, 0, 1)] {
         let conv = random_conv(&mut rng, 16, 12, kind, true);
         let x = rng.vec(16 * h * w, -1.0, 1.0);
         let want = conv.cpu(&x, h, w, Layout::Chw, Layout::Chw);
@@ -205,8 +193,11 @@ fn conv_on_two_part_concatenation_matches_cpu() {
         let (oh, ow) = conv.out_size(h, w);
         let out = g.tensor(&[conv.cout, oh, ow]);
         let mut list = CommandList::new();
-        conv.to_gpu(&g)
-            .record_concat(&g, &mut list, "conv", View::chw(&ta), Some(&tb), h, w, View::chw(&out));
+        let call = ConvCall {
+            second: Some(&tb),
+            ..ConvCall::new(View::chw(&ta), (h, w), View::chw(&out))
+        };
+        conv.to_gpu(&g).record_call(&g, &mut list, call);
         g.run(&list).unwrap();
         let (abs, rel) = max_diff(&g.read(&out).unwrap(), &want);
         println!("{kind:?} on concat(6 + 10 channels): max |gpu-cpu| = {abs:.3e} (rel {rel:.3e}), tolerance 1e-4 rel");
@@ -220,43 +211,10 @@ fn conv_on_two_part_concatenation_matches_cpu() {
 /// the partial blocks. One test per layer, so that their compiles run side by side.
 fn tiling_layers() -> [(ConvKind, usize, usize, Layout, Layout); 4] {
     [
-        (
-            ConvKind::Conv {
-                k: 3,
-                stride: 1,
-                pad: 1,
-                dil: 1,
-            },
-            12usize,
-            20usize,
-            Layout::Chw,
-            Layout::Hwc,
-        ),
-        (
-            ConvKind::Conv {
-                k: 5,
-                stride: 2,
-                pad: 2,
-                dil: 1,
-            },
-            8,
-            36,
-            Layout::Hwc,
-            Layout::Chw,
-        ),
+        (conv(3, 1, 1, 1), 12usize, 20usize, Layout::Chw, Layout::Hwc),
+        (conv(5, 2, 2, 1), 8, 36, Layout::Hwc, Layout::Chw),
         (ConvKind::Transposed, 16, 12, Layout::Chw, Layout::Chw),
-        (
-            ConvKind::Conv {
-                k: 3,
-                stride: 1,
-                pad: 4,
-                dil: 4,
-            },
-            16,
-            18,
-            Layout::Hwc,
-            Layout::Chw,
-        ),
+        (conv(3, 1, 4, 4), 16, 18, Layout::Hwc, Layout::Chw),
     ]
 }
 
@@ -310,7 +268,7 @@ fn every_tiling_matches_cpu(layer: usize) {
                 layout: lout,
                 ..View::chw(&tout)
             };
-            gc.record_with(&g, &mut list, "conv", vin, None, (h, w), vout, *t);
+            gc.record_with(&g, &mut list, ConvCall::new(vin, (h, w), vout), *t);
             g.run(&list).unwrap();
             let (_, rel) = max_diff(&g.read(&tout).unwrap(), &want);
             assert!(rel < 1e-4, "{kind:?} with {t:?}: rel {rel}");

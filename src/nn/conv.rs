@@ -13,12 +13,87 @@ pub enum Layout {
     Hwc,
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum ConvKind {
     /// Ordinary convolution with kernel k, stride, padding, dilation.
     Conv { k: usize, stride: usize, pad: usize, dil: usize },
     /// ConvTranspose2d(k=3, stride=2, padding=1, output_padding=1): output 2H x 2W.
     Transposed,
+}
+
+impl ConvKind {
+    /// Kernel size (3 for the transposed convolution).
+    pub fn ksize(&self) -> usize {
+        match *self {
+            ConvKind::Conv { k, .. } => k,
+            ConvKind::Transposed => 3,
+        }
+    }
+}
+
+/// The shape of one convolution layer: channels and kind (kernel, stride,
+/// padding, dilation, or the transposed form). Inference ([`Conv2d`]),
+/// training ([`crate::nn::conv_train::ConvGeom`]) and the tuner
+/// ([`crate::nn::conv_tune`]) all take their sizes and costs from here.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct ConvShape {
+    pub cin: usize,
+    pub cout: usize,
+    pub kind: ConvKind,
+}
+
+impl ConvShape {
+    pub fn new(cin: usize, cout: usize, kind: ConvKind) -> Self {
+        ConvShape { cin, cout, kind }
+    }
+
+    pub fn ksize(&self) -> usize {
+        self.kind.ksize()
+    }
+
+    /// Output size for an input of `h` x `w`. Panics when the kernel does
+    /// not fit the padded input.
+    pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
+        match self.kind {
+            ConvKind::Conv { k, stride, pad, dil } => {
+                let span = dil * (k - 1) + 1;
+                assert!(
+                    stride > 0 && h + 2 * pad >= span && w + 2 * pad >= span,
+                    "convolution k{k} s{stride} p{pad} d{dil} does not fit a {h}x{w} input"
+                );
+                ((h + 2 * pad - span) / stride + 1, (w + 2 * pad - span) / stride + 1)
+            }
+            ConvKind::Transposed => (2 * h, 2 * w),
+        }
+    }
+
+    /// Elements of the weight tensor.
+    pub fn weight_len(&self) -> usize {
+        self.cin * self.cout * self.ksize() * self.ksize()
+    }
+
+    /// Multiply-accumulates of one pass (forward, backward data or backward
+    /// weight: they are the same) on `batch` inputs of `h` x `w`. FLOPs = 2 MACs.
+    pub fn macs(&self, batch: usize, h: usize, w: usize) -> u64 {
+        let pixels = match self.kind {
+            ConvKind::Conv { .. } => {
+                let (oh, ow) = self.out_size(h, w);
+                oh * ow
+            }
+            ConvKind::Transposed => h * w,
+        };
+        (batch * pixels) as u64 * self.weight_len() as u64
+    }
+
+    /// The geometry and channels as the tuner's key names them
+    /// (`conv k3 s1 p1 d1 16>32`, `deconv k3 s2 64>32`).
+    pub fn key(&self) -> String {
+        let geom = match self.kind {
+            ConvKind::Conv { k, stride, pad, dil } => format!("conv k{k} s{stride} p{pad} d{dil}"),
+            ConvKind::Transposed => "deconv k3 s2".to_string(),
+        };
+        format!("{geom} {}>{}", self.cin, self.cout)
+    }
 }
 
 /// A convolution layer: `y = act(conv(x) * scale + shift)` per output channel.
@@ -68,32 +143,22 @@ impl Conv2d {
         }
     }
 
+    /// Channels and kind.
+    pub fn shape(&self) -> ConvShape {
+        ConvShape::new(self.cin, self.cout, self.kind)
+    }
+
     pub fn ksize(&self) -> usize {
-        match self.kind {
-            ConvKind::Conv { k, .. } => k,
-            ConvKind::Transposed => 3,
-        }
+        self.kind.ksize()
     }
 
     pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
-        match self.kind {
-            ConvKind::Conv { k, stride, pad, dil } => {
-                let o = |n: usize| (n + 2 * pad - dil * (k - 1) - 1) / stride + 1;
-                (o(h), o(w))
-            }
-            ConvKind::Transposed => (2 * h, 2 * w),
-        }
+        self.shape().out_size(h, w)
     }
 
+    /// Multiply-accumulates on one `h` x `w` input.
     pub fn macs(&self, h: usize, w: usize) -> u64 {
-        let k2 = (self.ksize() * self.ksize()) as u64;
-        match self.kind {
-            ConvKind::Conv { .. } => {
-                let (oh, ow) = self.out_size(h, w);
-                (oh * ow) as u64 * (self.cin * self.cout) as u64 * k2
-            }
-            ConvKind::Transposed => (h * w) as u64 * (self.cin * self.cout) as u64 * k2,
-        }
+        self.shape().macs(1, h, w)
     }
 
     /// Folds an eval-mode BatchNorm `y = (x - mean) / sqrt(var + 1e-5) * gamma + beta`
@@ -324,19 +389,24 @@ impl GpuConv {
 
     /// Records the layer on an input of size h x w.
     pub fn record(&self, gpu: &Gpu, list: &mut CommandList, input: View, h: usize, w: usize, output: View) {
-        self.record_labeled(gpu, list, "conv", input, h, w, output)
+        self.record_call(gpu, list, ConvCall::new(input, (h, w), output))
     }
 
     /// As [`GpuConv::record`], with the timing label `label`.
-    #[allow(clippy::too_many_arguments)]
+    #[expect(
+        clippy::too_many_arguments,
+        reason = "the signature src/model/ddl_head.rs calls; new code passes a ConvCall to record_call"
+    )]
     pub fn record_labeled(&self, gpu: &Gpu, list: &mut CommandList, label: &'static str, input: View, h: usize, w: usize, output: View) {
-        self.record_concat(gpu, list, label, input, None, h, w, output)
+        self.record_call(gpu, list, ConvCall::new(input, (h, w), output).labeled(label))
     }
 
     /// Records the layer on the channel concatenation of `input` and, when
-    /// given, `second` (planar `[C_b, H, W]`, the channels after `input`'s).
-    /// The two parts stay separate buffers, each within the binding limit.
-    #[allow(clippy::too_many_arguments)]
+    /// given, `second` (see [`ConvCall::second`]).
+    #[expect(
+        clippy::too_many_arguments,
+        reason = "the signature src/model/ddl_head.rs and refinement.rs call; new code passes a ConvCall to record_call"
+    )]
     pub fn record_concat(
         &self,
         gpu: &Gpu,
@@ -348,50 +418,77 @@ impl GpuConv {
         w: usize,
         output: View,
     ) {
-        let tiling = super::conv_tune::tiling_for(gpu, self, h, w, input.layout, output.layout);
-        self.record_with(gpu, list, label, input, second, (h, w), output, tiling)
+        let call = ConvCall {
+            second,
+            ..ConvCall::new(input, (h, w), output).labeled(label)
+        };
+        self.record_call(gpu, list, call)
     }
 
-    /// [`GpuConv::record_concat`] with a given tiling (the tuner times the
+    /// Records one call of the layer with the tuned (or default) tiling.
+    pub fn record_call(&self, gpu: &Gpu, list: &mut CommandList, call: ConvCall) {
+        let (h, w) = call.hw;
+        let tiling = super::conv_tune::tiling_for(gpu, self, h, w, call.input.layout, call.output.layout);
+        self.record_with(gpu, list, call, tiling)
+    }
+
+    /// [`GpuConv::record_call`] with a given tiling (the tuner times the
     /// candidates through this).
-    #[allow(clippy::too_many_arguments)]
-    pub fn record_with(
-        &self,
-        gpu: &Gpu,
-        list: &mut CommandList,
-        label: &'static str,
-        input: View,
-        second: Option<&GpuTensor>,
-        hw: (usize, usize),
-        output: View,
-        tiling: ConvTiling,
-    ) {
+    pub fn record_with(&self, gpu: &Gpu, list: &mut CommandList, call: ConvCall, tiling: ConvTiling) {
         match self.layer.kind {
-            ConvKind::Conv { .. } => self.record_direct(gpu, list, label, input, second, hw, output, tiling),
+            ConvKind::Conv { .. } => self.record_direct(gpu, list, call, tiling),
             ConvKind::Transposed => {
-                assert!(second.is_none(), "a two-part input is supported by conv2d only");
-                self.record_transposed(gpu, list, label, input, hw, output, tiling)
+                assert!(call.second.is_none(), "a two-part input is supported by conv2d only");
+                self.record_transposed(gpu, list, call, tiling)
             }
         }
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn record_direct(
-        &self,
-        gpu: &Gpu,
-        list: &mut CommandList,
-        label: &'static str,
-        input: View,
-        second: Option<&GpuTensor>,
-        (h, w): (usize, usize),
-        output: View,
-        tiling: ConvTiling,
-    ) {
+    /// The `conv2d` kernel for one part of the input: `part.nci` channels from
+    /// channel `part.ci0` on, read from `part.offset` with `part.strides`.
+    fn direct_spec(&self, call: &ConvCall, tiling: ConvTiling, part: InputPart) -> KernelSpec {
         let l = &self.layer;
         let ConvKind::Conv { k, stride, pad, dil } = l.kind else {
             panic!("record_direct: {} is not a direct convolution", l.name)
         };
-        let cin_a = match second {
+        let (h, w) = call.hw;
+        let (oh, ow) = l.out_size(h, w);
+        let (out_cs, out_xs) = match call.output.layout {
+            Layout::Chw => (oh * ow, 1),
+            Layout::Hwc => (1, l.cout),
+        };
+        KernelSpec::new(Shader::Conv2d)
+            .u("CIN", l.cin)
+            .u("NCI", part.nci)
+            .u("CI0", part.ci0)
+            .u("COUT", l.cout)
+            .u("H", h)
+            .u("W", w)
+            .u("OH", oh)
+            .u("OW", ow)
+            .u("P", pad)
+            .u("DIL", dil)
+            .u("IN_OFF", part.offset)
+            .u("IN_CS", part.strides.0)
+            .u("IN_XS", part.strides.1)
+            .u("OUT_OFF", call.output.offset)
+            .u("OUT_CS", out_cs)
+            .u("OUT_XS", out_xs)
+            .u("FLAGS", part.flags as usize)
+            .u("K", k)
+            .u("S", stride)
+            // dilated layers share one pipeline, the dilation a run-time value
+            .u("D", if dil == 1 { 1 } else { 0 })
+            .u("COB", tiling.cob)
+            .u("PX", tiling.px)
+            .b("SG", tiling.sg)
+            .b("ACC", part.accumulate)
+    }
+
+    fn record_direct(&self, gpu: &Gpu, list: &mut CommandList, call: ConvCall, tiling: ConvTiling) {
+        let l = &self.layer;
+        let (h, w) = call.hw;
+        let cin_a = match call.second {
             Some(b) => {
                 assert_eq!(b.len(), b.shape[0] * h * w, "second input must be planar [C, H, W]");
                 l.cin - b.shape[0]
@@ -400,82 +497,58 @@ impl GpuConv {
         };
         let (oh, ow) = l.out_size(h, w);
         let packed = self.pack(gpu, tiling.cob);
-        let (out_cs, out_xs) = match output.layout {
-            Layout::Chw => (oh * ow, 1),
-            Layout::Hwc => (1, l.cout),
-        };
         let flags = if l.relu { crate::gpu::unroll::FLAG_RELU } else { 0 };
-        let part = |ci0: usize, nci: usize, off: usize, (cs, xs): (usize, usize), acc: bool, flags: u32| {
-            KernelSpec::new(Shader::Conv2d)
-                .u("CIN", l.cin)
-                .u("NCI", nci)
-                .u("CI0", ci0)
-                .u("COUT", l.cout)
-                .u("H", h)
-                .u("W", w)
-                .u("OH", oh)
-                .u("OW", ow)
-                .u("P", pad)
-                .u("DIL", dil)
-                .u("IN_OFF", off)
-                .u("IN_CS", cs)
-                .u("IN_XS", xs)
-                .u("OUT_OFF", output.offset)
-                .u("OUT_CS", out_cs)
-                .u("OUT_XS", out_xs)
-                .u("FLAGS", flags as usize)
-                .u("K", k)
-                .u("S", stride)
-                // dilated layers share one pipeline, the dilation a run-time value
-                .u("D", if dil == 1 { 1 } else { 0 })
-                .u("COB", tiling.cob)
-                .u("PX", tiling.px)
-                .b("SG", tiling.sg)
-                .b("ACC", acc)
+        let first = InputPart {
+            ci0: 0,
+            nci: cin_a,
+            offset: call.input.offset,
+            strides: match call.input.layout {
+                Layout::Chw => (h * w, 1),
+                Layout::Hwc => (1, cin_a),
+            },
+            accumulate: false,
+            // a concatenation: raw sums of the first part, then the second part on top
+            flags: if call.second.is_some() {
+                crate::gpu::unroll::FLAG_RAW
+            } else {
+                flags
+            },
         };
-        let in_strides = match input.layout {
-            Layout::Chw => (h * w, 1),
-            Layout::Hwc => (1, cin_a),
-        };
-        // a concatenation: raw sums of the first part, then the second part on top
-        let mut parts = vec![(
-            part(
-                0,
-                cin_a,
-                input.offset,
-                in_strides,
-                false,
-                if second.is_some() { crate::gpu::unroll::FLAG_RAW } else { flags },
-            ),
-            input.tensor,
-            cin_a,
-        )];
-        if let Some(b) = second {
-            parts.push((part(cin_a, l.cin - cin_a, 0, (h * w, 1), true, flags), b, l.cin - cin_a));
+        let mut parts = vec![(first, call.input.tensor)];
+        if let Some(b) = call.second {
+            let second = InputPart {
+                ci0: cin_a,
+                nci: l.cin - cin_a,
+                offset: 0,
+                strides: (h * w, 1),
+                accumulate: true,
+                flags,
+            };
+            parts.push((second, b));
         }
-        let invocations = ow.div_ceil(tiling.px) * oh;
-        for (spec, src, nci) in parts {
-            let macs = (oh * ow * nci * l.cout * k * k) as u64;
-            packed.push_blocks(gpu, list, label, spec, (src, output.tensor), invocations, macs);
+        for (part, src) in parts {
+            packed.push_blocks(
+                gpu,
+                list,
+                BlockDispatch {
+                    label: call.label,
+                    spec: self.direct_spec(&call, tiling, part),
+                    src,
+                    dst: call.output.tensor,
+                    invocations: ow.div_ceil(tiling.px) * oh,
+                    macs: (oh * ow * part.nci * l.cout * l.ksize() * l.ksize()) as u64,
+                },
+            );
         }
     }
 
     /// Records the transposed convolution (planar in and out).
-    #[allow(clippy::too_many_arguments)]
-    fn record_transposed(
-        &self,
-        gpu: &Gpu,
-        list: &mut CommandList,
-        label: &'static str,
-        input: View,
-        (h, w): (usize, usize),
-        output: View,
-        tiling: ConvTiling,
-    ) {
+    fn record_transposed(&self, gpu: &Gpu, list: &mut CommandList, call: ConvCall, tiling: ConvTiling) {
         let l = &self.layer;
+        let (h, w) = call.hw;
         let packed = self.pack(gpu, tiling.cob);
         assert!(
-            input.layout == Layout::Chw && output.layout == Layout::Chw,
+            call.input.layout == Layout::Chw && call.output.layout == Layout::Chw,
             "transposed conv is planar only"
         );
         let spec = KernelSpec::new(Shader::Deconv2d)
@@ -483,43 +556,94 @@ impl GpuConv {
             .u("COUT", l.cout)
             .u("H", h)
             .u("W", w)
-            .u("IN_OFF", input.offset)
-            .u("OUT_OFF", output.offset)
+            .u("IN_OFF", call.input.offset)
+            .u("OUT_OFF", call.output.offset)
             .u("FLAGS", if l.relu { crate::gpu::unroll::FLAG_RELU as usize } else { 0 })
             .u("COB", tiling.cob)
             .u("PX", tiling.px)
             .b("SG", tiling.sg);
-        let invocations = h * w.div_ceil(tiling.px);
-        packed.push_blocks(gpu, list, label, spec, (input.tensor, output.tensor), invocations, l.macs(h, w));
+        let dispatch = BlockDispatch {
+            label: call.label,
+            spec,
+            src: call.input.tensor,
+            dst: call.output.tensor,
+            invocations: h * w.div_ceil(tiling.px),
+            macs: l.macs(h, w),
+        };
+        packed.push_blocks(gpu, list, dispatch);
     }
 }
 
+/// One recording of a layer: where it reads, the input size and where it writes.
+#[derive(Clone, Copy)]
+pub struct ConvCall<'a> {
+    /// Timing label of the dispatches.
+    pub label: &'static str,
+    pub input: View<'a>,
+    /// When given, the input is the channel concatenation of `input` and this
+    /// planar `[C_b, H, W]` tensor (its channels after `input`'s). The two
+    /// parts stay separate buffers, each within the binding limit.
+    pub second: Option<&'a GpuTensor>,
+    /// Input size (h, w).
+    pub hw: (usize, usize),
+    pub output: View<'a>,
+}
+
+impl<'a> ConvCall<'a> {
+    /// A one-part input of size `hw`, labelled "conv".
+    pub fn new(input: View<'a>, hw: (usize, usize), output: View<'a>) -> Self {
+        ConvCall {
+            label: "conv",
+            input,
+            second: None,
+            hw,
+            output,
+        }
+    }
+
+    pub fn labeled(self, label: &'static str) -> Self {
+        ConvCall { label, ..self }
+    }
+}
+
+/// One part of a direct convolution's input (see [`GpuConv::direct_spec`]).
+#[derive(Clone, Copy)]
+struct InputPart {
+    ci0: usize,
+    nci: usize,
+    offset: usize,
+    /// (channel stride, column stride) in elements.
+    strides: (usize, usize),
+    accumulate: bool,
+    flags: u32,
+}
+
+/// One kernel run over every block of output channels.
+struct BlockDispatch<'a> {
+    label: &'static str,
+    spec: KernelSpec,
+    src: &'a GpuTensor,
+    dst: &'a GpuTensor,
+    invocations: usize,
+    /// The whole layer's, shared evenly between the blocks.
+    macs: u64,
+}
+
 impl Packed {
-    /// Records one dispatch of `spec` per block of output channels, reading
-    /// `src` and writing `dst` with that block's weights; `macs` is the whole
-    /// layer's, shared evenly between the blocks.
-    #[allow(clippy::too_many_arguments)]
-    fn push_blocks(
-        &self,
-        gpu: &Gpu,
-        list: &mut CommandList,
-        label: &'static str,
-        spec: KernelSpec,
-        (src, dst): (&GpuTensor, &GpuTensor),
-        invocations: usize,
-        macs: u64,
-    ) {
+    /// Records one dispatch of `d.spec` per block of output channels, reading
+    /// `d.src` and writing `d.dst` with that block's weights.
+    fn push_blocks(&self, gpu: &Gpu, list: &mut CommandList, d: BlockDispatch) {
         // one block of run-time values serves every channel block
-        let dims = spec.dims_binding(gpu);
+        let dims = d.spec.dims_binding(gpu);
         for b in 0..self.nblocks {
             let weights = Binding {
                 buffer: self.buffer.clone(),
                 offset: b as u64 * self.stride_bytes,
                 size: Some(self.block_bytes),
             };
-            let mut bindings = vec![(&src.buffer).into(), (&dst.buffer).into(), weights];
+            let mut bindings = vec![(&d.src.buffer).into(), (&d.dst.buffer).into(), weights];
             bindings.extend(dims.clone());
-            list.push(label, spec.clone(), bindings, invocations, macs / self.nblocks as u64);
+            list.push(d.label, d.spec.clone(), bindings, d.invocations, d.macs / self.nblocks as u64);
         }
     }
 }

@@ -6,8 +6,12 @@
 //! Tuning compiles and times every candidate, so it is not part of a normal
 //! run (a first run must stay short): `ddlmvs tune` measures the layers of a
 //! model at an image size, or `DDLMVS_TUNE=1` measures each layer shape a
-//! run meets that the file does not hold yet. Later runs read the file; shapes
-//! it lacks run with [`ConvTiling::default_for`].
+//! run meets that the file does not hold yet. Later runs read the file. Keys
+//! bucket the image size (`w * h` to the nearest power of two, see
+//! [`layer_key`]); a size class the file lacks takes the entry of the
+//! nearest class of the same layer and layouts, and a layer it lacks runs
+//! with [`ConvTiling::default_for`]. Files written with exact sizes
+//! (`640x480`) still read: their sizes are bucketed on lookup.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -15,7 +19,7 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use super::conv::{ConvKind, ConvTiling, GpuConv, Layout, View};
+use super::conv::{ConvCall, ConvKind, ConvTiling, GpuConv, Layout, View};
 use crate::error::{Error, Result};
 use crate::gpu::pipeline_cache::{default_cache_dir, file_safe};
 use crate::gpu::{CommandList, Gpu};
@@ -82,15 +86,60 @@ pub fn table_path(adapter: &str) -> Option<PathBuf> {
     Some(default_cache_dir()?.join("conv_tuning").join(name))
 }
 
-/// The key of a layer shape: geometry, channels, input size and layouts.
+/// The key of a layer shape: geometry, channels, input size class and
+/// layouts. Image sizes are bucketed: `w * h` rounded to the nearest power
+/// of two (in log scale), so that a new image size of about the same area
+/// reuses a tuned entry.
 pub fn layer_key(conv: &GpuConv, h: usize, w: usize, lin: Layout, lout: Layout) -> String {
-    let l = &conv.layer;
-    let geom = match l.kind {
-        ConvKind::Conv { k, stride, pad, dil } => format!("conv k{k} s{stride} p{pad} d{dil}"),
-        ConvKind::Transposed => "deconv k3 s2".to_string(),
-    };
+    format_key(&conv.layer.shape().key(), size_class(h * w), lin, lout)
+}
+
+/// `pixels` rounded to the nearest power of two in log scale, as its exponent.
+fn size_class(pixels: usize) -> u32 {
+    let p = pixels.max(1);
+    let e = p.ilog2();
+    // nearer 2^(e+1) than 2^e when p^2 > 2^(2e+1)
+    let up = (p as u128) * (p as u128) > 1u128 << (2 * e + 1);
+    e + up as u32
+}
+
+fn format_key(shape: &str, class: u32, lin: Layout, lout: Layout) -> String {
     let lay = |x: Layout| if x == Layout::Chw { "chw" } else { "hwc" };
-    format!("{geom} {}>{} {w}x{h} {}>{}", l.cin, l.cout, lay(lin), lay(lout))
+    format!("{shape} ~{}px {}>{}", 1u64 << class, lay(lin), lay(lout))
+}
+
+/// A key split into (layer and layouts, size class), for finding the nearest
+/// tuned size. Reads the bucketed form (`~65536px`) and the exact image size
+/// older files hold (`320x240`), which it buckets.
+fn split_key(key: &str) -> Option<(String, u32)> {
+    let words: Vec<&str> = key.split_whitespace().collect();
+    let (i, class) = words.iter().enumerate().find_map(|(i, t)| {
+        if let Some(px) = t.strip_prefix('~').and_then(|t| t.strip_suffix("px")) {
+            let n: u64 = px.parse().ok()?;
+            return n.is_power_of_two().then(|| (i, n.ilog2()));
+        }
+        let (w, h) = t.split_once('x')?;
+        Some((i, size_class(w.parse::<usize>().ok()? * h.parse::<usize>().ok()?)))
+    })?;
+    let rest: Vec<&str> = words.iter().enumerate().filter(|&(j, _)| j != i).map(|(_, t)| *t).collect();
+    Some((rest.join(" "), class))
+}
+
+/// The entry for `key`, else the one of the nearest size class of the same
+/// layer and layouts (the larger on a tie).
+fn nearest_entry(entries: &BTreeMap<String, ConvTiling>, key: &str) -> Option<ConvTiling> {
+    if let Some(t) = entries.get(key) {
+        return Some(*t);
+    }
+    let (layer, class) = split_key(key)?;
+    entries
+        .iter()
+        .filter_map(|(k, t)| {
+            let (l, c) = split_key(k)?;
+            (l == layer).then_some((class.abs_diff(c), std::cmp::Reverse(c), *t))
+        })
+        .min_by_key(|&(d, c, _)| (d, c))
+        .map(|(_, _, t)| t)
 }
 
 fn format_tiling(t: &ConvTiling) -> String {
@@ -170,7 +219,9 @@ pub fn tiling_for(gpu: &Gpu, conv: &GpuConv, h: usize, w: usize, lin: Layout, lo
     }
     let default = ConvTiling::default_for(gpu, &conv.layer);
     if !tuning() {
-        return default;
+        // an untuned size takes the nearest tuned size's tiling
+        let near = with_table(gpu, |t| nearest_entry(&t.entries, &key)).filter(|t| runnable(gpu, t));
+        return near.unwrap_or(default);
     }
     match tune(gpu, conv, h, w, lin, lout) {
         Ok(tuned) => tuned.best,
@@ -230,7 +281,7 @@ pub fn tune(gpu: &Gpu, conv: &GpuConv, h: usize, w: usize, lin: Layout, lout: La
     let mut trials = Vec::new();
     for tiling in candidates(gpu, conv) {
         let mut list = CommandList::new();
-        conv.record_with(gpu, &mut list, "tune", vin, None, (h, w), vout, tiling);
+        conv.record_with(gpu, &mut list, ConvCall::new(vin, (h, w), vout).labeled("tune"), tiling);
         gpu.prepare(&list)?;
         gpu.run(&list)?;
         let mut best = f64::INFINITY;
@@ -313,5 +364,26 @@ mod tests {
         std::fs::write(&path, text).unwrap();
         assert_eq!(read_table(&path), entries, "garbage lines skipped, the good one kept");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn sizes_are_bucketed_and_old_keys_find_their_nearest_entry() {
+        assert_eq!(size_class(640 * 480), 18, "307200 px is nearer 2^18 than 2^19");
+        assert_eq!(size_class(700 * 500), 18);
+        assert_eq!(size_class(800 * 600), 19);
+        assert_eq!(size_class(1), 0);
+        let t = |px| ConvTiling { px, cob: 16, sg: false };
+        let mut entries = BTreeMap::new();
+        // an old file's exact-size key, and a bucketed one
+        entries.insert("conv k3 s1 p1 d1 16>16 640x480 chw>chw".to_string(), t(4));
+        entries.insert("conv k3 s1 p1 d1 16>16 ~4096px chw>chw".to_string(), t(16));
+        entries.insert("conv k3 s1 p1 d1 16>32 ~262144px chw>chw".to_string(), t(2));
+        let key = |class| format_key("conv k3 s1 p1 d1 16>16", class, Layout::Chw, Layout::Chw);
+        assert_eq!(nearest_entry(&entries, &key(18)), Some(t(4)), "the old 640x480 entry is class 18");
+        assert_eq!(nearest_entry(&entries, &key(17)), Some(t(4)));
+        assert_eq!(nearest_entry(&entries, &key(12)), Some(t(16)));
+        assert_eq!(nearest_entry(&entries, &key(15)), Some(t(4)), "a tie takes the larger size");
+        let other = format_key("conv k3 s1 p1 d1 8>16", 18, Layout::Chw, Layout::Chw);
+        assert_eq!(nearest_entry(&entries, &other), None, "another layer never matches");
     }
 }
