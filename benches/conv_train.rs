@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use ddlmvs::gpu::{CommandList, Gpu};
 use ddlmvs::nn::conv::View;
-use ddlmvs::nn::conv_train::{ConvGeom, record_conv_backward_data, record_conv_backward_weight, record_conv_forward};
+use ddlmvs::nn::conv_train::{ConvBackwardData, ConvBackwardWeight, ConvForward, ConvGeom};
 use ddlmvs::nn::fmap::{Fmap, ParamSlice};
 use ddlmvs::nn::{Conv2d, ConvKind};
 
@@ -140,11 +140,41 @@ fn main() {
             (None, None)
         };
         let mut fwd = CommandList::new();
-        record_conv_forward(&g, &mut fwd, name, &geom, &x, &wt, bias.as_ref(), &y);
+        geom.record_forward(
+            &g,
+            &mut fwd,
+            name,
+            &ConvForward {
+                x: &x,
+                weight: &wt,
+                bias: bias.as_ref(),
+                y: &y,
+            },
+        );
         let mut bwd_data = CommandList::new();
-        record_conv_backward_data(&g, &mut bwd_data, name, &geom, &dy, &wt, &dx, false);
+        geom.record_backward_data(
+            &g,
+            &mut bwd_data,
+            name,
+            &ConvBackwardData {
+                dy: &dy,
+                weight: &wt,
+                dx: &dx,
+                accumulate: false,
+            },
+        );
         let mut bwd_weight = CommandList::new();
-        record_conv_backward_weight(&g, &mut bwd_weight, name, &geom, &x, &dy, &dw, db.as_ref());
+        geom.record_backward_weight(
+            &g,
+            &mut bwd_weight,
+            name,
+            &ConvBackwardWeight {
+                x: &x,
+                dy: &dy,
+                dw: &dw,
+                db: db.as_ref(),
+            },
+        );
         let (infer, _keep) = inference_list(&g, &geom, h, w);
         let gflop = 2.0 * geom.macs(BATCH, h, w) as f64 / 1e9;
         total_gflop += gflop;

@@ -8,10 +8,10 @@ use std::time::Instant;
 use common::{Rng, gpu, max_diff};
 use ddlmvs::gpu::{CommandList, Gpu, GpuTensor};
 use ddlmvs::nn::batchnorm::{
-    BN_EPS, BN_MOMENTUM, BnParams, BnStats, bn_backward_cpu, bn_forward_train_cpu, bn_running_update_cpu, record_bn_backward,
-    record_bn_forward_train,
+    BN_EPS, BN_MOMENTUM, BnBackward, BnForward, BnParams, BnStats, bn_backward_cpu_map, bn_forward_cpu, bn_running_update_cpu,
+    record_bn_backward_pass, record_bn_forward,
 };
-use ddlmvs::nn::fmap::{Fmap, ParamSlice};
+use ddlmvs::nn::fmap::{Fmap, HostMap, ParamSlice};
 use ddlmvs::train::adam::{Adam, AdamConfig, adam_step_cpu, step_scalars};
 
 /// Filler of the elements of a buffer outside the views under test.
@@ -144,9 +144,16 @@ fn check_forward(shape: Shape, relu: bool, update: bool, seed: u64) {
     // x and y: channel ranges of one buffer, y after x with a gap
     let xy = concat(&g, shape, 2 * c + 5, 7, &[(2, &x), (c + 4, &vec![SENTINEL; x.len()])]);
     let mut list = CommandList::new();
-    let stats = record_bn_forward_train(&g, &mut list, "bn_fwd", &xy.views[0], &l.p, update, relu, &xy.views[1]);
+    let fwd = BnForward {
+        x: &xy.views[0],
+        params: &l.p,
+        update_running: update,
+        relu,
+        y: &xy.views[1],
+    };
+    let stats = record_bn_forward(&g, &mut list, "bn_fwd", &fwd);
     g.run(&list).unwrap();
-    let (y_want, mean_want, var_want) = bn_forward_train_cpu(&x, b, c, h, w, &l.gamma, &l.beta, relu);
+    let (y_want, mean_want, var_want) = bn_forward_cpu(HostMap { data: &x, b, c, h, w }, &l.gamma, &l.beta, relu);
     let y = xy.read_checked(&g, 1, "y");
     let (mean, invstd) = stats.read(&g).unwrap();
     let (ry, rm, ri) = (rel(&y, &y_want), rel(&mean, &mean_want), rel(&invstd, &invstd_cpu(&var_want)));
@@ -222,8 +229,26 @@ fn graph(g: &Gpu, l: &Layer, x: &[f32], dy: &[f32], shape: Shape, relu: bool, up
         len: c,
     };
     let mut list = CommandList::new();
-    let stats = record_bn_forward_train(g, &mut list, "bn_fwd", xv, &l.p, update, relu, yv);
-    record_bn_backward(g, &mut list, "bn_bwd", xv, yv, dyv, &l.p, &stats, relu, dxv, &dgamma, &dbeta);
+    let fwd = BnForward {
+        x: xv,
+        params: &l.p,
+        update_running: update,
+        relu,
+        y: yv,
+    };
+    let stats = record_bn_forward(g, &mut list, "bn_fwd", &fwd);
+    let bwd = BnBackward {
+        x: xv,
+        y: yv,
+        dy: dyv,
+        params: &l.p,
+        stats: &stats,
+        relu,
+        dx: dxv,
+        dgamma: &dgamma,
+        dbeta: &dbeta,
+    };
+    record_bn_backward_pass(g, &mut list, "bn_bwd", &bwd);
     Graph {
         list,
         xy,
@@ -273,10 +298,10 @@ fn check_backward(shape: Shape, relu: bool, seed: u64) {
     let gr = graph(&g, &l, &x, &dy, shape, relu, false);
     g.run(&gr.list).unwrap();
     let (y, got) = gr.read(&g);
-    let (y_want, _, _) = bn_forward_train_cpu(&x, b, c, h, w, &l.gamma, &l.beta, relu);
+    let (y_want, _, _) = bn_forward_cpu(HostMap { data: &x, b, c, h, w }, &l.gamma, &l.beta, relu);
     // the ReLU mask comes from the y handed to the backward (the GPU's): an
     // element within rounding of 0 may be clipped on one side only
-    let (dx, dgamma, dbeta) = bn_backward_cpu(&x, &y, &dy, b, c, h, w, &l.gamma, relu);
+    let (dx, dgamma, dbeta) = bn_backward_cpu_map(HostMap { data: &x, b, c, h, w }, &y, &dy, &l.gamma, relu);
     assert!(rel(&y, &y_want) < 2e-5);
     compare_backward(&format!("backward {shape:?} relu {relu}"), &got, &Backward { dx, dgamma, dbeta });
 }
@@ -317,8 +342,8 @@ fn bn_big_map_matches_cpu_and_is_deterministic() {
     println!("big map: second run bit-identical to the first: {bits} (required)");
     assert!(bits, "two runs of the same list differ");
 
-    let (y_want, mean, var) = bn_forward_train_cpu(&x, b, c, h, w, &l.gamma, &l.beta, true);
-    let (dx, dgamma, dbeta) = bn_backward_cpu(&x, &y1, &dy, b, c, h, w, &l.gamma, true);
+    let (y_want, mean, var) = bn_forward_cpu(HostMap { data: &x, b, c, h, w }, &l.gamma, &l.beta, true);
+    let (dx, dgamma, dbeta) = bn_backward_cpu_map(HostMap { data: &x, b, c, h, w }, &y1, &dy, &l.gamma, true);
     let ry = rel(&y1, &y_want);
     println!("big map {shape:?}: rel. max |gpu-cpu| y {ry:.2e} (tolerance 2e-5)");
     assert!(ry < 2e-5);
@@ -372,8 +397,8 @@ fn fd_check(relu: bool, seed: u64) {
     let x = input(&mut rng, shape);
     let (gamma, beta) = (rng.vec(c, 0.5, 1.5), rng.vec(c, -0.3, 0.3));
     let r = rng.vec(x.len(), -1.0, 1.0); // L = Σ r · y
-    let (y, _, _) = bn_forward_train_cpu(&x, b, c, h, w, &gamma, &beta, relu);
-    let (dx, dgamma, dbeta) = bn_backward_cpu(&x, &y, &r, b, c, h, w, &gamma, relu);
+    let (y, _, _) = bn_forward_cpu(HostMap { data: &x, b, c, h, w }, &gamma, &beta, relu);
+    let (dx, dgamma, dbeta) = bn_backward_cpu_map(HostMap { data: &x, b, c, h, w }, &y, &r, &gamma, relu);
 
     let to64 = |v: &[f32]| v.iter().map(|&a| a as f64).collect::<Vec<f64>>();
     let (x64, g64, b64, r64) = (to64(&x), to64(&gamma), to64(&beta), to64(&r));

@@ -133,9 +133,39 @@ fn check_layer(name: &str, geom: ConvGeom, b: usize, h: usize, w: usize, o: Opts
     let dbg = geom.bias.then(|| param(&g, &mut rng, &[7.0; 64][..geom.cout], 2));
 
     let mut list = CommandList::new();
-    record_conv_forward(&g, &mut list, "fwd", &geom, &xg.view, &wg, bg.as_ref(), &yg.view);
-    record_conv_backward_data(&g, &mut list, "bwd_data", &geom, &dyg.view, &wg, &dxg.view, o.accumulate);
-    record_conv_backward_weight(&g, &mut list, "bwd_weight", &geom, &xg.view, &dyg.view, &dwg, dbg.as_ref());
+    geom.record_forward(
+        &g,
+        &mut list,
+        "fwd",
+        &ConvForward {
+            x: &xg.view,
+            weight: &wg,
+            bias: bg.as_ref(),
+            y: &yg.view,
+        },
+    );
+    geom.record_backward_data(
+        &g,
+        &mut list,
+        "bwd_data",
+        &ConvBackwardData {
+            dy: &dyg.view,
+            weight: &wg,
+            dx: &dxg.view,
+            accumulate: o.accumulate,
+        },
+    );
+    geom.record_backward_weight(
+        &g,
+        &mut list,
+        "bwd_weight",
+        &ConvBackwardWeight {
+            x: &xg.view,
+            dy: &dyg.view,
+            dw: &dwg,
+            db: dbg.as_ref(),
+        },
+    );
     g.run(&list).unwrap();
 
     let want_y = conv_forward_cpu(&geom, &x, b, h, w, &wt, geom.bias.then_some(&bias[..]));
@@ -368,9 +398,39 @@ fn run_bits(geom: ConvGeom, b: usize, h: usize, w: usize, seed: u64) -> (Vec<u32
     let wt = param(&g, &mut rng, &wv, 0);
     let dw = param(&g, &mut rng, &vec![0.0; geom.weight_len()], 0);
     let mut list = CommandList::new();
-    record_conv_forward(&g, &mut list, "fwd", &geom, &x, &wt, None, &y);
-    record_conv_backward_data(&g, &mut list, "bwd_data", &geom, &dy, &wt, &dx, false);
-    record_conv_backward_weight(&g, &mut list, "bwd_weight", &geom, &x, &dy, &dw, None);
+    geom.record_forward(
+        &g,
+        &mut list,
+        "fwd",
+        &ConvForward {
+            x: &x,
+            weight: &wt,
+            bias: None,
+            y: &y,
+        },
+    );
+    geom.record_backward_data(
+        &g,
+        &mut list,
+        "bwd_data",
+        &ConvBackwardData {
+            dy: &dy,
+            weight: &wt,
+            dx: &dx,
+            accumulate: false,
+        },
+    );
+    geom.record_backward_weight(
+        &g,
+        &mut list,
+        "bwd_weight",
+        &ConvBackwardWeight {
+            x: &x,
+            dy: &dy,
+            dw: &dw,
+            db: None,
+        },
+    );
     g.run(&list).unwrap();
     let bits = |v: Vec<f32>| v.into_iter().map(f32::to_bits).collect::<Vec<_>>();
     (bits(y.read(&g).unwrap()), bits(dx.read(&g).unwrap()), bits(read_param(&g, &dw)))
@@ -410,7 +470,17 @@ fn replayed_list_follows_new_weights() {
     let ws = param(&g, &mut rng, &w1, 4);
     let bs = param(&g, &mut rng, &b1, 1);
     let mut list = CommandList::new();
-    record_conv_forward(&g, &mut list, "fwd", &geom, &xg, &ws, Some(&bs), &y);
+    geom.record_forward(
+        &g,
+        &mut list,
+        "fwd",
+        &ConvForward {
+            x: &xg,
+            weight: &ws,
+            bias: Some(&bs),
+            y: &y,
+        },
+    );
     let mut worst = 0f32;
     for step in 0..3 {
         let wn = rng.vec(geom.weight_len(), -0.5, 0.5);
@@ -454,9 +524,39 @@ fn recorded_specs() -> Vec<KernelSpec> {
             let wt = param(&g, &mut rng, &vec![0.0; geom.weight_len()], 0);
             let b = geom.bias.then(|| param(&g, &mut rng, &vec![0.0; geom.cout], 0));
             let mut list = CommandList::new();
-            record_conv_forward(&g, &mut list, "v", &geom, &x, &wt, b.as_ref(), &y);
-            record_conv_backward_data(&g, &mut list, "v", &geom, &dy, &wt, &dx, true);
-            record_conv_backward_weight(&g, &mut list, "v", &geom, &x, &dy, &wt, b.as_ref());
+            geom.record_forward(
+                &g,
+                &mut list,
+                "v",
+                &ConvForward {
+                    x: &x,
+                    weight: &wt,
+                    bias: b.as_ref(),
+                    y: &y,
+                },
+            );
+            geom.record_backward_data(
+                &g,
+                &mut list,
+                "v",
+                &ConvBackwardData {
+                    dy: &dy,
+                    weight: &wt,
+                    dx: &dx,
+                    accumulate: true,
+                },
+            );
+            geom.record_backward_weight(
+                &g,
+                &mut list,
+                "v",
+                &ConvBackwardWeight {
+                    x: &x,
+                    dy: &dy,
+                    dw: &wt,
+                    db: b.as_ref(),
+                },
+            );
             for d in list.dispatches {
                 if !specs.contains(&d.kernel) {
                     specs.push(d.kernel);
@@ -595,36 +695,29 @@ fn bad_setup(cin: usize) -> (std::sync::Arc<Gpu>, Fmap, Fmap, ParamSlice) {
     (g, x, y, w)
 }
 
+/// Records `geom`'s forward on [`bad_setup`]'s maps (which must panic).
+fn forward_on_bad_setup(g: &Gpu, geom: ConvGeom, x: &Fmap, w: &ParamSlice, y: &Fmap) {
+    let op = ConvForward {
+        x,
+        weight: w,
+        bias: None,
+        y,
+    };
+    geom.record_forward(g, &mut CommandList::new(), "bad", &op);
+}
+
 #[test]
 #[should_panic(expected = "expected a [1, 4, 6, 8] map")]
 fn wrong_input_channels_panic() {
     let (g, x, y, w) = bad_setup(5);
-    record_conv_forward(
-        &g,
-        &mut CommandList::new(),
-        "bad",
-        &ConvGeom::conv(4, 8, 3, 1, 1, false),
-        &x,
-        &w,
-        None,
-        &y,
-    );
+    forward_on_bad_setup(&g, ConvGeom::conv(4, 8, 3, 1, 1, false), &x, &w, &y);
 }
 
 #[test]
 #[should_panic(expected = "expected a [1, 8, 3, 4] map")]
 fn wrong_output_size_panics() {
     let (g, x, y, w) = bad_setup(4);
-    record_conv_forward(
-        &g,
-        &mut CommandList::new(),
-        "bad",
-        &ConvGeom::conv(4, 8, 3, 2, 1, false),
-        &x,
-        &w,
-        None,
-        &y,
-    );
+    forward_on_bad_setup(&g, ConvGeom::conv(4, 8, 3, 2, 1, false), &x, &w, &y);
 }
 
 #[test]
@@ -633,30 +726,18 @@ fn short_weight_slice_panics() {
     let (g, x, _, w) = bad_setup(4);
     let dw = ParamSlice { len: 287, ..w };
     let dy = Fmap::new(&g, 1, 8, 6, 8);
-    record_conv_backward_weight(
-        &g,
-        &mut CommandList::new(),
-        "bad",
-        &ConvGeom::conv(4, 8, 3, 1, 1, false),
-        &x,
-        &dy,
-        &dw,
-        None,
-    );
+    let op = ConvBackwardWeight {
+        x: &x,
+        dy: &dy,
+        dw: &dw,
+        db: None,
+    };
+    ConvGeom::conv(4, 8, 3, 1, 1, false).record_backward_weight(&g, &mut CommandList::new(), "bad", &op);
 }
 
 #[test]
 #[should_panic(expected = "unsupported geometry")]
 fn unsupported_geometry_panics() {
     let (g, x, y, w) = bad_setup(4);
-    record_conv_forward(
-        &g,
-        &mut CommandList::new(),
-        "bad",
-        &ConvGeom::conv(4, 8, 3, 2, 0, false),
-        &x,
-        &w,
-        None,
-        &y,
-    );
+    forward_on_bad_setup(&g, ConvGeom::conv(4, 8, 3, 2, 0, false), &x, &w, &y);
 }

@@ -123,10 +123,27 @@ fn host_uniform_structs_match_their_wgsl_layout() {
     use ddlmvs::gpu::Shader;
     use ddlmvs::gpu::registry::wgsl_struct_size;
     use ddlmvs::nn::patchmatch_ops::PmParamsBlock;
+    use ddlmvs::nn::{batchnorm, conv_train, mixture, reduce};
+    use std::mem::size_of;
     let pairs = [
         (Shader::FuseReproject, "PairParams", std::mem::size_of::<PairParams>()),
         (Shader::FuseFinal, "FinalParams", std::mem::size_of::<FinalParams>()),
         (Shader::PmHypotheses, "PmParams", std::mem::size_of::<PmParamsBlock>()),
+        // src/nn training kernels (helper B2)
+        (Shader::BatchnormTrain, "P", size_of::<batchnorm::BnTrainParams>()),
+        (Shader::BatchnormStats, "P", size_of::<batchnorm::BnStatsParams>()),
+        (Shader::BatchnormFinalize, "P", size_of::<batchnorm::BnFinalizeParams>()),
+        (Shader::BatchnormBwdFinalize, "P", size_of::<batchnorm::BnBwdFinalizeParams>()),
+        (Shader::BatchnormBwdReduce, "P", size_of::<batchnorm::BnBwdReduceParams>()),
+        (Shader::BatchnormBwd, "P", size_of::<batchnorm::BnBwdParams>()),
+        (Shader::Conv2dPack, "P", size_of::<conv_train::PackParams>()),
+        (Shader::Conv2dTrain, "P", size_of::<conv_train::ConvTrainParams>()),
+        (Shader::Conv2dBwdWeight, "P", size_of::<conv_train::BwdWeightParams>()),
+        (Shader::Conv2dBwdBias, "P", size_of::<conv_train::BwdBiasParams>()),
+        (Shader::ReduceRows, "P", size_of::<reduce::ReduceRowsParams>()),
+        (Shader::Fill, "P", size_of::<reduce::FillParams>()),
+        (Shader::DdlOutputTrain, "P", size_of::<mixture::OutputTrainParams>()),
+        (Shader::DdlOutputBwd, "P", size_of::<mixture::OutputBwdParams>()),
     ];
     for (shader, name, host) in pairs {
         let wgsl = wgsl_struct_size(shader, name);

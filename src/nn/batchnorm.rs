@@ -24,8 +24,8 @@
 use std::sync::Arc;
 
 use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec, Shader};
-use crate::nn::fmap::{Fmap, ParamSlice, Params};
-use crate::nn::reduce::record_reduce_rows;
+use crate::nn::fmap::{Fmap, HostMap, ParamSlice, ViewWords, uniform, word};
+use crate::nn::reduce::ReduceRows;
 
 /// BatchNorm's epsilon (PyTorch's default).
 pub const BN_EPS: f32 = 1e-5;
@@ -129,43 +129,157 @@ fn chunks(b: usize, hw: usize) -> Chunks {
     }
 }
 
-/// Appends a view's element offset and batch stride to a parameter block.
-trait ViewParams {
-    fn view(self, f: &Fmap) -> Self;
+/// The first three words of the element-wise and reduction kernels' `struct P`:
+/// channels, batch items and elements per plane of the map `x`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct MapDims {
+    pub c: u32,
+    pub b: u32,
+    pub hw: u32,
 }
 
-impl ViewParams for Params {
-    fn view(self, f: &Fmap) -> Self {
-        self.u(f.offset).u(f.bstride)
+impl MapDims {
+    fn of(x: &Fmap) -> Self {
+        MapDims {
+            c: word(x.c),
+            b: word(x.b),
+            hw: word(x.plane()),
+        }
     }
 }
 
-/// Train-mode forward; updates the running statistics when `update_running`.
-/// `x` and `y` may be channel ranges of larger buffers; `y` must not overlap `x`.
-/// The returned statistics feed [`record_bn_backward`].
-#[allow(clippy::too_many_arguments)]
-pub fn record_bn_forward_train(
-    gpu: &Gpu,
-    list: &mut CommandList,
-    label: &'static str,
-    x: &Fmap,
-    p: &BnParams,
-    update_running: bool,
-    relu: bool,
-    y: &Fmap,
-) -> BnStats {
+/// `struct P` of batchnorm_train.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct BnTrainParams {
+    pub dims: MapDims,
+    /// Invocations per plane: ceil(hw / V).
+    pub groups: u32,
+    pub x: ViewWords,
+    pub y: ViewWords,
+    pub relu: u32,
+}
+
+/// `struct P` of batchnorm_stats.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct BnStatsParams {
+    pub dims: MapDims,
+    pub chunk: u32,
+    /// Chunks per plane.
+    pub cpp: u32,
+    pub x: ViewWords,
+    pub pass: u32,
+    /// Elements per channel (b * hw).
+    pub n: u32,
+    /// Where the channel sums of pass 0 are in `stats`.
+    pub sum_off: u32,
+}
+
+/// `struct P` of batchnorm_finalize.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct BnFinalizeParams {
+    pub c: u32,
+    pub n: u32,
+    pub gamma_off: u32,
+    pub beta_off: u32,
+    pub rmean_off: u32,
+    pub rvar_off: u32,
+    pub update: u32,
+    pub momentum: f32,
+    /// 1 - momentum.
+    pub keep: f32,
+    pub eps: f32,
+}
+
+/// `struct P` of batchnorm_bwd_finalize.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct BnBwdFinalizeParams {
+    pub c: u32,
+    pub n: u32,
+    pub gamma_off: u32,
+    pub dgamma_off: u32,
+    pub dbeta_off: u32,
+}
+
+/// `struct P` of batchnorm_bwd_reduce.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct BnBwdReduceParams {
+    pub dims: MapDims,
+    pub chunk: u32,
+    pub cpp: u32,
+    pub x: ViewWords,
+    pub y: ViewWords,
+    pub dy: ViewWords,
+    pub relu: u32,
+}
+
+/// `struct P` of batchnorm_bwd.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct BnBwdParams {
+    pub dims: MapDims,
+    pub groups: u32,
+    pub x: ViewWords,
+    pub y: ViewWords,
+    pub dy: ViewWords,
+    pub dx: ViewWords,
+    pub relu: u32,
+}
+
+/// A train-mode forward: `y = bn(x)` (then ReLU when `relu`), the running
+/// statistics updated when `update_running`. `x` and `y` may be channel
+/// ranges of larger buffers; `y` must not overlap `x`.
+pub struct BnForward<'a> {
+    pub x: &'a Fmap,
+    pub params: &'a BnParams,
+    pub update_running: bool,
+    pub relu: bool,
+    pub y: &'a Fmap,
+}
+
+/// A backward pass: `dx` from `dy` (w.r.t. the post-ReLU output `y` when
+/// `relu`), `dgamma` and `dbeta` overwritten. `stats` must come from the
+/// forward of the same `x` (and `y` is its output, read only when `relu`).
+/// All maps may be channel ranges of larger buffers; `dx` must not overlap
+/// `x`, `y` or `dy`.
+pub struct BnBackward<'a> {
+    pub x: &'a Fmap,
+    pub y: &'a Fmap,
+    pub dy: &'a Fmap,
+    pub params: &'a BnParams,
+    pub stats: &'a BnStats,
+    pub relu: bool,
+    pub dx: &'a Fmap,
+    pub dgamma: &'a ParamSlice,
+    pub dbeta: &'a ParamSlice,
+}
+
+/// Records [`BnForward`]; the returned statistics feed [`record_bn_backward_pass`].
+pub fn record_bn_forward(gpu: &Gpu, list: &mut CommandList, label: &'static str, f: &BnForward) -> BnStats {
+    let (x, y) = (f.x, f.y);
     check_view(x, "x");
     check_view(y, "y");
     check_same_shape(x, y, "x and y");
     let n = x.b * x.plane();
     assert!(n > 1, "batchnorm: training needs more than one value per channel (got {n})");
-    p.check(x.c);
+    f.params.check(x.c);
     let stats = gpu.buffer((STATS_LEN * x.c * 4) as u64);
     record_sums(gpu, list, label, x, &stats);
-    record_finalize(gpu, list, label, &stats, x.c, n, p, update_running);
+    record_finalize(gpu, list, label, f, &stats);
     let groups = x.plane().div_ceil(PER_INVOCATION);
-    let prm = Params::new().u(x.c).u(x.b).u(x.plane()).u(groups).view(x).view(y).u(relu as usize);
-    let bindings = vec![prm.upload(gpu), x.binding(), (&stats).into(), y.binding()];
+    let prm = BnTrainParams {
+        dims: MapDims::of(x),
+        groups: word(groups),
+        x: ViewWords::of(x),
+        y: ViewWords::of(y),
+        relu: f.relu as u32,
+    };
+    let bindings = vec![uniform(gpu, &prm), x.binding(), (&stats).into(), y.binding()];
     list.push(
         label,
         KernelSpec::new(Shader::BatchnormTrain),
@@ -176,22 +290,46 @@ pub fn record_bn_forward_train(
     BnStats { buf: stats, c: x.c }
 }
 
+/// Records [`BnForward`] given field by field.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the signature src/train/head.rs calls; new code calls record_bn_forward"
+)]
+pub fn record_bn_forward_train(
+    gpu: &Gpu,
+    list: &mut CommandList,
+    label: &'static str,
+    x: &Fmap,
+    p: &BnParams,
+    update_running: bool,
+    relu: bool,
+    y: &Fmap,
+) -> BnStats {
+    let f = BnForward {
+        x,
+        params: p,
+        update_running,
+        relu,
+        y,
+    };
+    record_bn_forward(gpu, list, label, &f)
+}
+
 /// Σx, then Σ(x - mean)², per channel into `stats` (two passes over x).
 fn record_sums(gpu: &Gpu, list: &mut CommandList, label: &'static str, x: &Fmap, stats: &Arc<GpuBuffer>) {
     let (c, ch) = (x.c, chunks(x.b, x.plane()));
     let part = gpu.buffer((c * ch.per_channel * 4) as u64);
     for (pass, dst) in [(0, SUM), (1, VAR_SUM)] {
-        let prm = Params::new()
-            .u(c)
-            .u(x.b)
-            .u(x.plane())
-            .u(ch.len)
-            .u(ch.per_plane)
-            .view(x)
-            .u(pass)
-            .u(x.b * x.plane())
-            .u(SUM * c);
-        let bindings = vec![prm.upload(gpu), x.binding(), stats.into(), (&part).into()];
+        let prm = BnStatsParams {
+            dims: MapDims::of(x),
+            chunk: word(ch.len),
+            cpp: word(ch.per_plane),
+            x: ViewWords::of(x),
+            pass,
+            n: word(x.b * x.plane()),
+            sum_off: word(SUM * c),
+        };
+        let bindings = vec![uniform(gpu, &prm), x.binding(), stats.into(), (&part).into()];
         list.push(
             label,
             KernelSpec::new(Shader::BatchnormStats),
@@ -199,35 +337,27 @@ fn record_sums(gpu: &Gpu, list: &mut CommandList, label: &'static str, x: &Fmap,
             c * ch.per_channel,
             x.len() as u64,
         );
-        record_reduce_rows(gpu, list, label, &part, 0, c, ch.per_channel, stats, dst * c, 1.0, false);
+        ReduceRows::sums(&part, c, ch.per_channel, stats, dst * c).record(gpu, list, label);
     }
 }
 
 /// Mean, invstd, α and shift from the channel sums; the running update.
-#[allow(clippy::too_many_arguments)]
-fn record_finalize(
-    gpu: &Gpu,
-    list: &mut CommandList,
-    label: &'static str,
-    stats: &Arc<GpuBuffer>,
-    c: usize,
-    n: usize,
-    p: &BnParams,
-    update: bool,
-) {
-    let prm = Params::new()
-        .u(c)
-        .u(n)
-        .u(p.gamma.offset)
-        .u(p.beta.offset)
-        .u(p.running_mean.offset)
-        .u(p.running_var.offset)
-        .u(update as usize)
-        .f(BN_MOMENTUM)
-        .f(1.0 - BN_MOMENTUM)
-        .f(BN_EPS);
+fn record_finalize(gpu: &Gpu, list: &mut CommandList, label: &'static str, f: &BnForward, stats: &Arc<GpuBuffer>) {
+    let (c, p) = (f.x.c, f.params);
+    let prm = BnFinalizeParams {
+        c: word(c),
+        n: word(f.x.b * f.x.plane()),
+        gamma_off: word(p.gamma.offset),
+        beta_off: word(p.beta.offset),
+        rmean_off: word(p.running_mean.offset),
+        rvar_off: word(p.running_var.offset),
+        update: f.update_running as u32,
+        momentum: BN_MOMENTUM,
+        keep: 1.0 - BN_MOMENTUM,
+        eps: BN_EPS,
+    };
     let bindings = vec![
-        prm.upload(gpu),
+        uniform(gpu, &prm),
         stats.into(),
         p.gamma.binding(),
         p.beta.binding(),
@@ -237,66 +367,39 @@ fn record_finalize(
     list.push(label, KernelSpec::new(Shader::BatchnormFinalize), bindings, c, 0);
 }
 
-/// Backward: dx from dy (dy w.r.t. the post-ReLU output y when `relu`); dγ, dβ overwritten.
-/// `stats` must come from the forward of the same `x` (and `y` is its output,
-/// read only when `relu`). All maps may be channel ranges of larger buffers;
-/// `dx` must not overlap `x`, `y` or `dy`.
-#[allow(clippy::too_many_arguments)]
-pub fn record_bn_backward(
-    gpu: &Gpu,
-    list: &mut CommandList,
-    label: &'static str,
-    x: &Fmap,
-    y: &Fmap,
-    dy: &Fmap,
-    p: &BnParams,
-    stats: &BnStats,
-    relu: bool,
-    dx: &Fmap,
-    dgamma: &ParamSlice,
-    dbeta: &ParamSlice,
-) {
+/// Records [`BnBackward`].
+pub fn record_bn_backward_pass(gpu: &Gpu, list: &mut CommandList, label: &'static str, bw: &BnBackward) {
+    let BnBackward { x, y, dy, dx, .. } = *bw;
     for (f, name) in [(x, "x"), (y, "y"), (dy, "dy"), (dx, "dx")] {
         check_view(f, name);
         check_same_shape(x, f, &format!("x and {name}"));
     }
     let c = x.c;
-    assert_eq!(stats.c, c, "batchnorm: statistics of {} channels for a {c}-channel map", stats.c);
-    p.check(c);
-    for (s, name) in [(dgamma, "dgamma"), (dbeta, "dbeta")] {
+    assert_eq!(
+        bw.stats.c, c,
+        "batchnorm: statistics of {} channels for a {c}-channel map",
+        bw.stats.c
+    );
+    bw.params.check(c);
+    for (s, name) in [(bw.dgamma, "dgamma"), (bw.dbeta, "dbeta")] {
         assert_eq!(s.len, c, "batchnorm: {name} has {} elements for {c} channels", s.len);
         check_slice(s, name);
     }
     let coef = gpu.buffer((BWD_LEN * c * 4) as u64);
-    record_grad_sums(gpu, list, label, x, y, dy, stats, relu, &coef);
-    let prm = Params::new()
-        .u(c)
-        .u(x.b * x.plane())
-        .u(p.gamma.offset)
-        .u(dgamma.offset)
-        .u(dbeta.offset);
-    let bindings = vec![
-        prm.upload(gpu),
-        (&stats.buf).into(),
-        p.gamma.binding(),
-        (&coef).into(),
-        dgamma.binding(),
-        dbeta.binding(),
-    ];
-    list.push(label, KernelSpec::new(Shader::BatchnormBwdFinalize), bindings, c, 0);
+    record_grad_sums(gpu, list, label, bw, &coef);
+    record_bwd_finalize(gpu, list, label, bw, &coef);
     let groups = x.plane().div_ceil(PER_INVOCATION);
-    let prm = Params::new()
-        .u(c)
-        .u(x.b)
-        .u(x.plane())
-        .u(groups)
-        .view(x)
-        .view(y)
-        .view(dy)
-        .view(dx)
-        .u(relu as usize);
+    let prm = BnBwdParams {
+        dims: MapDims::of(x),
+        groups: word(groups),
+        x: ViewWords::of(x),
+        y: ViewWords::of(y),
+        dy: ViewWords::of(dy),
+        dx: ViewWords::of(dx),
+        relu: bw.relu as u32,
+    };
     let bindings = vec![
-        prm.upload(gpu),
+        uniform(gpu, &prm),
         x.binding(),
         y.binding(),
         dy.binding(),
@@ -312,37 +415,80 @@ pub fn record_bn_backward(
     );
 }
 
-/// Σg and Σ(x - mean) g per channel into `coef[5C .. 7C]`.
-#[allow(clippy::too_many_arguments)]
-fn record_grad_sums(
+/// Records [`BnBackward`] given field by field.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the signature src/train/head.rs calls; new code calls record_bn_backward_pass"
+)]
+pub fn record_bn_backward(
     gpu: &Gpu,
     list: &mut CommandList,
     label: &'static str,
     x: &Fmap,
     y: &Fmap,
     dy: &Fmap,
+    p: &BnParams,
     stats: &BnStats,
     relu: bool,
-    coef: &Arc<GpuBuffer>,
+    dx: &Fmap,
+    dgamma: &ParamSlice,
+    dbeta: &ParamSlice,
 ) {
+    let bw = BnBackward {
+        x,
+        y,
+        dy,
+        params: p,
+        stats,
+        relu,
+        dx,
+        dgamma,
+        dbeta,
+    };
+    record_bn_backward_pass(gpu, list, label, &bw)
+}
+
+/// dγ and dβ from the sums, and the coefficients of dx, into `coef`.
+fn record_bwd_finalize(gpu: &Gpu, list: &mut CommandList, label: &'static str, bw: &BnBackward, coef: &Arc<GpuBuffer>) {
+    let c = bw.x.c;
+    let prm = BnBwdFinalizeParams {
+        c: word(c),
+        n: word(bw.x.b * bw.x.plane()),
+        gamma_off: word(bw.params.gamma.offset),
+        dgamma_off: word(bw.dgamma.offset),
+        dbeta_off: word(bw.dbeta.offset),
+    };
+    let bindings = vec![
+        uniform(gpu, &prm),
+        (&bw.stats.buf).into(),
+        bw.params.gamma.binding(),
+        coef.into(),
+        bw.dgamma.binding(),
+        bw.dbeta.binding(),
+    ];
+    list.push(label, KernelSpec::new(Shader::BatchnormBwdFinalize), bindings, c, 0);
+}
+
+/// Σg and Σ(x - mean) g per channel into `coef[5C .. 7C]`.
+fn record_grad_sums(gpu: &Gpu, list: &mut CommandList, label: &'static str, bw: &BnBackward, coef: &Arc<GpuBuffer>) {
+    let BnBackward { x, y, dy, .. } = *bw;
     let (c, ch) = (x.c, chunks(x.b, x.plane()));
     let part = gpu.buffer((2 * c * ch.per_channel * 4) as u64);
-    let prm = Params::new()
-        .u(c)
-        .u(x.b)
-        .u(x.plane())
-        .u(ch.len)
-        .u(ch.per_plane)
-        .view(x)
-        .view(y)
-        .view(dy)
-        .u(relu as usize);
+    let prm = BnBwdReduceParams {
+        dims: MapDims::of(x),
+        chunk: word(ch.len),
+        cpp: word(ch.per_plane),
+        x: ViewWords::of(x),
+        y: ViewWords::of(y),
+        dy: ViewWords::of(dy),
+        relu: bw.relu as u32,
+    };
     let bindings = vec![
-        prm.upload(gpu),
+        uniform(gpu, &prm),
         x.binding(),
         y.binding(),
         dy.binding(),
-        (&stats.buf).into(),
+        (&bw.stats.buf).into(),
         (&part).into(),
     ];
     list.push(
@@ -352,7 +498,7 @@ fn record_grad_sums(
         c * ch.per_channel,
         x.len() as u64,
     );
-    record_reduce_rows(gpu, list, label, &part, 0, 2 * c, ch.per_channel, coef, BWD_SUMS * c, 1.0, false);
+    ReduceRows::sums(&part, 2 * c, ch.per_channel, coef, BWD_SUMS * c).record(gpu, list, label);
 }
 
 // ---- CPU twins (dense [B, C, H, W]) -----------------------------------------
@@ -384,8 +530,11 @@ fn channel_stats(x: &[f32], b: usize, c: usize, hw: usize, ch: usize) -> (f32, f
     (mean, var as f32, (1.0 / (var + BN_EPS as f64).sqrt()) as f32)
 }
 
-/// CPU twin of [`record_bn_forward_train`]: (y, mean, biased var).
-#[allow(clippy::too_many_arguments)]
+/// [`bn_forward_cpu`] given the map field by field.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the signature src/train/head_cpu.rs calls; new code calls bn_forward_cpu"
+)]
 pub fn bn_forward_train_cpu(
     x: &[f32],
     b: usize,
@@ -395,7 +544,18 @@ pub fn bn_forward_train_cpu(
     gamma: &[f32],
     beta: &[f32],
     relu: bool,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    bn_forward_cpu(HostMap { data: x, b, c, h, w }, gamma, beta, relu)
+}
+
+/// CPU twin of [`record_bn_forward`]: (y, mean, biased var).
+pub fn bn_forward_cpu(
+    map: HostMap,
+    gamma: &[f32],
+    beta: &[f32],
+    relu: bool,
 ) -> (Vec<f32> /* y */, Vec<f32> /* mean */, Vec<f32> /* biased var */) {
+    let HostMap { data: x, b, c, h, w } = map;
     check_dense(x, b, c, h, w, gamma);
     assert_eq!(beta.len(), c, "batchnorm cpu: beta has {} elements for {c} channels", beta.len());
     let hw = h * w;
@@ -433,9 +593,11 @@ pub fn bn_running_update_cpu(running_mean: &mut [f32], running_var: &mut [f32], 
     }
 }
 
-/// CPU twin of [`record_bn_backward`]: (dx, dγ, dβ). The statistics are
-/// recomputed from `x`; `y` (the forward output) is read only when `relu`.
-#[allow(clippy::too_many_arguments)]
+/// [`bn_backward_cpu_map`] given the map field by field.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the signature src/train/head_cpu.rs calls; new code calls bn_backward_cpu_map"
+)]
 pub fn bn_backward_cpu(
     x: &[f32],
     y: &[f32],
@@ -446,7 +608,21 @@ pub fn bn_backward_cpu(
     w: usize,
     gamma: &[f32],
     relu: bool,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    bn_backward_cpu_map(HostMap { data: x, b, c, h, w }, y, dy, gamma, relu)
+}
+
+/// CPU twin of [`record_bn_backward_pass`]: (dx, dγ, dβ). The statistics are
+/// recomputed from `x`; `y` (the forward output, as dense as `x`) is read
+/// only when `relu`.
+pub fn bn_backward_cpu_map(
+    map: HostMap,
+    y: &[f32],
+    dy: &[f32],
+    gamma: &[f32],
+    relu: bool,
 ) -> (Vec<f32> /* dx */, Vec<f32> /* dgamma */, Vec<f32> /* dbeta */) {
+    let HostMap { data: x, b, c, h, w } = map;
     check_dense(x, b, c, h, w, gamma);
     assert!(
         y.len() == x.len() && dy.len() == x.len(),

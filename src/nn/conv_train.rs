@@ -25,9 +25,9 @@
 use std::sync::Arc;
 
 use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec, Shader};
-use crate::nn::conv::ConvKind;
-use crate::nn::fmap::{Fmap, ParamSlice, Params};
-use crate::nn::reduce::record_reduce_rows;
+use crate::nn::conv::{ConvKind, ConvShape};
+use crate::nn::fmap::{Fmap, ParamSlice, ViewWords, uniform, word};
+use crate::nn::reduce::ReduceRows;
 
 /// The geometry of one convolution layer as trained: channels, kind and
 /// whether it has a bias. `ConvKind::Transposed` is PyTorch's
@@ -67,33 +67,25 @@ impl ConvGeom {
         }
     }
 
+    /// Channels and kind, the shape inference and the tuner use too.
+    pub fn shape(&self) -> ConvShape {
+        ConvShape::new(self.cin, self.cout, self.kind)
+    }
+
     /// Kernel size (3 for the transposed convolution).
     pub fn ksize(&self) -> usize {
-        match self.kind {
-            ConvKind::Conv { k, .. } => k,
-            ConvKind::Transposed => 3,
-        }
+        self.kind.ksize()
     }
 
     /// Output size for an input of `h` x `w`. Panics when the kernel does
     /// not fit the padded input.
     pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
-        match self.kind {
-            ConvKind::Conv { k, stride, pad, dil } => {
-                let span = dil * (k - 1) + 1;
-                assert!(
-                    stride > 0 && h + 2 * pad >= span && w + 2 * pad >= span,
-                    "convolution k{k} s{stride} p{pad} d{dil} does not fit a {h}x{w} input"
-                );
-                ((h + 2 * pad - span) / stride + 1, (w + 2 * pad - span) / stride + 1)
-            }
-            ConvKind::Transposed => (2 * h, 2 * w),
-        }
+        self.shape().out_size(h, w)
     }
 
     /// Elements of the weight tensor (either layout).
     pub fn weight_len(&self) -> usize {
-        self.cin * self.cout * self.ksize() * self.ksize()
+        self.shape().weight_len()
     }
 
     /// The weight's PyTorch shape: `[cout, cin, k, k]`, or `[cin, cout, 3, 3]` when transposed.
@@ -105,18 +97,9 @@ impl ConvGeom {
         }
     }
 
-    /// Multiply-accumulates of one pass (forward, backward data or backward
-    /// weight: they are the same) on `batch` inputs of `h` x `w`. FLOPs = 2 MACs.
+    /// Multiply-accumulates of one pass (see [`ConvShape::macs`]).
     pub fn macs(&self, batch: usize, h: usize, w: usize) -> u64 {
-        let k2 = (self.ksize() * self.ksize()) as u64;
-        let pixels = match self.kind {
-            ConvKind::Conv { .. } => {
-                let (oh, ow) = self.out_size(h, w);
-                oh * ow
-            }
-            ConvKind::Transposed => h * w,
-        };
-        (batch * pixels) as u64 * (self.cin * self.cout) as u64 * k2
+        self.shape().macs(batch, h, w)
     }
 
     /// Whether the GPU kernels handle this geometry: dilation 1 and
@@ -208,6 +191,65 @@ struct Packing {
     flip: bool,
 }
 
+/// `struct P` of conv2d_pack.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct PackParams {
+    pub first: u32,
+    pub second: u32,
+    pub kk: u32,
+    pub w_off: u32,
+    pub flags: u32,
+}
+
+/// `struct P` of conv2d_train.wgsl: the input and output maps, the bias offset and flags.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct ConvTrainParams {
+    pub batch: u32,
+    pub cin: u32,
+    pub h: u32,
+    pub w: u32,
+    pub input: ViewWords,
+    pub cout: u32,
+    pub oh: u32,
+    pub ow: u32,
+    pub output: ViewWords,
+    pub bias_off: u32,
+    pub flags: u32,
+}
+
+/// `struct P` of conv2d_bwd_weight.wgsl: the grid map (b, c, h, w, view),
+/// the window map (c, h, w, view) and the chunking.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct BwdWeightParams {
+    pub batch: u32,
+    pub ng: u32,
+    pub gh: u32,
+    pub gw: u32,
+    pub grid: ViewWords,
+    pub nwc: u32,
+    pub wh: u32,
+    pub ww: u32,
+    pub window: ViewWords,
+    pub chunk_rows: u32,
+    pub nchunks: u32,
+}
+
+/// `struct P` of conv2d_bwd_bias.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct BwdBiasParams {
+    pub batch: u32,
+    pub c: u32,
+    pub h: u32,
+    pub w: u32,
+    pub dy: ViewWords,
+    pub chunk_rows: u32,
+    pub nchunks: u32,
+}
+
 /// Records the packing of weight `w` into a fresh buffer.
 fn record_pack(gpu: &Gpu, list: &mut CommandList, label: &'static str, w: &ParamSlice, pk: Packing) -> Arc<GpuBuffer> {
     let Packing {
@@ -220,16 +262,17 @@ fn record_pack(gpu: &Gpu, list: &mut CommandList, label: &'static str, w: &Param
     let (blocked, other) = if over_second { (second, first) } else { (first, second) };
     let n = blocked.div_ceil(8) * 8 * other * kk;
     let packed = gpu.buffer(n as u64 * 4);
-    let p = Params::new()
-        .u(first)
-        .u(second)
-        .u(kk)
-        .u(w.offset)
-        .u(over_second as usize | (flip as usize) << 1);
+    let p = PackParams {
+        first: word(first),
+        second: word(second),
+        kk: word(kk),
+        w_off: word(w.offset),
+        flags: over_second as u32 | (flip as u32) << 1,
+    };
     list.push(
         label,
         KernelSpec::new(Shader::Conv2dPack),
-        vec![p.upload(gpu), w.binding(), (&packed).into()],
+        vec![uniform(gpu, &p), w.binding(), (&packed).into()],
         n,
         0,
     );
@@ -296,43 +339,41 @@ impl Form {
     }
 }
 
-/// Records the packing of `w` and `y (+)= form(x; packed w) (+ bias)`.
-#[allow(clippy::too_many_arguments)]
-fn record_form(
-    gpu: &Gpu,
-    list: &mut CommandList,
-    label: &'static str,
+/// One `conv2d_train` pass: `y (+)= form(x; packed w) (+ bias)`.
+struct FormPass<'a> {
     form: Form,
-    x: &Fmap,
-    w: &ParamSlice,
     packing: Packing,
-    bias: Option<&ParamSlice>,
-    y: &Fmap,
+    x: &'a Fmap,
+    w: &'a ParamSlice,
+    bias: Option<&'a ParamSlice>,
+    y: &'a Fmap,
     accumulate: bool,
     macs: u64,
-) {
-    let packed = record_pack(gpu, list, label, w, packing);
-    let flags = bias.is_some() as usize | (accumulate as usize) << 1;
-    let p = Params::new()
-        .u(x.b)
-        .u(x.c)
-        .u(x.h)
-        .u(x.w)
-        .u(x.offset)
-        .u(x.bstride)
-        .u(y.c)
-        .u(y.h)
-        .u(y.w)
-        .u(y.offset)
-        .u(y.bstride)
-        .u(bias.map_or(0, |b| b.offset))
-        .u(flags);
+}
+
+/// Records the packing of `w` and the pass.
+fn record_form(gpu: &Gpu, list: &mut CommandList, label: &'static str, f: &FormPass) {
+    let FormPass { x, y, bias, .. } = *f;
+    let packed = record_pack(gpu, list, label, f.w, f.packing);
+    let p = ConvTrainParams {
+        batch: word(x.b),
+        cin: word(x.c),
+        h: word(x.h),
+        w: word(x.w),
+        input: ViewWords::of(x),
+        cout: word(y.c),
+        oh: word(y.h),
+        ow: word(y.w),
+        output: ViewWords::of(y),
+        bias_off: word(bias.map_or(0, |b| b.offset)),
+        flags: bias.is_some() as u32 | (f.accumulate as u32) << 1,
+    };
     let bias_binding = match bias {
         Some(b) => b.binding(),
         None => (&gpu.dummy_storage()).into(),
     };
     let bindings = vec![
-        p.upload(gpu),
+        uniform(gpu, &p),
         x.binding(),
         (&packed).into(),
         bias_binding,
@@ -342,19 +383,202 @@ fn record_form(
     ];
     list.push(
         label,
-        form.spec(rows_aligned(x) && rows_aligned(y), gpu.subgroups()),
+        f.form.spec(rows_aligned(x) && rows_aligned(y), gpu.subgroups()),
         bindings,
-        form.invocations(x.b, y.c, y.h, y.w, gpu.subgroups()),
-        macs,
+        f.form.invocations(x.b, y.c, y.h, y.w, gpu.subgroups()),
+        f.macs,
     );
 }
 
-/// Records `y = conv(x) (+ bias)` for a batch of `x` (`[B, cin, H, W]`) into
-/// `y` (`[B, cout, OH, OW]`, `out_size(H, W)`). No BatchNorm, no activation
-/// (separate kernels). `w` holds the weight in PyTorch's layout
-/// ([`ConvGeom::weight_shape`]); `bias` must be given exactly when `g.bias`.
-/// Panics on mismatched shapes or a short slice (programming errors).
-#[allow(clippy::too_many_arguments)]
+/// The operands of a training forward `y = conv(x; weight) (+ bias)`: `x`
+/// `[B, cin, H, W]`, `y` `[B, cout, OH, OW]` (`out_size(H, W)`), the weight
+/// in PyTorch's layout ([`ConvGeom::weight_shape`]), the bias exactly when
+/// the layer has one.
+pub struct ConvForward<'a> {
+    pub x: &'a Fmap,
+    pub weight: &'a ParamSlice,
+    pub bias: Option<&'a ParamSlice>,
+    pub y: &'a Fmap,
+}
+
+/// The operands of a backward data pass: `dx = dL/dx` (or `dx += dL/dx`
+/// when `accumulate`, e.g. for a tensor that feeds two layers) from
+/// `dy = dL/dy`. `dx` is `[B, cin, H, W]` (the input's size), `dy`
+/// `[B, cout, OH, OW]`.
+pub struct ConvBackwardData<'a> {
+    pub dy: &'a Fmap,
+    pub weight: &'a ParamSlice,
+    pub dx: &'a Fmap,
+    pub accumulate: bool,
+}
+
+/// The operands of a backward weight pass: `dw = dL/dw` from the forward's
+/// input `x` and `dy` (PyTorch's layout, overwritten), and `db = Σ dy` per
+/// output channel when `db` is given (the layer must have a bias then).
+pub struct ConvBackwardWeight<'a> {
+    pub x: &'a Fmap,
+    pub dy: &'a Fmap,
+    pub dw: &'a ParamSlice,
+    pub db: Option<&'a ParamSlice>,
+}
+
+impl ConvGeom {
+    /// Records the forward: no BatchNorm, no activation (separate kernels).
+    /// Panics on mismatched shapes or a short slice (programming errors).
+    pub fn record_forward(&self, gpu: &Gpu, list: &mut CommandList, label: &'static str, op: &ConvForward) {
+        let ConvForward { x, weight, bias, y } = *op;
+        self.assert_gpu_supported();
+        let batch = same_batch("conv forward", x, y);
+        check_map("conv forward: x", x, (batch, self.cin, x.h, x.w));
+        let (oh, ow) = self.out_size(x.h, x.w);
+        check_map("conv forward: y", y, (batch, self.cout, oh, ow));
+        check_distinct("conv forward", x, y);
+        check_param("conv forward: weight", weight, self.weight_len());
+        assert_eq!(
+            bias.is_some(),
+            self.bias,
+            "conv forward: a bias must be given exactly when the layer has one"
+        );
+        if let Some(b) = bias {
+            check_param("conv forward: bias", b, self.cout);
+        }
+        let k = self.ksize();
+        let (form, packing) = match self.kind {
+            ConvKind::Conv { stride, pad, .. } => (Form::direct(k, stride, pad), Packing::conv_weight(self, false, false)),
+            ConvKind::Transposed => (Form::transposed(3), Packing::transposed_weight(self, true)),
+        };
+        let pass = FormPass {
+            form,
+            packing,
+            x,
+            w: weight,
+            bias,
+            y,
+            accumulate: false,
+            macs: self.macs(batch, x.h, x.w),
+        };
+        record_form(gpu, list, label, &pass);
+    }
+
+    /// Records the backward data pass.
+    pub fn record_backward_data(&self, gpu: &Gpu, list: &mut CommandList, label: &'static str, op: &ConvBackwardData) {
+        let ConvBackwardData {
+            dy,
+            weight,
+            dx,
+            accumulate,
+        } = *op;
+        self.assert_gpu_supported();
+        let batch = same_batch("conv backward data", dy, dx);
+        check_map("conv backward data: dx", dx, (batch, self.cin, dx.h, dx.w));
+        let (oh, ow) = self.out_size(dx.h, dx.w);
+        check_map("conv backward data: dy", dy, (batch, self.cout, oh, ow));
+        check_distinct("conv backward data", dy, dx);
+        check_param("conv backward data: weight", weight, self.weight_len());
+        let k = self.ksize();
+        // a stride-1 conv's: the direct form with flipped, transposed weights; a
+        // stride-2 conv's: the transposed form; ConvTranspose2d's: a stride-2 conv
+        let (form, packing) = match self.kind {
+            ConvKind::Conv { stride: 1, pad, .. } => (Form::direct(k, 1, k - 1 - pad), Packing::conv_weight(self, true, true)),
+            ConvKind::Conv { .. } => (Form::transposed(k), Packing::conv_weight(self, true, false)),
+            ConvKind::Transposed => (Form::direct(3, 2, 1), Packing::transposed_weight(self, false)),
+        };
+        let pass = FormPass {
+            form,
+            packing,
+            x: dy,
+            w: weight,
+            bias: None,
+            y: dx,
+            accumulate,
+            macs: self.macs(batch, dx.h, dx.w),
+        };
+        record_form(gpu, list, label, &pass);
+    }
+
+    /// Records the backward weight pass. Deterministic: fixed chunks of
+    /// partial sums, added in chunk order by `reduce_rows`.
+    pub fn record_backward_weight(&self, gpu: &Gpu, list: &mut CommandList, label: &'static str, op: &ConvBackwardWeight) {
+        let ConvBackwardWeight { x, dy, dw, db } = *op;
+        self.assert_gpu_supported();
+        let batch = same_batch("conv backward weight", x, dy);
+        check_map("conv backward weight: x", x, (batch, self.cin, x.h, x.w));
+        let (oh, ow) = self.out_size(x.h, x.w);
+        check_map("conv backward weight: dy", dy, (batch, self.cout, oh, ow));
+        check_param("conv backward weight: dw", dw, self.weight_len());
+        let (grid, window, stride, pad) = match self.kind {
+            ConvKind::Conv { stride, pad, .. } => (dy, x, stride, pad),
+            ConvKind::Transposed => (x, dy, 2, 1),
+        };
+        let partials = WeightPartials {
+            k: self.ksize(),
+            stride,
+            pad,
+            grid,
+            window,
+            macs: self.macs(batch, x.h, x.w),
+        };
+        let (part, nchunks) = record_weight_partials(gpu, list, label, &partials);
+        ReduceRows::sums(&part, self.weight_len(), nchunks, &dw.buf, dw.offset).record(gpu, list, label);
+        if let Some(db) = db {
+            assert!(self.bias, "conv backward weight: a bias gradient asked of a layer without bias");
+            check_param("conv backward weight: db", db, self.cout);
+            record_bias_grad(gpu, list, label, dy, db);
+        }
+    }
+}
+
+impl Form {
+    /// The direct form at `stride` and `pad`.
+    fn direct(k: usize, stride: usize, pad: usize) -> Form {
+        Form {
+            transposed: false,
+            k,
+            stride,
+            pad,
+        }
+    }
+
+    /// The transposed form (stride 2, padding (k - 1) / 2).
+    fn transposed(k: usize) -> Form {
+        Form {
+            transposed: true,
+            k,
+            stride: 2,
+            pad: (k - 1) / 2,
+        }
+    }
+}
+
+impl Packing {
+    /// A convolution's weight `[cout][cin][k k]`, blocked over cin when `over_cin`.
+    fn conv_weight(g: &ConvGeom, over_cin: bool, flip: bool) -> Packing {
+        Packing {
+            first: g.cout,
+            second: g.cin,
+            kk: g.ksize() * g.ksize(),
+            over_second: over_cin,
+            flip,
+        }
+    }
+
+    /// A transposed convolution's weight `[cin][cout][3 3]`, blocked over cout when `over_cout`.
+    fn transposed_weight(g: &ConvGeom, over_cout: bool) -> Packing {
+        Packing {
+            first: g.cin,
+            second: g.cout,
+            kk: 9,
+            over_second: over_cout,
+            flip: false,
+        }
+    }
+}
+
+/// Records [`ConvGeom::record_forward`].
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the signature src/train/head.rs calls; new code calls ConvGeom::record_forward"
+)]
 pub fn record_conv_forward(
     gpu: &Gpu,
     list: &mut CommandList,
@@ -365,62 +589,14 @@ pub fn record_conv_forward(
     bias: Option<&ParamSlice>,
     y: &Fmap,
 ) {
-    g.assert_gpu_supported();
-    let batch = same_batch("conv forward", x, y);
-    check_map("conv forward: x", x, (batch, g.cin, x.h, x.w));
-    let (oh, ow) = g.out_size(x.h, x.w);
-    check_map("conv forward: y", y, (batch, g.cout, oh, ow));
-    check_distinct("conv forward", x, y);
-    check_param("conv forward: weight", w, g.weight_len());
-    assert_eq!(
-        bias.is_some(),
-        g.bias,
-        "conv forward: a bias must be given exactly when the layer has one"
-    );
-    if let Some(b) = bias {
-        check_param("conv forward: bias", b, g.cout);
-    }
-    let k = g.ksize();
-    let macs = g.macs(batch, x.h, x.w);
-    let (form, packing) = match g.kind {
-        ConvKind::Conv { stride, pad, .. } => (
-            Form {
-                transposed: false,
-                k,
-                stride,
-                pad,
-            },
-            Packing {
-                first: g.cout,
-                second: g.cin,
-                kk: k * k,
-                over_second: false,
-                flip: false,
-            },
-        ),
-        ConvKind::Transposed => (
-            Form {
-                transposed: true,
-                k: 3,
-                stride: 2,
-                pad: 1,
-            },
-            Packing {
-                first: g.cin,
-                second: g.cout,
-                kk: 9,
-                over_second: true,
-                flip: false,
-            },
-        ),
-    };
-    record_form(gpu, list, label, form, x, w, packing, bias, y, false, macs);
+    g.record_forward(gpu, list, label, &ConvForward { x, weight: w, bias, y })
 }
 
-/// Records `dx = dL/dx` (or `dx += dL/dx` when `accumulate`, e.g. for a
-/// tensor that feeds two layers) from `dy = dL/dy`. `dx` is `[B, cin, H, W]`
-/// (the input's size), `dy` `[B, cout, OH, OW]`.
-#[allow(clippy::too_many_arguments)]
+/// Records [`ConvGeom::record_backward_data`].
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the signature src/train/head.rs calls; new code calls ConvGeom::record_backward_data"
+)]
 pub fn record_conv_backward_data(
     gpu: &Gpu,
     list: &mut CommandList,
@@ -431,75 +607,20 @@ pub fn record_conv_backward_data(
     dx: &Fmap,
     accumulate: bool,
 ) {
-    g.assert_gpu_supported();
-    let batch = same_batch("conv backward data", dy, dx);
-    check_map("conv backward data: dx", dx, (batch, g.cin, dx.h, dx.w));
-    let (oh, ow) = g.out_size(dx.h, dx.w);
-    check_map("conv backward data: dy", dy, (batch, g.cout, oh, ow));
-    check_distinct("conv backward data", dy, dx);
-    check_param("conv backward data: weight", w, g.weight_len());
-    let k = g.ksize();
-    let macs = g.macs(batch, dx.h, dx.w);
-    // a stride-1 conv's: the direct form with flipped, transposed weights; a
-    // stride-2 conv's: the transposed form; ConvTranspose2d's: a stride-2 conv
-    let conv_weight = |flip| Packing {
-        first: g.cout,
-        second: g.cin,
-        kk: k * k,
-        over_second: true,
-        flip,
+    let op = ConvBackwardData {
+        dy,
+        weight: w,
+        dx,
+        accumulate,
     };
-    let (form, packing) = match g.kind {
-        ConvKind::Conv { stride: 1, pad, .. } => (
-            Form {
-                transposed: false,
-                k,
-                stride: 1,
-                pad: k - 1 - pad,
-            },
-            conv_weight(true),
-        ),
-        ConvKind::Conv { pad, .. } => (
-            Form {
-                transposed: true,
-                k,
-                stride: 2,
-                pad,
-            },
-            conv_weight(false),
-        ),
-        ConvKind::Transposed => (
-            Form {
-                transposed: false,
-                k: 3,
-                stride: 2,
-                pad: 1,
-            },
-            Packing {
-                first: g.cin,
-                second: g.cout,
-                kk: 9,
-                over_second: false,
-                flip: false,
-            },
-        ),
-    };
-    record_form(gpu, list, label, form, dy, w, packing, None, dx, accumulate, macs);
+    g.record_backward_data(gpu, list, label, &op)
 }
 
-/// Rows per chunk and chunk count for `rows` rows when each chunk spreads
-/// over `per_chunk` invocations and the pass aims at `target` invocations.
-fn chunk_plan(rows: usize, per_chunk: usize, target: usize) -> (usize, usize) {
-    let want = target.div_ceil(per_chunk.max(1)).clamp(1, rows.max(1));
-    let chunk_rows = rows.max(1).div_ceil(want);
-    (chunk_rows, rows.max(1).div_ceil(chunk_rows))
-}
-
-/// Records `dw = dL/dw`, summed over the batch and all pixels (overwritten;
-/// PyTorch's layout), and `db = Σ dy` per output channel when `db` is given
-/// (the layer must have a bias then). Deterministic: fixed chunks of partial
-/// sums, added in chunk order by `reduce_rows`.
-#[allow(clippy::too_many_arguments)]
+/// Records [`ConvGeom::record_backward_weight`].
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the signature src/train/head.rs calls; new code calls ConvGeom::record_backward_weight"
+)]
 pub fn record_conv_backward_weight(
     gpu: &Gpu,
     list: &mut CommandList,
@@ -510,41 +631,39 @@ pub fn record_conv_backward_weight(
     dw: &ParamSlice,
     db: Option<&ParamSlice>,
 ) {
-    g.assert_gpu_supported();
-    let batch = same_batch("conv backward weight", x, dy);
-    check_map("conv backward weight: x", x, (batch, g.cin, x.h, x.w));
-    let (oh, ow) = g.out_size(x.h, x.w);
-    check_map("conv backward weight: dy", dy, (batch, g.cout, oh, ow));
-    check_param("conv backward weight: dw", dw, g.weight_len());
-    let (grid, window, stride, pad) = match g.kind {
-        ConvKind::Conv { stride, pad, .. } => (dy, x, stride, pad),
-        ConvKind::Transposed => (x, dy, 2, 1),
-    };
-    let rows = g.weight_len();
-    let (part, nchunks) = record_weight_partials(gpu, list, label, g.ksize(), stride, pad, grid, window, g.macs(batch, x.h, x.w));
-    record_reduce_rows(gpu, list, label, &part, 0, rows, nchunks, &dw.buf, dw.offset, 1.0, false);
-    if let Some(db) = db {
-        assert!(g.bias, "conv backward weight: a bias gradient asked of a layer without bias");
-        check_param("conv backward weight: db", db, g.cout);
-        record_bias_grad(gpu, list, label, dy, db);
-    }
+    g.record_backward_weight(gpu, list, label, &ConvBackwardWeight { x, dy, dw, db })
 }
 
-/// Records the partial sums `part[row * nchunks + chunk]` of
+/// Rows per chunk and chunk count for `rows` rows when each chunk spreads
+/// over `per_chunk` invocations and the pass aims at `target` invocations.
+fn chunk_plan(rows: usize, per_chunk: usize, target: usize) -> (usize, usize) {
+    let want = target.div_ceil(per_chunk.max(1)).clamp(1, rows.max(1));
+    let chunk_rows = rows.max(1).div_ceil(want);
+    (chunk_rows, rows.max(1).div_ceil(chunk_rows))
+}
+
+/// The partial sums `part[row * nchunks + chunk]` of
 /// `dw[i][c][ky][kx] = Σ grid[b, i, gy, gx] · window[b, c, gy·stride - pad + ky, gx·stride - pad + kx]`
-/// (see conv2d_bwd_weight.wgsl) and returns (part, nchunks).
-#[allow(clippy::too_many_arguments)]
-fn record_weight_partials(
-    gpu: &Gpu,
-    list: &mut CommandList,
-    label: &'static str,
+/// (see conv2d_bwd_weight.wgsl).
+struct WeightPartials<'a> {
     k: usize,
     stride: usize,
     pad: usize,
-    grid: &Fmap,
-    window: &Fmap,
+    grid: &'a Fmap,
+    window: &'a Fmap,
     macs: u64,
-) -> (Arc<GpuBuffer>, usize) {
+}
+
+/// Records the partial sums and returns (part, nchunks).
+fn record_weight_partials(gpu: &Gpu, list: &mut CommandList, label: &'static str, wp: &WeightPartials) -> (Arc<GpuBuffer>, usize) {
+    let WeightPartials {
+        k,
+        stride,
+        pad,
+        grid,
+        window,
+        macs,
+    } = *wp;
     let groups_per_invocation = match k {
         1 => 16,
         3 => 8,
@@ -554,20 +673,19 @@ fn record_weight_partials(
     let per_chunk = grid.c.div_ceil(grid_channels) * (window.c * k).div_ceil(groups_per_invocation);
     let (chunk_rows, nchunks) = chunk_plan(grid.b * grid.h, per_chunk, BWD_WEIGHT_INVOCATIONS);
     let part = gpu.buffer((grid.c * window.c * k * k * nchunks) as u64 * 4);
-    let p = Params::new()
-        .u(grid.b)
-        .u(grid.c)
-        .u(grid.h)
-        .u(grid.w)
-        .u(grid.offset)
-        .u(grid.bstride)
-        .u(window.c)
-        .u(window.h)
-        .u(window.w)
-        .u(window.offset)
-        .u(window.bstride)
-        .u(chunk_rows)
-        .u(nchunks);
+    let p = BwdWeightParams {
+        batch: word(grid.b),
+        ng: word(grid.c),
+        gh: word(grid.h),
+        gw: word(grid.w),
+        grid: ViewWords::of(grid),
+        nwc: word(window.c),
+        wh: word(window.h),
+        ww: word(window.w),
+        window: ViewWords::of(window),
+        chunk_rows: word(chunk_rows),
+        nchunks: word(nchunks),
+    };
     let aligned = rows_aligned(grid) && rows_aligned(window);
     let win = 7 * stride + k;
     let (off, nv) = window_consts(pad, win, aligned);
@@ -582,7 +700,7 @@ fn record_weight_partials(
         .u("GB", grid_channels)
         .b("V4", aligned);
     let bindings = vec![
-        p.upload(gpu),
+        uniform(gpu, &p),
         grid.binding(),
         window.binding(),
         (&part).into(),
@@ -597,23 +715,23 @@ fn record_weight_partials(
 fn record_bias_grad(gpu: &Gpu, list: &mut CommandList, label: &'static str, dy: &Fmap, db: &ParamSlice) {
     let (chunk_rows, nchunks) = chunk_plan(dy.b * dy.h, dy.c, BWD_BIAS_INVOCATIONS);
     let part = gpu.buffer((dy.c * nchunks) as u64 * 4);
-    let p = Params::new()
-        .u(dy.b)
-        .u(dy.c)
-        .u(dy.h)
-        .u(dy.w)
-        .u(dy.offset)
-        .u(dy.bstride)
-        .u(chunk_rows)
-        .u(nchunks);
+    let p = BwdBiasParams {
+        batch: word(dy.b),
+        c: word(dy.c),
+        h: word(dy.h),
+        w: word(dy.w),
+        dy: ViewWords::of(dy),
+        chunk_rows: word(chunk_rows),
+        nchunks: word(nchunks),
+    };
     list.push(
         label,
         KernelSpec::new(Shader::Conv2dBwdBias),
-        vec![p.upload(gpu), dy.binding(), (&part).into()],
+        vec![uniform(gpu, &p), dy.binding(), (&part).into()],
         dy.c * nchunks,
         0,
     );
-    record_reduce_rows(gpu, list, label, &part, 0, dy.c, nchunks, &db.buf, db.offset, 1.0, false);
+    ReduceRows::sums(&part, dy.c, nchunks, &db.buf, db.offset).record(gpu, list, label);
 }
 
 // ---- CPU twins -----------------------------------------------------------

@@ -119,6 +119,16 @@ impl Fmap {
     }
 }
 
+/// A dense `[B, C, H, W]` map on the host (what the CPU twins read).
+#[derive(Clone, Copy)]
+pub struct HostMap<'a> {
+    pub data: &'a [f32],
+    pub b: usize,
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+}
+
 /// A range of a flat parameter (or gradient, or moment) buffer: every
 /// learnable tensor of a model lives in one storage buffer at an element offset.
 #[derive(Clone)]
@@ -139,6 +149,34 @@ impl ParamSlice {
             buf: self.buf.clone(),
             offset: self.offset + start,
             len,
+        }
+    }
+}
+
+/// A `usize` as a 32-bit kernel parameter (panics past `u32::MAX`).
+pub fn word(v: usize) -> u32 {
+    u32::try_from(v).expect("kernel parameter exceeds u32")
+}
+
+/// A typed parameter block, the `#[repr(C)]` twin of a kernel's WGSL
+/// `struct P` (checked in `tests/shaders_validate.rs`), as the uniform at binding 0.
+pub fn uniform<T: bytemuck::Pod>(gpu: &Gpu, block: &T) -> Binding {
+    (&gpu.uniform(bytemuck::bytes_of(block))).into()
+}
+
+/// A view's element offset and batch stride, two words of a parameter block.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct ViewWords {
+    pub off: u32,
+    pub bstride: u32,
+}
+
+impl ViewWords {
+    pub fn of(f: &Fmap) -> Self {
+        ViewWords {
+            off: word(f.offset),
+            bstride: word(f.bstride),
         }
     }
 }

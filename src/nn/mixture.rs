@@ -26,7 +26,7 @@ use std::ops::{Add, AddAssign, Div, Mul, Neg, Sub};
 use std::sync::Arc;
 
 use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec, Shader};
-use crate::nn::fmap::{Fmap, Params};
+use crate::nn::fmap::{Fmap, ViewWords, uniform, word};
 
 /// Channel indices of the mixture output `[B, 8, H, W]`; `dout` uses 0..7.
 pub mod ch {
@@ -157,6 +157,33 @@ fn check_range(what: &str, range: &GpuBuffer, b: usize) {
     );
 }
 
+/// `struct P` of ddl_output_train.wgsl (n = B * H * W; the Dn plane dh x dw).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct OutputTrainParams {
+    pub n: u32,
+    pub h: u32,
+    pub w: u32,
+    pub dh: u32,
+    pub dw: u32,
+    pub z: ViewWords,
+    pub dn: ViewWords,
+    pub out: ViewWords,
+}
+
+/// `struct P` of ddl_output_bwd.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct OutputBwdParams {
+    pub n: u32,
+    pub h: u32,
+    pub w: u32,
+    pub z: ViewWords,
+    pub out: ViewWords,
+    pub dout: ViewWords,
+    pub dz: ViewWords,
+}
+
 /// Records the training forward of the output activations: `out [B, 8, H, W]`
 /// from `z [B, 6, H, W]`, `dn [B, 1, ⌈H/2⌉, ⌈W/2⌉]` and `range` (`(dmin, R)`
 /// per item, f32). Views may be channel ranges of larger buffers; `out` must not
@@ -184,26 +211,37 @@ pub fn record_mixture_forward(
     check_range("record_mixture_forward", range, z.b);
     check_distinct("record_mixture_forward", out, &[&z.buf, &dn.buf, range]);
     let n = z.b * z.plane();
-    let p = Params::new()
-        .u(n)
-        .u(z.h)
-        .u(z.w)
-        .u(dh)
-        .u(dw)
-        .u(z.offset)
-        .u(z.bstride)
-        .u(dn.offset)
-        .u(dn.bstride)
-        .u(out.offset)
-        .u(out.bstride);
-    let bindings = vec![p.upload(gpu), z.binding(), dn.binding(), range.into(), out.binding()];
+    let p = OutputTrainParams {
+        n: word(n),
+        h: word(z.h),
+        w: word(z.w),
+        dh: word(dh),
+        dw: word(dw),
+        z: ViewWords::of(z),
+        dn: ViewWords::of(dn),
+        out: ViewWords::of(out),
+    };
+    let bindings = vec![uniform(gpu, &p), z.binding(), dn.binding(), range.into(), out.binding()];
     list.push(label, KernelSpec::new(Shader::DdlOutputTrain), bindings, n, 0);
 }
 
-/// Records the backward of the output activations: `dz [B, 6, H, W]` from
-/// `dout [B, 7, H, W]`, with `z` and the forward's `out` (its mode channel
-/// says where the depth gradient goes). `dz` is overwritten, not accumulated.
-#[allow(clippy::too_many_arguments)]
+/// The backward of the output activations: `dz [B, 6, H, W]` from
+/// `dout [B, 7, H, W]`, with the forward's `z`, `range` and `out` (its mode
+/// channel says where the depth gradient goes). `dz` is overwritten, not
+/// accumulated.
+pub struct MixtureBackward<'a> {
+    pub z: &'a Fmap,
+    pub out: &'a Fmap,
+    pub range: &'a Arc<GpuBuffer>,
+    pub dout: &'a Fmap,
+    pub dz: &'a Fmap,
+}
+
+/// Records [`MixtureBackward`] given field by field.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the signature src/train/head.rs calls; new code calls record_mixture_backward_pass"
+)]
 pub fn record_mixture_backward(
     gpu: &Gpu,
     list: &mut CommandList,
@@ -214,38 +252,36 @@ pub fn record_mixture_backward(
     dout: &Fmap,
     dz: &Fmap,
 ) {
+    record_mixture_backward_pass(gpu, list, label, &MixtureBackward { z, out, range, dout, dz })
+}
+
+/// Records [`MixtureBackward`].
+pub fn record_mixture_backward_pass(gpu: &Gpu, list: &mut CommandList, label: &'static str, m: &MixtureBackward) {
+    let MixtureBackward { z, out, range, dout, dz } = *m;
     check_z_out("record_mixture_backward", z, out);
-    assert!(
-        dout.c == ch::GRAD && (dout.b, dout.h, dout.w) == (z.b, z.h, z.w),
-        "record_mixture_backward: dout must be [{}, 7, {}, {}]",
-        z.b,
-        z.h,
-        z.w
-    );
-    assert!(
-        dz.c == ch::Z && (dz.b, dz.h, dz.w) == (z.b, z.h, z.w),
-        "record_mixture_backward: dZ must be [{}, 6, {}, {}]",
-        z.b,
-        z.h,
-        z.w
-    );
+    for (f, name, c) in [(dout, "dout", ch::GRAD), (dz, "dZ", ch::Z)] {
+        assert!(
+            f.c == c && (f.b, f.h, f.w) == (z.b, z.h, z.w),
+            "record_mixture_backward: {name} must be [{}, {c}, {}, {}]",
+            z.b,
+            z.h,
+            z.w
+        );
+    }
     check_range("record_mixture_backward", range, z.b);
     check_distinct("record_mixture_backward", dz, &[&z.buf, &out.buf, range, &dout.buf]);
     let n = z.b * z.plane();
-    let p = Params::new()
-        .u(n)
-        .u(z.h)
-        .u(z.w)
-        .u(z.offset)
-        .u(z.bstride)
-        .u(out.offset)
-        .u(out.bstride)
-        .u(dout.offset)
-        .u(dout.bstride)
-        .u(dz.offset)
-        .u(dz.bstride);
+    let p = OutputBwdParams {
+        n: word(n),
+        h: word(z.h),
+        w: word(z.w),
+        z: ViewWords::of(z),
+        out: ViewWords::of(out),
+        dout: ViewWords::of(dout),
+        dz: ViewWords::of(dz),
+    };
     let bindings = vec![
-        p.upload(gpu),
+        uniform(gpu, &p),
         z.binding(),
         out.binding(),
         range.into(),

@@ -8,11 +8,73 @@
 use std::sync::Arc;
 
 use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec, Shader};
-use crate::nn::fmap::Params;
+use crate::nn::fmap::{uniform, word};
 
-/// Records `dst[out_off + r] = scale * Σ_c part[in_off + r * chunks + c]`
-/// (plus the old value when `accumulate`) for `r < rows`.
-#[allow(clippy::too_many_arguments)]
+/// `struct P` of reduce_rows.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct ReduceRowsParams {
+    pub rows: u32,
+    pub chunks: u32,
+    pub in_off: u32,
+    pub out_off: u32,
+    pub scale: f32,
+    pub accumulate: u32,
+}
+
+/// `dst[out_off + r] = scale * Σ_c part[in_off + r * chunks + c]` (plus the
+/// old value when `accumulate`) for `r < rows`.
+pub struct ReduceRows<'a> {
+    pub part: &'a Arc<GpuBuffer>,
+    pub in_off: usize,
+    pub rows: usize,
+    pub chunks: usize,
+    pub dst: &'a Arc<GpuBuffer>,
+    pub out_off: usize,
+    pub scale: f32,
+    pub accumulate: bool,
+}
+
+impl<'a> ReduceRows<'a> {
+    /// The plain sums of a `[rows, chunks]` matrix at the start of `part`
+    /// into `dst` from `out_off` on (overwritten).
+    pub fn sums(part: &'a Arc<GpuBuffer>, rows: usize, chunks: usize, dst: &'a Arc<GpuBuffer>, out_off: usize) -> Self {
+        ReduceRows {
+            part,
+            in_off: 0,
+            rows,
+            chunks,
+            dst,
+            out_off,
+            scale: 1.0,
+            accumulate: false,
+        }
+    }
+
+    pub fn record(&self, gpu: &Gpu, list: &mut CommandList, label: &'static str) {
+        let p = ReduceRowsParams {
+            rows: word(self.rows),
+            chunks: word(self.chunks),
+            in_off: word(self.in_off),
+            out_off: word(self.out_off),
+            scale: self.scale,
+            accumulate: self.accumulate as u32,
+        };
+        list.push(
+            label,
+            KernelSpec::new(Shader::ReduceRows),
+            vec![uniform(gpu, &p), self.part.into(), self.dst.into()],
+            self.rows,
+            (self.rows * self.chunks) as u64,
+        );
+    }
+}
+
+/// Records [`ReduceRows`] given field by field.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the signature src/train/loss.rs calls; new code records a ReduceRows"
+)]
 pub fn record_reduce_rows(
     gpu: &Gpu,
     list: &mut CommandList,
@@ -26,14 +88,17 @@ pub fn record_reduce_rows(
     scale: f32,
     accumulate: bool,
 ) {
-    let p = Params::new().u(rows).u(chunks).u(in_off).u(out_off).f(scale).u(accumulate as usize);
-    list.push(
-        label,
-        KernelSpec::new(Shader::ReduceRows),
-        vec![p.upload(gpu), part.into(), dst.into()],
+    let r = ReduceRows {
+        part,
+        in_off,
         rows,
-        (rows * chunks) as u64,
-    );
+        chunks,
+        dst,
+        out_off,
+        scale,
+        accumulate,
+    };
+    r.record(gpu, list, label)
 }
 
 /// CPU twin of [`record_reduce_rows`] (same order of additions).
@@ -49,8 +114,21 @@ pub fn reduce_rows_cpu(part: &[f32], rows: usize, chunks: usize, scale: f32) -> 
         .collect()
 }
 
+/// `struct P` of fill.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct FillParams {
+    pub n: u32,
+    pub off: u32,
+    pub value: f32,
+}
+
 /// Records `dst[off..off + n] = value`.
 pub fn record_fill(gpu: &Gpu, list: &mut CommandList, label: &'static str, dst: &Arc<GpuBuffer>, off: usize, n: usize, value: f32) {
-    let p = Params::new().u(n).u(off).f(value);
-    list.push(label, KernelSpec::new(Shader::Fill), vec![p.upload(gpu), dst.into()], n, 0);
+    let p = FillParams {
+        n: word(n),
+        off: word(off),
+        value,
+    };
+    list.push(label, KernelSpec::new(Shader::Fill), vec![uniform(gpu, &p), dst.into()], n, 0);
 }
