@@ -95,7 +95,14 @@ fn hypotheses_all_modes_match_cpu() {
             let t_prev = up(&g, &[S.h, S.w], &prev);
             let out = g.tensor(&[ns + p, S.h, S.w]);
             let mut list = CommandList::new();
-            record_hypotheses(&g, &mut list, &pb, (!init).then_some(&t_prev), Some(&t_off), &out, S, ns, pd);
+            let inputs = HypothesisInputs {
+                params: &pb,
+                prev_depth: (!init).then_some(&t_prev),
+                prop_offsets: Some(&t_off),
+                samples: ns,
+                prop_dilation: pd,
+            };
+            record_hypotheses(&g, &mut list, &inputs, &out, S);
             g.run(&list).unwrap();
             let want = hypotheses_cpu(&prm, (!init).then_some(&prev[..]), &offs, S, ns, p, pd);
             check(
@@ -142,11 +149,13 @@ fn feature_weights_match_cpu() {
         &g,
         &mut list,
         &up(&g, &[S.h, S.w, S.c], &feat),
-        &up(&g, &[18, S.h, S.w], &offs),
+        EvalOffsets {
+            offsets: &up(&g, &[18, S.h, S.w], &offs),
+            dilation: 3,
+        },
         &mlp.to_gpu(&g),
         &out,
         S,
-        3,
     );
     g.run(&list).unwrap();
     check(
@@ -176,21 +185,19 @@ fn view_weight_warp_similarity_match_cpu() {
     // view weights of two views (index 0 and 1) into one [2, H, W] tensor
     let vw = g.tensor(&[2, S.h, S.w]);
     let sims = [g.tensor(&[S.g, nh, S.h, S.w]), g.tensor(&[S.g, nh, S.h, S.w])];
+    // view 0 warps the source, view 1 the reference itself
+    let warps: Vec<_> = (0..2u32).map(|v| g.uniform(&warp_bytes(&rows, v, v == 0))).collect();
+    let views: Vec<GpuWarpView> = (0..2)
+        .map(|v| WarpView {
+            warp: &warps[v],
+            ref_feat: &t_rf,
+            src_feat: if v == 0 { &t_sf } else { &t_rf },
+            hyp: &t_hyp,
+        })
+        .collect();
     let mut list = CommandList::new();
-    for v in 0..2u32 {
-        let wb = g.uniform(&warp_bytes(&rows, v, v == 0));
-        record_view_weight(
-            &g,
-            &mut list,
-            &wb,
-            &t_rf,
-            if v == 0 { &t_sf } else { &t_rf },
-            &t_hyp,
-            &mlp_b,
-            &vw,
-            &sims[v as usize],
-            S,
-        );
+    for (view, sim) in views.iter().zip(&sims) {
+        record_view_weight(&g, &mut list, view, &mlp_b, &vw, sim, S);
     }
     g.run(&list).unwrap();
     check(
@@ -207,16 +214,21 @@ fn view_weight_warp_similarity_match_cpu() {
     // warp + accumulate over the two views, then similarity
     let agg = g.tensor(&[S.g, nh, S.h, S.w]);
     let mut list = CommandList::new();
-    for v in 0..2u32 {
-        let wb = g.uniform(&warp_bytes(&rows, v, v == 0));
-        record_warp_accumulate(&g, &mut list, &wb, &t_rf, if v == 0 { &t_sf } else { &t_rf }, &t_hyp, &vw, &agg, S);
+    for view in &views {
+        record_warp_accumulate(&g, &mut list, view, &vw, &agg, S);
     }
     let cost = g.tensor(&[nh, S.h, S.w]);
     record_similarity(&g, &mut list, &agg, &vw, &mlp_b, &cost, S);
     g.run(&list).unwrap();
     let mut agg_cpu = vec![0f32; S.g * nh * hw];
-    warp_accumulate_cpu(&rows, &rf, &sf, &hyp, &vw_host, 0, true, &mut agg_cpu, S);
-    warp_accumulate_cpu(&rows, &rf, &rf, &hyp, &vw_host, 1, false, &mut agg_cpu, S);
+    let host = |src_feat| WarpView {
+        warp: &rows,
+        ref_feat: &rf[..],
+        src_feat,
+        hyp: &hyp[..],
+    };
+    warp_accumulate_cpu(&host(&sf), &vw_host, 0, true, &mut agg_cpu, S);
+    warp_accumulate_cpu(&host(&rf), &vw_host, 1, false, &mut agg_cpu, S);
     check(
         "warp + group correlation + weighted accumulation",
         &g.read(&agg).unwrap(),
@@ -258,7 +270,13 @@ fn warp_behind_camera_samples_zero() {
     let (rf, sf) = (rng.vec(hw * S.c, -1.0, 1.0), rng.vec(hw * S.c, -1.0, 1.0));
     let hyp = depths(&mut rng, 2 * hw);
     let mut agg = vec![1f32; S.g * 2 * hw];
-    warp_accumulate_cpu(&rows, &rf, &sf, &hyp, &vec![1.0; hw], 0, true, &mut agg, S);
+    let host = WarpView {
+        warp: &rows,
+        ref_feat: &rf[..],
+        src_feat: &sf[..],
+        hyp: &hyp[..],
+    };
+    warp_accumulate_cpu(&host, &vec![1.0; hw], 0, true, &mut agg, S);
     assert!(agg.iter().all(|v| *v == 0.0), "behind-camera samples must be zero");
     let g = gpu();
     let out = g.tensor(&[S.g, 2, S.h, S.w]);
@@ -270,7 +288,13 @@ fn warp_behind_camera_samples_zero() {
         up(&g, &[2, S.h, S.w], &hyp),
         up(&g, &[1, S.h, S.w], &vec![1.0; hw]),
     );
-    record_warp_accumulate(&g, &mut list, &wb, &t_rf, &t_sf, &t_hyp, &t_vw, &out, S);
+    let view = WarpView {
+        warp: &wb,
+        ref_feat: &t_rf,
+        src_feat: &t_sf,
+        hyp: &t_hyp,
+    };
+    record_warp_accumulate(&g, &mut list, &view, &t_vw, &out, S);
     g.run(&list).unwrap();
     let got = g.read(&out).unwrap();
     println!(
@@ -304,24 +328,38 @@ fn score_softmax_regression_and_confidence_match_cpu() {
         let conf = g.tensor(&[S.h, S.w]);
         let mut list = CommandList::new();
         let t_hyp = up(&g, &[nh, S.h, S.w], &hyp);
-        record_score(
-            &g,
-            &mut list,
-            &pb,
-            &t_hyp,
-            &up(&g, &[nh, S.h, S.w], &cost),
-            &up(&g, &[9, S.h, S.w], &fw),
-            &up(&g, &[18, S.h, S.w], &offs),
-            &prob,
-            &depth,
-            S,
-            3,
-            0.025,
-            inverse,
+        let (t_cost, t_fw, t_offs) = (
+            up(&g, &[nh, S.h, S.w], &cost),
+            up(&g, &[9, S.h, S.w], &fw),
+            up(&g, &[18, S.h, S.w], &offs),
         );
+        let inputs = ScoreInputs {
+            hyp: &t_hyp,
+            cost: &t_cost,
+            fw: &t_fw,
+            eval: EvalOffsets {
+                offsets: &t_offs,
+                dilation: 3,
+            },
+        };
+        let reg = Regression { sigma: 0.025, inverse };
+        let outputs = ScoreOutputs {
+            prob: &prob,
+            depth: &depth,
+        };
+        record_score(&g, &mut list, &pb, &inputs, reg, &outputs, S);
         record_confidence(&g, &mut list, &prob, &conf);
         g.run(&list).unwrap();
-        let (p_cpu, d_cpu) = score_cpu(&prm, &hyp, &cost, &fw, &offs, S, 3, 0.025, inverse);
+        let host = ScoreInputs {
+            hyp: &hyp[..],
+            cost: &cost[..],
+            fw: &fw[..],
+            eval: EvalOffsets {
+                offsets: &offs[..],
+                dilation: 3,
+            },
+        };
+        let (p_cpu, d_cpu) = score_cpu(&prm, &host, S, reg);
         let p_gpu = g.read(&prob).unwrap();
         check(&format!("score softmax (nh={nh})"), &p_gpu, &p_cpu, 1e-4);
         check(&format!("regression inverse={inverse}"), &g.read(&depth).unwrap(), &d_cpu, 1e-5);

@@ -6,8 +6,8 @@ use crate::gpu::{CommandList, Gpu, GpuTensor};
 use crate::model::weights::Weights;
 use crate::nn::GpuConv;
 use crate::nn::conv::View;
-use crate::nn::resize::{Filter, record_resize, record_resize_from};
-use crate::nn::{Conv2d, ConvKind};
+use crate::nn::resize::{Filter, Planes, Resampling, record_resize_planes};
+use crate::nn::{Conv2d, ConvCall, ConvKind};
 
 /// The three pyramid levels of one image, resident on the device.
 pub struct FeatureMaps {
@@ -121,17 +121,30 @@ impl FeatureNet {
         self.output1.record(gpu, list, View::chw(&c10), h8, w8, View::hwc(&f3));
         let t2 = gpu.tensor(&[64, h4, w4]);
         self.inner1.record(gpu, list, View::chw(&c7), h4, w4, View::chw(&t2));
-        record_resize(gpu, list, &c10, 64, (h8, w8), &t2, (h4, w4), Filter::Bilinear, true);
+        let add_bilinear = Resampling {
+            filter: Filter::Bilinear,
+            accumulate: true,
+        };
+        record_resize_planes(gpu, list, Planes::of(&c10, 64, (h8, w8)), &t2, (h4, w4), add_bilinear);
         let f2 = gpu.tensor(&[h4, w4, 32]);
         self.output2.record(gpu, list, View::chw(&t2), h4, w4, View::hwc(&f2));
         let t1 = [gpu.tensor(&[32, h2, w2]), gpu.tensor(&[32, h2, w2])];
         for (half, t) in t1.iter().enumerate() {
             self.inner2[half].record(gpu, list, View::chw(&c4), h2, w2, View::chw(t));
-            record_resize_from(gpu, list, &t2, 32 * half, 32, (h4, w4), t, (h2, w2), Filter::Bilinear, true);
+            let planes = Planes {
+                tensor: &t2,
+                first: 32 * half,
+                c: 32,
+                hw: (h4, w4),
+            };
+            record_resize_planes(gpu, list, planes, t, (h2, w2), add_bilinear);
         }
         let f1 = gpu.tensor(&[h2, w2, 16]);
-        self.output3
-            .record_concat(gpu, list, "conv", View::chw(&t1[0]), Some(&t1[1]), h2, w2, View::hwc(&f1));
+        let call = ConvCall {
+            second: Some(&t1[1]),
+            ..ConvCall::new(View::chw(&t1[0]), (h2, w2), View::hwc(&f1))
+        };
+        self.output3.record_call(gpu, list, call);
         FeatureMaps {
             levels: [f1, f2, f3],
             height: h,

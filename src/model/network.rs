@@ -9,11 +9,11 @@ use crate::io::camera::Camera;
 use crate::model::ddl_head::{DDL_MARKER, DdlHead, MixtureTensors};
 use crate::model::featurenet::{FeatureMaps, FeatureNet};
 use crate::model::geometry::warp_rows;
-use crate::model::patchmatch::{Jitter, PatchMatchStage, STAGES, StageOutputs, StageUniforms};
+use crate::model::patchmatch::{Jitter, PatchMatchStage, STAGES, StageInputs, StageOutputs, StageUniforms};
 use crate::model::refinement::{RefinementFront, ResidualHead};
 use crate::model::weights::Weights;
 use crate::nn::patchmatch_ops::{self as ops, PmParams, warp_bytes};
-use crate::nn::resize::{Filter, record_resize};
+use crate::nn::resize::upsample_nearest_x2;
 
 #[derive(Clone, Copy, Debug)]
 pub struct NetworkConfig {
@@ -201,43 +201,17 @@ impl PatchmatchNet {
             }
             let uni = StageUniforms { params, warps };
             let src_feats: Vec<&GpuTensor> = sources.iter().map(|v| v.features.stage(s)).collect();
-            let out = stage.record(
-                gpu,
-                list,
-                reference.features.stage(s),
-                &src_feats,
-                &uni,
-                prev.as_ref().map(|(d, v)| (d, v)),
-                cfg.propagate_stage3_first,
-            );
+            let inputs = StageInputs {
+                ref_feat: reference.features.stage(s),
+                src_feats: &src_feats,
+                uni: &uni,
+                prev: prev.as_ref().map(|(d, v)| (d, v)),
+                propagate_first: cfg.propagate_stage3_first,
+            };
+            let out = stage.record(gpu, list, &inputs);
             if s > 1 {
-                let (h, w) = (out.view_weights.shape[1], out.view_weights.shape[2]);
-                let d = gpu.tensor(&[2 * h, 2 * w]);
-                record_resize(
-                    gpu,
-                    list,
-                    out.depths.last().unwrap(),
-                    1,
-                    (h, w),
-                    &d,
-                    (2 * h, 2 * w),
-                    Filter::Nearest,
-                    false,
-                );
-                let nv = out.view_weights.shape[0];
-                let vw = gpu.tensor(&[nv, 2 * h, 2 * w]);
-                record_resize(
-                    gpu,
-                    list,
-                    &out.view_weights,
-                    nv,
-                    (h, w),
-                    &vw,
-                    (2 * h, 2 * w),
-                    Filter::Nearest,
-                    false,
-                );
-                prev = Some((d, vw));
+                let d = upsample_nearest_x2(gpu, list, out.depths.last().unwrap());
+                prev = Some((d, upsample_nearest_x2(gpu, list, &out.view_weights)));
             }
             outs.push(out);
             flush_now(list)?;
@@ -285,7 +259,5 @@ pub fn record_confidence(gpu: &Gpu, list: &mut CommandList, prob: &GpuTensor) ->
     let (h, w) = (prob.shape[1], prob.shape[2]);
     let half = gpu.tensor(&[h, w]);
     ops::record_confidence(gpu, list, prob, &half);
-    let full = gpu.tensor(&[2 * h, 2 * w]);
-    record_resize(gpu, list, &half, 1, (h, w), &full, (2 * h, 2 * w), Filter::Nearest, false);
-    full
+    upsample_nearest_x2(gpu, list, &half)
 }

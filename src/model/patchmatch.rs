@@ -7,7 +7,7 @@ use crate::error::Result;
 use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor};
 use crate::model::weights::Weights;
 use crate::nn::conv::View;
-use crate::nn::patchmatch_ops::{self as ops, PmShape};
+use crate::nn::patchmatch_ops::{self as ops, EvalOffsets, HypothesisInputs, PmShape, Regression, ScoreInputs, ScoreOutputs, WarpView};
 use crate::nn::{ConvKind, GpuConv};
 
 /// Hyper-parameters of one stage (SPEC 3.1).
@@ -137,20 +137,10 @@ impl PatchMatchStage {
         })
     }
 
-    /// Records the stage. `prev` is the upsampled (depth, view weights) of the
-    /// coarser stage; `None` at stage 3, where the view weights are computed.
-    #[allow(clippy::too_many_arguments)]
-    pub fn record(
-        &self,
-        gpu: &Gpu,
-        list: &mut CommandList,
-        ref_feat: &GpuTensor,
-        src_feats: &[&GpuTensor],
-        uni: &StageUniforms,
-        prev: Option<(&GpuTensor, &GpuTensor)>,
-        propagate_first: bool,
-    ) -> StageOutputs {
+    /// Records the stage.
+    pub fn record(&self, gpu: &Gpu, list: &mut CommandList, inp: &StageInputs) -> StageOutputs {
         let cfg = self.cfg;
+        let ref_feat = inp.ref_feat;
         let (h, w) = (ref_feat.shape[0], ref_feat.shape[1]);
         let shape = PmShape {
             h,
@@ -158,96 +148,44 @@ impl PatchMatchStage {
             c: cfg.channels,
             g: cfg.groups,
         };
-        let ed = cfg.range - 1;
-
-        // Set-up: offsets and feature weights, shared by all iterations.
-        let prop_offsets = self.propa_conv.as_ref().map(|conv| {
-            let t = gpu.tensor(&[2 * cfg.prop_neighbors, h, w]);
-            conv.record(gpu, list, View::hwc(ref_feat), h, w, View::chw(&t));
-            t
-        });
-        let eval_offsets = gpu.tensor(&[18, h, w]);
-        self.eval_conv
-            .record(gpu, list, View::hwc(ref_feat), h, w, View::chw(&eval_offsets));
-        let fw = gpu.tensor(&[9, h, w]);
-        ops::record_feature_weights(gpu, list, ref_feat, &eval_offsets, &self.feature_weight_mlp, &fw, shape, ed);
-
-        let mut depth: Option<GpuTensor> = prev.map(|(d, _)| d.clone());
-        let mut view_weights: Option<GpuTensor> = prev.map(|(_, v)| v.clone());
-        let mut depths = Vec::new();
-        let mut hypotheses = Vec::new();
-        let mut prob = None;
+        let setup = self.record_setup(gpu, list, inp, shape);
+        let mut depth: Option<GpuTensor> = inp.prev.map(|(d, _)| d.clone());
+        let mut view_weights: Option<GpuTensor> = inp.prev.map(|(_, v)| v.clone());
+        let (mut depths, mut hypotheses, mut prob) = (Vec::new(), Vec::new(), None);
         for iter in 0..cfg.iterations {
-            let init = depth.is_none();
-            let ns = if init { INIT_SAMPLES } else { cfg.samples };
-            let last_of_stage1 = cfg.stage == 1 && iter + 1 == cfg.iterations;
-            let p = if (init && !propagate_first) || last_of_stage1 {
-                0
-            } else {
-                cfg.prop_neighbors
+            let it = Iteration {
+                init: depth.is_none(),
+                last_of_stage1: cfg.stage == 1 && iter + 1 == cfg.iterations,
             };
-            let nh = ns + p;
-
-            // (a, b) hypotheses with propagation.
-            let hyp = gpu.tensor(&[nh, h, w]);
-            ops::record_hypotheses(
-                gpu,
-                list,
-                &uni.params,
-                depth.as_ref(),
-                prop_offsets.as_ref(),
-                &hyp,
-                shape,
-                ns,
-                cfg.range,
-            );
-
-            // (d3) pixel-wise view weights, once, at the first iteration of stage 3.
-            // That pass keeps each view's correlations, so this iteration's
-            // aggregation (d4) is a weighted sum instead of a second warp.
+            let hyp = self.record_hypotheses(gpu, list, inp, &setup, depth.as_ref(), it);
+            let nh = hyp.shape[0];
             let agg = gpu.tensor(&[cfg.groups, nh, h, w]);
             let vw = match &view_weights {
+                // (d1, d2, d4) fused warping + correlation + weighted accumulation.
                 Some(vw) => {
-                    // (d1, d2, d4) fused warping + correlation + weighted accumulation.
-                    for (v, src) in src_feats.iter().enumerate() {
-                        ops::record_warp_accumulate(gpu, list, &uni.warps[v], ref_feat, src, &hyp, vw, &agg, shape);
+                    for (v, src) in inp.src_feats.iter().enumerate() {
+                        let view = warp_view(inp, v, src, &hyp);
+                        ops::record_warp_accumulate(gpu, list, &view, vw, &agg, shape);
                     }
                     vw.clone()
                 }
                 None => {
-                    let vw = gpu.tensor(&[src_feats.len(), h, w]);
-                    let mlp = self.pixel_wise_mlp.as_ref().expect("view weights are computed at stage 3");
-                    let sims: Vec<GpuTensor> = src_feats.iter().map(|_| gpu.tensor(&[cfg.groups, nh, h, w])).collect();
-                    for (v, src) in src_feats.iter().enumerate() {
-                        ops::record_view_weight(gpu, list, &uni.warps[v], ref_feat, src, &hyp, mlp, &vw, &sims[v], shape);
-                    }
-                    for (v, sim) in sims.iter().enumerate() {
-                        ops::record_accumulate(gpu, list, &uni.warps[v], sim, &vw, &agg, shape);
-                    }
+                    let vw = self.record_view_weights(gpu, list, inp, &hyp, &agg, shape);
                     view_weights = Some(vw.clone());
                     vw
                 }
             };
-            let vw = &vw;
-            // (d5) similarity MLP; (c, d6-d8) depth weights, spatial aggregation, softmax, regression.
-            let cost = gpu.tensor(&[nh, h, w]);
-            ops::record_similarity(gpu, list, &agg, vw, &self.similarity_mlp, &cost, shape);
-            let pr = gpu.tensor(&[nh, h, w]);
-            let d = gpu.tensor(&[h, w]);
-            ops::record_score(
+            let (pr, d) = self.record_score(
                 gpu,
                 list,
-                &uni.params,
-                &hyp,
-                &cost,
-                &fw,
-                &eval_offsets,
-                &pr,
-                &d,
+                &setup,
+                Scored {
+                    hyp: &hyp,
+                    agg: &agg,
+                    vw: &vw,
+                },
+                it,
                 shape,
-                ed,
-                cfg.interval_scale,
-                last_of_stage1,
             );
             depths.push(d.clone());
             hypotheses.push(hyp);
@@ -256,11 +194,184 @@ impl PatchMatchStage {
         }
         StageOutputs {
             hypotheses,
-            prop_offsets,
-            eval_offsets,
+            prop_offsets: setup.prop_offsets,
+            eval_offsets: setup.eval_offsets,
             depths,
             prob: prob.unwrap(),
             view_weights: view_weights.unwrap(),
         }
+    }
+
+    /// Set-up: offsets and feature weights, shared by all iterations.
+    fn record_setup(&self, gpu: &Gpu, list: &mut CommandList, inp: &StageInputs, shape: PmShape) -> Setup {
+        let (ref_feat, (h, w)) = (inp.ref_feat, (shape.h, shape.w));
+        let prop_offsets = self.propa_conv.as_ref().map(|conv| {
+            let t = gpu.tensor(&[2 * self.cfg.prop_neighbors, h, w]);
+            conv.record(gpu, list, View::hwc(ref_feat), h, w, View::chw(&t));
+            t
+        });
+        let eval_offsets = gpu.tensor(&[18, h, w]);
+        self.eval_conv
+            .record(gpu, list, View::hwc(ref_feat), h, w, View::chw(&eval_offsets));
+        let fw = gpu.tensor(&[9, h, w]);
+        let eval = EvalOffsets {
+            offsets: &eval_offsets,
+            dilation: self.cfg.range - 1,
+        };
+        ops::record_feature_weights(gpu, list, ref_feat, eval, &self.feature_weight_mlp, &fw, shape);
+        Setup {
+            params: inp.uni.params.clone(),
+            prop_offsets,
+            eval_offsets,
+            fw,
+        }
+    }
+
+    /// (a, b) hypotheses with propagation, into a fresh `[NH, H, W]` tensor.
+    fn record_hypotheses(
+        &self,
+        gpu: &Gpu,
+        list: &mut CommandList,
+        inp: &StageInputs,
+        setup: &Setup,
+        depth: Option<&GpuTensor>,
+        it: Iteration,
+    ) -> GpuTensor {
+        let cfg = self.cfg;
+        let ns = if it.init { INIT_SAMPLES } else { cfg.samples };
+        let p = if (it.init && !inp.propagate_first) || it.last_of_stage1 {
+            0
+        } else {
+            cfg.prop_neighbors
+        };
+        let (h, w) = (inp.ref_feat.shape[0], inp.ref_feat.shape[1]);
+        let hyp = gpu.tensor(&[ns + p, h, w]);
+        let hi = HypothesisInputs {
+            params: &setup.params,
+            prev_depth: depth,
+            prop_offsets: setup.prop_offsets.as_ref(),
+            samples: ns,
+            prop_dilation: cfg.range,
+        };
+        let shape = PmShape {
+            h,
+            w,
+            c: cfg.channels,
+            g: cfg.groups,
+        };
+        ops::record_hypotheses(gpu, list, &hi, &hyp, shape);
+        hyp
+    }
+
+    /// (d3) pixel-wise view weights, once, at the first iteration of stage 3.
+    /// That pass keeps each view's correlations, so this iteration's
+    /// aggregation (d4) is a weighted sum instead of a second warp.
+    fn record_view_weights(
+        &self,
+        gpu: &Gpu,
+        list: &mut CommandList,
+        inp: &StageInputs,
+        hyp: &GpuTensor,
+        agg: &GpuTensor,
+        shape: PmShape,
+    ) -> GpuTensor {
+        let (nh, h, w) = (hyp.shape[0], shape.h, shape.w);
+        let vw = gpu.tensor(&[inp.src_feats.len(), h, w]);
+        let mlp = self.pixel_wise_mlp.as_ref().expect("view weights are computed at stage 3");
+        let sims: Vec<GpuTensor> = inp.src_feats.iter().map(|_| gpu.tensor(&[self.cfg.groups, nh, h, w])).collect();
+        for (v, src) in inp.src_feats.iter().enumerate() {
+            ops::record_view_weight(gpu, list, &warp_view(inp, v, src, hyp), mlp, &vw, &sims[v], shape);
+        }
+        for (v, sim) in sims.iter().enumerate() {
+            ops::record_accumulate(gpu, list, &inp.uni.warps[v], sim, &vw, agg, shape);
+        }
+        vw
+    }
+
+    /// (d5) similarity MLP; (c, d6-d8) depth weights, spatial aggregation,
+    /// softmax, regression. Returns (prob, depth).
+    fn record_score(
+        &self,
+        gpu: &Gpu,
+        list: &mut CommandList,
+        setup: &Setup,
+        t: Scored,
+        it: Iteration,
+        shape: PmShape,
+    ) -> (GpuTensor, GpuTensor) {
+        let (nh, h, w) = (t.hyp.shape[0], shape.h, shape.w);
+        let cost = gpu.tensor(&[nh, h, w]);
+        ops::record_similarity(gpu, list, t.agg, t.vw, &self.similarity_mlp, &cost, shape);
+        let pr = gpu.tensor(&[nh, h, w]);
+        let d = gpu.tensor(&[h, w]);
+        let inputs = ScoreInputs {
+            hyp: t.hyp,
+            cost: &cost,
+            fw: &setup.fw,
+            eval: EvalOffsets {
+                offsets: &setup.eval_offsets,
+                dilation: self.cfg.range - 1,
+            },
+        };
+        let reg = Regression {
+            sigma: self.cfg.interval_scale,
+            inverse: it.last_of_stage1,
+        };
+        ops::record_score(
+            gpu,
+            list,
+            &setup.params,
+            &inputs,
+            reg,
+            &ScoreOutputs { prob: &pr, depth: &d },
+            shape,
+        );
+        (pr, d)
+    }
+}
+
+/// What a stage reads: the reference and source features (`[H, W, C]`),
+/// the uniforms, and `prev`, the upsampled (depth, view weights) of the
+/// coarser stage (`None` at stage 3, where the view weights are computed).
+/// `propagate_first`: propagate at the first iteration of the initialisation.
+pub struct StageInputs<'a> {
+    pub ref_feat: &'a GpuTensor,
+    pub src_feats: &'a [&'a GpuTensor],
+    pub uni: &'a StageUniforms,
+    pub prev: Option<(&'a GpuTensor, &'a GpuTensor)>,
+    pub propagate_first: bool,
+}
+
+/// What a stage's iterations share: the offsets and the feature weights.
+struct Setup {
+    /// The stage's `PmParams` uniform.
+    params: Arc<GpuBuffer>,
+    prop_offsets: Option<GpuTensor>,
+    eval_offsets: GpuTensor,
+    fw: GpuTensor,
+}
+
+/// Which iteration: the initialisation (no depth yet), the last of stage 1.
+#[derive(Clone, Copy)]
+struct Iteration {
+    init: bool,
+    last_of_stage1: bool,
+}
+
+/// The tensors an iteration scores: hypotheses, aggregated correlations, view weights.
+#[derive(Clone, Copy)]
+struct Scored<'a> {
+    hyp: &'a GpuTensor,
+    agg: &'a GpuTensor,
+    vw: &'a GpuTensor,
+}
+
+/// The warp of source view `v`.
+fn warp_view<'a>(inp: &'a StageInputs, v: usize, src: &'a GpuTensor, hyp: &'a GpuTensor) -> ops::GpuWarpView<'a> {
+    WarpView {
+        warp: &inp.uni.warps[v],
+        ref_feat: inp.ref_feat,
+        src_feat: src,
+        hyp,
     }
 }

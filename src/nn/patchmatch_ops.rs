@@ -139,11 +139,86 @@ impl PmParams {
     }
 }
 
-/// Bytes of a warp block: `[R | t]` rows, then (view index, first-view flag).
+/// A warp block, the `array<vec4<f32>, 4>` uniform of shaders/shared/warp_source.wgsl:
+/// `[R | t]` rows, then (view index, first-view flag, -, -) as u32 bits.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct WarpBlock {
+    pub rows: [[f32; 4]; 3],
+    pub view: u32,
+    pub first: u32,
+    pub unused: [u32; 2],
+}
+
+/// Bytes of a [`WarpBlock`].
 pub fn warp_bytes(rows: &[[f32; 4]; 3], view: u32, first: bool) -> Vec<u8> {
-    let mut v: Vec<u8> = bytemuck::cast_slice(rows.as_flattened()).to_vec();
-    v.extend_from_slice(bytemuck::cast_slice(&[view, first as u32, 0, 0]));
-    v
+    let b = WarpBlock {
+        rows: *rows,
+        view,
+        first: first as u32,
+        unused: [0; 2],
+    };
+    bytemuck::bytes_of(&b).to_vec()
+}
+
+/// The evaluation neighbourhood of a stage: per-pixel offsets `[18, H, W]`
+/// of its 9 taps (a tensor on the device, a slice on the host) and their
+/// base dilation.
+#[derive(Clone, Copy)]
+pub struct EvalOffsets<T> {
+    pub offsets: T,
+    pub dilation: usize,
+}
+
+/// What warping one source view reads: its warp block (a uniform buffer on
+/// the device, the `[R | t]` rows on the host), the reference and source
+/// features (`[H, W, C]`) and the hypotheses `[NH, H, W]`.
+#[derive(Clone, Copy)]
+pub struct WarpView<W, T> {
+    pub warp: W,
+    pub ref_feat: T,
+    pub src_feat: T,
+    pub hyp: T,
+}
+
+/// A [`WarpView`] on the device.
+pub type GpuWarpView<'a> = WarpView<&'a Arc<GpuBuffer>, &'a GpuTensor>;
+/// A [`WarpView`] on the host.
+pub type HostWarpView<'a> = WarpView<&'a [[f32; 4]; 3], &'a [f32]>;
+
+/// What hypothesis generation reads: the `PmParams` uniform, the previous
+/// depth (`None` for the stratified initialisation), the propagation
+/// offsets, and the perturbation samples and propagation dilation.
+pub struct HypothesisInputs<'a> {
+    pub params: &'a Arc<GpuBuffer>,
+    pub prev_depth: Option<&'a GpuTensor>,
+    pub prop_offsets: Option<&'a GpuTensor>,
+    pub samples: usize,
+    pub prop_dilation: usize,
+}
+
+/// What the score kernel reads: hypotheses `[NH, H, W]`, their costs,
+/// the feature weights `[9, H, W]` and the evaluation neighbourhood.
+#[derive(Clone, Copy)]
+pub struct ScoreInputs<T> {
+    pub hyp: T,
+    pub cost: T,
+    pub fw: T,
+    pub eval: EvalOffsets<T>,
+}
+
+/// How depth is regressed: the spatial aggregation's `sigma` and whether the
+/// expectation runs over inverse depth (stage 1's last iteration).
+#[derive(Clone, Copy, Debug)]
+pub struct Regression {
+    pub sigma: f32,
+    pub inverse: bool,
+}
+
+/// Where the score kernel writes: `prob [NH, H, W]` and `depth [H, W]`.
+pub struct ScoreOutputs<'a> {
+    pub prob: &'a GpuTensor,
+    pub depth: &'a GpuTensor,
 }
 
 /// Stage geometry shared by the kernels.
@@ -165,18 +240,14 @@ impl PmShape {
 // ---- hypotheses -----------------------------------------------------------------
 
 /// Hypothesis generation (shaders/pm_hypotheses.wgsl) into `out [NS + P, H, W]`.
-#[allow(clippy::too_many_arguments)]
-pub fn record_hypotheses(
-    gpu: &Gpu,
-    list: &mut CommandList,
-    params: &Arc<GpuBuffer>,
-    prev_depth: Option<&GpuTensor>,
-    prop_offsets: Option<&GpuTensor>,
-    out: &GpuTensor,
-    s: PmShape,
-    ns: usize,
-    prop_dilation: usize,
-) {
+pub fn record_hypotheses(gpu: &Gpu, list: &mut CommandList, inp: &HypothesisInputs, out: &GpuTensor, s: PmShape) {
+    let HypothesisInputs {
+        params,
+        prev_depth,
+        prop_offsets,
+        samples: ns,
+        prop_dilation,
+    } = *inp;
     let p = out.shape[0] - ns;
     let init = prev_depth.is_none();
     let dummy = &gpu.dummy_storage(); // bound where this instance reads nothing
@@ -270,17 +341,16 @@ fn eval_taps(offsets: &[f32], s: PmShape, ed: usize, px: usize, k: usize) -> Tap
     taps_variant_b(x, y, s.w, s.h)
 }
 
-#[allow(clippy::too_many_arguments)]
 pub fn record_feature_weights(
     gpu: &Gpu,
     list: &mut CommandList,
     feat: &GpuTensor,
-    eval_offsets: &GpuTensor,
+    eval: EvalOffsets<&GpuTensor>,
     mlp: &Arc<GpuBuffer>,
     out: &GpuTensor,
     s: PmShape,
-    ed: usize,
 ) {
+    let (eval_offsets, ed) = (eval.offsets, eval.dilation);
     let spec = KernelSpec::new(Shader::PmFeatureWeights)
         .u("H", s.h)
         .u("W", s.w)
@@ -333,20 +403,16 @@ fn warped_correlation(rows: &[[f32; 4]; 3], ref_feat: &[f32], src_feat: &[f32], 
 /// View weights of one view into `out [V, H, W]` (plane from the warp block),
 /// keeping its correlations in `sim [G, NH, H, W]`. Two kernels: partial
 /// maxima over groups of hypotheses, then their max.
-#[allow(clippy::too_many_arguments)]
 pub fn record_view_weight(
     gpu: &Gpu,
     list: &mut CommandList,
-    warp: &Arc<GpuBuffer>,
-    ref_feat: &GpuTensor,
-    src_feat: &GpuTensor,
-    hyp: &GpuTensor,
+    view: &GpuWarpView,
     mlp: &Arc<GpuBuffer>,
     out: &GpuTensor,
     sim: &GpuTensor,
     s: PmShape,
 ) {
-    let nh = hyp.shape[0];
+    let nh = view.hyp.shape[0];
     let dpi = WARP_HYPOTHESES_PER_INVOCATION;
     let ndg = nh.div_ceil(dpi);
     let part = gpu.tensor(&[ndg, s.h, s.w]);
@@ -359,10 +425,10 @@ pub fn record_view_weight(
         .u("DPI", dpi);
     let macs = (s.hw() * nh * (5 * s.c + 16 * s.g + 136)) as u64;
     let b = vec![
-        warp.into(),
-        (&ref_feat.buffer).into(),
-        (&src_feat.buffer).into(),
-        (&hyp.buffer).into(),
+        view.warp.into(),
+        (&view.ref_feat.buffer).into(),
+        (&view.src_feat.buffer).into(),
+        (&view.hyp.buffer).into(),
         mlp.into(),
         (&part.buffer).into(),
         (&sim.buffer).into(),
@@ -373,7 +439,7 @@ pub fn record_view_weight(
         gpu,
         "view_weights",
         spec,
-        vec![warp.into(), (&part.buffer).into(), (&out.buffer).into()],
+        vec![view.warp.into(), (&part.buffer).into(), (&out.buffer).into()],
         s.hw(),
         0,
     );
@@ -448,19 +514,15 @@ pub const WARP_HYPOTHESES_PER_INVOCATION: usize = 8;
 // pm_view_weight unrolls the MLPs of at most 8 hypotheses per invocation
 const _: () = assert!(WARP_HYPOTHESES_PER_INVOCATION >= 1 && WARP_HYPOTHESES_PER_INVOCATION <= 8);
 
-#[allow(clippy::too_many_arguments)]
 pub fn record_warp_accumulate(
     gpu: &Gpu,
     list: &mut CommandList,
-    warp: &Arc<GpuBuffer>,
-    ref_feat: &GpuTensor,
-    src_feat: &GpuTensor,
-    hyp: &GpuTensor,
+    view: &GpuWarpView,
     view_weights: &GpuTensor,
     agg: &GpuTensor,
     s: PmShape,
 ) {
-    let nh = hyp.shape[0];
+    let nh = view.hyp.shape[0];
     let spec = KernelSpec::new(Shader::PmWarpAccumulate)
         .u("H", s.h)
         .u("W", s.w)
@@ -469,10 +531,10 @@ pub fn record_warp_accumulate(
         .u("NH", nh)
         .u("DPI", WARP_HYPOTHESES_PER_INVOCATION);
     let b = vec![
-        warp.into(),
-        (&ref_feat.buffer).into(),
-        (&src_feat.buffer).into(),
-        (&hyp.buffer).into(),
+        view.warp.into(),
+        (&view.ref_feat.buffer).into(),
+        (&view.src_feat.buffer).into(),
+        (&view.hyp.buffer).into(),
         (&view_weights.buffer).into(),
         (&agg.buffer).into(),
     ];
@@ -487,18 +549,13 @@ pub fn record_warp_accumulate(
 }
 
 /// `agg [G, NH, H, W]` (+)= VW_v * Sim_v for view `view` (overwrites when `first`).
-#[allow(clippy::too_many_arguments)]
-pub fn warp_accumulate_cpu(
-    rows: &[[f32; 4]; 3],
-    ref_feat: &[f32],
-    src_feat: &[f32],
-    hyp: &[f32],
-    view_weights: &[f32],
-    view: usize,
-    first: bool,
-    agg: &mut [f32],
-    s: PmShape,
-) {
+pub fn warp_accumulate_cpu(src: &HostWarpView, view_weights: &[f32], view: usize, first: bool, agg: &mut [f32], s: PmShape) {
+    let WarpView {
+        warp: rows,
+        ref_feat,
+        src_feat,
+        hyp,
+    } = *src;
     let hw = s.hw();
     let nh = hyp.len() / hw;
     for d in 0..nh {
@@ -555,22 +612,22 @@ pub fn similarity_cpu(agg: &[f32], view_weights: &[f32], mlp: &Mlp, s: PmShape, 
 }
 
 /// Spatial aggregation, softmax and regression into `prob [NH, H, W]` and `depth [H, W]`.
-#[allow(clippy::too_many_arguments)]
 pub fn record_score(
     gpu: &Gpu,
     list: &mut CommandList,
     params: &Arc<GpuBuffer>,
-    hyp: &GpuTensor,
-    cost: &GpuTensor,
-    fw: &GpuTensor,
-    eval_offsets: &GpuTensor,
-    prob: &GpuTensor,
-    depth: &GpuTensor,
+    inp: &ScoreInputs<&GpuTensor>,
+    reg: Regression,
+    out: &ScoreOutputs,
     s: PmShape,
-    ed: usize,
-    interval_scale: f32,
-    inverse: bool,
 ) {
+    let ScoreInputs { hyp, cost, fw, eval } = *inp;
+    let (eval_offsets, ed) = (eval.offsets, eval.dilation);
+    let (prob, depth) = (out.prob, out.depth);
+    let Regression {
+        sigma: interval_scale,
+        inverse,
+    } = reg;
     let nh = hyp.shape[0];
     let spec = KernelSpec::new(Shader::PmScore)
         .u("H", s.h)
@@ -591,18 +648,11 @@ pub fn record_score(
     list.push_shaped(gpu, "score", spec, b, s.hw(), (s.hw() * nh * 9 * 10) as u64);
 }
 
-#[allow(clippy::too_many_arguments)]
-pub fn score_cpu(
-    prm: &PmParams,
-    hyp: &[f32],
-    cost: &[f32],
-    fw: &[f32],
-    offsets: &[f32],
-    s: PmShape,
-    ed: usize,
-    sigma: f32,
-    inverse: bool,
-) -> (Vec<f32>, Vec<f32>) {
+/// CPU twin of [`record_score`]: (prob, depth).
+pub fn score_cpu(prm: &PmParams, inp: &ScoreInputs<&[f32]>, s: PmShape, reg: Regression) -> (Vec<f32>, Vec<f32>) {
+    let ScoreInputs { hyp, cost, fw, eval } = *inp;
+    let (offsets, ed) = (eval.offsets, eval.dilation);
+    let Regression { sigma, inverse } = reg;
     let hw = s.hw();
     let nh = hyp.len() / hw;
     let mut prob = vec![0f32; nh * hw];

@@ -8,8 +8,64 @@ pub enum Filter {
     Nearest,
 }
 
+/// `c` planes of `h` x `w` of a tensor, from plane `first` on.
+#[derive(Clone, Copy)]
+pub struct Planes<'a> {
+    pub tensor: &'a GpuTensor,
+    pub first: usize,
+    pub c: usize,
+    pub hw: (usize, usize),
+}
+
+impl<'a> Planes<'a> {
+    /// The first `c` planes of `tensor`.
+    pub fn of(tensor: &'a GpuTensor, c: usize, hw: (usize, usize)) -> Self {
+        Planes { tensor, first: 0, c, hw }
+    }
+}
+
+/// How planes are resized: the filter, and whether the result is added to
+/// the output instead of written.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Resampling {
+    pub filter: Filter,
+    pub accumulate: bool,
+}
+
+impl Resampling {
+    /// `filter`, written over the output.
+    pub fn write(filter: Filter) -> Self {
+        Resampling { filter, accumulate: false }
+    }
+}
+
+/// Records `output (+)= resize(input)` to `out_hw` (`input.c` planes).
+pub fn record_resize_planes(gpu: &Gpu, list: &mut CommandList, input: Planes, output: &GpuTensor, out_hw: (usize, usize), how: Resampling) {
+    let ((ih, iw), (oh, ow), c) = (input.hw, out_hw, input.c);
+    let spec = KernelSpec::new(Shader::Resize)
+        .u("IN_OFF", input.first * ih * iw)
+        .u("C", c)
+        .u("IH", ih)
+        .u("IW", iw)
+        .u("OH", oh)
+        .u("OW", ow)
+        .b("BILINEAR", how.filter == Filter::Bilinear)
+        .b("ACCUMULATE", how.accumulate);
+    list.push_shaped(
+        gpu,
+        "resize",
+        spec,
+        vec![(&input.tensor.buffer).into(), (&output.buffer).into()],
+        c * oh * ow,
+        0,
+    );
+}
+
 /// Records `out (+)= resize(input)` for `c` planes.
-#[allow(clippy::too_many_arguments)]
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the signature src/engine.rs calls; new code calls record_resize_planes"
+)]
 pub fn record_resize(
     gpu: &Gpu,
     list: &mut CommandList,
@@ -21,40 +77,24 @@ pub fn record_resize(
     filter: Filter,
     accumulate: bool,
 ) {
-    record_resize_from(gpu, list, input, 0, c, (ih, iw), output, (oh, ow), filter, accumulate)
+    let how = Resampling { filter, accumulate };
+    record_resize_planes(gpu, list, Planes::of(input, c, (ih, iw)), output, (oh, ow), how)
 }
 
-/// As [`record_resize`], reading `c` planes of `input` from plane `first_plane` on.
-#[allow(clippy::too_many_arguments)]
-pub fn record_resize_from(
-    gpu: &Gpu,
-    list: &mut CommandList,
-    input: &GpuTensor,
-    first_plane: usize,
-    c: usize,
-    (ih, iw): (usize, usize),
-    output: &GpuTensor,
-    (oh, ow): (usize, usize),
-    filter: Filter,
-    accumulate: bool,
-) {
-    let spec = KernelSpec::new(Shader::Resize)
-        .u("IN_OFF", first_plane * ih * iw)
-        .u("C", c)
-        .u("IH", ih)
-        .u("IW", iw)
-        .u("OH", oh)
-        .u("OW", ow)
-        .b("BILINEAR", filter == Filter::Bilinear)
-        .b("ACCUMULATE", accumulate);
-    list.push_shaped(
-        gpu,
-        "resize",
-        spec,
-        vec![(&input.buffer).into(), (&output.buffer).into()],
-        c * oh * ow,
-        0,
-    );
+/// Nearest-neighbour upsampling of a `[.., H, W]` tensor to twice the size,
+/// into a fresh `[.., 2H, 2W]` tensor.
+pub fn upsample_nearest_x2(gpu: &Gpu, list: &mut CommandList, input: &GpuTensor) -> GpuTensor {
+    let n = input.shape.len();
+    assert!(n >= 2, "upsample_nearest_x2: shape {:?} has no plane", input.shape);
+    let (h, w) = (input.shape[n - 2], input.shape[n - 1]);
+    let c = input.shape[..n - 2].iter().product();
+    let mut shape = input.shape.clone();
+    shape[n - 2] = 2 * h;
+    shape[n - 1] = 2 * w;
+    let out = gpu.tensor(&shape);
+    let how = Resampling::write(Filter::Nearest);
+    record_resize_planes(gpu, list, Planes::of(input, c, (h, w)), &out, (2 * h, 2 * w), how);
+    out
 }
 
 /// CPU reference of the resize kernel.
