@@ -3,6 +3,7 @@
 
 use std::sync::Arc;
 
+use crate::gpu::command::Binding;
 use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor, KernelSpec, Shader};
 use crate::nn::Mlp;
 
@@ -183,6 +184,19 @@ pub struct WarpView<W, T> {
 
 /// A [`WarpView`] on the device.
 pub type GpuWarpView<'a> = WarpView<&'a Arc<GpuBuffer>, &'a GpuTensor>;
+impl GpuWarpView<'_> {
+    /// The first four bindings of the warping kernels: warp block,
+    /// reference features, source features, hypotheses.
+    fn bindings(&self) -> Vec<Binding> {
+        vec![
+            self.warp.into(),
+            (&self.ref_feat.buffer).into(),
+            (&self.src_feat.buffer).into(),
+            (&self.hyp.buffer).into(),
+        ]
+    }
+}
+
 /// A [`WarpView`] on the host.
 pub type HostWarpView<'a> = WarpView<&'a [[f32; 4]; 3], &'a [f32]>;
 
@@ -424,15 +438,8 @@ pub fn record_view_weight(
         .u("NH", nh)
         .u("DPI", dpi);
     let macs = (s.hw() * nh * (5 * s.c + 16 * s.g + 136)) as u64;
-    let b = vec![
-        view.warp.into(),
-        (&view.ref_feat.buffer).into(),
-        (&view.src_feat.buffer).into(),
-        (&view.hyp.buffer).into(),
-        mlp.into(),
-        (&part.buffer).into(),
-        (&sim.buffer).into(),
-    ];
+    let mut b = view.bindings();
+    b.extend([mlp.into(), (&part.buffer).into(), (&sim.buffer).into()]);
     list.push_shaped(gpu, "view_weights", spec, b, s.hw() * ndg, macs);
     let spec = KernelSpec::new(Shader::PmViewWeightMax).u("H", s.h).u("W", s.w).u("NDG", ndg);
     list.push_shaped(
@@ -530,14 +537,8 @@ pub fn record_warp_accumulate(
         .u("G", s.g)
         .u("NH", nh)
         .u("DPI", WARP_HYPOTHESES_PER_INVOCATION);
-    let b = vec![
-        view.warp.into(),
-        (&view.ref_feat.buffer).into(),
-        (&view.src_feat.buffer).into(),
-        (&view.hyp.buffer).into(),
-        (&view_weights.buffer).into(),
-        (&agg.buffer).into(),
-    ];
+    let mut b = view.bindings();
+    b.extend([(&view_weights.buffer).into(), (&agg.buffer).into()]);
     list.push_shaped(
         gpu,
         "warp_accumulate",
