@@ -167,6 +167,9 @@ fn host_uniform_structs_match_their_wgsl_layout() {
         (Shader::Fill, "P", size_of::<reduce::FillParams>()),
         (Shader::DdlOutputTrain, "P", size_of::<mixture::OutputTrainParams>()),
         (Shader::DdlOutputBwd, "P", size_of::<mixture::OutputBwdParams>()),
+        (Shader::DdlLossPartials, "P", size_of::<ddlmvs::train::loss::LossBlock>()),
+        (Shader::DdlLossFinalize, "P", size_of::<ddlmvs::train::loss::LossBlock>()),
+        (Shader::DdlLossGrad, "P", size_of::<ddlmvs::train::loss::LossBlock>()),
     ];
     for (shader, name, host) in pairs {
         let wgsl = wgsl_struct_size(shader, name);

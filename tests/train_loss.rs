@@ -13,7 +13,7 @@ use ddlmvs::nn::fmap::Fmap;
 use ddlmvs::nn::mixture::{
     ch, mixture_backward_cpu, mixture_backward_t, mixture_forward_cpu, mixture_forward_t, record_mixture_backward, record_mixture_forward,
 };
-use ddlmvs::train::loss::{LossConfig, LossTerms, loss_cpu, loss_cpu_t, read_terms, record_loss};
+use ddlmvs::train::loss::{LossConfig, LossMaps, LossTerms, loss_cpu, loss_cpu_t, read_terms, record_loss};
 
 /// Names of the 7 output channels with a gradient, in `ch` order.
 const NAMES: [&str; 7] = ["depth", "mu0", "mu1", "sigma0", "sigma1", "pi0", "edge"];
@@ -190,17 +190,15 @@ fn record_case(g: &Arc<Gpu>, cfg: &LossConfig, c: &Case) -> GpuLoss {
     let terms = g.buffer(32);
     let dout = Fmap::new(g, b, 7, h, w);
     let mut list = CommandList::new();
-    record_loss(
-        g,
-        &mut list,
-        "loss",
-        cfg,
-        &out,
-        &both.channels(0..1),
-        &both.channels(1..2),
-        &terms,
-        &dout,
-    );
+    let (gt, mask) = (both.channels(0..1), both.channels(1..2));
+    let maps = LossMaps {
+        out: &out,
+        gt: &gt,
+        mask: &mask,
+        terms: &terms,
+        dout: &dout,
+    };
+    record_loss(g, &mut list, "loss", cfg, &maps);
     GpuLoss {
         list,
         terms,

@@ -1,3 +1,4 @@
+//#import shared/ddl_loss_params
 // DDL-MVS training loss (SPEC 7), stage 2 of 3: one invocation turns the five
 // sums of ddl_loss_partials (after reduce_rows) into the terms buffer
 // [total, L_d, L_s, L_e, L_b, N, L_surf, 0]:
@@ -6,16 +7,6 @@
 // total = w_depth L_d + L_s + L_e + L_b + L_surf.
 // The masked terms are 0 where N = 0.
 
-struct P {
-    npx: f32, // B * H * W
-    w_depth: f32,
-    w_smooth: f32,
-    w_edge: f32,
-    w_bimodal: f32,
-    w_surfaces: f32,
-}
-
-@group(0) @binding(0) var<uniform> p: P;
 @group(0) @binding(1) var<storage, read> sums: array<f32>;
 @group(0) @binding(2) var<storage, read_write> terms: array<f32>;
 

@@ -1,3 +1,4 @@
+//#import shared/ddl_loss
 // DDL-MVS training loss (SPEC 7), stage 3 of 3: dout [B, 7, H, W], the
 // gradient of the total loss with respect to out's channels
 // (D0, Mu0, Mu1, sigma0, sigma1, pi0, edge), the surfaces term included
@@ -7,52 +8,11 @@
 // stencils of the five centres that touch its depth (itself, x -+ 1, y -+ 1).
 // Same per-pixel maths as ddl_loss_partials.wgsl and loss_cpu.
 
-struct P {
-    n: u32, // B * H * W
-    h: u32,
-    w: u32,
-    out_off: u32,
-    out_bs: u32,
-    gt_off: u32,
-    gt_bs: u32,
-    mask_off: u32,
-    mask_bs: u32,
-    dout_off: u32,
-    dout_bs: u32,
-    npx: f32,
-    tau: f32,
-    beta: f32,
-    smooth_beta: f32,
-    w_depth: f32,
-    w_smooth: f32,
-    w_edge: f32,
-    w_bimodal: f32,
-    edge_pos: f32,
-    radius: u32,
-    w_surfaces: f32,
-}
-
-@group(0) @binding(0) var<uniform> p: P;
 @group(0) @binding(1) var<storage, read> out: array<f32>;
 @group(0) @binding(2) var<storage, read> gt: array<f32>;
 @group(0) @binding(3) var<storage, read> mask: array<f32>;
 @group(0) @binding(4) var<storage, read> terms: array<f32>;
 @group(0) @binding(5) var<storage, read_write> dout: array<f32>;
-
-// d smooth-L1(e) / d e with threshold beta (PyTorch; sign(0) = 0).
-fn dsl1(e: f32, beta: f32) -> f32 {
-    return select(sign(e), e / beta, abs(e) < beta);
-}
-
-// As in ddl_loss_partials.wgsl.
-fn edge_gt(gi: u32, x: u32, y: u32, w: u32, h: u32, tau: f32) -> f32 {
-    let in_x = x >= 1u && x + 1u < w;
-    let in_y = y >= 1u && y + 1u < h;
-    let c = 2.0 * gt[gi];
-    let hx = abs(c - gt[select(gi, gi - 1u, in_x)] - gt[select(gi, gi + 1u, in_x)]) > tau;
-    let hy = abs(c - gt[select(gi, gi - w, in_y)] - gt[select(gi, gi + w, in_y)]) > tau;
-    return select(0.0, 1.0, (in_x && hx) || (in_y && hy));
-}
 
 // d [-log(p + 1e-5)] / d (Mu0, Mu1, sigma0, sigma1, pi0) times scale, at the
 // target depth t: p = pi0 a0 + (1 - pi0) a1.
@@ -67,8 +27,8 @@ struct NllGrad {
 fn nll_grad(mu0: f32, mu1: f32, s0: f32, s1: f32, pi0: f32, t: f32, scale: f32) -> NllGrad {
     let e0 = mu0 - t;
     let e1 = mu1 - t;
-    let a0 = exp(-abs(e0) / s0) / (2.0 * s0);
-    let a1 = exp(-abs(e1) / s1) / (2.0 * s1);
+    let a0 = laplace(1.0, e0, s0);
+    let a1 = laplace(1.0, e1, s1);
     let pr = pi0 * a0 + (1.0 - pi0) * a1;
     let k = -scale / (pr + 1e-5);
     let k0 = k * pi0 * a0;
@@ -195,29 +155,3 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     }
 }
 
-// The other surface at a valid pixel (x, y) of GT value gv: over the valid
-// pixels of the (2 radius + 1)^2 window (clamped to the map), lo = the least
-// and hi = the greatest GT; where hi - lo > tau the window holds a depth step
-// and the other surface is the farther of hi and lo from gv (hi on a tie).
-// Returns (depth, 1) there, (gv, 0) elsewhere. gb, mb: the batch item's
-// first GT and mask index.
-fn other_surface(gb: u32, mb: u32, x: u32, y: u32, gv: f32, w: u32, h: u32, radius: u32, tau: f32) -> vec2<f32> {
-    let x0 = select(0u, x - radius, x >= radius);
-    let y0 = select(0u, y - radius, y >= radius);
-    let x1 = min(x + radius, w - 1u);
-    let y1 = min(y + radius, h - 1u);
-    var lo = gv;
-    var hi = gv;
-    for (var yy = y0; yy <= y1; yy++) {
-        for (var xx = x0; xx <= x1; xx++) {
-            let i = yy * w + xx;
-            let v = gt[gb + i];
-            let ok = mask[mb + i] > 0.5;
-            lo = select(lo, min(lo, v), ok);
-            hi = select(hi, max(hi, v), ok);
-        }
-    }
-    let step = hi - lo > tau;
-    let alt = select(lo, hi, hi - gv >= gv - lo);
-    return vec2<f32>(select(gv, alt, step), select(0.0, 1.0, step));
-}

@@ -1,36 +1,17 @@
+//#import shared/ddl_loss
 // DDL-MVS training loss (SPEC 7), stage 1 of 3: per-chunk partial sums.
 // Invocation c adds up pixels [c * chunk, (c + 1) * chunk) of the flattened
-// [B, H, W] batch, in order, and writes row k of the [5, nchunks] matrix
+// [B, H, W] batch, in order, and writes row k of the [6, nchunks] matrix
 // part: 0 valid-pixel count, 1 smoothness-L1(D0 - GT) over valid pixels,
 // 2 the edge-aware smoothness T over valid centres, 3 smoothness-L1(edge - E_gt)
 // over all pixels (times edge_pos where E_gt = 1), 4 -log(p + 1e-5) of the
 // bimodal Laplacian over valid pixels, 5 the same at the other surface's depth
-// where a valid pixel's window holds a depth step (see surfaces.wgsl).
+// where a valid pixel's window holds a depth step (shared/ddl_loss.wgsl).
 // reduce_rows then sums the rows and ddl_loss_finalize weights them.
 // out [B, >= 7, H, W] = (D0, Mu0, Mu1, sigma0, sigma1, pi0, edge, ..);
 // gt, mask [B, 1, H, W]; valid where mask > 0.5. The per-pixel maths is the
 // same as in ddl_loss_grad.wgsl and loss_cpu (src/train/loss.rs).
 
-struct P {
-    n: u32, // B * H * W
-    h: u32,
-    w: u32,
-    out_off: u32,
-    out_bs: u32,
-    gt_off: u32,
-    gt_bs: u32,
-    mask_off: u32,
-    mask_bs: u32,
-    chunk: u32,
-    nchunks: u32,
-    tau: f32,
-    beta: f32,
-    smooth_beta: f32,
-    edge_pos: f32,
-    radius: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: P;
 @group(0) @binding(1) var<storage, read> out: array<f32>;
 @group(0) @binding(2) var<storage, read> gt: array<f32>;
 @group(0) @binding(3) var<storage, read> mask: array<f32>;
@@ -61,28 +42,6 @@ struct Terms {
     edge: f32,
     nll: f32,
     surfaces: f32,
-}
-
-// PyTorch's smoothness-L1 with threshold beta.
-fn sl1(e: f32, beta: f32) -> f32 {
-    let a = abs(e);
-    return select(a - 0.5 * beta, 0.5 * a * a / beta, a < beta);
-}
-
-// Edge ground truth at flat GT index gi (column x, row y): a second
-// difference of GT above tau along x or y; first/last column (row) never.
-fn edge_gt(gi: u32, x: u32, y: u32, g: Geo) -> f32 {
-    let in_x = x >= 1u && x + 1u < g.w;
-    let in_y = y >= 1u && y + 1u < g.h;
-    let c = 2.0 * gt[gi];
-    let hx = abs(c - gt[select(gi, gi - 1u, in_x)] - gt[select(gi, gi + 1u, in_x)]) > g.tau;
-    let hy = abs(c - gt[select(gi, gi - g.w, in_y)] - gt[select(gi, gi + g.w, in_y)]) > g.tau;
-    return select(0.0, 1.0, (in_x && hx) || (in_y && hy));
-}
-
-// Laplacian density pi * exp(-|e| / s) / (2 s).
-fn laplace(pi: f32, e: f32, s: f32) -> f32 {
-    return pi * exp(-abs(e) / s) / (2.0 * s);
 }
 
 fn pixel_terms(q: u32, g: Geo) -> Terms {
@@ -116,7 +75,7 @@ fn pixel_terms(q: u32, g: Geo) -> Terms {
     t.count = select(0.0, 1.0, valid);
     t.depth = select(0.0, sl1(d - gv, g.beta), valid);
     t.smoothness = select(0.0, smoothness, valid);
-    let egt = edge_gt(gi, x, y, g);
+    let egt = edge_gt(gi, x, y, g.w, g.h, g.tau);
     t.edge = sl1(edge - egt, g.beta) * (1.0 + (g.edge_pos - 1.0) * egt);
     t.nll = select(0.0, nll, valid);
     let alt = other_surface(g.gt_off + b * g.gt_bs, g.mask_off + b * g.mask_bs, x, y, gv, g.w, g.h, g.radius, g.tau);
@@ -155,29 +114,3 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     }
 }
 
-// The other surface at a valid pixel (x, y) of GT value gv: over the valid
-// pixels of the (2 radius + 1)^2 window (clamped to the map), lo = the least
-// and hi = the greatest GT; where hi - lo > tau the window holds a depth step
-// and the other surface is the farther of hi and lo from gv (hi on a tie).
-// Returns (depth, 1) there, (gv, 0) elsewhere. gb, mb: the batch item's
-// first GT and mask index.
-fn other_surface(gb: u32, mb: u32, x: u32, y: u32, gv: f32, w: u32, h: u32, radius: u32, tau: f32) -> vec2<f32> {
-    let x0 = select(0u, x - radius, x >= radius);
-    let y0 = select(0u, y - radius, y >= radius);
-    let x1 = min(x + radius, w - 1u);
-    let y1 = min(y + radius, h - 1u);
-    var lo = gv;
-    var hi = gv;
-    for (var yy = y0; yy <= y1; yy++) {
-        for (var xx = x0; xx <= x1; xx++) {
-            let i = yy * w + xx;
-            let v = gt[gb + i];
-            let ok = mask[mb + i] > 0.5;
-            lo = select(lo, min(lo, v), ok);
-            hi = select(hi, max(hi, v), ok);
-        }
-    }
-    let step = hi - lo > tau;
-    let alt = select(lo, hi, hi - gv >= gv - lo);
-    return vec2<f32>(select(gv, alt, step), select(0.0, 1.0, step));
-}

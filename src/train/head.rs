@@ -20,7 +20,7 @@ use crate::nn::mixture::{record_mixture_backward, record_mixture_forward};
 use crate::nn::reduce::record_fill;
 use crate::tensor::HostTensor;
 use crate::train::init::{TensorRole, head_tensors};
-use crate::train::loss::{LossConfig, record_loss};
+use crate::train::loss::{LossConfig, LossMaps, record_loss};
 
 /// Timing labels of the training step's parts.
 pub const FORWARD: &str = "train_forward";
@@ -366,7 +366,14 @@ impl TrainGraph {
         // ---- loss ----
         let terms = gpu.buffer(8 * 4);
         let dout = f(7, h, w);
-        record_loss(gpu, l, LOSS, cfg, &out, &depth_gt, &mask, &terms, &dout);
+        let maps = LossMaps {
+            out: &out,
+            gt: &depth_gt,
+            mask: &mask,
+            terms: &terms,
+            dout: &dout,
+        };
+        record_loss(gpu, l, LOSS, cfg, &maps);
 
         // ---- backward ----
         record_fill(gpu, l, BACKWARD, &hp.grads, 0, hp.n_params, 0.0);

@@ -44,9 +44,9 @@ use std::sync::Arc;
 
 use crate::error::{Error, Result};
 use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec, Shader};
-use crate::nn::fmap::{Fmap, Params};
+use crate::nn::fmap::{Fmap, uniform, word};
 use crate::nn::mixture::{Real, ch};
-use crate::nn::reduce::record_reduce_rows;
+use crate::nn::reduce::ReduceRows;
 
 /// Pixels per partial sum of the forward reduction (GPU and CPU twin alike).
 pub const LOSS_CHUNK: usize = 256;
@@ -166,85 +166,104 @@ fn check_maps(out: &Fmap, gt: &Fmap, mask: &Fmap, dout: &Fmap) {
     }
 }
 
-/// Records the loss: `terms` (≥ 8 floats) receives `[total, L_d, L_s, L_e, L_b, N, L_surf, 0]`
-/// and `dout [B, 7, H, W]` d total / d out channels 0..6 (overwritten). Scratch
-/// buffers live as long as the list. `dout` must be a buffer of its own.
-#[allow(clippy::too_many_arguments)]
-pub fn record_loss(
-    gpu: &Gpu,
-    list: &mut CommandList,
-    label: &'static str,
-    cfg: &LossConfig,
-    out: &Fmap,
-    gt: &Fmap,
-    mask: &Fmap,
-    terms: &Arc<GpuBuffer>,
-    dout: &Fmap,
-) {
-    check_maps(out, gt, mask, dout);
+/// The loss kernels' one parameter block (`struct P` of
+/// shaders/shared/ddl_loss_params.wgsl), shared by all three.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct LossBlock {
+    pub n: u32,
+    pub h: u32,
+    pub w: u32,
+    pub out_off: u32,
+    pub out_bs: u32,
+    pub gt_off: u32,
+    pub gt_bs: u32,
+    pub mask_off: u32,
+    pub mask_bs: u32,
+    pub dout_off: u32,
+    pub dout_bs: u32,
+    pub chunk: u32,
+    pub nchunks: u32,
+    pub radius: u32,
+    pub npx: f32,
+    pub tau: f32,
+    pub beta: f32,
+    pub smooth_beta: f32,
+    pub w_depth: f32,
+    pub w_smooth: f32,
+    pub w_edge: f32,
+    pub w_bimodal: f32,
+    pub edge_pos: f32,
+    pub w_surfaces: f32,
+}
+
+/// The maps the loss reads and writes.
+pub struct LossMaps<'a> {
+    /// The mixture output `[B, >= 7, H, W]`.
+    pub out: &'a Fmap,
+    pub gt: &'a Fmap,
+    pub mask: &'a Fmap,
+    /// `[total, L_d, L_s, L_e, L_b, N, L_surf, 0]` (at least 8 floats).
+    pub terms: &'a Arc<GpuBuffer>,
+    /// d total / d out channels 0..6, `[B, 7, H, W]`, a buffer of its own.
+    pub dout: &'a Fmap,
+}
+
+impl LossBlock {
+    fn of(cfg: &LossConfig, m: &LossMaps, nchunks: usize) -> LossBlock {
+        let u = word;
+        let out = m.out;
+        LossBlock {
+            n: u(out.b * out.plane()),
+            h: u(out.h),
+            w: u(out.w),
+            out_off: u(out.offset),
+            out_bs: u(out.bstride),
+            gt_off: u(m.gt.offset),
+            gt_bs: u(m.gt.bstride),
+            mask_off: u(m.mask.offset),
+            mask_bs: u(m.mask.bstride),
+            dout_off: u(m.dout.offset),
+            dout_bs: u(m.dout.bstride),
+            chunk: u(LOSS_CHUNK),
+            nchunks: u(nchunks),
+            radius: cfg.radius(),
+            npx: (out.b * out.plane()) as f32,
+            tau: cfg.tau,
+            beta: cfg.huber_beta,
+            smooth_beta: cfg.smooth_beta,
+            w_depth: cfg.w_depth,
+            w_smooth: cfg.w_smooth,
+            w_edge: cfg.w_edge,
+            w_bimodal: cfg.w_bimodal,
+            edge_pos: cfg.edge_pos,
+            w_surfaces: cfg.w_surfaces,
+        }
+    }
+}
+
+/// Records the loss: `m.terms` receives `[total, L_d, L_s, L_e, L_b, N, L_surf, 0]`
+/// and `m.dout` d total / d out channels 0..6 (overwritten). Scratch buffers
+/// live as long as the list.
+pub fn record_loss(gpu: &Gpu, list: &mut CommandList, label: &'static str, cfg: &LossConfig, m: &LossMaps) {
+    check_maps(m.out, m.gt, m.mask, m.dout);
     assert!(
-        terms.size >= (4 * TERMS_LEN) as u64,
+        m.terms.size >= (4 * TERMS_LEN) as u64,
         "record_loss: the terms buffer needs {TERMS_LEN} floats"
     );
-    let n = out.b * out.plane();
+    let n = m.out.b * m.out.plane();
     let nchunks = n.div_ceil(LOSS_CHUNK);
     let part = gpu.buffer((ROWS * nchunks * 4) as u64);
     let sums = gpu.buffer((ROWS * 4) as u64);
-    let p = geometry(out, gt, mask)
-        .u(LOSS_CHUNK)
-        .u(nchunks)
-        .f(cfg.tau)
-        .f(cfg.huber_beta)
-        .f(cfg.smooth_beta)
-        .f(cfg.edge_pos)
-        .u(cfg.radius() as usize);
-    let b = vec![p.upload(gpu), out.binding(), gt.binding(), mask.binding(), (&part).into()];
+    let p = uniform(gpu, &LossBlock::of(cfg, m, nchunks));
+    let (out, gt, mask) = (m.out.binding(), m.gt.binding(), m.mask.binding());
+    let b = vec![p.clone(), out.clone(), gt.clone(), mask.clone(), (&part).into()];
     list.push(label, KernelSpec::new(Shader::DdlLossPartials), b, nchunks, 0);
-    record_reduce_rows(gpu, list, label, &part, 0, ROWS, nchunks, &sums, 0, 1.0, false);
-    let p = Params::new()
-        .f(n as f32)
-        .f(cfg.w_depth)
-        .f(cfg.w_smooth)
-        .f(cfg.w_edge)
-        .f(cfg.w_bimodal)
-        .f(cfg.w_surfaces);
-    list.push(
-        label,
-        KernelSpec::new(Shader::DdlLossFinalize),
-        vec![p.upload(gpu), (&sums).into(), terms.into()],
-        1,
-        0,
-    );
-    let p = geometry(out, gt, mask)
-        .u(dout.offset)
-        .u(dout.bstride)
-        .f(n as f32)
-        .f(cfg.tau)
-        .f(cfg.huber_beta)
-        .f(cfg.smooth_beta);
-    let p = p.f(cfg.w_depth).f(cfg.w_smooth).f(cfg.w_edge).f(cfg.w_bimodal);
-    let p = p.f(cfg.edge_pos).u(cfg.radius() as usize).f(cfg.w_surfaces);
-    let b = vec![
-        p.upload(gpu),
-        out.binding(),
-        gt.binding(),
-        mask.binding(),
-        terms.into(),
-        dout.binding(),
-    ];
+    ReduceRows::sums(&part, ROWS, nchunks, &sums, 0).record(gpu, list, label);
+    let b = vec![p.clone(), (&sums).into(), m.terms.into()];
+    list.push(label, KernelSpec::new(Shader::DdlLossFinalize), b, 1, 0);
+    let b = vec![p, out, gt, mask, m.terms.into(), m.dout.binding()];
     list.push(label, KernelSpec::new(Shader::DdlLossGrad), b, n, 0);
-}
-
-/// The leading kernel parameters of `ddl_loss_partials` and `ddl_loss_grad`:
-/// pixels, H, W and the offsets / batch strides of out, gt, mask.
-fn geometry(out: &Fmap, gt: &Fmap, mask: &Fmap) -> Params {
-    let p = Params::new().u(out.b * out.plane()).u(out.h).u(out.w);
-    p.u(out.offset)
-        .u(out.bstride)
-        .u(gt.offset)
-        .u(gt.bstride)
-        .u(mask.offset)
-        .u(mask.bstride)
 }
 
 /// Reads the terms buffer written by [`record_loss`] (waits for the device).
