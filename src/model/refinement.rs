@@ -3,6 +3,7 @@
 
 use crate::error::Result;
 use crate::gpu::{CommandList, Gpu, GpuTensor, KernelSpec, Shader};
+use crate::model::ddl_head::FRONT_END;
 use crate::model::weights::Weights;
 use crate::nn::conv::View;
 use crate::nn::{ConvKind, GpuConv};
@@ -29,11 +30,14 @@ pub struct FrontOutputs {
 
 impl RefinementFront {
     pub fn load(w: &Weights, gpu: &Gpu) -> Result<Self> {
+        let [conv0, conv1, conv2, deconv] = FRONT_END else {
+            unreachable!("the front end is conv0, conv1, conv2, deconv")
+        };
         Ok(RefinementFront {
-            conv0: w.conv_bn_relu("upsample_net.conv0", 3, 8, 3, 1)?.to_gpu(gpu),
-            conv1: w.conv_bn_relu("upsample_net.conv1", 1, 8, 3, 1)?.to_gpu(gpu),
-            conv2: w.conv_bn_relu("upsample_net.conv2", 8, 8, 3, 1)?.to_gpu(gpu),
-            deconv: w.deconv_bn_relu("upsample_net.deconv", "upsample_net.bn", 8, 8)?.to_gpu(gpu),
+            conv0: conv0.load(w)?.to_gpu(gpu),
+            conv1: conv1.load(w)?.to_gpu(gpu),
+            conv2: conv2.load(w)?.to_gpu(gpu),
+            deconv: deconv.load(w)?.to_gpu(gpu),
         })
     }
 

@@ -12,7 +12,7 @@ use std::sync::Arc;
 
 use crate::error::{Error, Result};
 use crate::gpu::{CommandList, Gpu, GpuBuffer, Shader};
-use crate::nn::ConvKind;
+use crate::model::ddl_head::{CONCATS, HEAD_LAYERS, HeadLayer, InputGrad, LayerInput, LayerOp, LayerOutput, input_grad};
 use crate::nn::batchnorm::{BnParams, BnStats, record_bn_backward, record_bn_forward_train};
 use crate::nn::conv_train::{ConvGeom, record_conv_backward_data, record_conv_backward_weight, record_conv_forward};
 use crate::nn::fmap::{Fmap, ParamSlice, Params};
@@ -201,11 +201,10 @@ impl HeadParams {
     }
 }
 
-const P: &str = "upsample_net";
-
 /// One ConvBnReLU (or transposed conv + BN + ReLU) node of the graph, with
 /// what its backward pass needs.
 struct ConvBn {
+    layer: &'static HeadLayer,
     weight: String,
     bn: String,
     geom: ConvGeom,
@@ -215,11 +214,203 @@ struct ConvBn {
     stats: BnStats,
 }
 
+/// The output convolution (1x1 with bias) and its input and result.
+struct OutConv {
+    geom: ConvGeom,
+    weight: String,
+    bias: String,
+    x: Fmap,
+    z: Fmap,
+}
+
 /// Where a node's input gradient goes: written, added, or not needed.
-enum Dx<'a> {
-    Write(&'a Fmap),
-    Add(&'a Fmap),
+enum Dx {
+    Write(Fmap),
+    Add(Fmap),
     None,
+}
+
+/// The forward's maps that the loss and the backward read.
+struct Forward {
+    /// The ConvBn nodes in [`HEAD_LAYERS`] order.
+    nodes: Vec<ConvBn>,
+    head_out: OutConv,
+    /// Mixture outputs [B,8,H,W].
+    out: Fmap,
+}
+
+/// The graph's inputs, written before each step.
+struct Inputs {
+    image: Fmap,
+    depth: Fmap,
+    depth_gt: Fmap,
+    mask: Fmap,
+    range: Arc<GpuBuffer>,
+}
+
+/// What recording needs at hand: the device, the head's tensors and the batch size.
+struct Recorder<'a> {
+    gpu: &'a Gpu,
+    hp: &'a HeadParams,
+    batch: usize,
+}
+
+/// Errors unless `batch` crops of `w` x `h` fit the training graph.
+fn check_crops(batch: usize, h: usize, w: usize) -> Result<()> {
+    if !h.is_multiple_of(8) || !w.is_multiple_of(8) || h < 16 || w < 16 || batch == 0 {
+        return Err(Error::Invalid(format!(
+            "training crops must be multiples of 8 and at least 16x16, got {w}x{h} (batch {batch})"
+        )));
+    }
+    let big = batch as u64 * 32 * (h * w) as u64 * 4;
+    if big > 128 << 20 {
+        return Err(Error::Invalid(format!(
+            "a batch of {batch} crops of {w}x{h} needs {} MiB in one binding (WebGPU's limit is 128 MiB): use smaller crops or batches",
+            big >> 20
+        )));
+    }
+    Ok(())
+}
+
+impl Recorder<'_> {
+    /// A fresh [B, c, h, w] map.
+    fn map(&self, c: usize, h: usize, w: usize) -> Fmap {
+        Fmap::new(self.gpu, self.batch, c, h, w)
+    }
+
+    /// One fresh map per concatenation of [`CONCATS`], for crops of `h` x `w`.
+    fn concats(&self, h: usize, w: usize) -> [Fmap; 4] {
+        CONCATS.map(|c| self.map(c.channels, h / c.scale, w / c.scale))
+    }
+
+    /// Records the forward of a ConvBn `layer` from `x` into `y`.
+    fn node(&self, l: &mut CommandList, layer: &'static HeadLayer, x: &Fmap, y: Fmap, update_running: bool) -> ConvBn {
+        let (gpu, hp) = (self.gpu, self.hp);
+        let geom = layer.geom();
+        let (oh, ow) = geom.out_size(x.h, x.w);
+        let pre = self.map(layer.cout, oh, ow);
+        let weight = layer.weight_name();
+        let bn = layer.bn_module().expect("a ConvBn layer has a BatchNorm");
+        record_conv_forward(gpu, l, FORWARD, &geom, x, &hp.slice(&weight), None, &pre);
+        let stats = record_bn_forward_train(gpu, l, FORWARD, &pre, &hp.bn(&bn), update_running, true, &y);
+        ConvBn {
+            layer,
+            weight,
+            bn,
+            geom,
+            x: x.clone(),
+            pre,
+            y,
+            stats,
+        }
+    }
+
+    /// Records the output convolution of `layer` on `x`.
+    fn out_conv(&self, l: &mut CommandList, layer: &HeadLayer, x: &Fmap) -> OutConv {
+        let geom = layer.geom();
+        let (weight, bias) = (layer.weight_name(), layer.bias_name().expect("the output convolution has a bias"));
+        let z = self.map(layer.cout, x.h, x.w);
+        let (w, b) = (self.hp.slice(&weight), self.hp.slice(&bias));
+        record_conv_forward(self.gpu, l, FORWARD, &geom, x, &w, Some(&b), &z);
+        OutConv {
+            geom,
+            weight,
+            bias,
+            x: x.clone(),
+            z,
+        }
+    }
+
+    /// Records the forward along [`HEAD_LAYERS`], from the inputs to the mixture outputs.
+    fn forward(&self, l: &mut CommandList, inputs: &Inputs, update_running: bool) -> Forward {
+        let (h, w) = (inputs.image.h, inputs.image.w);
+        let dn = self.map(1, h / 2, w / 2);
+        record_normalise(self.gpu, l, &inputs.depth, &inputs.range, &dn);
+        let cats = self.concats(h, w);
+        let mut nodes: Vec<ConvBn> = Vec::new();
+        let mut head_out = None;
+        for layer in &HEAD_LAYERS {
+            let x = match layer.input {
+                LayerInput::Image => inputs.image.clone(),
+                LayerInput::DepthNorm => dn.clone(),
+                LayerInput::Prev => nodes.last().expect("a layer before").y.clone(),
+                LayerInput::Concat(c) => cats[c.0].clone(),
+            };
+            if layer.op == LayerOp::ConvBias {
+                head_out = Some(self.out_conv(l, layer, &x));
+                continue;
+            }
+            let y = match layer.output {
+                LayerOutput::Own => {
+                    let (oh, ow) = layer.geom().out_size(x.h, x.w);
+                    self.map(layer.cout, oh, ow)
+                }
+                LayerOutput::Concat(c, start) => cats[c.0].channels(start..start + layer.cout),
+            };
+            nodes.push(self.node(l, layer, &x, y, update_running));
+        }
+        let head_out = head_out.expect("the head ends in its output convolution");
+        let out = self.map(8, h, w);
+        record_mixture_forward(self.gpu, l, FORWARD, &head_out.z, &dn, &inputs.range, &out);
+        Forward { nodes, head_out, out }
+    }
+
+    /// Records the backward of one node from `dy`, its input gradient going as `dx` says.
+    fn back(&self, l: &mut CommandList, n: &ConvBn, dy: &Fmap, dx: Dx) {
+        let (gpu, hp) = (self.gpu, self.hp);
+        let dpre = self.map(n.pre.c, n.pre.h, n.pre.w);
+        let bnp = hp.bn(&n.bn);
+        let (dg, db) = (hp.grad(&format!("{}.weight", n.bn)), hp.grad(&format!("{}.bias", n.bn)));
+        record_bn_backward(gpu, l, BACKWARD, &n.pre, &n.y, dy, &bnp, &n.stats, true, &dpre, &dg, &db);
+        record_conv_backward_weight(gpu, l, BACKWARD, &n.geom, &n.x, &dpre, &hp.grad(&n.weight), None);
+        let w = hp.slice(&n.weight);
+        match dx {
+            Dx::Write(t) => record_conv_backward_data(gpu, l, BACKWARD, &n.geom, &dpre, &w, &t, false),
+            Dx::Add(t) => record_conv_backward_data(gpu, l, BACKWARD, &n.geom, &dpre, &w, &t, true),
+            Dx::None => {}
+        }
+    }
+
+    /// Where the gradient of `HEAD_LAYERS[i]`'s input `x` goes; a map of its own is
+    /// kept in `pending` for the layer before.
+    fn input_grad(&self, i: usize, x: &Fmap, dcats: &[Fmap; 4], pending: &mut Option<Fmap>) -> Dx {
+        match input_grad(&HEAD_LAYERS, i) {
+            InputGrad::None => Dx::None,
+            InputGrad::Write(c) => Dx::Write(dcats[c.0].clone()),
+            InputGrad::WriteOwn => {
+                let t = self.map(x.c, x.h, x.w);
+                *pending = Some(t.clone());
+                Dx::Write(t)
+            }
+            InputGrad::Add(c, start) => Dx::Add(dcats[c.0].channels(start..start + x.c)),
+        }
+    }
+
+    /// Records the backward from `dout` (d loss / d output) to every learnable tensor,
+    /// the table in reverse: each decoder writes the whole concatenation below it, the
+    /// encoder's skips add their part to the decoder's, and the inputs need no gradient.
+    fn backward(&self, l: &mut CommandList, f: &Forward, range: &Arc<GpuBuffer>, dout: &Fmap) {
+        let (gpu, hp, o) = (self.gpu, self.hp, &f.head_out);
+        record_fill(gpu, l, BACKWARD, &hp.grads, 0, hp.n_params, 0.0);
+        let dz = self.map(o.z.c, o.z.h, o.z.w);
+        record_mixture_backward(gpu, l, BACKWARD, &o.z, &f.out, range, dout, &dz);
+        let (gw, gb) = (hp.grad(&o.weight), hp.grad(&o.bias));
+        record_conv_backward_weight(gpu, l, BACKWARD, &o.geom, &o.x, &dz, &gw, Some(&gb));
+        let dcats = self.concats(o.x.h, o.x.w);
+        let mut pending = None;
+        let Dx::Write(dx) = self.input_grad(HEAD_LAYERS.len() - 1, &o.x, &dcats, &mut pending) else {
+            unreachable!("the output convolution reads a whole concatenation")
+        };
+        record_conv_backward_data(gpu, l, BACKWARD, &o.geom, &dz, &hp.slice(&o.weight), &dx, false);
+        for (i, n) in f.nodes.iter().enumerate().rev() {
+            let dy = match n.layer.output {
+                LayerOutput::Concat(c, start) => dcats[c.0].channels(start..start + n.layer.cout),
+                LayerOutput::Own => pending.take().expect("the next layer wrote this one's gradient"),
+            };
+            let dx = self.input_grad(i, &n.x, &dcats, &mut pending);
+            self.back(l, n, &dy, dx);
+        }
+    }
 }
 
 /// The recorded training step of one batch shape.
@@ -261,162 +452,30 @@ impl TrainGraph {
         cfg: &LossConfig,
         update_running: bool,
     ) -> Result<TrainGraph> {
-        if !h.is_multiple_of(8) || !w.is_multiple_of(8) || h < 16 || w < 16 || batch == 0 {
-            return Err(Error::Invalid(format!(
-                "training crops must be multiples of 8 and at least 16x16, got {w}x{h} (batch {batch})"
-            )));
-        }
-        let big = batch as u64 * 32 * (h * w) as u64 * 4;
-        if big > 128 << 20 {
-            return Err(Error::Invalid(format!(
-                "a batch of {batch} crops of {w}x{h} needs {} MiB in one binding (WebGPU's limit is 128 MiB): use smaller crops or batches",
-                big >> 20
-            )));
-        }
-        let (h2, w2, h4, w4, h8, w8) = (h / 2, w / 2, h / 4, w / 4, h / 8, w / 8);
-        let b = batch;
-        let f = |c: usize, hh: usize, ww: usize| Fmap::new(gpu, b, c, hh, ww);
-        let image = f(3, h, w);
-        let depth = f(1, h2, w2);
-        let depth_gt = f(1, h, w);
-        let mask = f(1, h, w);
-        let range = gpu.buffer((2 * b) as u64 * 4);
+        check_crops(batch, h, w)?;
+        let r = Recorder { gpu, hp, batch };
+        let inputs = Inputs {
+            image: r.map(3, h, w),
+            depth: r.map(1, h / 2, w / 2),
+            depth_gt: r.map(1, h, w),
+            mask: r.map(1, h, w),
+            range: gpu.buffer((2 * batch) as u64 * 4),
+        };
         let mut list = CommandList::new();
-        let l = &mut list;
-
-        // ---- forward ----
-        let dn = f(1, h2, w2);
-        record_normalise(gpu, l, &depth, &range, &dn);
-        let cat0 = f(16, h, w); // (deconv branch, image branch)
-        let cat3 = f(32, h, w); // (f0, u3)
-        let cat2 = f(64, h2, w2); // (f1, u2)
-        let cat1 = f(128, h4, w4); // (f2, u1)
-        let conv = |k: usize, s: usize| ConvKind::Conv {
-            k,
-            stride: s,
-            pad: k / 2,
-            dil: 1,
-        };
-        let node = |l: &mut CommandList, name: &str, bn: &str, cin: usize, cout: usize, kind: ConvKind, x: &Fmap, y: Fmap| -> ConvBn {
-            let geom = ConvGeom {
-                cin,
-                cout,
-                kind,
-                bias: false,
-            };
-            let (oh, ow) = geom.out_size(x.h, x.w);
-            let pre = Fmap::new(gpu, b, cout, oh, ow);
-            let weight = match kind {
-                ConvKind::Transposed => format!("{P}.{name}.weight"),
-                _ => format!("{P}.{name}.conv.weight"),
-            };
-            let bn = if bn.is_empty() {
-                format!("{P}.{name}.bn")
-            } else {
-                format!("{P}.{bn}")
-            };
-            record_conv_forward(gpu, l, FORWARD, &geom, x, &hp.slice(&weight), None, &pre);
-            let stats = record_bn_forward_train(gpu, l, FORWARD, &pre, &hp.bn(&bn), update_running, true, &y);
-            ConvBn {
-                weight,
-                bn,
-                geom,
-                x: x.clone(),
-                pre,
-                y,
-                stats,
-            }
-        };
-        let c0 = node(l, "conv0", "", 3, 8, conv(3, 1), &image, cat0.channels(8..16));
-        let c1 = node(l, "conv1", "", 1, 8, conv(3, 1), &dn, f(8, h2, w2));
-        let c2 = node(l, "conv2", "", 8, 8, conv(3, 1), &c1.y.clone(), f(8, h2, w2));
-        let dc = node(l, "deconv", "bn", 8, 8, ConvKind::Transposed, &c2.y.clone(), cat0.channels(0..8));
-        let e0 = node(l, "mlpconv0", "", 16, 16, conv(3, 1), &cat0, cat3.channels(0..16));
-        let e1 = node(l, "mlpconv1", "", 16, 32, conv(5, 2), &e0.y.clone(), f(32, h2, w2));
-        let e2 = node(l, "mlpconv2", "", 32, 32, conv(3, 1), &e1.y.clone(), cat2.channels(0..32));
-        let e3 = node(l, "mlpconv3", "", 32, 64, conv(5, 2), &e2.y.clone(), f(64, h4, w4));
-        let e4 = node(l, "mlpconv4", "", 64, 64, conv(3, 1), &e3.y.clone(), cat1.channels(0..64));
-        let e5 = node(l, "mlpconv5", "", 64, 128, conv(5, 2), &e4.y.clone(), f(128, h8, w8));
-        let e6 = node(l, "mlpconv6", "", 128, 128, conv(3, 1), &e5.y.clone(), f(128, h8, w8));
-        let d6 = node(
-            l,
-            "mlpdeconv6",
-            "bn64",
-            128,
-            64,
-            ConvKind::Transposed,
-            &e6.y.clone(),
-            cat1.channels(64..128),
-        );
-        let d4 = node(l, "mlpdeconv4", "bn32", 128, 32, ConvKind::Transposed, &cat1, cat2.channels(32..64));
-        let d3 = node(l, "mlpdeconv3", "bn16", 64, 16, ConvKind::Transposed, &cat2, cat3.channels(16..32));
-        let out_geom = ConvGeom {
-            cin: 32,
-            cout: 6,
-            kind: conv(1, 1),
-            bias: true,
-        };
-        let z = f(6, h, w);
-        let (wo, bo) = (format!("{P}.mlpconvOut.weight"), format!("{P}.mlpconvOut.bias"));
-        record_conv_forward(gpu, l, FORWARD, &out_geom, &cat3, &hp.slice(&wo), Some(&hp.slice(&bo)), &z);
-        let out = f(8, h, w);
-        record_mixture_forward(gpu, l, FORWARD, &z, &dn, &range, &out);
-        let forward_macs = l.total_macs();
-
-        // ---- loss ----
+        let fwd = r.forward(&mut list, &inputs, update_running);
+        let forward_macs = list.total_macs();
         let terms = gpu.buffer(8 * 4);
-        let dout = f(7, h, w);
-        record_loss(gpu, l, LOSS, cfg, &out, &depth_gt, &mask, &terms, &dout);
-
-        // ---- backward ----
-        record_fill(gpu, l, BACKWARD, &hp.grads, 0, hp.n_params, 0.0);
-        let dz = f(6, h, w);
-        record_mixture_backward(gpu, l, BACKWARD, &z, &out, &range, &dout, &dz);
-        record_conv_backward_weight(gpu, l, BACKWARD, &out_geom, &cat3, &dz, &hp.grad(&wo), Some(&hp.grad(&bo)));
-        let dcat3 = f(32, h, w);
-        record_conv_backward_data(gpu, l, BACKWARD, &out_geom, &dz, &hp.slice(&wo), &dcat3, false);
-        let dcat2 = f(64, h2, w2);
-        let dcat1 = f(128, h4, w4);
-        let dcat0 = f(16, h, w);
-        let back = |l: &mut CommandList, n: &ConvBn, dy: &Fmap, dx: Dx| {
-            let dpre = Fmap::new(gpu, b, n.pre.c, n.pre.h, n.pre.w);
-            let bnp = hp.bn(&n.bn);
-            let (dg, db) = (hp.grad(&format!("{}.weight", n.bn)), hp.grad(&format!("{}.bias", n.bn)));
-            record_bn_backward(gpu, l, BACKWARD, &n.pre, &n.y, dy, &bnp, &n.stats, true, &dpre, &dg, &db);
-            record_conv_backward_weight(gpu, l, BACKWARD, &n.geom, &n.x, &dpre, &hp.grad(&n.weight), None);
-            match dx {
-                Dx::Write(t) => record_conv_backward_data(gpu, l, BACKWARD, &n.geom, &dpre, &hp.slice(&n.weight), t, false),
-                Dx::Add(t) => record_conv_backward_data(gpu, l, BACKWARD, &n.geom, &dpre, &hp.slice(&n.weight), t, true),
-                Dx::None => {}
-            }
-        };
-        // decoder, from the top: each writes the whole concatenation below it
-        back(l, &d3, &dcat3.channels(16..32), Dx::Write(&dcat2));
-        back(l, &d4, &dcat2.channels(32..64), Dx::Write(&dcat1));
-        let df3 = f(128, h8, w8);
-        back(l, &d6, &dcat1.channels(64..128), Dx::Write(&df3));
-        // encoder, from the bottom: skips add their part to the decoder's
-        let dt5 = f(128, h8, w8);
-        back(l, &e6, &df3, Dx::Write(&dt5));
-        back(l, &e5, &dt5, Dx::Add(&dcat1.channels(0..64)));
-        let dt3 = f(64, h4, w4);
-        back(l, &e4, &dcat1.channels(0..64), Dx::Write(&dt3));
-        back(l, &e3, &dt3, Dx::Add(&dcat2.channels(0..32)));
-        let dt1 = f(32, h2, w2);
-        back(l, &e2, &dcat2.channels(0..32), Dx::Write(&dt1));
-        back(l, &e1, &dt1, Dx::Add(&dcat3.channels(0..16)));
-        back(l, &e0, &dcat3.channels(0..16), Dx::Write(&dcat0));
-        // front end: the inputs (image, depth) need no gradient
-        let dc2 = f(8, h2, w2);
-        back(l, &dc, &dcat0.channels(0..8), Dx::Write(&dc2));
-        let dc1 = f(8, h2, w2);
-        back(l, &c2, &dc2, Dx::Write(&dc1));
-        back(l, &c1, &dc1, Dx::None);
-        back(l, &c0, &dcat0.channels(8..16), Dx::None);
-        let activations = [&c0, &c1, &c2, &dc, &e0, &e1, &e2, &e3, &e4, &e5, &e6, &d6, &d4, &d3]
-            .iter()
-            .map(|n| (n.bn.clone(), n.pre.clone(), n.y.clone()))
-            .collect();
+        let dout = r.map(7, h, w);
+        record_loss(gpu, &mut list, LOSS, cfg, &fwd.out, &inputs.depth_gt, &inputs.mask, &terms, &dout);
+        r.backward(&mut list, &fwd, &inputs.range, &dout);
+        let activations = fwd.nodes.iter().map(|n| (n.bn.clone(), n.pre.clone(), n.y.clone())).collect();
+        let Inputs {
+            image,
+            depth,
+            depth_gt,
+            mask,
+            range,
+        } = inputs;
         Ok(TrainGraph {
             batch,
             h,
@@ -426,7 +485,7 @@ impl TrainGraph {
             depth_gt,
             mask,
             range,
-            out,
+            out: fwd.out,
             dout,
             terms,
             list,

@@ -16,7 +16,7 @@
 use std::collections::BTreeMap;
 use std::ops::Range;
 
-use crate::nn::ConvKind;
+use crate::model::ddl_head::{HEAD_LAYERS, HeadLayer, InputGrad, LayerInput, LayerOp, LayerOutput, evaluate, input_grad};
 use crate::nn::batchnorm::{BN_EPS, BN_MOMENTUM, bn_backward_cpu, bn_forward_train_cpu, bn_running_update_cpu};
 use crate::nn::conv_train::{ConvGeom, conv_backward_data_cpu, conv_backward_weight_cpu, conv_forward_cpu, conv_forward_f64};
 use crate::nn::mixture::{Real, ch, mixture_backward_cpu, mixture_forward_t};
@@ -24,8 +24,6 @@ use crate::tensor::HostTensor;
 use crate::train::init::head_tensors;
 use crate::train::loss::{LossConfig, LossTerms, loss_cpu, loss_cpu_t};
 use crate::train::step::StepInputs;
-
-const P: &str = "upsample_net";
 
 /// A dense `[B, C, H, W]` map.
 #[derive(Clone, Debug, PartialEq)]
@@ -168,33 +166,13 @@ impl Weights<'_> {
     }
 }
 
-fn conv(k: usize, stride: usize) -> ConvKind {
-    ConvKind::Conv {
-        k,
-        stride,
-        pad: k / 2,
-        dil: 1,
-    }
-}
-
-/// The forward of node `name` (its BatchNorm `bn`, or `name.bn` when empty) on `x`.
-fn node<T: Twin>(wt: &Weights, name: &str, bn: &str, cout: usize, kind: ConvKind, x: &Dense<T>) -> Node<T> {
-    let geom = ConvGeom {
-        cin: x.c,
-        cout,
-        kind,
-        bias: false,
-    };
+/// The forward of the ConvBn `layer` on `x`.
+fn node<T: Twin>(wt: &Weights, layer: &HeadLayer, x: &Dense<T>) -> Node<T> {
+    let geom = layer.geom();
     let (oh, ow) = geom.out_size(x.h, x.w);
-    let weight = match kind {
-        ConvKind::Transposed => format!("{P}.{name}.weight"),
-        _ => format!("{P}.{name}.conv.weight"),
-    };
-    let bn = if bn.is_empty() {
-        format!("{P}.{name}.bn")
-    } else {
-        format!("{P}.{bn}")
-    };
+    let weight = layer.weight_name();
+    let bn = layer.bn_module().expect("a ConvBn layer has a BatchNorm");
+    let cout = layer.cout;
     let pre = Dense::new(x.b, cout, oh, ow, T::conv(&geom, x, &wt.get(&weight), None));
     let (y, mean, var) = T::bn_relu(&pre, &wt.get(&format!("{bn}.weight")), &wt.get(&format!("{bn}.bias")));
     let y = Dense::new(x.b, cout, oh, ow, y);
@@ -210,18 +188,12 @@ fn node<T: Twin>(wt: &Weights, name: &str, bn: &str, cout: usize, kind: ConvKind
     }
 }
 
-/// The 1x1 output convolution (with bias).
-const OUT_GEOM: ConvGeom = ConvGeom {
-    cin: 32,
-    cout: 6,
-    kind: ConvKind::Conv {
-        k: 1,
-        stride: 1,
-        pad: 0,
-        dil: 1,
-    },
-    bias: true,
-};
+/// The output convolution (1x1 with bias): the last of [`HEAD_LAYERS`].
+fn out_layer() -> &'static HeadLayer {
+    let l = HEAD_LAYERS.last().expect("the head has layers");
+    assert_eq!(l.op, LayerOp::ConvBias, "the head ends in its output convolution");
+    l
+}
 
 /// The forward pass up to the mixture outputs.
 struct Forward<T> {
@@ -233,16 +205,6 @@ struct Forward<T> {
     z: Dense<T>,
     /// The mixture outputs [B, 8, H, W].
     out: Vec<T>,
-}
-
-impl<T> Forward<T> {
-    fn node(&self, bn: &str) -> &Node<T> {
-        let full = format!("{P}.{bn}");
-        self.nodes
-            .iter()
-            .find(|n| n.bn == full)
-            .unwrap_or_else(|| panic!("no node with BatchNorm {full}"))
-    }
 }
 
 /// The inputs in the forward's precision.
@@ -262,37 +224,32 @@ fn inputs_as<T: Real>(i: &StepInputs) -> (Dense<T>, Dense<T>, Vec<T>) {
     (image, Dense::new(b, 1, h / 2, w / 2, dn), range)
 }
 
-/// The graph of `TrainGraph::record`, forward.
+/// The graph of `TrainGraph::record`, forward: [`HEAD_LAYERS`] along their wiring.
 fn forward<T: Twin>(wt: &Weights, inputs: &StepInputs) -> Forward<T> {
     let (image, dn, range) = inputs_as::<T>(inputs);
     let mut nodes = Vec::new();
-    let mut push = |n: Node<T>| -> Dense<T> {
+    let mut cat3 = None;
+    let outer = |input: LayerInput| match input {
+        LayerInput::Image => image.clone(),
+        LayerInput::DepthNorm => dn.clone(),
+        other => panic!("the head's first layer reads {other:?}"),
+    };
+    let apply = |_: usize, layer: &HeadLayer, x: &Dense<T>| -> Dense<T> {
+        if layer.op == LayerOp::ConvBias {
+            let o = layer.geom();
+            let (wo, bo) = (wt.get(&layer.weight_name()), wt.get(&layer.bias_name().expect("a bias")));
+            cat3 = Some(x.clone());
+            return Dense::new(x.b, o.cout, x.h, x.w, T::conv(&o, x, &wo, Some(&bo)));
+        }
+        let n = node(wt, layer, x);
         let y = n.y.clone();
         nodes.push(n);
         y
     };
-    let c0 = push(node(wt, "conv0", "", 8, conv(3, 1), &image));
-    let c1 = push(node(wt, "conv1", "", 8, conv(3, 1), &dn));
-    let c2 = push(node(wt, "conv2", "", 8, conv(3, 1), &c1));
-    let dc = push(node(wt, "deconv", "bn", 8, ConvKind::Transposed, &c2));
-    let cat0 = Dense::concat(&[&dc, &c0]);
-    let f0 = push(node(wt, "mlpconv0", "", 16, conv(3, 1), &cat0));
-    let e1 = push(node(wt, "mlpconv1", "", 32, conv(5, 2), &f0));
-    let f1 = push(node(wt, "mlpconv2", "", 32, conv(3, 1), &e1));
-    let e3 = push(node(wt, "mlpconv3", "", 64, conv(5, 2), &f1));
-    let f2 = push(node(wt, "mlpconv4", "", 64, conv(3, 1), &e3));
-    let e5 = push(node(wt, "mlpconv5", "", 128, conv(5, 2), &f2));
-    let f3 = push(node(wt, "mlpconv6", "", 128, conv(3, 1), &e5));
-    let u1 = push(node(wt, "mlpdeconv6", "bn64", 64, ConvKind::Transposed, &f3));
-    let cat1 = Dense::concat(&[&f2, &u1]);
-    let u2 = push(node(wt, "mlpdeconv4", "bn32", 32, ConvKind::Transposed, &cat1));
-    let cat2 = Dense::concat(&[&f1, &u2]);
-    let u3 = push(node(wt, "mlpdeconv3", "bn16", 16, ConvKind::Transposed, &cat2));
-    let cat3 = Dense::concat(&[&f0, &u3]);
-    let (wo, bo) = (wt.get(&format!("{P}.mlpconvOut.weight")), wt.get(&format!("{P}.mlpconvOut.bias")));
-    let (b, h, w) = (inputs.batch, inputs.h, inputs.w);
-    let z = Dense::new(b, 6, h, w, T::conv(&OUT_GEOM, &cat3, &wo, Some(&bo)));
-    let out = mixture_forward_t(&z.data, &dn.data, &range, b, h, w);
+    let mut outs = evaluate(&HEAD_LAYERS, outer, apply, |parts| Dense::concat(parts));
+    let z = outs.pop().expect("the head has layers");
+    let cat3 = cat3.expect("the head ends in its output convolution");
+    let out = mixture_forward_t(&z.data, &dn.data, &range, inputs.batch, inputs.h, inputs.w);
     Forward { nodes, cat3, z, out }
 }
 
@@ -476,7 +433,9 @@ pub fn train_step_cpu_with(head: &BTreeMap<String, HostTensor>, inputs: &StepInp
     }
 }
 
-/// The backward of `TrainGraph::record`, in its order: every learnable gradient.
+/// The backward of `TrainGraph::record`, in its order ([`HEAD_LAYERS`] in reverse):
+/// every learnable gradient. Each decoder writes the whole concatenation below it, the
+/// encoder's skips add their part to the decoder's, and the inputs need no gradient.
 fn backward(wt: &Weights, f: &Forward<f32>, inputs: &StepInputs, dout: &[f32]) -> BTreeMap<String, HostTensor> {
     let (b, h, w) = (inputs.batch, inputs.h, inputs.w);
     let mut g = BTreeMap::new();
@@ -487,32 +446,34 @@ fn backward(wt: &Weights, f: &Forward<f32>, inputs: &StepInputs, dout: &[f32]) -
         w,
         mixture_backward_cpu(&f.z.data, &f.out, &inputs.range, dout, b, h, w),
     );
-    let (dwo, dbo) = conv_backward_weight_cpu(&OUT_GEOM, &f.cat3.data, &dz.data, b, h, w);
-    g.insert(
-        format!("{P}.mlpconvOut.weight"),
-        HostTensor::new(OUT_GEOM.weight_shape().to_vec(), dwo),
-    );
-    g.insert(format!("{P}.mlpconvOut.bias"), HostTensor::new(vec![OUT_GEOM.cout], dbo));
-    let wo = wt.get::<f32>(&format!("{P}.mlpconvOut.weight"));
-    let mut dcat3 = Dense::new(b, 32, h, w, conv_backward_data_cpu(&OUT_GEOM, &dz.data, b, h, w, &wo));
-    let mut bk = |bn: &str, dy: &Dense<f32>, dx: Dx| back(wt, f.node(bn), dy, dx, &mut g);
-    // decoder, from the top: each writes the whole concatenation below it
-    let mut dcat2 = bk("bn16", &dcat3.channels(16..32), Dx::Write).unwrap();
-    let mut dcat1 = bk("bn32", &dcat2.channels(32..64), Dx::Write).unwrap();
-    let df3 = bk("bn64", &dcat1.channels(64..128), Dx::Write).unwrap();
-    // encoder, from the bottom: skips add their part to the decoder's
-    let dt5 = bk("mlpconv6.bn", &df3, Dx::Write).unwrap();
-    bk("mlpconv5.bn", &dt5, Dx::Add(&mut dcat1, 0));
-    let dt3 = bk("mlpconv4.bn", &dcat1.channels(0..64), Dx::Write).unwrap();
-    bk("mlpconv3.bn", &dt3, Dx::Add(&mut dcat2, 0));
-    let dt1 = bk("mlpconv2.bn", &dcat2.channels(0..32), Dx::Write).unwrap();
-    bk("mlpconv1.bn", &dt1, Dx::Add(&mut dcat3, 0));
-    let dcat0 = bk("mlpconv0.bn", &dcat3.channels(0..16), Dx::Write).unwrap();
-    // front end: the inputs (image, depth) need no gradient
-    let dc2 = bk("bn", &dcat0.channels(0..8), Dx::Write).unwrap();
-    let dc1 = bk("conv2.bn", &dc2, Dx::Write).unwrap();
-    bk("conv1.bn", &dc1, Dx::None);
-    bk("conv0.bn", &dcat0.channels(8..16), Dx::None);
+    let out = out_layer();
+    let o = out.geom();
+    let (dwo, dbo) = conv_backward_weight_cpu(&o, &f.cat3.data, &dz.data, b, h, w);
+    g.insert(out.weight_name(), HostTensor::new(o.weight_shape().to_vec(), dwo));
+    g.insert(out.bias_name().expect("a bias"), HostTensor::new(vec![o.cout], dbo));
+    let wo = wt.get::<f32>(&out.weight_name());
+    let mut dcats: [Option<Dense<f32>>; 4] = Default::default();
+    let InputGrad::Write(c) = input_grad(&HEAD_LAYERS, HEAD_LAYERS.len() - 1) else {
+        unreachable!("the output convolution reads a whole concatenation")
+    };
+    dcats[c.0] = Some(Dense::new(b, o.cin, h, w, conv_backward_data_cpu(&o, &dz.data, b, h, w, &wo)));
+    let mut pending = None;
+    for (i, n) in f.nodes.iter().enumerate().rev() {
+        let layer = &HEAD_LAYERS[i];
+        let dy = match layer.output {
+            LayerOutput::Concat(c, start) => dcats[c.0].as_ref().expect("written").channels(start..start + layer.cout),
+            LayerOutput::Own => pending.take().expect("the next layer wrote this one's gradient"),
+        };
+        match input_grad(&HEAD_LAYERS, i) {
+            InputGrad::None => _ = back(wt, n, &dy, Dx::None, &mut g),
+            InputGrad::Write(c) => dcats[c.0] = back(wt, n, &dy, Dx::Write, &mut g),
+            InputGrad::WriteOwn => pending = back(wt, n, &dy, Dx::Write, &mut g),
+            InputGrad::Add(c, start) => {
+                let target = dcats[c.0].as_mut().expect("the concatenation's reader wrote it first");
+                back(wt, n, &dy, Dx::Add(target, start), &mut g);
+            }
+        }
+    }
     g
 }
 

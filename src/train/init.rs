@@ -13,10 +13,11 @@
 //! * `BatchNorm2d`: weight 1, bias 0, running_mean 0, running_var 1.
 
 use crate::io::checkpoint::StateDict;
+use crate::model::ddl_head::HEAD_LAYERS;
 use crate::tensor::HostTensor;
 use crate::train::rng::Rng;
 
-/// The prefix every head tensor carries in the DDL-MVS state dict.
+/// The prefix every head tensor carries in the DDL-MVS state dict (`HEAD_MODULE` and a dot).
 pub const HEAD_PREFIX: &str = "upsample_net.";
 
 /// What a head tensor is, which decides its initialisation and whether it is trained.
@@ -144,12 +145,7 @@ pub fn init_tensor(name: &str, shape: &[usize], rng: &mut Rng) -> Vec<f32> {
     }
 }
 
-/// Push a conv weight with the given shape.
-fn push_weight(out: &mut Vec<(String, Vec<usize>, TensorRole)>, name: &str, shape: [usize; 4]) {
-    out.push((format!("{HEAD_PREFIX}{name}.weight"), shape.to_vec(), TensorRole::Weight));
-}
-
-/// Push the four tensors of a BatchNorm2d(`c`) named `bn`.
+/// Push the four tensors of a BatchNorm2d(`c`) named `bn` (with the prefix).
 fn push_bn(out: &mut Vec<(String, Vec<usize>, TensorRole)>, bn: &str, c: usize) {
     for (leaf, role) in [
         ("weight", TensorRole::BnWeight),
@@ -157,48 +153,27 @@ fn push_bn(out: &mut Vec<(String, Vec<usize>, TensorRole)>, bn: &str, c: usize) 
         ("running_mean", TensorRole::RunningMean),
         ("running_var", TensorRole::RunningVar),
     ] {
-        out.push((format!("{HEAD_PREFIX}{bn}.{leaf}"), vec![c], role));
+        out.push((format!("{bn}.{leaf}"), vec![c], role));
     }
 }
 
-/// Push a ConvBnReLU `name` (`name.conv.weight` [co, ci, k, k] and `name.bn.*`).
-fn push_conv_bn(out: &mut Vec<(String, Vec<usize>, TensorRole)>, name: &str, ci: usize, co: usize, k: usize) {
-    push_weight(out, &format!("{name}.conv"), [co, ci, k, k]);
-    push_bn(out, &format!("{name}.bn"), co);
-}
-
-/// Every tensor the DDL head uses, with its shape and role, in a fixed order: the
-/// front end (`conv0`, `conv1`, `conv2`, `deconv` + `bn`), then the U-Net
-/// (`mlpconv0..6`, `mlpdeconv6` + `bn64`, `mlpdeconv4` + `bn32`, `mlpdeconv3` + `bn16`,
-/// `mlpconvOut`). Names carry the `upsample_net.` prefix. The unused `conv3`/`res`
-/// of the state dict are not listed.
+/// Every tensor the DDL head uses, with its shape and role, in the order of
+/// [`HEAD_LAYERS`]: per layer its weight, then its BatchNorm's four tensors or its
+/// bias. That is the front end (`conv0`, `conv1`, `conv2`, `deconv` + `bn`), then
+/// the U-Net (`mlpconv0..6`, `mlpdeconv6` + `bn64`, `mlpdeconv4` + `bn32`,
+/// `mlpdeconv3` + `bn16`, `mlpconvOut`). Names carry the `upsample_net.` prefix.
+/// The unused `conv3`/`res` of the state dict are not listed.
 pub fn head_tensors() -> Vec<(String, Vec<usize>, TensorRole)> {
     let mut t = Vec::new();
-    push_conv_bn(&mut t, "conv0", 3, 8, 3);
-    push_conv_bn(&mut t, "conv1", 1, 8, 3);
-    push_conv_bn(&mut t, "conv2", 8, 8, 3);
-    push_weight(&mut t, "deconv", [8, 8, 3, 3]);
-    push_bn(&mut t, "bn", 8);
-    let unet = [
-        (16, 16, 3),
-        (16, 32, 5),
-        (32, 32, 3),
-        (32, 64, 5),
-        (64, 64, 3),
-        (64, 128, 5),
-        (128, 128, 3),
-    ];
-    for (i, (ci, co, k)) in unet.into_iter().enumerate() {
-        push_conv_bn(&mut t, &format!("mlpconv{i}"), ci, co, k);
+    for l in &HEAD_LAYERS {
+        t.push((l.weight_name(), l.weight_shape().to_vec(), TensorRole::Weight));
+        if let Some(bn) = l.bn_module() {
+            push_bn(&mut t, &bn, l.cout);
+        }
+        if let Some(bias) = l.bias_name() {
+            t.push((bias, vec![l.cout], TensorRole::Bias));
+        }
     }
-    push_weight(&mut t, "mlpdeconv6", [128, 64, 3, 3]);
-    push_bn(&mut t, "bn64", 64);
-    push_weight(&mut t, "mlpdeconv4", [128, 32, 3, 3]);
-    push_bn(&mut t, "bn32", 32);
-    push_weight(&mut t, "mlpdeconv3", [64, 16, 3, 3]);
-    push_bn(&mut t, "bn16", 16);
-    push_weight(&mut t, "mlpconvOut", [6, 32, 1, 1]);
-    t.push((format!("{HEAD_PREFIX}mlpconvOut.bias"), vec![6], TensorRole::Bias));
     t
 }
 
