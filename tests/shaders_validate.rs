@@ -127,6 +127,13 @@ fn host_uniform_structs_match_their_wgsl_layout() {
         (Shader::FuseReproject, "PairParams", std::mem::size_of::<PairParams>()),
         (Shader::FuseFinal, "FinalParams", std::mem::size_of::<FinalParams>()),
         (Shader::PmHypotheses, "PmParams", std::mem::size_of::<PmParamsBlock>()),
+        // helper B1: the training step's uniforms
+        (Shader::Adam, "P", std::mem::size_of::<ddlmvs::train::adam::AdamParams>()),
+        (
+            Shader::DepthNormalise,
+            "P",
+            std::mem::size_of::<ddlmvs::train::head::NormaliseParams>(),
+        ),
     ];
     for (shader, name, host) in pairs {
         let wgsl = wgsl_struct_size(shader, name);

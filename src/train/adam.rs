@@ -20,7 +20,7 @@
 use std::sync::Arc;
 
 use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec, Shader};
-use crate::nn::fmap::{ParamSlice, Params};
+use crate::nn::fmap::ParamSlice;
 
 /// Adam's hyper-parameters. `Default` = PyTorch's (lr 1e-3, β 0.9 / 0.999, eps 1e-8).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -63,6 +63,32 @@ pub fn step_scalars(cfg: &AdamConfig, t: u64) -> (f32, f32) {
     ((decimal(cfg.lr) / bc1) as f32, bc2.sqrt() as f32)
 }
 
+/// `struct P` of `shaders/adam.wgsl`, field for field (its size is checked against
+/// naga's layout of the WGSL struct in `tests/shaders_validate.rs`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct AdamParams {
+    /// Elements to update.
+    pub n: u32,
+    /// Element offsets of the parameters, gradients and the two moments in their buffers.
+    pub p_off: u32,
+    pub g_off: u32,
+    pub m_off: u32,
+    pub v_off: u32,
+    pub beta1: f32,
+    /// 1 - beta1.
+    pub omb1: f32,
+    pub beta2: f32,
+    /// 1 - beta2.
+    pub omb2: f32,
+    pub eps: f32,
+}
+
+/// A count or offset as the kernels' u32.
+fn word(v: usize) -> u32 {
+    u32::try_from(v).expect("kernel parameter exceeds u32")
+}
+
 /// The optimizer: its settings and the per-step uniform the recorded step reads.
 pub struct Adam {
     pub cfg: AdamConfig,
@@ -95,19 +121,20 @@ impl Adam {
             return;
         }
         let [b1, omb1, b2, omb2, eps] = constants(&self.cfg);
-        let prm = Params::new()
-            .u(n)
-            .u(params.offset)
-            .u(grads.offset)
-            .u(m.offset)
-            .u(v.offset)
-            .f(b1)
-            .f(omb1)
-            .f(b2)
-            .f(omb2)
-            .f(eps);
+        let prm = AdamParams {
+            n: word(n),
+            p_off: word(params.offset),
+            g_off: word(grads.offset),
+            m_off: word(m.offset),
+            v_off: word(v.offset),
+            beta1: b1,
+            omb1,
+            beta2: b2,
+            omb2,
+            eps,
+        };
         let bindings = vec![
-            prm.upload(gpu),
+            (&gpu.uniform(bytemuck::bytes_of(&prm))).into(),
             (&self.step).into(),
             params.binding(),
             grads.binding(),

@@ -15,7 +15,7 @@ use crate::gpu::{CommandList, Gpu, GpuBuffer, Shader};
 use crate::model::ddl_head::{CONCATS, HEAD_LAYERS, HeadLayer, InputGrad, LayerInput, LayerOp, LayerOutput, input_grad};
 use crate::nn::batchnorm::{BnParams, BnStats, record_bn_backward, record_bn_forward_train};
 use crate::nn::conv_train::{ConvGeom, record_conv_backward_data, record_conv_backward_weight, record_conv_forward};
-use crate::nn::fmap::{Fmap, ParamSlice, Params};
+use crate::nn::fmap::{Fmap, ParamSlice};
 use crate::nn::mixture::{record_mixture_backward, record_mixture_forward};
 use crate::nn::reduce::record_fill;
 use crate::tensor::HostTensor;
@@ -50,6 +50,14 @@ impl ParamEntry {
     }
     pub fn learnable(&self) -> bool {
         self.role.is_learnable()
+    }
+    /// The entry's elements in its flat buffer.
+    pub fn range(&self) -> std::ops::Range<usize> {
+        self.offset..self.offset + self.len()
+    }
+    /// The entry's tensor out of the contents of its flat buffer (or of one laid out alike).
+    pub fn tensor_in(&self, flat: &[f32]) -> HostTensor {
+        HostTensor::new(self.shape.clone(), flat[self.range()].to_vec())
     }
 }
 
@@ -96,7 +104,7 @@ impl HeadParams {
                 return Err(Error::tensor(&e.name, format!("element {i} is not finite ({})", t.data[i])));
             }
             let dst = if e.learnable() { &mut host_p } else { &mut host_s };
-            dst[e.offset..e.offset + e.len()].copy_from_slice(&t.data);
+            dst[e.range()].copy_from_slice(&t.data);
         }
         let up = |data: &[f32]| {
             let b = gpu.buffer(data.len().max(1) as u64 * 4);
@@ -174,13 +182,7 @@ impl HeadParams {
         Ok(self
             .entries
             .iter()
-            .map(|e| {
-                let src = if e.learnable() { &p } else { &s };
-                (
-                    e.name.clone(),
-                    HostTensor::new(e.shape.clone(), src[e.offset..e.offset + e.len()].to_vec()),
-                )
-            })
+            .map(|e| (e.name.clone(), e.tensor_in(if e.learnable() { &p } else { &s })))
             .collect())
     }
 
@@ -191,12 +193,7 @@ impl HeadParams {
             .entries
             .iter()
             .filter(|e| e.learnable())
-            .map(|e| {
-                (
-                    e.name.clone(),
-                    HostTensor::new(e.shape.clone(), g[e.offset..e.offset + e.len()].to_vec()),
-                )
-            })
+            .map(|e| (e.name.clone(), e.tensor_in(&g)))
             .collect())
     }
 }
@@ -518,14 +515,32 @@ impl TrainGraph {
     }
 }
 
+/// `struct P` of `shaders/depth_normalise.wgsl` (its size is checked against naga's layout
+/// of the WGSL struct in `tests/shaders_validate.rs`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct NormaliseParams {
+    /// Elements of the depth batch.
+    pub n: u32,
+    /// Elements of one item.
+    pub per_item: u32,
+}
+
 /// Records `dn = (d - dmin) / R` per batch item (SPEC 4: linear normalisation).
 fn record_normalise(gpu: &Gpu, list: &mut CommandList, depth: &Fmap, range: &Arc<GpuBuffer>, dn: &Fmap) {
-    let per = depth.c * depth.plane();
-    let p = Params::new().u(depth.len()).u(per);
+    let p = NormaliseParams {
+        n: u32::try_from(depth.len()).expect("kernel parameter exceeds u32"),
+        per_item: u32::try_from(depth.c * depth.plane()).expect("kernel parameter exceeds u32"),
+    };
     list.push(
         FORWARD,
         crate::gpu::KernelSpec::new(Shader::DepthNormalise),
-        vec![p.upload(gpu), range.into(), depth.binding(), dn.binding()],
+        vec![
+            (&gpu.uniform(bytemuck::bytes_of(&p))).into(),
+            range.into(),
+            depth.binding(),
+            dn.binding(),
+        ],
         depth.len(),
         0,
     );
