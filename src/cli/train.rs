@@ -6,7 +6,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::cli::synth::parse_size;
 use crate::error::Result;
+use crate::train::loss::LossTerms;
 use crate::train::run::{Event, TrainOptions, train};
+use crate::train::validate::Validation;
 
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
@@ -65,9 +67,24 @@ pub struct TrainArgs {
 }
 
 pub fn run(a: &TrainArgs) -> Result<()> {
+    let opts = options(a)?;
+    let mut progress = Progress::new(opts.steps);
+    let path = train(&opts, &mut |e| progress.report(e));
+    progress.bar.finish_and_clear();
+    let path = path?;
+    println!(
+        "wrote {} (backbone + trained DDL head; `ddlmvs infer --weights {}` uses it)",
+        path.display(),
+        path.display()
+    );
+    Ok(())
+}
+
+/// The training options the arguments give.
+fn options(a: &TrainArgs) -> Result<TrainOptions> {
     // `--crop HxW`: height first, as the issue writes it
     let (h, w) = parse_size(&a.crop)?;
-    let opts = TrainOptions {
+    Ok(TrainOptions {
         scenes: a.scenes.clone(),
         real: a.real.clone(),
         real_share: a.real_share,
@@ -86,78 +103,100 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         checkpoint_every: a.checkpoint_every,
         keep_checkpoints: a.keep_checkpoints.max(1),
         flip: !a.no_flip,
-    };
-    use std::io::IsTerminal;
-    // Without a terminal (a log file, a background run) the bar is hidden:
-    // plain lines then, at most one every 30 s.
-    let plain = !std::io::stderr().is_terminal();
-    let mut last_line = std::time::Instant::now() - std::time::Duration::from_secs(60);
-    let bar = ProgressBar::new(0);
-    bar.set_style(ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} {msg}").unwrap());
-    let mut rate = 0.0f64;
-    let opts_steps = opts.steps;
-    let path = train(&opts, &mut |e| {
-        match e {
-        Event::Cache(scene, done, total, cached) => {
-            bar.set_length(total as u64);
-            bar.set_position(done as u64);
-            bar.set_message(format!("backbone {} ({})", scene.display(), if cached { "cached" } else { "computed" }));
-            if plain && done == total {
-                eprintln!("backbone maps of {} ready ({total} views, {})", scene.display(), if cached { "cached" } else { "computed" });
-            }
+    })
+}
+
+/// The progress bar and, without a terminal (a log file, a background run), plain
+/// lines instead: at most one every 30 s.
+struct Progress {
+    bar: ProgressBar,
+    plain: bool,
+    last_line: std::time::Instant,
+    /// Steps per second, smoothed.
+    rate: f64,
+    steps: u64,
+}
+
+impl Progress {
+    fn new(steps: u64) -> Progress {
+        use std::io::IsTerminal;
+        let bar = ProgressBar::new(0);
+        bar.set_style(ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} {msg}").unwrap());
+        Progress {
+            bar,
+            plain: !std::io::stderr().is_terminal(),
+            last_line: std::time::Instant::now() - std::time::Duration::from_secs(60),
+            rate: 0.0,
+            steps,
         }
-        Event::Start { from, to, views, params } => {
-            bar.suspend(|| eprintln!("training {params} parameters on {views} views, steps {} to {to}", from + 1));
-            bar.set_style(ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} eta {eta} {msg}").unwrap());
-            bar.set_length(to);
-            bar.set_position(from);
-        }
-        Event::Step { step, terms: t, seconds } => {
-            rate = if rate == 0.0 { 1.0 / seconds } else { 0.9 * rate + 0.1 / seconds };
-            bar.set_position(step);
-            let msg = format!(
-                "loss {:.4} (depth {:.4} smooth {:.4} edge {:.4} bimodal {:.4}) {rate:.2} steps/s",
-                t.total, t.depth, t.smooth, t.edge, t.bimodal
-            );
-            if plain && (last_line.elapsed().as_secs() >= 30 || step == opts_steps) {
-                let left = (opts_steps - step) as f64 / rate.max(1e-9);
-                eprintln!("step {step}/{}: {msg}, {:.0} min left", opts_steps, left / 60.0);
-                last_line = std::time::Instant::now();
-            }
-            bar.set_message(msg);
-        }
-        Event::Validation { step, v } => bar.suspend(|| { eprintln!(
-            "step {step}: validation on {} views: DDL head MAE {:.4} (boundary {:.4}, smooth {:.4}, above T {:.2} %), PatchmatchNet MAE {:.4} (boundary {:.4}, smooth {:.4}, above T {:.2} %)",
-            v.views,
-            v.ddl.mae(),
-            v.ddl.boundary_mae(),
-            v.ddl.smooth_mae(),
-            100.0 * v.ddl.ratio_above(),
-            v.pm.mae(),
-            v.pm.boundary_mae(),
-            v.pm.smooth_mae(),
-            100.0 * v.pm.ratio_above()
-        ); eprintln!(
-            "  per scene DDL/PatchmatchNet: MAE {:.3}, boundary {:.3} (means of {} scenes; worst {}); mean signed error DDL {:+.4}, PatchmatchNet {:+.4}; edge contrast {:.2}; mixture: {}",
-            v.mean_scene_ratios().0,
-            v.mean_scene_ratios().1,
-            v.scenes.len(),
-            v.worst_scene().map_or("-".to_string(), |(s, r)| format!("{r:.3} on {s}")),
-            v.ddl.mean_signed(),
-            v.pm.mean_signed(),
-            v.contrast.contrast(),
-            v.health.summary()
-        )}),
-        Event::Compiled(c) => bar.suspend(|| eprintln!("{c}")),
-        Event::Checkpoint(p) => bar.set_message(format!("checkpoint {}", p.display())),
     }
-    });
-    bar.finish_and_clear();
-    let path = path?;
-    println!(
-        "wrote {} (backbone + trained DDL head; `ddlmvs infer --weights {}` uses it)",
-        path.display(),
-        path.display()
-    );
-    Ok(())
+
+    fn report(&mut self, e: Event) {
+        let bar = &self.bar;
+        match e {
+            Event::Cache(scene, done, total, cached) => {
+                let how = if cached { "cached" } else { "computed" };
+                bar.set_length(total as u64);
+                bar.set_position(done as u64);
+                bar.set_message(format!("backbone {} ({how})", scene.display()));
+                if self.plain && done == total {
+                    eprintln!("backbone maps of {} ready ({total} views, {how})", scene.display());
+                }
+            }
+            Event::Start { from, to, views, params } => {
+                bar.suspend(|| eprintln!("training {params} parameters on {views} views, steps {} to {to}", from + 1));
+                bar.set_style(ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} eta {eta} {msg}").unwrap());
+                bar.set_length(to);
+                bar.set_position(from);
+            }
+            Event::Step { step, terms: t, seconds } => self.step(step, t, seconds),
+            Event::Validation { step, v } => bar.suspend(|| eprintln!("{}", validation_lines(step, v))),
+            Event::Compiled(c) => bar.suspend(|| eprintln!("{c}")),
+            Event::Checkpoint(p) => bar.set_message(format!("checkpoint {}", p.display())),
+        }
+    }
+
+    fn step(&mut self, step: u64, t: &LossTerms, seconds: f64) {
+        self.rate = if self.rate == 0.0 {
+            1.0 / seconds
+        } else {
+            0.9 * self.rate + 0.1 / seconds
+        };
+        let rate = self.rate;
+        self.bar.set_position(step);
+        let msg = format!(
+            "loss {:.4} (depth {:.4} smooth {:.4} edge {:.4} bimodal {:.4}) {rate:.2} steps/s",
+            t.total, t.depth, t.smooth, t.edge, t.bimodal
+        );
+        if self.plain && (self.last_line.elapsed().as_secs() >= 30 || step == self.steps) {
+            let left = (self.steps - step) as f64 / rate.max(1e-9);
+            eprintln!("step {step}/{}: {msg}, {:.0} min left", self.steps, left / 60.0);
+            self.last_line = std::time::Instant::now();
+        }
+        self.bar.set_message(msg);
+    }
+}
+
+/// The two lines a validation prints.
+fn validation_lines(step: u64, v: &Validation) -> String {
+    format!(
+        "step {step}: validation on {} views: DDL head MAE {:.4} (boundary {:.4}, smooth {:.4}, above T {:.2} %), PatchmatchNet MAE {:.4} (boundary {:.4}, smooth {:.4}, above T {:.2} %)\n  per scene DDL/PatchmatchNet: MAE {:.3}, boundary {:.3} (means of {} scenes; worst {}); mean signed error DDL {:+.4}, PatchmatchNet {:+.4}; edge contrast {:.2}; mixture: {}",
+        v.views,
+        v.ddl.mae(),
+        v.ddl.boundary_mae(),
+        v.ddl.smooth_mae(),
+        100.0 * v.ddl.ratio_above(),
+        v.pm.mae(),
+        v.pm.boundary_mae(),
+        v.pm.smooth_mae(),
+        100.0 * v.pm.ratio_above(),
+        v.mean_scene_ratios().0,
+        v.mean_scene_ratios().1,
+        v.scenes.len(),
+        v.worst_scene().map_or("-".to_string(), |(s, r)| format!("{r:.3} on {s}")),
+        v.ddl.mean_signed(),
+        v.pm.mean_signed(),
+        v.contrast.contrast(),
+        v.health.summary()
+    )
 }

@@ -13,6 +13,7 @@ use std::path::{Path, PathBuf};
 use crate::engine::{Engine, ImageInput};
 use crate::error::{Error, Result};
 use crate::eval::read_mask;
+use crate::io::camera::Camera;
 use crate::io::checkpoint::StateDict;
 use crate::io::pfm::read_pfm;
 use crate::io::safetensors_io::{load_safetensors_with_metadata, save_safetensors};
@@ -166,16 +167,40 @@ pub fn load_scene_views(
             scene_dir.display()
         )));
     }
+    let refs = views_with_ground_truth(&scene, scene_dir, src_views)?;
+    let mut cache = SceneCache {
+        engine,
+        scene: &scene,
+        scene_dir,
+        dir: scene_cache_dir(cache_root, scene_dir),
+        backbone_hash,
+        hashes: BTreeMap::new(),
+    };
+    let mut out = Vec::with_capacity(refs.len());
+    for (i, (id, srcs)) in refs.iter().enumerate() {
+        let (view, hit) = cache.load_view(*id, srcs)?;
+        out.push(view);
+        progress(i + 1, refs.len(), hit);
+    }
+    Ok(out)
+}
+
+/// `cache_root/{scene}-{hash of its canonical path}`.
+fn scene_cache_dir(cache_root: &Path, scene_dir: &Path) -> PathBuf {
     let canonical = scene_dir.canonicalize().unwrap_or_default();
     let name = canonical
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| "scene".into());
-    let dir = cache_root.join(format!(
+    cache_root.join(format!(
         "{name}-{:08x}",
         fnv1a(canonical.to_string_lossy().as_bytes(), FNV_OFFSET) as u32
-    ));
-    let mut hashes = BTreeMap::new();
+    ))
+}
+
+/// The reference views of `scene` with source views (the first `src_views` of each) and a
+/// ground-truth file; errors when there are none.
+fn views_with_ground_truth(scene: &Scene, scene_dir: &Path, src_views: usize) -> Result<Vec<(u32, Vec<u32>)>> {
     let refs: Vec<(u32, Vec<u32>)> = scene
         .pairs
         .iter()
@@ -200,29 +225,51 @@ pub fn load_scene_views(
             ground_truth_path(scene_dir, scene.pairs.first().map(|p| p.0).unwrap_or(0)).display()
         )));
     }
-    let mut out = Vec::with_capacity(refs.len());
-    for (i, (id, srcs)) in refs.iter().enumerate() {
-        let mut key = fnv1a(&backbone_hash.to_le_bytes(), FNV_OFFSET);
+    Ok(refs)
+}
+
+/// One scene's views and their cache folder, with the file hashes computed so far.
+struct SceneCache<'a> {
+    engine: &'a Engine,
+    scene: &'a Scene,
+    scene_dir: &'a Path,
+    dir: PathBuf,
+    backbone_hash: u64,
+    hashes: BTreeMap<PathBuf, u64>,
+}
+
+impl SceneCache<'_> {
+    /// The cache key of reference `id` with sources `srcs`: the backbone, the control flow
+    /// and the bytes of every image and camera involved.
+    fn key(&mut self, id: u32, srcs: &[u32]) -> Result<String> {
+        let mut key = fnv1a(&self.backbone_hash.to_le_bytes(), FNV_OFFSET);
         key = fnv1a(
-            format!("prop3={};jitter=0.5;", engine.config.network.propagate_stage3_first).as_bytes(),
+            format!("prop3={};jitter=0.5;", self.engine.config.network.propagate_stage3_first).as_bytes(),
             key,
         );
-        for v in std::iter::once(id).chain(srcs) {
-            let e = scene
+        for v in std::iter::once(&id).chain(srcs) {
+            let e = self
+                .scene
                 .view(*v)
-                .ok_or_else(|| Error::Invalid(format!("{}: view {v} has no entry", scene_dir.display())))?;
-            key = fnv1a(&file_hash(&e.image_path, &mut hashes)?.to_le_bytes(), key);
-            key = fnv1a(&file_hash(&e.cam_path, &mut hashes)?.to_le_bytes(), key);
+                .ok_or_else(|| Error::Invalid(format!("{}: view {v} has no entry", self.scene_dir.display())))?;
+            key = fnv1a(&file_hash(&e.image_path, &mut self.hashes)?.to_le_bytes(), key);
+            key = fnv1a(&file_hash(&e.cam_path, &mut self.hashes)?.to_le_bytes(), key);
         }
-        let key = format!("{key:016x}");
-        let path = dir.join(format!("{id:08}.safetensors"));
-        let (full, cam) = scene.load_network_image(*id, None)?;
+        Ok(format!("{key:016x}"))
+    }
+
+    /// View `id` with its backbone maps (from the cache, or computed and cached) and ground
+    /// truth, cropped to a multiple of 8; and whether the cache held the maps.
+    fn load_view(&mut self, id: u32, srcs: &[u32]) -> Result<(ViewData, bool)> {
+        let key = self.key(id, srcs)?;
+        let path = self.dir.join(format!("{id:08}.safetensors"));
+        let (full, cam) = self.scene.load_network_image(id, None)?;
         let (fh, fw) = (full.shape[1], full.shape[2]);
         let (h, w) = (floor8(fh), floor8(fw));
         if h < 16 || w < 16 {
             return Err(Error::Invalid(format!(
                 "{}: view {id} is {fw}x{fh}; training views must be at least 16x16",
-                scene_dir.display()
+                self.scene_dir.display()
             )));
         }
         let image = crop_top_left(&full, h, w);
@@ -231,38 +278,16 @@ pub fn load_scene_views(
         let [stage1, pm_depth, confidence] = match cached {
             Some(m) => m,
             None => {
-                let reference = engine.prepare(&ImageInput {
-                    image: image.clone(),
-                    camera: cam,
-                })?;
-                let mut prepared = Vec::new();
-                for s in srcs {
-                    let (img, c) = scene.load_network_image(*s, None)?;
-                    // a source of another size is left for the engine to refuse with its message
-                    let img = if img.shape[1] >= h && img.shape[2] >= w {
-                        crop_top_left(&img, h, w)
-                    } else {
-                        img
-                    };
-                    prepared.push(engine.prepare(&ImageInput { image: img, camera: c })?);
-                }
-                let maps = engine.backbone_maps(&reference, &prepared.iter().collect::<Vec<_>>())?;
-                std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
-                let mut sd = StateDict::new();
-                for (n, t) in ["stage1", "pm_depth", "confidence"].iter().zip(&maps) {
-                    sd.insert(*n, t.clone());
-                }
-                let mut meta = BTreeMap::new();
-                meta.insert("key".to_string(), key.clone());
-                save_safetensors(&path, &sd, Some(&meta))?;
+                let maps = self.backbone_maps(&image, cam, srcs)?;
+                self.write(&path, &key, &maps)?;
                 maps
             }
         };
-        let (depth_gt, mask) = load_ground_truth(scene_dir, *id, fw, fh)?;
+        let (depth_gt, mask) = load_ground_truth(self.scene_dir, id, fw, fh)?;
         let (depth_gt, mask) = (crop_top_left(&depth_gt, h, w), crop_top_left(&mask, h, w));
-        out.push(ViewData {
-            scene: scene_dir.to_path_buf(),
-            id: *id,
+        let view = ViewData {
+            scene: self.scene_dir.to_path_buf(),
+            id,
             image,
             stage1,
             pm_depth,
@@ -271,10 +296,44 @@ pub fn load_scene_views(
             mask,
             depth_min: cam.depth_min,
             depth_max: cam.depth_max,
-        });
-        progress(i + 1, refs.len(), hit);
+        };
+        Ok((view, hit))
     }
-    Ok(out)
+
+    /// The backbone's maps of the reference `image` (already cropped) with sources `srcs`
+    /// cropped alike.
+    fn backbone_maps(&self, image: &HostTensor, camera: Camera, srcs: &[u32]) -> Result<[HostTensor; 3]> {
+        let (h, w) = (image.shape[1], image.shape[2]);
+        let engine = self.engine;
+        let reference = engine.prepare(&ImageInput {
+            image: image.clone(),
+            camera,
+        })?;
+        let mut prepared = Vec::new();
+        for s in srcs {
+            let (img, c) = self.scene.load_network_image(*s, None)?;
+            // a source of another size is left for the engine to refuse with its message
+            let img = if img.shape[1] >= h && img.shape[2] >= w {
+                crop_top_left(&img, h, w)
+            } else {
+                img
+            };
+            prepared.push(engine.prepare(&ImageInput { image: img, camera: c })?);
+        }
+        engine.backbone_maps(&reference, &prepared.iter().collect::<Vec<_>>())
+    }
+
+    /// Writes `maps` to the cache file `path` under `key`.
+    fn write(&self, path: &Path, key: &str, maps: &[HostTensor; 3]) -> Result<()> {
+        std::fs::create_dir_all(&self.dir).map_err(|e| Error::io(&self.dir, e))?;
+        let mut sd = StateDict::new();
+        for (n, t) in ["stage1", "pm_depth", "confidence"].iter().zip(maps) {
+            sd.insert(*n, t.clone());
+        }
+        let mut meta = BTreeMap::new();
+        meta.insert("key".to_string(), key.to_string());
+        save_safetensors(path, &sd, Some(&meta))
+    }
 }
 
 /// The cached maps when the file exists, carries `key` and has the right shapes.

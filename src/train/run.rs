@@ -99,26 +99,78 @@ pub fn train_on(gpu: &Arc<Gpu>, opts: &TrainOptions, report: &mut dyn FnMut(Even
     check_options(opts)?;
     std::fs::create_dir_all(&opts.out).map_err(|e| Error::io(&opts.out, e))?;
     let backbone = Weights::load_or_bundled(opts.weights.as_deref())?;
-    let engine = Engine::with_gpu(
-        gpu.clone(),
-        &backbone,
-        EngineConfig {
-            head: Some(HeadKind::PatchmatchNet),
-            stage3_propagation: Some(false),
-            ..Default::default()
-        },
-    )
-    .or_else(|_| {
-        // a DDL-MVS checkpoint has no residual head: run it with its own head (the backbone is what matters)
-        Engine::with_gpu(
-            gpu.clone(),
-            &backbone,
-            EngineConfig {
-                stage3_propagation: Some(false),
-                ..Default::default()
-            },
-        )
-    })?;
+    let engine = backbone_engine(&gpu, &backbone)?;
+    let views = load_views(&engine, opts, &backbone, report)?;
+    let config = config_text(opts);
+    let mut state = initial_state(opts, &backbone, &config)?;
+    let run = RecordedStep::new(&gpu, opts, &state)?;
+    let compiled = gpu.prepare(&run.list)?;
+    if compiled.pipelines > 0 {
+        report(Event::Compiled(compiled));
+    }
+    let mut history = read_history(&opts.out.join("loss.jsonl"), state.step)?;
+    report(Event::Start {
+        from: state.step,
+        to: opts.steps,
+        views: views.train.len(),
+        params: run.hp.n_params,
+    });
+    let mut rng = state.rng.clone();
+    while state.step < opts.steps {
+        let t0 = Instant::now();
+        let step = state.step + 1;
+        let terms = run.step(opts, &views, &mut rng, step)?;
+        state.step = step;
+        history.push((step, terms));
+        append_jsonl(&opts.out.join("loss.jsonl"), &loss_fields(step, &terms))?;
+        report(Event::Step {
+            step,
+            terms: &terms,
+            seconds: t0.elapsed().as_secs_f64(),
+        });
+        let last = step == opts.steps;
+        if step % opts.checkpoint_every == 0 || last {
+            state.rng = rng.clone();
+            let p = run.checkpoint(opts, &mut state, &history)?;
+            report(Event::Checkpoint(&p));
+        }
+        if !views.val.is_empty() && (step % opts.val_every == 0 || last) {
+            let v = validate(&gpu, &run.hp.download(&gpu)?, &views.val)?;
+            append_jsonl(&opts.out.join("metrics.jsonl"), &val_fields(step, &v))?;
+            report(Event::Validation { step, v: &v });
+        }
+    }
+    // ---- final weights: the backbone and the trained head ----
+    let (sd, meta) = model_weights(&backbone, run.hp.download(&gpu)?, state.step, &config);
+    let path = opts.out.join("ddlmvs.safetensors");
+    save_safetensors(&path, &sd, Some(&meta))?;
+    Ok(path)
+}
+
+/// The frozen backbone: PatchmatchNet's network without stage-3 propagation, or with its own
+/// head for a DDL-MVS checkpoint, which has no residual head (the backbone is what matters).
+fn backbone_engine(gpu: &Arc<Gpu>, backbone: &Weights) -> Result<Engine> {
+    let config = |head| EngineConfig {
+        head,
+        stage3_propagation: Some(false),
+        ..Default::default()
+    };
+    Engine::with_gpu(gpu.clone(), backbone, config(Some(HeadKind::PatchmatchNet)))
+        .or_else(|_| Engine::with_gpu(gpu.clone(), backbone, config(None)))
+}
+
+/// The views a run trains on (synthetic scenes first, then real ones) and validates on.
+struct RunViews {
+    /// Training views in the loss's units.
+    train: Vec<TrainView>,
+    n_synth: usize,
+    n_real: usize,
+    val: Vec<ViewData>,
+}
+
+/// Loads every scene's views with the backbone's maps (cached under `out/cache`) and checks
+/// that the crop fits every training view.
+fn load_views(engine: &Engine, opts: &TrainOptions, backbone: &Weights, report: &mut dyn FnMut(Event)) -> Result<RunViews> {
     let bhash = weights_hash(
         &backbone
             .tensors
@@ -131,7 +183,7 @@ pub fn train_on(gpu: &Arc<Gpu>, opts: &TrainOptions, report: &mut dyn FnMut(Even
     let load = |scenes: &[PathBuf], report: &mut dyn FnMut(Event)| -> Result<Vec<ViewData>> {
         let mut all = Vec::new();
         for s in scenes {
-            all.extend(load_scene_views(&engine, s, &cache, opts.src_views, bhash, &mut |d, n, c| {
+            all.extend(load_scene_views(engine, s, &cache, opts.src_views, bhash, &mut |d, n, c| {
                 report(Event::Cache(s, d, n, c))
             })?);
         }
@@ -141,7 +193,7 @@ pub fn train_on(gpu: &Arc<Gpu>, opts: &TrainOptions, report: &mut dyn FnMut(Even
     let n_synth = train_views.len();
     train_views.extend(load(&opts.real, report)?);
     let n_real = train_views.len() - n_synth;
-    let val_views = load(&opts.val, report)?;
+    let val = load(&opts.val, report)?;
     let (ch, cw) = opts.crop;
     for v in &train_views {
         let (h, w) = (v.image.shape[1], v.image.shape[2]);
@@ -153,92 +205,113 @@ pub fn train_on(gpu: &Arc<Gpu>, opts: &TrainOptions, report: &mut dyn FnMut(Even
             )));
         }
     }
-    let scaled: Vec<TrainView> = train_views.iter().map(to_train_view).collect();
+    Ok(RunViews {
+        train: train_views.iter().map(to_train_view).collect(),
+        n_synth,
+        n_real,
+        val,
+    })
+}
 
-    // ---- state: fresh or resumed ----
-    let config = config_text(opts);
-    let mut state = match &opts.resume {
-        Some(dir) => {
-            let p = if dir.is_file() {
-                Some(dir.clone())
-            } else {
-                latest_checkpoint(dir)?
-            };
-            let p = p.ok_or_else(|| Error::Invalid(format!("--resume {}: no checkpoint found there", dir.display())))?;
-            load_checkpoint(&p)?
-        }
-        None => fresh_state(opts, &backbone, config.clone()),
+/// The state to start from: the checkpoint `--resume` names (a file, or the latest in a
+/// folder), else a fresh one.
+fn initial_state(opts: &TrainOptions, backbone: &Weights, config: &str) -> Result<TrainState> {
+    let Some(dir) = &opts.resume else {
+        return Ok(fresh_state(opts, backbone, config.to_string()));
     };
-    let head: BTreeMap<String, HostTensor> = state.params.iter().map(|(k, v)| (k.to_string(), v.clone())).collect();
-    let hp = HeadParams::upload(&gpu, &head)?;
-    let moment = |sd: &StateDict| -> Result<ParamSlice> {
-        let mut flat = vec![0f32; hp.n_params];
-        for e in hp.entries.iter().filter(|e| e.learnable()) {
-            if let Some(t) = sd.get(&e.name) {
-                if t.shape != e.shape {
-                    return Err(Error::tensor(
-                        &e.name,
-                        format!("Adam moment has shape {:?}, expected {:?}", t.shape, e.shape),
-                    ));
-                }
-                flat[e.offset..e.offset + e.len()].copy_from_slice(&t.data);
+    let p = if dir.is_file() {
+        Some(dir.clone())
+    } else {
+        latest_checkpoint(dir)?
+    };
+    let p = p.ok_or_else(|| Error::Invalid(format!("--resume {}: no checkpoint found there", dir.display())))?;
+    load_checkpoint(&p)
+}
+
+/// An Adam moment of `state` on the device in the learnable layout of `hp` (zeros for a
+/// tensor the state lacks).
+fn upload_moment(gpu: &Gpu, hp: &HeadParams, sd: &StateDict) -> Result<ParamSlice> {
+    let mut flat = vec![0f32; hp.n_params];
+    for e in hp.entries.iter().filter(|e| e.learnable()) {
+        if let Some(t) = sd.get(&e.name) {
+            if t.shape != e.shape {
+                return Err(Error::tensor(
+                    &e.name,
+                    format!("Adam moment has shape {:?}, expected {:?}", t.shape, e.shape),
+                ));
             }
+            flat[e.range()].copy_from_slice(&t.data);
         }
-        let buf = gpu.buffer(hp.n_params as u64 * 4);
-        gpu.queue.write_buffer(buf.raw(), 0, bytemuck::cast_slice(&flat));
-        Ok(ParamSlice {
-            buf,
-            offset: 0,
-            len: hp.n_params,
+    }
+    let buf = gpu.buffer(hp.n_params as u64 * 4);
+    gpu.queue.write_buffer(buf.raw(), 0, bytemuck::cast_slice(&flat));
+    Ok(ParamSlice {
+        buf,
+        offset: 0,
+        len: hp.n_params,
+    })
+}
+
+/// The recorded training step (forward, loss, backward, Adam) with the head's tensors and
+/// the optimizer's moments on the device.
+struct RecordedStep {
+    gpu: Arc<Gpu>,
+    hp: HeadParams,
+    m: ParamSlice,
+    v: ParamSlice,
+    graph: TrainGraph,
+    adam: Adam,
+    /// The graph's list followed by the optimizer's step.
+    list: CommandList,
+}
+
+impl RecordedStep {
+    /// Uploads `state` and records the step for batches of `opts.batch` crops of `opts.crop`.
+    fn new(gpu: &Arc<Gpu>, opts: &TrainOptions, state: &TrainState) -> Result<RecordedStep> {
+        let head: BTreeMap<String, HostTensor> = state.params.iter().map(|(k, v)| (k.to_string(), v.clone())).collect();
+        let hp = HeadParams::upload(gpu, &head)?;
+        let (m, v) = (upload_moment(gpu, &hp, &state.adam_m)?, upload_moment(gpu, &hp, &state.adam_v)?);
+        let (ch, cw) = opts.crop;
+        let graph = TrainGraph::record(gpu, &hp, opts.batch, ch, cw, &LossConfig::default(), true)?;
+        let adam = Adam::new(
+            gpu,
+            AdamConfig {
+                lr: opts.lr,
+                ..AdamConfig::default()
+            },
+        );
+        let mut list = graph.list.clone();
+        let mut opt_list = CommandList::new();
+        adam.record_step(gpu, &mut opt_list, &hp.all_params(), &hp.all_grads(), &m, &v);
+        list.append(opt_list);
+        Ok(RecordedStep {
+            gpu: gpu.clone(),
+            hp,
+            m,
+            v,
+            graph,
+            adam,
+            list,
         })
-    };
-    let (m, v) = (moment(&state.adam_m)?, moment(&state.adam_v)?);
-    let graph = TrainGraph::record(&gpu, &hp, opts.batch, ch, cw, &LossConfig::default(), true)?;
-    let adam = Adam::new(
-        &gpu,
-        AdamConfig {
-            lr: opts.lr,
-            ..AdamConfig::default()
-        },
-    );
-    let mut list = graph.list.clone();
-    let mut opt_list = CommandList::new();
-    adam.record_step(&gpu, &mut opt_list, &hp.all_params(), &hp.all_grads(), &m, &v);
-    list.append(opt_list);
-    let compiled = gpu.prepare(&list)?;
-    if compiled.pipelines > 0 {
-        report(Event::Compiled(compiled));
     }
 
-    let mut history = read_history(&opts.out.join("loss.jsonl"), state.step)?;
-    report(Event::Start {
-        from: state.step,
-        to: opts.steps,
-        views: scaled.len(),
-        params: hp.n_params,
-    });
-    let mut rng = state.rng.clone();
-    while state.step < opts.steps {
-        let t0 = Instant::now();
-        let step = state.step + 1;
+    /// Runs step `step` on a batch of crops drawn with `rng`; errors on a non-finite loss.
+    fn step(&self, opts: &TrainOptions, views: &RunViews, rng: &mut Rng, step: u64) -> Result<LossTerms> {
+        let gpu = &self.gpu;
+        let (ch, cw) = opts.crop;
         let mut crops = Vec::with_capacity(opts.batch);
         for _ in 0..opts.batch {
-            let i = pick_view(&mut rng, n_synth, n_real, opts.real_share);
+            let i = pick_view(rng, views.n_synth, views.n_real, opts.real_share);
             let flip = opts.flip && rng.below(2) == 1;
-            crops.push(sample_crop(&scaled[i], ch, cw, flip, &mut rng)?);
+            crops.push(sample_crop(&views.train[i], ch, cw, flip, rng)?);
         }
         let b = stack_batch(&crops);
-        graph.write_inputs(
-            &gpu,
-            &b.image.data,
-            &b.depth_stage1.data,
-            &b.depth_gt.data,
-            &b.mask.data,
-            &b.range_flat(),
-        )?;
-        adam.set_step_lr(&gpu, step, lr_at(opts.lr, &opts.lr_milestones, step));
-        gpu.run(&list)?;
-        let terms = read_terms(&gpu, &graph.terms)?;
+        let range = b.range_flat();
+        self.graph
+            .write_inputs(gpu, &b.image.data, &b.depth_stage1.data, &b.depth_gt.data, &b.mask.data, &range)?;
+        self.adam.set_step_lr(gpu, step, lr_at(opts.lr, &opts.lr_milestones, step));
+        gpu.run(&self.list)?;
+        let terms = read_terms(gpu, &self.graph.terms)?;
         if let Some(bad) = non_finite_term(&terms) {
             return Err(Error::Invalid(format!(
                 "step {step}: the {bad} term of the loss is not finite (total {}, depth {}, smoothness {}, edge {}, bimodal {}); stopped, the last good checkpoint in {} is kept",
@@ -250,35 +323,19 @@ pub fn train_on(gpu: &Arc<Gpu>, opts: &TrainOptions, report: &mut dyn FnMut(Even
                 opts.out.display()
             )));
         }
-        state.step = step;
-        history.push((step, terms));
-        append_jsonl(&opts.out.join("loss.jsonl"), &loss_fields(step, &terms))?;
-        report(Event::Step {
-            step,
-            terms: &terms,
-            seconds: t0.elapsed().as_secs_f64(),
-        });
-        let last = step == opts.steps;
-        if step % opts.checkpoint_every == 0 || last {
-            state.rng = rng.clone();
-            save_state(&gpu, &hp, &m, &v, &mut state)?;
-            let p = checkpoint_path(&opts.out, step);
-            save_checkpoint(&p, &state)?;
-            prune_checkpoints(&opts.out, opts.keep_checkpoints)?;
-            write_curve(&opts.out, &history)?;
-            report(Event::Checkpoint(&p));
-        }
-        if !val_views.is_empty() && (step % opts.val_every == 0 || last) {
-            let v = validate(&gpu, &hp.download(&gpu)?, &val_views)?;
-            append_jsonl(&opts.out.join("metrics.jsonl"), &val_fields(step, &v))?;
-            report(Event::Validation { step, v: &v });
-        }
+        Ok(terms)
     }
-    // ---- final weights: the backbone and the trained head ----
-    let (sd, meta) = model_weights(&backbone, hp.download(&gpu)?, state.step, &config);
-    let path = opts.out.join("ddlmvs.safetensors");
-    save_safetensors(&path, &sd, Some(&meta))?;
-    Ok(path)
+
+    /// Saves the checkpoint of `state` (with the device's tensors and moments), prunes old
+    /// ones and redraws the loss curve; returns the checkpoint's path.
+    fn checkpoint(&self, opts: &TrainOptions, state: &mut TrainState, history: &[(u64, LossTerms)]) -> Result<PathBuf> {
+        save_state(&self.gpu, &self.hp, &self.m, &self.v, state)?;
+        let p = checkpoint_path(&opts.out, state.step);
+        save_checkpoint(&p, state)?;
+        prune_checkpoints(&opts.out, opts.keep_checkpoints)?;
+        write_curve(&opts.out, history)?;
+        Ok(p)
+    }
 }
 
 /// The model file of a trained head: every backbone tensor except PatchmatchNet's
@@ -374,14 +431,8 @@ fn save_state(gpu: &Gpu, hp: &HeadParams, m: &ParamSlice, v: &ParamSlice, state:
     let vv = gpu.read_range(&v.buf, 0, hp.n_params)?;
     let (mut sm, mut sv) = (StateDict::new(), StateDict::new());
     for e in hp.entries.iter().filter(|e| e.learnable()) {
-        sm.insert(
-            e.name.clone(),
-            HostTensor::new(e.shape.clone(), mm[e.offset..e.offset + e.len()].to_vec()),
-        );
-        sv.insert(
-            e.name.clone(),
-            HostTensor::new(e.shape.clone(), vv[e.offset..e.offset + e.len()].to_vec()),
-        );
+        sm.insert(e.name.clone(), e.tensor_in(&mm));
+        sv.insert(e.name.clone(), e.tensor_in(&vv));
     }
     state.adam_m = sm;
     state.adam_v = sv;

@@ -34,11 +34,7 @@ impl StepInputs {
     /// leading batch axis) and the depth range from `train.input.depth_min/max`,
     /// else `eval.input.depth_min/max` (one value, or one per item).
     pub fn from_state_dict(sd: &StateDict, path: &Path) -> Result<StepInputs> {
-        let get = |n: &str| {
-            sd.get(n)
-                .ok_or_else(|| Error::format(path, None, format!("tensor `{n}` is missing")))
-        };
-        let image = get("train.input.image")?;
+        let image = tensor(sd, path, "train.input.image")?;
         let batched = image.shape.len() == 4;
         let (b, h, w) = match image.shape.as_slice() {
             [3, h, w] => (1, *h, *w),
@@ -51,73 +47,82 @@ impl StepInputs {
                 ));
             }
         };
-        let plane = |n: &str, hh: usize, ww: usize| -> Result<Vec<f32>> {
-            let t = get(n)?;
-            let ok = t.shape == [hh, ww] || t.shape == [b, hh, ww] || t.shape == [b, 1, hh, ww] || (b == 1 && t.shape == [1, hh, ww]);
-            if !ok {
-                return Err(Error::format(
-                    path,
-                    None,
-                    format!(
-                        "`{n}` has shape {:?}, expected [{b}, {hh}, {ww}] (or without the batch axis)",
-                        t.shape
-                    ),
-                ));
-            }
-            if let Some(i) = t.data.iter().position(|v| !v.is_finite()) {
-                return Err(Error::format(path, None, format!("`{n}` element {i} is not finite")));
-            }
-            Ok(t.data.clone())
-        };
         if h % 8 != 0 || w % 8 != 0 {
             return Err(Error::format(path, None, format!("crop {w}x{h} is not a multiple of 8")));
         }
-        let depth = plane("train.input.depth", h / 2, w / 2)?;
-        let depth_gt = plane("train.input.depth_gt", h, w)?;
-        let mask = plane("train.input.mask", h, w)?;
-        let scalar =
-            |n: &str| -> Option<&HostTensor> { sd.get(&format!("train.input.{n}")).or_else(|| sd.get(&format!("eval.input.{n}"))) };
-        let (dmin, dmax) = match (scalar("depth_min"), scalar("depth_max")) {
-            (Some(a), Some(z)) => (a, z),
-            _ => {
-                return Err(Error::format(
-                    path,
-                    None,
-                    "no depth range: neither `train.input.depth_min/max` nor `eval.input.depth_min/max`",
-                ));
-            }
-        };
-        let mut range = Vec::with_capacity(2 * b);
-        for i in 0..b {
-            let pick = |t: &HostTensor, n: &str| -> Result<f32> {
-                match t.data.len() {
-                    1 => Ok(t.data[0]),
-                    l if l == b => Ok(t.data[i]),
-                    l => Err(Error::format(path, None, format!("`{n}` has {l} values for a batch of {b}"))),
-                }
-            };
-            let (lo, hi) = (pick(dmin, "depth_min")?, pick(dmax, "depth_max")?);
-            if !(lo.is_finite() && hi.is_finite() && hi > lo) {
-                return Err(Error::format(
-                    path,
-                    None,
-                    format!("depth range {lo}..{hi} of item {i} is not a finite, increasing range"),
-                ));
-            }
-            range.extend([lo, hi - lo]);
-        }
+        let plane = |n: &str, hh: usize, ww: usize| read_plane(sd, path, n, [b, hh, ww]);
         Ok(StepInputs {
             batch: b,
             h,
             w,
             image: image.data.clone(),
-            depth,
-            depth_gt,
-            mask,
-            range,
+            depth: plane("train.input.depth", h / 2, w / 2)?,
+            depth_gt: plane("train.input.depth_gt", h, w)?,
+            mask: plane("train.input.mask", h, w)?,
+            range: depth_range(sd, path, b)?,
             batched,
         })
     }
+}
+
+/// The tensor `n` of `sd` (read from `path`), or an error naming both.
+fn tensor<'a>(sd: &'a StateDict, path: &Path, n: &str) -> Result<&'a HostTensor> {
+    sd.get(n)
+        .ok_or_else(|| Error::format(path, None, format!("tensor `{n}` is missing")))
+}
+
+/// The finite values of the map `n`, shaped [b, h, w] with or without the batch axis
+/// (or [b, 1, h, w]).
+fn read_plane(sd: &StateDict, path: &Path, n: &str, [b, hh, ww]: [usize; 3]) -> Result<Vec<f32>> {
+    let t = tensor(sd, path, n)?;
+    let ok = t.shape == [hh, ww] || t.shape == [b, hh, ww] || t.shape == [b, 1, hh, ww] || (b == 1 && t.shape == [1, hh, ww]);
+    if !ok {
+        return Err(Error::format(
+            path,
+            None,
+            format!(
+                "`{n}` has shape {:?}, expected [{b}, {hh}, {ww}] (or without the batch axis)",
+                t.shape
+            ),
+        ));
+    }
+    if let Some(i) = t.data.iter().position(|v| !v.is_finite()) {
+        return Err(Error::format(path, None, format!("`{n}` element {i} is not finite")));
+    }
+    Ok(t.data.clone())
+}
+
+/// (dmin, dmax - dmin) per item from `train.input.depth_min/max`, else
+/// `eval.input.depth_min/max` (one value, or one per item).
+fn depth_range(sd: &StateDict, path: &Path, b: usize) -> Result<Vec<f32>> {
+    let scalar = |n: &str| -> Option<&HostTensor> { sd.get(&format!("train.input.{n}")).or_else(|| sd.get(&format!("eval.input.{n}"))) };
+    let (Some(dmin), Some(dmax)) = (scalar("depth_min"), scalar("depth_max")) else {
+        return Err(Error::format(
+            path,
+            None,
+            "no depth range: neither `train.input.depth_min/max` nor `eval.input.depth_min/max`",
+        ));
+    };
+    let mut range = Vec::with_capacity(2 * b);
+    for i in 0..b {
+        let pick = |t: &HostTensor, n: &str| -> Result<f32> {
+            match t.data.len() {
+                1 => Ok(t.data[0]),
+                l if l == b => Ok(t.data[i]),
+                l => Err(Error::format(path, None, format!("`{n}` has {l} values for a batch of {b}"))),
+            }
+        };
+        let (lo, hi) = (pick(dmin, "depth_min")?, pick(dmax, "depth_max")?);
+        if !(lo.is_finite() && hi.is_finite() && hi > lo) {
+            return Err(Error::format(
+                path,
+                None,
+                format!("depth range {lo}..{hi} of item {i} is not a finite, increasing range"),
+            ));
+        }
+        range.extend([lo, hi - lo]);
+    }
+    Ok(range)
 }
 
 /// What one step produced, under the reference's names.
