@@ -198,3 +198,51 @@ fn head_matches_reference_seed23() {
     let fails = ddl_check("head", &got, &|k| tensor(&r, &format!("eval.{k}")).data.clone(), range, true, &[]);
     assert!(fails.is_empty(), "out of tolerance: {fails:?}");
 }
+
+/// The layer table is self-consistent: every input has the channels the layer takes,
+/// every concatenation is tiled exactly by the layers writing into it, and each
+/// ConvBn's BatchNorm is its own `name.bn`.
+#[test]
+fn layer_table_is_consistent() {
+    use ddlmvs::model::ddl_head::{CONCATS, FRONT_END, HEAD_LAYERS, LayerInput, LayerOp, LayerOutput, UNET};
+    assert_eq!(FRONT_END.len() + UNET.len(), HEAD_LAYERS.len());
+    assert_eq!(
+        ddlmvs::train::init::HEAD_PREFIX,
+        format!("{}.", ddlmvs::model::ddl_head::HEAD_MODULE)
+    );
+    for (i, l) in HEAD_LAYERS.iter().enumerate() {
+        let cin = match l.input {
+            LayerInput::Image => 3,
+            LayerInput::DepthNorm => 1,
+            LayerInput::Prev => HEAD_LAYERS[i - 1].cout,
+            LayerInput::Concat(c) => CONCATS[c.0].channels,
+        };
+        assert_eq!(l.cin, cin, "{} reads {cin} channels, takes {}", l.name, l.cin);
+        match l.op {
+            LayerOp::ConvBn => assert_eq!(l.bn.map(str::to_string), Some(format!("{}.bn", l.name)), "{}", l.name),
+            LayerOp::DeconvBn => assert!(l.bn.is_some() && (l.k, l.stride) == (3, 2), "{}", l.name),
+            LayerOp::ConvBias => assert!(l.bn.is_none(), "{}", l.name),
+        }
+    }
+    for (c, shape) in CONCATS.iter().enumerate() {
+        let mut parts: Vec<(usize, usize)> = HEAD_LAYERS
+            .iter()
+            .filter_map(|l| match l.output {
+                LayerOutput::Concat(k, start) if k.0 == c => Some((start, l.cout)),
+                _ => None,
+            })
+            .collect();
+        parts.sort();
+        let mut next = 0;
+        for (start, len) in parts {
+            assert_eq!(start, next, "concatenation {c} has a gap or an overlap at channel {start}");
+            next += len;
+        }
+        assert_eq!(next, shape.channels, "concatenation {c} is not filled");
+        let readers = HEAD_LAYERS
+            .iter()
+            .filter(|l| l.input == LayerInput::Concat(ddlmvs::model::ddl_head::Concat(c)))
+            .count();
+        assert_eq!(readers, 1, "concatenation {c} is read by {readers} layers");
+    }
+}

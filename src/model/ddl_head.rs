@@ -2,6 +2,10 @@
 //! front end's `cat` [16, H, W], with a six-channel output turned into a
 //! two-mode Laplacian mixture, an edge map and the mode-selected depth.
 //!
+//! The layers are described once, in [`HEAD_LAYERS`] (names, shapes, BatchNorms and
+//! the skip wiring); the inference layers here, the initialiser and both training
+//! graphs read them from it.
+//!
 //! Skip concatenations are views: the encoder writes `f_i` straight into the
 //! first channels of its level's concat buffer and the decoder's transposed
 //! conv writes `u_i` into the channels after it, so nothing is copied.
@@ -434,41 +438,54 @@ impl DdlHead {
         (self.macs_per_pixel * (h * w) as f64).round() as u64
     }
 
-    /// Records the U-Net from the front end's concatenation (`up` [8, H, W],
-    /// then `image` [8, H, W]) to `Z` [6, H, W] (H, W multiples of 8). The
-    /// full-size skip concatenation (f0, u3) also stays two buffers, so a
-    /// 1600x1200 view fits WebGPU's 128 MiB binding limit.
+    /// Records the U-Net ([`UNET`] along the table's wiring) from the front end's
+    /// concatenation (`up` [8, H, W], then `image` [8, H, W]) to `Z` [6, H, W]
+    /// (H, W multiples of 8). The full-size skip concatenation (f0, u3) also
+    /// stays two buffers, so a 1600x1200 view fits WebGPU's 128 MiB binding limit.
     pub fn record_unet(&self, gpu: &Gpu, list: &mut CommandList, up: &GpuTensor, image: &GpuTensor) -> GpuTensor {
         let (h, w) = (up.shape[1], up.shape[2]);
-        let lv = [(h, w), (h / 2, w / 2), (h / 4, w / 4), (h / 8, w / 8)];
-        let n = |l: usize| lv[l].0 * lv[l].1;
-        // Concat buffers per level: (f_l, u_l) with f_l of 16, 32, 64 channels.
-        let f0 = gpu.tensor(&[16, h, w]);
-        let u3 = gpu.tensor(&[16, h, w]);
-        let cat2 = gpu.tensor(&[64, lv[1].0, lv[1].1]);
-        let cat1 = gpu.tensor(&[128, lv[2].0, lv[2].1]);
-        let t1 = gpu.tensor(&[32, lv[1].0, lv[1].1]);
-        let t3 = gpu.tensor(&[64, lv[2].0, lv[2].1]);
-        let t5 = gpu.tensor(&[128, lv[3].0, lv[3].1]);
-        let f3 = gpu.tensor(&[128, lv[3].0, lv[3].1]);
-        let e = &self.enc;
-        let rec =
-            |list: &mut CommandList, c: &GpuConv, i: View, l: usize, o: View| c.record_labeled(gpu, list, LABEL, i, lv[l].0, lv[l].1, o);
-        e[0].record_concat(gpu, list, LABEL, View::chw(up), Some(image), h, w, View::chw(&f0));
-        rec(list, &e[1], View::chw(&f0), 0, View::chw(&t1));
-        rec(list, &e[2], View::chw(&t1), 1, View::chw(&cat2)); // f1
-        rec(list, &e[3], View::chw(&cat2), 1, View::chw(&t3));
-        rec(list, &e[4], View::chw(&t3), 2, View::chw(&cat1)); // f2
-        rec(list, &e[5], View::chw(&cat1), 2, View::chw(&t5));
-        rec(list, &e[6], View::chw(&t5), 3, View::chw(&f3));
-        let d = &self.dec;
-        rec(list, &d[0], View::chw(&f3), 3, View::chw(&cat1).at(64 * n(2))); // u1
-        rec(list, &d[1], View::chw(&cat1), 2, View::chw(&cat2).at(32 * n(1))); // u2
-        rec(list, &d[2], View::chw(&cat2), 1, View::chw(&u3)); // u3
-        let z = gpu.tensor(&[6, h, w]);
-        self.out
-            .record_concat(gpu, list, LABEL, View::chw(&f0), Some(&u3), h, w, View::chw(&z));
-        z
+        // full-size concatenations keep one buffer per part, the others are one buffer
+        let whole = CONCATS.map(|c| (c.scale > 1).then(|| gpu.tensor(&[c.channels, h / c.scale, w / c.scale])));
+        let mut parts: [Vec<(usize, GpuTensor)>; 4] = Default::default();
+        parts[0] = vec![(0, up.clone()), (8, image.clone())];
+        let convs = self.enc.iter().chain(&self.dec).chain([&self.out]);
+        // each layer's output: its tensor, the element offset in it, and the plane's size
+        let mut outs: Vec<(GpuTensor, usize, (usize, usize))> = Vec::new();
+        for (l, c) in UNET.iter().zip(convs) {
+            let (x, off, second, (ih, iw)) = match l.input {
+                LayerInput::Prev => {
+                    let (t, off, size) = outs.last().expect("a layer before");
+                    (t.clone(), *off, None, *size)
+                }
+                LayerInput::Concat(k) => match &whole[k.0] {
+                    Some(t) => (t.clone(), 0, None, (t.shape[1], t.shape[2])),
+                    None => {
+                        parts[k.0].sort_by_key(|p| p.0);
+                        let [(_, a), (_, b)] = &parts[k.0][..] else {
+                            panic!("a full-size concatenation of the head has two parts")
+                        };
+                        (a.clone(), 0, Some(b.clone()), (a.shape[1], a.shape[2]))
+                    }
+                },
+                LayerInput::Image | LayerInput::DepthNorm => unreachable!("the U-Net reads the front end's concatenation"),
+            };
+            let (oh, ow) = l.geom().out_size(ih, iw);
+            let y = match l.output {
+                LayerOutput::Concat(k, start) => match &whole[k.0] {
+                    Some(t) => (t.clone(), start * oh * ow, (oh, ow)),
+                    None => {
+                        let t = gpu.tensor(&[l.cout, oh, ow]);
+                        parts[k.0].push((start, t.clone()));
+                        (t, 0, (oh, ow))
+                    }
+                },
+                LayerOutput::Own => (gpu.tensor(&[l.cout, oh, ow]), 0, (oh, ow)),
+            };
+            let out = View::chw(&y.0).at(y.1);
+            c.record_concat(gpu, list, LABEL, View::chw(&x).at(off), second.as_ref(), ih, iw, out);
+            outs.push(y);
+        }
+        outs.pop().expect("the U-Net has layers").0
     }
 
     /// Records the whole head after the front end.

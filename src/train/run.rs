@@ -21,6 +21,7 @@ use crate::train::cache::{ViewData, load_scene_views, weights_hash};
 use crate::train::checkpoint::{TrainState, checkpoint_path, latest_checkpoint, load_checkpoint, prune_checkpoints, save_checkpoint};
 use crate::train::data::{TrainView, depth_scale_for, sample_crop, stack_batch};
 use crate::train::head::{HeadParams, TrainGraph};
+use crate::train::init::HEAD_PREFIX;
 use crate::train::loss::{LossConfig, LossTerms, read_terms};
 use crate::train::rng::Rng;
 use crate::train::validate::{Validation, validate};
@@ -82,9 +83,6 @@ pub enum Event<'a> {
     /// The step's pipelines were compiled (all at once, before the first step).
     Compiled(CompileStats),
 }
-
-/// The learnable head's name prefix.
-const PREFIX: &str = "upsample_net.";
 
 /// Runs the whole training and returns the path of the final weights.
 pub fn train(opts: &TrainOptions, report: &mut dyn FnMut(Event)) -> Result<PathBuf> {
@@ -175,7 +173,7 @@ fn load_views(engine: &Engine, opts: &TrainOptions, backbone: &Weights, report: 
         &backbone
             .tensors
             .iter()
-            .filter(|(k, _)| !k.starts_with(PREFIX))
+            .filter(|(k, _)| !k.starts_with(HEAD_PREFIX))
             .map(|(k, v)| (k.clone(), v.clone()))
             .collect(),
     );
@@ -350,7 +348,7 @@ pub fn model_weights(
 ) -> (StateDict, BTreeMap<String, String>) {
     let mut sd = StateDict::new();
     for (k, t) in &backbone.tensors {
-        if !k.starts_with(PREFIX) {
+        if !k.starts_with(HEAD_PREFIX) {
             sd.insert(k.clone(), t.clone());
         }
     }
