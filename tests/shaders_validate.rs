@@ -170,6 +170,13 @@ fn host_uniform_structs_match_their_wgsl_layout() {
         (Shader::DdlLossPartials, "P", size_of::<ddlmvs::train::loss::LossBlock>()),
         (Shader::DdlLossFinalize, "P", size_of::<ddlmvs::train::loss::LossBlock>()),
         (Shader::DdlLossGrad, "P", size_of::<ddlmvs::train::loss::LossBlock>()),
+        // helper B1: the training step's uniforms
+        (Shader::Adam, "P", std::mem::size_of::<ddlmvs::train::adam::AdamParams>()),
+        (
+            Shader::DepthNormalise,
+            "P",
+            std::mem::size_of::<ddlmvs::train::head::NormaliseParams>(),
+        ),
     ];
     for (shader, name, host) in pairs {
         let wgsl = wgsl_struct_size(shader, name);
