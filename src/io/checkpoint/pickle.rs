@@ -1,110 +1,10 @@
-//! PyTorch zip checkpoints (`torch.save`, format ≥ 1.6) read without executing anything.
-//!
-//! The archive holds `<prefix>/data.pkl` (a pickle), `<prefix>/data/<key>` (one raw
-//! little-endian blob per tensor storage) and `<prefix>/version`. The pickle is run by a
-//! small interpreter that knows only the opcodes such files use and only a handful of
-//! globals (`collections.OrderedDict`, `torch._utils._rebuild_tensor_v2`,
-//! `torch._utils._rebuild_parameter` and the `torch.*Storage` types); anything else is
-//! refused with an error naming it. Every size is checked before anything is allocated,
-//! and objects live in a flat arena, so hostile input can neither recurse nor balloon.
+//! The pickle interpreter: a small stack machine that knows only the opcodes
+//! `torch.save` writes and only the globals a state dict needs. Containers live in a flat
+//! arena and are referred to by index, so hostile input can neither recurse nor balloon.
 
 use std::collections::HashMap;
-use std::fs::File;
-use std::io::Read;
-use std::path::Path;
 use std::rc::Rc;
 
-use crate::error::{Error, Result};
-use crate::tensor::HostTensor;
-
-// ---------------------------------------------------------------------------------------
-// State dict
-
-/// An ordered map from tensor name to float32 tensor (the order of the file).
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct StateDict {
-    entries: Vec<(String, HostTensor)>,
-    index: HashMap<String, usize>,
-}
-
-impl StateDict {
-    pub fn new() -> Self {
-        Self::default()
-    }
-    /// Insert or replace (a replaced entry keeps its position). Returns the old tensor.
-    pub fn insert(&mut self, name: impl Into<String>, t: HostTensor) -> Option<HostTensor> {
-        let name = name.into();
-        if let Some(&i) = self.index.get(&name) {
-            return Some(std::mem::replace(&mut self.entries[i].1, t));
-        }
-        self.index.insert(name.clone(), self.entries.len());
-        self.entries.push((name, t));
-        None
-    }
-    pub fn get(&self, name: &str) -> Option<&HostTensor> {
-        self.index.get(name).map(|&i| &self.entries[i].1)
-    }
-    pub fn contains(&self, name: &str) -> bool {
-        self.index.contains_key(name)
-    }
-    /// Remove an entry (O(n): positions of later entries shift).
-    pub fn remove(&mut self, name: &str) -> Option<HostTensor> {
-        let i = self.index.remove(name)?;
-        let (_, t) = self.entries.remove(i);
-        for (j, (n, _)) in self.entries.iter().enumerate().skip(i) {
-            self.index.insert(n.clone(), j);
-        }
-        Some(t)
-    }
-    pub fn len(&self) -> usize {
-        self.entries.len()
-    }
-    pub fn is_empty(&self) -> bool {
-        self.entries.is_empty()
-    }
-    pub fn iter(&self) -> impl Iterator<Item = (&str, &HostTensor)> {
-        self.entries.iter().map(|(n, t)| (n.as_str(), t))
-    }
-    pub fn names(&self) -> impl Iterator<Item = &str> {
-        self.entries.iter().map(|(n, _)| n.as_str())
-    }
-    pub fn into_vec(self) -> Vec<(String, HostTensor)> {
-        self.entries
-    }
-    /// Total number of float values in all tensors.
-    pub fn num_values(&self) -> usize {
-        self.entries.iter().map(|(_, t)| t.data.len()).sum()
-    }
-}
-
-impl FromIterator<(String, HostTensor)> for StateDict {
-    fn from_iter<I: IntoIterator<Item = (String, HostTensor)>>(iter: I) -> Self {
-        let mut sd = StateDict::new();
-        for (n, t) in iter {
-            sd.insert(n, t);
-        }
-        sd
-    }
-}
-
-/// Strip the `module.` prefix that `DataParallel` adds. Fails if stripping makes two names collide.
-pub fn normalise_state_dict(sd: StateDict) -> Result<StateDict> {
-    let mut out = StateDict::new();
-    for (name, t) in sd.into_vec() {
-        let stripped = name.strip_prefix("module.").map(str::to_owned).unwrap_or(name);
-        if out.contains(&stripped) {
-            return Err(Error::tensor(stripped, "appears both with and without the `module.` prefix"));
-        }
-        out.insert(stripped, t);
-    }
-    Ok(out)
-}
-
-// ---------------------------------------------------------------------------------------
-// Limits
-
-/// Largest `data.pkl` accepted (real ones are well under 1 MiB).
-const MAX_PICKLE_BYTES: u64 = 64 << 20;
 /// Caps on interpreter state.
 const MAX_STACK: usize = 1 << 22;
 const MAX_MEMO: usize = 1 << 22;
@@ -112,14 +12,12 @@ const MAX_OBJECTS: usize = 1 << 22;
 const MAX_CONTAINER_ITEMS: usize = 1 << 23;
 /// Largest number of tensor dimensions accepted.
 const MAX_NDIM: usize = 16;
-/// Total float values materialised from one checkpoint (1 GiB of f32).
-const MAX_TOTAL_VALUES: usize = 1 << 28;
 
 // ---------------------------------------------------------------------------------------
 // Pickle values
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum DType {
+pub(super) enum DType {
     F32,
     F64,
     F16,
@@ -129,17 +27,17 @@ enum DType {
 }
 
 impl DType {
-    fn size(self) -> usize {
+    pub(super) fn size(self) -> usize {
         match self {
             DType::F32 | DType::I32 => 4,
             DType::F64 | DType::I64 => 8,
             DType::F16 | DType::BF16 => 2,
         }
     }
-    fn is_float(self) -> bool {
+    pub(super) fn is_float(self) -> bool {
         matches!(self, DType::F32 | DType::F64 | DType::F16 | DType::BF16)
     }
-    fn name(self) -> &'static str {
+    pub(super) fn name(self) -> &'static str {
         match self {
             DType::F32 => "float32",
             DType::F64 => "float64",
@@ -152,7 +50,7 @@ impl DType {
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Global {
+pub(super) enum Global {
     OrderedDict,
     RebuildTensorV2,
     RebuildParameter,
@@ -178,7 +76,7 @@ fn resolve_global(module: &str, name: &str) -> Option<Global> {
 /// referred to by index, so values never own each other (no recursion anywhere).
 #[derive(Clone, Debug)]
 #[allow(dead_code)] // payloads of scalars are parsed for validity but not all are consumed
-enum Value {
+pub(super) enum Value {
     None,
     Bool(bool),
     Int(i64),
@@ -190,34 +88,34 @@ enum Value {
 }
 
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
-enum Key {
+pub(super) enum Key {
     Str(Rc<str>),
     Int(i64),
 }
 
 #[derive(Debug, Default)]
-struct Dict {
-    items: Vec<(Value, Value)>,
-    index: HashMap<Key, usize>,
+pub(super) struct Dict {
+    pub(super) items: Vec<(Value, Value)>,
+    pub(super) index: HashMap<Key, usize>,
 }
 
 #[derive(Clone, Debug)]
-struct StorageRef {
-    dtype: DType,
-    key: Rc<str>,
-    numel: usize,
+pub(super) struct StorageRef {
+    pub(super) dtype: DType,
+    pub(super) key: Rc<str>,
+    pub(super) numel: usize,
 }
 
 #[derive(Clone, Debug)]
-struct TensorRef {
-    storage: StorageRef,
-    offset: usize,
-    size: Vec<usize>,
-    stride: Vec<usize>,
+pub(super) struct TensorRef {
+    pub(super) storage: StorageRef,
+    pub(super) offset: usize,
+    pub(super) size: Vec<usize>,
+    pub(super) stride: Vec<usize>,
 }
 
 #[derive(Debug)]
-enum Obj {
+pub(super) enum Obj {
     Tuple(Vec<Value>),
     List(Vec<Value>),
     Dict(Dict),
@@ -228,22 +126,22 @@ enum Obj {
 // ---------------------------------------------------------------------------------------
 // Interpreter
 
-struct Machine<'a> {
+pub(super) struct Machine<'a> {
     code: &'a [u8],
     pos: usize,
     /// Offset of the opcode being executed (for error messages).
-    op_pos: usize,
+    pub(super) op_pos: usize,
     stack: Vec<Value>,
     marks: Vec<usize>,
     memo: HashMap<u32, Value>,
-    arena: Vec<Obj>,
+    pub(super) arena: Vec<Obj>,
     items: usize,
 }
 
-type PResult<T> = std::result::Result<T, String>;
+pub(super) type PResult<T> = std::result::Result<T, String>;
 
 impl<'a> Machine<'a> {
-    fn new(code: &'a [u8]) -> Self {
+    pub(super) fn new(code: &'a [u8]) -> Self {
         Machine {
             code,
             pos: 0,
@@ -357,7 +255,7 @@ impl<'a> Machine<'a> {
         self.alloc(Obj::Tuple(items))
     }
 
-    fn kind(&self, v: &Value) -> &'static str {
+    pub(super) fn kind(&self, v: &Value) -> &'static str {
         match v {
             Value::None => "None",
             Value::Bool(_) => "bool",
@@ -546,7 +444,7 @@ impl<'a> Machine<'a> {
         }
     }
 
-    fn run(&mut self) -> PResult<Value> {
+    pub(super) fn run(&mut self) -> PResult<Value> {
         loop {
             self.op_pos = self.pos;
             let byte = self.u8().map_err(|_| "pickle ends without STOP".to_string())?;
@@ -561,6 +459,33 @@ impl<'a> Machine<'a> {
     /// One opcode other than STOP.
     fn step(&mut self, op: Op) -> PResult<()> {
         match op {
+            Op::Stop => unreachable!("handled by run"),
+            Op::Proto | Op::Frame | Op::Mark => self.step_control(op),
+            Op::None
+            | Op::NewTrue
+            | Op::NewFalse
+            | Op::BinUnicode
+            | Op::ShortBinUnicode
+            | Op::BinUnicode8
+            | Op::ShortBinBytes
+            | Op::BinBytes
+            | Op::BinBytes8
+            | Op::BinInt
+            | Op::BinInt1
+            | Op::BinInt2
+            | Op::Long1
+            | Op::BinFloat => self.step_scalar(op),
+            Op::BinPut | Op::LongBinPut | Op::Memoize | Op::BinGet | Op::LongBinGet => self.step_memo(op),
+            Op::EmptyDict | Op::EmptyList | Op::EmptyTuple | Op::Tuple1 | Op::Tuple2 | Op::Tuple3 | Op::Tuple | Op::List | Op::Dict => {
+                self.step_new_container(op)
+            }
+            _ => self.step_objects(op),
+        }
+    }
+
+    /// PROTO, FRAME and MARK: opcodes that push no value.
+    fn step_control(&mut self, op: Op) -> PResult<()> {
+        match op {
             Op::Proto => {
                 let p = self.u8()?;
                 if !(2..=5).contains(&p) {
@@ -570,92 +495,97 @@ impl<'a> Machine<'a> {
             Op::Frame => {
                 self.u64()?; // a length hint only
             }
-            Op::Stop => unreachable!("handled by run"),
             Op::Mark => {
                 if self.marks.len() >= MAX_STACK {
                     return Err("too many MARKs".into());
                 }
                 self.marks.push(self.stack.len());
             }
-            Op::EmptyDict => {
-                let v = self.alloc(Obj::Dict(Dict::default()))?;
-                self.push(v)?;
-            }
-            Op::EmptyList => {
-                let v = self.alloc(Obj::List(Vec::new()))?;
-                self.push(v)?;
-            }
-            Op::EmptyTuple => {
-                let v = self.tuple(Vec::new())?;
-                self.push(v)?;
-            }
-            Op::None => self.push(Value::None)?,
-            Op::NewTrue => self.push(Value::Bool(true))?,
-            Op::NewFalse => self.push(Value::Bool(false))?,
+            other => unreachable!("{other:?} is not a control opcode"),
+        }
+        Ok(())
+    }
+
+    /// The opcodes that push one constant, string, bytes or number.
+    fn step_scalar(&mut self, op: Op) -> PResult<()> {
+        let v = match op {
+            Op::None => Value::None,
+            Op::NewTrue => Value::Bool(true),
+            Op::NewFalse => Value::Bool(false),
             Op::BinUnicode | Op::ShortBinUnicode | Op::BinUnicode8 => {
                 let n = self.length(op)?;
-                let v = self.string(n)?;
-                self.push(v)?;
+                self.string(n)?
             }
             Op::ShortBinBytes | Op::BinBytes | Op::BinBytes8 => {
                 let n = usize::try_from(self.length(op)?).map_err(|_| "bytes length too large".to_string())?;
-                let b = self.take(n)?;
-                self.push(Value::Bytes(Rc::from(b)))?;
+                Value::Bytes(Rc::from(self.take(n)?))
             }
-            Op::BinPut | Op::LongBinPut | Op::Memoize => {
-                let i = match op {
-                    Op::BinPut => self.u8()? as u32,
-                    Op::LongBinPut => self.u32()?,
-                    _ => u32::try_from(self.memo.len()).map_err(|_| "memo too large".to_string())?,
-                };
-                self.memo_put(i)?;
-            }
-            Op::BinGet | Op::LongBinGet => {
-                let i = if op == Op::BinGet { self.u8()? as u32 } else { self.u32()? };
-                self.memo_get(i)?;
-            }
-            Op::BinInt => {
-                let v = self.u32()? as i32;
-                self.push(Value::Int(v as i64))?;
-            }
-            Op::BinInt1 => {
-                let v = self.u8()?;
-                self.push(Value::Int(v as i64))?;
-            }
-            Op::BinInt2 => {
-                let v = self.u16()?;
-                self.push(Value::Int(v as i64))?;
-            }
-            Op::Long1 => {
-                let v = self.long1()?;
-                self.push(Value::Int(v))?;
-            }
+            Op::BinInt => Value::Int(self.u32()? as i32 as i64),
+            Op::BinInt1 => Value::Int(self.u8()? as i64),
+            Op::BinInt2 => Value::Int(self.u16()? as i64),
+            Op::Long1 => Value::Int(self.long1()?),
             Op::BinFloat => {
                 let mut a = [0u8; 8];
                 a.copy_from_slice(self.take(8)?);
-                self.push(Value::Float(f64::from_be_bytes(a)))?;
+                Value::Float(f64::from_be_bytes(a))
             }
-            Op::Tuple1 | Op::Tuple2 | Op::Tuple3 => self.tuple_n(op as usize - Op::Tuple1 as usize + 1)?,
+            other => unreachable!("{other:?} is not a scalar opcode"),
+        };
+        self.push(v)
+    }
+
+    /// The memo opcodes: store the top of the stack, or push a stored value.
+    fn step_memo(&mut self, op: Op) -> PResult<()> {
+        match op {
+            Op::BinPut => {
+                let i = self.u8()? as u32;
+                self.memo_put(i)
+            }
+            Op::LongBinPut => {
+                let i = self.u32()?;
+                self.memo_put(i)
+            }
+            Op::Memoize => {
+                let i = u32::try_from(self.memo.len()).map_err(|_| "memo too large".to_string())?;
+                self.memo_put(i)
+            }
+            Op::BinGet => {
+                let i = self.u8()? as u32;
+                self.memo_get(i)
+            }
+            Op::LongBinGet => {
+                let i = self.u32()?;
+                self.memo_get(i)
+            }
+            other => unreachable!("{other:?} is not a memo opcode"),
+        }
+    }
+
+    /// The opcodes that make a new tuple, list or dict.
+    fn step_new_container(&mut self, op: Op) -> PResult<()> {
+        let v = match op {
+            Op::EmptyDict => self.alloc(Obj::Dict(Dict::default()))?,
+            Op::EmptyList => self.alloc(Obj::List(Vec::new()))?,
+            Op::EmptyTuple => self.tuple(Vec::new())?,
+            Op::Tuple1 | Op::Tuple2 | Op::Tuple3 => return self.tuple_n(op as usize - Op::Tuple1 as usize + 1),
             Op::Tuple => {
                 let items = self.pop_mark()?;
-                let v = self.tuple(items)?;
-                self.push(v)?;
+                self.tuple(items)?
             }
             Op::List => {
                 let items = self.pop_mark()?;
                 self.count_items(items.len())?;
-                let v = self.alloc(Obj::List(items))?;
-                self.push(v)?;
+                self.alloc(Obj::List(items))?
             }
             Op::Dict => {
                 let items = self.pop_mark()?;
                 let v = self.alloc(Obj::Dict(Dict::default()))?;
                 self.set_items(&v, items)?;
-                self.push(v)?;
+                v
             }
-            _ => self.step_objects(op)?,
-        }
-        Ok(())
+            other => unreachable!("{other:?} does not make a container"),
+        };
+        self.push(v)
     }
 
     /// The opcodes that edit containers, the stack, or build objects.
@@ -814,336 +744,6 @@ fn refused_global(module: &str, name: &str) -> String {
     )
 }
 
-// ---------------------------------------------------------------------------------------
-// Archive access and tensor materialisation
-
-/// Reads the archive entry `name`, refusing more than `limit` bytes. Entries are stored
-/// (not compressed), so none can hold more than the archive's `archive_len` bytes: the
-/// buffer reserved up front is bounded by that, whatever size the entry's header claims.
-fn read_entry(archive: &mut zip::ZipArchive<File>, name: &str, limit: u64, archive_len: u64, path: &Path) -> Result<Vec<u8>> {
-    let mut f = archive
-        .by_name(name)
-        .map_err(|e| Error::format(path, None, format!("checkpoint entry `{name}`: {e}")))?;
-    let declared = f.size();
-    if declared > limit {
-        return Err(Error::format(
-            path,
-            None,
-            format!("checkpoint entry `{name}` is {declared} bytes, more than the {limit} expected"),
-        ));
-    }
-    let mut buf = Vec::with_capacity(declared.min(archive_len).min(64 << 20) as usize);
-    f.by_ref().take(limit + 1).read_to_end(&mut buf).map_err(|e| {
-        Error::format(
-            path,
-            None,
-            format!("checkpoint entry `{name}` cannot be read (truncated or compressed?): {e}"),
-        )
-    })?;
-    if buf.len() as u64 > limit {
-        return Err(Error::format(
-            path,
-            None,
-            format!("checkpoint entry `{name}` is larger than the {limit} bytes expected"),
-        ));
-    }
-    Ok(buf)
-}
-
-/// Decoded storage: float data, or a marker for integer storages (never decoded).
-enum Decoded {
-    Float(Vec<f32>),
-    Int,
-}
-
-/// Little-endian floating-point element formats of tensor files.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub(crate) enum FloatFormat {
-    F32,
-    F64,
-    F16,
-    BF16,
-}
-
-/// Decodes little-endian elements of `format` to f32 (a trailing partial
-/// element is ignored; callers check sizes).
-pub(crate) fn decode_le_floats(bytes: &[u8], format: FloatFormat) -> Vec<f32> {
-    match format {
-        FloatFormat::F32 => bytes
-            .chunks_exact(4)
-            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect(),
-        FloatFormat::F64 => bytes
-            .chunks_exact(8)
-            .map(|b| {
-                let mut a = [0u8; 8];
-                a.copy_from_slice(b);
-                f64::from_le_bytes(a) as f32
-            })
-            .collect(),
-        FloatFormat::F16 => bytes
-            .chunks_exact(2)
-            .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
-            .collect(),
-        FloatFormat::BF16 => bytes
-            .chunks_exact(2)
-            .map(|b| f32::from_bits((u16::from_le_bytes([b[0], b[1]]) as u32) << 16))
-            .collect(),
-    }
-}
-
-fn decode_storage(bytes: &[u8], dtype: DType) -> Decoded {
-    let format = match dtype {
-        DType::F32 => FloatFormat::F32,
-        DType::F64 => FloatFormat::F64,
-        DType::F16 => FloatFormat::F16,
-        DType::BF16 => FloatFormat::BF16,
-        DType::I64 | DType::I32 => return Decoded::Int,
-    };
-    Decoded::Float(decode_le_floats(bytes, format))
-}
-
-/// Gather `t`'s elements from `data` honouring offset and strides (bounds already checked).
-fn gather(data: &[f32], t: &TensorRef, numel: usize) -> Vec<f32> {
-    let nd = t.size.len();
-    // Contiguous row-major?
-    let mut contiguous = true;
-    let mut expect = 1usize;
-    for d in (0..nd).rev() {
-        if t.size[d] != 1 && t.stride[d] != expect {
-            contiguous = false;
-        }
-        expect = expect.saturating_mul(t.size[d]);
-    }
-    if contiguous {
-        return data[t.offset..t.offset + numel].to_vec();
-    }
-    let mut out = Vec::with_capacity(numel);
-    let mut idx = vec![0usize; nd];
-    for _ in 0..numel {
-        let mut off = t.offset;
-        for (i, st) in idx.iter().zip(&t.stride) {
-            off += i * st;
-        }
-        out.push(data[off]);
-        for d in (0..nd).rev() {
-            idx[d] += 1;
-            if idx[d] < t.size[d] {
-                break;
-            }
-            idx[d] = 0;
-        }
-    }
-    out
-}
-
-/// Number of elements of `t` and a bounds check against its storage.
-fn check_tensor(t: &TensorRef, name: &str) -> Result<usize> {
-    let numel = t
-        .size
-        .iter()
-        .try_fold(1usize, |a, &s| a.checked_mul(s))
-        .filter(|&n| n <= MAX_TOTAL_VALUES)
-        .ok_or_else(|| Error::tensor(name, format!("size {:?} is too large", t.size)))?;
-    if numel == 0 {
-        return Ok(0);
-    }
-    let mut last = t.offset;
-    for (&s, &st) in t.size.iter().zip(&t.stride) {
-        last = (s - 1)
-            .checked_mul(st)
-            .and_then(|x| last.checked_add(x))
-            .ok_or_else(|| Error::tensor(name, "stride overflow"))?;
-    }
-    if last >= t.storage.numel {
-        return Err(Error::tensor(
-            name,
-            format!(
-                "size {:?}, stride {:?}, offset {} reach element {last} of a storage with {} elements",
-                t.size, t.stride, t.offset, t.storage.numel
-            ),
-        ));
-    }
-    Ok(numel)
-}
-
-/// Load the float tensors of a PyTorch zip checkpoint, in file order.
-///
-/// Uses the `model` (or `state_dict`) entry of the top-level dict if present, otherwise the
-/// top-level dict itself when it is a state dict. Float32 tensors are returned as they are,
-/// float64/float16/bfloat16 converted to float32; integer tensors (BatchNorm
-/// `num_batches_tracked`) are dropped. Names are returned unchanged (see
-/// [`normalise_state_dict`] for the `module.` prefix).
-pub fn load_torch_checkpoint(path: &Path) -> Result<StateDict> {
-    let file = File::open(path).map_err(|e| Error::io(path, e))?;
-    let len = file.metadata().map_err(|e| Error::io(path, e))?.len();
-    let mut archive = zip::ZipArchive::new(file).map_err(|e| {
-        Error::format(
-            path,
-            None,
-            format!("not a readable zip archive (truncated or not a PyTorch ≥1.6 checkpoint?): {e}"),
-        )
-    })?;
-
-    let pkl_name = archive
-        .file_names()
-        .filter(|n| *n == "data.pkl" || (n.ends_with("/data.pkl") && n.matches('/').count() == 1))
-        .min_by_key(|n| n.len())
-        .map(str::to_owned)
-        .ok_or_else(|| Error::format(path, None, "zip archive has no `<name>/data.pkl`: not a PyTorch checkpoint"))?;
-    let prefix = pkl_name.strip_suffix("data.pkl").unwrap_or("").to_owned();
-
-    let bo_name = format!("{prefix}byteorder");
-    if archive.index_for_name(&bo_name).is_some() {
-        let bo = read_entry(&mut archive, &bo_name, 64, len, path)?;
-        if bo.trim_ascii() != b"little" {
-            return Err(Error::format(
-                path,
-                None,
-                format!("byte order `{}` is not supported (only little)", String::from_utf8_lossy(&bo)),
-            ));
-        }
-    }
-
-    let code = read_entry(&mut archive, &pkl_name, MAX_PICKLE_BYTES, len, path)?;
-    let mut m = Machine::new(&code);
-    let top = m
-        .run()
-        .map_err(|e| Error::format(path, None, format!("{pkl_name} at byte {}: {e}", m.op_pos)))?;
-    let fail = |msg: String| Error::format(path, None, format!("{pkl_name}: {msg}"));
-
-    let dict_of = |v: &Value| -> Option<&Dict> {
-        match v {
-            Value::Obj(i) => match m.arena.get(*i) {
-                Some(Obj::Dict(d)) => Some(d),
-                _ => None,
-            },
-            _ => None,
-        }
-    };
-    let is_tensor = |v: &Value| matches!(v, Value::Obj(i) if matches!(m.arena.get(*i), Some(Obj::Tensor(_))));
-    let top_dict = dict_of(&top).ok_or_else(|| fail(format!("top-level object is a {}, expected a dict", m.kind(&top))))?;
-    let mut sd_dict = None;
-    for want in ["model", "state_dict"] {
-        if let Some(&i) = top_dict.index.get(&Key::Str(Rc::from(want))) {
-            let v = &top_dict.items[i].1;
-            sd_dict = Some(dict_of(v).ok_or_else(|| fail(format!("top-level `{want}` entry is a {}, expected a dict", m.kind(v))))?);
-            break;
-        }
-    }
-    let sd_dict = match sd_dict {
-        Some(d) => d,
-        None if !top_dict.items.is_empty() && top_dict.items.iter().all(|(_, v)| is_tensor(v)) => top_dict,
-        None => {
-            let keys: Vec<String> = top_dict
-                .items
-                .iter()
-                .take(8)
-                .map(|(k, _)| match k {
-                    Value::Str(s) => format!("`{}`", s.chars().take(40).collect::<String>()),
-                    other => m.kind(other).to_string(),
-                })
-                .collect();
-            return Err(fail(format!(
-                "no `model` entry and the top-level dict is not a state dict (keys: {})",
-                keys.join(", ")
-            )));
-        }
-    };
-
-    let mut cache: HashMap<Rc<str>, (DType, Rc<Decoded>)> = HashMap::new();
-    let mut out = StateDict::new();
-    let mut total = 0usize;
-    for (k, v) in &sd_dict.items {
-        let Value::Str(name) = k else {
-            return Err(fail(format!("state dict key is a {}, not a str", m.kind(k))));
-        };
-        let name: &str = name;
-        let t = match v {
-            Value::Obj(i) => match m.arena.get(*i) {
-                Some(Obj::Tensor(t)) => t,
-                _ => {
-                    return Err(fail(format!("state dict entry `{name}` is a {}, not a tensor", m.kind(v))));
-                }
-            },
-            _ => {
-                return Err(fail(format!("state dict entry `{name}` is a {}, not a tensor", m.kind(v))));
-            }
-        };
-        let numel = check_tensor(t, name).map_err(|e| fail(e.to_string()))?;
-        let st = &t.storage;
-        let decoded = match cache.get(&st.key) {
-            Some((dt, d)) => {
-                if *dt != st.dtype {
-                    return Err(fail(format!(
-                        "storage `{}` is used as both {} and {}",
-                        st.key,
-                        dt.name(),
-                        st.dtype.name()
-                    )));
-                }
-                d.clone()
-            }
-            None => {
-                let entry = format!("{prefix}data/{}", st.key);
-                let want = (st.numel * st.dtype.size()) as u64;
-                let bytes = read_entry(&mut archive, &entry, want, len, path)?;
-                if bytes.len() as u64 != want {
-                    return Err(fail(format!(
-                        "storage `{entry}` has {} bytes, but {} {} elements need {want}",
-                        bytes.len(),
-                        st.numel,
-                        st.dtype.name()
-                    )));
-                }
-                let d = Rc::new(if st.dtype.is_float() {
-                    decode_storage(&bytes, st.dtype)
-                } else {
-                    Decoded::Int
-                });
-                cache.insert(st.key.clone(), (st.dtype, d.clone()));
-                d
-            }
-        };
-        let Decoded::Float(data) = &*decoded else {
-            continue; // integer tensors (num_batches_tracked) are not needed
-        };
-        if data.len() != st.numel {
-            return Err(fail(format!(
-                "storage `{}` is declared with {} elements in one place and {} in another",
-                st.key,
-                data.len(),
-                st.numel
-            )));
-        }
-        total = total.saturating_add(numel);
-        if total > MAX_TOTAL_VALUES {
-            return Err(fail(format!("checkpoint holds more than {MAX_TOTAL_VALUES} values")));
-        }
-        // Each value is stored in the file (in 2 bytes at least) unless views overlap or
-        // share a storage: allow one value per byte of the file (a few views of one
-        // storage, tied weights) and no more, so a few bytes cannot make gigabytes.
-        if total as u64 > len {
-            return Err(fail(format!(
-                "tensor `{name}`: the tensors so far have {total} values, more than a {len}-byte file can hold \
-                 (views overlapping their storage?)"
-            )));
-        }
-        let values = gather(data, t, numel);
-        if out.contains(name) {
-            return Err(fail(format!("tensor `{name}` appears twice")));
-        }
-        out.insert(
-            name,
-            HostTensor {
-                shape: t.size.clone(),
-                data: values,
-            },
-        );
-    }
-    Ok(out)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1198,69 +798,5 @@ mod tests {
         assert!(run(&deep).is_ok());
         // self-referential list
         assert!(run(b"\x80\x02]q\x00h\x00a.").is_ok());
-    }
-
-    #[test]
-    fn strided_gather_and_bounds() {
-        let st = StorageRef {
-            dtype: DType::F32,
-            key: Rc::from("0"),
-            numel: 6,
-        };
-        let data: Vec<f32> = (0..6).map(|x| x as f32).collect();
-        // transpose of a 2x3 row-major matrix
-        let t = TensorRef {
-            storage: st.clone(),
-            offset: 0,
-            size: vec![3, 2],
-            stride: vec![1, 3],
-        };
-        let n = check_tensor(&t, "t").unwrap();
-        assert_eq!(gather(&data, &t, n), vec![0.0, 3.0, 1.0, 4.0, 2.0, 5.0]);
-        let t = TensorRef {
-            storage: st.clone(),
-            offset: 2,
-            size: vec![2],
-            stride: vec![2],
-        };
-        assert_eq!(gather(&data, &t, 2), vec![2.0, 4.0]);
-        let bad = TensorRef {
-            storage: st.clone(),
-            offset: 3,
-            size: vec![2, 2],
-            stride: vec![2, 1],
-        };
-        let e = check_tensor(&bad, "bad").unwrap_err().to_string();
-        println!("{e}");
-        assert!(e.contains("bad") && e.contains("storage with 6"));
-        let huge = TensorRef {
-            storage: st,
-            offset: 0,
-            size: vec![usize::MAX, 2],
-            stride: vec![0, 0],
-        };
-        assert!(check_tensor(&huge, "huge").is_err());
-    }
-
-    #[test]
-    fn half_conversion() {
-        let f16_to_f32 = |h: u16| half::f16::from_bits(h).to_f32();
-        assert_eq!(f16_to_f32(0x3c00), 1.0);
-        assert_eq!(f16_to_f32(0xc000), -2.0);
-        assert_eq!(f16_to_f32(0x0001), 2f32.powi(-24));
-        assert_eq!(f16_to_f32(0x7bff), 65504.0);
-        assert!(f16_to_f32(0x7e00).is_nan());
-    }
-
-    #[test]
-    fn normalise_strips_prefix_and_detects_collisions() {
-        let t = HostTensor::zeros(vec![1]);
-        let sd: StateDict = [("module.a".to_string(), t.clone()), ("b".to_string(), t.clone())]
-            .into_iter()
-            .collect();
-        let n = normalise_state_dict(sd).unwrap();
-        assert_eq!(n.names().collect::<Vec<_>>(), vec!["a", "b"]);
-        let sd: StateDict = [("module.a".to_string(), t.clone()), ("a".to_string(), t)].into_iter().collect();
-        assert!(normalise_state_dict(sd).is_err());
     }
 }
