@@ -162,36 +162,58 @@ pub fn read_cam_file_posed(path: &Path) -> Result<Camera> {
 fn parse_cam(text: &str, path: &Path, range_optional: bool) -> Result<Camera> {
     let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     let mut lines = Lines::new(text);
-
-    expect_keyword(path, &mut lines, "extrinsic")?;
-    let mut extrinsic = [[0f32; 4]; 4];
-    let mut bottom_line = 0;
-    for (r, row) in extrinsic.iter_mut().enumerate() {
-        let what = format!("extrinsic row {}", r + 1);
-        let (ln, t) = lines.next_nonblank(path, &what)?;
-        *row = parse_row::<4>(path, ln, t, &what)?;
-        bottom_line = ln;
+    let extrinsic = parse_extrinsic(path, &mut lines)?;
+    let intrinsic = parse_intrinsic(path, &mut lines)?;
+    if range_optional && !lines.any_left() {
+        return Ok(Camera {
+            extrinsic,
+            intrinsic,
+            depth_min: 0.0,
+            depth_max: 0.0,
+        });
     }
+    let (depth_min, depth_max) = parse_depth_range(path, &mut lines)?;
+    Ok(Camera {
+        extrinsic,
+        intrinsic,
+        depth_min,
+        depth_max,
+    })
+}
+
+/// The keyword `name` and the `N` rows of an `N`x`N` matrix after it, with the line
+/// number of each row.
+fn parse_matrix<const N: usize>(path: &Path, lines: &mut Lines<'_>, name: &str) -> Result<([[f32; N]; N], [usize; N])> {
+    expect_keyword(path, lines, name)?;
+    let mut m = [[0f32; N]; N];
+    let mut row_lines = [0usize; N];
+    for (r, row) in m.iter_mut().enumerate() {
+        let what = format!("{name} row {}", r + 1);
+        let (ln, t) = lines.next_nonblank(path, &what)?;
+        *row = parse_row::<N>(path, ln, t, &what)?;
+        row_lines[r] = ln;
+    }
+    Ok((m, row_lines))
+}
+
+/// The `extrinsic` block: a 4x4 world-to-camera matrix whose bottom row is `0 0 0 1`.
+fn parse_extrinsic(path: &Path, lines: &mut Lines<'_>) -> Result<[[f32; 4]; 4]> {
+    let (extrinsic, row_lines) = parse_matrix::<4>(path, lines, "extrinsic")?;
     let bottom = extrinsic[3];
     let want = [0.0, 0.0, 0.0, 1.0];
     if bottom.iter().zip(want).any(|(a, b)| (a - b).abs() > 1e-6) {
         return Err(Error::format(
             path,
-            Some(bottom_line),
+            Some(row_lines[3]),
             format!("extrinsic bottom row must be `0 0 0 1`, found {bottom:?}"),
         ));
     }
+    Ok(extrinsic)
+}
 
-    expect_keyword(path, &mut lines, "intrinsic")?;
-    let mut intrinsic = [[0f32; 3]; 3];
-    let mut k_lines = [0usize; 3];
-    for (r, row) in intrinsic.iter_mut().enumerate() {
-        let what = format!("intrinsic row {}", r + 1);
-        let (ln, t) = lines.next_nonblank(path, &what)?;
-        *row = parse_row::<3>(path, ln, t, &what)?;
-        k_lines[r] = ln;
-    }
-    let k = intrinsic;
+/// The `intrinsic` block: a 3x3 matrix with positive focal lengths that is not singular.
+fn parse_intrinsic(path: &Path, lines: &mut Lines<'_>) -> Result<[[f32; 3]; 3]> {
+    let (k, k_lines) = parse_matrix::<3>(path, lines, "intrinsic")?;
     if k[0][0] <= 0.0 {
         return Err(Error::format(
             path,
@@ -217,15 +239,11 @@ fn parse_cam(text: &str, path: &Path, range_optional: bool) -> Result<Camera> {
             format!("intrinsic matrix is singular (det = {det:e})"),
         ));
     }
+    Ok(k)
+}
 
-    if range_optional && !lines.any_left() {
-        return Ok(Camera {
-            extrinsic,
-            intrinsic,
-            depth_min: 0.0,
-            depth_max: 0.0,
-        });
-    }
+/// The line `DEPTH_MIN DEPTH_MAX` (extra tokens are ignored), with 0 < min < max.
+fn parse_depth_range(path: &Path, lines: &mut Lines<'_>) -> Result<(f32, f32)> {
     let (ln, t) = lines.next_nonblank(path, "the line `DEPTH_MIN DEPTH_MAX`")?;
     let toks: Vec<&str> = t.split_whitespace().collect();
     if toks.len() < 2 {
@@ -250,12 +268,7 @@ fn parse_cam(text: &str, path: &Path, range_optional: bool) -> Result<Camera> {
             ),
         ));
     }
-    Ok(Camera {
-        extrinsic,
-        intrinsic,
-        depth_min,
-        depth_max,
-    })
+    Ok((depth_min, depth_max))
 }
 
 #[cfg(test)]

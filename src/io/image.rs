@@ -108,7 +108,6 @@ fn linear_taps(src_len: usize, dst_len: usize, clamp_weights: bool) -> Vec<(usiz
 ///
 /// A zero-sized target gives an empty image; an empty source gives a black image.
 pub fn resize_linear_cv(src: &RgbImage, new_w: usize, new_h: usize) -> RgbImage {
-    const CN: usize = 3;
     let (sw, sh) = (src.width, src.height);
     if new_w == 0 || new_h == 0 {
         return RgbImage {
@@ -123,47 +122,85 @@ pub fn resize_linear_cv(src: &RgbImage, new_w: usize, new_h: usize) -> RgbImage 
     if (sw, sh) == (new_w, new_h) {
         return src.clone();
     }
-    let row = |y: usize| &src.data[y * sw * CN..(y + 1) * sw * CN];
-
     if sw == 2 * new_w && sh == 2 * new_h {
         // OpenCV replaces INTER_LINEAR by its fast INTER_AREA path for an exact ×2 reduction.
-        let mut out = RgbImage::new(new_w, new_h);
-        for y in 0..new_h {
-            let (r0, r1) = (row(2 * y), row(2 * y + 1));
-            let dst = &mut out.data[y * new_w * CN..(y + 1) * new_w * CN];
-            for x in 0..new_w {
-                for c in 0..CN {
-                    let a = 2 * x * CN + c;
-                    let s = r0[a] as u32 + r0[a + CN] as u32 + r1[a] as u32 + r1[a + CN] as u32;
-                    dst[x * CN + c] = ((s + 2) >> 2) as u8;
-                }
-            }
-        }
-        return out;
+        return halve_box(src);
     }
+    resize_fixed_point(src, new_w, new_h)
+}
 
-    let xt = linear_taps(sw, new_w, true);
-    let yt = linear_taps(sh, new_h, false);
-    let width = new_w * CN;
-    // Horizontal pass of one source row into 32-bit fixed point (scale 2^11).
-    let hpass = |y: usize, buf: &mut Vec<i32>| {
-        let r = row(y);
-        buf.clear();
-        for &(i0, i1, a0, a1) in &xt {
+/// Channels of an [`RgbImage`] pixel.
+const CN: usize = 3;
+
+/// Row `y` of `img` (all channels).
+fn image_row(img: &RgbImage, y: usize) -> &[u8] {
+    &img.data[y * img.width * CN..(y + 1) * img.width * CN]
+}
+
+/// The 2×2 box average of an image of even size, rounded to nearest (OpenCV's INTER_AREA ×2).
+fn halve_box(src: &RgbImage) -> RgbImage {
+    let (new_w, new_h) = (src.width / 2, src.height / 2);
+    let mut out = RgbImage::new(new_w, new_h);
+    for y in 0..new_h {
+        let (r0, r1) = (image_row(src, 2 * y), image_row(src, 2 * y + 1));
+        let dst = &mut out.data[y * new_w * CN..(y + 1) * new_w * CN];
+        for x in 0..new_w {
             for c in 0..CN {
-                buf.push(r[i0 * CN + c] as i32 * a0 + r[i1 * CN + c] as i32 * a1);
+                let a = 2 * x * CN + c;
+                let s = r0[a] as u32 + r0[a + CN] as u32 + r1[a] as u32 + r1[a + CN] as u32;
+                dst[x * CN + c] = ((s + 2) >> 2) as u8;
             }
         }
-    };
-    // OpenCV's vectorised vertical pass covers whole 16-byte blocks, then 8-byte blocks
-    // while strictly inside the row; the rest uses the exact scalar formula.
-    let mut simd_end = 0;
-    while simd_end + 16 <= width {
-        simd_end += 16;
     }
-    while simd_end + 8 < width {
-        simd_end += 8;
+    out
+}
+
+/// Horizontal pass of one source row into 32-bit fixed point (scale 2^11).
+fn horizontal_pass(row: &[u8], xt: &[(usize, usize, i32, i32)], buf: &mut Vec<i32>) {
+    buf.clear();
+    for &(i0, i1, a0, a1) in xt {
+        for c in 0..CN {
+            buf.push(row[i0 * CN + c] as i32 * a0 + row[i1 * CN + c] as i32 * a1);
+        }
     }
+}
+
+/// Where OpenCV's vectorised vertical pass ends in a row of `width` bytes: it covers whole
+/// 16-byte blocks, then 8-byte blocks while strictly inside the row; the rest uses the
+/// exact scalar formula.
+fn simd_end(width: usize) -> usize {
+    let mut end = 0;
+    while end + 16 <= width {
+        end += 16;
+    }
+    while end + 8 < width {
+        end += 8;
+    }
+    end
+}
+
+/// Vertical pass: blends two horizontally filtered rows with weights `b0`, `b1` into `dst`.
+fn vertical_pass(buf0: &[i32], buf1: &[i32], (b0, b1): (i32, i32), simd_end: usize, dst: &mut [u8]) {
+    for (x, d) in dst.iter_mut().enumerate() {
+        let (s0, s1) = (buf0[x], buf1[x]);
+        let v = if x < simd_end {
+            let m0 = ((s0 >> 4) * b0) >> 16;
+            let m1 = ((s1 >> 4) * b1) >> 16;
+            ((m0 + m1 + 2) >> 2) as i64
+        } else {
+            (s0 as i64 * b0 as i64 + s1 as i64 * b1 as i64 + (1 << 21)) >> 22
+        };
+        *d = v.clamp(0, 255) as u8;
+    }
+}
+
+/// The general bilinear resize in 11-bit fixed point, each source row filtered
+/// horizontally once (the two rows in use are kept).
+fn resize_fixed_point(src: &RgbImage, new_w: usize, new_h: usize) -> RgbImage {
+    let xt = linear_taps(src.width, new_w, true);
+    let yt = linear_taps(src.height, new_h, false);
+    let width = new_w * CN;
+    let simd_end = simd_end(width);
     let mut out = RgbImage::new(new_w, new_h);
     let (mut buf0, mut buf1) = (Vec::with_capacity(width), Vec::with_capacity(width));
     let mut cached: (usize, usize) = (usize::MAX, usize::MAX);
@@ -173,26 +210,16 @@ pub fn resize_linear_cv(src: &RgbImage, new_w: usize, new_h: usize) -> RgbImage 
                 std::mem::swap(&mut buf0, &mut buf1);
                 cached.1 = usize::MAX;
             } else {
-                hpass(y0, &mut buf0);
+                horizontal_pass(image_row(src, y0), &xt, &mut buf0);
             }
             cached.0 = y0;
         }
         if cached.1 != y1 {
-            hpass(y1, &mut buf1);
+            horizontal_pass(image_row(src, y1), &xt, &mut buf1);
             cached.1 = y1;
         }
         let dst = &mut out.data[dy * width..(dy + 1) * width];
-        for x in 0..width {
-            let (s0, s1) = (buf0[x], buf1[x]);
-            let v = if x < simd_end {
-                let m0 = ((s0 >> 4) * b0) >> 16;
-                let m1 = ((s1 >> 4) * b1) >> 16;
-                ((m0 + m1 + 2) >> 2) as i64
-            } else {
-                (s0 as i64 * b0 as i64 + s1 as i64 * b1 as i64 + (1 << 21)) >> 22
-            };
-            dst[x] = v.clamp(0, 255) as u8;
-        }
+        vertical_pass(&buf0, &buf1, (b0, b1), simd_end, dst);
     }
     out
 }

@@ -406,6 +406,31 @@ pub fn derive(views: &[ViewEntry], progress: impl Fn(usize, usize) + Sync) -> Re
         )));
     }
     let sv = views.iter().map(SweepView::new).collect::<Result<Vec<_>>>()?;
+    let scale = baseline_scale(views, &sv)?;
+    let (raw, sweep_sources) = sweep_views(views, &sv, scale, progress);
+    let points = confirmed(&raw, &sv, &sweep_sources);
+    let out = views
+        .iter()
+        .zip(&points)
+        .enumerate()
+        .map(|(i, (v, pts))| {
+            let range = (pts.len() >= MIN_POINTS).then(|| {
+                let (a, b) = quantile_range(pts);
+                (a * RANGE_MARGIN.0, b * RANGE_MARGIN.1)
+            });
+            Derived {
+                id: v.id,
+                range,
+                points: pts.len(),
+                sources: ranked_sources(i, &points, &sv, views),
+            }
+        })
+        .collect();
+    Ok(out)
+}
+
+/// The median distance between two camera centres; an error when it is 0 (no baseline).
+fn baseline_scale(views: &[ViewEntry], sv: &[SweepView]) -> Result<f64> {
     let mut d: Vec<f64> = Vec::new();
     for (a, va) in sv.iter().enumerate() {
         for vb in &sv[a + 1..] {
@@ -421,8 +446,18 @@ pub fn derive(views: &[ViewEntry], progress: impl Fn(usize, usize) + Sync) -> Re
             views[0].cam_path.display()
         )));
     }
-    // one view per task on every core; each view's result depends on nothing else, so the
-    // order of the threads does not change a bit of it
+    Ok(scale)
+}
+
+/// Each view's sweep points and sweep sources ([`view_points`]), one view per task on
+/// every core; each view's result depends on nothing else, so the order of the threads
+/// does not change a bit of it.
+fn sweep_views(
+    views: &[ViewEntry],
+    sv: &[SweepView],
+    scale: f64,
+    progress: impl Fn(usize, usize) + Sync,
+) -> (Vec<Vec<SweepPoint>>, Vec<Vec<usize>>) {
     let next = std::sync::atomic::AtomicUsize::new(0);
     let done = std::sync::Mutex::new((vec![None; views.len()], 0usize));
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(views.len());
@@ -434,7 +469,7 @@ pub fn derive(views: &[ViewEntry], progress: impl Fn(usize, usize) + Sync) -> Re
                     if i >= views.len() {
                         break;
                     }
-                    let r = view_points(i, &views[i].camera, &sv, scale);
+                    let r = view_points(i, &views[i].camera, sv, scale);
                     let mut d = done.lock().unwrap_or_else(|e| e.into_inner());
                     d.0[i] = Some(r);
                     d.1 += 1;
@@ -443,49 +478,33 @@ pub fn derive(views: &[ViewEntry], progress: impl Fn(usize, usize) + Sync) -> Re
             });
         }
     });
-    let (raw, sweep_sources): (Vec<_>, Vec<_>) = done
-        .into_inner()
+    done.into_inner()
         .unwrap_or_else(|e| e.into_inner())
         .0
         .into_iter()
         .map(|r| r.unwrap_or_default())
-        .unzip();
-    let points = confirmed(&raw, &sv, &sweep_sources);
-    let mut out: Vec<Derived> = views
-        .iter()
-        .zip(&points)
-        .map(|(v, pts)| {
-            let range = (pts.len() >= MIN_POINTS).then(|| {
-                let (a, b) = quantile_range(pts);
-                (a * RANGE_MARGIN.0, b * RANGE_MARGIN.1)
-            });
-            Derived {
-                id: v.id,
-                range,
-                points: pts.len(),
-                sources: Vec::new(),
-            }
-        })
-        .collect();
+        .unzip()
+}
+
+/// View `i`'s source views, best first: each other view that sees some of `i`'s
+/// confirmed points, scored by [`ViewScore`] (at most [`MAX_SOURCES`]).
+fn ranked_sources(i: usize, points: &[Vec<SweepPoint>], sv: &[SweepView], views: &[ViewEntry]) -> Vec<(u32, f64)> {
     let score = ViewScore::default();
-    for (i, o) in out.iter_mut().enumerate() {
-        let mut s: Vec<(u32, f64)> = (0..sv.len())
-            .filter(|&j| j != i)
-            .map(|j| {
-                let sum = points[i]
-                    .iter()
-                    .filter(|p| sv[j].sees(p.world))
-                    .map(|p| score.point(&p.world, &sv[i].center, &sv[j].center))
-                    .sum::<f64>();
-                (views[j].id, sum)
-            })
-            .filter(|(_, s)| *s > 0.0)
-            .collect();
-        s.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
-        s.truncate(MAX_SOURCES);
-        o.sources = s;
-    }
-    Ok(out)
+    let mut s: Vec<(u32, f64)> = (0..sv.len())
+        .filter(|&j| j != i)
+        .map(|j| {
+            let sum = points[i]
+                .iter()
+                .filter(|p| sv[j].sees(p.world))
+                .map(|p| score.point(&p.world, &sv[i].center, &sv[j].center))
+                .sum::<f64>();
+            (views[j].id, sum)
+        })
+        .filter(|(_, s)| *s > 0.0)
+        .collect();
+    s.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+    s.truncate(MAX_SOURCES);
+    s
 }
 
 /// Applies [`derive`]'s ranges to the views whose cameras lack one; errors name the view

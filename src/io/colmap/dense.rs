@@ -447,46 +447,8 @@ fn mvsnet_model(scene: &Scene, plan: &[(u32, Vec<u32>)], maps: &[RefMaps], min_c
     let mut model = ColmapModel::default();
     let sizes = full_size_views(scene)?;
     let mut index = std::collections::HashMap::new();
-    for (k, (v, (w, h))) in sizes.iter().enumerate() {
-        let kk = v.camera.intrinsic;
-        if kk[0][1] != 0.0 || kk[1][0] != 0.0 || kk[2] != [0.0, 0.0, 1.0] {
-            return Err(Error::format(
-                &v.cam_path,
-                None,
-                "the intrinsic matrix has skew, which a COLMAP PINHOLE camera cannot hold",
-            ));
-        }
-        let cam_id = k as u32 + 1;
-        let image_id =
-            v.id.checked_add(1)
-                .ok_or_else(|| Error::Invalid(format!("view id {} has no COLMAP image id (id + 1 overflows)", v.id)))?;
-        model.cameras.insert(
-            cam_id,
-            ColmapCamera {
-                id: cam_id,
-                model_id: 1,
-                width: *w as u64,
-                height: *h as u64,
-                params: vec![kk[0][0] as f64, kk[1][1] as f64, kk[0][2] as f64, kk[1][2] as f64],
-            },
-        );
-        let e = v.camera.extrinsic.map(|r| r.map(|x| x as f64));
-        let r = [
-            [e[0][0], e[0][1], e[0][2]],
-            [e[1][0], e[1][1], e[1][2]],
-            [e[2][0], e[2][1], e[2][2]],
-        ];
-        model.images.insert(
-            image_id,
-            ColmapImage {
-                id: image_id,
-                qvec: rotation_to_quaternion(&r),
-                tvec: [e[0][3], e[1][3], e[2][3]],
-                camera_id: cam_id,
-                name: v.image_name.clone(),
-                points2d: Vec::new(),
-            },
-        );
+    for (k, &(v, size)) in sizes.iter().enumerate() {
+        add_pinhole_view(&mut model, k as u32 + 1, v, size)?;
         index.insert(v.id, k);
     }
     let mut next_id = 1u64;
@@ -505,43 +467,95 @@ fn mvsnet_model(scene: &Scene, plan: &[(u32, Vec<u32>)], maps: &[RefMaps], min_c
                 let yn = (y as f64 - k[1][2]) / k[1][1];
                 let xn = (x as f64 - k[0][2] - k[0][1] * yn) / k[0][0];
                 let world = to_world(&m.camera, [d * xn, d * yn, d]);
-                let mut obs = Vec::new();
-                for id in std::iter::once(&m.id).chain(srcs) {
-                    let Some(&vi) = index.get(id) else { continue };
-                    let (v, (w, h)) = &sizes[vi];
-                    if let Some([u, vv]) =
-                        project(&v.camera, &world).filter(|[u, vv]| *u >= 0.0 && *vv >= 0.0 && *u < *w as f64 && *vv < *h as f64)
-                    {
-                        obs.push((v.id + 1, [u, vv]));
-                    }
-                }
+                let views = std::iter::once(&m.id)
+                    .chain(srcs)
+                    .filter_map(|id| index.get(id).map(|&vi| sizes[vi]));
+                let obs = observations(&world, views);
                 if obs.len() < 2 {
                     continue;
                 }
-                let mut track = Vec::with_capacity(obs.len());
-                for (img_id, xy) in obs {
-                    let img = model.images.get_mut(&img_id).expect("image inserted above");
-                    track.push((img_id, img.points2d.len() as u32));
-                    img.points2d.push(Point2D {
-                        xy,
-                        point3d_id: Some(next_id),
-                    });
-                }
-                model.points.insert(
-                    next_id,
-                    ColmapPoint {
-                        id: next_id,
-                        xyz: world,
-                        color: [128, 128, 128],
-                        error: 0.0,
-                        track,
-                    },
-                );
+                add_point(&mut model, next_id, world, obs);
                 next_id += 1;
             }
         }
     }
     Ok(model)
+}
+
+/// Adds view `v` (of full-resolution `(w, h)`) to `model` as PINHOLE camera `cam_id` and
+/// image `v.id + 1`.
+fn add_pinhole_view(model: &mut ColmapModel, cam_id: u32, v: &ViewEntry, (w, h): (usize, usize)) -> Result<()> {
+    let kk = v.camera.intrinsic;
+    if kk[0][1] != 0.0 || kk[1][0] != 0.0 || kk[2] != [0.0, 0.0, 1.0] {
+        return Err(Error::format(
+            &v.cam_path,
+            None,
+            "the intrinsic matrix has skew, which a COLMAP PINHOLE camera cannot hold",
+        ));
+    }
+    let image_id =
+        v.id.checked_add(1)
+            .ok_or_else(|| Error::Invalid(format!("view id {} has no COLMAP image id (id + 1 overflows)", v.id)))?;
+    model.cameras.insert(
+        cam_id,
+        ColmapCamera {
+            id: cam_id,
+            model_id: 1,
+            width: w as u64,
+            height: h as u64,
+            params: vec![kk[0][0] as f64, kk[1][1] as f64, kk[0][2] as f64, kk[1][2] as f64],
+        },
+    );
+    let e = v.camera.extrinsic.map(|r| r.map(|x| x as f64));
+    let r = [
+        [e[0][0], e[0][1], e[0][2]],
+        [e[1][0], e[1][1], e[1][2]],
+        [e[2][0], e[2][1], e[2][2]],
+    ];
+    model.images.insert(
+        image_id,
+        ColmapImage {
+            id: image_id,
+            qvec: rotation_to_quaternion(&r),
+            tvec: [e[0][3], e[1][3], e[2][3]],
+            camera_id: cam_id,
+            name: v.image_name.clone(),
+            points2d: Vec::new(),
+        },
+    );
+    Ok(())
+}
+
+/// The images (id, pixel) among `views` (with their full-resolution sizes) that `world`
+/// projects into.
+fn observations<'v>(world: &[f64; 3], views: impl Iterator<Item = (&'v ViewEntry, (usize, usize))>) -> Vec<(u32, [f64; 2])> {
+    let mut obs = Vec::new();
+    for (v, (w, h)) in views {
+        if let Some([u, vv]) = project(&v.camera, world).filter(|[u, vv]| *u >= 0.0 && *vv >= 0.0 && *u < w as f64 && *vv < h as f64) {
+            obs.push((v.id + 1, [u, vv]));
+        }
+    }
+    obs
+}
+
+/// Adds 3-D point `id` at `world`, observed at `obs`, and its 2-D points to the images.
+fn add_point(model: &mut ColmapModel, id: u64, world: [f64; 3], obs: Vec<(u32, [f64; 2])>) {
+    let mut track = Vec::with_capacity(obs.len());
+    for (img_id, xy) in obs {
+        let img = model.images.get_mut(&img_id).expect("image inserted above");
+        track.push((img_id, img.points2d.len() as u32));
+        img.points2d.push(Point2D { xy, point3d_id: Some(id) });
+    }
+    model.points.insert(
+        id,
+        ColmapPoint {
+            id,
+            xyz: world,
+            color: [128, 128, 128],
+            error: 0.0,
+            track,
+        },
+    );
 }
 
 /// Makes `out` a COLMAP dense workspace from the depth maps `infer` wrote to `depths`
