@@ -130,110 +130,122 @@ const TRACK_SIZE: usize = 8;
 /// Largest image side accepted (COLMAP itself has no limit; this keeps sizes in `u32`).
 const MAX_SIDE: u64 = 1 << 20;
 
-/// Parses `cameras.bin`.
-pub fn parse_cameras(buf: &[u8], path: &Path) -> Result<BTreeMap<u32, ColmapCamera>> {
+/// A file of records: their count (each record at least `min_size` bytes), the records
+/// (`record(r, i)` reads record `i` and its id; ids must not repeat) and nothing after.
+/// `names` is how errors call the records: (plural, singular).
+fn parse_records<K: Ord + std::fmt::Display + Copy, V>(
+    buf: &[u8],
+    path: &Path,
+    names: (&str, &str),
+    min_size: usize,
+    mut record: impl FnMut(&mut Reader<'_>, usize) -> Result<(K, V)>,
+) -> Result<BTreeMap<K, V>> {
+    let (plural, one) = names;
     let mut r = Reader::new(buf, path);
-    let n = r.count("cameras", CAMERA_MIN)?;
+    let n = r.count(plural, min_size)?;
     let mut out = BTreeMap::new();
     for i in 0..n {
-        let id = r.u32(&format!("camera {i}'s id"))?;
-        let model_id = r.i32(&format!("camera {id}'s model"))?;
-        let Some((_, k)) = camera_model_by_id(model_id) else {
-            r.pos -= 4;
-            return Err(r.err(format!("camera {id} has unknown model id {model_id}")));
-        };
-        let width = r.u64(&format!("camera {id}'s width"))?;
-        let height = r.u64(&format!("camera {id}'s height"))?;
-        if width == 0 || height == 0 || width > MAX_SIDE || height > MAX_SIDE {
-            return Err(r.err(format!("camera {id} has an implausible size {width}x{height}")));
-        }
-        let mut params = Vec::with_capacity(k);
-        for _ in 0..k {
-            params.push(r.f64(&format!("camera {id}'s parameters"))?);
-        }
-        let cam = ColmapCamera {
-            id,
-            model_id,
-            width,
-            height,
-            params,
-        };
-        if out.insert(id, cam).is_some() {
-            return Err(r.err(format!("camera {id} is listed twice")));
+        let (id, v) = record(&mut r, i)?;
+        if out.insert(id, v).is_some() {
+            return Err(r.err(format!("{one} {id} is listed twice")));
         }
     }
-    r.finish("camera")?;
+    r.finish(one)?;
     Ok(out)
+}
+
+/// Parses `cameras.bin`.
+pub fn parse_cameras(buf: &[u8], path: &Path) -> Result<BTreeMap<u32, ColmapCamera>> {
+    parse_records(buf, path, ("cameras", "camera"), CAMERA_MIN, read_camera)
+}
+
+/// Record `i` of `cameras.bin`.
+fn read_camera(r: &mut Reader<'_>, i: usize) -> Result<(u32, ColmapCamera)> {
+    let id = r.u32(&format!("camera {i}'s id"))?;
+    let model_id = r.i32(&format!("camera {id}'s model"))?;
+    let Some((_, k)) = camera_model_by_id(model_id) else {
+        r.pos -= 4;
+        return Err(r.err(format!("camera {id} has unknown model id {model_id}")));
+    };
+    let width = r.u64(&format!("camera {id}'s width"))?;
+    let height = r.u64(&format!("camera {id}'s height"))?;
+    if width == 0 || height == 0 || width > MAX_SIDE || height > MAX_SIDE {
+        return Err(r.err(format!("camera {id} has an implausible size {width}x{height}")));
+    }
+    let mut params = Vec::with_capacity(k);
+    for _ in 0..k {
+        params.push(r.f64(&format!("camera {id}'s parameters"))?);
+    }
+    let cam = ColmapCamera {
+        id,
+        model_id,
+        width,
+        height,
+        params,
+    };
+    Ok((id, cam))
 }
 
 /// Parses `images.bin`.
 pub fn parse_images(buf: &[u8], path: &Path) -> Result<BTreeMap<u32, ColmapImage>> {
-    let mut r = Reader::new(buf, path);
-    let n = r.count("images", IMAGE_MIN)?;
-    let mut out = BTreeMap::new();
-    for i in 0..n {
-        let id = r.u32(&format!("image {i}'s id"))?;
-        let qvec = r.f64s::<4>(&format!("image {id}'s rotation"))?;
-        let tvec = r.f64s::<3>(&format!("image {id}'s translation"))?;
-        let camera_id = r.u32(&format!("image {id}'s camera id"))?;
-        let name = r.cstring(&format!("image {id}'s name"))?;
-        check_image_name(&name).map_err(|m| r.err(format!("image {id}: {m}")))?;
-        let m = r.count(&format!("2-D points of image {id}"), POINT2D_SIZE)?;
-        let mut points2d = Vec::with_capacity(m);
-        for _ in 0..m {
-            let xy = r.f64s::<2>(&format!("a 2-D point of image {id}"))?;
-            let pid = r.u64(&format!("a 3-D point id of image {id}"))?;
-            points2d.push(Point2D {
-                xy,
-                point3d_id: (pid != INVALID_POINT3D_ID).then_some(pid),
-            });
-        }
-        let img = ColmapImage {
-            id,
-            qvec,
-            tvec,
-            camera_id,
-            name,
-            points2d,
-        };
-        if out.insert(id, img).is_some() {
-            return Err(r.err(format!("image {id} is listed twice")));
-        }
+    parse_records(buf, path, ("images", "image"), IMAGE_MIN, read_image)
+}
+
+/// Record `i` of `images.bin`.
+fn read_image(r: &mut Reader<'_>, i: usize) -> Result<(u32, ColmapImage)> {
+    let id = r.u32(&format!("image {i}'s id"))?;
+    let qvec = r.f64s::<4>(&format!("image {id}'s rotation"))?;
+    let tvec = r.f64s::<3>(&format!("image {id}'s translation"))?;
+    let camera_id = r.u32(&format!("image {id}'s camera id"))?;
+    let name = r.cstring(&format!("image {id}'s name"))?;
+    check_image_name(&name).map_err(|m| r.err(format!("image {id}: {m}")))?;
+    let m = r.count(&format!("2-D points of image {id}"), POINT2D_SIZE)?;
+    let mut points2d = Vec::with_capacity(m);
+    for _ in 0..m {
+        let xy = r.f64s::<2>(&format!("a 2-D point of image {id}"))?;
+        let pid = r.u64(&format!("a 3-D point id of image {id}"))?;
+        points2d.push(Point2D {
+            xy,
+            point3d_id: (pid != INVALID_POINT3D_ID).then_some(pid),
+        });
     }
-    r.finish("image")?;
-    Ok(out)
+    let img = ColmapImage {
+        id,
+        qvec,
+        tvec,
+        camera_id,
+        name,
+        points2d,
+    };
+    Ok((id, img))
 }
 
 /// Parses `points3D.bin`.
 pub fn parse_points(buf: &[u8], path: &Path) -> Result<BTreeMap<u64, ColmapPoint>> {
-    let mut r = Reader::new(buf, path);
-    let n = r.count("3-D points", POINT_MIN)?;
-    let mut out = BTreeMap::new();
-    for i in 0..n {
-        let id = r.u64(&format!("point {i}'s id"))?;
-        let xyz = r.f64s::<3>(&format!("point {id}'s position"))?;
-        let color = [r.u8("colour")?, r.u8("colour")?, r.u8("colour")?];
-        let error = r.f64(&format!("point {id}'s error"))?;
-        let t = r.count(&format!("track elements of point {id}"), TRACK_SIZE)?;
-        let mut track = Vec::with_capacity(t);
-        for _ in 0..t {
-            let image = r.u32("a track element's image id")?;
-            let idx = r.u32("a track element's point index")?;
-            track.push((image, idx));
-        }
-        let p = ColmapPoint {
-            id,
-            xyz,
-            color,
-            error,
-            track,
-        };
-        if out.insert(id, p).is_some() {
-            return Err(r.err(format!("point {id} is listed twice")));
-        }
+    parse_records(buf, path, ("3-D points", "point"), POINT_MIN, read_point)
+}
+
+/// Record `i` of `points3D.bin`.
+fn read_point(r: &mut Reader<'_>, i: usize) -> Result<(u64, ColmapPoint)> {
+    let id = r.u64(&format!("point {i}'s id"))?;
+    let xyz = r.f64s::<3>(&format!("point {id}'s position"))?;
+    let color = [r.u8("colour")?, r.u8("colour")?, r.u8("colour")?];
+    let error = r.f64(&format!("point {id}'s error"))?;
+    let t = r.count(&format!("track elements of point {id}"), TRACK_SIZE)?;
+    let mut track = Vec::with_capacity(t);
+    for _ in 0..t {
+        let image = r.u32("a track element's image id")?;
+        let idx = r.u32("a track element's point index")?;
+        track.push((image, idx));
     }
-    r.finish("point")?;
-    Ok(out)
+    let p = ColmapPoint {
+        id,
+        xyz,
+        color,
+        error,
+        track,
+    };
+    Ok((id, p))
 }
 
 /// `cameras.bin` bytes.
