@@ -13,22 +13,16 @@ use crate::tensor::HostTensor;
 
 /// The dict of `m` that `v` refers to, if it is one.
 fn dict_of<'m>(m: &'m Machine, v: &Value) -> Option<&'m Dict> {
-    match v {
-        Value::Obj(i) => match m.arena.get(*i) {
-            Some(Obj::Dict(d)) => Some(d),
-            _ => None,
-        },
+    match m.object(v) {
+        Some(Obj::Dict(d)) => Some(d),
         _ => None,
     }
 }
 
 /// The tensor of `m` that `v` refers to, if it is one.
 fn tensor_of<'m>(m: &'m Machine, v: &Value) -> Option<&'m TensorRef> {
-    match v {
-        Value::Obj(i) => match m.arena.get(*i) {
-            Some(Obj::Tensor(t)) => Some(t),
-            _ => None,
-        },
+    match m.object(v) {
+        Some(Obj::Tensor(t)) => Some(t),
         _ => None,
     }
 }

@@ -255,6 +255,14 @@ impl<'a> Machine<'a> {
         self.alloc(Obj::Tuple(items))
     }
 
+    /// The arena object `v` refers to, if it refers to one.
+    pub(super) fn object(&self, v: &Value) -> Option<&Obj> {
+        match v {
+            Value::Obj(i) => self.arena.get(*i),
+            _ => None,
+        }
+    }
+
     pub(super) fn kind(&self, v: &Value) -> &'static str {
         match v {
             Value::None => "None",
@@ -278,11 +286,8 @@ impl<'a> Machine<'a> {
     /// The items of a tuple (or list) value, borrowed: callers clone only what they keep,
     /// so a huge tuple passed again and again costs nothing per use.
     fn tuple_items(&self, v: &Value, what: &str) -> PResult<&[Value]> {
-        match v {
-            Value::Obj(i) => match self.arena.get(*i) {
-                Some(Obj::Tuple(t)) | Some(Obj::List(t)) => Ok(t),
-                _ => Err(format!("{what}: expected a tuple, found a {}", self.kind(v))),
-            },
+        match self.object(v) {
+            Some(Obj::Tuple(t)) | Some(Obj::List(t)) => Ok(t),
             _ => Err(format!("{what}: expected a tuple, found a {}", self.kind(v))),
         }
     }
@@ -406,20 +411,12 @@ impl<'a> Machine<'a> {
                 if n_args < 4 {
                     return Err(format!("_rebuild_tensor_v2 needs at least 4 arguments, got {n_args}"));
                 }
-                let storage = match &args[0] {
-                    Value::Obj(i) => match self.arena.get(*i) {
-                        Some(Obj::Storage(s)) => s.clone(),
-                        _ => {
-                            return Err(format!(
-                                "_rebuild_tensor_v2: first argument is a {}, not a storage",
-                                self.kind(&args[0])
-                            ));
-                        }
-                    },
-                    other => {
+                let storage = match self.object(&args[0]) {
+                    Some(Obj::Storage(s)) => s.clone(),
+                    _ => {
                         return Err(format!(
                             "_rebuild_tensor_v2: first argument is a {}, not a storage",
-                            self.kind(other)
+                            self.kind(&args[0])
                         ));
                     }
                 };
@@ -537,24 +534,16 @@ impl<'a> Machine<'a> {
     /// The memo opcodes: store the top of the stack, or push a stored value.
     fn step_memo(&mut self, op: Op) -> PResult<()> {
         match op {
-            Op::BinPut => {
-                let i = self.u8()? as u32;
+            Op::BinPut | Op::LongBinPut | Op::Memoize => {
+                let i = match op {
+                    Op::BinPut => self.u8()? as u32,
+                    Op::LongBinPut => self.u32()?,
+                    _ => u32::try_from(self.memo.len()).map_err(|_| "memo too large".to_string())?,
+                };
                 self.memo_put(i)
             }
-            Op::LongBinPut => {
-                let i = self.u32()?;
-                self.memo_put(i)
-            }
-            Op::Memoize => {
-                let i = u32::try_from(self.memo.len()).map_err(|_| "memo too large".to_string())?;
-                self.memo_put(i)
-            }
-            Op::BinGet => {
-                let i = self.u8()? as u32;
-                self.memo_get(i)
-            }
-            Op::LongBinGet => {
-                let i = self.u32()?;
+            Op::BinGet | Op::LongBinGet => {
+                let i = if op == Op::BinGet { self.u8()? as u32 } else { self.u32()? };
                 self.memo_get(i)
             }
             other => unreachable!("{other:?} is not a memo opcode"),
