@@ -285,6 +285,55 @@ fn sanitize_confidence(c: &[f32]) -> (Vec<f32>, usize) {
 /// and a binding may be at most 128 MiB.
 pub const MAX_PIXELS: usize = (128 << 20) / 16;
 
+/// A sanitised depth map in the kernels' layout: `w`x`h`, row-major.
+#[derive(Clone, Copy, Debug)]
+pub struct DepthGrid<'a> {
+    pub depth: &'a [f32],
+    pub w: usize,
+    pub h: usize,
+}
+
+/// What the fusion of one reference view needs of it, sanitised.
+struct ReferenceInputs<'a> {
+    grid: DepthGrid<'a>,
+    conf: &'a [f32],
+    /// Pixel-and-depth to world ([`geometry::to_world`]).
+    to_world: [[f32; 4]; 3],
+}
+
+/// Every view's depth map must match its size and fit the kernels ([`MAX_PIXELS`]);
+/// the reference's confidence and colours must match too.
+fn check_view_sizes(reference: &DepthView, sources: &[&DepthView]) -> Result<()> {
+    reference.check_reference()?;
+    for v in std::iter::once(reference).chain(sources.iter().copied()) {
+        v.check_depth()?;
+        if v.width * v.height > MAX_PIXELS {
+            return Err(Error::Invalid(format!(
+                "{}: {}x{} is larger than the {MAX_PIXELS} pixels fusion handles per view",
+                v.name, v.width, v.height
+            )));
+        }
+    }
+    Ok(())
+}
+
+impl ViewCloud {
+    /// Fills the mask, the consistent counts, and the points and colours of the kept
+    /// pixels from the kernels' `(x, y, z, ±(n + 1))` output.
+    fn collect_points(&mut self, out: &[f32], colors: &[u8]) {
+        for p in 0..self.width * self.height {
+            let o = &out[4 * p..4 * p + 4];
+            self.consistent[p] = (o[3].abs() - 1.0).clamp(0.0, 255.0) as u8;
+            if o[3] > 0.0 {
+                self.mask[p] = 255;
+                self.points.push([o[0], o[1], o[2]]);
+                let c = &colors[3 * p..3 * p + 3];
+                self.colors.push([c[0], c[1], c[2]]);
+            }
+        }
+    }
+}
+
 enum Backend {
     Gpu(Arc<Gpu>),
     Cpu,
@@ -318,17 +367,8 @@ impl Fuser {
     /// Fuses `reference` against `sources` (the views `pair.txt` lists for it).
     /// Sources need only `camera`, `width`, `height` and `depth`.
     pub fn fuse_view(&self, reference: &DepthView, sources: &[&DepthView]) -> Result<ViewCloud> {
-        reference.check_reference()?;
+        check_view_sizes(reference, sources)?;
         let (w, h) = (reference.width, reference.height);
-        for v in std::iter::once(reference).chain(sources.iter().copied()) {
-            v.check_depth()?;
-            if v.width * v.height > MAX_PIXELS {
-                return Err(Error::Invalid(format!(
-                    "{}: {}x{} is larger than the {MAX_PIXELS} pixels fusion handles per view",
-                    v.name, v.width, v.height
-                )));
-            }
-        }
         let rc = CameraF64::new(&reference.camera, &reference.name)?;
         let (depth, nonfinite_depth) = sanitize_depth(&reference.depth);
         let (conf, nonfinite_confidence) = sanitize_confidence(&reference.confidence);
@@ -336,74 +376,14 @@ impl Fuser {
         for s in sources {
             pairs.push(PairMatrices::new(&rc, &CameraF64::new(&s.camera, &s.name)?));
         }
-        let fin = final_bytes(&to_world(&rc), self.params.photo, self.params.geo_views);
-        let mut nonfinite_source_depth = 0;
-        let out = match &self.backend {
-            Backend::Gpu(gpu) => {
-                let dref = gpu.upload(&[h * w], &depth);
-                let cref = gpu.upload(&[h * w], &conf);
-                let acc = gpu.tensor(&[2, h, w]);
-                let mut src: Option<GpuTensor> = None;
-                let mut uniforms = Vec::with_capacity(sources.len() + 1);
-                for (i, (s, pm)) in sources.iter().zip(&pairs).enumerate() {
-                    let (sd, bad) = sanitize_depth(&s.depth);
-                    nonfinite_source_depth += bad;
-                    let t = match src.take() {
-                        Some(t) if t.shape == [s.height, s.width] => t,
-                        _ => gpu.tensor(&[s.height, s.width]),
-                    };
-                    // Queue writes land before the next submission and after the previous
-                    // one, so one source buffer serves every pair in turn.
-                    gpu.write(&t, &sd);
-                    let u = gpu.uniform(&pm.bytes(self.params.geo_pixel, self.params.geo_depth));
-                    let spec = KernelSpec::new(Shader::FuseReproject)
-                        .u("H", h)
-                        .u("W", w)
-                        .u("SH", s.height)
-                        .u("SW", s.width)
-                        .b("FIRST", i == 0);
-                    let mut list = CommandList::new();
-                    let bindings = vec![(&u).into(), (&dref.buffer).into(), (&t.buffer).into(), (&acc.buffer).into()];
-                    list.push_shaped(gpu, "fuse_reproject", spec, bindings, h * w, 0);
-                    gpu.submit(&list)?;
-                    uniforms.push(u);
-                    src = Some(t);
-                }
-                let out = gpu.tensor(&[h * w, 4]);
-                let u = gpu.uniform(&fin);
-                let spec = KernelSpec::new(Shader::FuseFinal)
-                    .u("H", h)
-                    .u("W", w)
-                    .b("HAS_ACC", !sources.is_empty());
-                let mut list = CommandList::new();
-                let bindings = vec![
-                    (&u).into(),
-                    (&dref.buffer).into(),
-                    (&cref.buffer).into(),
-                    (&acc.buffer).into(),
-                    (&out.buffer).into(),
-                ];
-                list.push_shaped(gpu, "fuse_final", spec, bindings, h * w, 0);
-                gpu.submit(&list)?;
-                let v = gpu.read(&out)?;
-                drop(uniforms);
-                v
-            }
-            Backend::Cpu => {
-                let (acc, bad) = accumulate_cpu(&self.params, &pairs, &depth, w, h, sources);
-                nonfinite_source_depth += bad;
-                let to_w = to_world(&rc);
-                cpu::finalize(
-                    &to_w,
-                    self.params.photo,
-                    self.params.geo_views,
-                    &depth,
-                    &conf,
-                    w,
-                    h,
-                    (!sources.is_empty()).then_some(&acc[..]),
-                )
-            }
+        let inputs = ReferenceInputs {
+            grid: DepthGrid { depth: &depth, w, h },
+            conf: &conf,
+            to_world: to_world(&rc),
+        };
+        let (out, nonfinite_source_depth) = match &self.backend {
+            Backend::Gpu(gpu) => self.fuse_gpu(gpu, &inputs, &pairs, sources)?,
+            Backend::Cpu => self.fuse_cpu(&inputs, &pairs, sources),
         };
         let mut vc = ViewCloud {
             width: w,
@@ -415,18 +395,71 @@ impl Fuser {
             nonfinite_source_depth,
             ..Default::default()
         };
-        for p in 0..w * h {
-            let o = &out[4 * p..4 * p + 4];
-            vc.consistent[p] = (o[3].abs() - 1.0).clamp(0.0, 255.0) as u8;
-            if o[3] > 0.0 {
-                vc.mask[p] = 255;
-                vc.points.push([o[0], o[1], o[2]]);
-                let c = &reference.colors[3 * p..3 * p + 3];
-                vc.colors.push([c[0], c[1], c[2]]);
-            }
-        }
+        vc.collect_points(&out, &reference.colors);
         vc.stats = FilterStats::count(&self.params, &depth, &conf, &vc.mask);
         Ok(vc)
+    }
+
+    /// The kernels' `(x, y, z, ±(n + 1))` per pixel and the number of non-finite source
+    /// depths, on the device: one source view there at a time.
+    fn fuse_gpu(&self, gpu: &Gpu, r: &ReferenceInputs, pairs: &[PairMatrices], sources: &[&DepthView]) -> Result<(Vec<f32>, usize)> {
+        let DepthGrid { w, h, .. } = r.grid;
+        let dref = gpu.upload(&[h * w], r.grid.depth);
+        let cref = gpu.upload(&[h * w], r.conf);
+        let acc = gpu.tensor(&[2, h, w]);
+        let mut src: Option<GpuTensor> = None;
+        let mut uniforms = Vec::with_capacity(sources.len() + 1);
+        let mut nonfinite_source_depth = 0;
+        for (i, (s, pm)) in sources.iter().zip(pairs).enumerate() {
+            let (sd, bad) = sanitize_depth(&s.depth);
+            nonfinite_source_depth += bad;
+            let t = match src.take() {
+                Some(t) if t.shape == [s.height, s.width] => t,
+                _ => gpu.tensor(&[s.height, s.width]),
+            };
+            // Queue writes land before the next submission and after the previous
+            // one, so one source buffer serves every pair in turn.
+            gpu.write(&t, &sd);
+            let u = gpu.uniform(&pm.bytes(self.params.geo_pixel, self.params.geo_depth));
+            let spec = KernelSpec::new(Shader::FuseReproject)
+                .u("H", h)
+                .u("W", w)
+                .u("SH", s.height)
+                .u("SW", s.width)
+                .b("FIRST", i == 0);
+            let mut list = CommandList::new();
+            let bindings = vec![(&u).into(), (&dref.buffer).into(), (&t.buffer).into(), (&acc.buffer).into()];
+            list.push_shaped(gpu, "fuse_reproject", spec, bindings, h * w, 0);
+            gpu.submit(&list)?;
+            uniforms.push(u);
+            src = Some(t);
+        }
+        let out = gpu.tensor(&[h * w, 4]);
+        let u = gpu.uniform(&final_bytes(&r.to_world, self.params.photo, self.params.geo_views));
+        let spec = KernelSpec::new(Shader::FuseFinal)
+            .u("H", h)
+            .u("W", w)
+            .b("HAS_ACC", !sources.is_empty());
+        let mut list = CommandList::new();
+        let bindings = vec![
+            (&u).into(),
+            (&dref.buffer).into(),
+            (&cref.buffer).into(),
+            (&acc.buffer).into(),
+            (&out.buffer).into(),
+        ];
+        list.push_shaped(gpu, "fuse_final", spec, bindings, h * w, 0);
+        gpu.submit(&list)?;
+        let v = gpu.read(&out)?;
+        drop(uniforms);
+        Ok((v, nonfinite_source_depth))
+    }
+
+    /// [`Fuser::fuse_gpu`]'s result computed on the host.
+    fn fuse_cpu(&self, r: &ReferenceInputs, pairs: &[PairMatrices], sources: &[&DepthView]) -> (Vec<f32>, usize) {
+        let (acc, bad) = accumulate_cpu(&self.params, pairs, r.grid, sources);
+        let out = cpu::finalize(&r.to_world, &self.params, r.grid, r.conf, (!sources.is_empty()).then_some(&acc[..]));
+        (out, bad)
     }
 
     /// Fuses every reference view of `pairs` (in order) whose depth map `views`
@@ -463,31 +496,17 @@ impl Fuser {
 
 /// The geometric check of every source on the host ([`cpu::reproject`] in turn): the
 /// per-pixel accumulators `[count; sum]` and the number of non-finite source depths.
-fn accumulate_cpu(
-    params: &FusionParams,
-    pairs: &[PairMatrices],
-    depth: &[f32],
-    w: usize,
-    h: usize,
-    sources: &[&DepthView],
-) -> (Vec<f32>, usize) {
-    let (mut acc, mut bad) = (vec![0f32; 2 * w * h], 0);
+fn accumulate_cpu(params: &FusionParams, pairs: &[PairMatrices], reference: DepthGrid, sources: &[&DepthView]) -> (Vec<f32>, usize) {
+    let (mut acc, mut bad) = (vec![0f32; 2 * reference.w * reference.h], 0);
     for (i, (s, pm)) in sources.iter().zip(pairs).enumerate() {
         let (sd, b) = sanitize_depth(&s.depth);
         bad += b;
-        cpu::reproject(
-            pm,
-            params.geo_pixel,
-            params.geo_depth,
-            depth,
-            w,
-            h,
-            &sd,
-            s.width,
-            s.height,
-            i == 0,
-            &mut acc,
-        );
+        let source = DepthGrid {
+            depth: &sd,
+            w: s.width,
+            h: s.height,
+        };
+        cpu::reproject(pm, params, reference, source, i == 0, &mut acc);
     }
     (acc, bad)
 }
@@ -508,7 +527,7 @@ pub fn consensus_depth(reference: &DepthView, sources: &[&DepthView], params: &F
             Ok(PairMatrices::new(&rc, &CameraF64::new(&s.camera, &s.name)?))
         })
         .collect::<Result<Vec<_>>>()?;
-    let (acc, _) = accumulate_cpu(params, &pairs, &depth, w, h, sources);
+    let (acc, _) = accumulate_cpu(params, &pairs, DepthGrid { depth: &depth, w, h }, sources);
     let hw = w * h;
     Ok((0..hw)
         .map(|p| {
@@ -525,6 +544,7 @@ pub fn consensus_depth(reference: &DepthView, sources: &[&DepthView], params: &F
 /// The kernels' arithmetic in plain Rust, on sanitised inputs.
 pub mod cpu {
     use super::geometry::PairMatrices;
+    use super::{DepthGrid, FusionParams};
 
     const INVALID_BELOW: f32 = -1.0e37;
 
@@ -556,20 +576,10 @@ pub mod cpu {
     }
 
     /// `fuse_reproject.wgsl`: adds one source view to the `[2, h, w]` accumulators.
-    #[allow(clippy::too_many_arguments)]
-    pub fn reproject(
-        pm: &PairMatrices,
-        geo_pixel: f32,
-        geo_depth: f32,
-        depth: &[f32],
-        w: usize,
-        h: usize,
-        src: &[f32],
-        sw: usize,
-        sh: usize,
-        first: bool,
-        acc: &mut [f32],
-    ) {
+    pub fn reproject(pm: &PairMatrices, params: &FusionParams, reference: DepthGrid, source: DepthGrid, first: bool, acc: &mut [f32]) {
+        let DepthGrid { depth, w, h } = reference;
+        let DepthGrid { depth: src, w: sw, h: sh } = source;
+        let (geo_pixel, geo_depth) = (params.geo_pixel, params.geo_depth);
         let hw = w * h;
         for p in 0..hw {
             let (mut n, mut sum) = if first { (0.0, 0.0) } else { (acc[p], acc[hw + p]) };
@@ -604,17 +614,9 @@ pub mod cpu {
     }
 
     /// `fuse_final.wgsl`: `(x, y, z, ±(n + 1))` per pixel, positive where kept.
-    #[allow(clippy::too_many_arguments)]
-    pub fn finalize(
-        to_world: &[[f32; 4]; 3],
-        photo: f32,
-        geo_views: u32,
-        depth: &[f32],
-        conf: &[f32],
-        w: usize,
-        h: usize,
-        acc: Option<&[f32]>,
-    ) -> Vec<f32> {
+    pub fn finalize(to_world: &[[f32; 4]; 3], params: &FusionParams, reference: DepthGrid, conf: &[f32], acc: Option<&[f32]>) -> Vec<f32> {
+        let DepthGrid { depth, w, h } = reference;
+        let (photo, geo_views) = (params.photo, params.geo_views);
         let hw = w * h;
         let mut out = vec![0f32; 4 * hw];
         for p in 0..hw {

@@ -83,8 +83,14 @@ pub fn write_ply_normals(path: &Path, cloud: &PointCloud, normals: Option<&[[f32
     res
 }
 
-/// (name, count, scalar properties as (type, name)).
-type Element = (String, usize, Vec<(String, String)>);
+/// An element of a PLY header.
+struct Element {
+    name: String,
+    /// Number of records.
+    count: usize,
+    /// Scalar properties as (type, name), in record order.
+    props: Vec<(String, String)>,
+}
 
 fn scalar_size(t: &str) -> Option<usize> {
     Some(match t {
@@ -127,6 +133,26 @@ pub fn read_ply_normals(path: &Path) -> Result<(PointCloud, Option<Vec<[f32; 3]>
 
 /// [`parse_ply`], also returning the normals when the vertex element has `nx ny nz`.
 pub fn parse_ply_normals(bytes: &[u8], path: &Path) -> Result<(PointCloud, Option<Vec<[f32; 3]>>)> {
+    let (elements, mut pos) = parse_header(bytes, path)?;
+    for Element { name, count: n, props } in &elements {
+        let stride: usize = props.iter().map(|(t, _)| scalar_size(t).unwrap()).sum();
+        let size = n.checked_mul(stride).filter(|&s| s <= bytes.len() - pos).ok_or_else(|| {
+            Error::format(
+                path,
+                None,
+                format!("element `{name}`: {n} records of {stride} bytes do not fit in the file"),
+            )
+        })?;
+        if name == "vertex" {
+            return read_vertices(&bytes[pos..pos + size], *n, stride, props, path);
+        }
+        pos += size;
+    }
+    Err(Error::format(path, None, "no vertex element"))
+}
+
+/// The elements a PLY header declares and the offset of the body after it.
+fn parse_header(bytes: &[u8], path: &Path) -> Result<(Vec<Element>, usize)> {
     let bad = |line: usize, m: String| Error::format(path, Some(line), m);
     let end = bytes
         .windows(11)
@@ -137,7 +163,6 @@ pub fn parse_ply_normals(bytes: &[u8], path: &Path) -> Result<(PointCloud, Optio
     if lines.next().map(|(_, l)| l.trim()) != Some("ply") {
         return Err(bad(1, "not a PLY file (first line is not `ply`)".into()));
     }
-    // (element name, count, properties (type, name))
     let mut elements: Vec<Element> = Vec::new();
     for (i, l) in lines {
         let t: Vec<&str> = l.split_whitespace().collect();
@@ -149,7 +174,11 @@ pub fn parse_ply_normals(bytes: &[u8], path: &Path) -> Result<(PointCloud, Optio
             }
             ["element", name, n] => {
                 let n = n.parse().map_err(|_| bad(i + 1, format!("bad element count `{n}`")))?;
-                elements.push((name.to_string(), n, Vec::new()));
+                elements.push(Element {
+                    name: name.to_string(),
+                    count: n,
+                    props: Vec::new(),
+                });
             }
             ["property", "list", ..] => {
                 return Err(bad(i + 1, "list properties are not supported".into()));
@@ -161,58 +190,54 @@ pub fn parse_ply_normals(bytes: &[u8], path: &Path) -> Result<(PointCloud, Optio
                 let e = elements
                     .last_mut()
                     .ok_or_else(|| bad(i + 1, "property before any element".into()))?;
-                e.2.push((ty.to_string(), name.to_string()));
+                e.props.push((ty.to_string(), name.to_string()));
             }
             ["comment", ..] | ["obj_info", ..] | [] => {}
             _ => return Err(bad(i + 1, format!("unexpected header line `{l}`"))),
         }
     }
-    let mut pos = end + 11;
-    for (name, n, props) in &elements {
-        let stride: usize = props.iter().map(|(t, _)| scalar_size(t).unwrap()).sum();
-        let size = n.checked_mul(stride).filter(|&s| s <= bytes.len() - pos).ok_or_else(|| {
-            Error::format(
-                path,
-                None,
-                format!("element `{name}`: {n} records of {stride} bytes do not fit in the file"),
-            )
-        })?;
-        if name != "vertex" {
-            pos += size;
-            continue;
-        }
-        let mut offs = std::collections::HashMap::new();
-        let mut o = 0;
-        for (t, p) in props {
-            offs.insert(p.as_str(), (t.as_str(), o));
-            o += scalar_size(t).unwrap();
-        }
-        let get = |k: &str| offs.get(k).copied();
-        let (Some(x), Some(y), Some(z)) = (get("x"), get("y"), get("z")) else {
-            return Err(Error::format(path, None, "vertex element has no x, y, z"));
-        };
-        let cols = [get("red"), get("green"), get("blue")];
-        let nrm = match (get("nx"), get("ny"), get("nz")) {
-            (Some(a), Some(b), Some(c)) => Some([a, b, c]),
-            _ => None,
-        };
-        let mut cloud = PointCloud {
-            points: Vec::with_capacity(*n),
-            colors: Vec::with_capacity(*n),
-        };
-        let mut normals = nrm.map(|_| Vec::with_capacity(*n));
-        for r in 0..*n {
-            let rec = &bytes[pos + r * stride..pos + (r + 1) * stride];
-            let f = |(t, o): (&str, usize)| read_scalar(t, &rec[o..]);
-            cloud.points.push([f(x) as f32, f(y) as f32, f(z) as f32]);
-            cloud.colors.push(cols.map(|c| c.map(|c| f(c) as u8).unwrap_or(0)));
-            if let (Some(v), Some(props)) = (normals.as_mut(), nrm) {
-                v.push(props.map(|p| f(p) as f32));
-            }
-        }
-        return Ok((cloud, normals));
+    Ok((elements, end + 11))
+}
+
+/// The `n` vertex records of `stride` bytes in `body`, with properties `props`: points,
+/// colours (0 when absent) and normals (when `nx ny nz` are there).
+fn read_vertices(
+    body: &[u8],
+    n: usize,
+    stride: usize,
+    props: &[(String, String)],
+    path: &Path,
+) -> Result<(PointCloud, Option<Vec<[f32; 3]>>)> {
+    let mut offs = std::collections::HashMap::new();
+    let mut o = 0;
+    for (t, p) in props {
+        offs.insert(p.as_str(), (t.as_str(), o));
+        o += scalar_size(t).unwrap();
     }
-    Err(Error::format(path, None, "no vertex element"))
+    let get = |k: &str| offs.get(k).copied();
+    let (Some(x), Some(y), Some(z)) = (get("x"), get("y"), get("z")) else {
+        return Err(Error::format(path, None, "vertex element has no x, y, z"));
+    };
+    let cols = [get("red"), get("green"), get("blue")];
+    let nrm = match (get("nx"), get("ny"), get("nz")) {
+        (Some(a), Some(b), Some(c)) => Some([a, b, c]),
+        _ => None,
+    };
+    let mut cloud = PointCloud {
+        points: Vec::with_capacity(n),
+        colors: Vec::with_capacity(n),
+    };
+    let mut normals = nrm.map(|_| Vec::with_capacity(n));
+    for r in 0..n {
+        let rec = &body[r * stride..(r + 1) * stride];
+        let f = |(t, o): (&str, usize)| read_scalar(t, &rec[o..]);
+        cloud.points.push([f(x) as f32, f(y) as f32, f(z) as f32]);
+        cloud.colors.push(cols.map(|c| c.map(|c| f(c) as u8).unwrap_or(0)));
+        if let (Some(v), Some(props)) = (normals.as_mut(), nrm) {
+            v.push(props.map(|p| f(p) as f32));
+        }
+    }
+    Ok((cloud, normals))
 }
 
 #[cfg(test)]
