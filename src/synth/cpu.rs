@@ -33,104 +33,121 @@ fn guard(x: f32) -> f32 {
 
 /// `(t, normal)` of the nearest hit with `t > TMIN`; `t = 1e30` when missed.
 pub fn intersect(p: &Primitive, o: V, d: V) -> (f32, V) {
-    let c = p.centre;
-    let oc = sub(o, c);
-    let mut res = (BIG, [0.0; 3]);
-    let [a0, a1, a2] = p.axes;
+    let oc = sub(o, p.centre);
     match p.kind {
-        SPHERE => {
-            let r = p.s[0];
-            let aa = dot3(d, d);
-            let tc = -dot3(oc, d) / aa;
-            let pc = add(oc, mul(d, tc));
-            let h2 = r * r - dot3(pc, pc);
-            if h2 >= 0.0 {
-                let s = (h2 / aa).sqrt();
-                let mut t = tc - s;
-                if t <= TMIN {
-                    t = tc + s;
-                }
-                if t > TMIN {
-                    let n = add(oc, mul(d, t));
-                    res = (t, [n[0] / r, n[1] / r, n[2] / r]);
-                }
+        SPHERE => hit_sphere(p, oc, d),
+        BOX => hit_box(p, oc, d),
+        RECT => hit_rect(p, oc, d),
+        CYLINDER => hit_cylinder(p, oc, d),
+        _ => MISS,
+    }
+}
+
+/// What [`intersect`] returns for a miss.
+const MISS: (f32, V) = (BIG, [0.0; 3]);
+
+/// Sphere of radius `s[0]`; `oc` is the ray origin relative to the centre.
+fn hit_sphere(p: &Primitive, oc: V, d: V) -> (f32, V) {
+    let r = p.s[0];
+    let aa = dot3(d, d);
+    let tc = -dot3(oc, d) / aa;
+    let pc = add(oc, mul(d, tc));
+    let h2 = r * r - dot3(pc, pc);
+    if h2 >= 0.0 {
+        let s = (h2 / aa).sqrt();
+        let mut t = tc - s;
+        if t <= TMIN {
+            t = tc + s;
+        }
+        if t > TMIN {
+            let n = add(oc, mul(d, t));
+            return (t, [n[0] / r, n[1] / r, n[2] / r]);
+        }
+    }
+    MISS
+}
+
+/// Box of half-sizes `s` along `axes` (slab test).
+fn hit_box(p: &Primitive, oc: V, d: V) -> (f32, V) {
+    let [a0, a1, a2] = p.axes;
+    let ol = [dot3(oc, a0), dot3(oc, a1), dot3(oc, a2)];
+    let dl = [guard(dot3(d, a0)), guard(dot3(d, a1)), guard(dot3(d, a2))];
+    let h = p.s;
+    let mut tn = [0f32; 3];
+    let mut tf = [0f32; 3];
+    for k in 0..3 {
+        let t1 = (-h[k] - ol[k]) / dl[k];
+        let t2 = (h[k] - ol[k]) / dl[k];
+        tn[k] = t1.min(t2);
+        tf[k] = t1.max(t2);
+    }
+    let mut tnear = tn[0];
+    let mut axis = 0;
+    if tn[1] > tnear {
+        tnear = tn[1];
+        axis = 1;
+    }
+    if tn[2] > tnear {
+        tnear = tn[2];
+        axis = 2;
+    }
+    let tfar = tf[0].min(tf[1].min(tf[2]));
+    if tnear <= tfar && tnear > TMIN {
+        let n = p.axes[axis];
+        return (tnear, if dl[axis] > 0.0 { neg(n) } else { n });
+    }
+    MISS
+}
+
+/// Rectangle of half-sizes `s[0]`, `s[1]` along `axes[0]`, `axes[1]`, normal `axes[2]`.
+fn hit_rect(p: &Primitive, oc: V, d: V) -> (f32, V) {
+    let [a0, a1, n] = p.axes;
+    let den = dot3(d, n);
+    if den.abs() > 1e-12 {
+        let t = -dot3(oc, n) / den;
+        if t > TMIN {
+            let q = add(oc, mul(d, t));
+            if dot3(q, a0).abs() <= p.s[0] && dot3(q, a1).abs() <= p.s[1] {
+                return (t, n);
             }
         }
-        BOX => {
-            let ol = [dot3(oc, a0), dot3(oc, a1), dot3(oc, a2)];
-            let dl = [guard(dot3(d, a0)), guard(dot3(d, a1)), guard(dot3(d, a2))];
-            let h = p.s;
-            let mut tn = [0f32; 3];
-            let mut tf = [0f32; 3];
-            for k in 0..3 {
-                let t1 = (-h[k] - ol[k]) / dl[k];
-                let t2 = (h[k] - ol[k]) / dl[k];
-                tn[k] = t1.min(t2);
-                tf[k] = t1.max(t2);
-            }
-            let mut tnear = tn[0];
-            let mut axis = 0;
-            if tn[1] > tnear {
-                tnear = tn[1];
-                axis = 1;
-            }
-            if tn[2] > tnear {
-                tnear = tn[2];
-                axis = 2;
-            }
-            let tfar = tf[0].min(tf[1].min(tf[2]));
-            if tnear <= tfar && tnear > TMIN {
-                let n = p.axes[axis];
-                res = (tnear, if dl[axis] > 0.0 { neg(n) } else { n });
-            }
-        }
-        RECT => {
-            let n = a2;
-            let den = dot3(d, n);
-            if den.abs() > 1e-12 {
-                let t = -dot3(oc, n) / den;
-                if t > TMIN {
-                    let q = add(oc, mul(d, t));
-                    if dot3(q, a0).abs() <= p.s[0] && dot3(q, a1).abs() <= p.s[1] {
-                        res = (t, n);
-                    }
-                }
+    }
+    MISS
+}
+
+/// Capped cylinder of radius `s[0]` and half-length `s[1]` along `axes[0]`.
+fn hit_cylinder(p: &Primitive, oc: V, d: V) -> (f32, V) {
+    let mut res = MISS;
+    let ax = p.axes[0];
+    let r = p.s[0];
+    let hl = p.s[1];
+    let da = dot3(d, ax);
+    let oa = dot3(oc, ax);
+    let dp = sub(d, mul(ax, da));
+    let op = sub(oc, mul(ax, oa));
+    let aa = dot3(dp, dp);
+    if aa > 1e-12 {
+        let tc = -dot3(op, dp) / aa;
+        let pc = add(op, mul(dp, tc));
+        let h2 = r * r - dot3(pc, pc);
+        if h2 >= 0.0 {
+            let t = tc - (h2 / aa).sqrt();
+            let along = oa + da * t;
+            if t > TMIN && along.abs() <= hl {
+                let n = add(op, mul(dp, t));
+                res = (t, [n[0] / r, n[1] / r, n[2] / r]);
             }
         }
-        CYLINDER => {
-            let ax = a0;
-            let r = p.s[0];
-            let hl = p.s[1];
-            let da = dot3(d, ax);
-            let oa = dot3(oc, ax);
-            let dp = sub(d, mul(ax, da));
-            let op = sub(oc, mul(ax, oa));
-            let aa = dot3(dp, dp);
-            if aa > 1e-12 {
-                let tc = -dot3(op, dp) / aa;
-                let pc = add(op, mul(dp, tc));
-                let h2 = r * r - dot3(pc, pc);
-                if h2 >= 0.0 {
-                    let t = tc - (h2 / aa).sqrt();
-                    let along = oa + da * t;
-                    if t > TMIN && along.abs() <= hl {
-                        let n = add(op, mul(dp, t));
-                        res = (t, [n[0] / r, n[1] / r, n[2] / r]);
-                    }
-                }
-            }
-            if da.abs() > 1e-12 {
-                for k in 0..2 {
-                    let side = if k == 1 { hl } else { -hl };
-                    let t = (side - oa) / da;
-                    let q = add(op, mul(dp, t));
-                    if t > TMIN && t < res.0 && dot3(q, q) <= r * r {
-                        res = (t, if k == 1 { ax } else { neg(ax) });
-                    }
-                }
+    }
+    if da.abs() > 1e-12 {
+        for k in 0..2 {
+            let side = if k == 1 { hl } else { -hl };
+            let t = (side - oa) / da;
+            let q = add(op, mul(dp, t));
+            if t > TMIN && t < res.0 && dot3(q, q) <= r * r {
+                res = (t, if k == 1 { ax } else { neg(ax) });
             }
         }
-        _ => {}
     }
     res
 }
