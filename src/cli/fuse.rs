@@ -133,7 +133,13 @@ pub fn fuse_scene(
     nonfinite_as_invalid: bool,
     progress: bool,
 ) -> Result<(PointCloud, FuseSummary)> {
-    let (cloud, _, summary) = fuse_scene_normals(fuser, scene, depths, mask_dir, nonfinite_as_invalid, progress, false)?;
+    let opts = FuseOptions {
+        mask_dir,
+        nonfinite_as_invalid,
+        progress,
+        normals: false,
+    };
+    let (cloud, _, summary) = fuse_scene_normals(fuser, scene, depths, opts)?;
     Ok((cloud, summary))
 }
 
@@ -151,16 +157,28 @@ pub fn kept_normals(reference: &DepthView, shape: &[f32], mask: &[u8]) -> Vec<[f
 /// A fused cloud, its per-point normals (when asked for) and the run's summary.
 pub type FusedScene = (PointCloud, Option<Vec<[f32; 3]>>, FuseSummary);
 
-/// [`fuse_scene`], also returning one normal per point when `normals` ([`kept_normals`]).
-pub fn fuse_scene_normals(
-    fuser: &Fuser,
-    scene: &Scene,
-    depths: &Path,
-    mask_dir: Option<&Path>,
-    nonfinite_as_invalid: bool,
-    progress: bool,
-    normals: bool,
-) -> Result<FusedScene> {
+/// How [`fuse_scene_normals`] reads the depth maps and what it writes and returns
+/// besides the cloud.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct FuseOptions<'a> {
+    /// Where each view's `{name}_final.png` mask is written (none when `None`).
+    pub mask_dir: Option<&'a Path>,
+    /// Non-finite depths and confidences are invalid pixels instead of errors.
+    pub nonfinite_as_invalid: bool,
+    /// Show a progress bar.
+    pub progress: bool,
+    /// Also return one normal per point ([`kept_normals`]).
+    pub normals: bool,
+}
+
+/// [`fuse_scene`], also returning one normal per point when `opts.normals` ([`kept_normals`]).
+pub fn fuse_scene_normals(fuser: &Fuser, scene: &Scene, depths: &Path, opts: FuseOptions<'_>) -> Result<FusedScene> {
+    let FuseOptions {
+        mask_dir,
+        nonfinite_as_invalid,
+        progress,
+        normals,
+    } = opts;
     if let Some(m) = mask_dir {
         std::fs::create_dir_all(m).map_err(|e| Error::io(m, e))?;
     }
@@ -223,21 +241,23 @@ pub fn default_mask_dir(ply: &Path) -> PathBuf {
         .join("mask")
 }
 
-/// Fuses and writes the PLY (with normals when `normals`); returns the summary and the cloud.
-#[allow(clippy::too_many_arguments)]
+/// Fuses and writes the PLY `out` (with normals when `opts.normals`); returns the summary
+/// and the cloud. Masks go to `opts.mask_dir`, or to [`default_mask_dir`] when it is `None`.
 pub fn fuse_to_file(
     gpu: std::sync::Arc<Gpu>,
     scene: &Scene,
     depths: &Path,
     out: &Path,
     params: FusionParams,
-    mask_dir: Option<&Path>,
-    nonfinite_as_invalid: bool,
-    normals: bool,
+    opts: FuseOptions<'_>,
 ) -> Result<(FuseSummary, PointCloud)> {
     let fuser = Fuser::new(gpu, params)?;
-    let masks = mask_dir.map(Path::to_path_buf).unwrap_or_else(|| default_mask_dir(out));
-    let (cloud, point_normals, mut summary) = fuse_scene_normals(&fuser, scene, depths, Some(&masks), nonfinite_as_invalid, true, normals)?;
+    let masks = opts.mask_dir.map(Path::to_path_buf).unwrap_or_else(|| default_mask_dir(out));
+    let opts = FuseOptions {
+        mask_dir: Some(&masks),
+        ..opts
+    };
+    let (cloud, point_normals, mut summary) = fuse_scene_normals(&fuser, scene, depths, opts)?;
     let t = Instant::now();
     write_ply_normals(out, &cloud, point_normals.as_deref())?;
     summary.seconds += t.elapsed().as_secs_f64();
@@ -254,9 +274,12 @@ pub fn run(a: &FuseArgs) -> Result<()> {
         &a.depths,
         &a.out,
         a.thresholds.into(),
-        a.mask_dir.as_deref(),
-        a.nonfinite_as_invalid,
-        a.normals,
+        FuseOptions {
+            mask_dir: a.mask_dir.as_deref(),
+            nonfinite_as_invalid: a.nonfinite_as_invalid,
+            progress: true,
+            normals: a.normals,
+        },
     )?;
     eprint!("{}", s.filter_report(&a.thresholds.into()));
     eprintln!("{s}; wrote {}", a.out.display());

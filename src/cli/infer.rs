@@ -6,9 +6,10 @@ use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::engine::{Engine, EngineConfig, ImageInput, PreparedImage};
+use crate::engine::{Engine, EngineConfig, ImageInput, PreparedImage, ViewResult};
 use crate::error::{Error, Result};
 use crate::gpu::CompileStats;
+use crate::io::camera::Camera;
 use crate::io::checkpoint::StateDict;
 use crate::io::exr_io::write_exr_channels;
 use crate::io::image::{finite_range, write_preview_png};
@@ -267,7 +268,50 @@ pub fn run_plan(
     out: &Path,
     dump: bool,
 ) -> Result<RunSummary> {
-    let ddl = engine.head() == HeadKind::Ddl;
+    create_output_dirs(out, engine.head() == HeadKind::Ddl, dump)?;
+    let last_use = last_uses(plan);
+    let bar = ProgressBar::new(plan.len() as u64);
+    bar.set_style(ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} views  {msg}").unwrap());
+    let mut features = FeatureCache {
+        engine,
+        scene,
+        max_dim,
+        images: HashMap::new(),
+        extracted: 0,
+        compile: CompileStats::default(),
+    };
+    let t0 = Instant::now();
+    let mut peak = 0u64;
+    for (i, (r, srcs)) in plan.iter().enumerate() {
+        bar.set_message(format!("view {r}"));
+        for id in std::iter::once(r).chain(srcs) {
+            features.prepare(*id, *r, srcs.len(), &bar)?;
+        }
+        let reference = &features.images[r];
+        let sources: Vec<&PreparedImage> = srcs.iter().map(|s| &features.images[s]).collect();
+        let size = reference.original_size;
+        let res = engine
+            .infer_view(reference, &sources, dump)
+            .map_err(|e| over_limit_context(e, scene, *r, size))?;
+        peak = peak.max(res.peak_gpu_bytes);
+        let name = scene.view(*r).map(|v| v.name.clone()).unwrap_or_else(|| format!("{r:08}"));
+        write_view_outputs(out, &name, &reference.view.camera, res, dump)?;
+        features.images.retain(|id, _| last_use[id] > i);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    Ok(RunSummary {
+        views: plan.len(),
+        feature_extractions: features.extracted,
+        seconds: t0.elapsed().as_secs_f64(),
+        compile: features.compile,
+        peak_gpu_bytes: peak,
+        out: out.to_path_buf(),
+    })
+}
+
+/// The output folders of a run: the DDL head adds `edge/` and `mixture/`, `dump` adds `tensors/`.
+fn create_output_dirs(out: &Path, ddl: bool, dump: bool) -> Result<()> {
     let subs: &[&str] = if ddl {
         &["depth_est", "confidence", "preview", "edge", "mixture"]
     } else {
@@ -279,103 +323,91 @@ pub fn run_plan(
     if dump {
         std::fs::create_dir_all(out.join("tensors")).map_err(|e| Error::io(out.join("tensors"), e))?;
     }
-    // Last plan index at which each image is used, to free its features after.
+    Ok(())
+}
+
+/// The last plan index at which each image is used, to free its features after.
+fn last_uses(plan: &[(u32, Vec<u32>)]) -> HashMap<u32, usize> {
     let mut last_use: HashMap<u32, usize> = HashMap::new();
     for (i, (r, srcs)) in plan.iter().enumerate() {
         for id in std::iter::once(r).chain(srcs) {
             last_use.insert(*id, i);
         }
     }
-    let bar = ProgressBar::new(plan.len() as u64);
-    bar.set_style(ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} views  {msg}").unwrap());
-    let mut cache: HashMap<u32, PreparedImage> = HashMap::new();
-    let mut extracted = 0usize;
-    let t0 = Instant::now();
-    let mut peak = 0u64;
-    let mut compile = CompileStats::default();
-    for (i, (r, srcs)) in plan.iter().enumerate() {
-        bar.set_message(format!("view {r}"));
-        for id in std::iter::once(r).chain(srcs) {
-            if !cache.contains_key(id) {
-                let (image, camera) = scene.load_network_image(*id, max_dim)?;
-                let size = (image.shape[1], image.shape[2]);
-                let at = |e| over_limit_context(e, scene, *r, size);
-                // The first image of a size compiles every kernel of its views at once.
-                let c = engine.precompile(size, srcs.len()).map_err(at)?;
-                if c.pipelines > 0 {
-                    bar.suspend(|| eprintln!("{c}"));
-                    compile.pipelines += c.pipelines;
-                    compile.seconds += c.seconds;
-                    compile.threads = c.threads;
-                }
-                cache.insert(*id, engine.prepare(&ImageInput { image, camera }).map_err(at)?);
-                extracted += 1;
-            }
+    last_use
+}
+
+/// The prepared images (features) of the views still needed, and what preparing them cost.
+struct FeatureCache<'a> {
+    engine: &'a Engine,
+    scene: &'a Scene,
+    max_dim: Option<u32>,
+    images: HashMap<u32, PreparedImage>,
+    /// Images whose features were computed.
+    extracted: usize,
+    /// Pipelines compiled on the way.
+    compile: CompileStats,
+}
+
+impl FeatureCache<'_> {
+    /// Loads and prepares image `id` unless it is cached; `reference` (with `n_sources`
+    /// sources) is the view it is needed for, named in device-limit errors.
+    fn prepare(&mut self, id: u32, reference: u32, n_sources: usize, bar: &ProgressBar) -> Result<()> {
+        if self.images.contains_key(&id) {
+            return Ok(());
         }
-        let reference = &cache[r];
-        let sources: Vec<&PreparedImage> = srcs.iter().map(|s| &cache[s]).collect();
-        let size = reference.original_size;
-        let res = engine
-            .infer_view(reference, &sources, dump)
-            .map_err(|e| over_limit_context(e, scene, *r, size))?;
-        peak = peak.max(res.peak_gpu_bytes);
-        let (h, w) = (res.depth.shape[0], res.depth.shape[1]);
-        let name = scene.view(*r).map(|v| v.name.clone()).unwrap_or_else(|| format!("{r:08}"));
-        write_pfm(&out.join("depth_est").join(format!("{name}.pfm")), w, h, &res.depth.data)?;
-        write_pfm(&out.join("confidence").join(format!("{name}.pfm")), w, h, &res.confidence.data)?;
-        let cam = &reference.view.camera;
-        let (lo, hi) = finite_range(&res.depth.data).unwrap_or((cam.depth_min, cam.depth_max));
-        write_preview_png(
-            &out.join("preview").join(format!("{name}_depth.png")),
-            &res.depth.data,
-            w,
-            h,
-            lo,
-            hi,
-        )?;
-        write_preview_png(
-            &out.join("preview").join(format!("{name}_confidence.png")),
-            &res.confidence.data,
-            w,
-            h,
-            0.0,
-            1.0,
-        )?;
-        if let Some(m) = &res.mixture {
-            write_pfm(&out.join("edge").join(format!("{name}.pfm")), w, h, &m.edge.data)?;
-            let channels: Vec<(&str, &[f32])> = m
-                .named()
-                .iter()
-                .map(|(k, t)| (if *k == "mode_mask" { "mode" } else { *k }, t.data.as_slice()))
-                .collect();
-            write_exr_channels(&out.join("mixture").join(format!("{name}.exr")), w, h, &channels)?;
-            write_preview_png(&out.join("preview").join(format!("{name}_edge.png")), &m.edge.data, w, h, 0.0, 1.0)?;
-            write_preview_png(&out.join("preview").join(format!("{name}_pi0.png")), &m.pi0.data, w, h, 0.0, 1.0)?;
+        let (image, camera) = self.scene.load_network_image(id, self.max_dim)?;
+        let size = (image.shape[1], image.shape[2]);
+        let at = |e| over_limit_context(e, self.scene, reference, size);
+        // The first image of a size compiles every kernel of its views at once.
+        let c = self.engine.precompile(size, n_sources).map_err(at)?;
+        if c.pipelines > 0 {
+            bar.suspend(|| eprintln!("{c}"));
+            self.compile.pipelines += c.pipelines;
+            self.compile.seconds += c.seconds;
+            self.compile.threads = c.threads;
         }
-        if dump {
-            let mut sd = StateDict::new();
-            for (k, t) in res.tensors {
-                sd.insert(k, t);
-            }
-            if let Some(m) = res.mixture {
-                for (k, t) in m.named() {
-                    sd.insert(k, t.clone());
-                }
-            }
-            sd.insert("depth", res.depth);
-            sd.insert("confidence", res.confidence);
-            save_safetensors(&out.join("tensors").join(format!("{name}.safetensors")), &sd, None)?;
-        }
-        cache.retain(|id, _| last_use[id] > i);
-        bar.inc(1);
+        let prepared = self.engine.prepare(&ImageInput { image, camera }).map_err(at)?;
+        self.images.insert(id, prepared);
+        self.extracted += 1;
+        Ok(())
     }
-    bar.finish_and_clear();
-    Ok(RunSummary {
-        views: plan.len(),
-        feature_extractions: extracted,
-        seconds: t0.elapsed().as_secs_f64(),
-        compile,
-        peak_gpu_bytes: peak,
-        out: out.to_path_buf(),
-    })
+}
+
+/// Writes view `name`'s depth, confidence, previews, the DDL head's maps and (with `dump`)
+/// every tensor; `camera`'s depth range scales the depth preview when the map has none.
+fn write_view_outputs(out: &Path, name: &str, camera: &Camera, res: ViewResult, dump: bool) -> Result<()> {
+    let (h, w) = (res.depth.shape[0], res.depth.shape[1]);
+    write_pfm(&out.join("depth_est").join(format!("{name}.pfm")), w, h, &res.depth.data)?;
+    write_pfm(&out.join("confidence").join(format!("{name}.pfm")), w, h, &res.confidence.data)?;
+    let (lo, hi) = finite_range(&res.depth.data).unwrap_or((camera.depth_min, camera.depth_max));
+    let preview = |suffix: &str| out.join("preview").join(format!("{name}_{suffix}.png"));
+    write_preview_png(&preview("depth"), &res.depth.data, w, h, lo, hi)?;
+    write_preview_png(&preview("confidence"), &res.confidence.data, w, h, 0.0, 1.0)?;
+    if let Some(m) = &res.mixture {
+        write_pfm(&out.join("edge").join(format!("{name}.pfm")), w, h, &m.edge.data)?;
+        let channels: Vec<(&str, &[f32])> = m
+            .named()
+            .iter()
+            .map(|(k, t)| (if *k == "mode_mask" { "mode" } else { *k }, t.data.as_slice()))
+            .collect();
+        write_exr_channels(&out.join("mixture").join(format!("{name}.exr")), w, h, &channels)?;
+        write_preview_png(&preview("edge"), &m.edge.data, w, h, 0.0, 1.0)?;
+        write_preview_png(&preview("pi0"), &m.pi0.data, w, h, 0.0, 1.0)?;
+    }
+    if dump {
+        let mut sd = StateDict::new();
+        for (k, t) in res.tensors {
+            sd.insert(k, t);
+        }
+        if let Some(m) = res.mixture {
+            for (k, t) in m.named() {
+                sd.insert(k, t.clone());
+            }
+        }
+        sd.insert("depth", res.depth);
+        sd.insert("confidence", res.confidence);
+        save_safetensors(&out.join("tensors").join(format!("{name}.safetensors")), &sd, None)?;
+    }
+    Ok(())
 }

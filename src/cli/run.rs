@@ -8,7 +8,7 @@ use crate::engine::{Engine, EngineConfig};
 use crate::error::Result;
 use crate::fusion::FusionParams;
 
-use super::fuse::{FuseThresholds, fuse_to_file};
+use super::fuse::{FuseOptions, FuseThresholds, fuse_to_file};
 use super::infer::{open_scene, plan_views, run_plan};
 use crate::model::Weights;
 
@@ -51,7 +51,11 @@ pub fn run(a: &RunArgs) -> Result<()> {
     eprintln!("{}", run_plan(&engine, &scene, &plan, None, &a.out, false)?);
     let ply = a.out.join("fused.ply");
     let params: FusionParams = a.thresholds.into();
-    let (s, cloud) = fuse_to_file(engine.gpu.clone(), &scene, &a.out, &ply, params, None, false, false)?;
+    let opts = FuseOptions {
+        progress: true,
+        ..Default::default()
+    };
+    let (s, cloud) = fuse_to_file(engine.gpu.clone(), &scene, &a.out, &ply, params, opts)?;
     eprint!("{}", s.filter_report(&params));
     eprintln!("{s}; wrote {}", ply.display());
     let preview = a.out.join("fused_preview.png");
