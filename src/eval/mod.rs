@@ -30,7 +30,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
-use crate::io::camera::read_cam_file;
+use crate::io::camera::{Camera, read_cam_file};
 use crate::io::pfm::read_pfm;
 
 /// Default T as a fraction of the reference view's `depth_max − depth_min`.
@@ -293,50 +293,20 @@ pub fn evaluate_dirs(pred: &Path, scene: &Path, opts: &EvalOptions) -> Result<Ev
         missing: vec![],
     };
     for id in gt_ids(scene)? {
-        let stem = format!("{id:08}");
-        let pred_path = pred.join("depth_est").join(format!("{stem}.pfm"));
-        if !pred_path.is_file() {
+        let Some(view) = evaluate_view(pred, scene, id, opts)? else {
             report.missing.push(id);
             continue;
-        }
-        let gt_path = scene.join("depth_gt").join(format!("{stem}.pfm"));
-        let (w, h, gt) = read_pfm(&gt_path)?;
-        let (pw, ph, pd) = read_pfm(&pred_path)?;
-        if (pw, ph) != (w, h) {
-            return Err(Error::format(
-                &pred_path,
-                None,
-                format!("prediction is {pw}x{ph}, ground truth {} is {w}x{h}", gt_path.display()),
-            ));
-        }
-        let mask = read_view_mask(scene, &stem, w, h)?;
-        let cam = read_cam_file(&scene.join("cams").join(format!("{stem}_cam.txt")))?;
-        let d = Thresholds::for_range(cam.depth_min, cam.depth_max);
-        let t = Thresholds {
-            threshold: opts.threshold.unwrap_or(d.threshold),
-            edge_threshold: opts.edge_threshold.unwrap_or(d.edge_threshold),
         };
-        let metrics = evaluate_depth(&pd, &gt, mask.as_deref(), w, h, &t);
-        report.total.merge(&metrics);
-        let edges = evaluate_edge_file(&pred.join("edge").join(format!("{stem}.pfm")), &gt, mask.as_deref(), w, h, &cam)?;
-        if let Some(e) = &edges {
+        report.total.merge(&view.metrics);
+        if let Some(e) = &view.edges {
             report.edges.get_or_insert_with(EdgeMetrics::default).merge(e);
         }
-        let mixture = evaluate_mixture_file(pred, scene, id, &pd, &gt, mask.as_deref(), w, h, &cam)?;
-        if let Some((hl, c)) = &mixture {
+        if let Some((hl, c)) = &view.mixture {
             let pool = report.mixture.get_or_insert_with(Default::default);
             pool.0.merge(hl);
             pool.1.merge(c);
         }
-        report.views.push(ViewReport {
-            id,
-            thresholds: t,
-            depth_min: cam.depth_min,
-            depth_max: cam.depth_max,
-            metrics,
-            edges,
-            mixture,
-        });
+        report.views.push(view);
     }
     if report.views.is_empty() {
         return Err(Error::Invalid(format!(
@@ -348,21 +318,78 @@ pub fn evaluate_dirs(pred: &Path, scene: &Path, opts: &EvalOptions) -> Result<Ev
     Ok(report)
 }
 
+/// A view's ground truth at its resolution: depth, optional mask and camera.
+#[derive(Clone, Copy)]
+struct GroundTruth<'a> {
+    depth: &'a [f32],
+    mask: Option<&'a [bool]>,
+    w: usize,
+    h: usize,
+    cam: &'a Camera,
+}
+
+/// The report of view `id`, or `None` when the prediction has no depth map for it.
+fn evaluate_view(pred: &Path, scene: &Path, id: u32, opts: &EvalOptions) -> Result<Option<ViewReport>> {
+    let stem = format!("{id:08}");
+    let pred_path = pred.join("depth_est").join(format!("{stem}.pfm"));
+    if !pred_path.is_file() {
+        return Ok(None);
+    }
+    let gt_path = scene.join("depth_gt").join(format!("{stem}.pfm"));
+    let (w, h, gt) = read_pfm(&gt_path)?;
+    let (pw, ph, pd) = read_pfm(&pred_path)?;
+    if (pw, ph) != (w, h) {
+        return Err(Error::format(
+            &pred_path,
+            None,
+            format!("prediction is {pw}x{ph}, ground truth {} is {w}x{h}", gt_path.display()),
+        ));
+    }
+    let mask = read_view_mask(scene, &stem, w, h)?;
+    let cam = read_cam_file(&scene.join("cams").join(format!("{stem}_cam.txt")))?;
+    let d = Thresholds::for_range(cam.depth_min, cam.depth_max);
+    let t = Thresholds {
+        threshold: opts.threshold.unwrap_or(d.threshold),
+        edge_threshold: opts.edge_threshold.unwrap_or(d.edge_threshold),
+    };
+    let truth = GroundTruth {
+        depth: &gt,
+        mask: mask.as_deref(),
+        w,
+        h,
+        cam: &cam,
+    };
+    let metrics = evaluate_depth(&pd, &gt, mask.as_deref(), w, h, &t);
+    let edges = evaluate_edge_file(&pred.join("edge").join(format!("{stem}.pfm")), &truth)?;
+    let mixture = evaluate_mixture_file(pred, scene, id, &pd, &truth)?;
+    Ok(Some(ViewReport {
+        id,
+        thresholds: t,
+        depth_min: cam.depth_min,
+        depth_max: cam.depth_max,
+        metrics,
+        edges,
+        mixture,
+    }))
+}
+
 /// The mixture's health and the texture contrast of view `id` when the prediction
 /// has `mixture/{id:08}.exr`; the contrast needs the scene's image at the
 /// ground truth's size (otherwise the view has no mixture report).
-#[allow(clippy::too_many_arguments)]
 fn evaluate_mixture_file(
     pred: &Path,
     scene: &Path,
     id: u32,
     depth: &[f32],
-    gt: &[f32],
-    mask: Option<&[bool]>,
-    w: usize,
-    h: usize,
-    cam: &crate::io::camera::Camera,
+    truth: &GroundTruth,
 ) -> Result<Option<(MixtureHealth, EdgeContrast)>> {
+    let GroundTruth {
+        depth: gt,
+        mask,
+        w,
+        h,
+        cam,
+    } = *truth;
     let path = pred.join("mixture").join(format!("{id:08}.exr"));
     if !path.is_file() {
         return Ok(None);
@@ -401,14 +428,14 @@ fn evaluate_mixture_file(
 
 /// Scores `path` (an edge-probability PFM) when it exists, against the edge ground
 /// truth of `gt` with τ = [`EDGE_GT_FRACTION`] of the camera's depth range.
-fn evaluate_edge_file(
-    path: &Path,
-    gt: &[f32],
-    mask: Option<&[bool]>,
-    w: usize,
-    h: usize,
-    cam: &crate::io::camera::Camera,
-) -> Result<Option<EdgeMetrics>> {
+fn evaluate_edge_file(path: &Path, truth: &GroundTruth) -> Result<Option<EdgeMetrics>> {
+    let GroundTruth {
+        depth: gt,
+        mask,
+        w,
+        h,
+        cam,
+    } = *truth;
     if !path.is_file() {
         return Ok(None);
     }
