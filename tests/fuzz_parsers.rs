@@ -652,66 +652,31 @@ fn zip_bytes(entries: &[(String, Vec<u8>)]) -> Vec<u8> {
     z.finish().unwrap().into_inner()
 }
 
+/// A [`TorchTensor`] as a table row: (name, storage class, storage key, storage elements,
+/// offset, size, stride).
+type TorchTensorRow = (&'static str, &'static str, &'static str, u32, u32, &'static [u32], &'static [u32]);
+
 /// Small checkpoints: float32, a transposed view, a shared storage, float16, float64 and
 /// an int64 `num_batches_tracked`.
 fn torch_corpus() -> Vec<Vec<(String, Vec<u8>)>> {
     let f32s = |n: usize| -> Vec<u8> { (0..n).flat_map(|i| (i as f32 * 0.5).to_le_bytes()).collect() };
-    let tensors = [
-        TorchTensor {
-            name: "module.conv.weight",
-            storage: "FloatStorage",
-            key: "0",
-            numel: 6,
-            offset: 0,
-            size: &[2, 3],
-            stride: &[3, 1],
-        },
-        TorchTensor {
-            name: "module.conv.t",
-            storage: "FloatStorage",
-            key: "0",
-            numel: 6,
-            offset: 0,
-            size: &[3, 2],
-            stride: &[1, 3],
-        },
-        TorchTensor {
-            name: "module.bn.bias",
-            storage: "FloatStorage",
-            key: "1",
-            numel: 4,
-            offset: 1,
-            size: &[3],
-            stride: &[1],
-        },
-        TorchTensor {
-            name: "module.bn.num_batches_tracked",
-            storage: "LongStorage",
-            key: "2",
-            numel: 1,
-            offset: 0,
-            size: &[],
-            stride: &[],
-        },
-        TorchTensor {
-            name: "module.half",
-            storage: "HalfStorage",
-            key: "3",
-            numel: 4,
-            offset: 0,
-            size: &[2, 2],
-            stride: &[2, 1],
-        },
-        TorchTensor {
-            name: "module.double",
-            storage: "DoubleStorage",
-            key: "4",
-            numel: 2,
-            offset: 0,
-            size: &[1, 1, 1, 2],
-            stride: &[2, 2, 2, 1],
-        },
+    let table: [TorchTensorRow; 6] = [
+        ("module.conv.weight", "FloatStorage", "0", 6, 0, &[2, 3], &[3, 1]),
+        ("module.conv.t", "FloatStorage", "0", 6, 0, &[3, 2], &[1, 3]),
+        ("module.bn.bias", "FloatStorage", "1", 4, 1, &[3], &[1]),
+        ("module.bn.num_batches_tracked", "LongStorage", "2", 1, 0, &[], &[]),
+        ("module.half", "HalfStorage", "3", 4, 0, &[2, 2], &[2, 1]),
+        ("module.double", "DoubleStorage", "4", 2, 0, &[1, 1, 1, 2], &[2, 2, 2, 1]),
     ];
+    let tensors = table.map(|(name, storage, key, numel, offset, size, stride)| TorchTensor {
+        name,
+        storage,
+        key,
+        numel,
+        offset,
+        size,
+        stride,
+    });
     let half: Vec<u8> = [0x3c00u16, 0xc000, 0x0001, 0x7bff].iter().flat_map(|v| v.to_le_bytes()).collect();
     let double: Vec<u8> = [1.5f64, -0.25].iter().flat_map(|v| v.to_le_bytes()).collect();
     let blobs = [
@@ -1100,153 +1065,150 @@ fn run_target(t: &Target, dir: &Path, only: Option<&Pick>) -> Tally {
     tally
 }
 
+impl Target {
+    /// A target with the usual plan: 15000 mutations, 3000 random inputs, every truncation
+    /// of corpus files up to 4 KiB, 32 bytes of allocation per file byte, no zip entries.
+    fn new(
+        name: &'static str,
+        file: &'static str,
+        kind: Kind,
+        read: Reader,
+        corpus: Vec<Vec<u8>>,
+        magics: &'static [&'static str],
+    ) -> Target {
+        Target {
+            name,
+            file,
+            kind,
+            read,
+            corpus,
+            entries: Vec::new(),
+            magics,
+            mutations: 15000,
+            randoms: 3000,
+            entry_mutations: 0,
+            truncate_all_up_to: 4096,
+            expansion: 32,
+        }
+    }
+}
+
 fn targets(dir: &Path) -> Vec<Target> {
     let torch = torch_corpus();
     let real = real_torch_entries();
     let torch_files: Vec<Vec<u8>> = torch.iter().map(|e| zip_bytes(e)).collect();
     let train_small = train_corpus(dir);
+    let torch_magics = &["PK\x03\x04", "PK\x05\x06"];
+    let tensor_magics = &["\x40\x00\x00\x00\x00\x00\x00\x00{", "\x08\x00\x00\x00\x00\x00\x00\x00{\"a\":{}}"];
+    let ply_magics = &["ply\nformat binary_little_endian 1.0\nelement vertex 1\nend_header\n"];
     let mut v = vec![
         Target {
-            name: "torch-checkpoint",
-            file: "fuzz_case.ckpt",
-            kind: Kind::Zip,
-            read: |p| err(load_weights(p)),
-            corpus: torch_files,
             entries: torch,
-            magics: &["PK\x03\x04", "PK\x05\x06"],
             mutations: 6000,
             randoms: 2000,
             entry_mutations: 8000,
-            truncate_all_up_to: 4096,
-            expansion: 32,
+            ..Target::new(
+                "torch-checkpoint",
+                "fuzz_case.ckpt",
+                Kind::Zip,
+                |p| err(load_weights(p)),
+                torch_files,
+                torch_magics,
+            )
         },
+        Target::new(
+            "safetensors",
+            "fuzz_case.safetensors",
+            Kind::Tensors,
+            |p| err(load_weights(p)),
+            safetensors_corpus(),
+            tensor_magics,
+        ),
+        Target::new(
+            "pfm",
+            "fuzz_case.pfm",
+            Kind::Text,
+            |p| err(read_pfm(p)),
+            pfm_corpus(),
+            &["Pf\n", "Pf\n3 2\n-1\n"],
+        ),
         Target {
-            name: "safetensors",
-            file: "fuzz_case.safetensors",
-            kind: Kind::Tensors,
-            read: |p| err(load_weights(p)),
-            corpus: safetensors_corpus(),
-            entries: Vec::new(),
-            magics: &["\x40\x00\x00\x00\x00\x00\x00\x00{", "\x08\x00\x00\x00\x00\x00\x00\x00{\"a\":{}}"],
-            mutations: 15000,
-            randoms: 3000,
-            entry_mutations: 0,
-            truncate_all_up_to: 4096,
-            expansion: 32,
-        },
-        Target {
-            name: "pfm",
-            file: "fuzz_case.pfm",
-            kind: Kind::Text,
-            read: |p| err(read_pfm(p)),
-            corpus: pfm_corpus(),
-            entries: Vec::new(),
-            magics: &["Pf\n", "Pf\n3 2\n-1\n"],
-            mutations: 15000,
-            randoms: 3000,
-            entry_mutations: 0,
-            truncate_all_up_to: 4096,
-            expansion: 32,
-        },
-        Target {
-            name: "exr",
-            file: "fuzz_case.exr",
-            kind: Kind::Binary,
-            read: |p| err(read_exr_channels(p)),
-            corpus: exr_corpus(dir),
-            entries: Vec::new(),
-            magics: &["\x76\x2f\x31\x01\x02\x00\x00\x00"],
-            mutations: 15000,
-            randoms: 3000,
-            entry_mutations: 0,
-            truncate_all_up_to: 4096,
             expansion: 1400, // ZIP: the largest expansion read_exr_channels admits
+            ..Target::new(
+                "exr",
+                "fuzz_case.exr",
+                Kind::Binary,
+                |p| err(read_exr_channels(p)),
+                exr_corpus(dir),
+                &["\x76\x2f\x31\x01\x02\x00\x00\x00"],
+            )
         },
+        Target::new(
+            "cam.txt",
+            "fuzz_case_cam.txt",
+            Kind::Text,
+            |p| err(read_cam_file(p)),
+            cam_corpus(),
+            &["extrinsic\n"],
+        ),
+        Target::new(
+            "pair.txt",
+            "fuzz_case_pair.txt",
+            Kind::Text,
+            |p| err(read_pair_file(p)),
+            pair_corpus(),
+            &["1\n0\n", "4294967295\n"],
+        ),
+        Target::new(
+            "ply",
+            "fuzz_case.ply",
+            Kind::Text,
+            |p| err(read_ply(p)),
+            ply_corpus(dir),
+            ply_magics,
+        ),
         Target {
-            name: "cam.txt",
-            file: "fuzz_case_cam.txt",
-            kind: Kind::Text,
-            read: |p| err(read_cam_file(p)),
-            corpus: cam_corpus(),
-            entries: Vec::new(),
-            magics: &["extrinsic\n"],
-            mutations: 15000,
-            randoms: 3000,
-            entry_mutations: 0,
-            truncate_all_up_to: 4096,
-            expansion: 32,
-        },
-        Target {
-            name: "pair.txt",
-            file: "fuzz_case_pair.txt",
-            kind: Kind::Text,
-            read: |p| err(read_pair_file(p)),
-            corpus: pair_corpus(),
-            entries: Vec::new(),
-            magics: &["1\n0\n", "4294967295\n"],
-            mutations: 15000,
-            randoms: 3000,
-            entry_mutations: 0,
-            truncate_all_up_to: 4096,
-            expansion: 32,
-        },
-        Target {
-            name: "ply",
-            file: "fuzz_case.ply",
-            kind: Kind::Text,
-            read: |p| err(read_ply(p)),
-            corpus: ply_corpus(dir),
-            entries: Vec::new(),
-            magics: &["ply\nformat binary_little_endian 1.0\nelement vertex 1\nend_header\n"],
-            mutations: 15000,
-            randoms: 3000,
-            entry_mutations: 0,
-            truncate_all_up_to: 4096,
-            expansion: 32,
-        },
-        Target {
-            name: "train-checkpoint",
-            file: "fuzz_case_train.safetensors",
-            kind: Kind::Tensors,
-            read: |p| err(load_checkpoint_expecting(p, &small_train_expected())),
-            corpus: vec![train_small],
-            entries: Vec::new(),
-            magics: &[],
             mutations: 12000,
             randoms: 1000,
-            entry_mutations: 0,
-            truncate_all_up_to: 4096,
-            expansion: 32,
+            ..Target::new(
+                "train-checkpoint",
+                "fuzz_case_train.safetensors",
+                Kind::Tensors,
+                |p| err(load_checkpoint_expecting(p, &small_train_expected())),
+                vec![train_small],
+                &[],
+            )
         },
         Target {
-            name: "train-checkpoint-ddl-head",
-            file: "fuzz_case_head.safetensors",
-            kind: Kind::Tensors,
-            read: |p| err(load_checkpoint(p)),
-            corpus: vec![real_train_checkpoint(dir)],
-            entries: Vec::new(),
-            magics: &[],
             mutations: 300,
             randoms: 0,
-            entry_mutations: 0,
             truncate_all_up_to: 0,
-            expansion: 32,
+            ..Target::new(
+                "train-checkpoint-ddl-head",
+                "fuzz_case_head.safetensors",
+                Kind::Tensors,
+                |p| err(load_checkpoint(p)),
+                vec![real_train_checkpoint(dir)],
+                &[],
+            )
         },
     ];
     if let Some(real) = real {
+        let corpus = vec![zip_bytes(&real)];
         v.push(Target {
-            name: "torch-checkpoint-patchmatchnet",
-            file: "fuzz_case_real.ckpt",
-            kind: Kind::Zip,
-            read: |p| err(load_weights(p)),
-            corpus: vec![zip_bytes(&real)],
             entries: vec![real],
-            magics: &[],
             mutations: 60,
             randoms: 0,
             entry_mutations: 150,
             truncate_all_up_to: 0,
-            expansion: 32,
+            ..Target::new(
+                "torch-checkpoint-patchmatchnet",
+                "fuzz_case_real.ckpt",
+                Kind::Zip,
+                |p| err(load_weights(p)),
+                corpus,
+                &[],
+            )
         });
     }
     v
@@ -1397,6 +1359,9 @@ fn regressions_of_fixed_bugs() {
         b
     };
     let exr_dwa = exr_with(&dir, b"compression\0compression\0", 0, &[8]);
+    // (what, file name, reader, file bytes, what the error must say)
+    let ckpt: Reader = |p| err(load_weights(p));
+    let exr: Reader = |p| err(read_exr_channels(p));
     let cases: Vec<(&'static str, &'static str, Reader, Vec<u8>, &str)> = vec![
         (
             "ply: vertex count whose byte size wraps around",
@@ -1408,21 +1373,21 @@ fn regressions_of_fixed_bugs() {
         (
             "zip: entry size field far beyond the file",
             "regress_size.ckpt",
-            |p| err(load_weights(p)),
+            ckpt,
             declared_size,
             "regress_size.ckpt",
         ),
         (
             "pickle: stride-0 view of 16M elements on a 1-element storage",
             "regress_stride.ckpt",
-            |p| err(load_weights(p)),
+            ckpt,
             stride_zero,
             "can hold",
         ),
         (
             "exr: data window of 6 x 8323076 in a 700-byte file",
             "regress_window.exr",
-            |p| err(read_exr_channels(p)),
+            exr,
             exr_window,
             "can hold",
         ),
@@ -1430,7 +1395,7 @@ fn regressions_of_fixed_bugs() {
         (
             "exr: DWAA compression (no bound on its expansion)",
             "regress_dwa.exr",
-            |p| err(read_exr_channels(p)),
+            exr,
             exr_dwa,
             "not supported",
         ),
@@ -1438,7 +1403,7 @@ fn regressions_of_fixed_bugs() {
         (
             "pickle: one long argument tuple called 20000 times",
             "regress_calls.ckpt",
-            |p| err(load_weights(p)),
+            ckpt,
             repeated_calls,
             "not a state dict",
         ),

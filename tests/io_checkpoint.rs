@@ -29,6 +29,16 @@ fn checksums(sd: &StateDict) -> (usize, f64, f64) {
     (sd.num_values(), abs, weighted)
 }
 
+/// `sd` has `n` values whose [`checksums`] are `abs` (to 1e-6 relative) and `weighted`
+/// (to 1e-9 of 1.1e8).
+fn assert_checksums(sd: &StateDict, n: usize, abs: f64, weighted: f64) {
+    let (got_n, got_abs, got_weighted) = checksums(sd);
+    println!("values {got_n}, sum|v| {got_abs}, weighted {got_weighted}");
+    assert_eq!(got_n, n);
+    assert!((got_abs - abs).abs() < 1e-6 * abs.abs());
+    assert!((got_weighted - weighted).abs() < 1e-9 * 1.1e8);
+}
+
 #[test]
 #[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn patchmatchnet_checkpoint_loads_with_spec_shapes() {
@@ -96,11 +106,7 @@ fn patchmatchnet_checkpoint_loads_with_spec_shapes() {
         .to_vec()
     );
     assert!(sd.get("patchmatch_1.propa_conv.weight").unwrap().data.iter().all(|&v| v == 0.0));
-    let (n, abs, weighted) = checksums(&sd);
-    println!("values {n}, sum|v| {abs}, weighted {weighted}");
-    assert_eq!(n, 223_848);
-    assert!((abs - 99988.88873849263).abs() < 1e-6 * 99988.9);
-    assert!((weighted - -110198879.79768665).abs() < 1e-9 * 1.1e8);
+    assert_checksums(&sd, 223_848, 99988.88873849263, -110198879.79768665);
 }
 
 #[test]
@@ -116,11 +122,7 @@ fn ddl_checkpoint_loads() {
     assert_eq!(sd.get("upsample_net.mlpconv0.conv.weight").unwrap().shape, vec![16, 16, 3, 3]);
     assert!(sd.contains("upsample_net.mlpconvOut.bias"));
     assert!(!sd.contains("patchmatch_1.propa_conv.weight"));
-    let (n, abs, weighted) = checksums(&sd);
-    println!("values {n}, sum|v| {abs}, weighted {weighted}");
-    assert_eq!(n, 809_995);
-    assert!((abs - 111220.83720967235).abs() < 1e-6 * 111220.8);
-    assert!((weighted - -109734990.35749957).abs() < 1e-9 * 1.1e8);
+    assert_checksums(&sd, 809_995, 111220.83720967235, -109734990.35749957);
 }
 
 #[test]
