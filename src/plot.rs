@@ -31,45 +31,26 @@ pub enum JsonValue {
     Null,
 }
 
-impl From<f64> for JsonValue {
-    fn from(v: f64) -> Self {
-        JsonValue::F64(v)
-    }
+/// `impl From<$t> for JsonValue`, each value made by `$make`.
+macro_rules! json_from {
+    ($($t:ty => $make:expr),* $(,)?) => {
+        $(impl From<$t> for JsonValue {
+            fn from(v: $t) -> Self {
+                $make(v)
+            }
+        })*
+    };
 }
-impl From<f32> for JsonValue {
-    fn from(v: f32) -> Self {
-        JsonValue::F32(v)
-    }
-}
-impl From<i64> for JsonValue {
-    fn from(v: i64) -> Self {
-        JsonValue::Int(v)
-    }
-}
-impl From<u64> for JsonValue {
-    fn from(v: u64) -> Self {
-        JsonValue::UInt(v)
-    }
-}
-impl From<usize> for JsonValue {
-    fn from(v: usize) -> Self {
-        JsonValue::UInt(v as u64)
-    }
-}
-impl From<bool> for JsonValue {
-    fn from(v: bool) -> Self {
-        JsonValue::Bool(v)
-    }
-}
-impl From<&str> for JsonValue {
-    fn from(v: &str) -> Self {
-        JsonValue::Str(v.to_string())
-    }
-}
-impl From<String> for JsonValue {
-    fn from(v: String) -> Self {
-        JsonValue::Str(v)
-    }
+
+json_from! {
+    f64 => JsonValue::F64,
+    f32 => JsonValue::F32,
+    i64 => JsonValue::Int,
+    u64 => JsonValue::UInt,
+    usize => |v: usize| JsonValue::UInt(v as u64),
+    bool => JsonValue::Bool,
+    &str => |v: &str| JsonValue::Str(v.to_string()),
+    String => JsonValue::Str,
 }
 
 /// A finite float as JSON: plain decimals for ordinary magnitudes, exponent form
@@ -351,6 +332,21 @@ struct Frame {
 }
 
 impl Frame {
+    /// The plot rectangle of a `width`x`height` chart (room for the title, the axis labels
+    /// and the legend) showing x in `x` and y (or log10 y) in `y`.
+    fn in_chart(width: usize, height: usize, (x_lo, x_hi): (f64, f64), (ly_lo, ly_hi): (f64, f64)) -> Frame {
+        Frame {
+            left: 80,
+            right: width as i64 - 20,
+            top: 44,
+            bottom: height as i64 - 46,
+            x_lo,
+            x_hi,
+            ly_lo,
+            ly_hi,
+        }
+    }
+
     fn px_x(&self, x: f64) -> f64 {
         self.left as f64 + (x - self.x_lo) / (self.x_hi - self.x_lo) * (self.right - self.left) as f64
     }
@@ -549,16 +545,7 @@ pub fn render_loss_curve(series: &[(&str, &[(u64, f32)])], title: &str, width: u
     }
     let mut c = Canvas::new(width, height);
     let (x_lo, x_hi, ly_lo, ly_hi) = data_ranges(series);
-    let f = Frame {
-        left: 80,
-        right: width as i64 - 20,
-        top: 44,
-        bottom: height as i64 - 46,
-        x_lo,
-        x_hi,
-        ly_lo,
-        ly_hi,
-    };
+    let f = Frame::in_chart(width, height, (x_lo, x_hi), (ly_lo, ly_hi));
     draw_axes(&mut c, &f);
     for (i, (_, pts)) in series.iter().enumerate() {
         draw_series(&mut c, &f, pts, series_colour(i));
@@ -649,16 +636,7 @@ pub fn render_xy_chart(chart: &XyChart, series: &[(&str, &[(f64, f64)])], width:
         )));
     }
     let mut c = Canvas::new(width, height);
-    let f = Frame {
-        left: 80,
-        right: width as i64 - 20,
-        top: 44,
-        bottom: height as i64 - 46,
-        x_lo,
-        x_hi,
-        ly_lo: y_lo,
-        ly_hi: y_hi,
-    };
+    let f = Frame::in_chart(width, height, (x_lo, x_hi), (y_lo, y_hi));
     draw_linear_axes(&mut c, &f, chart);
     for (i, (_, pts)) in series.iter().enumerate() {
         let mapped: Vec<Option<(f64, f64)>> = pts
