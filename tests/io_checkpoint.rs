@@ -220,6 +220,18 @@ fn tensor_pickle(numel: u32, offset: u32, size: &[u32], stride: &[u32]) -> Vec<u
     }])
 }
 
+/// Tensor `name`: 3 contiguous elements from `offset` of storage `0`, declared with `numel` elements.
+fn view3(name: &str, numel: u32, offset: u32) -> T<'_> {
+    T {
+        name,
+        key: "0",
+        numel,
+        offset,
+        size: &[3],
+        stride: &[1],
+    }
+}
+
 fn write_zip(path: &Path, entries: &[(&str, &[u8])]) {
     let f = std::fs::File::create(path).unwrap();
     let mut z = zip::ZipWriter::new(f);
@@ -304,41 +316,11 @@ fn handmade_checkpoints_strides_and_bounds() {
 
     // Two tensors sharing a storage (as views do), then a storage re-declared larger.
     let shared = dir.join("shared.ckpt");
-    let a = T {
-        name: "a",
-        key: "0",
-        numel: 6,
-        offset: 0,
-        size: &[3],
-        stride: &[1],
-    };
-    let b = T {
-        name: "b",
-        key: "0",
-        numel: 6,
-        offset: 3,
-        size: &[3],
-        stride: &[1],
-    };
+    let (a, b) = (view3("a", 6, 0), view3("b", 6, 3));
     write_zip(&shared, &[("a/data.pkl", &state_pickle(&[a, b])), ("a/data/0", &floats(6))]);
     let sd = load_weights(&shared).unwrap();
     assert_eq!(sd.get("b").unwrap().data, vec![3.0, 4.0, 5.0]);
-    let a = T {
-        name: "a",
-        key: "0",
-        numel: 6,
-        offset: 0,
-        size: &[3],
-        stride: &[1],
-    };
-    let b = T {
-        name: "b",
-        key: "0",
-        numel: 600,
-        offset: 500,
-        size: &[3],
-        stride: &[1],
-    };
+    let (a, b) = (view3("a", 6, 0), view3("b", 600, 500));
     write_zip(&shared, &[("a/data.pkl", &state_pickle(&[a, b])), ("a/data/0", &floats(6))]);
     expect_err(&shared, &["storage `0`", "600"]);
 
