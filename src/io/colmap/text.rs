@@ -57,6 +57,20 @@ fn parse_f64s<'a, const N: usize>(path: &Path, line: usize, toks: &mut impl Iter
     Ok(a)
 }
 
+/// Adds record `id` to `out`; an error (naming line `ln`) when `what` `id` is there already.
+fn insert_new<K: Ord + std::fmt::Display + Copy, V>(
+    out: &mut BTreeMap<K, V>,
+    (id, v): (K, V),
+    path: &Path,
+    ln: usize,
+    what: &str,
+) -> Result<()> {
+    if out.insert(id, v).is_some() {
+        return Err(Error::format(path, Some(ln), format!("{what} {id} is listed twice")));
+    }
+    Ok(())
+}
+
 /// Parses `cameras.txt`.
 pub fn parse_cameras(text: &str, path: &Path) -> Result<BTreeMap<u32, ColmapCamera>> {
     let mut out = BTreeMap::new();
@@ -87,21 +101,14 @@ pub fn parse_cameras(text: &str, path: &Path) -> Result<BTreeMap<u32, ColmapCame
                 format!("camera {id}: the {m} model has {k} parameters, found {}", params.len()),
             ));
         }
-        if out
-            .insert(
-                id,
-                ColmapCamera {
-                    id,
-                    model_id,
-                    width,
-                    height,
-                    params,
-                },
-            )
-            .is_some()
-        {
-            return Err(Error::format(path, Some(ln), format!("camera {id} is listed twice")));
-        }
+        let cam = ColmapCamera {
+            id,
+            model_id,
+            width,
+            height,
+            params,
+        };
+        insert_new(&mut out, (id, cam), path, ln, "camera")?;
     }
     Ok(out)
 }
@@ -174,9 +181,7 @@ pub fn parse_images(text: &str, path: &Path) -> Result<BTreeMap<u32, ColmapImage
             name: name.to_string(),
             points2d,
         };
-        if out.insert(id, img).is_some() {
-            return Err(Error::format(path, Some(ln), format!("image {id} is listed twice")));
-        }
+        insert_new(&mut out, (id, img), path, ln, "image")?;
     }
     Ok(out)
 }
@@ -213,21 +218,14 @@ pub fn parse_points(text: &str, path: &Path) -> Result<BTreeMap<u64, ColmapPoint
                 ))
             })
             .collect::<Result<Vec<_>>>()?;
-        if out
-            .insert(
-                id,
-                ColmapPoint {
-                    id,
-                    xyz,
-                    color,
-                    error,
-                    track,
-                },
-            )
-            .is_some()
-        {
-            return Err(Error::format(path, Some(ln), format!("point {id} is listed twice")));
-        }
+        let point = ColmapPoint {
+            id,
+            xyz,
+            color,
+            error,
+            track,
+        };
+        insert_new(&mut out, (id, point), path, ln, "point")?;
     }
     Ok(out)
 }
