@@ -139,8 +139,8 @@ pub fn fuse_scene(
         progress,
         normals: false,
     };
-    let (cloud, _, summary) = fuse_scene_normals(fuser, scene, depths, opts)?;
-    Ok((cloud, summary))
+    let fused = fuse_scene_normals(fuser, scene, depths, opts)?;
+    Ok((fused.cloud, fused.summary))
 }
 
 /// World-space normals of the kept pixels of a view (row-major, as its points are):
@@ -155,7 +155,12 @@ pub fn kept_normals(reference: &DepthView, shape: &[f32], mask: &[u8]) -> Vec<[f
 }
 
 /// A fused cloud, its per-point normals (when asked for) and the run's summary.
-pub type FusedScene = (PointCloud, Option<Vec<[f32; 3]>>, FuseSummary);
+pub struct FusedScene {
+    pub cloud: PointCloud,
+    /// One normal per point of `cloud`, when asked for.
+    pub normals: Option<Vec<[f32; 3]>>,
+    pub summary: FuseSummary,
+}
 
 /// How [`fuse_scene_normals`] reads the depth maps and what it writes and returns
 /// besides the cloud.
@@ -230,7 +235,11 @@ pub fn fuse_scene_normals(fuser: &Fuser, scene: &Scene, depths: &Path, opts: Fus
             n.len()
         )));
     }
-    Ok((cloud, all_normals, summary))
+    Ok(FusedScene {
+        cloud,
+        normals: all_normals,
+        summary,
+    })
 }
 
 /// The mask folder used when none is given: `mask/` next to the PLY.
@@ -257,7 +266,11 @@ pub fn fuse_to_file(
         mask_dir: Some(&masks),
         ..opts
     };
-    let (cloud, point_normals, mut summary) = fuse_scene_normals(&fuser, scene, depths, opts)?;
+    let FusedScene {
+        cloud,
+        normals: point_normals,
+        mut summary,
+    } = fuse_scene_normals(&fuser, scene, depths, opts)?;
     let t = Instant::now();
     write_ply_normals(out, &cloud, point_normals.as_deref())?;
     summary.seconds += t.elapsed().as_secs_f64();
