@@ -243,10 +243,23 @@ pub const WALL_Z: f64 = 3.0;
 pub fn generate(seed: u64) -> SceneDesc {
     let mut rng = Prng::new(seed);
     let mut prims = Vec::new();
-    let id = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-    // background wall (finite: views can see past its top corners) and floor
+    add_backdrop(&mut rng, &mut prims);
+    add_boxes(&mut rng, &mut prims);
+    add_spheres(&mut rng, &mut prims);
+    add_slanted_rects(&mut rng, &mut prims);
+    add_poles(&mut rng, &mut prims);
+    add_near_occluders(&mut rng, &mut prims);
+    assert!(prims.len() <= MAX_PRIMS);
+    SceneDesc {
+        primitives: prims,
+        centre: [0.0, -0.2, 0.5],
+    }
+}
+
+/// The background wall (finite: views can see past its top corners) and the floor.
+fn add_backdrop(rng: &mut Prng, prims: &mut Vec<Primitive>) {
     prims.push(textured(
-        &mut rng,
+        rng,
         RECT,
         [0.0, -0.9, WALL_Z],
         [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]],
@@ -255,7 +268,7 @@ pub fn generate(seed: u64) -> SceneDesc {
         (1.2, 2.0),
     ));
     prims.push(textured(
-        &mut rng,
+        rng,
         RECT,
         [0.0, FLOOR_Y, 0.0],
         [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]],
@@ -263,7 +276,10 @@ pub fn generate(seed: u64) -> SceneDesc {
         Some(PAT_CHECKER),
         (1.0, 1.6),
     ));
-    // boxes: resting on the floor or floating, yawed, some tilted
+}
+
+/// Boxes: resting on the floor or floating, yawed, some tilted.
+fn add_boxes(rng: &mut Prng, prims: &mut Vec<Primitive>) {
     for _ in 0..rng.int(4, 6) {
         let s = [rng.range(0.2, 0.6), rng.range(0.15, 0.6), rng.range(0.2, 0.5)];
         let tilt = if rng.unit() < 0.3 { rng.range(-0.5, 0.5) } else { 0.0 };
@@ -275,23 +291,33 @@ pub fn generate(seed: u64) -> SceneDesc {
             FLOOR_Y - s[1] * if tilt == 0.0 { 1.0 } else { 0.8 }
         };
         let c = [rng.range(-2.2, 2.2), y, rng.range(-1.0, 2.2)];
-        prims.push(textured(&mut rng, BOX, c, ax, s, None, (2.0, 5.0)));
+        prims.push(textured(rng, BOX, c, ax, s, None, (2.0, 5.0)));
     }
-    // spheres
+}
+
+/// Spheres, on the floor or floating.
+fn add_spheres(rng: &mut Prng, prims: &mut Vec<Primitive>) {
+    let id = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
     for _ in 0..rng.int(3, 5) {
         let r = rng.range(0.18, 0.55);
         let y = if rng.unit() < 0.5 { FLOOR_Y - r } else { rng.range(-1.8, 0.6) };
         let c = [rng.range(-2.2, 2.2), y, rng.range(-1.2, 2.3)];
-        prims.push(textured(&mut rng, SPHERE, c, id, [r, 0.0, 0.0], None, (2.0, 6.0)));
+        prims.push(textured(rng, SPHERE, c, id, [r, 0.0, 0.0], None, (2.0, 6.0)));
     }
-    // slanted rectangles (strongly inclined to the viewing direction)
+}
+
+/// Slanted rectangles (strongly inclined to the viewing direction).
+fn add_slanted_rects(rng: &mut Prng, prims: &mut Vec<Primitive>) {
     for _ in 0..rng.int(2, 3) {
         let ax = frame(rng.range(-1.1, 1.1), rng.range(-0.9, 0.9), rng.range(-0.6, 0.6));
         let c = [rng.range(-2.0, 2.0), rng.range(-1.5, 0.5), rng.range(-0.5, 2.3)];
         let s = [rng.range(0.3, 0.8), rng.range(0.25, 0.6), 0.0];
-        prims.push(textured(&mut rng, RECT, c, ax, s, None, (2.0, 5.0)));
+        prims.push(textured(rng, RECT, c, ax, s, None, (2.0, 5.0)));
     }
-    // thin poles: floor to ceiling-ish, a few tilted
+}
+
+/// Thin poles: floor to ceiling-ish, a few tilted.
+fn add_poles(rng: &mut Prng, prims: &mut Vec<Primitive>) {
     for _ in 0..rng.int(3, 6) {
         let axis = norm([rng.range(-0.15, 0.15), -1.0, rng.range(-0.15, 0.15)]);
         let top_y = -2.8;
@@ -299,25 +325,23 @@ pub fn generate(seed: u64) -> SceneDesc {
         let c = [rng.range(-2.4, 2.4), (FLOOR_Y + top_y) * 0.5, rng.range(-1.5, 2.5)];
         let fr = frame_from_axis(axis);
         let r = rng.range(0.025, 0.07);
-        prims.push(textured(&mut rng, CYLINDER, c, fr, [r, half, 0.0], Some(PAT_STRIPES), (3.0, 7.0)));
+        prims.push(textured(rng, CYLINDER, c, fr, [r, half, 0.0], Some(PAT_STRIPES), (3.0, 7.0)));
     }
-    // near occluders: thin horizontal bars and a small panel close to the cameras
+}
+
+/// Near occluders: thin horizontal bars and a small panel close to the cameras.
+fn add_near_occluders(rng: &mut Prng, prims: &mut Vec<Primitive>) {
     for _ in 0..rng.int(1, 2) {
         let axis = norm([1.0, rng.range(-0.25, 0.25), rng.range(-0.2, 0.2)]);
         let c = [rng.range(-0.8, 0.8), rng.range(-1.2, 0.4), rng.range(-2.6, -1.8)];
         let fr = frame_from_axis(axis);
         let s = [rng.range(0.03, 0.06), rng.range(0.8, 1.6), 0.0];
-        prims.push(textured(&mut rng, CYLINDER, c, fr, s, Some(PAT_STRIPES), (4.0, 8.0)));
+        prims.push(textured(rng, CYLINDER, c, fr, s, Some(PAT_STRIPES), (4.0, 8.0)));
     }
     let ax = frame(rng.range(-0.4, 0.4), rng.range(-0.3, 0.3), rng.range(-0.3, 0.3));
     let c = [rng.range(-1.6, 1.6), rng.range(-1.0, 0.3), rng.range(-2.4, -1.6)];
     let s = [rng.range(0.15, 0.3), rng.range(0.15, 0.35), 0.0];
-    prims.push(textured(&mut rng, RECT, c, ax, s, None, (3.0, 6.0)));
-    assert!(prims.len() <= MAX_PRIMS);
-    SceneDesc {
-        primitives: prims,
-        centre: [0.0, -0.2, 0.5],
-    }
+    prims.push(textured(rng, RECT, c, ax, s, None, (3.0, 6.0)));
 }
 
 /// Cameras on a horizontal arc of radius 6.5 around the scene centre, neighbours
