@@ -50,6 +50,43 @@ fn parse_id(path: &Path, line: usize, tok: &str, what: &str) -> Result<u32> {
         .map_err(|_| Error::format(path, Some(line), format!("{what}: `{tok}` is not a non-negative integer")))
 }
 
+/// The source list line `t` (line `ln`) of reference view `ref_id`: `n id score ...`;
+/// the ids, in order (scores are checked to be numbers, then dropped).
+fn parse_source_line(path: &Path, ln: usize, t: &str, ref_id: u32) -> Result<Vec<u32>> {
+    let toks: Vec<&str> = t.split_whitespace().collect();
+    let n = parse_id(path, ln, toks.first().copied().unwrap_or(""), "number of source views")? as usize;
+    let want = n.checked_mul(2).and_then(|x| x.checked_add(1));
+    if want != Some(toks.len()) {
+        return Err(Error::format(
+            path,
+            Some(ln),
+            format!(
+                "source list of view {ref_id} declares {n} sources, so it needs {} tokens \
+                 (`n id score ...`), found {}",
+                want.map(|w| w.to_string()).unwrap_or_else(|| "too many".into()),
+                toks.len()
+            ),
+        ));
+    }
+    let mut srcs = Vec::with_capacity(n);
+    for k in 0..n {
+        let id = parse_id(path, ln, toks[1 + 2 * k], &format!("source id {}", k + 1))?;
+        let score_tok = toks[2 + 2 * k];
+        match score_tok.parse::<f64>() {
+            Ok(s) if !s.is_nan() => {}
+            _ => {
+                return Err(Error::format(
+                    path,
+                    Some(ln),
+                    format!("score of source {} (`{score_tok}`) is not a number", k + 1),
+                ));
+            }
+        }
+        srcs.push(id);
+    }
+    Ok(srcs)
+}
+
 /// Parse the text of a `pair.txt`; `path` is only used in error messages.
 pub fn parse_pair_str(text: &str, path: &Path) -> Result<Pairs> {
     let text = text.strip_prefix('\u{feff}').unwrap_or(text);
@@ -82,37 +119,7 @@ pub fn parse_pair_str(text: &str, path: &Path) -> Result<Pairs> {
 
         let what = format!("the source list of reference view {ref_id}");
         let (ln, t) = lines.next().ok_or_else(|| eof(&what))?;
-        let toks: Vec<&str> = t.split_whitespace().collect();
-        let n = parse_id(path, ln, toks.first().copied().unwrap_or(""), "number of source views")? as usize;
-        let want = n.checked_mul(2).and_then(|x| x.checked_add(1));
-        if want != Some(toks.len()) {
-            return Err(Error::format(
-                path,
-                Some(ln),
-                format!(
-                    "source list of view {ref_id} declares {n} sources, so it needs {} tokens \
-                     (`n id score ...`), found {}",
-                    want.map(|w| w.to_string()).unwrap_or_else(|| "too many".into()),
-                    toks.len()
-                ),
-            ));
-        }
-        let mut srcs = Vec::with_capacity(n);
-        for k in 0..n {
-            let id = parse_id(path, ln, toks[1 + 2 * k], &format!("source id {}", k + 1))?;
-            let score_tok = toks[2 + 2 * k];
-            match score_tok.parse::<f64>() {
-                Ok(s) if !s.is_nan() => {}
-                _ => {
-                    return Err(Error::format(
-                        path,
-                        Some(ln),
-                        format!("score of source {} (`{score_tok}`) is not a number", k + 1),
-                    ));
-                }
-            }
-            srcs.push(id);
-        }
+        let srcs = parse_source_line(path, ln, t, ref_id)?;
         out.push((ref_id, srcs));
     }
     if let Some((ln, _)) = lines.next() {
