@@ -101,14 +101,14 @@ pub fn parse_cameras(text: &str, path: &Path) -> Result<BTreeMap<u32, ColmapCame
                 format!("camera {id}: the {m} model has {k} parameters, found {}", params.len()),
             ));
         }
-        let cam = ColmapCamera {
-            id,
+        let camera = ColmapCamera {
             model_id,
             width,
             height,
             params,
+            id,
         };
-        insert_new(&mut out, (id, cam), path, ln, "camera")?;
+        insert_new(&mut out, (id, camera), path, ln, "camera")?;
     }
     Ok(out)
 }
