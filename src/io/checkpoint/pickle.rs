@@ -476,6 +476,8 @@ impl<'a> Machine<'a> {
             Op::EmptyDict | Op::EmptyList | Op::EmptyTuple | Op::Tuple1 | Op::Tuple2 | Op::Tuple3 | Op::Tuple | Op::List | Op::Dict => {
                 self.step_new_container(op)
             }
+            Op::SetItem | Op::SetItems | Op::Append | Op::Appends => self.step_fill(op),
+            Op::Pop | Op::PopMark | Op::Dup => self.step_stack(op),
             _ => self.step_objects(op),
         }
     }
@@ -577,30 +579,37 @@ impl<'a> Machine<'a> {
         self.push(v)
     }
 
-    /// The opcodes that edit containers, the stack, or build objects.
-    fn step_objects(&mut self, op: Op) -> PResult<()> {
+    /// SETITEM(S) and APPEND(S): values into the dict or list below them.
+    fn step_fill(&mut self, op: Op) -> PResult<()> {
         match op {
             Op::SetItem => {
                 let v = self.pop()?;
                 let k = self.pop()?;
                 let d = self.stack.last().cloned().ok_or("SETITEM without a dict")?;
-                self.set_items(&d, vec![k, v])?;
+                self.set_items(&d, vec![k, v])
             }
             Op::SetItems => {
                 let kvs = self.pop_mark()?;
                 let d = self.stack.last().cloned().ok_or("SETITEMS without a dict")?;
-                self.set_items(&d, kvs)?;
+                self.set_items(&d, kvs)
             }
             Op::Append => {
                 let v = self.pop()?;
                 let l = self.stack.last().cloned().ok_or("APPEND without a list")?;
-                self.append(&l, vec![v])?;
+                self.append(&l, vec![v])
             }
             Op::Appends => {
                 let vals = self.pop_mark()?;
                 let l = self.stack.last().cloned().ok_or("APPENDS without a list")?;
-                self.append(&l, vals)?;
+                self.append(&l, vals)
             }
+            other => unreachable!("{other:?} does not fill a container"),
+        }
+    }
+
+    /// POP, POP_MARK and DUP.
+    fn step_stack(&mut self, op: Op) -> PResult<()> {
+        match op {
             Op::Pop => {
                 self.pop()?;
             }
@@ -611,6 +620,14 @@ impl<'a> Machine<'a> {
                 let v = self.stack.last().cloned().ok_or("DUP on an empty stack")?;
                 self.push(v)?;
             }
+            other => unreachable!("{other:?} is not a stack opcode"),
+        }
+        Ok(())
+    }
+
+    /// The opcodes that name globals and build objects with them.
+    fn step_objects(&mut self, op: Op) -> PResult<()> {
+        match op {
             Op::Global => {
                 let module = self.line()?;
                 let name = self.line()?;
