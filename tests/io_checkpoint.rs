@@ -29,6 +29,16 @@ fn checksums(sd: &StateDict) -> (usize, f64, f64) {
     (sd.num_values(), abs, weighted)
 }
 
+/// `sd` has `n` values whose [`checksums`] are `abs` (to 1e-6 relative) and `weighted`
+/// (to 1e-9 of 1.1e8).
+fn assert_checksums(sd: &StateDict, n: usize, abs: f64, weighted: f64) {
+    let (got_n, got_abs, got_weighted) = checksums(sd);
+    println!("values {got_n}, sum|v| {got_abs}, weighted {got_weighted}");
+    assert_eq!(got_n, n);
+    assert!((got_abs - abs).abs() < 1e-6 * abs.abs());
+    assert!((got_weighted - weighted).abs() < 1e-9 * 1.1e8);
+}
+
 #[test]
 #[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn patchmatchnet_checkpoint_loads_with_spec_shapes() {
@@ -96,11 +106,7 @@ fn patchmatchnet_checkpoint_loads_with_spec_shapes() {
         .to_vec()
     );
     assert!(sd.get("patchmatch_1.propa_conv.weight").unwrap().data.iter().all(|&v| v == 0.0));
-    let (n, abs, weighted) = checksums(&sd);
-    println!("values {n}, sum|v| {abs}, weighted {weighted}");
-    assert_eq!(n, 223_848);
-    assert!((abs - 99988.88873849263).abs() < 1e-6 * 99988.9);
-    assert!((weighted - -110198879.79768665).abs() < 1e-9 * 1.1e8);
+    assert_checksums(&sd, 223_848, 99988.88873849263, -110198879.79768665);
 }
 
 #[test]
@@ -116,11 +122,7 @@ fn ddl_checkpoint_loads() {
     assert_eq!(sd.get("upsample_net.mlpconv0.conv.weight").unwrap().shape, vec![16, 16, 3, 3]);
     assert!(sd.contains("upsample_net.mlpconvOut.bias"));
     assert!(!sd.contains("patchmatch_1.propa_conv.weight"));
-    let (n, abs, weighted) = checksums(&sd);
-    println!("values {n}, sum|v| {abs}, weighted {weighted}");
-    assert_eq!(n, 809_995);
-    assert!((abs - 111220.83720967235).abs() < 1e-6 * 111220.8);
-    assert!((weighted - -109734990.35749957).abs() < 1e-9 * 1.1e8);
+    assert_checksums(&sd, 809_995, 111220.83720967235, -109734990.35749957);
 }
 
 #[test]
@@ -218,6 +220,18 @@ fn tensor_pickle(numel: u32, offset: u32, size: &[u32], stride: &[u32]) -> Vec<u
     }])
 }
 
+/// Tensor `name`: 3 contiguous elements from `offset` of storage `0`, declared with `numel` elements.
+fn view3(name: &str, numel: u32, offset: u32) -> T<'_> {
+    T {
+        name,
+        key: "0",
+        numel,
+        offset,
+        size: &[3],
+        stride: &[1],
+    }
+}
+
 fn write_zip(path: &Path, entries: &[(&str, &[u8])]) {
     let f = std::fs::File::create(path).unwrap();
     let mut z = zip::ZipWriter::new(f);
@@ -302,41 +316,11 @@ fn handmade_checkpoints_strides_and_bounds() {
 
     // Two tensors sharing a storage (as views do), then a storage re-declared larger.
     let shared = dir.join("shared.ckpt");
-    let a = T {
-        name: "a",
-        key: "0",
-        numel: 6,
-        offset: 0,
-        size: &[3],
-        stride: &[1],
-    };
-    let b = T {
-        name: "b",
-        key: "0",
-        numel: 6,
-        offset: 3,
-        size: &[3],
-        stride: &[1],
-    };
+    let (a, b) = (view3("a", 6, 0), view3("b", 6, 3));
     write_zip(&shared, &[("a/data.pkl", &state_pickle(&[a, b])), ("a/data/0", &floats(6))]);
     let sd = load_weights(&shared).unwrap();
     assert_eq!(sd.get("b").unwrap().data, vec![3.0, 4.0, 5.0]);
-    let a = T {
-        name: "a",
-        key: "0",
-        numel: 6,
-        offset: 0,
-        size: &[3],
-        stride: &[1],
-    };
-    let b = T {
-        name: "b",
-        key: "0",
-        numel: 600,
-        offset: 500,
-        size: &[3],
-        stride: &[1],
-    };
+    let (a, b) = (view3("a", 6, 0), view3("b", 600, 500));
     write_zip(&shared, &[("a/data.pkl", &state_pickle(&[a, b])), ("a/data/0", &floats(6))]);
     expect_err(&shared, &["storage `0`", "600"]);
 
