@@ -6,6 +6,7 @@ pub mod error;
 pub mod eval;
 pub mod fusion;
 pub mod gpu;
+pub mod hash;
 pub mod io;
 pub mod model;
 pub mod nn;

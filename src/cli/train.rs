@@ -179,7 +179,11 @@ impl Progress {
         let rate = self.rate;
         self.bar.set_position(step);
         // the other-surface term is named only where it is on
-        let surf = if t.surfaces != 0.0 { format!(" surfaces {:.4}", t.surfaces) } else { String::new() };
+        let surf = if t.surfaces != 0.0 {
+            format!(" surfaces {:.4}", t.surfaces)
+        } else {
+            String::new()
+        };
         let msg = format!(
             "loss {:.4} (depth {:.4} smooth {:.4} edge {:.4} bimodal {:.4}{surf}) {rate:.2} steps/s",
             t.total, t.depth, t.smooth, t.edge, t.bimodal

@@ -62,8 +62,7 @@ pub fn file_safe(text: &str) -> String {
 
 /// FNV-1a, 64 bit: enough to catch truncation and bit rot.
 fn checksum(data: &[u8]) -> u64 {
-    data.iter()
-        .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ *b as u64).wrapping_mul(0x0100_0000_01b3))
+    crate::hash::fnv1a(data, crate::hash::FNV_OFFSET)
 }
 
 /// The driver blob inside a cache file, or why the file is unusable.
@@ -152,15 +151,12 @@ impl DiskCache {
     }
 }
 
-fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+/// Creates the cache folder and writes atomically (crate::io::atomic).
+fn write_atomic(path: &Path, bytes: &[u8]) -> crate::Result<()> {
     if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir)?;
+        std::fs::create_dir_all(dir).map_err(|e| crate::Error::io(dir, e))?;
     }
-    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-    std::fs::write(&tmp, bytes)?;
-    std::fs::rename(&tmp, path).inspect_err(|_| {
-        let _ = std::fs::remove_file(&tmp);
-    })
+    crate::io::atomic::write_atomic(path, bytes)
 }
 
 #[cfg(test)]

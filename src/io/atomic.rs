@@ -1,16 +1,24 @@
-//! Atomic file writes: write `<path>.tmp` in the same directory, flush it, then
-//! rename it over `path`, so a reader never sees a half-written file.
+//! Atomic file writes, the one helper the whole crate uses (maps, clouds,
+//! checkpoints, the shader cache, the tuner's table): write
+//! `<path>.tmp<pid>.<n>` in the same directory, flush it, then rename it over
+//! `path`, so a reader never sees a half-written file, and processes or
+//! threads writing the same file at once (tests share the caches) never write
+//! into one temporary file.
 
 use std::fs;
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use crate::error::{Error, Result};
 
-/// The temporary name used while writing `path`: the same name with `.tmp` appended.
+/// A temporary name for writing `path`, unique to this process and call:
+/// the same name with `.tmp<pid>.<n>` appended.
 pub fn temp_path_for(path: &Path) -> PathBuf {
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    let n = NEXT.fetch_add(1, Ordering::Relaxed);
     let mut name = path.as_os_str().to_os_string();
-    name.push(".tmp");
+    name.push(format!(".tmp{}.{n}", std::process::id()));
     PathBuf::from(name)
 }
 
@@ -44,7 +52,11 @@ mod tests {
         write_atomic(&p, b"first").unwrap();
         write_atomic(&p, b"second").unwrap();
         assert_eq!(fs::read(&p).unwrap(), b"second");
-        assert!(!temp_path_for(&p).exists());
+        let leftovers = fs::read_dir(&dir)
+            .unwrap()
+            .filter(|e| e.as_ref().unwrap().file_name() != "x.bin")
+            .count();
+        assert_eq!(leftovers, 0, "a temporary file was left behind");
         // A directory that does not exist: error names the temp path, nothing panics.
         let bad = dir.join("no_such_dir").join("y.bin");
         let err = write_atomic(&bad, b"z").unwrap_err().to_string();

@@ -40,16 +40,7 @@ pub struct ViewData {
     pub depth_max: f32,
 }
 
-/// FNV-1a, 64 bit: a stable content hash for cache keys (not cryptographic).
-pub fn fnv1a(bytes: &[u8], mut h: u64) -> u64 {
-    for b in bytes {
-        h ^= *b as u64;
-        h = h.wrapping_mul(0x100000001b3);
-    }
-    h
-}
-
-pub const FNV_OFFSET: u64 = 0xcbf29ce484222325;
+pub use crate::hash::{FNV_OFFSET, fnv1a};
 
 /// The content hash of a file, read once per scene however many views use it.
 fn file_hash(path: &Path, seen: &mut BTreeMap<PathBuf, u64>) -> Result<u64> {
