@@ -31,3 +31,17 @@ struct P {
 }
 
 @group(0) @binding(0) var<uniform> p: P;
+
+// Every field of p through opaque() (common.wgsl), so lavapipe compiles one
+// variant for every shape and constant.
+fn opaque_params(nwg: vec3<u32>) -> P {
+    return P(
+        opaque(p.n, nwg), opaque(p.h, nwg), opaque(p.w, nwg), opaque(p.out_off, nwg), opaque(p.out_bs, nwg),
+        opaque(p.gt_off, nwg), opaque(p.gt_bs, nwg), opaque(p.mask_off, nwg), opaque(p.mask_bs, nwg),
+        opaque(p.dout_off, nwg), opaque(p.dout_bs, nwg), opaque(p.chunk, nwg), opaque(p.nchunks, nwg),
+        opaque(p.radius, nwg), opaque_f32(p.npx, nwg), opaque_f32(p.tau, nwg), opaque_f32(p.beta, nwg),
+        opaque_f32(p.smooth_beta, nwg), opaque_f32(p.w_depth, nwg), opaque_f32(p.w_smooth, nwg),
+        opaque_f32(p.w_edge, nwg), opaque_f32(p.w_bimodal, nwg), opaque_f32(p.edge_pos, nwg),
+        opaque_f32(p.w_surfaces, nwg),
+    );
+}

@@ -17,23 +17,6 @@
 @group(0) @binding(3) var<storage, read> mask: array<f32>;
 @group(0) @binding(4) var<storage, read_write> part: array<f32>;
 
-// Run-time shape and constants, read from the uniform once.
-struct Geo {
-    h: u32,
-    w: u32,
-    out_off: u32,
-    out_bs: u32,
-    gt_off: u32,
-    gt_bs: u32,
-    mask_off: u32,
-    mask_bs: u32,
-    tau: f32,
-    beta: f32,
-    smooth_beta: f32,
-    edge_pos: f32,
-    radius: u32,
-}
-
 // The six per-pixel terms (rows of part).
 struct Terms {
     count: f32,
@@ -44,7 +27,7 @@ struct Terms {
     surfaces: f32,
 }
 
-fn pixel_terms(q: u32, g: Geo) -> Terms {
+fn pixel_terms(q: u32, g: P) -> Terms {
     let plane = g.h * g.w;
     let b = q / plane;
     let yx = q % plane;
@@ -86,10 +69,11 @@ fn pixel_terms(q: u32, g: Geo) -> Terms {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let n = opaque(p.n, nwg);
-    let chunk = opaque(p.chunk, nwg);
-    let nchunks = opaque(p.nchunks, nwg);
-    let g = Geo(opaque(p.h, nwg), opaque(p.w, nwg), opaque(p.out_off, nwg), opaque(p.out_bs, nwg), opaque(p.gt_off, nwg), opaque(p.gt_bs, nwg), opaque(p.mask_off, nwg), opaque(p.mask_bs, nwg), opaque_f32(p.tau, nwg), opaque_f32(p.beta, nwg), opaque_f32(p.smooth_beta, nwg), opaque_f32(p.edge_pos, nwg), opaque(p.radius, nwg));
+    // the run-time values, read from the uniform once
+    let g = opaque_params(nwg);
+    let n = g.n;
+    let chunk = g.chunk;
+    let nchunks = g.nchunks;
     let live = linear_id(gid, nwg) < nchunks;
     let c = clamped_id(gid, nwg, nchunks);
     var acc = Terms(0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
