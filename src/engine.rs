@@ -13,7 +13,7 @@ use crate::model::ddl_head::MIXTURE_CHANNELS;
 use crate::model::network::{Flush, PreparedView, ViewTensors};
 use crate::model::patchmatch::Jitter;
 use crate::model::{HeadKind, NetworkConfig, PatchmatchNet, Weights};
-use crate::nn::resize::{Filter, record_resize};
+use crate::nn::resize::{Filter, Planes, Resampling, record_resize_planes};
 use crate::tensor::HostTensor;
 
 /// Engine options.
@@ -209,8 +209,7 @@ impl Engine {
         let image = if (nh, nw) == (h, w) {
             raw
         } else {
-            let out = g.tensor(&[3, nh, nw]);
-            record_resize(g, list, &raw, 3, (h, w), &out, (nh, nw), Filter::Bilinear, false);
+            let out = resized(g, list, Planes::of(&raw, 3, (h, w)), &[3, nh, nw], Filter::Bilinear);
             let (sx, sy) = (nw as f32 / w as f32, nh as f32 / h as f32);
             for c in 0..3 {
                 camera.intrinsic[0][c] *= sx;
@@ -335,10 +334,8 @@ impl Engine {
         let (depth_t, conf_t) = if (oh, ow) == size {
             (out.depth.clone(), out.confidence.clone())
         } else {
-            let d = g.tensor(&[oh, ow]);
-            record_resize(g, list, &out.depth, 1, size, &d, (oh, ow), Filter::Bilinear, false);
-            let c = g.tensor(&[oh, ow]);
-            record_resize(g, list, &out.confidence, 1, size, &c, (oh, ow), Filter::Nearest, false);
+            let d = resized(g, list, Planes::of(&out.depth, 1, size), &[oh, ow], Filter::Bilinear);
+            let c = resized(g, list, Planes::of(&out.confidence, 1, size), &[oh, ow], Filter::Nearest);
             (d, c)
         };
         // Mixture: continuous maps bilinear, the mode mask nearest, as depth / confidence.
@@ -346,10 +343,8 @@ impl Engine {
             if (oh, ow) == size {
                 (m.mixture.clone(), m.mode.clone())
             } else {
-                let x = g.tensor(&[6, oh, ow]);
-                record_resize(g, list, &m.mixture, 6, size, &x, (oh, ow), Filter::Bilinear, false);
-                let md = g.tensor(&[oh, ow]);
-                record_resize(g, list, &m.mode, 1, size, &md, (oh, ow), Filter::Nearest, false);
+                let x = resized(g, list, Planes::of(&m.mixture, 6, size), &[6, oh, ow], Filter::Bilinear);
+                let md = resized(g, list, Planes::of(&m.mode, 1, size), &[oh, ow], Filter::Nearest);
                 (x, md)
             }
         });
@@ -424,6 +419,14 @@ impl Engine {
         }
         Ok(v)
     }
+}
+
+/// A fresh tensor of `shape` (its last two axes the plane) holding `input` resized with `filter`.
+fn resized(g: &Gpu, list: &mut CommandList, input: Planes, shape: &[usize], filter: Filter) -> GpuTensor {
+    let out = g.tensor(shape);
+    let n = shape.len();
+    record_resize_planes(g, list, input, &out, (shape[n - 2], shape[n - 1]), Resampling::write(filter));
+    out
 }
 
 fn read(g: &Gpu, t: &GpuTensor) -> Result<HostTensor> {

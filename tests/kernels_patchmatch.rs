@@ -7,7 +7,7 @@ use common::{Rng, gpu, max_diff};
 use ddlmvs::gpu::{CommandList, Gpu, GpuTensor, Shader};
 use ddlmvs::nn::Mlp;
 use ddlmvs::nn::patchmatch_ops::*;
-use ddlmvs::nn::resize::{Filter, cpu_resize, record_resize};
+use ddlmvs::nn::resize::{Filter, Planes, Resampling, cpu_resize, record_resize_planes};
 
 const DMIN: f32 = 0.5;
 const DMAX: f32 = 0.8;
@@ -381,7 +381,9 @@ fn resize_kernels_match_cpu() {
         let base = rng.vec(3 * oh * ow, -1.0, 1.0);
         let out = g.upload(&[3, oh, ow], &base);
         let mut list = CommandList::new();
-        record_resize(&g, &mut list, &up(&g, &[3, ih, iw], &x), 3, (ih, iw), &out, (oh, ow), filter, true);
+        let input = up(&g, &[3, ih, iw], &x);
+        let how = Resampling { filter, accumulate: true };
+        record_resize_planes(&g, &mut list, Planes::of(&input, 3, (ih, iw)), &out, (oh, ow), how);
         g.run(&list).unwrap();
         let want: Vec<f32> = cpu_resize(&x, 3, (ih, iw), (oh, ow), filter)
             .iter()

@@ -11,7 +11,8 @@ use ddlmvs::gpu::{CommandList, Gpu, GpuBuffer};
 use ddlmvs::io::safetensors_io::load_safetensors;
 use ddlmvs::nn::fmap::Fmap;
 use ddlmvs::nn::mixture::{
-    ch, mixture_backward_cpu, mixture_backward_t, mixture_forward_cpu, mixture_forward_t, record_mixture_backward, record_mixture_forward,
+    MixtureBackward, ch, mixture_backward_cpu, mixture_backward_t, mixture_forward_cpu, mixture_forward_t, record_mixture_backward_pass,
+    record_mixture_forward,
 };
 use ddlmvs::train::loss::{LossConfig, LossMaps, LossTerms, loss_cpu, loss_cpu_t, read_terms, record_loss};
 
@@ -95,7 +96,14 @@ fn mixture_forward_and_backward_match_cpu() {
     let dout = rng.vec(b * 7 * h * w, -1.0, 1.0);
     let doutf = upload_view(&g, &dout, [b, 7, h, w], 1, 8);
     let dz = Fmap::new(&g, b, 7, h, w).channels(1..7);
-    record_mixture_backward(&g, &mut list, "mixture", &zf, &out, &rb, &doutf, &dz);
+    let bwd = MixtureBackward {
+        z: &zf,
+        out: &out,
+        range: &rb,
+        dout: &doutf,
+        dz: &dz,
+    };
+    record_mixture_backward_pass(&g, &mut list, "mixture", &bwd);
     g.run(&list).unwrap();
     let got = out.read(&g).unwrap();
     let plane = h * w;
@@ -367,7 +375,15 @@ fn chain_gradient_matches_central_differences_with(cfg: &LossConfig) {
         }
         let mask: Vec<f64> = (0..b * n).map(|_| if rng.next_f32() < 0.75 { 1.0 } else { 0.0 }).collect();
         let out = mixture_forward_t(&z, &dn, &range, b, h, w);
-        let margin = kink_margin(&z, &out, &gt, &mask, b, h, w, &range);
+        let chain = Chain {
+            z: &z,
+            out: &out,
+            gt: &gt,
+            mask: &mask,
+            range: &range,
+            bhw: (b, h, w),
+        };
+        let margin = kink_margin(&chain);
         if margin > 100.0 * step {
             println!(
                 "finite differences: seed {seed}, nearest kink {margin:.2e} away in Z units (required > 100 x step = {:.0e})",
@@ -409,10 +425,29 @@ fn chain_gradient_matches_central_differences_with(cfg: &LossConfig) {
     assert!(worst <= 1e-6 * scale && clamp_zero && rel32 <= 1e-4);
 }
 
+/// One point of the loss chain: the head output `z [B, 6, H, W]`, the
+/// mixture outputs `out [B, 8, H, W]`, the GT, its mask and the per-item
+/// depth ranges, of size `bhw`.
+struct Chain<'a> {
+    z: &'a [f64],
+    out: &'a [f64],
+    gt: &'a [f64],
+    mask: &'a [f64],
+    range: &'a [f64],
+    bhw: (usize, usize, usize),
+}
+
 /// Smallest distance, in Z units (metric distances divided by the largest
 /// d(metric)/dZ, 4R for a second difference, R for Mu), to a kink of the chain.
-#[allow(clippy::too_many_arguments)]
-fn kink_margin(z: &[f64], out: &[f64], gt: &[f64], mask: &[f64], b: usize, h: usize, w: usize, range: &[f64]) -> f64 {
+fn kink_margin(chain: &Chain) -> f64 {
+    let Chain {
+        z,
+        out,
+        gt,
+        mask,
+        range,
+        bhw: (b, h, w),
+    } = *chain;
     let n = h * w;
     let logit = (0.01f64 / 0.99).ln();
     let mut m = f64::INFINITY;

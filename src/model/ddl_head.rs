@@ -16,7 +16,7 @@ use crate::error::Result;
 use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor, KernelSpec, Shader};
 use crate::model::refinement::FrontOutputs;
 use crate::model::weights::Weights;
-use crate::nn::conv::View;
+use crate::nn::conv::{ConvCall, View};
 use crate::nn::conv_train::ConvGeom;
 use crate::nn::{Conv2d, ConvKind, GpuConv};
 
@@ -482,7 +482,14 @@ impl DdlHead {
                 LayerOutput::Own => (gpu.tensor(&[l.cout, oh, ow]), 0, (oh, ow)),
             };
             let out = View::chw(&y.0).at(y.1);
-            c.record_concat(gpu, list, LABEL, View::chw(&x).at(off), second.as_ref(), ih, iw, out);
+            let call = ConvCall {
+                label: LABEL,
+                input: View::chw(&x).at(off),
+                second: second.as_ref(),
+                hw: (ih, iw),
+                output: out,
+            };
+            c.record_call(gpu, list, call);
             outs.push(y);
         }
         outs.pop().expect("the U-Net has layers").0

@@ -5,7 +5,7 @@ use crate::error::Result;
 use crate::gpu::{CommandList, Gpu, GpuTensor, KernelSpec, Shader};
 use crate::model::ddl_head::FRONT_END;
 use crate::model::weights::Weights;
-use crate::nn::conv::View;
+use crate::nn::conv::{ConvCall, View};
 use crate::nn::{ConvKind, GpuConv};
 
 /// conv0 (image), conv1, conv2 (depth), deconv + bn (depth, up to full size).
@@ -114,8 +114,11 @@ impl ResidualHead {
     ) -> GpuTensor {
         let (h, w) = (front.up.shape[1], front.up.shape[2]);
         let c3 = gpu.tensor(&[8, h, w]);
-        self.conv3
-            .record_concat(gpu, list, "conv", View::chw(&front.up), Some(&front.image), h, w, View::chw(&c3));
+        let call = ConvCall {
+            second: Some(&front.image),
+            ..ConvCall::new(View::chw(&front.up), (h, w), View::chw(&c3))
+        };
+        self.conv3.record_call(gpu, list, call);
         let r = gpu.tensor(&[1, h, w]);
         self.res.record(gpu, list, View::chw(&c3), h, w, View::chw(&r));
         let out = gpu.tensor(&[h, w]);

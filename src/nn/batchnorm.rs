@@ -17,7 +17,7 @@
 //! Every sum is deterministic: partial sums over fixed chunks of [`CHUNK`]
 //! elements of one plane (chunk k of P takes the elements k, k + P, k + 2P,
 //! ..., so that neighbouring invocations read neighbouring elements) go into
-//! a `[rows, chunks]` matrix that [`record_reduce_rows`] adds up in chunk
+//! a `[rows, chunks]` matrix that [`ReduceRows`] adds up in chunk
 //! order. The GPU adds in f32, the CPU twins in f64 (as PyTorch's CPU kernel
 //! does for the statistics), so the two differ by rounding only.
 
@@ -290,31 +290,6 @@ pub fn record_bn_forward(gpu: &Gpu, list: &mut CommandList, label: &'static str,
     BnStats { buf: stats, c: x.c }
 }
 
-/// Records [`BnForward`] given field by field.
-#[expect(
-    clippy::too_many_arguments,
-    reason = "the signature src/train/head.rs calls; new code calls record_bn_forward"
-)]
-pub fn record_bn_forward_train(
-    gpu: &Gpu,
-    list: &mut CommandList,
-    label: &'static str,
-    x: &Fmap,
-    p: &BnParams,
-    update_running: bool,
-    relu: bool,
-    y: &Fmap,
-) -> BnStats {
-    let f = BnForward {
-        x,
-        params: p,
-        update_running,
-        relu,
-        y,
-    };
-    record_bn_forward(gpu, list, label, &f)
-}
-
 /// Σx, then Σ(x - mean)², per channel into `stats` (two passes over x).
 fn record_sums(gpu: &Gpu, list: &mut CommandList, label: &'static str, x: &Fmap, stats: &Arc<GpuBuffer>) {
     let (c, ch) = (x.c, chunks(x.b, x.plane()));
@@ -415,39 +390,6 @@ pub fn record_bn_backward_pass(gpu: &Gpu, list: &mut CommandList, label: &'stati
     );
 }
 
-/// Records [`BnBackward`] given field by field.
-#[expect(
-    clippy::too_many_arguments,
-    reason = "the signature src/train/head.rs calls; new code calls record_bn_backward_pass"
-)]
-pub fn record_bn_backward(
-    gpu: &Gpu,
-    list: &mut CommandList,
-    label: &'static str,
-    x: &Fmap,
-    y: &Fmap,
-    dy: &Fmap,
-    p: &BnParams,
-    stats: &BnStats,
-    relu: bool,
-    dx: &Fmap,
-    dgamma: &ParamSlice,
-    dbeta: &ParamSlice,
-) {
-    let bw = BnBackward {
-        x,
-        y,
-        dy,
-        params: p,
-        stats,
-        relu,
-        dx,
-        dgamma,
-        dbeta,
-    };
-    record_bn_backward_pass(gpu, list, label, &bw)
-}
-
 /// dγ and dβ from the sums, and the coefficients of dx, into `coef`.
 fn record_bwd_finalize(gpu: &Gpu, list: &mut CommandList, label: &'static str, bw: &BnBackward, coef: &Arc<GpuBuffer>) {
     let c = bw.x.c;
@@ -530,24 +472,6 @@ fn channel_stats(x: &[f32], b: usize, c: usize, hw: usize, ch: usize) -> (f32, f
     (mean, var as f32, (1.0 / (var + BN_EPS as f64).sqrt()) as f32)
 }
 
-/// [`bn_forward_cpu`] given the map field by field.
-#[expect(
-    clippy::too_many_arguments,
-    reason = "the signature src/train/head_cpu.rs calls; new code calls bn_forward_cpu"
-)]
-pub fn bn_forward_train_cpu(
-    x: &[f32],
-    b: usize,
-    c: usize,
-    h: usize,
-    w: usize,
-    gamma: &[f32],
-    beta: &[f32],
-    relu: bool,
-) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-    bn_forward_cpu(HostMap { data: x, b, c, h, w }, gamma, beta, relu)
-}
-
 /// CPU twin of [`record_bn_forward`]: (y, mean, biased var).
 pub fn bn_forward_cpu(
     map: HostMap,
@@ -591,25 +515,6 @@ pub fn bn_running_update_cpu(running_mean: &mut [f32], running_var: &mut [f32], 
         running_mean[ch] = (m * mean[ch] as f64 + (1.0 - m) * running_mean[ch] as f64) as f32;
         running_var[ch] = (m * unbiased + (1.0 - m) * running_var[ch] as f64) as f32;
     }
-}
-
-/// [`bn_backward_cpu_map`] given the map field by field.
-#[expect(
-    clippy::too_many_arguments,
-    reason = "the signature src/train/head_cpu.rs calls; new code calls bn_backward_cpu_map"
-)]
-pub fn bn_backward_cpu(
-    x: &[f32],
-    y: &[f32],
-    dy: &[f32],
-    b: usize,
-    c: usize,
-    h: usize,
-    w: usize,
-    gamma: &[f32],
-    relu: bool,
-) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-    bn_backward_cpu_map(HostMap { data: x, b, c, h, w }, y, dy, gamma, relu)
 }
 
 /// CPU twin of [`record_bn_backward_pass`]: (dx, dγ, dβ). The statistics are

@@ -392,39 +392,6 @@ impl GpuConv {
         self.record_call(gpu, list, ConvCall::new(input, (h, w), output))
     }
 
-    /// As [`GpuConv::record`], with the timing label `label`.
-    #[expect(
-        clippy::too_many_arguments,
-        reason = "the signature src/model/ddl_head.rs calls; new code passes a ConvCall to record_call"
-    )]
-    pub fn record_labeled(&self, gpu: &Gpu, list: &mut CommandList, label: &'static str, input: View, h: usize, w: usize, output: View) {
-        self.record_call(gpu, list, ConvCall::new(input, (h, w), output).labeled(label))
-    }
-
-    /// Records the layer on the channel concatenation of `input` and, when
-    /// given, `second` (see [`ConvCall::second`]).
-    #[expect(
-        clippy::too_many_arguments,
-        reason = "the signature src/model/ddl_head.rs and refinement.rs call; new code passes a ConvCall to record_call"
-    )]
-    pub fn record_concat(
-        &self,
-        gpu: &Gpu,
-        list: &mut CommandList,
-        label: &'static str,
-        input: View,
-        second: Option<&GpuTensor>,
-        h: usize,
-        w: usize,
-        output: View,
-    ) {
-        let call = ConvCall {
-            second,
-            ..ConvCall::new(input, (h, w), output).labeled(label)
-        };
-        self.record_call(gpu, list, call)
-    }
-
     /// Records one call of the layer with the tuned (or default) tiling.
     pub fn record_call(&self, gpu: &Gpu, list: &mut CommandList, call: ConvCall) {
         let (h, w) = call.hw;

@@ -574,66 +574,6 @@ impl Packing {
     }
 }
 
-/// Records [`ConvGeom::record_forward`].
-#[expect(
-    clippy::too_many_arguments,
-    reason = "the signature src/train/head.rs calls; new code calls ConvGeom::record_forward"
-)]
-pub fn record_conv_forward(
-    gpu: &Gpu,
-    list: &mut CommandList,
-    label: &'static str,
-    g: &ConvGeom,
-    x: &Fmap,
-    w: &ParamSlice,
-    bias: Option<&ParamSlice>,
-    y: &Fmap,
-) {
-    g.record_forward(gpu, list, label, &ConvForward { x, weight: w, bias, y })
-}
-
-/// Records [`ConvGeom::record_backward_data`].
-#[expect(
-    clippy::too_many_arguments,
-    reason = "the signature src/train/head.rs calls; new code calls ConvGeom::record_backward_data"
-)]
-pub fn record_conv_backward_data(
-    gpu: &Gpu,
-    list: &mut CommandList,
-    label: &'static str,
-    g: &ConvGeom,
-    dy: &Fmap,
-    w: &ParamSlice,
-    dx: &Fmap,
-    accumulate: bool,
-) {
-    let op = ConvBackwardData {
-        dy,
-        weight: w,
-        dx,
-        accumulate,
-    };
-    g.record_backward_data(gpu, list, label, &op)
-}
-
-/// Records [`ConvGeom::record_backward_weight`].
-#[expect(
-    clippy::too_many_arguments,
-    reason = "the signature src/train/head.rs calls; new code calls ConvGeom::record_backward_weight"
-)]
-pub fn record_conv_backward_weight(
-    gpu: &Gpu,
-    list: &mut CommandList,
-    label: &'static str,
-    g: &ConvGeom,
-    x: &Fmap,
-    dy: &Fmap,
-    dw: &ParamSlice,
-    db: Option<&ParamSlice>,
-) {
-    g.record_backward_weight(gpu, list, label, &ConvBackwardWeight { x, dy, dw, db })
-}
-
 /// Rows per chunk and chunk count for `rows` rows when each chunk spreads
 /// over `per_chunk` invocations and the pass aims at `target` invocations.
 fn chunk_plan(rows: usize, per_chunk: usize, target: usize) -> (usize, usize) {
@@ -841,20 +781,20 @@ fn narrow(v: Vec<f64>) -> Vec<f32> {
     v.into_iter().map(|x| x as f32).collect()
 }
 
-/// CPU twin of [`record_conv_forward`] on dense slices: `x` is `[b, cin, h, w]`,
+/// CPU twin of [`ConvGeom::record_forward`] on dense slices: `x` is `[b, cin, h, w]`,
 /// the result `[b, cout, OH, OW]` (summed in f64, rounded once).
 pub fn conv_forward_cpu(g: &ConvGeom, x: &[f32], b: usize, h: usize, w: usize, weight: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
     let bias = bias.map(widen);
     narrow(conv_forward_f64(g, &widen(x), b, h, w, &widen(weight), bias.as_deref()))
 }
 
-/// CPU twin of [`record_conv_backward_data`]: `dy` is `[b, cout, OH, OW]`,
+/// CPU twin of [`ConvGeom::record_backward_data`]: `dy` is `[b, cout, OH, OW]`,
 /// `h` x `w` the input size; returns dx `[b, cin, h, w]`.
 pub fn conv_backward_data_cpu(g: &ConvGeom, dy: &[f32], b: usize, h: usize, w: usize, weight: &[f32]) -> Vec<f32> {
     narrow(conv_backward_data_f64(g, &widen(dy), b, h, w, &widen(weight)))
 }
 
-/// CPU twin of [`record_conv_backward_weight`]: returns (dw in PyTorch's
+/// CPU twin of [`ConvGeom::record_backward_weight`]: returns (dw in PyTorch's
 /// layout, db = Σ dy per output channel; the latter also for a layer without bias).
 pub fn conv_backward_weight_cpu(g: &ConvGeom, x: &[f32], dy: &[f32], b: usize, h: usize, w: usize) -> (Vec<f32>, Vec<f32>) {
     let (dw, db) = conv_backward_weight_f64(g, &widen(x), &widen(dy), b, h, w);

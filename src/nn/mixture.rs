@@ -237,24 +237,6 @@ pub struct MixtureBackward<'a> {
     pub dz: &'a Fmap,
 }
 
-/// Records [`MixtureBackward`] given field by field.
-#[expect(
-    clippy::too_many_arguments,
-    reason = "the signature src/train/head.rs calls; new code calls record_mixture_backward_pass"
-)]
-pub fn record_mixture_backward(
-    gpu: &Gpu,
-    list: &mut CommandList,
-    label: &'static str,
-    z: &Fmap,
-    out: &Fmap,
-    range: &Arc<GpuBuffer>,
-    dout: &Fmap,
-    dz: &Fmap,
-) {
-    record_mixture_backward_pass(gpu, list, label, &MixtureBackward { z, out, range, dout, dz })
-}
-
 /// Records [`MixtureBackward`].
 pub fn record_mixture_backward_pass(gpu: &Gpu, list: &mut CommandList, label: &'static str, m: &MixtureBackward) {
     let MixtureBackward { z, out, range, dout, dz } = *m;
@@ -331,7 +313,7 @@ pub fn mixture_forward_t<T: Real>(z: &[T], dn: &[T], range: &[T], b: usize, h: u
     out
 }
 
-/// CPU twin of [`record_mixture_backward`], in f32: `dZ [B, 6, H, W]`.
+/// CPU twin of [`record_mixture_backward_pass`], in f32: `dZ [B, 6, H, W]`.
 pub fn mixture_backward_cpu(z: &[f32], out: &[f32], range: &[f32], dout: &[f32], b: usize, h: usize, w: usize) -> Vec<f32> {
     mixture_backward_t(z, out, range, dout, b, h, w)
 }

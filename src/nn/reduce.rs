@@ -2,7 +2,7 @@
 //!
 //! No float atomics: a reduction is a kernel that writes partial sums into a
 //! `[rows, chunks]` matrix, each over a fixed range in a fixed order, then
-//! [`record_reduce_rows`] adds each row up in chunk order. Same inputs, same
+//! [`ReduceRows`] adds each row up in chunk order. Same inputs, same
 //! bits, on every run and every device.
 
 use std::sync::Arc;
@@ -70,38 +70,7 @@ impl<'a> ReduceRows<'a> {
     }
 }
 
-/// Records [`ReduceRows`] given field by field.
-#[expect(
-    clippy::too_many_arguments,
-    reason = "the signature src/train/loss.rs calls; new code records a ReduceRows"
-)]
-pub fn record_reduce_rows(
-    gpu: &Gpu,
-    list: &mut CommandList,
-    label: &'static str,
-    part: &Arc<GpuBuffer>,
-    in_off: usize,
-    rows: usize,
-    chunks: usize,
-    dst: &Arc<GpuBuffer>,
-    out_off: usize,
-    scale: f32,
-    accumulate: bool,
-) {
-    let r = ReduceRows {
-        part,
-        in_off,
-        rows,
-        chunks,
-        dst,
-        out_off,
-        scale,
-        accumulate,
-    };
-    r.record(gpu, list, label)
-}
-
-/// CPU twin of [`record_reduce_rows`] (same order of additions).
+/// CPU twin of [`ReduceRows`] (same order of additions).
 pub fn reduce_rows_cpu(part: &[f32], rows: usize, chunks: usize, scale: f32) -> Vec<f32> {
     (0..rows)
         .map(|r| {

@@ -61,26 +61,6 @@ pub fn record_resize_planes(gpu: &Gpu, list: &mut CommandList, input: Planes, ou
     );
 }
 
-/// Records `out (+)= resize(input)` for `c` planes.
-#[expect(
-    clippy::too_many_arguments,
-    reason = "the signature src/engine.rs calls; new code calls record_resize_planes"
-)]
-pub fn record_resize(
-    gpu: &Gpu,
-    list: &mut CommandList,
-    input: &GpuTensor,
-    c: usize,
-    (ih, iw): (usize, usize),
-    output: &GpuTensor,
-    (oh, ow): (usize, usize),
-    filter: Filter,
-    accumulate: bool,
-) {
-    let how = Resampling { filter, accumulate };
-    record_resize_planes(gpu, list, Planes::of(input, c, (ih, iw)), output, (oh, ow), how)
-}
-
 /// Nearest-neighbour upsampling of a `[.., H, W]` tensor to twice the size,
 /// into a fresh `[.., 2H, 2W]` tensor.
 pub fn upsample_nearest_x2(gpu: &Gpu, list: &mut CommandList, input: &GpuTensor) -> GpuTensor {

@@ -13,10 +13,10 @@ use std::sync::Arc;
 use crate::error::{Error, Result};
 use crate::gpu::{CommandList, Gpu, GpuBuffer, Shader};
 use crate::model::ddl_head::{CONCATS, HEAD_LAYERS, HeadLayer, InputGrad, LayerInput, LayerOp, LayerOutput, input_grad};
-use crate::nn::batchnorm::{BnParams, BnStats, record_bn_backward, record_bn_forward_train};
-use crate::nn::conv_train::{ConvGeom, record_conv_backward_data, record_conv_backward_weight, record_conv_forward};
+use crate::nn::batchnorm::{BnBackward, BnForward, BnParams, BnStats, record_bn_backward_pass, record_bn_forward};
+use crate::nn::conv_train::{ConvBackwardData, ConvBackwardWeight, ConvForward, ConvGeom};
 use crate::nn::fmap::{Fmap, ParamSlice};
-use crate::nn::mixture::{record_mixture_backward, record_mixture_forward};
+use crate::nn::mixture::{MixtureBackward, record_mixture_backward_pass, record_mixture_forward};
 use crate::nn::reduce::record_fill;
 use crate::tensor::HostTensor;
 use crate::train::init::{TensorRole, head_tensors};
@@ -288,8 +288,23 @@ impl Recorder<'_> {
         let pre = self.map(layer.cout, oh, ow);
         let weight = layer.weight_name();
         let bn = layer.bn_module().expect("a ConvBn layer has a BatchNorm");
-        record_conv_forward(gpu, l, FORWARD, &geom, x, &hp.slice(&weight), None, &pre);
-        let stats = record_bn_forward_train(gpu, l, FORWARD, &pre, &hp.bn(&bn), update_running, true, &y);
+        let w = hp.slice(&weight);
+        let conv = ConvForward {
+            x,
+            weight: &w,
+            bias: None,
+            y: &pre,
+        };
+        geom.record_forward(gpu, l, FORWARD, &conv);
+        let bnp = hp.bn(&bn);
+        let bn_op = BnForward {
+            x: &pre,
+            params: &bnp,
+            update_running,
+            relu: true,
+            y: &y,
+        };
+        let stats = record_bn_forward(gpu, l, FORWARD, &bn_op);
         ConvBn {
             layer,
             weight,
@@ -308,7 +323,13 @@ impl Recorder<'_> {
         let (weight, bias) = (layer.weight_name(), layer.bias_name().expect("the output convolution has a bias"));
         let z = self.map(layer.cout, x.h, x.w);
         let (w, b) = (self.hp.slice(&weight), self.hp.slice(&bias));
-        record_conv_forward(self.gpu, l, FORWARD, &geom, x, &w, Some(&b), &z);
+        let conv = ConvForward {
+            x,
+            weight: &w,
+            bias: Some(&b),
+            y: &z,
+        };
+        geom.record_forward(self.gpu, l, FORWARD, &conv);
         OutConv {
             geom,
             weight,
@@ -358,14 +379,39 @@ impl Recorder<'_> {
         let dpre = self.map(n.pre.c, n.pre.h, n.pre.w);
         let bnp = hp.bn(&n.bn);
         let (dg, db) = (hp.grad(&format!("{}.weight", n.bn)), hp.grad(&format!("{}.bias", n.bn)));
-        record_bn_backward(gpu, l, BACKWARD, &n.pre, &n.y, dy, &bnp, &n.stats, true, &dpre, &dg, &db);
-        record_conv_backward_weight(gpu, l, BACKWARD, &n.geom, &n.x, &dpre, &hp.grad(&n.weight), None);
+        let bn_op = BnBackward {
+            x: &n.pre,
+            y: &n.y,
+            dy,
+            params: &bnp,
+            stats: &n.stats,
+            relu: true,
+            dx: &dpre,
+            dgamma: &dg,
+            dbeta: &db,
+        };
+        record_bn_backward_pass(gpu, l, BACKWARD, &bn_op);
+        let dw = hp.grad(&n.weight);
+        let wgrad = ConvBackwardWeight {
+            x: &n.x,
+            dy: &dpre,
+            dw: &dw,
+            db: None,
+        };
+        n.geom.record_backward_weight(gpu, l, BACKWARD, &wgrad);
+        let (t, accumulate) = match dx {
+            Dx::Write(t) => (t, false),
+            Dx::Add(t) => (t, true),
+            Dx::None => return,
+        };
         let w = hp.slice(&n.weight);
-        match dx {
-            Dx::Write(t) => record_conv_backward_data(gpu, l, BACKWARD, &n.geom, &dpre, &w, &t, false),
-            Dx::Add(t) => record_conv_backward_data(gpu, l, BACKWARD, &n.geom, &dpre, &w, &t, true),
-            Dx::None => {}
-        }
+        let op = ConvBackwardData {
+            dy: &dpre,
+            weight: &w,
+            dx: &t,
+            accumulate,
+        };
+        n.geom.record_backward_data(gpu, l, BACKWARD, &op);
     }
 
     /// Where the gradient of `HEAD_LAYERS[i]`'s input `x` goes; a map of its own is
@@ -390,15 +436,35 @@ impl Recorder<'_> {
         let (gpu, hp, o) = (self.gpu, self.hp, &f.head_out);
         record_fill(gpu, l, BACKWARD, &hp.grads, 0, hp.n_params, 0.0);
         let dz = self.map(o.z.c, o.z.h, o.z.w);
-        record_mixture_backward(gpu, l, BACKWARD, &o.z, &f.out, range, dout, &dz);
+        let mix = MixtureBackward {
+            z: &o.z,
+            out: &f.out,
+            range,
+            dout,
+            dz: &dz,
+        };
+        record_mixture_backward_pass(gpu, l, BACKWARD, &mix);
         let (gw, gb) = (hp.grad(&o.weight), hp.grad(&o.bias));
-        record_conv_backward_weight(gpu, l, BACKWARD, &o.geom, &o.x, &dz, &gw, Some(&gb));
+        let wgrad = ConvBackwardWeight {
+            x: &o.x,
+            dy: &dz,
+            dw: &gw,
+            db: Some(&gb),
+        };
+        o.geom.record_backward_weight(gpu, l, BACKWARD, &wgrad);
         let dcats = self.concats(o.x.h, o.x.w);
         let mut pending = None;
         let Dx::Write(dx) = self.input_grad(HEAD_LAYERS.len() - 1, &o.x, &dcats, &mut pending) else {
             unreachable!("the output convolution reads a whole concatenation")
         };
-        record_conv_backward_data(gpu, l, BACKWARD, &o.geom, &dz, &hp.slice(&o.weight), &dx, false);
+        let w = hp.slice(&o.weight);
+        let op = ConvBackwardData {
+            dy: &dz,
+            weight: &w,
+            dx: &dx,
+            accumulate: false,
+        };
+        o.geom.record_backward_data(gpu, l, BACKWARD, &op);
         for (i, n) in f.nodes.iter().enumerate().rev() {
             let dy = match n.layer.output {
                 LayerOutput::Concat(c, start) => dcats[c.0].channels(start..start + n.layer.cout),

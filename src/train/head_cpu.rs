@@ -17,8 +17,9 @@ use std::collections::BTreeMap;
 use std::ops::Range;
 
 use crate::model::ddl_head::{HEAD_LAYERS, HeadLayer, InputGrad, LayerInput, LayerOp, LayerOutput, evaluate, input_grad};
-use crate::nn::batchnorm::{BN_EPS, BN_MOMENTUM, bn_backward_cpu, bn_forward_train_cpu, bn_running_update_cpu};
+use crate::nn::batchnorm::{BN_EPS, BN_MOMENTUM, bn_backward_cpu_map, bn_forward_cpu, bn_running_update_cpu};
 use crate::nn::conv_train::{ConvGeom, conv_backward_data_cpu, conv_backward_weight_cpu, conv_forward_cpu, conv_forward_f64};
+use crate::nn::fmap::HostMap;
 use crate::nn::mixture::{Real, ch, mixture_backward_cpu, mixture_forward_t};
 use crate::tensor::HostTensor;
 use crate::train::init::head_tensors;
@@ -33,6 +34,19 @@ pub struct Dense<T> {
     pub h: usize,
     pub w: usize,
     pub data: Vec<T>,
+}
+
+impl Dense<f32> {
+    /// The map as the CPU twins of src/nn read it.
+    fn host(&self) -> HostMap<'_> {
+        HostMap {
+            data: &self.data,
+            b: self.b,
+            c: self.c,
+            h: self.h,
+            w: self.w,
+        }
+    }
 }
 
 impl<T: Copy + std::ops::Add<Output = T>> Dense<T> {
@@ -113,7 +127,7 @@ impl Twin for f32 {
         conv_forward_cpu(g, &x.data, x.b, x.h, x.w, weight, bias)
     }
     fn bn_relu(x: &Dense<f32>, gamma: &[f32], beta: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-        bn_forward_train_cpu(&x.data, x.b, x.c, x.h, x.w, gamma, beta, true)
+        bn_forward_cpu(x.host(), gamma, beta, true)
     }
 }
 
@@ -366,7 +380,7 @@ enum Dx<'a> {
 fn back(wt: &Weights, n: &Node<f32>, dy: &Dense<f32>, dx: Dx, grads: &mut BTreeMap<String, HostTensor>) -> Option<Dense<f32>> {
     let (b, c, h, w) = (n.pre.b, n.pre.c, n.pre.h, n.pre.w);
     let gamma = wt.get::<f32>(&format!("{}.weight", n.bn));
-    let (dpre, dgamma, dbeta) = bn_backward_cpu(&n.pre.data, &n.y.data, &dy.data, b, c, h, w, &gamma, true);
+    let (dpre, dgamma, dbeta) = bn_backward_cpu_map(n.pre.host(), &n.y.data, &dy.data, &gamma, true);
     let dpre = Dense::new(b, c, h, w, dpre);
     let (dw, _) = conv_backward_weight_cpu(&n.geom, &n.x.data, &dpre.data, b, n.x.h, n.x.w);
     let weight_shape = n.geom.weight_shape().to_vec();
