@@ -39,9 +39,8 @@ fn run_affine(g: &Gpu, x: &[f32]) -> Vec<f32> {
     let src = g.upload(&[x.len()], x);
     let dst = g.tensor(&[x.len()]);
     let mut list = CommandList::new();
-    list.push_shaped(
+    list.push_kernel(
         g,
-        "affine",
         affine(x.len()),
         vec![(&coef).into(), (&src.buffer).into(), (&dst.buffer).into()],
         x.len(),

@@ -429,7 +429,7 @@ impl Fuser {
                 .b("FIRST", i == 0);
             let mut list = CommandList::new();
             let bindings = vec![(&u).into(), (&dref.buffer).into(), (&t.buffer).into(), (&acc.buffer).into()];
-            list.push_shaped(gpu, "fuse_reproject", spec, bindings, h * w, 0);
+            list.push_kernel(gpu, spec, bindings, h * w, 0);
             gpu.submit(&list)?;
             uniforms.push(u);
             src = Some(t);
@@ -448,7 +448,7 @@ impl Fuser {
             (&acc.buffer).into(),
             (&out.buffer).into(),
         ];
-        list.push_shaped(gpu, "fuse_final", spec, bindings, h * w, 0);
+        list.push_kernel(gpu, spec, bindings, h * w, 0);
         gpu.submit(&list)?;
         let v = gpu.read(&out)?;
         drop(uniforms);

@@ -171,7 +171,7 @@ fn record(gpu: &Gpu, shape: FmaShape, n: usize, repeats: usize) -> (CommandList,
     let flops = 2 * shape.fmas_per_invocation() * n as u64;
     let mut list = CommandList::new();
     for _ in 0..repeats {
-        list.push("fma_peak", shape.spec(), vec![(&params).into(), (&out.buffer).into()], n, flops / 2);
+        list.push_kernel(gpu, shape.spec(), vec![(&params).into(), (&out.buffer).into()], n, flops / 2);
     }
     (list, out)
 }

@@ -51,9 +51,8 @@ pub fn record_resize_planes(gpu: &Gpu, list: &mut CommandList, input: Planes, ou
         .u("OW", ow)
         .b("BILINEAR", how.filter == Filter::Bilinear)
         .b("ACCUMULATE", how.accumulate);
-    list.push_shaped(
+    list.push_kernel(
         gpu,
-        "resize",
         spec,
         vec![(&input.tensor.buffer).into(), (&output.buffer).into()],
         c * oh * ow,

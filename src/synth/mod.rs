@@ -79,8 +79,8 @@ fn record(gpu: &Gpu, desc: &SceneDesc, rig: &[SynthCamera], width: usize, height
         let u: Vec<f32> = cam.uniform().into_iter().flatten().collect();
         let uni = gpu.uniform(bytemuck::cast_slice(&u));
         let out = gpu.tensor(&[2, height, width]);
-        list.push(
-            "synth_render",
+        list.push_kernel(
+            gpu,
             spec.clone(),
             vec![(&uni).into(), (&prims.buffer).into(), (&out.buffer).into()],
             width * height,

@@ -141,7 +141,7 @@ impl Adam {
             m.binding(),
             v.binding(),
         ];
-        list.push("adam", KernelSpec::new(Shader::Adam), bindings, n, n as u64);
+        list.push_kernel(gpu, KernelSpec::new(Shader::Adam), bindings, n, n as u64);
     }
 
     /// Writes the scalars of step t (1-based) before the list runs.
