@@ -1,4 +1,4 @@
-//! Benchmark: the device's fp32 multiply-add throughput (shaders/fma_peak.wgsl):
+//! Benchmark: the device's fp32 multiply-add throughput (shaders/probe/fma_peak.wgsl):
 //! every body shape tried, in interleaved rounds, then the shape that
 //! `measure_fma_peak` uses. Run: `cargo bench --bench peak`
 //! (`DDLMVS_BENCH_RUNS=N` rounds, default 3).

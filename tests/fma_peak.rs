@@ -1,4 +1,4 @@
-//! The FMA-peak kernel (shaders/fma_peak.wgsl) computes what its CPU twin
+//! The FMA-peak kernel (shaders/probe/fma_peak.wgsl) computes what its CPU twin
 //! computes, for every body shape tried: its chains are really run, and the
 //! invocation index and the uniform reach them.
 

@@ -137,7 +137,7 @@ impl PairMatrices {
     }
 }
 
-/// `struct PairParams` of `shaders/fuse_reproject.wgsl`, field for field (its size is
+/// `struct PairParams` of `shaders/fusion/fuse_reproject.wgsl`, field for field (its size is
 /// checked against naga's layout of the WGSL struct in `tests/shaders_validate.rs`).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -149,7 +149,7 @@ pub struct PairParams {
     pub thr: [f32; 4],
 }
 
-/// `struct FinalParams` of `shaders/fuse_final.wgsl`.
+/// `struct FinalParams` of `shaders/fusion/fuse_final.wgsl`.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct FinalParams {

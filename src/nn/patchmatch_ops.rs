@@ -253,7 +253,7 @@ impl PmShape {
 
 // ---- hypotheses -----------------------------------------------------------------
 
-/// Hypothesis generation (shaders/pm_hypotheses.wgsl) into `out [NS + P, H, W]`.
+/// Hypothesis generation (shaders/infer/pm_hypotheses.wgsl) into `out [NS + P, H, W]`.
 pub fn record_hypotheses(gpu: &Gpu, list: &mut CommandList, inp: &HypothesisInputs, out: &GpuTensor, s: PmShape) {
     let HypothesisInputs {
         params,

@@ -1,4 +1,4 @@
-//! A plain CPU ray-caster of the same scene: shaders/synth_render.wgsl written
+//! A plain CPU ray-caster of the same scene: shaders/synth/synth_render.wgsl written
 //! again in Rust f32, operation for operation. Used to test the GPU kernel
 //! (GPU drivers may fuse multiply-adds, so agreement is to rounding, not bits).
 

@@ -2,7 +2,7 @@
 //!
 //! [`render_scene`] generates a procedural scene from a seed ([`scene::generate`]),
 //! places calibrated pinhole cameras on an arc ([`scene::cameras`]) and ray-casts
-//! every view on the GPU (shaders/synth_render.wgsl): 8-bit RGB, metric depth
+//! every view on the GPU (shaders/synth/synth_render.wgsl): 8-bit RGB, metric depth
 //! along the camera z axis, and a validity mask (pixels that see no surface are
 //! invalid). [`SynthScene::write_mvsnet`] writes the MVSNet layout plus
 //! `depth_gt/` and `mask/`. [`cpu::render_view_cpu`] is a CPU twin of the kernel.

@@ -63,7 +63,7 @@ pub fn step_scalars(cfg: &AdamConfig, t: u64) -> (f32, f32) {
     ((decimal(cfg.lr) / bc1) as f32, bc2.sqrt() as f32)
 }
 
-/// `struct P` of `shaders/adam.wgsl`, field for field (its size is checked against
+/// `struct P` of `shaders/train/adam.wgsl`, field for field (its size is checked against
 /// naga's layout of the WGSL struct in `tests/shaders_validate.rs`).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]

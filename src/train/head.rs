@@ -588,7 +588,7 @@ impl TrainGraph {
     }
 }
 
-/// `struct P` of `shaders/depth_normalise.wgsl` (its size is checked against naga's layout
+/// `struct P` of `shaders/train/depth_normalise.wgsl` (its size is checked against naga's layout
 /// of the WGSL struct in `tests/shaders_validate.rs`).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
