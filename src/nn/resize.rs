@@ -51,34 +51,13 @@ pub fn record_resize_planes(gpu: &Gpu, list: &mut CommandList, input: Planes, ou
         .u("OW", ow)
         .b("BILINEAR", how.filter == Filter::Bilinear)
         .b("ACCUMULATE", how.accumulate);
-    list.push_shaped(
+    list.push_kernel(
         gpu,
-        "resize",
         spec,
         vec![(&input.tensor.buffer).into(), (&output.buffer).into()],
         c * oh * ow,
         0,
     );
-}
-
-/// Records `out (+)= resize(input)` for `c` planes.
-#[expect(
-    clippy::too_many_arguments,
-    reason = "the signature src/engine.rs calls; new code calls record_resize_planes"
-)]
-pub fn record_resize(
-    gpu: &Gpu,
-    list: &mut CommandList,
-    input: &GpuTensor,
-    c: usize,
-    (ih, iw): (usize, usize),
-    output: &GpuTensor,
-    (oh, ow): (usize, usize),
-    filter: Filter,
-    accumulate: bool,
-) {
-    let how = Resampling { filter, accumulate };
-    record_resize_planes(gpu, list, Planes::of(input, c, (ih, iw)), output, (oh, ow), how)
 }
 
 /// Nearest-neighbour upsampling of a `[.., H, W]` tensor to twice the size,

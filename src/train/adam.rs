@@ -63,7 +63,7 @@ pub fn step_scalars(cfg: &AdamConfig, t: u64) -> (f32, f32) {
     ((decimal(cfg.lr) / bc1) as f32, bc2.sqrt() as f32)
 }
 
-/// `struct P` of `shaders/adam.wgsl`, field for field (its size is checked against
+/// `struct P` of `shaders/train/adam.wgsl`, field for field (its size is checked against
 /// naga's layout of the WGSL struct in `tests/shaders_validate.rs`).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
@@ -141,7 +141,7 @@ impl Adam {
             m.binding(),
             v.binding(),
         ];
-        list.push("adam", KernelSpec::new(Shader::Adam), bindings, n, n as u64);
+        list.push_kernel(gpu, KernelSpec::new(Shader::Adam), bindings, n, n as u64);
     }
 
     /// Writes the scalars of step t (1-based) before the list runs.
