@@ -4,6 +4,7 @@
 pub mod ddl_head;
 pub mod featurenet;
 pub mod geometry;
+pub mod head_layers;
 pub mod network;
 pub mod patchmatch;
 pub mod refinement;

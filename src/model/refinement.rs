@@ -3,7 +3,7 @@
 
 use crate::error::Result;
 use crate::gpu::{CommandList, Gpu, GpuTensor, KernelSpec, Shader};
-use crate::model::ddl_head::FRONT_END;
+use crate::model::head_layers::FRONT_END;
 use crate::model::weights::Weights;
 use crate::nn::conv::{ConvCall, View};
 use crate::nn::{ConvKind, GpuConv};
