@@ -31,19 +31,12 @@ use ddlmvs::model::{HeadKind, NetworkConfig, PatchmatchNet, Weights};
 use ddlmvs::train::init::init_head;
 use ddlmvs::train::rng::Rng;
 
+#[path = "../tests/common/pinhole.rs"]
+mod pinhole;
+
+/// The benchmark's pinhole camera for a `w` x `h` image, `dx` to the side.
 fn camera(w: usize, h: usize, dx: f32) -> Camera {
-    let f = w as f32;
-    Camera {
-        extrinsic: [
-            [1.0, 0.0, 0.0, -dx],
-            [0.0, 1.0, 0.0, 0.0],
-            [0.0, 0.0, 1.0, 0.0],
-            [0.0, 0.0, 0.0, 1.0],
-        ],
-        intrinsic: [[f, 0.0, w as f32 / 2.0], [0.0, f, h as f32 / 2.0], [0.0, 0.0, 1.0]],
-        depth_min: 2.0,
-        depth_max: 8.0,
-    }
+    pinhole::pinhole_camera(w, h, dx, (2.0, 8.0))
 }
 
 /// The whole inference of one view at `w` x `h`, both heads, on `images`.

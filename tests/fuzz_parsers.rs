@@ -409,19 +409,8 @@ fn pfm_corpus() -> Vec<Vec<u8>> {
     vec![encode_pfm(5, 3, &data).unwrap(), encode_pfm(1, 1, &[7.0]).unwrap(), be]
 }
 
-const CAM: &str = "extrinsic
-0.0218759822 0.9832968089 -0.1806898644 -0.0726637730
-0.9985670807 -0.0126611465 0.0519950071 0.0223360353
-0.0488387837 -0.1815683922 -0.9821647989 0.6146048460
-0.0000000000 0.0000000000 0.0000000000 1.0000000000
-
-intrinsic
-1520.400000 0.000000 302.320000
-0.000000 1525.900000 246.870000
-0.000000 0.000000 1.000000
-
-0.490550 0.655507
-";
+/// A well-formed MVSNet `cam.txt` (the camera parser's unit tests read it too).
+const CAM: &str = include_str!("common/sample_cam.txt");
 
 fn cam_corpus() -> Vec<Vec<u8>> {
     vec![

@@ -133,23 +133,8 @@ fn sizes_not_multiple_of_8_round_trip() {
             .map(|v| {
                 let n = 3 * h * w;
                 let img = cpu_resize(&imgs.data[v * n..(v + 1) * n], 3, (h, w), (nh, nw), Filter::Bilinear);
-                let k = &r["intrinsics"].data[v * 9..v * 9 + 9];
-                let e = &r["extrinsics"].data[v * 16..v * 16 + 16];
-                let camera = ddlmvs::io::camera::Camera {
-                    intrinsic: [
-                        [k[0] * sx, k[1] * sx, k[2] * sx],
-                        [k[3] * sy, k[4] * sy, k[5] * sy],
-                        [k[6], k[7], k[8]],
-                    ],
-                    extrinsic: [
-                        [e[0], e[1], e[2], e[3]],
-                        [e[4], e[5], e[6], e[7]],
-                        [e[8], e[9], e[10], e[11]],
-                        [e[12], e[13], e[14], e[15]],
-                    ],
-                    depth_min: r["depth_min"].data[0],
-                    depth_max: r["depth_max"].data[0],
-                };
+                // K's rows 0 and 1 times sx and sy, as the reference code scales them
+                let camera = common::reference_camera(&r, v).scaled(sx, sy);
                 ImageInput {
                     image: HostTensor::new(vec![3, nh, nw], img),
                     camera,

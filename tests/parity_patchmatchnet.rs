@@ -10,10 +10,9 @@ mod common;
 
 use std::collections::BTreeMap;
 
-use common::{fixture, gpu, share_within};
+use common::{fixture, gpu, reference_camera, share_within};
 use ddlmvs::HostTensor;
 use ddlmvs::engine::{Engine, EngineConfig, ImageInput};
-use ddlmvs::io::camera::Camera;
 use ddlmvs::io::safetensors_io::load_safetensors;
 use ddlmvs::io::scene::Scene;
 
@@ -27,22 +26,6 @@ fn engine() -> Option<Engine> {
     let w = fixture("weights/patchmatchnet/params_000007.ckpt")?;
     let weights = ddlmvs::model::Weights::load(&w).unwrap();
     Some(Engine::with_gpu(gpu(), &weights, EngineConfig::default()).unwrap())
-}
-
-fn camera_from(r: &Tensors, v: usize) -> Camera {
-    let k = &r["intrinsics"].data[v * 9..v * 9 + 9];
-    let e = &r["extrinsics"].data[v * 16..v * 16 + 16];
-    Camera {
-        intrinsic: [[k[0], k[1], k[2]], [k[3], k[4], k[5]], [k[6], k[7], k[8]]],
-        extrinsic: [
-            [e[0], e[1], e[2], e[3]],
-            [e[4], e[5], e[6], e[7]],
-            [e[8], e[9], e[10], e[11]],
-            [e[12], e[13], e[14], e[15]],
-        ],
-        depth_min: r["depth_min"].data[0],
-        depth_max: r["depth_max"].data[0],
-    }
 }
 
 /// Share of elements passing, per the rule for this tensor name.
@@ -96,7 +79,7 @@ fn view03_max320_matches_reference_tensor_for_tensor() {
     let inputs: Vec<ImageInput> = (0..5)
         .map(|v| ImageInput {
             image: HostTensor::new(vec![3, h, w], imgs.data[v * n..(v + 1) * n].to_vec()),
-            camera: camera_from(&r, v),
+            camera: reference_camera(&r, v),
         })
         .collect();
     let prepared: Vec<_> = inputs.iter().map(|i| eng.prepare(i).unwrap()).collect();
@@ -137,7 +120,7 @@ fn view00_full_size_matches_reference() {
         })
         .collect();
     for (v, p) in prepared.iter().enumerate() {
-        let want = camera_from(&r, v);
+        let want = reference_camera(&r, v);
         assert_eq!(
             (p.view.camera.intrinsic, p.view.camera.extrinsic),
             (want.intrinsic, want.extrinsic),

@@ -22,18 +22,7 @@ const MAX_NEW_PIPELINES: usize = 0;
 
 /// A pinhole camera for a `w` x `h` image, `dx` to the side of the reference.
 fn camera(w: usize, h: usize, dx: f32) -> Camera {
-    let f = w as f32;
-    Camera {
-        extrinsic: [
-            [1.0, 0.0, 0.0, -dx],
-            [0.0, 1.0, 0.0, 0.0],
-            [0.0, 0.0, 1.0, 0.0],
-            [0.0, 0.0, 0.0, 1.0],
-        ],
-        intrinsic: [[f, 0.0, w as f32 / 2.0], [0.0, f, h as f32 / 2.0], [0.0, 0.0, 1.0]],
-        depth_min: 1.0,
-        depth_max: 10.0,
-    }
+    common::pinhole::pinhole_camera(w, h, dx, (1.0, 10.0))
 }
 
 /// The kernel keys of one view's inference at `w` x `h` (five images).

@@ -275,19 +275,8 @@ fn parse_depth_range(path: &Path, lines: &mut Lines<'_>) -> Result<(f32, f32)> {
 mod tests {
     use super::*;
 
-    const GOOD: &str = "extrinsic
-0.0218759822 0.9832968089 -0.1806898644 -0.0726637730
-0.9985670807 -0.0126611465 0.0519950071 0.0223360353
-0.0488387837 -0.1815683922 -0.9821647989 0.6146048460
-0.0000000000 0.0000000000 0.0000000000 1.0000000000
-
-intrinsic
-1520.400000 0.000000 302.320000
-0.000000 1525.900000 246.870000
-0.000000 0.000000 1.000000
-
-0.490550 0.655507
-";
+    /// A well-formed MVSNet `cam.txt` (also the fuzz tests' seed).
+    const GOOD: &str = include_str!("../../tests/common/sample_cam.txt");
 
     fn p() -> &'static Path {
         Path::new("test_cam.txt")

@@ -1,6 +1,8 @@
 #![allow(dead_code)]
 //! Shared helpers for the integration tests.
 
+pub mod pinhole;
+
 use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
 
@@ -171,4 +173,22 @@ pub fn fresh_dir(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("ddlmvs-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     d
+}
+
+/// View `v`'s camera in a reference tensor file of the original PyTorch code
+/// (`intrinsics` [V, 3, 3], `extrinsics` [V, 4, 4], `depth_min`, `depth_max`).
+pub fn reference_camera(r: &std::collections::BTreeMap<String, ddlmvs::HostTensor>, v: usize) -> ddlmvs::io::camera::Camera {
+    let k = &r["intrinsics"].data[v * 9..v * 9 + 9];
+    let e = &r["extrinsics"].data[v * 16..v * 16 + 16];
+    ddlmvs::io::camera::Camera {
+        intrinsic: [[k[0], k[1], k[2]], [k[3], k[4], k[5]], [k[6], k[7], k[8]]],
+        extrinsic: [
+            [e[0], e[1], e[2], e[3]],
+            [e[4], e[5], e[6], e[7]],
+            [e[8], e[9], e[10], e[11]],
+            [e[12], e[13], e[14], e[15]],
+        ],
+        depth_min: r["depth_min"].data[0],
+        depth_max: r["depth_max"].data[0],
+    }
 }
