@@ -24,10 +24,8 @@ fn main() {
     let with_cpu = std::env::args().any(|a| a == "--cpu");
     let scene = Scene::open(&data).unwrap();
     let params = FusionParams {
-        photo: 0.5,
         geo_views: 2,
-        geo_pixel: 1.0,
-        geo_depth: 0.01,
+        ..FusionParams::default()
     };
     let gpu = Gpu::new().unwrap();
     println!("device: {}", gpu.adapter_name);

@@ -266,10 +266,8 @@ fn compile_split(gpu: &Gpu, list: &CommandList) {
 /// the two forms interleaved.
 fn fusion(gpu: std::sync::Arc<Gpu>, w: usize, h: usize, reps: usize) {
     let params = FusionParams {
-        photo: 0.5,
         geo_views: 2,
-        geo_pixel: 1.0,
-        geo_depth: 0.01,
+        ..FusionParams::default()
     };
     let fuser = Fuser::new(gpu, params).unwrap();
     let mut rng = Rng::new(5);

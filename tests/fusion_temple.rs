@@ -55,10 +55,8 @@ fn temple_matches_patchmatchnet_fusion() {
     };
     let scene = Scene::open(&data).unwrap();
     let params = FusionParams {
-        photo: 0.5,
         geo_views: 2,
-        geo_pixel: 1.0,
-        geo_depth: 0.01,
+        ..FusionParams::default()
     };
     let gpu = common::gpu();
     let fuser = Fuser::new(gpu.clone(), params).unwrap();
