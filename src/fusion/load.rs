@@ -143,22 +143,10 @@ impl<'a> DepthDir<'a> {
                 format!("depth map is {w}x{h} but the image loads as {:?}", &img.shape[1..]),
             ));
         }
-        let n = w * h;
-        let mut colors = vec![0u8; 3 * n];
-        for c in 0..3 {
-            for p in 0..n {
-                // `as` truncates (and saturates), like numpy's astype(uint8) on [0, 255]
-                colors[3 * p + c] = (img.data[c * n + p] * 255.0) as u8;
-            }
-        }
         Ok(DepthView {
-            name: dp.display().to_string(),
-            camera,
-            width: w,
-            height: h,
-            depth,
             confidence,
-            colors,
+            colors: rgb8_of_planes(&img.data, w * h),
+            ..depth_only(&dp, camera, (w, h), depth)
         })
     }
 
@@ -170,15 +158,7 @@ impl<'a> DepthDir<'a> {
         let dp = self.depth_path(id);
         let (w, h, depth) = self.read_map(&dp, id, "depth")?;
         let (camera, _) = self.camera_for(id, &dp, w, h)?;
-        let v = Arc::new(DepthView {
-            name: dp.display().to_string(),
-            camera,
-            width: w,
-            height: h,
-            depth,
-            confidence: Vec::new(),
-            colors: Vec::new(),
-        });
+        let v = Arc::new(depth_only(&dp, camera, (w, h), depth));
         if self.cache_views > 0 {
             if self.cache.len() >= self.cache_views {
                 self.cache.pop_front();
@@ -187,4 +167,30 @@ impl<'a> DepthDir<'a> {
         }
         Ok(v)
     }
+}
+
+/// A view with its depth map and camera only (what a source view needs),
+/// named after its depth file.
+fn depth_only(depth_path: &Path, camera: Camera, (width, height): (usize, usize), depth: Vec<f32>) -> DepthView {
+    DepthView {
+        name: depth_path.display().to_string(),
+        camera,
+        width,
+        height,
+        depth,
+        confidence: Vec::new(),
+        colors: Vec::new(),
+    }
+}
+
+/// Interleaved 8-bit RGB of a planar [3, n] image in [0, 1].
+fn rgb8_of_planes(planes: &[f32], n: usize) -> Vec<u8> {
+    let mut colors = vec![0u8; 3 * n];
+    for c in 0..3 {
+        for p in 0..n {
+            // `as` truncates (and saturates), like numpy's astype(uint8) on [0, 255]
+            colors[3 * p + c] = (planes[c * n + p] * 255.0) as u8;
+        }
+    }
+    colors
 }
