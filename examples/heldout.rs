@@ -17,13 +17,14 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use clap::Parser;
+use ddlmvs::cli::eval::precision_recall_chart;
 use ddlmvs::engine::{Engine, EngineConfig, ViewResult};
 use ddlmvs::eval::heldout::{EngineScores, ViewTruth, compare_engines};
 use ddlmvs::eval::{EDGE_GT_FRACTION, edge_ground_truth};
 use ddlmvs::gpu::Gpu;
 use ddlmvs::io::image::write_png_atomic;
 use ddlmvs::model::{HeadKind, Weights};
-use ddlmvs::plot::{Tile, XyChart, false_colour, render_panel, write_xy_chart_png};
+use ddlmvs::plot::{Tile, false_colour, render_panel, write_xy_chart_png};
 use ddlmvs::synth::{SynthParams, render_scene};
 
 #[derive(Parser, Debug)]
@@ -330,13 +331,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let curve = e.pr_curve();
             let name = format!("DDL edge map, {w}x{h} (F1 {:.3} at 0.5)", sc.f1);
             let at = [(sc.recall, sc.precision)];
-            let chart = XyChart {
-                title: "Edge map vs GT discontinuities (held out)",
-                x_caption: "recall",
-                y_caption: "precision",
-                x_range: (0.0, 1.0),
-                y_range: (0.0, 1.0),
-            };
+            let chart = precision_recall_chart("Edge map vs GT discontinuities (held out)", "recall");
             write_xy_chart_png(
                 &a.out.join(format!("pr_curve_{w}x{h}.png")),
                 &chart,

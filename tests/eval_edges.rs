@@ -3,6 +3,7 @@
 
 use std::path::Path;
 
+use ddlmvs::cli::eval::precision_recall_chart;
 use ddlmvs::eval::compare::{comparison_table, metric_pairs};
 use ddlmvs::eval::edges::{EDGE_BINS, EdgeMetrics, edge_ground_truth};
 use ddlmvs::eval::{EvalOptions, evaluate_dirs};
@@ -151,13 +152,7 @@ fn eval_scores_edge_maps_and_compares_two_predictions() {
 
 #[test]
 fn xy_chart_and_panel_draw_what_they_are_given() {
-    let chart = XyChart {
-        title: "PR",
-        x_caption: "recall",
-        y_caption: "precision",
-        x_range: (0.0, 1.0),
-        y_range: (0.0, 1.0),
-    };
+    let chart = precision_recall_chart("PR", "recall");
     let line: Vec<(f64, f64)> = (0..=10).map(|i| (i as f64 / 10.0, 1.0 - i as f64 / 10.0)).collect();
     let px = render_xy_chart(&chart, &[("line", &line)], 400, 300).unwrap();
     let ink = px.chunks(3).filter(|p| *p == series_colour(0)).count();

@@ -90,16 +90,21 @@ fn write_pr_curve(path: &Path, reports: &[(&str, &EvalReport)]) -> Result<()> {
         )));
     }
     let series: Vec<(&str, &[(f64, f64)])> = curves.iter().map(|(n, c)| (n.as_str(), c.as_slice())).collect();
-    let chart = XyChart {
-        title: "Edge map: precision vs recall",
-        x_caption: "recall (share of GT discontinuities found)",
-        y_caption: "precision",
-        x_range: (0.0, 1.0),
-        y_range: (0.0, 1.0),
-    };
+    let chart = precision_recall_chart("Edge map: precision vs recall", "recall (share of GT discontinuities found)");
     write_xy_chart_png(path, &chart, &series, 700, 560)?;
     println!("precision-recall curve written to {}", path.display());
     Ok(())
+}
+
+/// A precision (y) against recall (x) chart, both axes over [0, 1].
+pub fn precision_recall_chart<'a>(title: &'a str, recall_caption: &'a str) -> XyChart<'a> {
+    XyChart {
+        title,
+        x_caption: recall_caption,
+        y_caption: "precision",
+        x_range: (0.0, 1.0),
+        y_range: (0.0, 1.0),
+    }
 }
 
 pub fn run(a: &EvalArgs) -> Result<()> {
