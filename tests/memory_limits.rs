@@ -70,30 +70,29 @@ fn largest_binding(weights: &str, h: usize, wd: usize, label: &str) -> Option<u6
 
 const LIMIT: u64 = 128 << 20;
 
-#[test]
-#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
-fn dtu_sized_view_fits_default_binding_limit() {
-    let Some(max) = largest_binding("weights/patchmatchnet/params_000007.ckpt", 1200, 1600, "PatchmatchNet") else {
+/// [`largest_binding`] (a skip when the weights are missing), within [`LIMIT`].
+fn assert_fits_default_limit(weights: &str, h: usize, w: usize, label: &str) {
+    let Some(max) = largest_binding(weights, h, w, label) else {
         return;
     };
     assert!(max <= LIMIT, "a binding of {max} bytes exceeds the default limit");
+}
+
+#[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
+fn dtu_sized_view_fits_default_binding_limit() {
+    assert_fits_default_limit("weights/patchmatchnet/params_000007.ckpt", 1200, 1600, "PatchmatchNet");
 }
 
 #[test]
 #[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn tanks_sized_view_fits_default_binding_limit() {
     // PatchmatchNet's Tanks and Temples setting: max_dim 2048
-    let Some(max) = largest_binding("weights/patchmatchnet/params_000007.ckpt", 1536, 2048, "PatchmatchNet") else {
-        return;
-    };
-    assert!(max <= LIMIT, "a binding of {max} bytes exceeds the default limit");
+    assert_fits_default_limit("weights/patchmatchnet/params_000007.ckpt", 1536, 2048, "PatchmatchNet");
 }
 
 #[test]
 #[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn ddl_head_at_dtu_size_fits_default_binding_limit() {
-    let Some(max) = largest_binding("reference/ddl/ddlmvs_seed23.ckpt", 1200, 1600, "DDL-MVS") else {
-        return;
-    };
-    assert!(max <= LIMIT, "a binding of {max} bytes exceeds the default limit");
+    assert_fits_default_limit("reference/ddl/ddlmvs_seed23.ckpt", 1200, 1600, "DDL-MVS");
 }

@@ -65,6 +65,35 @@ fn options(scenes: Vec<PathBuf>, weights: PathBuf, out: PathBuf, steps: u64) -> 
 
 fn quiet(_: Event) {}
 
+/// What most tests start from: the backbone weights, a fresh scratch folder
+/// and a synthetic scene in it.
+struct Setup {
+    weights: PathBuf,
+    dir: PathBuf,
+    scene: PathBuf,
+}
+
+/// [`Setup`] in scratch folder `name` with scene `seed`; `None` (the test
+/// skips) when the backbone weights are missing.
+fn setup(name: &str, seed: u64) -> Option<Setup> {
+    let weights = fixture(BACKBONE)?;
+    let dir = scratch(name);
+    let scene = scene(&dir, seed);
+    Some(Setup { weights, dir, scene })
+}
+
+/// The error `train_on` refuses `o` with.
+fn refusal(o: &TrainOptions) -> String {
+    train_on(&gpu(), o, &mut quiet).unwrap_err().to_string()
+}
+
+/// Prints `what: error` and checks that the refusal names each of `wants`.
+fn assert_refused(o: &TrainOptions, what: &str, wants: &[&str]) {
+    let err = refusal(o);
+    println!("{what}: {err}");
+    assert!(wants.iter().all(|w| err.contains(w)), "{err}");
+}
+
 fn bits(path: &Path) -> Vec<(String, Vec<u32>)> {
     load_safetensors(path)
         .unwrap()
@@ -95,9 +124,14 @@ fn learning_rate_halves_after_each_milestone() {
 #[test]
 #[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn resume_continues_bit_for_bit() {
-    let Some(w) = fixture(BACKBONE) else { return };
-    let dir = scratch("resume");
-    let sc = scene(&dir, 3);
+    let Some(Setup {
+        weights: w,
+        dir,
+        scene: sc,
+    }) = setup("resume", 3)
+    else {
+        return;
+    };
     let t = std::time::Instant::now();
     let one = train_on(&gpu(), &options(vec![sc.clone()], w.clone(), dir.join("one"), 20), &mut quiet).unwrap();
     let secs = t.elapsed().as_secs_f64();
@@ -157,20 +191,25 @@ fn views_without_ground_truth_serve_only_as_sources() {
     println!("views trained on: {views} (required: 1, view 0 of 4; the others have no ground truth)");
     assert_eq!(views, 1);
     std::fs::remove_file(sc.join("depth_gt/00000000.pfm")).unwrap();
-    let err = train_on(&gpu(), &options(vec![sc], w, dir.join("run2"), 2), &mut quiet)
-        .unwrap_err()
-        .to_string();
-    println!("no view with ground truth: {err}");
-    assert!(err.contains("ground-truth file") && err.contains("depth_gt"), "{err}");
+    assert_refused(
+        &options(vec![sc], w, dir.join("run2"), 2),
+        "no view with ground truth",
+        &["ground-truth file", "depth_gt"],
+    );
 }
 
 /// The trained file holds backbone and head, and `infer` picks the DDL head from it.
 #[test]
 #[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn trained_weights_drive_infer() {
-    let Some(w) = fixture(BACKBONE) else { return };
-    let dir = scratch("infer");
-    let sc = scene(&dir, 4);
+    let Some(Setup {
+        weights: w,
+        dir,
+        scene: sc,
+    }) = setup("infer", 4)
+    else {
+        return;
+    };
     let mut o = options(vec![sc.clone()], w, dir.join("run"), 3);
     o.val = vec![sc.clone()];
     o.val_every = 3;
@@ -214,9 +253,14 @@ fn trained_weights_drive_infer() {
 #[test]
 #[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn bad_training_input_is_refused() {
-    let Some(w) = fixture(BACKBONE) else { return };
-    let dir = scratch("bad");
-    let sc = scene(&dir, 5);
+    let Some(Setup {
+        weights: w,
+        dir,
+        scene: sc,
+    }) = setup("bad", 5)
+    else {
+        return;
+    };
     // a scene without ground truth
     let nogt = dir.join("nogt");
     std::fs::create_dir_all(&nogt).unwrap();
@@ -229,23 +273,16 @@ fn bad_training_input_is_refused() {
         }
     }
     std::fs::copy(sc.join("pair.txt"), nogt.join("pair.txt")).unwrap();
-    let err = train_on(&gpu(), &options(vec![nogt], w.clone(), dir.join("o1"), 2), &mut quiet)
-        .unwrap_err()
-        .to_string();
-    println!("no ground truth: {err}");
-    assert!(err.contains("depth_gt"), "{err}");
+    let o = options(vec![nogt], w.clone(), dir.join("o1"), 2);
+    assert_refused(&o, "no ground truth", &["depth_gt"]);
     // a crop larger than the images
     let mut o = options(vec![sc.clone()], w.clone(), dir.join("o2"), 2);
     o.crop = (128, 160);
-    let err = train_on(&gpu(), &o, &mut quiet).unwrap_err().to_string();
-    println!("crop too large: {err}");
-    assert!(err.contains("larger than"), "{err}");
+    assert_refused(&o, "crop too large", &["larger than"]);
     // a crop that is not a multiple of 8
     let mut o = options(vec![sc], w, dir.join("o3"), 2);
     o.crop = (30, 48);
-    let err = train_on(&gpu(), &o, &mut quiet).unwrap_err().to_string();
-    println!("odd crop: {err}");
-    assert!(err.contains("multiples of 8"), "{err}");
+    assert_refused(&o, "odd crop", &["multiples of 8"]);
 }
 
 /// A non-finite loss stops the run with the step and the term named, and
@@ -255,9 +292,14 @@ fn bad_training_input_is_refused() {
 #[test]
 #[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn non_finite_loss_stops_and_keeps_the_last_checkpoint() {
-    let Some(w) = fixture(BACKBONE) else { return };
-    let dir = scratch("nan");
-    let sc = scene(&dir, 6);
+    let Some(Setup {
+        weights: w,
+        dir,
+        scene: sc,
+    }) = setup("nan", 6)
+    else {
+        return;
+    };
     let out = dir.join("run");
     train_on(&gpu(), &options(vec![sc.clone()], w.clone(), out.clone(), 4), &mut quiet).unwrap();
     // ground truth far beyond f32's range once squared: the depth term overflows
@@ -269,7 +311,7 @@ fn non_finite_loss_stops_and_keeps_the_last_checkpoint() {
     }
     let mut o = options(vec![sc], w, out.clone(), 8);
     o.resume = Some(out.clone());
-    let err = train_on(&gpu(), &o, &mut quiet).unwrap_err().to_string();
+    let err = refusal(&o);
     println!("{err}");
     assert!(err.contains("step 5") && err.contains("term"), "{err}");
     let last = ddlmvs::train::checkpoint::latest_checkpoint(&out)
