@@ -32,6 +32,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
+use common::torch::{TorchTensor, stored_zip};
 use ddlmvs::HostTensor;
 use ddlmvs::fusion::PointCloud;
 use ddlmvs::fusion::ply::{read_ply, write_ply};
@@ -554,7 +555,7 @@ impl Pickle {
     }
     /// `_rebuild_tensor_v2(persistent storage, offset, size, stride, False, OrderedDict())`,
     /// optionally wrapped in `_rebuild_parameter`.
-    fn tensor(&mut self, t: &TorchTensor, parameter: bool) {
+    fn tensor(&mut self, t: &TorchTensor<'_>, parameter: bool) {
         if parameter {
             self.global("torch._utils", "_rebuild_parameter");
         }
@@ -592,18 +593,8 @@ impl Pickle {
     }
 }
 
-struct TorchTensor {
-    name: &'static str,
-    storage: &'static str,
-    key: &'static str,
-    numel: u32,
-    offset: u32,
-    size: &'static [u32],
-    stride: &'static [u32],
-}
-
 /// `{'epoch': 7, 'model': OrderedDict(tensors)}` and its archive entries.
-fn torch_entries(prefix: &str, tensors: &[TorchTensor], blobs: &[(&str, Vec<u8>)]) -> Vec<(String, Vec<u8>)> {
+fn torch_entries(prefix: &str, tensors: &[TorchTensor<'_>], blobs: &[(&str, Vec<u8>)]) -> Vec<(String, Vec<u8>)> {
     let mut p = Pickle::new();
     p.out.push(b'}');
     p.put();
@@ -629,16 +620,6 @@ fn torch_entries(prefix: &str, tensors: &[TorchTensor], blobs: &[(&str, Vec<u8>)
     }
     e.push((format!("{prefix}/version"), b"3\n".to_vec()));
     e
-}
-
-fn zip_bytes(entries: &[(String, Vec<u8>)]) -> Vec<u8> {
-    let mut z = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
-    let opts = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
-    for (name, data) in entries {
-        z.start_file(name.as_str(), opts).unwrap();
-        z.write_all(data).unwrap();
-    }
-    z.finish().unwrap().into_inner()
 }
 
 /// A [`TorchTensor`] as a table row: (name, storage class, storage key, storage elements,
@@ -928,7 +909,7 @@ impl Target {
                         entries[j].0.push('x');
                     }
                 }
-                zip_bytes(&entries)
+                stored_zip(&entries)
             }
         }
     }
@@ -1085,7 +1066,7 @@ impl Target {
 fn targets(dir: &Path) -> Vec<Target> {
     let torch = torch_corpus();
     let real = real_torch_entries();
-    let torch_files: Vec<Vec<u8>> = torch.iter().map(|e| zip_bytes(e)).collect();
+    let torch_files: Vec<Vec<u8>> = torch.iter().map(|e| stored_zip(e)).collect();
     let train_small = train_corpus(dir);
     let torch_magics = &["PK\x03\x04", "PK\x05\x06"];
     let tensor_magics = &["\x40\x00\x00\x00\x00\x00\x00\x00{", "\x08\x00\x00\x00\x00\x00\x00\x00{\"a\":{}}"];
@@ -1183,7 +1164,7 @@ fn targets(dir: &Path) -> Vec<Target> {
         },
     ];
     if let Some(real) = real {
-        let corpus = vec![zip_bytes(&real)];
+        let corpus = vec![stored_zip(&real)];
         v.push(Target {
             entries: vec![real],
             mutations: 60,
@@ -1324,13 +1305,13 @@ fn regressions_of_fixed_bugs() {
         b.extend_from_slice(&[0; 30]);
         b
     };
-    let repeated_calls = zip_bytes(&[
+    let repeated_calls = stored_zip(&[
         ("a/data.pkl".to_string(), repeated_call_pickle(200_000, 20_000)),
         ("a/data/0".to_string(), vec![0; 4]),
     ]);
     let declared_size = {
         // the storage entry's central-directory size says 64 MiB; the file has 4 bytes of it
-        let mut b = zip_bytes(&one_tensor_ckpt(1 << 24, &[1], &[1], 4));
+        let mut b = stored_zip(&one_tensor_ckpt(1 << 24, &[1], &[1], 4));
         let mut at = find(&b, b"PK\x01\x02"); // central records, until the one of a/data/0
         while !b[at + 46..].starts_with(b"a/data/0") {
             at = at + 4 + find(&b[at + 4..], b"PK\x01\x02");
@@ -1338,7 +1319,7 @@ fn regressions_of_fixed_bugs() {
         write_int(&mut b, at + 24, 4, 1 << 26, false);
         b
     };
-    let stride_zero = zip_bytes(&one_tensor_ckpt(1, &[1 << 24], &[0], 4));
+    let stride_zero = stored_zip(&one_tensor_ckpt(1, &[1 << 24], &[0], 4));
     let exr_window = {
         // as the fuzzer found it: the optional chunkCount attribute's name corrupted (so
         // nothing cross-checks the window) and the data window 8323076 rows high

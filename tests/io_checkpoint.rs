@@ -2,8 +2,8 @@
 
 mod common;
 use common::fixture;
+use common::torch::{TorchTensor, stored_zip};
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use ddlmvs::io::checkpoint::{StateDict, load_torch_checkpoint, normalise_state_dict};
@@ -168,17 +168,8 @@ fn int(out: &mut Vec<u8>, v: u32) {
     out.extend_from_slice(&(v as i32).to_le_bytes());
 }
 
-struct T<'a> {
-    name: &'a str,
-    key: &'a str,
-    numel: u32,
-    offset: u32,
-    size: &'a [u32],
-    stride: &'a [u32],
-}
-
 /// `{'epoch': 3, 'model': {name: tensor, ...}}` as torch writes it (float32 storages).
-fn state_pickle(tensors: &[T<'_>]) -> Vec<u8> {
+fn state_pickle(tensors: &[TorchTensor<'_>]) -> Vec<u8> {
     let mut p = vec![0x80, 2, b'}', b'('];
     unicode(&mut p, "epoch");
     int(&mut p, 3);
@@ -188,7 +179,7 @@ fn state_pickle(tensors: &[T<'_>]) -> Vec<u8> {
         unicode(&mut p, t.name);
         p.extend_from_slice(b"ctorch._utils\n_rebuild_tensor_v2\n((");
         unicode(&mut p, "storage");
-        p.extend_from_slice(b"ctorch\nFloatStorage\n");
+        p.extend_from_slice(format!("ctorch\n{}\n", t.storage).as_bytes());
         unicode(&mut p, t.key);
         unicode(&mut p, "cpu");
         int(&mut p, t.numel);
@@ -210,8 +201,9 @@ fn state_pickle(tensors: &[T<'_>]) -> Vec<u8> {
 
 /// One tensor `w` on storage `0`.
 fn tensor_pickle(numel: u32, offset: u32, size: &[u32], stride: &[u32]) -> Vec<u8> {
-    state_pickle(&[T {
+    state_pickle(&[TorchTensor {
         name: "w",
+        storage: "FloatStorage",
         key: "0",
         numel,
         offset,
@@ -221,9 +213,10 @@ fn tensor_pickle(numel: u32, offset: u32, size: &[u32], stride: &[u32]) -> Vec<u
 }
 
 /// Tensor `name`: 3 contiguous elements from `offset` of storage `0`, declared with `numel` elements.
-fn view3(name: &str, numel: u32, offset: u32) -> T<'_> {
-    T {
+fn view3(name: &str, numel: u32, offset: u32) -> TorchTensor<'_> {
+    TorchTensor {
         name,
+        storage: "FloatStorage",
         key: "0",
         numel,
         offset,
@@ -233,14 +226,7 @@ fn view3(name: &str, numel: u32, offset: u32) -> T<'_> {
 }
 
 fn write_zip(path: &Path, entries: &[(&str, &[u8])]) {
-    let f = std::fs::File::create(path).unwrap();
-    let mut z = zip::ZipWriter::new(f);
-    let opts = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
-    for (name, data) in entries {
-        z.start_file(*name, opts).unwrap();
-        z.write_all(data).unwrap();
-    }
-    z.finish().unwrap();
+    std::fs::write(path, stored_zip(entries)).unwrap();
 }
 
 fn floats(n: usize) -> Vec<u8> {

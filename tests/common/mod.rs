@@ -2,6 +2,7 @@
 //! Shared helpers for the integration tests.
 
 pub mod pinhole;
+pub mod torch;
 
 use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
