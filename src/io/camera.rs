@@ -319,30 +319,30 @@ mod tests {
     fn malformed_files_give_lines() {
         assert!(err_of("").contains(":1:"));
         assert!(err_of(&GOOD.replace("extrinsic", "extrinsics")).contains(":1:"));
-        let s = err_of(&GOOD.replace("0.9985670807 -0.0126611465", "0.9985670807"));
-        assert!(s.contains(":3:") && s.contains("expected 4 numbers"), "{s}");
-        let s = err_of(&GOOD.replace("0.0488387837", "0.04883x"));
-        assert!(s.contains(":4:") && s.contains("not a number"), "{s}");
-        let s = err_of(&GOOD.replace("1525.900000", "nan"));
-        assert!(s.contains(":9:") && s.contains("finite"), "{s}");
-        let s = err_of(&GOOD.replace("302.320000", "inf"));
-        assert!(s.contains(":8:"), "{s}");
-        let s = err_of(&GOOD.replace("1525.900000", "-1525.9"));
-        assert!(s.contains(":9:") && s.contains("fy"), "{s}");
-        let s = err_of(&GOOD.replace("0.000000 0.000000 1.000000", "0.000000 1525.9 246.87"));
-        assert!(s.contains(":10:") && s.contains("singular"), "{s}");
-        let s = err_of(&GOOD.replace("0.490550 0.655507", "0.7 0.6"));
-        assert!(s.contains(":12:") && s.contains("DEPTH_MIN"), "{s}");
-        let s = err_of(&GOOD.replace("0.490550 0.655507", "0 0.6"));
-        assert!(s.contains(":12:") && s.contains("> 0"), "{s}");
-        let s = err_of(&GOOD.replace("0.490550 0.655507", "0.490550"));
-        assert!(s.contains(":12:"), "{s}");
-        let s = err_of(GOOD.split("0.490550").next().unwrap());
-        assert!(s.contains(":12:") && s.contains("end of file"), "{s}");
-        let s = err_of(&GOOD.replace("0.0000000000 0.0000000000 0.0000000000 1.0000000000", "0 0 0 2"));
-        assert!(s.contains(":5:") && s.contains("bottom row"), "{s}");
-        let s = err_of(&GOOD.replace("intrinsic", "K"));
-        assert!(s.contains(":7:"), "{s}");
+        // (replaced, by, line named, words named); "" where the line alone is checked
+        let cases = [
+            ("0.9985670807 -0.0126611465", "0.9985670807", ":3:", "expected 4 numbers"),
+            ("0.0488387837", "0.04883x", ":4:", "not a number"),
+            ("1525.900000", "nan", ":9:", "finite"),
+            ("302.320000", "inf", ":8:", ""),
+            ("1525.900000", "-1525.9", ":9:", "fy"),
+            ("0.000000 0.000000 1.000000", "0.000000 1525.9 246.87", ":10:", "singular"),
+            ("0.490550 0.655507", "0.7 0.6", ":12:", "DEPTH_MIN"),
+            ("0.490550 0.655507", "0 0.6", ":12:", "> 0"),
+            ("0.490550 0.655507", "0.490550", ":12:", ""),
+            ("0.490550 0.655507\n", "", ":12:", "end of file"),
+            (
+                "0.0000000000 0.0000000000 0.0000000000 1.0000000000",
+                "0 0 0 2",
+                ":5:",
+                "bottom row",
+            ),
+            ("intrinsic", "K", ":7:", ""),
+        ];
+        for (replaced, by, line, words) in cases {
+            let s = err_of(&GOOD.replace(replaced, by));
+            assert!(s.contains(line) && s.contains(words), "{s}");
+        }
         let truncated = &GOOD[..60];
         let s = err_of(truncated);
         assert!(s.contains("end of file") || s.contains("expected 4"), "{s}");
