@@ -234,31 +234,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let gpu: Arc<Gpu> = Gpu::new()?;
     let pm_w = Weights::bundled_patchmatchnet()?;
     let ddl_w = Weights::load_for_head(a.ddl_weights.as_deref(), Some(HeadKind::Ddl))?;
-    let pm = Engine::with_gpu(
-        gpu.clone(),
-        &pm_w,
-        EngineConfig {
-            head: Some(HeadKind::PatchmatchNet),
+    // `stage3_propagation: None` follows the head's model
+    let engine = |weights: &Weights, head: HeadKind, stage3_propagation: Option<bool>| {
+        let config = EngineConfig {
+            head: Some(head),
+            stage3_propagation,
             ..Default::default()
-        },
-    )?;
-    let pm_off = Engine::with_gpu(
-        gpu.clone(),
-        &pm_w,
-        EngineConfig {
-            head: Some(HeadKind::PatchmatchNet),
-            stage3_propagation: Some(false),
-            ..Default::default()
-        },
-    )?;
-    let ddl = Engine::with_gpu(
-        gpu.clone(),
-        &ddl_w,
-        EngineConfig {
-            head: Some(HeadKind::Ddl),
-            ..Default::default()
-        },
-    )?;
+        };
+        Engine::with_gpu(gpu.clone(), weights, config)
+    };
+    let pm = engine(&pm_w, HeadKind::PatchmatchNet, None)?;
+    let pm_off = engine(&pm_w, HeadKind::PatchmatchNet, Some(false))?;
+    let ddl = engine(&ddl_w, HeadKind::Ddl, None)?;
     let engines = [&pm, &pm_off, &ddl];
     let mut rows = Vec::new();
     let mut figure: Option<Figure> = None;
