@@ -73,6 +73,13 @@ struct Setup {
     scene: PathBuf,
 }
 
+impl Setup {
+    /// [`options`] for training on the set-up scene with the backbone weights.
+    fn options(&self, out: PathBuf, steps: u64) -> TrainOptions {
+        options(vec![self.scene.clone()], self.weights.clone(), out, steps)
+    }
+}
+
 /// [`Setup`] in scratch folder `name` with scene `seed`; `None` (the test
 /// skips) when the backbone weights are missing.
 fn setup(name: &str, seed: u64) -> Option<Setup> {
@@ -124,20 +131,13 @@ fn learning_rate_halves_after_each_milestone() {
 #[test]
 #[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn resume_continues_bit_for_bit() {
-    let Some(Setup {
-        weights: w,
-        dir,
-        scene: sc,
-    }) = setup("resume", 3)
-    else {
-        return;
-    };
+    let Some(s) = setup("resume", 3) else { return };
     let t = std::time::Instant::now();
-    let one = train_on(&gpu(), &options(vec![sc.clone()], w.clone(), dir.join("one"), 20), &mut quiet).unwrap();
+    let one = train_on(&gpu(), &s.options(s.dir.join("one"), 20), &mut quiet).unwrap();
     let secs = t.elapsed().as_secs_f64();
-    let two_dir = dir.join("two");
-    train_on(&gpu(), &options(vec![sc.clone()], w.clone(), two_dir.clone(), 10), &mut quiet).unwrap();
-    let mut o = options(vec![sc], w, two_dir.clone(), 20);
+    let two_dir = s.dir.join("two");
+    train_on(&gpu(), &s.options(two_dir.clone(), 10), &mut quiet).unwrap();
+    let mut o = s.options(two_dir.clone(), 20);
     o.resume = Some(two_dir.clone());
     let two = train_on(&gpu(), &o, &mut quiet).unwrap();
     let (a, b) = (bits(&one), bits(&two));
@@ -202,16 +202,9 @@ fn views_without_ground_truth_serve_only_as_sources() {
 #[test]
 #[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn trained_weights_drive_infer() {
-    let Some(Setup {
-        weights: w,
-        dir,
-        scene: sc,
-    }) = setup("infer", 4)
-    else {
-        return;
-    };
-    let mut o = options(vec![sc.clone()], w, dir.join("run"), 3);
-    o.val = vec![sc.clone()];
+    let Some(s) = setup("infer", 4) else { return };
+    let mut o = s.options(s.dir.join("run"), 3);
+    o.val = vec![s.scene.clone()];
     o.val_every = 3;
     let mut vals = 0;
     let path = train_on(&gpu(), &o, &mut |e| {
@@ -228,14 +221,18 @@ fn trained_weights_drive_infer() {
     })
     .unwrap();
     assert_eq!(vals, 1, "one validation at the last step");
-    assert!(std::fs::read_to_string(dir.join("run/metrics.jsonl")).unwrap().contains("ddl_mae"));
+    assert!(
+        std::fs::read_to_string(s.dir.join("run/metrics.jsonl"))
+            .unwrap()
+            .contains("ddl_mae")
+    );
     let weights = ddlmvs::model::Weights::load(&path).unwrap();
     assert_eq!(ddlmvs::model::HeadKind::detect(&weights), ddlmvs::model::HeadKind::Ddl);
-    let out = dir.join("pred");
+    let out = s.dir.join("pred");
     let st = std::process::Command::new(env!("CARGO_BIN_EXE_ddlmvs"))
         .args([
             "infer",
-            sc.to_str().unwrap(),
+            s.scene.to_str().unwrap(),
             "--weights",
             path.to_str().unwrap(),
             "--out",
@@ -253,34 +250,27 @@ fn trained_weights_drive_infer() {
 #[test]
 #[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn bad_training_input_is_refused() {
-    let Some(Setup {
-        weights: w,
-        dir,
-        scene: sc,
-    }) = setup("bad", 5)
-    else {
-        return;
-    };
+    let Some(s) = setup("bad", 5) else { return };
     // a scene without ground truth
-    let nogt = dir.join("nogt");
+    let nogt = s.dir.join("nogt");
     std::fs::create_dir_all(&nogt).unwrap();
     for sub in ["images", "cams"] {
         let to = nogt.join(sub);
         std::fs::create_dir_all(&to).unwrap();
-        for e in std::fs::read_dir(sc.join(sub)).unwrap() {
+        for e in std::fs::read_dir(s.scene.join(sub)).unwrap() {
             let e = e.unwrap();
             std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
         }
     }
-    std::fs::copy(sc.join("pair.txt"), nogt.join("pair.txt")).unwrap();
-    let o = options(vec![nogt], w.clone(), dir.join("o1"), 2);
+    std::fs::copy(s.scene.join("pair.txt"), nogt.join("pair.txt")).unwrap();
+    let o = options(vec![nogt], s.weights.clone(), s.dir.join("o1"), 2);
     assert_refused(&o, "no ground truth", &["depth_gt"]);
     // a crop larger than the images
-    let mut o = options(vec![sc.clone()], w.clone(), dir.join("o2"), 2);
+    let mut o = s.options(s.dir.join("o2"), 2);
     o.crop = (128, 160);
     assert_refused(&o, "crop too large", &["larger than"]);
     // a crop that is not a multiple of 8
-    let mut o = options(vec![sc], w, dir.join("o3"), 2);
+    let mut o = s.options(s.dir.join("o3"), 2);
     o.crop = (30, 48);
     assert_refused(&o, "odd crop", &["multiples of 8"]);
 }
@@ -292,24 +282,17 @@ fn bad_training_input_is_refused() {
 #[test]
 #[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn non_finite_loss_stops_and_keeps_the_last_checkpoint() {
-    let Some(Setup {
-        weights: w,
-        dir,
-        scene: sc,
-    }) = setup("nan", 6)
-    else {
-        return;
-    };
-    let out = dir.join("run");
-    train_on(&gpu(), &options(vec![sc.clone()], w.clone(), out.clone(), 4), &mut quiet).unwrap();
+    let Some(s) = setup("nan", 6) else { return };
+    let out = s.dir.join("run");
+    train_on(&gpu(), &s.options(out.clone(), 4), &mut quiet).unwrap();
     // ground truth far beyond f32's range once squared: the depth term overflows
-    for e in std::fs::read_dir(sc.join("depth_gt")).unwrap() {
+    for e in std::fs::read_dir(s.scene.join("depth_gt")).unwrap() {
         let p = e.unwrap().path();
         let (gw, gh, d) = ddlmvs::io::pfm::read_pfm(&p).unwrap();
         let big: Vec<f32> = d.iter().map(|v| if *v > 0.0 { 3e38 } else { *v }).collect();
         ddlmvs::io::pfm::write_pfm(&p, gw, gh, &big).unwrap();
     }
-    let mut o = options(vec![sc], w, out.clone(), 8);
+    let mut o = s.options(out.clone(), 8);
     o.resume = Some(out.clone());
     let err = refusal(&o);
     println!("{err}");
