@@ -514,8 +514,7 @@ impl Pickle {
     fn str(&mut self, s: &str) {
         self.out.push(b'X');
         self.out.extend_from_slice(&(s.len() as u32).to_le_bytes());
-        self.out.extend_from_slice(s.as_bytes());
-        self.put();
+        self.memoised(s.as_bytes());
     }
     fn int(&mut self, v: u32) {
         match v {
@@ -531,8 +530,7 @@ impl Pickle {
         }
     }
     fn global(&mut self, module: &str, name: &str) {
-        self.out.extend_from_slice(format!("c{module}\n{name}\n").as_bytes());
-        self.put();
+        self.memoised(format!("c{module}\n{name}\n").as_bytes());
     }
     fn ints_tuple(&mut self, v: &[u32]) {
         match v.len() {
@@ -553,6 +551,16 @@ impl Pickle {
         }
         self.put();
     }
+    /// `op` (a tuple or a call), its result memoised.
+    fn memoised(&mut self, op: &[u8]) {
+        self.out.extend_from_slice(op);
+        self.put();
+    }
+    /// `OrderedDict()`, memoised.
+    fn empty_ordered_dict(&mut self) {
+        self.global("collections", "OrderedDict");
+        self.memoised(b")R");
+    }
     /// `_rebuild_tensor_v2(persistent storage, offset, size, stride, False, OrderedDict())`,
     /// optionally wrapped in `_rebuild_parameter`.
     fn tensor(&mut self, t: &TorchTensor<'_>, parameter: bool) {
@@ -566,29 +574,20 @@ impl Pickle {
         self.str(t.key);
         self.str("cpu");
         self.int(t.numel);
-        self.out.push(b't');
-        self.put();
+        self.memoised(b"t");
         self.out.push(b'Q');
         self.int(t.offset);
         self.ints_tuple(t.size);
         self.ints_tuple(t.stride);
         self.out.push(0x89);
-        self.global("collections", "OrderedDict");
-        self.out.extend_from_slice(b")R");
-        self.put();
-        self.out.push(b't');
-        self.put();
-        self.out.push(b'R');
-        self.put();
+        self.empty_ordered_dict();
+        self.memoised(b"t");
+        self.memoised(b"R");
         if parameter {
             self.out.push(0x88);
-            self.global("collections", "OrderedDict");
-            self.out.extend_from_slice(b")R");
-            self.put();
-            self.out.extend_from_slice(b"\x87");
-            self.put();
-            self.out.push(b'R');
-            self.put();
+            self.empty_ordered_dict();
+            self.memoised(b"\x87");
+            self.memoised(b"R");
         }
     }
 }
@@ -596,22 +595,18 @@ impl Pickle {
 /// `{'epoch': 7, 'model': OrderedDict(tensors)}` and its archive entries.
 fn torch_entries(prefix: &str, tensors: &[TorchTensor<'_>], blobs: &[(&str, Vec<u8>)]) -> Vec<(String, Vec<u8>)> {
     let mut p = Pickle::new();
-    p.out.push(b'}');
-    p.put();
+    p.memoised(b"}");
     p.out.push(b'(');
     p.str("epoch");
     p.int(7);
     p.str("model");
-    p.global("collections", "OrderedDict");
-    p.out.extend_from_slice(b")R");
-    p.put();
+    p.empty_ordered_dict();
     p.out.push(b'(');
     for (i, t) in tensors.iter().enumerate() {
         p.str(t.name);
         p.tensor(t, i % 2 == 1);
     }
-    p.out.extend_from_slice(b"u}");
-    p.put();
+    p.memoised(b"u}");
     p.out.extend_from_slice(b"bu.");
     let mut e = vec![(format!("{prefix}/data.pkl"), p.out)];
     e.push((format!("{prefix}/byteorder"), b"little".to_vec()));
@@ -1273,8 +1268,7 @@ fn repeated_call_pickle(extra: usize, calls: usize) -> Vec<u8> {
     p.int(0);
     p.out.extend_from_slice(b"))");
     p.out.extend(std::iter::repeat_n(b'N', extra));
-    p.out.push(b't');
-    p.put();
+    p.memoised(b"t");
     let a = p.memo - 1;
     p.out.extend_from_slice(b"00");
     for _ in 0..calls {
