@@ -31,19 +31,12 @@ use ddlmvs::model::{HeadKind, NetworkConfig, PatchmatchNet, Weights};
 use ddlmvs::train::init::init_head;
 use ddlmvs::train::rng::Rng;
 
+#[path = "../tests/common/pinhole.rs"]
+mod pinhole;
+
+/// The benchmark's pinhole camera for a `w` x `h` image, `dx` to the side.
 fn camera(w: usize, h: usize, dx: f32) -> Camera {
-    let f = w as f32;
-    Camera {
-        extrinsic: [
-            [1.0, 0.0, 0.0, -dx],
-            [0.0, 1.0, 0.0, 0.0],
-            [0.0, 0.0, 1.0, 0.0],
-            [0.0, 0.0, 0.0, 1.0],
-        ],
-        intrinsic: [[f, 0.0, w as f32 / 2.0], [0.0, f, h as f32 / 2.0], [0.0, 0.0, 1.0]],
-        depth_min: 2.0,
-        depth_max: 8.0,
-    }
+    pinhole::pinhole_camera(w, h, dx, (2.0, 8.0))
 }
 
 /// The whole inference of one view at `w` x `h`, both heads, on `images`.
@@ -273,10 +266,8 @@ fn compile_split(gpu: &Gpu, list: &CommandList) {
 /// the two forms interleaved.
 fn fusion(gpu: std::sync::Arc<Gpu>, w: usize, h: usize, reps: usize) {
     let params = FusionParams {
-        photo: 0.5,
         geo_views: 2,
-        geo_pixel: 1.0,
-        geo_depth: 0.01,
+        ..FusionParams::default()
     };
     let fuser = Fuser::new(gpu, params).unwrap();
     let mut rng = Rng::new(5);

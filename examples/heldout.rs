@@ -17,13 +17,14 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use clap::Parser;
+use ddlmvs::cli::eval::precision_recall_chart;
 use ddlmvs::engine::{Engine, EngineConfig, ViewResult};
 use ddlmvs::eval::heldout::{EngineScores, ViewTruth, compare_engines};
 use ddlmvs::eval::{EDGE_GT_FRACTION, edge_ground_truth};
 use ddlmvs::gpu::Gpu;
 use ddlmvs::io::image::write_png_atomic;
 use ddlmvs::model::{HeadKind, Weights};
-use ddlmvs::plot::{Tile, XyChart, false_colour, render_panel, write_xy_chart_png};
+use ddlmvs::plot::{Tile, false_colour, render_panel, write_xy_chart_png};
 use ddlmvs::synth::{SynthParams, render_scene};
 
 #[derive(Parser, Debug)]
@@ -233,31 +234,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let gpu: Arc<Gpu> = Gpu::new()?;
     let pm_w = Weights::bundled_patchmatchnet()?;
     let ddl_w = Weights::load_for_head(a.ddl_weights.as_deref(), Some(HeadKind::Ddl))?;
-    let pm = Engine::with_gpu(
-        gpu.clone(),
-        &pm_w,
-        EngineConfig {
-            head: Some(HeadKind::PatchmatchNet),
+    // `stage3_propagation: None` follows the head's model
+    let engine = |weights: &Weights, head: HeadKind, stage3_propagation: Option<bool>| {
+        let config = EngineConfig {
+            head: Some(head),
+            stage3_propagation,
             ..Default::default()
-        },
-    )?;
-    let pm_off = Engine::with_gpu(
-        gpu.clone(),
-        &pm_w,
-        EngineConfig {
-            head: Some(HeadKind::PatchmatchNet),
-            stage3_propagation: Some(false),
-            ..Default::default()
-        },
-    )?;
-    let ddl = Engine::with_gpu(
-        gpu.clone(),
-        &ddl_w,
-        EngineConfig {
-            head: Some(HeadKind::Ddl),
-            ..Default::default()
-        },
-    )?;
+        };
+        Engine::with_gpu(gpu.clone(), weights, config)
+    };
+    let pm = engine(&pm_w, HeadKind::PatchmatchNet, None)?;
+    let pm_off = engine(&pm_w, HeadKind::PatchmatchNet, Some(false))?;
+    let ddl = engine(&ddl_w, HeadKind::Ddl, None)?;
     let engines = [&pm, &pm_off, &ddl];
     let mut rows = Vec::new();
     let mut figure: Option<Figure> = None;
@@ -330,13 +318,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let curve = e.pr_curve();
             let name = format!("DDL edge map, {w}x{h} (F1 {:.3} at 0.5)", sc.f1);
             let at = [(sc.recall, sc.precision)];
-            let chart = XyChart {
-                title: "Edge map vs GT discontinuities (held out)",
-                x_caption: "recall",
-                y_caption: "precision",
-                x_range: (0.0, 1.0),
-                y_range: (0.0, 1.0),
-            };
+            let chart = precision_recall_chart("Edge map vs GT discontinuities (held out)", "recall");
             write_xy_chart_png(
                 &a.out.join(format!("pr_curve_{w}x{h}.png")),
                 &chart,

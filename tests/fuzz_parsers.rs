@@ -32,6 +32,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
+use common::torch::{TorchTensor, stored_zip};
 use ddlmvs::HostTensor;
 use ddlmvs::fusion::PointCloud;
 use ddlmvs::fusion::ply::{read_ply, write_ply};
@@ -409,19 +410,8 @@ fn pfm_corpus() -> Vec<Vec<u8>> {
     vec![encode_pfm(5, 3, &data).unwrap(), encode_pfm(1, 1, &[7.0]).unwrap(), be]
 }
 
-const CAM: &str = "extrinsic
-0.0218759822 0.9832968089 -0.1806898644 -0.0726637730
-0.9985670807 -0.0126611465 0.0519950071 0.0223360353
-0.0488387837 -0.1815683922 -0.9821647989 0.6146048460
-0.0000000000 0.0000000000 0.0000000000 1.0000000000
-
-intrinsic
-1520.400000 0.000000 302.320000
-0.000000 1525.900000 246.870000
-0.000000 0.000000 1.000000
-
-0.490550 0.655507
-";
+/// A well-formed MVSNet `cam.txt` (the camera parser's unit tests read it too).
+const CAM: &str = include_str!("common/sample_cam.txt");
 
 fn cam_corpus() -> Vec<Vec<u8>> {
     vec![
@@ -524,8 +514,7 @@ impl Pickle {
     fn str(&mut self, s: &str) {
         self.out.push(b'X');
         self.out.extend_from_slice(&(s.len() as u32).to_le_bytes());
-        self.out.extend_from_slice(s.as_bytes());
-        self.put();
+        self.memoised(s.as_bytes());
     }
     fn int(&mut self, v: u32) {
         match v {
@@ -541,8 +530,7 @@ impl Pickle {
         }
     }
     fn global(&mut self, module: &str, name: &str) {
-        self.out.extend_from_slice(format!("c{module}\n{name}\n").as_bytes());
-        self.put();
+        self.memoised(format!("c{module}\n{name}\n").as_bytes());
     }
     fn ints_tuple(&mut self, v: &[u32]) {
         match v.len() {
@@ -563,9 +551,19 @@ impl Pickle {
         }
         self.put();
     }
+    /// `op` (a tuple or a call), its result memoised.
+    fn memoised(&mut self, op: &[u8]) {
+        self.out.extend_from_slice(op);
+        self.put();
+    }
+    /// `OrderedDict()`, memoised.
+    fn empty_ordered_dict(&mut self) {
+        self.global("collections", "OrderedDict");
+        self.memoised(b")R");
+    }
     /// `_rebuild_tensor_v2(persistent storage, offset, size, stride, False, OrderedDict())`,
     /// optionally wrapped in `_rebuild_parameter`.
-    fn tensor(&mut self, t: &TorchTensor, parameter: bool) {
+    fn tensor(&mut self, t: &TorchTensor<'_>, parameter: bool) {
         if parameter {
             self.global("torch._utils", "_rebuild_parameter");
         }
@@ -576,62 +574,39 @@ impl Pickle {
         self.str(t.key);
         self.str("cpu");
         self.int(t.numel);
-        self.out.push(b't');
-        self.put();
+        self.memoised(b"t");
         self.out.push(b'Q');
         self.int(t.offset);
         self.ints_tuple(t.size);
         self.ints_tuple(t.stride);
         self.out.push(0x89);
-        self.global("collections", "OrderedDict");
-        self.out.extend_from_slice(b")R");
-        self.put();
-        self.out.push(b't');
-        self.put();
-        self.out.push(b'R');
-        self.put();
+        self.empty_ordered_dict();
+        self.memoised(b"t");
+        self.memoised(b"R");
         if parameter {
             self.out.push(0x88);
-            self.global("collections", "OrderedDict");
-            self.out.extend_from_slice(b")R");
-            self.put();
-            self.out.extend_from_slice(b"\x87");
-            self.put();
-            self.out.push(b'R');
-            self.put();
+            self.empty_ordered_dict();
+            self.memoised(b"\x87");
+            self.memoised(b"R");
         }
     }
 }
 
-struct TorchTensor {
-    name: &'static str,
-    storage: &'static str,
-    key: &'static str,
-    numel: u32,
-    offset: u32,
-    size: &'static [u32],
-    stride: &'static [u32],
-}
-
 /// `{'epoch': 7, 'model': OrderedDict(tensors)}` and its archive entries.
-fn torch_entries(prefix: &str, tensors: &[TorchTensor], blobs: &[(&str, Vec<u8>)]) -> Vec<(String, Vec<u8>)> {
+fn torch_entries(prefix: &str, tensors: &[TorchTensor<'_>], blobs: &[(&str, Vec<u8>)]) -> Vec<(String, Vec<u8>)> {
     let mut p = Pickle::new();
-    p.out.push(b'}');
-    p.put();
+    p.memoised(b"}");
     p.out.push(b'(');
     p.str("epoch");
     p.int(7);
     p.str("model");
-    p.global("collections", "OrderedDict");
-    p.out.extend_from_slice(b")R");
-    p.put();
+    p.empty_ordered_dict();
     p.out.push(b'(');
     for (i, t) in tensors.iter().enumerate() {
         p.str(t.name);
         p.tensor(t, i % 2 == 1);
     }
-    p.out.extend_from_slice(b"u}");
-    p.put();
+    p.memoised(b"u}");
     p.out.extend_from_slice(b"bu.");
     let mut e = vec![(format!("{prefix}/data.pkl"), p.out)];
     e.push((format!("{prefix}/byteorder"), b"little".to_vec()));
@@ -640,16 +615,6 @@ fn torch_entries(prefix: &str, tensors: &[TorchTensor], blobs: &[(&str, Vec<u8>)
     }
     e.push((format!("{prefix}/version"), b"3\n".to_vec()));
     e
-}
-
-fn zip_bytes(entries: &[(String, Vec<u8>)]) -> Vec<u8> {
-    let mut z = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
-    let opts = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
-    for (name, data) in entries {
-        z.start_file(name.as_str(), opts).unwrap();
-        z.write_all(data).unwrap();
-    }
-    z.finish().unwrap().into_inner()
 }
 
 /// A [`TorchTensor`] as a table row: (name, storage class, storage key, storage elements,
@@ -939,7 +904,7 @@ impl Target {
                         entries[j].0.push('x');
                     }
                 }
-                zip_bytes(&entries)
+                stored_zip(&entries)
             }
         }
     }
@@ -1096,7 +1061,7 @@ impl Target {
 fn targets(dir: &Path) -> Vec<Target> {
     let torch = torch_corpus();
     let real = real_torch_entries();
-    let torch_files: Vec<Vec<u8>> = torch.iter().map(|e| zip_bytes(e)).collect();
+    let torch_files: Vec<Vec<u8>> = torch.iter().map(|e| stored_zip(e)).collect();
     let train_small = train_corpus(dir);
     let torch_magics = &["PK\x03\x04", "PK\x05\x06"];
     let tensor_magics = &["\x40\x00\x00\x00\x00\x00\x00\x00{", "\x08\x00\x00\x00\x00\x00\x00\x00{\"a\":{}}"];
@@ -1194,7 +1159,7 @@ fn targets(dir: &Path) -> Vec<Target> {
         },
     ];
     if let Some(real) = real {
-        let corpus = vec![zip_bytes(&real)];
+        let corpus = vec![stored_zip(&real)];
         v.push(Target {
             entries: vec![real],
             mutations: 60,
@@ -1303,8 +1268,7 @@ fn repeated_call_pickle(extra: usize, calls: usize) -> Vec<u8> {
     p.int(0);
     p.out.extend_from_slice(b"))");
     p.out.extend(std::iter::repeat_n(b'N', extra));
-    p.out.push(b't');
-    p.put();
+    p.memoised(b"t");
     let a = p.memo - 1;
     p.out.extend_from_slice(b"00");
     for _ in 0..calls {
@@ -1335,13 +1299,13 @@ fn regressions_of_fixed_bugs() {
         b.extend_from_slice(&[0; 30]);
         b
     };
-    let repeated_calls = zip_bytes(&[
+    let repeated_calls = stored_zip(&[
         ("a/data.pkl".to_string(), repeated_call_pickle(200_000, 20_000)),
         ("a/data/0".to_string(), vec![0; 4]),
     ]);
     let declared_size = {
         // the storage entry's central-directory size says 64 MiB; the file has 4 bytes of it
-        let mut b = zip_bytes(&one_tensor_ckpt(1 << 24, &[1], &[1], 4));
+        let mut b = stored_zip(&one_tensor_ckpt(1 << 24, &[1], &[1], 4));
         let mut at = find(&b, b"PK\x01\x02"); // central records, until the one of a/data/0
         while !b[at + 46..].starts_with(b"a/data/0") {
             at = at + 4 + find(&b[at + 4..], b"PK\x01\x02");
@@ -1349,7 +1313,7 @@ fn regressions_of_fixed_bugs() {
         write_int(&mut b, at + 24, 4, 1 << 26, false);
         b
     };
-    let stride_zero = zip_bytes(&one_tensor_ckpt(1, &[1 << 24], &[0], 4));
+    let stride_zero = stored_zip(&one_tensor_ckpt(1, &[1 << 24], &[0], 4));
     let exr_window = {
         // as the fuzzer found it: the optional chunkCount attribute's name corrupted (so
         // nothing cross-checks the window) and the data window 8323076 rows high

@@ -65,6 +65,42 @@ fn options(scenes: Vec<PathBuf>, weights: PathBuf, out: PathBuf, steps: u64) -> 
 
 fn quiet(_: Event) {}
 
+/// What most tests start from: the backbone weights, a fresh scratch folder
+/// and a synthetic scene in it.
+struct Setup {
+    weights: PathBuf,
+    dir: PathBuf,
+    scene: PathBuf,
+}
+
+impl Setup {
+    /// [`options`] for training on the set-up scene with the backbone weights.
+    fn options(&self, out: PathBuf, steps: u64) -> TrainOptions {
+        options(vec![self.scene.clone()], self.weights.clone(), out, steps)
+    }
+}
+
+/// [`Setup`] in scratch folder `name` with scene `seed`; `None` (the test
+/// skips) when the backbone weights are missing.
+fn setup(name: &str, seed: u64) -> Option<Setup> {
+    let weights = fixture(BACKBONE)?;
+    let dir = scratch(name);
+    let scene = scene(&dir, seed);
+    Some(Setup { weights, dir, scene })
+}
+
+/// The error `train_on` refuses `o` with.
+fn refusal(o: &TrainOptions) -> String {
+    train_on(&gpu(), o, &mut quiet).unwrap_err().to_string()
+}
+
+/// Prints `what: error` and checks that the refusal names each of `wants`.
+fn assert_refused(o: &TrainOptions, what: &str, wants: &[&str]) {
+    let err = refusal(o);
+    println!("{what}: {err}");
+    assert!(wants.iter().all(|w| err.contains(w)), "{err}");
+}
+
 fn bits(path: &Path) -> Vec<(String, Vec<u32>)> {
     load_safetensors(path)
         .unwrap()
@@ -95,15 +131,13 @@ fn learning_rate_halves_after_each_milestone() {
 #[test]
 #[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn resume_continues_bit_for_bit() {
-    let Some(w) = fixture(BACKBONE) else { return };
-    let dir = scratch("resume");
-    let sc = scene(&dir, 3);
+    let Some(s) = setup("resume", 3) else { return };
     let t = std::time::Instant::now();
-    let one = train_on(&gpu(), &options(vec![sc.clone()], w.clone(), dir.join("one"), 20), &mut quiet).unwrap();
+    let one = train_on(&gpu(), &s.options(s.dir.join("one"), 20), &mut quiet).unwrap();
     let secs = t.elapsed().as_secs_f64();
-    let two_dir = dir.join("two");
-    train_on(&gpu(), &options(vec![sc.clone()], w.clone(), two_dir.clone(), 10), &mut quiet).unwrap();
-    let mut o = options(vec![sc], w, two_dir.clone(), 20);
+    let two_dir = s.dir.join("two");
+    train_on(&gpu(), &s.options(two_dir.clone(), 10), &mut quiet).unwrap();
+    let mut o = s.options(two_dir.clone(), 20);
     o.resume = Some(two_dir.clone());
     let two = train_on(&gpu(), &o, &mut quiet).unwrap();
     let (a, b) = (bits(&one), bits(&two));
@@ -157,22 +191,20 @@ fn views_without_ground_truth_serve_only_as_sources() {
     println!("views trained on: {views} (required: 1, view 0 of 4; the others have no ground truth)");
     assert_eq!(views, 1);
     std::fs::remove_file(sc.join("depth_gt/00000000.pfm")).unwrap();
-    let err = train_on(&gpu(), &options(vec![sc], w, dir.join("run2"), 2), &mut quiet)
-        .unwrap_err()
-        .to_string();
-    println!("no view with ground truth: {err}");
-    assert!(err.contains("ground-truth file") && err.contains("depth_gt"), "{err}");
+    assert_refused(
+        &options(vec![sc], w, dir.join("run2"), 2),
+        "no view with ground truth",
+        &["ground-truth file", "depth_gt"],
+    );
 }
 
 /// The trained file holds backbone and head, and `infer` picks the DDL head from it.
 #[test]
 #[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn trained_weights_drive_infer() {
-    let Some(w) = fixture(BACKBONE) else { return };
-    let dir = scratch("infer");
-    let sc = scene(&dir, 4);
-    let mut o = options(vec![sc.clone()], w, dir.join("run"), 3);
-    o.val = vec![sc.clone()];
+    let Some(s) = setup("infer", 4) else { return };
+    let mut o = s.options(s.dir.join("run"), 3);
+    o.val = vec![s.scene.clone()];
     o.val_every = 3;
     let mut vals = 0;
     let path = train_on(&gpu(), &o, &mut |e| {
@@ -189,14 +221,18 @@ fn trained_weights_drive_infer() {
     })
     .unwrap();
     assert_eq!(vals, 1, "one validation at the last step");
-    assert!(std::fs::read_to_string(dir.join("run/metrics.jsonl")).unwrap().contains("ddl_mae"));
+    assert!(
+        std::fs::read_to_string(s.dir.join("run/metrics.jsonl"))
+            .unwrap()
+            .contains("ddl_mae")
+    );
     let weights = ddlmvs::model::Weights::load(&path).unwrap();
     assert_eq!(ddlmvs::model::HeadKind::detect(&weights), ddlmvs::model::HeadKind::Ddl);
-    let out = dir.join("pred");
+    let out = s.dir.join("pred");
     let st = std::process::Command::new(env!("CARGO_BIN_EXE_ddlmvs"))
         .args([
             "infer",
-            sc.to_str().unwrap(),
+            s.scene.to_str().unwrap(),
             "--weights",
             path.to_str().unwrap(),
             "--out",
@@ -214,38 +250,29 @@ fn trained_weights_drive_infer() {
 #[test]
 #[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn bad_training_input_is_refused() {
-    let Some(w) = fixture(BACKBONE) else { return };
-    let dir = scratch("bad");
-    let sc = scene(&dir, 5);
+    let Some(s) = setup("bad", 5) else { return };
     // a scene without ground truth
-    let nogt = dir.join("nogt");
+    let nogt = s.dir.join("nogt");
     std::fs::create_dir_all(&nogt).unwrap();
     for sub in ["images", "cams"] {
         let to = nogt.join(sub);
         std::fs::create_dir_all(&to).unwrap();
-        for e in std::fs::read_dir(sc.join(sub)).unwrap() {
+        for e in std::fs::read_dir(s.scene.join(sub)).unwrap() {
             let e = e.unwrap();
             std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
         }
     }
-    std::fs::copy(sc.join("pair.txt"), nogt.join("pair.txt")).unwrap();
-    let err = train_on(&gpu(), &options(vec![nogt], w.clone(), dir.join("o1"), 2), &mut quiet)
-        .unwrap_err()
-        .to_string();
-    println!("no ground truth: {err}");
-    assert!(err.contains("depth_gt"), "{err}");
+    std::fs::copy(s.scene.join("pair.txt"), nogt.join("pair.txt")).unwrap();
+    let o = options(vec![nogt], s.weights.clone(), s.dir.join("o1"), 2);
+    assert_refused(&o, "no ground truth", &["depth_gt"]);
     // a crop larger than the images
-    let mut o = options(vec![sc.clone()], w.clone(), dir.join("o2"), 2);
+    let mut o = s.options(s.dir.join("o2"), 2);
     o.crop = (128, 160);
-    let err = train_on(&gpu(), &o, &mut quiet).unwrap_err().to_string();
-    println!("crop too large: {err}");
-    assert!(err.contains("larger than"), "{err}");
+    assert_refused(&o, "crop too large", &["larger than"]);
     // a crop that is not a multiple of 8
-    let mut o = options(vec![sc], w, dir.join("o3"), 2);
+    let mut o = s.options(s.dir.join("o3"), 2);
     o.crop = (30, 48);
-    let err = train_on(&gpu(), &o, &mut quiet).unwrap_err().to_string();
-    println!("odd crop: {err}");
-    assert!(err.contains("multiples of 8"), "{err}");
+    assert_refused(&o, "odd crop", &["multiples of 8"]);
 }
 
 /// A non-finite loss stops the run with the step and the term named, and
@@ -255,21 +282,19 @@ fn bad_training_input_is_refused() {
 #[test]
 #[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn non_finite_loss_stops_and_keeps_the_last_checkpoint() {
-    let Some(w) = fixture(BACKBONE) else { return };
-    let dir = scratch("nan");
-    let sc = scene(&dir, 6);
-    let out = dir.join("run");
-    train_on(&gpu(), &options(vec![sc.clone()], w.clone(), out.clone(), 4), &mut quiet).unwrap();
+    let Some(s) = setup("nan", 6) else { return };
+    let out = s.dir.join("run");
+    train_on(&gpu(), &s.options(out.clone(), 4), &mut quiet).unwrap();
     // ground truth far beyond f32's range once squared: the depth term overflows
-    for e in std::fs::read_dir(sc.join("depth_gt")).unwrap() {
+    for e in std::fs::read_dir(s.scene.join("depth_gt")).unwrap() {
         let p = e.unwrap().path();
         let (gw, gh, d) = ddlmvs::io::pfm::read_pfm(&p).unwrap();
         let big: Vec<f32> = d.iter().map(|v| if *v > 0.0 { 3e38 } else { *v }).collect();
         ddlmvs::io::pfm::write_pfm(&p, gw, gh, &big).unwrap();
     }
-    let mut o = options(vec![sc], w, out.clone(), 8);
+    let mut o = s.options(out.clone(), 8);
     o.resume = Some(out.clone());
-    let err = train_on(&gpu(), &o, &mut quiet).unwrap_err().to_string();
+    let err = refusal(&o);
     println!("{err}");
     assert!(err.contains("step 5") && err.contains("term"), "{err}");
     let last = ddlmvs::train::checkpoint::latest_checkpoint(&out)

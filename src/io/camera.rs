@@ -275,19 +275,8 @@ fn parse_depth_range(path: &Path, lines: &mut Lines<'_>) -> Result<(f32, f32)> {
 mod tests {
     use super::*;
 
-    const GOOD: &str = "extrinsic
-0.0218759822 0.9832968089 -0.1806898644 -0.0726637730
-0.9985670807 -0.0126611465 0.0519950071 0.0223360353
-0.0488387837 -0.1815683922 -0.9821647989 0.6146048460
-0.0000000000 0.0000000000 0.0000000000 1.0000000000
-
-intrinsic
-1520.400000 0.000000 302.320000
-0.000000 1525.900000 246.870000
-0.000000 0.000000 1.000000
-
-0.490550 0.655507
-";
+    /// A well-formed MVSNet `cam.txt` (also the fuzz tests' seed).
+    const GOOD: &str = include_str!("../../tests/common/sample_cam.txt");
 
     fn p() -> &'static Path {
         Path::new("test_cam.txt")
@@ -330,30 +319,30 @@ intrinsic
     fn malformed_files_give_lines() {
         assert!(err_of("").contains(":1:"));
         assert!(err_of(&GOOD.replace("extrinsic", "extrinsics")).contains(":1:"));
-        let s = err_of(&GOOD.replace("0.9985670807 -0.0126611465", "0.9985670807"));
-        assert!(s.contains(":3:") && s.contains("expected 4 numbers"), "{s}");
-        let s = err_of(&GOOD.replace("0.0488387837", "0.04883x"));
-        assert!(s.contains(":4:") && s.contains("not a number"), "{s}");
-        let s = err_of(&GOOD.replace("1525.900000", "nan"));
-        assert!(s.contains(":9:") && s.contains("finite"), "{s}");
-        let s = err_of(&GOOD.replace("302.320000", "inf"));
-        assert!(s.contains(":8:"), "{s}");
-        let s = err_of(&GOOD.replace("1525.900000", "-1525.9"));
-        assert!(s.contains(":9:") && s.contains("fy"), "{s}");
-        let s = err_of(&GOOD.replace("0.000000 0.000000 1.000000", "0.000000 1525.9 246.87"));
-        assert!(s.contains(":10:") && s.contains("singular"), "{s}");
-        let s = err_of(&GOOD.replace("0.490550 0.655507", "0.7 0.6"));
-        assert!(s.contains(":12:") && s.contains("DEPTH_MIN"), "{s}");
-        let s = err_of(&GOOD.replace("0.490550 0.655507", "0 0.6"));
-        assert!(s.contains(":12:") && s.contains("> 0"), "{s}");
-        let s = err_of(&GOOD.replace("0.490550 0.655507", "0.490550"));
-        assert!(s.contains(":12:"), "{s}");
-        let s = err_of(GOOD.split("0.490550").next().unwrap());
-        assert!(s.contains(":12:") && s.contains("end of file"), "{s}");
-        let s = err_of(&GOOD.replace("0.0000000000 0.0000000000 0.0000000000 1.0000000000", "0 0 0 2"));
-        assert!(s.contains(":5:") && s.contains("bottom row"), "{s}");
-        let s = err_of(&GOOD.replace("intrinsic", "K"));
-        assert!(s.contains(":7:"), "{s}");
+        // (replaced, by, line named, words named); "" where the line alone is checked
+        let cases = [
+            ("0.9985670807 -0.0126611465", "0.9985670807", ":3:", "expected 4 numbers"),
+            ("0.0488387837", "0.04883x", ":4:", "not a number"),
+            ("1525.900000", "nan", ":9:", "finite"),
+            ("302.320000", "inf", ":8:", ""),
+            ("1525.900000", "-1525.9", ":9:", "fy"),
+            ("0.000000 0.000000 1.000000", "0.000000 1525.9 246.87", ":10:", "singular"),
+            ("0.490550 0.655507", "0.7 0.6", ":12:", "DEPTH_MIN"),
+            ("0.490550 0.655507", "0 0.6", ":12:", "> 0"),
+            ("0.490550 0.655507", "0.490550", ":12:", ""),
+            ("0.490550 0.655507\n", "", ":12:", "end of file"),
+            (
+                "0.0000000000 0.0000000000 0.0000000000 1.0000000000",
+                "0 0 0 2",
+                ":5:",
+                "bottom row",
+            ),
+            ("intrinsic", "K", ":7:", ""),
+        ];
+        for (replaced, by, line, words) in cases {
+            let s = err_of(&GOOD.replace(replaced, by));
+            assert!(s.contains(line) && s.contains(words), "{s}");
+        }
         let truncated = &GOOD[..60];
         let s = err_of(truncated);
         assert!(s.contains("end of file") || s.contains("expected 4"), "{s}");
