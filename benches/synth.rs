@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use ddlmvs::gpu::Gpu;
 use ddlmvs::synth::cpu::render_view_cpu;
-use ddlmvs::synth::{render_view, scene};
+use ddlmvs::synth::{render_view, world};
 
 fn main() {
     let gpu = Gpu::new().expect("no GPU adapter");
@@ -17,9 +17,9 @@ fn main() {
         }
         None => vec![(320, 240), (640, 480)],
     };
-    let desc = scene::generate(1);
+    let desc = world::generate(1);
     for (w, h) in sizes {
-        let rig = scene::cameras(&desc, 8, w, h, false, 1);
+        let rig = world::cameras(&desc, 8, w, h, false, 1);
         render_view(&gpu, &desc, &rig[0], w, h).unwrap(); // compile the pipeline
         let reps = 3;
         let t = Instant::now();

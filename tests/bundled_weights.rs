@@ -253,7 +253,7 @@ fn bundled_ddl_weights_are_the_backbone_plus_a_trained_head() {
 #[test]
 fn convert_exports_a_training_checkpoint_as_a_model() {
     use ddlmvs::model::HeadKind;
-    use ddlmvs::train::checkpoint::{TrainState, save_checkpoint};
+    use ddlmvs::train::state::{TrainState, save_checkpoint};
     let dir = tmp_dir("export");
     let ckpt = dir.join("ckpt_00000000.safetensors");
     let state = TrainState::fresh(7, "{\"test\":true}");

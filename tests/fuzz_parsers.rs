@@ -42,9 +42,9 @@ use ddlmvs::io::exr_io::{read_exr_channels, write_exr_channels};
 use ddlmvs::io::pair::read_pair_file;
 use ddlmvs::io::pfm::{encode_pfm, read_pfm};
 use ddlmvs::io::safetensors_io::{encode_safetensors, load_weights};
-use ddlmvs::train::checkpoint::{TrainState, load_checkpoint, load_checkpoint_expecting, save_checkpoint};
 use ddlmvs::train::init::TensorRole;
 use ddlmvs::train::rng::Rng as TrainRng;
+use ddlmvs::train::state::{TrainState, load_checkpoint, load_checkpoint_expecting, save_checkpoint};
 
 // ---------------------------------------------------------------------------------------
 // Allocation guard

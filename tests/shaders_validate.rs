@@ -142,7 +142,7 @@ fn kernels_clamp_their_index_instead_of_returning_early() {
 /// added on one side only fails here instead of shifting every later value on the device.
 #[test]
 fn host_uniform_structs_match_their_wgsl_layout() {
-    use ddlmvs::fusion::geometry::{FinalParams, PairParams};
+    use ddlmvs::fusion::matrices::{FinalParams, PairParams};
     use ddlmvs::gpu::Shader;
     use ddlmvs::gpu::registry::wgsl_struct_size;
     use ddlmvs::nn::patchmatch_ops::PmParamsBlock;

@@ -7,7 +7,7 @@ mod common;
 use ddlmvs::io::camera::{Camera, read_cam_file};
 use ddlmvs::io::pfm::read_pfm;
 use ddlmvs::synth::cpu::render_view_cpu;
-use ddlmvs::synth::scene::{self, BOX, CYLINDER, RECT, SPHERE};
+use ddlmvs::synth::world::{self, BOX, CYLINDER, RECT, SPHERE};
 use ddlmvs::synth::{SynthParams, SynthScene, render_scene, render_view};
 
 fn params(seed: u64, views: usize, w: usize, h: usize, lighting: bool) -> SynthParams {
@@ -27,8 +27,8 @@ fn gpu_kernel_matches_cpu_twin() {
     let mut worst_depth = 0f32;
     let (mut n, mut id_diff, mut depth_bad, mut colour_bad, mut colour_max) = (0usize, 0usize, 0usize, 0usize, 0i32);
     for (seed, lighting) in [(11u64, false), (12, true)] {
-        let desc = scene::generate(seed);
-        let rig = scene::cameras(&desc, 3, w, h, lighting, seed);
+        let desc = world::generate(seed);
+        let rig = world::cameras(&desc, 3, w, h, lighting, seed);
         for cam in &rig {
             let (rgb, ids, depth) = render_view(&gpu, &desc, cam, w, h).unwrap();
             let (crgb, cids, cdepth) = render_view_cpu(&desc, cam, w, h);
@@ -72,7 +72,7 @@ fn same_seed_same_bytes_different_seed_different_scene() {
     let a = render_scene(&gpu, &params(5, 2, 96, 72, true)).unwrap();
     let b = render_scene(&gpu, &params(5, 2, 96, 72, true)).unwrap();
     let c = render_scene(&gpu, &params(6, 2, 96, 72, true)).unwrap();
-    assert_eq!(scene::generate(5), scene::generate(5));
+    assert_eq!(world::generate(5), world::generate(5));
     assert!(a == b, "same seed, different render");
     let differ = a.images[0].iter().zip(&c.images[0]).filter(|(x, y)| x != y).count() as f64 / a.images[0].len() as f64;
     let depth_differ = a.depths[0].iter().zip(&c.depths[0]).filter(|(x, y)| x != y).count() as f64 / a.depths[0].len() as f64;
@@ -82,7 +82,7 @@ fn same_seed_same_bytes_different_seed_different_scene() {
         100.0 * depth_differ
     );
     assert!(differ > 0.5 && depth_differ > 0.2);
-    assert_ne!(scene::generate(5), scene::generate(6));
+    assert_ne!(world::generate(5), world::generate(6));
 }
 
 /// Back-projects pixel (x, y) at depth z of camera `c` to world coordinates (f64).
@@ -109,7 +109,7 @@ fn project(c: &Camera, p: [f64; 3]) -> (f64, f64, f64) {
 }
 
 /// Distance of world point `p` from the surface of primitive `pr`, relative to its distance to the camera.
-fn surface_distance(pr: &scene::Primitive, p: [f64; 3]) -> f64 {
+fn surface_distance(pr: &world::Primitive, p: [f64; 3]) -> f64 {
     let q: [f64; 3] = [0, 1, 2].map(|k| p[k] - pr.centre[k] as f64);
     let d = |a: [f32; 3]| (0..3).map(|k| q[k] * a[k] as f64).sum::<f64>();
     let s = pr.s.map(|v| v as f64);

@@ -11,13 +11,13 @@ use std::path::{Path, PathBuf};
 use ddlmvs::HostTensor;
 use ddlmvs::io::checkpoint::StateDict;
 use ddlmvs::io::safetensors_io::{load_safetensors, load_safetensors_with_metadata, save_safetensors};
-use ddlmvs::train::checkpoint::{
-    TrainState, checkpoint_path, latest_checkpoint, list_checkpoints, load_checkpoint, prune_checkpoints, save_checkpoint,
-};
 use ddlmvs::train::data::{Batch, TrainView, UnitScale, crop_at, depth_scale_for, sample_batch, sample_crop, stack_batch};
 use ddlmvs::train::init::{TensorRole, conv_fan_in, head_tensors, init_head, init_tensor, role_of};
 use ddlmvs::train::plot::{JsonValue, append_jsonl, json_object, render_loss_curve, series_colour, write_loss_curve_png};
 use ddlmvs::train::rng::Rng;
+use ddlmvs::train::state::{
+    TrainState, checkpoint_path, latest_checkpoint, list_checkpoints, load_checkpoint, prune_checkpoints, save_checkpoint,
+};
 
 fn tmp_dir(tag: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("ddlmvs_train_host_{tag}_{}", std::process::id()));

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use common::{fixture, gpu};
 use ddlmvs::io::safetensors_io::load_safetensors;
 use ddlmvs::synth::{SynthParams, render_scene};
-use ddlmvs::train::run::{Event, TrainOptions, train_on};
+use ddlmvs::train::trainer::{Event, TrainOptions, train_on};
 
 const BACKBONE: &str = "weights/patchmatchnet/params_000007.ckpt";
 
@@ -113,7 +113,7 @@ fn bits(path: &Path) -> Vec<(String, Vec<u32>)> {
 /// The schedule: step t uses lr · 0.5^(milestones below t), like PyTorch's MultiStepLR.
 #[test]
 fn learning_rate_halves_after_each_milestone() {
-    use ddlmvs::train::run::lr_at;
+    use ddlmvs::train::trainer::lr_at;
     let m = [60, 150];
     let got: Vec<f32> = [1, 60, 61, 150, 151, 1000].iter().map(|&t| lr_at(1e-3, &m, t)).collect();
     println!("lr at steps 1, 60, 61, 150, 151, 1000: {got:?}");
@@ -297,10 +297,10 @@ fn non_finite_loss_stops_and_keeps_the_last_checkpoint() {
     let err = refusal(&o);
     println!("{err}");
     assert!(err.contains("step 5") && err.contains("term"), "{err}");
-    let last = ddlmvs::train::checkpoint::latest_checkpoint(&out)
+    let last = ddlmvs::train::state::latest_checkpoint(&out)
         .unwrap()
         .expect("a checkpoint remains");
-    let state = ddlmvs::train::checkpoint::load_checkpoint(&last).unwrap();
+    let state = ddlmvs::train::state::load_checkpoint(&last).unwrap();
     println!("last good checkpoint: {} (step {})", last.display(), state.step);
     assert_eq!(state.step, 4);
 }

@@ -8,8 +8,8 @@ use crate::error::Result;
 use crate::io::checkpoint::{StateDict, normalise_state_dict};
 use crate::io::safetensors_io::{load_safetensors_with_metadata, load_weights, save_safetensors};
 use crate::model::Weights;
-use crate::train::checkpoint::{CHECKPOINT_FORMAT, load_checkpoint};
-use crate::train::run::model_weights;
+use crate::train::state::{CHECKPOINT_FORMAT, load_checkpoint};
+use crate::train::trainer::model_weights;
 
 #[derive(clap::Args, Debug)]
 pub struct ConvertArgs {

@@ -14,9 +14,9 @@ use crate::gpu::registry::KernelSpec;
 use crate::model::{HeadKind, Weights};
 use crate::tensor::HostTensor;
 use crate::train::adam::{Adam, AdamConfig};
-use crate::train::checkpoint::TrainState;
 use crate::train::head::{HeadParams, TrainGraph};
 use crate::train::loss::LossConfig;
+use crate::train::state::TrainState;
 
 #[derive(clap::Args, Debug)]
 pub struct PrecompileArgs {

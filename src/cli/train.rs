@@ -7,7 +7,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use crate::cli::synth::parse_size;
 use crate::error::Result;
 use crate::train::loss::{LossConfig, LossTerms};
-use crate::train::run::{Event, TrainOptions, train};
+use crate::train::trainer::{Event, TrainOptions, train};
 use crate::train::validate::Validation;
 
 #[derive(clap::Args, Debug)]

@@ -15,8 +15,8 @@
 //! consistent, and reported in [`ViewCloud`]. (The file loader in [`load`] refuses
 //! them unless asked to accept them.) Pixels with depth 0 are never consistent.
 
-pub mod geometry;
 pub mod load;
+pub mod matrices;
 pub mod ply;
 pub mod preview;
 
@@ -25,7 +25,7 @@ use std::sync::Arc;
 use crate::error::{Error, Result};
 use crate::gpu::{CommandList, Gpu, GpuTensor, KernelSpec, Shader};
 use crate::io::camera::Camera;
-use geometry::{CameraF64, PairMatrices, final_bytes, to_world};
+use matrices::{CameraF64, PairMatrices, final_bytes, to_world};
 
 /// Thresholds of the fusion. The defaults are PatchmatchNet's `eval.py` defaults
 /// except `geo_views` (3, the DTU setting).
@@ -297,7 +297,7 @@ pub struct DepthGrid<'a> {
 struct ReferenceInputs<'a> {
     grid: DepthGrid<'a>,
     conf: &'a [f32],
-    /// Pixel-and-depth to world ([`geometry::to_world`]).
+    /// Pixel-and-depth to world ([`matrices::to_world`]).
     to_world: [[f32; 4]; 3],
 }
 
@@ -543,7 +543,7 @@ pub fn consensus_depth(reference: &DepthView, sources: &[&DepthView], params: &F
 
 /// The kernels' arithmetic in plain Rust, on sanitised inputs.
 pub mod cpu {
-    use super::geometry::PairMatrices;
+    use super::matrices::PairMatrices;
     use super::{DepthGrid, FusionParams};
 
     const INVALID_BELOW: f32 = -1.0e37;

@@ -45,7 +45,7 @@ impl Camera {
     pub fn center(&self) -> [f64; 3] {
         let e = self.extrinsic.map(|row| row.map(|v| v as f64));
         let r = [0, 1, 2].map(|i| [e[i][0], e[i][1], e[i][2]]);
-        crate::io::colmap::geometry::camera_center(&r, &[e[0][3], e[1][3], e[2][3]])
+        crate::io::colmap::views::camera_center(&r, &[e[0][3], e[1][3], e[2][3]])
     }
 
     /// The same camera for an image resized by `sx` horizontally and `sy` vertically:

@@ -30,7 +30,7 @@ use std::path::Path;
 
 use crate::error::{Error, Result};
 use crate::io::colmap::MAX_SOURCES;
-use crate::io::colmap::geometry::{DEPTH_PERCENTILES, ViewScore};
+use crate::io::colmap::views::{DEPTH_PERCENTILES, ViewScore};
 use crate::io::image::load_rgb;
 use crate::io::scene::ViewEntry;
 
@@ -43,7 +43,7 @@ pub const SWEEP_SOURCES: usize = 4;
 /// Score a pixel's best depth must exceed to count (ZNCC, mean of the best two sources).
 pub const MIN_NCC: f64 = 0.7;
 /// Factors on the points' 1st and 99th percentiles. The far side gets more room than the
-/// COLMAP reader's margin (1.1, [`crate::io::colmap::geometry::DEPTH_MARGIN`]): far surfaces are smaller in the image, seen by fewer
+/// COLMAP reader's margin (1.1, [`crate::io::colmap::views::DEPTH_MARGIN`]): far surfaces are smaller in the image, seen by fewer
 /// views and matched less often, and on the synthetic test scenes 1.1 left the farthest 2 % of
 /// some views outside the range.
 pub const RANGE_MARGIN: (f64, f64) = (0.9, 1.15);

@@ -3,10 +3,10 @@
 
 pub mod ddl_head;
 pub mod featurenet;
-pub mod geometry;
 pub mod head_layers;
 pub mod network;
 pub mod patchmatch;
+pub mod projection;
 pub mod refinement;
 pub mod weights;
 

@@ -2,7 +2,7 @@
 //! again in Rust f32, operation for operation. Used to test the GPU kernel
 //! (GPU drivers may fuse multiply-adds, so agreement is to rounding, not bits).
 
-use super::scene::{BOX, CYLINDER, Primitive, RECT, SPHERE, SceneDesc, SynthCamera};
+use super::world::{BOX, CYLINDER, Primitive, RECT, SPHERE, SceneDesc, SynthCamera};
 
 const BIG: f32 = 1e30;
 const TMIN: f32 = 1e-3;

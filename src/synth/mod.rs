@@ -1,14 +1,14 @@
 //! Synthetic multi-view scenes with exact ground truth.
 //!
-//! [`render_scene`] generates a procedural scene from a seed ([`scene::generate`]),
-//! places calibrated pinhole cameras on an arc ([`scene::cameras`]) and ray-casts
+//! [`render_scene`] generates a procedural scene from a seed ([`world::generate`]),
+//! places calibrated pinhole cameras on an arc ([`world::cameras`]) and ray-casts
 //! every view on the GPU (shaders/synth/synth_render.wgsl): 8-bit RGB, metric depth
 //! along the camera z axis, and a validity mask (pixels that see no surface are
 //! invalid). [`SynthScene::write_mvsnet`] writes the MVSNet layout plus
 //! `depth_gt/` and `mask/`. [`cpu::render_view_cpu`] is a CPU twin of the kernel.
 
 pub mod cpu;
-pub mod scene;
+pub mod world;
 
 use std::path::Path;
 use std::sync::Arc;
@@ -19,7 +19,7 @@ use crate::io::camera::Camera;
 use crate::io::image::{write_gray_png_atomic, write_png_atomic};
 use crate::io::pfm::write_pfm;
 
-pub use scene::{SceneDesc, SynthCamera};
+pub use world::{SceneDesc, SynthCamera};
 
 /// What to render.
 #[derive(Clone, Debug, PartialEq)]
@@ -71,7 +71,7 @@ pub fn render_kernel(width: usize, height: usize, nprim: usize) -> KernelSpec {
 /// Records the rendering of every camera of `rig`; returns the list and one output buffer per view
 /// (`2·W·H` words: packed RGB + id, then depth bits).
 fn record(gpu: &Gpu, desc: &SceneDesc, rig: &[SynthCamera], width: usize, height: usize) -> (CommandList, Vec<crate::gpu::GpuTensor>) {
-    let prims = gpu.upload(&[desc.primitives.len() * scene::PRIM_VEC4S * 4], &desc.packed());
+    let prims = gpu.upload(&[desc.primitives.len() * world::PRIM_VEC4S * 4], &desc.packed());
     let spec = render_kernel(width, height, desc.primitives.len());
     let mut list = CommandList::new();
     let mut outs = Vec::new();
@@ -152,8 +152,8 @@ pub fn render_scene_with_progress(gpu: &Arc<Gpu>, p: &SynthParams, mut progress:
             p.views, p.width, p.height
         )));
     }
-    let desc = scene::generate(p.seed);
-    let rig = scene::cameras(&desc, p.views, p.width, p.height, p.lighting_changes, p.seed);
+    let desc = world::generate(p.seed);
+    let rig = world::cameras(&desc, p.views, p.width, p.height, p.lighting_changes, p.seed);
     let n = p.width * p.height;
     let mut s = SynthScene {
         params: p.clone(),

@@ -4,16 +4,16 @@
 
 pub mod adam;
 pub mod cache;
-pub mod checkpoint;
 pub mod data;
 pub mod head;
 pub mod head_cpu;
 pub mod init;
 pub mod loss;
 pub mod pseudo;
+pub mod state;
 /// Charts and JSON lines moved to [`crate::plot`]; re-exported under the old path.
 pub use crate::plot;
 pub mod rng;
-pub mod run;
 pub mod step;
+pub mod trainer;
 pub mod validate;

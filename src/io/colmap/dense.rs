@@ -21,8 +21,8 @@
 use std::path::{Path, PathBuf};
 
 use super::array::write_array;
-use super::geometry::rotation_to_quaternion;
 use super::model::{ColmapCamera, ColmapImage, ColmapModel, ColmapPoint, MODEL_FILES, MODEL_FILES_4X, ModelFormat, Point2D};
+use super::views::rotation_to_quaternion;
 use crate::error::{Error, Result};
 use crate::io::camera::Camera;
 use crate::io::pfm::read_pfm;

@@ -31,7 +31,7 @@ pub struct ImportSummary {
 }
 
 /// `cam.txt` text of one view: its f64 pose, the f64 K of its camera, the derived depth range.
-pub fn cam_text(v: &ColmapView, k: &super::geometry::Mat3) -> String {
+pub fn cam_text(v: &ColmapView, k: &super::views::Mat3) -> String {
     let mut s = String::from("extrinsic\n");
     for (r, t) in v.rotation.iter().zip(v.translation) {
         let _ = writeln!(s, "{:?} {:?} {:?} {t:?}", r[0], r[1], r[2]);
@@ -90,7 +90,7 @@ pub fn import_colmap(workspace: &Path, out: &Path) -> Result<ImportSummary> {
         link_or_copy(&v.image_path, &out.join("images").join(format!("{id:08}.{ext}")))?;
         let cv = &derived.views[&v.id];
         let cam = &model.cameras[&model.images[&v.id].camera_id];
-        let k64 = super::geometry::intrinsic_matrix(cam, &loc.file("cameras"))?;
+        let k64 = super::views::intrinsic_matrix(cam, &loc.file("cameras"))?;
         write_atomic(&out.join("cams").join(format!("{id:08}_cam.txt")), cam_text(cv, &k64).as_bytes())?;
         let _ = writeln!(names, "{id} {} {}", v.id, v.image_name);
     }

@@ -7,8 +7,8 @@
 //! * K from PINHOLE / SIMPLE_PINHOLE cameras; cameras with lens distortion are refused
 //!   (undistort first with `colmap image_undistorter`);
 //! * world-to-camera extrinsics from each image's quaternion and translation;
-//! * each image's depth range from its observed sparse points ([`geometry::depth_range`]);
-//! * source views ranked by triangulation angle ([`geometry::select_views`]);
+//! * each image's depth range from its observed sparse points ([`views::depth_range`]);
+//! * source views ranked by triangulation angle ([`views::select_views`]);
 //! * view ids are COLMAP image ids, output names the image file stems.
 //!
 //! Pixel convention: K is used as COLMAP stores it, without a half-pixel shift, as
@@ -22,10 +22,10 @@
 pub mod array;
 pub mod binary;
 pub mod dense;
-pub mod geometry;
 pub mod import;
 pub mod model;
 pub mod text;
+pub mod views;
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::{Path, PathBuf};
@@ -35,7 +35,7 @@ pub use model::{ColmapModel, ModelFormat, ModelLocation, is_workspace, locate_mo
 use crate::error::{Error, Result};
 use crate::io::camera::Camera;
 use crate::io::scene::{Scene, SceneLayout, ViewEntry};
-use geometry::{ViewScore, camera_center, depth_range, image_pose, intrinsic_matrix, select_views};
+use views::{ViewScore, camera_center, depth_range, image_pose, intrinsic_matrix, select_views};
 
 /// Most source views kept per image (as many as a PatchmatchNet `pair.txt` lists).
 pub const MAX_SOURCES: usize = 10;
@@ -99,7 +99,7 @@ pub struct ColmapView {
     pub name: String,
     pub camera: Camera,
     /// World-to-camera rotation and translation in f64.
-    pub rotation: geometry::Mat3,
+    pub rotation: views::Mat3,
     pub translation: [f64; 3],
     /// Depth range in f64, before rounding into `camera`.
     pub depth_range: (f64, f64),
@@ -115,7 +115,7 @@ pub struct ColmapViews {
 /// Derives [`ColmapViews`] from a model read from `loc`.
 pub fn derive_views(model: &ColmapModel, loc: &ModelLocation) -> Result<ColmapViews> {
     let (cp, ip, pp) = (loc.file("cameras"), loc.file("images"), loc.file("points3D"));
-    let mut k_of: HashMap<u32, geometry::Mat3> = HashMap::new();
+    let mut k_of: HashMap<u32, views::Mat3> = HashMap::new();
     let mut views = BTreeMap::new();
     for img in model.images.values() {
         let cam = &model.cameras[&img.camera_id];

@@ -18,12 +18,12 @@ use crate::plot::{JsonValue, append_jsonl, write_loss_curve_png};
 use crate::tensor::HostTensor;
 use crate::train::adam::{Adam, AdamConfig};
 use crate::train::cache::{ViewData, load_scene_views, weights_hash};
-use crate::train::checkpoint::{TrainState, checkpoint_path, latest_checkpoint, load_checkpoint, prune_checkpoints, save_checkpoint};
 use crate::train::data::{TrainView, depth_scale_for, sample_crop, stack_batch};
 use crate::train::head::{HeadParams, TrainGraph};
 use crate::train::init::HEAD_PREFIX;
 use crate::train::loss::{LossConfig, LossTerms, read_terms};
 use crate::train::rng::Rng;
+use crate::train::state::{TrainState, checkpoint_path, latest_checkpoint, load_checkpoint, prune_checkpoints, save_checkpoint};
 use crate::train::validate::{Validation, validate};
 
 /// Everything `ddlmvs train` is told.
