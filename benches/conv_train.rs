@@ -9,6 +9,7 @@
 use std::time::Instant;
 
 use ddlmvs::gpu::{CommandList, Gpu};
+use ddlmvs::nn::Shaped;
 use ddlmvs::nn::conv::View;
 use ddlmvs::nn::conv_train::{ConvBackwardData, ConvBackwardWeight, ConvForward, ConvGeom};
 use ddlmvs::nn::fmap::{Fmap, ParamSlice};

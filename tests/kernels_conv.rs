@@ -3,6 +3,7 @@
 mod common;
 use common::{Rng, gpu, max_diff};
 use ddlmvs::gpu::CommandList;
+use ddlmvs::nn::Shaped;
 use ddlmvs::nn::conv::View;
 use ddlmvs::nn::{Conv2d, ConvCall, ConvKind, Layout};
 

@@ -6,6 +6,7 @@
 mod common;
 use common::{Rng, gpu, max_diff};
 use ddlmvs::gpu::{CommandList, Gpu, KernelSpec};
+use ddlmvs::nn::Shaped;
 use ddlmvs::nn::conv_train::*;
 use ddlmvs::nn::fmap::{Fmap, ParamSlice};
 

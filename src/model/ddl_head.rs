@@ -17,6 +17,7 @@ use crate::error::Result;
 use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor, KernelSpec, Shader};
 use crate::model::refinement::FrontOutputs;
 use crate::model::weights::Weights;
+use crate::nn::Shaped;
 use crate::nn::conv::{ConvCall, View};
 use crate::nn::{Conv2d, GpuConv};
 

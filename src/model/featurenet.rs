@@ -5,6 +5,7 @@ use crate::error::Result;
 use crate::gpu::{CommandList, Gpu, GpuTensor};
 use crate::model::weights::Weights;
 use crate::nn::GpuConv;
+use crate::nn::Shaped;
 use crate::nn::conv::View;
 use crate::nn::resize::{Filter, Planes, Resampling, record_resize_planes};
 use crate::nn::{Conv2d, ConvCall, ConvKind};

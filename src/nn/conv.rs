@@ -42,6 +42,36 @@ pub struct ConvShape {
     pub kind: ConvKind,
 }
 
+/// What has a convolution's shape (the inference layer [`Conv2d`], the training
+/// geometry [`crate::nn::conv_train::ConvGeom`]): the measures that follow from
+/// it, written once.
+pub trait Shaped {
+    /// Channels and kind.
+    fn shape(&self) -> ConvShape;
+
+    /// Kernel size (3 for the transposed convolution).
+    fn ksize(&self) -> usize {
+        self.shape().ksize()
+    }
+
+    /// Output size for an input of `h` x `w`; panics when the kernel does not
+    /// fit the padded input.
+    fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
+        self.shape().out_size(h, w)
+    }
+
+    /// Elements of the weight tensor (either layout).
+    fn weight_len(&self) -> usize {
+        self.shape().weight_len()
+    }
+}
+
+impl Shaped for Conv2d {
+    fn shape(&self) -> ConvShape {
+        ConvShape::new(self.cin, self.cout, self.kind)
+    }
+}
+
 impl ConvShape {
     pub fn new(cin: usize, cout: usize, kind: ConvKind) -> Self {
         ConvShape { cin, cout, kind }
@@ -141,19 +171,6 @@ impl Conv2d {
             bias: self.bias[range].to_vec(),
             ..*self
         }
-    }
-
-    /// Channels and kind.
-    pub fn shape(&self) -> ConvShape {
-        ConvShape::new(self.cin, self.cout, self.kind)
-    }
-
-    pub fn ksize(&self) -> usize {
-        self.kind.ksize()
-    }
-
-    pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
-        self.shape().out_size(h, w)
     }
 
     /// Multiply-accumulates on one `h` x `w` input.

@@ -25,7 +25,7 @@
 use std::sync::Arc;
 
 use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec, Shader};
-use crate::nn::conv::{ConvKind, ConvShape};
+use crate::nn::conv::{ConvKind, ConvShape, Shaped};
 use crate::nn::fmap::{Fmap, ParamSlice, ViewWords, uniform, word};
 use crate::nn::reduce::ReduceRows;
 
@@ -46,6 +46,12 @@ const BWD_WEIGHT_INVOCATIONS: usize = 2048;
 /// The same for the bias gradient (one channel per invocation and chunk).
 const BWD_BIAS_INVOCATIONS: usize = 256;
 
+impl Shaped for ConvGeom {
+    fn shape(&self) -> ConvShape {
+        ConvShape::new(self.cin, self.cout, self.kind)
+    }
+}
+
 impl ConvGeom {
     /// A `Conv2d(cin, cout, k, stride, pad)` (dilation 1).
     pub fn conv(cin: usize, cout: usize, k: usize, stride: usize, pad: usize, bias: bool) -> Self {
@@ -65,27 +71,6 @@ impl ConvGeom {
             kind: ConvKind::Transposed,
             bias: false,
         }
-    }
-
-    /// Channels and kind, the shape inference and the tuner use too.
-    pub fn shape(&self) -> ConvShape {
-        ConvShape::new(self.cin, self.cout, self.kind)
-    }
-
-    /// Kernel size (3 for the transposed convolution).
-    pub fn ksize(&self) -> usize {
-        self.kind.ksize()
-    }
-
-    /// Output size for an input of `h` x `w`. Panics when the kernel does
-    /// not fit the padded input.
-    pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
-        self.shape().out_size(h, w)
-    }
-
-    /// Elements of the weight tensor (either layout).
-    pub fn weight_len(&self) -> usize {
-        self.shape().weight_len()
     }
 
     /// The weight's PyTorch shape: `[cout, cin, k, k]`, or `[cin, cout, 3, 3]` when transposed.

@@ -23,6 +23,7 @@ use super::conv::{ConvCall, ConvKind, ConvTiling, GpuConv, Layout, View};
 use crate::error::{Error, Result};
 use crate::gpu::pipeline_cache::{default_cache_dir, file_safe};
 use crate::gpu::{CommandList, Gpu};
+use crate::nn::Shaped;
 
 /// Environment variable: `1` measures layer shapes missing from the file.
 pub const TUNE_ENV: &str = "DDLMVS_TUNE";

@@ -13,5 +13,5 @@ pub mod patchmatch_ops;
 pub mod reduce;
 pub mod resize;
 
-pub use conv::{Conv2d, ConvCall, ConvKind, ConvShape, ConvTiling, GpuConv, Layout};
+pub use conv::{Conv2d, ConvCall, ConvKind, ConvShape, ConvTiling, GpuConv, Layout, Shaped};
 pub use mlp::Mlp;

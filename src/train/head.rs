@@ -13,6 +13,7 @@ use std::sync::Arc;
 use crate::error::{Error, Result};
 use crate::gpu::{CommandList, Gpu, GpuBuffer, Shader};
 use crate::model::ddl_head::{CONCATS, HEAD_LAYERS, HeadLayer, InputGrad, LayerInput, LayerOp, LayerOutput, input_grad};
+use crate::nn::Shaped;
 use crate::nn::batchnorm::{BnBackward, BnForward, BnParams, BnStats, record_bn_backward_pass, record_bn_forward};
 use crate::nn::conv_train::{ConvBackwardData, ConvBackwardWeight, ConvForward, ConvGeom};
 use crate::nn::fmap::{Fmap, ParamSlice};

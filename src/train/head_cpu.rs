@@ -17,6 +17,7 @@ use std::collections::BTreeMap;
 use std::ops::Range;
 
 use crate::model::ddl_head::{HEAD_LAYERS, HeadLayer, InputGrad, LayerInput, LayerOp, LayerOutput, evaluate, input_grad};
+use crate::nn::Shaped;
 use crate::nn::batchnorm::{BN_EPS, BN_MOMENTUM, bn_backward_cpu_map, bn_forward_cpu, bn_running_update_cpu};
 use crate::nn::conv_train::{ConvGeom, conv_backward_data_cpu, conv_backward_weight_cpu, conv_forward_cpu, conv_forward_f64};
 use crate::nn::fmap::HostMap;
