@@ -37,16 +37,7 @@ struct Step {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let n = opaque(p.n, nwg);
-    let p_off = opaque(p.p_off, nwg);
-    let g_off = opaque(p.g_off, nwg);
-    let m_off = opaque(p.m_off, nwg);
-    let v_off = opaque(p.v_off, nwg);
-    let beta1 = opaque_f32(p.beta1, nwg);
-    let omb1 = opaque_f32(p.omb1, nwg);
-    let beta2 = opaque_f32(p.beta2, nwg);
-    let omb2 = opaque_f32(p.omb2, nwg);
-    let eps = opaque_f32(p.eps, nwg);
+    //#opaque_locals
     let step_size = s.step_size;
     let bc2_sqrt = s.bc2_sqrt;
     let live = linear_id(gid, nwg) < n;

@@ -23,11 +23,7 @@ struct P {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let c = opaque(p.c, nwg);
-    let n = opaque(p.n, nwg);
-    let gamma_off = opaque(p.gamma_off, nwg);
-    let dgamma_off = opaque(p.dgamma_off, nwg);
-    let dbeta_off = opaque(p.dbeta_off, nwg);
+    //#opaque_locals
     let live = linear_id(gid, nwg) < c;
     let ch = clamped_id(gid, nwg, c);
     let sum = coef[5u * c + ch];

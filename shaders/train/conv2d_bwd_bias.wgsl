@@ -20,14 +20,7 @@ struct P {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let batch = opaque(p.batch, nwg);
-    let c = opaque(p.c, nwg);
-    let h = opaque(p.h, nwg);
-    let w = opaque(p.w, nwg);
-    let off = opaque(p.off, nwg);
-    let bs = opaque(p.bs, nwg);
-    let chunk_rows = opaque(p.chunk_rows, nwg);
-    let nchunks = opaque(p.nchunks, nwg);
+    //#opaque_locals
     let n = c * nchunks;
     let live = linear_id(gid, nwg) < n;
     let id = clamped_id(gid, nwg, n);

@@ -208,19 +208,7 @@ fn group_store(j: u32, a: ptr<function, Slots>, g0: u32, n_i: u32, chunk: u32, n
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let batch = opaque(p.batch, nwg);
-    let ng = opaque(p.ng, nwg);
-    let gh = opaque(p.gh, nwg);
-    let gw = opaque(p.gw, nwg);
-    let g_off = opaque(p.g_off, nwg);
-    let g_bs = opaque(p.g_bs, nwg);
-    let nwc = opaque(p.nwc, nwg);
-    let wh = opaque(p.wh, nwg);
-    let ww = opaque(p.ww, nwg);
-    let w_off = opaque(p.w_off, nwg);
-    let w_bs = opaque(p.w_bs, nwg);
-    let chunk_rows = opaque(p.chunk_rows, nwg);
-    let nchunks = opaque(p.nchunks, nwg);
+    //#opaque_locals
     // invocations: (chunk, row-group block, grid-channel block), the last fastest
     let ngb = (ng + GB - 1u) / GB;
     let nrg = nwc * K;

@@ -443,19 +443,7 @@ fn transposed(m0: u32, n0: u32, c: Ctx) {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>{{SG_ARG}}) {
-    let batch = opaque(p.batch, nwg);
-    let cin = opaque(p.cin, nwg);
-    let h = opaque(p.h, nwg);
-    let w = opaque(p.w, nwg);
-    let in_off = opaque(p.in_off, nwg);
-    let in_bs = opaque(p.in_bs, nwg);
-    let cout = opaque(p.cout, nwg);
-    let oh = opaque(p.oh, nwg);
-    let ow = opaque(p.ow, nwg);
-    let out_off = opaque(p.out_off, nwg);
-    let out_bs = opaque(p.out_bs, nwg);
-    let bias_off = opaque(p.bias_off, nwg);
-    let flags = opaque(p.flags, nwg);
+    //#opaque_locals
     // invocations: (channel block, batch item, row block, column block)
     var nyb = (oh + 3u) / 4u;
     var nxb = (ow + 7u) / 8u;

@@ -35,17 +35,7 @@ fn sigma_grad(zv: f32, g: f32, r: f32) -> f32 {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let n = opaque(p.n, nwg);
-    let h = opaque(p.h, nwg);
-    let w = opaque(p.w, nwg);
-    let z_off = opaque(p.z_off, nwg);
-    let z_bs = opaque(p.z_bs, nwg);
-    let out_off = opaque(p.out_off, nwg);
-    let out_bs = opaque(p.out_bs, nwg);
-    let dout_off = opaque(p.dout_off, nwg);
-    let dout_bs = opaque(p.dout_bs, nwg);
-    let dz_off = opaque(p.dz_off, nwg);
-    let dz_bs = opaque(p.dz_bs, nwg);
+    //#opaque_locals
     let live = linear_id(gid, nwg) < n;
     let id = clamped_id(gid, nwg, n);
     let plane = h * w;

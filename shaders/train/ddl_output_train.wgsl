@@ -29,17 +29,7 @@ struct P {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let n = opaque(p.n, nwg);
-    let h = opaque(p.h, nwg);
-    let w = opaque(p.w, nwg);
-    let dh = opaque(p.dh, nwg);
-    let dw = opaque(p.dw, nwg);
-    let z_off = opaque(p.z_off, nwg);
-    let z_bs = opaque(p.z_bs, nwg);
-    let dn_off = opaque(p.dn_off, nwg);
-    let dn_bs = opaque(p.dn_bs, nwg);
-    let out_off = opaque(p.out_off, nwg);
-    let out_bs = opaque(p.out_bs, nwg);
+    //#opaque_locals
     let live = linear_id(gid, nwg) < n;
     let id = clamped_id(gid, nwg, n);
     let plane = h * w;

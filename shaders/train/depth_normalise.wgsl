@@ -13,8 +13,7 @@ struct P {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let n = opaque(p.n, nwg);
-    let per_item = opaque(p.per_item, nwg);
+    //#opaque_locals
     let live = linear_id(gid, nwg) < n;
     let i = clamped_id(gid, nwg, n);
     let b = i / per_item;

@@ -13,9 +13,7 @@ struct P {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let n = opaque(p.n, nwg);
-    let off = opaque(p.off, nwg);
-    let value = opaque_f32(p.value, nwg);
+    //#opaque_locals
     let live = linear_id(gid, nwg) < n;
     let i = clamped_id(gid, nwg, n);
     if (live) {

@@ -5,6 +5,12 @@
 //! `shaders/shared/NAME.wgsl` ([`expand_imports`]). A kernel names the snippets
 //! it uses in its own first lines, so the file says what the kernel is made of.
 //!
+//! Run-time values: a line `//#opaque_locals` inside a function becomes one
+//! `let NAME = opaque(p.NAME, nwg);` (`opaque_f32` for an f32) for every field
+//! of the kernel's `struct P`, in order, at the directive's indentation
+//! ([`expand_opaque_locals`]): the prologue every training kernel starts with,
+//! written once here instead of field by field in each shader.
+//!
 //! Compile-time selection: lines between `//#if COND` and `//#else` /
 //! `//#endif` are kept or dropped by the kernel's constants ([`resolve`]).
 //!
@@ -43,6 +49,49 @@ fn import_into(out: &mut String, text: &str, snippet: &dyn Fn(&str) -> Option<&'
         let body = snippet(path).unwrap_or_else(|| panic!("shader line {}: `{line}`: no snippet shaders/{path}.wgsl", n + 1));
         import_into(out, body, snippet, seen);
     }
+}
+
+/// Expands every `//#opaque_locals` line of `text` from the fields of the
+/// `struct P` the text declares (see the module comment). A directive without
+/// such a struct, or a field of another type than u32 or f32, is a programming
+/// error in a template and panics.
+pub fn expand_opaque_locals(text: &str) -> String {
+    if !text.contains("//#opaque_locals") {
+        return text.to_string();
+    }
+    let fields = struct_fields(text, "P").unwrap_or_else(|| panic!("//#opaque_locals: the kernel declares no `struct P`"));
+    let mut out = String::with_capacity(text.len() + 40 * fields.len());
+    for line in text.lines() {
+        if line.trim() != "//#opaque_locals" {
+            out.push_str(line);
+            out.push('\n');
+            continue;
+        }
+        let indent = &line[..line.len() - line.trim_start().len()];
+        for (name, ty) in &fields {
+            let f = match ty.as_str() {
+                "u32" => "opaque",
+                "f32" => "opaque_f32",
+                _ => panic!("//#opaque_locals: field {name} of struct P is {ty}, not u32 or f32"),
+            };
+            out.push_str(&format!("{indent}let {name} = {f}(p.{name}, nwg);\n"));
+        }
+    }
+    out
+}
+
+/// The `(name, type)` fields of `struct NAME { .. }` in `text`, comments dropped.
+fn struct_fields(text: &str, name: &str) -> Option<Vec<(String, String)>> {
+    let start = text.find(&format!("struct {name} {{"))?;
+    let body = &text[start..];
+    let body = &body[body.find('{')? + 1..body.find('}')?];
+    let fields = body
+        .lines()
+        .map(|l| l.split("//").next().unwrap_or("").trim().trim_end_matches(','))
+        .filter(|l| !l.is_empty())
+        .filter_map(|l| l.split_once(':').map(|(n, t)| (n.trim().to_string(), t.trim().to_string())))
+        .collect();
+    Some(fields)
 }
 
 /// Resolves the `//#if` blocks of `text` with `value(name)` (None: unknown).
@@ -143,5 +192,16 @@ mod tests {
     #[should_panic(expected = "unknown constant NOPE")]
     fn unknown_names_are_programming_errors() {
         resolve("//#if NOPE\nx\n//#endif\n", &consts);
+    }
+
+    #[test]
+    fn opaque_locals_follow_struct_p() {
+        let text = "struct P {\n    n: u32, // count\n    scale: f32,\n}\nfn main() {\n    //#opaque_locals\n    let x = n;\n}\n";
+        let got = expand_opaque_locals(text);
+        assert!(
+            got.contains("    let n = opaque(p.n, nwg);\n    let scale = opaque_f32(p.scale, nwg);\n    let x = n;"),
+            "{got}"
+        );
+        assert_eq!(expand_opaque_locals("fn main() {}\n"), "fn main() {}\n");
     }
 }

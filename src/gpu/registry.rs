@@ -312,7 +312,7 @@ impl KernelSpec {
             }
             .unwrap();
         }
-        let text = super::preprocess::expand_imports(t.source, &snippet);
+        let text = super::preprocess::expand_opaque_locals(&super::preprocess::expand_imports(t.source, &snippet));
         let body = super::preprocess::resolve(&self.template_body(&text), &|n| self.const_u32(n));
         let main_prologue = self.write_runtime_decls(t, &mut s, &body);
         s.push_str(PRELUDE);
