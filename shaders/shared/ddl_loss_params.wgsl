@@ -33,7 +33,8 @@ struct P {
 @group(0) @binding(0) var<uniform> p: P;
 
 // Every field of p through opaque() (common.wgsl), so lavapipe compiles one
-// variant for every shape and constant.
+// variant for every shape and constant, as one value for ddl_loss_partials's
+// per-pixel function (the other two kernels take locals from //#opaque_locals).
 fn opaque_params(nwg: vec3<u32>) -> P {
     return P(
         opaque(p.n, nwg), opaque(p.h, nwg), opaque(p.w, nwg), opaque(p.out_off, nwg), opaque(p.out_bs, nwg),

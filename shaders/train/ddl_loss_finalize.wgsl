@@ -12,13 +12,7 @@
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let g = opaque_params(nwg);
-    let npx = g.npx;
-    let w_depth = g.w_depth;
-    let w_smooth = g.w_smooth;
-    let w_edge = g.w_edge;
-    let w_bimodal = g.w_bimodal;
-    let w_surfaces = g.w_surfaces;
+    //#opaque_locals
     let live = linear_id(gid, nwg) < 1u;
     let i = clamped_id(gid, nwg, 1u);
     let count = sums[i];

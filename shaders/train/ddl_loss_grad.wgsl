@@ -48,29 +48,7 @@ fn arm(c: f32, m: f32, q: f32, wgt: f32, on: bool) -> f32 {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let g = opaque_params(nwg);
-    let n = g.n;
-    let h = g.h;
-    let w = g.w;
-    let out_off = g.out_off;
-    let out_bs = g.out_bs;
-    let gt_off = g.gt_off;
-    let gt_bs = g.gt_bs;
-    let mask_off = g.mask_off;
-    let mask_bs = g.mask_bs;
-    let dout_off = g.dout_off;
-    let dout_bs = g.dout_bs;
-    let npx = g.npx;
-    let tau = g.tau;
-    let beta = g.beta;
-    let sbeta = g.smooth_beta;
-    let w_depth = g.w_depth;
-    let w_smooth = g.w_smooth;
-    let w_edge = g.w_edge;
-    let w_bimodal = g.w_bimodal;
-    let edge_pos = g.edge_pos;
-    let radius = g.radius;
-    let w_surfaces = g.w_surfaces;
+    //#opaque_locals
     let live = linear_id(gid, nwg) < n;
     let id = clamped_id(gid, nwg, n);
     let count = terms[5];
@@ -105,11 +83,11 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let dd1 = out[at(o, d1)];
     let dd2 = out[at(o, d2)];
     let ec = out[eo];
-    let wc = exp(sbeta * ec);
-    let wl = exp(sbeta * out[at(eo, l1)]);
-    let wr = exp(sbeta * out[at(eo, r1)]);
-    let wu = exp(sbeta * out[at(eo, u1)]);
-    let wd = exp(sbeta * out[at(eo, d1)]);
+    let wc = exp(smooth_beta * ec);
+    let wl = exp(smooth_beta * out[at(eo, l1)]);
+    let wr = exp(smooth_beta * out[at(eo, r1)]);
+    let wu = exp(smooth_beta * out[at(eo, u1)]);
+    let wd = exp(smooth_beta * out[at(eo, d1)]);
     let vc = mask[mi] > 0.5;
     let vl = mask[at(mi, l1)] > 0.5;
     let vr = mask[at(mi, r1)] > 0.5;
@@ -127,7 +105,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let g_smooth = cs * (2.0 * centre - around);
     let ax = select(0.0, abs(2.0 * dc - dl1 - dr1), in_x);
     let ay = select(0.0, abs(2.0 * dc - du1 - dd1), in_y);
-    let g_edge_smooth = select(0.0, cs * sbeta * wc * (ay + ax), vc);
+    let g_edge_smooth = select(0.0, cs * smooth_beta * wc * (ay + ax), vc);
     // depth, edge
     let gv = gt[gi];
     let g_depth = select(0.0, w_depth * inv_n * dsl1(dc - gv, beta), vc) + g_smooth;

@@ -145,18 +145,10 @@ impl DiskCache {
             return;
         }
         let Some(blob) = self.cache.get_data() else { return };
-        if let Err(e) = write_atomic(&self.path, &wrap_blob(&blob)) {
+        if let Err(e) = crate::io::atomic::write_atomic_creating_dir(&self.path, &wrap_blob(&blob)) {
             warn_once(&format!("cannot write {}: {e}", self.path.display()));
         }
     }
-}
-
-/// Creates the cache folder and writes atomically (crate::io::atomic).
-fn write_atomic(path: &Path, bytes: &[u8]) -> crate::Result<()> {
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| crate::Error::io(dir, e))?;
-    }
-    crate::io::atomic::write_atomic(path, bytes)
 }
 
 #[cfg(test)]

@@ -184,14 +184,11 @@ fn read_table(path: &std::path::Path) -> BTreeMap<String, ConvTiling> {
 /// Writes the table whole to a temporary file, then renames it over the old
 /// one, so a reader never sees half a file.
 fn write_table(path: &std::path::Path, adapter: &str, entries: &BTreeMap<String, ConvTiling>) -> Result<()> {
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    }
     let mut text = format!("# ddlmvs convolution tuning for {adapter}\n# layer\ttiling (written by the tuner)\n");
     for (k, t) in entries {
         text.push_str(&format!("{k}\t{}\n", format_tiling(t)));
     }
-    crate::io::atomic::write_atomic(path, text.as_bytes())
+    crate::io::atomic::write_atomic_creating_dir(path, text.as_bytes())
 }
 
 fn with_table<R>(gpu: &Gpu, f: impl FnOnce(&mut Table) -> R) -> R {
