@@ -14,7 +14,9 @@ mod tests {
     #[test]
     fn matches_the_published_test_vectors() {
         // FNV-1a 64 of "" and "a" (the reference values of the algorithm's authors)
-        assert_eq!(super::fnv1a(b"", super::FNV_OFFSET), 0xcbf2_9ce4_8422_2325);
-        assert_eq!(super::fnv1a(b"a", super::FNV_OFFSET), 0xaf63_dc4c_8601_ec8c);
+        let (empty, a) = (super::fnv1a(b"", super::FNV_OFFSET), super::fnv1a(b"a", super::FNV_OFFSET));
+        println!("fnv1a(\"\") = {empty:#018x}, fnv1a(\"a\") = {a:#018x} (exact)");
+        assert_eq!(empty, 0xcbf2_9ce4_8422_2325);
+        assert_eq!(a, 0xaf63_dc4c_8601_ec8c);
     }
 }

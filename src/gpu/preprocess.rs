@@ -198,6 +198,7 @@ mod tests {
     fn opaque_locals_follow_struct_p() {
         let text = "struct P {\n    n: u32, // count\n    scale: f32,\n}\nfn main() {\n    //#opaque_locals\n    let x = n;\n}\n";
         let got = expand_opaque_locals(text);
+        println!("expanded:\n{got}");
         assert!(
             got.contains("    let n = opaque(p.n, nwg);\n    let scale = opaque_f32(p.scale, nwg);\n    let x = n;"),
             "{got}"
