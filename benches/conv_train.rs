@@ -56,11 +56,7 @@ fn noise(n: usize, seed: u32) -> Vec<f32> {
 fn param(g: &Gpu, data: &[f32]) -> ParamSlice {
     let buf = g.buffer(data.len() as u64 * 4);
     g.queue.write_buffer(buf.raw(), 0, bytemuck::cast_slice(data));
-    ParamSlice {
-        buf,
-        offset: 0,
-        len: data.len(),
-    }
+    ParamSlice::new(buf, 0, data.len())
 }
 
 /// CPU time of all threads of this process (lavapipe's workers included), seconds.

@@ -52,11 +52,7 @@ fn main() {
     let zeros = |list: &mut CommandList| {
         let buf = g.buffer(hp.n_params as u64 * 4);
         record_fill(&g, list, "adam", &buf, 0, hp.n_params, 0.0);
-        ParamSlice {
-            buf,
-            offset: 0,
-            len: hp.n_params,
-        }
+        ParamSlice::new(buf, 0, hp.n_params)
     };
     let (m, v) = (zeros(&mut opt), zeros(&mut opt));
     g.run(&opt).unwrap();

@@ -39,7 +39,7 @@ fn main() -> ddlmvs::Result<()> {
             cache: None,
         });
         let create = t.elapsed().as_secs_f64();
-        let kernel = ddlmvs::gpu::context::Kernel {
+        let kernel = ddlmvs::gpu::compile::Kernel {
             label: path.clone(),
             pipeline,
             layout,

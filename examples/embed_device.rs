@@ -31,6 +31,7 @@ fn main() -> ddlmvs::Result<()> {
             width: 160,
             height: 120,
             lighting_changes: false,
+            ..Default::default()
         },
     )?;
 

@@ -261,6 +261,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     width: w,
                     height: h,
                     lighting_changes: true,
+                    ..Default::default()
                 },
             )?;
             if !dir.join("pair.txt").is_file() {

@@ -9,6 +9,16 @@ ensure_lavapipe() {
     fi
 }
 
+# Installs pycolmap (COLMAP's Python bindings, CPU build) for the test that fuses our
+# dense workspace with COLMAP's own fusion; without it that test prints `skipped`.
+ensure_pycolmap() {
+    if ! python3 -c "import pycolmap" 2>/dev/null; then
+        echo "installing pycolmap (for COLMAP's stereo_fusion in tests/colmap.rs)..."
+        python3 -m pip install --quiet pycolmap 2>&1 | tail -1 || true
+        python3 -c "import pycolmap" 2>/dev/null || echo "skipped: pycolmap could not be installed; the COLMAP fusion test will say so"
+    fi
+}
+
 # lavapipe warns without a runtime directory.
 if [ -z "${XDG_RUNTIME_DIR:-}" ]; then
     export XDG_RUNTIME_DIR="/tmp/xdg-runtime-$(id -u)"

@@ -39,9 +39,21 @@ VAL_REAL="${VAL_REAL:-}"
 # --edge-pos-weight and --surface-weight), passed as they are
 read -r -a extra <<< "${TRAIN_ARGS:-}"
 
+# Synthetic scenes with the statistics of photographs (issue 18):
+# SYNTH_TEXTURES=DIR textures the primitives with crops of the photos in DIR
+# (`ddlmvs synth --textures`); SYNTH_ARGS="..." further `ddlmvs synth` options
+# (e.g. --photometric --shared-crop 0.3). A scene folder rendered with other
+# options (its synth_args.txt differs; none = the plain options) is rendered again.
+SYNTH_TEXTURES="${SYNTH_TEXTURES:-}"
+read -r -a synth_extra <<< "${SYNTH_ARGS:-}"
+if [ -n "$SYNTH_TEXTURES" ]; then synth_extra+=(--textures "$SYNTH_TEXTURES"); fi
 scene() { # seed folder
-    if [ ! -f "$2/pair.txt" ]; then
-        "$BIN" synth "$2" --seed "$1" --views "$VIEWS" --size "$SIZE" --lighting
+    local args="--seed $1 --views $VIEWS --size $SIZE --lighting ${synth_extra[*]}"
+    local had="--seed $1 --views $VIEWS --size $SIZE --lighting " # folders from before synth_args.txt
+    if [ -f "$2/synth_args.txt" ]; then had="$(cat "$2/synth_args.txt")"; fi
+    if [ ! -f "$2/pair.txt" ] || [ "$had" != "$args" ]; then
+        "$BIN" synth "$2" --seed "$1" --views "$VIEWS" --size "$SIZE" --lighting "${synth_extra[@]}"
+        printf '%s' "$args" > "$2/synth_args.txt"
     fi
 }
 train_dirs=(); val_dirs=()

@@ -141,6 +141,21 @@ fn synthetic_camera(h: usize, w: usize) -> Camera {
     }
 }
 
+/// Environment variable: tiles of at most this many pixels a side for the full-resolution
+/// refinement, whatever fits (tests and measurements; src/model/tiling.rs).
+pub const TILE_ENV: &str = "DDLMVS_TILE";
+
+/// [`TILE_ENV`]'s value, when set: a whole number of pixels of at least 8.
+fn forced_tile() -> Result<Option<usize>> {
+    let Ok(v) = std::env::var(TILE_ENV) else { return Ok(None) };
+    match v.trim().parse::<usize>() {
+        Ok(t) if t >= 8 => Ok(Some(t)),
+        _ => Err(Error::Invalid(format!(
+            "{TILE_ENV}={v}: expected a tile side in pixels, at least 8"
+        ))),
+    }
+}
+
 /// Python's round-half-to-even of `n / 8`, times 8 (PatchmatchNet's size rule).
 pub fn round_to_8(n: usize) -> usize {
     let q = n / 8;
@@ -162,6 +177,9 @@ impl Engine {
 
     pub fn with_gpu(gpu: Arc<Gpu>, weights: &Weights, mut config: EngineConfig) -> Result<Engine> {
         let net = PatchmatchNet::load_with_head(weights, &gpu, config.head)?;
+        if config.network.tiling.tile.is_none() {
+            config.network.tiling.tile = forced_tile()?;
+        }
         config.network.propagate_stage3_first = config.stage3_propagation.unwrap_or(net.head_kind().propagate_stage3_first());
         Ok(Engine {
             gpu,
@@ -192,7 +210,8 @@ impl Engine {
         }
         let mut list = CommandList::new();
         let raw = self.gpu.upload(&[3, h, w], &t.data);
-        let view = self.record_image(&mut list, raw, input.camera);
+        let submit = |l: &CommandList| self.gpu.submit(l);
+        let view = self.record_image(&mut list, raw, input.camera, Some(&submit))?;
         self.gpu.submit(&list)?;
         Ok(PreparedImage {
             view,
@@ -202,7 +221,7 @@ impl Engine {
 
     /// Records the resize to a multiple of 8 (with the intrinsics scaled) and
     /// the features of an uploaded `[3, H, W]` image.
-    fn record_image(&self, list: &mut CommandList, raw: GpuTensor, mut camera: Camera) -> PreparedView {
+    fn record_image(&self, list: &mut CommandList, raw: GpuTensor, mut camera: Camera, flush: Option<Flush>) -> Result<PreparedView> {
         let (h, w) = (raw.shape[1], raw.shape[2]);
         let (nh, nw) = (round_to_8(h), round_to_8(w));
         let g = &self.gpu;
@@ -217,8 +236,8 @@ impl Engine {
             }
             out
         };
-        let features = self.net.feature.record(g, list, &image);
-        PreparedView { image, features, camera }
+        let features = self.net.record_features(g, list, &image, &self.config.network.tiling, flush)?;
+        Ok(PreparedView { image, features, camera })
     }
 
     /// Every kernel a view of `size` (height, width, before rounding) with
@@ -231,15 +250,15 @@ impl Engine {
             specs.borrow_mut().extend(l.dispatches.iter().map(|d| d.kernel.clone()));
         };
         let mut list = CommandList::new();
-        let view = self.record_image(&mut list, self.gpu.tensor(&[3, h, w]), synthetic_camera(h, w));
-        keep(&list);
-        let image = PreparedImage { view, original_size: size };
-        let srcs = vec![&image; sources.max(1)];
-        let mut list = CommandList::new();
         let flush = |l: &CommandList| {
             keep(l);
             Ok(())
         };
+        let view = self.record_image(&mut list, self.gpu.tensor(&[3, h, w]), synthetic_camera(h, w), Some(&flush))?;
+        keep(&list);
+        let image = PreparedImage { view, original_size: size };
+        let srcs = vec![&image; sources.max(1)];
+        let mut list = CommandList::new();
         self.record_infer(&mut list, &image, &srcs, Some(&flush))?;
         keep(&list);
         Ok(specs.into_inner())

@@ -32,6 +32,13 @@ pub enum Error {
         limit >> 20
     )]
     DeviceLimit { needed: u64, limit: u64 },
+    /// A view that needs more device memory than the budget allows, even tiled.
+    #[error(
+        "memory budget: this view needs {} MiB of device memory even with the smallest tiles, over the budget of {} MiB (--max-gpu-memory)",
+        needed >> 20,
+        budget >> 20
+    )]
+    MemoryBudget { needed: u64, budget: u64 },
     /// Caller passed arguments that cannot work together.
     #[error("{0}")]
     Invalid(String),

@@ -860,6 +860,50 @@ fn pycolmap_fusion(ws: &Path, ply: &Path) -> Option<Result<String, String>> {
     })
 }
 
+/// COLMAP's own fusion (pycolmap, where installed) of the dense workspace our depth maps
+/// make: the same geometry as our fusion of those maps.
+#[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
+fn colmap_fuses_our_dense_workspace_into_the_same_geometry() {
+    let Some(t) = temple() else { return };
+    if Command::new("python3")
+        .args(["-c", "import pycolmap"])
+        .output()
+        .map(|o| !o.status.success())
+        .unwrap_or(true)
+    {
+        println!("skipped: COLMAP fusion check (pycolmap is not installed; `pip install pycolmap`)");
+        return;
+    }
+    let dir = tmp("colmap-fusion");
+    let plan: Vec<(u32, Vec<u32>)> = t.scene.pairs.iter().map(|(r, s)| (*r, s[..4].to_vec())).collect();
+    let shape = ddlmvs::cli::infer::consensus_shape(&t.scene, &t.refdir, &plan);
+    println!("{}", write_dense_workspace(&t.scene, &plan, &t.refdir, &dir, 0.5, &shape).unwrap());
+    match pycolmap_fusion(&dir, &dir.join("colmap_fused.ply")) {
+        None => unreachable!("pycolmap was found above"),
+        Some(Ok(out)) => {
+            let (cloud, normals) = ddlmvs::fusion::ply::read_ply_normals(&dir.join("colmap_fused.ply")).unwrap();
+            let reference = ddlmvs::fusion::ply::read_ply(&t.refdir.join("fused.ply")).unwrap();
+            let near = share_near(&cloud.points, &reference.points, 2e-3);
+            println!(
+                "{out}: {} points (normals: {}), {:.2} % within 2 mm of PatchmatchNet's fused cloud of the same depth maps (tolerance >= 95 %)",
+                cloud.len(),
+                normals.is_some(),
+                100.0 * near
+            );
+            assert!(
+                cloud.len() > 10_000 && normals.is_some(),
+                "COLMAP's fusion of our maps should give a real cloud"
+            );
+            assert!(
+                near >= 0.95,
+                "COLMAP must see the same geometry: cameras, poses and pixel convention agree"
+            );
+        }
+        Some(Err(e)) => panic!("pycolmap stereo_fusion failed: {e}"),
+    }
+}
+
 #[test]
 #[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn mvsnet_scene_depths_become_a_colmap_dense_workspace_and_fuse_with_normals() {
@@ -895,29 +939,6 @@ fn mvsnet_scene_depths_become_a_colmap_dense_workspace_and_fuse_with_normals() {
     let a = read_array(&dir.join("stereo/depth_maps/00000003.png.photometric.bin")).unwrap();
     let (_, _, d) = read_pfm(&t.refdir.join("depth_est/00000003.pfm")).unwrap();
     assert_eq!(a.data, d);
-    match pycolmap_fusion(&dir, &dir.join("colmap_fused.ply")) {
-        None => println!("skipped: COLMAP fusion check (pycolmap is not installed)"),
-        Some(Ok(out)) => {
-            let (cloud, normals) = ddlmvs::fusion::ply::read_ply_normals(&dir.join("colmap_fused.ply")).unwrap();
-            let reference = ddlmvs::fusion::ply::read_ply(&t.refdir.join("fused.ply")).unwrap();
-            let near = share_near(&cloud.points, &reference.points, 2e-3);
-            println!(
-                "{out}: {} points (normals: {}), {:.2} % within 2 mm of PatchmatchNet's fused cloud of the same depth maps (tolerance >= 95 %)",
-                cloud.len(),
-                normals.is_some(),
-                100.0 * near
-            );
-            assert!(
-                cloud.len() > 10_000 && normals.is_some(),
-                "COLMAP's fusion of our maps should give a real cloud"
-            );
-            assert!(
-                near >= 0.95,
-                "COLMAP must see the same geometry: cameras, poses and pixel convention agree"
-            );
-        }
-        Some(Err(e)) => panic!("pycolmap stereo_fusion failed: {e}"),
-    }
 
     // `fuse --normals` on a COLMAP workspace (the reference depth maps renamed to the stems)
     let model = temple_model(&t.scene, &t.refdir, 16, &all_views());
@@ -1108,6 +1129,7 @@ fn consensus_normals_pass_colmaps_normal_check_across_views() {
         width: 160,
         height: 120,
         lighting_changes: false,
+        ..Default::default()
     };
     ddlmvs::synth::render_scene(&common::gpu(), &p)
         .unwrap()

@@ -22,6 +22,7 @@ fn trained_ddl_head_beats_patchmatchnet_on_a_held_out_scene() {
         width: 320,
         height: 240,
         lighting_changes: true,
+        ..Default::default()
     };
     render_scene(&gpu, &p).unwrap().write_mvsnet(&dir).unwrap();
     let pm = Engine::with_gpu(

@@ -90,11 +90,7 @@ fn layer(g: &Gpu, rng: &mut Rng, c: usize) -> Layer {
     }
     flat.extend(rng.vec(3, -1.0, 1.0));
     let t = g.upload(&[flat.len()], &flat);
-    let s = |k: usize| ParamSlice {
-        buf: t.buffer.clone(),
-        offset: lead + k * c,
-        len: c,
-    };
+    let s = |k: usize| ParamSlice::new(t.buffer.clone(), lead + k * c, c);
     let p = BnParams {
         gamma: s(0),
         beta: s(1),
@@ -218,16 +214,8 @@ fn graph(g: &Gpu, l: &Layer, x: &[f32], dy: &[f32], shape: Shape, relu: bool, up
     let dxy = concat(g, shape, 2 * c + 4, 5, &[(c + 3, dy), (1, &vec![SENTINEL; x.len()])]);
     let (xv, yv, dyv, dxv) = (&xy.views[0], &xy.views[1], &dxy.views[0], &dxy.views[1]);
     let grads = g.upload(&[2 * c + 9], &vec![SENTINEL; 2 * c + 9]);
-    let dgamma = ParamSlice {
-        buf: grads.buffer.clone(),
-        offset: 3,
-        len: c,
-    };
-    let dbeta = ParamSlice {
-        buf: grads.buffer.clone(),
-        offset: 5 + c,
-        len: c,
-    };
+    let dgamma = ParamSlice::new(grads.buffer.clone(), 3, c);
+    let dbeta = ParamSlice::new(grads.buffer.clone(), 5 + c, c);
     let mut list = CommandList::new();
     let fwd = BnForward {
         x: xv,
@@ -493,26 +481,10 @@ fn adam_gpu_matches_cpu_over_three_steps() {
     let pt = g.upload(&[n + 11], &[vec![0.5; 11], p.clone()].concat());
     let mvt = g.upload(&[2 * n + 4], &vec![0.0; 2 * n + 4]);
     let gt = g.tensor(&[n + 2]);
-    let ps = ParamSlice {
-        buf: pt.buffer.clone(),
-        offset: 11,
-        len: n,
-    };
-    let gs = ParamSlice {
-        buf: gt.buffer.clone(),
-        offset: 2,
-        len: n,
-    };
-    let ms = ParamSlice {
-        buf: mvt.buffer.clone(),
-        offset: 1,
-        len: n,
-    };
-    let vs = ParamSlice {
-        buf: mvt.buffer.clone(),
-        offset: n + 3,
-        len: n,
-    };
+    let ps = ParamSlice::new(pt.buffer.clone(), 11, n);
+    let gs = ParamSlice::new(gt.buffer.clone(), 2, n);
+    let ms = ParamSlice::new(mvt.buffer.clone(), 1, n);
+    let vs = ParamSlice::new(mvt.buffer.clone(), n + 3, n);
     let cfg = AdamConfig::default();
     let adam = Adam::new(&g, cfg);
     let mut list = CommandList::new();

@@ -79,11 +79,7 @@ fn param(g: &Gpu, rng: &mut Rng, data: &[f32], pre: usize) -> ParamSlice {
     all[pre..pre + data.len()].copy_from_slice(data);
     let buf = g.buffer(all.len() as u64 * 4);
     g.queue.write_buffer(buf.raw(), 0, bytemuck::cast_slice(&all));
-    ParamSlice {
-        buf,
-        offset: pre,
-        len: data.len(),
-    }
+    ParamSlice::new(buf, pre, data.len())
 }
 
 fn read_param(g: &Gpu, s: &ParamSlice) -> Vec<f32> {

@@ -436,7 +436,7 @@ fn refinement_elementwise_kernels_match_cpu() {
     list.push_shaped(
         &g,
         "refine",
-        KernelSpec::new(Shader::RefineOutput).u("H", h).u("W", w),
+        KernelSpec::new(Shader::RefineOutput).plane(h, w),
         vec![(&coef).into(), (&dn.buffer).into(), (&tr.buffer).into(), (&out.buffer).into()],
         h * w,
         0,

@@ -28,6 +28,7 @@ fn synth(seed: u64, root: &Path) -> SynthScene {
         width: 320,
         height: 240,
         lighting_changes: false,
+        ..Default::default()
     };
     let s = render_scene(&common::gpu(), &p).unwrap();
     s.write_mvsnet(root).unwrap();

@@ -117,8 +117,10 @@ fn kernels_clamp_their_index_instead_of_returning_early() {
     for path in kernel_files() {
         let name = path.file_name().unwrap().to_string_lossy().to_string();
         let file = std::fs::read_to_string(&path).unwrap();
-        // with its snippets, where a kernel may take its index (shared/bn_plane.wgsl)
+        // with its snippets, where a kernel may take its index (shared/bn_plane.wgsl), and its
+        // `//#entry` prologue
         let text = ddlmvs::gpu::preprocess::expand_imports(&file, &ddlmvs::gpu::registry::snippet);
+        let text = ddlmvs::gpu::preprocess::expand_entry(&text);
         if !text.contains("@compute") || name == "fma_probe.wgsl" {
             continue; // not a kernel; the probe runs one invocation
         }
@@ -140,25 +142,45 @@ fn kernels_clamp_their_index_instead_of_returning_early() {
 
 /// Every typed uniform struct of the host has the size naga gives its WGSL twin, so a field
 /// added on one side only fails here instead of shifting every later value on the device.
+/// One convention for bindings: every kernel and snippet declares its own
+/// with `//#bindings` (numbered by the preprocessor in the order the Rust side
+/// passes its buffers), none writes `@binding(n)` by hand.
+#[test]
+fn bindings_come_from_the_directive_only() {
+    let shared = concat!(env!("CARGO_MANIFEST_DIR"), "/shaders/shared");
+    let snippets = std::fs::read_dir(shared).unwrap().map(|e| e.unwrap().path());
+    let (mut files, mut directives, mut offenders) = (0, 0, Vec::new());
+    for path in kernel_files().into_iter().chain(snippets) {
+        let text = std::fs::read_to_string(&path).unwrap();
+        files += 1;
+        directives += text.lines().filter(|l| l.trim_start().starts_with("//#bindings ")).count();
+        if let Some(line) = text.lines().find(|l| l.contains("@binding(")) {
+            offenders.push(format!("{}: `{}`", path.display(), line.trim()));
+        }
+    }
+    println!("{files} shader files, {directives} //#bindings lines, hand-numbered bindings: {offenders:?}");
+    assert!(directives > 0 && offenders.is_empty());
+}
+
 #[test]
 fn host_uniform_structs_match_their_wgsl_layout() {
     use ddlmvs::fusion::matrices::{FinalParams, PairParams};
     use ddlmvs::gpu::Shader;
     use ddlmvs::gpu::registry::wgsl_struct_size;
     use ddlmvs::nn::patchmatch_ops::PmParamsBlock;
-    use ddlmvs::nn::{batchnorm, conv_train, mixture, reduce};
+    use ddlmvs::nn::{batchnorm, conv_train, mixture, patchmatch_train, reduce};
     use std::mem::size_of;
     let pairs = [
         (Shader::FuseReproject, "PairParams", std::mem::size_of::<PairParams>()),
         (Shader::FuseFinal, "FinalParams", std::mem::size_of::<FinalParams>()),
         (Shader::PmHypotheses, "PmParams", std::mem::size_of::<PmParamsBlock>()),
         // src/nn training kernels (helper B2)
-        (Shader::BatchnormTrain, "P", size_of::<batchnorm::BnTrainParams>()),
-        (Shader::BatchnormStats, "P", size_of::<batchnorm::BnStatsParams>()),
-        (Shader::BatchnormFinalize, "P", size_of::<batchnorm::BnFinalizeParams>()),
-        (Shader::BatchnormBwdFinalize, "P", size_of::<batchnorm::BnBwdFinalizeParams>()),
-        (Shader::BatchnormBwdReduce, "P", size_of::<batchnorm::BnBwdReduceParams>()),
-        (Shader::BatchnormBwd, "P", size_of::<batchnorm::BnBwdParams>()),
+        (Shader::BatchnormTrain, "P", size_of::<batchnorm::BnBlock>()),
+        (Shader::BatchnormStats, "P", size_of::<batchnorm::BnBlock>()),
+        (Shader::BatchnormFinalize, "P", size_of::<batchnorm::BnBlock>()),
+        (Shader::BatchnormBwdFinalize, "P", size_of::<batchnorm::BnBlock>()),
+        (Shader::BatchnormBwdReduce, "P", size_of::<batchnorm::BnBlock>()),
+        (Shader::BatchnormBwd, "P", size_of::<batchnorm::BnBlock>()),
         (Shader::Conv2dPack, "P", size_of::<conv_train::PackParams>()),
         (Shader::Conv2dTrain, "P", size_of::<conv_train::ConvTrainParams>()),
         (Shader::Conv2dBwdWeight, "P", size_of::<conv_train::BwdWeightParams>()),
@@ -170,6 +192,47 @@ fn host_uniform_structs_match_their_wgsl_layout() {
         (Shader::DdlLossPartials, "P", size_of::<ddlmvs::train::loss::LossBlock>()),
         (Shader::DdlLossFinalize, "P", size_of::<ddlmvs::train::loss::LossBlock>()),
         (Shader::DdlLossGrad, "P", size_of::<ddlmvs::train::loss::LossBlock>()),
+        (
+            Shader::PmDepthLossPartials,
+            "P",
+            size_of::<ddlmvs::train::pm_loss::PmDepthLossParams>(),
+        ),
+        (Shader::PmDepthLossGrad, "P", size_of::<ddlmvs::train::pm_loss::PmDepthLossParams>()),
+        // PatchMatch training backward (issue 19)
+        (Shader::PmRegressBwd, "P", size_of::<patchmatch_train::RegressBwdParams>()),
+        (Shader::PmCorrelationBwd, "P", size_of::<patchmatch_train::CorrelationBwdParams>()),
+        (Shader::PmWarpTrain, "P", size_of::<patchmatch_train::WarpTrainParams>()),
+        (Shader::PmWarpKeys, "P", size_of::<patchmatch_train::WarpTrainParams>()),
+        (Shader::TapCount, "P", size_of::<patchmatch_train::TapSortParams>()),
+        (Shader::TapScan, "P", size_of::<patchmatch_train::TapSortParams>()),
+        (Shader::TapPlace, "P", size_of::<patchmatch_train::TapSortParams>()),
+        (Shader::TapBucketSort, "P", size_of::<patchmatch_train::TapSortParams>()),
+        (Shader::TapGather, "P", size_of::<patchmatch_train::TapGatherParams>()),
+        (Shader::PmSampleKeys, "P", size_of::<patchmatch_train::SampleKeysParams>()),
+        (Shader::PmAggregateBwd, "P", size_of::<patchmatch_train::AggregateBwdParams>()),
+        (Shader::PmPropagationBwd, "P", size_of::<patchmatch_train::PropagationBwdParams>()),
+        (
+            Shader::PmFeatureWeightsBwd,
+            "P",
+            size_of::<patchmatch_train::FeatureWeightsBwdParams>(),
+        ),
+        (Shader::PmViewWeightBwd, "P", size_of::<patchmatch_train::ViewWeightBwdParams>()),
+        (Shader::PmCorrTrain, "P", size_of::<patchmatch_train::CorrTrainParams>()),
+        (Shader::PmFeatureCorr, "P", size_of::<patchmatch_train::FeatureCorrParams>()),
+        (Shader::PmViewWeightTrain, "P", size_of::<patchmatch_train::ViewWeightTrainParams>()),
+        (Shader::MlpSigmoid, "P", size_of::<ddlmvs::nn::mlp_train::MlpSigmoidParams>()),
+        (Shader::Upsample2Bwd, "P", size_of::<ddlmvs::nn::resize::Upsample2BwdParams>()),
+        (Shader::ConvDilatedFwd, "P", size_of::<ddlmvs::nn::conv_dilated::DilatedParams>()),
+        (
+            Shader::ConvDilatedBwdData,
+            "P",
+            size_of::<ddlmvs::nn::conv_dilated::DilatedParams>(),
+        ),
+        (
+            Shader::ConvDilatedBwdWeight,
+            "P",
+            size_of::<ddlmvs::nn::conv_dilated::DilatedParams>(),
+        ),
         // helper B1: the training step's uniforms
         (Shader::Adam, "P", std::mem::size_of::<ddlmvs::train::adam::AdamParams>()),
         (

@@ -103,6 +103,7 @@ fn directory_evaluation_of_a_synthetic_scene() {
         width: 64,
         height: 48,
         lighting_changes: false,
+        ..Default::default()
     };
     let s = ddlmvs::synth::render_scene(&gpu, &p).unwrap();
     let dir = std::env::temp_dir().join(format!("ddlmvs_synth_eval_{}", std::process::id()));

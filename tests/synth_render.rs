@@ -8,7 +8,9 @@ use ddlmvs::io::camera::{Camera, read_cam_file};
 use ddlmvs::io::pfm::read_pfm;
 use ddlmvs::synth::cpu::render_view_cpu;
 use ddlmvs::synth::world::{self, BOX, CYLINDER, RECT, SPHERE};
-use ddlmvs::synth::{SynthParams, SynthScene, render_scene, render_view};
+use ddlmvs::synth::{PhotoAtlas, PhotoOptions, SynthParams, SynthScene, render_scene, render_view, scene_desc};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 fn params(seed: u64, views: usize, w: usize, h: usize, lighting: bool) -> SynthParams {
     SynthParams {
@@ -17,6 +19,7 @@ fn params(seed: u64, views: usize, w: usize, h: usize, lighting: bool) -> SynthP
         width: w,
         height: h,
         lighting_changes: lighting,
+        ..Default::default()
     }
 }
 
@@ -26,8 +29,11 @@ fn gpu_kernel_matches_cpu_twin() {
     let (w, h) = (160, 120);
     let mut worst_depth = 0f32;
     let (mut n, mut id_diff, mut depth_bad, mut colour_bad, mut colour_max) = (0usize, 0usize, 0usize, 0usize, 0i32);
-    for (seed, lighting) in [(11u64, false), (12, true)] {
-        let desc = world::generate(seed);
+    let atlas = photo_atlas("twin");
+    for (seed, lighting, photos) in [(11u64, false, false), (12, true, false), (13, true, true)] {
+        let mut p = params(seed, 3, w, h, lighting);
+        p.textures = photos.then(|| atlas.clone());
+        let desc = scene_desc(&p);
         let rig = world::cameras(&desc, 3, w, h, lighting, seed);
         for cam in &rig {
             let (rgb, ids, depth) = render_view(&gpu, &desc, cam, w, h).unwrap();
@@ -55,7 +61,7 @@ fn gpu_kernel_matches_cpu_twin() {
     }
     let share = |k: usize| k as f64 / n as f64;
     println!(
-        "GPU vs CPU over {n} pixels ({}): primitive id differs {:.4} % (tol 0.1 %), depth rel > 1e-5 {:.4} % (tol 0.1 %, worst same-surface {worst_depth:.2e}), colour > ±1 {:.4} % (tol 0.2 %, worst {colour_max})",
+        "GPU vs CPU over {n} pixels ({}; seed 13 with photo textures): primitive id differs {:.4} % (tol 0.1 %), depth rel > 1e-5 {:.4} % (tol 0.1 %, worst same-surface {worst_depth:.2e}), colour > ±1 {:.4} % (tol 0.2 %, worst {colour_max})",
         gpu.adapter_name,
         100.0 * share(id_diff),
         100.0 * share(depth_bad),
@@ -304,4 +310,211 @@ fn written_scene_round_trips() {
     assert_eq!(img.data, s.images[0]);
     println!("cam.txt (exact f32), depth_gt PFM, mask PNG, images and pair.txt (3 sources each) round-trip; Scene::open reads the folder");
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// A folder of small photo-like PNGs ([`ddlmvs::synth::photo::photo_like`]) made here.
+fn photo_dir(tag: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("ddlmvs_photos_{tag}_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    for (k, img) in ddlmvs::synth::photo::photo_like(4, 77).iter().enumerate() {
+        ddlmvs::io::image::write_png_atomic(&dir.join(format!("photo{k}.png")), img.width, img.height, &img.data).unwrap();
+    }
+    dir
+}
+
+fn photo_atlas(tag: &str) -> Arc<PhotoAtlas> {
+    let dir = photo_dir(tag);
+    let a = PhotoAtlas::load_dir(&dir, "--textures").unwrap();
+    std::fs::remove_dir_all(&dir).unwrap();
+    Arc::new(a)
+}
+
+/// Pixels (with a right or lower neighbour) where the depth jumps by more than 5 %, and the
+/// share of them where the colour also jumps by more than 48 levels in some channel; the same
+/// share over pixels without a depth jump.
+fn colour_edge_shares(s: &SynthScene) -> (usize, f64, f64) {
+    let (w, h) = (s.width(), s.height());
+    let (mut de, mut de_col, mut flat, mut flat_col) = (0usize, 0usize, 0usize, 0usize);
+    for v in 0..s.images.len() {
+        let (img, d, m) = (&s.images[v], &s.depths[v], &s.masks[v]);
+        for y in 0..h - 1 {
+            for x in 0..w - 1 {
+                let i = y * w + x;
+                let mut depth_edge = false;
+                let mut colour_edge = false;
+                for j in [i + 1, i + w] {
+                    if !(m[i] && m[j]) {
+                        continue;
+                    }
+                    depth_edge |= (d[i] - d[j]).abs() > 0.05 * d[i].min(d[j]);
+                    colour_edge |= (0..3).any(|c| (img[i * 3 + c] as i32 - img[j * 3 + c] as i32).abs() > 48);
+                }
+                if !(m[i] && m[i + 1] && m[i + w]) {
+                    continue;
+                }
+                if depth_edge {
+                    de += 1;
+                    de_col += colour_edge as usize;
+                } else {
+                    flat += 1;
+                    flat_col += colour_edge as usize;
+                }
+            }
+        }
+    }
+    (de, de_col as f64 / de as f64, flat_col as f64 / flat as f64)
+}
+
+/// Colour-edge shares (at depth edges, elsewhere) over seeds 31–33 for procedural textures and
+/// `atlas` with shared crops 0.3 and 1, printed; returns them with the lifts (ratio of the two).
+fn edge_figures(atlas: &Arc<PhotoAtlas>, what: &str) -> (Vec<(f64, f64)>, Vec<f64>) {
+    let gpu = common::gpu();
+    let mut figures = Vec::new();
+    for (textures, shared) in [(None, 0.0), (Some(atlas.clone()), 0.3), (Some(atlas.clone()), 1.0)] {
+        let (mut n, mut at_edges, mut inside) = (0usize, 0f64, 0f64);
+        for seed in [31u64, 32, 33] {
+            let mut p = params(seed, 2, 192, 144, false);
+            p.textures = textures.clone();
+            p.photo = PhotoOptions {
+                shared_crop: shared,
+                ..Default::default()
+            };
+            let (k, e, f) = colour_edge_shares(&render_scene(&gpu, &p).unwrap());
+            n += k;
+            at_edges += e / 3.0;
+            inside += f / 3.0;
+        }
+        println!(
+            "{:>30}: {n} depth-edge pixels, {:.1} % of them strong colour edges (> 48 levels); {:.1} % of the other pixels",
+            if textures.is_none() {
+                "procedural".to_string()
+            } else {
+                format!("{what}, shared crop {shared}")
+            },
+            100.0 * at_edges,
+            100.0 * inside
+        );
+        figures.push((at_edges, inside));
+    }
+    // how much more often a depth edge is a colour edge than any other pixel is: the cue an edge
+    // head can learn from colour alone
+    let lift: Vec<f64> = figures.iter().map(|(e, f)| e / f).collect();
+    (figures, lift)
+}
+
+#[test]
+fn photo_textures_decouple_depth_edges_from_colour_edges() {
+    let (figures, lift) = edge_figures(&photo_atlas("edges"), "photo-like textures");
+    println!(
+        "photo-like textures: lift (share at depth edges / share elsewhere) {:.2} vs {:.2} procedural (need ≤ 0.8 ×), {:.2} with every crop shared (need lower still); colour edges inside surfaces {:.1} % vs {:.1} % (need more)",
+        lift[1],
+        lift[0],
+        lift[2],
+        100.0 * figures[1].1,
+        100.0 * figures[0].1
+    );
+    assert!(lift[1] <= 0.8 * lift[0]);
+    assert!(lift[2] < lift[1]);
+    assert!(figures[1].1 > figures[0].1, "photos put more colour edges inside surfaces");
+}
+
+/// The same with the images of a Middlebury *training* scene (Baby1) as the texture folder.
+#[test]
+fn middlebury_photo_textures_decouple_depth_edges_from_colour_edges() {
+    let Some(dir) = common::fixture("data/middlebury/Baby1/images") else {
+        return;
+    };
+    let atlas = Arc::new(PhotoAtlas::load_dir(&dir, "--textures").unwrap());
+    let (figures, lift) = edge_figures(&atlas, "Middlebury Baby1 textures");
+    // Found here: these photos are smoother inside than the procedural textures, so the lift
+    // rises (printed above, not asserted); what falls is the share of depth edges that are
+    // strong colour edges
+    println!(
+        "Middlebury Baby1 textures: depth edges that are strong colour edges {:.1} % vs {:.1} % procedural (need ≥ 10 points fewer), {:.1} % with every crop shared (need fewer still); lift (share at depth edges / share elsewhere) {:.2} vs {:.2}, {:.2} all shared",
+        100.0 * figures[1].0,
+        100.0 * figures[0].0,
+        100.0 * figures[2].0,
+        lift[1],
+        lift[0],
+        lift[2]
+    );
+    assert!(figures[1].0 + 0.10 <= figures[0].0);
+    assert!(figures[2].0 < figures[1].0);
+}
+
+#[test]
+fn photo_textures_are_deterministic() {
+    let gpu = common::gpu();
+    let atlas = photo_atlas("det");
+    let again = photo_atlas("det2");
+    assert!(
+        atlas.pixels == again.pixels && atlas.tiles == again.tiles,
+        "the same photos pack to the same atlas"
+    );
+    let mut p = params(7, 2, 96, 72, true);
+    p.textures = Some(atlas);
+    let a = render_scene(&gpu, &p).unwrap();
+    p.textures = Some(again);
+    let b = render_scene(&gpu, &p).unwrap();
+    p.textures = None;
+    let c = render_scene(&gpu, &p).unwrap();
+    assert!(
+        a.images == b.images && a.depths == b.depths && a.desc.primitives == b.desc.primitives,
+        "same seed and photos, different render"
+    );
+    assert_eq!(a.depths, c.depths, "photo textures must not move the geometry");
+    let differ = a.images[0].iter().zip(&c.images[0]).filter(|(x, y)| x != y).count() as f64 / a.images[0].len() as f64;
+    println!(
+        "photo textures: same seed, same bytes; same depths as procedural, {:.1} % of colour bytes differ (need > 50 %)",
+        100.0 * differ
+    );
+    assert!(differ > 0.5);
+}
+
+fn load_err(dir: &Path) -> String {
+    PhotoAtlas::load_dir(dir, "--textures").unwrap_err().to_string()
+}
+
+#[test]
+fn bad_texture_folders_are_errors() {
+    let dir = std::env::temp_dir().join(format!("ddlmvs_photos_bad_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("notes.txt"), "no images").unwrap();
+    let empty = load_err(&dir);
+    std::fs::write(dir.join("broken.png"), b"not a png").unwrap();
+    let broken = load_err(&dir);
+    let missing = load_err(&dir.join("nope"));
+    println!("no images: {empty}\nunreadable: {broken}\nmissing folder: {missing}");
+    assert!(empty.contains("--textures") && empty.contains("no .png"));
+    assert!(broken.contains("--textures") && broken.contains("broken.png"));
+    assert!(missing.contains("nope"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn photometric_variation_is_seeded_and_leaves_geometry() {
+    let gpu = common::gpu();
+    let mut p = params(9, 4, 96, 72, false);
+    let plain = render_scene(&gpu, &p).unwrap();
+    p.photometric = Some(ddlmvs::synth::Photometric::default());
+    let a = render_scene(&gpu, &p).unwrap();
+    let b = render_scene(&gpu, &p).unwrap();
+    assert!(a.images == b.images, "same seed, different photometric variation");
+    assert_eq!(a.depths, plain.depths);
+    let mean = |img: &[u8]| img.iter().map(|&v| v as f64).sum::<f64>() / img.len() as f64;
+    let spread = |s: &SynthScene| {
+        let m: Vec<f64> = s.images.iter().map(|i| mean(i)).collect();
+        m.iter().cloned().fold(f64::MIN, f64::max) - m.iter().cloned().fold(f64::MAX, f64::min)
+    };
+    let changed = a.images[0].iter().zip(&plain.images[0]).filter(|(x, y)| x != y).count() as f64 / a.images[0].len() as f64;
+    println!(
+        "photometric variation: same seed same bytes, depths unchanged; {:.1} % of view 0's bytes changed (need > 50 %); spread of view mean brightness {:.2} levels without, {:.2} with (need larger)",
+        100.0 * changed,
+        spread(&plain),
+        spread(&a)
+    );
+    assert!(changed > 0.5);
+    assert!(spread(&a) > spread(&plain));
 }

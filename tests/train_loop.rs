@@ -30,6 +30,7 @@ fn scene(dir: &Path, seed: u64) -> PathBuf {
             width: 128,
             height: 96,
             lighting_changes: false,
+            ..Default::default()
         },
     )
     .unwrap();
@@ -171,6 +172,7 @@ fn views_without_ground_truth_serve_only_as_sources() {
             width: 132,
             height: 100,
             lighting_changes: false,
+            ..Default::default()
         },
     )
     .unwrap();

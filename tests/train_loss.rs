@@ -6,9 +6,8 @@
 mod common;
 use std::sync::Arc;
 
-use common::{Rng, fixture, gpu, max_diff, share_within};
+use common::{Rng, chosen_mode, gpu, max_diff, ref_tensor, reference_file, share_within};
 use ddlmvs::gpu::{CommandList, Gpu, GpuBuffer};
-use ddlmvs::io::safetensors_io::load_safetensors;
 use ddlmvs::nn::fmap::Fmap;
 use ddlmvs::nn::mixture::{
     MixtureBackward, ch, mixture_backward_cpu, mixture_backward_t, mixture_forward_cpu, mixture_forward_t, record_mixture_backward_pass,
@@ -485,39 +484,23 @@ fn kink_margin(chain: &Chain) -> f64 {
     m
 }
 
-fn ref_tensor(sd: &ddlmvs::io::checkpoint::StateDict, name: &str) -> Vec<f32> {
-    sd.get(name)
-        .unwrap_or_else(|| panic!("reference tensor {name} missing"))
-        .data
-        .clone()
-}
-
 /// The reference training step: its outputs (mode rebuilt from pi0 / sigma)
 /// through the GPU loss; total within 1e-4 relative of `train.loss`, and each
 /// dout channel against `train.grad_output.*`.
 #[test]
 #[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
 fn loss_matches_reference_step() {
-    let Some(path) = fixture("reference/ddl/ddl_head_seed23.temple_view00.safetensors") else {
+    let Some(sd) = reference_file("reference/ddl/ddl_head_seed23.temple_view00.safetensors") else {
         return;
     };
     let g = gpu();
-    let sd = load_safetensors(&path).unwrap();
     let (h, w) = (128usize, 160usize);
     let n = h * w;
     let mut out = Vec::with_capacity(8 * n);
     for k in NAMES {
         out.extend(ref_tensor(&sd, &format!("train.output.{k}")));
     }
-    let mode: Vec<f32> = (0..n)
-        .map(|i| {
-            if out[5 * n + i] / out[3 * n + i] > (1.0 - out[5 * n + i]) / out[4 * n + i] {
-                1.0
-            } else {
-                0.0
-            }
-        })
-        .collect();
+    let mode = chosen_mode(&out[5 * n..6 * n], &out[3 * n..4 * n], &out[4 * n..5 * n]);
     let ties = (0..n)
         .filter(|&i| out[5 * n + i] / out[3 * n + i] == (1.0 - out[5 * n + i]) / out[4 * n + i])
         .count();

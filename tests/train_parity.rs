@@ -272,11 +272,7 @@ fn overfitting_one_crop_lowers_the_loss() {
     let mut zeros = || {
         let buf = g.buffer(hp.n_params as u64 * 4);
         record_fill(&g, &mut init, "adam", &buf, 0, hp.n_params, 0.0);
-        ParamSlice {
-            buf,
-            offset: 0,
-            len: hp.n_params,
-        }
+        ParamSlice::new(buf, 0, hp.n_params)
     };
     let (m, v) = (zeros(), zeros());
     g.run(&init).unwrap();

@@ -8,18 +8,15 @@ struct FinalParams {
     thr: vec4<f32>, // (photometric threshold, minimum consistent views, -, -)
 }
 
-@group(0) @binding(0) var<uniform> fp: FinalParams;
-@group(0) @binding(1) var<storage, read> ref_depth: array<f32>;   // [H, W]
-@group(0) @binding(2) var<storage, read> ref_conf: array<f32>;    // [H, W]
-@group(0) @binding(3) var<storage, read> acc: array<f32>;         // [2, H, W] (unread when !HAS_ACC)
-@group(0) @binding(4) var<storage, read_write> out: array<vec4<f32>>; // [H, W]
+// ref_depth: [H, W]
+// ref_conf: [H, W]
+// acc: [2, H, W] (unread when !HAS_ACC)
+// out: [H, W]
+//#bindings uniform fp: FinalParams; read ref_depth, ref_conf, acc; read_write out: array<vec4<f32>>
 
 const INVALID_BELOW: f32 = -1.0e37;
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let live = linear_id(gid, nwg) < HW;
-    let p = clamped_id(gid, nwg, HW);
+//#entry p < HW
     let d = ref_depth[p];
     var n = 0.0;
     var sum = 0.0;

@@ -12,10 +12,10 @@ struct PairParams {
     thr: vec4<f32>, // (pixel threshold, relative depth threshold, -, -)
 }
 
-@group(0) @binding(0) var<uniform> pp: PairParams;
-@group(0) @binding(1) var<storage, read> ref_depth: array<f32>;   // [H, W]
-@group(0) @binding(2) var<storage, read> src_depth: array<f32>;   // [SH, SW]
-@group(0) @binding(3) var<storage, read_write> acc: array<f32>;   // [2, H, W]: count, depth sum
+// ref_depth: [H, W]
+// src_depth: [SH, SW]
+// acc: [2, H, W]: count, depth sum
+//#bindings uniform pp: PairParams; read ref_depth, src_depth; read_write acc
 
 // Non-finite input values arrive as this sentinel (anything below -1e37).
 const INVALID_BELOW: f32 = -1.0e37;
@@ -48,10 +48,7 @@ fn sample_src(u: f32, v: f32) -> f32 {
     return select(s, -3.0e38, bad);
 }
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let live = linear_id(gid, nwg) < HW;
-    let p = clamped_id(gid, nwg, HW);
+//#entry p < HW
     var n = 0.0;
     var sum = 0.0;
     if (!FIRST) {

@@ -33,9 +33,7 @@ const CB4: u32 = COB / 4u;
 const WPC: u32 = K * K * CB4;
 const WPR: u32 = K * CB4;
 
-@group(0) @binding(0) var<storage, read> src: array<f32>;
-@group(0) @binding(1) var<storage, read_write> dst: array<f32>;
-@group(0) @binding(2) var<storage, read> wts: array<vec4<f32>>;
+//#bindings read src; read_write dst; read wts: array<vec4<f32>>
 
 fn out_index(c: u32, y: u32, x: u32) -> u32 {
     return OUT_OFF + c * OUT_CS + (y * OW + x) * OUT_XS;

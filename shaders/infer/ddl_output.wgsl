@@ -4,18 +4,10 @@
 // mix [6, H, W] = (Mu0, Mu1, sigma0, sigma1, pi0, edge), depth / mode [H, W];
 // mode = 1 where mode 0 has the higher peak (pi0 / sigma0 > pi1 / sigma1, strict).
 
-@group(0) @binding(0) var<uniform> coef: vec4<f32>;
-@group(0) @binding(1) var<storage, read> dn: array<f32>;
-@group(0) @binding(2) var<storage, read> z: array<f32>;
-@group(0) @binding(3) var<storage, read_write> depth: array<f32>;
-@group(0) @binding(4) var<storage, read_write> mix: array<f32>;
-@group(0) @binding(5) var<storage, read_write> mode: array<f32>;
+//#bindings uniform coef: vec4<f32>; read dn, z; read_write depth, mix, mode
 
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let live = linear_id(gid, nwg) < N;
-    let id = clamped_id(gid, nwg, N);
+//#entry id < N
     let y = id / W;
     let x = id % W;
     let dmin = coef.x;

@@ -9,9 +9,7 @@
 
 const CB4: u32 = COB / 4u;
 
-@group(0) @binding(0) var<storage, read> src: array<f32>;
-@group(0) @binding(1) var<storage, read_write> dst: array<f32>;
-@group(0) @binding(2) var<storage, read> wts: array<vec4<f32>>;
+//#bindings read src; read_write dst; read wts: array<vec4<f32>>
 
 fn store_out(oy: u32, ox: u32, c0: u32, v: vec4<f32>) {
     let nw = CIN * 9u * CB4;

@@ -1,14 +1,12 @@
 // Photometric confidence (SPEC 5): the probability mass of the 4 hypotheses
 // around the expected hypothesis index, [idx-1, idx+2].
 
-@group(0) @binding(0) var<storage, read> prob: array<f32>;         // [NH, H, W]
-@group(0) @binding(1) var<storage, read_write> conf: array<f32>;   // [H, W]
+// prob: [NH, H, W]
+// conf: [H, W]
+//#bindings read prob; read_write conf
 
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let live = linear_id(gid, nwg) < HW;
-    let p = clamped_id(gid, nwg, HW);
+//#entry p < HW
     var e = 0.0;
     for (var d = 0u; d < NH; d++) {
         e += f32(d) * prob[d * HW + p];

@@ -4,10 +4,10 @@
 // 9 evaluation positions (variant B), group-correlate with the centre feature,
 // then sigmoid(MLP). Features are channel-interleaved [H, W, C] as vec4.
 
-@group(0) @binding(0) var<storage, read> feat: array<vec4<f32>>;   // [H, W, C/4]
-@group(0) @binding(1) var<storage, read> eval_offsets: array<f32>; // [18, H, W]
-@group(0) @binding(2) var<uniform> mlpw: array<vec4<f32>, 4u * G + 45u>;
-@group(0) @binding(3) var<storage, read_write> fw_out: array<f32>; // [9, H, W]
+// feat: [H, W, C/4]
+// eval_offsets: [18, H, W]
+// fw_out: [9, H, W]
+//#bindings read feat: array<vec4<f32>>, eval_offsets; uniform mlpw: array<vec4<f32>, 4u * G + 45u>; read_write fw_out
 
 // C4 = C / 4 and CG4 = C4 / G are run-time values, like C and ED (one
 // pipeline per group count G).
@@ -33,10 +33,7 @@ fn correlations(p: u32, k: u32) -> array<f32, 8> {
     return c;
 }
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let live = linear_id(gid, nwg) < HW;
-    let p = clamped_id(gid, nwg, HW);
+//#entry p < HW
     // The nine positions' correlations three at a time in a loop, then the
     // nine MLPs unrolled, outside any loop (see mlp_eval). With all nine
     // correlations unrolled, a pipeline took 12-20 s to compile on lavapipe

@@ -5,10 +5,10 @@
 // hypothesis at the learned propagation positions, appended, and all NH = NS + P
 // hypotheses sorted by ascending depth.
 
-@group(0) @binding(0) var<uniform> prm: PmParams;
-@group(0) @binding(1) var<storage, read> prev_depth: array<f32>;   // [H, W] (unused when INIT)
-@group(0) @binding(2) var<storage, read> prop_offsets: array<f32>; // [2P, H, W] (unused when P = 0)
-@group(0) @binding(3) var<storage, read_write> hyp_out: array<f32>; // [NH, H, W]
+// prev_depth: [H, W] (unused when INIT)
+// prop_offsets: [2P, H, W] (unused when P = 0)
+// hyp_out: [NH, H, W]
+//#bindings uniform prm: PmParams; read prev_depth, prop_offsets; read_write hyp_out
 
 
 fn jitter(pixel: u32, k: u32) -> f32 {
@@ -37,10 +37,7 @@ fn middle(pixel: u32) -> f32 {
     return perturbed(pixel, NS / 2u);
 }
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let live = linear_id(gid, nwg) < HW;
-    let p = clamped_id(gid, nwg, HW);
+//#entry p < HW
     let x = f32(p % W);
     let y = f32(p / W);
     var hyp: array<f32, NH>;

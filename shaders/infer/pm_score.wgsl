@@ -4,19 +4,16 @@
 // sampled at the 9 evaluation positions (variant B), times the feature weights,
 // normalised; the cost sampled at the same positions is averaged with them.
 
-@group(0) @binding(0) var<uniform> prm: PmParams;
-@group(0) @binding(1) var<storage, read> hyp: array<f32>;          // [NH, H, W]
-@group(0) @binding(2) var<storage, read> cost: array<f32>;         // [NH, H, W]
-@group(0) @binding(3) var<storage, read> fw: array<f32>;           // [9, H, W]
-@group(0) @binding(4) var<storage, read> eval_offsets: array<f32>; // [18, H, W]
-@group(0) @binding(5) var<storage, read_write> prob: array<f32>;   // [NH, H, W]
-@group(0) @binding(6) var<storage, read_write> depth: array<f32>;  // [H, W]
+// hyp: [NH, H, W]
+// cost: [NH, H, W]
+// fw: [9, H, W]
+// eval_offsets: [18, H, W]
+// prob: [NH, H, W]
+// depth: [H, W]
+//#bindings uniform prm: PmParams; read hyp, cost, fw, eval_offsets; read_write prob, depth
 
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let live = linear_id(gid, nwg) < HW;
-    let p = clamped_id(gid, nwg, HW);
+//#entry p < HW
     var taps: array<Taps, 9>;
     var wf: array<f32, 9>;
     for (var k = 0u; k < 9u; k++) {

@@ -2,14 +2,13 @@
 // View aggregation (SPEC 3.3 d4) and the similarity MLP (d5): cost[d, p] =
 // MLP(agg[:, d, p] / (1e-5 + sum_v VW_v(p))).
 
-@group(0) @binding(0) var<storage, read> agg: array<f32>;           // [G, NH, H, W]
-@group(0) @binding(1) var<storage, read> view_weights: array<f32>;  // [V, H, W]
-@group(0) @binding(2) var<uniform> mlpw: array<vec4<f32>, 4u * G + 45u>;
-@group(0) @binding(3) var<storage, read_write> cost: array<f32>;    // [NH, H, W]
+// agg: [G, NH, H, W]
+// view_weights: [V, H, W]
+// cost: [NH, H, W]
+//#bindings read agg, view_weights; uniform mlpw: array<vec4<f32>, 4u * G + 45u>; read_write cost
 
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+//#entry
     let live = linear_id(gid, nwg) < NH * HW;
     let id = clamped_id(gid, nwg, NH * HW);
     let d = div_rt(id, HW); // HW known at run time

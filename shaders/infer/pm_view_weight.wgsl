@@ -8,9 +8,9 @@
 // pixel (sharing one load of the reference feature) and writes their max to
 // part_out[NDG, H, W]; pm_view_weight_max reduces the NDG partial maxima.
 
-@group(0) @binding(4) var<uniform> mlpw: array<vec4<f32>, 4u * G + 45u>;
-@group(0) @binding(5) var<storage, read_write> part_out: array<f32>; // [NDG, H, W] of this view
-@group(0) @binding(6) var<storage, read_write> sim_out: array<f32>; // [G, NH, H, W] of this view
+// part_out: [NDG, H, W] of this view
+// sim_out: [G, NH, H, W] of this view
+//#bindings uniform mlpw: array<vec4<f32>, 4u * G + 45u>; read_write part_out, sim_out
 
 // Bindings 0-3 (warp block, reference and source features, hypotheses) and
 // sample_src come from warp_source.wgsl.
@@ -22,8 +22,7 @@ fn best_of(best: f32, c: array<f32, 8>, d: u32) -> f32 {
     return select(best, max(best, sigmoid(mlp_eval(c))), d < NH);
 }
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+//#entry
     let live = linear_id(gid, nwg) < NDG * HW;
     let id = clamped_id(gid, nwg, NDG * HW);
     let dg = id / HW;

@@ -4,8 +4,9 @@
 // invocation per (hypothesis, pixel); no warped feature volume is stored, only
 // the running sum agg[G, NH, H, W] += VW_v * Sim_v.
 
-@group(0) @binding(4) var<storage, read> view_weights: array<f32>;    // [V, H, W]
-@group(0) @binding(5) var<storage, read_write> agg: array<f32>;       // [G, NH, H, W]
+// view_weights: [V, H, W]
+// agg: [G, NH, H, W]
+//#bindings read view_weights; read_write agg
 
 // Bindings 0-3 (warp block, reference and source features, hypotheses) and
 // sample_src come from warp_source.wgsl.
@@ -13,8 +14,7 @@
 // DPI hypotheses per invocation share one load of the reference feature.
 const NDG: u32 = (NH + DPI - 1u) / DPI;
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+//#entry
     let live = linear_id(gid, nwg) < NDG * HW;
     let id = clamped_id(gid, nwg, NDG * HW);
     let d0 = (id / HW) * DPI;

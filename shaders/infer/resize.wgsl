@@ -5,11 +5,9 @@
 // at element IN_OFF. The sizes and IN_OFF are run-time values (one pipeline
 // for every image size), C and the flags constants.
 
-@group(0) @binding(0) var<storage, read> src: array<f32>;
-@group(0) @binding(1) var<storage, read_write> dst: array<f32>;
+//#bindings read src; read_write dst
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+//#entry
     let live = linear_id(gid, nwg) < C * OH * OW;
     let id = clamped_id(gid, nwg, C * OH * OW);
     // id = (c * OH + oy) * OW + ox, divided by run-time sizes (see div_rt)

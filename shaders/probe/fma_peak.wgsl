@@ -13,13 +13,11 @@ struct Params {
     n: u32,
 }
 
-@group(0) @binding(0) var<uniform> params: Params;
-@group(0) @binding(1) var<storage, read_write> dst: array<f32>;
+//#bindings uniform params: Params; read_write dst
 
 {{TYPE}}
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+//#entry
     let m0 = params.m;
     let c0 = params.c;
     let step = params.step;

@@ -1,7 +1,9 @@
 // ---- where an invocation of a BatchNorm kernel works (batchnorm_stats,
 // batchnorm_train, batchnorm_bwd_reduce, batchnorm_bwd) ----
-// The kernels run over maps [b, c, hw] (batch item, channel, pixel); the
-// importing kernel's uniform block `p` holds their sizes `c`, `b` and `hw`.
+// The kernels run over maps [b, c, hw] (batch item, channel, pixel) whose
+// sizes and places are in the uniform block `p` (bn_params.wgsl).
+
+//#import shared/bn_params
 
 struct Plane {
     c: u32,
@@ -52,6 +54,23 @@ fn group_plane(gid: vec3<u32>, nwg: vec3<u32>, groups: u32) -> Plane {
 // `bstride`.
 fn plane_at(q: Plane, off: u32, bstride: u32) -> u32 {
     return off + q.item * bstride + q.ch * q.hw;
+}
+
+// Where the invocation's plane starts in the maps x, y, dy and dx.
+fn x_at(q: Plane, nwg: vec3<u32>) -> u32 {
+    return plane_at(q, opaque(p.x_off, nwg), opaque(p.x_bstride, nwg));
+}
+
+fn y_at(q: Plane, nwg: vec3<u32>) -> u32 {
+    return plane_at(q, opaque(p.y_off, nwg), opaque(p.y_bstride, nwg));
+}
+
+fn dy_at(q: Plane, nwg: vec3<u32>) -> u32 {
+    return plane_at(q, opaque(p.dy_off, nwg), opaque(p.dy_bstride, nwg));
+}
+
+fn dx_at(q: Plane, nwg: vec3<u32>) -> u32 {
+    return plane_at(q, opaque(p.dx_off, nwg), opaque(p.dx_bstride, nwg));
 }
 
 // The gradient g of a BatchNorm output: dy, or dy * (y > 0) after a fused

@@ -1,18 +1,8 @@
 //#import shared/ddl_loss_params
+//#import shared/smooth_l1
 // The per-pixel maths that ddl_loss_partials and ddl_loss_grad share (SPEC 7
 // and the two terms beyond it, src/train/loss.rs). The kernels declare `gt`
 // and `mask`.
-
-// PyTorch's smoothness-L1 with threshold beta.
-fn sl1(e: f32, beta: f32) -> f32 {
-    let a = abs(e);
-    return select(a - 0.5 * beta, 0.5 * a * a / beta, a < beta);
-}
-
-// d smooth-L1(e) / d e with threshold beta (PyTorch; sign(0) = 0).
-fn dsl1(e: f32, beta: f32) -> f32 {
-    return select(sign(e), e / beta, abs(e) < beta);
-}
 
 // Laplacian density pi * exp(-|e| / s) / (2 s).
 fn laplace(pi: f32, e: f32, s: f32) -> f32 {

@@ -30,7 +30,7 @@ struct P {
     w_surfaces: f32,
 }
 
-@group(0) @binding(0) var<uniform> p: P;
+//#bindings uniform p: P
 
 // Every field of p through opaque() (common.wgsl), so lavapipe compiles one
 // variant for every shape and constant, as one value for ddl_loss_partials's

@@ -1,10 +1,11 @@
 // ---- shared by the warping kernels (pm_view_weight, pm_warp_accumulate) ----
 // Bindings 0-3 and bilinear sampling (variant A taps) of the source feature.
 
-@group(0) @binding(0) var<uniform> warp: array<vec4<f32>, 4>;        // rows [R | t], then (view index, first view, -, -)
-@group(0) @binding(1) var<storage, read> ref_feat: array<vec4<f32>>;  // [H, W, C/4]
-@group(0) @binding(2) var<storage, read> src_feat: array<vec4<f32>>;  // [H, W, C/4]
-@group(0) @binding(3) var<storage, read> hyp: array<f32>;             // [NH, H, W]
+// warp: rows [R | t], then (view index, first view, -, -)
+// ref_feat: [H, W, C/4]
+// src_feat: [H, W, C/4]
+// hyp: [NH, H, W]
+//#bindings uniform warp: array<vec4<f32>, 4>; read ref_feat: array<vec4<f32>>, src_feat: array<vec4<f32>>, hyp
 
 const C4: u32 = C / 4u;
 const CG4: u32 = C4 / G;

@@ -1,10 +1,13 @@
 // Ray-casts one view of a procedural scene (src/synth). One invocation per pixel.
 // Constants: W, H (image size), NPRIM (number of primitives).
 //
-// Primitive i occupies 6 vec4 in `prims` (layout in src/synth/scene.rs):
+// Primitive i occupies 8 vec4 in `prims` (layout in src/synth/world.rs):
 //   [0] centre.xyz, kind (0 sphere, 1 box, 2 rectangle, 3 cylinder)
 //   [1] axis0.xyz, s0     [2] axis1.xyz, s1     [3] axis2.xyz, s2
 //   [4] colour A.rgb, pattern    [5] colour B.rgb, pattern scale
+//   [6] photo tile offset, width, height (pixels of `atlas`), photo mix (0 = procedural only)
+//   [7] crop origin x, y (photo pixels), scale (photo pixels per metre), unused
+// `atlas` holds the photos, one word per pixel: r | g << 8 | b << 16 (src/synth/photo.rs).
 // Output: out[p] = r | g << 8 | b << 16 | (primitive + 1) << 24 (0 = nothing hit),
 //         out[W*H + p] = bits of the depth along the camera z axis (0.0 where nothing is hit).
 // The CPU twin in src/synth/cpu.rs follows this file operation for operation.
@@ -18,9 +21,7 @@ struct View {
     tint: vec4<f32>,    // light colour, .w = ambient level
 }
 
-@group(0) @binding(0) var<uniform> view: View;
-@group(0) @binding(1) var<storage, read> prims: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read_write> out: array<u32>;
+//#bindings uniform view: View; read prims: array<vec4<f32>>, atlas: array<u32>; read_write out: array<u32>
 
 const BIG: f32 = 1e30;
 const TMIN: f32 = 1e-3;
@@ -46,7 +47,7 @@ fn guard(x: f32) -> f32 {
 
 // (t, normal) of the nearest intersection with t > TMIN, t = BIG when missed.
 fn intersect(i: u32, o: vec3<f32>, d: vec3<f32>) -> vec4<f32> {
-    let b = i * 6u;
+    let b = i * 8u;
     let p0 = prims[b];
     let a0 = prims[b + 1u];
     let a1 = prims[b + 2u];
@@ -188,9 +189,55 @@ fn fract1(x: f32) -> f32 {
     return x - floor(x);
 }
 
-// Albedo of primitive i at the world point p (solid texture, so views agree).
-fn albedo(i: u32, p: vec3<f32>) -> vec3<f32> {
-    let b = i * 6u;
+// Mirrored repeat of x into [0, n - 1].
+fn mirror(x: f32, n: f32) -> f32 {
+    let period = 2.0 * (n - 1.0);
+    var t = x - floor(x / period) * period;
+    if (t > n - 1.0) {
+        t = period - t;
+    }
+    return t;
+}
+
+fn texel(off: u32, w: u32, x: u32, y: u32) -> vec3<f32> {
+    let v = atlas[off + y * w + x];
+    return vec3<f32>(f32(v & 255u), f32((v >> 8u) & 255u), f32((v >> 16u) & 255u)) / 255.0;
+}
+
+// Photo colour of primitive i at q (relative to its centre) with normal n: surface coordinates along the
+// two local axes closest to the surface plane, through the primitive's crop, bilinear.
+fn photo(i: u32, q: vec3<f32>, n: vec3<f32>) -> vec3<f32> {
+    let b = i * 8u;
+    let a0 = prims[b + 1u].xyz;
+    let a1 = prims[b + 2u].xyz;
+    let a2 = prims[b + 3u].xyz;
+    let tile = prims[b + 6u];
+    let crop = prims[b + 7u];
+    let l = vec3<f32>(abs(dot3(n, a0)), abs(dot3(n, a1)), abs(dot3(n, a2)));
+    var uv = vec2<f32>(dot3(q, a0), dot3(q, a1));
+    if (l.x >= l.y && l.x >= l.z) {
+        uv = vec2<f32>(dot3(q, a1), dot3(q, a2));
+    } else if (l.y >= l.z) {
+        uv = vec2<f32>(dot3(q, a0), dot3(q, a2));
+    }
+    let x = mirror(crop.x + uv.x * crop.z, tile.y);
+    let y = mirror(crop.y + uv.y * crop.z, tile.z);
+    let off = u32(tile.x);
+    let w = u32(tile.y);
+    let x0 = min(u32(floor(x)), w - 1u);
+    let y0 = min(u32(floor(y)), u32(tile.z) - 1u);
+    let x1 = min(x0 + 1u, w - 1u);
+    let y1 = min(y0 + 1u, u32(tile.z) - 1u);
+    let fx = x - f32(x0);
+    let fy = y - f32(y0);
+    let top = lerp3(texel(off, w, x0, y0), texel(off, w, x1, y0), fx);
+    let bottom = lerp3(texel(off, w, x0, y1), texel(off, w, x1, y1), fx);
+    return lerp3(top, bottom, fy);
+}
+
+// Albedo of primitive i at the world point p with normal n (solid or surface-mapped texture, so views agree).
+fn albedo(i: u32, p: vec3<f32>, n: vec3<f32>) -> vec3<f32> {
+    let b = i * 8u;
     let q = p - prims[b].xyz;
     let ca = prims[b + 4u];
     let cb = prims[b + 5u];
@@ -217,15 +264,19 @@ fn albedo(i: u32, p: vec3<f32>) -> vec3<f32> {
         t = clamp((fbm - 0.42) * 6.0, 0.0, 1.0);
         shade = 0.75 + 0.5 * n4;
     }
-    return lerp3(ca.xyz, cb.xyz, t) * shade;
+    let procedural = lerp3(ca.xyz, cb.xyz, t) * shade;
+    let pmix = prims[b + 6u].w;
+    if (pmix > 0.0) {
+        return lerp3(procedural, photo(i, q, n), pmix);
+    }
+    return procedural;
 }
 
 fn to_u8(x: f32) -> u32 {
     return u32(clamp(x, 0.0, 1.0) * 255.0 + 0.5);
 }
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+//#entry
     // no early return past the last pixel (see clamped_id in common.wgsl);
     // the surplus invocations redo the last pixel and store nothing
     let live = linear_id(gid, nwg) < W * H;
@@ -268,7 +319,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             }
         }
     }
-    let c = albedo(hit - 1u, p) * view.tint.xyz * (view.tint.w + view.light.w * lambert);
+    let c = albedo(hit - 1u, p, n) * view.tint.xyz * (view.tint.w + view.light.w * lambert);
     if (live) {
         out[id] = to_u8(c.x) | (to_u8(c.y) << 8u) | (to_u8(c.z) << 16u) | (hit << 24u);
         out[W * H + id] = bitcast<u32>(t);

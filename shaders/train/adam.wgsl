@@ -27,17 +27,10 @@ struct Step {
     unused1: f32,
 }
 
-@group(0) @binding(0) var<uniform> p: P;
-@group(0) @binding(1) var<uniform> s: Step;
-@group(0) @binding(2) var<storage, read_write> params: array<f32>;
 // only read; read_write so that it may share a buffer with the moments.
-@group(0) @binding(3) var<storage, read_write> grads: array<f32>;
-@group(0) @binding(4) var<storage, read_write> m: array<f32>;
-@group(0) @binding(5) var<storage, read_write> v: array<f32>;
+//#bindings uniform p: P, s: Step; read_write params, grads, m, v
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    //#opaque_locals
+//#entry
     let step_size = s.step_size;
     let bc2_sqrt = s.bc2_sqrt;
     let live = linear_id(gid, nwg) < n;

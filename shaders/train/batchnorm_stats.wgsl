@@ -8,33 +8,12 @@
 // neighbouring elements. Chunks of channel c are ordered (batch item, chunk
 // in plane), so the invocation index is also the index of its partial sum.
 
-struct P {
-    c: u32,
-    b: u32,
-    hw: u32,
-    chunk: u32,
-    cpp: u32,       // chunks per plane
-    x_off: u32,
-    x_bstride: u32,
-    pass_: u32,
-    n: u32,         // elements per channel (b * hw)
-    sum_off: u32,   // where the channel sums of pass 0 are in `stats`
-}
+//#bindings read x, stats; read_write part
 
-@group(0) @binding(0) var<uniform> p: P;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> stats: array<f32>;
-@group(0) @binding(3) var<storage, read_write> part: array<f32>;
-
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let chunk = opaque(p.chunk, nwg);
-    let cpp = opaque(p.cpp, nwg);
-    let squares = opaque(p.pass_, nwg) == 1u;
-    let n = opaque(p.n, nwg);
-    let sum_off = opaque(p.sum_off, nwg);
+//#entry
+    let squares = pass_ == 1u;
     let q = chunk_plane(gid, nwg, cpp);
-    let base = plane_at(q, opaque(p.x_off, nwg), opaque(p.x_bstride, nwg));
+    let base = x_at(q, nwg);
     let mean = select(0.0, stats[sum_off + q.ch] / f32(n), squares);
     var acc = 0.0;
     for (var j = 0u; j < chunk; j++) {

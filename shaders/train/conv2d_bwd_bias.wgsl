@@ -4,26 +4,14 @@
 // row by row, columns in order; reduce_rows.wgsl adds the chunks up.
 
 struct P {
-    batch: u32,
-    c: u32,
-    h: u32,
-    w: u32,
-    off: u32,
-    bs: u32,
-    chunk_rows: u32,
-    nchunks: u32,
+    batch: u32, c: u32, h: u32, w: u32, // dy's shape [batch, c, h, w]
+    off: u32, bs: u32,                  // dy's view: item k starts at off + k * bs
+    chunk_rows: u32, nchunks: u32,
 }
 
-@group(0) @binding(0) var<uniform> p: P;
-@group(0) @binding(1) var<storage, read> dy: array<f32>;
-@group(0) @binding(2) var<storage, read_write> part: array<f32>;
+//#bindings uniform p: P; read dy; read_write part
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    //#opaque_locals
-    let n = c * nchunks;
-    let live = linear_id(gid, nwg) < n;
-    let id = clamped_id(gid, nwg, n);
+//#entry id < c * nchunks
     let o = id / nchunks;
     let chunk = id % nchunks;
     let row0 = chunk * chunk_rows;

@@ -41,13 +41,8 @@ struct P {
     nchunks: u32,
 }
 
-@group(0) @binding(0) var<uniform> p: P;
-@group(0) @binding(1) var<storage, read> gsrc: array<f32>;
-@group(0) @binding(2) var<storage, read> src: array<f32>;
-@group(0) @binding(3) var<storage, read_write> part: array<f32>;
 // The same buffers as gsrc and src, for the aligned loads.
-@group(0) @binding(4) var<storage, read> gsrc4: array<vec4<f32>>;
-@group(0) @binding(5) var<storage, read> src4: array<vec4<f32>>;
+//#bindings uniform p: P; read gsrc, src; read_write part; read gsrc4: array<vec4<f32>>, src4: array<vec4<f32>>
 
 const KK: u32 = K * K;
 // vec4s of grid channels.
@@ -206,9 +201,7 @@ fn group_store(j: u32, a: ptr<function, Slots>, g0: u32, n_i: u32, chunk: u32, n
     }
 }
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    //#opaque_locals
+//#entry
     // invocations: (chunk, row-group block, grid-channel block), the last fastest
     let ngb = (ng + GB - 1u) / GB;
     let nrg = nwc * K;

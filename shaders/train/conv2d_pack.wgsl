@@ -16,18 +16,11 @@ struct P {
     flags: u32,
 }
 
-@group(0) @binding(0) var<uniform> p: P;
-@group(0) @binding(1) var<storage, read> wsrc: array<f32>;
-@group(0) @binding(2) var<storage, read_write> packed: array<f32>;
+//#bindings uniform p: P; read wsrc; read_write packed
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let first = opaque(p.first, nwg);
-    let second = opaque(p.second, nwg);
-    let kk = opaque(p.kk, nwg);
-    let w_off = opaque(p.w_off, nwg);
-    let over_second = (opaque(p.flags, nwg) & 1u) != 0u;
-    let flip = (opaque(p.flags, nwg) & 2u) != 0u;
+//#entry
+    let over_second = (flags & 1u) != 0u;
+    let flip = (flags & 2u) != 0u;
     let nblocked = select(first, second, over_second);
     let other = select(second, first, over_second);
     let n = (nblocked + 7u) / 8u * 8u * other * kk;

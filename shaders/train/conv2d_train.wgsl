@@ -57,14 +57,8 @@ struct P {
     flags: u32,
 }
 
-@group(0) @binding(0) var<uniform> p: P;
-@group(0) @binding(1) var<storage, read> src: array<f32>;
-@group(0) @binding(2) var<storage, read> wp: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read> bias: array<f32>;
-@group(0) @binding(4) var<storage, read_write> dst: array<f32>;
 // The same buffers as src and dst, for the aligned loads and stores.
-@group(0) @binding(5) var<storage, read> src4: array<vec4<f32>>;
-@group(0) @binding(6) var<storage, read_write> dst4: array<vec4<f32>>;
+//#bindings uniform p: P; read src, wp: array<vec4<f32>>, bias; read_write dst; read src4: array<vec4<f32>>; read_write dst4: array<vec4<f32>>
 
 const KK: u32 = K * K;
 // Padding of the transposed form, and its first input row relative to the block's.
@@ -81,18 +75,10 @@ alias Acc = array<vec4<f32>, 128>;
 
 // Where an invocation reads and writes.
 struct Ctx {
-    h: u32,
-    w: u32,
-    cin: u32,
-    in_base: u32,
-    cout: u32,
-    oh: u32,
-    ow: u32,
-    out_base: u32,
-    bias_off: u32,
-    flags: u32,
-    co0: u32,
-    wbase: u32,
+    h: u32, w: u32, cin: u32, in_base: u32,     // the input item: [cin, h, w] from in_base
+    cout: u32, oh: u32, ow: u32, out_base: u32, // the output item
+    bias_off: u32, flags: u32,
+    co0: u32, wbase: u32,                        // the first output channel, its first weight vec4
     live: bool,
     // the invocation's lane in its subgroup (SG only)
     lane: u32,
@@ -152,6 +138,12 @@ fn load_wk(wi: u32, wk: ptr<function, Wk>) {
     wl10(30u, wi, wk);
     wl10(40u, wi, wk);
 //#endif
+}
+
+// Input channel ci of a block: its K*K weight pairs into wk, and its NR rows.
+fn load_channel(ci: u32, iy0: i32, x0: i32, c: Ctx, wk: ptr<function, Wk>) -> Rows {
+    load_wk_any(c.wbase + ci * 2u * KK, c.lane, wk);
+    return load_rows(c.in_base + ci * c.h * c.w, iy0, x0, c);
 }
 
 // Accumulator pair k += v * weight pair t.
@@ -322,19 +314,13 @@ fn direct(oy0: u32, ox0: u32, c: Ctx) {
     var a: Acc;
     let x0 = i32(ox0 * S) - i32(PAD);
     let iy0 = i32(oy0 * S) - i32(PAD);
-    let hw = c.h * c.w;
-    var plane = c.in_base;
-    var wi = c.wbase;
     for (var ci = 0u; ci < c.cin; ci++) {
         var wk: Wk;
-        load_wk_any(wi, c.lane, &wk);
-        var rs = load_rows(plane, iy0, x0, c);
+        var rs = load_channel(ci, iy0, x0, c, &wk);
         d_out(0u, &a, &rs, &wk);
         d_out(1u, &a, &rs, &wk);
         d_out(2u, &a, &rs, &wk);
         d_out(3u, &a, &rs, &wk);
-        plane += hw;
-        wi += 2u * KK;
     }
 //#if V4
     d_store_row(0u, &a, oy0, ox0, c);
@@ -404,13 +390,9 @@ fn transposed(m0: u32, n0: u32, c: Ctx) {
     var a: Acc;
     let x0 = i32(n0) - i32(PAD);
     let iy0 = i32(m0) + TD0;
-    let hw = c.h * c.w;
-    var plane = c.in_base;
-    var wi = c.wbase;
     for (var ci = 0u; ci < c.cin; ci++) {
         var wk: Wk;
-        load_wk_any(wi, c.lane, &wk);
-        var rs = load_rows(plane, iy0, x0, c);
+        var rs = load_channel(ci, iy0, x0, c, &wk);
         t_out(0u, 0u, 0u, &a, &rs, &wk);
         t_out(0u, 0u, 1u, &a, &rs, &wk);
         t_out(0u, 1u, 0u, &a, &rs, &wk);
@@ -419,8 +401,6 @@ fn transposed(m0: u32, n0: u32, c: Ctx) {
         t_out(1u, 0u, 1u, &a, &rs, &wk);
         t_out(1u, 1u, 0u, &a, &rs, &wk);
         t_out(1u, 1u, 1u, &a, &rs, &wk);
-        plane += hw;
-        wi += 2u * KK;
     }
     let oy = 2u * m0;
     let ox = 2u * n0;

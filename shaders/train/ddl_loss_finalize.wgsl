@@ -7,14 +7,9 @@
 // total = w_depth L_d + L_s + L_e + L_b + L_surf.
 // The masked terms are 0 where N = 0.
 
-@group(0) @binding(1) var<storage, read> sums: array<f32>;
-@group(0) @binding(2) var<storage, read_write> terms: array<f32>;
+//#bindings read sums; read_write terms
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    //#opaque_locals
-    let live = linear_id(gid, nwg) < 1u;
-    let i = clamped_id(gid, nwg, 1u);
+//#entry i < 1u
     let count = sums[i];
     let inv = select(0.0, 1.0 / count, count > 0.0);
     let depth = sums[i + 1u] * inv;

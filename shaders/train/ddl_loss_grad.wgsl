@@ -8,11 +8,7 @@
 // stencils of the five centres that touch its depth (itself, x -+ 1, y -+ 1).
 // Same per-pixel maths as ddl_loss_partials.wgsl and loss_cpu.
 
-@group(0) @binding(1) var<storage, read> out: array<f32>;
-@group(0) @binding(2) var<storage, read> gt: array<f32>;
-@group(0) @binding(3) var<storage, read> mask: array<f32>;
-@group(0) @binding(4) var<storage, read> terms: array<f32>;
-@group(0) @binding(5) var<storage, read_write> dout: array<f32>;
+//#bindings read out, gt, mask, terms; read_write dout
 
 // d [-log(p + 1e-5)] / d (Mu0, Mu1, sigma0, sigma1, pi0) times scale, at the
 // target depth t: p = pi0 a0 + (1 - pi0) a1.
@@ -46,11 +42,7 @@ fn arm(c: f32, m: f32, q: f32, wgt: f32, on: bool) -> f32 {
     return select(0.0, sign(2.0 * c - m - q) * wgt, on);
 }
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    //#opaque_locals
-    let live = linear_id(gid, nwg) < n;
-    let id = clamped_id(gid, nwg, n);
+//#entry id < n
     let count = terms[5];
     let inv_n = select(0.0, 1.0 / count, count > 0.0);
     let cs = w_smooth * inv_n;

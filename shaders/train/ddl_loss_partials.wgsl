@@ -12,10 +12,7 @@
 // gt, mask [B, 1, H, W]; valid where mask > 0.5. The per-pixel maths is the
 // same as in ddl_loss_grad.wgsl and loss_cpu (src/train/loss.rs).
 
-@group(0) @binding(1) var<storage, read> out: array<f32>;
-@group(0) @binding(2) var<storage, read> gt: array<f32>;
-@group(0) @binding(3) var<storage, read> mask: array<f32>;
-@group(0) @binding(4) var<storage, read_write> part: array<f32>;
+//#bindings read out, gt, mask; read_write part
 
 // The six per-pixel terms (rows of part).
 struct Terms {

@@ -19,12 +19,7 @@ struct P {
     dz_bs: u32,
 }
 
-@group(0) @binding(0) var<uniform> p: P;
-@group(0) @binding(1) var<storage, read> z: array<f32>;
-@group(0) @binding(2) var<storage, read> out: array<f32>;
-@group(0) @binding(3) var<storage, read> drange: array<f32>;
-@group(0) @binding(4) var<storage, read> dout: array<f32>;
-@group(0) @binding(5) var<storage, read_write> dz: array<f32>;
+//#bindings uniform p: P; read z, out, drange, dout; read_write dz
 
 // d sigma / d Z * upstream for sigma = clamp(s, 0.01, 1) * r.
 fn sigma_grad(zv: f32, g: f32, r: f32) -> f32 {
@@ -33,11 +28,7 @@ fn sigma_grad(zv: f32, g: f32, r: f32) -> f32 {
     return select(0.0, g * r * (s * (1.0 - s)), passes);
 }
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    //#opaque_locals
-    let live = linear_id(gid, nwg) < n;
-    let id = clamped_id(gid, nwg, n);
+//#entry id < n
     let plane = h * w;
     let b = id / plane;
     let yx = id % plane;

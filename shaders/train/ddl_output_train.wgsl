@@ -21,17 +21,9 @@ struct P {
     out_bs: u32,
 }
 
-@group(0) @binding(0) var<uniform> p: P;
-@group(0) @binding(1) var<storage, read> z: array<f32>;
-@group(0) @binding(2) var<storage, read> dn: array<f32>;
-@group(0) @binding(3) var<storage, read> drange: array<f32>;
-@group(0) @binding(4) var<storage, read_write> out: array<f32>;
+//#bindings uniform p: P; read z, dn, drange; read_write out
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    //#opaque_locals
-    let live = linear_id(gid, nwg) < n;
-    let id = clamped_id(gid, nwg, n);
+//#entry id < n
     let plane = h * w;
     let b = id / plane;
     let yx = id % plane;

@@ -6,16 +6,9 @@ struct P {
     per_item: u32,
 }
 
-@group(0) @binding(0) var<uniform> p: P;
-@group(0) @binding(1) var<storage, read> range: array<f32>;
-@group(0) @binding(2) var<storage, read> depth: array<f32>;
-@group(0) @binding(3) var<storage, read_write> dn: array<f32>;
+//#bindings uniform p: P; read range, depth; read_write dn
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    //#opaque_locals
-    let live = linear_id(gid, nwg) < n;
-    let i = clamped_id(gid, nwg, n);
+//#entry i < n
     let b = i / per_item;
     let v = (depth[i] - range[2u * b]) / range[2u * b + 1u];
     if (live) {

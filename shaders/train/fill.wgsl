@@ -8,14 +8,9 @@ struct P {
     value: f32,
 }
 
-@group(0) @binding(0) var<uniform> p: P;
-@group(0) @binding(1) var<storage, read_write> dst: array<f32>;
+//#bindings uniform p: P; read_write dst
 
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    //#opaque_locals
-    let live = linear_id(gid, nwg) < n;
-    let i = clamped_id(gid, nwg, n);
+//#entry i < n
     if (live) {
         dst[off + i] = value;
     }

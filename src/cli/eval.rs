@@ -29,6 +29,12 @@ pub struct EvalArgs {
     /// Names of PRED and PRED_B in the comparison and the charts (default: the folder names).
     #[arg(long, value_name = "A,B")]
     pub labels: Option<String>,
+    /// Score multi-view agreement instead of ground truth, for scenes without any (SCENE
+    /// needs cams/ and pair.txt only): the share of each view's pixels that at least N
+    /// (default 2) of its pair.txt sources' depth maps confirm, by the fusion's geometric
+    /// check within 1 px and 1 % of the depth.
+    #[arg(long, value_name = "N", num_args = 0..=1, default_missing_value = "2")]
+    pub agreement: Option<u32>,
     /// Write the edge map's precision-recall curve as a PNG (needs edge/ maps).
     #[arg(long, value_name = "FILE.png")]
     pub pr_curve: Option<PathBuf>,
@@ -109,6 +115,9 @@ pub fn precision_recall_chart<'a>(title: &'a str, recall_caption: &'a str) -> Xy
 
 pub fn run(a: &EvalArgs) -> Result<()> {
     let names = labels(a)?;
+    if let Some(n) = a.agreement {
+        return run_agreement(a, &names, n);
+    }
     let opts = EvalOptions {
         threshold: a.threshold,
         edge_threshold: a.edge_threshold,
@@ -135,5 +144,28 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     if let Some(p) = &a.pr_curve {
         write_pr_curve(p, &reports)?;
     }
+    Ok(())
+}
+
+/// `eval --agreement N`: multi-view agreement of one or two predictions.
+fn run_agreement(a: &EvalArgs, names: &[String], min_others: u32) -> Result<()> {
+    use crate::eval::agreement::{AgreementParams, agreement_table, view_agreement};
+    let scene = super::infer::open_scene(&a.scene)?;
+    let params = AgreementParams {
+        min_others,
+        ..Default::default()
+    };
+    let gpu = crate::gpu::Gpu::new()?;
+    let mut runs = vec![view_agreement(Some(gpu.clone()), &scene, &a.pred, &params)?];
+    if let Some(b) = &a.compare {
+        runs.push(view_agreement(Some(gpu), &scene, b, &params)?);
+    }
+    println!(
+        "share of each view's pixels that at least {min_others} other views' depth maps confirm \
+         (round trip < {} px, relative depth difference < {})",
+        params.pixel, params.depth
+    );
+    let labels: Vec<&str> = names.iter().map(String::as_str).collect();
+    print!("{}", agreement_table(&labels, &runs));
     Ok(())
 }

@@ -16,6 +16,7 @@ use crate::io::image::{finite_range, write_preview_png};
 use crate::io::pfm::write_pfm;
 use crate::io::safetensors_io::save_safetensors;
 use crate::io::scene::Scene;
+use crate::model::tiling::UNTILED_BYTES_PER_PX;
 use crate::model::{HeadKind, Weights};
 
 #[derive(clap::Args, Debug)]
@@ -46,6 +47,12 @@ pub struct InferArgs {
     /// Seeded random jitter for the stratified initialisation (default: fixed 0.5, reproducible).
     #[arg(long)]
     pub seed: Option<u32>,
+    /// Device memory a view may hold, e.g. `2G` or `1536M` (binary units; a plain number is
+    /// MiB). Default: 16 times the device's largest storage buffer, 2 GiB at WebGPU's
+    /// default limits. The full-resolution refinement runs in tiles where the whole image
+    /// would exceed it or a storage binding.
+    #[arg(long, value_parser = parse_mebibytes)]
+    pub max_gpu_memory: Option<u64>,
     /// Refinement head (default: from the tensor names; DDL-MVS checkpoints
     /// have `upsample_net.mlpconv*`; without --weights, PatchmatchNet's). With `ddl`
     /// (bundled trained weights unless --weights is given), also writes edge/, mixture/
@@ -68,6 +75,22 @@ pub struct InferArgs {
     /// `.geometric.bin` depth and normal maps (the `.photometric.bin` ones keep every pixel).
     #[arg(long, default_value_t = 0.5)]
     pub colmap_confidence: f32,
+}
+
+/// `2G`, `1536M`, `512K` (binary units) or a plain number of MiB, in bytes.
+pub fn parse_mebibytes(s: &str) -> std::result::Result<u64, String> {
+    let t = s.trim().trim_end_matches("iB").trim_end_matches('B');
+    let (num, shift) = match t.char_indices().last() {
+        Some((i, 'G' | 'g')) => (&t[..i], 30),
+        Some((i, 'M' | 'm')) => (&t[..i], 20),
+        Some((i, 'K' | 'k')) => (&t[..i], 10),
+        _ => (t, 20),
+    };
+    let v: f64 = num.trim().parse().map_err(|_| format!("`{s}` is not a size like 2G or 1536M"))?;
+    if !(v.is_finite() && v > 0.0) {
+        return Err(format!("`{s}`: the size must be positive"));
+    }
+    Ok((v * (1u64 << shift) as f64) as u64)
 }
 
 /// Parses `0,3-5` into [0, 3, 4, 5].
@@ -150,6 +173,7 @@ pub fn run(a: &InferArgs) -> Result<()> {
     let scene = open_scene(&a.scene)?;
     let plan = plan_views(&scene, a.views.as_deref(), a.src_views)?;
     let mut config = EngineConfig::default().with_seed(a.seed);
+    config.network.tiling.max_gpu_bytes = a.max_gpu_memory;
     config.head = a.head.as_deref().map(str::parse).transpose()?;
     let weights = Weights::load_for_head(a.weights.as_deref(), config.head)?;
     config.stage3_propagation = match a.stage3_propagation.as_str() {
@@ -206,22 +230,45 @@ pub fn consensus_shape<'a>(
     }
 }
 
-/// A [`Error::DeviceLimit`] of view `id` (network input `size` = `(h, w)`) as a message that
-/// names the image, its size, the limit and the `--max-dim` that fits; other errors unchanged.
+/// A [`Error::DeviceLimit`] or [`Error::MemoryBudget`] of view `id` (network input `size` =
+/// `(h, w)`) as a message that names the image, its size, the limit, what is still not
+/// tiled and the option that helps; other errors unchanged.
 fn over_limit_context(e: Error, scene: &Scene, id: u32, size: (usize, usize)) -> Error {
-    let Error::DeviceLimit { needed, limit } = e else { return e };
+    let (needed, limit, what) = match e {
+        // the --max-dim must fit the stages not tiled yet, whichever buffer failed first
+        Error::DeviceLimit { needed, limit } => (
+            needed.max(UNTILED_BYTES_PER_PX * (size.0 * size.1) as u64),
+            limit,
+            format!(
+                "one of its tensors needs {} MiB, over this device's {} MiB per storage binding (WebGPU's default 128 MiB). \
+                 FeatureNet and the full-resolution refinement run in tiles, but the PatchMatch stages' volumes (32 bytes \
+                 per pixel in one buffer), the full-size features (16) and the DDL head's mixture (24) are not tiled yet, \
+                 so a view fits up to about 4 MP at that limit",
+                needed >> 20,
+                limit >> 20
+            ),
+        ),
+        Error::MemoryBudget { needed, budget } => (
+            needed,
+            budget,
+            format!(
+                "it needs {} MiB of device memory even with FeatureNet and the refinement in their smallest tiles, over the budget of {} MiB; \
+                 raise it with --max-gpu-memory",
+                needed >> 20,
+                budget >> 20
+            ),
+        ),
+        e => return e,
+    };
     let path = scene.view(id).map(|v| v.image_path.display().to_string()).unwrap_or_default();
     let side = size.0.max(size.1) as f64;
     // buffers grow with the pixel count; 10 % of room for the rounding to multiples of 8
     let fit = ((side * (limit as f64 / needed as f64).sqrt() * 0.9) as usize / 8 * 8).max(8);
     Error::Invalid(format!(
-        "view {id} ({path}): at {}x{} ({:.1} MP) one of its tensors needs {} MiB, over this device's {} MiB per storage \
-         binding (WebGPU's default 128 MiB); run it smaller with --max-dim {fit} (full-resolution tiling is not implemented yet)",
+        "view {id} ({path}): at {}x{} ({:.1} MP) {what}; or run it smaller with --max-dim {fit}",
         size.1,
         size.0,
         (size.0 * size.1) as f64 / 1e6,
-        needed >> 20,
-        limit >> 20
     ))
 }
 

@@ -54,11 +54,7 @@ fn training_kernels(engine: &Engine, batch: usize, h: usize, w: usize) -> Result
     let graph = TrainGraph::record(gpu, &hp, batch, h, w, &LossConfig::default(), true)?;
     let mut list: CommandList = graph.list.clone();
     let adam = Adam::new(gpu, AdamConfig::default());
-    let zeros = || crate::nn::fmap::ParamSlice {
-        buf: gpu.buffer(hp.n_params as u64 * 4),
-        offset: 0,
-        len: hp.n_params,
-    };
+    let zeros = || crate::nn::fmap::ParamSlice::new(gpu.buffer(hp.n_params as u64 * 4), 0, hp.n_params);
     let (m, v) = (zeros(), zeros());
     adam.record_step(gpu, &mut list, &hp.all_params(), &hp.all_grads(), &m, &v);
     Ok(list.dispatches.iter().map(|d| d.kernel.clone()).collect())

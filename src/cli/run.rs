@@ -26,6 +26,9 @@ pub struct RunArgs {
     /// Output folder: depth_est/, confidence/, preview/, mask/, fused.ply, fused_preview.png.
     #[arg(long)]
     pub out: PathBuf,
+    /// Device memory a view may hold, as `infer --max-gpu-memory` (e.g. `2G`).
+    #[arg(long, value_parser = super::infer::parse_mebibytes)]
+    pub max_gpu_memory: Option<u64>,
     #[command(flatten)]
     pub thresholds: FuseThresholds,
 }
@@ -35,13 +38,12 @@ pub fn run(a: &RunArgs) -> Result<()> {
     let plan = plan_views(&scene, None, 4)?;
     let head = a.head.as_deref().map(str::parse).transpose()?;
     let weights = Weights::load_for_head(a.weights.as_deref(), head)?;
-    let engine = Engine::new(
-        &weights,
-        EngineConfig {
-            head,
-            ..Default::default()
-        },
-    )?;
+    let mut config = EngineConfig {
+        head,
+        ..Default::default()
+    };
+    config.network.tiling.max_gpu_bytes = a.max_gpu_memory;
+    let engine = Engine::new(&weights, config)?;
     eprintln!(
         "device: {}; weights: {}; head: {}",
         engine.gpu.adapter_name,

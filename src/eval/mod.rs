@@ -18,6 +18,7 @@
 //! head), it is scored against the ground-truth discontinuities ([`edges`]).
 //! [`compare`] sets two predictions of the same scene side by side.
 
+pub mod agreement;
 pub mod compare;
 pub mod edges;
 pub mod health;

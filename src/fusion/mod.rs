@@ -422,8 +422,7 @@ impl Fuser {
             gpu.write(&t, &sd);
             let u = gpu.uniform(&pm.bytes(self.params.geo_pixel, self.params.geo_depth));
             let spec = KernelSpec::new(Shader::FuseReproject)
-                .u("H", h)
-                .u("W", w)
+                .plane(h, w)
                 .u("SH", s.height)
                 .u("SW", s.width)
                 .b("FIRST", i == 0);
@@ -436,10 +435,7 @@ impl Fuser {
         }
         let out = gpu.tensor(&[h * w, 4]);
         let u = gpu.uniform(&final_bytes(&r.to_world, self.params.photo, self.params.geo_views));
-        let spec = KernelSpec::new(Shader::FuseFinal)
-            .u("H", h)
-            .u("W", w)
-            .b("HAS_ACC", !sources.is_empty());
+        let spec = KernelSpec::new(Shader::FuseFinal).plane(h, w).b("HAS_ACC", !sources.is_empty());
         let mut list = CommandList::new();
         let bindings = vec![
             (&u).into(),

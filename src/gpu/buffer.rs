@@ -16,7 +16,7 @@ pub enum BufferKind {
 
 #[derive(Default)]
 pub(crate) struct PoolState {
-    free: HashMap<(BufferKind, u64), Vec<(u64, wgpu::Buffer)>>,
+    pub(crate) free: HashMap<(BufferKind, u64), Vec<(u64, wgpu::Buffer)>>,
     /// Bytes held by live buffers (in use, not in the free lists).
     pub live_bytes: u64,
     /// Highest `live_bytes` since the last reset.
@@ -118,5 +118,24 @@ impl GpuTensor {
     /// Dimension `i` counted from the end (0 = last).
     pub fn dim_from_end(&self, i: usize) -> usize {
         self.shape[self.shape.len() - 1 - i]
+    }
+}
+
+/// One bound buffer range: `@binding(i)` gets the i-th entry.
+#[derive(Clone)]
+pub struct Binding {
+    pub buffer: Arc<GpuBuffer>,
+    pub offset: u64,
+    /// `None` binds to the end of the buffer.
+    pub size: Option<u64>,
+}
+
+impl From<&Arc<GpuBuffer>> for Binding {
+    fn from(b: &Arc<GpuBuffer>) -> Self {
+        Binding {
+            buffer: b.clone(),
+            offset: 0,
+            size: None,
+        }
     }
 }

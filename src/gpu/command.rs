@@ -1,34 +1,12 @@
 //! A recorded list of kernel dispatches, kept apart from wgpu so that model
 //! code builds plain data and the context decides how to encode and submit it.
 
-use std::sync::Arc;
-
-use super::buffer::GpuBuffer;
-use super::context::Gpu;
+use super::buffer::Binding;
 use super::registry::KernelSpec;
 
 /// Invocations per workgroup of every kernel (1-D).
 pub const WORKGROUP: u32 = 64;
 const MAX_GROUPS: u32 = 65535;
-
-/// One bound buffer range: `@binding(i)` gets the i-th entry.
-#[derive(Clone)]
-pub struct Binding {
-    pub buffer: Arc<GpuBuffer>,
-    pub offset: u64,
-    /// `None` binds to the end of the buffer.
-    pub size: Option<u64>,
-}
-
-impl From<&Arc<GpuBuffer>> for Binding {
-    fn from(b: &Arc<GpuBuffer>) -> Self {
-        Binding {
-            buffer: b.clone(),
-            offset: 0,
-            size: None,
-        }
-    }
-}
 
 #[derive(Clone)]
 pub struct Dispatch {
@@ -71,26 +49,6 @@ impl CommandList {
             label,
             macs,
         });
-    }
-    /// Records a kernel whose template may read run-time shape values: their
-    /// uniform block ([`KernelSpec::dims_binding`]) is bound after `bindings`.
-    pub fn push_shaped(
-        &mut self,
-        gpu: &Gpu,
-        label: &'static str,
-        kernel: KernelSpec,
-        mut bindings: Vec<Binding>,
-        invocations: usize,
-        macs: u64,
-    ) {
-        bindings.extend(kernel.dims_binding(gpu));
-        self.push(label, kernel, bindings, invocations, macs);
-    }
-    /// [`Self::push_shaped`] labelled with the kernel's own name (its [`super::Shader`]'s
-    /// file stem), for callers whose stage name is the kernel's.
-    pub fn push_kernel(&mut self, gpu: &Gpu, kernel: KernelSpec, bindings: Vec<Binding>, invocations: usize, macs: u64) {
-        let label = kernel.name;
-        self.push_shaped(gpu, label, kernel, bindings, invocations, macs);
     }
     pub fn append(&mut self, other: CommandList) {
         self.dispatches.extend(other.dispatches);

@@ -6,9 +6,19 @@
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use super::context::Kernel;
 use super::registry::{self, KernelSpec};
 use crate::error::{Error, Result};
+
+/// A compiled kernel: its pipeline and the explicit layout of group 0, built
+/// from the shader's own declarations so that every binding exists even when a
+/// kernel instance does not read it.
+pub struct Kernel {
+    /// The spec's key, for logs.
+    pub label: String,
+    pub pipeline: wgpu::ComputePipeline,
+    pub layout: wgpu::BindGroupLayout,
+    pub bindings: usize,
+}
 
 /// Environment variable that overrides the number of compile threads.
 pub const THREADS_ENV: &str = "DDLMVS_COMPILE_THREADS";

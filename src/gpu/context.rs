@@ -6,28 +6,18 @@ use std::path::Path;
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Instant;
 
+use super::buffer::Binding;
 use super::buffer::{BufferKind, GpuBuffer, GpuTensor, Pool, PoolState, take_or_create};
 use super::command::{CommandList, Dispatch};
-use super::compile::compile_threads;
 use super::compile::{
     CompileStats, PhaseLog, WarmBuffers, build_kernel, helpers_wanted, mesa_cache_disabled, parallel_map, warm_on_helpers,
 };
+use super::compile::{Kernel, compile_threads};
 use super::pipeline_cache::{DiskCache, default_cache_dir};
 use super::registry::KernelSpec;
 use crate::error::{Error, Result};
 
 type BindKey = (String, Vec<(u64, u64, u64)>);
-
-/// A compiled kernel: its pipeline and the explicit layout of group 0, built
-/// from the shader's own declarations so that every binding exists even when a
-/// kernel instance does not read it.
-pub struct Kernel {
-    /// The spec's key, for logs.
-    pub label: String,
-    pub pipeline: wgpu::ComputePipeline,
-    pub layout: wgpu::BindGroupLayout,
-    pub bindings: usize,
-}
 
 /// A wgpu device plus everything the engine caches on it. Cheap to share via `Arc`.
 pub struct Gpu {
@@ -212,6 +202,13 @@ impl Gpu {
         l.max_buffer_size.min(l.max_storage_buffer_binding_size)
     }
 
+    /// The device memory a view may hold when the caller sets no budget: sixteen of the
+    /// largest buffers the device allows (2 GiB at WebGPU's default 128 MiB binding limit).
+    /// wgpu reports no memory size, so this follows the adapter's limits.
+    pub fn default_memory_budget(&self) -> u64 {
+        16 * self.max_binding_bytes()
+    }
+
     /// A storage buffer of `bytes`. Beyond [`Gpu::max_binding_bytes`] a 16-byte stand-in is
     /// returned and the next [`Gpu::check_errors`] fails with [`Error::DeviceLimit`].
     pub fn buffer(&self, bytes: u64) -> Arc<GpuBuffer> {
@@ -255,6 +252,13 @@ impl Gpu {
     }
 
     /// A uniform buffer holding `data` (padded to 16 bytes).
+    /// The uniform block of `spec`'s run-time values, or `None` for a template
+    /// without any. Bind it after the template's own bindings.
+    pub fn dims_uniform(&self, spec: &KernelSpec) -> Option<Binding> {
+        let words = spec.has_runtime_values().then(|| spec.dims_words())?;
+        Some((&self.uniform(bytemuck::cast_slice(&words))).into())
+    }
+
     pub fn uniform(&self, data: &[u8]) -> Arc<GpuBuffer> {
         let b = take_or_create(&self.device, &self.pool, BufferKind::Uniform, data.len() as u64);
         self.write_padded(&b, data);
@@ -319,9 +323,19 @@ impl Gpu {
         let mut p = self.pool.lock().unwrap();
         p.peak_bytes = p.live_bytes;
     }
-    /// Bytes ever allocated from the device (pooled buffers included).
+    /// Bytes ever allocated from the device (pooled buffers included), less those
+    /// [`Gpu::release_pooled`] gave back.
     pub fn created_bytes(&self) -> u64 {
         self.pool.lock().unwrap().created_bytes
+    }
+
+    /// Destroys the pool's free buffers (kept for reuse), so that the device holds only
+    /// live ones; returns the bytes given back.
+    pub fn release_pooled(&self) -> u64 {
+        let mut p = self.pool.lock().unwrap();
+        let freed: u64 = p.free.drain().flat_map(|(_, v)| v).map(|(_, b)| b.size()).sum();
+        p.created_bytes = p.created_bytes.saturating_sub(freed);
+        freed
     }
 
     // ---- kernels --------------------------------------------------------
@@ -576,5 +590,31 @@ impl Gpu {
     pub fn run(&self, list: &CommandList) -> Result<()> {
         self.submit(list)?;
         self.wait()
+    }
+}
+
+/// Recording a kernel whose template reads run-time shape values: their
+/// uniform block is made on the device, so these live beside [`Gpu`] and
+/// `command.rs` stays plain data.
+impl CommandList {
+    /// Records a kernel whose template may read run-time shape values: their
+    /// uniform block ([`Gpu::dims_uniform`]) is bound after `bindings`.
+    pub fn push_shaped(
+        &mut self,
+        gpu: &Gpu,
+        label: &'static str,
+        kernel: KernelSpec,
+        mut bindings: Vec<Binding>,
+        invocations: usize,
+        macs: u64,
+    ) {
+        bindings.extend(gpu.dims_uniform(&kernel));
+        self.push(label, kernel, bindings, invocations, macs);
+    }
+    /// [`Self::push_shaped`] labelled with the kernel's own name (its [`super::Shader`]'s
+    /// file stem), for callers whose stage name is the kernel's.
+    pub fn push_kernel(&mut self, gpu: &Gpu, kernel: KernelSpec, bindings: Vec<Binding>, invocations: usize, macs: u64) {
+        let label = kernel.name;
+        self.push_shaped(gpu, label, kernel, bindings, invocations, macs);
     }
 }

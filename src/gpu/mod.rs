@@ -13,7 +13,7 @@ pub mod probe;
 pub mod registry;
 pub mod unroll;
 
-pub use buffer::{GpuBuffer, GpuTensor};
+pub use buffer::{Binding, GpuBuffer, GpuTensor};
 pub use command::{CommandList, Dispatch};
 pub use compile::CompileStats;
 pub use context::Gpu;

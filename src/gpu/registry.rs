@@ -159,6 +159,26 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
     template!(FuseFinal, image_plane, ["HAS_ACC" = B(true)]),
     template!(SynthRender, ["W" = U(32), "H" = U(24), "NPRIM" = U(20)]),
     template!(DdlOutput, [], runtime = ["H" = U(8), "W" = U(8)], derived = ["N = H * W"]),
+    template!(
+        CopyRect,
+        [],
+        runtime = [
+            "C" = U(2),
+            "RH" = U(3),
+            "RW" = U(4),
+            "SW" = U(9),
+            "SHW" = U(63),
+            "SY" = U(1),
+            "SX" = U(2),
+            "DW" = U(5),
+            "DHW" = U(20),
+            "DY" = U(0),
+            "DX" = U(1),
+            "SRC_OFF" = U(0),
+            "DST_OFF" = U(0)
+        ],
+        derived = ["N = C * RH * RW"]
+    ),
     // ---- training kernels: shapes are run-time parameters (uniform at binding 0) ----
     template!(Fill, []),
     template!(ReduceRows, []),
@@ -209,6 +229,32 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
     template!(DdlLossPartials, []),
     template!(DdlLossFinalize, []),
     template!(DdlLossGrad, []),
+    template!(PmDepthLossPartials, []),
+    template!(PmDepthLossGrad, []),
+    // -- PatchMatch training backward (src/nn/patchmatch_train.rs) --
+    template!(PmRegressBwd, []),
+    template!(PmCorrelationBwd, []),
+    template!(PmWarpTrain, []),
+    template!(PmWarpKeys, []),
+    template!(TapCount, []),
+    template!(TapScan, []),
+    template!(TapPlace, []),
+    template!(TapBucketSort, []),
+    template!(TapGather, []),
+    template!(PmSampleKeys, []),
+    template!(PmAggregateBwd, []),
+    template!(PmPropagationBwd, []),
+    template!(PmFeatureWeightsBwd, []),
+    template!(PmViewWeightBwd, []),
+    template!(PmCorrTrain, []),
+    template!(PmFeatureCorr, []),
+    template!(PmViewWeightTrain, []),
+    // -- the PatchMatch MLPs' sigmoid in training (src/nn/mlp_train.rs) --
+    template!(MlpSigmoid, []),
+    template!(Upsample2Bwd, []),
+    template!(ConvDilatedFwd, []),
+    template!(ConvDilatedBwdData, []),
+    template!(ConvDilatedBwdWeight, []),
 ];
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -234,7 +280,7 @@ pub fn set_bake_shapes(bake: bool) {
 /// Values the template lists as run-time ([`ShaderTemplate::runtime`]) are kept
 /// apart in `dims`: they are not part of the key, and the kernel reads them
 /// from a uniform block bound after the template's own bindings
-/// ([`KernelSpec::dims_binding`]).
+/// ([`super::Gpu::dims_uniform`]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct KernelSpec {
     pub name: &'static str,
@@ -253,6 +299,10 @@ impl KernelSpec {
             dims: Vec::new(),
             bake: BAKE_SHAPES.load(Ordering::SeqCst),
         }
+    }
+    /// The plane's height and width, `H` and `W`.
+    pub fn plane(self, h: usize, w: usize) -> Self {
+        self.u("H", h).u("W", w)
     }
     /// An integer value: a run-time shape value when the template lists `k`
     /// as one, else a constant.
@@ -289,14 +339,10 @@ impl KernelSpec {
             .collect()
     }
 
-    /// The uniform block of the run-time values, or `None` for a template
-    /// without any. Bind it after the template's own bindings.
-    pub fn dims_binding(&self, gpu: &super::Gpu) -> Option<super::command::Binding> {
-        if template(self.name).runtime.is_empty() {
-            return None;
-        }
-        let words = self.dims_words();
-        Some((&gpu.uniform(bytemuck::cast_slice(&words))).into())
+    /// Whether the template reads run-time values (a uniform block, made by
+    /// [`super::Gpu::dims_uniform`], bound after its own bindings).
+    pub fn has_runtime_values(&self) -> bool {
+        !template(self.name).runtime.is_empty()
     }
 
     /// The full WGSL text of this instance.
@@ -312,7 +358,8 @@ impl KernelSpec {
             }
             .unwrap();
         }
-        let text = super::preprocess::expand_opaque_locals(&super::preprocess::expand_imports(t.source, &snippet));
+        let text = super::preprocess::expand_imports(t.source, &snippet);
+        let text = super::preprocess::expand_opaque_locals(&super::preprocess::expand_entry(&super::preprocess::expand_bindings(&text)));
         let body = super::preprocess::resolve(&self.template_body(&text), &|n| self.const_u32(n));
         let main_prologue = self.write_runtime_decls(t, &mut s, &body);
         s.push_str(PRELUDE);
@@ -357,7 +404,7 @@ impl KernelSpec {
         if t.runtime.is_empty() {
             return prologue;
         }
-        let binding = next_binding(body);
+        let binding = super::preprocess::next_binding(body);
         writeln!(s, "struct Dims {{").unwrap();
         for n in t.runtime_names() {
             writeln!(s, "    {n}: u32,").unwrap();
@@ -424,17 +471,6 @@ impl KernelSpec {
 /// The text of the snippet at `path` (`shared/mlp`), for `//#import` lines.
 pub fn snippet(path: &str) -> Option<&'static str> {
     SNIPPETS.iter().find(|(p, _)| *p == path).map(|(_, text)| *text)
-}
-
-/// The binding after the highest `@binding(n)` in `text`.
-fn next_binding(text: &str) -> u32 {
-    text.match_indices("@binding(")
-        .filter_map(|(i, m)| {
-            let rest = &text[i + m.len()..];
-            rest[..rest.find(')')?].trim().parse::<u32>().ok()
-        })
-        .max()
-        .map_or(0, |b| b + 1)
 }
 
 /// Places `prologue` at the top of the body of `fn main`.
@@ -577,11 +613,5 @@ mod tests {
         assert!(c.source().contains("const IH: u32 = 6u;"));
         parse_and_validate(&a.source()).unwrap();
         parse_and_validate(&c.source()).unwrap();
-    }
-
-    #[test]
-    fn next_binding_follows_the_highest() {
-        assert_eq!(next_binding("@binding(0) x @binding( 3 ) y @binding(1)"), 4);
-        assert_eq!(next_binding("no bindings"), 0);
     }
 }

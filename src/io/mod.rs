@@ -6,6 +6,7 @@ pub mod checkpoint;
 pub mod colmap;
 pub mod exr_io;
 pub mod image;
+pub mod open;
 pub mod pair;
 pub mod pfm;
 pub mod posed;

@@ -23,9 +23,6 @@ use crate::nn::{Conv2d, GpuConv};
 
 pub use crate::model::head_layers::*;
 
-/// A tensor only DDL-MVS checkpoints have; its presence selects this head.
-pub const DDL_MARKER: &str = "upsample_net.mlpconv0.conv.weight";
-
 /// Channel order of [`MixtureTensors::mixture`], under the reference's names.
 pub const MIXTURE_CHANNELS: [&str; 6] = ["mu0", "mu1", "sigma0", "sigma1", "pi0", "edge"];
 
@@ -226,7 +223,7 @@ pub fn record_output(
     list.push_shaped(
         gpu,
         LABEL,
-        KernelSpec::new(Shader::DdlOutput).u("H", h).u("W", w),
+        KernelSpec::new(Shader::DdlOutput).plane(h, w),
         vec![
             range.into(),
             (&depth_norm.buffer).into(),

@@ -3,10 +3,13 @@
 
 use crate::error::Result;
 use crate::gpu::{CommandList, Gpu, GpuTensor};
+use crate::model::tiling::{Flush, Tile};
 use crate::model::weights::Weights;
 use crate::nn::GpuConv;
 use crate::nn::Shaped;
 use crate::nn::conv::View;
+use crate::nn::featurenet_train::FPN_CONVS;
+use crate::nn::rect::{PlaneSet, Rect, RectCopy, record_copy_rect, record_crop};
 use crate::nn::resize::{Filter, Planes, Resampling, record_resize_planes};
 use crate::nn::{Conv2d, ConvCall, ConvKind};
 
@@ -42,19 +45,7 @@ pub struct FeatureNet {
 }
 
 /// (in, out, kernel, stride) of conv0..conv10.
-const LAYERS: [(usize, usize, usize, usize); 11] = [
-    (3, 8, 3, 1),
-    (8, 8, 3, 1),
-    (8, 16, 5, 2),
-    (16, 16, 3, 1),
-    (16, 16, 3, 1),
-    (16, 32, 5, 2),
-    (32, 32, 3, 1),
-    (32, 32, 3, 1),
-    (32, 64, 5, 2),
-    (64, 64, 3, 1),
-    (64, 64, 3, 1),
-];
+pub use crate::nn::featurenet_train::CONVS as LAYERS;
 
 const ONE: ConvKind = ConvKind::Conv {
     k: 1,
@@ -69,11 +60,9 @@ impl FeatureNet {
         for (i, &(ci, co, k, s)) in LAYERS.iter().enumerate() {
             v.push(w.conv_bn_relu(&format!("feature.conv{i}"), ci, co, k, s)?);
         }
-        v.push(w.conv("feature.output1", 64, 64, ONE, false)?);
-        v.push(w.conv("feature.inner1", 32, 64, ONE, true)?);
-        v.push(w.conv("feature.output2", 64, 32, ONE, false)?);
-        v.push(w.conv("feature.inner2", 16, 64, ONE, true)?);
-        v.push(w.conv("feature.output3", 64, 16, ONE, false)?);
+        for (name, ci, co, bias) in FPN_CONVS {
+            v.push(w.conv(&format!("feature.{name}"), ci, co, ONE, bias)?);
+        }
         Ok(v)
     }
 
@@ -96,6 +85,37 @@ impl FeatureNet {
             output2,
             inner2,
             output3,
+        })
+    }
+
+    /// Records FeatureNet on `image` window by window (`tiles`, from
+    /// [`crate::model::tiling::plan_features`]), pasting each window's interior of the three
+    /// levels into full-size maps, and handing the list to `flush` after each window.
+    pub fn record_tiled(
+        &self,
+        gpu: &Gpu,
+        list: &mut CommandList,
+        image: &GpuTensor,
+        tiles: &[Tile],
+        flush: Option<Flush>,
+    ) -> Result<FeatureMaps> {
+        let (h, w) = (image.shape[1], image.shape[2]);
+        let levels = [(2, 16), (4, 32), (8, 64)].map(|(s, c)| gpu.tensor(&[h / s, w / s, c]));
+        for t in tiles {
+            let crop = record_crop(gpu, list, "tile", PlaneSet::of(image, (h, w)), 3, t.src);
+            let part = self.record(gpu, list, &crop);
+            for (full, win) in levels.iter().zip(&part.levels) {
+                paste_hwc(gpu, list, t, win, full);
+            }
+            if let Some(f) = flush {
+                f(list)?;
+                list.dispatches.clear();
+            }
+        }
+        Ok(FeatureMaps {
+            levels,
+            height: h,
+            width: w,
         })
     }
 
@@ -152,4 +172,21 @@ impl FeatureNet {
             width: w,
         }
     }
+}
+
+/// Pastes the interior of tile `t` of one pyramid level (`win`, `[h/s, w/s, C]` of the
+/// window) into the full-size level `full` (`[H/s, W/s, C]`): an interleaved map is one
+/// plane `C` times as wide, so a rectangle of it is a rectangle of that plane.
+fn paste_hwc(gpu: &Gpu, list: &mut CommandList, t: &Tile, win: &GpuTensor, full: &GpuTensor) {
+    let (fh, fw, c) = (full.shape[0], full.shape[1], full.shape[2]);
+    let s = t.src.h / win.shape[0];
+    let inner = t.inner().scaled_down(s);
+    let copy = RectCopy {
+        src: PlaneSet::of(win, (win.shape[0], win.shape[1] * c)),
+        from: Rect::new(inner.y, inner.x * c, inner.h, inner.w * c),
+        dst: PlaneSet::of(full, (fh, fw * c)),
+        to: (t.out.y / s, t.out.x / s * c),
+        c: 1,
+    };
+    record_copy_rect(gpu, list, "tile", copy);
 }

@@ -5,10 +5,57 @@
 //! training graphs (train/head.rs on the device, train/head_cpu.rs on the host)
 //! read it; nothing else lists the layers.
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::model::weights::Weights;
 use crate::nn::conv_train::ConvGeom;
 use crate::nn::{Conv2d, ConvKind};
+
+/// A tensor only DDL-MVS checkpoints have; its presence selects the DDL head.
+pub const DDL_MARKER: &str = "upsample_net.mlpconv0.conv.weight";
+
+/// Which refinement head runs after stage 1 (SPEC 4).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum HeadKind {
+    /// PatchmatchNet's residual refinement (SPEC 4.1).
+    PatchmatchNet,
+    /// DDL-MVS's mixture-density U-Net with edge output (SPEC 4.2).
+    Ddl,
+}
+
+impl HeadKind {
+    /// From the tensor names: DDL-MVS when its head is present.
+    pub fn detect(w: &Weights) -> HeadKind {
+        if w.contains(DDL_MARKER) {
+            HeadKind::Ddl
+        } else {
+            HeadKind::PatchmatchNet
+        }
+    }
+
+    /// The control flow the head's model was trained with (SPEC 3.6, 10.1):
+    /// PatchmatchNet propagates at stage 3 iteration 1, DDL-MVS does not.
+    pub fn propagate_stage3_first(self) -> bool {
+        self == HeadKind::PatchmatchNet
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            HeadKind::PatchmatchNet => "patchmatchnet",
+            HeadKind::Ddl => "ddl",
+        }
+    }
+}
+
+impl std::str::FromStr for HeadKind {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "patchmatchnet" | "pm" => Ok(HeadKind::PatchmatchNet),
+            "ddl" | "ddlmvs" => Ok(HeadKind::Ddl),
+            _ => Err(Error::Invalid(format!("unknown head `{s}` (patchmatchnet or ddl)"))),
+        }
+    }
+}
 
 /// The module every head tensor lives under in the DDL-MVS state dict.
 pub const HEAD_MODULE: &str = "upsample_net";

@@ -8,6 +8,7 @@ pub mod network;
 pub mod patchmatch;
 pub mod projection;
 pub mod refinement;
+pub mod tiling;
 pub mod weights;
 
 pub use network::{HeadKind, NetworkConfig, PatchmatchNet};

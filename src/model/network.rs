@@ -8,11 +8,14 @@ use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor};
 use crate::io::camera::Camera;
 use crate::model::ddl_head::{DDL_MARKER, DdlHead, MixtureTensors};
 use crate::model::featurenet::{FeatureMaps, FeatureNet};
+pub use crate::model::head_layers::HeadKind;
 use crate::model::patchmatch::{Jitter, PatchMatchStage, STAGES, StageInputs, StageOutputs, StageUniforms};
 use crate::model::projection::warp_rows;
 use crate::model::refinement::{RefinementFront, ResidualHead};
+use crate::model::tiling::{NoFit, Tile, TileBudget, TilePlan, plan_features, plan_refinement};
 use crate::model::weights::Weights;
 use crate::nn::patchmatch_ops::{self as ops, PmParams, warp_bytes};
+use crate::nn::rect::{PlaneSet, RectCopy, record_copy_rect, record_crop};
 use crate::nn::resize::upsample_nearest_x2;
 
 #[derive(Clone, Copy, Debug)]
@@ -22,6 +25,8 @@ pub struct NetworkConfig {
     /// `EngineConfig::stage3_propagation` or, when that is `None`, from the head.
     pub propagate_stage3_first: bool,
     pub jitter: Jitter,
+    /// How FeatureNet and the full-resolution refinement are tiled (src/model/tiling.rs).
+    pub tiling: TilingConfig,
 }
 
 impl Default for NetworkConfig {
@@ -29,52 +34,20 @@ impl Default for NetworkConfig {
         NetworkConfig {
             propagate_stage3_first: true,
             jitter: Jitter::Fixed(0.5),
+            tiling: TilingConfig::default(),
         }
     }
 }
 
-/// Which refinement head runs after stage 1 (SPEC 4).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum HeadKind {
-    /// PatchmatchNet's residual refinement (SPEC 4.1).
-    PatchmatchNet,
-    /// DDL-MVS's mixture-density U-Net with edge output (SPEC 4.2).
-    Ddl,
-}
-
-impl HeadKind {
-    /// From the tensor names: DDL-MVS when its head is present.
-    pub fn detect(w: &Weights) -> HeadKind {
-        if w.contains(DDL_MARKER) {
-            HeadKind::Ddl
-        } else {
-            HeadKind::PatchmatchNet
-        }
-    }
-
-    /// The control flow the head's model was trained with (SPEC 3.6, 10.1):
-    /// PatchmatchNet propagates at stage 3 iteration 1, DDL-MVS does not.
-    pub fn propagate_stage3_first(self) -> bool {
-        self == HeadKind::PatchmatchNet
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            HeadKind::PatchmatchNet => "patchmatchnet",
-            HeadKind::Ddl => "ddl",
-        }
-    }
-}
-
-impl std::str::FromStr for HeadKind {
-    type Err = Error;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "patchmatchnet" | "pm" => Ok(HeadKind::PatchmatchNet),
-            "ddl" | "ddlmvs" => Ok(HeadKind::Ddl),
-            _ => Err(Error::Invalid(format!("unknown head `{s}` (patchmatchnet or ddl)"))),
-        }
-    }
+/// When FeatureNet and the refinement (front end + head) run in tiles: by default only
+/// when the whole image would exceed the binding limit or the memory budget.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct TilingConfig {
+    /// Tiles of at most this many pixels a side whatever fits (tests; `DDLMVS_TILE`).
+    pub tile: Option<usize>,
+    /// Device bytes a view may hold (`--max-gpu-memory`), a bound; `None`:
+    /// [`Gpu::default_memory_budget`] as a target (see `plan_within`).
+    pub max_gpu_bytes: Option<u64>,
 }
 
 /// The loaded refinement head.
@@ -100,8 +73,7 @@ pub struct PatchmatchNet {
     pub head: Head,
 }
 
-/// Hands a recorded list over (e.g. submits it) between stages.
-pub type Flush<'a> = &'a dyn Fn(&CommandList) -> Result<()>;
+pub use crate::model::tiling::Flush;
 
 /// One image ready for the network: at a size that is a multiple of 8, with
 /// its features and its camera scaled to that size.
@@ -219,14 +191,14 @@ impl PatchmatchNet {
         outs.reverse(); // index 0 = stage 1
         let depth1 = outs[0].depths.last().unwrap();
         let range = range_uniform(gpu, cam);
-        let front = self.front.record(gpu, list, &reference.image, depth1, &range);
-        let (depth, mixture) = match &self.head {
-            Head::Residual(h) => (h.record(gpu, list, &front, &range), None),
-            Head::Ddl(h) => {
-                let m = h.record(gpu, list, &front, &range);
-                (m.depth.clone(), Some(m))
-            }
+        let size = (reference.image.shape[1], reference.image.shape[2]);
+        let plan = self.refinement_plan(gpu, size, &cfg.tiling)?;
+        let refine = RefineInputs {
+            image: &reference.image,
+            depth1,
+            range: &range,
         };
+        let (depth, mixture) = self.record_refinement(gpu, list, &refine, &plan, flush)?;
         let confidence = record_confidence(gpu, list, &outs[0].prob);
         Ok(ViewTensors {
             stages: outs,
@@ -235,6 +207,163 @@ impl PatchmatchNet {
             mixture,
         })
     }
+
+    /// The refinement's plan for a view of `size` under `cfg`, from the device's binding
+    /// limit and the memory budget less what the device holds now. An error names what
+    /// the smallest tiles would need.
+    pub fn refinement_plan(&self, gpu: &Gpu, size: (usize, usize), cfg: &TilingConfig) -> Result<TilePlan> {
+        plan_within(gpu, cfg, |b| plan_refinement(self.head_kind(), size, b, cfg.tile))
+    }
+
+    /// FeatureNet on a planar `[3, H, W]` image, on the whole image or window by window
+    /// ([`plan_features`] under `cfg`), handing the list to `flush` after each window.
+    pub fn record_features(
+        &self,
+        gpu: &Gpu,
+        list: &mut CommandList,
+        image: &GpuTensor,
+        cfg: &TilingConfig,
+        flush: Option<Flush>,
+    ) -> Result<FeatureMaps> {
+        let size = (image.shape[1], image.shape[2]);
+        match plan_within(gpu, cfg, |b| plan_features(size, b, cfg.tile))? {
+            TilePlan::Whole => Ok(self.feature.record(gpu, list, image)),
+            TilePlan::Tiled { tiles, .. } => self.feature.record_tiled(gpu, list, image, &tiles, flush),
+        }
+    }
+
+    /// Records the front end and the head on the whole image or tile by tile (`plan`),
+    /// handing the list to `flush` after each tile: (depth, mixture).
+    pub fn record_refinement(
+        &self,
+        gpu: &Gpu,
+        list: &mut CommandList,
+        x: &RefineInputs,
+        plan: &TilePlan,
+        flush: Option<Flush>,
+    ) -> Result<(GpuTensor, Option<MixtureTensors>)> {
+        let tiles = match plan {
+            TilePlan::Whole => return Ok(self.record_refinement_whole(gpu, list, x)),
+            TilePlan::Tiled { tiles, .. } => tiles,
+        };
+        let (h, w) = (x.image.shape[1], x.image.shape[2]);
+        let depth = gpu.tensor(&[h, w]);
+        let mixture = matches!(self.head, Head::Ddl(_)).then(|| MixtureTensors {
+            depth: depth.clone(),
+            mixture: gpu.tensor(&[6, h, w]),
+            mode: gpu.tensor(&[h, w]),
+        });
+        for t in tiles {
+            let crop = RefineInputs {
+                image: &record_crop(gpu, list, TILE_LABEL, PlaneSet::of(x.image, (h, w)), 3, t.src),
+                depth1: &record_crop(
+                    gpu,
+                    list,
+                    TILE_LABEL,
+                    PlaneSet::of(x.depth1, (h / 2, w / 2)),
+                    1,
+                    t.src.scaled_down(2),
+                ),
+                range: x.range,
+            };
+            let (td, tm) = self.record_refinement_whole(gpu, list, &crop);
+            paste(gpu, list, t, &td, &depth, 1);
+            if let (Some(m), Some(tm)) = (&mixture, tm) {
+                paste(gpu, list, t, &tm.mixture, &m.mixture, 6);
+                paste(gpu, list, t, &tm.mode, &m.mode, 1);
+            }
+            if let Some(f) = flush {
+                f(list)?;
+                list.dispatches.clear();
+            }
+        }
+        Ok((depth, mixture))
+    }
+
+    /// The front end and the head on `x` at once: (depth, mixture).
+    fn record_refinement_whole(&self, gpu: &Gpu, list: &mut CommandList, x: &RefineInputs) -> (GpuTensor, Option<MixtureTensors>) {
+        let front = self.front.record(gpu, list, x.image, x.depth1, x.range);
+        match &self.head {
+            Head::Residual(h) => (h.record(gpu, list, &front, x.range), None),
+            Head::Ddl(h) => {
+                let m = h.record(gpu, list, &front, x.range);
+                (m.depth.clone(), Some(m))
+            }
+        }
+    }
+}
+
+/// The device's binding limit and what is left of the budget of `cfg` (or the device's
+/// default), and the budget itself. When the device holds more than the budget, live and
+/// pooled buffers together, the pool's free buffers are destroyed first.
+fn budget_now(gpu: &Gpu, cfg: &TilingConfig) -> (TileBudget, u64) {
+    let total = cfg.max_gpu_bytes.unwrap_or_else(|| gpu.default_memory_budget());
+    if gpu.created_bytes() > total {
+        // buffers kept for reuse count against the device too
+        gpu.release_pooled();
+    }
+    let budget = TileBudget {
+        binding: gpu.max_binding_bytes(),
+        memory: total.saturating_sub(gpu.live_bytes()),
+    };
+    (budget, total)
+}
+
+/// `plan` under the device's limits and the memory budget of `cfg`. A budget the caller
+/// set is a bound: a pass that fits it in no tiles is an error. The default budget is a
+/// target: such a pass takes the plan that fits the binding limit alone (a list recorded
+/// without flushes holds every stage at once and may pass it).
+fn plan_within(gpu: &Gpu, cfg: &TilingConfig, plan: impl Fn(TileBudget) -> Result<TilePlan, NoFit>) -> Result<TilePlan> {
+    let (budget, total) = budget_now(gpu, cfg);
+    let n = match plan(budget) {
+        Ok(p) => return Ok(p),
+        Err(n) => n,
+    };
+    if n.largest > budget.binding {
+        return Err(Error::DeviceLimit {
+            needed: n.largest,
+            limit: budget.binding,
+        });
+    }
+    if cfg.max_gpu_bytes.is_none() {
+        let unbounded = TileBudget {
+            memory: u64::MAX,
+            ..budget
+        };
+        return plan(unbounded).map_err(|n| Error::DeviceLimit {
+            needed: n.largest,
+            limit: budget.binding,
+        });
+    }
+    Err(Error::MemoryBudget {
+        needed: n.memory + gpu.live_bytes(),
+        budget: total,
+    })
+}
+
+/// Timing label of the crops and pastes of a tiled refinement.
+pub const TILE_LABEL: &str = "tile";
+
+/// What the refinement reads: the image `[3, H, W]`, the stage-1 depth `[H/2, W/2]` and
+/// the uniform (dmin, dmax - dmin).
+pub struct RefineInputs<'a> {
+    pub image: &'a GpuTensor,
+    pub depth1: &'a GpuTensor,
+    pub range: &'a Arc<GpuBuffer>,
+}
+
+/// Pastes the interior of tile `t` (`c` planes of the window `part`) into `full`.
+fn paste(gpu: &Gpu, list: &mut CommandList, t: &Tile, part: &GpuTensor, full: &GpuTensor, c: usize) {
+    let n = full.shape.len();
+    let hw = (full.shape[n - 2], full.shape[n - 1]);
+    let copy = RectCopy {
+        src: PlaneSet::of(part, (t.src.h, t.src.w)),
+        from: t.inner(),
+        dst: PlaneSet::of(full, hw),
+        to: (t.out.y, t.out.x),
+        c,
+    };
+    record_copy_rect(gpu, list, TILE_LABEL, copy);
 }
 
 /// Adds which head needed a missing or mis-shaped tensor.

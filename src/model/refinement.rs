@@ -125,7 +125,7 @@ impl ResidualHead {
         list.push_shaped(
             gpu,
             "refine",
-            KernelSpec::new(Shader::RefineOutput).u("H", h).u("W", w),
+            KernelSpec::new(Shader::RefineOutput).plane(h, w),
             vec![
                 range.into(),
                 (&front.depth_norm.buffer).into(),

@@ -149,86 +149,89 @@ impl MapDims {
     }
 }
 
-/// `struct P` of batchnorm_train.wgsl.
+/// The uniform block of all six BatchNorm kernels (`struct P` of
+/// shaders/shared/bn_params.wgsl): one description of a layer's call, made
+/// once for its forward ([`BnBlock::forward`]) and once for its backward
+/// ([`BnBlock::backward`]); each kernel reads the fields it needs.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct BnTrainParams {
+pub struct BnBlock {
     pub dims: MapDims,
-    /// Invocations per plane: ceil(hw / V).
-    pub groups: u32,
-    pub x: ViewWords,
-    pub y: ViewWords,
-    pub relu: u32,
-}
-
-/// `struct P` of batchnorm_stats.wgsl.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct BnStatsParams {
-    pub dims: MapDims,
-    pub chunk: u32,
-    /// Chunks per plane.
-    pub cpp: u32,
-    pub x: ViewWords,
-    pub pass: u32,
     /// Elements per channel (b * hw).
     pub n: u32,
+    /// Invocations per plane of the element-wise kernels: ceil(hw / V).
+    pub groups: u32,
+    /// Elements per partial sum.
+    pub chunk: u32,
+    /// Partial sums (chunks) per plane.
+    pub cpp: u32,
+    pub x: ViewWords,
+    pub y: ViewWords,
+    pub dy: ViewWords,
+    pub dx: ViewWords,
+    pub relu: u32,
+    /// batchnorm_stats: 0 sums x, 1 sums (x - mean)².
+    pub pass: u32,
     /// Where the channel sums of pass 0 are in `stats`.
     pub sum_off: u32,
-}
-
-/// `struct P` of batchnorm_finalize.wgsl.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct BnFinalizeParams {
-    pub c: u32,
-    pub n: u32,
     pub gamma_off: u32,
     pub beta_off: u32,
     pub rmean_off: u32,
     pub rvar_off: u32,
+    /// The running statistics are updated.
     pub update: u32,
+    pub dgamma_off: u32,
+    pub dbeta_off: u32,
     pub momentum: f32,
     /// 1 - momentum.
     pub keep: f32,
     pub eps: f32,
 }
 
-/// `struct P` of batchnorm_bwd_finalize.wgsl.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct BnBwdFinalizeParams {
-    pub c: u32,
-    pub n: u32,
-    pub gamma_off: u32,
-    pub dgamma_off: u32,
-    pub dbeta_off: u32,
-}
+impl BnBlock {
+    /// The fields forward and backward share: the map x, its partial sums, the layer.
+    fn layer(x: &Fmap, p: &BnParams, relu: bool) -> Self {
+        let ch = chunks(x.b, x.plane());
+        BnBlock {
+            dims: MapDims::of(x),
+            n: word(x.b * x.plane()),
+            groups: word(x.plane().div_ceil(PER_INVOCATION)),
+            chunk: word(ch.len),
+            cpp: word(ch.per_plane),
+            x: ViewWords::of(x),
+            relu: relu as u32,
+            gamma_off: word(p.gamma.offset),
+            beta_off: word(p.beta.offset),
+            rmean_off: word(p.running_mean.offset),
+            rvar_off: word(p.running_var.offset),
+            momentum: BN_MOMENTUM,
+            keep: 1.0 - BN_MOMENTUM,
+            eps: BN_EPS,
+            ..bytemuck::Zeroable::zeroed()
+        }
+    }
 
-/// `struct P` of batchnorm_bwd_reduce.wgsl.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct BnBwdReduceParams {
-    pub dims: MapDims,
-    pub chunk: u32,
-    pub cpp: u32,
-    pub x: ViewWords,
-    pub y: ViewWords,
-    pub dy: ViewWords,
-    pub relu: u32,
-}
+    /// The block of [`record_bn_forward`].
+    pub fn forward(f: &BnForward) -> Self {
+        BnBlock {
+            y: ViewWords::of(f.y),
+            sum_off: word(SUM * f.x.c),
+            update: f.update_running as u32,
+            ..Self::layer(f.x, f.params, f.relu)
+        }
+    }
 
-/// `struct P` of batchnorm_bwd.wgsl.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
-pub struct BnBwdParams {
-    pub dims: MapDims,
-    pub groups: u32,
-    pub x: ViewWords,
-    pub y: ViewWords,
-    pub dy: ViewWords,
-    pub dx: ViewWords,
-    pub relu: u32,
+    /// The block of [`record_bn_backward_pass`].
+    pub fn backward(bw: &BnBackward) -> Self {
+        BnBlock {
+            y: ViewWords::of(bw.y),
+            dy: ViewWords::of(bw.dy),
+            dx: ViewWords::of(bw.dx),
+            dgamma_off: word(bw.dgamma.offset),
+            dbeta_off: word(bw.dbeta.offset),
+            ..Self::layer(bw.x, bw.params, bw.relu)
+        }
+    }
 }
 
 /// A train-mode forward: `y = bn(x)` (then ReLU when `relu`), the running
@@ -268,78 +271,38 @@ pub fn record_bn_forward(gpu: &Gpu, list: &mut CommandList, label: &'static str,
     let n = x.b * x.plane();
     assert!(n > 1, "batchnorm: training needs more than one value per channel (got {n})");
     f.params.check(x.c);
+    let block = BnBlock::forward(f);
     let stats = gpu.buffer((STATS_LEN * x.c * 4) as u64);
-    record_sums(gpu, list, label, x, &stats);
-    record_finalize(gpu, list, label, f, &stats);
-    let groups = x.plane().div_ceil(PER_INVOCATION);
-    let prm = BnTrainParams {
-        dims: MapDims::of(x),
-        groups: word(groups),
-        x: ViewWords::of(x),
-        y: ViewWords::of(y),
-        relu: f.relu as u32,
-    };
-    let bindings = vec![uniform(gpu, &prm), x.binding(), (&stats).into(), y.binding()];
-    list.push(
-        label,
-        KernelSpec::new(Shader::BatchnormTrain),
-        bindings,
-        x.b * x.c * groups,
-        x.len() as u64,
-    );
-    BnStats { buf: stats, c: x.c }
-}
-
-/// Σx, then Σ(x - mean)², per channel into `stats` (two passes over x).
-fn record_sums(gpu: &Gpu, list: &mut CommandList, label: &'static str, x: &Fmap, stats: &Arc<GpuBuffer>) {
-    let (c, ch) = (x.c, chunks(x.b, x.plane()));
-    let part = gpu.buffer((c * ch.per_channel * 4) as u64);
-    for (pass, dst) in [(0, SUM), (1, VAR_SUM)] {
-        let prm = BnStatsParams {
-            dims: MapDims::of(x),
-            chunk: word(ch.len),
-            cpp: word(ch.per_plane),
-            x: ViewWords::of(x),
-            pass,
-            n: word(x.b * x.plane()),
-            sum_off: word(SUM * c),
-        };
-        let bindings = vec![uniform(gpu, &prm), x.binding(), stats.into(), (&part).into()];
-        list.push(
-            label,
-            KernelSpec::new(Shader::BatchnormStats),
-            bindings,
-            c * ch.per_channel,
-            x.len() as u64,
-        );
-        ReduceRows::sums(&part, c, ch.per_channel, stats, dst * c).record(gpu, list, label);
-    }
-}
-
-/// Mean, invstd, α and shift from the channel sums; the running update.
-fn record_finalize(gpu: &Gpu, list: &mut CommandList, label: &'static str, f: &BnForward, stats: &Arc<GpuBuffer>) {
-    let (c, p) = (f.x.c, f.params);
-    let prm = BnFinalizeParams {
-        c: word(c),
-        n: word(f.x.b * f.x.plane()),
-        gamma_off: word(p.gamma.offset),
-        beta_off: word(p.beta.offset),
-        rmean_off: word(p.running_mean.offset),
-        rvar_off: word(p.running_var.offset),
-        update: f.update_running as u32,
-        momentum: BN_MOMENTUM,
-        keep: 1.0 - BN_MOMENTUM,
-        eps: BN_EPS,
-    };
+    record_sums(gpu, list, label, (x, &block), &stats);
+    let p = f.params;
     let bindings = vec![
-        uniform(gpu, &prm),
-        stats.into(),
+        uniform(gpu, &block),
+        (&stats).into(),
         p.gamma.binding(),
         p.beta.binding(),
         p.running_mean.binding(),
         p.running_var.binding(),
     ];
-    list.push(label, KernelSpec::new(Shader::BatchnormFinalize), bindings, c, 0);
+    list.push(label, KernelSpec::new(Shader::BatchnormFinalize), bindings, x.c, 0);
+    let bindings = vec![uniform(gpu, &block), x.binding(), (&stats).into(), y.binding()];
+    let invocations = x.b * x.c * block.groups as usize;
+    let spec = KernelSpec::new(Shader::BatchnormTrain);
+    list.push(label, spec, bindings, invocations, x.len() as u64);
+    BnStats { buf: stats, c: x.c }
+}
+
+/// Σx, then Σ(x - mean)², per channel into `stats` (two passes over x).
+fn record_sums(gpu: &Gpu, list: &mut CommandList, label: &'static str, (x, block): (&Fmap, &BnBlock), stats: &Arc<GpuBuffer>) {
+    let (c, ch) = (x.c, chunks(x.b, x.plane()));
+    let part = gpu.buffer((c * ch.per_channel * 4) as u64);
+    for (pass, dst) in [(0, SUM), (1, VAR_SUM)] {
+        let prm = BnBlock { pass, ..*block };
+        let bindings = vec![uniform(gpu, &prm), x.binding(), stats.into(), (&part).into()];
+        let invocations = c * ch.per_channel;
+        let spec = KernelSpec::new(Shader::BatchnormStats);
+        list.push(label, spec, bindings, invocations, x.len() as u64);
+        ReduceRows::sums(&part, c, ch.per_channel, stats, dst * c).record(gpu, list, label);
+    }
 }
 
 /// Records [`BnBackward`].
@@ -360,86 +323,46 @@ pub fn record_bn_backward_pass(gpu: &Gpu, list: &mut CommandList, label: &'stati
         assert_eq!(s.len, c, "batchnorm: {name} has {} elements for {c} channels", s.len);
         check_slice(s, name);
     }
+    let block = BnBlock::backward(bw);
     let coef = gpu.buffer((BWD_LEN * c * 4) as u64);
-    record_grad_sums(gpu, list, label, bw, &coef);
-    record_bwd_finalize(gpu, list, label, bw, &coef);
-    let groups = x.plane().div_ceil(PER_INVOCATION);
-    let prm = BnBwdParams {
-        dims: MapDims::of(x),
-        groups: word(groups),
-        x: ViewWords::of(x),
-        y: ViewWords::of(y),
-        dy: ViewWords::of(dy),
-        dx: ViewWords::of(dx),
-        relu: bw.relu as u32,
-    };
+    record_grad_sums(gpu, list, label, (bw, &block), &coef);
     let bindings = vec![
-        uniform(gpu, &prm),
+        uniform(gpu, &block),
+        (&bw.stats.buf).into(),
+        bw.params.gamma.binding(),
+        (&coef).into(),
+        bw.dgamma.binding(),
+        bw.dbeta.binding(),
+    ];
+    list.push(label, KernelSpec::new(Shader::BatchnormBwdFinalize), bindings, c, 0);
+    let bindings = vec![
+        uniform(gpu, &block),
         x.binding(),
         y.binding(),
         dy.binding(),
         (&coef).into(),
         dx.binding(),
     ];
-    list.push(
-        label,
-        KernelSpec::new(Shader::BatchnormBwd),
-        bindings,
-        x.b * c * groups,
-        x.len() as u64,
-    );
-}
-
-/// dγ and dβ from the sums, and the coefficients of dx, into `coef`.
-fn record_bwd_finalize(gpu: &Gpu, list: &mut CommandList, label: &'static str, bw: &BnBackward, coef: &Arc<GpuBuffer>) {
-    let c = bw.x.c;
-    let prm = BnBwdFinalizeParams {
-        c: word(c),
-        n: word(bw.x.b * bw.x.plane()),
-        gamma_off: word(bw.params.gamma.offset),
-        dgamma_off: word(bw.dgamma.offset),
-        dbeta_off: word(bw.dbeta.offset),
-    };
-    let bindings = vec![
-        uniform(gpu, &prm),
-        (&bw.stats.buf).into(),
-        bw.params.gamma.binding(),
-        coef.into(),
-        bw.dgamma.binding(),
-        bw.dbeta.binding(),
-    ];
-    list.push(label, KernelSpec::new(Shader::BatchnormBwdFinalize), bindings, c, 0);
+    let invocations = x.b * c * block.groups as usize;
+    list.push(label, KernelSpec::new(Shader::BatchnormBwd), bindings, invocations, x.len() as u64);
 }
 
 /// Σg and Σ(x - mean) g per channel into `coef[5C .. 7C]`.
-fn record_grad_sums(gpu: &Gpu, list: &mut CommandList, label: &'static str, bw: &BnBackward, coef: &Arc<GpuBuffer>) {
+fn record_grad_sums(gpu: &Gpu, list: &mut CommandList, label: &'static str, (bw, block): (&BnBackward, &BnBlock), coef: &Arc<GpuBuffer>) {
     let BnBackward { x, y, dy, .. } = *bw;
     let (c, ch) = (x.c, chunks(x.b, x.plane()));
     let part = gpu.buffer((2 * c * ch.per_channel * 4) as u64);
-    let prm = BnBwdReduceParams {
-        dims: MapDims::of(x),
-        chunk: word(ch.len),
-        cpp: word(ch.per_plane),
-        x: ViewWords::of(x),
-        y: ViewWords::of(y),
-        dy: ViewWords::of(dy),
-        relu: bw.relu as u32,
-    };
     let bindings = vec![
-        uniform(gpu, &prm),
+        uniform(gpu, block),
         x.binding(),
         y.binding(),
         dy.binding(),
         (&bw.stats.buf).into(),
         (&part).into(),
     ];
-    list.push(
-        label,
-        KernelSpec::new(Shader::BatchnormBwdReduce),
-        bindings,
-        c * ch.per_channel,
-        x.len() as u64,
-    );
+    let invocations = c * ch.per_channel;
+    let spec = KernelSpec::new(Shader::BatchnormBwdReduce);
+    list.push(label, spec, bindings, invocations, x.len() as u64);
     ReduceRows::sums(&part, 2 * c, ch.per_channel, coef, BWD_SUMS * c).record(gpu, list, label);
 }
 

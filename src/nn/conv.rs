@@ -3,7 +3,7 @@
 
 use std::sync::{Arc, Mutex};
 
-use crate::gpu::command::Binding;
+use crate::gpu::buffer::Binding;
 use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor, KernelSpec, Shader};
 
 /// Memory layout of a feature map: planar `[C, H, W]` or interleaved `[H, W, C]`.
@@ -404,18 +404,6 @@ impl GpuConv {
         p
     }
 
-    /// Records the layer on an input of size h x w.
-    pub fn record(&self, gpu: &Gpu, list: &mut CommandList, input: View, h: usize, w: usize, output: View) {
-        self.record_call(gpu, list, ConvCall::new(input, (h, w), output))
-    }
-
-    /// Records one call of the layer with the tuned (or default) tiling.
-    pub fn record_call(&self, gpu: &Gpu, list: &mut CommandList, call: ConvCall) {
-        let (h, w) = call.hw;
-        let tiling = super::conv_tune::tiling_for(gpu, self, h, w, call.input.layout, call.output.layout);
-        self.record_with(gpu, list, call, tiling)
-    }
-
     /// [`GpuConv::record_call`] with a given tiling (the tuner times the
     /// candidates through this).
     pub fn record_with(&self, gpu: &Gpu, list: &mut CommandList, call: ConvCall, tiling: ConvTiling) {
@@ -446,8 +434,7 @@ impl GpuConv {
             .u("NCI", part.nci)
             .u("CI0", part.ci0)
             .u("COUT", l.cout)
-            .u("H", h)
-            .u("W", w)
+            .plane(h, w)
             .u("OH", oh)
             .u("OW", ow)
             .u("P", pad)
@@ -538,8 +525,7 @@ impl GpuConv {
         let spec = KernelSpec::new(Shader::Deconv2d)
             .u("CIN", l.cin)
             .u("COUT", l.cout)
-            .u("H", h)
-            .u("W", w)
+            .plane(h, w)
             .u("IN_OFF", call.input.offset)
             .u("OUT_OFF", call.output.offset)
             .u("FLAGS", if l.relu { crate::gpu::unroll::FLAG_RELU as usize } else { 0 })
@@ -618,7 +604,7 @@ impl Packed {
     /// `d.src` and writing `d.dst` with that block's weights.
     fn push_blocks(&self, gpu: &Gpu, list: &mut CommandList, d: BlockDispatch) {
         // one block of run-time values serves every channel block
-        let dims = d.spec.dims_binding(gpu);
+        let dims = gpu.dims_uniform(&d.spec);
         for b in 0..self.nblocks {
             let weights = Binding {
                 buffer: self.buffer.clone(),

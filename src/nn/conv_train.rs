@@ -27,6 +27,7 @@ use std::sync::Arc;
 use crate::gpu::{CommandList, Gpu, GpuBuffer, KernelSpec, Shader};
 use crate::nn::conv::{ConvKind, ConvShape, Shaped};
 use crate::nn::fmap::{Fmap, ParamSlice, ViewWords, uniform, word};
+use crate::nn::mixture::Real;
 use crate::nn::reduce::ReduceRows;
 
 /// The geometry of one convolution layer as trained: channels, kind and
@@ -116,14 +117,7 @@ impl ConvGeom {
 
 /// Panics unless `f` is a `[b, c, h, w]` view that lies inside its buffer.
 fn check_map(what: &str, f: &Fmap, (b, c, h, w): (usize, usize, usize, usize)) {
-    assert!(
-        (f.b, f.c, f.h, f.w) == (b, c, h, w),
-        "{what}: expected a [{b}, {c}, {h}, {w}] map, got [{}, {}, {}, {}]",
-        f.b,
-        f.c,
-        f.h,
-        f.w
-    );
+    f.expect_shape(what, (b, c, h, w));
     let item = c * h * w;
     assert!(
         b <= 1 || f.bstride >= item,
@@ -758,19 +752,33 @@ pub fn conv_backward_weight_f64(g: &ConvGeom, x: &[f64], dy: &[f64], b: usize, h
     (dw, db)
 }
 
-fn widen(v: &[f32]) -> Vec<f64> {
-    v.iter().map(|&x| x as f64).collect()
+fn widen<T: Real>(v: &[T]) -> Vec<f64> {
+    v.iter().map(|&x| x.to_f64()).collect()
 }
 
-fn narrow(v: Vec<f64>) -> Vec<f32> {
-    v.into_iter().map(|x| x as f32).collect()
+fn narrow<T: Real>(v: Vec<f64>) -> Vec<T> {
+    v.into_iter().map(T::of_f64).collect()
+}
+
+/// The forward twin in any precision: summed in f64, rounded once to `T`.
+pub fn conv_forward_t<T: Real>(g: &ConvGeom, x: &[T], (b, h, w): (usize, usize, usize), weight: &[T], bias: Option<&[T]>) -> Vec<T> {
+    let bias = bias.map(widen);
+    narrow(conv_forward_f64(g, &widen(x), b, h, w, &widen(weight), bias.as_deref()))
+}
+
+/// The backward twins in any precision (summed in f64): (dx, dw, db) from
+/// `dy`, the forward's input `x` and the weight; `(b, h, w)` the input's size.
+pub fn conv_backward_t<T: Real>(g: &ConvGeom, x: &[T], dy: &[T], (b, h, w): (usize, usize, usize), weight: &[T]) -> [Vec<T>; 3] {
+    let dy64 = widen(dy);
+    let dx = conv_backward_data_f64(g, &dy64, b, h, w, &widen(weight));
+    let (dw, db) = conv_backward_weight_f64(g, &widen(x), &dy64, b, h, w);
+    [narrow(dx), narrow(dw), narrow(db)]
 }
 
 /// CPU twin of [`ConvGeom::record_forward`] on dense slices: `x` is `[b, cin, h, w]`,
 /// the result `[b, cout, OH, OW]` (summed in f64, rounded once).
 pub fn conv_forward_cpu(g: &ConvGeom, x: &[f32], b: usize, h: usize, w: usize, weight: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
-    let bias = bias.map(widen);
-    narrow(conv_forward_f64(g, &widen(x), b, h, w, &widen(weight), bias.as_deref()))
+    conv_forward_t(g, x, (b, h, w), weight, bias)
 }
 
 /// CPU twin of [`ConvGeom::record_backward_data`]: `dy` is `[b, cout, OH, OW]`,

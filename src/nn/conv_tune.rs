@@ -228,6 +228,23 @@ pub fn tiling_for(gpu: &Gpu, conv: &GpuConv, h: usize, w: usize, lin: Layout, lo
     }
 }
 
+/// Recording with the tuned tiling: the layer's entry points choose it here,
+/// and [`GpuConv::record_with`] (conv.rs) records whichever it is given, so
+/// the tuner may time candidates through it.
+impl GpuConv {
+    /// Records the layer on an input of size h x w.
+    pub fn record(&self, gpu: &Gpu, list: &mut CommandList, input: View, h: usize, w: usize, output: View) {
+        self.record_call(gpu, list, ConvCall::new(input, (h, w), output))
+    }
+
+    /// Records one call of the layer with the tuned (or default) tiling.
+    pub fn record_call(&self, gpu: &Gpu, list: &mut CommandList, call: ConvCall) {
+        let (h, w) = call.hw;
+        let tiling = tiling_for(gpu, self, h, w, call.input.layout, call.output.layout);
+        self.record_with(gpu, list, call, tiling)
+    }
+}
+
 /// The tilings the tuner tries for a layer: the default first, then pixels x
 /// channels per invocation, weights shared across a subgroup or loaded by
 /// each lane.

@@ -11,7 +11,7 @@
 
 use std::sync::Arc;
 
-use crate::gpu::command::Binding;
+use crate::gpu::buffer::Binding;
 use crate::gpu::{Gpu, GpuBuffer, GpuTensor};
 
 /// A batched planar feature map `[B, C, H, W]` inside a buffer.
@@ -29,6 +29,12 @@ pub struct Fmap {
 }
 
 impl Fmap {
+    /// Panics, naming the map as `what`, unless it is `[b, c, h, w]`.
+    pub fn expect_shape(&self, what: &str, (b, c, h, w): (usize, usize, usize, usize)) {
+        let got = [self.b, self.c, self.h, self.w];
+        assert!(got == [b, c, h, w], "{what}: expected a [{b}, {c}, {h}, {w}] map, got {got:?}");
+    }
+
     /// A fresh, densely packed map (contents unspecified: pooled buffers are reused).
     pub fn new(gpu: &Gpu, b: usize, c: usize, h: usize, w: usize) -> Fmap {
         let n = b * c * h * w;
@@ -139,6 +145,10 @@ pub struct ParamSlice {
 }
 
 impl ParamSlice {
+    /// Elements `[offset, offset + len)` of `buf`.
+    pub fn new(buf: Arc<GpuBuffer>, offset: usize, len: usize) -> Self {
+        ParamSlice { buf, offset, len }
+    }
     pub fn binding(&self) -> Binding {
         (&self.buf).into()
     }
@@ -157,6 +167,24 @@ impl ParamSlice {
 pub fn word(v: usize) -> u32 {
     u32::try_from(v).expect("kernel parameter exceeds u32")
 }
+
+/// Declares kernel parameter blocks, one `Name { field: type, ... }` each:
+/// `#[repr(C)]` plain-old-data structs of public fields in the order of the
+/// WGSL `struct P` they mirror (sizes checked in `tests/shaders_validate.rs`),
+/// for [`uniform`].
+macro_rules! uniform_blocks {
+    ($($(#[$doc:meta])* $name:ident { $($field:ident: $ty:ty),+ $(,)? })+) => {
+        $(
+            $(#[$doc])*
+            #[repr(C)]
+            #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+            pub struct $name {
+                $(pub $field: $ty),+
+            }
+        )+
+    };
+}
+pub(crate) use uniform_blocks;
 
 /// A typed parameter block, the `#[repr(C)]` twin of a kernel's WGSL
 /// `struct P` (checked in `tests/shaders_validate.rs`), as the uniform at binding 0.

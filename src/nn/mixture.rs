@@ -62,12 +62,17 @@ pub trait Real:
 {
     fn of(v: f32) -> Self;
     fn to_f32(self) -> f32;
+    /// From f64, rounded (what an f32 twin keeps of an f64 sum).
+    fn of_f64(v: f64) -> Self;
+    fn to_f64(self) -> f64;
     fn exp(self) -> Self;
     fn ln(self) -> Self;
     fn tanh(self) -> Self;
     fn abs(self) -> Self;
     /// -1, 0 or 1 (0 at 0, as PyTorch's `sign` and WGSL's `sign`).
     fn sign(self) -> Self;
+    fn floor(self) -> Self;
+    fn sqrt(self) -> Self;
 }
 
 macro_rules! impl_real {
@@ -78,6 +83,12 @@ macro_rules! impl_real {
             }
             fn to_f32(self) -> f32 {
                 self as f32
+            }
+            fn of_f64(v: f64) -> Self {
+                v as $t
+            }
+            fn to_f64(self) -> f64 {
+                self as f64
             }
             fn exp(self) -> Self {
                 <$t>::exp(self)
@@ -90,6 +101,12 @@ macro_rules! impl_real {
             }
             fn abs(self) -> Self {
                 <$t>::abs(self)
+            }
+            fn floor(self) -> Self {
+                <$t>::floor(self)
+            }
+            fn sqrt(self) -> Self {
+                <$t>::sqrt(self)
             }
             fn sign(self) -> Self {
                 if self > 0.0 {

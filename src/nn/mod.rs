@@ -4,12 +4,17 @@
 
 pub mod batchnorm;
 pub mod conv;
+pub mod conv_dilated;
 pub mod conv_train;
 pub mod conv_tune;
+pub mod featurenet_train;
 pub mod fmap;
 pub mod mixture;
 pub mod mlp;
+pub mod mlp_train;
 pub mod patchmatch_ops;
+pub mod patchmatch_train;
+pub mod rect;
 pub mod reduce;
 pub mod resize;
 

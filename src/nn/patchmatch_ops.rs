@@ -3,7 +3,7 @@
 
 use std::sync::Arc;
 
-use crate::gpu::command::Binding;
+use crate::gpu::buffer::Binding;
 use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor, KernelSpec, Shader};
 use crate::nn::Mlp;
 
@@ -266,8 +266,7 @@ pub fn record_hypotheses(gpu: &Gpu, list: &mut CommandList, inp: &HypothesisInpu
     let init = prev_depth.is_none();
     let dummy = &gpu.dummy_storage(); // bound where this instance reads nothing
     let spec = KernelSpec::new(Shader::PmHypotheses)
-        .u("H", s.h)
-        .u("W", s.w)
+        .plane(s.h, s.w)
         .u("NS", ns)
         .b("INIT", init)
         .u("P", p)
@@ -366,8 +365,7 @@ pub fn record_feature_weights(
 ) {
     let (eval_offsets, ed) = (eval.offsets, eval.dilation);
     let spec = KernelSpec::new(Shader::PmFeatureWeights)
-        .u("H", s.h)
-        .u("W", s.w)
+        .plane(s.h, s.w)
         .u("C", s.c)
         .u("G", s.g)
         .u("ED", ed);
@@ -430,18 +428,12 @@ pub fn record_view_weight(
     let dpi = WARP_HYPOTHESES_PER_INVOCATION;
     let ndg = nh.div_ceil(dpi);
     let part = gpu.tensor(&[ndg, s.h, s.w]);
-    let spec = KernelSpec::new(Shader::PmViewWeight)
-        .u("H", s.h)
-        .u("W", s.w)
-        .u("C", s.c)
-        .u("G", s.g)
-        .u("NH", nh)
-        .u("DPI", dpi);
+    let spec = warp_spec(Shader::PmViewWeight, s, nh);
     let macs = (s.hw() * nh * (5 * s.c + 16 * s.g + 136)) as u64;
     let mut b = view.bindings();
     b.extend([mlp.into(), (&part.buffer).into(), (&sim.buffer).into()]);
     list.push_shaped(gpu, "view_weights", spec, b, s.hw() * ndg, macs);
-    let spec = KernelSpec::new(Shader::PmViewWeightMax).u("H", s.h).u("W", s.w).u("NDG", ndg);
+    let spec = KernelSpec::new(Shader::PmViewWeightMax).plane(s.h, s.w).u("NDG", ndg);
     list.push_shaped(
         gpu,
         "view_weights",
@@ -464,11 +456,7 @@ pub fn record_accumulate(
 ) {
     let n = sim.len();
     let nh = sim.shape[1];
-    let spec = KernelSpec::new(Shader::PmAccumulate)
-        .u("H", s.h)
-        .u("W", s.w)
-        .u("G", s.g)
-        .u("NH", nh);
+    let spec = KernelSpec::new(Shader::PmAccumulate).plane(s.h, s.w).u("G", s.g).u("NH", nh);
     list.push_shaped(
         gpu,
         "accumulate",
@@ -521,6 +509,13 @@ pub const WARP_HYPOTHESES_PER_INVOCATION: usize = 8;
 // pm_view_weight unrolls the MLPs of at most 8 hypotheses per invocation
 const _: () = assert!(WARP_HYPOTHESES_PER_INVOCATION >= 1 && WARP_HYPOTHESES_PER_INVOCATION <= 8);
 
+/// The constants of the two kernels that warp a source view
+/// (shaders/shared/warp_source.wgsl): map size, channels, groups, hypotheses.
+fn warp_spec(shader: Shader, s: PmShape, nh: usize) -> KernelSpec {
+    let spec = KernelSpec::new(shader).plane(s.h, s.w).u("C", s.c).u("G", s.g);
+    spec.u("NH", nh).u("DPI", WARP_HYPOTHESES_PER_INVOCATION)
+}
+
 pub fn record_warp_accumulate(
     gpu: &Gpu,
     list: &mut CommandList,
@@ -530,13 +525,7 @@ pub fn record_warp_accumulate(
     s: PmShape,
 ) {
     let nh = view.hyp.shape[0];
-    let spec = KernelSpec::new(Shader::PmWarpAccumulate)
-        .u("H", s.h)
-        .u("W", s.w)
-        .u("C", s.c)
-        .u("G", s.g)
-        .u("NH", nh)
-        .u("DPI", WARP_HYPOTHESES_PER_INVOCATION);
+    let spec = warp_spec(Shader::PmWarpAccumulate, s, nh);
     let mut b = view.bindings();
     b.extend([(&view_weights.buffer).into(), (&agg.buffer).into()]);
     list.push_shaped(
@@ -584,8 +573,7 @@ pub fn record_similarity(
 ) {
     let (nh, nv) = (cost.shape[0], view_weights.shape[0]);
     let spec = KernelSpec::new(Shader::PmSimilarity)
-        .u("H", s.h)
-        .u("W", s.w)
+        .plane(s.h, s.w)
         .u("G", s.g)
         .u("NH", nh)
         .u("V", nv);
@@ -631,8 +619,7 @@ pub fn record_score(
     } = reg;
     let nh = hyp.shape[0];
     let spec = KernelSpec::new(Shader::PmScore)
-        .u("H", s.h)
-        .u("W", s.w)
+        .plane(s.h, s.w)
         .u("NH", nh)
         .u("ED", ed)
         .f("SIGMA", interval_scale)
@@ -697,7 +684,7 @@ pub fn score_cpu(prm: &PmParams, inp: &ScoreInputs<&[f32]>, s: PmShape, reg: Reg
 
 pub fn record_confidence(gpu: &Gpu, list: &mut CommandList, prob: &GpuTensor, conf: &GpuTensor) {
     let (nh, h, w) = (prob.shape[0], prob.shape[1], prob.shape[2]);
-    let spec = KernelSpec::new(Shader::PmConfidence).u("H", h).u("W", w).u("NH", nh);
+    let spec = KernelSpec::new(Shader::PmConfidence).plane(h, w).u("NH", nh);
     list.push_shaped(
         gpu,
         "confidence",

@@ -51,6 +51,16 @@ impl<'a> ReduceRows<'a> {
         }
     }
 
+    /// `dst[i] (+)= part[i]` for `i < n` (from offset 0; added when
+    /// `accumulate`): a deterministic element-wise sum, e.g. of the gradients
+    /// of two calls of a layer that each backward overwrites.
+    pub fn add(part: &'a Arc<GpuBuffer>, n: usize, dst: &'a Arc<GpuBuffer>, accumulate: bool) -> Self {
+        ReduceRows {
+            accumulate,
+            ..Self::sums(part, n, 1, dst, 0)
+        }
+    }
+
     pub fn record(&self, gpu: &Gpu, list: &mut CommandList, label: &'static str) {
         let p = ReduceRowsParams {
             rows: word(self.rows),

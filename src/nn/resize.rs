@@ -107,3 +107,97 @@ pub fn cpu_resize(x: &[f32], c: usize, (ih, iw): (usize, usize), (oh, ow): (usiz
     }
     out
 }
+
+// ---- training: bilinear x2 upsampling's backward (FeatureNet's FPN) -------------------
+
+crate::nn::fmap::uniform_blocks! {
+    /// `struct P` of shaders/train/upsample2_bwd.wgsl.
+    Upsample2BwdParams { n: u32, h: u32, w: u32, accumulate: u32 }
+}
+
+/// The backward of a bilinear x2 upsampling of `planes` planes of `h` x `w`:
+/// `dout [planes, 2h, 2w]` in, `din [planes, h, w]` out (added to when `accumulate`).
+pub struct Upsample2Bwd<'a> {
+    pub dout: &'a GpuTensor,
+    pub din: &'a GpuTensor,
+    pub planes: usize,
+    pub h: usize,
+    pub w: usize,
+    pub accumulate: bool,
+}
+
+/// Records shaders/train/upsample2_bwd.wgsl (a gather, fixed order).
+pub fn record_upsample2_bwd(gpu: &Gpu, list: &mut CommandList, a: &Upsample2Bwd) -> crate::Result<()> {
+    let n = a.planes * a.h * a.w;
+    if a.din.len() != n || a.dout.len() != 4 * n || a.h < 2 || a.w < 2 {
+        return Err(crate::Error::Invalid(format!(
+            "record_upsample2_bwd: {} planes of {}x{} need din of {n} and dout of {} elements, have {} and {}",
+            a.planes,
+            a.h,
+            a.w,
+            4 * n,
+            a.din.len(),
+            a.dout.len()
+        )));
+    }
+    let p = Upsample2BwdParams {
+        n: crate::nn::fmap::word(n),
+        h: crate::nn::fmap::word(a.h),
+        w: crate::nn::fmap::word(a.w),
+        accumulate: a.accumulate as u32,
+    };
+    let bindings = vec![crate::nn::fmap::uniform(gpu, &p), (&a.dout.buffer).into(), (&a.din.buffer).into()];
+    list.push_kernel(gpu, KernelSpec::new(Shader::Upsample2Bwd), bindings, n, 25 * n as u64);
+    Ok(())
+}
+
+/// Taps (i0, i1, weight of i1) of output `o` of a x2 bilinear upsampling of length `n`, as [`cpu_resize`].
+fn up2_taps(o: usize, n: usize) -> (usize, usize, f32) {
+    let c = ((o as f32 + 0.5) * 0.5 - 0.5).max(0.0);
+    let i0 = c as usize;
+    (i0, (i0 + 1).min(n - 1), c - i0 as f32)
+}
+
+/// [`cpu_resize`]'s bilinear x2 upsampling in any precision (for finite differences).
+pub fn upsample2_t<T: crate::nn::mixture::Real>(x: &[T], planes: usize, h: usize, w: usize) -> Vec<T> {
+    let (oh, ow) = (2 * h, 2 * w);
+    let mut out = vec![T::of(0.0); planes * oh * ow];
+    for c in 0..planes {
+        let pl = &x[c * h * w..(c + 1) * h * w];
+        for oy in 0..oh {
+            let (y0, y1, ly) = up2_taps(oy, h);
+            for ox in 0..ow {
+                let (x0, x1, lx) = up2_taps(ox, w);
+                let (ly, lx, one) = (T::of(ly), T::of(lx), T::of(1.0));
+                let top = (one - lx) * pl[y0 * w + x0] + lx * pl[y0 * w + x1];
+                let bot = (one - lx) * pl[y1 * w + x0] + lx * pl[y1 * w + x1];
+                out[(c * oh + oy) * ow + ox] = (one - ly) * top + ly * bot;
+            }
+        }
+    }
+    out
+}
+
+/// CPU twin of [`record_upsample2_bwd`]: the scatter of `dout` onto `din`
+/// (written, or added to when `accumulate`).
+pub fn upsample2_bwd_t<T: crate::nn::mixture::Real>(dout: &[T], planes: usize, (h, w): (usize, usize), accumulate: bool, din: &mut [T]) {
+    let (oh, ow) = (2 * h, 2 * w);
+    let mut acc = vec![T::of(0.0); planes * h * w];
+    for c in 0..planes {
+        for oy in 0..oh {
+            let (y0, y1, ly) = up2_taps(oy, h);
+            for ox in 0..ow {
+                let (x0, x1, lx) = up2_taps(ox, w);
+                let g = dout[(c * oh + oy) * ow + ox];
+                for (yy, wy) in [(y0, 1.0 - ly), (y1, ly)] {
+                    for (xx, wx) in [(x0, 1.0 - lx), (x1, lx)] {
+                        acc[(c * h + yy) * w + xx] += T::of(wy * wx) * g;
+                    }
+                }
+            }
+        }
+    }
+    for (d, a) in din.iter_mut().zip(acc) {
+        *d = if accumulate { *d + a } else { a };
+    }
+}

@@ -2,6 +2,7 @@
 //! again in Rust f32, operation for operation. Used to test the GPU kernel
 //! (GPU drivers may fuse multiply-adds, so agreement is to rounding, not bits).
 
+use super::photo::{PhotoAtlas, PhotoCrop};
 use super::world::{BOX, CYLINDER, Primitive, RECT, SPHERE, SceneDesc, SynthCamera};
 
 const BIG: f32 = 1e30;
@@ -184,8 +185,51 @@ fn fract1(x: f32) -> f32 {
     x - x.floor()
 }
 
-/// Albedo of primitive `i` at world point `p`.
-pub fn albedo(i: u32, pr: &Primitive, p: V) -> V {
+/// Mirrored repeat of `x` into `[0, n − 1]`.
+fn mirror(x: f32, n: f32) -> f32 {
+    let period = 2.0 * (n - 1.0);
+    let mut t = x - (x / period).floor() * period;
+    if t > n - 1.0 {
+        t = period - t;
+    }
+    t
+}
+
+fn texel(atlas: &PhotoAtlas, off: usize, w: usize, x: usize, y: usize) -> V {
+    let v = atlas.pixels[off + y * w + x];
+    [v & 255, (v >> 8) & 255, (v >> 16) & 255].map(|c| c as f32 / 255.0)
+}
+
+fn lerp3(a: V, b: V, t: f32) -> V {
+    add(a, mul(sub(b, a), t))
+}
+
+/// Photo colour of `pr` at `q` (relative to its centre) with normal `n` (the shader's `photo`).
+pub fn photo(atlas: &PhotoAtlas, pr: &Primitive, c: &PhotoCrop, q: V, n: V) -> V {
+    let [a0, a1, a2] = pr.axes;
+    let l = [dot3(n, a0).abs(), dot3(n, a1).abs(), dot3(n, a2).abs()];
+    let uv = if l[0] >= l[1] && l[0] >= l[2] {
+        [dot3(q, a1), dot3(q, a2)]
+    } else if l[1] >= l[2] {
+        [dot3(q, a0), dot3(q, a2)]
+    } else {
+        [dot3(q, a0), dot3(q, a1)]
+    };
+    let (tw, th) = (c.tile.width as f32, c.tile.height as f32);
+    let x = mirror(c.origin[0] + uv[0] * c.scale, tw);
+    let y = mirror(c.origin[1] + uv[1] * c.scale, th);
+    let (off, w, h) = (c.tile.offset, c.tile.width, c.tile.height);
+    let x0 = (x.floor() as usize).min(w - 1);
+    let y0 = (y.floor() as usize).min(h - 1);
+    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+    let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+    let top = lerp3(texel(atlas, off, w, x0, y0), texel(atlas, off, w, x1, y0), fx);
+    let bottom = lerp3(texel(atlas, off, w, x0, y1), texel(atlas, off, w, x1, y1), fx);
+    lerp3(top, bottom, fy)
+}
+
+/// Albedo of primitive `i` at world point `p` with normal `n`; `atlas` holds the photos of its crop.
+pub fn albedo(i: u32, pr: &Primitive, p: V, n: V, atlas: Option<&PhotoAtlas>) -> V {
     let q = sub(p, pr.centre);
     let sc = pr.scale;
     let salt = pcg(i + 17);
@@ -217,8 +261,12 @@ pub fn albedo(i: u32, pr: &Primitive, p: V) -> V {
         }
         _ => {}
     }
-    let (a, b) = (pr.colour_a, pr.colour_b);
-    [0, 1, 2].map(|k| (a[k] + (b[k] - a[k]) * t) * shade)
+    let procedural = lerp3(pr.colour_a, pr.colour_b, t);
+    let procedural = mul(procedural, shade);
+    match (pr.photo, atlas) {
+        (Some(c), Some(atlas)) if c.mix > 0.0 => lerp3(procedural, photo(atlas, pr, &c, q, n), c.mix),
+        _ => procedural,
+    }
 }
 
 fn to_u8(x: f32) -> u8 {
@@ -258,7 +306,7 @@ pub fn shade_pixel(desc: &SceneDesc, cam: &SynthCamera, x: usize, y: usize) -> (
             lambert = 0.0;
         }
     }
-    let a = albedo(hit - 1, &desc.primitives[hit as usize - 1], p);
+    let a = albedo(hit - 1, &desc.primitives[hit as usize - 1], p, n, desc.photos.as_deref());
     let k = cam.tint[3] + cam.light[3] * lambert;
     let c = [0, 1, 2].map(|i| to_u8(a[i] * cam.tint[i] * k));
     (c, hit as u8, t)

@@ -8,6 +8,9 @@
 //! `depth_gt/` and `mask/`. [`cpu::render_view_cpu`] is a CPU twin of the kernel.
 
 pub mod cpu;
+pub mod photo;
+pub mod photometric;
+pub mod prng;
 pub mod world;
 
 use std::path::Path;
@@ -19,6 +22,8 @@ use crate::io::camera::Camera;
 use crate::io::image::{write_gray_png_atomic, write_png_atomic};
 use crate::io::pfm::write_pfm;
 
+pub use photo::{PhotoAtlas, PhotoOptions};
+pub use photometric::Photometric;
 pub use world::{SceneDesc, SynthCamera};
 
 /// What to render.
@@ -30,6 +35,13 @@ pub struct SynthParams {
     pub height: usize,
     /// Vary light direction, intensity and colour from view to view.
     pub lighting_changes: bool,
+    /// Photo textures ([`photo::PhotoAtlas::load_dir`]); `None` = procedural textures only.
+    pub textures: Option<Arc<PhotoAtlas>>,
+    /// How primitives take photo crops (used only with `textures`).
+    pub photo: PhotoOptions,
+    /// Per-view exposure, white balance, blur, vignetting and noise ([`photometric::apply`]);
+    /// `None` (the default) leaves the rendered images as they are.
+    pub photometric: Option<Photometric>,
 }
 
 impl Default for SynthParams {
@@ -40,6 +52,9 @@ impl Default for SynthParams {
             width: 640,
             height: 480,
             lighting_changes: false,
+            textures: None,
+            photo: PhotoOptions::default(),
+            photometric: None,
         }
     }
 }
@@ -68,34 +83,63 @@ pub fn render_kernel(width: usize, height: usize, nprim: usize) -> KernelSpec {
     KernelSpec::new(Shader::SynthRender).u("W", width).u("H", height).u("NPRIM", nprim)
 }
 
-/// Records the rendering of every camera of `rig`; returns the list and one output buffer per view
-/// (`2·W·H` words: packed RGB + id, then depth bits).
-fn record(gpu: &Gpu, desc: &SceneDesc, rig: &[SynthCamera], width: usize, height: usize) -> (CommandList, Vec<crate::gpu::GpuTensor>) {
-    let prims = gpu.upload(&[desc.primitives.len() * world::PRIM_VEC4S * 4], &desc.packed());
-    let spec = render_kernel(width, height, desc.primitives.len());
-    let mut list = CommandList::new();
-    let mut outs = Vec::new();
-    for cam in rig {
-        let u: Vec<f32> = cam.uniform().into_iter().flatten().collect();
-        let uni = gpu.uniform(bytemuck::cast_slice(&u));
-        let out = gpu.tensor(&[2, height, width]);
-        list.push_kernel(
-            gpu,
-            spec.clone(),
-            vec![(&uni).into(), (&prims.buffer).into(), (&out.buffer).into()],
-            width * height,
-            0,
-        );
-        outs.push(out);
+/// A scene's primitives and photo atlas on the device, uploaded once for all its views.
+struct SceneBuffers {
+    prims: crate::gpu::GpuTensor,
+    atlas: Arc<crate::gpu::GpuBuffer>,
+}
+
+impl SceneBuffers {
+    fn upload(gpu: &Gpu, desc: &SceneDesc) -> Self {
+        SceneBuffers {
+            prims: gpu.upload(&[desc.primitives.len() * world::PRIM_VEC4S * 4], &desc.packed()),
+            atlas: match &desc.photos {
+                Some(a) => gpu.storage(a.bytes()),
+                None => gpu.dummy_storage(),
+            },
+        }
     }
-    (list, outs)
+}
+
+/// Renders camera `cam` of a scene whose buffers are `bufs`: `(rgb, primitive ids, depth)`
+/// (the kernel writes `2·W·H` words: packed RGB + id, then depth bits).
+fn render_with(
+    gpu: &Gpu,
+    bufs: &SceneBuffers,
+    nprim: usize,
+    cam: &SynthCamera,
+    width: usize,
+    height: usize,
+) -> Result<(Vec<u8>, Vec<u8>, Vec<f32>)> {
+    let spec = render_kernel(width, height, nprim);
+    let mut list = CommandList::new();
+    let u: Vec<f32> = cam.uniform().into_iter().flatten().collect();
+    let uni = gpu.uniform(bytemuck::cast_slice(&u));
+    let out = gpu.tensor(&[2, height, width]);
+    let bindings = vec![
+        (&uni).into(),
+        (&bufs.prims.buffer).into(),
+        (&bufs.atlas).into(),
+        (&out.buffer).into(),
+    ];
+    list.push_kernel(gpu, spec, bindings, width * height, 0);
+    gpu.run(&list)?;
+    unpack(&gpu.read(&out)?, width * height)
+}
+
+/// The scene of `p`'s seed: [`world::generate`], with photo crops when `p.textures` is set.
+pub fn scene_desc(p: &SynthParams) -> SceneDesc {
+    let mut desc = world::generate(p.seed);
+    if let Some(atlas) = &p.textures {
+        world::assign_crops(&mut desc, atlas, &p.photo, p.seed);
+        desc.photos = Some(atlas.clone());
+    }
+    desc
 }
 
 /// Renders one camera on the GPU: `(rgb, primitive ids, depth)`.
 pub fn render_view(gpu: &Gpu, desc: &SceneDesc, cam: &SynthCamera, width: usize, height: usize) -> Result<(Vec<u8>, Vec<u8>, Vec<f32>)> {
-    let (list, outs) = record(gpu, desc, std::slice::from_ref(cam), width, height);
-    gpu.run(&list)?;
-    unpack(&gpu.read(&outs[0])?, width * height)
+    render_with(gpu, &SceneBuffers::upload(gpu, desc), desc.primitives.len(), cam, width, height)
 }
 
 fn unpack(words: &[f32], n: usize) -> Result<(Vec<u8>, Vec<u8>, Vec<f32>)> {
@@ -152,7 +196,7 @@ pub fn render_scene_with_progress(gpu: &Arc<Gpu>, p: &SynthParams, mut progress:
             p.views, p.width, p.height
         )));
     }
-    let desc = world::generate(p.seed);
+    let desc = scene_desc(p);
     let rig = world::cameras(&desc, p.views, p.width, p.height, p.lighting_changes, p.seed);
     let n = p.width * p.height;
     let mut s = SynthScene {
@@ -165,8 +209,12 @@ pub fn render_scene_with_progress(gpu: &Arc<Gpu>, p: &SynthParams, mut progress:
         prim_ids: vec![],
         cameras: vec![],
     };
+    let bufs = SceneBuffers::upload(gpu, &s.desc);
     for (i, cam) in s.rig.clone().iter().enumerate() {
-        let (rgb, ids, depth) = render_view(gpu, &s.desc, cam, p.width, p.height)?;
+        let (mut rgb, ids, depth) = render_with(gpu, &bufs, s.desc.primitives.len(), cam, p.width, p.height)?;
+        if let Some(ph) = &p.photometric {
+            photometric::apply(&mut rgb, p.width, p.height, ph, p.seed, i);
+        }
         let mask: Vec<bool> = ids.iter().map(|&id| id != 0).collect();
         debug_assert_eq!(mask.len(), n);
         s.cameras.push(mvsnet_camera(cam, &depth, &mask));

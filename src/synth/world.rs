@@ -9,6 +9,11 @@
 //! Scene generation uses only a 64-bit integer PRNG and f64 arithmetic rounded
 //! once to f32, so one seed gives the same primitives bit for bit.
 
+use std::sync::Arc;
+
+use super::photo::{PhotoAtlas, PhotoCrop, PhotoOptions};
+pub use super::prng::Prng;
+
 /// Primitive kinds (the shader's `kind`).
 pub const SPHERE: u32 = 0;
 pub const BOX: u32 = 1;
@@ -22,7 +27,7 @@ pub const PAT_CHECKER: u32 = 2;
 pub const PAT_BLOBS: u32 = 3;
 
 /// Vec4s per primitive in the GPU buffer.
-pub const PRIM_VEC4S: usize = 6;
+pub const PRIM_VEC4S: usize = 8;
 /// Primitive ids are stored in 8 bits (0 = nothing).
 pub const MAX_PRIMS: usize = 255;
 
@@ -45,12 +50,22 @@ pub struct Primitive {
     pub pattern: u32,
     /// Base spatial frequency of the texture, cycles per metre.
     pub scale: f32,
+    /// Photo texture (see [`super::photo`]); `None` = procedural only.
+    pub photo: Option<PhotoCrop>,
 }
 
 impl Primitive {
-    /// The 6 vec4 of the shader's layout.
+    /// The 8 vec4 of the shader's layout.
     pub fn pack(&self) -> [[f32; 4]; PRIM_VEC4S] {
         let a = &self.axes;
+        // tile offsets and sizes are below 2^24, exact in f32
+        let (tile, crop) = match self.photo {
+            Some(c) => (
+                [c.tile.offset as f32, c.tile.width as f32, c.tile.height as f32, c.mix],
+                [c.origin[0], c.origin[1], c.scale, 0.0],
+            ),
+            None => ([0.0; 4], [0.0; 4]),
+        };
         [
             [self.centre[0], self.centre[1], self.centre[2], self.kind as f32],
             [a[0][0], a[0][1], a[0][2], self.s[0]],
@@ -58,6 +73,8 @@ impl Primitive {
             [a[2][0], a[2][1], a[2][2], self.s[2]],
             [self.colour_a[0], self.colour_a[1], self.colour_a[2], self.pattern as f32],
             [self.colour_b[0], self.colour_b[1], self.colour_b[2], self.scale],
+            tile,
+            crop,
         ]
     }
 }
@@ -109,40 +126,14 @@ pub struct SceneDesc {
     pub primitives: Vec<Primitive>,
     /// The point the cameras look at (used for view selection).
     pub centre: [f32; 3],
+    /// The photos the primitives' crops refer to ([`assign_crops`]).
+    pub photos: Option<Arc<PhotoAtlas>>,
 }
 
 impl SceneDesc {
-    /// The storage-buffer contents: 6 vec4 per primitive.
+    /// The storage-buffer contents: 8 vec4 per primitive.
     pub fn packed(&self) -> Vec<f32> {
         self.primitives.iter().flat_map(|p| p.pack()).flatten().collect()
-    }
-}
-
-/// SplitMix64: a tiny, well-mixed deterministic generator.
-#[derive(Clone, Debug)]
-pub struct Prng(u64);
-
-impl Prng {
-    pub fn new(seed: u64) -> Self {
-        Prng(seed ^ 0x6a09_e667_f3bc_c909)
-    }
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [0, 1) with 53 bits.
-    pub fn unit(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-    pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * self.unit()
-    }
-    /// Uniform integer in [lo, hi] (inclusive).
-    pub fn int(&mut self, lo: u32, hi: u32) -> u32 {
-        lo + (self.next_u64() % (hi - lo + 1) as u64) as u32
     }
 }
 
@@ -232,6 +223,7 @@ fn textured(rng: &mut Prng, kind: u32, centre: V3, axes: [V3; 3], s: V3, pattern
         colour_b,
         pattern,
         scale: rng.range(scale.0, scale.1) as f32,
+        photo: None,
     }
 }
 
@@ -253,6 +245,7 @@ pub fn generate(seed: u64) -> SceneDesc {
     SceneDesc {
         primitives: prims,
         centre: [0.0, -0.2, 0.5],
+        photos: None,
     }
 }
 
@@ -390,4 +383,57 @@ pub fn cameras(desc: &SceneDesc, views: usize, width: usize, height: usize, ligh
             }
         })
         .collect()
+}
+
+/// Radius of a sphere enclosing the primitive.
+fn bound_radius(p: &Primitive) -> f32 {
+    let s = p.s;
+    match p.kind {
+        SPHERE => s[0],
+        BOX => (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt(),
+        RECT => (s[0] * s[0] + s[1] * s[1]).sqrt(),
+        CYLINDER => (s[0] * s[0] + s[1] * s[1]).sqrt(),
+        _ => 0.0,
+    }
+}
+
+/// Earlier primitives that overlap `i` in depth: bounds overlap in x, y (the cameras look along +z),
+/// centres at least 5 cm apart in z.
+fn depth_overlaps(prims: &[Primitive], i: usize) -> Vec<usize> {
+    let a = &prims[i];
+    (0..i)
+        .filter(|&j| {
+            let b = &prims[j];
+            let (dx, dy, dz) = (a.centre[0] - b.centre[0], a.centre[1] - b.centre[1], a.centre[2] - b.centre[2]);
+            (dx * dx + dy * dy).sqrt() < bound_radius(a) + bound_radius(b) && dz.abs() > 0.05
+        })
+        .collect()
+}
+
+/// Gives every primitive of `desc` a photo crop, drawn from its own stream of `seed`
+/// (the geometry is that of [`super::world::generate`] either way).
+pub fn assign_crops(desc: &mut SceneDesc, atlas: &PhotoAtlas, opts: &PhotoOptions, seed: u64) {
+    let mut rng = Prng::new(seed ^ 0x9407_0c0f_fee5);
+    for i in 0..desc.primitives.len() {
+        let share = rng.unit() < opts.shared_crop as f64;
+        let candidates = depth_overlaps(&desc.primitives, i);
+        let crop = if share && !candidates.is_empty() {
+            let j = candidates[rng.int(0, candidates.len() as u32 - 1) as usize];
+            let mut c = desc.primitives[j].photo.expect("earlier primitives have crops");
+            // shift the origin by the centres' offset across the image plane, so that a surface facing
+            // the cameras continues the crop of the one it overlaps where they meet
+            let (a, b) = (desc.primitives[i].centre, desc.primitives[j].centre);
+            c.origin = [c.origin[0] + c.scale * (a[0] - b[0]), c.origin[1] + c.scale * (a[1] - b[1])];
+            c
+        } else {
+            let tile = atlas.tiles[rng.int(0, atlas.tiles.len() as u32 - 1) as usize];
+            PhotoCrop {
+                tile,
+                origin: [rng.range(0.0, tile.width as f64) as f32, rng.range(0.0, tile.height as f64) as f32],
+                scale: rng.range(40.0, 160.0) as f32,
+                mix: opts.mix,
+            }
+        };
+        desc.primitives[i].photo = Some(crop);
+    }
 }

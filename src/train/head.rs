@@ -78,9 +78,20 @@ impl HeadParams {
     /// Uploads the head's tensors from `tensors` (PyTorch names with the
     /// `upsample_net.` prefix), checking every name, shape and value.
     pub fn upload(gpu: &Gpu, tensors: &BTreeMap<String, HostTensor>) -> Result<HeadParams> {
+        Self::upload_layout(gpu, tensors, head_tensors())
+    }
+
+    /// Uploads the tensors `layout` lists (name, shape, role; in that order)
+    /// from `tensors`: the head's ([`head_tensors`]) or the whole network's
+    /// ([`crate::train::whole::network_tensors`]).
+    pub fn upload_layout(
+        gpu: &Gpu,
+        tensors: &BTreeMap<String, HostTensor>,
+        layout: Vec<(String, Vec<usize>, TensorRole)>,
+    ) -> Result<HeadParams> {
         let mut entries = Vec::new();
         let (mut np, mut ns) = (0, 0);
-        for (name, shape, role) in head_tensors() {
+        for (name, shape, role) in layout {
             let e = ParamEntry {
                 name,
                 shape,
@@ -133,38 +144,22 @@ impl HeadParams {
     pub fn slice(&self, name: &str) -> ParamSlice {
         let e = self.entry(name);
         let buf = if e.learnable() { &self.params } else { &self.stats };
-        ParamSlice {
-            buf: buf.clone(),
-            offset: e.offset,
-            len: e.len(),
-        }
+        ParamSlice::new(buf.clone(), e.offset, e.len())
     }
 
     /// The gradient of learnable tensor `name`.
     pub fn grad(&self, name: &str) -> ParamSlice {
         let e = self.entry(name);
         assert!(e.learnable(), "{name} has no gradient");
-        ParamSlice {
-            buf: self.grads.clone(),
-            offset: e.offset,
-            len: e.len(),
-        }
+        ParamSlice::new(self.grads.clone(), e.offset, e.len())
     }
 
     /// All learnable parameters, and all gradients, as one slice each.
     pub fn all_params(&self) -> ParamSlice {
-        ParamSlice {
-            buf: self.params.clone(),
-            offset: 0,
-            len: self.n_params,
-        }
+        ParamSlice::new(self.params.clone(), 0, self.n_params)
     }
     pub fn all_grads(&self) -> ParamSlice {
-        ParamSlice {
-            buf: self.grads.clone(),
-            offset: 0,
-            len: self.n_params,
-        }
+        ParamSlice::new(self.grads.clone(), 0, self.n_params)
     }
 
     fn bn(&self, prefix: &str) -> BnParams {

@@ -149,14 +149,7 @@ fn check_maps(out: &Fmap, gt: &Fmap, mask: &Fmap, dout: &Fmap) {
         out.c
     );
     for (name, m, c) in [("gt", gt, 1), ("mask", mask, 1), ("dout", dout, ch::GRAD)] {
-        assert!(
-            (m.b, m.c, m.h, m.w) == (b, c, h, w),
-            "record_loss: {name} must be [{b}, {c}, {h}, {w}], is [{}, {}, {}, {}]",
-            m.b,
-            m.c,
-            m.h,
-            m.w
-        );
+        m.expect_shape(&format!("record_loss: {name}"), (b, c, h, w));
     }
     for m in [out, gt, mask] {
         assert!(
@@ -378,20 +371,28 @@ impl<T: Real> Consts<T> {
         T::of(1.0) + (self.edge_pos - T::of(1.0)) * egt
     }
 
-    /// PyTorch's smooth-L1.
     fn sl1(&self, e: T) -> T {
-        let a = e.abs();
-        if a < self.beta {
-            T::of(0.5) * a * a / self.beta
-        } else {
-            a - T::of(0.5) * self.beta
-        }
+        smooth_l1(e, self.beta)
     }
 
-    /// Its derivative (sign(0) = 0).
     fn dsl1(&self, e: T) -> T {
-        if e.abs() < self.beta { e / self.beta } else { e.sign() }
+        smooth_l1_grad(e, self.beta)
     }
+}
+
+/// PyTorch's smooth-L1 with threshold `beta` (shaders/shared/smooth_l1.wgsl).
+pub fn smooth_l1<T: Real>(e: T, beta: T) -> T {
+    let a = e.abs();
+    if a < beta {
+        T::of(0.5) * a * a / beta
+    } else {
+        a - T::of(0.5) * beta
+    }
+}
+
+/// Its derivative (sign(0) = 0).
+pub fn smooth_l1_grad<T: Real>(e: T, beta: T) -> T {
+    if e.abs() < beta { e / beta } else { e.sign() }
 }
 
 /// d [-ln(p + 1e-5)] / d (Mu0, Mu1, sigma0, sigma1, pi0) times `scale` at the

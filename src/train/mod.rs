@@ -9,11 +9,16 @@ pub mod head;
 pub mod head_cpu;
 pub mod init;
 pub mod loss;
+pub mod pm_loss;
 pub mod pseudo;
 pub mod state;
 /// Charts and JSON lines moved to [`crate::plot`]; re-exported under the old path.
 pub use crate::plot;
 pub mod rng;
+pub mod stage_train;
+pub mod stage_train_bwd;
+pub mod stage_train_gpu;
 pub mod step;
 pub mod trainer;
 pub mod validate;
+pub mod whole;

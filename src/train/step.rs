@@ -14,16 +14,20 @@ use crate::train::adam::{Adam, AdamConfig};
 use crate::train::head::{HeadParams, OUTPUT_CHANNELS, TrainGraph};
 use crate::train::loss::{LossConfig, LossTerms, read_terms};
 
-/// The inputs of one step, batched: image [B,3,H,W], stage-1 depth
-/// [B,1,H/2,W/2], ground truth and mask [B,1,H,W], (dmin, R) per item.
+/// The inputs of one step, batched.
 pub struct StepInputs {
+    /// B, and the crop's H and W.
     pub batch: usize,
     pub h: usize,
     pub w: usize,
+    /// The reference image `[B, 3, H, W]`.
     pub image: Vec<f32>,
+    /// The backbone's stage-1 depth `[B, 1, H/2, W/2]`.
     pub depth: Vec<f32>,
+    /// Ground truth and its mask `[B, 1, H, W]`.
     pub depth_gt: Vec<f32>,
     pub mask: Vec<f32>,
+    /// `(dmin, R)` per item.
     pub range: Vec<f32>,
     /// Whether the file's tensors had a leading batch axis (outputs are shaped alike).
     pub batched: bool,
@@ -172,11 +176,7 @@ pub fn train_step(gpu: &Gpu, head: &BTreeMap<String, HostTensor>, inputs: &StepI
         let zeros = |gpu: &Gpu, list: &mut CommandList| {
             let buf = gpu.buffer(hp.n_params as u64 * 4);
             record_fill(gpu, list, "adam", &buf, 0, hp.n_params, 0.0);
-            ParamSlice {
-                buf,
-                offset: 0,
-                len: hp.n_params,
-            }
+            ParamSlice::new(buf, 0, hp.n_params)
         };
         let mut list = CommandList::new();
         let (m, v) = (zeros(gpu, &mut list), zeros(gpu, &mut list));

@@ -246,11 +246,7 @@ fn upload_moment(gpu: &Gpu, hp: &HeadParams, sd: &StateDict) -> Result<ParamSlic
     }
     let buf = gpu.buffer(hp.n_params as u64 * 4);
     gpu.queue.write_buffer(buf.raw(), 0, bytemuck::cast_slice(&flat));
-    Ok(ParamSlice {
-        buf,
-        offset: 0,
-        len: hp.n_params,
-    })
+    Ok(ParamSlice::new(buf, 0, hp.n_params))
 }
 
 /// The recorded training step (forward, loss, backward, Adam) with the head's tensors and

@@ -1,8 +1,12 @@
 #![allow(dead_code)]
 //! Shared helpers for the integration tests.
 
+pub mod fdiff;
+pub mod full_step;
 pub mod pinhole;
+pub mod pm_train;
 pub mod torch;
+pub mod train_layers;
 
 use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
@@ -12,8 +16,35 @@ use ddlmvs::gpu::Gpu;
 /// One device per test binary (tests in a binary run on threads).
 pub fn gpu() -> Arc<Gpu> {
     static GPU: OnceLock<Arc<Gpu>> = OnceLock::new();
-    GPU.get_or_init(|| Gpu::new().expect("no GPU adapter: install mesa-vulkan-drivers (lavapipe)"))
-        .clone()
+    GPU.get_or_init(|| {
+        let gpu = Gpu::new().expect("no GPU adapter: install mesa-vulkan-drivers (lavapipe)");
+        check_backend(&gpu.adapter_name);
+        gpu
+    })
+    .clone()
+}
+
+/// The figures and time limits of the tests are set on Vulkan (lavapipe in CI).
+/// Without a Vulkan driver wgpu falls back to llvmpipe's OpenGL backend, which
+/// runs the suite several times slower with other rounding: in CI that is an
+/// error, elsewhere a warning.
+fn check_backend(adapter: &str) {
+    if !adapter.contains("(Gl,") {
+        return;
+    }
+    let msg = format!(
+        "the tests run on the OpenGL backend ({adapter}): install a Vulkan driver \
+         (`apt-get install mesa-vulkan-drivers`, or `source scripts/env.sh && ensure_lavapipe`)"
+    );
+    if ci() {
+        panic!("{msg}");
+    }
+    eprintln!("warning: {msg}");
+}
+
+/// Whether the tests run in CI (`CI=true`).
+pub fn ci() -> bool {
+    std::env::var("CI").is_ok_and(|v| v == "true")
 }
 
 /// Deterministic pseudo-random numbers in [lo, hi).
@@ -58,7 +89,7 @@ pub fn fixture(rel: &str) -> Option<PathBuf> {
     if p.exists() {
         return Some(p);
     }
-    if std::env::var("CI").map(|v| v == "true").unwrap_or(false) {
+    if ci() {
         panic!("fixture missing in CI: {}", p.display());
     }
     println!("skipped: fixture {} not found", p.display());
@@ -192,4 +223,38 @@ pub fn reference_camera(r: &std::collections::BTreeMap<String, ddlmvs::HostTenso
         depth_min: r["depth_min"].data[0],
         depth_max: r["depth_max"].data[0],
     }
+}
+
+/// The head's chosen mode per pixel, as the original picks it: 1 where
+/// `pi0 / sigma0 > (1 - pi0) / sigma1` (mode 0), else 0.
+pub fn chosen_mode(pi0: &[f32], sigma0: &[f32], sigma1: &[f32]) -> Vec<f32> {
+    (0..pi0.len())
+        .map(|i| {
+            if pi0[i] / sigma0[i] > (1.0 - pi0[i]) / sigma1[i] {
+                1.0
+            } else {
+                0.0
+            }
+        })
+        .collect()
+}
+
+/// A reference tensor file under ../shared (see [`fixture`] for a missing one).
+pub fn reference_file(rel: &str) -> Option<ddlmvs::io::checkpoint::StateDict> {
+    let path = fixture(rel)?;
+    Some(ddlmvs::io::safetensors_io::load_safetensors(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display())))
+}
+
+/// Several reference tensor files, or None when one is missing (skipped).
+pub fn reference_files<const N: usize>(rel: [&str; N]) -> Option<[ddlmvs::io::checkpoint::StateDict; N]> {
+    let files: Option<Vec<_>> = rel.iter().map(|r| reference_file(r)).collect();
+    files.map(|f| f.try_into().unwrap_or_else(|_| unreachable!("N files")))
+}
+
+/// A tensor of a reference file, flat.
+pub fn ref_tensor(sd: &ddlmvs::io::checkpoint::StateDict, name: &str) -> Vec<f32> {
+    sd.get(name)
+        .unwrap_or_else(|| panic!("reference tensor {name} missing"))
+        .data
+        .clone()
 }
