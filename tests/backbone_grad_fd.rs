@@ -6,8 +6,8 @@
 
 mod common;
 
-use common::Rng;
 use common::fdiff::f64s;
+use common::{Rng, side_by_side};
 use ddlmvs::model::patchmatch::{STAGES, StageConfig};
 use ddlmvs::nn::mlp_train::{MlpBlock, MlpHost, MlpKind};
 use ddlmvs::train::stage_train::{OffsetConv, StageBatch, StageParams, patchmatch_forward_t};
@@ -42,41 +42,6 @@ fn random_params(rng: &mut Rng) -> Vec<StageParams<f64>> {
             feature_weight: random_mlp(rng, MlpKind::FeatureWeight, cfg.groups),
             similarity: random_mlp(rng, MlpKind::Similarity, cfg.groups),
             pixel_wise: (cfg.stage == 3).then(|| random_mlp(rng, MlpKind::PixelWise, cfg.groups)),
-        })
-        .collect()
-}
-
-/// Rectified pinhole views side by side (baseline 0.15 · view index, alternating sides), per stage.
-fn projections() -> Vec<Vec<f32>> {
-    (1..=3)
-        .map(|s| {
-            let (h, w) = (SIZE1.0 >> (s - 1), SIZE1.1 >> (s - 1));
-            let f = w as f32;
-            let mut p = vec![];
-            for _ in 0..B {
-                for v in 0..VIEWS {
-                    let tx = if v % 2 == 1 { 0.15 } else { -0.15 } * v as f32;
-                    p.extend([
-                        f,
-                        0.0,
-                        w as f32 / 2.0,
-                        f * tx,
-                        0.0,
-                        f,
-                        h as f32 / 2.0,
-                        0.02 * f,
-                        0.0,
-                        0.0,
-                        1.0,
-                        0.0,
-                        0.0,
-                        0.0,
-                        0.0,
-                        1.0,
-                    ]);
-                }
-            }
-            p
         })
         .collect()
 }
@@ -125,7 +90,7 @@ fn backbone_backward_matches_central_differences() {
     let feats: Vec<[Vec<f64>; 3]> = (0..VIEWS)
         .map(|_| std::array::from_fn(|s| f64s(&rng.vec(B * STAGES[s].channels * (SIZE1.0 >> s) * (SIZE1.1 >> s), -1.0, 1.0))))
         .collect();
-    let proj = projections();
+    let proj = side_by_side(B, VIEWS, SIZE1);
     let (dmin, dmax) = ([1.0f32, 1.2], [2.0f32, 2.5]);
     let inp = StageBatch {
         b: B,

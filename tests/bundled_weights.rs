@@ -128,18 +128,19 @@ fn help_names_the_default_weights() {
     }
 }
 
-/// A 3-view 128x96 synthetic scene (with ground truth) in `dir/scene`.
-fn synth_scene(dir: &Path) -> PathBuf {
+/// A fresh scratch folder for `tag` and a 3-view 128x96 synthetic scene (with ground
+/// truth) in its `scene`.
+fn synth_scene(tag: &str) -> (PathBuf, PathBuf) {
+    let dir = tmp_dir(tag);
     let scene = dir.join("scene");
     let (ok, text) = ddlmvs(&["synth", &s(&scene), "--seed", "5", "--views", "3", "--size", "128x96"]);
     assert!(ok, "synth failed: {text}");
-    scene
+    (dir, scene)
 }
 
 #[test]
 fn infer_runs_without_weights() {
-    let dir = tmp_dir("infer");
-    let scene = synth_scene(&dir);
+    let (dir, scene) = synth_scene("infer");
     let out = dir.join("out");
     let t0 = std::time::Instant::now();
     let (ok, text) = ddlmvs(&["infer", &s(&scene), "--out", &s(&out), "--views", "0"]);
@@ -172,8 +173,7 @@ fn infer_runs_without_weights() {
 /// `train` without `--weights` trains on the bundled backbone and records it.
 #[test]
 fn train_runs_without_weights() {
-    let dir = tmp_dir("train");
-    let scene = synth_scene(&dir);
+    let (dir, scene) = synth_scene("train");
     let out = dir.join("run");
     let t0 = std::time::Instant::now();
     let args = [

@@ -146,21 +146,16 @@ fn head_selection_and_missing_head_weights() {
     assert!(e.contains("upsample_net.conv3.conv.weight"), "{e}");
     // A DDL checkpoint with a missing or mis-shaped head tensor (auto-detected head).
     for name in ["upsample_net.mlpconv3.bn.running_mean", "upsample_net.mlpdeconv6.weight"] {
-        let mut w = ddl_w.clone();
-        w.tensors.remove(name);
-        let e = Engine::with_gpu(gpu(), &w, EngineConfig::default())
-            .err()
-            .expect("tensor missing")
-            .to_string();
-        println!("DDL checkpoint without {name}: {e}");
+        let refusal = |edit: &dyn Fn(&mut Weights), what: &str| {
+            let mut w = ddl_w.clone();
+            edit(&mut w);
+            let e = Engine::with_gpu(gpu(), &w, EngineConfig::default()).err().expect(what).to_string();
+            println!("DDL checkpoint with {what} {name}: {e}");
+            e
+        };
+        let e = refusal(&|w| drop(w.tensors.remove(name)), "missing");
         assert!(e.contains(name) && e.contains("missing"), "{e}");
-        let mut w = ddl_w.clone();
-        w.tensors.get_mut(name).unwrap().shape.insert(0, 1);
-        let e = Engine::with_gpu(gpu(), &w, EngineConfig::default())
-            .err()
-            .expect("tensor mis-shaped")
-            .to_string();
-        println!("DDL checkpoint with mis-shaped {name}: {e}");
+        let e = refusal(&|w| w.tensors.get_mut(name).unwrap().shape.insert(0, 1), "mis-shaped");
         assert!(e.contains(name) && e.contains("shape"), "{e}");
     }
 }

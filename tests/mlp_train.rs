@@ -161,6 +161,12 @@ fn outputs(g: &Gpu, c: &Case, dev: &Device, tape: &MlpTape) -> [Vec<f32>; 4] {
     [tape.out.read(g).unwrap(), dev.dx.read(g).unwrap(), grads, params]
 }
 
+/// Case `c`'s random inputs on the device, at offset 0.
+fn random_device(g: &Gpu, c: &Case) -> Device {
+    let (x, flat, dout) = inputs(c);
+    device(g, c, (&x, &flat, &dout), 0)
+}
+
 fn inputs(c: &Case) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let mut rng = Rng::new(c.seed);
     let x = rng.vec(c.x_len(), -1.0, 1.0);
@@ -322,10 +328,8 @@ fn mlp_running_statistics_follow_each_call() {
 
 #[test]
 fn mlp_refuses_bad_shapes() {
-    let g = gpu();
-    let c = PIXEL_WISE;
-    let (x, flat, dout) = inputs(&c);
-    let dev = device(&g, &c, (&x, &flat, &dout), 0);
+    let (g, c) = (gpu(), PIXEL_WISE);
+    let dev = random_device(&g, &c);
     let mut list = CommandList::new();
     let wrong_groups = volume_map(&dev.x.buf, 0, [c.b, c.block.groups - 1, c.d, c.h, c.w]);
     let single = volume_map(&dev.x.buf, 0, [1, c.block.groups, 1, 1, 1]);

@@ -217,6 +217,7 @@ fn host_uniform_structs_match_their_wgsl_layout() {
             size_of::<patchmatch_train::FeatureWeightsBwdParams>(),
         ),
         (Shader::PmViewWeightBwd, "P", size_of::<patchmatch_train::ViewWeightBwdParams>()),
+        (Shader::PmViewCorrBwd, "P", size_of::<patchmatch_train::ViewCorrBwdParams>()),
         (Shader::PmCorrTrain, "P", size_of::<patchmatch_train::CorrTrainParams>()),
         (Shader::PmFeatureCorr, "P", size_of::<patchmatch_train::FeatureCorrParams>()),
         (Shader::PmViewWeightTrain, "P", size_of::<patchmatch_train::ViewWeightTrainParams>()),

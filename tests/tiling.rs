@@ -227,24 +227,22 @@ fn assert_tiled_equals_whole(head: HeadKind, size: (usize, usize), tile: usize) 
     assert_eq!(differ, 0);
 }
 
-#[test]
-fn tiled_ddl_head_is_bit_identical_at_a_size_not_a_multiple_of_the_tile() {
-    assert_tiled_equals_whole(HeadKind::Ddl, (360, 488), 128);
+/// One test per head and size: forced tiling at a size that is not a multiple of the
+/// tile and at 1600x1200, each against the untiled run.
+macro_rules! tiled_equals_whole {
+    ($($name:ident: $head:ident, $size:expr, $tile:expr;)*) => {$(
+        #[test]
+        fn $name() {
+            assert_tiled_equals_whole(HeadKind::$head, $size, $tile);
+        }
+    )*};
 }
 
-#[test]
-fn tiled_residual_head_is_bit_identical_at_a_size_not_a_multiple_of_the_tile() {
-    assert_tiled_equals_whole(HeadKind::PatchmatchNet, (360, 488), 104);
-}
-
-#[test]
-fn tiled_residual_head_is_bit_identical_at_1600x1200() {
-    assert_tiled_equals_whole(HeadKind::PatchmatchNet, (1200, 1600), 512);
-}
-
-#[test]
-fn tiled_ddl_head_is_bit_identical_at_1600x1200() {
-    assert_tiled_equals_whole(HeadKind::Ddl, (1200, 1600), 800);
+tiled_equals_whole! {
+    tiled_ddl_head_is_bit_identical_at_a_size_not_a_multiple_of_the_tile: Ddl, (360, 488), 128;
+    tiled_residual_head_is_bit_identical_at_a_size_not_a_multiple_of_the_tile: PatchmatchNet, (360, 488), 104;
+    tiled_residual_head_is_bit_identical_at_1600x1200: PatchmatchNet, (1200, 1600), 512;
+    tiled_ddl_head_is_bit_identical_at_1600x1200: Ddl, (1200, 1600), 800;
 }
 
 /// Bytes `held` by a recorded window against the planner's `estimate`: at least the

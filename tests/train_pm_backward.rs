@@ -225,6 +225,65 @@ fn correlation_bwd_matches_cpu_and_differences() {
     assert!(tw <= 1e-5 && tf <= 1e-5 && tv <= 1e-5, "f32 vs f64");
 }
 
+/// The per-view correlation's backward (stage 3's pixel-wise net input) adds to the
+/// gradients the view aggregation wrote: random starting values stand for them.
+#[test]
+fn view_corr_bwd_matches_cpu_and_differences() {
+    let g = gpu();
+    let s = CorrShape {
+        hw: 7 * 5,
+        nh: 6,
+        c: 8,
+        g: 4,
+        nv: 2,
+    };
+    let mut rng = Rng::new(81);
+    let (nw, nf) = (s.c * s.nh * s.hw, s.c * s.hw);
+    let (dsim, wf, fr) = (
+        rng.vec(s.g * s.nh * s.hw, -1.0, 1.0),
+        rng.vec(nw, -1.0, 1.0),
+        rng.vec(nf, -1.0, 1.0),
+    );
+    let (base_w, base_f) = (rng.vec(nw, -1.0, 1.0), rng.vec(nf, -1.0, 1.0));
+    let run = || {
+        let up = |v: &[f32]| g.upload(&[v.len()], v);
+        let (td, tw, tf, tdw, tdf) = (up(&dsim), up(&wf), up(&fr), up(&base_w), up(&base_f));
+        let a = ViewCorrBwd {
+            dsim: &td,
+            wf: &tw,
+            fr: &tf,
+            dwf: &tdw,
+            dfr: &tdf,
+            shape: s,
+        };
+        let mut list = CommandList::new();
+        record_view_corr_bwd(&g, &mut list, &a).expect("record");
+        g.run(&list).expect("run");
+        (read(&g, &tdw), read(&g, &tdf))
+    };
+    let ((gw, gf), (gw2, gf2)) = (run(), run());
+    let same = bits(&gw) == bits(&gw2) && bits(&gf) == bits(&gf2);
+    let (mut cw, mut cf) = (base_w.clone(), base_f.clone());
+    view_corr_bwd_t(&dsim, &wf, &fr, s, &mut cw, &mut cf);
+    let (rw, rf) = (max_diff(&gw, &cw).1, max_diff(&gf, &cf).1);
+    let (d64, w64, f64_) = (f64s(&dsim), f64s(&wf), f64s(&fr));
+    let (mut aw, mut af) = (vec![0f64; nw], vec![0f64; nf]);
+    view_corr_bwd_t(&d64, &w64, &f64_, s, &mut aw, &mut af);
+    let fw = central(&w64, 1e-6, &|x| dot(&d64, &view_corr_t(x, &f64_, s)));
+    let ff = central(&f64_, 1e-6, &|x| dot(&d64, &view_corr_t(&w64, x, s)));
+    let (ew, ef) = (rel64(&aw, &fw), rel64(&af, &ff));
+    let (mut zw, mut zf) = (vec![0f32; nw], vec![0f32; nf]);
+    view_corr_bwd_t(&dsim, &wf, &fr, s, &mut zw, &mut zf);
+    let (tw, tf) = (max_diff(&zw, &f32s(&aw)).1, max_diff(&zf, &f32s(&af)).1);
+    println!("view_corr_bwd: gpu vs cpu dwf {rw:.2e} dfr {rf:.2e} (tol 1e-6); same bits twice: {same}");
+    println!("view_corr_bwd: f64 vs central differences dwf {ew:.2e} dfr {ef:.2e} (tol 1e-6)");
+    println!("view_corr_bwd: f32 vs f64 twin dwf {tw:.2e} dfr {tf:.2e} (tol 1e-5)");
+    assert!(same, "two runs differ");
+    assert!(rw <= 1e-6 && rf <= 1e-6, "gpu vs cpu");
+    assert!(ew <= 1e-6 && ef <= 1e-6, "f64 vs central differences");
+    assert!(tw <= 1e-5 && tf <= 1e-5, "f32 vs f64");
+}
+
 // ---- warping ------------------------------------------------------------------------------
 
 /// A warped sample's tolerance: its projected coordinate (up to ~10 px here) carries about one

@@ -246,6 +246,7 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
     template!(PmPropagationBwd, []),
     template!(PmFeatureWeightsBwd, []),
     template!(PmViewWeightBwd, []),
+    template!(PmViewCorrBwd, []),
     template!(PmCorrTrain, []),
     template!(PmFeatureCorr, []),
     template!(PmViewWeightTrain, []),

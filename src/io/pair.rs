@@ -155,22 +155,21 @@ mod tests {
 
     #[test]
     fn malformed() {
-        assert!(err_of("").contains(":1:"));
-        assert!(err_of("x\n").contains(":1:"));
-        assert!(err_of("2\n0\n1 1 0.5\n").contains("end of file"));
-        let s = err_of("1\n0\n2 1 0.5 3\n");
-        assert!(s.contains(":3:") && s.contains("declares 2"), "{s}");
-        let s = err_of("1\n0\n1 1 abc\n");
-        assert!(s.contains(":3:") && s.contains("score"), "{s}");
-        let s = err_of("1\n0\n1 -1 0.5\n");
-        assert!(s.contains(":3:"), "{s}");
-        let s = err_of("2\n0\n0\n0\n0\n");
-        assert!(s.contains(":4:") && s.contains("twice"), "{s}");
-        let s = err_of("1\n0\n0\n5\n");
-        assert!(s.contains(":4:") && s.contains("after"), "{s}");
-        let s = err_of("99999999999\n");
-        assert!(s.contains(":1:"), "{s}");
-        let s = err_of("1\n0\n99999999999999999999 1 0.5\n");
-        assert!(s.contains(":3:"), "{s}");
+        for (text, wants) in [
+            ("", &[":1:"][..]),
+            ("x\n", &[":1:"]),
+            ("2\n0\n1 1 0.5\n", &["end of file"]),
+            ("1\n0\n2 1 0.5 3\n", &[":3:", "declares 2"]),
+            ("1\n0\n1 1 abc\n", &[":3:", "score"]),
+            ("1\n0\n1 -1 0.5\n", &[":3:"]),
+            ("2\n0\n0\n0\n0\n", &[":4:", "twice"]),
+            ("1\n0\n0\n5\n", &[":4:", "after"]),
+            ("99999999999\n", &[":1:"]),
+            ("1\n0\n99999999999999999999 1 0.5\n", &[":3:"]),
+        ] {
+            let s = err_of(text);
+            println!("{text:?}: {s}");
+            assert!(wants.iter().all(|w| s.contains(w)), "{text:?}: {s}");
+        }
     }
 }

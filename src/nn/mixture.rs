@@ -76,7 +76,7 @@ pub trait Real:
 }
 
 macro_rules! impl_real {
-    ($t:ty) => {
+    ($t:ty; $($unary:ident),*) => {
         impl Real for $t {
             fn of(v: f32) -> Self {
                 v as $t
@@ -90,24 +90,11 @@ macro_rules! impl_real {
             fn to_f64(self) -> f64 {
                 self as f64
             }
-            fn exp(self) -> Self {
-                <$t>::exp(self)
-            }
-            fn ln(self) -> Self {
-                <$t>::ln(self)
-            }
-            fn tanh(self) -> Self {
-                <$t>::tanh(self)
-            }
-            fn abs(self) -> Self {
-                <$t>::abs(self)
-            }
-            fn floor(self) -> Self {
-                <$t>::floor(self)
-            }
-            fn sqrt(self) -> Self {
-                <$t>::sqrt(self)
-            }
+            $(
+                fn $unary(self) -> Self {
+                    <$t>::$unary(self)
+                }
+            )*
             fn sign(self) -> Self {
                 if self > 0.0 {
                     1.0
@@ -120,8 +107,8 @@ macro_rules! impl_real {
         }
     };
 }
-impl_real!(f32);
-impl_real!(f64);
+impl_real!(f32; exp, ln, tanh, abs, floor, sqrt);
+impl_real!(f64; exp, ln, tanh, abs, floor, sqrt);
 
 fn sigmoid<T: Real>(x: T) -> T {
     T::of(1.0) / (T::of(1.0) + (-x).exp())

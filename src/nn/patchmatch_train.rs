@@ -1107,6 +1107,71 @@ pub fn record_view_weight_bwd(gpu: &Gpu, list: &mut CommandList, a: &ViewWeightB
     Ok(())
 }
 
+uniform_blocks! {
+    /// `struct P` of pm_view_corr_bwd.wgsl.
+    ViewCorrBwdParams { hw: u32, nh: u32, c: u32, g: u32 }
+}
+
+/// One source view's `Sim_v` backward (the pixel-wise net's input): `dsim
+/// [G, NH, HW]`, this view's warped features `wf [C, NH, HW]` and `fr [C, HW]`
+/// in; added to `dwf [C, NH, HW]` and `dfr [C, HW]` (call after the view
+/// aggregation's backward, which writes them).
+pub struct ViewCorrBwd<'a> {
+    pub dsim: &'a GpuTensor,
+    pub wf: &'a GpuTensor,
+    pub fr: &'a GpuTensor,
+    pub dwf: &'a GpuTensor,
+    pub dfr: &'a GpuTensor,
+    pub shape: CorrShape,
+}
+
+/// Records shaders/train/pm_view_corr_bwd.wgsl.
+pub fn record_view_corr_bwd(gpu: &Gpu, list: &mut CommandList, a: &ViewCorrBwd) -> Result<()> {
+    let CorrShape { hw, nh, c, g, .. } = a.shape;
+    let what = "record_view_corr_bwd";
+    if g == 0 || !c.is_multiple_of(g) {
+        return Err(Error::Invalid(format!("{what}: {c} channels in {g} groups")));
+    }
+    for (name, t, n) in [
+        ("dsim", a.dsim, g * nh * hw),
+        ("wf", a.wf, c * nh * hw),
+        ("fr", a.fr, c * hw),
+        ("dwf", a.dwf, c * nh * hw),
+        ("dfr", a.dfr, c * hw),
+    ] {
+        check_len(what, name, t, n)?;
+    }
+    let p = ViewCorrBwdParams {
+        hw: word(hw),
+        nh: word(nh),
+        c: word(c),
+        g: word(g),
+    };
+    let mut bindings = vec![uniform(gpu, &p)];
+    bindings.extend([a.dsim, a.wf, a.fr, a.dwf, a.dfr].map(|t| (&t.buffer).into()));
+    list.push_kernel(gpu, KernelSpec::new(Shader::PmViewCorrBwd), bindings, hw, (c * nh * hw * 2) as u64);
+    Ok(())
+}
+
+/// CPU twin of [`record_view_corr_bwd`] (the backward of [`view_corr_t`]):
+/// adds to `dwf [C, NH, HW]` and `dfr [C, HW]`.
+pub fn view_corr_bwd_t<T: Real>(dsim: &[T], wf: &[T], fr: &[T], s: CorrShape, dwf: &mut [T], dfr: &mut [T]) {
+    let (hw, nh, cg) = (s.hw, s.nh, s.c / s.g);
+    let k = T::of(cg as f32);
+    for ch in 0..s.c {
+        for px in 0..hw {
+            let f = fr[ch * hw + px];
+            let mut acc = T::of(0.0);
+            for d in 0..nh {
+                let (gd, i) = (dsim[((ch / cg) * nh + d) * hw + px], (ch * nh + d) * hw + px);
+                acc += gd * wf[i];
+                dwf[i] += gd * f / k;
+            }
+            dfr[ch * hw + px] += acc / k;
+        }
+    }
+}
+
 fn sigmoid_t<T: Real>(x: T) -> T {
     T::of(1.0) / (T::of(1.0) + (-x).exp())
 }

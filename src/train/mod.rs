@@ -18,6 +18,7 @@ pub mod rng;
 pub mod stage_train;
 pub mod stage_train_bwd;
 pub mod stage_train_gpu;
+pub mod stage_train_gpu_bwd;
 pub mod step;
 pub mod trainer;
 pub mod validate;

@@ -27,7 +27,7 @@ use crate::nn::mixture::Real;
 use crate::nn::mlp_train::{MlpBlock, MlpHost, MlpKind, mlp_backward_t, mlp_forward_t};
 use crate::nn::patchmatch_train::{
     CorrShape, CorrelationHost, PropShape, RegressShape, WarpShape, aggregate_bwd_t, aggregate_score_t, aggregate_t, correlation_bwd_t,
-    feature_weights_bwd_t, propagate_t, propagation_bwd_t, regress_bwd_t, regress_t, view_weight_bwd_t, warp_bwd_t,
+    feature_weights_bwd_t, propagate_t, propagation_bwd_t, regress_bwd_t, regress_t, view_corr_bwd_t, view_weight_bwd_t, warp_bwd_t,
 };
 use crate::train::stage_train::{
     Geo, IterTape, OffsetConv, StageBatch, StageCtx, StageParams, StageTape, block, conv_offsets, detach, feature_weights, fw_shape, item,
@@ -90,25 +90,6 @@ struct Acc<T> {
     /// Packed MLP gradients ([`MlpHost::flat`]).
     similarity: Vec<T>,
     pixel_wise: Vec<T>,
-}
-
-/// `Sim_v`'s backward (the pixel-wise net's input, [`crate::nn::patchmatch_train::view_corr_t`]):
-/// adds to `dwf [C, NH, HW]` and `dfr [C, HW]`.
-fn view_corr_bwd_t<T: Real>(dsim: &[T], wf: &[T], fr: &[T], s: CorrShape, dwf: &mut [T], dfr: &mut [T]) {
-    let (hw, nh, cg) = (s.hw, s.nh, s.c / s.g);
-    let k = T::of(cg as f32);
-    for ch in 0..s.c {
-        for px in 0..hw {
-            let f = fr[ch * hw + px];
-            let mut acc = T::of(0.0);
-            for d in 0..nh {
-                let (gd, i) = (dsim[((ch / cg) * nh + d) * hw + px], (ch * nh + d) * hw + px);
-                acc += gd * wf[i];
-                dwf[i] += gd * f / k;
-            }
-            dfr[ch * hw + px] += acc / k;
-        }
-    }
 }
 
 fn geo<T>(inp: &StageBatch<Vec<T>>, st: &StageTape<T>) -> Geo {

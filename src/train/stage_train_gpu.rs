@@ -133,7 +133,7 @@ pub struct GpuStageTape {
 }
 
 /// `c` planes of `h` x `w` of `buf` from element `off` on, as a fresh tensor.
-fn crop(gpu: &Gpu, list: &mut CommandList, buf: &Arc<GpuBuffer>, off: usize, (c, h, w): (usize, usize, usize)) -> GpuTensor {
+pub(crate) fn crop(gpu: &Gpu, list: &mut CommandList, buf: &Arc<GpuBuffer>, off: usize, (c, h, w): (usize, usize, usize)) -> GpuTensor {
     let whole = GpuTensor {
         buffer: buf.clone(),
         shape: vec![(buf.size / 4) as usize],
@@ -156,24 +156,41 @@ fn dense(f: &Fmap) -> Result<GpuTensor> {
     })
 }
 
-/// What a stage's recording reads.
-struct Ctx<'a> {
-    gpu: &'a Gpu,
-    p: &'a GpuStageParams,
-    inp: &'a StageBatch<'a, Fmap>,
-    fr: GpuTensor,
-    b: usize,
-    nv: usize,
-    h: usize,
-    w: usize,
+/// What a stage's recording (forward or backward) reads.
+pub(crate) struct Ctx<'a> {
+    pub(crate) gpu: &'a Gpu,
+    pub(crate) p: &'a GpuStageParams,
+    pub(crate) inp: &'a StageBatch<'a, Fmap>,
+    pub(crate) fr: GpuTensor,
+    pub(crate) b: usize,
+    pub(crate) nv: usize,
+    pub(crate) h: usize,
+    pub(crate) w: usize,
+}
+
+impl<'a> Ctx<'a> {
+    /// Stage `p.cfg.stage`'s context: its map size and reference features.
+    pub(crate) fn new(gpu: &'a Gpu, p: &'a GpuStageParams, inp: &'a StageBatch<'a, Fmap>) -> Result<Self> {
+        let scale = 1 << (p.cfg.stage - 1);
+        Ok(Ctx {
+            gpu,
+            p,
+            inp,
+            fr: dense(&inp.features[0][p.cfg.stage - 1])?,
+            b: inp.b,
+            nv: inp.views - 1,
+            h: inp.size1.0 / scale,
+            w: inp.size1.1 / scale,
+        })
+    }
 }
 
 impl Ctx<'_> {
-    fn hw(&self) -> usize {
+    pub(crate) fn hw(&self) -> usize {
         self.h * self.w
     }
 
-    fn shape(&self) -> PmShape {
+    pub(crate) fn shape(&self) -> PmShape {
         PmShape {
             h: self.h,
             w: self.w,
@@ -273,7 +290,7 @@ impl Ctx<'_> {
     }
 
     /// Every source view's warped features of item `b`.
-    fn warped(&self, list: &mut CommandList, hyp: &GpuTensor, b: usize) -> Result<Vec<GpuTensor>> {
+    pub(crate) fn warped(&self, list: &mut CommandList, hyp: &GpuTensor, b: usize) -> Result<Vec<GpuTensor>> {
         let (cfg, hw, nh) = (self.p.cfg, self.hw(), hyp.shape[0]);
         let shape = WarpShape {
             w: self.w,
@@ -463,19 +480,8 @@ pub fn record_stage_forward(
     prev: Option<(&[GpuTensor], &[GpuTensor])>,
 ) -> Result<GpuStageTape> {
     let cfg = p.cfg;
-    let scale = 1 << (cfg.stage - 1);
-    let (h, w) = (inp.size1.0 / scale, inp.size1.1 / scale);
-    let fr = dense(&inp.features[0][cfg.stage - 1])?;
-    let ctx = Ctx {
-        gpu,
-        p,
-        inp,
-        fr,
-        b: inp.b,
-        nv: inp.views - 1,
-        h,
-        w,
-    };
+    let ctx = Ctx::new(gpu, p, inp)?;
+    let (h, w) = (ctx.h, ctx.w);
     let eval_offsets = ctx.offsets(list, &p.eval)?;
     let (feature_weight, fw) = ctx.feature_weights(list, &eval_offsets)?;
     let prop_offsets = p.propa.as_ref().map(|c| ctx.offsets(list, c)).transpose()?;
