@@ -31,6 +31,8 @@ use ddlmvs::model::{HeadKind, NetworkConfig, PatchmatchNet, Weights};
 use ddlmvs::train::init::init_head;
 use ddlmvs::train::rng::Rng;
 
+// shared with the stage_backward bench, which uses its other helper
+#[allow(dead_code)]
 #[path = "../tests/common/pinhole.rs"]
 mod pinhole;
 

@@ -6,8 +6,9 @@
 
 mod common;
 
+use common::Rng;
 use common::fdiff::f64s;
-use common::{Rng, side_by_side};
+use common::pinhole::side_by_side;
 use ddlmvs::model::patchmatch::{STAGES, StageConfig};
 use ddlmvs::nn::mlp_train::{MlpBlock, MlpHost, MlpKind};
 use ddlmvs::train::stage_train::{OffsetConv, StageBatch, StageParams, patchmatch_forward_t};

@@ -7,8 +7,9 @@
 mod common;
 
 use common::full_step::rel_l2;
+use common::pinhole::side_by_side;
 use common::train_layers::bits;
-use common::{Rng, gpu, side_by_side};
+use common::{Rng, gpu};
 use ddlmvs::gpu::{CommandList, Gpu, GpuTensor};
 use ddlmvs::io::checkpoint::StateDict;
 use ddlmvs::model::Weights;

@@ -3,6 +3,7 @@
 //! layers' backward passes live beside their forwards in `crate::nn`.
 
 pub mod adam;
+pub mod backbone_step;
 pub mod cache;
 pub mod data;
 pub mod head;

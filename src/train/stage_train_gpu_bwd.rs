@@ -195,7 +195,7 @@ impl Back<'_> {
         let (off, len) = self.grads.block_range(kind);
         let blk = block(kind, &self.cfg());
         let scratch = (!first).then(|| gpu.tensor(&[len]));
-        let scratch_grads = scratch.as_ref().map(|t| MlpGrads::new(&blk, packed(&t.buffer)));
+        let scratch_grads = scratch.as_ref().map(|t| MlpGrads::packed(&blk, &t.buffer, 0));
         let target = match (kind, &scratch_grads) {
             (_, Some(g)) => g,
             (MlpKind::Similarity, None) => &self.grads.similarity,
@@ -219,15 +219,6 @@ impl Back<'_> {
             add_at(gpu, list, &t, &dst, off, true);
         }
         Ok(())
-    }
-}
-
-/// Consecutive slices of `buf` from element 0 on, in call order.
-fn packed(buf: &Arc<GpuBuffer>) -> impl FnMut(&str, usize) -> ParamSlice + '_ {
-    let mut at = 0;
-    move |_, len| {
-        at += len;
-        ParamSlice::new(buf.clone(), at - len, len)
     }
 }
 
