@@ -6,6 +6,7 @@ pub mod adam;
 pub mod backbone_step;
 pub mod cache;
 pub mod data;
+pub mod full_step;
 pub mod head;
 pub mod head_cpu;
 pub mod init;
