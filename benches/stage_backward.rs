@@ -69,7 +69,7 @@ fn main() {
     };
     let params = upload_stage_params(&gpu, &sd).expect("stage parameters");
     let mut fwd = CommandList::new();
-    let tapes = record_patchmatch_forward(&gpu, &mut fwd, &params, &inp).expect("forward");
+    let tapes = record_patchmatch_forward(&gpu, &mut fwd, &params, &inp, false).expect("forward");
     let t_fwd = fastest(&gpu, &fwd);
     let ddepth: Vec<Vec<GpuTensor>> = tapes
         .iter()

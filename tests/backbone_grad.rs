@@ -5,20 +5,17 @@
 //! `feature.*` and `patchmatch_*` gradient against `train.grad.<param>` by
 //! relative L2 (the rule: within 5x the tensor's noise floor, never
 //! required below 5e-3; the `similarity_net.similarity.bias` gradients, zero in
-//! exact arithmetic, by absolute size against the stage's largest gradient). The CPU twin's
-//! run is ignored in the suite (70 s); the device's (`record_backbone_step`) runs in it.
+//! exact arithmetic, by absolute size against the stage's largest gradient). The test is
+//! ignored in the suite (70 s); the device's step is held to the same rule by
+//! tests/train_step_full.rs.
 
 mod common;
 
 use common::full_step::{self, FullStep, PM_OUTPUTS, assert_meets_reference, rel_l2};
-use ddlmvs::gpu::CommandList;
-use ddlmvs::train::backbone_step::record_backbone_step;
-use ddlmvs::train::full_step::{DeviceInputs, FullInputs, upload_featurenet};
 use ddlmvs::train::loss::LossConfig;
 use ddlmvs::train::pm_loss::pm_depth_loss_cpu;
 use ddlmvs::train::stage_train::{StageTape, all_stage_params, patchmatch_forward_t};
 use ddlmvs::train::stage_train_bwd::{featurenet_grads_t, featurenet_named, patchmatch_backward_t};
-use ddlmvs::train::stage_train_gpu::upload_stage_params;
 
 /// The five depth gradients, in the forward's order.
 fn depth_grads(r: &FullStep, tapes: &[StageTape<f32>]) -> Vec<Vec<f32>> {
@@ -60,45 +57,6 @@ fn backbone_gradients_match_reference_step() {
     let Some(r) = full_step::load() else { return };
     let groups = backbone_grads(&r, 1.0);
     assert_meets_reference(&r, &groups, "cpu twin", 106);
-}
-
-/// The same on the device: `record_backbone_step` (FeatureNet's five calls, the three
-/// stages, their depth terms and the whole backward in one list), twice to the bit.
-#[test]
-#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
-fn backbone_gradients_on_the_device_match_reference_step() {
-    let Some(r) = full_step::load() else { return };
-    let g = common::gpu();
-    let fi = FullInputs::from_state_dict(&r.step, std::path::Path::new(full_step::STEP)).expect("inputs");
-    let dev = DeviceInputs::upload(&g, &fi);
-    let inp = dev.backbone(&fi);
-    let feat = upload_featurenet(&g, &r.weights).expect("FeatureNet's parameters");
-    let stages = upload_stage_params(&g, &r.weights).expect("stage parameters");
-    let mut list = CommandList::new();
-    let step = record_backbone_step(&g, &mut list, (&feat, &stages), &inp, &LossConfig::default()).expect("record");
-    let t0 = std::time::Instant::now();
-    g.run(&list).expect("run");
-    println!(
-        "device backbone step (first run, compiles included): {:.1} s",
-        t0.elapsed().as_secs_f64()
-    );
-    let read = || -> Vec<Vec<(String, Vec<f32>)>> {
-        let mut groups: Vec<_> = step.stages.iter().map(|s| s.grads.read(&g).expect("read")).collect();
-        groups.push(featurenet_named(&step.featurenet_grads(&g).expect("read")));
-        groups
-    };
-    let first = read();
-    let terms = g.read_range(&step.terms, 0, 5).expect("terms");
-    println!("the five PatchMatch depth terms: {terms:?}");
-    let t1 = std::time::Instant::now();
-    g.run(&list).expect("second run");
-    println!("second run: {:.1} s", t1.elapsed().as_secs_f64());
-    let bits =
-        |gs: &[Vec<(String, Vec<f32>)>]| -> Vec<u32> { gs.iter().flatten().flat_map(|(_, v)| v.iter().map(|x| x.to_bits())).collect() };
-    let same = bits(&read()) == bits(&first);
-    println!("two runs same bits: {same}");
-    assert_meets_reference(&r, &first, "device", 106);
-    assert!(same, "two runs differ");
 }
 
 /// The twin's own noise floor, as the reference's was measured (images times

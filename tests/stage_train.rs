@@ -68,7 +68,7 @@ fn stage_train_gpu_matches_twin_and_reference_step() {
     let mut list = CommandList::new();
     let (feats, _images) = gpu_features(&g, &mut list, &r);
     let params = upload_stage_params(&g, &r.weights).expect("stage parameters");
-    let tapes = record_patchmatch_forward(&g, &mut list, &params, &inp.batch(&feats)).expect("record");
+    let tapes = record_patchmatch_forward(&g, &mut list, &params, &inp.batch(&feats), false).expect("record");
     let t0 = std::time::Instant::now();
     g.run(&list).expect("run");
     println!("device forward (first run, compiles included): {:.1} s", t0.elapsed().as_secs_f64());

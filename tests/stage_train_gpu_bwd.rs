@@ -118,7 +118,7 @@ fn stage_backward_on_the_device_matches_the_twin() {
     let (inp, hinp) = (case.batch(&case.feats), case.batch(&case.host));
     let params = upload_stage_params(&g, &sd).expect("stage parameters");
     let mut list = CommandList::new();
-    let tapes = record_patchmatch_forward(&g, &mut list, &params, &inp).expect("forward");
+    let tapes = record_patchmatch_forward(&g, &mut list, &params, &inp, false).expect("forward");
     g.run(&list).expect("forward run");
     let hparams = all_stage_params::<f32>(&sd).unwrap();
     let twin = patchmatch_forward_t(&hparams, &hinp).expect("twin forward");
@@ -186,7 +186,7 @@ fn stage_backward_refuses_what_it_cannot_do() {
     let inp = case.batch(&case.feats);
     let params = upload_stage_params(&g, &sd).expect("stage parameters");
     let mut list = CommandList::new();
-    let tapes = record_patchmatch_forward(&g, &mut list, &params, &inp).expect("forward");
+    let tapes = record_patchmatch_forward(&g, &mut list, &params, &inp, false).expect("forward");
     let plane = |st: &GpuStageTape| g.tensor(&[st.h, st.w]);
     let grads = |st: &GpuStageTape, n: usize| (0..n).map(|_| (0..B).map(|_| plane(st)).collect()).collect::<Vec<Vec<GpuTensor>>>();
     let st3 = &tapes[0];

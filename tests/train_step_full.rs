@@ -58,11 +58,17 @@ fn check_outputs(r: &FullStep, got: &StateDict) -> Vec<String> {
     bad
 }
 
-/// Every learnable tensor after the Adam step; the names out of tolerance.
+/// Every tensor after the Adam step (learnable ones, running statistics, batch
+/// counters); the names out of tolerance or not written.
 fn check_adam(r: &FullStep, got: &StateDict) -> (usize, Vec<String>) {
     let (mut n, mut bad) = (0, vec![]);
-    for (name, t) in got.iter().filter(|(n, _)| n.starts_with("adam1.")) {
+    for (name, _) in r.step.iter().filter(|(n, _)| n.starts_with("adam1.")) {
         let floor = r.floor["rel_l2"][name].as_f64().unwrap_or(0.0);
+        let Some(t) = got.get(name) else {
+            println!("{name}: not written MISS");
+            bad.push(name.to_string());
+            continue;
+        };
         let (e, tol) = (rel_l2(&t.data, &r.tensor(name)), (5.0 * floor).max(1e-3));
         n += 1;
         if e > tol {
@@ -105,7 +111,10 @@ fn train_step_full_matches_the_reference_step() {
         .collect();
     assert_meets_reference(&r, &groups, "train-step --full", 154);
     let (n, adam_bad) = check_adam(&r, &got);
-    println!("adam1: {n} learnable tensors, {} beyond tolerance", adam_bad.len());
+    println!(
+        "adam1: {n} tensors compared (learnable, running statistics, counters), {} missing or beyond tolerance",
+        adam_bad.len()
+    );
     let again = run("b");
     let same = got.iter().all(|(k, t)| {
         again

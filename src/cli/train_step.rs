@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::io::checkpoint::StateDict;
-use crate::io::safetensors_io::{load_safetensors, load_weights, save_safetensors};
+use crate::io::safetensors_io::{load_counters, load_safetensors, load_weights, save_safetensors};
 use crate::train::full_step::{FullInputs, full_step};
 use crate::train::loss::LossTerms;
 use crate::train::step::{StepInputs, train_step};
@@ -111,7 +111,9 @@ fn run_full(a: &TrainStepArgs) -> Result<()> {
     let gpu = Gpu::new()?;
     eprintln!("device: {}", gpu.adapter_name);
     let t0 = std::time::Instant::now();
-    let r = full_step(&gpu, &sd, &inputs, a.adam_step).map_err(in_weights(a))?;
+    // a checkpoint's counters are dropped: its step writes no `num_batches_tracked`
+    let counters = load_counters(&a.weights).unwrap_or_default();
+    let r = full_step(&gpu, (&sd, &counters), &inputs, a.adam_step).map_err(in_weights(a))?;
     let (b, views, secs) = (inputs.b, inputs.views, t0.elapsed().as_secs_f64());
     let size = format!("{}x{}", inputs.w, inputs.h);
     eprintln!(

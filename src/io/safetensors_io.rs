@@ -70,6 +70,24 @@ pub fn parse_safetensors(bytes: &[u8], path: &Path) -> Result<(StateDict, BTreeM
     Ok((out, metadata))
 }
 
+/// The one-value integer tensors of a safetensors file (BatchNorm's
+/// `num_batches_tracked` counters, which [`load_safetensors`] drops), by name.
+pub fn load_counters(path: &Path) -> Result<BTreeMap<String, i64>> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| Error::format(path, None, format!("not a valid safetensors file: {e}")))?;
+    let mut out = BTreeMap::new();
+    for (name, view) in st.tensors() {
+        let d = view.data();
+        let v = match (view.dtype(), d.len()) {
+            (Dtype::I64, 8) => i64::from_le_bytes(d.try_into().expect("8 bytes")),
+            (Dtype::I32, 4) => i32::from_le_bytes(d.try_into().expect("4 bytes")) as i64,
+            _ => continue,
+        };
+        out.insert(name, v);
+    }
+    Ok(out)
+}
+
 /// Serialise a state dict (float32) with optional string metadata to safetensors bytes.
 pub fn encode_safetensors(sd: &StateDict, metadata: Option<&BTreeMap<String, String>>) -> Result<Vec<u8>> {
     let bufs: Vec<(String, Vec<usize>, Vec<u8>)> = sd

@@ -32,6 +32,9 @@ pub struct BackboneInputs<'a> {
     pub jitter: f32,
     /// `truth[s - 1]`: stage `s`'s ground-truth depth and valid mask, `[B, 1, H/2^s, W/2^s]`.
     pub truth: [(&'a Fmap, &'a Fmap); 3],
+    /// Whether the forward updates the BatchNorm running statistics (in the
+    /// parameter buffers), once per call as the original's train mode.
+    pub update_running: bool,
 }
 
 /// One recorded backbone step: gradients, the five depth terms and the forward's tapes.
@@ -192,7 +195,6 @@ fn record_featurenet_grads(
 
 /// Records the backbone's forward, depth terms and backward for one batch.
 /// `stages` as `upload_stage_params` gives them; `feat` FeatureNet's parameters.
-/// The forward leaves the running statistics as they are.
 pub fn record_backbone_step(
     gpu: &Gpu,
     list: &mut CommandList,
@@ -208,7 +210,7 @@ pub fn record_backbone_step(
             let a = FeatForward {
                 image,
                 params: feat,
-                update_running: false,
+                update_running: inp.update_running,
             };
             record_featurenet_forward(gpu, list, &a)
         })
@@ -225,7 +227,7 @@ pub fn record_backbone_step(
         jitter: inp.jitter,
         size1: (im.h / 2, im.w / 2),
     };
-    let tapes = record_patchmatch_forward(gpu, list, stages, &batch)?;
+    let tapes = record_patchmatch_forward(gpu, list, stages, &batch, inp.update_running)?;
     let (terms, ddepth) = record_depth_terms(gpu, list, cfg, inp, &tapes)?;
     let stage_grads = record_patchmatch_backward(gpu, list, stages, &batch, &tapes, &ddepth)?;
     let featurenet = record_featurenet_grads(gpu, list, feat, &ftapes, &stage_grads)?;

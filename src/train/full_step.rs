@@ -3,15 +3,17 @@
 //! the backbone's step on the device ([`record_backbone_step`]), the head's step
 //! ([`train_step`]) on the backbone's stage-1 depth, the whole loss, every
 //! gradient under its parameter's name and, optionally, one Adam step over the
-//! whole network. Running statistics are not updated by this step's forward yet:
-//! `adam1.*` holds the learnable tensors only.
+//! whole network, with the running statistics as the train-mode forward updated
+//! them (one update per BatchNorm call).
 
 use std::collections::BTreeMap;
 use std::path::Path;
+use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::{CommandList, Gpu};
+use crate::gpu::{CommandList, Gpu, GpuBuffer};
 use crate::io::checkpoint::StateDict;
+use crate::model::patchmatch::STAGES;
 use crate::nn::featurenet_train::{FeatParams, tensors as featurenet_tensors};
 use crate::nn::fmap::{Fmap, ParamSlice};
 use crate::nn::reduce::record_fill;
@@ -23,7 +25,7 @@ use crate::train::loss::LossConfig;
 use crate::train::pm_loss::whole_loss;
 use crate::train::stage_train::tensor;
 use crate::train::stage_train_bwd::featurenet_named;
-use crate::train::stage_train_gpu::upload_stage_params;
+use crate::train::stage_train_gpu::{ParamLayout, upload_stage_params_named};
 use crate::train::step::{StepInputs, StepResult, train_step};
 use crate::train::whole::network_tensors;
 
@@ -110,13 +112,30 @@ impl FullInputs {
     }
 }
 
-/// FeatureNet's tensors of the whole network's state dict on the device.
-pub fn upload_featurenet(gpu: &Gpu, sd: &StateDict) -> Result<FeatParams> {
+/// FeatureNet's tensors of the whole network's state dict on the device, packed
+/// in [`featurenet_tensors`]'s order in the returned buffer.
+pub fn upload_featurenet(gpu: &Gpu, sd: &StateDict) -> Result<(FeatParams, Arc<GpuBuffer>)> {
     let mut flat: Vec<f32> = Vec::new();
     for t in featurenet_tensors() {
         flat.extend(tensor::<f32>(sd, &t.name, t.len)?);
     }
-    Ok(FeatParams::packed(&gpu.upload(&[flat.len()], &flat).buffer, 0))
+    let buf = gpu.upload(&[flat.len()], &flat).buffer;
+    Ok((FeatParams::packed(&buf, 0), buf))
+}
+
+/// The running statistics of FeatureNet and the stages after the forward, from
+/// their parameter buffers, and every BatchNorm's `num_batches_tracked` counted
+/// up by its calls: `adam1.<name>` (the head's come with its step).
+fn backbone_running(gpu: &Gpu, sd: &StateDict, bufs: [(&Arc<GpuBuffer>, &ParamLayout); 2], out: &mut StateDict) -> Result<()> {
+    for (buf, layout) in bufs {
+        let n = layout.iter().map(|(_, o, l)| o + l).max().unwrap_or(0);
+        let all = gpu.read_range(buf, 0, n)?;
+        for (name, off, len) in layout.iter().filter(|(n, ..)| n.contains(".running_")) {
+            let shape = sd.get(name).map_or_else(|| vec![*len], |t| t.shape.clone());
+            out.insert(format!("adam1.{name}"), HostTensor::new(shape, all[*off..off + len].to_vec()));
+        }
+    }
+    Ok(())
 }
 
 /// A step's images and stages 1..3's ground truth on the device.
@@ -141,7 +160,7 @@ impl DeviceInputs {
     }
 
     /// What [`record_backbone_step`] reads (the stratified draw at 0.5, as the reference).
-    pub fn backbone<'a>(&'a self, inp: &'a FullInputs) -> BackboneInputs<'a> {
+    pub fn backbone<'a>(&'a self, inp: &'a FullInputs, update_running: bool) -> BackboneInputs<'a> {
         BackboneInputs {
             images: &self.images,
             proj: [&inp.proj[0], &inp.proj[1], &inp.proj[2]],
@@ -149,18 +168,33 @@ impl DeviceInputs {
             depth_max: &inp.depth_max,
             jitter: 0.5,
             truth: std::array::from_fn(|k| (&self.truth[k].0, &self.truth[k].1)),
+            update_running,
         }
     }
 }
 
 /// Runs the backbone's step; returns it with the stage-1 depth `[B, H/2, W/2]`.
-fn backbone(gpu: &Gpu, sd: &StateDict, inp: &FullInputs, cfg: &LossConfig) -> Result<(BackboneStep, Vec<f32>)> {
+fn backbone(
+    gpu: &Gpu,
+    (sd, inp): (&StateDict, &FullInputs),
+    cfg: &LossConfig,
+    running: &mut StateDict,
+) -> Result<(BackboneStep, Vec<f32>)> {
     let dev = DeviceInputs::upload(gpu, inp);
-    let (feat, stages) = (upload_featurenet(gpu, sd)?, upload_stage_params(gpu, sd)?);
+    let ((feat, fbuf), (stages, sbuf, slayout)) = (upload_featurenet(gpu, sd)?, upload_stage_params_named(gpu, sd)?);
     let mut list = CommandList::new();
-    let step = record_backbone_step(gpu, &mut list, (&feat, &stages), &dev.backbone(inp), cfg)?;
+    let step = record_backbone_step(gpu, &mut list, (&feat, &stages), &dev.backbone(inp, true), cfg)?;
     gpu.prepare(&list)?;
     gpu.run(&list)?;
+    let mut at = 0;
+    let flayout: ParamLayout = featurenet_tensors()
+        .into_iter()
+        .map(|t| {
+            at += t.len;
+            (t.name, at - t.len, t.len)
+        })
+        .collect();
+    backbone_running(gpu, sd, [(&fbuf, &flayout), (&sbuf, &slayout)], running)?;
     let last = &step.tapes.last().expect("three stages").iters[0].depth;
     let mut depth = Vec::new();
     for d in last {
@@ -191,6 +225,41 @@ fn backbone_tensors(gpu: &Gpu, step: &BackboneStep, (sd, b): (&StateDict, usize)
         out.insert(format!("train.grad.{name}"), HostTensor::new(shape, g));
     }
     Ok(())
+}
+
+/// Every BatchNorm's `num_batches_tracked` after the step from its count in
+/// `counters`, `adam1.<name>`: one count per train-mode call (FeatureNet once per
+/// view, the similarity net once per iteration, the pixel-wise net once per
+/// source view, the feature-weight net and the head once; the head's `conv3`,
+/// which the DDL forward never runs, not at all).
+fn batches_tracked(counters: &BTreeMap<String, i64>, views: usize, out: &mut StateDict) {
+    for (name, &start) in counters.iter().filter(|(n, _)| n.ends_with(".num_batches_tracked")) {
+        let name = name.strip_prefix("module.").unwrap_or(name);
+        let stage = |n: &str| n.get(11..12).and_then(|c| c.parse::<usize>().ok()).filter(|s| (1..=3).contains(s));
+        let calls = match name {
+            n if n.starts_with("feature.") => views,
+            n if n.starts_with("upsample_net.conv3.") => 0,
+            n if n.starts_with("upsample_net.") => 1,
+            n if n.contains(".evaluation.similarity_net.") => stage(n).map_or(0, |s| STAGES[s - 1].iterations),
+            n if n.contains(".evaluation.pixel_wise_net.") => views - 1,
+            n if n.contains(".feature_weight_net.") => 1,
+            _ => 0,
+        };
+        out.insert(
+            format!("adam1.{name}"),
+            HostTensor::new(vec![], vec![(start + calls as i64) as f32]),
+        );
+    }
+}
+
+/// The running statistics of `sd` that no call updated (the head's `conv3`), unchanged.
+fn unrun_statistics(sd: &StateDict, out: &mut StateDict) {
+    for (name, t) in sd.iter().filter(|(n, _)| n.contains(".running_")) {
+        let key = format!("adam1.{name}");
+        if !out.contains(&key) {
+            out.insert(key, t.clone());
+        }
+    }
 }
 
 /// Zero gradients for the learnable tensors no gradient reaches (the head's
@@ -246,11 +315,14 @@ fn whole_adam(gpu: &Gpu, sd: &StateDict, out: &mut StateDict) -> Result<()> {
 /// One end-to-end step of the whole network `sd` (names without `module.`) on
 /// `inp`: `train.loss` (the whole loss), `train.output.*` (the five PatchMatch
 /// depths and the head's maps), `train.grad.<param>` for every parameter and,
-/// with `adam_step`, `adam1.<name>` for every learnable tensor. The terms are
-/// the head's, with `total` and `depth` the whole loss's.
-pub fn full_step(gpu: &Gpu, sd: &StateDict, inp: &FullInputs, adam_step: bool) -> Result<StepResult> {
+/// with `adam_step`, `adam1.<name>` for every tensor: the learnable ones after
+/// one Adam step, the running statistics as the train-mode forward updated them
+/// and the `num_batches_tracked` of `counters` (the starting counts) counted up.
+/// The terms are the head's, with `total` and `depth` the whole loss's.
+pub fn full_step(gpu: &Gpu, (sd, counters): (&StateDict, &BTreeMap<String, i64>), inp: &FullInputs, adam_step: bool) -> Result<StepResult> {
     let cfg = LossConfig::default();
-    let (step, depth1) = backbone(gpu, sd, inp, &cfg)?;
+    let mut running = StateDict::new();
+    let (step, depth1) = backbone(gpu, (sd, inp), &cfg, &mut running)?;
     let head: BTreeMap<String, HostTensor> = sd
         .iter()
         .filter(|(n, _)| n.starts_with("upsample_net."))
@@ -273,7 +345,11 @@ pub fn full_step(gpu: &Gpu, sd: &StateDict, inp: &FullInputs, adam_step: bool) -
         range,
         batched: true,
     };
-    let StepResult { mut terms, mut tensors } = train_step(gpu, &head, &hi, false)?;
+    let StepResult {
+        mut terms,
+        mut tensors,
+        running: head_running,
+    } = train_step(gpu, &head, &hi, false)?;
     let pm = gpu.read_range(&step.terms, 0, 5)?;
     (terms.total, terms.depth) = whole_loss(&cfg, &terms, &pm);
     tensors.insert("train.loss", HostTensor::new(vec![1], vec![terms.total]));
@@ -287,6 +363,18 @@ pub fn full_step(gpu: &Gpu, sd: &StateDict, inp: &FullInputs, adam_step: bool) -
     unreached_gradients(sd, &mut tensors)?;
     if adam_step {
         whole_adam(gpu, sd, &mut tensors)?;
+        for (name, t) in head_running {
+            running.insert(format!("adam1.{name}"), t);
+        }
+        batches_tracked(counters, inp.views, &mut running);
+        unrun_statistics(sd, &mut running);
+        for (name, t) in running.into_vec() {
+            tensors.insert(name, t);
+        }
     }
-    Ok(StepResult { terms, tensors })
+    Ok(StepResult {
+        terms,
+        tensors,
+        running: Vec::new(),
+    })
 }

@@ -41,8 +41,17 @@ pub struct GpuStageParams {
 /// Uploads every stage's tensors of a DDL-MVS state dict into one buffer;
 /// index 0 = stage 1 (as [`STAGES`]). A missing or short tensor is an error naming it.
 pub fn upload_stage_params(gpu: &Gpu, sd: &StateDict) -> Result<Vec<GpuStageParams>> {
+    Ok(upload_stage_params_named(gpu, sd)?.0)
+}
+
+/// Where each stage tensor lies in the one parameter buffer: (name, offset, length).
+pub type ParamLayout = Vec<(String, usize, usize)>;
+
+/// [`upload_stage_params`], with the buffer and its layout (to read the running
+/// statistics back after a train-mode forward).
+pub fn upload_stage_params_named(gpu: &Gpu, sd: &StateDict) -> Result<(Vec<GpuStageParams>, Arc<GpuBuffer>, ParamLayout)> {
     let mut flat: Vec<f32> = Vec::new();
-    let mut names: Vec<(String, usize, usize)> = Vec::new();
+    let mut names: ParamLayout = Vec::new();
     let mut want = |name: String, len: usize| -> Result<()> {
         names.push((name.clone(), flat.len(), len));
         flat.extend(tensor::<f32>(sd, &name, len)?);
@@ -69,7 +78,8 @@ pub fn upload_stage_params(gpu: &Gpu, sd: &StateDict) -> Result<Vec<GpuStagePara
         let (_, off, len) = names.iter().find(|(n, ..)| n == name).expect("uploaded above");
         ParamSlice::new(buf.clone(), *off, *len)
     };
-    Ok(STAGES.iter().map(|&cfg| stage_slices(cfg, &slice)).collect())
+    let params = STAGES.iter().map(|&cfg| stage_slices(cfg, &slice)).collect();
+    Ok((params, buf, names))
 }
 
 fn kinds(cfg: &StageConfig) -> Vec<MlpKind> {
@@ -166,6 +176,8 @@ pub(crate) struct Ctx<'a> {
     pub(crate) nv: usize,
     pub(crate) h: usize,
     pub(crate) w: usize,
+    /// Whether the MLPs' calls update their BatchNorm running statistics (train mode's forward).
+    pub(crate) update_running: bool,
 }
 
 impl<'a> Ctx<'a> {
@@ -181,6 +193,7 @@ impl<'a> Ctx<'a> {
             nv: inp.views - 1,
             h: inp.size1.0 / scale,
             w: inp.size1.1 / scale,
+            update_running: false,
         })
     }
 }
@@ -256,7 +269,7 @@ impl Ctx<'_> {
             block: blk,
             x: &x,
             params,
-            update_running: false,
+            update_running: self.update_running,
         };
         record_mlp_forward(self.gpu, list, &a)
     }
@@ -478,9 +491,13 @@ pub fn record_stage_forward(
     p: &GpuStageParams,
     inp: &StageBatch<Fmap>,
     prev: Option<(&[GpuTensor], &[GpuTensor])>,
+    update_running: bool,
 ) -> Result<GpuStageTape> {
     let cfg = p.cfg;
-    let ctx = Ctx::new(gpu, p, inp)?;
+    let ctx = Ctx {
+        update_running,
+        ..Ctx::new(gpu, p, inp)?
+    };
     let (h, w) = (ctx.h, ctx.w);
     let eval_offsets = ctx.offsets(list, &p.eval)?;
     let (feature_weight, fw) = ctx.feature_weights(list, &eval_offsets)?;
@@ -508,12 +525,14 @@ pub fn record_stage_forward(
 }
 
 /// Records stages 3, 2, 1 in train mode; the tapes in that order (index 0 = stage 3).
-/// `params` as [`upload_stage_params`] returns them.
+/// `params` as [`upload_stage_params`] returns them; with `update_running` every
+/// MLP call updates its BatchNorm running statistics, as the original's forward.
 pub fn record_patchmatch_forward(
     gpu: &Gpu,
     list: &mut CommandList,
     params: &[GpuStageParams],
     inp: &StageBatch<Fmap>,
+    update_running: bool,
 ) -> Result<Vec<GpuStageTape>> {
     check_batch(inp)?;
     if inp.views < 3 {
@@ -526,7 +545,7 @@ pub fn record_patchmatch_forward(
     let mut prev: Option<(Vec<GpuTensor>, Vec<GpuTensor>)> = None;
     for s in [3usize, 2, 1] {
         let p = stage_params(params, s, |p| p.cfg.stage)?;
-        let st = record_stage_forward(gpu, list, p, inp, prev.as_ref().map(|(d, v)| (&d[..], &v[..])))?;
+        let st = record_stage_forward(gpu, list, p, inp, prev.as_ref().map(|(d, v)| (&d[..], &v[..])), update_running)?;
         let last = &st.iters.last().expect("a stage has iterations").depth;
         let up = |t: &GpuTensor, list: &mut CommandList| upsample_nearest_x2(gpu, list, t);
         let depth = last.iter().map(|d| up(d, list)).collect();

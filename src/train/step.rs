@@ -133,6 +133,8 @@ fn depth_range(sd: &StateDict, path: &Path, b: usize) -> Result<Vec<f32>> {
 pub struct StepResult {
     pub terms: LossTerms,
     pub tensors: StateDict,
+    /// The head's BatchNorm running statistics after the step's train-mode forward.
+    pub running: Vec<(String, HostTensor)>,
 }
 
 /// Runs one train-mode forward and backward of the head `head` (PyTorch
@@ -146,6 +148,7 @@ pub fn train_step(gpu: &Gpu, head: &BTreeMap<String, HostTensor>, inputs: &StepI
     gpu.prepare(&graph.list)?;
     gpu.run(&graph.list)?;
     let terms = read_terms(gpu, &graph.terms)?;
+    let running = hp.download(gpu)?.into_iter().filter(|(n, _)| n.contains(".running_")).collect();
     let mut out = StateDict::new();
     out.insert("train.loss", HostTensor::new(vec![1], vec![terms.total]));
     let shape = |batched: bool| if batched { vec![b, h, w] } else { vec![h, w] };
@@ -187,5 +190,9 @@ pub fn train_step(gpu: &Gpu, head: &BTreeMap<String, HostTensor>, inputs: &StepI
             out.insert(format!("adam1.{name}"), t);
         }
     }
-    Ok(StepResult { terms, tensors: out })
+    Ok(StepResult {
+        terms,
+        tensors: out,
+        running,
+    })
 }
