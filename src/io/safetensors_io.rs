@@ -74,7 +74,12 @@ pub fn parse_safetensors(bytes: &[u8], path: &Path) -> Result<(StateDict, BTreeM
 /// `num_batches_tracked` counters, which [`load_safetensors`] drops), by name.
 pub fn load_counters(path: &Path) -> Result<BTreeMap<String, i64>> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let st = SafeTensors::deserialize(&bytes).map_err(|e| Error::format(path, None, format!("not a valid safetensors file: {e}")))?;
+    parse_counters(&bytes, path)
+}
+
+/// [`load_counters`] of safetensors bytes; `path` is only used in error messages.
+pub fn parse_counters(bytes: &[u8], path: &Path) -> Result<BTreeMap<String, i64>> {
+    let st = SafeTensors::deserialize(bytes).map_err(|e| Error::format(path, None, format!("not a valid safetensors file: {e}")))?;
     let mut out = BTreeMap::new();
     for (name, view) in st.tensors() {
         let d = view.data();
@@ -261,6 +266,10 @@ mod tests {
         let (back, _) = parse_safetensors(&bytes, Path::new("y.safetensors")).unwrap();
         assert_eq!(back.len(), 1);
         assert_eq!(back.get("d").unwrap().data, vec![1.5, -0.25]);
+        // ... and read as a counter
+        let counters = parse_counters(&bytes, Path::new("y.safetensors")).unwrap();
+        println!("counters: {counters:?}");
+        assert_eq!(counters.into_iter().collect::<Vec<_>>(), vec![("n".to_string(), 5)]);
 
         let e = parse_safetensors(&bytes[..bytes.len() - 3], Path::new("z.safetensors"))
             .unwrap_err()
