@@ -2,22 +2,38 @@
 //! 256x320 crops: steps per second, and time and GFLOP/s of the forward,
 //! loss, backward and optimizer parts, beside the inference forward of the
 //! same layers (`DdlHead` + front end, BatchNorm folded, 4 crops one by one).
-//! Run: `cargo bench --bench train` (DDLMVS_TRAIN_BENCH=BxHxW to change the shape).
+//! Then the whole network's step (issue 19): the backbone's part of
+//! `train-step --full` (FeatureNet's five calls, the three PatchMatch stages,
+//! their depth terms and the whole backward; the head's part is the step above)
+//! at batch 2 of 320x240 and of 640x512 (the paper's crop), 4 source views, the
+//! bundled weights and random images: time, counted GFLOP/s and peak device memory.
+//! Run: `cargo bench --bench train` (DDLMVS_TRAIN_BENCH=BxHxW to change the head's
+//! shape; DDLMVS_TRAIN_BENCH_WHOLE=0 to skip the whole network's step).
 
 use std::collections::BTreeMap;
 use std::time::Instant;
 
 use ddlmvs::gpu::{CommandList, Gpu};
+use ddlmvs::io::checkpoint::StateDict;
 use ddlmvs::model::Weights;
 use ddlmvs::model::ddl_head::DdlHead;
 use ddlmvs::model::refinement::RefinementFront;
+use ddlmvs::nn::fmap::Fmap;
 use ddlmvs::nn::fmap::ParamSlice;
 use ddlmvs::nn::reduce::record_fill;
 use ddlmvs::train::adam::{Adam, AdamConfig};
+use ddlmvs::train::backbone_step::{BackboneInputs, record_backbone_step};
+use ddlmvs::train::full_step::upload_featurenet;
 use ddlmvs::train::head::{BACKWARD, FORWARD, HeadParams, LOSS, TrainGraph};
 use ddlmvs::train::init::init_head;
 use ddlmvs::train::loss::LossConfig;
 use ddlmvs::train::rng::Rng;
+use ddlmvs::train::stage_train_gpu::upload_stage_params;
+
+// shared with the shapes bench, which uses its other helper
+#[allow(dead_code)]
+#[path = "../tests/common/pinhole.rs"]
+mod pinhole;
 
 fn fastest(g: &Gpu, list: &CommandList, runs: usize) -> Vec<(&'static str, f64, u64)> {
     let mut best: Vec<(&'static str, f64, u64)> = Vec::new();
@@ -30,6 +46,63 @@ fn fastest(g: &Gpu, list: &CommandList, runs: usize) -> Vec<(&'static str, f64, 
         }
     }
     best
+}
+
+/// The backbone's step of the whole network at batch `b` of `w` x `h`.
+fn whole_step(g: &Gpu, (b, h, w): (usize, usize, usize)) {
+    let views = 5;
+    let mut sd = StateDict::new();
+    for (name, t) in Weights::bundled_ddl().unwrap().tensors {
+        sd.insert(name, t);
+    }
+    let mut rng = Rng::new(3);
+    let mut random = |n: usize, lo: f32, hi: f32| -> Vec<f32> { (0..n).map(|_| lo + (hi - lo) * rng.uniform_f32()).collect() };
+    let images: Vec<Fmap> = (0..views)
+        .map(|_| Fmap::upload(g, b, 3, h, w, &random(b * 3 * h * w, 0.0, 1.0)))
+        .collect();
+    let truth: Vec<(Fmap, Fmap)> = (1..=3)
+        .map(|s| {
+            let (hs, ws) = (h >> s, w >> s);
+            let gt = Fmap::upload(g, b, 1, hs, ws, &random(b * hs * ws, 1.1, 1.9));
+            (gt, Fmap::upload(g, b, 1, hs, ws, &vec![1.0; b * hs * ws]))
+        })
+        .collect();
+    let proj = pinhole::side_by_side(b, views, (h / 2, w / 2));
+    let (dmin, dmax) = (vec![1.0f32; b], vec![2.0f32; b]);
+    let inp = BackboneInputs {
+        images: &images,
+        proj: [&proj[0], &proj[1], &proj[2]],
+        depth_min: &dmin,
+        depth_max: &dmax,
+        jitter: 0.5,
+        truth: std::array::from_fn(|k| (&truth[k].0, &truth[k].1)),
+        update_running: false,
+    };
+    let ((feat, _), stages) = (upload_featurenet(g, &sd).unwrap(), upload_stage_params(g, &sd).unwrap());
+    g.reset_peak();
+    let t = Instant::now();
+    let mut list = CommandList::new();
+    let _step = record_backbone_step(g, &mut list, (&feat, &stages), &inp, &LossConfig::default()).unwrap();
+    let record = t.elapsed().as_secs_f64();
+    g.prepare(&list).unwrap();
+    g.run(&list).unwrap();
+    let runs = 2;
+    let mut best = f64::INFINITY;
+    for _ in 0..runs {
+        let t = Instant::now();
+        g.run(&list).unwrap();
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    let macs = list.total_macs();
+    println!(
+        "RESULT whole_backbone_step_seconds {best:.3} (batch {b} of {w}x{h}, {} sources; fastest of {runs}; recording {record:.2} s, {} dispatches; \
+         {:.1} counted GFLOP/s; peak device memory {:.0} MiB, every binding within {} MiB)",
+        views - 1,
+        list.dispatches.len(),
+        2.0 * macs as f64 / best / 1e9,
+        g.peak_bytes() as f64 / 1048576.0,
+        g.max_binding_bytes() >> 20
+    );
 }
 
 fn main() {
@@ -128,4 +201,10 @@ fn main() {
         best_inf,
         2.0 * im as f64 / 1e9
     );
+    if std::env::var("DDLMVS_TRAIN_BENCH_WHOLE").as_deref() != Ok("0") {
+        println!();
+        for shape in [(2, 240, 320), (2, 512, 640)] {
+            whole_step(&g, shape);
+        }
+    }
 }
