@@ -35,6 +35,17 @@ use ddlmvs::train::stage_train_gpu::upload_stage_params;
 #[path = "../tests/common/pinhole.rs"]
 mod pinhole;
 
+/// The fastest of `runs` runs of `list`, in seconds (the list compiled and warm).
+fn best_of(g: &Gpu, list: &CommandList, runs: usize) -> f64 {
+    (0..runs)
+        .map(|_| {
+            let t = Instant::now();
+            g.run(list).unwrap();
+            t.elapsed().as_secs_f64()
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
 fn fastest(g: &Gpu, list: &CommandList, runs: usize) -> Vec<(&'static str, f64, u64)> {
     let mut best: Vec<(&'static str, f64, u64)> = Vec::new();
     for _ in 0..runs {
@@ -87,12 +98,7 @@ fn whole_step(g: &Gpu, (b, h, w): (usize, usize, usize)) {
     g.prepare(&list).unwrap();
     g.run(&list).unwrap();
     let runs = 2;
-    let mut best = f64::INFINITY;
-    for _ in 0..runs {
-        let t = Instant::now();
-        g.run(&list).unwrap();
-        best = best.min(t.elapsed().as_secs_f64());
-    }
+    let best = best_of(g, &list, runs);
     let macs = list.total_macs();
     println!(
         "RESULT whole_backbone_step_seconds {best:.3} (batch {b} of {w}x{h}, {} sources; fastest of {runs}; recording {record:.2} s, {} dispatches; \
@@ -149,12 +155,7 @@ fn main() {
     );
     g.run(&step).unwrap();
     let runs = 3;
-    let mut best = f64::INFINITY;
-    for _ in 0..runs {
-        let t = Instant::now();
-        g.run(&step).unwrap();
-        best = best.min(t.elapsed().as_secs_f64());
-    }
+    let best = best_of(&g, &step, runs);
     println!("RESULT train_step_seconds {best:.3} (batch {b} of {w}x{h}, fastest of {runs}, one submission)");
     println!("RESULT train_steps_per_second {:.3}", 1.0 / best);
     let parts = fastest(&g, &step, runs);
@@ -188,12 +189,7 @@ fn main() {
     }
     g.prepare(&inf).unwrap();
     g.run(&inf).unwrap();
-    let mut best_inf = f64::INFINITY;
-    for _ in 0..runs {
-        let t = Instant::now();
-        g.run(&inf).unwrap();
-        best_inf = best_inf.min(t.elapsed().as_secs_f64());
-    }
+    let best_inf = best_of(&g, &inf, runs);
     let im = inf.total_macs();
     println!(
         "RESULT inference_forward_gflops {:.1} (same layers, BatchNorm folded, {b} crops of {w}x{h}: {:.3} s, {:.2} GFLOP)",

@@ -61,6 +61,7 @@ fn options(scenes: Vec<PathBuf>, weights: PathBuf, out: PathBuf, steps: u64) -> 
         keep_checkpoints: 2,
         flip: true,
         loss: ddlmvs::train::loss::LossConfig::default(),
+        full: None,
     }
 }
 

@@ -5,7 +5,8 @@ use std::path::PathBuf;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::cli::synth::parse_size;
-use crate::error::Result;
+use crate::error::{Error, Result};
+use crate::train::full_trainer::Freeze;
 use crate::train::loss::{LossConfig, LossTerms};
 use crate::train::trainer::{Event, TrainOptions, train};
 use crate::train::validate::Validation;
@@ -73,6 +74,15 @@ pub struct TrainArgs {
     /// modes collapsing into one.
     #[arg(long, default_value_t = 0.0)]
     pub surface_weight: f32,
+    /// Train the whole network end to end (FeatureNet, the three PatchMatch stages
+    /// and the head, with every stage's and iteration's depth term), from a whole
+    /// DDL-MVS model (`--weights`; default: the bundled one). Crops must be
+    /// multiples of 16.
+    #[arg(long)]
+    pub full: bool,
+    /// With `--full`: what stays fixed (`none`, `featurenet`, or `backbone`: only the head learns).
+    #[arg(long, value_parser = ["none", "featurenet", "backbone"], default_value = "none")]
+    pub freeze: String,
 }
 
 pub fn run(a: &TrainArgs) -> Result<()> {
@@ -81,8 +91,13 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     let path = train(&opts, &mut |e| progress.report(e));
     progress.bar.finish_and_clear();
     let path = path?;
+    let what = if opts.full.is_some() {
+        "the whole DDL-MVS network, trained end to end"
+    } else {
+        "backbone + trained DDL head"
+    };
     println!(
-        "wrote {} (backbone + trained DDL head; `ddlmvs infer --weights {}` uses it)",
+        "wrote {} ({what}; `ddlmvs infer --weights {}` uses it)",
         path.display(),
         path.display()
     );
@@ -91,6 +106,12 @@ pub fn run(a: &TrainArgs) -> Result<()> {
 
 /// The training options the arguments give.
 fn options(a: &TrainArgs) -> Result<TrainOptions> {
+    if !a.full && a.freeze != "none" {
+        return Err(Error::Invalid(format!(
+            "--freeze {} goes with --full (without it only the head trains)",
+            a.freeze
+        )));
+    }
     // `--crop HxW`: height first, as the issue writes it
     let (h, w) = parse_size(&a.crop)?;
     Ok(TrainOptions {
@@ -117,6 +138,11 @@ fn options(a: &TrainArgs) -> Result<TrainOptions> {
             w_surfaces: a.surface_weight,
             ..LossConfig::default()
         },
+        full: a.full.then_some(match a.freeze.as_str() {
+            "featurenet" => Freeze::FeatureNet,
+            "backbone" => Freeze::Backbone,
+            _ => Freeze::Nothing,
+        }),
     })
 }
 

@@ -191,7 +191,7 @@ fn scene_cache_dir(cache_root: &Path, scene_dir: &Path) -> PathBuf {
 
 /// The reference views of `scene` with source views (the first `src_views` of each) and a
 /// ground-truth file; errors when there are none.
-fn views_with_ground_truth(scene: &Scene, scene_dir: &Path, src_views: usize) -> Result<Vec<(u32, Vec<u32>)>> {
+pub(crate) fn views_with_ground_truth(scene: &Scene, scene_dir: &Path, src_views: usize) -> Result<Vec<(u32, Vec<u32>)>> {
     let refs: Vec<(u32, Vec<u32>)> = scene
         .pairs
         .iter()

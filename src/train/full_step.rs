@@ -103,8 +103,17 @@ impl FullInputs {
         })
     }
 
+    /// `(dmin, dmax - dmin)` per item, as the head's step takes the depth range.
+    pub fn range(&self) -> Vec<f32> {
+        self.depth_min
+            .iter()
+            .zip(&self.depth_max)
+            .flat_map(|(&lo, &hi)| [lo, hi - lo])
+            .collect()
+    }
+
     /// View `v`'s images of every item, `[B, 3, H, W]`.
-    fn view(&self, v: usize) -> Vec<f32> {
+    pub fn view(&self, v: usize) -> Vec<f32> {
         let per = 3 * self.h * self.w;
         (0..self.b)
             .flat_map(|i| self.imgs[(i * self.views + v) * per..][..per].iter().copied())
@@ -328,12 +337,7 @@ pub fn full_step(gpu: &Gpu, (sd, counters): (&StateDict, &BTreeMap<String, i64>)
         .filter(|(n, _)| n.starts_with("upsample_net."))
         .map(|(n, t)| (n.to_string(), t.clone()))
         .collect();
-    let range: Vec<f32> = inp
-        .depth_min
-        .iter()
-        .zip(&inp.depth_max)
-        .flat_map(|(&lo, &hi)| [lo, hi - lo])
-        .collect();
+    let range = inp.range();
     let hi = StepInputs {
         batch: inp.b,
         h: inp.h,

@@ -78,8 +78,7 @@ pub fn upload_stage_params_named(gpu: &Gpu, sd: &StateDict) -> Result<(Vec<GpuSt
         let (_, off, len) = names.iter().find(|(n, ..)| n == name).expect("uploaded above");
         ParamSlice::new(buf.clone(), *off, *len)
     };
-    let params = STAGES.iter().map(|&cfg| stage_slices(cfg, &slice)).collect();
-    Ok((params, buf, names))
+    Ok((stage_params_from(&slice), buf, names))
 }
 
 fn kinds(cfg: &StageConfig) -> Vec<MlpKind> {
@@ -88,6 +87,12 @@ fn kinds(cfg: &StageConfig) -> Vec<MlpKind> {
         k.push(MlpKind::PixelWise);
     }
     k
+}
+
+/// Every stage's parameters from `slice(name)` (state-dict names, e.g. of a
+/// whole network's flat layout); index 0 = stage 1.
+pub fn stage_params_from(slice: &dyn Fn(&str) -> ParamSlice) -> Vec<GpuStageParams> {
+    STAGES.iter().map(|&cfg| stage_slices(cfg, slice)).collect()
 }
 
 fn stage_slices(cfg: StageConfig, slice: &dyn Fn(&str) -> ParamSlice) -> GpuStageParams {

@@ -19,8 +19,9 @@ use crate::tensor::HostTensor;
 use crate::train::adam::{Adam, AdamConfig};
 use crate::train::cache::{ViewData, load_scene_views, weights_hash};
 use crate::train::data::{TrainView, depth_scale_for, sample_crop, stack_batch};
+use crate::train::full_trainer::{Freeze, train_full};
 use crate::train::head::{HeadParams, TrainGraph};
-use crate::train::init::HEAD_PREFIX;
+use crate::train::init::{HEAD_PREFIX, TensorRole, head_tensors};
 use crate::train::loss::{LossConfig, LossTerms, read_terms};
 use crate::train::rng::Rng;
 use crate::train::state::{TrainState, checkpoint_path, latest_checkpoint, load_checkpoint, prune_checkpoints, save_checkpoint};
@@ -60,6 +61,9 @@ pub struct TrainOptions {
     /// The loss's constants (SPEC 7 by default; see [`LossConfig`] for the two
     /// terms beyond it).
     pub loss: LossConfig,
+    /// `Some`: train the whole network end to end (`train --full`), keeping
+    /// fixed what the [`Freeze`] names; `None`: the head on a frozen, cached backbone.
+    pub full: Option<Freeze>,
 }
 
 /// What the loop reports as it goes.
@@ -98,6 +102,9 @@ pub fn train(opts: &TrainOptions, report: &mut dyn FnMut(Event)) -> Result<PathB
 pub fn train_on(gpu: &Arc<Gpu>, opts: &TrainOptions, report: &mut dyn FnMut(Event)) -> Result<PathBuf> {
     let gpu = gpu.clone();
     check_options(opts)?;
+    if let Some(freeze) = opts.full {
+        return train_full(&gpu, opts, freeze, report);
+    }
     std::fs::create_dir_all(&opts.out).map_err(|e| Error::io(&opts.out, e))?;
     let backbone = Weights::load_or_bundled(opts.weights.as_deref())?;
     let engine = backbone_engine(&gpu, &backbone)?;
@@ -116,11 +123,46 @@ pub fn train_on(gpu: &Arc<Gpu>, opts: &TrainOptions, report: &mut dyn FnMut(Even
         views: views.train.len(),
         params: run.hp.n_params,
     });
+    let head = HeadLoop {
+        gpu: &gpu,
+        run: &run,
+        views: &views,
+    };
+    run_steps(&head, opts, &mut state, &mut history, report)?;
+    // ---- final weights: the backbone and the trained head ----
+    let (sd, meta) = model_weights(&backbone, run.hp.download(&gpu)?, state.step, &config);
+    let path = opts.out.join("ddlmvs.safetensors");
+    save_safetensors(&path, &sd, Some(&meta))?;
+    Ok(path)
+}
+
+/// What a training loop steps through: batches, checkpoints and, after each
+/// step, whatever the run does then (validation).
+pub(crate) trait Steps {
+    /// Runs step `step` on a batch drawn with `rng`.
+    fn step(&self, opts: &TrainOptions, rng: &mut Rng, step: u64) -> Result<LossTerms>;
+    /// Saves `state` (with the device's tensors); returns the checkpoint's path.
+    fn checkpoint(&self, opts: &TrainOptions, state: &mut TrainState, history: &[(u64, LossTerms)]) -> Result<PathBuf>;
+    /// After step `step` (`last`: the run's final one).
+    fn after(&self, _opts: &TrainOptions, _step: u64, _last: bool, _report: &mut dyn FnMut(Event)) -> Result<()> {
+        Ok(())
+    }
+}
+
+/// Steps `run` from `state.step` to `opts.steps`: the loss log, the progress
+/// reports and a checkpoint every `opts.checkpoint_every` steps and at the end.
+pub(crate) fn run_steps(
+    run: &dyn Steps,
+    opts: &TrainOptions,
+    state: &mut TrainState,
+    history: &mut Vec<(u64, LossTerms)>,
+    report: &mut dyn FnMut(Event),
+) -> Result<()> {
     let mut rng = state.rng.clone();
     while state.step < opts.steps {
         let t0 = Instant::now();
         let step = state.step + 1;
-        let terms = run.step(opts, &views, &mut rng, step)?;
+        let terms = run.step(opts, &mut rng, step)?;
         state.step = step;
         history.push((step, terms));
         append_jsonl(&opts.out.join("loss.jsonl"), &loss_fields(step, &terms))?;
@@ -130,22 +172,40 @@ pub fn train_on(gpu: &Arc<Gpu>, opts: &TrainOptions, report: &mut dyn FnMut(Even
             seconds: t0.elapsed().as_secs_f64(),
         });
         let last = step == opts.steps;
-        if step % opts.checkpoint_every == 0 || last {
+        if step.is_multiple_of(opts.checkpoint_every) || last {
             state.rng = rng.clone();
-            let p = run.checkpoint(opts, &mut state, &history)?;
+            let p = run.checkpoint(opts, state, history)?;
             report(Event::Checkpoint(&p));
         }
-        if !views.val.is_empty() && (step % opts.val_every == 0 || last) {
-            let v = validate(&gpu, &run.hp.download(&gpu)?, &views.val)?;
+        run.after(opts, step, last, report)?;
+    }
+    Ok(())
+}
+
+/// The head's loop: the recorded step over the cached views, validation on the held-out ones.
+struct HeadLoop<'a> {
+    gpu: &'a Arc<Gpu>,
+    run: &'a RecordedStep,
+    views: &'a RunViews,
+}
+
+impl Steps for HeadLoop<'_> {
+    fn step(&self, opts: &TrainOptions, rng: &mut Rng, step: u64) -> Result<LossTerms> {
+        self.run.step(opts, self.views, rng, step)
+    }
+
+    fn checkpoint(&self, opts: &TrainOptions, state: &mut TrainState, history: &[(u64, LossTerms)]) -> Result<PathBuf> {
+        self.run.checkpoint(opts, state, history)
+    }
+
+    fn after(&self, opts: &TrainOptions, step: u64, last: bool, report: &mut dyn FnMut(Event)) -> Result<()> {
+        if !self.views.val.is_empty() && (step.is_multiple_of(opts.val_every) || last) {
+            let v = validate(self.gpu, &self.run.hp.download(self.gpu)?, &self.views.val)?;
             append_jsonl(&opts.out.join("metrics.jsonl"), &val_fields(step, &v))?;
             report(Event::Validation { step, v: &v });
         }
+        Ok(())
     }
-    // ---- final weights: the backbone and the trained head ----
-    let (sd, meta) = model_weights(&backbone, run.hp.download(&gpu)?, state.step, &config);
-    let path = opts.out.join("ddlmvs.safetensors");
-    save_safetensors(&path, &sd, Some(&meta))?;
-    Ok(path)
 }
 
 /// The frozen backbone: PatchmatchNet's network without stage-3 propagation, or with its own
@@ -229,9 +289,34 @@ fn initial_state(opts: &TrainOptions, backbone: &Weights, config: &str) -> Resul
     load_checkpoint(&p)
 }
 
+/// The head's recorded step for batches of `opts.batch` crops of `opts.crop` on
+/// `hp`, and the optimiser at `opts.lr`.
+pub(crate) fn head_graph(gpu: &Gpu, hp: &HeadParams, opts: &TrainOptions) -> Result<(TrainGraph, Adam)> {
+    let (ch, cw) = opts.crop;
+    let graph = TrainGraph::record(gpu, hp, opts.batch, ch, cw, &opts.loss, true)?;
+    let config = AdamConfig {
+        lr: opts.lr,
+        ..AdamConfig::default()
+    };
+    Ok((graph, Adam::new(gpu, config)))
+}
+
+/// `state`'s tensors on the device in `layout` (the head's or the whole network's)
+/// and its two Adam moments.
+pub(crate) fn upload_state(
+    gpu: &Gpu,
+    state: &TrainState,
+    layout: Vec<(String, Vec<usize>, TensorRole)>,
+) -> Result<(HeadParams, ParamSlice, ParamSlice)> {
+    let tensors: BTreeMap<String, HostTensor> = state.params.iter().map(|(k, v)| (k.to_string(), v.clone())).collect();
+    let hp = HeadParams::upload_layout(gpu, &tensors, layout)?;
+    let (m, v) = (upload_moment(gpu, &hp, &state.adam_m)?, upload_moment(gpu, &hp, &state.adam_v)?);
+    Ok((hp, m, v))
+}
+
 /// An Adam moment of `state` on the device in the learnable layout of `hp` (zeros for a
 /// tensor the state lacks).
-fn upload_moment(gpu: &Gpu, hp: &HeadParams, sd: &StateDict) -> Result<ParamSlice> {
+pub(crate) fn upload_moment(gpu: &Gpu, hp: &HeadParams, sd: &StateDict) -> Result<ParamSlice> {
     let mut flat = vec![0f32; hp.n_params];
     for e in hp.entries.iter().filter(|e| e.learnable()) {
         if let Some(t) = sd.get(&e.name) {
@@ -265,18 +350,8 @@ struct RecordedStep {
 impl RecordedStep {
     /// Uploads `state` and records the step for batches of `opts.batch` crops of `opts.crop`.
     fn new(gpu: &Arc<Gpu>, opts: &TrainOptions, state: &TrainState) -> Result<RecordedStep> {
-        let head: BTreeMap<String, HostTensor> = state.params.iter().map(|(k, v)| (k.to_string(), v.clone())).collect();
-        let hp = HeadParams::upload(gpu, &head)?;
-        let (m, v) = (upload_moment(gpu, &hp, &state.adam_m)?, upload_moment(gpu, &hp, &state.adam_v)?);
-        let (ch, cw) = opts.crop;
-        let graph = TrainGraph::record(gpu, &hp, opts.batch, ch, cw, &opts.loss, true)?;
-        let adam = Adam::new(
-            gpu,
-            AdamConfig {
-                lr: opts.lr,
-                ..AdamConfig::default()
-            },
-        );
+        let (hp, m, v) = upload_state(gpu, state, head_tensors())?;
+        let (graph, adam) = head_graph(gpu, &hp, opts)?;
         let mut list = graph.list.clone();
         let mut opt_list = CommandList::new();
         adam.record_step(gpu, &mut opt_list, &hp.all_params(), &hp.all_grads(), &m, &v);
@@ -309,29 +384,14 @@ impl RecordedStep {
         self.adam.set_step_lr(gpu, step, lr_at(opts.lr, &opts.lr_milestones, step));
         gpu.run(&self.list)?;
         let terms = read_terms(gpu, &self.graph.terms)?;
-        if let Some(bad) = non_finite_term(&terms) {
-            return Err(Error::Invalid(format!(
-                "step {step}: the {bad} term of the loss is not finite (total {}, depth {}, smoothness {}, edge {}, bimodal {}); stopped, the last good checkpoint in {} is kept",
-                terms.total,
-                terms.depth,
-                terms.smooth,
-                terms.edge,
-                terms.bimodal,
-                opts.out.display()
-            )));
-        }
+        check_finite(step, &terms, non_finite_term(&terms), opts)?;
         Ok(terms)
     }
 
     /// Saves the checkpoint of `state` (with the device's tensors and moments), prunes old
     /// ones and redraws the loss curve; returns the checkpoint's path.
     fn checkpoint(&self, opts: &TrainOptions, state: &mut TrainState, history: &[(u64, LossTerms)]) -> Result<PathBuf> {
-        save_state(&self.gpu, &self.hp, &self.m, &self.v, state)?;
-        let p = checkpoint_path(&opts.out, state.step);
-        save_checkpoint(&p, state)?;
-        prune_checkpoints(&opts.out, opts.keep_checkpoints)?;
-        write_curve(&opts.out, history)?;
-        Ok(p)
+        save_run_checkpoint(&self.gpu, (&self.hp, &self.m, &self.v), opts, state, history)
     }
 }
 
@@ -427,7 +487,7 @@ fn fresh_state(opts: &TrainOptions, backbone: &Weights, config: String) -> Train
     state
 }
 
-fn save_state(gpu: &Gpu, hp: &HeadParams, m: &ParamSlice, v: &ParamSlice, state: &mut TrainState) -> Result<()> {
+pub(crate) fn save_state(gpu: &Gpu, hp: &HeadParams, m: &ParamSlice, v: &ParamSlice, state: &mut TrainState) -> Result<()> {
     state.params = hp.download(gpu)?.into_iter().collect();
     let mm = gpu.read_range(&m.buf, 0, hp.n_params)?;
     let vv = gpu.read_range(&v.buf, 0, hp.n_params)?;
@@ -441,7 +501,38 @@ fn save_state(gpu: &Gpu, hp: &HeadParams, m: &ParamSlice, v: &ParamSlice, state:
     Ok(())
 }
 
-fn non_finite_term(t: &LossTerms) -> Option<&'static str> {
+/// Saves the checkpoint of `state` with the device's tensors and moments (`hp`,
+/// `m`, `v`), prunes old ones and redraws the loss curve; returns its path.
+pub(crate) fn save_run_checkpoint(
+    gpu: &Gpu,
+    (hp, m, v): (&HeadParams, &ParamSlice, &ParamSlice),
+    opts: &TrainOptions,
+    state: &mut TrainState,
+    history: &[(u64, LossTerms)],
+) -> Result<PathBuf> {
+    save_state(gpu, hp, m, v, state)?;
+    let p = checkpoint_path(&opts.out, state.step);
+    save_checkpoint(&p, state)?;
+    prune_checkpoints(&opts.out, opts.keep_checkpoints)?;
+    write_curve(&opts.out, history)?;
+    Ok(p)
+}
+
+/// The error that stops a run whose loss term `bad` is not finite at `step`.
+pub(crate) fn check_finite(step: u64, t: &LossTerms, bad: Option<&str>, opts: &TrainOptions) -> Result<()> {
+    let Some(bad) = bad else { return Ok(()) };
+    Err(Error::Invalid(format!(
+        "step {step}: the {bad} term of the loss is not finite (total {}, depth {}, smoothness {}, edge {}, bimodal {}); stopped, the last good checkpoint in {} is kept",
+        t.total,
+        t.depth,
+        t.smooth,
+        t.edge,
+        t.bimodal,
+        opts.out.display()
+    )))
+}
+
+pub(crate) fn non_finite_term(t: &LossTerms) -> Option<&'static str> {
     [
         ("depth", t.depth),
         ("smoothness", t.smooth),
@@ -458,7 +549,7 @@ fn non_finite_term(t: &LossTerms) -> Option<&'static str> {
 /// `n_synth..n_synth + n_real` real. With both sets, a real view with
 /// probability `real_share`; with one set, uniform over it (one draw, so
 /// runs without real scenes keep their random stream).
-fn pick_view(rng: &mut Rng, n_synth: usize, n_real: usize, real_share: f32) -> usize {
+pub(crate) fn pick_view(rng: &mut Rng, n_synth: usize, n_real: usize, real_share: f32) -> usize {
     if n_synth == 0 || n_real == 0 {
         return rng.below(n_synth + n_real);
     }
@@ -475,7 +566,7 @@ pub fn lr_at(lr: f32, milestones: &[u64], t: u64) -> f32 {
     milestones.iter().filter(|m| **m < t).fold(lr, |lr, _| 0.5 * lr)
 }
 
-fn config_text(o: &TrainOptions) -> String {
+pub(crate) fn config_text(o: &TrainOptions) -> String {
     let paths = |v: &[PathBuf]| v.iter().map(|p| p.display().to_string()).collect::<Vec<_>>();
     let mut v = serde_json::json!({
         "scenes": paths(&o.scenes),
@@ -501,7 +592,7 @@ fn config_text(o: &TrainOptions) -> String {
     v.to_string()
 }
 
-fn loss_fields(step: u64, t: &LossTerms) -> Vec<(&'static str, JsonValue)> {
+pub(crate) fn loss_fields(step: u64, t: &LossTerms) -> Vec<(&'static str, JsonValue)> {
     vec![
         ("step", JsonValue::Int(step as i64)),
         ("total", JsonValue::F64(t.total as f64)),
@@ -540,7 +631,7 @@ fn val_fields(step: u64, v: &Validation) -> Vec<(&'static str, JsonValue)> {
 }
 
 /// The loss log up to `upto` (a resumed run drops what came after its checkpoint).
-fn read_history(path: &Path, upto: u64) -> Result<Vec<(u64, LossTerms)>> {
+pub(crate) fn read_history(path: &Path, upto: u64) -> Result<Vec<(u64, LossTerms)>> {
     let Ok(text) = std::fs::read_to_string(path) else {
         return Ok(Vec::new());
     };
@@ -576,7 +667,7 @@ fn read_history(path: &Path, upto: u64) -> Result<Vec<(u64, LossTerms)>> {
     Ok(out)
 }
 
-fn write_curve(dir: &Path, history: &[(u64, LossTerms)]) -> Result<()> {
+pub(crate) fn write_curve(dir: &Path, history: &[(u64, LossTerms)]) -> Result<()> {
     let pick = |f: fn(&LossTerms) -> f32| -> Vec<(u64, f32)> { history.iter().map(|(s, t)| (*s, f(t))).collect() };
     let total = pick(|t| t.total);
     let depth = pick(|t| 2.0 * t.depth);
