@@ -96,6 +96,22 @@ fn train_full_resumes_bit_for_bit() {
     assert_eq!(a.len(), b.len());
     assert!(differ.is_empty(), "tensors differ after resuming: {differ:?}");
     assert_eq!(log.lines().count(), 4, "one loss line per step across the resume");
+    // `convert` makes the same model of the last checkpoint
+    let model = dir.join("converted.safetensors");
+    let st = std::process::Command::new(env!("CARGO_BIN_EXE_ddlmvs"))
+        .arg("convert")
+        .arg(two.join("ckpt_00000004.safetensors"))
+        .arg(&model)
+        .output()
+        .expect("run ddlmvs convert");
+    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    let converted: std::collections::BTreeMap<_, _> = bits(&model).into_iter().collect();
+    let same = b.iter().filter(|(k, v)| converted.get(k) == Some(v)).count();
+    println!(
+        "convert of the step-4 checkpoint: {same} of {} tensors of the run's model to the bit",
+        b.len()
+    );
+    assert_eq!(same, b.len());
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -1,5 +1,6 @@
 //! `ddlmvs convert IN OUT`: a PyTorch checkpoint to safetensors, or a training
-//! checkpoint of `ddlmvs train` to a model file (backbone + trained DDL head).
+//! checkpoint of `ddlmvs train` to a model file (backbone + trained DDL head, or
+//! the whole network of `train --full`).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -8,6 +9,7 @@ use crate::error::Result;
 use crate::io::checkpoint::{StateDict, normalise_state_dict};
 use crate::io::safetensors_io::{load_safetensors_with_metadata, load_weights, save_safetensors};
 use crate::model::Weights;
+use crate::train::full_trainer::load_whole_checkpoint;
 use crate::train::state::{CHECKPOINT_FORMAT, load_checkpoint};
 use crate::train::trainer::model_weights;
 
@@ -30,7 +32,8 @@ fn is_training_checkpoint(path: &Path) -> bool {
 }
 
 fn export_training_checkpoint(a: &ConvertArgs) -> Result<()> {
-    let state = load_checkpoint(&a.input)?;
+    // the head's checkpoint, else the whole network's (`train --full`)
+    let state = load_checkpoint(&a.input).or_else(|head| load_whole_checkpoint(&a.input).map_err(|_| head))?;
     let backbone = Weights::load_or_bundled(a.weights.as_deref())?;
     let (sd, meta) = model_weights(&backbone, state.params.into_vec(), state.step, &state.config);
     save_safetensors(&a.output, &sd, Some(&meta))?;

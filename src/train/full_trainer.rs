@@ -109,6 +109,15 @@ fn fresh(opts: &TrainOptions, config: &str) -> Result<TrainState> {
     Ok(state)
 }
 
+/// A checkpoint of `train --full`: the whole network it holds, checked as
+/// [`load_checkpoint_expecting`] checks (every tensor and both moments of the
+/// learnable ones, finite values, nothing else).
+pub fn load_whole_checkpoint(path: &std::path::Path) -> Result<TrainState> {
+    let sd = crate::io::safetensors_io::load_safetensors(path)?;
+    let params: StateDict = sd.into_vec().into_iter().filter(|(k, _)| !k.starts_with("adam.")).collect();
+    load_checkpoint_expecting(path, &network_tensors(&params)?)
+}
+
 fn initial_state(opts: &TrainOptions, config: &str) -> Result<TrainState> {
     let Some(dir) = &opts.resume else { return fresh(opts, config) };
     let p = if dir.is_file() {
