@@ -34,6 +34,7 @@ fn is_training_checkpoint(path: &Path) -> bool {
 fn export_training_checkpoint(a: &ConvertArgs) -> Result<()> {
     // the head's checkpoint, else the whole network's (`train --full`)
     let state = load_checkpoint(&a.input).or_else(|head| load_whole_checkpoint(&a.input).map_err(|_| head))?;
+    let whole = state.params.contains("feature.conv0.conv.weight");
     let backbone = Weights::load_or_bundled(a.weights.as_deref())?;
     let (sd, meta) = model_weights(&backbone, state.params.into_vec(), state.step, &state.config);
     save_safetensors(&a.output, &sd, Some(&meta))?;
@@ -42,7 +43,11 @@ fn export_training_checkpoint(a: &ConvertArgs) -> Result<()> {
         state.step,
         sd.len(),
         sd.num_values(),
-        Weights::source_name(a.weights.as_deref()),
+        if whole {
+            "the checkpoint's own, trained end to end".to_string()
+        } else {
+            Weights::source_name(a.weights.as_deref())
+        },
         a.output.display()
     );
     Ok(())
