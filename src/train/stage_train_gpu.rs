@@ -58,19 +58,8 @@ pub fn upload_stage_params_named(gpu: &Gpu, sd: &StateDict) -> Result<(Vec<GpuSt
         Ok(())
     };
     for cfg in STAGES {
-        let p = format!("patchmatch_{}", cfg.stage);
-        for (conv, n) in [("propa_conv", 2 * cfg.prop_neighbors), ("eval_conv", 18)]
-            .into_iter()
-            .filter(|(_, n)| *n > 0)
-        {
-            want(format!("{p}.{conv}.weight"), offset_geom(&cfg, n).weight_len())?;
-            want(format!("{p}.{conv}.bias"), n)?;
-        }
-        for kind in kinds(&cfg) {
-            let b = block(kind, &cfg);
-            for t in b.tensors() {
-                want(format!("{}.{}", b.prefix(cfg.stage), t.name), t.len)?;
-            }
+        for (name, len) in stage_tensors(&cfg, false) {
+            want(name, len)?;
         }
     }
     let buf = gpu.upload(&[flat.len()], &flat).buffer;
@@ -79,6 +68,26 @@ pub fn upload_stage_params_named(gpu: &Gpu, sd: &StateDict) -> Result<(Vec<GpuSt
         ParamSlice::new(buf.clone(), *off, *len)
     };
     Ok((stage_params_from(&slice), buf, names))
+}
+
+/// Stage `cfg`'s tensors (name, length) in [`crate::train::stage_train::StageParams::named`]'s
+/// order: the offset convolutions, then the MLPs' tensors (with `learnable_only`
+/// their learnable ones, else with the running statistics).
+pub(crate) fn stage_tensors(cfg: &StageConfig, learnable_only: bool) -> Vec<(String, usize)> {
+    let p = format!("patchmatch_{}", cfg.stage);
+    let mut out = Vec::new();
+    for (conv, n) in [("propa_conv", 2 * cfg.prop_neighbors), ("eval_conv", 18)] {
+        if n > 0 {
+            out.push((format!("{p}.{conv}.weight"), offset_geom(cfg, n).weight_len()));
+            out.push((format!("{p}.{conv}.bias"), n));
+        }
+    }
+    for kind in kinds(cfg) {
+        let b = block(kind, cfg);
+        let ts = if learnable_only { b.learnable() } else { b.tensors() };
+        out.extend(ts.into_iter().map(|t| (format!("{}.{}", b.prefix(cfg.stage), t.name), t.len)));
+    }
+    out
 }
 
 fn kinds(cfg: &StageConfig) -> Vec<MlpKind> {

@@ -12,7 +12,6 @@ use std::sync::Arc;
 use crate::error::{Error, Result};
 use crate::gpu::{CommandList, Gpu, GpuBuffer, GpuTensor};
 use crate::model::patchmatch::StageConfig;
-use crate::nn::Shaped;
 use crate::nn::conv_dilated::{DilatedConv, DilatedWeights};
 use crate::nn::fmap::{Fmap, ParamSlice};
 use crate::nn::mlp_train::{MlpBackward, MlpGrads, MlpKind, MlpParams, MlpTape, record_mlp_backward, volume_map};
@@ -23,7 +22,7 @@ use crate::nn::patchmatch_train::{
 };
 use crate::nn::reduce::{ReduceRows, record_fill};
 use crate::train::stage_train::{StageBatch, block, offset_geom, stage_params, warp_rows};
-use crate::train::stage_train_gpu::{Ctx, GpuIterTape, GpuStageParams, GpuStageTape, crop};
+use crate::train::stage_train_gpu::{Ctx, GpuIterTape, GpuStageParams, GpuStageTape, crop, stage_tensors};
 
 const LABEL: &str = "stage_train_bwd";
 
@@ -44,25 +43,14 @@ pub struct GpuStageGrads {
 impl GpuStageGrads {
     /// A fresh gradient buffer for stage `cfg` (written by [`record_stage_backward`]).
     pub fn new(gpu: &Gpu, cfg: StageConfig) -> Self {
-        let (s, mut names, mut at) = (cfg.stage, Vec::new(), 0);
-        let mut push = |name: String, len: usize| {
-            names.push((name, at, len));
-            at += len;
-        };
-        for (conv, n) in [("propa_conv", 2 * cfg.prop_neighbors), ("eval_conv", 18)] {
-            if n > 0 {
-                push(format!("patchmatch_{s}.{conv}.weight"), offset_geom(&cfg, n).weight_len());
-                push(format!("patchmatch_{s}.{conv}.bias"), n);
-            }
-        }
-        let mut kinds = vec![MlpKind::FeatureWeight, MlpKind::Similarity];
-        kinds.extend((s == 3).then_some(MlpKind::PixelWise));
-        for kind in kinds {
-            let b = block(kind, &cfg);
-            b.learnable()
-                .iter()
-                .for_each(|t| push(format!("{}.{}", b.prefix(s), t.name), t.len));
-        }
+        let (s, mut at) = (cfg.stage, 0);
+        let names: Vec<(String, usize, usize)> = stage_tensors(&cfg, true)
+            .into_iter()
+            .map(|(name, len)| {
+                at += len;
+                (name, at - len, len)
+            })
+            .collect();
         let buf = gpu.buffer(at.max(1) as u64 * 4);
         let slice = |name: &str| {
             let (_, off, len) = names.iter().find(|(n, ..)| n == name).expect("laid out above");
