@@ -22,7 +22,7 @@ use ddlmvs::nn::fmap::Fmap;
 use ddlmvs::nn::fmap::ParamSlice;
 use ddlmvs::nn::reduce::record_fill;
 use ddlmvs::train::adam::{Adam, AdamConfig};
-use ddlmvs::train::backbone_step::{BackboneInputs, record_backbone_step};
+use ddlmvs::train::backbone_step::{BackboneInputs, Reach, record_backbone_step};
 use ddlmvs::train::full_step::upload_featurenet;
 use ddlmvs::train::head::{BACKWARD, FORWARD, HeadParams, LOSS, TrainGraph};
 use ddlmvs::train::init::init_head;
@@ -88,6 +88,7 @@ fn whole_step(g: &Gpu, (b, h, w): (usize, usize, usize)) {
         jitter: 0.5,
         truth: std::array::from_fn(|k| (&truth[k].0, &truth[k].1)),
         update_running: false,
+        reach: Reach::FeatureNet,
     };
     let ((feat, _), stages) = (upload_featurenet(g, &sd).unwrap(), upload_stage_params(g, &sd).unwrap());
     g.reset_peak();

@@ -115,8 +115,8 @@ fn train_full_resumes_bit_for_bit() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// With `--freeze featurenet` FeatureNet's learnable tensors keep their bits and the
-/// stages' and the head's move; with `--freeze backbone` only the head's move.
+/// With `--freeze featurenet` FeatureNet's tensors (learnable and running statistics)
+/// keep their bits and the stages' and the head's move; with `--freeze backbone` only the head's move.
 #[test]
 fn train_full_freeze_keeps_what_it_names() {
     let dir = scratch("freeze");
@@ -129,24 +129,22 @@ fn train_full_freeze_keeps_what_it_names() {
         .collect();
     for (freeze, what) in [(Freeze::FeatureNet, "featurenet"), (Freeze::Backbone, "backbone")] {
         let out = train_on(&gpu(), &options(&sc, dir.join(what), 1, freeze), &mut quiet).unwrap();
-        let moved = |prefix: &str| -> (usize, usize) {
-            let learnable = |k: &str| k.ends_with("weight") || k.ends_with("bias");
-            let got: Vec<_> = bits(&out)
-                .into_iter()
-                .filter(|(k, _)| k.starts_with(prefix) && learnable(k))
-                .collect();
+        let moved = |prefix: &str, running: bool| -> (usize, usize) {
+            let kind = |k: &str| k.contains("running_") == running;
+            let got: Vec<_> = bits(&out).into_iter().filter(|(k, _)| k.starts_with(prefix) && kind(k)).collect();
             (got.iter().filter(|(k, v)| w0.get(k) != Some(v)).count(), got.len())
         };
-        let (f, s, h) = (moved("feature."), moved("patchmatch_"), moved("upsample_net."));
+        let (f, s, h) = (moved("feature.", false), moved("patchmatch_", false), moved("upsample_net.", false));
+        let (fr, sr) = (moved("feature.", true), moved("patchmatch_", true));
         println!(
-            "--freeze {what}: tensors moved of FeatureNet {}/{}, the stages {}/{}, the head {}/{}",
-            f.0, f.1, s.0, s.1, h.0, h.1
+            "--freeze {what}: tensors moved of FeatureNet {}/{} (running statistics {}/{}), the stages {}/{} ({}/{}), the head {}/{}",
+            f.0, f.1, fr.0, fr.1, s.0, s.1, sr.0, sr.1, h.0, h.1
         );
-        assert_eq!(f.0, 0, "FeatureNet moved under --freeze {what}");
+        assert_eq!((f.0, fr.0), (0, 0), "FeatureNet moved under --freeze {what}");
         assert!(h.0 > 0, "the head should learn");
         match freeze {
-            Freeze::Backbone => assert_eq!(s.0, 0, "the stages moved under --freeze backbone"),
-            _ => assert!(s.0 > 0, "the stages should learn under --freeze featurenet"),
+            Freeze::Backbone => assert_eq!((s.0, sr.0), (0, 0), "the stages moved under --freeze backbone"),
+            _ => assert!(s.0 > 0 && sr.0 > 0, "the stages should learn under --freeze featurenet"),
         }
     }
     let _ = std::fs::remove_dir_all(&dir);

@@ -4,8 +4,10 @@
 //! step, each by relative L2 within 5x its noise floor (never required below 3e-4 for the
 //! loss, 1e-3 for outputs and Adam state, 5e-3 for gradients); the `similarity.bias`
 //! gradients by absolute size; a gradient the reference has all zero must be all zero.
-//! Stage 3's pixel-wise net's five gradients are held to an interim bound
-//! (docs/training-full.md); two runs give the same bits.
+//! Stage 3's pixel-wise net's five gradients are held to 2e-2: they hang on the
+//! view weight's arg-max, which rounding decides where two logits agree to five
+//! digits; re-deciding it there moves them by up to 1.74e-2 (docs/training-full.md).
+//! Two runs give the same bits.
 
 mod common;
 

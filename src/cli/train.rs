@@ -80,7 +80,7 @@ pub struct TrainArgs {
     /// multiples of 16.
     #[arg(long)]
     pub full: bool,
-    /// With `--full`: what stays fixed (`none`, `featurenet`, or `backbone`: only the head learns).
+    /// With `--full`: what stays fixed, BatchNorm running statistics included (`none`, `featurenet`, or `backbone`: only the head learns).
     #[arg(long, value_parser = ["none", "featurenet", "backbone"], default_value = "none")]
     pub freeze: String,
 }
@@ -91,10 +91,11 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     let path = train(&opts, &mut |e| progress.report(e));
     progress.bar.finish_and_clear();
     let path = path?;
-    let what = if opts.full.is_some() {
-        "the whole DDL-MVS network, trained end to end"
-    } else {
-        "backbone + trained DDL head"
+    let what = match opts.full {
+        Some(Freeze::Nothing) => "the whole DDL-MVS network, trained end to end",
+        Some(Freeze::FeatureNet) => "the whole DDL-MVS network, trained with FeatureNet frozen",
+        Some(Freeze::Backbone) => "the whole DDL-MVS network, only its head trained",
+        None => "backbone + trained DDL head",
     };
     println!(
         "wrote {} ({what}; `ddlmvs infer --weights {}` uses it)",

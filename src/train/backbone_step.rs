@@ -35,13 +35,28 @@ pub struct BackboneInputs<'a> {
     /// Whether the forward updates the BatchNorm running statistics (in the
     /// parameter buffers), once per call as the original's train mode.
     pub update_running: bool,
+    /// How far back the backward runs; the parts it does not reach keep their
+    /// running statistics (a frozen part is frozen whole).
+    pub reach: Reach,
+}
+
+/// How far back a backbone step's backward runs (what `train --full --freeze` leaves learning).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Reach {
+    /// Through the stages back to FeatureNet's parameters.
+    FeatureNet,
+    /// The stages' parameters only (FeatureNet's backward is not recorded).
+    Stages,
+    /// No backward: the forward and its depth terms only.
+    Nothing,
 }
 
 /// One recorded backbone step: gradients, the five depth terms and the forward's tapes.
 pub struct BackboneStep {
-    /// FeatureNet's gradients summed over its view calls, packed in [`learnable`]'s order.
-    pub featurenet: Arc<GpuBuffer>,
-    /// The stages' gradients, stage 3 first.
+    /// FeatureNet's gradients summed over its view calls, packed in [`learnable`]'s
+    /// order (`None` unless the backward reaches FeatureNet).
+    pub featurenet: Option<Arc<GpuBuffer>>,
+    /// The stages' gradients, stage 3 first (empty with [`Reach::Nothing`]).
     pub stages: Vec<GpuStageBackward>,
     /// The five PatchMatch depth terms in the forward's order (stage 3's iterations first).
     pub terms: Arc<GpuBuffer>,
@@ -52,7 +67,11 @@ pub struct BackboneStep {
 impl BackboneStep {
     /// FeatureNet's gradients, read back, in [`learnable`]'s order.
     pub fn featurenet_grads(&self, gpu: &Gpu) -> Result<Vec<f32>> {
-        gpu.read_range(&self.featurenet, 0, learnable_len())
+        let buf = self
+            .featurenet
+            .as_ref()
+            .ok_or_else(|| Error::Invalid("backbone step: recorded without FeatureNet's backward (Reach::FeatureNet gives it)".into()))?;
+        gpu.read_range(buf, 0, learnable_len())
     }
 }
 
@@ -193,7 +212,7 @@ fn record_featurenet_grads(
     Ok(total)
 }
 
-/// Records the backbone's forward, depth terms and backward for one batch.
+/// Records the backbone's forward, depth terms and backward (as far as `inp.reach`) for one batch.
 /// `stages` as `upload_stage_params` gives them; `feat` FeatureNet's parameters.
 pub fn record_backbone_step(
     gpu: &Gpu,
@@ -210,7 +229,7 @@ pub fn record_backbone_step(
             let a = FeatForward {
                 image,
                 params: feat,
-                update_running: inp.update_running,
+                update_running: inp.update_running && inp.reach == Reach::FeatureNet,
             };
             record_featurenet_forward(gpu, list, &a)
         })
@@ -227,10 +246,16 @@ pub fn record_backbone_step(
         jitter: inp.jitter,
         size1: (im.h / 2, im.w / 2),
     };
-    let tapes = record_patchmatch_forward(gpu, list, stages, &batch, inp.update_running)?;
+    let tapes = record_patchmatch_forward(gpu, list, stages, &batch, inp.update_running && inp.reach != Reach::Nothing)?;
     let (terms, ddepth) = record_depth_terms(gpu, list, cfg, inp, &tapes)?;
-    let stage_grads = record_patchmatch_backward(gpu, list, stages, &batch, &tapes, &ddepth)?;
-    let featurenet = record_featurenet_grads(gpu, list, feat, &ftapes, &stage_grads)?;
+    let stage_grads = match inp.reach {
+        Reach::Nothing => Vec::new(),
+        _ => record_patchmatch_backward(gpu, list, stages, &batch, &tapes, &ddepth)?,
+    };
+    let featurenet = match inp.reach {
+        Reach::FeatureNet => Some(record_featurenet_grads(gpu, list, feat, &ftapes, &stage_grads)?),
+        _ => None,
+    };
     Ok(BackboneStep {
         featurenet,
         stages: stage_grads,

@@ -19,7 +19,7 @@ use crate::nn::fmap::{Fmap, ParamSlice};
 use crate::nn::reduce::record_fill;
 use crate::tensor::HostTensor;
 use crate::train::adam::{Adam, AdamConfig};
-use crate::train::backbone_step::{BackboneInputs, BackboneStep, record_backbone_step};
+use crate::train::backbone_step::{BackboneInputs, BackboneStep, Reach, record_backbone_step};
 use crate::train::head::HeadParams;
 use crate::train::loss::LossConfig;
 use crate::train::pm_loss::whole_loss;
@@ -169,7 +169,7 @@ impl DeviceInputs {
     }
 
     /// What [`record_backbone_step`] reads (the stratified draw at 0.5, as the reference).
-    pub fn backbone<'a>(&'a self, inp: &'a FullInputs, update_running: bool) -> BackboneInputs<'a> {
+    pub fn backbone<'a>(&'a self, inp: &'a FullInputs, update_running: bool, reach: Reach) -> BackboneInputs<'a> {
         BackboneInputs {
             images: &self.images,
             proj: [&inp.proj[0], &inp.proj[1], &inp.proj[2]],
@@ -178,6 +178,7 @@ impl DeviceInputs {
             jitter: 0.5,
             truth: std::array::from_fn(|k| (&self.truth[k].0, &self.truth[k].1)),
             update_running,
+            reach,
         }
     }
 }
@@ -192,7 +193,7 @@ fn backbone(
     let dev = DeviceInputs::upload(gpu, inp);
     let ((feat, fbuf), (stages, sbuf, slayout)) = (upload_featurenet(gpu, sd)?, upload_stage_params_named(gpu, sd)?);
     let mut list = CommandList::new();
-    let step = record_backbone_step(gpu, &mut list, (&feat, &stages), &dev.backbone(inp, true), cfg)?;
+    let step = record_backbone_step(gpu, &mut list, (&feat, &stages), &dev.backbone(inp, true, Reach::FeatureNet), cfg)?;
     gpu.prepare(&list)?;
     gpu.run(&list)?;
     let mut at = 0;

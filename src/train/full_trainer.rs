@@ -22,7 +22,7 @@ use crate::nn::fmap::ParamSlice;
 use crate::nn::reduce::ReduceRows;
 use crate::tensor::HostTensor;
 use crate::train::adam::Adam;
-use crate::train::backbone_step::{BackboneStep, record_backbone_step};
+use crate::train::backbone_step::{BackboneStep, Reach, record_backbone_step};
 use crate::train::full_data::{FullView, full_batch, load_full_views};
 use crate::train::full_step::{DeviceInputs, FullInputs};
 use crate::train::head::{HeadParams, TrainGraph};
@@ -38,7 +38,8 @@ use crate::train::trainer::{
 };
 use crate::train::whole::network_tensors;
 
-/// What `--freeze` keeps fixed in `train --full`.
+/// What `--freeze` keeps fixed in `train --full`: the parameters and the BatchNorm
+/// running statistics (the forward of a frozen part does not update them).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Freeze {
     /// Nothing: the whole network learns.
@@ -50,6 +51,15 @@ pub enum Freeze {
 }
 
 impl Freeze {
+    /// How far back the backbone's backward must run.
+    fn reach(self) -> Reach {
+        match self {
+            Freeze::Nothing => Reach::FeatureNet,
+            Freeze::FeatureNet => Reach::Stages,
+            Freeze::Backbone => Reach::Nothing,
+        }
+    }
+
     /// Whether the gradient of tensor `name` is left at zero (so Adam leaves it as it is).
     fn holds(self, name: &str) -> bool {
         match self {
@@ -192,9 +202,10 @@ impl FullRun {
                 self.copy_grad(list, (&s.grads.buf, *off, *len), name);
             }
         }
+        let Some(feat) = &bs.featurenet else { return };
         let mut at = 0;
         for t in learnable() {
-            self.copy_grad(list, (&bs.featurenet, at, t.len), &t.name);
+            self.copy_grad(list, (feat, at, t.len), &t.name);
             at += t.len;
         }
     }
@@ -219,7 +230,13 @@ impl Steps for FullRun {
         let batch: FullInputs = full_batch(&views.all, opts.batch, opts.crop, rng, &mut pick)?;
         let dev = DeviceInputs::upload(gpu, &batch);
         let mut list = CommandList::new();
-        let bs = record_backbone_step(gpu, &mut list, (&self.feat, &self.stages), &dev.backbone(&batch, true), &opts.loss)?;
+        let bs = record_backbone_step(
+            gpu,
+            &mut list,
+            (&self.feat, &self.stages),
+            &dev.backbone(&batch, true, self.freeze.reach()),
+            &opts.loss,
+        )?;
         gpu.run(&list)?;
         let (gt, mask) = (&batch.truth[0].0, &batch.truth[0].1);
         self.graph

@@ -668,7 +668,12 @@ pub(crate) fn read_history(path: &Path, upto: u64) -> Result<Vec<(u64, LossTerms
 }
 
 pub(crate) fn write_curve(dir: &Path, history: &[(u64, LossTerms)]) -> Result<()> {
-    let pick = |f: fn(&LossTerms) -> f32| -> Vec<(u64, f32)> { history.iter().map(|(s, t)| (*s, f(t))).collect() };
+    // one batch's loss is noisy: past 100 steps each line is a trailing mean
+    let window = (history.len() / 50).max(1);
+    let pick = |f: fn(&LossTerms) -> f32| -> Vec<(u64, f32)> {
+        let raw: Vec<(u64, f32)> = history.iter().map(|(s, t)| (*s, f(t))).collect();
+        trailing_mean(&raw, window)
+    };
     let total = pick(|t| t.total);
     let depth = pick(|t| 2.0 * t.depth);
     let smooth = pick(|t| t.smooth);
@@ -681,5 +686,48 @@ pub(crate) fn write_curve(dir: &Path, history: &[(u64, LossTerms)]) -> Result<()
         ("edge", &edge),
         ("bimodal", &bimodal),
     ];
-    write_loss_curve_png(&dir.join("loss_curve.png"), &series, "DDL head training loss")
+    let title = match window {
+        1 => "DDL-MVS training loss".to_string(),
+        w => format!("DDL-MVS training loss (mean of the last {w} steps)"),
+    };
+    write_loss_curve_png(&dir.join("loss_curve.png"), &series, &title)
+}
+
+/// Each point's value replaced by the mean of it and the `window - 1` before it
+/// (fewer at the start); non-finite values are left out of the means.
+fn trailing_mean(pts: &[(u64, f32)], window: usize) -> Vec<(u64, f32)> {
+    (0..pts.len())
+        .map(|i| {
+            let part = &pts[(i + 1).saturating_sub(window)..=i];
+            let good: Vec<f64> = part.iter().map(|p| p.1 as f64).filter(|v| v.is_finite()).collect();
+            let mean = if good.is_empty() {
+                f64::NAN
+            } else {
+                good.iter().sum::<f64>() / good.len() as f64
+            };
+            (pts[i].0, mean as f32)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::trailing_mean;
+
+    /// The chart's means: exact on small integers, shorter windows at the start, NaN left out.
+    #[test]
+    fn trailing_mean_averages_the_last_window() {
+        let pts: Vec<(u64, f32)> = [1.0, 3.0, 5.0, f32::NAN, 9.0]
+            .iter()
+            .enumerate()
+            .map(|(i, v)| (i as u64 + 1, *v))
+            .collect();
+        let m = trailing_mean(&pts, 2);
+        let want = [1.0, 2.0, 4.0, 5.0, 9.0];
+        println!("trailing means (window 2): {m:?}");
+        for ((s, got), (i, w)) in m.iter().zip(want.iter().enumerate()) {
+            assert_eq!(*s, i as u64 + 1);
+            assert_eq!(*got, *w, "step {s}");
+        }
+    }
 }

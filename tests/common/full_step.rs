@@ -136,8 +136,10 @@ pub fn norm(v: &[f32]) -> f64 {
 }
 
 /// The rule holds on every gradient but stage 3's pixel-wise net's,
-/// which miss it by up to 3.3x (5.2e-3 to 1.6e-2; see below): those are held
-/// to this bound meanwhile.
+/// which miss it by up to 3.3x (5.2e-3 to 1.6e-2): they hang on the view
+/// weight's arg-max, and handing the gradient to the runner-up where the best
+/// two logits agree within 1e-5 moves them by up to 1.74e-2 (docs/training-full.md).
+/// Those are held to this bound.
 pub const INTERIM: f64 = 2e-2;
 pub const INTERIM_TENSORS: &str = "patchmatch_3.evaluation.pixel_wise_net.";
 
@@ -184,11 +186,9 @@ pub fn assert_meets_reference(r: &FullStep, groups: &[Vec<(String, Vec<f32>)>], 
             }
         }
     }
-    // The five misses are the pixel-wise net's (the view weights: a max over the
-    // hypotheses, whose arg-max a forward 2.5x its noise floor from the
-    // reference may move at near-ties; not verified): docs/training-full.md, item 4.
+    // The five misses are the pixel-wise net's: see INTERIM.
     println!(
-        "{what}: {count} tensors, {} within the issue's rule, {} not (held to {INTERIM} meanwhile: {INTERIM_TENSORS}*)",
+        "{what}: {count} tensors, {} within the issue's rule, {} not (held to {INTERIM}, the arg-max's near-ties: {INTERIM_TENSORS}*)",
         count - miss.len(),
         miss.len()
     );
