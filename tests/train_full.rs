@@ -1,6 +1,6 @@
 //! `ddlmvs train --full` (issue 19) on a small synthetic scene: a stopped run
-//! resumes bit for bit, `--freeze` keeps exactly what it names, and bad options
-//! are refused with a message. (Parity of the step itself: tests/train_step_full.rs.)
+//! resumes bit for bit, `--freeze` keeps exactly what it names, the loss falls and
+//! validation scores the current model, and bad options are refused with a message. (Parity of the step itself: tests/train_step_full.rs.)
 
 mod common;
 use std::path::{Path, PathBuf};
@@ -150,8 +150,8 @@ fn train_full_freeze_keeps_what_it_names() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// A crop that is not a multiple of 16, a single source view and validation scenes
-/// are refused before anything runs, each naming the option.
+/// A crop that is not a multiple of 16 and a single source view are refused before
+/// anything runs, each naming the option; a validation folder that is no scene, naming it.
 #[test]
 fn train_full_refuses_bad_options() {
     let dir = scratch("bad");
@@ -174,12 +174,13 @@ fn train_full_refuses_bad_options() {
             "--src-views",
         ),
         (
-            "validation scenes",
+            "a validation folder that is no scene",
             TrainOptions {
-                val: vec![dir.clone()],
+                scenes: vec![scene(&dir)],
+                val: vec![dir.join("nothing")],
                 ..base.clone()
             },
-            "ddlmvs eval",
+            "nothing: not a scene folder",
         ),
     ];
     for (what, o, want) in cases {
@@ -192,13 +193,15 @@ fn train_full_refuses_bad_options() {
 
 /// Over-fitting the scene's four views (whole-image crops, one a step): the whole
 /// loss falls, every part of the network learning (the mean of steps 10 to 12 below
-/// 90 % of that of steps 1 to 3).
+/// 90 % of that of steps 1 to 3). Validated on the same views at steps 6 and 12:
+/// the whole current model through the engine, PatchmatchNet's figures fixed.
 #[test]
 fn train_full_loss_falls_on_the_training_views() {
     let dir = scratch("falls");
     let sc = scene(&dir);
     let mut o = options(&sc, dir.join("run"), 12, Freeze::Nothing);
     (o.batch, o.crop, o.src_views, o.lr_milestones, o.checkpoint_every) = (1, (96, 128), 3, vec![], 12);
+    (o.val, o.val_every) = (vec![sc.clone()], 6);
     let mut losses = Vec::new();
     train_on(&gpu(), &o, &mut |e| {
         if let Event::Step { terms, .. } = e {
@@ -213,5 +216,14 @@ fn train_full_loss_falls_on_the_training_views() {
         last / first
     );
     assert!(last < 0.9 * first);
+    let text = std::fs::read_to_string(dir.join("run/metrics.jsonl")).unwrap();
+    let lines: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let f = |i: usize, k: &str| lines[i][k].as_f64().unwrap_or(f64::NAN);
+    println!("validations: {text}");
+    assert_eq!(lines.len(), 2, "a validation at steps 6 and 12");
+    assert_eq!((f(0, "step"), f(1, "step"), f(0, "views")), (6.0, 12.0, 4.0));
+    assert!(f(0, "ddl_mae").is_finite() && f(0, "scene_mae_ratio") > 0.0, "finite figures");
+    assert_eq!(f(0, "pm_mae"), f(1, "pm_mae"), "PatchmatchNet's figures are computed once");
+    assert_ne!(f(0, "ddl_mae"), f(1, "ddl_mae"), "the validated model is the current one");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -25,6 +25,7 @@ use crate::train::adam::Adam;
 use crate::train::backbone_step::{BackboneStep, Reach, record_backbone_step};
 use crate::train::full_data::{FullView, full_batch, load_full_views};
 use crate::train::full_step::{DeviceInputs, FullInputs};
+use crate::train::full_validate::FullValidator;
 use crate::train::head::{HeadParams, TrainGraph};
 use crate::train::init::init_head;
 use crate::train::loss::{LossTerms, read_terms};
@@ -33,8 +34,8 @@ use crate::train::rng::Rng;
 use crate::train::stage_train_gpu::{GpuStageParams, stage_params_from};
 use crate::train::state::{TrainState, latest_checkpoint, load_checkpoint_expecting};
 use crate::train::trainer::{
-    Event, Steps, TrainOptions, check_finite, config_text, head_graph, lr_at, non_finite_term, pick_view, read_history, run_steps,
-    save_run_checkpoint, upload_state,
+    Event, Steps, TrainOptions, check_finite, config_text, head_graph, log_validation, lr_at, non_finite_term, pick_view, read_history,
+    run_steps, save_run_checkpoint, upload_state,
 };
 use crate::train::whole::network_tensors;
 
@@ -156,6 +157,8 @@ struct FullRun {
     opt_list: CommandList,
     freeze: Freeze,
     views: Views,
+    /// The `--val` scenes' views (`None` without validation scenes).
+    validator: Option<FullValidator>,
 }
 
 impl FullRun {
@@ -178,6 +181,7 @@ impl FullRun {
             opt_list,
             freeze,
             views,
+            validator: None,
         })
     }
 
@@ -258,6 +262,16 @@ impl Steps for FullRun {
     fn checkpoint(&self, opts: &TrainOptions, state: &mut TrainState, history: &[(u64, LossTerms)]) -> Result<PathBuf> {
         save_run_checkpoint(&self.gpu, (&self.hp, &self.m, &self.v), opts, state, history)
     }
+
+    /// Every `--val-every` steps and at the end: the current whole model on the validation views.
+    fn after(&self, opts: &TrainOptions, step: u64, last: bool, report: &mut dyn FnMut(Event)) -> Result<()> {
+        let Some(val) = &self.validator else { return Ok(()) };
+        if step.is_multiple_of(opts.val_every) || last {
+            let weights = Weights::from_pairs(self.hp.download(&self.gpu)?);
+            log_validation(opts, step, &val.run(&self.gpu, &weights)?, report)?;
+        }
+        Ok(())
+    }
 }
 
 fn check_full(opts: &TrainOptions) -> Result<()> {
@@ -272,11 +286,6 @@ fn check_full(opts: &TrainOptions) -> Result<()> {
             "train --full: the PatchMatch stages need --src-views 2 or more".into(),
         ));
     }
-    if !opts.val.is_empty() {
-        return Err(Error::Invalid(
-            "train --full: validation during the run is not supported yet; evaluate the final weights with `ddlmvs eval`".into(),
-        ));
-    }
     Ok(())
 }
 
@@ -288,7 +297,10 @@ pub fn train_full(gpu: &Arc<Gpu>, opts: &TrainOptions, freeze: Freeze, report: &
     let n_views = views.all.len();
     let config = format!("{{\"full\": \"{freeze:?}\", \"run\": {}}}", config_text(opts));
     let mut state = initial_state(opts, &config)?;
-    let run = FullRun::new(gpu, opts, &state, (freeze, views))?;
+    let mut run = FullRun::new(gpu, opts, &state, (freeze, views))?;
+    if !opts.val.is_empty() {
+        run.validator = Some(FullValidator::new(gpu, &opts.val, opts.src_views)?);
+    }
     let mut history = read_history(&opts.out.join("loss.jsonl"), state.step)?;
     report(Event::Start {
         from: state.step,

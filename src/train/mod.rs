@@ -9,6 +9,7 @@ pub mod data;
 pub mod full_data;
 pub mod full_step;
 pub mod full_trainer;
+pub mod full_validate;
 pub mod head;
 pub mod head_cpu;
 pub mod init;

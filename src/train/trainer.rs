@@ -201,11 +201,17 @@ impl Steps for HeadLoop<'_> {
     fn after(&self, opts: &TrainOptions, step: u64, last: bool, report: &mut dyn FnMut(Event)) -> Result<()> {
         if !self.views.val.is_empty() && (step.is_multiple_of(opts.val_every) || last) {
             let v = validate(self.gpu, &self.run.hp.download(self.gpu)?, &self.views.val)?;
-            append_jsonl(&opts.out.join("metrics.jsonl"), &val_fields(step, &v))?;
-            report(Event::Validation { step, v: &v });
+            log_validation(opts, step, &v, report)?;
         }
         Ok(())
     }
+}
+
+/// A validation's figures into `metrics.jsonl` and the progress report.
+pub(crate) fn log_validation(opts: &TrainOptions, step: u64, v: &Validation, report: &mut dyn FnMut(Event)) -> Result<()> {
+    append_jsonl(&opts.out.join("metrics.jsonl"), &val_fields(step, v))?;
+    report(Event::Validation { step, v });
+    Ok(())
 }
 
 /// The frozen backbone: PatchmatchNet's network without stage-3 propagation, or with its own
