@@ -213,8 +213,10 @@ fn train_runs_without_weights() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// The bundled DDL-MVS model: PatchmatchNet's backbone unchanged plus a complete DDL head
-/// (every tensor the training writes), finite, picked as the DDL head by the names.
+/// The bundled DDL-MVS model: every tensor of PatchmatchNet's network (the backbone,
+/// fine-tuned end to end with `train --full`: same names and shapes, finite) plus a
+/// complete DDL head (every tensor the training writes), picked as the DDL head by the
+/// names; its metadata names how it was trained.
 #[test]
 fn bundled_ddl_weights_are_the_backbone_plus_a_trained_head() {
     use ddlmvs::model::HeadKind;
@@ -222,7 +224,7 @@ fn bundled_ddl_weights_are_the_backbone_plus_a_trained_head() {
     let ddl = Weights::bundled_ddl().unwrap();
     let pm = Weights::bundled_patchmatchnet().unwrap();
     assert_eq!(HeadKind::detect(&ddl), HeadKind::Ddl);
-    let mut backbone = 0;
+    let (mut backbone, mut moved) = (0, 0);
     for (k, t) in &pm.tensors {
         if k.starts_with("upsample_net.") {
             continue;
@@ -231,7 +233,9 @@ fn bundled_ddl_weights_are_the_backbone_plus_a_trained_head() {
             .tensors
             .get(k)
             .unwrap_or_else(|| panic!("{k} missing from the bundled DDL model"));
-        assert_eq!(d.data, t.data, "{k} differs from PatchmatchNet's");
+        assert_eq!(d.shape, t.shape, "{k}: shape differs from PatchmatchNet's");
+        assert!(d.data.iter().all(|v| v.is_finite()), "{k} has a non-finite value");
+        moved += usize::from(d.data != t.data);
         backbone += 1;
     }
     let head = head_tensors();
@@ -241,11 +245,17 @@ fn bundled_ddl_weights_are_the_backbone_plus_a_trained_head() {
         assert!(t.data.iter().all(|v| v.is_finite()), "{name} has a non-finite value");
     }
     println!(
-        "bundled DDL model: {} tensors = {backbone} backbone (bit-identical to PatchmatchNet's) + {} head",
+        "bundled DDL model: {} tensors = {backbone} backbone ({moved} fine-tuned away from PatchmatchNet's) + {} head",
         ddl.tensors.len(),
         head.len()
     );
     assert_eq!(ddl.tensors.len(), backbone + head.len(), "no stray tensors");
+    assert!(moved > 0, "an end-to-end model's backbone differs from PatchmatchNet's");
+    let meta = parse_safetensors(ddlmvs::model::weights::BUNDLED_DDL, Path::new("bundled"))
+        .unwrap()
+        .1;
+    let source = meta.get("source").cloned().unwrap_or_default();
+    assert!(source.contains("train --full"), "metadata source: {source}");
 }
 
 /// `ddlmvs convert` turns a training checkpoint into a model file: the backbone, then

@@ -1,8 +1,9 @@
 //! The bundled trained DDL head against PatchmatchNet's refinement on a held-out
 //! synthetic scene (seed 1012: seeds 1000 and above are never trained on, and 1000–1001
 //! were watched during training, so the test and the README's table stay above them).
-//! Same backbone weights, views and sources; the DDL head must have the lower MAE and
-//! the lower boundary MAE.
+//! Same views and sources, each model with its own weights (the bundled DDL-MVS backbone
+//! was fine-tuned end to end); the DDL model must have the lower MAE and the lower
+//! boundary MAE (measured 0.3884 against 0.4801 m, −19.1 %).
 
 use ddlmvs::engine::{Engine, EngineConfig};
 use ddlmvs::eval::heldout::compare_engines;

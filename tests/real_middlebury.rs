@@ -1,8 +1,9 @@
-//! The bundled DDL weights against PatchmatchNet on a real photograph with measured depth
+//! The bundled DDL-MVS model against PatchmatchNet on a real photograph with measured depth
 //! (issue 18): Middlebury Wood2, held out from every training run, view 1 with its 4 best
-//! sources, scored against the structured-light ground truth. Both heads run on the same
-//! backbone weights and views; the DDL head must have an MAE at most 0.9× PatchmatchNet's
-//! (measured 14.91 against 19.28 mm, 0.77×) and the lower boundary MAE.
+//! sources, scored against the structured-light ground truth. Same views and sources; each
+//! with its own weights (the DDL model's backbone was fine-tuned end to end with it). The
+//! DDL model must have an MAE at most 0.9× PatchmatchNet's (measured 10.90 against 19.28 mm,
+//! 0.57×) and the lower boundary MAE.
 
 mod common;
 

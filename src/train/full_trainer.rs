@@ -295,7 +295,12 @@ pub fn train_full(gpu: &Arc<Gpu>, opts: &TrainOptions, freeze: Freeze, report: &
     std::fs::create_dir_all(&opts.out).map_err(|e| Error::io(&opts.out, e))?;
     let views = load_views(opts)?;
     let n_views = views.all.len();
-    let config = format!("{{\"full\": \"{freeze:?}\", \"run\": {}}}", config_text(opts));
+    // no flips in --full (the crops keep their cameras): the config says so
+    let no_flip = TrainOptions {
+        flip: false,
+        ..opts.clone()
+    };
+    let config = format!("{{\"full\": \"{freeze:?}\", \"run\": {}}}", config_text(&no_flip));
     let mut state = initial_state(opts, &config)?;
     let mut run = FullRun::new(gpu, opts, &state, (freeze, views))?;
     if !opts.val.is_empty() {
