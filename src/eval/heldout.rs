@@ -4,7 +4,6 @@
 //! edge map, [`EdgeMetrics`]. This is how the trained DDL head is compared with
 //! PatchmatchNet's refinement on held-out scenes (`examples/heldout.rs`, `tests/heldout_ddl.rs`).
 
-use std::collections::BTreeMap;
 use std::path::Path;
 
 use super::{DepthMetrics, EDGE_GT_FRACTION, EdgeMetrics, Thresholds, edge_ground_truth, evaluate_depth, valid_pixels};
@@ -81,6 +80,13 @@ impl EngineScores {
     }
 }
 
+/// `engine` on one view: the reference `inputs[0]` with the others as its sources.
+pub fn infer_inputs(engine: &Engine, inputs: &[ImageInput]) -> Result<ViewResult> {
+    let prepared = inputs.iter().map(|x| engine.prepare(x)).collect::<Result<Vec<PreparedImage>>>()?;
+    let srcs: Vec<&PreparedImage> = prepared[1..].iter().collect();
+    engine.infer_view(&prepared[0], &srcs, false)
+}
+
 /// Runs every reference view of `scene` (with its first `src_views` sources from
 /// `pair.txt`) through each engine and scores it. `on_view(id, truth, results)` sees
 /// each view's results in engine order (for pictures). Returns each engine's pooled scores.
@@ -106,13 +112,7 @@ pub fn compare_engines(
             .collect();
         let mut results = Vec::with_capacity(engines.len());
         for (k, engine) in engines.iter().enumerate() {
-            let prepared: BTreeMap<usize, PreparedImage> = inputs
-                .iter()
-                .enumerate()
-                .map(|(i, x)| Ok((i, engine.prepare(x)?)))
-                .collect::<Result<_>>()?;
-            let srcs: Vec<&PreparedImage> = (1..inputs.len()).map(|i| &prepared[&i]).collect();
-            let r = engine.infer_view(&prepared[&0], &srcs, false)?;
+            let r = infer_inputs(engine, &inputs)?;
             scores[k].merge(&score_view(&r, &truth)?);
             results.push(r);
         }

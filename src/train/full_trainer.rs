@@ -52,21 +52,13 @@ pub enum Freeze {
 }
 
 impl Freeze {
-    /// How far back the backbone's backward must run.
+    /// How far back the backbone's backward must run: what it does not reach gets
+    /// no gradient copied in, so Adam leaves it to the bit.
     fn reach(self) -> Reach {
         match self {
             Freeze::Nothing => Reach::FeatureNet,
             Freeze::FeatureNet => Reach::Stages,
             Freeze::Backbone => Reach::Nothing,
-        }
-    }
-
-    /// Whether the gradient of tensor `name` is left at zero (so Adam leaves it as it is).
-    fn holds(self, name: &str) -> bool {
-        match self {
-            Freeze::Nothing => false,
-            Freeze::FeatureNet => name.starts_with("feature."),
-            Freeze::Backbone => !name.starts_with("upsample_net."),
         }
     }
 }
@@ -167,6 +159,10 @@ impl FullRun {
         let feat = FeatParams::new(|name, _| Some(hp.slice(name)))?;
         let stages = stage_params_from(&|name| hp.slice(name));
         let (graph, adam) = head_graph(gpu, &hp, opts)?;
+        let validator = match opts.val.is_empty() {
+            true => None,
+            false => Some(FullValidator::new(gpu, &opts.val, opts.src_views)?),
+        };
         let mut opt_list = CommandList::new();
         adam.record_step(gpu, &mut opt_list, &hp.all_params(), &hp.all_grads(), &m, &v);
         Ok(FullRun {
@@ -181,15 +177,12 @@ impl FullRun {
             opt_list,
             freeze,
             views,
-            validator: None,
+            validator,
         })
     }
 
-    /// Records `grads[off..off + len]` into the layout's gradient of `name`, unless frozen.
+    /// Records `grads[off..off + len]` into the layout's gradient of `name`.
     fn copy_grad(&self, list: &mut CommandList, (buf, off, len): (&Arc<GpuBuffer>, usize, usize), name: &str) {
-        if self.freeze.holds(name) {
-            return;
-        }
         let e = self.hp.entry(name);
         let r = ReduceRows {
             in_off: off,
@@ -199,7 +192,8 @@ impl FullRun {
         r.record(&self.gpu, list, "train --full");
     }
 
-    /// The backbone's gradients into the layout's gradient buffer.
+    /// The backbone's gradients into the layout's gradient buffer (those its
+    /// backward computed: a frozen part has none).
     fn record_grad_copies(&self, list: &mut CommandList, bs: &BackboneStep) {
         for s in &bs.stages {
             for (name, off, len) in &s.grads.names {
@@ -302,10 +296,7 @@ pub fn train_full(gpu: &Arc<Gpu>, opts: &TrainOptions, freeze: Freeze, report: &
     };
     let config = format!("{{\"full\": \"{freeze:?}\", \"run\": {}}}", config_text(&no_flip));
     let mut state = initial_state(opts, &config)?;
-    let mut run = FullRun::new(gpu, opts, &state, (freeze, views))?;
-    if !opts.val.is_empty() {
-        run.validator = Some(FullValidator::new(gpu, &opts.val, opts.src_views)?);
-    }
+    let run = FullRun::new(gpu, opts, &state, (freeze, views))?;
     let mut history = read_history(&opts.out.join("loss.jsonl"), state.step)?;
     report(Event::Start {
         from: state.step,

@@ -11,14 +11,14 @@ use std::sync::Arc;
 
 use crate::engine::{Engine, EngineConfig, ImageInput, ViewResult};
 use crate::error::Result;
-use crate::eval::health::{EdgeContrast, MixtureHealth, MixtureView};
-use crate::eval::heldout::{ViewTruth, read_truth, score_view};
+use crate::eval::health::MixtureView;
+use crate::eval::heldout::{ViewTruth, infer_inputs, read_truth, score_view};
 use crate::eval::{DepthMetrics, valid_pixels};
 use crate::gpu::Gpu;
 use crate::io::scene::Scene;
 use crate::model::{HeadKind, Weights};
 use crate::train::cache::views_with_ground_truth;
-use crate::train::validate::Validation;
+use crate::train::validate::{Validation, ViewFigures};
 
 /// One validation view: the network's inputs (reference first), its ground
 /// truth and PatchmatchNet's scores on it.
@@ -32,13 +32,6 @@ struct ValView {
 /// The validation views of a `train --full` run.
 pub struct FullValidator {
     views: Vec<ValView>,
-}
-
-/// `engine` on one view: the reference `inputs[0]` with the others as sources.
-fn infer(engine: &Engine, inputs: &[ImageInput]) -> Result<ViewResult> {
-    let prepared = inputs.iter().map(|x| engine.prepare(x)).collect::<Result<Vec<_>>>()?;
-    let srcs: Vec<_> = prepared[1..].iter().collect();
-    engine.infer_view(&prepared[0], &srcs, false)
 }
 
 impl FullValidator {
@@ -62,7 +55,7 @@ impl FullValidator {
                     .map(|(image, camera)| ImageInput { image, camera })
                     .collect();
                 let truth = read_truth(&scene, id)?;
-                let pm_scores = score_view(&infer(&pm, &inputs)?, &truth)?.depth;
+                let pm_scores = score_view(&infer_inputs(&pm, &inputs)?, &truth)?.depth;
                 views.push(ValView {
                     scene: dir.display().to_string(),
                     inputs,
@@ -83,7 +76,7 @@ impl FullValidator {
         let engine = Engine::with_gpu(gpu.clone(), weights, config)?;
         let mut v = Validation::default();
         for view in &self.views {
-            let r = infer(&engine, &view.inputs)?;
+            let r = infer_inputs(&engine, &view.inputs)?;
             let d = score_view(&r, &view.truth)?.depth;
             add_view(&mut v, view, &r, d);
         }
@@ -94,20 +87,9 @@ impl FullValidator {
 /// One view's figures into `v`: the depth metrics per scene and pooled, and
 /// (from the mixture) the mixture's health and the edge map's texture contrast.
 fn add_view(v: &mut Validation, view: &ValView, r: &ViewResult, d: DepthMetrics) {
-    v.ddl.merge(&d);
-    v.pm.merge(&view.pm);
-    match v.scenes.iter_mut().find(|(s, _, _)| *s == view.scene) {
-        Some((_, sd, sp)) => {
-            sd.merge(&d);
-            sp.merge(&view.pm);
-        }
-        None => v.scenes.push((view.scene.clone(), d, view.pm)),
-    }
     let t = &view.truth;
-    if let Some(m) = &r.mixture {
-        let (w, h, gt) = (t.width, t.height, &t.depth);
-        let valid = valid_pixels(gt, t.mask.as_deref());
-        let span = t.depth_range.1 - t.depth_range.0;
+    let valid = valid_pixels(&t.depth, t.mask.as_deref());
+    let mixture = r.mixture.as_ref().map(|m| {
         let mv = MixtureView {
             mu0: &m.mu0.data,
             mu1: &m.mu1.data,
@@ -116,10 +98,17 @@ fn add_view(v: &mut Validation, view: &ValView, r: &ViewResult, d: DepthMetrics)
             pi0: &m.pi0.data,
             depth: &r.depth.data,
         };
-        v.health.merge(&MixtureHealth::of_view(&mv, gt, &valid, w, h, span));
-        let image = &view.inputs[0].image.data;
-        v.contrast
-            .merge(&EdgeContrast::of_view(&m.edge.data, image, gt, &valid, w, h, span));
-    }
-    v.views += 1;
+        (mv, &m.edge.data[..])
+    });
+    v.add(&ViewFigures {
+        scene: &view.scene,
+        ddl: d,
+        pm: view.pm,
+        mixture,
+        image: &view.inputs[0].image.data,
+        gt: &t.depth,
+        valid: &valid,
+        size: (t.width, t.height),
+        span: t.depth_range.1 - t.depth_range.0,
+    });
 }

@@ -46,6 +46,46 @@ impl Validation {
     }
 }
 
+/// One view's figures for [`Validation::add`].
+pub struct ViewFigures<'a> {
+    pub scene: &'a str,
+    pub ddl: DepthMetrics,
+    pub pm: DepthMetrics,
+    /// The DDL mixture and its edge map (`None` when the model gave none).
+    pub mixture: Option<(MixtureView<'a>, &'a [f32])>,
+    /// The reference image `[3, H, W]`, the ground truth `[H, W]` and its valid pixels.
+    pub image: &'a [f32],
+    pub gt: &'a [f32],
+    pub valid: &'a [bool],
+    /// `(width, height)`.
+    pub size: (usize, usize),
+    /// The view's depth range, `depth_max - depth_min`.
+    pub span: f32,
+}
+
+impl Validation {
+    /// Adds one view: both heads' metrics pooled and per scene, and (with a
+    /// mixture) the mixture's health and the edge map's texture contrast.
+    pub fn add(&mut self, f: &ViewFigures) {
+        self.ddl.merge(&f.ddl);
+        self.pm.merge(&f.pm);
+        match self.scenes.iter_mut().find(|(s, _, _)| s == f.scene) {
+            Some((_, sd, sp)) => {
+                sd.merge(&f.ddl);
+                sp.merge(&f.pm);
+            }
+            None => self.scenes.push((f.scene.to_string(), f.ddl, f.pm)),
+        }
+        if let Some((m, edge)) = &f.mixture {
+            let (w, h) = f.size;
+            self.health.merge(&MixtureHealth::of_view(m, f.gt, f.valid, w, h, f.span));
+            self.contrast
+                .merge(&EdgeContrast::of_view(edge, f.image, f.gt, f.valid, w, h, f.span));
+        }
+        self.views += 1;
+    }
+}
+
 /// Runs the head `head` (PyTorch names) on every view and evaluates the depths.
 pub fn validate(gpu: &Gpu, head: &[(String, HostTensor)], views: &[ViewData]) -> Result<Validation> {
     let w = Weights::from_pairs(head.iter().cloned());
@@ -59,20 +99,10 @@ pub fn validate(gpu: &Gpu, head: &[(String, HostTensor)], views: &[ViewData]) ->
         let mask: Vec<bool> = view.mask.data.iter().map(|&m| m > 0.5).collect();
         let d = evaluate_depth(&depth, &view.depth_gt.data, Some(&mask), wd, h, &t);
         let p = evaluate_depth(&view.pm_depth.data, &view.depth_gt.data, Some(&mask), wd, h, &t);
-        v.ddl.merge(&d);
-        v.pm.merge(&p);
         let name = view.scene.display().to_string();
-        match v.scenes.iter_mut().find(|(s, _, _)| *s == name) {
-            Some((_, sd, sp)) => {
-                sd.merge(&d);
-                sp.merge(&p);
-            }
-            None => v.scenes.push((name, d, p)),
-        }
         let valid = valid_pixels(&view.depth_gt.data, Some(&mask));
         let n = h * wd;
         let ch = |k: usize| &mixture[k * n..(k + 1) * n];
-        let span = view.depth_max - view.depth_min;
         let m = MixtureView {
             mu0: ch(0),
             mu1: ch(1),
@@ -81,11 +111,17 @@ pub fn validate(gpu: &Gpu, head: &[(String, HostTensor)], views: &[ViewData]) ->
             pi0: ch(4),
             depth: &depth,
         };
-        let gt = &view.depth_gt.data;
-        v.health.merge(&MixtureHealth::of_view(&m, gt, &valid, wd, h, span));
-        v.contrast
-            .merge(&EdgeContrast::of_view(ch(5), &view.image.data, gt, &valid, wd, h, span));
-        v.views += 1;
+        v.add(&ViewFigures {
+            scene: &name,
+            ddl: d,
+            pm: p,
+            mixture: Some((m, ch(5))),
+            image: &view.image.data,
+            gt: &view.depth_gt.data,
+            valid: &valid,
+            size: (wd, h),
+            span: view.depth_max - view.depth_min,
+        });
     }
     Ok(v)
 }
