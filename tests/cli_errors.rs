@@ -264,3 +264,19 @@ fn image_over_the_binding_limit_names_the_image_and_max_dim() {
     expect_error(&small, &["00000000.png", "320x240", "--max-gpu-memory", "budget of 8 MiB"]);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `fuse --max-normal-error` needs `--merge` and a finite angle >= 0.
+#[test]
+#[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
+fn fuse_merge_refuses_a_bad_normal_angle() {
+    let Some(dir) = small_scene("merge-angle") else { return };
+    let (scene, ply) = (s(&dir), s(&dir.join("out.ply")));
+    let base = ["fuse", scene.as_str(), "--depths", scene.as_str(), "--out", ply.as_str()];
+    expect_error(&[&base[..], &["--max-normal-error", "10"]].concat(), &["--merge"]);
+    expect_error(
+        &[&base[..], &["--merge", "--max-normal-error=-5"]].concat(),
+        &["--max-normal-error", "-5"],
+    );
+    assert!(!dir.join("out.ply").exists(), "nothing is written for a refused option");
+    let _ = std::fs::remove_dir_all(&dir);
+}

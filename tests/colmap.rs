@@ -793,7 +793,8 @@ fn infer_on_a_workspace_matches_the_mvsnet_layout_and_writes_colmap_dense() {
         let ray = [((i % w) as f32 - k[0][2]) / k[0][0], ((i / w) as f32 - k[1][2]) / k[1][1], 1.0];
         if l > 0.0 {
             valid += 1;
-            unit += ((l - 1.0).abs() < 1e-5 && n[0] * ray[0] + n[1] * ray[1] + n[2] * ray[2] < 0.0) as usize;
+            let ok = (l - 1.0).abs() < 1e-5 && n[0] * ray[0] + n[1] * ray[1] + n[2] * ray[2] < 0.0;
+            unit += ok as usize;
         }
     }
     println!("normal map: {valid} valid normals, {unit} unit length and facing the camera (n . ray < 0; tolerance: all)");
@@ -877,8 +878,11 @@ fn colmap_fuses_our_dense_workspace_into_the_same_geometry() {
     }
     let dir = tmp("colmap-fusion");
     let plan: Vec<(u32, Vec<u32>)> = t.scene.pairs.iter().map(|(r, s)| (*r, s[..4].to_vec())).collect();
-    let shape = ddlmvs::cli::infer::consensus_shape(&t.scene, &t.refdir, &plan);
-    println!("{}", write_dense_workspace(&t.scene, &plan, &t.refdir, &dir, 0.5, &shape).unwrap());
+    let normals = ddlmvs::cli::infer::voxel_normals(&t.scene, &t.refdir, &plan, 0.5).unwrap();
+    println!(
+        "{}",
+        write_dense_workspace(&t.scene, &plan, &t.refdir, &dir, 0.5, &normals).unwrap()
+    );
     match pycolmap_fusion(&dir, &dir.join("colmap_fused.ply")) {
         None => unreachable!("pycolmap was found above"),
         Some(Ok(out)) => {
@@ -910,8 +914,8 @@ fn mvsnet_scene_depths_become_a_colmap_dense_workspace_and_fuse_with_normals() {
     let Some(t) = temple() else { return };
     let dir = tmp("dense");
     let plan: Vec<(u32, Vec<u32>)> = t.scene.pairs.iter().map(|(r, s)| (*r, s[..4].to_vec())).collect();
-    let shape = ddlmvs::cli::infer::consensus_shape(&t.scene, &t.refdir, &plan);
-    let summary = write_dense_workspace(&t.scene, &plan, &t.refdir, &dir, 0.5, &shape).unwrap();
+    let normals = ddlmvs::cli::infer::voxel_normals(&t.scene, &t.refdir, &plan, 0.5).unwrap();
+    let summary = write_dense_workspace(&t.scene, &plan, &t.refdir, &dir, 0.5, &normals).unwrap();
     println!("{summary}");
     assert_eq!(summary.views, 16);
     assert!(summary.sparse_points > 1000);
@@ -1007,8 +1011,16 @@ fn mvsnet_scene_depths_become_a_colmap_dense_workspace_and_fuse_with_normals() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// A normal estimator: depth map, width, height, intrinsics.
-type NormalFn = fn(&[f32], usize, usize, &[[f32; 3]; 3]) -> Vec<[f32; 3]>;
+/// A normal estimator: view id, the view, the depth map to fit (its own or the consensus).
+type NormalFn<'a> = &'a dyn Fn(u32, &ddlmvs::fusion::DepthView, &[f32]) -> Vec<[f32; 3]>;
+
+/// An image-space estimator: depth map, width, height, intrinsics.
+type ImageNormals = fn(&[f32], usize, usize, &[[f32; 3]; 3]) -> Vec<[f32; 3]>;
+
+/// An image-space estimator as a [`NormalFn`].
+fn image_space(f: ImageNormals) -> impl Fn(u32, &ddlmvs::fusion::DepthView, &[f32]) -> Vec<[f32; 3]> {
+    move |_, v, shape| f(shape, v.width, v.height, &v.camera.intrinsic)
+}
 
 /// Share of geometrically consistent pixel pairs whose normals also agree, as COLMAP's
 /// fusion checks them (defaults: reprojection error < 2 px, relative depth error < 1 %,
@@ -1030,7 +1042,7 @@ fn normal_agreement(scene: &Scene, refdir: &Path, r: u32, normals: NormalFn, con
         } else {
             v.depth.clone()
         };
-        let n = normals(&shape, v.width, v.height, &v.camera.intrinsic);
+        let n = normals(id, &v, &shape);
         (v.width, v.height, v.depth, v.camera, n)
     };
     let world = |cam: &ddlmvs::io::camera::Camera, x: f64, y: f64, d: f64| {
@@ -1087,40 +1099,54 @@ fn normal_agreement(scene: &Scene, refdir: &Path, r: u32, normals: NormalFn, con
     (geometric, both)
 }
 
-/// The normals `--format colmap` and `fuse --normals` write agree across views the way
-/// COLMAP's fusion checks them. On the temple's PatchmatchNet depth maps (real photographs)
-/// the share of geometrically consistent pixel pairs whose normals are within 10° is measured
-/// for one-pixel finite differences of each view's own depth (what was written before) and for
-/// the plane fit to the multi-view consensus depth (what is written now; the plane fit to the
-/// view's own depth alone gave 32.5 %); the latter must be at
-/// least 40 % and 3× the former (measured 43 % against 12 %). On exact depth (a synthetic scene's
-/// ground truth) the check itself passes on at least 90 % of pairs (measured 93.7 % at 160×120, the misses at depth edges), so the measure is sound.
+/// The normals `--format colmap` writes agree across views the way COLMAP's fusion checks
+/// them. On the temple's PatchmatchNet depth maps (real photographs) the share of
+/// geometrically consistent pixel pairs whose normals are within 10° is measured for one-pixel
+/// finite differences of each view's own depth (what was written first), the 7×7 plane fit
+/// to the multi-view consensus depth (what was written next) and the normals of the scene's
+/// depth in 3-D (voxel grid, what is written now). The last must be at least 60 % and above
+/// the plane fit (measured 11.7 %, 42.8 % and 73.4 % over views 0, 5 and 10). On exact
+/// depth (a synthetic scene's ground truth) the check itself passes on at least 90 % of
+/// pairs (measured 93.7 % at 160×120, the misses at depth edges), so the measure is sound.
+/// And they are no less accurate: on a synthetic scene's PatchmatchNet depth their median
+/// angle to the exact-depth normals must not exceed the plane fit's (measured 8.1° and 13.6°).
 #[test]
 #[cfg_attr(ddlmvs_no_shared, ignore = "needs ../shared")]
-fn consensus_normals_pass_colmaps_normal_check_across_views() {
+fn scene_normals_pass_colmaps_normal_check_across_views() {
     let Some(t) = temple() else { return };
+    use ddlmvs::fusion::{load::DepthDir, voxel_normals::SceneNormals};
     use ddlmvs::io::colmap::dense::finite_difference_normals;
-    let (mut fd, mut ours) = ((0, 0), (0, 0));
+    let plan: Vec<(u32, Vec<u32>)> = t.scene.pairs.iter().map(|(r, s)| (*r, s[..4].to_vec())).collect();
+    let grid = SceneNormals::build(&mut DepthDir::new(&t.scene, &t.refdir), &plan, 0.5).unwrap();
+    let voxel = |id: u32, _: &ddlmvs::fusion::DepthView, _: &[f32]| grid.normals(id).unwrap().0;
+    let (fd_fn, fit_fn) = (image_space(finite_difference_normals), image_space(normals_from_depth));
+    let mut sums = [(0, 0); 3];
     for r in [0u32, 5, 10] {
-        let a = normal_agreement(&t.scene, &t.refdir, r, finite_difference_normals, false);
-        let c = normal_agreement(&t.scene, &t.refdir, r, normals_from_depth, true);
+        let got = [
+            normal_agreement(&t.scene, &t.refdir, r, &fd_fn, false),
+            normal_agreement(&t.scene, &t.refdir, r, &fit_fn, true),
+            normal_agreement(&t.scene, &t.refdir, r, &voxel, true),
+        ];
         let pc = |x: (usize, usize)| 100.0 * x.1 as f64 / x.0 as f64;
         println!(
-            "view {r}: {} consistent pairs; normals within 10°: finite differences {:.1} %, plane fit to the consensus {:.1} %",
-            a.0,
-            pc(a),
-            pc(c)
+            "view {r}: {} consistent pairs; normals within 10°: finite differences {:.1} %, plane fit to the consensus {:.1} %, voxel grid {:.1} %",
+            got[0].0,
+            pc(got[0]),
+            pc(got[1]),
+            pc(got[2])
         );
-        fd = (fd.0 + a.0, fd.1 + a.1);
-        ours = (ours.0 + c.0, ours.1 + c.1);
+        for (s, g) in sums.iter_mut().zip(got) {
+            *s = (s.0 + g.0, s.1 + g.1);
+        }
     }
-    let (s_fd, s_ours) = (fd.1 as f64 / fd.0 as f64, ours.1 as f64 / ours.0 as f64);
+    let [s_fd, s_fit, s_voxel] = sums.map(|x| x.1 as f64 / x.0 as f64);
     println!(
-        "all: finite differences {:.1} %, consensus plane fit {:.1} % (tolerance >= 40 % and >= 3x)",
+        "all: finite differences {:.1} %, consensus plane fit {:.1} %, voxel grid {:.1} % (tolerance: voxel >= 60 % and > plane fit)",
         100.0 * s_fd,
-        100.0 * s_ours
+        100.0 * s_fit,
+        100.0 * s_voxel
     );
-    assert!(s_ours >= 0.4 && s_ours >= 3.0 * s_fd);
+    assert!(s_voxel >= 0.6 && s_voxel > s_fit && s_fit > s_fd);
     // the measure on exact depth
     let root = tmp("normals_gt");
     let p = ddlmvs::synth::SynthParams {
@@ -1139,11 +1165,59 @@ fn consensus_normals_pass_colmaps_normal_check_across_views() {
     std::os::unix::fs::symlink(root.join("depth_gt"), root.join("gt/depth_est")).unwrap();
     std::os::unix::fs::symlink(root.join("depth_gt"), root.join("gt/confidence")).unwrap();
     let scene = Scene::open(&root).unwrap();
-    let g = normal_agreement(&scene, &root.join("gt"), 0, normals_from_depth, false);
+    let g = normal_agreement(&scene, &root.join("gt"), 0, &image_space(normals_from_depth), false);
     println!(
-        "exact depth: normals within 10° on {:.1} % of {} consistent pairs (tolerance >= 95 %)",
+        "exact depth: normals within 10° on {:.1} % of {} consistent pairs (tolerance >= 90 %)",
         100.0 * g.1 as f64 / g.0 as f64,
         g.0
     );
     assert!(g.1 as f64 >= 0.9 * g.0 as f64);
+    let (voxel_err, fit_err) = normal_errors_against_exact_depth(&root);
+    println!(
+        "synthetic seed 3, 6 views of 320x240, PatchmatchNet depth: median angle to the exact-depth normals: voxel grid {voxel_err:.1} deg, \
+         consensus plane fit {fit_err:.1} deg (tolerance: voxel <= plane fit)"
+    );
+    assert!(voxel_err <= fit_err);
+}
+
+/// Median angle (degrees) between the normals of the network's depth and those of the exact
+/// depth (plane fit), over view 0's pixels of a synthetic scene where both exist: for the
+/// voxel-grid normals and for the plane fit to the consensus depth. Renders its own scene.
+fn normal_errors_against_exact_depth(dir: &Path) -> (f64, f64) {
+    use ddlmvs::fusion::{DepthView, FusionParams, consensus_depth, load::DepthDir, voxel_normals::SceneNormals};
+    let scene_dir = dir.join("n320");
+    let (ok, log) = ddlmvs(&["synth", &s(&scene_dir), "--seed", "3", "--views", "6", "--size", "320x240"]);
+    assert!(ok, "{log}");
+    let net = scene_dir.join("net");
+    let (ok, log) = ddlmvs(&["infer", &s(&scene_dir), "--out", &s(&net)]);
+    assert!(ok, "{log}");
+    let scene = Scene::open(&scene_dir).unwrap();
+    let plan: Vec<(u32, Vec<u32>)> = scene.pairs.iter().map(|(r, s)| (*r, s[..4.min(s.len())].to_vec())).collect();
+    let mut dir = DepthDir::new(&scene, &net);
+    let grid = SceneNormals::build(&mut dir, &plan, 0.5).unwrap();
+    let v = dir.reference(0).unwrap();
+    let srcs: Vec<DepthView> = plan[0].1.iter().map(|&s| (*dir.source(s).unwrap()).clone()).collect();
+    let consensus = consensus_depth(&v, &srcs.iter().collect::<Vec<_>>(), &FusionParams::default()).unwrap();
+    let fit = normals_from_depth(&consensus, v.width, v.height, &v.camera.intrinsic);
+    let voxel = grid.normals(0).unwrap().0;
+    let (_, _, gt) = read_pfm(&scene_dir.join("depth_gt/00000000.pfm")).unwrap();
+    let exact = normals_from_depth(&gt, v.width, v.height, &v.camera.intrinsic);
+    let angle = |a: [f32; 3], b: [f32; 3]| {
+        (a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>() as f64)
+            .clamp(-1.0, 1.0)
+            .acos()
+            .to_degrees()
+    };
+    let (mut ev, mut ef) = (Vec::new(), Vec::new());
+    for p in 0..gt.len() {
+        if v.confidence[p] > 0.5 && exact[p] != [0.0; 3] && voxel[p] != [0.0; 3] && fit[p] != [0.0; 3] {
+            ev.push(angle(voxel[p], exact[p]));
+            ef.push(angle(fit[p], exact[p]));
+        }
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    (median(&mut ev), median(&mut ef))
 }

@@ -11,9 +11,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 use crate::error::{Error, Result};
 use crate::fusion::load::DepthDir;
 use crate::fusion::ply::write_ply_normals;
-use crate::fusion::{DepthView, FilterStats, Fuser, FusionParams, PointCloud, consensus_depth};
+use crate::fusion::voxel_normals::SceneNormals;
+use crate::fusion::{DepthView, FilterStats, Fuser, FusionParams, PointCloud};
 use crate::gpu::Gpu;
-use crate::io::colmap::dense::normals_at;
 use crate::io::image::write_gray_png_atomic;
 use crate::io::scene::Scene;
 
@@ -29,15 +29,18 @@ pub struct FuseArgs {
     pub out: PathBuf,
     #[command(flatten)]
     pub thresholds: FuseThresholds,
+    #[command(flatten)]
+    pub merge: MergeArgs,
     /// Where the per-view masks go (default: `mask/` next to the PLY).
     #[arg(long)]
     pub mask_dir: Option<PathBuf>,
     /// Fuse non-finite depth / confidence values as invalid pixels (reported) instead of refusing the file.
     #[arg(long)]
     pub nonfinite_as_invalid: bool,
-    /// Also write a unit normal per point (`nx ny nz`): a plane fit at the point's pixel to the
-    /// reference depth averaged with its agreeing sources, in world coordinates, facing the
-    /// reference camera.
+    /// Also write a unit normal per point (`nx ny nz`), in world coordinates, facing the camera
+    /// of the view the point came from: the plane of the scene's depth in 3-D around the point
+    /// (every view's depth averaged with its agreeing sources, in one voxel grid), the normals
+    /// `infer --format colmap` writes.
     #[arg(long)]
     pub normals: bool,
     /// Also draw the cloud as a PNG: seen by the first reference view's camera turned by
@@ -63,6 +66,24 @@ pub struct FuseThresholds {
     /// Relative depth error threshold.
     #[arg(long, default_value_t = 0.01)]
     pub geo_depth: f32,
+}
+
+/// How points are made: one per confirmed reference pixel (PatchmatchNet's fusion, the
+/// default) or one per chain of consistent pixels across the views (COLMAP's).
+#[derive(clap::Args, Debug, Clone, Copy, Default)]
+pub struct MergeArgs {
+    /// Merge each chain of consistent pixels across the views into one point, as COLMAP's
+    /// `stereo_fusion` does (a point needs --geo-views + 1 pixels; the seed's reprojection and
+    /// depth errors are checked inclusively against --geo-pixel and --geo-depth), instead of
+    /// one point per reference pixel that enough sources confirm. Use it to compare with
+    /// COLMAP's point counts, or for a cloud without a copy of each surface per view.
+    #[arg(long)]
+    pub merge: bool,
+    /// With --merge: a pixel joins a point only if its normal (from the scene's depth in 3-D,
+    /// as `infer --format colmap` writes them) is within this many degrees of the seed's.
+    /// COLMAP's default is 10. Off by default.
+    #[arg(long, requires = "merge", value_name = "DEGREES")]
+    pub max_normal_error: Option<f32>,
 }
 
 impl From<FuseThresholds> for FusionParams {
@@ -137,21 +158,10 @@ pub fn fuse_scene(
         mask_dir,
         nonfinite_as_invalid,
         progress,
-        normals: false,
+        ..Default::default()
     };
     let fused = fuse_scene_normals(fuser, scene, depths, opts)?;
     Ok((fused.cloud, fused.summary))
-}
-
-/// World-space normals of the kept pixels of a view (row-major, as its points are):
-/// the plane-fit normals ([`normals_at`]) of `shape` (the reference's depth, or its
-/// multi-view consensus), rotated by `Rᵀ`.
-pub fn kept_normals(reference: &DepthView, shape: &[f32], mask: &[u8]) -> Vec<[f32; 3]> {
-    let n = normals_at(shape, reference.width, reference.height, &reference.camera.intrinsic, mask);
-    let e = reference.camera.extrinsic;
-    n.iter()
-        .map(|c| [0, 1, 2].map(|j| e[0][j] * c[0] + e[1][j] * c[1] + e[2][j] * c[2]))
-        .collect()
 }
 
 /// A fused cloud, its per-point normals (when asked for) and the run's summary.
@@ -172,17 +182,21 @@ pub struct FuseOptions<'a> {
     pub nonfinite_as_invalid: bool,
     /// Show a progress bar.
     pub progress: bool,
-    /// Also return one normal per point ([`kept_normals`]).
+    /// Also return one normal per point (the scene's depth in 3-D, [`SceneNormals`]).
     pub normals: bool,
+    /// Merge chains of pixels into points instead ([`super::fuse_merge`]).
+    pub merge: MergeArgs,
 }
 
-/// [`fuse_scene`], also returning one normal per point when `opts.normals` ([`kept_normals`]).
+/// [`fuse_scene`], also returning one normal per point when `opts.normals` ([`SceneNormals`],
+/// built from every reference view before fusing).
 pub fn fuse_scene_normals(fuser: &Fuser, scene: &Scene, depths: &Path, opts: FuseOptions<'_>) -> Result<FusedScene> {
     let FuseOptions {
         mask_dir,
         nonfinite_as_invalid,
         progress,
         normals,
+        merge: _,
     } = opts;
     if let Some(m) = mask_dir {
         std::fs::create_dir_all(m).map_err(|e| Error::io(m, e))?;
@@ -203,6 +217,12 @@ pub fn fuse_scene_normals(fuser: &Fuser, scene: &Scene, depths: &Path, opts: Fus
     let t0 = Instant::now();
     let mut cloud = PointCloud::default();
     let mut all_normals: Option<Vec<[f32; 3]>> = normals.then(Vec::new);
+    let plan: Vec<(u32, Vec<u32>)> = todo.iter().map(|p| (*p).clone()).collect();
+    let scene_normals = if normals {
+        Some(SceneNormals::build(&mut dir, &plan, fuser.params.photo)?)
+    } else {
+        None
+    };
     for (r, srcs) in todo {
         bar.set_message(format!("view {r}"));
         let reference = dir.reference(*r)?;
@@ -210,9 +230,9 @@ pub fn fuse_scene_normals(fuser: &Fuser, scene: &Scene, depths: &Path, opts: Fus
         let refs: Vec<&DepthView> = sources.iter().map(|v| &**v).collect();
         let mut vc = fuser.fuse_view(&reference, &refs)?;
         summary.nonfinite_values += vc.nonfinite_depth + vc.nonfinite_confidence;
-        if let Some(all) = all_normals.as_mut() {
-            let shape = consensus_depth(&reference, &refs, &fuser.params)?;
-            all.extend(kept_normals(&reference, &shape, &vc.mask));
+        if let (Some(all), Some(sn)) = (all_normals.as_mut(), &scene_normals) {
+            let n = sn.world(*r).unwrap_or_default();
+            all.extend(n.iter().zip(&vc.mask).filter(|(_, m)| **m != 0).map(|(n, _)| *n));
         }
         let name = scene.view(*r).map(|v| v.name.clone()).unwrap_or_else(|| format!("{r:08}"));
         if let Some(m) = mask_dir {
@@ -270,7 +290,11 @@ pub fn fuse_to_file(
         cloud,
         normals: point_normals,
         mut summary,
-    } = fuse_scene_normals(&fuser, scene, depths, opts)?;
+    } = if opts.merge.merge {
+        super::fuse_merge::fuse_scene_merged(scene, depths, &params, opts)?
+    } else {
+        fuse_scene_normals(&fuser, scene, depths, opts)?
+    };
     let t = Instant::now();
     write_ply_normals(out, &cloud, point_normals.as_deref())?;
     summary.seconds += t.elapsed().as_secs_f64();
@@ -292,6 +316,7 @@ pub fn run(a: &FuseArgs) -> Result<()> {
             nonfinite_as_invalid: a.nonfinite_as_invalid,
             progress: true,
             normals: a.normals,
+            merge: a.merge,
         },
     )?;
     eprint!("{}", s.filter_report(&a.thresholds.into()));

@@ -196,38 +196,32 @@ pub fn run(a: &InferArgs) -> Result<()> {
     let summary = run_plan(&engine, &scene, &plan, a.max_dim, &a.out, a.dump)?;
     eprintln!("{summary}");
     if a.format == "colmap" {
-        let shape = consensus_shape(&scene, &a.out, &plan);
-        let dense = crate::io::colmap::dense::write_dense_workspace(&scene, &plan, &a.out, &a.out, a.colmap_confidence, &shape)?;
+        let normals = voxel_normals(&scene, &a.out, &plan, a.colmap_confidence)?;
+        let dense = crate::io::colmap::dense::write_dense_workspace(&scene, &plan, &a.out, &a.out, a.colmap_confidence, &normals)?;
         eprintln!("{dense}");
     }
     Ok(())
 }
 
-/// For `--format colmap`: each view's depth averaged with its sources' agreeing depths
-/// ([`crate::fusion::consensus_depth`], default fusion thresholds), the map its written
-/// normals are fitted to. Sources without a depth map in `depths` are left out.
-pub fn consensus_shape<'a>(
+/// For `--format colmap`: the normals written for each view, from the voxel grid of every
+/// view's multi-view consensus depth ([`crate::fusion::voxel_normals::SceneNormals`]); pixels
+/// with `confidence <= min_confidence` add no points. Prints the grid's size.
+pub fn voxel_normals<'a>(
     scene: &'a Scene,
     depths: &'a Path,
     plan: &'a [(u32, Vec<u32>)],
-) -> impl Fn(u32) -> Result<Option<Vec<f32>>> + 'a {
-    use crate::fusion::{DepthView, FusionParams, consensus_depth, load::DepthDir};
-    let dir = std::cell::RefCell::new(DepthDir::new(scene, depths));
-    move |id| {
-        let mut dir = dir.borrow_mut();
-        let Some((_, srcs)) = plan.iter().find(|(r, _)| *r == id) else {
-            return Ok(None);
-        };
-        let reference = dir.reference(id)?;
-        let mut held = Vec::with_capacity(srcs.len());
-        for &s in srcs {
-            if dir.depth_path(s).is_file() {
-                held.push(dir.source(s)?);
-            }
-        }
-        let refs: Vec<&DepthView> = held.iter().map(|v| &**v).collect();
-        Ok(Some(consensus_depth(&reference, &refs, &FusionParams::default())?))
-    }
+    min_confidence: f32,
+) -> Result<crate::io::colmap::dense::ViewNormalsFn<'a>> {
+    use crate::fusion::{load::DepthDir, voxel_normals::SceneNormals};
+    let t = Instant::now();
+    let normals = SceneNormals::build(&mut DepthDir::new(scene, depths), plan, min_confidence)?;
+    let (size, voxels) = normals.grid_size();
+    eprintln!(
+        "normals: {voxels} voxels of {size:.4} scene units with a plane, from {} views' consensus depth in {:.1} s",
+        plan.len(),
+        t.elapsed().as_secs_f64()
+    );
+    Ok(Box::new(move |id| Ok(normals.normals(id).map(|(n, _)| n))))
 }
 
 /// A [`Error::DeviceLimit`] or [`Error::MemoryBudget`] of view `id` (network input `size` =

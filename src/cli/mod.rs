@@ -4,6 +4,7 @@ pub mod convert;
 pub mod devices;
 pub mod eval;
 pub mod fuse;
+pub mod fuse_merge;
 pub mod import_colmap;
 pub mod infer;
 pub mod precompile;

@@ -8,7 +8,7 @@ use crate::engine::{Engine, EngineConfig};
 use crate::error::Result;
 use crate::fusion::FusionParams;
 
-use super::fuse::{FuseOptions, FuseThresholds, fuse_to_file};
+use super::fuse::{FuseOptions, FuseThresholds, MergeArgs, fuse_to_file};
 use super::infer::{open_scene, plan_views, run_plan};
 use crate::model::Weights;
 
@@ -31,6 +31,8 @@ pub struct RunArgs {
     pub max_gpu_memory: Option<u64>,
     #[command(flatten)]
     pub thresholds: FuseThresholds,
+    #[command(flatten)]
+    pub merge: MergeArgs,
 }
 
 pub fn run(a: &RunArgs) -> Result<()> {
@@ -55,6 +57,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
     let params: FusionParams = a.thresholds.into();
     let opts = FuseOptions {
         progress: true,
+        merge: a.merge,
         ..Default::default()
     };
     let (s, cloud) = fuse_to_file(engine.gpu.clone(), &scene, &a.out, &ply, params, opts)?;

@@ -172,6 +172,24 @@ pub fn final_bytes(to_world: &[[f32; 4]; 3], photo: f32, geo_views: u32) -> Vec<
     bytemuck::bytes_of(&p).to_vec()
 }
 
+/// For tests: a camera looking down +z, shifted by `tx` along x (`X_cam = X_world + (tx, 0, 0)`),
+/// focal length `f` and principal point `(cx, cy)`.
+#[cfg(test)]
+pub(crate) fn shifted_camera(tx: f32, f: f32, cx: f32, cy: f32) -> CameraF64 {
+    let mut extrinsic = [[0f32; 4]; 4];
+    for (i, row) in extrinsic.iter_mut().enumerate() {
+        row[i] = 1.0;
+    }
+    extrinsic[0][3] = tx;
+    let c = Camera {
+        extrinsic,
+        intrinsic: [[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]],
+        depth_min: 1.0,
+        depth_max: 10.0,
+    };
+    CameraF64::new(&c, "test camera").unwrap()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

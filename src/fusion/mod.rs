@@ -17,8 +17,10 @@
 
 pub mod load;
 pub mod matrices;
+pub mod merge;
 pub mod ply;
 pub mod preview;
+pub mod voxel_normals;
 
 use std::sync::Arc;
 

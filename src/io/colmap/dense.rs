@@ -203,7 +203,7 @@ impl<'a> DepthGeometry<'a> {
 }
 
 /// Eigenvalues and eigenvectors (columns) of a symmetric 3×3 matrix by cyclic Jacobi rotations.
-fn symmetric_eigen3(mut a: [[f64; 3]; 3]) -> ([f64; 3], [[f64; 3]; 3]) {
+pub fn symmetric_eigen3(mut a: [[f64; 3]; 3]) -> ([f64; 3], [[f64; 3]; 3]) {
     let mut v = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
     for _ in 0..32 {
         let off = a[0][1].abs() + a[0][2].abs() + a[1][2].abs();
@@ -378,13 +378,16 @@ fn read_maps(scene: &Scene, depths: &Path, id: u32) -> Result<RefMaps> {
     })
 }
 
-/// The depth map whose normals are written for a view (e.g. a multi-view consensus,
-/// `crate::fusion::consensus_depth`), or `None` for the view's own depth.
-pub type NormalShape<'a> = &'a dyn Fn(u32) -> Result<Option<Vec<f32>>>;
+/// The normals written for a view, in camera coordinates (e.g. from the scene's depth in 3-D,
+/// `crate::fusion::voxel_normals`), or `None` for a plane fit to the view's own depth.
+pub type ViewNormals<'a> = &'a dyn Fn(u32) -> Result<Option<Vec<[f32; 3]>>>;
+
+/// An owned [`ViewNormals`].
+pub type ViewNormalsFn<'a> = Box<dyn Fn(u32) -> Result<Option<Vec<[f32; 3]>>> + 'a>;
 
 /// Writes one view's depth and normal maps (photometric and geometric): the normals are
-/// fitted to `shape` where given (zero where the written depth is 0).
-fn write_maps(stereo: &Path, image_name: &str, m: &RefMaps, min_confidence: f32, shape: Option<Vec<f32>>) -> Result<()> {
+/// `given` where there are some (zero where the written depth is 0).
+fn write_maps(stereo: &Path, image_name: &str, m: &RefMaps, min_confidence: f32, given: Option<Vec<[f32; 3]>>) -> Result<()> {
     let geometric: Vec<f32> = m
         .depth
         .iter()
@@ -392,6 +395,17 @@ fn write_maps(stereo: &Path, image_name: &str, m: &RefMaps, min_confidence: f32,
         .map(|(&d, &c)| if c > min_confidence && d.is_finite() { d } else { 0.0 })
         .collect();
     let photometric: Vec<f32> = m.depth.iter().map(|&d| if d.is_finite() { d } else { 0.0 }).collect();
+    if let Some(g) = &given
+        && g.len() != m.w * m.h
+    {
+        return Err(Error::Invalid(format!(
+            "view {}: {} normals for a {}x{} depth map",
+            m.id,
+            g.len(),
+            m.w,
+            m.h
+        )));
+    }
     for (kind, depth) in [("photometric", &photometric), ("geometric", &geometric)] {
         let file = format!("{image_name}.{kind}.bin");
         let dp = stereo.join("depth_maps").join(&file);
@@ -402,7 +416,10 @@ fn write_maps(stereo: &Path, image_name: &str, m: &RefMaps, min_confidence: f32,
             }
         }
         write_array(&dp, m.w, m.h, 1, depth)?;
-        let mut normals = normals_from_depth(shape.as_deref().unwrap_or(depth), m.w, m.h, &m.camera.intrinsic);
+        let mut normals = match &given {
+            Some(g) => g.clone(),
+            None => normals_from_depth(depth, m.w, m.h, &m.camera.intrinsic),
+        };
         for (n, &d) in normals.iter_mut().zip(depth.iter()) {
             if d == 0.0 {
                 *n = [0.0; 3];
@@ -567,7 +584,7 @@ pub fn write_dense_workspace(
     depths: &Path,
     out: &Path,
     min_confidence: f32,
-    shape: NormalShape<'_>,
+    normals: ViewNormals<'_>,
 ) -> Result<DenseSummary> {
     if !min_confidence.is_finite() {
         return Err(Error::Invalid(format!(
@@ -587,7 +604,7 @@ pub fn write_dense_workspace(
     let (mut pm_cfg, mut fusion_cfg) = (String::new(), String::new());
     for (r, srcs) in plan {
         let m = read_maps(scene, depths, *r)?;
-        write_maps(&stereo, name_of(*r)?, &m, min_confidence, shape(*r)?)?;
+        write_maps(&stereo, name_of(*r)?, &m, min_confidence, normals(*r)?)?;
         maps.push(m);
         let names = srcs.iter().map(|s| name_of(*s)).collect::<Result<Vec<_>>>()?;
         pm_cfg.push_str(&format!("{}\n{}\n", name_of(*r)?, names.join(", ")));
