@@ -7,6 +7,8 @@
 //! `cargo run --release --example large_views [-- 1600x1200 4000x3000 ...]`
 //! (default: 1, 3, 12 and 24 MP). FeatureNet and the refinement are planned as `infer`
 //! plans them (tiled where the whole image does not fit), each window reported apart.
+//! The PatchMatch stages are recorded for the whole view: what one pass would need. `infer`
+//! runs a view whose tensors pass the limit in windows instead (src/engine/tiled.rs).
 
 use ddlmvs::error::Error;
 use ddlmvs::gpu::{CommandList, Gpu};

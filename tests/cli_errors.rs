@@ -242,26 +242,34 @@ fn dump_wgsl_writes_every_assembled_kernel() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// A photo too large for one storage binding is refused as a device limit, not as a
-/// compile failure: the message names the image, its size, the limit, what is not tiled
-/// yet and the --max-dim that fits (2400×1800 with the DDL head: its refinement runs in
-/// tiles since issue 21, but the PatchMatch volumes hold 32 bytes a pixel in one buffer).
+/// A view whose memory budget is too small for even its smallest windows is refused as
+/// what it is, not as a compile failure: the message names the image, its size, the budget
+/// and the option that raises it. (Views over the binding limit no longer fail: they run
+/// in windows, tests/view_tiles.rs.)
 #[test]
-fn image_over_the_binding_limit_names_the_image_and_max_dim() {
+fn view_over_the_memory_budget_names_the_image_and_the_option() {
     let dir = std::env::temp_dir().join(format!("ddlmvs-cli-big-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let (ok, log) = ddlmvs(&["synth", &s(&dir), "--views", "2", "--size", "2400x1800"]);
+    let (ok, log) = ddlmvs(&["synth", &s(&dir), "--views", "2", "--size", "320x240"]);
     assert!(ok, "{log}");
     let (scene, out) = (s(&dir), s(&dir.join("out")));
-    let args = ["infer", &scene, "--views", "0", "--src-views", "1", "--head", "ddl", "--out", &out];
-    let wanted = ["00000000.png", "2400x1800", "MiB per storage binding", "not tiled yet", "--max-dim"];
-    expect_error(&args, &wanted);
+    let args = [
+        "infer",
+        &scene,
+        "--views",
+        "0",
+        "--src-views",
+        "1",
+        "--head",
+        "ddl",
+        "--out",
+        &out,
+        "--max-gpu-memory",
+        "8M",
+    ];
+    expect_error(&args, &["00000000.png", "320x240", "--max-gpu-memory", "budget of 8 MiB"]);
     let (_, log) = ddlmvs(&args);
-    assert!(!log.contains("compiling"), "a device limit is not a compile error: {log}");
-    // a budget too small for even the smallest tiles names the option that raises it
-    let mut small: Vec<&str> = args.to_vec();
-    small.extend(["--max-dim", "320", "--max-gpu-memory", "8M"]);
-    expect_error(&small, &["00000000.png", "320x240", "--max-gpu-memory", "budget of 8 MiB"]);
+    assert!(!log.contains("compiling"), "a memory limit is not a compile error: {log}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

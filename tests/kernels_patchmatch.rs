@@ -193,6 +193,7 @@ fn view_weight_warp_similarity_match_cpu() {
             ref_feat: &t_rf,
             src_feat: if v == 0 { &t_sf } else { &t_rf },
             hyp: &t_hyp,
+            src_size: (S.h, S.w),
         })
         .collect();
     let mut list = CommandList::new();
@@ -226,6 +227,7 @@ fn view_weight_warp_similarity_match_cpu() {
         ref_feat: &rf[..],
         src_feat,
         hyp: &hyp[..],
+        src_size: (S.h, S.w),
     };
     warp_accumulate_cpu(&host(&sf), &vw_host, 0, true, &mut agg_cpu, S);
     warp_accumulate_cpu(&host(&rf), &vw_host, 1, false, &mut agg_cpu, S);
@@ -275,6 +277,7 @@ fn warp_behind_camera_samples_zero() {
         ref_feat: &rf[..],
         src_feat: &sf[..],
         hyp: &hyp[..],
+        src_size: (S.h, S.w),
     };
     warp_accumulate_cpu(&host, &vec![1.0; hw], 0, true, &mut agg, S);
     assert!(agg.iter().all(|v| *v == 0.0), "behind-camera samples must be zero");
@@ -293,6 +296,7 @@ fn warp_behind_camera_samples_zero() {
         ref_feat: &t_rf,
         src_feat: &t_sf,
         hyp: &t_hyp,
+        src_size: (S.h, S.w),
     };
     record_warp_accumulate(&g, &mut list, &view, &t_vw, &out, S);
     g.run(&list).unwrap();
@@ -448,4 +452,70 @@ fn refinement_elementwise_kernels_match_cpu() {
         .map(|i| (dn_cpu[(i / w / 2) * (w / 2) + (i % w) / 2] + res[i]) * range + dmin)
         .collect();
     check("residual output (up2(Dn) + r) R + dmin", &g.read(&out).unwrap(), &out_cpu, 1e-6);
+}
+
+/// A source of its own size (a crop, when a view runs in windows): the warp samples it with
+/// its own bounds, on the GPU as on the CPU twin.
+#[test]
+fn warp_of_a_source_of_another_size_matches_cpu() {
+    let mut rng = Rng::new(11);
+    let hw = S.h * S.w;
+    let (sh, sw) = (S.h + 4, S.w - 3);
+    let rows = warp_rows(&mut rng);
+    let (rf, sf) = (rng.vec(hw * S.c, -1.0, 1.0), rng.vec(sh * sw * S.c, -1.0, 1.0));
+    let nh = 3;
+    let hyp = depths(&mut rng, nh * hw);
+    let vw = rng.vec(hw, 0.2, 1.0);
+    let mut want = vec![0f32; S.g * nh * hw];
+    let host = WarpView {
+        warp: &rows,
+        ref_feat: &rf[..],
+        src_feat: &sf[..],
+        hyp: &hyp[..],
+        src_size: (sh, sw),
+    };
+    warp_accumulate_cpu(&host, &vw, 0, true, &mut want, S);
+    let g = gpu();
+    let out = g.tensor(&[S.g, nh, S.h, S.w]);
+    let wb = g.uniform(&warp_bytes(&rows, 0, true));
+    let (t_rf, t_sf, t_hyp, t_vw) = (
+        up(&g, &[S.h, S.w, S.c], &rf),
+        up(&g, &[sh, sw, S.c], &sf),
+        up(&g, &[nh, S.h, S.w], &hyp),
+        up(&g, &[1, S.h, S.w], &vw),
+    );
+    let view = WarpView {
+        warp: &wb,
+        ref_feat: &t_rf,
+        src_feat: &t_sf,
+        hyp: &t_hyp,
+        src_size: (sh, sw),
+    };
+    let mut list = CommandList::new();
+    record_warp_accumulate(&g, &mut list, &view, &t_vw, &out, S);
+    g.run(&list).unwrap();
+    let got = g.read(&out).unwrap();
+    let nonzero = want.iter().filter(|v| **v != 0.0).count();
+    println!(
+        "source {sw}x{sh} against a {}x{} reference: {nonzero} of {} sums non-zero",
+        S.w,
+        S.h,
+        want.len()
+    );
+    assert!(nonzero > want.len() / 4, "the warp should land inside the source");
+    check("warp of a source of another size", &got, &want, 1e-5);
+    // the same source read as if it had the reference's size gives other sums
+    let mut same = vec![0f32; S.g * nh * hw];
+    warp_accumulate_cpu(
+        &WarpView {
+            src_size: (S.h, S.w),
+            ..host
+        },
+        &vw,
+        0,
+        true,
+        &mut same,
+        S,
+    );
+    assert!(same != want, "the source size must matter");
 }

@@ -41,7 +41,7 @@ fn best_of(best: f32, c: array<f32, 8>, d: u32) -> f32 {
         let d = min(dg * DPI + i, NH - 1u);
         let q = rx * hyp[d * HW + p] + tr;
         let valid = q.z > 1e-3;
-        let t = taps_variant_a(q.x / q.z, q.y / q.z, W, H);
+        let t = taps_variant_a(q.x / q.z, q.y / q.z, SW, SH);
         var c = array<f32, 8>();
         for (var g = 0u; g < G; g++) {
             var acc = 0.0;

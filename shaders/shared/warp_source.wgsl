@@ -3,7 +3,7 @@
 
 // warp: rows [R | t], then (view index, first view, -, -)
 // ref_feat: [H, W, C/4]
-// src_feat: [H, W, C/4]
+// src_feat: [SH, SW, C/4] (a crop of its own size when a view runs in tiles)
 // hyp: [NH, H, W]
 //#bindings uniform warp: array<vec4<f32>, 4>; read ref_feat: array<vec4<f32>>, src_feat: array<vec4<f32>>, hyp
 

@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::engine::{Engine, EngineConfig, ImageInput, PreparedImage, ViewResult};
+use crate::engine::{Engine, EngineConfig, ImageInput, PreparedImage, ViewResult, round_to_8};
 use crate::error::{Error, Result};
 use crate::gpu::CompileStats;
 use crate::io::camera::Camera;
@@ -16,7 +16,6 @@ use crate::io::image::{finite_range, write_preview_png};
 use crate::io::pfm::write_pfm;
 use crate::io::safetensors_io::save_safetensors;
 use crate::io::scene::Scene;
-use crate::model::tiling::UNTILED_BYTES_PER_PX;
 use crate::model::{HeadKind, Weights};
 
 #[derive(clap::Args, Debug)]
@@ -229,15 +228,12 @@ pub fn voxel_normals<'a>(
 /// tiled and the option that helps; other errors unchanged.
 fn over_limit_context(e: Error, scene: &Scene, id: u32, size: (usize, usize)) -> Error {
     let (needed, limit, what) = match e {
-        // the --max-dim must fit the stages not tiled yet, whichever buffer failed first
         Error::DeviceLimit { needed, limit } => (
-            needed.max(UNTILED_BYTES_PER_PX * (size.0 * size.1) as u64),
+            needed,
             limit,
             format!(
-                "one of its tensors needs {} MiB, over this device's {} MiB per storage binding (WebGPU's default 128 MiB). \
-                 FeatureNet and the full-resolution refinement run in tiles, but the PatchMatch stages' volumes (32 bytes \
-                 per pixel in one buffer), the full-size features (16) and the DDL head's mixture (24) are not tiled yet, \
-                 so a view fits up to about 4 MP at that limit",
+                "one of its tensors needs {} MiB, over this device's {} MiB per storage binding (WebGPU's default 128 MiB), \
+                 even with the view in windows (set DDLMVS_VIEW_TILE to smaller windows)",
                 needed >> 20,
                 limit >> 20
             ),
@@ -246,7 +242,7 @@ fn over_limit_context(e: Error, scene: &Scene, id: u32, size: (usize, usize)) ->
             needed,
             budget,
             format!(
-                "it needs {} MiB of device memory even with FeatureNet and the refinement in their smallest tiles, over the budget of {} MiB; \
+                "it needs {} MiB of device memory even in its smallest windows, over the budget of {} MiB; \
                  raise it with --max-gpu-memory",
                 needed >> 20,
                 budget >> 20
@@ -325,18 +321,27 @@ pub fn run_plan(
     let mut peak = 0u64;
     for (i, (r, srcs)) in plan.iter().enumerate() {
         bar.set_message(format!("view {r}"));
-        for id in std::iter::once(r).chain(srcs) {
-            features.prepare(*id, *r, srcs.len(), &bar)?;
-        }
-        let reference = &features.images[r];
-        let sources: Vec<&PreparedImage> = srcs.iter().map(|s| &features.images[s]).collect();
-        let size = reference.original_size;
-        let res = engine
-            .infer_view(reference, &sources, dump)
+        let size = scene.network_image_size(*r, max_dim)?;
+        let tile = engine
+            .view_tile((round_to_8(size.0), round_to_8(size.1)))
             .map_err(|e| over_limit_context(e, scene, *r, size))?;
+        let (res, camera) = match tile {
+            Some(tile) => infer_in_windows(engine, scene, (*r, srcs), max_dim, tile, dump, &bar)?,
+            None => {
+                for id in std::iter::once(r).chain(srcs) {
+                    features.prepare(*id, *r, srcs.len(), &bar)?;
+                }
+                let reference = &features.images[r];
+                let sources: Vec<&PreparedImage> = srcs.iter().map(|s| &features.images[s]).collect();
+                let res = engine
+                    .infer_view(reference, &sources, dump)
+                    .map_err(|e| over_limit_context(e, scene, *r, size))?;
+                (res, reference.view.camera)
+            }
+        };
         peak = peak.max(res.peak_gpu_bytes);
         let name = scene.view(*r).map(|v| v.name.clone()).unwrap_or_else(|| format!("{r:08}"));
-        write_view_outputs(out, &name, &reference.view.camera, res, dump)?;
+        write_view_outputs(out, &name, &camera, res, dump)?;
         features.images.retain(|id, _| last_use[id] > i);
         bar.inc(1);
     }
@@ -349,6 +354,52 @@ pub fn run_plan(
         peak_gpu_bytes: peak,
         out: out.to_path_buf(),
     })
+}
+
+/// View `r` with sources `srcs` in windows of at most `tile` pixels a side
+/// ([`Engine::infer_tiled`]), its images loaded on the host: the result and the camera.
+fn infer_in_windows(
+    engine: &Engine,
+    scene: &Scene,
+    (r, srcs): (u32, &[u32]),
+    max_dim: Option<u32>,
+    tile: usize,
+    dump: bool,
+    bar: &ProgressBar,
+) -> Result<(ViewResult, Camera)> {
+    if dump {
+        return Err(Error::Invalid(format!(
+            "view {r} runs in windows (its tensors pass the device's limits), and --dump writes whole-view tensors; \
+             leave --dump out or shrink it with --max-dim"
+        )));
+    }
+    let ids: Vec<u32> = std::iter::once(r).chain(srcs.iter().copied()).collect();
+    let mut images = scene.load_network_views(&ids, max_dim)?.into_iter();
+    let (image, camera) = images.next().ok_or_else(|| Error::Invalid(format!("view {r} has no image")))?;
+    let reference = ImageInput { image, camera };
+    let sources: Vec<ImageInput> = images.map(|(image, camera)| ImageInput { image, camera }).collect();
+    let (h, w) = (reference.image.shape[1], reference.image.shape[2]);
+    let plan = engine
+        .plan_tiled(&reference, &sources, tile)
+        .map_err(|e| over_limit_context(e, scene, r, (h, w)))?;
+    bar.suspend(|| {
+        eprintln!(
+            "view {r}: {w}x{h} ({:.1} MP) is over what one pass may hold on this device; it runs in {} windows of {}x{} \
+             ({} px of context around each tile), each against source crops of {}x{}",
+            (w * h) as f64 / 1e6,
+            plan.tiles.len(),
+            plan.window.1,
+            plan.window.0,
+            crate::model::view_tiles::VIEW_HALO,
+            plan.source.1,
+            plan.source.0
+        )
+    });
+    let progress = |done: usize, n: usize| bar.set_message(format!("view {r} ({w}x{h}): window {}/{n}", (done + 1).min(n)));
+    let res = engine
+        .infer_tiled(&reference, &sources, tile, &progress)
+        .map_err(|e| over_limit_context(e, scene, r, (h, w)))?;
+    Ok((res, camera))
 }
 
 /// The output folders of a run: the DDL head adds `edge/` and `mixture/`, `dump` adds `tensors/`.

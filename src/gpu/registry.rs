@@ -139,9 +139,19 @@ pub static TEMPLATES: &[ShaderTemplate] = &[
         runtime = ["H" = U(6), "W" = U(8), "C" = U(32), "ED" = U(1)],
         derived = ["HW = H * W", "C4 = C / 4u", "CG4 = C / 4u / G"]
     ),
-    template!(PmViewWeight, image_plane, ["C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)]),
+    template!(
+        PmViewWeight,
+        ["C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)],
+        runtime = ["H" = U(6), "W" = U(8), "SH" = U(5), "SW" = U(9)],
+        derived = ["HW = H * W"]
+    ),
     template!(PmViewWeightMax, image_plane, ["NDG" = U(4)]),
-    template!(PmWarpAccumulate, image_plane, ["C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)]),
+    template!(
+        PmWarpAccumulate,
+        ["C" = U(32), "G" = U(8), "NH" = U(32), "DPI" = U(8)],
+        runtime = ["H" = U(6), "W" = U(8), "SH" = U(5), "SW" = U(9)],
+        derived = ["HW = H * W"]
+    ),
     template!(PmAccumulate, image_plane, ["G" = U(8), "NH" = U(32)]),
     template!(PmSimilarity, image_plane, ["G" = U(8), "NH" = U(32), "V" = U(4)]),
     template!(

@@ -110,6 +110,18 @@ impl Scene {
         Ok((hwc_to_chw(&resized, nw, nh, 3), cam))
     }
 
+    /// `(height, width)` [`Scene::load_network_image`] gives view `id`, from the file's header.
+    pub fn network_image_size(&self, id: u32, max_dim: Option<u32>) -> Result<(usize, usize)> {
+        let v = self.view_or_err(id)?;
+        let (w, h) = image::image_dimensions(&v.image_path)
+            .map_err(|e| Error::format(&v.image_path, None, format!("cannot read the image size: {e}")))?;
+        let (w, h) = (w as usize, h as usize);
+        Ok(match target_size(&v.image_path, w, h, max_dim)? {
+            Some((nw, nh)) => (nh, nw),
+            None => (h, w),
+        })
+    }
+
     /// Load several views (e.g. reference + sources) with [`Scene::load_network_image`] and
     /// check they all end up the same size.
     pub fn load_network_views(&self, ids: &[u32], max_dim: Option<u32>) -> Result<Vec<(HostTensor, Camera)>> {

@@ -9,6 +9,7 @@ pub mod patchmatch;
 pub mod projection;
 pub mod refinement;
 pub mod tiling;
+pub mod view_tiles;
 pub mod weights;
 
 pub use network::{HeadKind, NetworkConfig, PatchmatchNet};

@@ -48,6 +48,9 @@ pub struct TilingConfig {
     /// Device bytes a view may hold (`--max-gpu-memory`), a bound; `None`:
     /// [`Gpu::default_memory_budget`] as a target (see `plan_within`).
     pub max_gpu_bytes: Option<u64>,
+    /// Run every view in windows of at most this many pixels a side, PatchMatch included
+    /// (tests; `DDLMVS_VIEW_TILE`; src/model/view_tiles.rs). `None`: only views that need it.
+    pub view_tile: Option<usize>,
 }
 
 /// The loaded refinement head.

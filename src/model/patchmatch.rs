@@ -373,5 +373,6 @@ fn warp_view<'a>(inp: &'a StageInputs, v: usize, src: &'a GpuTensor, hyp: &'a Gp
         ref_feat: inp.ref_feat,
         src_feat: src,
         hyp,
+        src_size: (src.shape[0], src.shape[1]),
     }
 }

@@ -20,9 +20,10 @@ use crate::nn::rect::Rect;
 /// Tile corners and window sizes are multiples of this: the DDL U-Net halves three times.
 pub const ALIGN: usize = 8;
 
-/// The largest buffer per image pixel of what is not tiled yet: the PatchMatch stages'
+/// The largest buffer per image pixel of a view run whole: the PatchMatch stages'
 /// aggregated similarity volumes (stage 1: 4 groups x 8 hypotheses at 1/2 size). A view
-/// fits the device when this times its pixels fits one storage binding.
+/// runs whole when this times its pixels fits one storage binding, else in windows
+/// (src/model/view_tiles.rs).
 pub const UNTILED_BYTES_PER_PX: u64 = 32;
 
 /// Hands a recorded list over (e.g. submits it) between windows and stages, so

@@ -172,14 +172,17 @@ pub struct EvalOffsets<T> {
 }
 
 /// What warping one source view reads: its warp block (a uniform buffer on
-/// the device, the `[R | t]` rows on the host), the reference and source
-/// features (`[H, W, C]`) and the hypotheses `[NH, H, W]`.
+/// the device, the `[R | t]` rows on the host), the reference features
+/// (`[H, W, C]`), the source features (`[SH, SW, C]`, a crop of its own size
+/// when a view runs in tiles) and the hypotheses `[NH, H, W]`.
 #[derive(Clone, Copy)]
 pub struct WarpView<W, T> {
     pub warp: W,
     pub ref_feat: T,
     pub src_feat: T,
     pub hyp: T,
+    /// `(SH, SW)`, the source features' height and width.
+    pub src_size: (usize, usize),
 }
 
 /// A [`WarpView`] on the device.
@@ -401,14 +404,15 @@ pub fn feature_weights_cpu(feat: &[f32], offsets: &[f32], mlp: &Mlp, s: PmShape,
 // ---- warping ----------------------------------------------------------------------------
 
 /// Group correlation of the reference feature with the source warped to depth `d`.
-fn warped_correlation(rows: &[[f32; 4]; 3], ref_feat: &[f32], src_feat: &[f32], s: PmShape, px: usize, d: f32) -> Vec<f32> {
+fn warped_correlation(rows: &[[f32; 4]; 3], ref_feat: &[f32], src: (&[f32], (usize, usize)), s: PmShape, px: usize, d: f32) -> Vec<f32> {
+    let (src_feat, (sh, sw)) = src;
     let (x, y) = ((px % s.w) as f32, (px / s.w) as f32);
     let r = |i: usize| rows[i][0] * x + rows[i][1] * y + rows[i][2];
     let q = [0, 1, 2].map(|i| r(i) * d + rows[i][3]);
     if q[2] <= 1e-3 {
         return vec![0.0; s.g];
     }
-    let t = taps_variant_a(q[0] / q[2], q[1] / q[2], s.w, s.h);
+    let t = taps_variant_a(q[0] / q[2], q[1] / q[2], sw, sh);
     correlate(&sample_hwc(src_feat, s.c, &t), &ref_feat[px * s.c..(px + 1) * s.c], s.g)
 }
 
@@ -428,7 +432,7 @@ pub fn record_view_weight(
     let dpi = WARP_HYPOTHESES_PER_INVOCATION;
     let ndg = nh.div_ceil(dpi);
     let part = gpu.tensor(&[ndg, s.h, s.w]);
-    let spec = warp_spec(Shader::PmViewWeight, s, nh);
+    let spec = warp_spec(Shader::PmViewWeight, s, view, nh);
     let macs = (s.hw() * nh * (5 * s.c + 16 * s.g + 136)) as u64;
     let mut b = view.bindings();
     b.extend([mlp.into(), (&part.buffer).into(), (&sim.buffer).into()]);
@@ -479,7 +483,7 @@ pub fn correlations_cpu(rows: &[[f32; 4]; 3], ref_feat: &[f32], src_feat: &[f32]
     let mut out = vec![0f32; s.g * nh * hw];
     for d in 0..nh {
         for px in 0..hw {
-            for (g, c) in warped_correlation(rows, ref_feat, src_feat, s, px, hyp[d * hw + px])
+            for (g, c) in warped_correlation(rows, ref_feat, (src_feat, (s.h, s.w)), s, px, hyp[d * hw + px])
                 .into_iter()
                 .enumerate()
             {
@@ -497,7 +501,7 @@ pub fn view_weight_cpu(rows: &[[f32; 4]; 3], ref_feat: &[f32], src_feat: &[f32],
     (0..hw)
         .map(|px| {
             (0..nh)
-                .map(|d| sigmoid(mlp.cpu(&warped_correlation(rows, ref_feat, src_feat, s, px, hyp[d * hw + px]))))
+                .map(|d| sigmoid(mlp.cpu(&warped_correlation(rows, ref_feat, (src_feat, (s.h, s.w)), s, px, hyp[d * hw + px]))))
                 .fold(0f32, f32::max)
         })
         .collect()
@@ -510,9 +514,15 @@ pub const WARP_HYPOTHESES_PER_INVOCATION: usize = 8;
 const _: () = assert!(WARP_HYPOTHESES_PER_INVOCATION >= 1 && WARP_HYPOTHESES_PER_INVOCATION <= 8);
 
 /// The constants of the two kernels that warp a source view
-/// (shaders/shared/warp_source.wgsl): map size, channels, groups, hypotheses.
-fn warp_spec(shader: Shader, s: PmShape, nh: usize) -> KernelSpec {
-    let spec = KernelSpec::new(shader).plane(s.h, s.w).u("C", s.c).u("G", s.g);
+/// (shaders/shared/warp_source.wgsl): map size, source size, channels, groups, hypotheses.
+fn warp_spec(shader: Shader, s: PmShape, view: &GpuWarpView, nh: usize) -> KernelSpec {
+    let (sh, sw) = view.src_size;
+    let spec = KernelSpec::new(shader)
+        .plane(s.h, s.w)
+        .u("SH", sh)
+        .u("SW", sw)
+        .u("C", s.c)
+        .u("G", s.g);
     spec.u("NH", nh).u("DPI", WARP_HYPOTHESES_PER_INVOCATION)
 }
 
@@ -525,7 +535,7 @@ pub fn record_warp_accumulate(
     s: PmShape,
 ) {
     let nh = view.hyp.shape[0];
-    let spec = warp_spec(Shader::PmWarpAccumulate, s, nh);
+    let spec = warp_spec(Shader::PmWarpAccumulate, s, view, nh);
     let mut b = view.bindings();
     b.extend([(&view_weights.buffer).into(), (&agg.buffer).into()]);
     list.push_shaped(
@@ -545,12 +555,13 @@ pub fn warp_accumulate_cpu(src: &HostWarpView, view_weights: &[f32], view: usize
         ref_feat,
         src_feat,
         hyp,
+        src_size,
     } = *src;
     let hw = s.hw();
     let nh = hyp.len() / hw;
     for d in 0..nh {
         for px in 0..hw {
-            let corr = warped_correlation(rows, ref_feat, src_feat, s, px, hyp[d * hw + px]);
+            let corr = warped_correlation(rows, ref_feat, (src_feat, src_size), s, px, hyp[d * hw + px]);
             let vw = view_weights[view * hw + px];
             for (g, c) in corr.iter().enumerate().take(s.g) {
                 let o = (g * nh + d) * hw + px;

@@ -102,15 +102,31 @@ impl SceneBuffers {
 }
 
 /// Renders camera `cam` of a scene whose buffers are `bufs`: `(rgb, primitive ids, depth)`
-/// (the kernel writes `2·W·H` words: packed RGB + id, then depth bits).
-fn render_with(
-    gpu: &Gpu,
-    bufs: &SceneBuffers,
-    nprim: usize,
-    cam: &SynthCamera,
-    width: usize,
-    height: usize,
-) -> Result<(Vec<u8>, Vec<u8>, Vec<f32>)> {
+/// (the kernel writes `2·W·H` words: packed RGB + id, then depth bits). An image whose
+/// output passes one storage binding is rendered in bands of rows, each with the
+/// principal point moved up by the band's first row.
+fn render_with(gpu: &Gpu, bufs: &SceneBuffers, nprim: usize, cam: &SynthCamera, width: usize, height: usize) -> Result<Rendered> {
+    let rows = ((gpu.max_binding_bytes() / (8 * width as u64)) as usize).clamp(1, height);
+    let (mut rgb, mut ids, mut depth) = (Vec::new(), Vec::new(), Vec::new());
+    for y0 in (0..height).step_by(rows) {
+        let bh = rows.min(height - y0);
+        let band = SynthCamera {
+            cy: cam.cy - y0 as f32,
+            ..*cam
+        };
+        let (r, i, d) = render_band(gpu, (bufs, nprim), &band, (width, bh))?;
+        rgb.extend(r);
+        ids.extend(i);
+        depth.extend(d);
+    }
+    Ok((rgb, ids, depth))
+}
+
+/// A rendered image: packed RGB, primitive ids, depth.
+type Rendered = (Vec<u8>, Vec<u8>, Vec<f32>);
+
+/// [`render_with`] of one band of `(width, height)` that fits a binding.
+fn render_band(gpu: &Gpu, (bufs, nprim): (&SceneBuffers, usize), cam: &SynthCamera, (width, height): (usize, usize)) -> Result<Rendered> {
     let spec = render_kernel(width, height, nprim);
     let mut list = CommandList::new();
     let u: Vec<f32> = cam.uniform().into_iter().flatten().collect();

@@ -16,6 +16,9 @@ use crate::model::{HeadKind, NetworkConfig, PatchmatchNet, Weights};
 use crate::nn::resize::{Filter, Planes, Resampling, record_resize_planes};
 use crate::tensor::HostTensor;
 
+mod tiled;
+pub use tiled::{VIEW_BYTES_PER_PX, VIEW_TILE_ENV};
+
 /// Engine options.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct EngineConfig {
@@ -145,14 +148,12 @@ fn synthetic_camera(h: usize, w: usize) -> Camera {
 /// refinement, whatever fits (tests and measurements; src/model/tiling.rs).
 pub const TILE_ENV: &str = "DDLMVS_TILE";
 
-/// [`TILE_ENV`]'s value, when set: a whole number of pixels of at least 8.
-fn forced_tile() -> Result<Option<usize>> {
-    let Ok(v) = std::env::var(TILE_ENV) else { return Ok(None) };
+/// The value of the tile-side variable `var`, when set: a whole number of pixels of at least 8.
+fn forced_tile(var: &str) -> Result<Option<usize>> {
+    let Ok(v) = std::env::var(var) else { return Ok(None) };
     match v.trim().parse::<usize>() {
         Ok(t) if t >= 8 => Ok(Some(t)),
-        _ => Err(Error::Invalid(format!(
-            "{TILE_ENV}={v}: expected a tile side in pixels, at least 8"
-        ))),
+        _ => Err(Error::Invalid(format!("{var}={v}: expected a tile side in pixels, at least 8"))),
     }
 }
 
@@ -178,7 +179,10 @@ impl Engine {
     pub fn with_gpu(gpu: Arc<Gpu>, weights: &Weights, mut config: EngineConfig) -> Result<Engine> {
         let net = PatchmatchNet::load_with_head(weights, &gpu, config.head)?;
         if config.network.tiling.tile.is_none() {
-            config.network.tiling.tile = forced_tile()?;
+            config.network.tiling.tile = forced_tile(TILE_ENV)?;
+        }
+        if config.network.tiling.view_tile.is_none() {
+            config.network.tiling.view_tile = forced_tile(VIEW_TILE_ENV)?;
         }
         config.network.propagate_stage3_first = config.stage3_propagation.unwrap_or(net.head_kind().propagate_stage3_first());
         Ok(Engine {
@@ -291,6 +295,13 @@ impl Engine {
                 )));
             }
         }
+        self.infer_window(reference, sources, dump)
+    }
+
+    /// [`Engine::infer_view`] with sources of any size, e.g. crops of larger images with their
+    /// cameras moved to match (a window of a view in windows, src/engine/tiled.rs). Each
+    /// source's camera must describe its own image.
+    pub fn infer_window(&self, reference: &PreparedImage, sources: &[&PreparedImage], dump: bool) -> Result<ViewResult> {
         self.precompile(reference.original_size, sources.len())?;
         let g = &self.gpu;
         g.reset_peak();
