@@ -326,7 +326,11 @@ pub fn run_plan(
             .view_tile((round_to_8(size.0), round_to_8(size.1)))
             .map_err(|e| over_limit_context(e, scene, *r, size))?;
         let (res, camera) = match tile {
-            Some(tile) => infer_in_windows(engine, scene, (*r, srcs), max_dim, tile, dump, &bar)?,
+            Some(tile) => {
+                // each image's features are computed once for the view, in windows
+                features.extracted += 1 + srcs.len();
+                infer_in_windows(engine, scene, (*r, srcs), max_dim, tile, dump, &bar)?
+            }
             None => {
                 for id in std::iter::once(r).chain(srcs) {
                     features.prepare(*id, *r, srcs.len(), &bar)?;

@@ -84,6 +84,23 @@ pub struct DepthView {
 }
 
 impl DepthView {
+    /// Rows `y0..y0 + n` of a reference view (depth, confidence, colours) as a view of their
+    /// own: its camera's principal point moves up by `y0`.
+    fn rows(&self, y0: usize, n: usize) -> DepthView {
+        let (a, b) = (y0 * self.width, (y0 + n) * self.width);
+        let mut camera = self.camera;
+        camera.intrinsic[1][2] -= y0 as f32;
+        DepthView {
+            name: format!("{} (rows {y0}..{})", self.name, y0 + n),
+            camera,
+            width: self.width,
+            height: n,
+            depth: self.depth[a..b].to_vec(),
+            confidence: self.confidence[a..b].to_vec(),
+            colors: self.colors[3 * a..3 * b].to_vec(),
+        }
+    }
+
     fn check_depth(&self) -> Result<()> {
         let n = self.width.checked_mul(self.height).filter(|&n| n > 0);
         match n {
@@ -283,9 +300,13 @@ fn sanitize_confidence(c: &[f32]) -> (Vec<f32>, usize) {
     (v, bad)
 }
 
-/// Largest view the kernels take: the output binding holds 16 bytes per pixel
-/// and a binding may be at most 128 MiB.
-pub const MAX_PIXELS: usize = (128 << 20) / 16;
+/// Largest view the kernels take: a source's depth map (4 bytes a pixel) is one binding
+/// of at most 128 MiB. A reference larger than its output binding (16 bytes a pixel) is
+/// fused in bands of rows ([`Fuser::fuse_view`]).
+pub const MAX_PIXELS: usize = (128 << 20) / 4;
+
+/// Bytes per reference pixel of the largest binding of the fusion (its output).
+const OUT_BYTES_PER_PX: u64 = 16;
 
 /// A sanitised depth map in the kernels' layout: `w`x`h`, row-major.
 #[derive(Clone, Copy, Debug)]
@@ -320,6 +341,22 @@ fn check_view_sizes(reference: &DepthView, sources: &[&DepthView]) -> Result<()>
 }
 
 impl ViewCloud {
+    /// Appends the result of the next band of rows of the same reference.
+    fn append_band(&mut self, b: ViewCloud) {
+        self.mask.extend(b.mask);
+        self.consistent.extend(b.consistent);
+        self.points.extend(b.points);
+        self.colors.extend(b.colors);
+        self.nonfinite_depth += b.nonfinite_depth;
+        self.nonfinite_confidence += b.nonfinite_confidence;
+        self.nonfinite_source_depth = self.nonfinite_source_depth.max(b.nonfinite_source_depth);
+        let (s, t) = (&mut self.stats, b.stats);
+        s.no_depth += t.no_depth;
+        s.low_confidence += t.low_confidence;
+        s.inconsistent += t.inconsistent;
+        s.kept += t.kept;
+    }
+
     /// Fills the mask, the consistent counts, and the points and colours of the kept
     /// pixels from the kernels' `(x, y, z, ±(n + 1))` output.
     fn collect_points(&mut self, out: &[f32], colors: &[u8]) {
@@ -345,6 +382,8 @@ enum Backend {
 pub struct Fuser {
     backend: Backend,
     pub params: FusionParams,
+    /// Fuse references in bands of at most this many rows whatever fits (tests).
+    pub band_rows: Option<usize>,
 }
 
 impl Fuser {
@@ -354,6 +393,7 @@ impl Fuser {
         Ok(Fuser {
             backend: Backend::Gpu(gpu),
             params,
+            band_rows: None,
         })
     }
 
@@ -363,13 +403,41 @@ impl Fuser {
         Ok(Fuser {
             backend: Backend::Cpu,
             params,
+            band_rows: None,
         })
     }
 
     /// Fuses `reference` against `sources` (the views `pair.txt` lists for it).
-    /// Sources need only `camera`, `width`, `height` and `depth`.
+    /// Sources need only `camera`, `width`, `height` and `depth`. A reference whose
+    /// output would pass the device's binding limit is fused in bands of rows, each a
+    /// reference of its own with the principal point moved (the same sums, the matrices
+    /// rounded from other values).
     pub fn fuse_view(&self, reference: &DepthView, sources: &[&DepthView]) -> Result<ViewCloud> {
         check_view_sizes(reference, sources)?;
+        let (w, h) = (reference.width, reference.height);
+        let rows = match &self.backend {
+            Backend::Gpu(gpu) => ((gpu.max_binding_bytes() / (OUT_BYTES_PER_PX * w as u64)) as usize).max(1),
+            Backend::Cpu => h,
+        };
+        let rows = self.band_rows.map_or(rows, |b| b.clamp(1, rows));
+        if rows >= h {
+            return self.fuse_whole(reference, sources);
+        }
+        let mut all = ViewCloud {
+            width: w,
+            height: h,
+            ..Default::default()
+        };
+        for y0 in (0..h).step_by(rows) {
+            let band = reference.rows(y0, rows.min(h - y0));
+            all.append_band(self.fuse_whole(&band, sources)?);
+        }
+        all.stats.pixels = w * h;
+        Ok(all)
+    }
+
+    /// [`Fuser::fuse_view`] of a reference that fits the kernels at once.
+    fn fuse_whole(&self, reference: &DepthView, sources: &[&DepthView]) -> Result<ViewCloud> {
         let (w, h) = (reference.width, reference.height);
         let rc = CameraF64::new(&reference.camera, &reference.name)?;
         let (depth, nonfinite_depth) = sanitize_depth(&reference.depth);
