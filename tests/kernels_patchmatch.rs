@@ -519,3 +519,48 @@ fn warp_of_a_source_of_another_size_matches_cpu() {
     );
     assert!(same != want, "the source size must matter");
 }
+
+/// Seeded draws of a window of a larger view are the whole view's at the same pixels (the
+/// window's corner and the view's width in `PmParams`), on the GPU as on the CPU twin.
+#[test]
+fn seeded_draws_of_a_window_are_the_whole_views() {
+    let g = gpu();
+    let (whole, win) = (PmShape { h: 9, w: 13, c: 8, g: 2 }, PmShape { h: 4, w: 6, c: 8, g: 2 });
+    let (x0, y0, ns) = (5usize, 3usize, 48usize);
+    let run = |prm: &PmParams, s: PmShape| {
+        let pb = g.uniform(&prm.bytes());
+        let out = g.tensor(&[ns, s.h, s.w]);
+        let mut list = CommandList::new();
+        let inputs = HypothesisInputs {
+            params: &pb,
+            prev_depth: None,
+            prop_offsets: None,
+            samples: ns,
+            prop_dilation: 2,
+        };
+        record_hypotheses(&g, &mut list, &inputs, &out, s);
+        g.run(&list).unwrap();
+        g.read(&out).unwrap()
+    };
+    let base = PmParams::new(DMIN, DMAX, 0.025, None, 9);
+    let a = run(&base, whole);
+    let prm = base.in_window(Some((x0 as u32, y0 as u32, whole.w as u32)));
+    let b = run(&prm, win);
+    assert_eq!(b, hypotheses_cpu(&prm, None, &[], win, ns, 0, 2), "GPU and CPU twin");
+    let mut same = 0;
+    for k in 0..ns {
+        for y in 0..win.h {
+            for x in 0..win.w {
+                same += (b[(k * win.h + y) * win.w + x] == a[(k * whole.h + y + y0) * whole.w + x + x0]) as usize;
+            }
+        }
+    }
+    let unkeyed = run(&base, win);
+    let moved = unkeyed.iter().zip(&b).filter(|(u, v)| u != v).count();
+    println!(
+        "window draws equal to the whole view's: {same} of {} (tolerance all); without the window key {moved} differ",
+        b.len()
+    );
+    assert_eq!(same, b.len());
+    assert!(moved > b.len() / 2, "the window key must matter");
+}

@@ -11,11 +11,14 @@
 //#bindings uniform prm: PmParams; read prev_depth, prop_offsets; read_write hyp_out
 
 
+// Seeded draws are keyed by the whole view's pixel, so a window of a view in windows
+// (seed.w > 0: the view's width, seed.yz: the window's corner) draws what the whole view does.
 fn jitter(pixel: u32, k: u32) -> f32 {
     if (prm.misc.y >= 0.0) {
         return prm.misc.y;
     }
-    return uniform01(prm.seed.x, pixel, k);
+    let whole = (pixel / W + prm.seed.z) * prm.seed.w + pixel % W + prm.seed.y;
+    return uniform01(prm.seed.x, select(pixel, whole, prm.seed.w > 0u), k);
 }
 
 fn stratum(pixel: u32, k: u32) -> f32 {

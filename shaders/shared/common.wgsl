@@ -110,7 +110,7 @@ fn ring8(k: u32) -> vec2<f32> {
 struct PmParams {
     depth: vec4<f32>, // (1/dmax, 1/dmin, dmin, dmax)
     misc: vec4<f32>,  // (perturbation step in inverse depth, fixed jitter in [0,1) or -1 for random, -, -)
-    seed: vec4<u32>,  // (random seed, -, -, -)
+    seed: vec4<u32>,  // (random seed, window x, window y, whole view's width or 0), at this stage's scale
 }
 
 // Packed folded MLP "G -> 16 -> 8 -> 1" (1x1x1 Conv3d + BN + ReLU twice, then a

@@ -263,7 +263,7 @@ impl Engine {
         let image = PreparedImage { view, original_size: size };
         let srcs = vec![&image; sources.max(1)];
         let mut list = CommandList::new();
-        self.record_infer(&mut list, &image, &srcs, Some(&flush))?;
+        self.record_infer(&mut list, &image, &srcs, &self.config.network, Some(&flush))?;
         keep(&list);
         Ok(specs.into_inner())
     }
@@ -302,12 +302,28 @@ impl Engine {
     /// cameras moved to match (a window of a view in windows, src/engine/tiled.rs). Each
     /// source's camera must describe its own image.
     pub fn infer_window(&self, reference: &PreparedImage, sources: &[&PreparedImage], dump: bool) -> Result<ViewResult> {
+        self.infer_at(reference, sources, dump, None)
+    }
+
+    /// [`Engine::infer_window`] of the window at `window` = `(x, y, view width)` (image
+    /// pixels) of a larger view, whose seeded draws are then the whole view's.
+    fn infer_at(
+        &self,
+        reference: &PreparedImage,
+        sources: &[&PreparedImage],
+        dump: bool,
+        window: Option<(usize, usize, usize)>,
+    ) -> Result<ViewResult> {
         self.precompile(reference.original_size, sources.len())?;
         let g = &self.gpu;
         g.reset_peak();
         let mut list = CommandList::new();
         let submit = |l: &CommandList| g.submit(l);
-        let (out, depth_t, conf_t, mix_t) = self.record_infer(&mut list, reference, sources, Some(&submit))?;
+        let cfg = NetworkConfig {
+            window,
+            ..self.config.network
+        };
+        let (out, depth_t, conf_t, mix_t) = self.record_infer(&mut list, reference, sources, &cfg, Some(&submit))?;
         let (oh, ow) = reference.original_size;
         g.submit(&list)?;
         let depth = HostTensor::new(vec![oh, ow], g.read(&depth_t)?);
@@ -354,12 +370,13 @@ impl Engine {
         list: &mut CommandList,
         reference: &PreparedImage,
         sources: &[&PreparedImage],
+        cfg: &NetworkConfig,
         flush: Option<Flush>,
     ) -> Result<Recorded> {
         let g = &self.gpu;
         let size = reference.network_size();
         let srcs: Vec<&PreparedView> = sources.iter().map(|s| &s.view).collect();
-        let out = self.net.record_view(g, list, &reference.view, &srcs, &self.config.network, flush)?;
+        let out = self.net.record_view(g, list, &reference.view, &srcs, cfg, flush)?;
         let (oh, ow) = reference.original_size;
         let (depth_t, conf_t) = if (oh, ow) == size {
             (out.depth.clone(), out.confidence.clone())

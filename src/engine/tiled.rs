@@ -8,12 +8,12 @@ use super::{Engine, ImageInput, MixtureMaps, PreparedImage, ViewResult, round_to
 use crate::error::{Error, Result};
 use crate::gpu::CommandList;
 use crate::io::camera::Camera;
+use crate::model::HeadKind;
 use crate::model::featurenet::FeatureMaps;
 use crate::model::network::PreparedView;
 use crate::model::tiling::UNTILED_BYTES_PER_PX;
 use crate::model::tiling::{feature_halo, plan_tiles};
 use crate::model::view_tiles::{VIEW_HALO, ViewTilePlan, crop_camera, plan_view_tiles};
-use crate::model::{HeadKind, patchmatch::Jitter};
 use crate::nn::rect::Rect;
 use crate::nn::resize::{Filter, cpu_resize};
 use crate::tensor::HostTensor;
@@ -81,13 +81,6 @@ impl Engine {
         tile: usize,
         progress: &dyn Fn(usize, usize),
     ) -> Result<ViewResult> {
-        if matches!(self.config.network.jitter, Jitter::Seeded(_)) {
-            return Err(Error::Invalid(
-                "seeded jitter (--seed) draws per pixel of a window, so a view run in windows would not repeat the whole view's draws; \
-                 leave --seed out for views this large"
-                    .into(),
-            ));
-        }
         let (oh, ow) = image_size(&reference.image)?;
         if let Some(s) = sources.iter().find(|s| image_size(&s.image).ok() != Some((oh, ow))) {
             return Err(Error::Invalid(format!(
@@ -113,7 +106,7 @@ impl Engine {
                 .map(|((x, f), c)| self.upload_crop(f, x, *c, false))
                 .collect();
             let refs: Vec<&PreparedImage> = crops.iter().collect();
-            let res = self.infer_window(&window, &refs, false)?;
+            let res = self.infer_at(&window, &refs, false, Some((t.tile.src.x, t.tile.src.y, size.1)))?;
             out.paste(&res, t.tile.inner(), t.tile.out);
         }
         progress(plan.tiles.len(), plan.tiles.len());

@@ -27,6 +27,9 @@ pub struct NetworkConfig {
     pub jitter: Jitter,
     /// How FeatureNet and the full-resolution refinement are tiled (src/model/tiling.rs).
     pub tiling: TilingConfig,
+    /// For a window of a view run in windows: its corner `(x, y)` and the view's width, in
+    /// image pixels, so that seeded draws are the whole view's (src/engine/tiled.rs).
+    pub window: Option<(usize, usize, usize)>,
 }
 
 impl Default for NetworkConfig {
@@ -35,6 +38,7 @@ impl Default for NetworkConfig {
             propagate_stage3_first: true,
             jitter: Jitter::Fixed(0.5),
             tiling: TilingConfig::default(),
+            window: None,
         }
     }
 }
@@ -167,7 +171,9 @@ impl PatchmatchNet {
                 Jitter::Fixed(u) => (Some(u), 0),
                 Jitter::Seeded(s) => (None, s),
             };
-            let params = gpu.uniform(&PmParams::new(cam.depth_min, cam.depth_max, stage.cfg.interval_scale, fixed, seed).bytes());
+            let window = cfg.window.map(|(x, y, w)| ((x >> s) as u32, (y >> s) as u32, (w >> s) as u32));
+            let prm = PmParams::new(cam.depth_min, cam.depth_max, stage.cfg.interval_scale, fixed, seed).in_window(window);
+            let params = gpu.uniform(&prm.bytes());
             let mut warps = Vec::new();
             for (v, src) in sources.iter().enumerate() {
                 let rows =

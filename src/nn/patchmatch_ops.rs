@@ -93,7 +93,7 @@ pub struct PmParamsBlock {
     pub depth: [f32; 4],
     /// (perturbation step in inverse depth, fixed jitter in [0, 1) or -1 for random, -, -)
     pub misc: [f32; 4],
-    /// (random seed, -, -, -)
+    /// (random seed, window x, window y, whole view's width or 0), at the stage's scale
     pub seed: [u32; 4],
 }
 
@@ -109,6 +109,9 @@ pub struct PmParams {
     /// Fixed jitter in [0, 1), or `None` for seeded draws.
     pub fixed_jitter: Option<f32>,
     pub seed: u32,
+    /// For a window of a larger view: its corner `(x, y)` and the view's width, at this
+    /// stage's scale; seeded draws are then keyed by the view's pixel. `None`: a whole view.
+    pub window: Option<(u32, u32, u32)>,
 }
 
 impl PmParams {
@@ -122,6 +125,20 @@ impl PmParams {
             step: (inv_dmin - inv_dmax) * interval_scale,
             fixed_jitter,
             seed,
+            window: None,
+        }
+    }
+
+    /// The same parameters for the window at `(x, y)` of a view `width` wide (stage scale).
+    pub fn in_window(self, window: Option<(u32, u32, u32)>) -> Self {
+        PmParams { window, ..self }
+    }
+
+    /// The pixel index seeded draws are keyed by: the whole view's, for a window.
+    pub fn draw_index(&self, pixel: u32, w: u32) -> u32 {
+        match self.window {
+            Some((x, y, gw)) => (pixel / w + y) * gw + pixel % w + x,
+            None => pixel,
         }
     }
 
@@ -130,7 +147,10 @@ impl PmParams {
         let b = PmParamsBlock {
             depth: [self.inv_dmax, self.inv_dmin, self.depth_min, self.depth_max],
             misc: [self.step, self.fixed_jitter.unwrap_or(-1.0), 0.0, 0.0],
-            seed: [self.seed, 0, 0, 0],
+            seed: match self.window {
+                Some((x, y, gw)) => [self.seed, x, y, gw],
+                None => [self.seed, 0, 0, 0],
+            },
         };
         bytemuck::bytes_of(&b).to_vec()
     }
@@ -299,7 +319,9 @@ pub fn hypotheses_cpu(
     let hw = s.hw();
     let nh = ns + p;
     let stratum = |pixel: usize, k: usize| {
-        let u = prm.fixed_jitter.unwrap_or_else(|| uniform01(prm.seed, pixel as u32, k as u32));
+        let u = prm
+            .fixed_jitter
+            .unwrap_or_else(|| uniform01(prm.seed, prm.draw_index(pixel as u32, s.w as u32), k as u32));
         1.0 / (prm.inv_dmax + (k as f32 + u) / ns as f32 * (prm.inv_dmin - prm.inv_dmax))
     };
     let perturbed = |pixel: usize, i: usize| {
