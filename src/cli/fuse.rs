@@ -225,7 +225,7 @@ pub fn fuse_scene_normals(fuser: &Fuser, scene: &Scene, depths: &Path, opts: Fus
     };
     for (r, srcs) in todo {
         bar.set_message(format!("view {r}"));
-        let reference = dir.reference(*r)?;
+        let reference = SceneNormals::reference_of(scene_normals.as_ref(), &mut dir, *r)?;
         let sources = srcs.iter().map(|s| dir.source(*s)).collect::<Result<Vec<_>>>()?;
         let refs: Vec<&DepthView> = sources.iter().map(|v| &**v).collect();
         let mut vc = fuser.fuse_view(&reference, &refs)?;

@@ -93,7 +93,7 @@ pub fn fuse_scene_merged(scene: &Scene, depths: &Path, params: &FusionParams, op
     let mut views = Vec::with_capacity(todo.len());
     let mut counts = Vec::with_capacity(todo.len());
     for ((r, _), overlap) in todo.iter().zip(overlaps(&todo)) {
-        let v = dir.reference(*r)?;
+        let v = SceneNormals::reference_of(scene_normals.as_ref(), &mut dir, *r)?;
         let normals = scene_normals.as_ref().and_then(|sn| sn.world(*r));
         let (mv, no_depth, low) = merge_view(v, params.photo, normals, overlap)?;
         counts.push((no_depth, low));

@@ -361,7 +361,8 @@ pub fn run_plan(
 }
 
 /// View `r` with sources `srcs` in windows of at most `tile` pixels a side
-/// ([`Engine::infer_tiled`]), its images loaded on the host: the result and the camera.
+/// ([`Engine::plan_tiled`], [`Engine::infer_planned`]), its images loaded on the host: the
+/// result and the camera.
 fn infer_in_windows(
     engine: &Engine,
     scene: &Scene,
@@ -401,7 +402,7 @@ fn infer_in_windows(
     });
     let progress = |done: usize, n: usize| bar.set_message(format!("view {r} ({w}x{h}): window {}/{n}", (done + 1).min(n)));
     let res = engine
-        .infer_tiled(&reference, &sources, tile, &progress)
+        .infer_planned(&reference, &sources, &plan, &progress)
         .map_err(|e| over_limit_context(e, scene, r, (h, w)))?;
     Ok((res, camera))
 }

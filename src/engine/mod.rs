@@ -157,6 +157,26 @@ fn forced_tile(var: &str) -> Result<Option<usize>> {
     }
 }
 
+/// `(H, W)` of a `[3, H, W]` image tensor the engine takes: at least 16x16, every value finite.
+fn checked_image_size(t: &HostTensor) -> Result<(usize, usize)> {
+    if t.shape.len() != 3 || t.shape[0] != 3 {
+        return Err(Error::Invalid(format!("image tensor must be [3, H, W], got {:?}", t.shape)));
+    }
+    let (h, w) = (t.shape[1], t.shape[2]);
+    if h < 16 || w < 16 {
+        return Err(Error::Invalid(format!("image of {w}x{h} is too small (at least 16x16)")));
+    }
+    if let Some(i) = t.data.iter().position(|v| !v.is_finite()) {
+        return Err(Error::Invalid(format!("image pixel value {i} is not finite")));
+    }
+    Ok((h, w))
+}
+
+/// `camera` of an `(h, w)` image resized to the network size `(nh, nw)` (K's rows scaled in f32).
+fn network_camera(camera: &Camera, (h, w): (usize, usize), (nh, nw): (usize, usize)) -> Camera {
+    camera.scaled(nw as f32 / w as f32, nh as f32 / h as f32)
+}
+
 /// Python's round-half-to-even of `n / 8`, times 8 (PatchmatchNet's size rule).
 pub fn round_to_8(n: usize) -> usize {
     let q = n / 8;
@@ -202,16 +222,7 @@ impl Engine {
     /// the intrinsics scaled, SPEC 1.3) and extracts its features.
     pub fn prepare(&self, input: &ImageInput) -> Result<PreparedImage> {
         let t = &input.image;
-        if t.shape.len() != 3 || t.shape[0] != 3 {
-            return Err(Error::Invalid(format!("image tensor must be [3, H, W], got {:?}", t.shape)));
-        }
-        let (h, w) = (t.shape[1], t.shape[2]);
-        if h < 16 || w < 16 {
-            return Err(Error::Invalid(format!("image of {w}x{h} is too small (at least 16x16)")));
-        }
-        if let Some(i) = t.data.iter().position(|v| !v.is_finite()) {
-            return Err(Error::Invalid(format!("image pixel value {i} is not finite")));
-        }
+        let (h, w) = checked_image_size(t)?;
         let mut list = CommandList::new();
         let raw = self.gpu.upload(&[3, h, w], &t.data);
         let submit = |l: &CommandList| self.gpu.submit(l);
@@ -233,11 +244,7 @@ impl Engine {
             raw
         } else {
             let out = resized(g, list, Planes::of(&raw, 3, (h, w)), &[3, nh, nw], Filter::Bilinear);
-            let (sx, sy) = (nw as f32 / w as f32, nh as f32 / h as f32);
-            for c in 0..3 {
-                camera.intrinsic[0][c] *= sx;
-                camera.intrinsic[1][c] *= sy;
-            }
+            camera = network_camera(&camera, (h, w), (nh, nw));
             out
         };
         let features = self.net.record_features(g, list, &image, &self.config.network.tiling, flush)?;

@@ -4,7 +4,7 @@
 //! and features), run as a view of their own, and the window's tile is pasted into full-size
 //! maps on the host. Only one window's tensors are on the device at a time.
 
-use super::{Engine, ImageInput, MixtureMaps, PreparedImage, ViewResult, round_to_8};
+use super::{Engine, ImageInput, MixtureMaps, PreparedImage, ViewResult, checked_image_size, network_camera, round_to_8};
 use crate::error::{Error, Result};
 use crate::gpu::CommandList;
 use crate::io::camera::Camera;
@@ -14,7 +14,7 @@ use crate::model::network::PreparedView;
 use crate::model::tiling::UNTILED_BYTES_PER_PX;
 use crate::model::tiling::{feature_halo, plan_tiles};
 use crate::model::view_tiles::{VIEW_HALO, ViewTilePlan, crop_camera, plan_view_tiles};
-use crate::nn::rect::Rect;
+use crate::nn::rect::{Rect, copy_rect_cpu};
 use crate::nn::resize::{Filter, cpu_resize};
 use crate::tensor::HostTensor;
 
@@ -61,19 +61,16 @@ impl Engine {
         Ok(Some(side))
     }
 
-    /// The windows [`Engine::infer_tiled`] runs view `reference` (network size, rounded to
+    /// The windows [`Engine::infer_planned`] runs view `reference` (network size, rounded to
     /// 8 as it does) in, with `tile` as the largest tile.
     pub fn plan_tiled(&self, reference: &ImageInput, sources: &[ImageInput], tile: usize) -> Result<ViewTilePlan> {
-        let (oh, ow) = image_size(&reference.image)?;
-        let size = (round_to_8(oh), round_to_8(ow));
-        let scale = |x: &ImageInput| at_network_size_camera(x, size);
-        let cams: Vec<Camera> = sources.iter().map(scale).collect();
-        self.plan_fitting(&scale(reference), &cams, size, tile)
+        let size = network_size(reference, sources)?;
+        let cams: Vec<Camera> = sources.iter().map(|x| at_network_size_camera(x, size)).collect();
+        self.plan_fitting(&at_network_size_camera(reference, size), &cams, size, tile)
     }
 
-    /// Runs one view in windows of at most `tile` pixels a side (see the module docs); the
-    /// sources must have the reference's size. The result is the whole view's, at its size.
-    /// `progress(done, windows)` is called before each window and at the end.
+    /// Runs one view in windows of at most `tile` pixels a side (see the module docs): the
+    /// plan of [`Engine::plan_tiled`], run by [`Engine::infer_planned`].
     pub fn infer_tiled(
         &self,
         reference: &ImageInput,
@@ -81,20 +78,25 @@ impl Engine {
         tile: usize,
         progress: &dyn Fn(usize, usize),
     ) -> Result<ViewResult> {
-        let (oh, ow) = image_size(&reference.image)?;
-        if let Some(s) = sources.iter().find(|s| image_size(&s.image).ok() != Some((oh, ow))) {
-            return Err(Error::Invalid(format!(
-                "source image is {:?}, the reference {ow}x{oh}: all images of a view must have one size",
-                s.image.shape
-            )));
-        }
-        let size = (round_to_8(oh), round_to_8(ow));
+        let plan = self.plan_tiled(reference, sources, tile)?;
+        self.infer_planned(reference, sources, &plan, progress)
+    }
+
+    /// Runs one view in the windows of `plan` (from [`Engine::plan_tiled`] for these images);
+    /// the sources must have the reference's size. The result is the whole view's, at its
+    /// size. `progress(done, windows)` is called before each window and at the end.
+    pub fn infer_planned(
+        &self,
+        reference: &ImageInput,
+        sources: &[ImageInput],
+        plan: &ViewTilePlan,
+        progress: &dyn Fn(usize, usize),
+    ) -> Result<ViewResult> {
+        let size = network_size(reference, sources)?;
         let r = at_network_size(reference, size);
         let s: Vec<ImageInput> = sources.iter().map(|s| at_network_size(s, size)).collect();
-        let cams: Vec<_> = s.iter().map(|x| x.camera).collect();
-        let plan = self.plan_fitting(&r.camera, &cams, size, tile)?;
-        let ref_feats = self.host_features(&r, tile)?;
-        let src_feats = s.iter().map(|x| self.host_features(x, tile)).collect::<Result<Vec<_>>>()?;
+        let ref_feats = self.host_features(&r, plan.tile)?;
+        let src_feats = s.iter().map(|x| self.host_features(x, plan.tile)).collect::<Result<Vec<_>>>()?;
         let mut out = Assembled::new(size, self.head() == HeadKind::Ddl);
         for (i, t) in plan.tiles.iter().enumerate() {
             progress(i, plan.tiles.len());
@@ -110,7 +112,7 @@ impl Engine {
             out.paste(&res, t.tile.inner(), t.tile.out);
         }
         progress(plan.tiles.len(), plan.tiles.len());
-        Ok(out.finish((oh, ow)))
+        Ok(out.finish((reference.image.shape[1], reference.image.shape[2])))
     }
 }
 
@@ -123,14 +125,12 @@ struct HostFeatures {
 
 const LEVEL_CHANNELS: [usize; 3] = [16, 32, 64];
 
-/// Copies rows of `[.., W, C]` data: `r` (level pixels) of `src` (`sw` wide) into `dst`
-/// (`dw` wide) at `(ty, tx)`.
+/// Copies `r` (level pixels) of interleaved `[.., sw, c]` data into `[.., dw, c]` data at
+/// `(ty, tx)`: [`copy_rect_cpu`] on one plane `c` times as wide.
 fn copy_hwc(src: &[f32], sw: usize, r: Rect, dst: &mut [f32], dw: usize, (ty, tx): (usize, usize), c: usize) {
-    for y in 0..r.h {
-        let s = ((r.y + y) * sw + r.x) * c;
-        let d = ((ty + y) * dw + tx) * c;
-        dst[d..d + r.w * c].copy_from_slice(&src[s..s + r.w * c]);
-    }
+    let (sh, dh) = (src.len() / (sw * c), dst.len() / (dw * c));
+    let from = Rect::new(r.y, r.x * c, r.h, r.w * c);
+    copy_rect_cpu(src, (sh, sw * c), from, dst, (dh, dw * c), (ty, tx * c), 1);
 }
 
 impl Engine {
@@ -235,28 +235,24 @@ impl Engine {
     }
 }
 
-fn image_size(t: &HostTensor) -> Result<(usize, usize)> {
-    match t.shape[..] {
-        [3, h, w] if h >= 16 && w >= 16 => Ok((h, w)),
-        _ => Err(Error::Invalid(format!(
-            "image tensor must be [3, H, W] of at least 16x16, got {:?}",
-            t.shape
-        ))),
+/// The network size of a view: the reference's size rounded to 8, after checking every image
+/// ([`checked_image_size`]) and that the sources have the reference's size.
+fn network_size(reference: &ImageInput, sources: &[ImageInput]) -> Result<(usize, usize)> {
+    let (oh, ow) = checked_image_size(&reference.image)?;
+    for s in sources {
+        if checked_image_size(&s.image)? != (oh, ow) {
+            return Err(Error::Invalid(format!(
+                "source image is {:?}, the reference {ow}x{oh}: all images of a view must have one size",
+                s.image.shape
+            )));
+        }
     }
+    Ok((round_to_8(oh), round_to_8(ow)))
 }
 
 /// `x`'s camera at the network size, its intrinsics scaled as the engine does.
-fn at_network_size_camera(x: &ImageInput, (nh, nw): (usize, usize)) -> Camera {
-    let (h, w) = (x.image.shape[1], x.image.shape[2]);
-    let mut camera = x.camera;
-    let (sx, sy) = (nw as f32 / w as f32, nh as f32 / h as f32);
-    if (h, w) != (nh, nw) {
-        for c in 0..3 {
-            camera.intrinsic[0][c] *= sx;
-            camera.intrinsic[1][c] *= sy;
-        }
-    }
-    camera
+fn at_network_size_camera(x: &ImageInput, size: (usize, usize)) -> Camera {
+    network_camera(&x.camera, (x.image.shape[1], x.image.shape[2]), size)
 }
 
 /// `x` resized (bilinear) to the network size, with its intrinsics scaled as the engine does.
@@ -273,15 +269,10 @@ fn at_network_size(x: &ImageInput, (nh, nw): (usize, usize)) -> ImageInput {
     }
 }
 
-/// The planes of `[C, H, W]` data inside `r`.
-fn crop_planes(data: &[f32], c: usize, (h, w): (usize, usize), r: Rect) -> Vec<f32> {
-    let mut out = Vec::with_capacity(c * r.h * r.w);
-    for ch in 0..c {
-        for y in r.y..r.y + r.h {
-            let row = (ch * h + y) * w;
-            out.extend_from_slice(&data[row + r.x..row + r.x + r.w]);
-        }
-    }
+/// The planes of `[C, H, W]` data inside `r` ([`copy_rect_cpu`]).
+fn crop_planes(data: &[f32], c: usize, hw: (usize, usize), r: Rect) -> Vec<f32> {
+    let mut out = vec![0f32; c * r.h * r.w];
+    copy_rect_cpu(data, hw, r, &mut out, (r.h, r.w), (0, 0), c);
     out
 }
 
@@ -309,15 +300,9 @@ impl Assembled {
 
     /// Copies `from` (in the window's maps) to `to` (in the view's).
     fn paste(&mut self, res: &ViewResult, from: Rect, to: Rect) {
-        let ww = res.depth.shape[1];
-        let w = self.size.1;
-        let copy = |src: &HostTensor, dst: &mut [f32]| {
-            for y in 0..from.h {
-                let s = (from.y + y) * ww + from.x;
-                let d = (to.y + y) * w + to.x;
-                dst[d..d + from.w].copy_from_slice(&src.data[s..s + from.w]);
-            }
-        };
+        let window = (res.depth.shape[0], res.depth.shape[1]);
+        let size = self.size;
+        let copy = |src: &HostTensor, dst: &mut [f32]| copy_rect_cpu(&src.data, window, from, dst, size, (to.y, to.x), 1);
         copy(&res.depth, &mut self.depth);
         copy(&res.confidence, &mut self.confidence);
         if let (Some(all), Some(m)) = (self.mixture.as_mut(), &res.mixture) {

@@ -277,9 +277,10 @@ impl VoxelNormals {
 }
 
 /// The normals of a scene's reference views from the voxel grid of their multi-view consensus
-/// depths ([`super::consensus_depth`] with the default thresholds), holding each consensus on
-/// the host (4 bytes per pixel per view). Pixels whose voxel has no plane fall back to the
-/// image-space plane fit of their view's consensus ([`normals_at`]).
+/// depths ([`super::consensus_depth`] with the default thresholds), holding each view and its
+/// consensus on the host (about 15 bytes per pixel per view), so that a fusion that needs
+/// the normals reads each reference once ([`SceneNormals::view`]). Pixels whose voxel has no
+/// plane fall back to the image-space plane fit of their view's consensus ([`normals_at`]).
 pub struct SceneNormals {
     grid: VoxelNormals,
     views: Vec<(u32, DepthView, CameraF64, Vec<f32>)>,
@@ -291,7 +292,7 @@ impl SceneNormals {
     pub fn build(dir: &mut DepthDir, plan: &[(u32, Vec<u32>)], min_confidence: f32) -> Result<SceneNormals> {
         let mut views = Vec::with_capacity(plan.len());
         for (r, srcs) in plan {
-            let mut reference = dir.reference(*r)?;
+            let reference = dir.reference(*r)?;
             let mut held = Vec::with_capacity(srcs.len());
             for &s in srcs {
                 if dir.depth_path(s).is_file() {
@@ -301,7 +302,6 @@ impl SceneNormals {
             let refs: Vec<&DepthView> = held.iter().map(|v| &**v).collect();
             let consensus = consensus_depth(&reference, &refs, &FusionParams::default())?;
             let cam = CameraF64::new(&reference.camera, &reference.name)?;
-            reference.colors = Vec::new();
             views.push((*r, reference, cam, consensus));
         }
         let all: Vec<ViewDepth> = views
@@ -320,6 +320,19 @@ impl SceneNormals {
         grid.finish();
         drop(all);
         Ok(SceneNormals { grid, views })
+    }
+
+    /// Reference view `id` as it was read (depth, confidence, colours, camera).
+    pub fn view(&self, id: u32) -> Option<&DepthView> {
+        self.views.iter().find(|(r, ..)| *r == id).map(|(_, v, ..)| v)
+    }
+
+    /// Reference view `id`: from `normals` when they hold it, else read through `dir`.
+    pub fn reference_of(normals: Option<&SceneNormals>, dir: &mut DepthDir, id: u32) -> Result<DepthView> {
+        match normals.and_then(|sn| sn.view(id)) {
+            Some(v) => Ok(v.clone()),
+            None => dir.reference(id),
+        }
     }
 
     /// Voxel edge and voxels with a normal.

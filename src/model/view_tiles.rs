@@ -52,6 +52,8 @@ pub struct ViewTilePlan {
     pub window: (usize, usize),
     /// `(h, w)` of every source crop.
     pub source: (usize, usize),
+    /// The largest tile side it was planned with.
+    pub tile: usize,
 }
 
 /// The box `[x0, y0, x1, y1]` (source pixels) holding the projection of `window`'s frustum
@@ -128,7 +130,12 @@ pub fn plan_view_tiles(reference: &Camera, sources: &[Camera], (h, w): (usize, u
         })
         .collect::<Vec<_>>();
     let window = tiles.first().map_or((h, w), |t| (t.tile.src.h, t.tile.src.w));
-    ViewTilePlan { tiles, window, source }
+    ViewTilePlan {
+        tiles,
+        window,
+        source,
+        tile,
+    }
 }
 
 /// `camera` for the crop of its image starting at `(y, x)`: the principal point moves.

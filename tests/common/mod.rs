@@ -1,6 +1,7 @@
 #![allow(dead_code)]
 //! Shared helpers for the integration tests.
 
+pub mod clouds;
 pub mod fdiff;
 pub mod full_step;
 pub mod pinhole;
